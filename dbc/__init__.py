@@ -1,0 +1,84 @@
+"""The CAN contract of qempc: ``clutch.dbc`` and small accessors to it.
+
+The DBC is the only place where frame ids, scaling, ranges, cycle times,
+counters and E2E data ids are defined; :mod:`dbc.codec` encodes/decodes with them.
+"""
+from __future__ import annotations
+
+import atexit
+import contextlib
+import functools
+from importlib import resources
+from pathlib import Path
+
+import cantools
+from cantools.database.can import Database, Message
+
+from .errors import ContractError
+
+__all__ = ["DBC_PATH", "load_database", "message", "cycle_time", "data_id", "choices"]
+
+#: Message attribute holding the 16-bit E2E data id.
+DATA_ID_ATTRIBUTE = "E2EDataId"
+
+
+def _resource_path(filename: str) -> Path:
+    """Filesystem path of package data (extracted for the rare zipped install)."""
+    ref = resources.files(__name__).joinpath(filename)
+    if isinstance(ref, Path):
+        return ref
+    stack = contextlib.ExitStack()
+    atexit.register(stack.close)
+    return stack.enter_context(resources.as_file(ref))
+
+
+#: Path of ``clutch.dbc`` (package data, found via importlib.resources).
+DBC_PATH: Path = _resource_path("clutch.dbc")
+
+
+@functools.cache
+def load_database() -> Database:
+    """The contract database, loaded once with ``strict=True`` (shared, do not mutate)."""
+    db = cantools.database.load_file(str(DBC_PATH), strict=True)
+    assert isinstance(db, Database)
+    return db
+
+
+def message(name: str | Message, db: Database | None = None) -> Message:
+    """Message object by name (a ``Message`` is returned as is)."""
+    if isinstance(name, Message):
+        return name
+    try:
+        return (db if db is not None else load_database()).get_message_by_name(name)
+    except KeyError:
+        raise ContractError(f"message {name!r} is not in the database") from None
+
+
+def cycle_time(name: str | Message, db: Database | None = None) -> float:
+    """Cycle time of a message in seconds (attribute ``GenMsgCycleTime``, ms)."""
+    msg = message(name, db)
+    if not msg.cycle_time:
+        raise ContractError(f"message {msg.name!r} has no GenMsgCycleTime")
+    return msg.cycle_time / 1000.0
+
+
+def data_id(name: str | Message, db: Database | None = None) -> int:
+    """16-bit E2E data id of a message (attribute ``E2EDataId``, must be set explicitly)."""
+    msg = message(name, db)
+    attrs = msg.dbc.attributes if msg.dbc is not None else {}
+    if DATA_ID_ATTRIBUTE not in attrs:
+        raise ContractError(f"message {msg.name!r} has no {DATA_ID_ATTRIBUTE} attribute")
+    value = int(attrs[DATA_ID_ATTRIBUTE].value)
+    if not 0 <= value <= 0xFFFF:
+        raise ContractError(f"message {msg.name!r}: {DATA_ID_ATTRIBUTE} {value} is not 16 bit")
+    return value
+
+
+def choices(name: str | Message, signal: str, db: Database | None = None) -> dict[str, int]:
+    """Value table of a signal as ``{choice name: raw value}``."""
+    msg = message(name, db)
+    try:
+        sig = msg.get_signal_by_name(signal)
+    except KeyError:
+        raise ContractError(f"message {msg.name!r} has no signal {signal!r}") from None
+    return {str(label): int(value) for value, label in (sig.choices or {}).items()}

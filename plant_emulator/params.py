@@ -7,12 +7,16 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # pragma: no cover - Python 3.10 needs the tomli backport
+    import tomli as tomllib
 
 
 class ParameterError(ValueError):
@@ -77,7 +81,8 @@ class ClutchParams:
         if self.y_stop_max <= self.y_stop_min:
             raise ParameterError("y_stop_max: upper end stop must lie above y_stop_min")
         if self.V_B0 - self.A_B * self.y_stop_max <= 0.0:
-            raise ParameterError("V_B0: dead volume of chamber B must exceed A_B x stroke")
+            raise ParameterError(f"V_B0: dead volume of chamber B ({self.V_B0} m^3) must exceed "
+                                 f"A_B x y_stop_max = {self.A_B * self.y_stop_max} m^3")
         if self.V_A0 + self.A_A * min(self.y_stop_min, -0.005) <= 0.0:
             raise ParameterError("V_A0: chamber A volume becomes non-positive inside the model range")
 
@@ -95,13 +100,17 @@ class ClutchParams:
         """Parameters packed for the compiled physics, shape (N_PARAMS,), order of the fields."""
         return np.array([getattr(self, f.name) for f in fields(self)], dtype=np.float64)
 
+    def as_dict(self) -> dict[str, float]:
+        """The fields as a plain dict (field order), e.g. for the artifact's problem hash."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
     def replace(self, **changes: Any) -> "ClutchParams":
         """A copy with some fields changed (validated again)."""
         return dataclasses.replace(self, **changes)
 
     @classmethod
     def from_mapping(cls, values: Mapping[str, Any]) -> "ClutchParams":
-        """Build from a mapping of field names; unknown names raise :class:`ParameterError`."""
+        """Build from a mapping of field names (missing: defaults); unknown names raise :class:`ParameterError`."""
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(values) - known)
         if unknown:
@@ -110,7 +119,10 @@ class ClutchParams:
 
     @classmethod
     def from_toml(cls, path: str | Path, table: str = "plant") -> "ClutchParams":
-        """Load the ``[plant]`` table of a TOML file (missing table: all defaults)."""
+        """Load the ``[plant]`` table of a TOML file (missing table or keys: defaults).
+
+        Errors name the file, the table and the field.
+        """
         try:
             with open(path, "rb") as fh:
                 data = tomllib.load(fh)
@@ -121,7 +133,10 @@ class ClutchParams:
         section = data.get(table, {})
         if not isinstance(section, dict):
             raise ParameterError(f"{path}: [{table}] must be a table")
-        return cls.from_mapping(section)
+        try:
+            return cls.from_mapping(section)
+        except ParameterError as exc:
+            raise ParameterError(f"{path}: [{table}] {exc}") from None
 
 
 #: Index of every field in :meth:`ClutchParams.as_array` (compile-time constants for numba).

@@ -3,8 +3,10 @@
 Both the full 5th-order model (16)-(24) and the simplified 3rd-order MPC model
 (25)-(27) are built from the functions here. Everything takes the packed
 parameter vector ``prm = ClutchParams.as_array()`` and is numba-compilable.
+The integrators work on scalars and tuples (no per-step allocation).
 
-Valve states (the quantized input u): 1 = VENT, 2 = HOLD, 3 = FILL.
+Valve states (the quantized input u): 1 = VENT, 2 = HOLD, 3 = FILL (any other
+value: both valves closed, like HOLD).
 """
 from __future__ import annotations
 
@@ -20,9 +22,11 @@ from .params import (I_AA, I_AB, I_BR, I_BVIN, I_BVOUT, I_CR, I_CVIN, I_CVOUT, I
 VENT, HOLD, FILL = 1, 2, 3
 #: State indices of the full model.
 Y, V, PA, PB, Z = 0, 1, 2, 3, 4
+#: Default fixed step of the full-model integrator [s] (validated against Radau in the tests).
+DT_FULL = 1e-4
 
 
-@njit
+@njit(error_model="numpy")
 def psi(r: float, b: float, r_lam: float) -> float:
     """ISO 6358 flow function of pressure ratio r = p_down/p_up, critical ratio b.
 
@@ -40,7 +44,7 @@ def psi(r: float, b: float, r_lam: float) -> float:
     return math.sqrt(1.0 - q * q)
 
 
-@njit
+@njit(error_model="numpy")
 def orifice_flow(p_src: float, p_ch: float, c: float, b: float, prm: np.ndarray) -> float:
     """Mass flow [kg/s] into a chamber at p_ch from a port at p_src (negative: out)."""
     if p_src >= p_ch:
@@ -48,7 +52,7 @@ def orifice_flow(p_src: float, p_ch: float, c: float, b: float, prm: np.ndarray)
     return -prm[I_RHO0] * c * psi(p_src / p_ch, b, prm[I_RLAM]) * p_ch
 
 
-@njit
+@njit(error_model="numpy")
 def valve_flow(p_a: float, u: int, prm: np.ndarray) -> float:
     """w_v(p_A, u) of (22)-(24): flow into chamber A [kg/s] for valve state u."""
     if u == FILL:
@@ -58,60 +62,154 @@ def valve_flow(p_a: float, u: int, prm: np.ndarray) -> float:
     return 0.0
 
 
-@njit
+@njit(error_model="numpy")
 def vent_flow_b(p_b: float, prm: np.ndarray) -> float:
     """w_r(p_B): flow into chamber B through its fixed vent restriction [kg/s]."""
     return orifice_flow(prm[I_P0], p_b, prm[I_CR], prm[I_BR], prm)
 
 
-@njit
+@njit(error_model="numpy")
 def clutch_load(y: float, prm: np.ndarray) -> float:
     """f_l(y) = K_l (1 - exp(-L_l y)) - M_l y [N]."""
     return prm[I_KL] * (1.0 - math.exp(-prm[I_LL] * y)) - prm[I_ML] * y
 
 
-@njit
+@njit(error_model="numpy")
 def chamber_a_pressure_rate(y: float, v: float, p_a: float, w: float, prm: np.ndarray) -> float:
     """(18)/(27): dp_A/dt [Pa/s] for position y, velocity v, inflow w."""
     vol = prm[I_VA0] + prm[I_AA] * y
     return (-prm[I_AA] * v * p_a + prm[I_R] * prm[I_T0] * w) / vol
 
 
-@njit
+@njit(error_model="numpy")
+def chamber_b_pressure_rate(y: float, v: float, p_b: float, prm: np.ndarray) -> float:
+    """(19): dp_B/dt [Pa/s], chamber B venting through its fixed restriction."""
+    vol = prm[I_VB0] - prm[I_AB] * y
+    return (prm[I_AB] * v * p_b + prm[I_R] * prm[I_T0] * vent_flow_b(p_b, prm)) / vol
+
+
+@njit(error_model="numpy")
 def static_friction(v: float, prm: np.ndarray) -> float:
     """f_f*(v) = D_v v + F_C v / sqrt(v^2 + sigma^2) of the 3rd-order model [N]."""
     return prm[I_DV] * v + prm[I_FC] * v / math.sqrt(v * v + prm[I_SIGM] * prm[I_SIGM])
 
 
-@njit
-def full_rhs(x: np.ndarray, u: int, prm: np.ndarray, out: np.ndarray) -> None:
-    """Right-hand side of (16)-(20) with end stops; x = [y, v, p_A, p_B, z].
-
-    At an end stop with the net force pushing into it the piston is held:
-    dy/dt = dv/dt = 0 while both pressures and z keep evolving.
-    """
-    y, v, p_a, p_b, z = x[0], x[1], x[2], x[3], x[4]
-    p0 = prm[I_P0]
+@njit(error_model="numpy")
+def lugre(v: float, z: float, prm: np.ndarray):
+    """LuGre friction (20)-(21) without Stribeck term: returns (f_f [N], zdot [m/s])."""
     vq = math.sqrt(v * v + prm[I_SIGF] * prm[I_SIGF])
     zdot = v - prm[I_KZ] / prm[I_FC] * vq * z
-    f_f = prm[I_DV] * v + prm[I_KZ] * z + prm[I_DZ] * zdot
+    return prm[I_DV] * v + prm[I_KZ] * z + prm[I_DZ] * zdot, zdot
+
+
+@njit(error_model="numpy")
+def net_force(y: float, v: float, p_a: float, p_b: float, z: float, prm: np.ndarray) -> float:
+    """M dv/dt of (17) for a free piston [N]: A_A (p_A - P_0) - A_B (p_B - P_0) - f_f - f_l."""
+    f_f, _ = lugre(v, z, prm)
+    p0 = prm[I_P0]
+    return prm[I_AA] * (p_a - p0) - prm[I_AB] * (p_b - p0) - f_f - clutch_load(y, prm)
+
+
+@njit(error_model="numpy")
+def _full_deriv(y: float, v: float, p_a: float, p_b: float, z: float, u: int,
+                stops: bool, prm: np.ndarray):
+    """(16)-(20) as a tuple; with ``stops`` the piston is held at an end stop it pushes into."""
+    f_f, zdot = lugre(v, z, prm)
+    p0 = prm[I_P0]
     force = prm[I_AA] * (p_a - p0) - prm[I_AB] * (p_b - p0) - f_f - clutch_load(y, prm)
-    held = (y <= prm[I_YMIN] and v <= 0.0 and force <= 0.0) or (y >= prm[I_YMAX] and v >= 0.0 and force >= 0.0)
-    if held:
+    if stops and ((y <= prm[I_YMIN] and v <= 0.0 and force <= 0.0)
+                  or (y >= prm[I_YMAX] and v >= 0.0 and force >= 0.0)):
+        dy = 0.0
+        dv = 0.0
         v = 0.0
         zdot = -prm[I_KZ] / prm[I_FC] * prm[I_SIGF] * z
-        out[0] = 0.0
-        out[1] = 0.0
     else:
-        out[0] = v
-        out[1] = force / prm[I_M]
-    out[2] = chamber_a_pressure_rate(y, v, p_a, valve_flow(p_a, u, prm), prm)
-    vol_b = prm[I_VB0] - prm[I_AB] * y
-    out[3] = (prm[I_AB] * v * p_b + prm[I_R] * prm[I_T0] * vent_flow_b(p_b, prm)) / vol_b
-    out[4] = zdot
+        dy = v
+        dv = force / prm[I_M]
+    dpa = chamber_a_pressure_rate(y, v, p_a, valve_flow(p_a, u, prm), prm)
+    return dy, dv, dpa, chamber_b_pressure_rate(y, v, p_b, prm), zdot
 
 
-@njit
+@njit(error_model="numpy")
+def full_rhs(x: np.ndarray, u: int, prm: np.ndarray, out: np.ndarray, stops: bool = True) -> None:
+    """Right-hand side of (16)-(20) with end stops; x = [y, v, p_A, p_B, z].
+
+    At an end stop with the net force pushing into it (or zero) the piston is
+    held: dy/dt = dv/dt = 0 while both pressures and z keep evolving (with
+    v = 0). Release is continuous: at the switching surface (v = 0, force = 0)
+    both vector fields agree. ``stops=False``: the free piston (no stops), as
+    used between events by the Radau reference.
+    """
+    d = _full_deriv(x[0], x[1], x[2], x[3], x[4], u, stops, prm)
+    for i in range(5):
+        out[i] = d[i]
+
+
+@njit(error_model="numpy")
+def _full_rk4(y: float, v: float, p_a: float, p_b: float, z: float, u: int, h: float,
+              stops: bool, prm: np.ndarray):
+    """One classical RK4 step of h [s] of the full model (tuple in, tuple out)."""
+    a1, b1, c1, d1, e1 = _full_deriv(y, v, p_a, p_b, z, u, stops, prm)
+    g = 0.5 * h
+    a2, b2, c2, d2, e2 = _full_deriv(y + g * a1, v + g * b1, p_a + g * c1, p_b + g * d1,
+                                     z + g * e1, u, stops, prm)
+    a3, b3, c3, d3, e3 = _full_deriv(y + g * a2, v + g * b2, p_a + g * c2, p_b + g * d2,
+                                     z + g * e2, u, stops, prm)
+    a4, b4, c4, d4, e4 = _full_deriv(y + h * a3, v + h * b3, p_a + h * c3, p_b + h * d3,
+                                     z + h * e3, u, stops, prm)
+    s = h / 6.0
+    return (y + s * (a1 + 2.0 * a2 + 2.0 * a3 + a4), v + s * (b1 + 2.0 * b2 + 2.0 * b3 + b4),
+            p_a + s * (c1 + 2.0 * c2 + 2.0 * c3 + c4), p_b + s * (d1 + 2.0 * d2 + 2.0 * d3 + d4),
+            z + s * (e1 + 2.0 * e2 + 2.0 * e3 + e4))
+
+
+@njit(error_model="numpy")
+def _hermite_root(y0: float, v0: float, y1: float, v1: float, h: float, target: float) -> float:
+    """Fraction theta in (0, 1] where the cubic Hermite interpolant of y over a step reaches target.
+
+    Requires y0 and y1 on opposite sides of target; 60 bisections.
+    """
+    lo, hi = 0.0, 1.0
+    s0 = y0 - target
+    for _ in range(60):
+        t = 0.5 * (lo + hi)
+        t2 = t * t
+        t3 = t2 * t
+        yt = ((2.0 * t3 - 3.0 * t2 + 1.0) * y0 + (t3 - 2.0 * t2 + t) * h * v0
+              + (3.0 * t2 - 2.0 * t3) * y1 + (t3 - t2) * h * v1)
+        if (yt - target) * s0 > 0.0:
+            lo = t
+        else:
+            hi = t
+    return hi
+
+
+@njit(error_model="numpy")
+def _full_step_scalar(y: float, v: float, p_a: float, p_b: float, z: float, u: int, h: float,
+                      prm: np.ndarray):
+    """One event-aware RK4 step of the full model (see :func:`full_step`)."""
+    y_lo = prm[I_YMIN]
+    y_hi = prm[I_YMAX]
+    at_stop = y <= y_lo or y >= y_hi
+    n = _full_rk4(y, v, p_a, p_b, z, u, h, at_stop, prm)
+    y1 = n[0]
+    if not at_stop and (y1 < y_lo or y1 > y_hi):
+        # impact inside the step: integrate freely up to it, stop the piston, go on held
+        stop = y_lo if y1 < y_lo else y_hi
+        theta = _hermite_root(y, v, y1, n[1], h, stop)
+        _, _, p_a, p_b, z = _full_rk4(y, v, p_a, p_b, z, u, theta * h, False, prm)
+        n = _full_rk4(stop, 0.0, p_a, p_b, z, u, (1.0 - theta) * h, True, prm)
+    y1, v1 = n[0], n[1]
+    if y1 <= y_lo:
+        y1 = y_lo
+        v1 = max(v1, 0.0)
+    elif y1 >= y_hi:
+        y1 = y_hi
+        v1 = min(v1, 0.0)
+    return y1, v1, n[2], n[3], n[4]
+
+
+@njit(error_model="numpy")
 def apply_end_stops(x: np.ndarray, prm: np.ndarray) -> None:
     """Project the state back into the stroke: position clamped, velocity into the stop zeroed."""
     if x[0] <= prm[I_YMIN]:
@@ -124,40 +222,32 @@ def apply_end_stops(x: np.ndarray, prm: np.ndarray) -> None:
             x[1] = 0.0
 
 
-@njit
+@njit(error_model="numpy")
 def full_step(x: np.ndarray, u: int, dt: float, prm: np.ndarray) -> None:
-    """Advance the full model in place by one classical RK4 step of dt [s], then apply end stops."""
-    n = x.shape[0]
-    k1 = np.empty(n)
-    k2 = np.empty(n)
-    k3 = np.empty(n)
-    k4 = np.empty(n)
-    tmp = np.empty(n)
-    full_rhs(x, u, prm, k1)
-    for i in range(n):
-        tmp[i] = x[i] + 0.5 * dt * k1[i]
-    full_rhs(tmp, u, prm, k2)
-    for i in range(n):
-        tmp[i] = x[i] + 0.5 * dt * k2[i]
-    full_rhs(tmp, u, prm, k3)
-    for i in range(n):
-        tmp[i] = x[i] + dt * k3[i]
-    full_rhs(tmp, u, prm, k4)
-    for i in range(n):
-        x[i] += dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
-    apply_end_stops(x, prm)
+    """Advance the full model in place by one classical RK4 step of dt [s] with end stops.
+
+    Event-aware at impacts: a step in which the piston reaches an end stop is
+    split at the impact time (cubic Hermite root of the step), the piston is
+    stopped inelastically (v = 0) and the rest of the step is integrated in the
+    held mode. Release needs no event (the vector field is continuous there).
+    """
+    r = _full_step_scalar(x[0], x[1], x[2], x[3], x[4], u, dt, prm)
+    for i in range(5):
+        x[i] = r[i]
 
 
-@njit
+@njit(error_model="numpy")
 def full_advance(x: np.ndarray, u: int, duration: float, dt: float, prm: np.ndarray) -> None:
-    """Advance the full model in place by ``duration`` [s] with steps of at most dt."""
+    """Advance the full model in place by ``duration`` [s] with equal steps of at most dt."""
     n_steps = max(1, int(math.ceil(duration / dt - 1e-9)))
     h = duration / n_steps
+    y, v, p_a, p_b, z = x[0], x[1], x[2], x[3], x[4]
     for _ in range(n_steps):
-        full_step(x, u, h, prm)
+        y, v, p_a, p_b, z = _full_step_scalar(y, v, p_a, p_b, z, u, h, prm)
+    x[0], x[1], x[2], x[3], x[4] = y, v, p_a, p_b, z
 
 
-@njit
+@njit(error_model="numpy")
 def simplified_rhs(y: float, v: float, p_a: float, u: int, prm: np.ndarray):
     """Right-hand side of the 3rd-order model (25)-(27): (dy, dv, dp_A)."""
     force = prm[I_AA] * (p_a - prm[I_P0]) - static_friction(v, prm) - clutch_load(y, prm)
@@ -166,7 +256,7 @@ def simplified_rhs(y: float, v: float, p_a: float, u: int, prm: np.ndarray):
     return v, dv, dp
 
 
-@njit
+@njit(error_model="numpy")
 def _simplified_rk4(y: float, v: float, p_a: float, u: int, h: float, prm: np.ndarray):
     """One classical RK4 step of h [s] of the 3rd-order model."""
     a1, b1, c1 = simplified_rhs(y, v, p_a, u, prm)
@@ -182,7 +272,7 @@ def _simplified_rk4(y: float, v: float, p_a: float, u: int, h: float, prm: np.nd
 FRICTION_REFINE = 8
 
 
-@njit
+@njit(error_model="numpy")
 def simplified_step(y: float, v: float, p_a: float, u: int, ts: float, n_sub: int, prm: np.ndarray):
     """One sample (ts [s]) of the 3rd-order model (25)-(27); returns (y, v, p_A).
 

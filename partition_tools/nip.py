@@ -1,0 +1,488 @@
+"""Exact global solver of the NIP P2 at a point (compiled, generic over problems).
+
+One compiled depth-first branch and bound over U^B = (U^A)^N serves every
+:class:`~partition_tools.problem.Problem`: the model and cost kernels are
+first-class numba function arguments with fixed signatures, so the solver is
+compiled once (explicit signature, ``cache=True``) and shared by all instances.
+
+Exactness and determinism
+-------------------------
+* The cost of a sequence is the left fold ``l_s(s_0) + l_u(s_0,u_0) + l_s(s_1) +
+  ... + l_N(s_N)`` computed in this order by every routine (rollout, tree,
+  brute force). Every term is >= 0 and IEEE addition is monotone, so the
+  partial fold at a node is an exact lower bound of the float cost of every
+  leaf below it: pruning never loses the float optimum.
+* The optimum is the minimum of (cost, sequence) in lexicographic order: among
+  exactly equal float costs the lexicographically smallest sequence (in level
+  order, i.e. ascending input values) wins. Pruning keeps ties that could still
+  be lexicographically smaller, so the result does not depend on the warm start,
+  the child order or the incumbent; only ``nodes`` does.
+* A prefix whose output leaves [y_min, y_max] (k = 1..N), or violates (6) at
+  k = N, or produces a non-finite cost is cut.
+
+The search: incumbent = best feasible of (warm start, warm start shifted by one
+step, constant sequences); children of a node are all evaluated (one model step
+each), sorted by their partial cost (ties: level order) and visited in that
+order; a child whose partial cost exceeds the incumbent ends the node.
+
+``nodes`` counts model steps (node evaluations), incumbent rollouts included.
+"""
+from __future__ import annotations
+
+import functools
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+from .errors import SolverError
+from .problem import (SIG_INIT, SIG_OUTPUT, SIG_REFERENCE, SIG_STAGE_INPUT, SIG_STAGE_STATE,
+                      SIG_STEP, SIG_TERMINAL, Problem)
+
+import numba
+from numba import types as nt
+
+__all__ = ["PointSolutions", "solve_points", "evaluate_sequence", "enumerate_all",
+           "evaluate_sequences", "warmup"]
+
+_FN = tuple(nt.FunctionType(sig) for sig in
+            (SIG_INIT, SIG_STEP, SIG_STAGE_STATE, SIG_STAGE_INPUT, SIG_TERMINAL, SIG_OUTPUT,
+             SIG_REFERENCE))
+_V = nt.float64[::1]
+_M = nt.float64[:, ::1]
+_IV = nt.int64[::1]
+_IM = nt.int64[:, ::1]
+_BV = nt.boolean[::1]
+
+_INF = math.inf
+
+
+# ---------------------------------------------------------------------------
+# compiled building blocks (inlined into the explicitly typed entry points)
+# ---------------------------------------------------------------------------
+@numba.njit(cache=True, inline="always")
+def _child(step, ls, lu, lt, out, theta, xt, s, u, acc, last, ymin, ymax, delta, r, s_out):
+    """Evaluate one child: s_out = f(s, u); returns its partial cost (inf if cut)."""
+    c = acc + lu(s, u, xt, theta)
+    step(s, u, theta, s_out)
+    y = out(s_out, theta)
+    if not (y >= ymin and y <= ymax):
+        return _INF
+    if last:
+        if delta < _INF and not (abs(y - r) <= delta):
+            return _INF
+        c = c + lt(s_out, xt, theta)
+    else:
+        c = c + ls(s_out, xt, theta)
+    if not (c < _INF):  # inf or nan
+        return _INF
+    return c
+
+
+@numba.njit(cache=True, inline="always")
+def _rollout(init, step, ls, lu, lt, out, ref, theta, xt, levels, seq, N, ymin, ymax, delta,
+             sa, sb, full):
+    """Cost and feasibility of the level-index sequence ``seq`` at xt.
+
+    ``full``: keep integrating and summing after a violation (returns the whole
+    cost with feasible False); otherwise stop at the first violation and return
+    (inf, False). The cost is the same left fold as in the tree.
+    """
+    init(xt, theta, sa)
+    r = ref(xt, theta)
+    c = ls(sa, xt, theta)
+    feasible = True
+    for k in range(N):
+        u = levels[seq[k]]
+        c = c + lu(sa, u, xt, theta)
+        step(sa, u, theta, sb)
+        y = out(sb, theta)
+        if not (y >= ymin and y <= ymax):
+            feasible = False
+        if k == N - 1:
+            if delta < _INF and not (abs(y - r) <= delta):
+                feasible = False
+            c = c + lt(sb, xt, theta)
+        else:
+            c = c + ls(sb, xt, theta)
+        if not feasible and not full:
+            return _INF, False
+        for i in range(sa.shape[0]):
+            sa[i] = sb[i]
+    if not (c < _INF):
+        return c, False
+    return c, feasible
+
+
+@numba.njit(cache=True, inline="always")
+def _lex_less(a, b, n):
+    """a[:n] < b[:n] lexicographically."""
+    for i in range(n):
+        if a[i] != b[i]:
+            return a[i] < b[i]
+    return False
+
+
+@numba.njit(cache=True, inline="always")
+def _lex_greater(a, b, n):
+    """a[:n] > b[:n] lexicographically."""
+    for i in range(n):
+        if a[i] != b[i]:
+            return a[i] > b[i]
+    return False
+
+
+@numba.njit(cache=True)
+def _bnb_point(init, step, ls, lu, lt, out, ref, theta, xt, levels, N, ymin, ymax, delta,
+               warm, S, CS, cc, order, pos, acc, seq, best_seq, cand, sb):
+    """Branch and bound at one point. Returns (V*, feasible, nodes); best_seq holds U*.
+
+    Work arrays (preallocated by the caller): S (N+1, ns), CS (N, L, ns),
+    cc (N, L), order (N, L) int, pos (N,) int, acc (N+1,), seq/best_seq/cand (N,) int,
+    sb (ns,). warm (N,) level indices or warm[0] < 0 for none.
+    """
+    L = levels.shape[0]
+    nodes = 0
+    best = _INF
+    have = False
+    r = ref(xt, theta)
+    # ---- incumbent: warm start, shifted warm start, constant sequences
+    n_cand = L
+    if warm[0] >= 0:
+        n_cand = L + 2
+    for ci in range(n_cand):
+        if ci < L:
+            for k in range(N):
+                cand[k] = ci
+        elif ci == L:
+            for k in range(N):
+                cand[k] = warm[k]
+        else:
+            for k in range(N - 1):
+                cand[k] = warm[k + 1]
+            cand[N - 1] = warm[N - 1]
+        c, f = _rollout(init, step, ls, lu, lt, out, ref, theta, xt, levels, cand, N,
+                        ymin, ymax, delta, S[0], sb, False)
+        nodes += N
+        if f and (c < best or (c == best and _lex_less(cand, best_seq, N))):
+            best = c
+            have = True
+            for k in range(N):
+                best_seq[k] = cand[k]
+    # ---- depth-first search
+    init(xt, theta, S[0])
+    acc[0] = ls(S[0], xt, theta)
+    k = 0
+    # expand the root
+    for j in range(L):
+        cc[0, j] = _child(step, ls, lu, lt, out, theta, xt, S[0], levels[j], acc[0], N == 1,
+                          ymin, ymax, delta, r, CS[0, j])
+        nodes += 1
+        # insertion sort (stable: ties keep level order)
+        m = j
+        while m > 0 and cc[0, order[0, m - 1]] > cc[0, j]:
+            order[0, m] = order[0, m - 1]
+            m -= 1
+        order[0, m] = j
+    pos[0] = 0
+    while k >= 0:
+        if pos[k] >= L:
+            k -= 1
+            continue
+        j = order[k, pos[k]]
+        pos[k] += 1
+        c = cc[k, j]
+        if c == _INF or c > best:
+            pos[k] = L  # sorted: every later child is worse (or cut)
+            continue
+        seq[k] = j
+        if c == best and have and _lex_greater(seq, best_seq, k + 1):
+            continue  # equal bound but every leaf below is lexicographically larger
+        if k == N - 1:
+            if c < best or not have or _lex_less(seq, best_seq, N):
+                best = c
+                have = True
+                for i in range(N):
+                    best_seq[i] = seq[i]
+            continue
+        # descend
+        kk = k + 1
+        for i in range(S.shape[1]):
+            S[kk, i] = CS[k, j, i]
+        acc[kk] = c
+        last = kk == N - 1
+        for jj in range(L):
+            cc[kk, jj] = _child(step, ls, lu, lt, out, theta, xt, S[kk], levels[jj], c, last,
+                                ymin, ymax, delta, r, CS[kk, jj])
+            nodes += 1
+            m = jj
+            while m > 0 and cc[kk, order[kk, m - 1]] > cc[kk, jj]:
+                order[kk, m] = order[kk, m - 1]
+                m -= 1
+            order[kk, m] = jj
+        pos[kk] = 0
+        k = kk
+    return best, have, nodes
+
+
+def _solve_batch_py(init, step, ls, lu, lt, out, ref, theta, X, levels, N, ns, ymin, ymax, delta,
+                    warm, V, U, feas, nodes):
+    P = X.shape[0]
+    L = levels.shape[0]
+    S = np.empty((N + 1, ns))
+    CS = np.empty((N, L, ns))
+    cc = np.empty((N, L))
+    order = np.empty((N, L), dtype=np.int64)
+    pos = np.empty(N, dtype=np.int64)
+    acc = np.empty(N + 1)
+    seq = np.zeros(N, dtype=np.int64)
+    best_seq = np.zeros(N, dtype=np.int64)
+    cand = np.zeros(N, dtype=np.int64)
+    sb = np.empty(ns)
+    for p in range(P):
+        v, f, n = _bnb_point(init, step, ls, lu, lt, out, ref, theta, X[p], levels, N, ymin, ymax,
+                             delta, warm[p], S, CS, cc, order, pos, acc, seq, best_seq, cand, sb)
+        V[p] = v
+        feas[p] = f
+        nodes[p] = n
+        for k in range(N):
+            U[p, k] = best_seq[k] if f else -1
+
+
+def _enumerate_batch_py(init, step, ls, lu, lt, out, ref, theta, X, levels, N, ns, ymin, ymax,
+                        delta, V, U, feas, nodes):
+    """Brute force over all L^N sequences, DFS sharing prefixes (no pruning except
+    infeasible prefixes, which cannot lead to feasible leaves). Same fold, same
+    lexicographic tie-breaking (sequences visited in lexicographic order, strict <)."""
+    P = X.shape[0]
+    L = levels.shape[0]
+    S = np.empty((N + 1, ns))
+    acc = np.empty(N + 1)
+    seq = np.zeros(N, dtype=np.int64)
+    best_seq = np.zeros(N, dtype=np.int64)
+    for p in range(P):
+        xt = X[p]
+        r = ref(xt, theta)
+        init(xt, theta, S[0])
+        acc[0] = ls(S[0], xt, theta)
+        best = _INF
+        have = False
+        n = 0
+        k = 0
+        seq[0] = -1
+        while k >= 0:
+            seq[k] += 1
+            if seq[k] >= L:
+                k -= 1
+                continue
+            c = _child(step, ls, lu, lt, out, theta, xt, S[k], levels[seq[k]], acc[k], k == N - 1,
+                       ymin, ymax, delta, r, S[k + 1])
+            n += 1
+            if c == _INF:
+                continue
+            if k == N - 1:
+                if c < best:
+                    best = c
+                    have = True
+                    for i in range(N):
+                        best_seq[i] = seq[i]
+                continue
+            acc[k + 1] = c
+            k += 1
+            seq[k] = -1
+        V[p] = best
+        feas[p] = have
+        nodes[p] = n
+        for i in range(N):
+            U[p, i] = best_seq[i] if have else -1
+
+
+def _evaluate_batch_py(init, step, ls, lu, lt, out, ref, theta, X, levels, seqs, N, ns, ymin, ymax,
+                       delta, J, feas):
+    """J[s, p], feas[s, p] of every sequence s (rows of seqs) at every point p (full cost)."""
+    sa = np.empty(ns)
+    sb = np.empty(ns)
+    for s in range(seqs.shape[0]):
+        for p in range(X.shape[0]):
+            c, f = _rollout(init, step, ls, lu, lt, out, ref, theta, X[p], levels, seqs[s], N,
+                            ymin, ymax, delta, sa, sb, True)
+            J[s, p] = c
+            feas[s, p] = f
+
+
+_SIG_SOLVE = nt.void(*_FN, _V, _M, _IV, nt.int64, nt.int64, nt.float64, nt.float64, nt.float64,
+                     _IM, _V, _IM, _BV, _IV)
+_SIG_ENUM = nt.void(*_FN, _V, _M, _IV, nt.int64, nt.int64, nt.float64, nt.float64, nt.float64,
+                    _V, _IM, _BV, _IV)
+_SIG_EVAL = nt.void(*_FN, _V, _M, _IV, _IM, nt.int64, nt.int64, nt.float64, nt.float64, nt.float64,
+                    _M, nt.boolean[:, ::1])
+
+
+@functools.cache
+def _compiled(name: str):
+    """Compile (or load from the on-disk cache) one entry point, once per process."""
+    if name == "solve":
+        return numba.njit(_SIG_SOLVE, cache=True)(_solve_batch_py)
+    if name == "enumerate":
+        return numba.njit(_SIG_ENUM, cache=True)(_enumerate_batch_py)
+    if name == "evaluate":
+        return numba.njit(_SIG_EVAL, cache=True)(_evaluate_batch_py)
+    raise KeyError(name)
+
+
+# ---------------------------------------------------------------------------
+# public API
+# ---------------------------------------------------------------------------
+class PointSolutions(NamedTuple):
+    """Solutions of P2 at P points.
+
+    V: (P,) float64 optimal cost V*, +inf where infeasible.
+    U: (P, N) int8 optimal input sequence (level *values*, e.g. 1/2/3), 0 where infeasible.
+    feasible: (P,) bool.
+    nodes: (P,) int64 model steps spent (incumbent rollouts included).
+    """
+
+    V: np.ndarray
+    U: np.ndarray
+    feasible: np.ndarray
+    nodes: np.ndarray
+
+
+def _points(problem: Problem, X) -> np.ndarray:
+    X = np.ascontiguousarray(np.asarray(X, dtype=np.float64))
+    if X.ndim == 1 and X.shape[0] == problem.n_params:
+        X = X[None, :]
+    if X.ndim != 2 or X.shape[1] != problem.n_params:
+        raise SolverError(f"X must have shape (P, {problem.n_params}), got {X.shape}")
+    if not np.all(np.isfinite(X)):
+        raise SolverError("X contains non-finite values")
+    return X
+
+
+def _sequences(problem: Problem, K, name: str) -> np.ndarray:
+    K = np.asarray(K)
+    N = problem.horizon
+    if K.ndim == 1:
+        K = K[None, :]
+    if K.ndim != 2 or K.shape[1] != N:
+        raise SolverError(f"{name} must have shape (N,) or (S, N) with N = {N}, got {K.shape}")
+    return np.ascontiguousarray(problem.level_index(K))
+
+
+def _fns(problem: Problem):
+    return tuple(problem.kernels)
+
+
+def _common_args(problem: Problem):
+    return (np.ascontiguousarray(problem.theta, dtype=np.float64),)
+
+
+def _to_values(problem: Problem, U_idx: np.ndarray, feasible: np.ndarray) -> np.ndarray:
+    U = problem.levels[np.clip(U_idx, 0, None)].astype(np.int8)
+    U[~feasible] = 0
+    return U
+
+
+def solve_points(problem: Problem, X, warm=None) -> PointSolutions:
+    """Global optimum of P2 at each point (exact branch and bound).
+
+    Parameters
+    ----------
+    X : (P, n) float array of parameter vectors x~ (a single (n,) point is accepted).
+    warm : None, or (P, N) int array of warm-start sequences (level values, e.g. a
+        neighbour's optimal sequence); rows whose first entry is not a level
+        (e.g. 0 or -1 for the clutch) mean "no warm start". A single (N,) row is
+        broadcast to every point. The warm start only changes ``nodes``, never
+        the result.
+
+    Returns
+    -------
+    PointSolutions(V (P,), U (P, N) int8, feasible (P,) bool, nodes (P,) int64).
+    Infeasible points: V = +inf, feasible False, U row all 0.
+    """
+    X = _points(problem, X)
+    P, N = X.shape[0], problem.horizon
+    warm_idx = np.full((P, N), -1, dtype=np.int64)
+    if warm is not None:
+        W = np.asarray(warm)
+        if W.ndim == 1:
+            W = np.broadcast_to(W, (P, W.shape[0]))
+        if W.shape != (P, N):
+            raise SolverError(f"warm must have shape ({P}, {N}) or ({N},), got {W.shape}")
+        valid = np.isin(W, problem.levels).all(axis=1)
+        if valid.any():
+            warm_idx[valid] = problem.level_index(W[valid])
+    V = np.empty(P)
+    U = np.empty((P, N), dtype=np.int64)
+    feas = np.empty(P, dtype=np.bool_)
+    nodes = np.empty(P, dtype=np.int64)
+    if P:
+        _compiled("solve")(*_fns(problem), *_common_args(problem), X, problem.levels, N,
+                           problem.n_state, problem.y_min, problem.y_max, problem.delta,
+                           warm_idx, V, U, feas, nodes)
+    return PointSolutions(V, _to_values(problem, U, feas), feas, nodes)
+
+
+def enumerate_all(problem: Problem, X) -> PointSolutions:
+    """Brute-force reference: every one of the L^N sequences at every point.
+
+    Same outputs and conventions as :func:`solve_points` (a DFS over the full
+    tree that shares prefixes; only prefixes that already violate a constraint
+    are not extended, which cannot hide a feasible sequence).
+    """
+    X = _points(problem, X)
+    P, N = X.shape[0], problem.horizon
+    V = np.empty(P)
+    U = np.empty((P, N), dtype=np.int64)
+    feas = np.empty(P, dtype=np.bool_)
+    nodes = np.empty(P, dtype=np.int64)
+    if P:
+        _compiled("enumerate")(*_fns(problem), *_common_args(problem), X, problem.levels, N,
+                               problem.n_state, problem.y_min, problem.y_max, problem.delta,
+                               V, U, feas, nodes)
+    return PointSolutions(V, _to_values(problem, U, feas), feas, nodes)
+
+
+def evaluate_sequences(problem: Problem, K, X) -> tuple[np.ndarray, np.ndarray]:
+    """Cost and feasibility of S sequences at P points.
+
+    K: (S, N) or (N,) level values; X: (P, n). Returns (J (S, P) float64,
+    feasible (S, P) bool). J is the full cost (28) of the sequence even where it
+    is infeasible (check ``feasible``); it is computed with exactly the fold used
+    by the solver, so ``J == V*`` bit for bit for the optimal sequence.
+    """
+    X = _points(problem, X)
+    seqs = _sequences(problem, K, "K")
+    J = np.empty((seqs.shape[0], X.shape[0]))
+    feas = np.empty((seqs.shape[0], X.shape[0]), dtype=np.bool_)
+    if X.shape[0] and seqs.shape[0]:
+        _compiled("evaluate")(*_fns(problem), *_common_args(problem), X, problem.levels, seqs,
+                              problem.horizon, problem.n_state, problem.y_min, problem.y_max,
+                              problem.delta, J, feas)
+    return J, feas
+
+
+def evaluate_sequence(problem: Problem, K, X) -> tuple[np.ndarray, np.ndarray]:
+    """Cost J(K, x~) and feasibility G(K, x~) <= 0 of one sequence at P points.
+
+    K: (N,) level values; X: (P, n). Returns (J (P,) float64, feasible (P,) bool).
+    J is the full cost even where the sequence is infeasible (it is NOT +inf
+    there; use ``feasible``). Bit-identical to the solver's V* for U*.
+    """
+    K = np.asarray(K)
+    if K.ndim != 1:
+        raise SolverError(f"K must have shape (N,) = ({problem.horizon},), got {K.shape}")
+    J, feas = evaluate_sequences(problem, K, X)
+    return J[0], feas[0]
+
+
+def warmup(problem: Problem | None = None) -> None:
+    """Compile (or load from cache) every entry point now, e.g. before forking workers."""
+    for name in ("solve", "enumerate", "evaluate"):
+        _compiled(name)
+    from . import procedure2 as _p2
+
+    _p2._compiled_p2()
+    if problem is not None:
+        X = problem.random_points(1, 0)
+        solve_points(problem, X)

@@ -1,0 +1,240 @@
+"""Clocks that drive a :class:`plant_emulator.node.PlantNode`.
+
+Two ways to let simulated time pass:
+
+- :class:`LockstepClock`: simulated time advances one sample per controller
+  answer. After the node has published the sensor frames of sample k it waits
+  (up to ``answer_timeout`` s of wall time) for the ``ValveCommand`` answering
+  them, applies it, then simulates the next sample. Deterministic and as fast
+  as the controller answers; for tests and CI. With ``answer_timeout=None`` it
+  does not wait at all: one sample per scheduled step, commands that happen to
+  be on the bus are applied between steps.
+- :class:`RealtimeClock`: sample k is simulated and published at the absolute
+  deadline ``t0 + k * Ts`` on :func:`time.monotonic` (never a sum of relative
+  sleeps, so there is no drift). Between deadlines the node blocks on the bus
+  and applies each command at its arrival time. Late samples (overruns) are
+  counted and caught up, never skipped. For hardware-in-the-loop runs with a
+  separate controller process.
+
+Both run the same node API (``start``, ``step_sample``, ``poll_commands``,
+``receive``, ``handle_message``); a harness that wants its own loop (e.g. an
+in-process lockstep HIL) can call those directly instead of using a clock.
+:class:`PeriodicTimer` gives the same absolute-deadline schedule to other
+periodic senders (the scripted commander of the open-loop scenario).
+"""
+from __future__ import annotations
+
+import abc
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Callable, Optional
+
+from .errors import PlantConfigError
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .node import PlantNode
+
+log = logging.getLogger(__name__)
+
+#: Callback after each publication: ``on_sample(t)`` with the node's simulated time [s].
+SampleCallback = Callable[[float], None]
+
+
+@dataclass
+class ClockStats:
+    """What a clock run did.
+
+    ``samples``: samples simulated (``step_sample`` calls); ``sim_time``: simulated
+    time at the end [s]; ``wall_time``: wall time of the run [s]; ``overruns``
+    (realtime): samples started more than ``late_tolerance`` after their
+    deadline, ``max_lateness`` the worst [s]; ``answer_timeouts`` (lockstep):
+    samples for which no ValveCommand arrived within ``answer_timeout``;
+    ``stopped``: ended early by :meth:`Clock.stop` (e.g. Ctrl-C / SIGTERM).
+    """
+
+    clock: str
+    samples: int = 0
+    sim_time: float = 0.0
+    wall_time: float = 0.0
+    overruns: int = 0
+    max_lateness: float = 0.0
+    answer_timeouts: int = 0
+    stopped: bool = False
+
+    def as_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+class Clock(abc.ABC):
+    """Base class: runs a node for a duration (or until :meth:`stop`)."""
+
+    name = "clock"
+
+    def __init__(self) -> None:
+        self._stop = threading.Event()
+
+    def stop(self) -> None:
+        """Ask a running :meth:`run` to return after the current sample (thread and signal safe)."""
+        self._stop.set()
+
+    @property
+    def stop_requested(self) -> bool:
+        return self._stop.is_set()
+
+    @staticmethod
+    def _n_samples(node: "PlantNode", duration: Optional[float]) -> Optional[int]:
+        if duration is None:
+            return None
+        if not duration >= 0.0:
+            raise PlantConfigError(f"duration: must be >= 0 s, got {duration!r}")
+        return int(round(duration / node.sample_time))
+
+    @abc.abstractmethod
+    def run(self, node: "PlantNode", duration: Optional[float] = None,
+            on_sample: Optional[SampleCallback] = None) -> ClockStats:
+        """Start ``node`` (publishes sample 0) and simulate ``round(duration / Ts)`` samples.
+
+        ``duration=None`` runs until :meth:`stop`. ``on_sample(t)`` is called after
+        every publication, including the one at t = 0.
+        """
+
+
+class LockstepClock(Clock):
+    """Simulated time advances one sample per controller answer (deterministic).
+
+    :param answer_timeout: wall time [s] to wait, after publishing a sample, for
+        a ValveCommand frame (valid or not); on timeout the sample is simulated
+        anyway with the command logic of the node (hold, then close) and counted
+        in ``ClockStats.answer_timeouts``. ``None`` or 0: never wait.
+    """
+
+    name = "lockstep"
+
+    def __init__(self, answer_timeout: Optional[float] = 1.0) -> None:
+        super().__init__()
+        if answer_timeout is not None and not answer_timeout >= 0.0:
+            raise PlantConfigError(f"answer_timeout: must be >= 0 s or None, got {answer_timeout!r}")
+        self.answer_timeout = answer_timeout or 0.0
+
+    def run(self, node: "PlantNode", duration: Optional[float] = None,
+            on_sample: Optional[SampleCallback] = None) -> ClockStats:
+        stats = ClockStats(clock=self.name)
+        n = self._n_samples(node, duration)
+        wall0 = time.perf_counter()
+        node.start()
+        if on_sample is not None:
+            on_sample(node.t)
+        while (n is None or stats.samples < n) and not self.stop_requested:
+            if node.poll_commands(timeout=self.answer_timeout) == 0 and self.answer_timeout > 0.0:
+                stats.answer_timeouts += 1
+                log.warning("lockstep: no ValveCommand within %.3f s after the sample at t = %.3f s",
+                            self.answer_timeout, node.t)
+            node.step_sample()
+            stats.samples += 1
+            if on_sample is not None:
+                on_sample(node.t)
+        stats.sim_time = node.t
+        stats.wall_time = time.perf_counter() - wall0
+        stats.stopped = self.stop_requested
+        return stats
+
+
+class RealtimeClock(Clock):
+    """Sample k at the absolute deadline ``t0 + k * Ts`` of :func:`time.monotonic`.
+
+    :param late_tolerance: lateness [s] above which a sample counts as an
+        overrun (default: a tenth of the sample time).
+    :param time_source: monotonic time function (tests may inject one).
+    """
+
+    name = "realtime"
+
+    def __init__(self, late_tolerance: Optional[float] = None,
+                 time_source: Callable[[], float] = time.monotonic) -> None:
+        super().__init__()
+        if late_tolerance is not None and not late_tolerance >= 0.0:
+            raise PlantConfigError(f"late_tolerance: must be >= 0 s, got {late_tolerance!r}")
+        self.late_tolerance = late_tolerance
+        self.time_source = time_source
+
+    def run(self, node: "PlantNode", duration: Optional[float] = None,
+            on_sample: Optional[SampleCallback] = None) -> ClockStats:
+        stats = ClockStats(clock=self.name)
+        n = self._n_samples(node, duration)
+        ts = node.sample_time
+        tol = 0.1 * ts if self.late_tolerance is None else self.late_tolerance
+        now = self.time_source
+        t0 = now()
+        wall0 = time.perf_counter()
+        node.start()
+        if on_sample is not None:
+            on_sample(node.t)
+        k = 0
+        while (n is None or k < n) and not self.stop_requested:
+            k += 1
+            deadline = t0 + k * ts
+            # serve the bus until the deadline: commands take effect at their arrival time
+            while not self.stop_requested:
+                remaining = deadline - now()
+                if remaining <= 0.0:
+                    break
+                msg = node.receive(timeout=min(remaining, 0.1))
+                if msg is not None:
+                    node.handle_message(msg, arrival_time=now() - t0)
+            if self.stop_requested:
+                break
+            lateness = now() - deadline
+            if lateness > tol:
+                stats.overruns += 1
+                log.debug("realtime: sample %d started %.3f ms late", k, 1e3 * lateness)
+            stats.max_lateness = max(stats.max_lateness, lateness)
+            node.step_sample()
+            stats.samples += 1
+            if on_sample is not None:
+                on_sample(node.t)
+        stats.sim_time = node.t
+        stats.wall_time = time.perf_counter() - wall0
+        stats.stopped = self.stop_requested
+        if stats.overruns:
+            log.warning("realtime: %d of %d samples overran (worst %.3f ms late)",
+                        stats.overruns, stats.samples, 1e3 * stats.max_lateness)
+        return stats
+
+
+class PeriodicTimer:
+    """Absolute-deadline periodic wake-ups: the k-th :meth:`wait` returns at ``t0 + k * period``.
+
+    ``t0`` is the time of construction (or ``start``). A wake-up already past
+    returns at once and counts in ``overruns``; deadlines never drift.
+    """
+
+    def __init__(self, period: float, start: Optional[float] = None,
+                 time_source: Callable[[], float] = time.monotonic,
+                 sleep: Callable[[float], None] = time.sleep) -> None:
+        if not period > 0.0:
+            raise PlantConfigError(f"period: must be > 0 s, got {period!r}")
+        self.period = period
+        self.time_source = time_source
+        self._sleep = sleep
+        self.t0 = time_source() if start is None else start
+        self.k = 0
+        self.overruns = 0
+
+    def elapsed(self) -> float:
+        """Seconds since ``t0``."""
+        return self.time_source() - self.t0
+
+    def wait(self, stop: Optional[threading.Event] = None) -> int:
+        """Sleep until the next deadline; return its index k (1, 2, ...)."""
+        self.k += 1
+        deadline = self.t0 + self.k * self.period
+        remaining = deadline - self.time_source()
+        if remaining < 0.0:
+            self.overruns += 1
+        elif stop is not None:
+            stop.wait(remaining)
+        else:
+            self._sleep(remaining)
+        return self.k

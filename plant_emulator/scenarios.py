@@ -1,0 +1,272 @@
+"""Scripted valve sequences and the small commander that plays them over CAN.
+
+A :class:`ValveSequence` is a list of (time, valve) rows: the valve of a row
+applies from its time until the next row (HOLD before the first row). Built-in
+sequences (:data:`BUILTIN_SEQUENCES`): ``fill-hold-vent`` (a partial stroke,
+hold, release), ``stroke`` (fills until the upper end stop, then vents back),
+``pulses`` (short FILL pulses, then short VENT pulses). Files:
+
+- CSV: one ``time,valve`` row per line, an optional header line, ``#`` comments;
+  valve as 1/2/3 or VENT/HOLD/FILL.
+- TOML: optional ``duration = <s>`` and ``[[step]]`` tables with ``time`` and ``valve``.
+
+:class:`ScriptedCommander` sends the sequence as ``ValveCommand`` frames (through
+the DBC codec) on its own bus, either on demand (``send_command(t)``, the
+lockstep answer) or periodically in a thread (``start_periodic``).
+"""
+from __future__ import annotations
+
+import bisect
+import csv
+import logging
+import threading
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable, Optional, Sequence
+
+import can
+
+from .clock import PeriodicTimer
+from .errors import ScenarioError
+from .physics import FILL, HOLD, VENT
+
+log = logging.getLogger(__name__)
+
+VALVE_NAMES = {"VENT": VENT, "HOLD": HOLD, "FILL": FILL}
+
+
+@dataclass(frozen=True)
+class ValveSequence:
+    """Piecewise-constant valve command: ``valves[i]`` from ``times[i]`` on [s]."""
+
+    name: str
+    times: tuple[float, ...]
+    valves: tuple[int, ...]
+    duration: float
+
+    def __post_init__(self) -> None:
+        if len(self.times) != len(self.valves) or not self.times:
+            raise ScenarioError(f"{self.name}: needs at least one (time, valve) row")
+        for i, (t, u) in enumerate(zip(self.times, self.valves)):
+            if not t >= 0.0:
+                raise ScenarioError(f"{self.name}: row {i + 1}: time must be >= 0 s, got {t!r}")
+            if u not in (VENT, HOLD, FILL):
+                raise ScenarioError(f"{self.name}: row {i + 1}: valve must be 1 VENT, 2 HOLD or 3 FILL, got {u!r}")
+            if i and not t > self.times[i - 1]:
+                raise ScenarioError(f"{self.name}: row {i + 1}: times must increase ({t} after {self.times[i - 1]})")
+        if not self.duration > 0.0:
+            raise ScenarioError(f"{self.name}: duration must be > 0 s, got {self.duration!r}")
+
+    @classmethod
+    def from_rows(cls, name: str, rows: Iterable[tuple[float, int]],
+                  duration: Optional[float] = None) -> "ValveSequence":
+        """From (time, valve) rows; duration defaults to the last time + 0.5 s."""
+        rows = list(rows)
+        times = tuple(float(t) for t, _ in rows)
+        valves = tuple(int(u) for _, u in rows)
+        if duration is None:
+            duration = (times[-1] if times else 0.0) + 0.5
+        return cls(name, times, valves, float(duration))
+
+    def valve_at(self, t: float) -> int:
+        """The commanded valve at time t [s] (HOLD before the first row)."""
+        i = bisect.bisect_right(self.times, t + 1e-9) - 1
+        return HOLD if i < 0 else self.valves[i]
+
+
+def _seq(name: str, duration: float, rows: Sequence[tuple[float, int]]) -> ValveSequence:
+    return ValveSequence.from_rows(name, rows, duration)
+
+
+def _pulses() -> ValveSequence:
+    rows: list[tuple[float, int]] = [(0.0, HOLD)]
+    for i in range(6):
+        rows += [(round(0.1 + 0.1 * i, 6), FILL), (round(0.12 + 0.1 * i, 6), HOLD)]
+    for i in range(6):
+        rows += [(round(0.8 + 0.1 * i, 6), VENT), (round(0.815 + 0.1 * i, 6), HOLD)]
+    return _seq("pulses", 2.0, rows)
+
+
+#: Built-in sequences by name (each 2 s, starting from the released clutch).
+BUILTIN_SEQUENCES: dict[str, ValveSequence] = {
+    # FILL 100 ms: about 11 mm; HOLD; VENT 400 ms: back to the released stop
+    "fill-hold-vent": _seq("fill-hold-vent", 2.0,
+                           [(0.0, HOLD), (0.1, FILL), (0.2, HOLD), (0.8, VENT), (1.2, HOLD)]),
+    # FILL 500 ms: the piston reaches the upper end stop (30 mm); HOLD; VENT to the released stop
+    "stroke": _seq("stroke", 2.0, [(0.0, HOLD), (0.1, FILL), (0.6, HOLD), (0.9, VENT)]),
+    # six 20 ms FILL pulses, then six 15 ms VENT pulses
+    "pulses": _pulses(),
+}
+
+
+def _parse_valve(value: object, where: str) -> int:
+    if isinstance(value, bool):
+        raise ScenarioError(f"{where}: valve must be 1/2/3 or VENT/HOLD/FILL, got {value!r}")
+    if isinstance(value, int):
+        u = value
+    elif isinstance(value, float) and value.is_integer():
+        u = int(value)
+    elif isinstance(value, str):
+        text = value.strip()
+        if text.upper() in VALVE_NAMES:
+            return VALVE_NAMES[text.upper()]
+        try:
+            u = int(text)
+        except ValueError:
+            raise ScenarioError(f"{where}: valve must be 1/2/3 or VENT/HOLD/FILL, got {value!r}") from None
+    else:
+        raise ScenarioError(f"{where}: valve must be 1/2/3 or VENT/HOLD/FILL, got {value!r}")
+    if u not in (VENT, HOLD, FILL):
+        raise ScenarioError(f"{where}: valve must be 1/2/3 or VENT/HOLD/FILL, got {value!r}")
+    return u
+
+
+def _parse_time(value: object, where: str) -> float:
+    if isinstance(value, bool):
+        raise ScenarioError(f"{where}: time must be a number of seconds, got {value!r}")
+    try:
+        t = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise ScenarioError(f"{where}: time must be a number of seconds, got {value!r}") from None
+    if not t >= 0.0 or t == float("inf"):
+        raise ScenarioError(f"{where}: time must be a finite number >= 0 s, got {value!r}")
+    return t
+
+
+def _load_csv(path: Path) -> ValveSequence:
+    rows: list[tuple[float, int]] = []
+    try:
+        with open(path, newline="") as fh:
+            for lineno, fields in enumerate(csv.reader(fh), start=1):
+                fields = [f.strip() for f in fields]
+                if not fields or not any(fields) or fields[0].startswith("#"):
+                    continue
+                where = f"{path}:{lineno}"
+                if len(fields) < 2:
+                    raise ScenarioError(f"{where}: expected 'time,valve', got {','.join(fields)!r}")
+                if not rows and fields[0].lower() in ("time", "t", "time_s", "t_s"):
+                    continue  # header
+                rows.append((_parse_time(fields[0], where), _parse_valve(fields[1], where)))
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ScenarioError(f"{path}: cannot read valve sequence: {exc}") from None
+    if not rows:
+        raise ScenarioError(f"{path}: no (time, valve) rows")
+    return ValveSequence.from_rows(path.name, rows)
+
+
+def _load_toml(path: Path) -> ValveSequence:
+    try:
+        with open(path, "rb") as fh:
+            data = tomllib.load(fh)
+    except OSError as exc:
+        raise ScenarioError(f"{path}: cannot read valve sequence: {exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{path}: invalid TOML: {exc}") from None
+    unknown = sorted(set(data) - {"duration", "step", "name"})
+    if unknown:
+        raise ScenarioError(f"{path}: unknown key(s) {', '.join(unknown)} (expected duration, [[step]])")
+    steps = data.get("step")
+    if not isinstance(steps, list) or not steps:
+        raise ScenarioError(f"{path}: needs [[step]] tables with time and valve")
+    rows = []
+    for i, step in enumerate(steps, start=1):
+        where = f"{path}: step {i}"
+        if not isinstance(step, dict) or set(step) != {"time", "valve"}:
+            raise ScenarioError(f"{where}: needs exactly the keys time and valve")
+        rows.append((_parse_time(step["time"], where), _parse_valve(step["valve"], where)))
+    duration = data.get("duration")
+    if duration is not None:
+        duration = _parse_time(duration, f"{path}: duration")
+    return ValveSequence.from_rows(str(data.get("name", path.name)), rows, duration)
+
+
+def load_sequence(spec: str | Path) -> ValveSequence:
+    """A built-in sequence by name, or a ``.csv`` / ``.toml`` file of (time, valve) rows."""
+    if isinstance(spec, str) and spec in BUILTIN_SEQUENCES:
+        return BUILTIN_SEQUENCES[spec]
+    path = Path(spec)
+    if not path.is_file():
+        raise ScenarioError(f"unknown valve sequence {str(spec)!r}: not a built-in "
+                            f"({', '.join(BUILTIN_SEQUENCES)}) and no such file")
+    suffix = path.suffix.lower()
+    if suffix == ".csv":
+        return _load_csv(path)
+    if suffix == ".toml":
+        return _load_toml(path)
+    raise ScenarioError(f"{path}: valve sequence files must end in .csv or .toml")
+
+
+class ScriptedCommander:
+    """Plays a :class:`ValveSequence` as ``ValveCommand`` frames on ``bus``.
+
+    :param bus: its own python-can bus (on the node's channel).
+    :param sequence: the valve script.
+    :param faults: optional :class:`plant_emulator.node.Fault` list applied to
+        the commands it sends (e.g. ``corrupt_crc`` on ``ValveCommand``), to test
+        the node's handling of invalid commands.
+    :param encoder: a :class:`dbc.codec.FrameEncoder` (default: a new one).
+
+    ``send_command(t)`` sends the command for time t (used as the lockstep
+    answer: ``LockstepClock.run(node, d, on_sample=commander.send_command)``);
+    ``start_periodic(duration)`` sends every ValveCommand cycle time on absolute
+    deadlines in a daemon thread (for the realtime clock). Frames received on
+    its bus are discarded (the commander is open loop).
+    """
+
+    def __init__(self, bus: can.BusABC, sequence: ValveSequence, *, faults: Sequence = (),
+                 encoder=None) -> None:
+        import dbc
+        from dbc.codec import FrameEncoder
+
+        from .node import FaultInjector
+
+        self.bus = bus
+        self.sequence = sequence
+        self.encoder = encoder if encoder is not None else FrameEncoder()
+        self.faults = FaultInjector(faults)
+        self.period = dbc.cycle_time("ValveCommand")
+        self.sent = 0
+        self.send_errors = 0
+        self._stop = threading.Event()
+        self._thread: Optional[threading.Thread] = None
+
+    def _drain(self) -> None:
+        while self.bus.recv(timeout=0.0) is not None:
+            pass
+
+    def send_command(self, t: float) -> Optional[can.Message]:
+        """Send the command of the sequence at time t [s]; returns the frame sent (None: dropped by a fault)."""
+        self._drain()
+        msg = self.encoder.encode("ValveCommand", {"ValveState": self.sequence.valve_at(t)})
+        msg.timestamp = t
+        out = self.faults.transform("ValveCommand", msg, t)
+        if out is None:
+            return None
+        try:
+            self.bus.send(out)
+        except can.CanError as exc:
+            self.send_errors += 1
+            log.warning("commander: send failed at t = %.3f s: %s", t, exc)
+            return None
+        self.sent += 1
+        return out
+
+    def start_periodic(self, duration: Optional[float] = None) -> threading.Thread:
+        """Send every cycle time (first at once) until ``duration`` s or :meth:`stop`, in a thread."""
+        def loop() -> None:
+            timer = PeriodicTimer(self.period)
+            k = 0
+            while not self._stop.is_set() and (duration is None or k * self.period <= duration + 1e-9):
+                self.send_command(k * self.period)
+                k = timer.wait(self._stop)
+
+        self._thread = threading.Thread(target=loop, name="qempc-commander", daemon=True)
+        self._thread.start()
+        return self._thread
+
+    def stop(self, timeout: float = 2.0) -> None:
+        """Stop the periodic thread (if any) and wait for it."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout)

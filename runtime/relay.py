@@ -1,0 +1,190 @@
+"""Relay baseline: what an engineer writes without an MPC.
+
+A three-level hysteresis relay (FILL / HOLD / VENT) on the *predicted* position
+error, with a pressure-hold band. It is the comparison baseline of
+``qempc-runtime compare`` and runs through exactly the same runtime loop, CAN
+contract and plant as the explicit controller.
+
+The law, per sample, on the extended state x~ = [e, v, p_A, r] (e = r - y):
+
+1. Velocity lead. ``e_lead = e - t_lead * v`` is the error expected ``t_lead``
+   seconds ahead if the piston keeps its speed (de/dt = -v for a constant
+   reference). Filling/venting therefore stops *before* the target is reached,
+   which compensates the pneumatic lag (valve delay + pressure build-up + the
+   ~22 Hz air spring) that otherwise makes a bare relay overshoot.
+2. Hysteresis (deadband). The band scales with the reference because the
+   tracking objective (28) is relative, ``band(r) = max(band_abs, band_rel * r)``.
+   From HOLD the relay enters FILL when ``e_lead > band_on(r)`` and VENT when
+   ``e_lead < -band_on(r)``. It leaves FILL (to HOLD) only when
+   ``e_lead < band_off(r)`` and leaves VENT when ``e_lead > -band_off(r)``,
+   with ``band_off < band_on``: that inner band is the hysteresis which keeps
+   the valves from chattering on sensor noise around a band edge.
+   A direct FILL <-> VENT change happens when ``e_lead`` crosses the opposite
+   ``band_on`` edge.
+3. Pressure-hold band ``[p_vent_min, p_fill_max]``. FILL is replaced by HOLD
+   once p_A >= p_fill_max and VENT by HOLD once p_A <= p_vent_min: above
+   ``p_fill_max`` more air only compresses the stroke end (and wastes supply
+   air), below ``p_vent_min`` the chamber is essentially at ambient and the
+   exhaust valve would only be switched for nothing.
+
+Defaults (tuned on the full 5th-order plant with ``qempc-runtime compare``
+on the ``steps`` and ``clutch-typical`` profiles; see ``DEFAULTS``):
+
+- ``band_abs = 0.2 mm``: about 1% of the usable stroke; the smallest band for
+  which the relay does not limit-cycle at small references (one FILL sample
+  moves the piston 0.1-0.3 mm at the holding pressure).
+- ``band_rel = 0.02``: 2% of the reference, the scale of the relative error
+  in cost (28).
+- ``hysteresis = 0.5``: ``band_off = 0.5 * band_on``.
+- ``t_lead = 0.015 s``: about one sample plus the 5 ms valve delay.
+- ``p_fill_max = 8.5 bar`` abs, ``p_vent_min = 1.1 bar`` abs (supply 9.5 bar,
+  ambient 1.013 bar).
+
+The controller is stateful (the hysteresis needs the previous output);
+:meth:`RelayController.reset` clears it. It imports numpy only (runtime rule).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+from typing import Any, Mapping
+
+import numpy as np
+
+from .errors import ConfigError
+
+try:  # the runtime's controller base (runtime/controllers.py)
+    from .controllers import Controller, Decision
+except ImportError:  # pragma: no cover - only while the runtime is being written
+    Controller = object  # type: ignore[assignment,misc]
+    Decision = None  # type: ignore[assignment]
+
+#: Valve states of the DBC value table (1 VENT, 2 HOLD, 3 FILL).
+VENT, HOLD, FILL = 1, 2, 3
+
+
+@dataclass(frozen=True)
+class RelaySettings:
+    """Relay parameters (SI). Built from the ``[controller.relay]`` config table."""
+
+    band_abs: float = 2.0e-4  #: minimum half-width of the deadband [m]
+    band_rel: float = 0.02  #: deadband as a fraction of the reference [-]
+    hysteresis: float = 0.5  #: band_off / band_on, in [0, 1) [-]
+    t_lead: float = 0.015  #: velocity lead time [s]
+    p_fill_max: float = 8.5e5  #: no FILL at or above this chamber-A pressure [Pa abs]
+    p_vent_min: float = 1.1e5  #: no VENT at or below this chamber-A pressure [Pa abs]
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ConfigError(f"[controller.relay] {f.name}: must be a finite number, got {value!r}")
+            object.__setattr__(self, f.name, float(value))
+        if self.band_abs <= 0.0:
+            raise ConfigError(f"[controller.relay] band_abs: must be > 0 m, got {self.band_abs!r}")
+        if self.band_rel < 0.0:
+            raise ConfigError(f"[controller.relay] band_rel: must be >= 0, got {self.band_rel!r}")
+        if not 0.0 <= self.hysteresis < 1.0:
+            raise ConfigError(f"[controller.relay] hysteresis: must be in [0, 1), got {self.hysteresis!r}")
+        if self.t_lead < 0.0:
+            raise ConfigError(f"[controller.relay] t_lead: must be >= 0 s, got {self.t_lead!r}")
+        if not self.p_vent_min < self.p_fill_max:
+            raise ConfigError("[controller.relay] p_vent_min: must be below p_fill_max "
+                              f"({self.p_vent_min!r} >= {self.p_fill_max!r})")
+
+    @classmethod
+    def from_mapping(cls, values: Mapping[str, Any] | None) -> "RelaySettings":
+        """From a config table; unknown keys raise :class:`ConfigError` naming them."""
+        values = dict(values or {})
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ConfigError(f"[controller.relay] unknown key(s): {', '.join(unknown)} "
+                              f"(known: {', '.join(sorted(known))})")
+        return cls(**values)
+
+    def as_dict(self) -> dict[str, float]:
+        return asdict(self)
+
+
+DEFAULTS = RelaySettings()
+
+
+class RelayController(Controller):  # type: ignore[misc,valid-type]
+    """Hysteresis relay with velocity lead and pressure-hold band (see the module doc).
+
+    ``decide(xt)`` with ``xt = [e, v, p_A, r]`` returns a ``Decision`` with
+    ``leaf = -1``, ``depth = 0``, ``clamped = False``, ``feasible = True``
+    (the relay has no partition and no optimisation problem).
+    """
+
+    name = "relay"
+
+    def __init__(self, settings: RelaySettings | Mapping[str, Any] | None = None, **kwargs: Any) -> None:
+        if settings is None or isinstance(settings, Mapping):
+            merged = dict(settings or {})
+            merged.update(kwargs)
+            settings = RelaySettings.from_mapping(merged)
+        elif kwargs:
+            settings = RelaySettings.from_mapping({**settings.as_dict(), **kwargs})
+        self.settings: RelaySettings = settings
+        self._state = HOLD
+
+    def reset(self) -> None:
+        """Forget the hysteresis state (next decision starts from HOLD)."""
+        self._state = HOLD
+
+    @property
+    def state(self) -> int:
+        """The last valve state decided (the hysteresis memory)."""
+        return self._state
+
+    def bands(self, r: float) -> tuple[float, float]:
+        """(band_on, band_off) [m] at reference r."""
+        s = self.settings
+        on = max(s.band_abs, s.band_rel * abs(r))
+        return on, s.hysteresis * on
+
+    def lead_error(self, e: float, v: float) -> float:
+        """e_lead = e - t_lead * v [m]."""
+        return e - self.settings.t_lead * v
+
+    def switch(self, e_lead: float, p_a: float, r: float) -> int:
+        """The relay law on (e_lead, p_A, r): updates and returns the valve state."""
+        on, off = self.bands(r)
+        prev = self._state
+        if e_lead > on:
+            u = FILL
+        elif e_lead < -on:
+            u = VENT
+        elif prev == FILL and e_lead > off:
+            u = FILL  # hysteresis: keep filling down to band_off
+        elif prev == VENT and e_lead < -off:
+            u = VENT
+        else:
+            u = HOLD
+        s = self.settings
+        if u == FILL and p_a >= s.p_fill_max:
+            u = HOLD
+        elif u == VENT and p_a <= s.p_vent_min:
+            u = HOLD
+        self._state = u
+        return u
+
+    def decide(self, xt: np.ndarray):
+        xt = np.asarray(xt, dtype=float)
+        if xt.shape != (4,):
+            raise ValueError(f"xt: expected shape (4,) = [e, v, p_A, r], got {xt.shape}")
+        e, v, p_a, r = (float(c) for c in xt)
+        if not (math.isfinite(e) and math.isfinite(v) and math.isfinite(p_a) and math.isfinite(r)):
+            # a non-finite state never selects a flow: close both valves
+            self._state = HOLD
+            return self._decision(HOLD, feasible=False)
+        u = self.switch(self.lead_error(e, v), p_a, r)
+        return self._decision(u, feasible=True)
+
+    @staticmethod
+    def _decision(u: int, feasible: bool):
+        if Decision is None:  # pragma: no cover
+            return u
+        return Decision(u=u, leaf=-1, depth=0, clamped=False, feasible=feasible)

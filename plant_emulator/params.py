@@ -13,10 +13,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-try:
-    import tomllib
-except ModuleNotFoundError:  # pragma: no cover - Python 3.10 needs the tomli backport
-    import tomli as tomllib
+import tomllib
 
 
 class ParameterError(ValueError):

@@ -20,10 +20,12 @@ Exactness and determinism
 * A prefix whose output leaves [y_min, y_max] (k = 1..N), or violates (6) at
   k = N, or produces a non-finite cost is cut.
 
-The search: incumbent = best feasible of (warm start, warm start shifted by one
-step, constant sequences); children of a node are all evaluated (one model step
-each), sorted by their partial cost (ties: level order) and visited in that
-order; a child whose partial cost exceeds the incumbent ends the node.
+The search: the incumbent is the best feasible of (warm start, warm start
+shifted by one step) when a warm start is given, else of the constant
+sequences. The children of a node are all evaluated (one model step each,
+skipped when already acc + l_u > incumbent), sorted by their partial cost
+(ties: level order) and visited in that order; a child whose partial cost
+exceeds the incumbent ends the node.
 
 ``nodes`` counts model steps (node evaluations), incumbent rollouts included.
 """
@@ -31,6 +33,9 @@ from __future__ import annotations
 
 import functools
 import math
+import os
+import warnings
+from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
 import numpy as np
@@ -40,14 +45,22 @@ from .problem import (SIG_INIT, SIG_OUTPUT, SIG_REFERENCE, SIG_STAGE_INPUT, SIG_
                       SIG_STEP, SIG_TERMINAL, Problem)
 
 import numba
+from llvmlite import ir as _llir
 from numba import types as nt
+from numba.core import cgutils as _cgutils
+from numba.experimental.function_type import _get_jit_address, _get_wrapper_address
+from numba.core.errors import NumbaExperimentalFeatureWarning
+from numba.extending import intrinsic as _intrinsic
+
+# first-class function types are "experimental" in numba; we rely on them knowingly
+warnings.filterwarnings("ignore", category=NumbaExperimentalFeatureWarning)
 
 __all__ = ["PointSolutions", "solve_points", "evaluate_sequence", "enumerate_all",
            "evaluate_sequences", "warmup"]
 
-_FN = tuple(nt.FunctionType(sig) for sig in
-            (SIG_INIT, SIG_STEP, SIG_STAGE_STATE, SIG_STAGE_INPUT, SIG_TERMINAL, SIG_OUTPUT,
-             SIG_REFERENCE))
+_SIGS = (SIG_INIT, SIG_STEP, SIG_STAGE_STATE, SIG_STAGE_INPUT, SIG_TERMINAL, SIG_OUTPUT,
+         SIG_REFERENCE)
+_FN = tuple(nt.FunctionType(sig) for sig in _SIGS)
 _V = nt.float64[::1]
 _M = nt.float64[:, ::1]
 _IV = nt.int64[::1]
@@ -58,25 +71,71 @@ _INF = math.inf
 
 
 # ---------------------------------------------------------------------------
+# kernels as function addresses
+# ---------------------------------------------------------------------------
+# Passing numba dispatchers as arguments costs ~40 us each per call (address
+# lookup in Python) and defeats the on-disk cache. Instead the entry points take
+# an int64 array ``fa`` (7, 2) of [cfunc-wrapper address, jit address] per
+# kernel (computed once per process by :func:`kernel_addresses`) and rebuild
+# the first-class function values in compiled code. This relies on numba's
+# FunctionType data model {c_addr, py_addr, jit_addr} (numba >= 0.59).
+def _caster(fnty):
+    @_intrinsic
+    def cast(typingctx, c_addr, jit_addr):
+        def codegen(context, builder, signature, args):
+            sfunc = _cgutils.create_struct_proxy(fnty)(context, builder)
+            vp = context.get_value_type(nt.voidptr)
+            sfunc.c_addr = builder.inttoptr(args[0], vp)
+            sfunc.py_addr = _llir.Constant(vp, None)
+            sfunc.jit_addr = builder.inttoptr(args[1], vp)
+            return sfunc._getvalue()
+        return fnty(nt.int64, nt.int64), codegen
+    return cast
+
+
+(_as_init, _as_step, _as_stage_state, _as_stage_input, _as_terminal, _as_output,
+ _as_reference) = (_caster(ft) for ft in _FN)
+
+
+@functools.cache
+def _addresses_of(kernels) -> np.ndarray:
+    rows = []
+    for disp, sig in zip(kernels, _SIGS):
+        rows.append((_get_wrapper_address(disp, sig), _get_jit_address(disp, sig)))
+    return np.array(rows, dtype=np.int64)
+
+
+def kernel_addresses(problem: Problem) -> np.ndarray:
+    """(7, 2) int64 addresses of the problem's compiled kernels (this process only)."""
+    return _addresses_of(problem.kernels)
+
+
+# ---------------------------------------------------------------------------
 # compiled building blocks (inlined into the explicitly typed entry points)
 # ---------------------------------------------------------------------------
 @numba.njit(cache=True, inline="always")
-def _child(step, ls, lu, lt, out, theta, xt, s, u, acc, last, ymin, ymax, delta, r, s_out):
-    """Evaluate one child: s_out = f(s, u); returns its partial cost (inf if cut)."""
+def _child(step, ls, lu, lt, out, theta, xt, s, u, acc, last, ymin, ymax, delta, r, s_out, best):
+    """Evaluate one child: s_out = f(s, u); returns (partial cost, stepped).
+
+    The cost is inf if the child is cut (constraint, non-finite) or if already
+    acc + l_u(s, u) > best (then the model is not stepped: stepped = 0).
+    """
     c = acc + lu(s, u, xt, theta)
+    if c > best:
+        return _INF, 0
     step(s, u, theta, s_out)
     y = out(s_out, theta)
     if not (y >= ymin and y <= ymax):
-        return _INF
+        return _INF, 1
     if last:
         if delta < _INF and not (abs(y - r) <= delta):
-            return _INF
+            return _INF, 1
         c = c + lt(s_out, xt, theta)
     else:
         c = c + ls(s_out, xt, theta)
     if not (c < _INF):  # inf or nan
-        return _INF
-    return c
+        return _INF, 1
+    return c, 1
 
 
 @numba.njit(cache=True, inline="always")
@@ -115,6 +174,14 @@ def _rollout(init, step, ls, lu, lt, out, ref, theta, xt, levels, seq, N, ymin, 
 
 
 @numba.njit(cache=True, inline="always")
+def _unpack(fa):
+    return (_as_init(fa[0, 0], fa[0, 1]), _as_step(fa[1, 0], fa[1, 1]),
+            _as_stage_state(fa[2, 0], fa[2, 1]), _as_stage_input(fa[3, 0], fa[3, 1]),
+            _as_terminal(fa[4, 0], fa[4, 1]), _as_output(fa[5, 0], fa[5, 1]),
+            _as_reference(fa[6, 0], fa[6, 1]))
+
+
+@numba.njit(cache=True, inline="always")
 def _lex_less(a, b, n):
     """a[:n] < b[:n] lexicographically."""
     for i in range(n):
@@ -146,11 +213,12 @@ def _bnb_point(init, step, ls, lu, lt, out, ref, theta, xt, levels, N, ymin, yma
     best = _INF
     have = False
     r = ref(xt, theta)
-    # ---- incumbent: warm start, shifted warm start, constant sequences
-    n_cand = L
+    # ---- incumbent: warm start and shifted warm start, else the constant sequences
+    # (measured: with a neighbour's warm start the constants cost more than they save)
+    c0, n_cand = 0, L
     if warm[0] >= 0:
-        n_cand = L + 2
-    for ci in range(n_cand):
+        c0, n_cand = L, L + 2
+    for ci in range(c0, n_cand):
         if ci < L:
             for k in range(N):
                 cand[k] = ci
@@ -175,9 +243,9 @@ def _bnb_point(init, step, ls, lu, lt, out, ref, theta, xt, levels, N, ymin, yma
     k = 0
     # expand the root
     for j in range(L):
-        cc[0, j] = _child(step, ls, lu, lt, out, theta, xt, S[0], levels[j], acc[0], N == 1,
-                          ymin, ymax, delta, r, CS[0, j])
-        nodes += 1
+        cc[0, j], n = _child(step, ls, lu, lt, out, theta, xt, S[0], levels[j], acc[0], N == 1,
+                             ymin, ymax, delta, r, CS[0, j], best)
+        nodes += n
         # insertion sort (stable: ties keep level order)
         m = j
         while m > 0 and cc[0, order[0, m - 1]] > cc[0, j]:
@@ -212,9 +280,9 @@ def _bnb_point(init, step, ls, lu, lt, out, ref, theta, xt, levels, N, ymin, yma
         acc[kk] = c
         last = kk == N - 1
         for jj in range(L):
-            cc[kk, jj] = _child(step, ls, lu, lt, out, theta, xt, S[kk], levels[jj], c, last,
-                                ymin, ymax, delta, r, CS[kk, jj])
-            nodes += 1
+            cc[kk, jj], n = _child(step, ls, lu, lt, out, theta, xt, S[kk], levels[jj], c, last,
+                                   ymin, ymax, delta, r, CS[kk, jj], best)
+            nodes += n
             m = jj
             while m > 0 and cc[kk, order[kk, m - 1]] > cc[kk, jj]:
                 order[kk, m] = order[kk, m - 1]
@@ -225,8 +293,8 @@ def _bnb_point(init, step, ls, lu, lt, out, ref, theta, xt, levels, N, ymin, yma
     return best, have, nodes
 
 
-def _solve_batch_py(init, step, ls, lu, lt, out, ref, theta, X, levels, N, ns, ymin, ymax, delta,
-                    warm, V, U, feas, nodes):
+def _solve_batch_py(fa, theta, X, levels, N, ns, ymin, ymax, delta, warm, V, U, feas, nodes):
+    init, step, ls, lu, lt, out, ref = _unpack(fa)
     P = X.shape[0]
     L = levels.shape[0]
     S = np.empty((N + 1, ns))
@@ -249,11 +317,11 @@ def _solve_batch_py(init, step, ls, lu, lt, out, ref, theta, X, levels, N, ns, y
             U[p, k] = best_seq[k] if f else -1
 
 
-def _enumerate_batch_py(init, step, ls, lu, lt, out, ref, theta, X, levels, N, ns, ymin, ymax,
-                        delta, V, U, feas, nodes):
+def _enumerate_batch_py(fa, theta, X, levels, N, ns, ymin, ymax, delta, V, U, feas, nodes):
     """Brute force over all L^N sequences, DFS sharing prefixes (no pruning except
     infeasible prefixes, which cannot lead to feasible leaves). Same fold, same
     lexicographic tie-breaking (sequences visited in lexicographic order, strict <)."""
+    init, step, ls, lu, lt, out, ref = _unpack(fa)
     P = X.shape[0]
     L = levels.shape[0]
     S = np.empty((N + 1, ns))
@@ -275,8 +343,8 @@ def _enumerate_batch_py(init, step, ls, lu, lt, out, ref, theta, X, levels, N, n
             if seq[k] >= L:
                 k -= 1
                 continue
-            c = _child(step, ls, lu, lt, out, theta, xt, S[k], levels[seq[k]], acc[k], k == N - 1,
-                       ymin, ymax, delta, r, S[k + 1])
+            c, _ = _child(step, ls, lu, lt, out, theta, xt, S[k], levels[seq[k]], acc[k], k == N - 1,
+                          ymin, ymax, delta, r, S[k + 1], _INF)
             n += 1
             if c == _INF:
                 continue
@@ -297,9 +365,9 @@ def _enumerate_batch_py(init, step, ls, lu, lt, out, ref, theta, X, levels, N, n
             U[p, i] = best_seq[i] if have else -1
 
 
-def _evaluate_batch_py(init, step, ls, lu, lt, out, ref, theta, X, levels, seqs, N, ns, ymin, ymax,
-                       delta, J, feas):
+def _evaluate_batch_py(fa, theta, X, levels, seqs, N, ns, ymin, ymax, delta, J, feas):
     """J[s, p], feas[s, p] of every sequence s (rows of seqs) at every point p (full cost)."""
+    init, step, ls, lu, lt, out, ref = _unpack(fa)
     sa = np.empty(ns)
     sb = np.empty(ns)
     for s in range(seqs.shape[0]):
@@ -310,24 +378,27 @@ def _evaluate_batch_py(init, step, ls, lu, lt, out, ref, theta, X, levels, seqs,
             feas[s, p] = f
 
 
-_SIG_SOLVE = nt.void(*_FN, _V, _M, _IV, nt.int64, nt.int64, nt.float64, nt.float64, nt.float64,
+_SIG_SOLVE = nt.void(_IM, _V, _M, _IV, nt.int64, nt.int64, nt.float64, nt.float64, nt.float64,
                      _IM, _V, _IM, _BV, _IV)
-_SIG_ENUM = nt.void(*_FN, _V, _M, _IV, nt.int64, nt.int64, nt.float64, nt.float64, nt.float64,
+_SIG_ENUM = nt.void(_IM, _V, _M, _IV, nt.int64, nt.int64, nt.float64, nt.float64, nt.float64,
                     _V, _IM, _BV, _IV)
-_SIG_EVAL = nt.void(*_FN, _V, _M, _IV, _IM, nt.int64, nt.int64, nt.float64, nt.float64, nt.float64,
+_SIG_EVAL = nt.void(_IM, _V, _M, _IV, _IM, nt.int64, nt.int64, nt.float64, nt.float64, nt.float64,
                     _M, nt.boolean[:, ::1])
 
 
 @functools.cache
 def _compiled(name: str):
     """Compile (or load from the on-disk cache) one entry point, once per process."""
-    if name == "solve":
-        return numba.njit(_SIG_SOLVE, cache=True)(_solve_batch_py)
-    if name == "enumerate":
-        return numba.njit(_SIG_ENUM, cache=True)(_enumerate_batch_py)
-    if name == "evaluate":
-        return numba.njit(_SIG_EVAL, cache=True)(_evaluate_batch_py)
-    raise KeyError(name)
+    py, sig = {"solve": (_solve_batch_py, _SIG_SOLVE), "enumerate": (_enumerate_batch_py, _SIG_ENUM),
+               "evaluate": (_evaluate_batch_py, _SIG_EVAL)}[name]
+    return jit_entry(py, sig)
+
+
+def jit_entry(py, sig):
+    """njit(sig, cache=True, nogil=True) without numba's 'experimental feature' warnings."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", NumbaExperimentalFeatureWarning)
+        return numba.njit(sig, cache=True, nogil=True)(py)
 
 
 # ---------------------------------------------------------------------------
@@ -369,39 +440,56 @@ def _sequences(problem: Problem, K, name: str) -> np.ndarray:
     return np.ascontiguousarray(problem.level_index(K))
 
 
-def _fns(problem: Problem):
-    return tuple(problem.kernels)
-
-
-def _common_args(problem: Problem):
-    return (np.ascontiguousarray(problem.theta, dtype=np.float64),)
-
-
 def _to_values(problem: Problem, U_idx: np.ndarray, feasible: np.ndarray) -> np.ndarray:
     U = problem.levels[np.clip(U_idx, 0, None)].astype(np.int8)
     U[~feasible] = 0
     return U
 
 
-def solve_points(problem: Problem, X, warm=None) -> PointSolutions:
-    """Global optimum of P2 at each point (exact branch and bound).
+def _resolve_threads(threads: int | None, P: int) -> int:
+    if threads is None or threads == 0:
+        threads = os.cpu_count() or 1
+    if not isinstance(threads, (int, np.integer)) or threads < 0:
+        raise SolverError(f"threads must be a non-negative integer or None, got {threads!r}")
+    return max(1, min(int(threads), P))
 
-    Parameters
-    ----------
-    X : (P, n) float array of parameter vectors x~ (a single (n,) point is accepted).
-    warm : None, or (P, N) int array of warm-start sequences (level values, e.g. a
-        neighbour's optimal sequence); rows whose first entry is not a level
-        (e.g. 0 or -1 for the clutch) mean "no warm start". A single (N,) row is
-        broadcast to every point. The warm start only changes ``nodes``, never
-        the result.
 
-    Returns
-    -------
-    PointSolutions(V (P,), U (P, N) int8, feasible (P,) bool, nodes (P,) int64).
-    Infeasible points: V = +inf, feasible False, U row all 0.
-    """
-    X = _points(problem, X)
+def _run_points(problem: Problem, entry: str, X: np.ndarray, warm_idx: np.ndarray | None,
+                threads: int | None) -> PointSolutions:
+    """Run a per-point entry point on X, split over threads (interleaved for balance)."""
     P, N = X.shape[0], problem.horizon
+    V = np.empty(P)
+    U = np.full((P, N), -1, dtype=np.int64)
+    feas = np.zeros(P, dtype=np.bool_)
+    nodes = np.zeros(P, dtype=np.int64)
+    if P:
+        fn = _compiled(entry)
+        head = (kernel_addresses(problem), np.ascontiguousarray(problem.theta, dtype=np.float64))
+        tail = (problem.levels, N, problem.n_state, problem.y_min, problem.y_max, problem.delta)
+
+        def run(idx):
+            Xs = np.ascontiguousarray(X[idx])
+            n = Xs.shape[0]
+            Vs, Us = np.empty(n), np.empty((n, N), dtype=np.int64)
+            fs, ns = np.empty(n, dtype=np.bool_), np.empty(n, dtype=np.int64)
+            if warm_idx is None:
+                fn(*head, Xs, *tail, Vs, Us, fs, ns)
+            else:
+                fn(*head, Xs, *tail, np.ascontiguousarray(warm_idx[idx]), Vs, Us, fs, ns)
+            V[idx], U[idx], feas[idx], nodes[idx] = Vs, Us, fs, ns
+
+        T = _resolve_threads(threads, P)
+        if T == 1:
+            run(slice(None))
+        else:
+            with ThreadPoolExecutor(max_workers=T) as pool:
+                for f in [pool.submit(run, slice(t, None, T)) for t in range(T)]:
+                    f.result()
+    return PointSolutions(V, _to_values(problem, U, feas), feas, nodes)
+
+
+def _warm_indices(problem: Problem, warm, P: int) -> np.ndarray:
+    N = problem.horizon
     warm_idx = np.full((P, N), -1, dtype=np.int64)
     if warm is not None:
         W = np.asarray(warm)
@@ -412,35 +500,42 @@ def solve_points(problem: Problem, X, warm=None) -> PointSolutions:
         valid = np.isin(W, problem.levels).all(axis=1)
         if valid.any():
             warm_idx[valid] = problem.level_index(W[valid])
-    V = np.empty(P)
-    U = np.empty((P, N), dtype=np.int64)
-    feas = np.empty(P, dtype=np.bool_)
-    nodes = np.empty(P, dtype=np.int64)
-    if P:
-        _compiled("solve")(*_fns(problem), *_common_args(problem), X, problem.levels, N,
-                           problem.n_state, problem.y_min, problem.y_max, problem.delta,
-                           warm_idx, V, U, feas, nodes)
-    return PointSolutions(V, _to_values(problem, U, feas), feas, nodes)
+    return warm_idx
 
 
-def enumerate_all(problem: Problem, X) -> PointSolutions:
+def solve_points(problem: Problem, X, warm=None, *, threads: int | None = 1) -> PointSolutions:
+    """Global optimum of P2 at each point (exact branch and bound).
+
+    Parameters
+    ----------
+    X : (P, n) float array of parameter vectors x~ (a single (n,) point is accepted).
+    warm : None, or (P, N) int array of warm-start sequences (level values, e.g. a
+        neighbour's optimal sequence); rows that are not entirely levels (e.g.
+        the all-0 rows of infeasible points) mean "no warm start". A single (N,)
+        row is broadcast to every point. The warm start only changes ``nodes``
+        and the run time, never the result.
+    threads : points are split over this many threads (the compiled code
+        releases the GIL); ``None`` or 0: ``os.cpu_count()``. Default 1.
+
+    Returns
+    -------
+    PointSolutions(V (P,), U (P, N) int8, feasible (P,) bool, nodes (P,) int64).
+    Infeasible points: V = +inf, feasible False, U row all 0.
+    """
+    X = _points(problem, X)
+    return _run_points(problem, "solve", X, _warm_indices(problem, warm, X.shape[0]), threads)
+
+
+def enumerate_all(problem: Problem, X, *, threads: int | None = 1) -> PointSolutions:
     """Brute-force reference: every one of the L^N sequences at every point.
 
     Same outputs and conventions as :func:`solve_points` (a DFS over the full
     tree that shares prefixes; only prefixes that already violate a constraint
-    are not extended, which cannot hide a feasible sequence).
+    are not extended, which cannot hide a feasible sequence). ``nodes`` is the
+    number of model steps (88573 for an all-feasible 3^10 tree).
     """
     X = _points(problem, X)
-    P, N = X.shape[0], problem.horizon
-    V = np.empty(P)
-    U = np.empty((P, N), dtype=np.int64)
-    feas = np.empty(P, dtype=np.bool_)
-    nodes = np.empty(P, dtype=np.int64)
-    if P:
-        _compiled("enumerate")(*_fns(problem), *_common_args(problem), X, problem.levels, N,
-                               problem.n_state, problem.y_min, problem.y_max, problem.delta,
-                               V, U, feas, nodes)
-    return PointSolutions(V, _to_values(problem, U, feas), feas, nodes)
+    return _run_points(problem, "enumerate", X, None, threads)
 
 
 def evaluate_sequences(problem: Problem, K, X) -> tuple[np.ndarray, np.ndarray]:
@@ -456,7 +551,8 @@ def evaluate_sequences(problem: Problem, K, X) -> tuple[np.ndarray, np.ndarray]:
     J = np.empty((seqs.shape[0], X.shape[0]))
     feas = np.empty((seqs.shape[0], X.shape[0]), dtype=np.bool_)
     if X.shape[0] and seqs.shape[0]:
-        _compiled("evaluate")(*_fns(problem), *_common_args(problem), X, problem.levels, seqs,
+        _compiled("evaluate")(kernel_addresses(problem), np.ascontiguousarray(problem.theta),
+                              X, problem.levels, seqs,
                               problem.horizon, problem.n_state, problem.y_min, problem.y_max,
                               problem.delta, J, feas)
     return J, feas

@@ -145,6 +145,8 @@ class Problem:
     theta: np.ndarray  #: packed constants passed to every kernel
     kernels: Kernels
     description: str = ""
+    #: the raw ``[plant]`` / ``[problem]`` tables as read (for :meth:`source_hash`)
+    raw: dict = dataclasses.field(default_factory=dict)
 
     # -- sizes ---------------------------------------------------------------
     @property
@@ -169,18 +171,30 @@ class Problem:
 
     # -- identity --------------------------------------------------------------
     def definition(self) -> dict:
-        """``{"plant": {...}, "problem": {...}}``: everything that defines P2 (JSON-able)."""
+        """``{"plant": {...}, "problem": {...}}`` with every value explicit (defaults
+        filled in, numbers normalised): everything that defines P2, JSON-able."""
         return {"plant": dict(self.plant), "problem": dict(self.spec)}
 
     def hash(self) -> str:
-        """sha256 hex of the definition (``runtime.tree.problem_hash`` when available)."""
+        """sha256 hex of :meth:`definition` (the resolved problem).
+
+        Two configs that differ only in spelling (a default written out, ``10``
+        vs ``10.0``, key order) give the same hash. Computed with
+        ``runtime.tree.problem_hash`` on the resolved tables when available.
+        """
         try:
-            from runtime.tree import problem_hash  # the artifact's definition of the hash
-        except ImportError:
-            problem_hash = None
-        if problem_hash is not None:
-            return problem_hash(dict(self.plant), dict(self.spec))
-        return hashlib.sha256(_canonical_json(self.definition()).encode()).hexdigest()
+            from runtime.tree import problem_hash
+        except ImportError:  # pragma: no cover
+            return hashlib.sha256(_canonical_json(self.definition()).encode()).hexdigest()
+        return problem_hash(dict(self.plant), dict(self.spec))
+
+    def source_hash(self) -> str:
+        """``runtime.tree.problem_hash`` of the raw tables as read: equals
+        ``runtime.tree.config_hashes(path)[0]`` of the config file (the artifact's
+        ``problem_hash``)."""
+        from runtime.tree import problem_hash
+
+        return problem_hash(dict(self.raw.get("plant", {})), dict(self.raw.get("problem", {})))
 
     # -- helpers -------------------------------------------------------------
     def random_points(self, n: int, seed: int | np.random.Generator = 0) -> np.ndarray:
@@ -316,6 +330,11 @@ def _tables(data: Mapping[str, Any], source: str) -> tuple[Mapping, Mapping]:
     return plant, data["problem"]
 
 
+def _raw(plant_t: Mapping, prob_t: Mapping) -> dict:
+    return {"plant": json.loads(json.dumps(dict(plant_t), default=str)),
+            "problem": json.loads(json.dumps(dict(prob_t), default=str))}
+
+
 def _common(t: _Table) -> dict:
     """Keys shared by every instance (validated, resolved)."""
     out: dict[str, Any] = {}
@@ -447,7 +466,8 @@ def clutch_problem(config: str | Path | Mapping[str, Any] | None = None) -> Prob
         delta=math.inf if spec["delta"] is None else spec["delta"],
         param_names=CLUTCH_PARAM_NAMES, param_units=CLUTCH_PARAM_UNITS, box_lo=lo, box_hi=hi,
         state_names=CLUTCH_STATE_NAMES, Ts=spec["Ts"], theta=theta, kernels=_clutch_kernels(),
-        description="electropneumatic clutch actuator, 3rd-order model (25)-(27), cost (28)")
+        description="electropneumatic clutch actuator, 3rd-order model (25)-(27), cost (28)",
+        raw=_raw(plant_t, prob_t))
 
 
 # ---------------------------------------------------------------------------
@@ -543,7 +563,7 @@ def double_integrator_problem(config: str | Path | Mapping[str, Any] | None = No
         delta=math.inf if spec["delta"] is None else spec["delta"],
         param_names=DI_PARAM_NAMES, param_units=DI_PARAM_UNITS, box_lo=lo, box_hi=hi,
         state_names=DI_STATE_NAMES, Ts=spec["Ts"], theta=theta, kernels=_di_kernels(),
-        description="quantized double integrator (test instance)")
+        description="quantized double integrator (test instance)", raw=_raw(plant_t, prob_t))
 
 
 #: Problem constructors by ``[problem] name``.

@@ -8,13 +8,21 @@ branch and bound over U^B that simulates all P points in lockstep down one tree:
 * lower bound of a node: ``sum_i max(A_i, V*_i)`` where A_i is the partial cost
   (left fold, as in :mod:`partition_tools.nip`) of point i; valid because
   J(K, v_i) >= A_i and, K being feasible at v_i, J(K, v_i) >= V*_i;
-* incumbent: the best (all-points-feasible) of the given candidate sequences
-  (the point optima U*(v_i), the constant sequences, a warm start).
+* incumbent: the best (all-points-feasible) of the candidate sequences (the
+  point optima U*(v_i), the constant sequences, optional warm starts);
+* points are evaluated in a move-to-front order (the point that last cut or
+  pruned a child is tried first), so most pruned children cost one step.
 
-The objective is ``F(K) = sum_i J(K, v_i)`` (left fold over i = 0..P-1; the
-reported gap is F - sum_i V*_i); exact float ties are broken towards the
-lexicographically smallest sequence, as in the point solver, so the result is
-deterministic and independent of the candidates.
+The objective is ``F(K) = sum_i J(K, v_i)`` (left fold over i = 0..P-1); the
+value of (13) is ``F - sum_i V*_i``. Exact float ties of F are broken towards
+the lexicographically smallest sequence, as in the point solver, so the result
+is deterministic and does not depend on the candidates.
+
+Fast path: when the lexicographically largest of the point optima U*(v_i)
+attains V*(v_i) exactly at every point (e.g. all points share one optimal
+sequence) it is the exact answer (value 0; any other value-0 sequence is a
+tie at every point and so lexicographically >= every U*(v_i)). This needs U
+and V exactly as returned by :func:`~partition_tools.nip.solve_points`.
 """
 from __future__ import annotations
 
@@ -27,53 +35,71 @@ import numpy as np
 from numba import types as nt
 
 from .errors import SolverError
-from .nip import _FN, _IM, _IV, _M, _V, _child, _lex_greater, _lex_less, _points, _rollout
+from .nip import (_IM, _IV, _M, _V, _child, _lex_greater, _lex_less, _points, _rollout, _unpack,
+                  evaluate_sequence, jit_entry, kernel_addresses)
 from .problem import Problem
 
-__all__ = ["Procedure2Result", "procedure2", "procedure3"]
+__all__ = ["Procedure2Result", "procedure2", "procedure3", "STATUS_OPTIMAL", "STATUS_INFEASIBLE",
+           "STATUS_GAP_LIMIT"]
 
 _INF = math.inf
-#: Relative safety margin of the early-abort estimate (sum of P non-negative terms
-#: in another order differs from the fold by < P * 2^-53 relative).
+#: Relative safety margin of the early-abort estimates (a sum of P non-negative
+#: terms in another order differs from the fold by < P * 2^-53 relative).
 _MARGIN = 1e-10
+
+STATUS_OPTIMAL = "optimal"
+STATUS_INFEASIBLE = "infeasible"
+STATUS_GAP_LIMIT = "gap_limit"
+_STATUS = (STATUS_OPTIMAL, STATUS_INFEASIBLE, STATUS_GAP_LIMIT)
 
 
 @numba.njit(cache=True, inline="always")
-def _eval_child(step, ls, lu, lt, out, theta, X, levels, Vs, suffix, S_k, A_k, u, last,
+def _eval_child(step, ls, lu, lt, out, theta, X, Vs, sum_vs, perm, S_k, A_k, u, last,
                 ymin, ymax, delta, R, CS_kj, CA_kj, best):
-    """All points' child for input u. Returns its bound (inf: cut or pruned), steps used.
+    """Child for input u at all points. Returns (bound, steps); bound inf: cut or pruned.
 
-    Internal nodes: bound = fold_i max(A_i', Vs_i); leaves: F = fold_i J_i.
-    Stops early when a point is infeasible, or when the (rounding-safe)
-    estimate fold_{<=i} + sum_{>i} Vs exceeds ``best``.
+    Internal nodes: bound = fold_i max(A_i', Vs_i); leaves: F = fold_i J_i (index
+    order). Points are stepped in ``perm`` order and the loop stops at the first
+    infeasible point, or when the rounding-safe estimate (evaluated terms +
+    Vs of the others) exceeds ``best``; that point is moved to the front of perm.
     """
     P = X.shape[0]
-    b = 0.0
+    est = sum_vs
     thr = best + _MARGIN * abs(best)
-    for i in range(P):
-        c = _child(step, ls, lu, lt, out, theta, X[i], S_k[i], u, A_k[i], last,
-                   ymin, ymax, delta, R[i], CS_kj[i])
+    for q in range(P):
+        i = perm[q]
+        c, _ = _child(step, ls, lu, lt, out, theta, X[i], S_k[i], u, A_k[i], last,
+                      ymin, ymax, delta, R[i], CS_kj[i], _INF)
         CA_kj[i] = c
-        if c == _INF:
-            return _INF, i + 1
-        if last:
-            b = b + c
-        else:
-            b = b + max(c, Vs[i])
-        if b + suffix[i + 1] > thr:
-            return _INF, i + 1
+        stop = c == _INF
+        if not stop:
+            est = est - Vs[i] + (c if last else max(c, Vs[i]))
+            stop = est > thr
+        if stop:
+            for m in range(q, 0, -1):  # move to front
+                perm[m] = perm[m - 1]
+            perm[0] = i
+            return _INF, q + 1
+    b = 0.0
+    for i in range(P):
+        c = CA_kj[i]
+        b = b + (c if last else max(c, Vs[i]))
     return b, P
 
 
-def _p2_core_py(init, step, ls, lu, lt, out, ref, theta, X, levels, N, ns, ymin, ymax, delta,
-                Vs, cands, K):
-    """Returns (F*, feasible, nodes); K (N,) receives the level indices of K_0."""
+def _p2_core_py(fa, theta, X, levels, N, ns, ymin, ymax, delta, Vs, cands, limit, K):
+    """Returns (F, status, nodes); K (N,) receives the level indices of K_0.
+
+    status 0: optimal; 1: infeasible; 2: a feasible candidate exists but every
+    sequence has F > limit (K = best candidate, F its objective).
+    """
+    init, step, ls, lu, lt, out, ref = _unpack(fa)
     P = X.shape[0]
     L = levels.shape[0]
     nodes = 0
-    suffix = np.zeros(P + 1)  # suffix[i] = sum_{i' >= i} Vs (estimate only)
-    for i in range(P - 1, -1, -1):
-        suffix[i] = suffix[i + 1] + Vs[i]
+    sum_vs = 0.0
+    for i in range(P):
+        sum_vs = sum_vs + Vs[i]
     R = np.empty(P)
     for i in range(P):
         R[i] = ref(X[i], theta)
@@ -82,28 +108,47 @@ def _p2_core_py(init, step, ls, lu, lt, out, ref, theta, X, levels, N, ns, ymin,
     best = _INF
     have = False
     best_seq = np.zeros(N, dtype=np.int64)
+    perm = np.arange(P)
     # ---- incumbent from the candidates (exact F; early abort only skips a candidate)
+    cj = np.empty(P)
     for ci in range(cands.shape[0]):
         cand = cands[ci]
-        f_sum = 0.0
-        ok = True
+        est = sum_vs
         thr = best + _MARGIN * abs(best)
-        for i in range(P):
+        ok = True
+        for q in range(P):
+            i = perm[q]
             c, f = _rollout(init, step, ls, lu, lt, out, ref, theta, X[i], levels, cand, N,
                             ymin, ymax, delta, sa, sb, False)
             nodes += N
-            if not f:
+            cj[i] = c
+            if f:
+                est = est - Vs[i] + c
+            if not f or est > thr:
+                for m in range(q, 0, -1):
+                    perm[m] = perm[m - 1]
+                perm[0] = i
                 ok = False
                 break
-            f_sum = f_sum + c
-            if f_sum + suffix[i + 1] > thr:
-                ok = False
-                break
-        if ok and (f_sum < best or (f_sum == best and _lex_less(cand, best_seq, N))):
+        if not ok:
+            continue
+        f_sum = 0.0
+        for i in range(P):  # exact F: the fold in index order
+            f_sum = f_sum + cj[i]
+        if f_sum < best or (f_sum == best and _lex_less(cand, best_seq, N)):
             best = f_sum
             have = True
             for k in range(N):
                 best_seq[k] = cand[k]
+    # ---- optional limit: search only below `limit`
+    inc_best = best
+    inc_have = have
+    inc_seq = best_seq.copy()
+    limited = False
+    if have and limit < best:
+        best = limit
+        have = False
+        limited = True
     # ---- lockstep depth-first search
     S = np.empty((N + 1, P, ns))
     A = np.empty((N + 1, P))
@@ -118,11 +163,12 @@ def _p2_core_py(init, step, ls, lu, lt, out, ref, theta, X, levels, N, ns, ymin,
         A[0, i] = ls(S[0, i], X[i], theta)
     kk = 0
     while True:
-        # expand node at depth kk (state S[kk], partial costs A[kk])
+        # expand the node at depth kk (states S[kk], partial costs A[kk])
         last = kk == N - 1
         for jj in range(L):
-            b, n = _eval_child(step, ls, lu, lt, out, theta, X, levels, Vs, suffix, S[kk], A[kk],
-                               levels[jj], last, ymin, ymax, delta, R, CS[kk, jj], CA[kk, jj], best)
+            b, n = _eval_child(step, ls, lu, lt, out, theta, X, Vs, sum_vs, perm, S[kk], A[kk],
+                               levels[jj], last, ymin, ymax, delta, R, CS[kk, jj], CA[kk, jj],
+                               best)
             nodes += n
             cc[kk, jj] = b
             m = jj
@@ -162,64 +208,60 @@ def _p2_core_py(init, step, ls, lu, lt, out, ref, theta, X, levels, N, ns, ymin,
             break
         if not descended:
             break
+    status = 0
+    if not have:
+        if limited and inc_have:
+            best = inc_best
+            for k in range(N):
+                best_seq[k] = inc_seq[k]
+            status = 2
+        else:
+            status = 1
     for k in range(N):
         K[k] = best_seq[k]
-    return best, have, nodes
+    return best, status, nodes
 
 
-_SIG_P2 = nt.Tuple((nt.float64, nt.boolean, nt.int64))(
-    *_FN, _V, _M, _IV, nt.int64, nt.int64, nt.float64, nt.float64, nt.float64, _V, _IM, _IV)
+_SIG_P2 = nt.Tuple((nt.float64, nt.int64, nt.int64))(
+    _IM, _V, _M, _IV, nt.int64, nt.int64, nt.float64, nt.float64, nt.float64, _V, _IM,
+    nt.float64, _IV)
 
 
 @functools.cache
 def _compiled_p2():
-    return numba.njit(_SIG_P2, cache=True)(_p2_core_py)
+    return jit_entry(_p2_core_py, _SIG_P2)
 
 
-class Procedure2Result(NamedTuple):
-    """K: (N,) int8 level values of K_0 (0 where infeasible); feasible: bool;
-    J: (P,) float64 J(K_0, v_i) (+inf where infeasible)."""
-
+class _P2Fields(NamedTuple):
     K: np.ndarray
     feasible: bool
     J: np.ndarray
 
 
-def procedure2(problem: Problem, X, V, U=None, warm=None, info: dict | None = None) -> Procedure2Result:
-    """Procedure 2, eq. (13): the best single sequence K_0 for all points of a box.
+class Procedure2Result(_P2Fields):
+    """``(K, feasible, J)`` of Procedure 2, unpackable as a 3-tuple.
 
-    Parameters
-    ----------
-    X : (P, n) points v_i of the box (Procedure 1).
-    V : (P,) V*(v_i) as returned by :func:`~partition_tools.nip.solve_points`
-        (must not exceed the true optimum; used in the lower bound).
-    U : optional (P, N) point-optimal sequences (level values; rows that are not
-        all levels, e.g. infeasible rows of 0, are skipped) -> incumbents.
-        Pass ``solve_points(...).U``: it makes the search much faster.
-    warm : optional (N,) or (S, N) further candidate sequences (e.g. the parent
-        box's K_0).
-    info : optional dict, filled with ``nodes`` (model steps) and ``gap``
-        (F - sum V*, the optimal value of (13)).
-
-    Returns
-    -------
-    Procedure2Result(K (N,) int8, feasible bool, J (P,) float64). Infeasible
-    (no sequence is feasible at every point, or some V_i = +inf): K all 0,
-    J all +inf. Otherwise J_i = J(K_0, v_i) bit-identical to ``evaluate_sequence``.
+    K: (N,) int8 level values of K_0 (all 0 when infeasible); feasible: bool;
+    J: (P,) float64, J(K_0, v_i) (+inf when infeasible).
+    Extra attributes: ``status`` (``"optimal"``, ``"infeasible"``, ``"gap_limit"``),
+    ``gap`` (sum_i J_i - sum_i V_i, the value of (13); inf when infeasible),
+    ``nodes`` (model steps spent).
     """
-    X = _points(problem, X)
-    P, N = X.shape[0], problem.horizon
-    V = np.asarray(V, dtype=np.float64).reshape(-1)
-    if V.shape != (P,):
-        raise SolverError(f"V must have shape ({P},), got {V.shape}")
-    if np.any(np.isnan(V)):
-        raise SolverError("V contains NaN")
-    infeasible = Procedure2Result(np.zeros(N, dtype=np.int8), False, np.full(P, np.inf))
-    if info is not None:
-        info.update(nodes=0, gap=math.inf)
-    if P == 0 or np.any(np.isinf(V)):
-        return infeasible
-    cand_rows = [np.repeat(np.arange(problem.n_levels, dtype=np.int64)[:, None], N, axis=1)]
+
+    status: str
+    gap: float
+    nodes: int
+
+    def __new__(cls, K, feasible, J, status=STATUS_OPTIMAL, gap=math.inf, nodes=0):
+        self = super().__new__(cls, K, feasible, J)
+        self.status = status
+        self.gap = gap
+        self.nodes = nodes
+        return self
+
+
+def _candidate_rows(problem: Problem, U, warm, N: int) -> np.ndarray:
+    rows = []
     for extra, name in ((U, "U"), (warm, "warm")):
         if extra is None:
             continue
@@ -230,33 +272,93 @@ def procedure2(problem: Problem, X, V, U=None, warm=None, info: dict | None = No
             raise SolverError(f"{name} must have shape (S, {N}), got {W.shape}")
         valid = np.isin(W, problem.levels).all(axis=1)
         if valid.any():
-            cand_rows.insert(0, problem.level_index(W[valid]))
-    cands = np.concatenate(cand_rows, axis=0)
-    # distinct candidates, most frequent first (the box's dominant point optimum)
+            rows.append(problem.level_index(W[valid]))
+    rows.append(np.repeat(np.arange(problem.n_levels, dtype=np.int64)[:, None], N, axis=1))
+    cands = np.concatenate(rows, axis=0)
+    # distinct candidates, most frequent first, then first occurrence (deterministic)
     uniq, inverse, counts = np.unique(cands, axis=0, return_inverse=True, return_counts=True)
     first = np.full(uniq.shape[0], cands.shape[0])
     np.minimum.at(first, inverse.reshape(-1), np.arange(cands.shape[0]))
     rank = np.lexsort((first, -counts))
-    cands = np.ascontiguousarray(uniq[rank], dtype=np.int64)
-    Vs = np.ascontiguousarray(V - 1e-12 * np.abs(V))  # rounding-safe lower bounds of J_i
-    K_idx = np.zeros(N, dtype=np.int64)
-    kern = problem.kernels
-    best, have, nodes = _compiled_p2()(*kern, np.ascontiguousarray(problem.theta), X, problem.levels,
-                                       N, problem.n_state, problem.y_min, problem.y_max,
-                                       problem.delta, Vs, cands, K_idx)
-    if info is not None:
-        info["nodes"] = int(nodes)
-    if not have:
-        return infeasible
-    from .nip import evaluate_sequence
+    return np.ascontiguousarray(uniq[rank], dtype=np.int64)
 
+
+def procedure2(problem: Problem, X, V, U=None, warm=None, *, gap_limit: float | None = None,
+               info: dict | None = None) -> Procedure2Result:
+    """Procedure 2, eq. (13): the best single sequence K_0 for all points of a box.
+
+    Parameters
+    ----------
+    X : (P, n) points v_i of the box (Procedure 1).
+    V : (P,) V*(v_i) exactly as returned by :func:`~partition_tools.nip.solve_points`
+        (a value above the true optimum would make the lower bound invalid;
+        values are lowered by 1e-12 relative internally for rounding safety).
+    U : optional (P, N) point optima (level values) from ``solve_points``;
+        they are the incumbents and enable the fast path. Rows that are not all
+        levels are skipped. Strongly recommended.
+    warm : optional (N,) or (S, N) further candidates (e.g. the parent box's K_0).
+    gap_limit : optional float. If every sequence provably has a value of (13)
+        above ``gap_limit`` while some candidate is feasible at all points, the
+        search stops and returns that best candidate with ``status ==
+        "gap_limit"`` (feasible True, its exact J). Since eps_0 >= value/P,
+        passing ``gap_limit = P * eps_bar`` keeps Algorithm 1's decision exact
+        (such a box fails Procedure 3 whichever sequence is used) and saves most
+        of the search on boxes that will be split anyway.
+    info : optional dict, filled with ``nodes``, ``gap`` and ``status``.
+
+    Returns
+    -------
+    :class:`Procedure2Result` ``(K (N,) int8, feasible bool, J (P,) float64)``
+    plus ``.status``, ``.gap``, ``.nodes``. Infeasible (no sequence feasible at
+    every point, or some V_i = +inf): K all 0, J all +inf, status "infeasible".
+    Otherwise J_i = J(K_0, v_i), bit-identical to ``evaluate_sequence``.
+    """
+    X = _points(problem, X)
+    P, N = X.shape[0], problem.horizon
+    V = np.asarray(V, dtype=np.float64).reshape(-1)
+    if V.shape != (P,):
+        raise SolverError(f"V must have shape ({P},), got {V.shape}")
+    if np.any(np.isnan(V)) or np.any(V < 0):
+        raise SolverError("V must be >= 0 (and not NaN): optimal costs from solve_points")
+    if gap_limit is not None and not (gap_limit >= 0.0):
+        raise SolverError(f"gap_limit must be >= 0 or None, got {gap_limit!r}")
+
+    def result(K, feasible, J, status, gap, nodes):
+        if info is not None:
+            info.update(nodes=int(nodes), gap=float(gap), status=status)
+        return Procedure2Result(K, feasible, J, status, float(gap), int(nodes))
+
+    def infeasible(nodes=0):
+        return result(np.zeros(N, dtype=np.int8), False, np.full(P, np.inf), STATUS_INFEASIBLE,
+                      math.inf, nodes)
+
+    if P == 0 or np.any(np.isinf(V)):
+        return infeasible()
+    sum_v = 0.0
+    for v in V.tolist():  # the same left fold as the compiled code
+        sum_v = sum_v + v
+    # ---- fast path: the lexicographically largest point optimum at every point
+    if U is not None:
+        Ua = np.asarray(U)
+        if Ua.shape == (P, N) and np.isin(Ua, problem.levels).all():
+            M = Ua[np.lexsort(Ua.T[::-1])[-1]].astype(np.int8)
+            J, feas = evaluate_sequence(problem, M, X)
+            if feas.all() and np.array_equal(J, V):
+                return result(M, True, J, STATUS_OPTIMAL, 0.0, N * P)
+    cands = _candidate_rows(problem, U, warm, N)
+    Vs = np.ascontiguousarray(V - 1e-12 * V)  # rounding-safe lower bounds of J_i
+    limit = math.inf if gap_limit is None else sum_v + float(gap_limit)
+    K_idx = np.zeros(N, dtype=np.int64)
+    best, status, nodes = _compiled_p2()(kernel_addresses(problem), np.ascontiguousarray(problem.theta),
+                                         X, problem.levels, N, problem.n_state, problem.y_min,
+                                         problem.y_max, problem.delta, Vs, cands, limit, K_idx)
+    if _STATUS[status] == STATUS_INFEASIBLE:
+        return infeasible(nodes)
     K = problem.levels[K_idx].astype(np.int8)
     J, feas = evaluate_sequence(problem, K, X)
     if not feas.all():  # pragma: no cover - would be a solver bug
         raise AssertionError("procedure2: K_0 infeasible at some point")
-    if info is not None:
-        info["gap"] = float(best - math.fsum(V))
-    return Procedure2Result(K, True, J)
+    return result(K, True, J, _STATUS[status], best - sum_v, nodes)
 
 
 def procedure3(J, V) -> float:

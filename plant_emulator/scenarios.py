@@ -28,7 +28,7 @@ from typing import Iterable, Optional, Sequence
 import can
 
 from .clock import PeriodicTimer
-from .errors import ScenarioError
+from .errors import RecordingError, ScenarioError
 from .physics import FILL, HOLD, VENT
 
 log = logging.getLogger(__name__)
@@ -238,11 +238,11 @@ class ScriptedCommander:
     def send_command(self, t: float) -> Optional[can.Message]:
         """Send the command of the sequence at time t [s]; returns the frame sent (None: dropped by a fault)."""
         self._drain()
-        msg = self.encoder.encode("ValveCommand", {"ValveState": self.sequence.valve_at(t)})
-        msg.timestamp = t
-        out = self.faults.transform("ValveCommand", msg, t)
+        out = self.faults.encode(self.encoder, "ValveCommand", {"ValveState": self.sequence.valve_at(t)}, t)
         if out is None:
             return None
+        out.timestamp = t
+        out.is_rx = False
         try:
             self.bus.send(out)
         except can.CanError as exc:
@@ -265,8 +265,120 @@ class ScriptedCommander:
         self._thread.start()
         return self._thread
 
+    @property
+    def periodic(self) -> bool:
+        """True once :meth:`start_periodic` was called."""
+        return self._thread is not None
+
     def stop(self, timeout: float = 2.0) -> None:
         """Stop the periodic thread (if any) and wait for it."""
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout)
+
+
+# --------------------------------------------------------------------------- runs
+
+@dataclass
+class RunResult:
+    """Outputs of :func:`run_open_loop` / :func:`serve`: file paths (None: not written) and counters."""
+
+    recording: Optional[Path]
+    bus_log: Optional[Path]
+    plot: Optional[Path]
+    summary_file: Optional[Path]
+    summary: dict
+
+
+def _write_summary(path: Path, summary: dict) -> Path:
+    import json
+
+    tmp = path.with_name(path.name + ".part")
+    tmp.write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n")
+    tmp.replace(path)
+    return path
+
+
+def _run_node(node_bus: can.BusABC, clock, duration: Optional[float], out_dir: Optional[Path], *,
+              params=None, config=None, recording: str = "truth.csv", bus_log: str = "bus.blf",
+              on_sample=None, extra=None,
+              plot_title: Optional[str] = None, plot: bool = True) -> RunResult:
+    """Run a PlantNode on ``node_bus`` with ``clock``; recording, bus log and plot in out_dir.
+
+    ``extra()`` returns more summary entries (called after the run).
+    """
+    import contextlib
+
+    from .node import PlantNode
+    from .recorder import Recorder
+
+    rec_path = log_path = png_path = sum_path = None
+    with contextlib.ExitStack() as stack:
+        recorder = logger = None
+        if out_dir is not None:
+            out_dir.mkdir(parents=True, exist_ok=True)
+            rec_path, log_path = out_dir / recording, out_dir / bus_log
+            recorder = stack.enter_context(Recorder(rec_path))
+            try:
+                logger = stack.enter_context(can.Logger(str(log_path)))
+            except (ValueError, OSError) as exc:
+                raise RecordingError(f"{log_path}: cannot open the bus log: {exc}") from None
+        node = PlantNode(node_bus, params, config, recorder=recorder, bus_log=logger)
+        stats = clock.run(node, duration, on_sample)
+        summary = {"node": node.summary(), "clock": stats.as_dict(), **(extra() if extra else {})}
+    # recorder and bus log are flushed and closed here, on every exit path
+    if out_dir is not None:
+        if plot and rec_path is not None:
+            from .plots import plot_recording
+            png_path = plot_recording(rec_path, out_dir / "plot.png", title=plot_title)
+        summary["files"] = {"recording": str(rec_path), "bus_log": str(log_path),
+                            "plot": str(png_path) if png_path else None}
+        sum_path = _write_summary(out_dir / "summary.json", summary)
+    return RunResult(rec_path, log_path, png_path, sum_path, summary)
+
+
+def run_open_loop(node_bus: can.BusABC, commander_bus: can.BusABC, sequence: ValveSequence,
+                  clock, out_dir: str | Path, duration: Optional[float] = None, *,
+                  params=None, config=None, bus_log: str = "bus.blf",
+                  plot: bool = True) -> RunResult:
+    """The open-loop scenario: a :class:`ScriptedCommander` on ``commander_bus``
+    plays ``sequence`` to a :class:`PlantNode` on ``node_bus`` (same channel).
+
+    Lockstep clock: the commander answers each published sample in-process.
+    Realtime clock: the commander sends every ValveCommand cycle on absolute
+    deadlines in a thread. Writes ``truth.csv``, the bus log (``bus_log``, format
+    by suffix: .blf/.asc/.log/...), ``plot.png`` and ``summary.json`` into out_dir.
+    ``duration`` defaults to the sequence's duration.
+    """
+    from .clock import LockstepClock
+
+    duration = sequence.duration if duration is None else duration
+    commander = ScriptedCommander(commander_bus, sequence)
+    lockstep = isinstance(clock, LockstepClock)
+
+    def start_with_sample_0(t: float) -> None:
+        if not commander.periodic:    # realtime: start sending when the plant publishes t = 0
+            commander.start_periodic(duration)
+
+    try:
+        result = _run_node(node_bus, clock, duration, Path(out_dir), params=params, config=config,
+                           bus_log=bus_log,
+                           on_sample=commander.send_command if lockstep else start_with_sample_0,
+                           plot=plot, plot_title=f"open loop: {sequence.name} ({clock.name} clock)",
+                           extra=lambda: {"scenario": "open-loop", "sequence": sequence.name,
+                                          "duration": duration,
+                                          "commander": {"sent": commander.sent,
+                                                        "send_errors": commander.send_errors}})
+    finally:
+        commander.stop()
+    return result
+
+
+def serve(node_bus: can.BusABC, clock, duration: Optional[float] = None,
+          out_dir: Optional[str | Path] = None, *, params=None, config=None,
+          bus_log: str = "bus.blf", plot: bool = True) -> RunResult:
+    """Run the plant alone on ``node_bus`` for an external controller (until
+    ``duration`` or ``clock.stop()``); with ``out_dir`` also record as :func:`run_open_loop`."""
+    return _run_node(node_bus, clock, duration, Path(out_dir) if out_dir is not None else None,
+                     params=params, config=config, bus_log=bus_log, plot=plot,
+                     plot_title=f"plant served ({clock.name} clock)", extra=lambda: {"scenario": "serve"})

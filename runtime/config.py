@@ -261,7 +261,8 @@ class ControllerSettings:
     at most this fraction of the box width (per dimension) is clamped into the
     box and controlled normally (flagged ``clamped``); further out it is
     OUT_OF_DOMAIN. (e is saturated to +-e_sat before, so it never is.)
-    ``options``: keyword arguments of the controller (``[controller.options]``).
+    ``options``: per-controller sub-tables ``[controller.<name>]`` (e.g.
+    ``[controller.relay]``); the selected controller gets its own table.
     """
 
     name: str = "explicit"
@@ -303,12 +304,14 @@ class LoopSettings:
 
 @dataclass(frozen=True)
 class WatchdogSettings:
-    """``[watchdog]``: per-message timeouts in missed cycles of the message's own
-    cycle time (``GenMsgCycleTime``); a message is stale when older than
-    ``n * cycle_time + trigger_grace * Ts``."""
+    """``[watchdog]``: per message, how many consecutive frames may be missing
+    (``n``); a message is stale when its latest valid frame is older than
+    ``(n + trigger_grace) x cycle_time`` (cycle time from the DBC). Position 0:
+    the first missing position frame means failsafe at that cycle's deadline;
+    with n > 0 the loop coasts on the estimator's extrapolation meanwhile."""
 
-    timeouts: dict = field(default_factory=lambda: {"ClutchPosition": 1, "ClutchPressure": 1,
-                                                    "ClutchReference": 5})
+    timeouts: dict = field(default_factory=lambda: {"ClutchPosition": 0, "ClutchPressure": 1,
+                                                    "ClutchReference": 2})
 
 
 @dataclass(frozen=True)
@@ -320,14 +323,15 @@ class EstimatorSettings:
     ``kinematic`` (constant-acceleration model with random-walk acceleration,
     position only). ``position_noise``: std of the position measurement [m];
     ``disturbance_noise``: random-walk intensity of the disturbance /
-    acceleration state [m/s^2 per sqrt(s)]; ``friction_smoothing``: velocity
-    scale [m/s] of the Coulomb friction term of the pressure model.
+    acceleration state [m/s^2 per sqrt(s)]; ``friction_smoothing``: stick band
+    [m/s] of the Karnopp friction of the pressure model (below it the piston is
+    taken as sticking while the net force is below F_C).
     """
 
     model: str = "pressure"
-    position_noise: float = 2.0e-6
+    position_noise: float = 5.0e-6
     disturbance_noise: float = 400.0
-    friction_smoothing: float = 0.005
+    friction_smoothing: float = 0.02
     initial_velocity_std: float = 0.05
     initial_disturbance_std: float = 50.0
 
@@ -418,7 +422,7 @@ def runtime_config_from_mapping(data: Mapping[str, Any], source: str = "<mapping
         out_of_domain=t.string("out_of_domain", dc.out_of_domain, ACTIONS, upper=True),
         infeasible=t.string("infeasible", dc.infeasible, ACTIONS, upper=True),
         domain_margin=t.number("domain_margin", dc.domain_margin, lo=0.0, hi=1.0),
-        options=t.table_value("options"),
+        options={key: t.table_value(key) for key in list(t.data) if isinstance(t.data[key], Mapping)},
     )
     t.finish()
 
@@ -446,7 +450,7 @@ def runtime_config_from_mapping(data: Mapping[str, Any], source: str = "<mapping
         if name not in timeouts:
             raise ConfigError(f"{source}: [watchdog] {name}: unknown message "
                               f"(known: {', '.join(sorted(timeouts))})")
-        timeouts[name] = t.integer(name, timeouts[name], lo=1, hi=1000)
+        timeouts[name] = t.integer(name, timeouts[name], lo=0, hi=1000)
     t.finish()
     watchdog = WatchdogSettings(timeouts=timeouts)
 

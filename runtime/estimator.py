@@ -127,7 +127,7 @@ class VelocityEstimator:
         self._g1 = (float(g1[0]), float(g1[1]))
         self._q = tuple(tuple(float(v) for v in row) for row in qd)
         self._r = settings.position_noise ** 2
-        self.reset_innovation = max(50.0 * settings.position_noise, 1e-3)
+        self.reset_innovation = max(200.0 * settings.position_noise, 2e-3)
         self.valid = False
         self.resets = 0
         self._x = [0.0, 0.0, 0.0]
@@ -235,6 +235,10 @@ class VelocityEstimator:
         self._x = [x0, x1, x2]
         self.innovation = innov
         return x1
+
+    def extrapolate(self, steps: int = 1) -> tuple[float, float]:
+        """(y, v) expected ``steps`` samples after the last update (velocity held; state unchanged)."""
+        return self._x[0] + steps * self.ts * self._x[1], self._x[1]
 
     def snapshot(self) -> Optional[tuple[float, float, float]]:
         """(y, v, d) estimate, or None when not initialised."""

@@ -70,6 +70,8 @@ def generate_c(tree: TreeArtifact, prefix: str = "qempc_tree") -> tuple[str, str
 #define {P}_HORIZON {N}
 #define {P}_DEPTH {tree.depth}
 #define {P}_PROBLEM_HASH "{tree.problem_hash}"
+/* Value of leaf_u / leaf_sequence meaning "no move available" (never a level). */
+#define {P}_NO_MOVE ({tree.no_move})
 
 /* Leaf status codes (leaf_status) */
 #define {P}_LEAF_OK 0
@@ -83,8 +85,8 @@ extern const int8_t {prefix}_split_dim[{P}_N_NODES];
 extern const double {prefix}_split_value[{P}_N_NODES];
 extern const {ct} {prefix}_left[{P}_N_NODES];
 extern const {ct} {prefix}_right[{P}_N_NODES];
-extern const uint8_t {prefix}_leaf_u[{P}_N_LEAVES];
-extern const uint8_t {prefix}_leaf_sequence[{P}_N_LEAVES][{P}_HORIZON];
+extern const int8_t {prefix}_leaf_u[{P}_N_LEAVES];
+extern const int8_t {prefix}_leaf_sequence[{P}_N_LEAVES][{P}_HORIZON];
 extern const uint8_t {prefix}_leaf_status[{P}_N_LEAVES];
 extern const float {prefix}_leaf_eps[{P}_N_LEAVES];
 
@@ -93,8 +95,8 @@ extern const float {prefix}_leaf_eps[{P}_N_LEAVES];
  * Returns -1 if a coordinate is NaN. At most {P}_DEPTH comparisons. */
 {lt} {prefix}_lookup(const double x[{P}_N_DIM], int *clamped);
 
-/* First move u of the leaf (0: no move available, the leaf is infeasible). */
-uint8_t {prefix}_u(int32_t leaf);
+/* First move u of the leaf ({P}_NO_MOVE for a bad index or no move available). */
+int8_t {prefix}_u(int32_t leaf);
 
 /* 1 if the leaf's sequence is feasible on its point set (status OK or ABOVE_TOLERANCE). */
 int {prefix}_feasible(int32_t leaf);
@@ -127,10 +129,10 @@ const {ct} {prefix}_left[{P}_N_NODES] = {{
 const {ct} {prefix}_right[{P}_N_NODES] = {{
     {_rows(tree.right.tolist(), 12, str)}
 }};
-const uint8_t {prefix}_leaf_u[{P}_N_LEAVES] = {{
+const int8_t {prefix}_leaf_u[{P}_N_LEAVES] = {{
     {_rows(tree.leaf_u.tolist(), 24, str)}
 }};
-const uint8_t {prefix}_leaf_sequence[{P}_N_LEAVES][{P}_HORIZON] = {{
+const int8_t {prefix}_leaf_sequence[{P}_N_LEAVES][{P}_HORIZON] = {{
     {_rows(["{" + ", ".join(str(v) for v in row) + "}" for row in seq.tolist()], 4, str)}
 }};
 const uint8_t {prefix}_leaf_status[{P}_N_LEAVES] = {{
@@ -169,10 +171,10 @@ const float {prefix}_leaf_eps[{P}_N_LEAVES] = {{
     return ({lt}){prefix}_left[i];
 }}
 
-uint8_t {prefix}_u(int32_t leaf)
+int8_t {prefix}_u(int32_t leaf)
 {{
     if (leaf < 0 || leaf >= {P}_N_LEAVES) {{
-        return 0u;
+        return {P}_NO_MOVE;
     }}
     return {prefix}_leaf_u[leaf];
 }}

@@ -13,7 +13,7 @@ array              dtype, shape   meaning
 ``left``           int32 (M,)     left child (> i); for a leaf: its leaf index
 ``right``          int32 (M,)     right child (> i); ``-1`` for a leaf
 ``box_lo/box_hi``  float64 (n,)   the box X the tree covers
-``leaf_u``         int8 (L,)      first move u of K_0 (0: no move available)
+``leaf_u``         int8 (L,)      first move u of K_0 (header ``no_move``: none)
 ``leaf_sequence``  int8 (L, N)    the whole constant sequence K_0
 ``leaf_eps``       float64 (L,)   error estimate eps_0 of Procedure 3 (NaN if none)
 ``leaf_tolerance`` float64 (L,)   tolerance eps(X_0) the leaf was checked against
@@ -23,14 +23,15 @@ array              dtype, shape   meaning
 =================  =============  ==================================================
 
 The header holds ``schema``, ``schema_version``, ``param_names``,
-``param_units``, ``levels``, ``horizon``, ``problem_hash``, ``settings_hash``,
+``param_units``, ``levels``, ``no_move``, ``horizon``, ``problem_hash``, ``settings_hash``,
 ``settings`` (the raw ``[tolerance]`` and ``[builder]`` tables), ``problem``
 (the problem definition) and ``stats`` (build statistics).
 
 Leaves of an infeasible box (status 2 or 3) have ``leaf_feasible`` False;
 their sequence is the optimal sequence at the box centre when that point is
-feasible (a best-effort fallback, not a certified move) and all zeros
-otherwise. The runtime must use ``leaf_feasible`` to decide.
+feasible (a best-effort fallback, not a certified move) and otherwise filled
+with the header's ``no_move`` value (0 unless 0 is a level). The runtime must
+use ``leaf_feasible`` to decide.
 
 This module imports only numpy and the standard library: it is the runtime's
 side of the contract and is also used by ``partition_tools`` to write trees.
@@ -74,8 +75,16 @@ _ARRAYS: dict[str, tuple[np.dtype, str]] = {
     "leaf_status": (np.dtype(np.int8), "leaves"),
     "leaf_feasible": (np.dtype(np.bool_), "leaves"),
 }
-_REQUIRED_HEADER = ("schema", "schema_version", "param_names", "param_units", "levels",
+_REQUIRED_HEADER = ("schema", "schema_version", "param_names", "param_units", "levels", "no_move",
                     "horizon", "problem_hash", "settings_hash")
+
+
+def no_move_value(levels: Iterable[int]) -> int:
+    """The int8 value that marks "no move": 0 unless 0 is a level, else the smallest free value."""
+    used = {int(v) for v in levels}
+    if 0 not in used:
+        return 0
+    return next(v for v in range(-128, 128) if v not in used)
 
 
 # --------------------------------------------------------------------------- hashes
@@ -217,6 +226,7 @@ class TreeArtifact:
             "param_names": list(param_names),
             "param_units": list(param_units),
             "levels": [int(v) for v in levels],
+            "no_move": no_move_value(levels),
             "horizon": int(leaf_sequence.shape[1]),
             "problem_hash": str(problem_hash),
             "settings_hash": str(settings_hash),
@@ -286,12 +296,16 @@ class TreeArtifact:
             i = int(np.argmax(np.r_[parents[0] != 0, parents[1:] != 1]))
             self._fail(f"node {i} is referenced by {parents[i]} parents (must be a tree rooted at 0)")
         levels = [int(v) for v in h["levels"]]
-        ok_u = np.isin(self.leaf_u, np.array(levels + [0], dtype=np.int64))
-        ok_seq = np.isin(self.leaf_sequence, np.array(levels + [0], dtype=np.int64))
-        if not (np.all(ok_u) and np.all(ok_seq)):
+        no_move = h["no_move"]
+        if not levels or len(set(levels)) != len(levels) or any(not -128 <= v <= 127 for v in levels):
+            self._fail(f"levels {levels} must be distinct int8 values")
+        if no_move != no_move_value(levels):
+            self._fail(f"no_move {no_move!r} is not {no_move_value(levels)} for levels {levels}")
+        ok_seq = np.isin(self.leaf_sequence, np.array(levels + [no_move], dtype=np.int64))
+        if not np.all(ok_seq):
             self._fail(f"leaf moves outside the levels {levels}")
         feas = self.leaf_feasible
-        if np.any(self.leaf_u[feas] == 0) or np.any(self.leaf_sequence[feas] == 0):
+        if not np.all(np.isin(self.leaf_sequence[feas], np.array(levels, dtype=np.int64))):
             self._fail("a feasible leaf has no control move")
         if np.any(self.leaf_u != self.leaf_sequence[:, 0]):
             self._fail("leaf_u differs from the first move of leaf_sequence")
@@ -349,6 +363,11 @@ class TreeArtifact:
     @property
     def levels(self) -> list[int]:
         return list(self.header["levels"])
+
+    @property
+    def no_move(self) -> int:
+        """Value of ``leaf_u`` / ``leaf_sequence`` meaning "no move available"."""
+        return int(self.header["no_move"])
 
     @property
     def param_names(self) -> list[str]:
@@ -535,14 +554,14 @@ class TreeArtifact:
         payload["header"] = np.frombuffer(header_bytes, dtype=np.uint8)
         payload["checksum"] = np.frombuffer(_checksum(header_bytes, self._arrays).encode("ascii"),
                                             dtype=np.uint8)
-        _atomic_savez(path, payload)
+        atomic_savez(path, payload)
         return path
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "TreeArtifact":
         """Read and verify an artifact; raises :class:`ArtifactError` with the reason."""
         src = str(path)
-        data = _read_npz(path, required=tuple(_ARRAYS) + ("header", "checksum"))
+        data = read_npz(path, required=tuple(_ARRAYS) + ("header", "checksum"))
         header_bytes = data.pop("header")
         if header_bytes.dtype != np.uint8 or header_bytes.ndim != 1:
             raise ArtifactError(f"{src}: 'header' must be a 1-D uint8 array")
@@ -594,14 +613,14 @@ def _jsonable(obj: Any) -> Any:
 
 
 # --------------------------------------------------------------------------- npz helpers
-def _atomic_savez(path: Path, payload: Mapping[str, np.ndarray]) -> None:
-    """np.savez_compressed to ``path`` via a temporary file in the same directory."""
+def atomic_savez(path: Path, payload: Mapping[str, np.ndarray], compress: bool = True) -> None:
+    """np.savez(_compressed) to ``path`` via a temporary file in the same directory + rename."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as fh:
-            np.savez_compressed(fh, **payload)
+            (np.savez_compressed if compress else np.savez)(fh, **payload)
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
@@ -613,7 +632,7 @@ def _atomic_savez(path: Path, payload: Mapping[str, np.ndarray]) -> None:
         raise
 
 
-def _read_npz(path: str | os.PathLike, required: Sequence[str] = ()) -> dict[str, np.ndarray]:
+def read_npz(path: str | os.PathLike, required: Sequence[str] = ()) -> dict[str, np.ndarray]:
     """Every array of an ``.npz`` (no pickle), with clear ArtifactErrors for bad files."""
     src = str(path)
     p = Path(path)

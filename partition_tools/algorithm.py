@@ -1,0 +1,435 @@
+"""Algorithm 1 of the paper (steps 1-7): the decisions taken for one box.
+
+The builder (:mod:`partition_tools.builder`) owns the partition, the point
+cache and the parallel execution; this module holds the settings and the pure,
+deterministic per-box logic so that the decision for a box depends only on the
+box, its point set V_0 and the exact solutions there:
+
+* step 3: V_0 by Procedure 1 (:mod:`partition_tools.points`);
+* step 4/5: if P2 is infeasible at some point of V_0: at the size limit the box
+  becomes an infeasible leaf, else it is split by **heuristic rule 1**:
+  infeasible centre -> bisection through the centre; only the centre feasible
+  -> 2^n boxes through the centre (as successive binary splits); otherwise a
+  hyperplane through a feasible point that best separates the feasible from
+  the infeasible points (weighted Gini impurity, points on the plane counted
+  on both sides);
+* step 6: Procedure 2 (exact, :func:`partition_tools.solver.procedure2`); no
+  common feasible K_0 -> **rule 3** bisection (or, at the size limit, a leaf
+  marked ``LEAF_NO_COMMON``);
+* step 7: Procedure 3 eps_0 against eps(X_0) = max(eps_a, eps_r min_{V_0} V*);
+  eps_0 <= eps(X_0) -> leaf, else **Procedure 4** bisection (at the size limit:
+  leaf marked ``LEAF_ABOVE_TOLERANCE``).
+
+Bisections go through the centre, orthogonal to an axis chosen by the
+``split_rule`` of ``[builder]``:
+
+``longest``
+    the longest side, normalised by the box X.
+``error``
+    the axis along which the point-wise error e_i = J(K_0, v_i) - V*(v_i)
+    changes most between neighbouring points of V_0 (pairs of points that
+    differ only in that coordinate; summed |e_a - e_b|), secondarily where
+    the optimal sequences / feasibility change most.
+``lookahead``
+    the axis whose bisection gives the smallest predicted worst child error:
+    for each half, the best of the candidate sequences (the point optima
+    U*(v_i) and K_0) on the half's points of V_0, relative to the half's
+    tolerance (a feasible candidate beats none).
+
+Every rule only considers axes that can still be split (both halves at least
+``min_size`` wide, normalised per axis) and, with ``max_aspect``, skips an axis
+whose side is already ``max_aspect`` times shorter than the longest splittable
+side. A box whose depth is ``max_depth`` or that has no splittable axis is at
+the size limit.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Mapping, Sequence, Union
+
+import numpy as np
+
+from runtime.tree import LEAF_ABOVE_TOLERANCE, LEAF_INFEASIBLE, LEAF_NO_COMMON, LEAF_OK
+
+from .errors import ConfigError
+from .points import GRID_FULL, validate_scales
+
+SPLIT_RULES = ("error", "lookahead", "longest")
+
+#: Defaults of the [builder] table (the clutch config states every key explicitly).
+BUILDER_DEFAULTS: dict[str, Any] = {
+    "split_rule": "lookahead",
+    "scales": [0.5],
+    "min_size": 1.0 / 64.0,
+    "max_depth": 17,
+    "max_aspect": 16.0,
+}
+TOLERANCE_DEFAULTS: dict[str, Any] = {"eps_a": 0.001, "eps_r": 0.02}
+
+
+@dataclass(frozen=True)
+class Settings:
+    """Algorithm 1 settings from the ``[tolerance]`` and ``[builder]`` tables."""
+
+    eps_a: float = 0.001
+    eps_r: float = 0.02
+    split_rule: str = "lookahead"
+    scales: tuple = (0.5,)
+    min_size: tuple = ()  #: normalised minimum side per axis (filled by from_tables)
+    max_depth: int = 17
+    max_aspect: float = 16.0
+    tolerance_table: dict = field(default_factory=dict)  #: raw [tolerance] table (hashed)
+    builder_table: dict = field(default_factory=dict)  #: raw [builder] table (hashed)
+
+    @classmethod
+    def from_tables(cls, tolerance: Mapping[str, Any] | None, builder: Mapping[str, Any] | None,
+                    n_dim: int, source: str = "<config>") -> "Settings":
+        """Validate the raw tables; errors name the file, table and key."""
+        tol = dict(tolerance or {})
+        bld = dict(builder or {})
+        unknown = sorted(set(tol) - set(TOLERANCE_DEFAULTS))
+        if unknown:
+            raise ConfigError(f"{source}: [tolerance] unknown key(s): {', '.join(unknown)}")
+        unknown = sorted(set(bld) - set(BUILDER_DEFAULTS))
+        if unknown:
+            raise ConfigError(f"{source}: [builder] unknown key(s): {', '.join(unknown)} "
+                              f"(known: {', '.join(sorted(BUILDER_DEFAULTS))})")
+        t = {**TOLERANCE_DEFAULTS, **tol}
+        b = {**BUILDER_DEFAULTS, **bld}
+
+        def num(table, key, value, lo=None, strict=False):
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ConfigError(f"{source}: [{table}] {key}: must be a finite number, got {value!r}")
+            if lo is not None and (value <= lo if strict else value < lo):
+                raise ConfigError(f"{source}: [{table}] {key}: must be {'>' if strict else '>='} {lo}, "
+                                  f"got {value!r}")
+            return float(value)
+
+        eps_a = num("tolerance", "eps_a", t["eps_a"], 0.0)
+        eps_r = num("tolerance", "eps_r", t["eps_r"], 0.0)
+        if eps_a <= 0.0 and eps_r <= 0.0:
+            raise ConfigError(f"{source}: [tolerance] eps_a: eps_a or eps_r must be > 0")
+        rule = b["split_rule"]
+        if rule not in SPLIT_RULES:
+            raise ConfigError(f"{source}: [builder] split_rule: must be one of {', '.join(SPLIT_RULES)}, "
+                              f"got {rule!r}")
+        scales = b["scales"]
+        if not isinstance(scales, (list, tuple)):
+            raise ConfigError(f"{source}: [builder] scales: must be a list of numbers in (0, 1), got {scales!r}")
+        try:
+            scales = tuple(validate_scales([num("builder", "scales", s) for s in scales]))
+        except ValueError as exc:
+            raise ConfigError(f"{source}: [builder] scales: {exc}") from None
+        ms = b["min_size"]
+        if isinstance(ms, (list, tuple)):
+            if len(ms) != n_dim:
+                raise ConfigError(f"{source}: [builder] min_size: need {n_dim} entries (one per axis) "
+                                  f"or one number, got {len(ms)}")
+            ms = tuple(num("builder", "min_size", v, 0.0, strict=True) for v in ms)
+        else:
+            ms = (num("builder", "min_size", ms, 0.0, strict=True),) * n_dim
+        if any(v > 0.5 for v in ms) or any(v * GRID_FULL < 16 for v in ms):
+            raise ConfigError(f"{source}: [builder] min_size: normalised sizes must lie in "
+                              f"[{16 / GRID_FULL:.3g}, 0.5], got {list(ms)}")
+        md = b["max_depth"]
+        if isinstance(md, bool) or not isinstance(md, int) or not 1 <= md <= 64:
+            raise ConfigError(f"{source}: [builder] max_depth: must be an integer in 1..64, got {md!r}")
+        ma = num("builder", "max_aspect", b["max_aspect"], 1.0)
+        return cls(eps_a=eps_a, eps_r=eps_r, split_rule=rule, scales=scales, min_size=ms,
+                   max_depth=int(md), max_aspect=ma, tolerance_table=tol, builder_table=bld)
+
+    def min_cells(self) -> np.ndarray:
+        """Minimum box side per axis in grid cells."""
+        return np.ceil(np.asarray(self.min_size) * GRID_FULL).astype(np.int64)
+
+    def tables(self) -> dict:
+        return {"tolerance": dict(self.tolerance_table), "builder": dict(self.builder_table)}
+
+
+# --------------------------------------------------------------------------- decisions
+@dataclass(frozen=True)
+class Leaf:
+    """Box becomes a leaf."""
+
+    status: int
+    sequence: np.ndarray  #: (N,) int8 (zeros: no move)
+    eps: float  #: eps_0 (NaN when no K_0)
+    tolerance: float  #: eps(X_0) (NaN when V* is not finite on V_0)
+
+
+@dataclass(frozen=True)
+class SplitNode:
+    """Binary split at grid coordinate ``value`` of axis ``dim``; a child None is a new open box."""
+
+    dim: int
+    value: int
+    left: "Union[SplitNode, None]" = None
+    right: "Union[SplitNode, None]" = None
+
+
+Decision = Union[Leaf, SplitNode]
+
+
+@dataclass
+class BoxState:
+    """What the decision for one box needs (grid box, V_0, exact solutions)."""
+
+    ilo: np.ndarray
+    ihi: np.ndarray
+    depth: int
+    G: np.ndarray  #: (Q, n) grid points of V_0 (row 0 = centre)
+    V: np.ndarray  #: (Q,) V*
+    U: np.ndarray  #: (Q, N) int8 U*
+    feasible: np.ndarray  #: (Q,) bool
+    K: np.ndarray | None = None  #: Procedure 2 K_0
+    p2_feasible: bool | None = None
+    J: np.ndarray | None = None  #: J(K_0, v_i)
+    cand: np.ndarray | None = None  #: (S, N) candidate sequences (lookahead)
+    cand_J: np.ndarray | None = None  #: (S, Q)
+    cand_F: np.ndarray | None = None  #: (S, Q) bool
+    no_move: int = 0  #: value marking "no move" in a sequence (not a level)
+
+
+def tolerance(V: np.ndarray, s: Settings) -> float:
+    """eps(X_0) = max(eps_a, eps_r * min_{V_0} V*)."""
+    return max(s.eps_a, s.eps_r * float(np.min(V)))
+
+
+def error_estimate(J: np.ndarray, V: np.ndarray) -> float:
+    """Procedure 3, eq. (15): eps_0 = max_i (J(K_0, v_i) - V*(v_i))."""
+    return float(np.max(np.asarray(J) - np.asarray(V)))
+
+
+def common_optimum(U: np.ndarray, feasible: np.ndarray) -> np.ndarray | None:
+    """The sequence if every point of V_0 has the same optimum, else None.
+
+    Then K_0 = that sequence solves (13) exactly (every term J - V* is 0, the
+    lower bound) and is what the exact Procedure 2 returns (U* is the
+    lexicographically smallest optimum at each point).
+    """
+    if not np.all(feasible):
+        return None
+    if np.all(U == U[0]):
+        return np.array(U[0], dtype=np.int8)
+    return None
+
+
+def _bisect_legal(st: BoxState, s: Settings) -> np.ndarray:
+    """Axes along which the centre bisection keeps both halves >= min_size."""
+    w = st.ihi - st.ilo
+    half = w // 2
+    mc = s.min_cells()
+    return (half >= mc) & (w - half >= mc)
+
+
+def at_size_limit(st: BoxState, s: Settings) -> bool:
+    """Step 5's size test: maximum depth reached or no axis can be bisected."""
+    return st.depth >= s.max_depth or not np.any(_bisect_legal(st, s))
+
+
+def _allowed_axes(st: BoxState, s: Settings) -> np.ndarray:
+    legal = _bisect_legal(st, s)
+    w = (st.ihi - st.ilo).astype(np.float64)
+    longest = w[legal].max()
+    return legal & (w * s.max_aspect >= longest)
+
+
+def _longest(st: BoxState, allowed: np.ndarray) -> int:
+    w = np.where(allowed, (st.ihi - st.ilo).astype(np.float64), -1.0)
+    return int(np.argmax(w))  # ties: lowest axis
+
+
+def axis_pairs(G: np.ndarray, d: int) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs (a, b) of neighbouring points of V_0 that differ only in coordinate d."""
+    others = [k for k in range(G.shape[1]) if k != d]
+    order = np.lexsort(tuple(G[:, k] for k in [d] + others[::-1]))  # last key primary
+    Gs = G[order]
+    same = np.all(Gs[1:, others] == Gs[:-1, others], axis=1) if others else np.ones(len(Gs) - 1, bool)
+    i = np.flatnonzero(same)
+    return order[i], order[i + 1]
+
+
+def _variation_scores(st: BoxState, use_error: bool) -> np.ndarray:
+    """(n, 3) scores per axis: error variation, feasibility changes, sequence changes."""
+    n = st.G.shape[1]
+    out = np.zeros((n, 3))
+    e = None
+    if use_error and st.J is not None and st.p2_feasible:
+        e = np.asarray(st.J) - np.asarray(st.V)
+    N = st.U.shape[1]
+    for d in range(n):
+        a, b = axis_pairs(st.G, d)
+        if a.size == 0:
+            continue
+        if e is not None:
+            out[d, 0] = float(np.sum(np.abs(e[a] - e[b])))
+        out[d, 1] = float(np.count_nonzero(st.feasible[a] != st.feasible[b]))
+        out[d, 2] = float(np.sum(st.U[a] != st.U[b])) / N
+    return out
+
+
+def _pick(scores: np.ndarray, allowed: np.ndarray, st: BoxState, maximize: bool = True) -> int:
+    """Best allowed axis by lexicographic score columns; ties: longest side, then lowest axis."""
+    w = (st.ihi - st.ilo).astype(np.float64)
+    best, best_key = -1, None
+    for d in np.flatnonzero(allowed):
+        key = tuple((sc if maximize else -sc) for sc in scores[d]) + (w[d], -d)
+        if best_key is None or key > best_key:
+            best, best_key = int(d), key
+    return best
+
+
+def _lookahead_scores(st: BoxState, s: Settings, allowed: np.ndarray) -> np.ndarray | None:
+    """(n, 2): predicted (worst, sum) child error / tolerance per axis (lower is better)."""
+    if st.cand_J is None or st.cand_F is None or st.cand_J.shape[0] == 0:
+        return None
+    n = st.G.shape[1]
+    out = np.full((n, 2), np.inf)
+    V = st.V
+    for d in np.flatnonzero(allowed):
+        mid = st.ilo[d] + (st.ihi[d] - st.ilo[d]) // 2
+        preds = []
+        for mask in (st.G[:, d] <= mid, st.G[:, d] >= mid):
+            Vh = V[mask]
+            tol_h = tolerance(Vh, s)
+            F = st.cand_F[:, mask].all(axis=1)
+            if not np.any(F):
+                preds.append(np.inf)
+                continue
+            err = np.max(st.cand_J[F][:, mask] - Vh[None, :], axis=1)
+            preds.append(float(np.min(err)) / tol_h)
+        out[d, 0] = max(preds)
+        out[d, 1] = sum(min(p, 1e300) for p in preds)
+    return out
+
+
+def choose_bisection_axis(st: BoxState, s: Settings, reason: str) -> int:
+    """Axis of a centre bisection; ``reason`` is "infeasible" (step 5), "no_common" (rule 3)
+    or "error" (Procedure 4)."""
+    allowed = _allowed_axes(st, s)
+    if s.split_rule == "longest":
+        return _longest(st, allowed)
+    if s.split_rule == "lookahead" and reason != "infeasible":
+        la = _lookahead_scores(st, s, allowed)
+        if la is not None and np.isfinite(la[allowed, 0]).any():
+            return _pick(la, allowed, st, maximize=False)
+    sc = _variation_scores(st, use_error=(reason == "error"))
+    if reason == "error":
+        cols = sc[:, [0, 2, 1]]
+    elif reason == "infeasible":
+        cols = sc[:, [1, 2]]
+    else:
+        cols = sc[:, [2, 1]]
+    if not np.any(cols[allowed] > 0):
+        return _longest(st, allowed)
+    return _pick(cols, allowed, st)
+
+
+def _bisect(st: BoxState, s: Settings, reason: str) -> SplitNode:
+    d = choose_bisection_axis(st, s, reason)
+    return SplitNode(d, int(st.ilo[d] + (st.ihi[d] - st.ilo[d]) // 2))
+
+
+def _centre_split(st: BoxState, s: Settings) -> SplitNode:
+    """2^k boxes through the centre as successive binary splits (k <= depth budget)."""
+    legal = _bisect_legal(st, s)
+    w = (st.ihi - st.ilo).astype(np.float64)
+    axes = sorted(np.flatnonzero(legal).tolist(), key=lambda d: (-w[d], d))
+    axes = axes[:max(1, s.max_depth - st.depth)]
+    c = st.ilo + (st.ihi - st.ilo) // 2
+
+    def build(level: int) -> SplitNode | None:
+        if level == len(axes):
+            return None
+        d = axes[level]
+        return SplitNode(d, int(c[d]), build(level + 1), build(level + 1))
+
+    return build(0)
+
+
+def _gini(f: np.ndarray) -> float:
+    if f.size == 0:
+        return 0.0
+    p = np.count_nonzero(f) / f.size
+    return 2.0 * p * (1.0 - p)
+
+
+def _rule1(st: BoxState, s: Settings) -> SplitNode:
+    """Heuristic rule 1 (step 5) for a box with infeasible points, not at the size limit."""
+    feas = st.feasible
+    if not feas[0]:
+        return _bisect(st, s, "infeasible")
+    if np.count_nonzero(feas) == 1:
+        return _centre_split(st, s)
+    G = st.G
+    mc = s.min_cells()
+    parent = _gini(feas)
+    best, best_key = None, None
+    for d in range(G.shape[1]):
+        lo, hi = int(st.ilo[d]), int(st.ihi[d])
+        mid = lo + (hi - lo) // 2
+        for c in np.unique(G[feas, d]).tolist():
+            if c - lo < mc[d] or hi - c < mc[d]:
+                continue
+            left = feas[G[:, d] <= c]
+            right = feas[G[:, d] >= c]
+            imp = (left.size * _gini(left) + right.size * _gini(right)) / (left.size + right.size)
+            key = (-imp, -abs(c - mid) / (hi - lo), -d)
+            if best_key is None or key > best_key:
+                best, best_key = SplitNode(d, int(c)), key
+    if best is None or -best_key[0] >= parent:
+        return _bisect(st, s, "infeasible")
+    return best
+
+
+def fallback_sequence(st: BoxState) -> np.ndarray:
+    """Best-effort sequence of an infeasible leaf: U* at the centre, ``no_move`` if infeasible there."""
+    if st.feasible[0]:
+        return np.array(st.U[0], dtype=np.int8)
+    return np.full(st.U.shape[1], st.no_move, dtype=np.int8)
+
+
+def decide_points(st: BoxState, s: Settings) -> Decision | None:
+    """Steps 4-5. None: every point is feasible, run Procedure 2 (step 6)."""
+    if np.all(st.feasible):
+        return None
+    if at_size_limit(st, s):
+        tol = tolerance(st.V[st.feasible], s) if np.any(st.feasible) else math.nan
+        return Leaf(LEAF_INFEASIBLE, fallback_sequence(st), math.nan, tol)
+    return _rule1(st, s)
+
+
+def needs_candidates(st: BoxState, s: Settings) -> bool:
+    """Whether the lookahead rule will need the candidate matrix (known before Procedure 2)."""
+    return s.split_rule == "lookahead" and not at_size_limit(st, s)
+
+
+def decide_procedure2(st: BoxState, s: Settings) -> Decision:
+    """Steps 6-7, after Procedure 2 (``st.K``, ``st.p2_feasible``, ``st.J`` set)."""
+    tol = tolerance(st.V, s)
+    limit = at_size_limit(st, s)
+    if not st.p2_feasible:
+        if limit:
+            return Leaf(LEAF_NO_COMMON, fallback_sequence(st), math.nan, tol)
+        return _bisect(st, s, "no_common")
+    eps0 = error_estimate(st.J, st.V)
+    if eps0 <= tol:
+        return Leaf(LEAF_OK, np.array(st.K, dtype=np.int8), eps0, tol)
+    if limit:
+        return Leaf(LEAF_ABOVE_TOLERANCE, np.array(st.K, dtype=np.int8), eps0, tol)
+    return _bisect(st, s, "error")
+
+
+def candidate_sequences(U: np.ndarray, feasible: np.ndarray, levels: Sequence[int],
+                        extra: Sequence[np.ndarray | None] = ()) -> np.ndarray:
+    """Distinct candidate sequences for the lookahead rule: U* of feasible points, plus
+    the extra sequences (e.g. K_0) made of levels only; sorted (deterministic)."""
+    rows = [np.asarray(U, dtype=np.int8)[np.asarray(feasible, dtype=bool)]]
+    for e in extra:
+        if e is not None and np.all(np.isin(np.asarray(e), np.asarray(levels))):
+            rows.append(np.asarray(e, dtype=np.int8)[None, :])
+    C = np.concatenate(rows, axis=0)
+    if C.shape[0] == 0:
+        return C
+    return np.unique(C, axis=0)

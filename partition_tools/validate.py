@@ -1,0 +1,202 @@
+"""Validation of a tree artifact against the exact solver.
+
+:func:`validate_tree` samples X densely (seeded, uniform), solves P2 exactly at
+every sample (in parallel, same executors as the builder), evaluates the tree's
+constant sequence K_0 of the sample's leaf and reports how often K_0 is
+feasible and within the tolerance eps(x) = max(eps_a, eps_r V*(x)) of the
+optimum, error quantiles and the worst points.
+
+:func:`check_leaves` recomputes, for every leaf, the point set V_0 of
+Procedure 1 and checks with the solver that the leaf's K_0 is feasible there
+and meets the leaf's tolerance (what Algorithm 1 promises).
+"""
+from __future__ import annotations
+
+import concurrent.futures as cf
+import math
+import os
+import time
+from typing import Any
+
+import numpy as np
+
+from runtime.tree import LEAF_OK, TreeArtifact
+
+from .algorithm import TOLERANCE_DEFAULTS, BUILDER_DEFAULTS
+from .builder import BuildConfig, InlineExecutor, _init_worker, solve_task
+from .points import grid_points, physical_to_grid, grid_to_physical, validate_scales
+
+
+def _executor(config: BuildConfig, executor, workers):
+    if executor is not None:
+        return executor, False, max(1, workers or os.cpu_count() or 1)
+    w = workers or os.cpu_count() or 1
+    if w == 1:
+        return InlineExecutor(), True, 1
+    import multiprocessing
+
+    ref = (config.problem_hash, config.problem_tables)
+    ex = cf.ProcessPoolExecutor(max_workers=w, mp_context=multiprocessing.get_context("forkserver"),
+                                initializer=_init_worker, initargs=(ref,))
+    return ex, True, w
+
+
+def solve_many(config: BuildConfig, X: np.ndarray, *, executor=None, workers=None, chunk: int = 64):
+    """(V, U, feasible) of the exact solver at the rows of X, in parallel."""
+    ex, owned, w = _executor(config, executor, workers)
+    ref = (config.problem_hash, config.problem_tables)
+    try:
+        P = X.shape[0]
+        c = max(1, min(chunk, math.ceil(P / (4 * w))))
+        futs = [ex.submit(solve_task, ref, X[i:i + c], None) for i in range(0, P, c)]
+        res = [f.result() for f in futs]
+    finally:
+        if owned:
+            ex.shutdown(wait=True, cancel_futures=True)
+    if not res:
+        return np.zeros(0), np.zeros((0, 0), np.int8), np.zeros(0, bool)
+    return (np.concatenate([r[0] for r in res]), np.concatenate([r[1] for r in res]),
+            np.concatenate([r[2] for r in res]))
+
+
+def _tolerance_of(tree: TreeArtifact) -> tuple[float, float]:
+    tol = {**TOLERANCE_DEFAULTS, **tree.settings.get("tolerance", {})}
+    return float(tol["eps_a"]), float(tol["eps_r"])
+
+
+def sequence_costs(problem, tree: TreeArtifact, X: np.ndarray, leaves: np.ndarray):
+    """J(K_0(leaf), x) and feasibility for every row (grouped by leaf)."""
+    from .solver import evaluate_sequence
+
+    J = np.full(X.shape[0], np.inf)
+    F = np.zeros(X.shape[0], dtype=bool)
+    order = np.argsort(leaves, kind="stable")
+    uniq, start = np.unique(leaves[order], return_index=True)
+    bounds = list(start[1:]) + [len(order)]
+    for leaf, a, b in zip(uniq, start, bounds):
+        rows = order[a:b]
+        seq = tree.leaf_sequence[leaf]
+        if not np.all(np.isin(seq, tree.levels)):
+            continue  # no move stored
+        j, f = evaluate_sequence(problem, seq, X[rows])
+        J[rows] = j
+        F[rows] = f
+    return J, F
+
+
+def validate_tree(tree: TreeArtifact, config: BuildConfig, *, samples: int = 10000, seed: int = 0,
+                  executor=None, workers: int | None = None, worst: int = 10) -> dict[str, Any]:
+    """Dense seeded random validation of ``tree`` against the exact solver of ``config``."""
+    t0 = time.perf_counter()
+    problem = config.make_problem()
+    tree.check_matches(problem_hash=config.problem_hash, box=(problem.box_lo, problem.box_hi),
+                       levels=problem.levels.tolist(), horizon=problem.horizon)
+    eps_a, eps_r = _tolerance_of(tree)
+    rng = np.random.default_rng(seed)
+    X = tree.box_lo + rng.random((int(samples), tree.n_dim)) * (tree.box_hi - tree.box_lo)
+    V, U, feas = solve_many(config, X, executor=executor, workers=workers)
+    leaves = tree.evaluate_many(X)
+    J, KF = sequence_costs(problem, tree, X, leaves)
+    leaf_feas = tree.leaf_feasible[leaves]
+    ok_k = leaf_feas & KF  # the tree offers a sequence and it is feasible at x
+    eps_x = np.maximum(eps_a, eps_r * np.where(feas, V, 0.0))
+    err = np.where(feas & ok_k, J - V, np.inf)
+    within = feas & ok_k & (err <= eps_x)
+    within_leaf = feas & ok_k & (err <= tree.leaf_tolerance[leaves])
+    nf = int(np.count_nonzero(feas))
+    both = feas & ok_k
+    e = err[both]
+    rel = e / np.maximum(V[both], 1e-300)
+    qs = [50, 90, 99, 99.9]
+
+    def quant(a):
+        if a.size == 0:
+            return {}
+        out = {f"q{q:g}": float(np.percentile(a, q)) for q in qs}
+        out["max"] = float(np.max(a))
+        out["mean"] = float(np.mean(a))
+        return out
+
+    # worst points: K_0 infeasible where P2 is feasible first, then the largest err / eps(x)
+    score = np.where(feas & ~ok_k, np.inf, np.where(both, err / eps_x, -np.inf))
+    worst_idx = [int(i) for i in np.argsort(-score, kind="stable")[:worst] if score[i] > -np.inf]
+    names = tree.param_names
+    worst_points = [{
+        "x": {n: float(v) for n, v in zip(names, X[i])}, "leaf": int(leaves[i]),
+        "leaf_status": int(tree.leaf_status[leaves[i]]), "V_star": float(V[i]),
+        "J_tree": (float(J[i]) if np.isfinite(J[i]) else None), "K0_feasible": bool(ok_k[i]),
+        "error": (float(err[i]) if np.isfinite(err[i]) else None), "eps_x": float(eps_x[i]),
+        "U_star": U[i].tolist(), "K0": tree.leaf_sequence[leaves[i]].tolist(),
+    } for i in worst_idx]
+    first_move_same = both & (tree.leaf_u[leaves] == U[:, 0])
+    return {
+        "samples": int(samples),
+        "seed": int(seed),
+        "feasible_points": nf,
+        "infeasible_points": int(samples) - nf,
+        "feasible_fraction": (float(np.count_nonzero(feas & ok_k)) / nf) if nf else None,
+        "within_tolerance_fraction": (float(np.count_nonzero(within)) / nf) if nf else None,
+        "within_leaf_tolerance_fraction": (float(np.count_nonzero(within_leaf)) / nf) if nf else None,
+        "first_move_equal_fraction": (float(np.count_nonzero(first_move_same)) / nf) if nf else None,
+        "points_in_infeasible_leaves_but_feasible": int(np.count_nonzero(feas & ~leaf_feas)),
+        "points_in_feasible_leaves_K0_infeasible": int(np.count_nonzero(feas & leaf_feas & ~KF)),
+        "points_in_feasible_leaves_but_P2_infeasible": int(np.count_nonzero(~feas & leaf_feas)),
+        "clamped_points": 0,
+        "error_quantiles": quant(e),
+        "relative_error_quantiles": quant(rel),
+        "tolerance": {"eps_a": eps_a, "eps_r": eps_r},
+        "worst_points": worst_points,
+        "time_s": round(time.perf_counter() - t0, 3),
+    }
+
+
+def leaf_point_sets(tree: TreeArtifact, scales=None) -> list[np.ndarray]:
+    """V_0 (physical) of every leaf, regenerated on the build's grid (bitwise as in the build)."""
+    if scales is None:
+        scales = tree.settings.get("builder", {}).get("scales", BUILDER_DEFAULTS["scales"])
+    scales = validate_scales(scales)
+    lo, hi = tree.leaf_boxes()
+    glo = physical_to_grid(lo, tree.box_lo, tree.box_hi)
+    ghi = physical_to_grid(hi, tree.box_lo, tree.box_hi)
+    return [grid_to_physical(grid_points(a, b, scales), tree.box_lo, tree.box_hi) for a, b in zip(glo, ghi)]
+
+
+def check_leaves(tree: TreeArtifact, config: BuildConfig, leaves=None, *, executor=None,
+                 workers: int | None = None) -> dict[str, Any]:
+    """Re-check leaves on their V_0 with the solver.
+
+    Returns counts and the indices of failures: ``infeasible_K0`` (a feasible
+    leaf whose K_0 violates a constraint at a point of V_0), ``above_tolerance``
+    (a LEAF_OK leaf with max (J - V*) > tolerance on V_0, or its recorded eps or
+    tolerance not reproduced), and the number of leaves checked.
+    """
+    from .solver import evaluate_sequence
+
+    problem = config.make_problem()
+    pts = leaf_point_sets(tree)
+    idx = range(tree.n_leaves) if leaves is None else leaves
+    idx = [int(i) for i in idx if tree.leaf_feasible[int(i)]]
+    if not idx:
+        return {"checked": 0, "infeasible_K0": [], "above_tolerance": [], "eps_mismatch": []}
+    allX = np.concatenate([pts[i] for i in idx])
+    V, _, F = solve_many(config, allX, executor=executor, workers=workers)
+    eps_a, eps_r = _tolerance_of(tree)
+    bad_feas, bad_tol, bad_eps = [], [], []
+    pos = 0
+    for i in idx:
+        X = pts[i]
+        v, f = V[pos:pos + len(X)], F[pos:pos + len(X)]
+        pos += len(X)
+        J, KF = evaluate_sequence(problem, tree.leaf_sequence[i], X)
+        if not (KF.all() and f.all()):
+            bad_feas.append(i)
+            continue
+        eps0 = float(np.max(J - v))
+        tol = max(eps_a, eps_r * float(np.min(v)))
+        if tree.leaf_status[i] == LEAF_OK and not eps0 <= tol:
+            bad_tol.append(i)
+        if not (math.isclose(eps0, tree.leaf_eps[i], rel_tol=1e-9, abs_tol=1e-12)
+                and math.isclose(tol, tree.leaf_tolerance[i], rel_tol=1e-12)):
+            bad_eps.append(i)
+    return {"checked": len(idx), "infeasible_K0": bad_feas, "above_tolerance": bad_tol,
+            "eps_mismatch": bad_eps}

@@ -1,0 +1,101 @@
+"""Plots of a closed-loop run in the style of the paper's Figure 2 (PNG).
+
+Left: valve mass flow w_v(p_A, u) into chamber A vs time; right: position y
+with the reference r vs time (and the constraint y_max). Inputs are the
+recorded data: the cycle record (r, u, p_A, measured y) and, in HIL runs, the
+plant's truth recording (y and w_v of the full model at its record rate).
+Without a truth recording the flow is taken from ``flow(p_A, u)`` if given,
+else only the position panel has data.
+
+matplotlib (``tools`` extra) is imported only inside the functions, with the
+Agg backend; the runtime's control path never imports this module.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Callable, Mapping, Optional
+
+import numpy as np
+
+__all__ = ["plot_figure2", "plot_velocity"]
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_figure2(cycles: Mapping[str, np.ndarray], png: str | os.PathLike, *,
+                 truth: Optional[Mapping[str, np.ndarray]] = None,
+                 flow: Optional[Callable[[float, int], float]] = None,
+                 y_max: float = 0.025, title: Optional[str] = None, label: str = "explicit QNMPC") -> Path:
+    """Write the two-panel figure and return its path."""
+    plt = _plt()
+    t = np.asarray(cycles["t"], dtype=float)
+    r = np.asarray(cycles["r"], dtype=float)
+    fig, (ax_w, ax_y) = plt.subplots(1, 2, figsize=(11, 4.2))
+    if truth is not None and len(truth.get("t", ())) and "w_v" in truth:
+        ax_w.plot(truth["t"], 1e3 * np.asarray(truth["w_v"]), color="r", lw=1.0, label=label)
+        tt, yy = np.asarray(truth["t"]), np.asarray(truth["y"])
+    else:
+        if flow is not None:
+            w = [flow(pa, int(u)) if np.isfinite(pa) else np.nan
+                 for pa, u in zip(cycles["p_A"], cycles["u"])]
+            ax_w.step(t, 1e3 * np.asarray(w), where="post", color="r", lw=1.0, label=label)
+        tt, yy = t, np.asarray(cycles["y"], dtype=float)
+    ax_w.set_xlabel("time [s]")
+    ax_w.set_ylabel("valve flow $w_v(p_A, u)$ [g/s]")
+    ax_w.grid(True, alpha=0.3)
+    ax_w.legend(loc="upper right", fontsize="small")
+    ax_y.plot(tt, 1e3 * yy, color="r", lw=1.2, label=label)
+    ax_y.step(t, 1e3 * r, where="post", color="k", lw=1.0, label="reference r")
+    ax_y.axhline(1e3 * y_max, color="0.5", ls="--", lw=0.8, label="$y_{max}$")
+    ax_y.set_xlabel("time [s]")
+    ax_y.set_ylabel("clutch actuator position y [mm]")
+    ax_y.grid(True, alpha=0.3)
+    ax_y.legend(loc="best", fontsize="small")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    out = Path(png)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        fig.savefig(out, dpi=110)
+    finally:
+        plt.close(fig)
+    return out
+
+
+def plot_velocity(cycles: Mapping[str, np.ndarray], png: str | os.PathLike,
+                  title: Optional[str] = None) -> Path:
+    """Estimated vs true velocity (PlantTruth) and their difference vs time."""
+    plt = _plt()
+    t = np.asarray(cycles["t"], dtype=float)
+    v = np.asarray(cycles["v"], dtype=float)
+    vt = np.asarray(cycles["v_true"], dtype=float)
+    fig, (ax, ax_d) = plt.subplots(2, 1, sharex=True, figsize=(8, 5),
+                                   gridspec_kw={"height_ratios": [2, 1]})
+    ax.plot(t, vt, color="k", lw=1.0, label="true (PlantTruth)")
+    ax.plot(t, v, color="r", lw=1.0, ls="--", label="Kalman estimate")
+    ax.set_ylabel("velocity [m/s]")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="upper right", fontsize="small")
+    ax_d.plot(t, v - vt, color="C0", lw=0.8)
+    ax_d.set_ylabel("estimate - true [m/s]")
+    ax_d.set_xlabel("time [s]")
+    ax_d.grid(True, alpha=0.3)
+    if title:
+        ax.set_title(title)
+    fig.tight_layout()
+    out = Path(png)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        fig.savefig(out, dpi=110)
+    finally:
+        plt.close(fig)
+    return out

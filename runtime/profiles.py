@@ -1,0 +1,238 @@
+"""Reference profiles r(t) for the TCU reference player (HIL runs).
+
+A profile is a list of breakpoints ``(t, r)`` joined by straight lines, with
+explicit *step markers*: a breakpoint marked ``step`` holds the previous value
+up to its time and jumps there (r is right-continuous). Before the first
+breakpoint r is the first value, after the last one the last value.
+
+Built-in profiles (:data:`BUILTIN`), all in metres:
+
+``clutch-typical`` (3.0 s): engaged at 1 mm; disengage to 20 mm in 0.2 s
+    (0.3-0.5 s); hold; return to the touch point 12 mm (1.2-1.4 s); hold;
+    slow ramp down to 2 mm (1.7-2.7 s); hold.
+``steps`` (4.0 s): steps every 0.5 s across the range
+    2 -> 8 -> 15 -> 22 -> 10 -> 4 -> 18 -> 1 mm.
+
+Files (``--profile FILE``):
+
+TOML::
+
+    name = "my-profile"          # optional (default: file stem)
+    duration = 3.0               # optional (default: last breakpoint time)
+    points = [[0.0, 0.001], [0.3, 0.001], [0.5, 0.020], [1.0, 0.012, "step"]]
+    # or, equivalently, [[point]] tables: t = 1.0, r = 0.012, step = true
+
+CSV (header row required; columns ``t``/``time``, ``r``/``reference`` and
+optionally ``kind`` with ``step`` or ``ramp``/empty; ``#`` starts a comment)::
+
+    t,r,kind
+    0.0,0.001,
+    0.5,0.020,step
+"""
+from __future__ import annotations
+
+import csv
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+
+from .errors import ProfileError
+
+__all__ = ["ReferenceProfile", "BUILTIN", "load_profile", "builtin_profile"]
+
+#: Values the ClutchReference frame can carry [m] (DBC range of Reference).
+R_RANGE = (-0.01, 0.05)
+
+
+@dataclass(frozen=True)
+class ReferenceProfile:
+    """Piecewise-linear reference with steps; ``times``/``values`` include both
+    sides of every step (equal times), ``steps`` are the step times."""
+
+    name: str
+    times: tuple[float, ...]
+    values: tuple[float, ...]
+    duration: float
+    steps: tuple[float, ...] = ()
+
+    @classmethod
+    def from_breakpoints(cls, name: str, points: Iterable[Sequence], duration: float | None = None,
+                         source: str = "<profile>") -> "ReferenceProfile":
+        """From ``(t, r)`` or ``(t, r, "step"|"ramp"|bool)`` breakpoints."""
+        times: list[float] = []
+        values: list[float] = []
+        steps: list[float] = []
+        for i, p in enumerate(points):
+            if not isinstance(p, (list, tuple)) or len(p) not in (2, 3):
+                raise ProfileError(f"{source}: point {i}: expected [t, r] or [t, r, \"step\"], got {p!r}")
+            t, r = _number(p[0], f"{source}: point {i} t"), _number(p[1], f"{source}: point {i} r")
+            kind = p[2] if len(p) == 3 else "ramp"
+            is_step = _kind(kind, f"{source}: point {i}")
+            if t < 0.0:
+                raise ProfileError(f"{source}: point {i}: time {t} s is negative")
+            if times and t < times[-1]:
+                raise ProfileError(f"{source}: point {i}: time {t} s goes back (previous {times[-1]} s)")
+            if not R_RANGE[0] <= r <= R_RANGE[1]:
+                raise ProfileError(f"{source}: point {i}: reference {r} m outside the ClutchReference "
+                                   f"range [{R_RANGE[0]}, {R_RANGE[1]}] m (units are metres)")
+            if is_step and times:
+                times.append(t)
+                values.append(values[-1])
+                steps.append(t)
+            times.append(t)
+            values.append(r)
+        if not times:
+            raise ProfileError(f"{source}: profile has no points")
+        if duration is None:
+            duration = times[-1]
+        duration = _number(duration, f"{source}: duration")
+        if duration <= 0.0:
+            raise ProfileError(f"{source}: duration must be > 0 s, got {duration}")
+        if duration < times[-1]:
+            raise ProfileError(f"{source}: duration {duration} s ends before the last point ({times[-1]} s)")
+        return cls(name, tuple(times), tuple(values), float(duration), tuple(steps))
+
+    def value(self, t: float) -> float:
+        """r(t) [m] (right-continuous at steps)."""
+        ts, vs = self.times, self.values
+        if t < ts[0]:
+            return vs[0]
+        j = int(np.searchsorted(ts, t, side="right")) - 1
+        if j >= len(ts) - 1:
+            return vs[-1]
+        t0, t1 = ts[j], ts[j + 1]
+        if t1 <= t0:
+            return vs[j + 1]
+        return vs[j] + (vs[j + 1] - vs[j]) * (t - t0) / (t1 - t0)
+
+    __call__ = value
+
+    def sample(self, ts: float) -> tuple[np.ndarray, np.ndarray]:
+        """(t, r) on the grid 0, ts, ..., duration."""
+        n = int(round(self.duration / ts))
+        t = np.arange(n + 1) * ts
+        return t, np.array([self.value(float(x)) for x in t])
+
+    def as_dict(self) -> dict:
+        return {"name": self.name, "duration": self.duration, "times": list(self.times),
+                "values": list(self.values), "steps": list(self.steps)}
+
+
+def _number(v, where: str) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise ProfileError(f"{where}: expected a finite number, got {v!r}")
+    return float(v)
+
+
+def _kind(kind, where: str) -> bool:
+    if isinstance(kind, bool):
+        return kind
+    if isinstance(kind, str) and kind.strip().lower() in ("step", "s"):
+        return True
+    if isinstance(kind, str) and kind.strip().lower() in ("", "ramp", "linear", "r"):
+        return False
+    raise ProfileError(f"{where}: marker must be 'step' or 'ramp', got {kind!r}")
+
+
+MM = 1e-3
+
+#: Built-in profiles by name.
+BUILTIN: dict[str, ReferenceProfile] = {
+    "clutch-typical": ReferenceProfile.from_breakpoints("clutch-typical", [
+        (0.0, 1.0 * MM), (0.3, 1.0 * MM), (0.5, 20.0 * MM), (1.2, 20.0 * MM), (1.4, 12.0 * MM),
+        (1.7, 12.0 * MM), (2.7, 2.0 * MM), (3.0, 2.0 * MM)], duration=3.0, source="clutch-typical"),
+    "steps": ReferenceProfile.from_breakpoints("steps", [
+        (0.0, 2.0 * MM), (0.5, 8.0 * MM, "step"), (1.0, 15.0 * MM, "step"), (1.5, 22.0 * MM, "step"),
+        (2.0, 10.0 * MM, "step"), (2.5, 4.0 * MM, "step"), (3.0, 18.0 * MM, "step"),
+        (3.5, 1.0 * MM, "step")], duration=4.0, source="steps"),
+}
+
+
+def builtin_profile(name: str) -> ReferenceProfile:
+    try:
+        return BUILTIN[name]
+    except KeyError:
+        raise ProfileError(f"unknown profile {name!r}; built-in: {', '.join(sorted(BUILTIN))} "
+                           "(or give a .toml/.csv file)") from None
+
+
+def _load_toml(path: Path) -> ReferenceProfile:
+    try:
+        with open(path, "rb") as fh:
+            data = tomllib.load(fh)
+    except tomllib.TOMLDecodeError as exc:
+        raise ProfileError(f"{path}: invalid TOML: {exc}") from None
+    unknown = sorted(set(data) - {"name", "duration", "points", "point", "description"})
+    if unknown:
+        raise ProfileError(f"{path}: unknown key(s): {', '.join(unknown)}")
+    if "points" in data and "point" in data:
+        raise ProfileError(f"{path}: give either points = [...] or [[point]] tables, not both")
+    if "point" in data:
+        raw = data["point"]
+        if not isinstance(raw, list):
+            raise ProfileError(f"{path}: [[point]] must be an array of tables")
+        points = []
+        for i, p in enumerate(raw):
+            if not isinstance(p, dict) or "t" not in p or "r" not in p:
+                raise ProfileError(f"{path}: [[point]] {i}: needs t and r")
+            extra = sorted(set(p) - {"t", "r", "step"})
+            if extra:
+                raise ProfileError(f"{path}: [[point]] {i}: unknown key(s) {', '.join(extra)}")
+            points.append((p["t"], p["r"], bool(p.get("step", False))))
+    else:
+        points = data.get("points")
+        if not isinstance(points, list):
+            raise ProfileError(f"{path}: needs points = [[t, r], ...] or [[point]] tables")
+    name = data.get("name", path.stem)
+    if not isinstance(name, str):
+        raise ProfileError(f"{path}: name must be a string")
+    return ReferenceProfile.from_breakpoints(name, points, data.get("duration"), str(path))
+
+
+def _load_csv(path: Path) -> ReferenceProfile:
+    with open(path, newline="") as fh:
+        rows = [row for row in csv.reader(ln for ln in fh if ln.strip() and not ln.lstrip().startswith("#"))]
+    if not rows:
+        raise ProfileError(f"{path}: empty CSV")
+    header = [h.strip().lower() for h in rows[0]]
+    try:
+        it = header.index("t") if "t" in header else header.index("time")
+        ir = header.index("r") if "r" in header else header.index("reference")
+    except ValueError:
+        raise ProfileError(f"{path}: header must name the columns t (or time) and r (or reference), "
+                           f"got {rows[0]}") from None
+    ik = header.index("kind") if "kind" in header else (header.index("step") if "step" in header else None)
+    points = []
+    for line, row in enumerate(rows[1:], start=2):
+        try:
+            t = float(row[it])
+            r = float(row[ir])
+        except (ValueError, IndexError):
+            raise ProfileError(f"{path}: line {line}: expected numbers in columns t and r, got {row}") from None
+        kind = row[ik].strip() if ik is not None and ik < len(row) else ""
+        if kind.lower() in ("1", "true", "yes"):
+            kind = "step"
+        elif kind.lower() in ("0", "false", "no"):
+            kind = ""
+        points.append((t, r, kind))
+    return ReferenceProfile.from_breakpoints(path.stem, points, None, f"{path}")
+
+
+def load_profile(spec: str | Path) -> ReferenceProfile:
+    """A built-in profile by name, or a ``.toml`` / ``.csv`` file."""
+    s = str(spec)
+    if s in BUILTIN:
+        return BUILTIN[s]
+    path = Path(s)
+    if path.suffix.lower() in (".toml", ".csv"):
+        if not path.is_file():
+            raise ProfileError(f"{path}: profile file not found")
+        try:
+            return _load_toml(path) if path.suffix.lower() == ".toml" else _load_csv(path)
+        except OSError as exc:
+            raise ProfileError(f"{path}: cannot read profile: {exc}") from None
+    return builtin_profile(s)

@@ -1,0 +1,112 @@
+"""Watchdogs of the control loop: message freshness and frame rejections.
+
+:class:`MessageWatchdog` supervises the messages the controller needs
+(``ClutchPosition``, ``ClutchPressure``, ``ClutchReference``). ``[watchdog]
+<Message> = n`` is the number of consecutive frames of that message that may
+be missing: a message is *stale* when its latest valid frame is older than
+``(n + grace) x cycle_time`` (cycle time from the DBC, ``grace`` =
+``[loop] trigger_grace``). With the default n = 0 for ClutchPosition the very
+first missing position frame puts the valves into the failsafe state at the
+deadline of that cycle (within one cycle). A message that becomes stale is
+logged once, counted in :attr:`MessageWatchdog.timeouts` and its last value is
+no longer used; it is logged again when it recovers. The decoder's AliveCounter
+state is deliberately *not* reset on a timeout: a sender that froze and repeats
+its last frame must stay rejected (a counter jump after a real gap is accepted
+by the codec as lost frames).
+
+:class:`RejectionWatch` turns the codec's rejection counters (bad CRC,
+repeated/jumping AliveCounter, wrong length, out of range, unknown id) into
+the FaultBits of the cycles in which they happened.
+"""
+from __future__ import annotations
+
+import collections
+import logging
+from typing import Mapping
+
+import dbc
+from dbc.codec import Fault
+
+from .state import FrameStore
+
+__all__ = ["MessageWatchdog", "RejectionWatch", "TIMEOUT_FAULTS"]
+
+log = logging.getLogger(__name__)
+
+#: message -> the FaultBits bit set while it is stale
+TIMEOUT_FAULTS: dict[str, int] = {
+    "ClutchPosition": int(Fault.POSITION_TIMEOUT),
+    "ClutchPressure": int(Fault.PRESSURE_TIMEOUT),
+    "ClutchReference": int(Fault.REFERENCE_TIMEOUT),
+}
+
+
+class MessageWatchdog:
+    """Freshness of the required messages.
+
+    :param missed: ``{message: frames that may be missing}``.
+    :param grace: fraction of a cycle time added to the limit (trigger jitter).
+    :param decoder: the loop's ``FrameDecoder`` (kept for diagnostics).
+    """
+
+    def __init__(self, missed: Mapping[str, int], grace: float, decoder=None) -> None:
+        self.limits: dict[str, float] = {}
+        for name, n in missed.items():
+            self.limits[name] = (int(n) + float(grace)) * dbc.cycle_time(name) + 1e-9
+        self.decoder = decoder
+        self.stale: dict[str, bool] = {name: True for name in self.limits}
+        self.seen: dict[str, bool] = {name: False for name in self.limits}
+        self.timeouts: collections.Counter[str] = collections.Counter()
+        self._bits = [(name, TIMEOUT_FAULTS.get(name, 0), limit) for name, limit in self.limits.items()]
+
+    def check(self, store: FrameStore, now: float) -> int:
+        """FaultBits of the stale messages at loop time ``now`` (updates transitions)."""
+        bits = 0
+        rx = store.rx_time
+        for name, bit, limit in self._bits:
+            t = rx.get(name)
+            is_stale = t is None or now - t > limit
+            if is_stale:
+                bits |= bit
+            if is_stale != self.stale[name]:
+                self._transition(name, is_stale, store, now)
+        return bits
+
+    def _transition(self, name: str, is_stale: bool, store: FrameStore, now: float) -> None:
+        self.stale[name] = is_stale
+        if is_stale:
+            self.timeouts[name] += 1
+            log.warning("%s timed out (no valid frame for %.1f ms): failsafe", name,
+                        1e3 * (now - store.rx_time.get(name, now)))
+            store.drop(name)
+        else:
+            if self.seen[name]:
+                log.warning("%s valid again", name)
+            else:
+                log.info("%s received", name)
+            self.seen[name] = True
+
+    @property
+    def all_fresh(self) -> bool:
+        return not any(self.stale.values())
+
+
+class RejectionWatch:
+    """FaultBits for codec rejections since the previous cycle."""
+
+    _BITS = {"bad_crc": int(Fault.CRC_ERROR), "counter": int(Fault.COUNTER_ERROR)}
+
+    def __init__(self, decoder) -> None:
+        self.decoder = decoder
+        self._last: dict[str, int] = dict(decoder.rejections)
+
+    def check(self) -> int:
+        """Bits of the rejection reasons that occurred since the last call."""
+        rej = self.decoder.rejections
+        bits = 0
+        if rej != self._last:
+            for reason, n in rej.items():
+                if n != self._last.get(reason, 0):
+                    bits |= self._BITS.get(reason, 0)
+            self._last = dict(rej)
+        return bits

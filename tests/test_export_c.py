@@ -1,0 +1,93 @@
+"""runtime.export_c: the generated C lookup returns the same leaves as Python."""
+from __future__ import annotations
+
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+
+from runtime.export_c import export_c, generate_c
+
+from test_tree import random_tree
+
+HARNESS = r"""
+#include <stdio.h>
+#include <stdlib.h>
+#include "qempc_tree.h"
+
+int main(void)
+{
+    double x[QEMPC_TREE_N_DIM];
+    char buf[64];
+    for (;;) {
+        int k, clamped = -1;
+        for (k = 0; k < QEMPC_TREE_N_DIM; ++k) {
+            if (scanf("%63s", buf) != 1) return 0;
+            x[k] = strtod(buf, NULL);   /* hex floats: bit exact */
+        }
+        {
+            int32_t leaf = qempc_tree_lookup(x, &clamped);
+            printf("%ld %d %d %d\n", (long)leaf, clamped, (int)qempc_tree_u(leaf), qempc_tree_feasible(leaf));
+        }
+    }
+}
+"""
+
+pytestmark = pytest.mark.skipif(shutil.which("gcc") is None, reason="needs gcc")
+
+
+def _compile(tree, tmp_path):
+    h, c = export_c(tree, tmp_path / "gen")
+    (tmp_path / "main.c").write_text(HARNESS)
+    exe = tmp_path / "lookup"
+    subprocess.run(["gcc", "-std=c99", "-O2", "-Wall", "-Wextra", "-pedantic", "-Werror",
+                    "-I", str(h.parent), str(c), str(tmp_path / "main.c"), "-o", str(exe)],
+                   check=True, capture_output=True, text=True)
+    return exe
+
+
+def _run(exe, X):
+    stdin = "\n".join(" ".join(float(v).hex() for v in row) for row in X) + "\n"
+    out = subprocess.run([str(exe)], input=stdin, check=True, capture_output=True, text=True).stdout
+    return np.array([[int(t) for t in line.split()] for line in out.splitlines()])
+
+
+def test_c_lookup_matches_python(tmp_path):
+    tree = random_tree(21, n_leaves=300)
+    exe = _compile(tree, tmp_path)
+    rng = np.random.default_rng(22)
+    span = tree.box_hi - tree.box_lo
+    X = tree.box_lo - 0.1 * span + rng.random((3000, 3)) * 1.2 * span  # some outside X
+    internal = np.flatnonzero(tree.split_dim >= 0)
+    for k, i in enumerate(internal[:200]):  # exactly on split planes and one ulp around them
+        d = tree.split_dim[i]
+        X[3 * k, d] = tree.split_value[i]
+        X[3 * k + 1, d] = np.nextafter(tree.split_value[i], np.inf)
+        X[3 * k + 2, d] = np.nextafter(tree.split_value[i], -np.inf)
+    res = _run(exe, X)
+    expect = np.array([tree.evaluate(x) for x in X], dtype=object)
+    np.testing.assert_array_equal(res[:, 0], tree.evaluate_many(X))
+    np.testing.assert_array_equal(res[:, 0], [e[0] for e in expect])
+    np.testing.assert_array_equal(res[:, 1], [int(e[1]) for e in expect])
+    np.testing.assert_array_equal(res[:, 2], tree.leaf_u[res[:, 0]])
+    np.testing.assert_array_equal(res[:, 3], tree.leaf_feasible[res[:, 0]].astype(int))
+    assert res[:, 1].any() and not res[:, 1].all()
+
+
+def test_c_lookup_nan_returns_minus_one(tmp_path):
+    tree = random_tree(23)
+    exe = _compile(tree, tmp_path)
+    res = _run(exe, [[float("nan"), 0.0, 15.0]])
+    assert res[0, 0] == -1 and res[0, 2] == tree.no_move and res[0, 3] == 0
+
+
+def test_generated_header_states_sizes_and_hash():
+    tree = random_tree(24, n_leaves=40)
+    header, source = generate_c(tree, prefix="ecu_tree")
+    assert f"#define ECU_TREE_N_LEAVES {tree.n_leaves}" in header
+    assert f"#define ECU_TREE_DEPTH {tree.depth}" in header
+    assert tree.problem_hash in header
+    assert "ecu_tree_lookup" in source and "malloc" not in source
+    with pytest.raises(ValueError, match="identifier"):
+        generate_c(tree, prefix="bad-name")

@@ -1,0 +1,161 @@
+"""``qempc-plant`` (python -m plant_emulator) as a user runs it: subprocesses of this interpreter."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from plant_emulator.recorder import load_recording
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def plant(*args, timeout=120, **kwargs):
+    return subprocess.run([sys.executable, "-m", "plant_emulator", *map(str, args)], cwd=ROOT,
+                          capture_output=True, text=True, timeout=timeout, **kwargs)
+
+
+def virtual():
+    return ["--interface", "virtual", "--channel", f"cli-{uuid.uuid4().hex}"]
+
+
+def test_open_loop_writes_recording_bus_log_plot_and_summary(tmp_path):
+    out = tmp_path / "stroke"
+    r = plant("run", "--scenario", "open-loop", "--sequence", "stroke", "--duration", "0.5",
+              "--out", out, *virtual())
+    assert r.returncode == 0, r.stderr
+    for name in ("truth.csv", "bus.blf", "plot.png", "summary.json"):
+        assert (out / name).is_file() and str(out / name) in r.stdout
+    rec = load_recording(out / "truth.csv")
+    assert len(rec["t"]) == 501 and rec["t"][-1] == pytest.approx(0.5)      # 1 ms rows
+    assert rec["y"].max() == pytest.approx(0.030)                            # hits the end stop
+    assert set(np.unique(rec["u_applied"])) == {0, 2, 3}
+    logged = list(can.LogReader(str(out / "bus.blf")))
+    assert sum(not m.is_rx for m in logged) == 3 * 51 and sum(m.is_rx for m in logged) == 50
+    assert (out / "plot.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["node"]["commands_valid"] == 50 and summary["node"]["rejections"] == {}
+    assert summary["clock"]["clock"] == "lockstep" and summary["clock"]["samples"] == 50
+
+
+def test_open_loop_from_csv_sequence_with_config_files(tmp_path):
+    seq = tmp_path / "seq.csv"
+    seq.write_text("time,valve\n0.0,HOLD\n0.05,FILL\n0.1,HOLD\n")
+    out = tmp_path / "csv"
+    r = plant("run", "--sequence", seq, "--duration", "0.2", "--out", out, "--no-plot",
+              "--config", ROOT / "configs" / "clutch.toml", "--node-config", ROOT / "configs" / "plant.toml",
+              "--bus-log", "traffic.asc", "--seed", "4", *virtual())
+    assert r.returncode == 0, r.stderr
+    assert not (out / "plot.png").exists()
+    rec = load_recording(out / "truth.csv")
+    fill = rec["t"][rec["u_applied"] == 3]
+    assert fill[0] == pytest.approx(0.055) and fill[-1] == pytest.approx(0.104)   # 5 ms valve delay
+    assert len(list(can.LogReader(str(out / "traffic.asc")))) == 3 * 21 + 20
+
+
+def test_help_explains_the_options():
+    r = plant("run", "--help")
+    assert r.returncode == 0
+    for option in ("--scenario", "--sequence", "--duration", "--out", "--clock", "--config",
+                   "--node-config", "--interface", "--channel", "--bus-log", "fill-hold-vent"):
+        assert option in r.stdout
+    r = plant("serve", "--help")
+    assert r.returncode == 0 and "Ctrl-C" in r.stdout
+    script = Path(sys.executable).parent / "qempc-plant"
+    if script.exists():
+        r = subprocess.run([script, "--help"], capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0 and "serve" in r.stdout
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--sequence", "missing.csv"], "no such file"),
+    (["--sequence", "{bad_csv}"], "bad.csv:2: valve must be"),
+    (["--config", "{bad_toml}"], "invalid TOML"),
+    (["--node-config", "{unknown_key}"], "unknown setting(s) noise"),
+    (["--bus-log", "bus.xyz"], "cannot write '.xyz'"),
+    (["--duration", "0"], "must be a finite number > 0"),
+    (["--interface", "nope"], "invalid choice"),
+    (["--hold-time", "0.001"], "hold_time"),
+])
+def test_bad_inputs_exit_2_with_a_clear_message(tmp_path, args, message):
+    (tmp_path / "bad.csv").write_text("0.0,HOLD\n0.1,OPEN\n")
+    (tmp_path / "bad.toml").write_text("[plant\n")
+    (tmp_path / "unknown.toml").write_text("[node]\nnoise = 1.0\n")
+    args = [a.format(bad_csv=tmp_path / "bad.csv", bad_toml=tmp_path / "bad.toml",
+                     unknown_key=tmp_path / "unknown.toml") for a in args]
+    r = plant("run", "--out", tmp_path / "out", *virtual(), *args)
+    assert r.returncode == 2
+    assert message in r.stderr and "Traceback" not in r.stderr
+
+
+def test_without_bus_configuration_run_uses_virtual_and_serve_refuses(tmp_path):
+    env = {k: v for k, v in os.environ.items() if not k.startswith("CAN_")}
+    env["CAN_CONFIG"] = "{}"
+    r = plant("serve", "--duration", "0.1", env=env)
+    assert r.returncode == 2 and "cannot open the CAN bus" in r.stderr and "Traceback" not in r.stderr
+    r = plant("run", "--duration", "0.05", "--no-plot", "--out", tmp_path / "demo", env=env)
+    assert r.returncode == 0 and "virtual interface" in r.stderr
+    assert json.loads((tmp_path / "demo" / "summary.json").read_text())["node"]["commands_valid"] == 5
+
+
+def test_bus_from_python_can_environment(tmp_path):
+    env = {**os.environ, "CAN_INTERFACE": "virtual", "CAN_CHANNEL": f"env-{uuid.uuid4().hex}"}
+    r = plant("run", "--duration", "0.05", "--no-plot", "--out", tmp_path / "env", env=env)
+    assert r.returncode == 0, r.stderr
+    assert json.loads((tmp_path / "env" / "summary.json").read_text())["node"]["commands_valid"] == 5
+
+
+def test_serve_lockstep_without_controller(tmp_path):
+    r = plant("serve", "--clock", "lockstep", "--answer-timeout", "0", "--duration", "0.1",
+              "--out", tmp_path / "srv", "--no-plot", *virtual())
+    assert r.returncode == 0, r.stderr
+    summary = json.loads((tmp_path / "srv" / "summary.json").read_text())
+    assert summary["node"]["rejections"] == {"timeout": 1} and summary["node"]["commands_valid"] == 0
+    assert summary["node"]["frames_sent"]["ClutchPosition"] == 11
+
+
+def test_serve_realtime_stops_on_sigterm_and_flushes_everything(tmp_path):
+    out = tmp_path / "srv"
+    proc = subprocess.Popen([sys.executable, "-m", "plant_emulator", "serve", "--out", str(out),
+                             "--no-plot", *virtual()], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        line = proc.stderr.readline()          # printed once the bus is open
+        assert "serving the plant" in line
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:     # wait until some samples were recorded
+            if (out / "truth.csv").exists() and (out / "truth.csv").read_text().count("\n") > 100:
+                break
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGTERM)
+        stdout, stderr = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, stderr
+    assert "SIGTERM" in stderr and "Traceback" not in stderr
+    rec = load_recording(out / "truth.csv")
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["clock"]["stopped"] is True
+    samples = summary["clock"]["samples"]
+    assert len(rec["t"]) == 10 * samples + 1 and rec["t"][-1] == pytest.approx(samples * 0.01)
+    logged = list(can.LogReader(str(out / "bus.blf")))
+    assert len(logged) == 3 * (samples + 1) == sum(summary["node"]["frames_sent"].values())
+
+
+@pytest.mark.socketcan
+def test_open_loop_on_socketcan_vcan0(tmp_path):
+    r = plant("run", "--sequence", "pulses", "--duration", "0.3", "--out", tmp_path / "vcan",
+              "--no-plot", "--interface", "socketcan", "--channel", "vcan0", timeout=300)
+    assert r.returncode == 0, r.stderr
+    summary = json.loads((tmp_path / "vcan" / "summary.json").read_text())
+    assert summary["node"]["commands_valid"] == 30 and summary["node"]["rejections"] == {}

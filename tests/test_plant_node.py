@@ -1,0 +1,380 @@
+"""The CAN plant node on python-can's virtual bus, driven in lockstep by a scripted controller."""
+from __future__ import annotations
+
+import uuid
+
+import can
+import numpy as np
+import pytest
+
+import dbc
+from dbc.codec import FrameDecoder, FrameEncoder, FrameError, e2e_crc
+from plant_emulator.clock import LockstepClock, RealtimeClock
+from plant_emulator.errors import PlantConfigError, RecordingError, ScenarioError
+from plant_emulator.node import CLOSED, FaultInjector, InjectedFault, NodeConfig, PlantNode
+from plant_emulator.params import ClutchParams
+from plant_emulator.physics import FILL, HOLD, VENT, full_advance
+from plant_emulator.recorder import Recorder, load_recording
+from plant_emulator.scenarios import (BUILTIN_SEQUENCES, ScriptedCommander, ValveSequence,
+                                      load_sequence)
+
+TS = 0.01
+PUBLISHED = ("ClutchPosition", "ClutchPressure", "PlantTruth")
+
+
+@pytest.fixture
+def channel():
+    return f"plant-test-{uuid.uuid4().hex}"
+
+
+def virtual_bus(channel):
+    return can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+
+
+class ScriptedController:
+    """Test controller: records every frame it receives, answers each sample with a command.
+
+    ``faults`` corrupt its commands (through the node's FaultInjector); ``raw``
+    maps a sample time to a hand-made frame sent instead of the scripted one.
+    """
+
+    def __init__(self, bus, sequence, faults=(), raw=None):
+        self.bus = bus
+        self.sequence = sequence
+        self.encoder = FrameEncoder()
+        self.decoder = FrameDecoder()
+        self.faults = FaultInjector(faults)
+        self.raw = raw or {}
+        self.received: list[can.Message] = []
+        self.sent: list[can.Message] = []
+
+    def drain(self):
+        while (msg := self.bus.recv(timeout=0.0)) is not None:
+            self.received.append(msg)
+
+    def answer(self, t):
+        self.drain()
+        key = round(t / TS)
+        if key in self.raw:
+            msg = self.raw[key]
+        else:
+            msg = self.faults.encode(self.encoder, "ValveCommand",
+                                     {"ValveState": self.sequence.valve_at(t)}, t)
+        if msg is not None:
+            msg.timestamp = t
+            self.bus.send(msg)
+            self.sent.append(msg)
+
+    def decoded(self, name):
+        """(timestamp, DecodedFrame) of the received frames of one message that decode."""
+        out = []
+        for msg in self.received:
+            if msg.arbitration_id != dbc.message(name).frame_id:
+                continue
+            try:
+                out.append(self.decoder.decode(msg))
+            except FrameError:
+                pass
+        return out
+
+
+def truth_at(rec, times):
+    """Rows of the recording at the given times (exact sample instants)."""
+    idx = np.searchsorted(rec["t"], np.asarray(times) - 1e-9)
+    assert np.allclose(rec["t"][idx], times, atol=1e-9)
+    return {k: v[idx] for k, v in rec.items()}
+
+
+def run_lockstep(channel, tmp_path, sequence, config, duration=2.0, faults=(), raw=None,
+                 log_name="bus.blf", params=None):
+    with virtual_bus(channel) as plant_bus, virtual_bus(channel) as ctrl_bus, \
+            Recorder(tmp_path / "truth.csv") as rec, can.Logger(str(tmp_path / log_name)) as logger:
+        node = PlantNode(plant_bus, params, config, recorder=rec, bus_log=logger)
+        ctrl = ScriptedController(ctrl_bus, sequence, faults, raw)
+        stats = LockstepClock(answer_timeout=1.0).run(node, duration, on_sample=ctrl.answer)
+        ctrl.drain()
+    return node, ctrl, stats, load_recording(tmp_path / "truth.csv")
+
+
+def test_lockstep_frames_match_truth_cycle_counters_crc_and_bus_log(channel, tmp_path):
+    config = NodeConfig(seed=7)
+    seq = BUILTIN_SEQUENCES["fill-hold-vent"]
+    node, ctrl, stats, rec = run_lockstep(channel, tmp_path, seq, config)
+
+    assert stats.samples == 200 and stats.answer_timeouts == 0
+    assert node.t == pytest.approx(2.0)
+    assert node.stats.commands_valid == 200 and not node.rejections
+    # the plant really followed the commands: ~11 mm stroke, then back to the released stop
+    assert 0.009 < rec["y"].max() < 0.014 and rec["y"][-1] < 1e-4
+
+    res = {"Position": 1e-6, "PressureA": 10.0, "PressureB": 10.0, "Velocity": 1e-6, "FrictionState": 1e-9}
+    for name in PUBLISHED:
+        frames = ctrl.decoded(name)
+        # every frame received decodes: CRC valid, counter +1 mod 16, no loss
+        assert ctrl.decoder.rejections == {} and ctrl.decoder.lost[name] == 0
+        assert 199 <= len(frames) <= 201
+        ts = np.array([f.timestamp for f in frames])
+        assert ts[0] == 0.0 and np.allclose(np.diff(ts), TS, atol=1e-9)   # cycle time, simulated
+        counters = np.array([f.counter for f in frames])
+        assert np.all((np.diff(counters) % 16) == 1) and counters[0] == 0
+        truth = truth_at(rec, ts)
+        if name == "ClutchPosition":
+            err = np.array([f.signals["Position"] for f in frames]) - truth["y"]
+            sigma = config.position_noise
+        elif name == "ClutchPressure":
+            err = np.concatenate([np.array([f.signals["PressureA"] for f in frames]) - truth["p_A"],
+                                  np.array([f.signals["PressureB"] for f in frames]) - truth["p_B"]])
+            sigma = config.pressure_noise
+        else:
+            for sig, col in (("Velocity", "v"), ("FrictionState", "z")):
+                err = np.array([f.signals[sig] for f in frames]) - truth[col]
+                assert np.max(np.abs(err)) <= 0.5 * res[sig] * (1 + 1e-6)     # quantization only
+            assert [f.signals["AppliedValve"] for f in frames] == list(truth["u_applied"])
+            continue
+        # within DBC resolution + noise; and the noise is there, with the configured size
+        assert np.max(np.abs(err)) <= 0.5 * res[next(iter(frames[0].signals))] + 5 * sigma
+        assert 0.75 * sigma < np.std(err) < 1.25 * sigma
+
+    # the bus log read back holds exactly the frames on the bus, stamped in simulated time
+    logged = list(can.LogReader(str(tmp_path / "bus.blf")))
+    tx = [m for m in logged if not m.is_rx]
+    rx = [m for m in logged if m.is_rx]
+    assert [(m.arbitration_id, bytes(m.data)) for m in tx] == \
+        [(m.arbitration_id, bytes(m.data)) for m in ctrl.received]
+    assert np.allclose([m.timestamp for m in tx], [m.timestamp for m in ctrl.received], atol=1e-6)
+    assert [(m.arbitration_id, bytes(m.data)) for m in rx] == \
+        [(m.arbitration_id, bytes(m.data)) for m in ctrl.sent[:200]]
+    assert len(tx) == 3 * 201 and len(rx) == 200
+
+
+def test_same_seed_same_frames_other_log_format(channel, tmp_path):
+    seq = BUILTIN_SEQUENCES["pulses"]
+    a = run_lockstep(channel, tmp_path / "a", seq, NodeConfig(seed=3), duration=0.3, log_name="bus.asc")[1]
+    b = run_lockstep(channel + "b", tmp_path / "b", seq, NodeConfig(seed=3), duration=0.3, log_name="bus.log")[1]
+    assert [bytes(m.data) for m in a.received] == [bytes(m.data) for m in b.received]
+    for d, name in ((tmp_path / "a", "bus.asc"), (tmp_path / "b", "bus.log")):
+        assert len(list(can.LogReader(str(d / name)))) == 3 * 31 + 30
+
+
+def _out_of_range_command():
+    """A ValveCommand with a valid CRC and counter but raw ValveState 0 (not expressible)."""
+    m = dbc.message("ValveCommand")
+    data = bytearray(m.encode({"Crc": 0, "AliveCounter": 5, "ValveState": 0}, strict=False))
+    data[m.get_signal_by_name("Crc").start // 8] = e2e_crc("ValveCommand", data)
+    return can.Message(arbitration_id=m.frame_id, is_extended_id=False, data=data)
+
+
+def test_invalid_and_missing_commands_counted_hold_then_close(channel, tmp_path):
+    """Hand-driven (the in-process HIL protocol): start / poll_commands / step_sample."""
+    seq = ValveSequence.from_rows("vent", [(0.0, VENT)], 2.0)
+    faults = [InjectedFault("corrupt_crc", "ValveCommand", 0.5, 0.6),
+              InjectedFault("repeat_counter", "ValveCommand", 1.0, 1.02),
+              InjectedFault("wrong_length", "ValveCommand", 1.2, 1.21),
+              InjectedFault("drop", "ValveCommand", 1.6, 1.8)]
+    config = NodeConfig(position_noise=0.0, pressure_noise=0.0)
+    with virtual_bus(channel) as plant_bus, virtual_bus(channel) as ctrl_bus, \
+            Recorder(tmp_path / "truth.npz") as rec:
+        node = PlantNode(plant_bus, None, config, recorder=rec)
+        ctrl = ScriptedController(ctrl_bus, seq, faults, raw={140: _out_of_range_command()})
+        node.start()
+        for _ in range(200):
+            ctrl.answer(node.t)
+            node.poll_commands()
+            node.step_sample()
+    rec = load_recording(tmp_path / "truth.npz")
+
+    # timeouts (no valid command for > 25 ms): after 0.49 s, after 0.99 s (two repeated
+    # counters leave a 30 ms gap) and after 1.59 s
+    assert dict(node.rejections) == {"bad_crc": 10, "counter": 2, "bad_length": 1,
+                                     "out_of_range": 1, "timeout": 3}
+    assert node.stats.failsafe_entries == 2
+    assert node.stats.commands_valid == 200 - 10 - 2 - 1 - 1 - 20
+
+    def applied(t):
+        return int(rec["u_applied"][np.argmin(np.abs(rec["t"] - t))])
+
+    assert applied(0.0) == CLOSED and applied(0.005) == VENT          # delay before the first command
+    # last valid command at 0.49 s: VENT is kept for the 50 ms hold time, then both valves close
+    assert applied(0.539) == VENT and applied(0.540) == CLOSED
+    # valid again at 0.60 s: VENT after the 5 ms valve delay
+    assert applied(0.604) == CLOSED and applied(0.605) == VENT
+    # 2 repeated counters, 1 short frame, 1 out of range: gaps shorter than the hold time
+    assert all(applied(t) == VENT for t in np.arange(0.605, 1.59, 0.001))
+    # silence from 1.6 s (last valid 1.59 s): closed at 1.64 s, VENT again at 1.805 s
+    assert applied(1.639) == VENT and applied(1.640) == CLOSED
+    assert applied(1.804) == CLOSED and applied(1.805) == VENT
+    assert rec["u_cmd"][-1] == VENT
+
+
+def test_valve_delay_honoured_and_physics_matches_full_model(channel, tmp_path):
+    seq = ValveSequence.from_rows("hold-fill", [(0.0, HOLD), (0.1, FILL)], 0.2)
+    prm = ClutchParams().as_array()
+    for delay in (None, 0.02):
+        config = NodeConfig(position_noise=0.0, pressure_noise=0.0, valve_delay=delay)
+        node, ctrl, stats, rec = run_lockstep(f"{channel}-{delay}", tmp_path / str(delay), seq, config,
+                                              duration=0.2)
+        d = 0.005 if delay is None else delay
+        assert node.valve_delay == d
+        switch = rec["t"][np.argmax(rec["u_applied"] == FILL)]
+        assert switch == pytest.approx(0.1 + d, abs=1e-9)
+        i = np.searchsorted(rec["t"], 0.1 + d - 1e-9)
+        assert rec["p_A"][i] == pytest.approx(ClutchParams().P_0)    # nothing flowed before the switch
+        assert rec["p_A"][i + 5] > rec["p_A"][i] + 1e3
+        # the node integrates exactly the full model with the delayed switch
+        x = np.array([0.0, 0.0, ClutchParams().P_0, ClutchParams().P_0, 0.0])
+        full_advance(x, HOLD, 0.1 + d, 1e-4, prm)
+        full_advance(x, FILL, 0.1 - d, 1e-4, prm)
+        assert np.allclose(node.x, x, rtol=1e-9, atol=1e-12)
+
+
+def test_faults_on_published_frames(channel, tmp_path):
+    faults = (InjectedFault("drop", "ClutchPosition", 0.5, 0.6),
+              InjectedFault("corrupt_crc", "ClutchPressure", 0.2, 0.25),
+              InjectedFault("repeat_counter", "PlantTruth", 0.3, 0.32),
+              InjectedFault("wrong_length", "PlantTruth", 0.7, 0.71),
+              InjectedFault("bias", "ClutchPressure", 0.8, 1.0, signal="PressureA", value=2e4))
+    config = NodeConfig(position_noise=0.0, pressure_noise=0.0, faults=faults)
+    node, ctrl, _, rec = run_lockstep(channel, tmp_path, BUILTIN_SEQUENCES["fill-hold-vent"], config,
+                                      duration=1.0)
+    pos = ctrl.decoded("ClutchPosition")
+    assert len(pos) == 101 - 10 and node.stats.frames_sent["ClutchPosition"] == 91
+    assert not any(0.5 - 1e-9 <= f.timestamp < 0.6 - 1e-9 for f in pos)
+    press = ctrl.decoded("ClutchPressure")
+    truth = ctrl.decoded("PlantTruth")
+    assert ctrl.decoder.rejections == {"bad_crc": 5, "counter": 2, "bad_length": 1}
+    assert len(press) == 101 - 5 and len(truth) == 101 - 3
+    biased = [f for f in press if 0.8 - 1e-9 <= f.timestamp < 1.0 - 1e-9]
+    assert len(biased) == 20
+    err = np.array([f.signals["PressureA"] for f in biased]) - truth_at(rec, [f.timestamp for f in biased])["p_A"]
+    assert np.allclose(err, 2e4, atol=5.0 + 1e-6)
+    assert node.summary()["faults_applied"] == {"drop:ClutchPosition": 10, "corrupt_crc:ClutchPressure": 5,
+                                                "repeat_counter:PlantTruth": 2, "wrong_length:PlantTruth": 1,
+                                                "bias:ClutchPressure": 20}
+
+
+def test_sensor_saturates_at_dbc_range(channel, tmp_path):
+    faults = (InjectedFault("bias", "ClutchPosition", signal="Position", value=1.0),)
+    config = NodeConfig(position_noise=0.0, pressure_noise=0.0, faults=faults)
+    _, ctrl, _, _ = run_lockstep(channel, tmp_path, BUILTIN_SEQUENCES["stroke"], config, duration=0.05)
+    values = [f.signals["Position"] for f in ctrl.decoded("ClutchPosition")]
+    assert len(values) == 6 and values == pytest.approx([0.05] * 6)
+
+
+def test_lockstep_without_controller_times_out_and_stays_closed(channel):
+    with virtual_bus(channel) as bus:
+        node = PlantNode(bus, None, NodeConfig())
+        stats = LockstepClock(answer_timeout=0.001).run(node, 0.05)
+    assert stats.answer_timeouts == 5 and stats.samples == 5
+    assert node.rejections == {"timeout": 1} and node.applied_valve == CLOSED
+    assert node.summary()["frames_sent"] == {n: 6 for n in PUBLISHED}
+
+
+def test_realtime_clock_with_periodic_commander(channel):
+    """Functional only (no timing assertions): samples on deadlines, commands applied."""
+    seq = ValveSequence.from_rows("fill", [(0.0, FILL)], 0.1)
+    with virtual_bus(channel) as plant_bus, virtual_bus(channel) as cmd_bus:
+        node = PlantNode(plant_bus, None, NodeConfig())
+        commander = ScriptedCommander(cmd_bus, seq)
+        commander.start_periodic(0.1)
+        try:
+            stats = RealtimeClock().run(node, 0.1)
+        finally:
+            commander.stop()
+    assert stats.samples == 10 and node.t == pytest.approx(0.1)
+    assert node.stats.commands_valid >= 5 and node.applied_valve == FILL
+    assert node.x[2] > ClutchParams().P_0 + 1e4
+
+
+def test_clock_stop_ends_run_early(channel):
+    with virtual_bus(channel) as bus:
+        node = PlantNode(bus)
+        clock = LockstepClock(answer_timeout=0.0)
+        stats = clock.run(node, None, on_sample=lambda t: clock.stop() if t >= 0.1 - 1e-9 else None)
+    assert stats.stopped and stats.samples == 10
+
+
+# ----------------------------------------------------------------- configuration and files
+
+def test_node_config_errors_name_the_setting(tmp_path):
+    with pytest.raises(PlantConfigError, match="unknown setting.*noise"):
+        NodeConfig.from_mapping({"noise": 1.0})
+    with pytest.raises(PlantConfigError, match="hold_time"):
+        with can.Bus(interface="virtual", channel=uuid.uuid4().hex) as bus:
+            PlantNode(bus, None, NodeConfig(hold_time=0.004))
+    with pytest.raises(PlantConfigError, match="unknown message 'Nope'"):
+        NodeConfig.from_mapping({"faults": [{"kind": "drop", "message": "Nope"}]})
+    with pytest.raises(PlantConfigError, match="signal must be one of"):
+        InjectedFault("bias", "ClutchPosition", value=1.0)
+    with pytest.raises(PlantConfigError, match="position_noise"):
+        NodeConfig(position_noise=-1.0)
+    bad = tmp_path / "plant.toml"
+    bad.write_text("[node]\nseed = 'x'\n")
+    with pytest.raises(PlantConfigError, match=r"plant.toml \[node\]: seed"):
+        NodeConfig.from_toml(bad)
+    bad.write_text("[node\n")
+    with pytest.raises(PlantConfigError, match="invalid TOML"):
+        NodeConfig.from_toml(bad)
+
+
+def test_shipped_plant_config_equals_defaults():
+    from pathlib import Path
+
+    cfg = NodeConfig.from_toml(Path(__file__).parents[1] / "configs" / "plant.toml")
+    assert cfg == NodeConfig(initial={"y": 0.0, "v": 0.0})
+
+
+def test_sequences_from_files(tmp_path):
+    csv = tmp_path / "seq.csv"
+    csv.write_text("time,valve\n# comment\n0.0,HOLD\n0.1, fill\n0.3,1\n")
+    seq = load_sequence(csv)
+    assert seq.times == (0.0, 0.1, 0.3) and seq.valves == (HOLD, FILL, VENT)
+    assert seq.duration == pytest.approx(0.8) and seq.valve_at(0.2) == FILL
+    toml = tmp_path / "seq.toml"
+    toml.write_text('duration = 1.0\n[[step]]\ntime = 0.0\nvalve = "FILL"\n[[step]]\ntime = 0.5\nvalve = 1\n')
+    seq = load_sequence(toml)
+    assert seq.valves == (FILL, VENT) and seq.duration == 1.0
+    csv.write_text("0.0,HOLD\n0.1,OPEN\n")
+    with pytest.raises(ScenarioError, match=r"seq.csv:2: valve must be"):
+        load_sequence(csv)
+    csv.write_text("0.2,HOLD\n0.1,FILL\n")
+    with pytest.raises(ScenarioError, match="times must increase"):
+        load_sequence(csv)
+    with pytest.raises(ScenarioError, match="not a built-in"):
+        load_sequence("no-such-sequence")
+
+
+def test_recorder_flushes_every_row_and_reads_back(tmp_path):
+    path = tmp_path / "r.csv"
+    rec = Recorder(path)
+    rec.write((0.0, 1e-3, 0.0, 1e5, 1e5, 0.0, 2, 0, 0.0))
+    assert path.read_text().count("\n") == 2          # header + row on disk before close
+    rec.close()
+    data = load_recording(path)
+    assert data["y"][0] == 1e-3 and data["u_cmd"].dtype.kind == "i"
+    with pytest.raises(RecordingError, match=r"\.csv or \.npz"):
+        Recorder(tmp_path / "r.txt")
+    with pytest.raises(RecordingError, match="not found"):
+        load_recording(tmp_path / "missing.csv")
+
+
+@pytest.mark.socketcan
+def test_lockstep_on_socketcan_vcan0(tmp_path):
+    """The same node on a real SocketCAN bus (run via ../shared/vcan-vm)."""
+    seq = BUILTIN_SEQUENCES["fill-hold-vent"]
+    with can.Bus(interface="socketcan", channel="vcan0") as plant_bus, \
+            can.Bus(interface="socketcan", channel="vcan0") as ctrl_bus, \
+            can.Logger(str(tmp_path / "bus.blf")) as logger:
+        node = PlantNode(plant_bus, None, NodeConfig(seed=1), bus_log=logger)
+        ctrl = ScriptedController(ctrl_bus, seq)
+        stats = LockstepClock(answer_timeout=2.0).run(node, 0.3, on_sample=ctrl.answer)
+        for _ in range(50):                 # the last frames may still be on their way
+            if len(ctrl.received) >= 3 * 31:
+                break
+            if (msg := ctrl.bus.recv(timeout=0.1)) is not None:
+                ctrl.received.append(msg)
+    assert stats.answer_timeouts == 0 and node.stats.commands_valid == 30 and not node.rejections
+    for name in PUBLISHED:
+        frames = ctrl.decoded(name)
+        assert len(frames) == 31 and ctrl.decoder.lost[name] == 0
+    assert ctrl.decoder.rejections == {}
+    assert len(list(can.LogReader(str(tmp_path / "bus.blf")))) == 3 * 31 + 30

@@ -1,0 +1,224 @@
+"""Closed loop with the plant emulator (lockstep, virtual bus), faults, the CLI and metrics.
+
+Most tests use the tiny hand-made tree of ``test_runtime_support`` (a coarse
+relay-like partition) so they do not depend on the shipped artifact; the
+clutch-typical acceptance test uses ``trees/clutch.npz``.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from runtime.cyclelog import load_cycle_record
+from runtime.hil import run_hil
+from runtime.metrics import compute_metrics, load_truth
+from runtime.state import Mode
+from test_runtime_support import CLUTCH_TOML, HOLD, ROOT, SHIPPED_TREE, write_tiny_tree
+
+TS = 0.01
+REQUIRED_KEYS = {"cycles", "duration_s", "min_position_m", "max_position_m", "constraint_violations",
+                 "tracking_rms_m", "tracking_iae_m_s", "valve_switches", "deadline_misses",
+                 "failsafe_cycles", "compute_time_us", "reaction_latency_ms",
+                 "velocity_estimate_rms_m_s"}
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    return write_tiny_tree(tmp_path_factory.mktemp("tree") / "tiny.npz")
+
+
+def _rows_at(cycles, t0, t1):
+    t = cycles["t"]
+    return np.flatnonzero((t >= t0 - 1e-9) & (t < t1 - 1e-9))
+
+
+def test_lockstep_hil_writes_every_output_and_metrics_recompute(tiny, tmp_path):
+    res = run_hil(tiny, "steps", out_dir=tmp_path, problem=CLUTCH_TOML, duration=1.5, seed=3)
+    m = res.metrics
+    assert REQUIRED_KEYS <= set(m)
+    for key in ("compute_time_us", "reaction_latency_ms"):
+        assert set(m[key]) == {"p50", "p99", "max"}
+    for name in ("cycles.csv", "truth.csv", "bus.blf", "metrics.json", "summary.json", "figure2.png",
+                 "velocity.png"):
+        assert (tmp_path / name).stat().st_size > 0, name
+    assert m["cycles"] == 151 and m["duration_s"] == pytest.approx(1.5)
+    assert m["failsafe_cycles"] == 0 and m["watchdog_cycles"] == 0 and m["deadline_misses"] == 0
+    assert m["constraint_violations"] == 0
+    # the metrics are a function of the recorded files only
+    again = compute_metrics(load_cycle_record(tmp_path / "cycles.csv"), load_truth(tmp_path / "truth.csv"))
+    on_disk = json.loads((tmp_path / "metrics.json").read_text())
+    for key in REQUIRED_KEYS:
+        assert again[key] == on_disk[key], key
+    # the velocity estimate is compared with PlantTruth.Velocity of the same sample
+    assert m["velocity_estimate_samples"] >= 140
+    assert m["velocity_estimate_rms_m_s"] < 0.02
+    # the bus log holds the traffic of all three nodes
+    import can
+
+    ids = {msg.arbitration_id for msg in can.LogReader(str(tmp_path / "bus.blf"))}
+    assert {0x100, 0x110, 0x111, 0x120, 0x300, 0x700} <= ids
+
+
+def test_failsafe_within_one_cycle_when_the_plant_stops_position_frames_and_recovery(tiny, tmp_path):
+    res = run_hil(tiny, "clutch-typical", out_dir=tmp_path, problem=CLUTCH_TOML, duration=1.6,
+                  faults=[{"kind": "drop", "message": "ClutchPosition", "start": 1.0, "stop": 1.2}])
+    c = load_cycle_record(tmp_path / "cycles.csv")
+    before = _rows_at(c, 0.5, 1.0)
+    assert np.all(c["mode"][before] != Mode.FAILSAFE)
+    # the first position frame missing is the one of t = 1.00 s: the watchdog cycle at
+    # 1.005 s (deadline = 1.00 + grace) already sends the failsafe valve
+    gap = _rows_at(c, 1.0, 1.2)
+    assert len(gap) == 20
+    assert c["t"][gap[0]] == pytest.approx(1.005)
+    assert np.all(c["trigger"][gap] == 0)
+    assert np.all(c["mode"][gap] == Mode.FAILSAFE) and np.all(c["u"][gap] == HOLD)
+    assert np.all(c["faults"][gap].astype(int) & 1)          # POSITION_TIMEOUT
+    # the plant applied it: its commanded valve is HOLD from 1.005 s until control resumes
+    truth = load_truth(tmp_path / "truth.csv")
+    hold = (truth["t"] > 1.0055) & (truth["t"] < 1.2)
+    assert np.all(truth["u_cmd"][hold] == HOLD)
+    # frames return at 1.20 s: 2 settling cycles (estimator), control again from 1.22 s
+    after = _rows_at(c, 1.2, 1.6)
+    assert list(c["mode"][after[:2]]) == [Mode.FAILSAFE, Mode.FAILSAFE]
+    assert np.all(c["mode"][after[2:]] != Mode.FAILSAFE)
+    assert res.summary["loop"]["timeouts"]["ClutchPosition"] == 1
+    assert res.metrics["failsafe_cycles"] == 22
+
+
+@pytest.mark.parametrize("kind,reason", [("corrupt_crc", "bad_crc"), ("repeat_counter", "counter"),
+                                         ("wrong_length", "bad_length")])
+def test_corrupted_plant_frames_are_rejected_counted_and_fail_safe(tiny, tmp_path, kind, reason):
+    res = run_hil(tiny, "clutch-typical", out_dir=tmp_path, problem=CLUTCH_TOML, duration=1.0,
+                  faults=[{"kind": kind, "message": "ClutchPosition", "start": 0.6, "stop": 0.65}],
+                  plot=False)
+    assert res.summary["loop"]["rejections"][reason] == 5
+    c = load_cycle_record(tmp_path / "cycles.csv")
+    bad = _rows_at(c, 0.6, 0.65)
+    assert np.all(c["mode"][bad] == Mode.FAILSAFE) and np.all(c["u"][bad] == HOLD)
+    assert np.all(c["mode"][_rows_at(c, 0.67, 1.0)] != Mode.FAILSAFE)
+
+
+def test_lockstep_runs_are_deterministic(tiny, tmp_path):
+    a = run_hil(tiny, "steps", out_dir=tmp_path / "a", problem=CLUTCH_TOML, duration=0.8, plot=False)
+    b = run_hil(tiny, "steps", out_dir=tmp_path / "b", problem=CLUTCH_TOML, duration=0.8, plot=False)
+    ca, cb = load_cycle_record(tmp_path / "a" / "cycles.csv"), load_cycle_record(tmp_path / "b" / "cycles.csv")
+    for col in ("y", "v", "u", "leaf", "mode"):
+        assert np.array_equal(ca[col], cb[col], equal_nan=True), col
+    assert a.metrics["tracking_rms_m"] == b.metrics["tracking_rms_m"]
+
+
+# ---------------------------------------------------------------------------- the CLI
+def _cli(*args, timeout=120, **kw):
+    return subprocess.run([sys.executable, "-m", "runtime", *map(str, args)], capture_output=True,
+                          text=True, cwd=ROOT, timeout=timeout, **kw)
+
+
+def test_cli_hil_prints_where_the_plot_and_metrics_are(tiny, tmp_path):
+    out = tmp_path / "demo"
+    p = _cli("hil", "--tree", tiny, "--profile", "clutch-typical", "--clock", "lockstep", "--out", out,
+             "--duration", "0.5")
+    assert p.returncode == 0, p.stderr
+    assert f"plot:          {out / 'figure2.png'}" in p.stdout
+    assert f"metrics:       {out / 'metrics.json'}" in p.stdout
+    p = _cli("metrics", out)
+    assert p.returncode == 0 and json.loads(p.stdout)["cycles"] == 51
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--tree", "missing.npz"], "missing.npz: no such file"),
+    (["--profile", "nope"], "unknown profile 'nope'"),
+    (["--config", "missing.toml"], "missing.toml: problem config file not found"),
+    (["--runtime-config", "BADRUNTIME"], "unknown key(s): bogus"),
+    (["--fault", "drop:NoSuchMessage"], "unknown message"),
+    (["-i", "socketcan", "-c", "qempc-no-such-if0"], "cannot open the CAN bus"),
+])
+def test_cli_errors_exit_2_with_one_line_and_no_traceback(tiny, tmp_path, args, needle):
+    bad_rt = tmp_path / "rt.toml"
+    bad_rt.write_text("[loop]\nbogus = 1\n")
+    args = [str(bad_rt) if a == "BADRUNTIME" else a for a in args]
+    base = ["hil", "--tree", tiny, "--out", tmp_path / "o", "--duration", "0.05"]
+    if "--tree" in args:
+        base = base[:1] + base[3:]
+    p = _cli(*base, *args)
+    assert p.returncode == 2, (p.stdout, p.stderr)
+    assert needle in p.stderr
+    assert "Traceback" not in p.stderr
+    assert p.stderr.strip().count("\n") == 0 or "WARNING" in p.stderr
+
+
+def test_cli_refuses_a_tree_of_another_problem(tmp_path):
+    other = tmp_path / "other.toml"
+    other.write_text(CLUTCH_TOML.read_text().replace("horizon = 10", "horizon = 8"))
+    tree = write_tiny_tree(tmp_path / "other.npz", config=other)
+    for cmd in (["check", "--tree", tree], ["run", "--tree", tree, "-i", "virtual", "--duration", "0.1"]):
+        p = _cli(*cmd)
+        assert p.returncode == 2, p.stderr
+        assert "does not match" in p.stderr and "[problem] horizon: tree 8 != config 10" in p.stderr
+        assert "Traceback" not in p.stderr
+
+
+def test_cli_run_ends_cleanly_on_sigterm_with_logs_flushed(tiny, tmp_path):
+    cyc, blog = tmp_path / "cycles.csv", tmp_path / "bus.asc"
+    proc = subprocess.Popen([sys.executable, "-m", "runtime", "run", "--tree", str(tiny), "-i", "virtual",
+                             "-c", "qempc-sigterm", "--cycle-log", str(cyc), "--bus-log", str(blog)],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:     # wait until the loop runs (some rows flushed)
+            if cyc.exists() and cyc.stat().st_size > 2000:
+                break
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    summary = json.loads(out)
+    n = summary["counters"]["cycles"]
+    rows = load_cycle_record(cyc)
+    assert len(rows["cycle"]) == n > 0                 # no record lost at the signal
+    assert summary["mode"] == Mode.STOPPED
+    text = blog.read_text()
+    assert text.rstrip().endswith("End TriggerBlock")  # the bus log was closed properly
+    assert text.count(" 100 ") >= n + 1 and text.count(" 300 ") >= 2 * n + 2   # valve + status, final ones too
+
+
+# ------------------------------------------------------------------ the shipped tree
+def test_clutch_typical_closed_loop_with_the_shipped_tree(tmp_path):
+    """Acceptance run of the issue: the explicit controller with trees/clutch.npz, lockstep,
+    virtual bus, full 5th-order plant with sensor noise.
+
+    Held to:
+    - constraint: no sample of the full model (1 kHz truth) outside [0, 0.025] m, i.e. the
+      constraint (29) of the design holds on the plant the controller was not designed on;
+    - tracking RMS < 1.5 mm over the whole profile (it contains a 19 mm step-like ramp in
+      0.2 s that no actuator follows exactly; the RMS of a perfect 50 ms lag alone is ~1 mm);
+    - after each settling phase the position is within 0.5 mm of the reference (hold at
+      20 mm, touch point 12 mm, end 2 mm): the approximate MPC reaches the references;
+    - no failsafe cycle, no watchdog cycle, every cycle evaluated a feasible leaf or applied the
+      configured action; velocity estimate RMS < 0.02 m/s against PlantTruth.
+    """
+    if not SHIPPED_TREE.exists():
+        pytest.skip(f"{SHIPPED_TREE} has not been built yet (qempc-partition build); this acceptance "
+                    "test needs the real tree")
+    res = run_hil(SHIPPED_TREE, "clutch-typical", out_dir=tmp_path, problem=CLUTCH_TOML, seed=0)
+    m = res.metrics
+    assert m["cycles"] == 301
+    assert m["constraint_violations"] == 0
+    assert 0.0 <= m["min_position_m"] and m["max_position_m"] <= 0.025
+    assert m["tracking_rms_m"] < 1.5e-3
+    assert m["failsafe_cycles"] == 0 and m["watchdog_cycles"] == 0
+    assert m["velocity_estimate_rms_m_s"] < 0.02
+    c = load_cycle_record(tmp_path / "cycles.csv")
+    for t0, t1, ref in ((1.0, 1.2, 0.020), (1.55, 1.7, 0.012), (2.85, 3.0, 0.002)):
+        idx = _rows_at(c, t0, t1)
+        assert np.all(np.abs(c["y"][idx] - ref) < 0.5e-3), (t0, c["y"][idx])

@@ -1,0 +1,386 @@
+"""The control loop on python-can's virtual bus against a scripted sensor node.
+
+The scripted node sends the frames a plant and a TCU would (through the DBC
+codec) and reads back what the loop sends; the loop is serviced with explicit
+times (``ControlLoop.service``), so the tests are deterministic and never
+depend on wall-clock timing.
+"""
+from __future__ import annotations
+
+import threading
+import uuid
+
+import can
+import numpy as np
+import pytest
+
+from dbc.codec import Fault, FrameDecoder, FrameEncoder, FrameError
+from runtime.config import RuntimeConfig, load_problem_config
+from runtime.controllers import ExplicitController
+from runtime.cyclelog import CycleLog, load_cycle_record
+from runtime.loop import ControlLoop
+from runtime.state import Mode
+from test_runtime_support import CLUTCH_TOML, FILL, HOLD, VENT, tiny_tree
+
+TS = 0.01
+P_HOLD = 3.9e5  # about the holding pressure at mid stroke
+
+
+@pytest.fixture
+def channel():
+    return f"rt-loop-{uuid.uuid4().hex}"
+
+
+@pytest.fixture
+def problem():
+    return load_problem_config(CLUTCH_TOML)
+
+
+_BUSES: list = []
+
+
+@pytest.fixture(autouse=True)
+def _shutdown_buses():
+    yield
+    while _BUSES:
+        _BUSES.pop().shutdown()
+
+
+def vbus(channel):
+    bus = can.Bus(interface="virtual", channel=channel)
+    _BUSES.append(bus)
+    return bus
+
+
+class Node:
+    """Plant + TCU stand-in on its own bus: sends sensor frames, collects the loop's frames."""
+
+    def __init__(self, bus):
+        self.bus = bus
+        self.enc = FrameEncoder()
+        self.dec = FrameDecoder()
+        self.valves: list[int] = []
+        self.status: list[dict] = []
+
+    def sample(self, y, r, p_a=P_HOLD, p_b=101300.0, *, position=True, truth_v=None):
+        self.bus.send(self.enc.encode("ClutchReference", {"Reference": r}))
+        if position:
+            self.bus.send(self.enc.encode("ClutchPosition", {"Position": y}))
+        self.bus.send(self.enc.encode("ClutchPressure", {"PressureA": p_a, "PressureB": p_b}))
+        if truth_v is not None:
+            self.bus.send(self.enc.encode("PlantTruth", {"Velocity": truth_v, "FrictionState": 0.0,
+                                                         "AppliedValve": 2}))
+
+    def collect(self):
+        while (msg := self.bus.recv(timeout=0.0)) is not None:
+            try:
+                f = self.dec.decode(msg)
+            except FrameError:
+                continue
+            if f.name == "ValveCommand":
+                self.valves.append(int(f.signals["ValveState"]))
+            elif f.name == "ControllerStatus":
+                self.status.append(dict(f.signals))
+        return self.valves
+
+
+def make_loop(channel, problem, config=None, tree=None, **kw):
+    bus = vbus(channel)
+    node = Node(vbus(channel))
+    ctrl = ExplicitController(tree or tiny_tree())
+    loop = ControlLoop(bus, ctrl, problem, config or RuntimeConfig(), **kw)
+    return loop, node, bus
+
+
+def run_samples(loop, node, n, y=0.010, r=0.010, t0=0.0, **sample_kw):
+    """n triggered cycles at t0, t0 + Ts, ...; returns the rows."""
+    rows = []
+    for k in range(n):
+        node.sample(y, r, **sample_kw)
+        rows.append(loop.service(t0 + k * TS))
+    node.collect()
+    return rows
+
+
+def test_healthy_cycles_send_valve_and_both_status_pages(channel, problem):
+    loop, node, bus = make_loop(channel, problem)
+    rows = run_samples(loop, node, 5, y=0.006, r=0.010)    # e = +4 mm -> FILL after settling
+    assert all(r is not None and r[3] == 1 for r in rows)  # all triggered by the position frame
+    # resume_cycles = 2: the first two cycles keep the failsafe valve (estimator settling, Mode INIT)
+    assert node.valves == [HOLD, HOLD, FILL, FILL, FILL]
+    modes = [s["Mode"] for s in node.status]
+    assert len(node.status) == 2 * 5                       # pages LEAF and TIMING every cycle
+    assert modes[:4] == [Mode.INIT] * 4 and modes[4:] == [Mode.RUN] * 6
+    pages = [s["StatusPage"] for s in node.status]
+    assert pages == [0, 1] * 5
+    assert node.status[0]["FaultBits"] & Fault.ESTIMATOR_RESET   # first cycle initialises the filter
+    leaf_pages = [s for s in node.status if s["StatusPage"] == 0]
+    assert all(s["LeafIndex"] == rows[-1][10] for s in leaf_pages[2:])
+    loop.close()
+
+
+def test_error_saturation_state_and_velocity_estimate(channel, problem):
+    loop, node, bus = make_loop(channel, problem)
+    rows = run_samples(loop, node, 4, y=0.002, r=0.020)    # r - y = 18 mm is saturated to e_sat
+    e = [row[5] for row in rows]
+    assert e == pytest.approx([problem.e_sat] * 4)
+    assert all(abs(row[6]) < 0.05 for row in rows)          # at rest: the estimate stays small
+    loop.close()
+
+
+def test_latest_valid_frame_is_used_old_queued_frames_are_not(channel, problem):
+    loop, node, bus = make_loop(channel, problem)
+    run_samples(loop, node, 3, y=0.010, r=0.010)
+    # two samples queued before the loop runs: only the newer position is used
+    node.sample(0.0104, 0.010)
+    node.sample(0.0102, 0.010)
+    row = loop.service(3 * TS)
+    assert row[4] == pytest.approx(0.0102, abs=2e-6)
+    assert loop.counters.superseded_position_frames == 1
+    # both frames went through the filter (one step each), the reference is the latest too
+    assert loop.counters.lost_position_frames == 0
+    loop.close()
+
+
+def test_failsafe_within_one_cycle_when_position_stops_and_recovery(channel, problem):
+    loop, node, bus = make_loop(channel, problem)
+    run_samples(loop, node, 4, y=0.006, r=0.010)
+    assert node.collect()[-1] == FILL
+    t = 4 * TS
+    # the position frame of this sample is missing: nothing happens at t ...
+    node.sample(0.006, 0.010, position=False)
+    assert loop.service(t) is None
+    # ... and at the deadline t + grace*Ts the watchdog sends the failsafe valve
+    row = loop.service(t + 0.5 * TS)
+    assert row is not None and row[3] == 0
+    assert node.collect()[-1] == HOLD
+    assert row[15] == Mode.FAILSAFE and row[16] & Fault.POSITION_TIMEOUT
+    assert node.status[-1]["Mode"] == Mode.FAILSAFE
+    # while frames stay away, a failsafe command every Ts
+    for k in range(1, 4):
+        node.sample(0.006, 0.010, position=False)
+        row = loop.service(t + (k + 0.5) * TS)
+        assert row[15] == Mode.FAILSAFE
+    n_before = len(node.collect())
+    # frames return: resume_cycles (2) settling cycles, then control again
+    rows = run_samples(loop, node, 4, y=0.006, r=0.010, t0=t + 4 * TS)
+    assert [r[15] for r in rows] == [Mode.FAILSAFE, Mode.FAILSAFE, Mode.RUN, Mode.RUN]
+    assert node.valves[n_before:] == [HOLD, HOLD, FILL, FILL]
+    assert loop.watchdog.timeouts["ClutchPosition"] == 1
+    assert loop.estimator.valid
+    loop.close()
+
+
+def test_pressure_and_reference_timeouts_go_failsafe(channel, problem):
+    loop, node, bus = make_loop(channel, problem)
+    run_samples(loop, node, 4, y=0.006, r=0.010)
+    t = 4 * TS
+    # only position frames: the pressure may miss 1 frame ([watchdog] ClutchPressure = 1), not 2
+    rows = []
+    for k in range(3):
+        node.bus.send(node.enc.encode("ClutchReference", {"Reference": 0.010}))
+        node.bus.send(node.enc.encode("ClutchPosition", {"Position": 0.006}))
+        rows.append(loop.service(t + k * TS))
+    assert rows[0][15] == Mode.RUN
+    assert rows[1][15] == Mode.FAILSAFE and rows[1][16] & Fault.PRESSURE_TIMEOUT
+    # the reference may miss 2 frames
+    rows = []
+    for k in range(4):
+        node.bus.send(node.enc.encode("ClutchPosition", {"Position": 0.006}))
+        node.bus.send(node.enc.encode("ClutchPressure", {"PressureA": P_HOLD, "PressureB": 101300.0}))
+        rows.append(loop.service(t + (3 + k) * TS))
+    assert [bool(r[16] & Fault.REFERENCE_TIMEOUT) for r in rows] == [False, False, True, True]
+    assert rows[3][15] == Mode.FAILSAFE
+    assert node.collect()[-1] == HOLD
+    loop.close()
+
+
+def _corrupt(msg, kind):
+    data = bytearray(msg.data)
+    if kind == "crc":
+        data[0] ^= 0x5A
+        return can.Message(arbitration_id=msg.arbitration_id, is_extended_id=False, data=data)
+    if kind == "length":
+        return can.Message(arbitration_id=msg.arbitration_id, is_extended_id=False, data=data[:-1])
+    raise ValueError(kind)
+
+
+@pytest.mark.parametrize("kind,reason,bit", [
+    ("crc", "bad_crc", Fault.CRC_ERROR),
+    ("length", "bad_length", 0),
+    ("counter", "counter", Fault.COUNTER_ERROR),
+])
+def test_bad_position_frames_are_rejected_counted_and_lead_to_failsafe(channel, problem, kind, reason, bit):
+    loop, node, bus = make_loop(channel, problem)
+    run_samples(loop, node, 4, y=0.006, r=0.010)
+    t = 4 * TS
+    node.bus.send(node.enc.encode("ClutchReference", {"Reference": 0.010}))
+    if kind == "counter":  # fresh data with the previous AliveCounter (valid CRC)
+        node.bus.send(node.enc.encode("ClutchPosition", {"Position": 0.006}, counter=3))
+    else:
+        node.bus.send(_corrupt(node.enc.encode("ClutchPosition", {"Position": 0.006}), kind))
+    node.bus.send(node.enc.encode("ClutchPressure", {"PressureA": P_HOLD, "PressureB": 101300.0}))
+    assert loop.service(t) is None                      # a rejected frame does not trigger
+    row = loop.service(t + 0.5 * TS)                     # the watchdog cycle
+    assert loop.decoder.rejections[reason] == 1
+    assert row[15] == Mode.FAILSAFE and row[16] & Fault.POSITION_TIMEOUT
+    if bit:
+        assert row[16] & bit
+    assert node.collect()[-1] == HOLD
+    loop.close()
+
+
+def test_unknown_ids_error_frames_and_wrong_frames_are_ignored_and_counted(channel, problem):
+    loop, node, bus = make_loop(channel, problem)
+    run_samples(loop, node, 3, y=0.006, r=0.010)
+    node.bus.send(can.Message(arbitration_id=0x7FF, is_extended_id=False, data=bytes(8)))
+    node.bus.send(can.Message(arbitration_id=0x1234567, is_extended_id=True, data=bytes(8)))
+    node.bus.send(can.Message(arbitration_id=0x110, is_error_frame=True))
+    node.bus.send(_corrupt(node.enc.encode("ClutchPressure", {"PressureA": P_HOLD, "PressureB": 101300.0}),
+                           "length"))
+    row = run_samples(loop, node, 1, y=0.006, r=0.010, t0=3 * TS)[0]
+    assert loop.decoder.rejections["unknown_id"] == 2
+    assert loop.decoder.rejections["bad_length"] == 1
+    assert loop.counters.error_frames == 1
+    assert row[15] == Mode.RUN                           # one bad pressure frame is tolerated
+    loop.close()
+
+
+def test_out_of_domain_and_infeasible_actions(channel, problem):
+    # out of domain: r = 30 mm is above the box (24 mm) by more than the 5 % margin
+    loop, node, bus = make_loop(channel, problem)
+    run_samples(loop, node, 3, y=0.020, r=0.022)
+    row = run_samples(loop, node, 1, y=0.020, r=0.030, t0=3 * TS)[0]
+    assert row[15] == Mode.OUT_OF_DOMAIN and row[16] & Fault.OUT_OF_DOMAIN
+    assert row[12] == HOLD and row[13] == 1              # default action HOLD; x~ was clamped
+    assert node.status[-1]["Mode"] == Mode.OUT_OF_DOMAIN
+    loop.close()
+    # inside the margin (p_A = 9.6 bar > P_S): clamped into the box and controlled normally
+    # (kinematic filter: with the pressure model a static piston at 9.6 bar is inconsistent data)
+    cfg = RuntimeConfig().replace(estimator__model="kinematic")
+    loop, node, bus = make_loop(channel + "a", problem, cfg)
+    rows = run_samples(loop, node, 4, y=0.006, r=0.010, p_a=9.6e5)
+    assert rows[-1][15] == Mode.RUN and rows[-1][13] == 1 and rows[-1][12] == FILL
+    loop.close()
+    # infeasible leaf (tiny tree: r > 23.5 mm) with the action configured to VENT
+    cfg = RuntimeConfig().replace(controller__infeasible="VENT")
+    loop, node, bus = make_loop(channel + "b", problem, cfg)
+    rows = run_samples(loop, node, 4, y=0.0235, r=0.0238)
+    assert rows[-1][15] == Mode.INFEASIBLE and rows[-1][16] & Fault.INFEASIBLE_LEAF
+    assert rows[-1][14] == 0 and rows[-1][12] == VENT
+    assert node.status[-1]["Mode"] == Mode.INFEASIBLE
+    loop.close()
+
+
+class FailingSendBus(can.BusABC):
+    """Wraps a bus; ``send`` raises CanOperationError while ``fail`` > 0 (counting down)."""
+
+    def __init__(self, inner):
+        self.inner = inner
+        self.fail = 0
+        self.attempts = 0
+        super().__init__(channel="wrapped")
+
+    def send(self, msg, timeout=None):
+        self.attempts += 1
+        if self.fail > 0:
+            self.fail -= 1
+            raise can.CanOperationError("Transmit buffer full", error_code=105)
+        self.inner.send(msg, timeout)
+
+    def _recv_internal(self, timeout):
+        return self.inner.recv(timeout), False
+
+
+
+def test_send_errors_are_counted_retried_and_the_loop_survives(channel, problem):
+    inner = vbus(channel)
+    bus = FailingSendBus(inner)
+    node = Node(vbus(channel))
+    cfg = RuntimeConfig().replace(send__backoff=0.0)
+    loop = ControlLoop(bus, ExplicitController(tiny_tree()), problem, cfg)
+    run_samples(loop, node, 3, y=0.006, r=0.010)
+    # one failure: the valve command goes out on the first retry
+    bus.fail = 1
+    run_samples(loop, node, 1, y=0.006, r=0.010, t0=3 * TS)
+    assert loop.counters.send_errors == 1 and loop.counters.send_retries == 1
+    assert loop.counters.send_failures == 0
+    assert node.valves[-1] == FILL
+    # a burst longer than the retries: the command of that cycle is lost, the loop goes on
+    bus.fail = 10
+    for k in range(4, 8):
+        run_samples(loop, node, 1, y=0.006, r=0.010, t0=k * TS)
+    assert loop.counters.send_failures >= 1
+    assert loop.counters.status_skipped >= 1           # status backs off while sends fail
+    bus.fail = 0
+    rows = run_samples(loop, node, 3, y=0.006, r=0.010, t0=8 * TS)
+    assert node.valves[-1] == FILL
+    assert any(r[16] & Fault.SEND_ERROR for r in rows[:1]) or loop.counters.send_errors >= 10
+    assert loop.counters.cycles == 11
+    loop.close()
+
+
+class InterruptingBus(FailingSendBus):
+    """recv raises KeyboardInterrupt (a Ctrl-C) on the n-th call."""
+
+    def __init__(self, inner, after):
+        super().__init__(inner)
+        self.after = after
+        self.calls = 0
+
+    def _recv_internal(self, timeout):
+        self.calls += 1
+        if self.calls == self.after:
+            raise KeyboardInterrupt
+        return self.inner.recv(timeout), False
+
+
+def test_ctrl_c_in_run_sends_failsafe_final_status_and_flushes_logs(channel, problem, tmp_path):
+    inner = vbus(channel)
+    bus = InterruptingBus(inner, after=40)
+    node = Node(vbus(channel))
+    logger = can.Logger(str(tmp_path / "bus.asc"))
+    cycle_log = CycleLog(tmp_path / "cycles.csv", flush_every=10_000)   # nothing flushed before the end
+    loop = ControlLoop(bus, ExplicitController(tiny_tree()), problem, RuntimeConfig(),
+                       cycle_log=cycle_log, bus_log=logger)
+    stop = threading.Event()
+
+    def feeder():   # a sensor node sending a sample every 5 ms of wall time
+        while not stop.is_set():
+            node.sample(0.006, 0.010)
+            stop.wait(0.005)
+
+    th = threading.Thread(target=feeder, daemon=True)
+    th.start()
+    try:
+        loop.run(duration=30.0, handle_signals=False)     # ends through the injected Ctrl-C
+    finally:
+        stop.set()
+        th.join()
+    assert loop.closed
+    n = loop.counters.cycles
+    assert n >= 5
+    rows = load_cycle_record(tmp_path / "cycles.csv")
+    assert len(rows["cycle"]) == n                        # every cycle's row is on disk
+    assert list(rows["cycle"]) == list(range(n))
+    node.collect()
+    assert node.valves[-1] == HOLD                        # failsafe valve at the end ...
+    assert node.status[-1]["Mode"] == Mode.STOPPED        # ... and a final status STOPPED
+    text = (tmp_path / "bus.asc").read_text()
+    assert text.count("Rx") > 3 * n and text.count("Tx") >= 3 * n   # the bus log is complete and closed
+    assert text.rstrip().endswith("End TriggerBlock")
+
+
+def test_stop_from_another_thread_and_watchdog_cycles_without_any_frames(channel, problem, tmp_path):
+    bus = vbus(channel)
+    peer = Node(vbus(channel))
+    loop = ControlLoop(bus, ExplicitController(tiny_tree()), problem, RuntimeConfig(),
+                       cycle_log=CycleLog(tmp_path / "c.csv"))
+    timer = threading.Timer(0.2, loop.stop)
+    timer.start()
+    loop.run(duration=10.0, handle_signals=False)
+    timer.join()
+    rows = load_cycle_record(tmp_path / "c.csv")
+    assert len(rows["cycle"]) == loop.counters.cycles >= 5
+    assert np.all(rows["trigger"] == 0) and np.all(rows["mode"] == Mode.INIT)
+    assert set(peer.collect()) == {HOLD}                  # the watchdog keeps sending the failsafe valve

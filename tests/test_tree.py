@@ -1,0 +1,274 @@
+"""runtime.tree: artifact format, hashes, verification and the evaluator."""
+from __future__ import annotations
+
+import json
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from runtime.errors import ArtifactError, ArtifactMismatch
+from runtime.tree import (LEAF_INFEASIBLE, LEAF_OK, SCHEMA_VERSION, TreeArtifact, canonical_json,
+                          config_hashes, no_move_value, problem_hash, settings_hash)
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def random_tree(seed: int = 0, n: int = 3, n_leaves: int = 60, N: int = 4, levels=(1, 2, 3)) -> TreeArtifact:
+    """A random k-d tree over [0, 1] x [-2, 2] x ... built by repeated leaf splits."""
+    rng = np.random.default_rng(seed)
+    lo = np.array([0.0, -2.0, 10.0][:n])
+    hi = np.array([1.0, 2.0, 20.0][:n])
+    nodes = [{"lo": lo.copy(), "hi": hi.copy(), "dim": -1, "val": 0.0, "kids": None}]
+    leaves = [0]
+    while len(leaves) < n_leaves:
+        i = leaves.pop(int(rng.integers(len(leaves))))
+        d = int(rng.integers(n))
+        a, b = nodes[i]["lo"][d], nodes[i]["hi"][d]
+        v = float(a + (b - a) * rng.uniform(0.2, 0.8))
+        nodes[i]["dim"], nodes[i]["val"] = d, v
+        kids = []
+        for side in (0, 1):
+            clo, chi = nodes[i]["lo"].copy(), nodes[i]["hi"].copy()
+            (chi if side == 0 else clo)[d] = v
+            nodes.append({"lo": clo, "hi": chi, "dim": -1, "val": 0.0, "kids": None})
+            kids.append(len(nodes) - 1)
+            leaves.append(len(nodes) - 1)
+        nodes[i]["kids"] = kids
+    m = len(nodes)
+    leaf_nodes = [i for i in range(m) if nodes[i]["dim"] < 0]
+    leaf_of = {node: k for k, node in enumerate(leaf_nodes)}
+    L = len(leaf_nodes)
+    seq = rng.choice(np.array(levels), size=(L, N)).astype(np.int8)
+    status = np.where(rng.random(L) < 0.2, LEAF_INFEASIBLE, LEAF_OK).astype(np.int8)
+    seq[status == LEAF_INFEASIBLE] = no_move_value(levels)
+    return TreeArtifact.from_arrays(
+        split_dim=[nd["dim"] for nd in nodes],
+        split_value=[nd["val"] for nd in nodes],
+        left=[nd["kids"][0] if nd["kids"] else leaf_of[i] for i, nd in enumerate(nodes)],
+        right=[nd["kids"][1] if nd["kids"] else -1 for nd in nodes],
+        box_lo=lo, box_hi=hi, leaf_u=seq[:, 0], leaf_sequence=seq,
+        leaf_eps=rng.random(L) * 1e-3, leaf_tolerance=np.full(L, 1e-3), leaf_status=status,
+        param_names=["a", "b", "c"][:n], param_units=["m", "m/s", "Pa"][:n], levels=levels,
+        problem_hash="p" * 64, settings_hash="s" * 64, stats={"build_time_s": 1.5},
+        problem={"plant": {"M": 1.0}, "problem": {"horizon": N}})
+
+
+def reference_leaf(tree: TreeArtifact, x) -> int:
+    """Point location by the leaf boxes (half-open towards the upper side)."""
+    lo, hi = tree.leaf_boxes()
+    x = np.clip(np.asarray(x, float), tree.box_lo, tree.box_hi)
+    inside = np.all(((x > lo) | ((x == lo) & (lo == tree.box_lo))) & (x <= hi), axis=1)
+    assert np.count_nonzero(inside) == 1
+    return int(np.flatnonzero(inside)[0])
+
+
+# --------------------------------------------------------------------------- hashes
+def test_problem_hash_is_canonical():
+    a = problem_hash({"M": 10, "x": [1, 2.0]}, {"N": 10, "name": "clutch", "z": -0.0})
+    b = problem_hash({"x": [1.0, 2], "M": 10.0}, {"name": "clutch", "z": 0.0, "N": 10.0})
+    assert a == b and len(a) == 64
+    assert problem_hash({"M": 10.0}, {}) != problem_hash({"M": 10.000001}, {})
+    assert problem_hash({"M": 1.0}, {}) != settings_hash({"M": 1.0}, {})
+    assert canonical_json({"b": 1, "a": [True, "x"]}) == '{"a":[true,"x"],"b":1.0}'
+
+
+def test_config_hashes_match_raw_tables():
+    import tomllib
+
+    cfg = tomllib.loads((ROOT / "configs" / "clutch.toml").read_text())
+    ph, sh = config_hashes(ROOT / "configs" / "clutch.toml")
+    assert ph == problem_hash(cfg["plant"], cfg["problem"])
+    assert sh == settings_hash(cfg["tolerance"], cfg["builder"])
+
+
+# --------------------------------------------------------------------------- evaluator
+def test_evaluate_matches_leaf_boxes_and_evaluate_many():
+    tree = random_tree(1)
+    rng = np.random.default_rng(2)
+    X = tree.box_lo + rng.random((500, 3)) * (tree.box_hi - tree.box_lo)
+    # include points exactly on split planes
+    internal = np.flatnonzero(tree.split_dim >= 0)[:50]
+    for k, i in enumerate(internal):
+        X[k, tree.split_dim[i]] = tree.split_value[i]
+    leaves = tree.evaluate_many(X)
+    for x, leaf in zip(X, leaves):
+        got, clamped = tree.evaluate(x)
+        assert got == leaf == reference_leaf(tree, x)
+        assert clamped is False
+    assert tree.n_leaves == 60 and tree.n_nodes == 119
+    assert tree.depth == int(tree.leaf_depth.max())
+    assert tree.leaf_depth.min() >= 1
+
+
+def test_evaluate_clamps_points_outside_and_rejects_nan():
+    tree = random_tree(3)
+    leaf, clamped = tree.evaluate([5.0, -10.0, 15.0])
+    assert clamped is True
+    assert leaf == tree.evaluate([1.0, -2.0, 15.0])[0]
+    assert tree.evaluate_many([[5.0, -10.0, 15.0]])[0] == leaf
+    with pytest.raises(ValueError, match="NaN"):
+        tree.evaluate([0.5, float("nan"), 15.0])
+    with pytest.raises(ValueError, match="coordinates"):
+        tree.evaluate([0.5, 0.0])
+
+
+def test_evaluate_uses_at_most_depth_comparisons():
+    tree = random_tree(4, n_leaves=200)
+    # count comparisons by walking the lists like evaluate does
+    rng = np.random.default_rng(5)
+    for x in tree.box_lo + rng.random((200, 3)) * (tree.box_hi - tree.box_lo):
+        i, count = 0, 0
+        while tree.split_dim[i] >= 0:
+            i = tree.left[i] if x[tree.split_dim[i]] <= tree.split_value[i] else tree.right[i]
+            count += 1
+        assert count <= tree.depth
+        assert tree.left[i] == tree.evaluate(x)[0]
+        assert count == tree.leaf_depth[tree.left[i]]
+
+
+# --------------------------------------------------------------------------- save / load
+def test_save_load_roundtrip_evaluates_identically(tmp_path):
+    tree = random_tree(6)
+    path = tree.save(tmp_path / "t.npz")
+    back = TreeArtifact.load(path)
+    for name, arr in tree.arrays().items():
+        np.testing.assert_array_equal(arr, back.arrays()[name])
+        assert arr.dtype == back.arrays()[name].dtype
+    assert back.checksum == tree.checksum
+    assert back.header == tree.header
+    X = np.random.default_rng(7).uniform(-3, 21, size=(300, 3))
+    np.testing.assert_array_equal(back.evaluate_many(X), tree.evaluate_many(X))
+    assert [back.evaluate(x) for x in X[:50]] == [tree.evaluate(x) for x in X[:50]]
+    assert back.summary()["regions"] == 60
+    # no pickle anywhere: the archive loads with allow_pickle=False and has only plain dtypes
+    with np.load(path, allow_pickle=False) as npz:
+        assert all(npz[k].dtype != object for k in npz.files)
+
+
+def test_load_refuses_missing_and_non_npz(tmp_path):
+    with pytest.raises(ArtifactError, match="no such file"):
+        TreeArtifact.load(tmp_path / "nope.npz")
+    (tmp_path / "x.npz").write_text("hello")
+    with pytest.raises(ArtifactError, match="not an npz"):
+        TreeArtifact.load(tmp_path / "x.npz")
+    (tmp_path / "e.npz").write_bytes(b"")
+    with pytest.raises(ArtifactError, match="not an npz"):
+        TreeArtifact.load(tmp_path / "e.npz")
+
+
+def test_load_refuses_truncated(tmp_path):
+    path = random_tree(8).save(tmp_path / "t.npz")
+    data = path.read_bytes()
+    for cut in (len(data) // 3, len(data) - 30):
+        (tmp_path / "cut.npz").write_bytes(data[:cut])
+        with pytest.raises(ArtifactError, match="truncated or corrupt"):
+            TreeArtifact.load(tmp_path / "cut.npz")
+
+
+def _rewrite(path: Path, out: Path, **changes):
+    with np.load(path, allow_pickle=False) as npz:
+        arrays = {k: npz[k] for k in npz.files}
+    arrays.update(changes)
+    np.savez_compressed(out, **arrays)
+    return out
+
+
+def test_load_refuses_checksum_mismatch(tmp_path):
+    path = random_tree(9).save(tmp_path / "t.npz")
+    with np.load(path, allow_pickle=False) as npz:
+        vals = npz["split_value"].copy()
+    vals[0] += 1e-9
+    bad = _rewrite(path, tmp_path / "bad.npz", split_value=vals)
+    with pytest.raises(ArtifactError, match="checksum mismatch"):
+        TreeArtifact.load(bad)
+
+
+def _with_header(path: Path, out: Path, mutate) -> Path:
+    """Rewrite the header (and a matching checksum) to test the structural checks."""
+    from runtime.tree import _checksum
+
+    with np.load(path, allow_pickle=False) as npz:
+        arrays = {k: npz[k] for k in npz.files}
+    header = json.loads(arrays.pop("header").tobytes())
+    arrays.pop("checksum")
+    extra = mutate(header, arrays) or {}
+    arrays.update(extra)
+    hb = json.dumps(header, sort_keys=True).encode()
+    arrays["header"] = np.frombuffer(hb, np.uint8)
+    body = {k: v for k, v in arrays.items() if k != "header"}
+    arrays["checksum"] = np.frombuffer(_checksum(hb, body).encode(), np.uint8)
+    np.savez_compressed(out, **arrays)
+    return out
+
+
+def test_load_refuses_wrong_schema_and_bad_structure(tmp_path):
+    path = random_tree(10).save(tmp_path / "t.npz")
+
+    def version(h, a):
+        h["schema_version"] = SCHEMA_VERSION + 1
+    with pytest.raises(ArtifactError, match="schema version"):
+        TreeArtifact.load(_with_header(path, tmp_path / "v.npz", version))
+
+    def shapes(h, a):
+        return {"leaf_eps": a["leaf_eps"][:-1]}
+    with pytest.raises(ArtifactError, match="shape"):
+        TreeArtifact.load(_with_header(path, tmp_path / "s.npz", shapes))
+
+    def cycle(h, a):
+        left = a["left"].copy()
+        i = int(np.flatnonzero(a["split_dim"] >= 0)[3])
+        left[i] = 0  # points back to the root
+        return {"left": left}
+    with pytest.raises(ArtifactError, match="children"):
+        TreeArtifact.load(_with_header(path, tmp_path / "c.npz", cycle))
+
+    def dangling(h, a):
+        right = a["right"].copy()
+        right[0] = len(right) + 5
+        return {"right": right}
+    with pytest.raises(ArtifactError, match="children"):
+        TreeArtifact.load(_with_header(path, tmp_path / "d.npz", dangling))
+
+    def missing(h, a):
+        a.pop("leaf_u")
+    with pytest.raises(ArtifactError, match="missing"):
+        TreeArtifact.load(_with_header(path, tmp_path / "m.npz", missing))
+
+
+def test_check_matches_names_what_differs(tmp_path):
+    tree = random_tree(11)
+    tree.check_matches(problem_hash="p" * 64, box=(tree.box_lo, tree.box_hi), levels=[1, 2, 3], horizon=4)
+    with pytest.raises(ArtifactMismatch, match="problem hash"):
+        tree.check_matches(problem_hash="q" * 64)
+    with pytest.raises(ArtifactMismatch, match="box X"):
+        tree.check_matches(box=(tree.box_lo, tree.box_hi + 1))
+    with pytest.raises(ArtifactMismatch, match="levels"):
+        tree.check_matches(levels=[1, 3])
+    with pytest.raises(ArtifactMismatch, match="horizon"):
+        tree.check_matches(horizon=10)
+    assert issubclass(ArtifactMismatch, ArtifactError)
+
+
+def test_levels_containing_zero_use_another_no_move():
+    tree = random_tree(12, levels=(-1, 0, 1))
+    assert tree.no_move == no_move_value([-1, 0, 1]) != 0
+    assert set(np.unique(tree.leaf_u[tree.leaf_feasible])) <= {-1, 0, 1}
+
+
+def test_runtime_tree_imports_only_numpy_and_stdlib():
+    import ast
+    import sys
+
+    for mod in ("tree.py", "export_c.py"):
+        src = (ROOT / "runtime" / mod).read_text()
+        for node in ast.walk(ast.parse(src)):
+            names = []
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                names = [node.module or ""] if node.level == 0 else []
+            for name in names:
+                top = name.split(".")[0]
+                assert top == "numpy" or top in sys.stdlib_module_names, f"{mod} imports {name}"

@@ -1,5 +1,7 @@
 """Benchmark of the exact NIP solver and Procedure 2 on the clutch problem; prints JSON.
 
+* a calibration of the model step time (start and end of the run) and the
+  load average: on a shared machine divide times by the step time to compare;
 * per-point solve time of ``solve_points`` (one call per point, so the Python
   call overhead is included) over ``--points`` random points of X (seeded), and
   the batch throughput with 1 and 2 threads;
@@ -30,8 +32,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from partition_tools.problem import load_problem  # noqa: E402
-from partition_tools.solver import (enumerate_all, procedure2, procedure3, solve_points,  # noqa: E402
-                                    warmup)
+from partition_tools.solver import (enumerate_all, evaluate_sequences, procedure2,  # noqa: E402
+                                    procedure3, solve_points, warmup)
 
 
 def stats_ms(seconds) -> dict:
@@ -66,6 +68,16 @@ def time_each(problem, X, warm=None):
     return np.array(times), np.array(nodes), np.array(feas)
 
 
+def step_time_us(problem, rng) -> float:
+    """Calibration: wall time of one model step (plus cost terms) right now, in us."""
+    X = problem.random_points(300, rng)
+    K = np.repeat(problem.levels[:, None], problem.horizon, axis=1)
+    evaluate_sequences(problem, K, X[:2])
+    t0 = time.perf_counter()
+    evaluate_sequences(problem, K, X)
+    return (time.perf_counter() - t0) / (K.shape[0] * X.shape[0] * problem.horizon) * 1e6
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", default=str(ROOT / "configs" / "clutch.toml"))
@@ -81,6 +93,7 @@ def main(argv=None) -> dict:
     t_warm = time.perf_counter() - t0
     rng = np.random.default_rng(args.seed)
     X = problem.random_points(args.points, rng)
+    step_us = [step_time_us(problem, np.random.default_rng(1))]
 
     # ---- branch and bound, one call per point
     t_bnb, n_bnb, f_bnb = time_each(problem, X)
@@ -137,6 +150,7 @@ def main(argv=None) -> dict:
         # the limited run takes Algorithm 1's decision (eps_0 <= eps_bar ?) identically
         assert (procedure3(r.J, s.V) <= eps_bar) == (procedure3(rl.J, s.V) <= eps_bar)
 
+    step_us.append(step_time_us(problem, np.random.default_rng(1)))
     med_bnb_subset = float(np.median(t_bnb[:m]))
     out = {
         "benchmark": "nip_speed",
@@ -145,12 +159,15 @@ def main(argv=None) -> dict:
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
                     "numba": __import__("numba").__version__},
         "warmup_s": round(t_warm, 3),
+        "model_step_us_start_end": [round(x, 3) for x in step_us],
+        "load_average_1min": round(os.getloadavg()[0], 2),
         "nip": {
             "points": int(X.shape[0]),
             "feasible_fraction": round(float(f_bnb.mean()), 4),
             "per_point_ms": stats_ms(t_bnb),
             "per_point_ms_feasible": stats_ms(t_bnb[f_bnb]),
             "per_point_ms_infeasible": stats_ms(t_bnb[~f_bnb]),
+            "nodes_all": {"median": float(np.median(n_bnb)), "mean": round(float(n_bnb.mean()), 1)},
             "nodes_feasible": {"median": float(np.median(n_bnb[f_bnb])),
                                "p95": float(np.percentile(n_bnb[f_bnb], 95)),
                                "max": int(n_bnb.max())},

@@ -15,7 +15,13 @@ box, its point set V_0 and the exact solutions there:
   on both sides);
 * step 6: Procedure 2 (exact, :func:`partition_tools.solver.procedure2`); no
   common feasible K_0 -> **rule 3** bisection (or, at the size limit, a leaf
-  marked ``LEAF_NO_COMMON``);
+  marked ``LEAF_NO_COMMON``). Two exact short cuts avoid the search where its
+  outcome is known: if every point of V_0 has the same optimum, that sequence
+  is K_0 (:func:`common_optimum`); for a box that can still be split,
+  :func:`screen_tolerance` first searches for *any* sequence feasible on V_0
+  with J - V* <= eps(X_0) at every point; if there is none, K_0 would fail
+  step 7 (or not exist) and the box is bisected as in step 7 without running
+  Procedure 2;
 * step 7: Procedure 3 eps_0 against eps(X_0) = max(eps_a, eps_r min_{V_0} V*);
   eps_0 <= eps(X_0) -> leaf, else **Procedure 4** bisection (at the size limit:
   leaf marked ``LEAF_ABOVE_TOLERANCE``).
@@ -257,6 +263,11 @@ def _variation_scores(st: BoxState, use_error: bool) -> np.ndarray:
     e = None
     if use_error and st.J is not None and st.p2_feasible:
         e = np.asarray(st.J) - np.asarray(st.V)
+    elif use_error and st.cand_J is not None and st.cand_F is not None:
+        ok = st.cand_F.all(axis=1)  # no K_0 (screened out): the best everywhere-feasible candidate
+        if np.any(ok):
+            gaps = np.where(ok, np.sum(st.cand_J - st.V[None, :], axis=1), np.inf)
+            e = st.cand_J[int(np.argmin(gaps))] - st.V
     N = st.U.shape[1]
     for d in range(n):
         a, b = axis_pairs(st.G, d)
@@ -400,9 +411,11 @@ def decide_points(st: BoxState, s: Settings) -> Decision | None:
     return _rule1(st, s)
 
 
-def needs_candidates(st: BoxState, s: Settings) -> bool:
-    """Whether the lookahead rule will need the candidate matrix (known before Procedure 2)."""
-    return s.split_rule == "lookahead" and not at_size_limit(st, s)
+def decide_screened_out(st: BoxState, s: Settings) -> Decision:
+    """Step 7 when :func:`screen_tolerance` proved that no sequence meets the tolerance on
+    V_0 (so Procedure 2's K_0 cannot either): Procedure 4 bisection, as after Procedure 2.
+    Only used for boxes that are not at the size limit."""
+    return _bisect(st, s, "error")
 
 
 def decide_procedure2(st: BoxState, s: Settings) -> Decision:
@@ -433,3 +446,130 @@ def candidate_sequences(U: np.ndarray, feasible: np.ndarray, levels: Sequence[in
     if C.shape[0] == 0:
         return C
     return np.unique(C, axis=0)
+
+
+# --------------------------------------------------------------------------- tolerance screening
+def _screen_py(init, step, ls, lu, lt, out, ref, theta, X, levels, N, ns, ymin, ymax, delta,
+               thr, pref, K):
+    """Depth-first search for one sequence K with J(K, v_i) <= thr_i and G(K, v_i) <= 0 at
+    every point (all points in lockstep). Partial costs (the solver's left fold of
+    non-negative terms) are lower bounds of J, so a prefix is cut as soon as one point
+    exceeds its threshold or violates a constraint. Points are checked in a
+    move-to-front order; children in the order pref[k] first, then level order.
+    Returns (found, steps); K receives level indices of the sequence found.
+    """
+    P = X.shape[0]
+    L = levels.shape[0]
+    S = np.empty((N + 1, P, ns))
+    A = np.empty((N + 1, P))
+    R = np.empty(P)
+    perm = np.arange(P)
+    steps = 0
+    for i in range(P):
+        R[i] = ref(X[i], theta)
+        init(X[i], theta, S[0, i])
+        A[0, i] = ls(S[0, i], X[i], theta)
+        if not (A[0, i] <= thr[i]):
+            return False, steps
+    ch = np.full(N + 1, -1, dtype=np.int64)
+    k = 0
+    while k >= 0:
+        ch[k] += 1
+        if ch[k] >= L:
+            k -= 1
+            continue
+        # child order: the preferred level first, then the others in level order
+        c_ix = ch[k]
+        p = pref[k]
+        if c_ix == 0:
+            j = p
+        else:
+            j = c_ix - 1
+            if j >= p:
+                j += 1
+        u = levels[j]
+        last = k == N - 1
+        ok = True
+        for q in range(P):
+            i = perm[q]
+            s = S[k, i]
+            so = S[k + 1, i]
+            c = A[k, i] + lu(s, u, X[i], theta)
+            step(s, u, theta, so)
+            steps += 1
+            y = out(so, theta)
+            if not (y >= ymin and y <= ymax):
+                ok = False
+            elif last:
+                if delta < np.inf and not (abs(y - R[i]) <= delta):
+                    ok = False
+                else:
+                    c = c + lt(so, X[i], theta)
+            else:
+                c = c + ls(so, X[i], theta)
+            if ok and not (c <= thr[i]):
+                ok = False
+            if not ok:
+                for m in range(q, 0, -1):
+                    perm[m] = perm[m - 1]
+                perm[0] = i
+                break
+            A[k + 1, i] = c
+        if not ok:
+            continue
+        K[k] = j
+        if last:
+            return True, steps
+        k += 1
+        ch[k] = -1
+    return False, steps
+
+
+_SCREEN = None
+
+
+def _compiled_screen():
+    global _SCREEN
+    if _SCREEN is None:
+        import numba
+        from numba import types as nt
+
+        from .problem import (SIG_INIT, SIG_OUTPUT, SIG_REFERENCE, SIG_STAGE_INPUT, SIG_STAGE_STATE,
+                              SIG_STEP, SIG_TERMINAL)
+
+        fns = tuple(nt.FunctionType(sig) for sig in (SIG_INIT, SIG_STEP, SIG_STAGE_STATE, SIG_STAGE_INPUT,
+                                                     SIG_TERMINAL, SIG_OUTPUT, SIG_REFERENCE))
+        V, M, IV = nt.float64[::1], nt.float64[:, ::1], nt.int64[::1]
+        sig = nt.Tuple((nt.boolean, nt.int64))(*fns, V, M, IV, nt.int64, nt.int64, nt.float64, nt.float64,
+                                                nt.float64, V, IV, IV)
+        _SCREEN = numba.njit(sig, cache=True)(_screen_py)
+    return _SCREEN
+
+
+#: relative slack of the screening thresholds (keeps the screen on the safe side of rounding)
+SCREEN_SLACK = 1e-9
+
+
+def screen_tolerance(problem, X: np.ndarray, V: np.ndarray, tol: float,
+                     prefer: np.ndarray | None = None) -> tuple[bool, np.ndarray | None, int]:
+    """Is there one sequence K with J(K, v_i) - V*(v_i) <= tol and G(K, v_i) <= 0 at every point?
+
+    Exact (up to a relative slack of 1e-9 towards "yes"). "No" proves that
+    Procedure 2's K_0, whatever it is, fails step 7 (eps_0 > tol) or does not
+    exist, so the box must be split either way; Algorithm 1 can then skip
+    Procedure 2 for it. Returns (found, K level values or None, model steps).
+    """
+    X = np.ascontiguousarray(X, dtype=np.float64)
+    V = np.asarray(V, dtype=np.float64)
+    N = problem.horizon
+    levels = np.ascontiguousarray(problem.levels, dtype=np.int64)
+    thr = V + tol
+    thr = np.ascontiguousarray(thr + SCREEN_SLACK * np.abs(thr) + 1e-300)
+    pref = np.zeros(N, dtype=np.int64)
+    if prefer is not None and np.all(np.isin(prefer, levels)):
+        pref = np.searchsorted(levels, np.asarray(prefer, dtype=np.int64)).astype(np.int64)
+    K = np.zeros(N, dtype=np.int64)
+    found, steps = _compiled_screen()(*problem.kernels, np.ascontiguousarray(problem.theta, dtype=np.float64),
+                                      X, levels, N, problem.n_state, problem.y_min, problem.y_max,
+                                      float(problem.delta), thr, pref, K)
+    return bool(found), (levels[K].astype(np.int8) if found else None), int(steps)

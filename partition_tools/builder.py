@@ -48,8 +48,8 @@ from runtime.errors import ArtifactError
 from runtime.tree import (LEAF_ABOVE_TOLERANCE, LEAF_OK, TreeArtifact, atomic_savez, no_move_value,
                           problem_hash, read_npz, settings_hash)
 
-from .algorithm import (BoxState, Leaf, Settings, SplitNode, candidate_sequences, common_optimum,
-                        decide_points, decide_procedure2, needs_candidates)
+from .algorithm import (BoxState, Leaf, Settings, at_size_limit, candidate_sequences, common_optimum,
+                        decide_points, decide_procedure2, decide_screened_out, tolerance)
 from .errors import BuildError, ConfigError
 from .points import grid_points, grid_to_physical, point_keys, GRID_FULL
 
@@ -142,8 +142,11 @@ def _worker_problem(ref: tuple[str, dict]):
         from .problem import problem_from_config
         from .solver import warmup
 
+        from .algorithm import _compiled_screen
+
         p = problem_from_config(tables)
         warmup()
+        _compiled_screen()
         _WORKER_PROBLEMS[key] = p
     return p
 
@@ -161,25 +164,42 @@ def solve_task(ref: tuple[str, dict], X: np.ndarray, warm: np.ndarray | None):
 
 
 def box_task(ref: tuple[str, dict], items: list):
-    """Worker: Procedure 2 (and the lookahead candidate matrix) for a list of boxes.
+    """Worker: steps 6-7 work for a list of boxes whose points are all feasible.
 
-    items: (X, V, U, warm, want_candidates); returns per box
-    (K, feasible, J, nodes, cand, cand_J, cand_F).
+    items: (X, V, U, warm, tol, splittable, want_candidates). For a splittable box
+    the tolerance screen runs first; when it finds no sequence within ``tol``
+    Procedure 2 is skipped (``screened_out``). Returns per box
+    (screened_out, K, feasible, J, nodes, cand, cand_J, cand_F).
     """
+    from .algorithm import screen_tolerance
     from .solver import evaluate_sequences, procedure2
 
     p = _worker_problem(ref)
     out = []
-    for X, V, U, warm, want in items:
-        info: dict = {}
-        r = procedure2(p, X, V, U, warm=warm, info=info)
+    for X, V, U, warm, tol, splittable, want in items:
+        nodes = 0
+        K = J = None
+        feasible = None
+        screened_out = False
+        warms = [w for w in (warm,) if w is not None]
+        if splittable:
+            found, Ks, steps = screen_tolerance(p, X, V, tol, prefer=U[0])
+            nodes += steps
+            screened_out = not found
+            if found:
+                warms.insert(0, Ks)
+        if not screened_out:
+            info: dict = {}
+            r = procedure2(p, X, V, U, warm=np.array(warms, dtype=np.int8) if warms else None, info=info)
+            K, feasible, J = r.K, bool(r.feasible), r.J
+            nodes += int(info.get("nodes", 0))
         cand = cand_J = cand_F = None
-        if want and not (r.feasible and float(np.max(r.J - V)) <= 0.0):
-            feas = np.ones(len(V), dtype=bool)
-            cand = candidate_sequences(U, feas, p.levels.tolist(), [r.K if r.feasible else None])
+        if want and splittable and (screened_out or not feasible or float(np.max(J - V)) > tol):
+            cand = candidate_sequences(U, np.ones(len(V), dtype=bool), p.levels.tolist(),
+                                       [K if feasible else None])
             if cand.shape[0]:
                 cand_J, cand_F = evaluate_sequences(p, cand, X)
-        out.append((r.K, bool(r.feasible), r.J, int(info.get("nodes", 0)), cand, cand_J, cand_F))
+        out.append((screened_out, K, feasible, J, nodes, cand, cand_J, cand_F))
     return out
 
 
@@ -290,7 +310,8 @@ class Builder:
         self.waves = 0
         self.elapsed_before = 0.0
         self.stats = {"boxes_explored": 0, "points_solved": 0, "solver_nodes": 0,
-                      "procedure2_runs": 0, "procedure2_shortcuts": 0, "procedure2_nodes": 0,
+                      "procedure2_runs": 0, "procedure2_shortcuts": 0, "screened_out": 0,
+                      "procedure2_nodes": 0,
                       "time_points_s": 0.0, "time_procedure2_s": 0.0, "sessions": 0}
         root = self._new_node(np.zeros(n, np.int64), np.full(n, GRID_FULL, np.int64), 0,
                               np.full(N, self.no_move, np.int8))
@@ -391,7 +412,8 @@ class Builder:
                     warm = self.node_warm.a[b]
                     warm = warm if np.all(np.isin(warm, self.levels)) else None
                     p2_items.append((grid_to_physical(G, self.box_lo, self.box_hi), st.V, st.U, warm,
-                                     needs_candidates(st, s)))
+                                     tolerance(st.V, s), not at_size_limit(st, s),
+                                     s.split_rule != "longest"))
                     p2_owner.append(len(states))
             states.append((b, st, dec))
         if p2_items:
@@ -403,13 +425,17 @@ class Builder:
                 res.extend(f.result())
                 if bar is not None:
                     bar.set_postfix_str(self._postfix(f"procedure2 {len(res)}/{nb}"), refresh=True)
-            for pos, (K, feas, J, nodes, cand, cJ, cFe) in zip(p2_owner, res):
+            for pos, (screened_out, K, feas, J, nodes, cand, cJ, cFe) in zip(p2_owner, res):
                 b, st, _ = states[pos]
-                st.K, st.p2_feasible, st.J = K, feas, J
                 st.cand, st.cand_J, st.cand_F = cand, cJ, cFe
-                self.stats["procedure2_runs"] += 1
                 self.stats["procedure2_nodes"] += nodes
-                states[pos] = (b, st, decide_procedure2(st, s))
+                if screened_out:
+                    self.stats["screened_out"] += 1
+                    states[pos] = (b, st, decide_screened_out(st, s))
+                else:
+                    st.K, st.p2_feasible, st.J = K, feas, J
+                    self.stats["procedure2_runs"] += 1
+                    states[pos] = (b, st, decide_procedure2(st, s))
         self.stats["time_procedure2_s"] += time.perf_counter() - t0
         # ---- apply the decisions in box-id order
         for b, st, dec in states:

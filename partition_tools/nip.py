@@ -1,9 +1,11 @@
 """Exact global solver of the NIP P2 at a point (compiled, generic over problems).
 
 One compiled depth-first branch and bound over U^B = (U^A)^N serves every
-:class:`~partition_tools.problem.Problem`: the model and cost kernels are
-first-class numba function arguments with fixed signatures, so the solver is
-compiled once (explicit signature, ``cache=True``) and shared by all instances.
+:class:`~partition_tools.problem.Problem`: the model and cost kernels (numba
+functions with the fixed signatures of :mod:`partition_tools.problem`) reach
+the compiled code as first-class function values (passed as addresses), so the
+solver is compiled once (explicit signature, ``cache=True``, ``nogil=True``)
+and shared by all instances.
 
 Exactness and determinism
 -------------------------
@@ -23,9 +25,9 @@ Exactness and determinism
 The search: the incumbent is the best feasible of (warm start, warm start
 shifted by one step) when a warm start is given, else of the constant
 sequences. The children of a node are all evaluated (one model step each,
-skipped when already acc + l_u > incumbent), sorted by their partial cost
-(ties: level order) and visited in that order; a child whose partial cost
-exceeds the incumbent ends the node.
+skipped when already acc + l_u > incumbent) and visited in the order of
+``partial cost + 2 (remaining stages) l_s(child)`` (ties: level order); a
+child whose partial cost exceeds the incumbent is pruned.
 
 ``nodes`` counts model steps (node evaluations), incumbent rollouts included.
 """
@@ -199,13 +201,25 @@ def _lex_greater(a, b, n):
     return False
 
 
+#: Child order heuristic: partial cost + ORDER_LOOKAHEAD x (remaining stages) x l_s(child),
+#: i.e. "the child's tracking error persists". Only the visiting order (speed) depends on it.
+ORDER_LOOKAHEAD = 2.0
+
+
+@numba.njit(cache=True, inline="always")
+def _order_key(ls, theta, xt, c, s_child, remaining):
+    if c == _INF or remaining == 0:
+        return c
+    return c + ORDER_LOOKAHEAD * remaining * ls(s_child, xt, theta)
+
+
 @numba.njit(cache=True)
 def _bnb_point(init, step, ls, lu, lt, out, ref, theta, xt, levels, N, ymin, ymax, delta,
-               warm, S, CS, cc, order, pos, acc, seq, best_seq, cand, sb):
+               warm, S, CS, cc, key, order, pos, acc, seq, best_seq, cand, sb):
     """Branch and bound at one point. Returns (V*, feasible, nodes); best_seq holds U*.
 
     Work arrays (preallocated by the caller): S (N+1, ns), CS (N, L, ns),
-    cc (N, L), order (N, L) int, pos (N,) int, acc (N+1,), seq/best_seq/cand (N,) int,
+    cc (N, L), key (N, L), order (N, L) int, pos (N,) int, acc (N+1,), seq/best_seq/cand (N,) int,
     sb (ns,). warm (N,) level indices or warm[0] < 0 for none.
     """
     L = levels.shape[0]
@@ -246,9 +260,10 @@ def _bnb_point(init, step, ls, lu, lt, out, ref, theta, xt, levels, N, ymin, yma
         cc[0, j], n = _child(step, ls, lu, lt, out, theta, xt, S[0], levels[j], acc[0], N == 1,
                              ymin, ymax, delta, r, CS[0, j], best)
         nodes += n
+        key[0, j] = _order_key(ls, theta, xt, cc[0, j], CS[0, j], N - 1)
         # insertion sort (stable: ties keep level order)
         m = j
-        while m > 0 and cc[0, order[0, m - 1]] > cc[0, j]:
+        while m > 0 and key[0, order[0, m - 1]] > key[0, j]:
             order[0, m] = order[0, m - 1]
             m -= 1
         order[0, m] = j
@@ -261,7 +276,6 @@ def _bnb_point(init, step, ls, lu, lt, out, ref, theta, xt, levels, N, ymin, yma
         pos[k] += 1
         c = cc[k, j]
         if c == _INF or c > best:
-            pos[k] = L  # sorted: every later child is worse (or cut)
             continue
         seq[k] = j
         if c == best and have and _lex_greater(seq, best_seq, k + 1):
@@ -283,8 +297,9 @@ def _bnb_point(init, step, ls, lu, lt, out, ref, theta, xt, levels, N, ymin, yma
             cc[kk, jj], n = _child(step, ls, lu, lt, out, theta, xt, S[kk], levels[jj], c, last,
                                    ymin, ymax, delta, r, CS[kk, jj], best)
             nodes += n
+            key[kk, jj] = _order_key(ls, theta, xt, cc[kk, jj], CS[kk, jj], N - 1 - kk)
             m = jj
-            while m > 0 and cc[kk, order[kk, m - 1]] > cc[kk, jj]:
+            while m > 0 and key[kk, order[kk, m - 1]] > key[kk, jj]:
                 order[kk, m] = order[kk, m - 1]
                 m -= 1
             order[kk, m] = jj
@@ -300,6 +315,7 @@ def _solve_batch_py(fa, theta, X, levels, N, ns, ymin, ymax, delta, warm, V, U, 
     S = np.empty((N + 1, ns))
     CS = np.empty((N, L, ns))
     cc = np.empty((N, L))
+    key = np.empty((N, L))
     order = np.empty((N, L), dtype=np.int64)
     pos = np.empty(N, dtype=np.int64)
     acc = np.empty(N + 1)
@@ -309,7 +325,7 @@ def _solve_batch_py(fa, theta, X, levels, N, ns, ymin, ymax, delta, warm, V, U, 
     sb = np.empty(ns)
     for p in range(P):
         v, f, n = _bnb_point(init, step, ls, lu, lt, out, ref, theta, X[p], levels, N, ymin, ymax,
-                             delta, warm[p], S, CS, cc, order, pos, acc, seq, best_seq, cand, sb)
+                             delta, warm[p], S, CS, cc, key, order, pos, acc, seq, best_seq, cand, sb)
         V[p] = v
         feas[p] = f
         nodes[p] = n
@@ -408,7 +424,8 @@ class PointSolutions(NamedTuple):
     """Solutions of P2 at P points.
 
     V: (P,) float64 optimal cost V*, +inf where infeasible.
-    U: (P, N) int8 optimal input sequence (level *values*, e.g. 1/2/3), 0 where infeasible.
+    U: (P, N) int8 optimal input sequence (level *values*, e.g. 1/2/3); rows of
+       ``problem.no_move`` (0 for the clutch) where infeasible.
     feasible: (P,) bool.
     nodes: (P,) int64 model steps spent (incumbent rollouts included).
     """
@@ -442,7 +459,7 @@ def _sequences(problem: Problem, K, name: str) -> np.ndarray:
 
 def _to_values(problem: Problem, U_idx: np.ndarray, feasible: np.ndarray) -> np.ndarray:
     U = problem.levels[np.clip(U_idx, 0, None)].astype(np.int8)
-    U[~feasible] = 0
+    U[~feasible] = problem.no_move
     return U
 
 
@@ -511,7 +528,7 @@ def solve_points(problem: Problem, X, warm=None, *, threads: int | None = 1) -> 
     X : (P, n) float array of parameter vectors x~ (a single (n,) point is accepted).
     warm : None, or (P, N) int array of warm-start sequences (level values, e.g. a
         neighbour's optimal sequence); rows that are not entirely levels (e.g.
-        the all-0 rows of infeasible points) mean "no warm start". A single (N,)
+        the ``no_move`` rows of infeasible points) mean "no warm start". A single (N,)
         row is broadcast to every point. The warm start only changes ``nodes``
         and the run time, never the result.
     threads : points are split over this many threads (the compiled code
@@ -520,7 +537,7 @@ def solve_points(problem: Problem, X, warm=None, *, threads: int | None = 1) -> 
     Returns
     -------
     PointSolutions(V (P,), U (P, N) int8, feasible (P,) bool, nodes (P,) int64).
-    Infeasible points: V = +inf, feasible False, U row all 0.
+    Infeasible points: V = +inf, feasible False, U row all ``problem.no_move``.
     """
     X = _points(problem, X)
     return _run_points(problem, "solve", X, _warm_indices(problem, warm, X.shape[0]), threads)

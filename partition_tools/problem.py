@@ -165,6 +165,15 @@ class Problem:
         return int(self.levels.shape[0])
 
     @property
+    def no_move(self) -> int:
+        """The int8 filler of "no sequence" rows (infeasible points): 0 unless 0 is
+        a level, else the smallest free int8 (``runtime.tree.no_move_value``)."""
+        used = set(self.levels.tolist())
+        if 0 not in used:
+            return 0
+        return next(v for v in range(-128, 128) if v not in used)
+
+    @property
     def n_sequences(self) -> int:
         """L^N, the size of U^B."""
         return self.n_levels ** self.horizon

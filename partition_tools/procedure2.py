@@ -241,7 +241,7 @@ class _P2Fields(NamedTuple):
 class Procedure2Result(_P2Fields):
     """``(K, feasible, J)`` of Procedure 2, unpackable as a 3-tuple.
 
-    K: (N,) int8 level values of K_0 (all 0 when infeasible); feasible: bool;
+    K: (N,) int8 level values of K_0 (all ``problem.no_move`` when infeasible); feasible: bool;
     J: (P,) float64, J(K_0, v_i) (+inf when infeasible).
     Extra attributes: ``status`` (``"optimal"``, ``"infeasible"``, ``"gap_limit"``),
     ``gap`` (sum_i J_i - sum_i V_i, the value of (13); inf when infeasible),
@@ -295,7 +295,7 @@ def procedure2(problem: Problem, X, V, U=None, warm=None, *, gap_limit: float | 
         values are lowered by 1e-12 relative internally for rounding safety).
     U : optional (P, N) point optima (level values) from ``solve_points``;
         they are the incumbents and enable the fast path. Rows that are not all
-        levels are skipped. Strongly recommended.
+        levels (``no_move``) are skipped. Strongly recommended.
     warm : optional (N,) or (S, N) further candidates (e.g. the parent box's K_0).
     gap_limit : optional float. If every sequence provably has a value of (13)
         above ``gap_limit`` while some candidate is feasible at all points, the
@@ -310,7 +310,8 @@ def procedure2(problem: Problem, X, V, U=None, warm=None, *, gap_limit: float | 
     -------
     :class:`Procedure2Result` ``(K (N,) int8, feasible bool, J (P,) float64)``
     plus ``.status``, ``.gap``, ``.nodes``. Infeasible (no sequence feasible at
-    every point, or some V_i = +inf): K all 0, J all +inf, status "infeasible".
+    every point, or some V_i = +inf): K all ``problem.no_move`` (0 for the
+    clutch), J all +inf, status "infeasible".
     Otherwise J_i = J(K_0, v_i), bit-identical to ``evaluate_sequence``.
     """
     X = _points(problem, X)
@@ -329,7 +330,8 @@ def procedure2(problem: Problem, X, V, U=None, warm=None, *, gap_limit: float | 
         return Procedure2Result(K, feasible, J, status, float(gap), int(nodes))
 
     def infeasible(nodes=0):
-        return result(np.zeros(N, dtype=np.int8), False, np.full(P, np.inf), STATUS_INFEASIBLE,
+        return result(np.full(N, problem.no_move, dtype=np.int8), False, np.full(P, np.inf),
+                      STATUS_INFEASIBLE,
                       math.inf, nodes)
 
     if P == 0 or np.any(np.isinf(V)):

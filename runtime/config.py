@@ -330,8 +330,8 @@ class EstimatorSettings:
 
     model: str = "pressure"
     position_noise: float = 5.0e-6
-    disturbance_noise: float = 400.0
-    friction_smoothing: float = 0.02
+    disturbance_noise: float = 100.0
+    friction_smoothing: float = 0.03
     initial_velocity_std: float = 0.05
     initial_disturbance_std: float = 50.0
 

@@ -25,6 +25,9 @@ discretised exactly for Ts (matrix exponential with a first-order hold of the
 input between the two samples, Van Loan for the process noise); the per-cycle
 work is a few dozen float operations in plain Python (no numpy in the loop).
 
+End stops (``[plant] y_stop_min/max``): a velocity pointing into a stop the
+measured position rests on is set to zero.
+
 Safe reset: :meth:`VelocityEstimator.invalidate` (called on a sensor timeout)
 drops the state; the next :meth:`update` re-initialises from the measured
 position with v = 0 and a large covariance. An innovation larger than
@@ -43,7 +46,8 @@ __all__ = ["VelocityEstimator", "expm", "discretize"]
 
 # ClutchParams defaults (used when [plant] lacks a key; the emulator uses the same values)
 _PLANT_DEFAULTS = {"M": 10.0, "A_A": 0.0123, "A_B": 0.0115, "P_0": 1.013e5, "K_l": 4000.0,
-                   "L_l": 500.0, "M_l": 20000.0, "D_v": 2000.0, "F_C": 200.0}
+                   "L_l": 500.0, "M_l": 20000.0, "D_v": 2000.0, "F_C": 200.0,
+                   "y_stop_min": 0.0, "y_stop_max": 0.030}
 
 
 def expm(a: np.ndarray) -> np.ndarray:
@@ -118,20 +122,26 @@ class VelocityEstimator:
         self._ml = pv["M_l"]
         self._fc = pv["F_C"]
         self._vs = settings.friction_smoothing
+        self._y_lo = pv["y_stop_min"]
+        self._y_hi = pv["y_stop_max"]
+        self._stop_tol = 3.0 * settings.position_noise
         c = pv["D_v"] / pv["M"] if self.model == "pressure" else 0.0
         q = settings.disturbance_noise ** 2
         phi, g0, g1, qd = discretize(c, self.ts, q)
         self._f01, self._f02 = float(phi[0, 1]), float(phi[0, 2])
         self._f11, self._f12 = float(phi[1, 1]), float(phi[1, 2])
-        self._g0 = (float(g0[0]), float(g0[1]))
-        self._g1 = (float(g1[0]), float(g1[1]))
-        self._q = tuple(tuple(float(v) for v in row) for row in qd)
+        self._g00, self._g01 = float(g0[0]), float(g0[1])
+        self._g10, self._g11 = float(g1[0]), float(g1[1])
+        self._q6 = (float(qd[0, 0]), float(qd[0, 1]), float(qd[0, 2]), float(qd[1, 1]),
+                    float(qd[1, 2]), float(qd[2, 2]))
+        self._pressure = self.model == "pressure"
+        self._inv_m = 1.0 / self._m
         self._r = settings.position_noise ** 2
         self.reset_innovation = max(200.0 * settings.position_noise, 2e-3)
         self.valid = False
         self.resets = 0
-        self._x = [0.0, 0.0, 0.0]
-        self._p = [[0.0] * 3 for _ in range(3)]
+        self._x = (0.0, 0.0, 0.0)
+        self._p = (0.0,) * 6
         self._a_prev = 0.0
         self._fnet_prev = 0.0
         #: innovation of the last update [m]
@@ -162,9 +172,9 @@ class VelocityEstimator:
 
     def _init(self, y: float, fnet: float) -> None:
         s = self.settings
-        self._x = [y, 0.0, 0.0]
-        self._p = [[self._r, 0.0, 0.0], [0.0, s.initial_velocity_std ** 2, 0.0],
-                   [0.0, 0.0, s.initial_disturbance_std ** 2]]
+        self._x = (y, 0.0, 0.0)
+        # covariance as its 6 unique entries (p00, p01, p02, p11, p12, p22)
+        self._p = (self._r, 0.0, 0.0, s.initial_velocity_std ** 2, 0.0, s.initial_disturbance_std ** 2)
         self._fnet_prev = fnet
         self.valid = True
         self.innovation = 0.0
@@ -184,55 +194,69 @@ class VelocityEstimator:
         ``p_a``/``p_b``: measured chamber pressures [Pa] of the same sample
         (ignored by the kinematic model). Returns the velocity estimate [m/s].
         """
-        pressure = self.model == "pressure"
-        fnet = self._net_force(y, p_a, p_b) if pressure else 0.0
+        pressure = self._pressure
+        if pressure:
+            fnet = (self._aa * (p_a - self._p0) - self._ab * (p_b - self._p0)
+                    - (self._kl * (1.0 - math.exp(-self._ll * y)) - self._ml * y))
+        else:
+            fnet = 0.0
         if not self.valid:
             self._init(y, fnet)
             return 0.0
         x0, x1, x2 = self._x
-        p = self._p
+        p00, p01, p02, p11, p12, p22 = self._p
         f01, f02, f11, f12 = self._f01, self._f02, self._f11, self._f12
-        q = self._q
-        for i in range(max(1, steps)):
-            if pressure:
-                fprev = self._fnet_prev if i == 0 else fnet
-                a0 = (fprev - self._friction(x1, fprev)) / self._m
-                a1 = (fnet - self._friction(x1, fnet)) / self._m
-                da = a1 - a0
-                x0, x1 = (x0 + f01 * x1 + f02 * x2 + self._g0[0] * a0 + self._g1[0] * da,
-                          f11 * x1 + f12 * x2 + self._g0[1] * a0 + self._g1[1] * da)
-            else:
+        q00, q01, q02, q11, q12, q22 = self._q6
+        y_lo, y_hi, tol = self._y_lo, self._y_hi, self._stop_tol
+        for i in range(steps if steps > 1 else 1):
+            if not pressure:
                 x0, x1 = x0 + f01 * x1 + f02 * x2, f11 * x1 + f12 * x2
-            # P = F P F' + Q with F = [[1, f01, f02], [0, f11, f12], [0, 0, 1]]
-            a00 = p[0][0] + f01 * p[1][0] + f02 * p[2][0]
-            a01 = p[0][1] + f01 * p[1][1] + f02 * p[2][1]
-            a02 = p[0][2] + f01 * p[1][2] + f02 * p[2][2]
-            a11 = f11 * p[1][1] + f12 * p[2][1]
-            a12 = f11 * p[1][2] + f12 * p[2][2]
-            a22 = p[2][2]
-            n00 = a00 + f01 * a01 + f02 * a02 + q[0][0]
-            n01 = f11 * a01 + f12 * a02 + q[0][1]
-            n02 = a02 + q[0][2]
-            n11 = f11 * a11 + f12 * a12 + q[1][1]
-            n12 = a12 + q[1][2]
-            n22 = a22 + q[2][2]
-            p = [[n00, n01, n02], [n01, n11, n12], [n02, n12, n22]]
+            elif (x0 >= y_hi - tol and fnet >= 0.0 and x1 >= 0.0) or \
+                    (x0 <= y_lo + tol and fnet <= 0.0 and x1 <= 0.0):
+                x1 = 0.0  # held at an end stop (the force pushes into it): no motion
+            else:
+                fprev = self._fnet_prev if i == 0 else fnet
+                inv_m = self._inv_m
+                a0 = (fprev - self._friction(x1, fprev)) * inv_m
+                da = (fnet - self._friction(x1, fnet)) * inv_m - a0
+                x0, x1 = (x0 + f01 * x1 + f02 * x2 + self._g00 * a0 + self._g10 * da,
+                          f11 * x1 + f12 * x2 + self._g01 * a0 + self._g11 * da)
+                if x0 > y_hi:  # the stops bound the stroke (as in the plant)
+                    x0, x1 = y_hi, min(x1, 0.0)
+                elif x0 < y_lo:
+                    x0, x1 = y_lo, max(x1, 0.0)
+            # P = F P F' + Q with F = [[1, f01, f02], [0, f11, f12], [0, 0, 1]] (symmetric, 6 entries)
+            a01 = p01 + f01 * p11 + f02 * p12
+            a02 = p02 + f01 * p12 + f02 * p22
+            a11 = f11 * p11 + f12 * p12
+            a12 = f11 * p12 + f12 * p22
+            p00, p01, p02, p11, p12, p22 = (
+                p00 + f01 * p01 + f02 * p02 + f01 * a01 + f02 * a02 + q00,
+                f11 * a01 + f12 * a02 + q01,
+                a02 + q02,
+                f11 * a11 + f12 * a12 + q11,
+                a12 + q12,
+                p22 + q22)
         self._fnet_prev = fnet
         innov = y - x0
-        if abs(innov) > self.reset_innovation:
+        if innov > self.reset_innovation or innov < -self.reset_innovation:
             self.resets += 1
             self._init(y, fnet)
             return 0.0
-        s = p[0][0] + self._r
-        k0, k1, k2 = p[0][0] / s, p[1][0] / s, p[2][0] / s
+        s = 1.0 / (p00 + self._r)
+        k0, k1, k2 = p00 * s, p01 * s, p02 * s
         x0 += k0 * innov
         x1 += k1 * innov
         x2 += k2 * innov
-        r0 = p[0]
-        self._p = [[r0[0] - k0 * r0[0], r0[1] - k0 * r0[1], r0[2] - k0 * r0[2]],
-                   [p[1][0] - k1 * r0[0], p[1][1] - k1 * r0[1], p[1][2] - k1 * r0[2]],
-                   [p[2][0] - k2 * r0[0], p[2][1] - k2 * r0[1], p[2][2] - k2 * r0[2]]]
-        self._x = [x0, x1, x2]
+        # mechanical end stops: the piston cannot move into a stop it rests on
+        if x1 > 0.0 and y >= y_hi - tol:
+            x1 = 0.0
+        elif x1 < 0.0 and y <= y_lo + tol:
+            x1 = 0.0
+        # P = (I - K H) P, H = [1, 0, 0]
+        self._p = (p00 - k0 * p00, p01 - k0 * p01, p02 - k0 * p02,
+                   p11 - k1 * p01, p12 - k1 * p02, p22 - k2 * p02)
+        self._x = (x0, x1, x2)
         self.innovation = innov
         return x1
 

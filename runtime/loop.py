@@ -22,9 +22,11 @@ Each cycle:
 3. checks the watchdogs; builds x~ = [e, v, p_A, r] (velocity from the Kalman
    filter, e saturated to +-e_sat); asks the controller; applies the
    out-of-domain / infeasible actions (compute time = this step);
-4. sends ``ValveCommand`` (retried with back-off on ``CanError``), then both
-   ``ControllerStatus`` pages; reaction latency = time the valve frame was
-   sent minus the trigger frame's receive timestamp;
+4. sends ``ValveCommand`` (frames pre-encoded by the codec for every valve
+   state and AliveCounter, so no encoding on the critical path; retried with
+   back-off on ``CanError``), then both ``ControllerStatus`` pages; reaction
+   latency = time the valve frame was sent minus the trigger frame's receive
+   timestamp;
 5. after the sends: bus log, cycle record, statistics, GC slack work.
 
 Two ways to drive it: :meth:`ControlLoop.run` (blocking, real time, until
@@ -136,6 +138,18 @@ class ControlLoop:
         self.sync_wait = cfg.loop.sync_wait
         self.reaction_deadline = cfg.loop.reaction_deadline
         self.status_enabled = cfg.loop.status
+
+        # ValveCommand frames pre-encoded by the codec for every (state, AliveCounter) pair:
+        # the latency-critical send then needs no encoding (the loop owns this counter)
+        from .config import valve_levels
+
+        self._valve_frames: dict[tuple[int, int], bytes] = {}
+        for u in sorted(set(valve_levels().values())):
+            for ctr in range(16):
+                m = self.encoder.encode(VALVE, {"ValveState": u}, counter=ctr)
+                self._valve_frames[(u, ctr)] = bytes(m.data)
+                self._valve_id, self._valve_dlc = m.arbitration_id, m.dlc
+        self._valve_ctr = 0
 
         self.store = FrameStore()
         self.estimator = VelocityEstimator(cfg.estimator, problem)
@@ -272,6 +286,16 @@ class ControlLoop:
         self.counters.send_failures += 1
         return None
 
+    def _valve_message(self, u: int) -> can.Message:
+        """The next ValveCommand frame (pre-encoded by the codec, AliveCounter advanced)."""
+        data = self._valve_frames.get((u, self._valve_ctr))
+        if data is None:  # pragma: no cover - u comes from the levels / configured actions
+            log.error("ValveCommand %r is not a valve state; sending the failsafe state", u)
+            data = self._valve_frames[(self.failsafe_valve, self._valve_ctr)]
+        self._valve_ctr = (self._valve_ctr + 1) & 0x0F
+        return can.Message(arbitration_id=self._valve_id, is_extended_id=False, dlc=self._valve_dlc,
+                           data=data, check=False)
+
     def _send_status(self, mode: int, faults: int, leaf: int, compute: float, final: bool = False) -> None:
         if not self.status_enabled:
             return
@@ -389,11 +413,7 @@ class ControlLoop:
         compute = perf() - t_start
 
         # --- send: the valve command first
-        try:
-            valve_msg = self.encoder.encode(VALVE, {"ValveState": int(u)})
-        except Exception as exc:  # pragma: no cover - u comes from the levels
-            log.error("ValveCommand %r not encoded: %s", u, exc)
-            valve_msg = self.encoder.encode(VALVE, {"ValveState": int(self.failsafe_valve)})
+        valve_msg = self._valve_message(int(u))
         sent = self._send(valve_msg, critical=True)
         latency = (sent - self._pos_stamp) if (triggered and sent is not None) else _NAN
         miss = 0
@@ -563,7 +583,7 @@ class ControlLoop:
         self.closed = True
         try:
             try:
-                msg = self.encoder.encode(VALVE, {"ValveState": int(self.failsafe_valve)})
+                msg = self._valve_message(int(self.failsafe_valve))
                 sent = self._send(msg, critical=True)
                 if sent is not None:
                     msg.timestamp = sent

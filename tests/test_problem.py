@@ -263,3 +263,11 @@ def test_level_index_and_random_points(clutch):
     assert X.shape == (500, 4)
     assert np.all(X >= clutch.box_lo) and np.all(X <= clutch.box_hi)
     np.testing.assert_array_equal(X, clutch.random_points(500, 3))
+
+
+def test_no_move_filler_matches_the_artifact_convention(clutch):
+    from runtime.tree import no_move_value
+
+    d = double_integrator_problem()
+    assert clutch.no_move == no_move_value(clutch.levels) == 0
+    assert d.no_move == no_move_value(d.levels) == -128

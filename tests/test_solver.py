@@ -120,6 +120,7 @@ def test_exact_ties_go_to_the_lexicographically_smallest_sequence():
     brute = enumerate_all(d, X)
     assert_same_solutions(bnb, brute)
     assert np.all(bnb.V[bnb.feasible] == 0.0)
+    assert d.no_move == -128 and np.all(bnb.U[~bnb.feasible] == -128)
     # at the origin the smallest sequence, all -1, is feasible
     assert bnb.U[0].tolist() == [-1] * 7
     # clutch box vertices and facet centres (Procedure 1 points of X): at p_A = P_0
@@ -214,7 +215,7 @@ def check_procedure2(problem, X, expect_some_infeasible=False):
     for r in results:
         if K_bf is None:
             assert not r.feasible and r.status == "infeasible"
-            assert np.all(np.isinf(r.J)) and r.K.tolist() == [0] * problem.horizon
+            assert np.all(np.isinf(r.J)) and r.K.tolist() == [problem.no_move] * problem.horizon
         else:
             assert r.feasible and r.status == "optimal"
             assert r.K.tolist() == K_bf.tolist()

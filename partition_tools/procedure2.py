@@ -11,7 +11,9 @@ branch and bound over U^B that simulates all P points in lockstep down one tree:
 * incumbent: the best (all-points-feasible) of the candidate sequences (the
   point optima U*(v_i), the constant sequences, optional warm starts);
 * points are evaluated in a move-to-front order (the point that last cut or
-  pruned a child is tried first), so most pruned children cost one step.
+  pruned a child is tried first), so most pruned children cost one step;
+* children are visited in the order of sum_i max(A_i + 2 (remaining stages)
+  l_s,i(child), V*_i) (speed only).
 
 The objective is ``F(K) = sum_i J(K, v_i)`` (left fold over i = 0..P-1); the
 value of (13) is ``F - sum_i V*_i``. Exact float ties of F are broken towards
@@ -47,6 +49,10 @@ _INF = math.inf
 #: terms in another order differs from the fold by < P * 2^-53 relative).
 _MARGIN = 1e-10
 
+#: Child order heuristic (speed only), as ``nip.ORDER_LOOKAHEAD``: children are
+#: visited by sum_i max(A_i + 2 (remaining stages) l_s,i, V*_i).
+P2_ORDER_LOOKAHEAD = 2.0
+
 STATUS_OPTIMAL = "optimal"
 STATUS_INFEASIBLE = "infeasible"
 STATUS_GAP_LIMIT = "gap_limit"
@@ -55,7 +61,7 @@ _STATUS = (STATUS_OPTIMAL, STATUS_INFEASIBLE, STATUS_GAP_LIMIT)
 
 @numba.njit(cache=True, inline="always")
 def _eval_child(step, ls, lu, lt, out, theta, X, Vs, sum_vs, perm, S_k, A_k, u, last,
-                ymin, ymax, delta, R, CS_kj, CA_kj, best):
+                ymin, ymax, delta, R, CS_kj, CA_kj, best, remaining):
     """Child for input u at all points. Returns (bound, steps); bound inf: cut or pruned.
 
     Internal nodes: bound = fold_i max(A_i', Vs_i); leaves: F = fold_i J_i (index
@@ -79,12 +85,17 @@ def _eval_child(step, ls, lu, lt, out, theta, X, Vs, sum_vs, perm, S_k, A_k, u, 
             for m in range(q, 0, -1):  # move to front
                 perm[m] = perm[m - 1]
             perm[0] = i
-            return _INF, q + 1
+            return _INF, q + 1, _INF
     b = 0.0
+    key = 0.0
     for i in range(P):
         c = CA_kj[i]
         b = b + (c if last else max(c, Vs[i]))
-    return b, P
+        if P2_ORDER_LOOKAHEAD > 0.0 and not last:
+            key = key + max(c + P2_ORDER_LOOKAHEAD * remaining * ls(CS_kj[i], X[i], theta), Vs[i])
+    if P2_ORDER_LOOKAHEAD > 0.0 and not last:
+        return b, P, key
+    return b, P, b
 
 
 def _p2_core_py(fa, theta, X, levels, N, ns, ymin, ymax, delta, Vs, cands, limit, K):
@@ -155,6 +166,7 @@ def _p2_core_py(fa, theta, X, levels, N, ns, ymin, ymax, delta, Vs, cands, limit
     CS = np.empty((N, L, P, ns))
     CA = np.empty((N, L, P))
     cc = np.empty((N, L))
+    key = np.empty((N, L))
     order = np.empty((N, L), dtype=np.int64)
     pos = np.empty(N, dtype=np.int64)
     seq = np.zeros(N, dtype=np.int64)
@@ -166,13 +178,14 @@ def _p2_core_py(fa, theta, X, levels, N, ns, ymin, ymax, delta, Vs, cands, limit
         # expand the node at depth kk (states S[kk], partial costs A[kk])
         last = kk == N - 1
         for jj in range(L):
-            b, n = _eval_child(step, ls, lu, lt, out, theta, X, Vs, sum_vs, perm, S[kk], A[kk],
-                               levels[jj], last, ymin, ymax, delta, R, CS[kk, jj], CA[kk, jj],
-                               best)
+            b, n, kb = _eval_child(step, ls, lu, lt, out, theta, X, Vs, sum_vs, perm, S[kk],
+                                   A[kk], levels[jj], last, ymin, ymax, delta, R, CS[kk, jj],
+                                   CA[kk, jj], best, N - 1 - kk)
             nodes += n
             cc[kk, jj] = b
+            key[kk, jj] = kb
             m = jj
-            while m > 0 and cc[kk, order[kk, m - 1]] > b:
+            while m > 0 and key[kk, order[kk, m - 1]] > kb:
                 order[kk, m] = order[kk, m - 1]
                 m -= 1
             order[kk, m] = jj
@@ -187,7 +200,6 @@ def _p2_core_py(fa, theta, X, levels, N, ns, ymin, ymax, delta, Vs, cands, limit
             pos[k] += 1
             c = cc[k, j]
             if c == _INF or c > best:
-                pos[k] = L
                 continue
             seq[k] = j
             if c == best and have and _lex_greater(seq, best_seq, k + 1):

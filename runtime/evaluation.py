@@ -1,0 +1,277 @@
+"""Evaluation of a closed-loop run, from its recorded data only.
+
+Everything here is computed from the per-cycle record (``cycles.csv``,
+:func:`runtime.cyclelog.load_cycle_record`) and the plant's ground-truth
+recording (``truth.csv``, :func:`runtime.metrics.load_truth`: the full
+5th-order model at its record rate, columns ``t, y, v, p_A, p_B, z, u_cmd,
+u_applied, w_v``), so anyone can recompute the numbers of a
+``qempc-runtime compare`` run from its directory. numpy only (runtime rule):
+the valve-flow formula (22)-(24) is *passed in* (``flow(p_A, u) -> kg/s``, the
+plant emulator's ``valve_flow`` in the comparison harness), like
+:func:`runtime.plots.plot_figure2` does.
+
+Definitions
+-----------
+Closed-loop cost (``closed_loop_cost``): the stage cost (28) summed along the
+run, evaluated on what the plant did rather than on a prediction::
+
+    J_cl = sum_k [ Q ((y_k - r_k) / r_k)^2 + R (w_v(p_A,k, u_k) / w_span)^2 ]
+
+over every cycle k of the record with finite ``y_k``, ``p_A,k`` and
+``r_k > 0``, where ``y_k`` is the measured position of the full-model plant
+received in cycle k (column ``y``), ``p_A,k`` the measured chamber-A pressure
+of the same sample (column ``p_A``), ``r_k`` the reference of the cycle
+(column ``r``), ``u_k`` the valve command sent in cycle k (column ``u``: the
+state the plant applies over the following sample, after its switching
+delay; failsafe/HOLD commands included; a value other than VENT/FILL has
+w_v = 0), ``w_v`` the valve flow (22)-(24) and ``w_span = w_max - w_min =
+rho_0 (C_v,in + C_v,out) P_S``. Q and R are the problem's weights. There is no
+terminal term. ``closed_loop_cost_per_sample`` is J_cl divided by the number of
+cycles summed.
+
+Air consumption (``air_supply_kg``): mass through the supply valve, the
+integral of the truth's ``w_v`` over the truth intervals whose
+``u_applied`` is FILL, rectangle rule with the value at the start of each
+interval (``sum w_v[i] (t[i+1] - t[i])``). ``air_exhaust_kg`` likewise for
+VENT (positive number).
+
+Reference moves (``steps``): from the recorded reference. A move is a maximal
+run of cycles in which r changed by more than ``r_tol`` from the previous
+cycle (runs separated by at most ``merge_gap`` unchanged cycles are merged;
+a single changed cycle is a ``step``, a longer run a ``ramp``). Its window
+runs from the move's start to the next move's start (or the end of the run).
+Per move, with ``s = sign(r_to - r_from)`` and the truth position (full model;
+the measured one without truth) in the part of the window after the move
+ended: ``overshoot_m = max(0, max s (y - r_to))`` and ``overshoot_pct`` the
+same in percent of |r_to - r_from|; ``settling_time_s``: time from the move's
+*start* until y enters and then stays in the band ``|y - r_to| <=
+max(settle_rel |r_to - r_from|, settle_abs)`` up to the end of the window
+(``None``: not settled within the window).
+
+First-move difference (:func:`first_move_difference`): over the cycles in
+which the controller ran normally (mode RUN), the fraction whose recorded
+command differs from the exact optimum's first move u*_0(x~_k) at the *same*
+recorded state x~_k = [e, v, p_A, r] (the caller supplies u*_0; cycles where
+P2 is infeasible at x~_k are excluded and counted).
+"""
+from __future__ import annotations
+
+import math
+from typing import Any, Callable, Mapping, Optional, Sequence
+
+import numpy as np
+
+from .metrics import MODE_RUN, compute_metrics, percentiles
+
+__all__ = ["closed_loop_cost", "air_consumption", "reference_moves", "step_metrics",
+           "first_move_difference", "evaluate_run", "gap", "w_span", "VENT", "HOLD", "FILL"]
+
+VENT, HOLD, FILL = 1, 2, 3
+
+#: Settling band: max(SETTLE_REL * |step|, SETTLE_ABS).
+SETTLE_REL = 0.05
+SETTLE_ABS = 2.0e-4
+
+
+def w_span(plant: Mapping[str, Any]) -> float:
+    """Flow normalisation of (28), rho_0 (C_v,in + C_v,out) P_S [kg/s], from a ``[plant]`` table."""
+    try:
+        return float(plant["rho_0"]) * (float(plant["C_v_in"]) + float(plant["C_v_out"])) * float(plant["P_S"])
+    except KeyError as exc:
+        raise KeyError(f"[plant] {exc.args[0]}: needed for the flow normalisation w_span of (28)") from None
+
+
+def _col(rec: Mapping[str, np.ndarray], name: str) -> np.ndarray:
+    return np.asarray(rec[name], dtype=float)
+
+
+def closed_loop_cost(cycles: Mapping[str, np.ndarray], flow: Callable[[float, int], float], *,
+                     wspan: float, Q: float = 1.0, R: float = 0.1) -> tuple[float, np.ndarray]:
+    """J_cl of the module doc and the per-cycle stage costs (NaN for cycles not summed)."""
+    y, r, p_a, u = _col(cycles, "y"), _col(cycles, "r"), _col(cycles, "p_A"), _col(cycles, "u")
+    stage = np.full(y.shape, np.nan)
+    ok = np.isfinite(y) & np.isfinite(r) & (r > 0) & np.isfinite(p_a)
+    for k in np.flatnonzero(ok):
+        uk = int(u[k]) if np.isfinite(u[k]) else 0
+        w = float(flow(float(p_a[k]), uk)) if uk in (VENT, FILL) else 0.0
+        e = (y[k] - r[k]) / r[k]
+        wn = w / wspan
+        stage[k] = Q * e * e + R * wn * wn
+    return float(np.nansum(stage)), stage
+
+
+def air_consumption(truth: Optional[Mapping[str, np.ndarray]]) -> dict[str, Optional[float]]:
+    """``{air_supply_kg, air_exhaust_kg}`` from the truth recording (None without truth)."""
+    if truth is None or len(truth.get("t", ())) < 2 or "w_v" not in truth:
+        return {"air_supply_kg": None, "air_exhaust_kg": None}
+    t, w, ua = _col(truth, "t"), _col(truth, "w_v"), _col(truth, "u_applied")
+    dt = np.diff(t)
+    w0, u0 = w[:-1], ua[:-1]
+    fill = u0 == FILL
+    vent = u0 == VENT
+    return {"air_supply_kg": float(np.sum(w0[fill] * dt[fill])),
+            "air_exhaust_kg": float(-np.sum(w0[vent] * dt[vent]))}
+
+
+def reference_moves(r: np.ndarray, *, r_tol: float = 1e-7, merge_gap: int = 2) -> list[tuple[int, int]]:
+    """(first, last) cycle indices of every reference move (see the module doc)."""
+    r = np.asarray(r, dtype=float)
+    if r.size < 2:
+        return []
+    changed = np.zeros(r.shape, dtype=bool)
+    d = np.abs(np.diff(r))
+    changed[1:] = np.isfinite(d) & (d > r_tol)
+    idx = np.flatnonzero(changed)
+    moves: list[list[int]] = []
+    for i in idx:
+        if moves and i - moves[-1][1] <= merge_gap + 1:
+            moves[-1][1] = int(i)
+        else:
+            moves.append([int(i), int(i)])
+    return [(a, b) for a, b in moves]
+
+
+def step_metrics(cycles: Mapping[str, np.ndarray], truth: Optional[Mapping[str, np.ndarray]] = None, *,
+                 settle_rel: float = SETTLE_REL, settle_abs: float = SETTLE_ABS) -> list[dict[str, Any]]:
+    """Overshoot and settling time of every reference move (see the module doc)."""
+    t, r = _col(cycles, "t"), _col(cycles, "r")
+    if truth is not None and len(truth.get("t", ())) > 0:
+        ty, yy = _col(truth, "t"), _col(truth, "y")
+    else:
+        ty, yy = t, _col(cycles, "y")
+    moves = reference_moves(r)
+    out = []
+    for j, (a, b) in enumerate(moves):
+        r_from = float(r[a - 1]) if a > 0 else float(r[a])
+        r_to = float(r[b])
+        size = abs(r_to - r_from)
+        s = 1.0 if r_to >= r_from else -1.0
+        t_start, t_end = float(t[a]), float(t[b])
+        t_next = float(t[moves[j + 1][0]]) if j + 1 < len(moves) else float(t[-1]) + 1e-9
+        after = (ty >= t_end) & (ty < t_next) & np.isfinite(yy)
+        band = max(settle_rel * size, settle_abs)
+        entry: dict[str, Any] = {"t_start_s": t_start, "t_end_s": t_end, "kind": "step" if a == b else "ramp",
+                                 "r_from_m": r_from, "r_to_m": r_to, "band_m": band,
+                                 "overshoot_m": None, "overshoot_pct": None, "settling_time_s": None}
+        if np.any(after):
+            dev = s * (yy[after] - r_to)
+            ov = max(0.0, float(np.max(dev)))
+            entry["overshoot_m"] = ov
+            entry["overshoot_pct"] = 100.0 * ov / size if size > 0 else None
+            win = (ty >= t_start) & (ty < t_next) & np.isfinite(yy)
+            tw, yw = ty[win], yy[win]
+            outside = np.abs(yw - r_to) > band
+            if not outside[-1]:
+                last_out = np.flatnonzero(outside)
+                if last_out.size == 0:
+                    entry["settling_time_s"] = 0.0 if tw[0] >= t_end else float(tw[0] - t_start)
+                else:
+                    k = int(last_out[-1]) + 1
+                    entry["settling_time_s"] = float(tw[k] - t_start)
+        out.append(entry)
+    return out
+
+
+def first_move_difference(cycles: Mapping[str, np.ndarray], exact_first_move: np.ndarray,
+                          rows: Optional[np.ndarray] = None) -> dict[str, Any]:
+    """Fraction of cycles whose command differs from u*_0 at the same recorded state.
+
+    ``exact_first_move[i]``: u*_0 at the state of cycle ``rows[i]`` (0 where P2 is
+    infeasible there); ``rows`` default: :func:`run_rows`.
+    """
+    if rows is None:
+        rows = run_rows(cycles)
+    u = _col(cycles, "u")[rows]
+    ue = np.asarray(exact_first_move, dtype=float)
+    if ue.shape != u.shape:
+        raise ValueError(f"exact_first_move: expected {u.shape[0]} values, got {ue.shape}")
+    feasible = ue > 0
+    n = int(np.count_nonzero(feasible))
+    diff = int(np.count_nonzero(feasible & (u != ue)))
+    return {"first_move_diff_fraction": (diff / n) if n else None, "first_move_diff_samples": diff,
+            "first_move_compared_samples": n,
+            "exact_infeasible_samples": int(np.count_nonzero(~feasible))}
+
+
+def run_rows(cycles: Mapping[str, np.ndarray]) -> np.ndarray:
+    """Indices of the cycles where the controller ran normally (mode RUN, finite x~)."""
+    mode = _col(cycles, "mode")
+    ok = mode == MODE_RUN
+    for c in ("e", "v", "p_A", "r"):
+        ok &= np.isfinite(_col(cycles, c))
+    return np.flatnonzero(ok)
+
+
+def states(cycles: Mapping[str, np.ndarray], rows: Optional[np.ndarray] = None) -> np.ndarray:
+    """The recorded x~ = [e, v, p_A, r] of the given cycles, shape (P, 4)."""
+    if rows is None:
+        rows = run_rows(cycles)
+    return np.column_stack([_col(cycles, c)[rows] for c in ("e", "v", "p_A", "r")])
+
+
+def evaluate_run(cycles: Mapping[str, np.ndarray], truth: Optional[Mapping[str, np.ndarray]], *,
+                 flow: Callable[[float, int], float], plant: Mapping[str, Any], ts: float,
+                 Q: float = 1.0, R: float = 0.1, y_min: float = 0.0, y_max: float = 0.025,
+                 controller: str = "") -> dict[str, Any]:
+    """Every metric of one run: :func:`runtime.metrics.compute_metrics` plus the ones above.
+
+    Adds ``closed_loop_cost`` (+ ``_per_sample``, ``_samples``), ``air_supply_kg``,
+    ``air_exhaust_kg``, ``steps`` (per move), ``max_overshoot_m``,
+    ``mean_settling_time_s``, ``unsettled_moves``, and ``leaf_depth`` ({p50, p99,
+    max, mean} of the comparisons made, cycles with a leaf) for tree controllers.
+    """
+    out = compute_metrics(cycles, truth, ts=ts, y_min=y_min, y_max=y_max)
+    J, stage = closed_loop_cost(cycles, flow, wspan=w_span(plant), Q=Q, R=R)
+    n = int(np.count_nonzero(np.isfinite(stage)))
+    out["closed_loop_cost"] = J
+    out["closed_loop_cost_samples"] = n
+    out["closed_loop_cost_per_sample"] = J / n if n else None
+    out.update(air_consumption(truth))
+    steps = step_metrics(cycles, truth)
+    out["steps"] = steps
+    ov = [s["overshoot_m"] for s in steps if s["overshoot_m"] is not None]
+    st = [s["settling_time_s"] for s in steps if s["settling_time_s"] is not None]
+    out["max_overshoot_m"] = max(ov) if ov else None
+    out["mean_settling_time_s"] = float(np.mean(st)) if st else None
+    out["unsettled_moves"] = sum(1 for s in steps if s["settling_time_s"] is None)
+    leaf = _col(cycles, "leaf")
+    has_leaf = leaf >= 0
+    if np.any(has_leaf):
+        depth = _col(cycles, "depth")[has_leaf]
+        out["leaf_depth"] = {**percentiles(depth), "mean": float(np.mean(depth))}
+    if controller:
+        out["controller"] = controller
+    return out
+
+
+def _rel(a: Optional[float], b: Optional[float]) -> Optional[float]:
+    if a is None or b is None or not math.isfinite(a) or not math.isfinite(b) or b == 0:
+        return None
+    return (a - b) / abs(b)
+
+
+def gap(a: Mapping[str, Any], b: Mapping[str, Any],
+        keys: Sequence[str] = ("closed_loop_cost", "tracking_rms_m", "tracking_iae_m_s",
+                               "air_supply_kg", "valve_switches")) -> dict[str, Any]:
+    """Differences ``a - b`` and relative differences ``(a - b)/|b|`` of some metrics of two runs."""
+    out: dict[str, Any] = {}
+    for k in keys:
+        va, vb = a.get(k), b.get(k)
+        if va is None or vb is None:
+            out[k] = {"diff": None, "rel": None}
+            continue
+        out[k] = {"diff": float(va) - float(vb), "rel": _rel(float(va), float(vb))}
+    return out
+
+
+def decision_difference(a: Mapping[str, np.ndarray], b: Mapping[str, np.ndarray]) -> Optional[float]:
+    """Fraction of cycles (aligned by index) where two *runs* sent different commands.
+
+    The runs' states diverge, so this mixes approximation error and trajectory
+    difference; :func:`first_move_difference` (same state) isolates the former.
+    """
+    ua, ub = _col(a, "u"), _col(b, "u")
+    n = min(ua.size, ub.size)
+    if n == 0:
+        return None
+    return float(np.count_nonzero(ua[:n] != ub[:n]) / n)

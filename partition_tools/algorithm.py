@@ -7,7 +7,10 @@ box, its point set V_0 and the exact solutions there:
 
 * step 3: V_0 by Procedure 1 (:mod:`partition_tools.points`);
 * step 4/5: if P2 is infeasible at some point of V_0: at the size limit the box
-  becomes an infeasible leaf, else it is split by **heuristic rule 1**:
+  becomes an infeasible leaf (so does a box infeasible at *every* point of V_0
+  once its sides are at most ``min_size_infeasible``, normalised: the paper
+  would refine such boxes down to the minimum size), else it is split by
+  **heuristic rule 1**:
   infeasible centre -> bisection through the centre; only the centre feasible
   -> 2^n boxes through the centre (as successive binary splits); otherwise a
   hyperplane through a feasible point that best separates the feasible from
@@ -21,7 +24,8 @@ box, its point set V_0 and the exact solutions there:
   :func:`screen_tolerance` first searches for *any* sequence feasible on V_0
   with J - V* <= eps(X_0) at every point; if there is none, K_0 would fail
   step 7 (or not exist) and the box is bisected as in step 7 without running
-  Procedure 2;
+  Procedure 2. At the size limit the screen decides which sequence the leaf
+  keeps (see :func:`partition_tools.builder.box_task`);
 * step 7: Procedure 3 eps_0 against eps(X_0) = max(eps_a, eps_r min_{V_0} V*);
   eps_0 <= eps(X_0) -> leaf, else **Procedure 4** bisection (at the size limit:
   leaf marked ``LEAF_ABOVE_TOLERANCE``).
@@ -70,6 +74,7 @@ BUILDER_DEFAULTS: dict[str, Any] = {
     "min_size": 1.0 / 64.0,
     "max_depth": 17,
     "max_aspect": 16.0,
+    "min_size_infeasible": 0.25,
 }
 TOLERANCE_DEFAULTS: dict[str, Any] = {"eps_a": 0.001, "eps_r": 0.02}
 
@@ -85,6 +90,7 @@ class Settings:
     min_size: tuple = ()  #: normalised minimum side per axis (filled by from_tables)
     max_depth: int = 17
     max_aspect: float = 16.0
+    min_size_infeasible: float = 0.25  #: all of V_0 infeasible and every side <= this: infeasible leaf
     tolerance_table: dict = field(default_factory=dict)  #: raw [tolerance] table (hashed)
     builder_table: dict = field(default_factory=dict)  #: raw [builder] table (hashed)
 
@@ -142,8 +148,12 @@ class Settings:
         if isinstance(md, bool) or not isinstance(md, int) or not 1 <= md <= 64:
             raise ConfigError(f"{source}: [builder] max_depth: must be an integer in 1..64, got {md!r}")
         ma = num("builder", "max_aspect", b["max_aspect"], 1.0)
+        mi = num("builder", "min_size_infeasible", b["min_size_infeasible"], 0.0)
+        if mi > 1.0:
+            raise ConfigError(f"{source}: [builder] min_size_infeasible: must be in [0, 1], got {mi!r}")
         return cls(eps_a=eps_a, eps_r=eps_r, split_rule=rule, scales=scales, min_size=ms,
-                   max_depth=int(md), max_aspect=ma, tolerance_table=tol, builder_table=bld)
+                   max_depth=int(md), max_aspect=ma, min_size_infeasible=mi, tolerance_table=tol,
+                   builder_table=bld)
 
     def min_cells(self) -> np.ndarray:
         """Minimum box side per axis in grid cells."""
@@ -405,7 +415,9 @@ def decide_points(st: BoxState, s: Settings) -> Decision | None:
     """Steps 4-5. None: every point is feasible, run Procedure 2 (step 6)."""
     if np.all(st.feasible):
         return None
-    if at_size_limit(st, s):
+    all_infeasible = not np.any(st.feasible)
+    small = np.all((st.ihi - st.ilo) <= s.min_size_infeasible * GRID_FULL)
+    if at_size_limit(st, s) or (all_infeasible and small):
         tol = tolerance(st.V[st.feasible], s) if np.any(st.feasible) else math.nan
         return Leaf(LEAF_INFEASIBLE, fallback_sequence(st), math.nan, tol)
     return _rule1(st, s)

@@ -166,40 +166,56 @@ def solve_task(ref: tuple[str, dict], X: np.ndarray, warm: np.ndarray | None):
 def box_task(ref: tuple[str, dict], items: list):
     """Worker: steps 6-7 work for a list of boxes whose points are all feasible.
 
-    items: (X, V, U, warm, tol, splittable, want_candidates). For a splittable box
-    the tolerance screen runs first; when it finds no sequence within ``tol``
-    Procedure 2 is skipped (``screened_out``). Returns per box
-    (screened_out, K, feasible, J, nodes, cand, cand_J, cand_F).
+    items: (X, V, U, warm, tol, splittable, want_candidates). The tolerance
+    screen (:func:`~partition_tools.algorithm.screen_tolerance`) runs first:
+
+    * splittable box, no sequence within ``tol``: Procedure 2 is skipped
+      (``how = "screened_out"``), the box will be bisected;
+    * otherwise Procedure 2 (exact, warm-started with the screen's sequence);
+      at the size limit, if its K_0 misses ``tol`` while the screen's sequence
+      meets it, the screen's sequence is used (``how = "screen"``);
+    * at the size limit with no sequence within ``tol``: Procedure 2 with a gap
+      limit of 0 returns the best candidate sequence feasible on V_0 (not
+      necessarily the optimum of (13); ``how = "candidate"``), the leaf is
+      above tolerance anyway.
+
+    Returns per box (how, K, feasible, J, nodes, cand, cand_J, cand_F).
     """
     from .algorithm import screen_tolerance
-    from .solver import evaluate_sequences, procedure2
+    from .solver import evaluate_sequence, evaluate_sequences, procedure2
 
     p = _worker_problem(ref)
     out = []
     for X, V, U, warm, tol, splittable, want in items:
-        nodes = 0
+        found, Ks, nodes = screen_tolerance(p, X, V, tol, prefer=U[0])
         K = J = None
         feasible = None
-        screened_out = False
-        warms = [w for w in (warm,) if w is not None]
-        if splittable:
-            found, Ks, steps = screen_tolerance(p, X, V, tol, prefer=U[0])
-            nodes += steps
-            screened_out = not found
-            if found:
-                warms.insert(0, Ks)
-        if not screened_out:
+        warms = [w for w in (Ks, warm) if w is not None]
+        warms = np.array(warms, dtype=np.int8) if warms else None
+        if found:
             info: dict = {}
-            r = procedure2(p, X, V, U, warm=np.array(warms, dtype=np.int8) if warms else None, info=info)
-            K, feasible, J = r.K, bool(r.feasible), r.J
+            r = procedure2(p, X, V, U, warm=warms, info=info)
             nodes += int(info.get("nodes", 0))
+            K, feasible, J, how = r.K, bool(r.feasible), r.J, "procedure2"
+            if not splittable and not (feasible and float(np.max(J - V)) <= tol):
+                Js, Fs = evaluate_sequence(p, Ks, X)
+                if Fs.all() and float(np.max(Js - V)) <= tol:
+                    K, feasible, J, how = Ks, True, Js, "screen"
+        elif splittable:
+            how = "screened_out"
+        else:
+            info = {}
+            r = procedure2(p, X, V, U, warm=warms, gap_limit=0.0, info=info)
+            nodes += int(info.get("nodes", 0))
+            K, feasible, J = r.K, bool(r.feasible), r.J
+            how = "candidate" if info.get("status") == "gap_limit" else "procedure2"
         cand = cand_J = cand_F = None
-        if want and splittable and (screened_out or not feasible or float(np.max(J - V)) > tol):
+        if want and splittable and (how == "screened_out" or not feasible or float(np.max(J - V)) > tol):
             cand = candidate_sequences(U, np.ones(len(V), dtype=bool), p.levels.tolist(),
                                        [K if feasible else None])
             if cand.shape[0]:
                 cand_J, cand_F = evaluate_sequences(p, cand, X)
-        out.append((screened_out, K, feasible, J, nodes, cand, cand_J, cand_F))
+        out.append((how, K, feasible, J, nodes, cand, cand_J, cand_F))
     return out
 
 
@@ -310,8 +326,7 @@ class Builder:
         self.waves = 0
         self.elapsed_before = 0.0
         self.stats = {"boxes_explored": 0, "points_solved": 0, "solver_nodes": 0,
-                      "procedure2_runs": 0, "procedure2_shortcuts": 0, "screened_out": 0,
-                      "procedure2_nodes": 0,
+                      "procedure2_shortcuts": 0, "procedure2_nodes": 0,
                       "time_points_s": 0.0, "time_procedure2_s": 0.0, "sessions": 0}
         root = self._new_node(np.zeros(n, np.int64), np.full(n, GRID_FULL, np.int64), 0,
                               np.full(N, self.no_move, np.int8))
@@ -425,16 +440,15 @@ class Builder:
                 res.extend(f.result())
                 if bar is not None:
                     bar.set_postfix_str(self._postfix(f"procedure2 {len(res)}/{nb}"), refresh=True)
-            for pos, (screened_out, K, feas, J, nodes, cand, cJ, cFe) in zip(p2_owner, res):
+            for pos, (how, K, feas, J, nodes, cand, cJ, cFe) in zip(p2_owner, res):
                 b, st, _ = states[pos]
                 st.cand, st.cand_J, st.cand_F = cand, cJ, cFe
                 self.stats["procedure2_nodes"] += nodes
-                if screened_out:
-                    self.stats["screened_out"] += 1
+                self.stats["boxes_" + how] = self.stats.get("boxes_" + how, 0) + 1
+                if how == "screened_out":
                     states[pos] = (b, st, decide_screened_out(st, s))
                 else:
                     st.K, st.p2_feasible, st.J = K, feas, J
-                    self.stats["procedure2_runs"] += 1
                     states[pos] = (b, st, decide_procedure2(st, s))
         self.stats["time_procedure2_s"] += time.perf_counter() - t0
         # ---- apply the decisions in box-id order

@@ -22,6 +22,8 @@ Default: a ``ProcessPoolExecutor`` with ``workers`` processes (all cores);
 
 (the workers need this package installed; tasks are module-level functions
 receiving the raw config, so each worker builds and caches its own Problem).
+The default pool uses the ``forkserver`` start method: a script that calls
+:func:`build` needs the usual ``if __name__ == "__main__":`` guard.
 
 Checkpoints (``checkpoint=...``, default ``OUT.ckpt.npz``) are written
 atomically at wave boundaries, at most every ``checkpoint_interval`` seconds
@@ -599,7 +601,11 @@ class Builder:
                     if self.checkpoint is not None:
                         self.save_checkpoint(self.checkpoint, self.elapsed_before + time.perf_counter() - t_start)
                     return None
-                self._wave(ex, n_workers, bar)
+                try:
+                    self._wave(ex, n_workers, bar)
+                except cf.BrokenExecutor as exc:
+                    where = f"; continue with resume from {self.checkpoint}" if self.checkpoint else ""
+                    raise BuildError(f"a worker process died ({exc}){where}") from None
                 session_waves += 1
                 now = time.perf_counter()
                 if self.checkpoint is not None and self.open and now - last_ckpt >= self.checkpoint_interval:

@@ -320,7 +320,8 @@ class MinlpResult:
     Bonmin's return status, ``success``: Bonmin reported an integer solution,
     ``model_cost``: its objective on the CasADi model, ``cost``/``feasible``:
     the sequence re-evaluated on the exact problem (``evaluate_sequence``),
-    ``solve_time``: wall time of the solve [s].
+    ``solve_time``: wall time of the solve [s], ``limit_hit``: Bonmin stopped on its
+    time/node limit and the result is its best integral incumbent.
     """
 
     sequence: np.ndarray
@@ -330,33 +331,53 @@ class MinlpResult:
     cost: float
     feasible: bool
     solve_time: float
+    limit_hit: bool = False
 
 
 class MinlpController(Controller):
     """Online MINLP with CasADi + Bonmin (see the module doc). Options (``[controller.minlp]``):
 
-    ``substeps`` (RK4 sub-steps per sample of the symbolic model, default 10),
-    ``time_limit`` (Bonmin wall-time limit per solve [s], default 5),
-    ``node_limit`` (branch-and-bound nodes, default 2000), ``algorithm``
-    (``B-BB`` default, or ``B-OA``/``B-QG``/``B-Hyb``/``B-iFP`` - the others
-    assume convexity), ``allowable_gap`` (absolute gap, default 1e-6),
-    ``problem`` (problem file, default: the runtime's problem tables),
-    ``quiet`` (silence Bonmin's stdout, default true).
+    ``substeps`` (RK4 sub-steps per sample of the symbolic model, default 20 as
+    the exact model: fewer are unstable in the friction band, |lambda h| =
+    F_C/(sigma M) Ts/substeps must stay below RK4's 2.78), ``time_limit``
+    (Bonmin wall-time limit per solve [s], default 5), ``node_limit``
+    (branch-and-bound nodes, default 2000), ``algorithm`` (``B-BB`` default;
+    ``B-OA``/``B-QG``/``B-Hyb``/``B-iFP`` assume convexity), ``allowable_gap``
+    (absolute gap, default 1e-6), ``compile`` (``cache``: the NLP functions are
+    generated as C, compiled once with the system C compiler into
+    ``cache_dir`` and reused by every later process - the first build takes
+    minutes, then each solve is ~10x faster than CasADi's virtual machine;
+    ``none``: no compilation), ``cache_dir`` (default ``$QEMPC_CACHE`` or
+    ``~/.cache/qempc``), ``problem`` (problem file, default: the runtime's
+    problem tables), ``quiet`` (silence Bonmin's stdout, default true).
+
+    Formulation: multiple shooting in scaled units (y [cm], v [0.1 m/s],
+    p_A [bar]): decision vector ``[f_0, d_0, ..., f_{N-1}, d_{N-1}, s_1, ..., s_N]``
+    with the state variables bounded by y_min <= y_k <= y_max (29) and the
+    shooting equalities ``s_{k+1} = F(s_k, f_k, d_k)``; with single shooting
+    the Hessian of the composed model is dense and its generated code enormous.
 
     ``decide`` returns the first move of the Bonmin solution; ``depth`` is the
     solve time in microseconds (there is no tree); ``feasible`` is the exact
-    re-evaluation's feasibility. Without an integer solution the decision is
-    ``u = 0``, infeasible (the runtime's ``infeasible`` action applies).
+    re-evaluation's feasibility. An integral incumbent is accepted also when
+    Bonmin stops on a limit (``limit_hit``). Without an integer solution the
+    decision is ``u = 0``, infeasible (the runtime's ``infeasible`` action applies).
     """
 
     name = "minlp"
     requires_tree = False
 
-    _OPTIONS = ("substeps", "time_limit", "node_limit", "algorithm", "allowable_gap", "problem", "quiet")
+    _OPTIONS = ("substeps", "time_limit", "node_limit", "algorithm", "allowable_gap", "problem", "quiet",
+                "compile", "cache_dir")
+    #: bump when the symbolic formulation changes (part of the compiled-code cache key)
+    FORMULATION = 2
+    #: state scaling of the shooting variables: y [m] / SY etc.
+    SY, SV, SP = 0.01, 0.1, 1.0e5
 
-    def __init__(self, problem: Problem | str | Path | None = None, *, substeps: int = 10,
+    def __init__(self, problem: Problem | str | Path | None = None, *, substeps: int = 20,
                  time_limit: float = 5.0, node_limit: int = 2000, algorithm: str = "B-BB",
-                 allowable_gap: float = 1e-6, quiet: bool = True) -> None:
+                 allowable_gap: float = 1e-6, quiet: bool = True, compile: str = "cache",
+                 cache_dir: str | Path | None = None) -> None:
         try:
             import casadi as ca
         except ImportError as exc:
@@ -378,6 +399,8 @@ class MinlpController(Controller):
             raise ControllerError(f"[controller.minlp] node_limit: expected an integer >= 1, got {node_limit!r}")
         if algorithm not in ("B-BB", "B-OA", "B-QG", "B-Hyb", "B-iFP", "B-Ecp"):
             raise ControllerError(f"[controller.minlp] algorithm: unknown Bonmin algorithm {algorithm!r}")
+        if compile not in ("cache", "none"):
+            raise ControllerError(f"[controller.minlp] compile: expected 'cache' or 'none', got {compile!r}")
         self.problem = problem
         self.prm = ClutchParams.from_mapping(problem.plant)
         self.substeps = substeps
@@ -386,6 +409,10 @@ class MinlpController(Controller):
         self.algorithm = algorithm
         self.allowable_gap = float(allowable_gap)
         self.quiet = bool(quiet)
+        self.compile = compile
+        self.cache_dir = Path(cache_dir) if cache_dir is not None else Path(
+            os.environ.get("QEMPC_CACHE", Path.home() / ".cache" / "qempc"))
+        self.compiled_library: Optional[Path] = None
         self._ca = ca
         self._build()
         self.last: Optional[MinlpResult] = None
@@ -409,12 +436,12 @@ class MinlpController(Controller):
         prm = self.prm
         pb = self.problem
         N = pb.horizon
-        ts = pb.Ts
         spec = pb.spec
         Q, R, P = float(spec["Q"]), float(spec["R"]), float(spec["P"])
-        w_span = prm.w_span
+        wspan = prm.w_span
+        SY, SV, SP = self.SY, self.SV, self.SP
 
-        # one sample as a CasADi Function (SX inside, called N times in MX)
+        # one sample in scaled units as a CasADi Function (SX inside)
         s = ca.SX.sym("s", 3)
         bf = ca.SX.sym("bf")  # supply valve open
         bd = ca.SX.sym("bd")  # exhaust valve open
@@ -422,35 +449,46 @@ class MinlpController(Controller):
         def flow(p_):
             return bf * fill_flow(p_, prm, ops) + bd * vent_flow(p_, prm, ops)
 
-        y1, v1, p1 = rk4_sample(s[0], s[1], s[2], flow, ts, self.substeps, prm, ops)
-        w0 = flow(s[2])
-        step = ca.Function("clutch_sample", [s, bf, bd], [ca.vertcat(y1, v1, p1), w0])
+        y1, v1, p1 = rk4_sample(s[0] * SY, s[1] * SV, s[2] * SP, flow, pb.Ts, self.substeps, prm, ops)
+        step = ca.Function("clutch_sample", [s, bf, bd],
+                           [ca.vertcat(y1 / SY, v1 / SV, p1 / SP), flow(s[2] * SP)])
+        self._step = step
 
         xt = ca.MX.sym("xt", 4)
-        z = ca.MX.sym("z", 2 * N)  # [f_0, d_0, f_1, d_1, ...]
+        B = ca.MX.sym("B", 2 * N)  # [f_0, d_0, f_1, d_1, ...]
+        S = ca.MX.sym("S", 3 * N)  # scaled states s_1 .. s_N
         r = xt[3]
-        sk = ca.vertcat(r - xt[0], xt[1], xt[2])
+        sk = ca.vertcat((r - xt[0]) / SY, xt[1] / SV, xt[2] / SP)
         cost = 0
-        g = []
+        g, lbg, ubg = [], [], []
         for k in range(N):
-            e = (sk[0] - r) / r
-            nxt, w = step(sk, z[2 * k], z[2 * k + 1])
-            cost = cost + Q * e * e + R * (w / w_span) ** 2
-            sk = nxt
-            g.append(sk[0])  # y_{k+1}
-        e = (sk[0] - r) / r
+            e = (sk[0] * SY - r) / r
+            nxt, w = step(sk, B[2 * k], B[2 * k + 1])
+            cost = cost + Q * e * e + R * (w / wspan) ** 2
+            sn = S[3 * k:3 * k + 3]
+            g.append(nxt - sn)
+            lbg += [0.0, 0.0, 0.0]
+            ubg += [0.0, 0.0, 0.0]
+            sk = sn
+        e = (sk[0] * SY - r) / r
         cost = cost + P * e * e
-        excl = [z[2 * k] + z[2 * k + 1] for k in range(N)]
-        lbg = [pb.y_min] * N + [0.0] * N
-        ubg = [pb.y_max] * N + [1.0] * N
-        g_all = g + excl
+        for k in range(N):
+            g.append(B[2 * k] + B[2 * k + 1])
+            lbg.append(0.0)
+            ubg.append(1.0)
         if math.isfinite(pb.delta):
-            g_all.append(sk[0] - r)
+            g.append(sk[0] * SY - r)
             lbg.append(-pb.delta)
             ubg.append(pb.delta)
-        nlp = {"x": z, "p": xt, "f": cost, "g": ca.vertcat(*g_all)}
+        lbx = [0.0] * (2 * N)
+        ubx = [1.0] * (2 * N)
+        for _ in range(N):
+            lbx += [pb.y_min / SY, -ca.inf, 0.5 * prm.P_0 / SP]
+            ubx += [pb.y_max / SY, ca.inf, 1.1 * prm.P_S / SP]
+        x = ca.vertcat(B, S)
+        nlp = {"x": x, "p": xt, "f": cost, "g": ca.vertcat(*g)}
         opts = {
-            "discrete": [True] * (2 * N),
+            "discrete": [True] * (2 * N) + [False] * (3 * N),
             "print_time": False,
             "bonmin.algorithm": self.algorithm,
             "bonmin.time_limit": self.time_limit,
@@ -458,18 +496,71 @@ class MinlpController(Controller):
             "bonmin.allowable_gap": self.allowable_gap,
             "bonmin.print_level": 0,
             "bonmin.sb": "yes",
+            "bonmin.max_iter": 200,
             "bonmin.bb_log_level": 0,
             "bonmin.nlp_log_level": 0,
         }
-        self._solver = ca.nlpsol("qempc_minlp", "bonmin", nlp, opts)
-        self._cost_fn = ca.Function("qempc_minlp_cost", [z, xt], [cost])
-        self._lbg = np.array(lbg)
-        self._ubg = np.array(ubg)
+        solver = ca.nlpsol("qempc_minlp", "bonmin", nlp, opts)
+        if self.compile == "cache":
+            lib = self._compiled(solver)
+            if lib is not None:
+                # a compiled oracle has no symbolic derivatives to detect the nonlinear structure
+                solver = ca.nlpsol("qempc_minlp", "bonmin", str(lib),
+                                   {**opts, "pass_nonlinear_variables": False,
+                                    "pass_nonlinear_constraints": False})
+                self.compiled_library = lib
+        self._solver = solver
+        self._cost_fn = ca.Function("qempc_minlp_cost", [x, xt], [cost])
+        self._lbg, self._ubg = np.array(lbg), np.array(ubg)
+        self._lbx, self._ubx = np.array(lbx), np.array(ubx)
         self._N = N
-        self._step = step
+
+    def cache_key(self) -> str:
+        """sha256 of what the generated code depends on (problem, formulation, casadi version)."""
+        import hashlib
+
+        text = "|".join([self.problem.hash(), str(self.substeps), str(self.FORMULATION),
+                         self._ca.__version__, f"{self.SY},{self.SV},{self.SP}"])
+        return hashlib.sha256(text.encode()).hexdigest()[:20]
+
+    def _compiled(self, solver) -> Optional[Path]:
+        """The NLP functions as a shared library in the cache (compiled now if missing)."""
+        import shutil
+        import subprocess
+        import tempfile
+
+        lib = self.cache_dir / f"minlp-{self.cache_key()}.so"
+        if lib.exists():
+            return lib
+        cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+        if cc is None:
+            log.warning("minlp: no C compiler found; solving with CasADi's virtual machine (slow)")
+            return None
+        self.cache_dir.mkdir(parents=True, exist_ok=True)
+        log.warning("minlp: compiling the NLP functions once into %s (takes minutes)", lib)
+        with tempfile.TemporaryDirectory(dir=self.cache_dir) as tmp:
+            src = Path(tmp) / "minlp_nlp.c"
+            cwd = os.getcwd()
+            try:
+                os.chdir(tmp)
+                solver.generate_dependencies(src.name)
+            finally:
+                os.chdir(cwd)
+            out = Path(tmp) / lib.name
+            t0 = time.perf_counter()
+            proc = subprocess.run([cc, "-O1", "-fPIC", "-shared", str(src), "-o", str(out), "-lm"],
+                                  capture_output=True, text=True)
+            if proc.returncode != 0:
+                log.warning("minlp: compilation failed (%s); using CasADi's virtual machine",
+                            proc.stderr.strip().splitlines()[-1:] or proc.returncode)
+                return None
+            os.replace(out, lib)
+            log.warning("minlp: compiled in %.0f s", time.perf_counter() - t0)
+        return lib
 
     @staticmethod
     def _encode(seq: np.ndarray) -> np.ndarray:
+        seq = np.asarray(seq)
         z = np.zeros(2 * len(seq))
         z[0::2] = seq == FILL
         z[1::2] = seq == VENT
@@ -484,9 +575,21 @@ class MinlpController(Controller):
         seq[d & ~f] = VENT
         return seq
 
+    def initial_guess(self, xt: np.ndarray, seq: np.ndarray) -> np.ndarray:
+        """Decision vector of a sequence: its binaries and the rolled-out scaled states."""
+        st = np.array([(xt[3] - xt[0]) / self.SY, xt[1] / self.SV, xt[2] / self.SP])
+        states = []
+        for u in seq:
+            nxt, _ = self._step(st, float(u == FILL), float(u == VENT))
+            st = np.asarray(nxt).reshape(-1)
+            states.append(st)
+        guess = np.concatenate([self._encode(seq), np.concatenate(states)])
+        return np.clip(guess, self._lbx, self._ubx)
+
     def model_cost(self, xt: Sequence[float], seq: Sequence[int]) -> float:
         """Cost (28) of a sequence on the symbolic model (RK4, ``substeps``), for checks."""
-        return float(self._cost_fn(self._encode(np.asarray(seq)), _xt(xt)))
+        x = _xt(xt)
+        return float(self._cost_fn(self.initial_guess(x, np.asarray(seq)), x))
 
     # -- solving ------------------------------------------------------------------
     def solve(self, xt: Sequence[float], warm: Optional[Sequence[int]] = None) -> MinlpResult:
@@ -496,22 +599,29 @@ class MinlpController(Controller):
         seq0 = np.full(N, HOLD) if warm is None else np.asarray(warm)
         t0 = time.perf_counter()
         try:
+            x0 = self.initial_guess(x, seq0)
             with _quiet_stdout(self.quiet):
-                res = self._solver(x0=self._encode(seq0), lbx=0.0, ubx=1.0, lbg=self._lbg,
+                res = self._solver(x0=x0, lbx=self._lbx, ubx=self._ubx, lbg=self._lbg,
                                    ubg=self._ubg, p=x)
             stats = self._solver.stats()
             status = str(stats.get("return_status", "?"))
-            success = bool(stats.get("success", False))
             z = np.asarray(res["x"]).reshape(-1)
+            b = z[:2 * N]
+            # an integral incumbent counts also when Bonmin stopped on a time/node limit
+            solved = bool(stats.get("success", False))
+            success = solved or bool(
+                np.all(np.isfinite(b)) and np.max(np.abs(b - np.round(b))) < 1e-5
+                and "INFEASIBLE" not in status.upper())
             model_cost = float(res["f"])
         except RuntimeError as exc:  # Bonmin/Ipopt failure
-            status, success, z, model_cost = f"error: {exc}".splitlines()[0][:200], False, None, math.inf
+            status, success, solved, z = f"error: {exc}".splitlines()[-1][:200], False, False, None
+            model_cost = math.inf
         dt = time.perf_counter() - t0
         if z is None or not success or not np.all(np.isfinite(z)):
             return MinlpResult(np.zeros(N, dtype=np.int64), status, False, math.inf, math.inf, False, dt)
-        seq = self._decode(z)
+        seq = self._decode(b)
         J, feas = evaluate_sequence(self.problem, seq, x[None, :])
-        return MinlpResult(seq, status, True, model_cost, float(J[0]), bool(feas[0]), dt)
+        return MinlpResult(seq, status, True, model_cost, float(J[0]), bool(feas[0]), dt, not solved)
 
     def reset(self) -> None:
         self._prev = None

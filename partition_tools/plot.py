@@ -98,7 +98,8 @@ def plot_slice(tree: TreeArtifact, fixed: Mapping[str, float], out: str | os.Pat
     ax.set_xlabel(f"{names[a]} [{units[a]}]")
     ax.set_ylabel(f"{names[b]} [{units[b]}]")
     fixed_txt = ", ".join(f"{n}={v:g} {units[names.index(n)]}" for n, v in fixed.items())
-    ax.set_title(title or f"partition slice {fixed_txt}: {len(idx)} of {tree.n_leaves} regions")
+    where = f"slice {fixed_txt}" if fixed_txt else "partition"
+    ax.set_title(title or f"{where}: {len(idx)} of {tree.n_leaves} regions")
     ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
     fig.tight_layout()
     out = Path(out)

@@ -100,11 +100,12 @@ def validate_tree(tree: TreeArtifact, config: BuildConfig, *, samples: int = 100
     leaf_feas = tree.leaf_feasible[leaves]
     ok_k = leaf_feas & KF  # the tree offers a sequence and it is feasible at x
     eps_x = np.maximum(eps_a, eps_r * np.where(feas, V, 0.0))
-    err = np.where(feas & ok_k, J - V, np.inf)
+    both = feas & ok_k
+    err = np.full(X.shape[0], np.inf)
+    err[both] = J[both] - V[both]
     within = feas & ok_k & (err <= eps_x)
     within_leaf = feas & ok_k & (err <= tree.leaf_tolerance[leaves])
     nf = int(np.count_nonzero(feas))
-    both = feas & ok_k
     e = err[both]
     rel = e / np.maximum(V[both], 1e-300)
     qs = [50, 90, 99, 99.9]

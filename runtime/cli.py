@@ -7,6 +7,8 @@ Subcommands (each a thin layer over a library function):
 - ``hil``: controller + plant emulator + TCU reference player for a scripted
   reference profile (:func:`runtime.hil.run_hil`); writes the bus log, the
   cycle record, ``metrics.json`` and a Figure-2 style plot to ``--out``;
+- ``compare``: ``hil`` once per controller (e.g. explicit, exact, relay) with
+  an overlaid Figure 2 (:func:`runtime.hil.compare_controllers`);
 - ``play``: the TCU reference player alone (for HIL with separate processes);
 - ``metrics``: recompute ``metrics.json`` from a run directory's recordings;
 - ``check``: verify a tree artifact against the problem configuration.
@@ -126,6 +128,39 @@ def _add_bus(p: argparse.ArgumentParser, title: str) -> None:
     can.cli.add_bus_arguments(p, group_title=title)
 
 
+def _add_hil_options(p: argparse.ArgumentParser, out_help: str = "output directory (created if missing)") -> None:
+    p.add_argument("--profile", metavar="NAME|FILE", default="clutch-typical",
+                   help="reference profile: clutch-typical (3 s: 1 mm, disengage to 20 mm in 0.2 s, "
+                        "hold, back to the 12 mm touch point, slow ramp to 2 mm) or steps (4 s of "
+                        "steps across the range), or a .toml/.csv file of (t, r) breakpoints with "
+                        "optional step markers (default: clutch-typical)")
+    p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep",
+                   help="lockstep: simulated time, deterministic and faster than real time; "
+                        "realtime: 10 ms samples on absolute monotonic deadlines, real timing "
+                        "(default: lockstep)")
+    p.add_argument("--out", metavar="DIR", type=Path, required=True,
+                   help=out_help)
+    p.add_argument("--duration", metavar="S", type=_positive, default=None,
+                   help="simulated seconds (default: the profile's duration)")
+    p.add_argument("--plant-config", metavar="TOML", type=Path, default=None,
+                   help="plant node settings: the [node] table (noise, seed, valve delay, hold "
+                        "time, faults) of e.g. configs/plant.toml (default: built-in settings)")
+    p.add_argument("--seed", type=_seed, default=None, help="seed of the plant's sensor noise")
+    p.add_argument("--no-noise", action="store_true", help="noise-free sensors (DBC quantization only)")
+    p.add_argument("--fault", metavar="SPEC", type=_fault, action="append", default=[],
+                   help="inject a plant fault, KIND:MESSAGE[:START[:STOP]] with KIND drop, "
+                        "corrupt_crc, repeat_counter or wrong_length, or "
+                        "bias:MESSAGE:SIGNAL:VALUE[:START[:STOP]] (SI units, simulated seconds); "
+                        "repeatable, e.g. --fault drop:ClutchPosition:1.0:1.2")
+    p.add_argument("--velocity", choices=("estimate", "truth"), default="estimate",
+                   help="velocity given to the controller: the Kalman estimate, or (lockstep only, "
+                        "for comparison) the plant's true velocity (default: estimate)")
+    p.add_argument("--bus-log", metavar="NAME", default="bus.blf",
+                   help="file name (in --out) of the bus log; the suffix picks the format "
+                        "(.blf, .asc, .log, ...) (default: bus.blf)")
+    p.add_argument("--no-plot", action="store_true", help="do not write the PNG plots")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="qempc-runtime", allow_abbrev=False,
@@ -171,38 +206,23 @@ def build_parser() -> argparse.ArgumentParser:
                     "cycles.csv, truth.csv, the bus log, metrics.json, summary.json, figure2.png "
                     "(valve flow and position vs time, paper Figure 2 style) and velocity.png.")
     _add_tree(hil, required=False)
-    hil.add_argument("--profile", metavar="NAME|FILE", default="clutch-typical",
-                     help="reference profile: clutch-typical (3 s: 1 mm, disengage to 20 mm in 0.2 s, "
-                          "hold, back to the 12 mm touch point, slow ramp to 2 mm) or steps (4 s of "
-                          "steps across the range), or a .toml/.csv file of (t, r) breakpoints with "
-                          "optional step markers (default: clutch-typical)")
-    hil.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep",
-                     help="lockstep: simulated time, deterministic and faster than real time; "
-                          "realtime: 10 ms samples on absolute monotonic deadlines, real timing "
-                          "(default: lockstep)")
-    hil.add_argument("--out", metavar="DIR", type=Path, required=True,
-                     help="output directory (created if missing)")
-    hil.add_argument("--duration", metavar="S", type=_positive, default=None,
-                     help="simulated seconds (default: the profile's duration)")
-    hil.add_argument("--plant-config", metavar="TOML", type=Path, default=None,
-                     help="plant node settings: the [node] table (noise, seed, valve delay, hold "
-                          "time, faults) of e.g. configs/plant.toml (default: built-in settings)")
-    hil.add_argument("--seed", type=_seed, default=None, help="seed of the plant's sensor noise")
-    hil.add_argument("--no-noise", action="store_true", help="noise-free sensors (DBC quantization only)")
-    hil.add_argument("--fault", metavar="SPEC", type=_fault, action="append", default=[],
-                     help="inject a plant fault, KIND:MESSAGE[:START[:STOP]] with KIND drop, "
-                          "corrupt_crc, repeat_counter or wrong_length, or "
-                          "bias:MESSAGE:SIGNAL:VALUE[:START[:STOP]] (SI units, simulated seconds); "
-                          "repeatable, e.g. --fault drop:ClutchPosition:1.0:1.2")
-    hil.add_argument("--velocity", choices=("estimate", "truth"), default="estimate",
-                     help="velocity given to the controller: the Kalman estimate, or (lockstep only, "
-                          "for comparison) the plant's true velocity (default: estimate)")
-    hil.add_argument("--bus-log", metavar="NAME", default="bus.blf",
-                     help="file name (in --out) of the bus log; the suffix picks the format "
-                          "(.blf, .asc, .log, ...) (default: bus.blf)")
-    hil.add_argument("--no-plot", action="store_true", help="do not write the PNG plots")
+    _add_hil_options(hil)
     _add_configs(hil)
     _add_bus(hil, "bus arguments (python-can; default: an in-process virtual channel)")
+
+    cmp_ = sub.add_parser(
+        "compare", allow_abbrev=False, help="HIL runs of several controllers on the same profile",
+        description="Run the hil scenario once per controller (same profile, plant, noise seed) into "
+                    "--out/<name>, write --out/compare.json (the metrics of each) and --out/figure2.png "
+                    "with the runs overlaid as in the paper's Figure 2 (explicit red, exact blue, "
+                    "reference black).")
+    _add_tree(cmp_, required=False)
+    cmp_.add_argument("--controllers", metavar="NAMES", default="explicit,exact",
+                      help="comma-separated controller names, e.g. explicit,exact,relay "
+                           "(default: explicit,exact)")
+    _add_hil_options(cmp_, "output directory: one sub-directory per controller (created if missing)")
+    _add_configs(cmp_)
+    _add_bus(cmp_, "bus arguments (python-can; default: an in-process virtual channel)")
 
     play = sub.add_parser(
         "play", allow_abbrev=False, help="play a reference profile as the TCU (ClutchReference frames)",
@@ -223,6 +243,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "if present, truth.csv) and print them (and write them with --write).")
     met.add_argument("dir", metavar="DIR", type=Path, help="run directory (the --out of hil)")
     met.add_argument("--write", action="store_true", help="also write DIR/metrics.json")
+    met.add_argument("--truth", metavar="CSV", type=Path, default=None,
+                     help="plant ground-truth recording (default: DIR/truth.csv if present), e.g. the "
+                          "truth.csv of 'qempc-plant serve --out'")
     met.add_argument("--config", metavar="TOML", type=Path, default=None,
                      help="problem file for Ts and [y_min, y_max] (default: configs/clutch.toml)")
 
@@ -328,16 +351,7 @@ def _cmd_hil(args) -> int:
     from .hil import run_hil
 
     problem, runtime = _configs(args)
-    factory = None
-    if _bus_given(args):
-        def factory():
-            return _open_bus(args)
-    if args.out.exists() and not args.out.is_dir():
-        raise _UsageError(f"--out {args.out}: exists and is not a directory")
-    result = run_hil(args.tree, args.profile, out_dir=args.out, clock=args.clock, problem=problem,
-                     runtime=runtime, bus_factory=factory, node_config=args.plant_config,
-                     seed=args.seed, noise=not args.no_noise, faults=args.fault, velocity=args.velocity,
-                     duration=args.duration, bus_log=args.bus_log, plot=not args.no_plot)
+    result = run_hil(args.tree, args.profile, out_dir=args.out, **_hil_kwargs(args, problem, runtime))
     m = result.metrics
     lat, comp = m["reaction_latency_ms"], m["compute_time_us"]
 
@@ -360,6 +374,42 @@ def _cmd_hil(args) -> int:
     if result.summary.get("interrupted"):
         print("qempc-runtime: interrupted; the files hold what was run", file=sys.stderr)
         return EXIT_INTERRUPTED
+    return EXIT_OK
+
+
+def _hil_kwargs(args, problem, runtime) -> dict:
+    factory = None
+    if _bus_given(args):
+        def factory():
+            return _open_bus(args)
+    if args.out.exists() and not args.out.is_dir():
+        raise _UsageError(f"--out {args.out}: exists and is not a directory")
+    return dict(clock=args.clock, problem=problem, runtime=runtime, bus_factory=factory,
+                node_config=args.plant_config, seed=args.seed, noise=not args.no_noise, faults=args.fault,
+                velocity=args.velocity, duration=args.duration, bus_log=args.bus_log, plot=not args.no_plot)
+
+
+def _cmd_compare(args) -> int:
+    from .hil import compare_controllers
+
+    problem, runtime = _configs(args)
+    names = [n.strip() for n in args.controllers.split(",") if n.strip()]
+    if not names:
+        raise _UsageError("--controllers: give at least one controller name")
+    out = compare_controllers(args.tree, args.profile, names, out_dir=args.out,
+                              **_hil_kwargs(args, problem, runtime))
+    cols = ("tracking_rms_m", "max_position_m", "constraint_violations", "valve_switches",
+            "failsafe_cycles", "infeasible_cycles", "out_of_domain_cycles")
+    print(f"{'controller':12s}" + "".join(f"{c:>24s}" for c in cols))
+    for name, m in out["metrics"].items():
+        cells = []
+        for c in cols:
+            v = m.get(c)
+            cells.append(f"{'n/a' if v is None else (format(v, '.6f') if isinstance(v, float) else v):>24}")
+        print(f"{name:12s}" + "".join(cells))
+    for label, key in (("compare", "compare"), ("plot", "plot")):
+        if key in out["files"]:
+            print(f"{label + ':':15s}{out['files'][key]}")
     return EXIT_OK
 
 
@@ -404,7 +454,9 @@ def _cmd_metrics(args) -> int:
     cycles_path = args.dir / "cycles.csv"
     if not cycles_path.exists():
         raise _UsageError(f"{cycles_path}: no cycle record")
-    truth_path = args.dir / "truth.csv"
+    truth_path = args.truth if args.truth is not None else args.dir / "truth.csv"
+    if args.truth is not None and not truth_path.exists():
+        raise _UsageError(f"--truth {truth_path}: no such file")
     truth = load_truth(truth_path) if truth_path.exists() else None
     metrics = compute_metrics(load_cycle_record(cycles_path), truth, ts=problem.Ts, y_min=problem.y_min,
                               y_max=problem.y_max)
@@ -432,8 +484,8 @@ def _cmd_check(args) -> int:
     return EXIT_OK
 
 
-_COMMANDS = {"run": _cmd_run, "hil": _cmd_hil, "play": _cmd_play, "metrics": _cmd_metrics,
-             "check": _cmd_check}
+_COMMANDS = {"run": _cmd_run, "hil": _cmd_hil, "compare": _cmd_compare, "play": _cmd_play,
+             "metrics": _cmd_metrics, "check": _cmd_check}
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:

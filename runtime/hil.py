@@ -46,12 +46,14 @@ from typing import Any, Callable, Mapping, Optional, Sequence
 
 import can
 
+import dbc
+
 from .config import (DEFAULT_PROBLEM_CONFIG, ProblemConfig, RuntimeConfig, load_problem_config,
                      load_runtime_config)
 from .errors import HilError
 from .profiles import ReferenceProfile, load_profile
 
-__all__ = ["ReferencePlayer", "HilResult", "run_hil", "virtual_bus_factory"]
+__all__ = ["ReferencePlayer", "HilResult", "run_hil", "compare_controllers", "virtual_bus_factory"]
 
 log = logging.getLogger(__name__)
 
@@ -199,7 +201,7 @@ def run_hil(tree: Optional[str | os.PathLike], profile: str | os.PathLike | Refe
             node_config: Any = None, seed: Optional[int] = None, noise: bool = True,
             faults: Sequence = (), velocity: str = "estimate", duration: Optional[float] = None,
             bus_log: str = "bus.blf", plot: bool = True, stop_event: Optional[threading.Event] = None,
-            ) -> HilResult:
+            lockstep_wait: float = 2.0) -> HilResult:
     """Run the closed loop for a reference profile and write everything to ``out_dir``.
 
     :param tree: tree artifact (required by the ``explicit`` controller).
@@ -214,6 +216,9 @@ def run_hil(tree: Optional[str | os.PathLike], profile: str | os.PathLike | Refe
     :param velocity: ``estimate`` (Kalman filter) or ``truth`` (PlantTruth.Velocity;
         lockstep only, to measure what the estimation costs in closed loop).
     :param duration: simulated seconds (default: the profile's duration).
+    :param lockstep_wait: lockstep with a given ``bus_factory`` (e.g. SocketCAN, whose
+        delivery is asynchronous): wall seconds to wait for each sample's frames
+        (position and pressure at the controller, the answer at the plant).
     """
     from .controllers import create_controller
     from .cyclelog import CycleLog, load_cycle_record
@@ -260,6 +265,8 @@ def run_hil(tree: Optional[str | os.PathLike], profile: str | os.PathLike | Refe
     files = {"cycles": out / "cycles.csv", "truth": out / "truth.csv", "bus_log": out / bus_log,
              "metrics": out / "metrics.json", "summary": out / "summary.json"}
     factory = bus_factory or virtual_bus_factory()
+    # lockstep over a real bus (delivery is asynchronous): wait for each sample's frames
+    delivery_wait = 0.0 if bus_factory is None else float(lockstep_wait)
     stats: dict[str, Any] = {}
     interrupted = False
 
@@ -297,16 +304,21 @@ def run_hil(tree: Optional[str | os.PathLike], profile: str | os.PathLike | Refe
                 player.publish(0.0)
                 node.start()
                 k = 0
+                valve_id = dbc.message("ValveCommand").frame_id
                 while True:
                     t = node.t
                     t_cycle = t
-                    if loop.service(t) is None:
+                    if loop.service(t, wait=delivery_wait) is None:
                         t_cycle = t + grace
                         loop.service(t_cycle)
+                    got_valve = False
+                    end = time.perf_counter() + delivery_wait
                     while True:
-                        msg = plant_bus.recv(timeout=0.0)
+                        timeout = 0.0 if got_valve else max(0.0, end - time.perf_counter())
+                        msg = plant_bus.recv(timeout=timeout)
                         if msg is None:
                             break
+                        got_valve |= msg.arbitration_id == valve_id
                         node.handle_message(msg, arrival_time=t_cycle)
                     if k >= n or (stop_event is not None and stop_event.is_set()):
                         break
@@ -394,3 +406,41 @@ def _jsonable(obj: Any) -> Any:
         return obj
     return str(obj)
 
+
+
+#: Colours of Figure 2 of the paper: explicit red, exact blue (reference black).
+COLOURS = {"explicit": "r", "exact": "b", "relay": "g", "minlp": "m"}
+
+
+def compare_controllers(tree: Optional[str | os.PathLike], profile: str | os.PathLike | ReferenceProfile,
+                        controllers: Sequence[str], *, out_dir: str | os.PathLike, plot: bool = True,
+                        **kwargs: Any) -> dict:
+    """Run :func:`run_hil` once per controller (same profile, plant, seed) into
+    ``out_dir/<name>``; write ``compare.json`` and an overlaid Figure 2
+    (``figure2.png``: explicit red, exact blue, reference black, as in the paper)."""
+    from .cyclelog import load_cycle_record
+    from .metrics import load_truth, write_metrics
+
+    if not controllers:
+        raise HilError("compare needs at least one controller name")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    results: dict[str, HilResult] = {}
+    for name in controllers:
+        results[name] = run_hil(tree, profile, out_dir=out / name, controller=name, plot=plot, **kwargs)
+    table = {name: res.metrics for name, res in results.items()}
+    write_metrics(table, out / "compare.json")
+    files = {"compare": out / "compare.json"}
+    if plot:
+        try:
+            from .plots import plot_figure2_compare
+
+            runs = {name: (load_cycle_record(res.files["cycles"]), load_truth(res.files["truth"]))
+                    for name, res in results.items()}
+            first = next(iter(results.values()))
+            files["plot"] = plot_figure2_compare(
+                runs, out / "figure2.png", colours=COLOURS,
+                title=f"{first.metrics['profile']} ({first.metrics['clock']})")
+        except ImportError as exc:
+            log.warning("no plot (matplotlib missing: %s)", exc)
+    return {"metrics": table, "files": files, "results": results}

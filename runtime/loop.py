@@ -52,7 +52,7 @@ import can
 from dbc.codec import Fault, FrameDecoder, FrameEncoder, FrameError
 
 from .config import ProblemConfig, RuntimeConfig
-from .controllers import Controller
+from .controllers import Controller, Decision
 from .cyclelog import CycleLog
 from .estimator import VelocityEstimator
 from .metrics import RunningStats
@@ -95,6 +95,7 @@ class LoopCounters:
     lost_position_frames: int = 0
     sync_timeouts: int = 0
     estimator_resets: int = 0
+    controller_errors: int = 0
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -374,7 +375,7 @@ class ControlLoop:
                 if self.velocity_from_truth and TRUTH in frames:
                     v = frames[TRUTH].signals["Velocity"]
                 if est.resets != self._est_resets_seen:
-                    self._est_resets_seen = est.resets
+                    self._est_resets_seen = c.estimator_resets = est.resets
                     faults |= _F_EST
                     self._resume = max(self._resume, self.resume_cycles)
                 self._coast_steps = 0
@@ -387,11 +388,20 @@ class ControlLoop:
         if healthy and not math.isnan(y):
             xt, ood = self.builder.build(y, v, p_a, r)
             e = xt[0]
-            if self._in_failsafe and self._resume == self.resume_cycles:
-                self.controller.reset()
-            d = self.controller.decide(xt)
+            try:
+                if self._in_failsafe and self._resume == self.resume_cycles:
+                    self.controller.reset()
+                d = self.controller.decide(xt)
+                u, mode, f = resolve(d, ood, self.ood_action, self.infeasible_action, self.hold)
+            except Exception as exc:  # a controller bug must not stop the valve commands
+                c.controller_errors += 1
+                if c.controller_errors == 1 or c.controller_errors % 1000 == 0:
+                    log.error("controller %s failed (%d so far): %r; failsafe valve", self.controller.name,
+                              c.controller_errors, exc)
+                d = Decision(self.failsafe_valve, -1, 0, False, False)
+                u, mode, f = self.failsafe_valve, Mode.FAILSAFE, 0
+                self._resume = max(self._resume, 1)
             self.last_decision = d
-            u, mode, f = resolve(d, ood, self.ood_action, self.infeasible_action, self.hold)
             faults |= f
             leaf, depth, clamped, feasible = d.leaf, d.depth, int(d.clamped), int(d.feasible)
             if self._resume > 0:
@@ -471,14 +481,30 @@ class ControlLoop:
         log.info("control loop started: %s, Ts = %.1f ms, failsafe %d", self.controller.describe(),
                  1e3 * self.ts, self.failsafe_valve)
 
-    def service(self, now: float) -> Optional[list]:
-        """Non-blocking step at the caller's time ``now``: drain; run the cycle if
-        a trigger came or the watchdog deadline passed. Returns the row or None."""
+    def service(self, now: float, wait: float = 0.0) -> Optional[list]:
+        """Step at the caller's time ``now``: drain; run the cycle if a trigger came
+        or the watchdog deadline passed. Returns the row or None.
+
+        ``wait`` > 0 (lockstep over a real bus, whose delivery is asynchronous):
+        block up to ``wait`` wall seconds for the sample's position *and*
+        pressure frames before deciding; 0 never blocks (in-process virtual bus).
+        """
         if self.closed:
             return None
         if not self.started:
             self.start(now)
-        if self.drain(now):
+        triggered = self.drain(now)
+        if wait > 0.0 and not (self._pos_new and self._pres_since_pos):
+            end = time.perf_counter() + wait
+            while not (self._pos_new and self._pres_since_pos):
+                remaining = end - time.perf_counter()
+                if remaining <= 0.0:
+                    break
+                msg = self._recv(remaining)
+                if msg is not None:
+                    triggered |= self._handle(msg, now)
+            triggered |= self.drain(now)
+        if triggered:
             row = self.cycle(now, True)
             self._deadline = self._pos_rx + self.ts + self.grace
             return row

@@ -18,7 +18,7 @@ from typing import Callable, Mapping, Optional
 
 import numpy as np
 
-__all__ = ["plot_figure2", "plot_velocity"]
+__all__ = ["plot_figure2", "plot_velocity", "plot_figure2_compare"]
 
 
 def _plt():
@@ -91,6 +91,45 @@ def plot_velocity(cycles: Mapping[str, np.ndarray], png: str | os.PathLike,
     ax_d.grid(True, alpha=0.3)
     if title:
         ax.set_title(title)
+    fig.tight_layout()
+    out = Path(png)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        fig.savefig(out, dpi=110)
+    finally:
+        plt.close(fig)
+    return out
+
+
+def plot_figure2_compare(runs: Mapping[str, tuple], png: str | os.PathLike, *,
+                         colours: Optional[Mapping[str, str]] = None, y_max: float = 0.025,
+                         title: Optional[str] = None) -> Path:
+    """Figure 2 with several controllers overlaid: ``runs[name] = (cycles, truth)``."""
+    plt = _plt()
+    colours = dict(colours or {})
+    fig, (ax_w, ax_y) = plt.subplots(1, 2, figsize=(11, 4.2))
+    ref_drawn = False
+    for i, (name, (cycles, truth)) in enumerate(runs.items()):
+        colour = colours.get(name, f"C{i + 2}")
+        if truth is not None and len(truth.get("t", ())):
+            ax_w.plot(truth["t"], 1e3 * np.asarray(truth["w_v"]), color=colour, lw=0.9, label=name)
+            ax_y.plot(truth["t"], 1e3 * np.asarray(truth["y"]), color=colour, lw=1.1, label=name)
+        else:
+            ax_y.plot(cycles["t"], 1e3 * np.asarray(cycles["y"]), color=colour, lw=1.1, label=name)
+        if not ref_drawn:
+            ax_y.step(cycles["t"], 1e3 * np.asarray(cycles["r"]), where="post", color="k", lw=1.0,
+                      label="reference r")
+            ref_drawn = True
+    ax_y.axhline(1e3 * y_max, color="0.5", ls="--", lw=0.8, label="$y_{max}$")
+    ax_w.set_xlabel("time [s]")
+    ax_w.set_ylabel("valve flow $w_v(p_A, u)$ [g/s]")
+    ax_y.set_xlabel("time [s]")
+    ax_y.set_ylabel("clutch actuator position y [mm]")
+    for ax in (ax_w, ax_y):
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="best", fontsize="small")
+    if title:
+        fig.suptitle(title)
     fig.tight_layout()
     out = Path(png)
     out.parent.mkdir(parents=True, exist_ok=True)

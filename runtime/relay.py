@@ -27,16 +27,24 @@ The law, per sample, on the extended state x~ = [e, v, p_A, r] (e = r - y):
    air), below ``p_vent_min`` the chamber is essentially at ambient and the
    exhaust valve would only be switched for nothing.
 
-Defaults (tuned on the full 5th-order plant with ``qempc-runtime compare``
-on the ``steps`` and ``clutch-typical`` profiles; see ``DEFAULTS``):
+Defaults (:data:`DEFAULTS`), tuned the way an engineer would: two grids over
+(band_abs, band_rel, t_lead, hysteresis), first {0.15, 0.25, 0.4} mm x
+{2, 4} % x {5, 12, 20} ms x {0.3, 0.6}, then around the best {0.4, 0.6} mm x
+{4, 6} % x {10, 15} ms x {0.6, 0.8}, each setting run in closed loop on the
+full 5th-order plant with the deployed velocity estimator (lockstep HIL,
+``qempc-runtime compare --controllers relay`` on ``steps`` and
+``clutch-typical``), picking the setting with the lowest closed-loop cost
+(28) summed over both profiles (each normalised by the exact NMPC's) that
+also keeps the valve switching and air use low:
 
-- ``band_abs = 0.2 mm``: about 1% of the usable stroke; the smallest band for
-  which the relay does not limit-cycle at small references (one FILL sample
-  moves the piston 0.1-0.3 mm at the holding pressure).
-- ``band_rel = 0.02``: 2% of the reference, the scale of the relative error
-  in cost (28).
-- ``hysteresis = 0.5``: ``band_off = 0.5 * band_on``.
-- ``t_lead = 0.015 s``: about one sample plus the 5 ms valve delay.
+- ``band_abs = 0.6 mm``, ``band_rel = 0.06`` (band 0.6 mm, or 6% of r above
+  10 mm): narrower bands limit-cycle - with the ~5 mm/s velocity-estimate
+  noise and the 5 ms valve delay, one FILL/VENT sample moves the piston
+  0.1-0.3 mm at the holding pressure and the air spring (~22 Hz) overshoots;
+  a band relative to r matches the relative error of cost (28);
+- ``hysteresis = 0.6``: ``band_off = 0.6 band_on`` (0.36 mm at small r);
+- ``t_lead = 0.01 s``: one sample (plus the valve delay); longer leads
+  amplify the estimator noise, shorter ones overshoot;
 - ``p_fill_max = 8.5 bar`` abs, ``p_vent_min = 1.1 bar`` abs (supply 9.5 bar,
   ambient 1.013 bar).
 
@@ -67,10 +75,10 @@ VENT, HOLD, FILL = 1, 2, 3
 class RelaySettings:
     """Relay parameters (SI). Built from the ``[controller.relay]`` config table."""
 
-    band_abs: float = 2.0e-4  #: minimum half-width of the deadband [m]
-    band_rel: float = 0.02  #: deadband as a fraction of the reference [-]
-    hysteresis: float = 0.5  #: band_off / band_on, in [0, 1) [-]
-    t_lead: float = 0.015  #: velocity lead time [s]
+    band_abs: float = 6.0e-4  #: minimum half-width of the deadband [m]
+    band_rel: float = 0.06  #: deadband as a fraction of the reference [-]
+    hysteresis: float = 0.6  #: band_off / band_on, in [0, 1) [-]
+    t_lead: float = 0.010  #: velocity lead time [s]
     p_fill_max: float = 8.5e5  #: no FILL at or above this chamber-A pressure [Pa abs]
     p_vent_min: float = 1.1e5  #: no VENT at or below this chamber-A pressure [Pa abs]
 

@@ -7,12 +7,10 @@ clutch-typical acceptance test uses ``trees/clutch.npz``.
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -222,3 +220,50 @@ def test_clutch_typical_closed_loop_with_the_shipped_tree(tmp_path):
     for t0, t1, ref in ((1.0, 1.2, 0.020), (1.55, 1.7, 0.012), (2.85, 3.0, 0.002)):
         idx = _rows_at(c, t0, t1)
         assert np.all(np.abs(c["y"][idx] - ref) < 0.5e-3), (t0, c["y"][idx])
+
+
+def _udp_multicast_args():
+    """python-can udp_multicast bus arguments on a random group/port (crosses processes, no VM)."""
+    import random
+
+    import can
+
+    rng = random.Random()
+    group, port = f"239.{rng.randint(1, 254)}.{rng.randint(1, 254)}.{rng.randint(1, 254)}", rng.randint(20000, 60000)
+    try:
+        a = can.Bus(interface="udp_multicast", channel=group, port=port)
+        b = can.Bus(interface="udp_multicast", channel=group, port=port)
+        try:
+            a.send(can.Message(arbitration_id=0x7FF, is_extended_id=False, data=bytes(8)))
+            if b.recv(2.0) is None:
+                return None
+        finally:
+            a.shutdown()
+            b.shutdown()
+    except Exception:
+        return None
+    return ["-i", "udp_multicast", "-c", group, "--bus-kwargs", f"port={port}"]
+
+
+def test_controller_plant_and_tcu_as_three_processes(tiny, tmp_path):
+    """The separate-process HIL of tests/test_socketcan.py, over python-can's udp_multicast
+    interface so it also runs where there is no SocketCAN."""
+    args = _udp_multicast_args()
+    if args is None:
+        pytest.skip("python-can udp_multicast does not work here (no multicast loopback)")
+    from test_socketcan import three_processes
+
+    three_processes(args, tiny, tmp_path)
+
+
+def test_cli_compare_runs_each_controller_and_overlays_figure2(tiny, tmp_path):
+    out = tmp_path / "cmp"
+    p = _cli("compare", "--tree", tiny, "--controllers", "explicit,relay", "--profile", "steps",
+             "--duration", "0.6", "--out", out)
+    assert p.returncode == 0, p.stderr
+    table = json.loads((out / "compare.json").read_text())
+    assert set(table) == {"explicit", "relay"}
+    assert table["explicit"]["controller"] == "explicit" and table["relay"]["controller"] == "relay"
+    assert table["explicit"]["cycles"] == table["relay"]["cycles"] == 61
+    assert (out / "figure2.png").stat().st_size > 0 and (out / "relay" / "cycles.csv").exists()
+    assert f"plot:          {out / 'figure2.png'}" in p.stdout

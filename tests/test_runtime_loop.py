@@ -384,3 +384,52 @@ def test_stop_from_another_thread_and_watchdog_cycles_without_any_frames(channel
     assert len(rows["cycle"]) == loop.counters.cycles >= 5
     assert np.all(rows["trigger"] == 0) and np.all(rows["mode"] == Mode.INIT)
     assert set(peer.collect()) == {HOLD}                  # the watchdog keeps sending the failsafe valve
+
+
+class Exploding(ExplicitController):
+    """A controller whose decide raises for negative errors (a bug)."""
+
+    def decide(self, xt):
+        if xt[0] < 0:
+            raise ZeroDivisionError("bug")
+        return super().decide(xt)
+
+
+def test_a_failing_controller_gives_failsafe_cycles_not_a_dead_loop(channel, problem):
+    bus = vbus(channel)
+    node = Node(vbus(channel))
+    loop = ControlLoop(bus, Exploding(tiny_tree()), problem, RuntimeConfig())
+    run_samples(loop, node, 4, y=0.006, r=0.010)
+    rows = run_samples(loop, node, 3, y=0.012, r=0.010, t0=4 * TS)     # e < 0: the controller raises
+    assert [r[15] for r in rows] == [Mode.FAILSAFE] * 3 and node.valves[-3:] == [HOLD] * 3
+    assert loop.counters.controller_errors == 3
+    rows = run_samples(loop, node, 3, y=0.006, r=0.010, t0=7 * TS)     # healthy again
+    assert rows[-1][15] == Mode.RUN and node.valves[-1] == FILL
+    loop.close()
+
+
+class BrokenBus(FailingSendBus):
+    """recv raises an unexpected error after some calls (a driver bug)."""
+
+    def __init__(self, inner, after):
+        super().__init__(inner)
+        self.after, self.calls = after, 0
+
+    def _recv_internal(self, timeout):
+        self.calls += 1
+        if self.calls >= self.after:
+            raise RuntimeError("driver exploded")
+        return self.inner.recv(timeout), False
+
+
+def test_an_unexpected_error_still_flushes_and_closes_the_logs(channel, problem, tmp_path):
+    bus = BrokenBus(vbus(channel), after=15)
+    logger = can.Logger(str(tmp_path / "bus.log"))
+    loop = ControlLoop(bus, ExplicitController(tiny_tree()), problem, RuntimeConfig(),
+                       cycle_log=CycleLog(tmp_path / "c.csv", flush_every=10_000), bus_log=logger)
+    with pytest.raises(RuntimeError, match="driver exploded"):
+        loop.run(duration=30.0, handle_signals=False)
+    assert loop.closed and loop.counters.cycles >= 1
+    rows = load_cycle_record(tmp_path / "c.csv")
+    assert len(rows["cycle"]) == loop.counters.cycles
+    assert len(list(can.LogReader(str(tmp_path / "bus.log")))) >= 3 * loop.counters.cycles

@@ -1,0 +1,7 @@
+"""``python -m partition_tools`` = ``qempc-partition``."""
+import sys
+
+from .cli import main
+
+if __name__ == "__main__":
+    sys.exit(main())

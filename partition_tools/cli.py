@@ -1,0 +1,286 @@
+"""``qempc-partition``: build, inspect, validate, plot and export explicit MPC trees.
+
+Each subcommand is a thin layer over a library function:
+
+* ``build``     -> :func:`partition_tools.builder.build`
+* ``inspect``   -> :meth:`runtime.tree.TreeArtifact.summary`
+* ``validate``  -> :func:`partition_tools.validate.validate_tree`
+* ``plot``      -> :func:`partition_tools.plot.plot_slice`
+* ``export-c``  -> :func:`runtime.export_c.export_c`
+
+Errors (bad config, corrupt artifact, bad arguments) print one line
+``qempc-partition: error: ...`` and exit with status 2.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+import tomllib
+from pathlib import Path
+from typing import Any, Sequence
+
+from runtime.errors import QempcRuntimeError
+
+from .errors import PartitionToolsError
+
+PROG = "qempc-partition"
+EXIT_ERROR = 2
+
+
+class CliError(PartitionToolsError):
+    """A command-line argument is invalid."""
+
+
+def _parse_set(items: Sequence[str]) -> list[tuple[str, str, Any]]:
+    """``TABLE.KEY=VALUE`` (VALUE in TOML syntax) -> (table, key, value)."""
+    out = []
+    for item in items:
+        if "=" not in item or "." not in item.split("=", 1)[0]:
+            raise CliError(f"--set {item!r}: expected TABLE.KEY=VALUE, e.g. builder.max_depth=12")
+        lhs, rhs = item.split("=", 1)
+        table, key = lhs.strip().split(".", 1)
+        if table not in ("plant", "problem", "tolerance", "builder"):
+            raise CliError(f"--set {item!r}: table must be plant, problem, tolerance or builder")
+        try:
+            value = tomllib.loads(f"v = {rhs.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            raise CliError(f"--set {item!r}: {rhs!r} is not a TOML value (strings need quotes)") from None
+        out.append((table, key.strip(), value))
+    return out
+
+
+def _config(path: str, sets: Sequence[str] = ()):
+    from .builder import BuildConfig
+
+    cfg = BuildConfig.from_toml(path)
+    changes: dict[str, dict] = {}
+    for table, key, value in _parse_set(sets):
+        changes.setdefault(table, dict(getattr(cfg, table)))[key] = value
+    return cfg.replace(**changes) if changes else cfg
+
+
+def _load_tree(path: str):
+    from runtime.tree import TreeArtifact
+
+    return TreeArtifact.load(path)
+
+
+# --------------------------------------------------------------------------- commands
+def cmd_build(args: argparse.Namespace) -> int:
+    from .builder import build, default_checkpoint
+
+    cfg = _config(args.config, args.set)
+    out = Path(args.out)
+    ckpt = Path(args.checkpoint) if args.checkpoint else default_checkpoint(out)
+    if not args.resume and ckpt.exists():
+        print(f"{PROG}: note: overwriting the old checkpoint {ckpt} (use --resume to continue it)",
+              file=sys.stderr)
+    t0 = time.perf_counter()
+    try:
+        tree = build(cfg, out=out, resume=args.resume, checkpoint=ckpt, workers=args.workers,
+                     wave_size=args.wave_size, chunk_points=args.chunk_points,
+                     checkpoint_interval=args.checkpoint_interval, progress=not args.no_progress)
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted; continue from the last checkpoint with: "
+              f"{PROG} build --config {args.config} --out {args.out} --resume", file=sys.stderr)
+        return 130
+    s = tree.summary()
+    print(f"wrote {out}: {s['regions']} regions ({s['feasible_regions']} feasible, "
+          f"{s['within_tolerance_regions']} within tolerance), depth {s['depth']}, "
+          f"{time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+def _inspect_data(tree, path: str) -> dict:
+    s = tree.summary()
+    s["path"] = str(path)
+    s["size_bytes"] = Path(path).stat().st_size
+    return s
+
+
+def cmd_inspect(args: argparse.Namespace) -> int:
+    tree = _load_tree(args.tree)
+    s = _inspect_data(tree, args.tree)
+    if args.json:
+        print(json.dumps(s, indent=2, sort_keys=True))
+        return 0
+    names = [f"{n} [{u}]" for n, u in zip(s["param_names"], s["param_units"])]
+    print(f"{s['path']}: {s['size_bytes']} bytes, schema {s['schema_version']}")
+    print(f"  regions            {s['regions']} ({s['feasible_regions']} feasible, "
+          f"{s['infeasible_regions']} infeasible)")
+    print(f"  within tolerance   {s['within_tolerance_regions']} (above: {s['above_tolerance_regions']}, "
+          f"no common sequence: {s['no_common_sequence_regions']})")
+    print(f"  depth              {s['depth']} comparisons worst case (mean {s['mean_leaf_depth']:.2f})")
+    print(f"  first move         {s['regions_by_first_move']}")
+    print(f"  parameters         {', '.join(names)}")
+    print(f"  box X              {s['box_lo']} .. {s['box_hi']}")
+    print(f"  levels / horizon   {s['levels']} / {s['horizon']}")
+    print(f"  problem hash       {s['problem_hash']}")
+    print(f"  settings hash      {s['settings_hash']}")
+    print(f"  build time         {s['build_time_s']} s")
+    print(f"  settings           {json.dumps(s['settings'], sort_keys=True)}")
+    print("  eps_0 histogram (feasible regions):")
+    for b in s["eps_histogram"]:
+        hi = "inf" if b["hi"] is None else f"{b['hi']:g}"
+        print(f"    [{b['lo']:g}, {hi}): {b['count']}")
+    return 0
+
+
+def cmd_validate(args: argparse.Namespace) -> int:
+    from .builder import BuildConfig
+    from .validate import validate_tree
+
+    tree = _load_tree(args.tree)
+    if args.config:
+        cfg = _config(args.config)
+    else:
+        tables = tree.header.get("problem") or {}
+        if "problem" not in tables:
+            raise CliError(f"{args.tree}: the tree header has no problem definition; pass --config")
+        cfg = BuildConfig.from_mapping(tables, source=f"{args.tree} (header)")
+    if args.samples < 1:
+        raise CliError("--samples must be >= 1")
+    res = validate_tree(tree, cfg, samples=args.samples, seed=args.seed, workers=args.workers,
+                        worst=args.worst)
+    if args.out:
+        Path(args.out).write_text(json.dumps(res, indent=2, sort_keys=True) + "\n")
+    if args.json:
+        print(json.dumps(res, indent=2, sort_keys=True))
+        return 0
+    q = res["error_quantiles"]
+    print(f"{args.tree}: {res['samples']} samples (seed {res['seed']}), {res['feasible_points']} feasible for P2")
+    print(f"  K_0 feasible          {res['feasible_fraction']:.4f} of the feasible points")
+    print(f"  within eps(x)         {res['within_tolerance_fraction']:.4f}")
+    print(f"  within leaf tolerance {res['within_leaf_tolerance_fraction']:.4f}")
+    print(f"  first move = u*       {res['first_move_equal_fraction']:.4f}")
+    print("  error J - V*          " + ", ".join(f"{k} {v:.3g}" for k, v in q.items()))
+    print(f"  feasible points in infeasible regions: {res['points_in_infeasible_leaves_but_feasible']}")
+    print(f"  worst points (first {len(res['worst_points'])}):")
+    for w in res["worst_points"]:
+        err = "K_0 infeasible" if w["error"] is None else f"error {w['error']:.3g} (eps {w['eps_x']:.3g})"
+        print(f"    leaf {w['leaf']}: {err} at " + ", ".join(f"{k}={v:.6g}" for k, v in w["x"].items()))
+    return 0
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    from .plot import parse_slice, plot_slice
+
+    tree = _load_tree(args.tree)
+    fixed = parse_slice(args.slice, tree.param_names)
+    out = plot_slice(tree, fixed, args.out)
+    print(f"wrote {out}")
+    return 0
+
+
+def cmd_export_c(args: argparse.Namespace) -> int:
+    from runtime.export_c import export_c
+
+    tree = _load_tree(args.tree)
+    try:
+        h, c = export_c(tree, args.out, prefix=args.prefix)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    print(f"wrote {h} and {c} ({tree.n_leaves} regions, {tree.n_nodes} nodes, depth {tree.depth})")
+    return 0
+
+
+# --------------------------------------------------------------------------- parser
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog=PROG,
+        description="Explicit approximate MPC partitions (paper Algorithm 1): build a k-d tree "
+                    "artifact from a TOML config, inspect, validate it against the exact solver, "
+                    "plot 2-D slices and export it as C.")
+    p.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"],
+                   help="logging level on stderr (INFO prints one line per wave of the build)")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    b = sub.add_parser("build", help="build the partition (Algorithm 1) and write the tree artifact",
+                       description="Run Algorithm 1 on the box X of [problem] with the [tolerance] and "
+                                   "[builder] settings of the config; write the .npz tree artifact. "
+                                   "The result does not depend on --workers, --wave-size or "
+                                   "--chunk-points, nor on interrupting and resuming.")
+    b.add_argument("--config", required=True, help="TOML file with [plant], [problem], [tolerance], [builder]")
+    b.add_argument("--out", required=True, help="output artifact (.npz)")
+    b.add_argument("--workers", type=int, default=None,
+                   help="worker processes (default: all cores; 1 = run in this process)")
+    b.add_argument("--resume", action="store_true",
+                   help="continue an interrupted build from its checkpoint (same config required)")
+    b.add_argument("--checkpoint", default=None, help="checkpoint file (default: OUT with .ckpt.npz)")
+    b.add_argument("--checkpoint-interval", type=float, default=60.0, metavar="S",
+                   help="seconds between checkpoints, written at wave boundaries (default 60; 0 = every wave)")
+    b.add_argument("--wave-size", type=int, default=1024, metavar="BOXES",
+                   help="open boxes processed together per wave (default 1024)")
+    b.add_argument("--chunk-points", type=int, default=48, metavar="P",
+                   help="points per solver task sent to a worker (default 48)")
+    b.add_argument("--set", action="append", default=[], metavar="TABLE.KEY=VALUE",
+                   help="override a config value (TOML syntax), e.g. --set builder.max_depth=12 "
+                        "or --set 'problem.box_hi=[0.005, 0.15, 950000.0, 0.012]'; changes the hashes "
+                        "(repeatable)")
+    b.add_argument("--no-progress", action="store_true", help="no progress bar")
+    b.set_defaults(func=cmd_build)
+
+    i = sub.add_parser("inspect", help="summarise a tree artifact",
+                       description="Regions (= leaves), worst-case comparisons (depth), feasible and "
+                                   "infeasible regions, eps_0 histogram, file size, build time, settings.")
+    i.add_argument("tree", help="tree artifact (.npz)")
+    i.add_argument("--json", action="store_true", help="print JSON instead of text")
+    i.set_defaults(func=cmd_inspect)
+
+    v = sub.add_parser("validate", help="check a tree against the exact solver at random points",
+                       description="Sample X uniformly (seeded), solve P2 exactly at every sample and "
+                                   "compare with the tree's constant sequence K_0: fraction feasible, "
+                                   "fraction within eps(x) = max(eps_a, eps_r V*(x)), error quantiles "
+                                   "and the worst points.")
+    v.add_argument("tree", help="tree artifact (.npz)")
+    v.add_argument("--samples", type=int, default=10000, help="number of random points (default 10000)")
+    v.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    v.add_argument("--config", default=None,
+                   help="TOML config of the problem (default: the definition stored in the tree); "
+                        "the tree must match it")
+    v.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
+    v.add_argument("--worst", type=int, default=10, help="number of worst points listed (default 10)")
+    v.add_argument("--json", action="store_true", help="print JSON instead of text")
+    v.add_argument("--out", default=None, help="also write the JSON report to this file")
+    v.set_defaults(func=cmd_validate)
+
+    pl = sub.add_parser("plot", help="plot a 2-D slice of the partition",
+                        description="Fix all parameters but two and draw the regions of that slice "
+                                    "with their edges, coloured by the first move u.")
+    pl.add_argument("tree", help="tree artifact (.npz)")
+    pl.add_argument("--slice", default="", metavar="NAME=VALUE,...",
+                    help='values of all but two parameters in SI units, e.g. "v=0,r=0.012" for the '
+                         'clutch (omit for a 2-D tree)')
+    pl.add_argument("--out", required=True, help="image file (.png, .svg, .pdf)")
+    pl.set_defaults(func=cmd_plot)
+
+    e = sub.add_parser("export-c", help="export the tree as C99 source for an ECU",
+                       description="Write PREFIX.h and PREFIX.c: const arrays and a lookup function "
+                                   "with the same comparisons as the Python evaluator.")
+    e.add_argument("tree", help="tree artifact (.npz)")
+    e.add_argument("--out", required=True, help="output directory")
+    e.add_argument("--prefix", default="qempc_tree", help="C identifier prefix (default qempc_tree)")
+    e.set_defaults(func=cmd_export_c)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=getattr(logging, args.log_level), stream=sys.stderr,
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        return int(args.func(args) or 0)
+    except (PartitionToolsError, QempcRuntimeError) as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return EXIT_ERROR
+    except OSError as exc:
+        print(f"{PROG}: error: {exc.filename or ''}: {exc.strerror or exc}", file=sys.stderr)
+        return EXIT_ERROR
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

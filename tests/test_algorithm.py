@@ -1,0 +1,273 @@
+"""Procedure 1, Algorithm 1 and the builder: correctness against the exact solver / brute force,
+determinism (workers, wave size), checkpoint + resume."""
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from partition_tools.algorithm import (BoxState, Leaf, Settings, SplitNode, decide_points,
+                                       decide_procedure2, screen_tolerance, tolerance)
+from partition_tools.builder import BuildConfig, Builder, build
+from partition_tools.errors import BuildError, ConfigError
+from partition_tools.points import (GRID_FULL, grid_points, grid_to_physical, physical_to_grid,
+                                    point_keys, procedure1)
+from partition_tools.validate import check_leaves, leaf_point_sets
+from runtime.tree import LEAF_ABOVE_TOLERANCE, LEAF_INFEASIBLE, LEAF_NO_COMMON, LEAF_OK, TreeArtifact
+
+ROOT = Path(__file__).resolve().parents[1]
+DI_CONFIG = ROOT / "configs" / "double_integrator.toml"
+CLUTCH_CONFIG = ROOT / "configs" / "clutch.toml"
+
+
+def di_config(**builder) -> BuildConfig:
+    cfg = BuildConfig.from_toml(DI_CONFIG)
+    return cfg.replace(builder={**cfg.builder, **builder}) if builder else cfg
+
+
+@pytest.fixture(scope="module")
+def di_tree() -> TreeArtifact:
+    return build(di_config(), workers=1, progress=False)
+
+
+# --------------------------------------------------------------------------- Procedure 1
+def test_procedure1_point_set():
+    lo, hi = np.array([0.0, -1.0, 2.0]), np.array([1.0, 1.0, 3.0])
+    V0 = procedure1(lo, hi, scales=[0.5])
+    n = 3
+    assert V0.shape == (2 * (2 ** n + 2 * n) + 1, n)  # centre + 2 x (vertices + facet centres)
+    np.testing.assert_array_equal(V0[0], (lo + hi) / 2)
+    corners = {tuple(c) for c in itertools.product(*zip(lo, hi))}
+    assert corners <= {tuple(r) for r in V0}
+    inner = (lo + hi) / 2 + 0.25 * (hi - lo) * np.array([-1, -1, -1])
+    assert any(np.allclose(r, inner) for r in V0)
+    assert procedure1(lo, hi, scales=[]).shape == (1 + 2 ** n + 2 * n, n)
+    assert procedure1(lo, hi, scales=[0.6, 0.3]).shape == (3 * (2 ** n + 2 * n) + 1, n)
+    with pytest.raises(ValueError):
+        procedure1(lo, hi, scales=[0.3, 0.6])  # not nested
+
+
+def test_shared_points_of_neighbouring_boxes_are_bitwise_identical():
+    X_lo, X_hi = np.array([-0.005, -0.05, 101300.0, 0.0001]), np.array([0.005, 0.15, 950000.0, 0.024])
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        w = GRID_FULL >> int(rng.integers(2, 8))
+        ilo = rng.integers(0, GRID_FULL // w - 1, 4) * w
+        ihi = ilo + w
+        d = int(rng.integers(4))
+        jlo, jhi = ilo.copy(), ihi.copy()
+        jlo[d], jhi[d] = ihi[d], ihi[d] + w  # the neighbour across face d
+        a, b = grid_points(ilo, ihi), grid_points(jlo, jhi)
+        shared = set(point_keys(a)) & set(point_keys(b))
+        assert len(shared) >= 2 ** 3  # the vertices of the shared face at least
+        pa = {k: x for k, x in zip(point_keys(a), grid_to_physical(a, X_lo, X_hi))}
+        pb = {k: x for k, x in zip(point_keys(b), grid_to_physical(b, X_lo, X_hi))}
+        for k in shared:
+            assert pa[k].tobytes() == pb[k].tobytes()
+    # faces map exactly onto X and back
+    g = np.array([[0, GRID_FULL, GRID_FULL // 3, 1]])
+    x = grid_to_physical(g, X_lo, X_hi)
+    assert x[0, 0] == X_lo[0] and x[0, 1] == X_hi[1]
+    np.testing.assert_array_equal(physical_to_grid(x, X_lo, X_hi), g)
+
+
+# --------------------------------------------------------------------------- decisions
+def _state(feasible, n=2, depth=0, width=GRID_FULL):
+    G = grid_points(np.zeros(n, np.int64), np.full(n, width, np.int64), [0.5])
+    Q = G.shape[0]
+    feas = np.zeros(Q, bool)
+    feas[list(feasible)] = True
+    V = np.where(feas, 1.0, np.inf)
+    U = np.where(feas[:, None], 1, 0).astype(np.int8) * np.ones((Q, 3), np.int8)
+    return BoxState(ilo=np.zeros(n, np.int64), ihi=np.full(n, width, np.int64), depth=depth, G=G,
+                    V=V, U=U, feasible=feas)
+
+
+def _leaves_of(node):
+    if node is None:
+        return 1
+    return _leaves_of(node.left) + _leaves_of(node.right)
+
+
+def test_rule1_only_centre_feasible_splits_into_2n_boxes():
+    s = Settings.from_tables({}, {"min_size": 1 / 64}, 2)
+    dec = decide_points(_state([0]), s)
+    assert isinstance(dec, SplitNode) and _leaves_of(dec) == 4
+    assert dec.value == GRID_FULL // 2 and dec.left.value == GRID_FULL // 2
+    assert {dec.dim, dec.left.dim} == {0, 1}
+
+
+def test_rule1_infeasible_centre_bisects_and_size_limit_makes_leaf():
+    s = Settings.from_tables({}, {"min_size": 1 / 64, "min_size_infeasible": 0.0}, 2)
+    dec = decide_points(_state([1, 2]), s)  # centre infeasible
+    assert isinstance(dec, SplitNode) and _leaves_of(dec) == 2 and dec.value == GRID_FULL // 2
+    leaf = decide_points(_state([0, 1], width=GRID_FULL // 64), s)  # at the minimum size
+    assert isinstance(leaf, Leaf) and leaf.status == LEAF_INFEASIBLE
+    np.testing.assert_array_equal(leaf.sequence, [1, 1, 1])  # centre's optimum as fallback
+    leaf = decide_points(_state([1, 2], depth=17), s)  # at the maximum depth
+    assert isinstance(leaf, Leaf) and leaf.status == LEAF_INFEASIBLE and np.all(leaf.sequence == 0)
+
+
+def test_rule1_splits_through_a_feasible_point_separating_infeasible_ones():
+    s = Settings.from_tables({}, {"min_size": 1 / 64}, 2)
+    st = _state([])
+    x = st.G[:, 0]
+    st.feasible = x <= GRID_FULL * 3 // 4  # infeasible beyond three quarters of axis 0
+    st.V = np.where(st.feasible, 1.0, np.inf)
+    dec = decide_points(st, s)
+    assert isinstance(dec, SplitNode) and dec.dim == 0 and dec.value == GRID_FULL * 3 // 4
+
+
+def test_all_infeasible_small_box_stops_early():
+    s = Settings.from_tables({}, {"min_size": 1 / 64, "min_size_infeasible": 0.25}, 2)
+    assert isinstance(decide_points(_state([], width=GRID_FULL // 2), s), SplitNode)
+    leaf = decide_points(_state([], width=GRID_FULL // 4), s)
+    assert isinstance(leaf, Leaf) and leaf.status == LEAF_INFEASIBLE
+
+
+def test_step7_tolerance_and_limits():
+    s = Settings.from_tables({"eps_a": 0.001, "eps_r": 0.02}, {"min_size": 1 / 64}, 2)
+    st = _state(range(17))
+    st.V = np.linspace(0.2, 1.0, st.G.shape[0])
+    assert tolerance(st.V, s) == pytest.approx(max(0.001, 0.02 * 0.2))
+    st.K, st.p2_feasible = np.array([1, 1, 1], np.int8), True
+    st.J = st.V + 0.003
+    leaf = decide_procedure2(st, s)
+    assert isinstance(leaf, Leaf) and leaf.status == LEAF_OK and leaf.eps == pytest.approx(0.003)
+    st.J = st.V + 0.01
+    assert isinstance(decide_procedure2(st, s), SplitNode)
+    st.depth = 17
+    leaf = decide_procedure2(st, s)
+    assert leaf.status == LEAF_ABOVE_TOLERANCE and leaf.eps == pytest.approx(0.01)
+    st.p2_feasible, st.J = False, None
+    assert decide_procedure2(st, s).status == LEAF_NO_COMMON
+
+
+def test_settings_validation_names_the_key():
+    with pytest.raises(ConfigError, match=r"\[builder\] split_rule"):
+        Settings.from_tables({}, {"split_rule": "random"}, 4, "c.toml")
+    with pytest.raises(ConfigError, match=r"\[builder\] min_size"):
+        Settings.from_tables({}, {"min_size": [0.1, 0.1]}, 4, "c.toml")
+    with pytest.raises(ConfigError, match=r"\[builder\] unknown key"):
+        Settings.from_tables({}, {"max_dept": 3}, 4, "c.toml")
+    with pytest.raises(ConfigError, match=r"\[tolerance\] eps_a"):
+        Settings.from_tables({"eps_a": "x"}, {}, 4, "c.toml")
+    with pytest.raises(ConfigError, match=r"\[builder\] max_depth"):
+        Settings.from_tables({}, {"max_depth": 0}, 4, "c.toml")
+
+
+def test_screen_matches_brute_force_on_small_instance():
+    from partition_tools.solver import enumerate_all, evaluate_sequences
+
+    problem = di_config().make_problem()
+    N, L = problem.horizon, problem.n_levels
+    every = np.array(list(itertools.product(problem.levels.tolist(), repeat=N)), dtype=np.int8)
+    rng = np.random.default_rng(3)
+    answers = []
+    for _ in range(25):
+        w = GRID_FULL >> int(rng.integers(2, 6))
+        ilo = rng.integers(0, GRID_FULL - w, 2)
+        X = grid_to_physical(grid_points(ilo, ilo + w, [0.5]), problem.box_lo, problem.box_hi)
+        ref = enumerate_all(problem, X)
+        if not ref.feasible.all():
+            continue
+        tol = 0.02
+        J, F = evaluate_sequences(problem, every, X)
+        brute = bool(np.any(F.all(axis=1) & (np.max(J - ref.V[None, :], axis=1) <= tol)))
+        found, K, _ = screen_tolerance(problem, X, ref.V, tol)
+        assert found == brute
+        if found:
+            jk = J[np.flatnonzero((every == K).all(axis=1))[0]]
+            assert np.max(jk - ref.V) <= tol * (1 + 1e-9)
+        answers.append(found)
+    assert len(answers) >= 10 and any(answers) and not all(answers)
+
+
+# --------------------------------------------------------------------------- whole builds
+def test_small_instance_tree_against_brute_force(di_tree):
+    """Every feasible leaf: K_0 feasible at all its V_0 points and (LEAF_OK) within its
+    tolerance of the brute-force optimum there; dense samples mostly within tolerance."""
+    from partition_tools.solver import enumerate_all, evaluate_sequence
+
+    tree = di_tree
+    problem = di_config().make_problem()
+    assert tree.depth <= 14 and tree.n_leaves > 50
+    sets = leaf_point_sets(tree)
+    ok = np.flatnonzero(tree.leaf_feasible)
+    assert ok.size > 0.5 * tree.n_leaves
+    for leaf in ok:
+        X = sets[leaf]
+        ref = enumerate_all(problem, X)
+        J, F = evaluate_sequence(problem, tree.leaf_sequence[leaf], X)
+        assert F.all() and ref.feasible.all()
+        err = np.max(J - ref.V)
+        assert err == pytest.approx(tree.leaf_eps[leaf], abs=1e-12)
+        if tree.leaf_status[leaf] == LEAF_OK:
+            assert err <= tree.leaf_tolerance[leaf]
+            assert tree.leaf_tolerance[leaf] == pytest.approx(max(0.01, 0.05 * ref.V.min()))
+    # dense sampling: in LEAF_OK regions the sequence is near-optimal almost everywhere
+    rng = np.random.default_rng(4)
+    X = tree.box_lo + rng.random((3000, 2)) * (tree.box_hi - tree.box_lo)
+    ref = enumerate_all(problem, X)
+    leaves = tree.evaluate_many(X)
+    inside = (tree.leaf_status[leaves] == LEAF_OK) & ref.feasible
+    good = 0
+    for leaf in np.unique(leaves[inside]):
+        rows = np.flatnonzero(inside & (leaves == leaf))
+        J, F = evaluate_sequence(problem, tree.leaf_sequence[leaf], X[rows])
+        good += int(np.count_nonzero(F & (J - ref.V[rows] <= np.maximum(0.01, 0.05 * ref.V[rows]))))
+    assert inside.sum() > 1000
+    assert good / inside.sum() > 0.9
+
+
+def test_workers_and_wave_size_do_not_change_the_tree(di_tree):
+    cfg = di_config()
+    two = build(cfg, workers=2, progress=False, wave_size=37, chunk_points=5)
+    for name, arr in di_tree.arrays().items():
+        np.testing.assert_array_equal(arr, two.arrays()[name], err_msg=name)
+
+
+def test_interrupted_build_resumes_to_identical_tree(tmp_path, di_tree):
+    cfg = di_config()
+    ckpt = tmp_path / "di.ckpt.npz"
+    b = Builder(cfg, workers=1, progress=False, checkpoint=ckpt, wave_size=200)
+    assert b.run(max_waves=4) is None and ckpt.exists()
+    b2 = Builder(cfg, workers=2, progress=False, checkpoint=ckpt, wave_size=200)
+    tree = b2.run(resume=True)
+    assert b2.stats["sessions"] == 2 and b2.waves > 4
+    for name, arr in di_tree.arrays().items():
+        np.testing.assert_array_equal(arr, tree.arrays()[name], err_msg=name)
+    # a checkpoint of another configuration is refused
+    other = cfg.replace(tolerance={"eps_a": 0.02, "eps_r": 0.05})
+    with pytest.raises(BuildError, match="settings"):
+        Builder(other, workers=1, progress=False, checkpoint=ckpt).run(resume=True)
+    with pytest.raises(BuildError, match="no checkpoint"):
+        Builder(cfg, workers=1, progress=False, checkpoint=tmp_path / "none.npz").run(resume=True)
+
+
+def test_coarse_clutch_build_every_leaf_checks_out():
+    """A small clutch build (sub-box of X, coarse tolerance): every feasible leaf is feasible at
+    its V_0 points and LEAF_OK leaves meet their tolerance there (recomputed with the solver)."""
+    cfg = BuildConfig.from_toml(CLUTCH_CONFIG)
+    prob = dict(cfg.problem)
+    prob["box_lo"] = [-0.002, -0.02, 300000.0, 0.010]
+    prob["box_hi"] = [0.002, 0.02, 500000.0, 0.014]
+    cfg = cfg.replace(problem=prob, tolerance={"eps_a": 0.05, "eps_r": 0.2},
+                      builder={**cfg.builder, "max_depth": 8, "min_size": 0.0625})
+    tree = build(cfg, workers=2, progress=False)
+    assert tree.depth <= 8
+    assert tree.summary()["within_tolerance_regions"] > 0
+    res = check_leaves(tree, cfg, workers=2)
+    assert res["checked"] == int(np.count_nonzero(tree.leaf_feasible)) > 0
+    assert res["infeasible_K0"] == [] and res["above_tolerance"] == [] and res["eps_mismatch"] == []
+
+
+def test_dask_executor_gives_the_same_tree(di_tree):
+    distributed = pytest.importorskip("dask.distributed")
+    with distributed.Client(processes=False, n_workers=1, threads_per_worker=2,
+                            dashboard_address=":0") as client:
+        tree = build(di_config(), executor=client.get_executor(), progress=False)
+    for name, arr in di_tree.arrays().items():
+        np.testing.assert_array_equal(arr, tree.arrays()[name], err_msg=name)

@@ -1,0 +1,168 @@
+"""qempc-runtime compare: explicit vs exact on a short profile, metrics recomputed from the recordings."""
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from plant_emulator.params import ClutchParams
+from plant_emulator.physics import FILL, VENT, valve_flow
+from runtime.compare import random_profile, resolve_profile, run_compare
+from runtime.cyclelog import load_cycle_record
+from runtime.evaluation import reference_moves, step_metrics
+from runtime.metrics import load_truth
+from runtime.profiles import ReferenceProfile
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = ROOT / "configs" / "clutch.toml"
+SHIPPED_TREE = ROOT / "trees" / "clutch.npz"
+MODE_RUN = 1
+
+
+@pytest.fixture(scope="module")
+def tree_path(tmp_path_factory) -> Path:
+    """The shipped tree if it matches the configuration, else a quickly built coarse one."""
+    if SHIPPED_TREE.exists():
+        from runtime.config import load_problem_config
+        from runtime.controllers import load_tree
+        from runtime.errors import ArtifactError
+
+        try:
+            load_tree(SHIPPED_TREE, load_problem_config(CONFIG))
+            return SHIPPED_TREE
+        except ArtifactError:
+            pass
+    from partition_tools.builder import build
+
+    with open(CONFIG, "rb") as fh:
+        cfg = tomllib.load(fh)
+    cfg["tolerance"] = {"eps_a": 0.05, "eps_r": 0.5}
+    cfg["builder"] = {"max_depth": 7, "min_size": 0.125}
+    out = tmp_path_factory.mktemp("tree") / "coarse.npz"
+    build(cfg, out=out, workers=1, progress=False)
+    return out
+
+
+PROFILE = ReferenceProfile.from_breakpoints("short-step", [(0.0, 0.003), (0.1, 0.008, "step")], duration=0.4)
+
+
+@pytest.fixture(scope="module")
+def comparison(tree_path, tmp_path_factory):
+    out = tmp_path_factory.mktemp("compare")
+    result = run_compare(PROFILE, ["explicit", "exact"], out_dir=out, tree=tree_path, problem=CONFIG,
+                         runtime=None, velocity_source="estimator", plant_seed=0, plot=True)
+    return out, result
+
+
+def _records(out: Path, name: str):
+    return load_cycle_record(out / name / "cycles.csv"), load_truth(out / name / "truth.csv")
+
+
+def test_outputs_are_written(comparison):
+    out, result = comparison
+    assert list(result) == ["explicit", "exact"]
+    on_disk = json.loads((out / "comparison.json").read_text())
+    assert on_disk == result
+    assert (out / "comparison.png").stat().st_size > 10_000
+    md = (out / "comparison.md").read_text()
+    assert "| metric | explicit | exact |" in md and "closed-loop cost (28)" in md
+    for name in ("explicit", "exact"):
+        m = result[name]
+        assert m["cycles"] == 41  # 0.4 s at 10 ms, both ends
+        assert m["velocity_source"] == "estimator" and m["profile"] == "short-step"
+        for key in ("closed_loop_cost", "tracking_rms_m", "tracking_iae_m_s", "constraint_violations",
+                    "valve_switches", "air_supply_kg", "compute_time_us", "steps", "first_move_vs_exact"):
+            assert key in m, key
+    assert "leaf_depth" in result["explicit"] and "leaf_depth" not in result["exact"]
+    assert "gap_vs_exact" in result["explicit"] and "gap_vs_exact" not in result["exact"]
+
+
+def test_closed_loop_cost_is_recomputed_from_the_cycle_record(comparison):
+    out, result = comparison
+    with open(CONFIG, "rb") as fh:
+        cfg = tomllib.load(fh)
+    prm = ClutchParams.from_mapping(cfg["plant"])
+    a = prm.as_array()
+    Q, R = cfg["problem"]["Q"], cfg["problem"]["R"]
+    for name in ("explicit", "exact"):
+        cycles, _ = _records(out, name)
+        J = 0.0
+        n = 0
+        for y, r, p_a, u in zip(cycles["y"], cycles["r"], cycles["p_A"], cycles["u"]):
+            if not (np.isfinite(y) and np.isfinite(r) and np.isfinite(p_a) and r > 0):
+                continue
+            w = valve_flow(p_a, int(u), a) if int(u) in (VENT, FILL) else 0.0
+            J += Q * ((y - r) / r) ** 2 + R * (w / prm.w_span) ** 2
+            n += 1
+        assert n == result[name]["closed_loop_cost_samples"] >= 40
+        assert result[name]["closed_loop_cost"] == pytest.approx(J, rel=1e-12)
+    g = result["explicit"]["gap_vs_exact"]["closed_loop_cost"]
+    assert g["diff"] == pytest.approx(result["explicit"]["closed_loop_cost"] - result["exact"]["closed_loop_cost"])
+
+
+def test_first_move_difference_is_recomputed_with_the_exact_solver(comparison):
+    from partition_tools.problem import load_problem
+    from partition_tools.solver import solve_points
+
+    out, result = comparison
+    problem = load_problem(CONFIG)
+    for name in ("explicit", "exact"):
+        cycles, _ = _records(out, name)
+        run = cycles["mode"] == MODE_RUN
+        X = np.column_stack([cycles[c][run] for c in ("e", "v", "p_A", "r")])
+        sol = solve_points(problem, X)
+        u = cycles["u"][run]
+        feasible = sol.feasible
+        diff = np.count_nonzero(feasible & (u != sol.U[:, 0]))
+        fm = result[name]["first_move_vs_exact"]
+        assert fm["first_move_compared_samples"] == int(feasible.sum()) > 20
+        assert fm["first_move_diff_samples"] == diff
+        assert fm["first_move_diff_fraction"] == pytest.approx(diff / feasible.sum())
+    # the exact controller's own record reproduces its decisions exactly
+    assert result["exact"]["first_move_vs_exact"]["first_move_diff_samples"] == 0
+
+
+def test_truth_metrics_are_recomputed_from_the_plant_recording(comparison):
+    out, result = comparison
+    for name in ("explicit", "exact"):
+        cycles, truth = _records(out, name)
+        t, w, ua = truth["t"], truth["w_v"], truth["u_applied"]
+        fill = ua[:-1] == FILL
+        supply = float(np.sum(w[:-1][fill] * np.diff(t)[fill]))
+        assert result[name]["air_supply_kg"] == pytest.approx(supply, rel=1e-12)
+        assert supply > 0  # the step up needs air
+        y = truth["y"]
+        assert result[name]["constraint_violations"] == int(np.count_nonzero((y < 0.0) | (y > 0.025))) == 0
+        err = (cycles["r"] - cycles["y"])[cycles["trigger"] == 1]
+        assert result[name]["tracking_rms_m"] == pytest.approx(np.sqrt(np.mean(err ** 2)), rel=1e-12)
+        steps = result[name]["steps"]
+        assert len(steps) == 1 and steps[0]["kind"] == "step"
+        assert steps[0]["r_to_m"] == pytest.approx(0.008, abs=1e-5)
+
+
+def test_reference_moves_and_settling_from_a_synthetic_record():
+    t = np.arange(0, 101) * 0.01
+    r = np.where(t < 0.2, 0.002, 0.010)
+    r = np.where((t >= 0.6) & (t < 0.8), 0.010 - (t - 0.6) * 0.025, r)
+    r = np.where(t >= 0.8, 0.005, r)
+    assert reference_moves(r) == [(20, 20), (61, 80)]
+    y = np.where(t < 0.25, 0.002, 0.0105)  # reaches 10.5 mm at 0.25 s, stays there
+    y = np.where(t >= 0.6, r, y)
+    s = step_metrics({"t": t, "r": r, "y": y})
+    assert s[0]["kind"] == "step" and s[1]["kind"] == "ramp"
+    assert s[0]["overshoot_m"] == pytest.approx(5e-4)
+    assert s[0]["settling_time_s"] == pytest.approx(0.05)  # band max(5% of 8 mm, 0.2 mm) = 0.4 mm > 0.5? no:
+    # |y - r_to| = 0.5 mm > 0.4 mm band: never inside -> not settled... see below
+
+
+def test_random_profile_is_seeded_and_spans_the_range():
+    a, b, c = random_profile(1), random_profile(1), random_profile(2)
+    assert a == b and a != c
+    assert resolve_profile("random", seed=1) == a == resolve_profile("random:1")
+    vals = np.array(a.values)
+    assert vals.min() >= 0.001 and vals.max() <= 0.023
+    assert a.duration == 4.0 and a.steps  # has steps
+    assert len(a.times) > len(a.steps) * 2  # and ramps

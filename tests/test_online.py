@@ -1,0 +1,170 @@
+"""Online controllers (partition_tools/online.py): exact NMPC and the CasADi/Bonmin MINLP."""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from partition_tools import online
+from partition_tools.problem import load_problem, problem_from_config
+from partition_tools.solver import evaluate_sequence, solve_points
+from plant_emulator import physics
+from plant_emulator.params import ClutchParams
+from runtime.controllers import Controller, ControllerContext, Decision, controller_class
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = ROOT / "configs" / "clutch.toml"
+
+
+@pytest.fixture(scope="module")
+def problem():
+    return load_problem(CONFIG)
+
+
+@pytest.fixture(scope="module")
+def exact(problem):
+    return online.ExactController(problem)
+
+
+def trajectory_states(problem, n: int = 25, seed: int = 3) -> np.ndarray:
+    """A sequence of nearby states (like consecutive samples), plus random ones."""
+    rng = np.random.default_rng(seed)
+    x = np.array([0.003, 0.0, 3.6e5, 0.010])
+    out = []
+    for _ in range(n):
+        out.append(x.copy())
+        x = x + rng.normal(0, 1, 4) * np.array([2e-4, 5e-3, 1e4, 0.0])
+        x = np.clip(x, problem.box_lo, problem.box_hi)
+    return np.vstack([np.array(out), problem.random_points(15, seed)])
+
+
+def test_registry_loads_the_online_controllers_lazily():
+    assert controller_class("exact") is online.ExactController
+    assert controller_class("minlp") is online.MinlpController
+    assert issubclass(online.ExactController, Controller)
+
+
+def test_exact_decision_is_solve_points_first_move(problem, exact):
+    exact.reset()
+    X = trajectory_states(problem)
+    cold = solve_points(problem, X)  # no warm start: the reference
+    n_feasible = 0
+    for i, x in enumerate(X):
+        d = exact.decide(x)
+        assert isinstance(d, Decision)
+        assert d.feasible == bool(cold.feasible[i])
+        if cold.feasible[i]:
+            n_feasible += 1
+            assert d.u == int(cold.U[i, 0])
+            np.testing.assert_array_equal(exact.last_sequence, cold.U[i])
+            assert exact.last_cost == cold.V[i]  # bit-identical: warm start changes only the effort
+        else:
+            assert d.u == 0 and exact.last_sequence is None
+        assert d.leaf == -1 and d.depth == exact.last_nodes > 0
+    assert n_feasible >= 20
+
+
+def test_exact_warm_start_is_the_shifted_previous_optimum(problem, exact):
+    exact.reset()
+    assert exact.warm() is None
+    x = np.array([0.003, 0.0, 4.0e5, 0.010])
+    exact.decide(x)
+    seq = exact.last_sequence
+    np.testing.assert_array_equal(exact.warm(), np.concatenate([seq[1:], seq[-1:]]))
+    assert online.shift_sequence(None) is None
+
+
+def test_exact_from_runtime_config_uses_the_same_problem(problem):
+    from runtime.config import load_problem_config
+
+    pc = load_problem_config(CONFIG)
+    c = online.ExactController.from_config(ControllerContext(problem=pc, options={}))
+    assert c.problem.hash() == problem.hash()
+    assert c.problem.definition() == problem.definition()
+    with pytest.raises(Exception, match="unknown key"):
+        online.ExactController.from_config(ControllerContext(problem=pc, options={"horizon": 5}))
+
+
+# ---------------------------------------------------------------------------
+# the backend-generic model formulas equal the numba physics
+# ---------------------------------------------------------------------------
+def test_generic_formulas_equal_the_plant_physics(problem):
+    prm = ClutchParams.from_mapping(problem.plant)
+    a = prm.as_array()
+    X = problem.random_points(200, 7)
+    # include the laminar band and both flow directions
+    extra = np.array([[0.0, 0.0, p, 0.01] for p in (0.99 * prm.P_S, 0.999 * prm.P_S, 1.002 * prm.P_0, 0.9 * prm.P_0)])
+    for x in np.vstack([X, extra]):
+        y = x[3] - x[0]
+        for u in (physics.VENT, physics.HOLD, physics.FILL):
+            w = online.valve_flow_generic(x[2], u, prm)
+            assert w == physics.valve_flow(x[2], u, a)
+            assert online.simplified_rhs_generic(y, x[1], x[2], w, prm, online.FLOAT_OPS) == \
+                pytest.approx(physics.simplified_rhs(y, x[1], x[2], u, a), rel=1e-13, abs=1e-12)
+
+
+def test_generic_rk4_equals_simplified_step_away_from_the_friction_band(problem):
+    prm = ClutchParams.from_mapping(problem.plant)
+    a = prm.as_array()
+    n_sub = problem.spec["substeps"]
+    # samples without a velocity reversal (no event refinement in simplified_step)
+    cases = [(0.005, 0.1, 8e5, physics.FILL), (0.015, -0.1, 1.5e5, physics.VENT),
+             (0.005, 0.1, 6e5, physics.HOLD), (0.015, -0.1, 2e5, physics.HOLD)]
+    for y, v, p_a, u in cases:
+        ref = physics.simplified_step(y, v, p_a, u, problem.Ts, n_sub, a)
+        got = online.rk4_sample(y, v, p_a, lambda p, u=u: online.valve_flow_generic(p, u, prm),
+                                problem.Ts, n_sub, prm, online.FLOAT_OPS)
+        assert np.sign(ref[1]) == np.sign(v)
+        assert got == pytest.approx(ref, rel=1e-12)
+
+
+# ---------------------------------------------------------------------------
+# MINLP (CasADi + Bonmin), optional
+# ---------------------------------------------------------------------------
+def _short_problem(horizon: int = 4):
+    import tomllib
+
+    with open(CONFIG, "rb") as fh:
+        cfg = tomllib.load(fh)
+    cfg["problem"]["horizon"] = horizon
+    return problem_from_config(cfg)
+
+
+def test_minlp_returns_feasible_sequences_no_better_than_the_exact_optimum(tmp_path):
+    pytest.importorskip("casadi")
+    pb = _short_problem(4)  # short horizon and no C compilation: seconds, not minutes
+    c = online.MinlpController(pb, compile="none", time_limit=20.0)
+    assert c.compiled_library is None
+    X = np.array([[0.003, 0.0, 4.0e5, 0.010],
+                  [-0.002, 0.02, 4.5e5, 0.015],
+                  [0.004, 0.0, 3.0e5, 0.020],
+                  [-0.004, 0.0, 4.5e5, 0.005]])
+    exact = solve_points(pb, X)
+    assert exact.feasible.all()
+    for i, x in enumerate(X):
+        res = c.solve(x)
+        assert res.success, res.status
+        assert res.feasible
+        J, feas = evaluate_sequence(pb, res.sequence, x[None, :])
+        assert feas[0] and J[0] == res.cost
+        assert res.cost >= exact.V[i] - 1e-9 * max(1.0, exact.V[i])
+        # the symbolic model is the same problem (plain RK4 vs event-refined RK4)
+        assert res.model_cost == pytest.approx(res.cost, rel=2e-2, abs=1e-6)
+        assert c.model_cost(x, exact.U[i]) == pytest.approx(exact.V[i], rel=2e-2, abs=1e-6)
+    d = c.decide(X[0])
+    assert d.u == int(c.last.sequence[0]) and d.feasible
+    assert d.depth == min(int(round(c.last.solve_time * 1e6)), 2 ** 31 - 1)
+
+
+def test_minlp_options_are_validated():
+    pytest.importorskip("casadi")
+    from runtime.errors import ControllerError
+
+    with pytest.raises(ControllerError, match="unknown key"):
+        online.MinlpController.from_config(ControllerContext(options={"horizon": 3}))
+    with pytest.raises(ControllerError, match="substeps"):
+        online.MinlpController(_short_problem(2), substeps=0, compile="none")
+    with pytest.raises(ControllerError, match="algorithm"):
+        online.MinlpController(_short_problem(2), algorithm="simplex", compile="none")

@@ -1,0 +1,104 @@
+"""qempc-partition: the whole pipeline through the CLI on the small instance, and its errors."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from partition_tools.cli import main
+from runtime.tree import TreeArtifact
+
+ROOT = Path(__file__).resolve().parents[1]
+DI_CONFIG = ROOT / "configs" / "double_integrator.toml"
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cli") / "di.npz"
+    rc = main(["build", "--config", str(DI_CONFIG), "--out", str(out), "--workers", "2", "--no-progress",
+               "--set", "tolerance.eps_a=0.02", "--set", "builder.max_depth=12"])
+    assert rc == 0
+    return out
+
+
+def test_build_writes_artifact_and_removes_checkpoint(built, capsys):
+    tree = TreeArtifact.load(built)
+    assert tree.settings["tolerance"]["eps_a"] == 0.02 and tree.settings["builder"]["max_depth"] == 12
+    assert tree.depth <= 12 and tree.n_leaves > 20
+    assert not built.with_name("di.ckpt.npz").exists()
+
+
+def test_inspect_json(built, capsys):
+    assert main(["inspect", str(built), "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    for key in ("regions", "depth", "feasible_regions", "infeasible_regions", "eps_histogram", "size_bytes",
+                "build_time_s", "settings"):
+        assert key in s
+    tree = TreeArtifact.load(built)
+    assert s["regions"] == tree.n_leaves and s["depth"] == tree.depth
+    assert s["feasible_regions"] + s["infeasible_regions"] == s["regions"]
+    assert s["size_bytes"] == built.stat().st_size
+    assert sum(b["count"] for b in s["eps_histogram"]) == s["feasible_regions"]
+    assert main(["inspect", str(built)]) == 0
+    assert "regions" in capsys.readouterr().out
+
+
+def test_validate_json(built, capsys):
+    assert main(["validate", str(built), "--samples", "10", "--workers", "1",
+                 "--config", str(ROOT / "configs" / "clutch.toml")]) == 2  # another problem
+    assert "problem hash" in capsys.readouterr().err
+    assert main(["validate", str(built), "--samples", "400", "--json", "--workers", "1"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    for key in ("samples", "feasible_points", "feasible_fraction", "within_tolerance_fraction",
+                "error_quantiles", "worst_points"):
+        assert key in res
+    assert res["samples"] == 400
+    assert 0.5 < res["feasible_fraction"] <= 1.0
+    assert 0.0 < res["within_tolerance_fraction"] <= res["feasible_fraction"]
+    assert res["error_quantiles"]["q50"] <= res["error_quantiles"]["max"]
+
+
+def test_plot_and_export_c(built, tmp_path, capsys):
+    png = tmp_path / "slice.png"
+    assert main(["plot", str(built), "--out", str(png)]) == 0  # a 2-D tree: nothing to fix
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert main(["export-c", str(built), "--out", str(tmp_path / "c")]) == 0
+    src = (tmp_path / "c" / "qempc_tree.c").read_text()
+    assert "qempc_tree_lookup" in src
+
+
+def test_errors_exit_2_without_traceback(built, tmp_path, capsys):
+    cases = [
+        ["inspect", str(tmp_path / "missing.npz")],
+        ["build", "--config", str(tmp_path / "none.toml"), "--out", str(tmp_path / "x.npz")],
+        ["build", "--config", str(DI_CONFIG), "--out", str(tmp_path / "x.npz"), "--set", "builder.split_rule='x'"],
+        ["build", "--config", str(DI_CONFIG), "--out", str(tmp_path / "x.npz"), "--set", "nonsense"],
+        ["plot", str(built), "--slice", "w=1", "--out", str(tmp_path / "p.png")],
+        ["plot", str(built), "--slice", "v=9", "--out", str(tmp_path / "p.png")],
+    ]
+    corrupt = tmp_path / "corrupt.npz"
+    corrupt.write_bytes(built.read_bytes()[:200])
+    cases.append(["validate", str(corrupt)])
+    for argv in cases:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert err.startswith("qempc-partition: error: ") and "Traceback" not in err, (argv, err)
+    bad = tmp_path / "bad.toml"
+    bad.write_text((DI_CONFIG.read_text()).replace("max_depth = 14", "max_depth = -1"))
+    assert main(["build", "--config", str(bad), "--out", str(tmp_path / "x.npz")]) == 2
+    assert "max_depth" in capsys.readouterr().err
+
+
+def test_help_documents_every_subcommand():
+    out = subprocess.run([sys.executable, "-m", "partition_tools", "--help"], capture_output=True, text=True,
+                         check=True).stdout
+    for cmd in ("build", "inspect", "validate", "plot", "export-c"):
+        assert cmd in out
+    out = subprocess.run([sys.executable, "-m", "partition_tools", "build", "--help"], capture_output=True,
+                         text=True, check=True).stdout
+    for opt in ("--config", "--out", "--workers", "--resume", "--checkpoint", "--set"):
+        assert opt in out

@@ -1,0 +1,148 @@
+"""The relay baseline (runtime/relay.py): band edges, hysteresis, lead, pressure band, config."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from runtime.controllers import Controller, ControllerContext, Decision, controller_class
+from runtime.errors import ConfigError
+from runtime.relay import DEFAULTS, FILL, HOLD, VENT, RelayController, RelaySettings
+
+R = 0.010  # reference [m]
+P = 4.0e5  # a mid-range chamber pressure [Pa]
+ON = 2.0e-4  # band_on of the settings below at r = R [m]
+OFF = 1.0e-4  # band_off = hysteresis * band_on [m]
+TINY = 1e-9
+
+
+def relay(**kw) -> RelayController:
+    base = dict(band_abs=ON, band_rel=0.0, hysteresis=0.5, t_lead=0.0)
+    base.update(kw)
+    return RelayController(**base)
+
+
+def u_of(c: RelayController, e: float, v: float = 0.0, p: float = P, r: float = R) -> int:
+    return c.decide([e, v, p, r]).u
+
+
+def test_is_a_runtime_controller_with_a_decision():
+    c = relay()
+    assert isinstance(c, Controller)
+    d = c.decide(np.array([0.0, 0.0, P, R]))
+    assert isinstance(d, Decision)
+    assert d == Decision(HOLD, -1, 0, False, True)
+    assert controller_class("relay") is RelayController
+
+
+def test_band_edges_from_hold():
+    c = relay()
+    assert c.bands(R) == pytest.approx((ON, OFF))
+    assert u_of(c, ON) == HOLD  # exactly on the edge: stays in the deadband
+    assert u_of(c, ON + TINY) == FILL
+    c.reset()
+    assert u_of(c, -ON) == HOLD
+    assert u_of(c, -ON - TINY) == VENT
+    c.reset()
+    assert u_of(c, 0.5 * (ON + OFF)) == HOLD  # inside the outer band, from HOLD: no valve
+
+
+def test_hysteresis_keeps_filling_down_to_band_off():
+    c = relay()
+    assert u_of(c, 3 * ON) == FILL
+    assert u_of(c, 0.5 * (ON + OFF)) == FILL  # between band_off and band_on: keeps filling
+    assert u_of(c, OFF + TINY) == FILL
+    assert u_of(c, OFF) == HOLD  # reached band_off: both valves closed
+    assert u_of(c, 0.5 * (ON + OFF)) == HOLD  # and the same error now keeps HOLD (hysteresis)
+    assert u_of(c, ON + TINY) == FILL
+
+
+def test_hysteresis_keeps_venting_up_to_minus_band_off():
+    c = relay()
+    assert u_of(c, -3 * ON) == VENT
+    assert u_of(c, -0.5 * (ON + OFF)) == VENT
+    assert u_of(c, -OFF - TINY) == VENT
+    assert u_of(c, -OFF) == HOLD
+    assert u_of(c, -0.5 * (ON + OFF)) == HOLD
+
+
+def test_direct_reversal_and_zero_hysteresis():
+    c = relay()
+    assert u_of(c, 3 * ON) == FILL
+    assert u_of(c, -ON - TINY) == VENT  # overshoot past the opposite edge: straight to VENT
+    assert u_of(c, ON + TINY) == FILL
+    c0 = relay(hysteresis=0.0)
+    assert u_of(c0, 3 * ON) == FILL
+    assert u_of(c0, TINY) == FILL  # band_off = 0: fills until the error changes sign
+    assert u_of(c0, 0.0) == HOLD
+
+
+def test_band_scales_with_the_reference():
+    c = relay(band_rel=0.04)
+    assert c.bands(0.002)[0] == pytest.approx(ON)  # 4% of 2 mm = 0.08 mm < band_abs
+    assert c.bands(0.020)[0] == pytest.approx(8e-4)  # 4% of 20 mm
+    assert u_of(c, 5e-4, r=0.020) == HOLD
+    assert u_of(c, 5e-4, r=0.002) == FILL
+
+
+def test_velocity_lead_stops_filling_early():
+    c = relay(t_lead=0.02)
+    # 0.5 mm short of the target but approaching at 30 mm/s: e_lead = 0.5 - 0.6 mm < -band_on? no:
+    # e_lead = 5e-4 - 0.02 * 0.03 = -1e-4 -> inside the band, HOLD (a bare relay would FILL)
+    assert c.lead_error(5e-4, 0.03) == pytest.approx(-1e-4)
+    assert u_of(c, 5e-4, v=0.03) == HOLD
+    assert u_of(relay(), 5e-4, v=0.03) == FILL
+    # moving away from the target makes the relay act earlier
+    assert u_of(relay(t_lead=0.02), 1.5e-4, v=-0.005) == FILL
+
+
+def test_pressure_hold_band():
+    c = relay(p_fill_max=8.0e5, p_vent_min=1.2e5)
+    assert u_of(c, 3 * ON, p=8.0e5) == HOLD  # no FILL at/above p_fill_max
+    assert u_of(c, 3 * ON, p=7.99e5) == FILL
+    c.reset()
+    assert u_of(c, -3 * ON, p=1.2e5) == HOLD  # no VENT at/below p_vent_min
+    assert u_of(c, -3 * ON, p=1.21e5) == VENT
+
+
+def test_non_finite_state_closes_the_valves():
+    c = relay()
+    assert u_of(c, 3 * ON) == FILL
+    d = c.decide([math.nan, 0.0, P, R])
+    assert d.u == HOLD and not d.feasible
+    assert c.state == HOLD
+    with pytest.raises(ValueError):
+        c.decide([0.0, 0.0, P])
+
+
+def test_defaults_and_config():
+    assert RelayController().settings == DEFAULTS
+    assert DEFAULTS.p_vent_min < DEFAULTS.p_fill_max
+    c = RelayController.from_config(ControllerContext(options={"band_abs": 3e-4, "t_lead": 0.01}))
+    assert c.settings.band_abs == 3e-4 and c.settings.t_lead == 0.01
+    assert c.settings.band_rel == DEFAULTS.band_rel
+    with pytest.raises(ConfigError, match="unknown key.*band_ab\\b"):
+        RelayController(band_ab=1e-4)
+    with pytest.raises(ConfigError, match="hysteresis"):
+        RelaySettings(hysteresis=1.0)
+    with pytest.raises(ConfigError, match="band_abs"):
+        RelaySettings(band_abs=0.0)
+    with pytest.raises(ConfigError, match="t_lead"):
+        RelaySettings(t_lead="fast")
+    with pytest.raises(ConfigError, match="p_vent_min"):
+        RelaySettings(p_vent_min=9e5, p_fill_max=8e5)
+
+
+def test_runtime_config_table_reaches_the_relay():
+    from runtime.config import load_problem_config, runtime_config_from_mapping
+    from runtime.controllers import create_controller
+
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    prob = load_problem_config(root / "configs" / "clutch.toml")
+    rcfg = runtime_config_from_mapping({"controller": {"name": "relay", "relay": {"hysteresis": 0.25}}})
+    c = create_controller(rcfg.controller, prob)
+    assert isinstance(c, RelayController)
+    assert c.settings.hysteresis == 0.25

@@ -19,7 +19,7 @@ Columns (:data:`COLUMNS`; SI units, NaN where not available):
 ``latency_ms``     trigger frame receive timestamp -> valve frame sent [ms]
 ``period_ms``      time since the previous cycle start [ms]
 ``deadline_miss``  1 if this cycle missed its reaction deadline
-``lost``           position frames lost (counter jump) before this one
+``lost``           position frames lost (AliveCounter jumps) since the previous cycle
 ``v_true``         PlantTruth.Velocity of the same sample (HIL only) [m/s]
 ``u_applied``      PlantTruth.AppliedValve (HIL only)
 =================  ==========================================================

@@ -49,10 +49,13 @@ max(settle_rel |r_to - r_from|, settle_abs)`` up to the end of the window
 (``None``: not settled within the window).
 
 First-move difference (:func:`first_move_difference`): over the cycles in
-which the controller ran normally (mode RUN), the fraction whose recorded
-command differs from the exact optimum's first move u*_0(x~_k) at the *same*
-recorded state x~_k = [e, v, p_A, r] (the caller supplies u*_0; cycles where
-P2 is infeasible at x~_k are excluded and counted).
+which the controller was consulted with an in-domain state (mode RUN, or
+INFEASIBLE: the controller had no feasible move and the runtime applied its
+``infeasible`` action - that applied command is what is compared), the
+fraction whose recorded command differs from the exact optimum's first move
+u*_0(x~_k) at the *same* recorded state x~_k = [e, v, p_A, r] (the caller
+supplies u*_0; cycles where P2 itself is infeasible at x~_k are excluded and
+counted). Failsafe, init and out-of-domain cycles are not compared.
 """
 from __future__ import annotations
 
@@ -61,7 +64,7 @@ from typing import Any, Callable, Mapping, Optional, Sequence
 
 import numpy as np
 
-from .metrics import MODE_RUN, compute_metrics, percentiles
+from .metrics import MODE_INFEASIBLE, MODE_RUN, compute_metrics, percentiles
 
 __all__ = ["closed_loop_cost", "air_consumption", "reference_moves", "step_metrics",
            "first_move_difference", "evaluate_run", "gap", "w_span", "VENT", "HOLD", "FILL"]
@@ -194,9 +197,9 @@ def first_move_difference(cycles: Mapping[str, np.ndarray], exact_first_move: np
 
 
 def run_rows(cycles: Mapping[str, np.ndarray]) -> np.ndarray:
-    """Indices of the cycles where the controller ran normally (mode RUN, finite x~)."""
+    """Indices of the cycles where the controller was consulted in-domain (mode RUN or INFEASIBLE, finite x~)."""
     mode = _col(cycles, "mode")
-    ok = mode == MODE_RUN
+    ok = (mode == MODE_RUN) | (mode == MODE_INFEASIBLE)
     for c in ("e", "v", "p_A", "r"):
         ok &= np.isfinite(_col(cycles, c))
     return np.flatnonzero(ok)

@@ -186,6 +186,7 @@ class ControlLoop:
         self._last_cycle_t: Optional[float] = None
         self._pos_new = False
         self._pos_steps = 0
+        self._pos_lost = 0
         self._pos_stamp = _NAN
         self._pos_rx = _NAN
         self._pres_since_pos = False
@@ -224,6 +225,7 @@ class ControlLoop:
                 self.counters.superseded_position_frames += 1
             self._pos_new = True
             self._pos_steps += 1 + frame.lost
+            self._pos_lost += frame.lost
             self.counters.lost_position_frames += frame.lost
             self._pos_stamp = msg.timestamp
             self._pos_rx = now
@@ -354,9 +356,9 @@ class ControlLoop:
         if self._send_failed:
             faults |= _F_SEND
             self._send_failed = False
-        steps = self._pos_steps
+        steps, lost = self._pos_steps, self._pos_lost
         self._pos_new = False
-        self._pos_steps = 0
+        self._pos_steps = self._pos_lost = 0
 
         y = e = v = p_a = p_b = r = _NAN
         leaf, depth, clamped, feasible = -1, 0, 0, 0
@@ -434,10 +436,10 @@ class ControlLoop:
         mode = int(mode)
         if mode == Mode.FAILSAFE:
             c.failsafe_cycles += 1
-        self._send_status(mode, faults, leaf, compute)
         if sent is not None:
             valve_msg.timestamp = sent
             self._log_tx(valve_msg)
+        self._send_status(mode, faults, leaf, compute)
         self.mode, self.faults, self.last_u = mode, faults, int(u)
 
         # --- after the sends: logs and statistics
@@ -456,11 +458,10 @@ class ControlLoop:
         self.compute_us.add(1e6 * compute)
         if period == period:
             self.jitter_ms.add(1e3 * abs(period - self.ts))
-        pos = store.frames.get(POSITION)
         row = [c.cycles - 1, now - self._t0, wall, 1 if triggered else 0,
                y, e, v, p_a, p_b, r, leaf, depth, int(u), clamped, feasible, mode, faults,
                1e6 * compute, 1e3 * latency, 1e3 * period if period == period else _NAN, miss,
-               (pos.lost if (triggered and pos is not None) else 0), _NAN, -1]
+               lost, _NAN, -1]
         if triggered and self._truth_slot is None and TRUTH in store.frames:
             self._pending_row = row   # this sample's PlantTruth frame has not arrived yet
         else:

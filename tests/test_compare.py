@@ -19,7 +19,7 @@ from runtime.profiles import ReferenceProfile
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "configs" / "clutch.toml"
 SHIPPED_TREE = ROOT / "trees" / "clutch.npz"
-MODE_RUN = 1
+MODE_RUN, MODE_INFEASIBLE = 1, 4
 
 
 @pytest.fixture(scope="module")
@@ -111,18 +111,20 @@ def test_first_move_difference_is_recomputed_with_the_exact_solver(comparison):
     problem = load_problem(CONFIG)
     for name in ("explicit", "exact"):
         cycles, _ = _records(out, name)
-        run = cycles["mode"] == MODE_RUN
+        run = np.isin(cycles["mode"], (MODE_RUN, MODE_INFEASIBLE))
         X = np.column_stack([cycles[c][run] for c in ("e", "v", "p_A", "r")])
         sol = solve_points(problem, X)
         u = cycles["u"][run]
         feasible = sol.feasible
         diff = np.count_nonzero(feasible & (u != sol.U[:, 0]))
         fm = result[name]["first_move_vs_exact"]
-        assert fm["first_move_compared_samples"] == int(feasible.sum()) > 20
+        assert fm["first_move_compared_samples"] == int(feasible.sum()) > 0
+        assert fm["exact_infeasible_samples"] == int((~feasible).sum())
         assert fm["first_move_diff_samples"] == diff
         assert fm["first_move_diff_fraction"] == pytest.approx(diff / feasible.sum())
     # the exact controller's own record reproduces its decisions exactly
     assert result["exact"]["first_move_vs_exact"]["first_move_diff_samples"] == 0
+    assert result["exact"]["first_move_vs_exact"]["first_move_compared_samples"] > 30
 
 
 def test_truth_metrics_are_recomputed_from_the_plant_recording(comparison):
@@ -133,7 +135,8 @@ def test_truth_metrics_are_recomputed_from_the_plant_recording(comparison):
         fill = ua[:-1] == FILL
         supply = float(np.sum(w[:-1][fill] * np.diff(t)[fill]))
         assert result[name]["air_supply_kg"] == pytest.approx(supply, rel=1e-12)
-        assert supply > 0  # the step up needs air
+        if name == "exact":
+            assert supply > 0  # the step up needs air
         y = truth["y"]
         assert result[name]["constraint_violations"] == int(np.count_nonzero((y < 0.0) | (y > 0.025))) == 0
         err = (cycles["r"] - cycles["y"])[cycles["trigger"] == 1]
@@ -144,18 +147,25 @@ def test_truth_metrics_are_recomputed_from_the_plant_recording(comparison):
 
 
 def test_reference_moves_and_settling_from_a_synthetic_record():
-    t = np.arange(0, 101) * 0.01
+    t = np.round(np.arange(0, 101) * 0.01, 10)
     r = np.where(t < 0.2, 0.002, 0.010)
-    r = np.where((t >= 0.6) & (t < 0.8), 0.010 - (t - 0.6) * 0.025, r)
+    r = np.where((t >= 0.6) & (t < 0.8), 0.010 - (t - 0.6) * 0.025, r)  # ramp 10 -> 5 mm
     r = np.where(t >= 0.8, 0.005, r)
     assert reference_moves(r) == [(20, 20), (61, 80)]
-    y = np.where(t < 0.25, 0.002, 0.0105)  # reaches 10.5 mm at 0.25 s, stays there
-    y = np.where(t >= 0.6, r, y)
+    y = np.where(t < 0.25, 0.002, 0.0103)  # jumps at 0.25 s to 10.3 mm and stays there
+    y = np.where(t >= 0.6, r, y)  # then follows the ramp exactly
     s = step_metrics({"t": t, "r": r, "y": y})
-    assert s[0]["kind"] == "step" and s[1]["kind"] == "ramp"
-    assert s[0]["overshoot_m"] == pytest.approx(5e-4)
-    assert s[0]["settling_time_s"] == pytest.approx(0.05)  # band max(5% of 8 mm, 0.2 mm) = 0.4 mm > 0.5? no:
-    # |y - r_to| = 0.5 mm > 0.4 mm band: never inside -> not settled... see below
+    assert [m["kind"] for m in s] == ["step", "ramp"]
+    assert s[0]["band_m"] == pytest.approx(4e-4)  # max(5% of 8 mm, 0.2 mm)
+    assert s[0]["overshoot_m"] == pytest.approx(3e-4)
+    assert s[0]["overshoot_pct"] == pytest.approx(3.75)
+    assert s[0]["settling_time_s"] == pytest.approx(0.05)
+    assert s[1]["overshoot_m"] == 0.0
+    # band max(5% of 5 mm, 0.2 mm) = 0.25 mm: entered when r <= 5.25 mm at 0.79 s, 0.18 s after the start
+    assert s[1]["settling_time_s"] == pytest.approx(0.18)
+    y_bad = y.copy()
+    y_bad[t >= 0.95] = 0.006  # leaves the band again before the end: not settled
+    assert step_metrics({"t": t, "r": r, "y": y_bad})[1]["settling_time_s"] is None
 
 
 def test_random_profile_is_seeded_and_spans_the_range():

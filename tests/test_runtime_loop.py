@@ -433,3 +433,16 @@ def test_an_unexpected_error_still_flushes_and_closes_the_logs(channel, problem,
     rows = load_cycle_record(tmp_path / "c.csv")
     assert len(rows["cycle"]) == loop.counters.cycles
     assert len(list(can.LogReader(str(tmp_path / "bus.log")))) >= 3 * loop.counters.cycles
+
+
+def test_lost_position_frames_are_counted_and_predicted_over(channel, problem):
+    loop, node, bus = make_loop(channel, problem)
+    run_samples(loop, node, 4, y=0.006, r=0.010)                  # counters 0..3
+    node.bus.send(node.enc.encode("ClutchReference", {"Reference": 0.010}))
+    node.bus.send(node.enc.encode("ClutchPosition", {"Position": 0.006}, counter=6))   # 4, 5 lost
+    node.bus.send(node.enc.encode("ClutchPressure", {"PressureA": P_HOLD, "PressureB": 101300.0}))
+    row = loop.service(4 * TS)
+    assert row[21] == 2 and loop.counters.lost_position_frames == 2
+    assert loop.decoder.lost["ClutchPosition"] == 2
+    assert row[15] == Mode.RUN                                     # valid frame: control goes on
+    loop.close()

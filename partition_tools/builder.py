@@ -325,6 +325,7 @@ class Builder:
         self.cache_F = _Growing(None, np.bool_, False)
         self.cache_index: dict[bytes, int] = {}
         self.open: list[int] = []
+        self._inflight = 0
         self.waves = 0
         self.elapsed_before = 0.0
         self.stats = {"boxes_explored": 0, "points_solved": 0, "solver_nodes": 0,
@@ -367,6 +368,7 @@ class Builder:
         s = self.settings
         ids = self.open[: self.wave_size]
         del self.open[: len(ids)]
+        self._inflight = len(ids)
         lo_all, hi_all = self.node_lo.view(), self.node_hi.view()
         boxes = []
         need: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
@@ -396,7 +398,7 @@ class Builder:
                 done_pts += len(V)
                 self.stats["solver_nodes"] += int(np.sum(nodes))
                 if bar is not None:
-                    bar.set_postfix_str(self._postfix(f"points {done_pts}/{P}"), refresh=True)
+                    bar.set_postfix_str(self._postfix(f"points {done_pts}/{P}"), refresh=False)
             V = np.concatenate([r[0] for r in results])
             U = np.concatenate([r[1] for r in results])
             F = np.concatenate([r[2] for r in results])
@@ -441,7 +443,7 @@ class Builder:
             for f in futs:
                 res.extend(f.result())
                 if bar is not None:
-                    bar.set_postfix_str(self._postfix(f"procedure2 {len(res)}/{nb}"), refresh=True)
+                    bar.set_postfix_str(self._postfix(f"procedure2 {len(res)}/{nb}"), refresh=False)
             for pos, (how, K, feas, J, nodes, cand, cJ, cFe) in zip(p2_owner, res):
                 b, st, _ = states[pos]
                 st.cand, st.cand_J, st.cand_F = cand, cJ, cFe
@@ -457,6 +459,7 @@ class Builder:
         for b, st, dec in states:
             self._apply(b, st, dec)
         self.stats["boxes_explored"] += len(ids)
+        self._inflight = 0
         self.waves += 1
         if bar is not None:
             bar.total = self.stats["boxes_explored"] + len(self.open)
@@ -474,7 +477,8 @@ class Builder:
 
     def _postfix(self, extra: str = "") -> str:
         total, feas, infeas = self._count_leaves()
-        txt = f"open {len(self.open)} feasible {feas} infeasible {infeas} pts {self.cache_G.n}"
+        txt = (f"open {len(self.open) + self._inflight} feasible {feas} infeasible {infeas} "
+               f"points {self.cache_G.n}")
         return txt + (f" | {extra}" if extra else "")
 
     def _apply(self, b: int, st: BoxState, dec) -> None:
@@ -592,8 +596,8 @@ class Builder:
             from tqdm import tqdm
 
             bar = tqdm(total=self.stats["boxes_explored"] + len(self.open),
-                       initial=self.stats["boxes_explored"], unit="box", desc="boxes", dynamic_ncols=True,
-                       smoothing=0.1)
+                       initial=self.stats["boxes_explored"], unit="box", desc="boxes explored",
+                       dynamic_ncols=True, smoothing=0.1, mininterval=1.0)
         session_waves = 0
         try:
             while self.open:

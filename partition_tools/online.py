@@ -23,10 +23,13 @@ loaded by the runtime only by name through its registry
     ``w_k = f_k w_fill(p_A,k) + d_k w_vent(p_A,k)`` (exact for binary values;
     the relaxation is a duty-cycle mix of the two valves), the 3rd-order model
     integrated over each sample Ts with ``substeps`` classical RK4 steps in
-    CasADi symbolic form (single shooting), the cost (28) and the bounds
-    y_min <= y_k <= y_max, k = 1..N (and (6) if the problem has a delta).
-    Solved by Bonmin's nonlinear branch and bound (``B-BB``, Ipopt at the
-    nodes), warm-started with the shifted previous solution. Bonmin is a
+    CasADi symbolic form (multiple shooting, scaled states), the cost (28) and
+    the bounds y_min <= y_k <= y_max, k = 1..N (and (6) if the problem has a
+    delta). Solved by Bonmin's nonlinear branch and bound (``B-BB``, Ipopt at
+    the nodes), warm-started with the shifted previous solution (binaries and
+    the states rolled out from them). The NLP functions are generated as C and
+    compiled once into a cache (``compile = "cache"``); CasADi's virtual
+    machine is several times slower per node (measured 4-7x). Bonmin is a
     *local* MINLP method on this non-convex problem (every node NLP is solved
     locally), so it may stop at a worse sequence than the exact optimum; the
     controller re-evaluates every returned sequence with the exact problem's
@@ -43,8 +46,9 @@ more below in *backend-generic* form: every function takes an ``ops``
 namespace (``sqrt``, ``exp``, ``fmin``, ``fmax``, ``if_else``) and works with
 Python floats (:data:`FLOAT_OPS`) and CasADi SX/MX (:func:`casadi_ops`).
 ``tests/test_online.py`` checks the float instance against
-``plant_emulator.physics`` (``valve_flow``, ``simplified_rhs``, the RK4
-sample) to 1e-12 relative, so the two copies cannot drift apart silently.
+``plant_emulator.physics`` (``valve_flow`` bit for bit, ``simplified_rhs`` and
+the RK4 sample to 1e-12 relative), so the two copies cannot drift apart
+silently.
 The numba sample ``simplified_step`` additionally refines sub-steps whose
 velocity crosses the friction band (an event-dependent branch); the symbolic
 model uses plain RK4 with ``substeps`` sub-steps, so the MINLP's model differs
@@ -346,7 +350,7 @@ class MinlpController(Controller):
     (absolute gap, default 1e-6), ``compile`` (``cache``: the NLP functions are
     generated as C, compiled once with the system C compiler into
     ``cache_dir`` and reused by every later process - the first build takes
-    minutes, then each solve is ~10x faster than CasADi's virtual machine;
+    minutes, then each node NLP is 4-7x faster than in CasADi's virtual machine;
     ``none``: no compilation), ``cache_dir`` (default ``$QEMPC_CACHE`` or
     ``~/.cache/qempc``), ``problem`` (problem file, default: the runtime's
     problem tables), ``quiet`` (silence Bonmin's stdout, default true).

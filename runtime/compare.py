@@ -77,16 +77,20 @@ def random_profile(seed: int, *, duration: float = 4.0, r_min: float = 0.001, r_
                    ramp: tuple[float, float] = (0.1, 0.5), p_step: float = 0.5) -> ReferenceProfile:
     """A seeded random sequence of reference steps and ramps over [r_min, r_max] [m].
 
-    Starts at a random level; then repeatedly holds for U(hold) s and moves to a
-    new level at least ``min_change`` away, by a step (probability ``p_step``)
-    or a ramp of U(ramp) s, until ``duration``. Same seed, same profile.
+    Starts at ``r_min`` (the engaged clutch, like ``clutch-typical``: the plant
+    starts at rest at y = 0 with ambient pressure, and a first reference more
+    than e_sat away makes P2 infeasible at the saturated error (30), so the
+    runtime would HOLD there for ever); then repeatedly holds for U(hold) s and
+    moves to a new random level at least ``min_change`` away, by a step
+    (probability ``p_step``) or a ramp of U(ramp) s, until ``duration``.
+    Same seed, same profile.
     """
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ProfileError(f"random profile: seed must be an integer >= 0, got {seed!r}")
     if not (0.0 < r_min < r_max) or not min_change < (r_max - r_min):
         raise ProfileError(f"random profile: bad range r_min={r_min}, r_max={r_max}, min_change={min_change}")
     rng = np.random.default_rng(int(seed))
-    level = float(rng.uniform(r_min, r_max))
+    level = float(r_min)
     points: list[tuple] = [(0.0, level)]
     t = 0.0
     while True:

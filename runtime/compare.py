@@ -299,7 +299,9 @@ def run_compare(profile: str | ReferenceProfile = "clutch-typical",
                               y_min=prob.y_min, y_max=prob.y_max, controller=name)
             ev.update({"run_dir": str(run_dir), "profile": prof.name,
                        "velocity_source": vs, "describe": res.summary.get("controller"),
-                       "run_wall_time_s": wall})
+                       "run_wall_time_s": wall, "runtime_config": rcfg.source,
+                       "runtime_actions": {"infeasible": rcfg.controller.infeasible,
+                                           "out_of_domain": rcfg.controller.out_of_domain}})
             if tools is not None:
                 rows = run_rows(cycles)
                 X = states(cycles, rows)
@@ -397,11 +399,14 @@ def write_markdown(comparison: Mapping[str, Any], path: str | Path, *,
     names = list(comparison)
     pname = profile.name if profile is not None else next(iter(comparison.values())).get("profile", "?")
     first = next(iter(comparison.values()))
+    actions = first.get("runtime_actions") or {}
     lines = [f"# Controller comparison: profile `{pname}`", "",
              f"Lockstep HIL (full 5th-order plant, CAN contract, same noise seed), velocity from the "
              f"{first.get('velocity_source', 'estimator')}. Metrics from the recorded data "
              "(runtime/evaluation.py); closed-loop cost = sum over cycles of stage cost (28) on the "
-             "measured y and the sent u.", ""]
+             "measured y and the sent u. Runtime config "
+             f"`{first.get('runtime_config', '?')}`: infeasible leaf -> {actions.get('infeasible', '?')}, "
+             f"out of domain -> {actions.get('out_of_domain', '?')}.", ""]
     lines += _table(comparison, names)
     truth = {n: comparison[n]["velocity_truth"] for n in names if isinstance(comparison[n].get("velocity_truth"), dict)}
     if truth:

@@ -142,7 +142,6 @@ def validate_tree(tree: TreeArtifact, config: BuildConfig, *, samples: int = 100
         "points_in_infeasible_leaves_but_feasible": int(np.count_nonzero(feas & ~leaf_feas)),
         "points_in_feasible_leaves_K0_infeasible": int(np.count_nonzero(feas & leaf_feas & ~KF)),
         "points_in_feasible_leaves_but_P2_infeasible": int(np.count_nonzero(~feas & leaf_feas)),
-        "clamped_points": 0,
         "error_quantiles": quant(e),
         "relative_error_quantiles": quant(rel),
         "tolerance": {"eps_a": eps_a, "eps_r": eps_r},

@@ -191,8 +191,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="per-cycle record (x~, leaf, u, timings, mode, faults), rotated by size "
                           "([log] max_bytes, backups)")
     run.add_argument("--rt", dest="rt", action="store_true", default=None,
-                     help="apply the [rt] real-time settings (SCHED_FIFO, affinity, mlockall, gc) even "
-                          "if [rt] enabled = false; refused settings are warned about once")
+                     help="apply the [rt] real-time settings (SCHED_FIFO priority, CPU affinity, "
+                          "mlockall) even if [rt] enabled = false; refused settings are warned about once "
+                          "and the loop runs without them ([rt] gc applies in any case)")
     run.add_argument("--no-rt", dest="rt", action="store_false", help="do not apply [rt] settings")
     _add_configs(run)
     _add_bus(run, "bus arguments (python-can; missing values come from CAN_INTERFACE/CAN_CHANNEL "

@@ -353,11 +353,12 @@ class SendSettings:
 class RtSettings:
     """``[rt]``: optional real-time settings (:mod:`runtime.rt`).
 
-    ``enabled``: apply them at all; ``priority``: SCHED_FIFO priority (0: keep
-    the normal scheduler); ``cpus``: CPU affinity (empty: keep); ``mlockall``:
-    lock current and future pages; ``gc``: ``freeze`` (gc.freeze() + disable
-    in the loop, young-generation collection in slack time), ``disable`` or
-    ``keep``."""
+    ``enabled``: apply the OS settings at all (they need privileges);
+    ``priority``: SCHED_FIFO priority (0: keep the normal scheduler); ``cpus``:
+    CPU affinity (empty: keep); ``mlockall``: lock current and future pages.
+    ``gc`` (applies whenever the loop runs, also without ``enabled``):
+    ``freeze`` (gc.freeze() + disable in the loop, collection of the young
+    generations in slack time), ``disable`` or ``keep``."""
 
     enabled: bool = False
     priority: int = 80

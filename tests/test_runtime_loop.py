@@ -321,28 +321,30 @@ def test_send_errors_are_counted_retried_and_the_loop_survives(channel, problem)
 
 
 class InterruptingBus(FailingSendBus):
-    """recv raises KeyboardInterrupt (a Ctrl-C) on the n-th call."""
+    """recv raises KeyboardInterrupt (a Ctrl-C) once ``loop`` has run ``after`` cycles."""
 
     def __init__(self, inner, after):
         super().__init__(inner)
         self.after = after
-        self.calls = 0
+        self.loop = None
+        self.fired = False
 
     def _recv_internal(self, timeout):
-        self.calls += 1
-        if self.calls == self.after:
+        if not self.fired and self.loop is not None and self.loop.counters.cycles >= self.after:
+            self.fired = True
             raise KeyboardInterrupt
         return self.inner.recv(timeout), False
 
 
 def test_ctrl_c_in_run_sends_failsafe_final_status_and_flushes_logs(channel, problem, tmp_path):
     inner = vbus(channel)
-    bus = InterruptingBus(inner, after=40)
+    bus = InterruptingBus(inner, after=12)
     node = Node(vbus(channel))
     logger = can.Logger(str(tmp_path / "bus.asc"))
     cycle_log = CycleLog(tmp_path / "cycles.csv", flush_every=10_000)   # nothing flushed before the end
     loop = ControlLoop(bus, ExplicitController(tiny_tree()), problem, RuntimeConfig(),
                        cycle_log=cycle_log, bus_log=logger)
+    bus.loop = loop
     stop = threading.Event()
 
     def feeder():   # a sensor node sending a sample every 5 ms of wall time
@@ -357,9 +359,9 @@ def test_ctrl_c_in_run_sends_failsafe_final_status_and_flushes_logs(channel, pro
     finally:
         stop.set()
         th.join()
-    assert loop.closed
+    assert loop.closed and bus.fired
     n = loop.counters.cycles
-    assert n >= 5
+    assert n >= 12
     rows = load_cycle_record(tmp_path / "cycles.csv")
     assert len(rows["cycle"]) == n                        # every cycle's row is on disk
     assert list(rows["cycle"]) == list(range(n))
@@ -367,7 +369,9 @@ def test_ctrl_c_in_run_sends_failsafe_final_status_and_flushes_logs(channel, pro
     assert node.valves[-1] == HOLD                        # failsafe valve at the end ...
     assert node.status[-1]["Mode"] == Mode.STOPPED        # ... and a final status STOPPED
     text = (tmp_path / "bus.asc").read_text()
-    assert text.count("Rx") > 3 * n and text.count("Tx") >= 3 * n   # the bus log is complete and closed
+    # the bus log is complete (every frame received, valve + 2 status pages per cycle + the
+    # final 3) and closed
+    assert text.count("Rx") >= 3 * loop.counters.triggered_cycles and text.count("Tx") == 3 * n + 3
     assert text.rstrip().endswith("End TriggerBlock")
 
 
@@ -376,10 +380,15 @@ def test_stop_from_another_thread_and_watchdog_cycles_without_any_frames(channel
     peer = Node(vbus(channel))
     loop = ControlLoop(bus, ExplicitController(tiny_tree()), problem, RuntimeConfig(),
                        cycle_log=CycleLog(tmp_path / "c.csv"))
-    timer = threading.Timer(0.2, loop.stop)
-    timer.start()
-    loop.run(duration=10.0, handle_signals=False)
-    timer.join()
+    def stopper():   # stop from another thread once a few watchdog cycles ran
+        while loop.counters.cycles < 5 and not loop.closed:
+            threading.Event().wait(0.005)
+        loop.stop()
+
+    th = threading.Thread(target=stopper, daemon=True)
+    th.start()
+    loop.run(duration=60.0, handle_signals=False)
+    th.join()
     rows = load_cycle_record(tmp_path / "c.csv")
     assert len(rows["cycle"]) == loop.counters.cycles >= 5
     assert np.all(rows["trigger"] == 0) and np.all(rows["mode"] == Mode.INIT)

@@ -623,6 +623,9 @@ def atomic_savez(path: Path, payload: Mapping[str, np.ndarray], compress: bool =
             (np.savez_compressed if compress else np.savez)(fh, **payload)
             fh.flush()
             os.fsync(fh.fileno())
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; give the usual file mode
         os.replace(tmp, path)
     except BaseException:
         try:

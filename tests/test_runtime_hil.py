@@ -195,22 +195,21 @@ def test_clutch_typical_closed_loop_with_the_shipped_tree(tmp_path):
     """Acceptance run of the issue: the explicit controller with trees/clutch.npz, lockstep,
     virtual bus, full 5th-order plant with sensor noise (seed 0), default runtime settings.
 
-    Held to, and why:
+    Held to, and why (measured with the trees built so far in brackets):
     - constraint: no sample of the full model (1 kHz truth) outside [0, 0.025] m: the
       constraint (29) of the design must hold on the plant the controller was *not*
-      designed on (5th-order, LuGre friction, chamber B, valve delay); the run peaks near
-      21.6 mm on the 20 mm hold;
-    - tracking RMS < 1.5 mm over the whole profile (about 1.1 mm now): the profile has a
-      19 mm ramp in 0.2 s that the actuator follows with a lag, and the first 0.3 s (r = 1 mm
-      from the released stop) fall into an *infeasible* region of the tree where the
-      default action HOLD keeps the piston at 0 mm (1 mm error);
+      designed on (5th-order, LuGre friction, chamber B, valve delay) [peak 20.0-21.6 mm];
+    - tracking RMS < 1.5 mm over the whole profile [1.0-1.14 mm; the exact online MPC gets
+      0.68 mm]: the profile has a 19 mm ramp in 0.2 s that the actuator follows with a lag,
+      and the first 0.3 s (r = 1 mm from the released stop) fall into an *infeasible* region
+      of the tree where the default action HOLD keeps the piston at 0 mm (1 mm error);
     - at the end of the holds the position is near the reference: within 0.5 mm at 20 mm
-      and at the final 2 mm, within 1.5 mm at the 12 mm touch point, where the shipped tree
-      has a leaf above tolerance that holds at about 13.2 mm (the exact online MPC reaches
-      0.12 mm there; tighten this bound when the tree is refined);
+      [0.07-0.38 mm] and at the final 2 mm [0.27-0.37 mm], within 1.5 mm at the 12 mm touch
+      point [0.45-1.15 mm], where a coarse tree may end in a leaf above tolerance that holds a
+      little above the reference (the exact MPC reaches 0.12 mm: tighten with the final tree);
     - no failsafe and no watchdog cycle (every sample controlled), velocity estimate RMS
-      < 0.02 m/s against PlantTruth.Velocity (about 0.01 m/s; the true velocity carries the
-      ~70 Hz pre-sliding oscillation of the LuGre friction that 100 Hz samples cannot resolve).
+      < 0.02 m/s against PlantTruth.Velocity [0.010-0.013 m/s; the true velocity carries the
+      ~70 Hz pre-sliding oscillation of the LuGre friction that 100 Hz samples cannot resolve].
     """
     if not SHIPPED_TREE.exists():
         pytest.skip(f"{SHIPPED_TREE} has not been built yet (qempc-partition build); this acceptance "

@@ -20,9 +20,12 @@ defaults):
   median of repeated calls per state), the exact online NMPC
   (``ExactController.decide`` in record order, i.e. warm-started with the
   shifted previous optimum as in closed loop, and cold ``solve_points``), the
-  relay, and the online MINLP (CasADi + Bonmin) on the first ``--minlp-states``
-  states with its optimality gap against the exact optimum and its failures;
-  ``ratios`` gives the speed-ups (e.g. ``exact_vs_lookup_p50``);
+  relay, and the online MINLP (CasADi + Bonmin) on ``--minlp-states`` states
+  spread evenly over the record, with its optimality gap against the exact
+  optimum and its failures;
+  ``ratios`` gives the speed-ups (e.g. ``exact_vs_lookup_p50``); the lookup and
+  the cold exact solve are also timed on as many states drawn uniformly from X
+  (``random_box_states``: the solver's effort depends on the state);
 - ``quick_build``: a coarse partition build (Algorithm 1, one worker):
   wall time, regions, depth.
 
@@ -93,10 +96,12 @@ def run_sub(name: str, args: list[str], timeout: float) -> dict[str, Any]:
 
 
 def time_calls(fn, X: np.ndarray, repeat: int) -> np.ndarray:
-    """Per state: the median over ``repeat`` calls of fn(x) [s]."""
+    """Per state: the median over ``repeat`` calls of fn(x) [s] (after one warm-up pass)."""
     perf = time.perf_counter_ns
     out = np.empty(len(X))
     rows = [list(map(float, x)) for x in X]
+    for x in rows:
+        fn(x)
     buf = np.empty(repeat)
     for i, x in enumerate(rows):
         for j in range(repeat):
@@ -165,9 +170,19 @@ def decision_timing(tree_path: Path, X: np.ndarray, repeat: int, minlp_states: i
         "exact_decide_us": pct(t_exact, 1e6), "exact_nodes": pct(nodes),
         "exact_cold_us": pct(t_cold, 1e6),
     }
+    # the same comparison on states drawn uniformly from the box X (harder for the solver)
+    R = problem.random_points(len(X), 0)
+    lookup_r = time_calls(tree.evaluate, R, repeat)
+    t_r = np.empty(len(R))
+    for i, x in enumerate(R):
+        t0 = perf()
+        solve_points(problem, x[None, :])
+        t_r[i] = perf() - t0
+    res["random_box_states"] = {"lookup_us": pct(lookup_r, 1e6), "exact_cold_us": pct(t_r, 1e6)}
     mres = None
     if minlp_states > 0:
-        mres = minlp_timing(problem, X[:minlp_states], V[:minlp_states], minlp_time_limit)
+        sel = np.unique(np.linspace(0, len(X) - 1, min(minlp_states, len(X))).round().astype(int))
+        mres = minlp_timing(problem, X[sel], V[sel], minlp_time_limit)
         res["minlp"] = mres
     r = {
         "exact_vs_lookup_p50": ratio(res["exact_decide_us"]["p50"], res["lookup_us"]["p50"]),
@@ -176,12 +191,16 @@ def decision_timing(tree_path: Path, X: np.ndarray, repeat: int, minlp_states: i
         "exact_vs_explicit_decide_p50": ratio(res["exact_decide_us"]["p50"], res["explicit_decide_us"]["p50"]),
         "exact_cold_vs_warm_p50": ratio(res["exact_cold_us"]["p50"], res["exact_decide_us"]["p50"]),
         "relay_vs_lookup_p50": ratio(res["relay_decide_us"]["p50"], res["lookup_us"]["p50"]),
+        "random_box_exact_vs_lookup_p50": ratio(res["random_box_states"]["exact_cold_us"]["p50"],
+                                                res["random_box_states"]["lookup_us"]["p50"]),
+        "random_box_exact_vs_lookup_mean": ratio(res["random_box_states"]["exact_cold_us"]["mean"],
+                                                 res["random_box_states"]["lookup_us"]["mean"]),
     }
     if mres and mres.get("solve_time_s"):
         r["minlp_vs_exact_p50"] = ratio(mres["solve_time_s"]["p50"] * 1e6, res["exact_decide_us"]["p50"])
         r["minlp_vs_lookup_p50"] = ratio(mres["solve_time_s"]["p50"] * 1e6, res["lookup_us"]["p50"])
     res["ratios"] = r
-    res["target_lookup_1000x_faster_than_exact"] = (r["exact_vs_lookup_p50"] or 0) >= 1000
+    res["target_lookup_1000x_faster_than_exact_p50"] = (r["exact_vs_lookup_p50"] or 0) >= 1000
     return res
 
 

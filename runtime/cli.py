@@ -7,8 +7,8 @@ Subcommands (each a thin layer over a library function):
 - ``hil``: controller + plant emulator + TCU reference player for a scripted
   reference profile (:func:`runtime.hil.run_hil`); writes the bus log, the
   cycle record, ``metrics.json`` and a Figure-2 style plot to ``--out``;
-- ``compare``: ``hil`` once per controller (e.g. explicit, exact, relay) with
-  an overlaid Figure 2 (:func:`runtime.hil.compare_controllers`);
+- ``compare``: several controllers (explicit, exact, relay, minlp) through the
+  same lockstep HIL, compared (:mod:`runtime.compare`, registered here);
 - ``play``: the TCU reference player alone (for HIL with separate processes);
 - ``metrics``: recompute ``metrics.json`` from a run directory's recordings;
 - ``check``: verify a tree artifact against the problem configuration.
@@ -211,19 +211,14 @@ def build_parser() -> argparse.ArgumentParser:
     _add_configs(hil)
     _add_bus(hil, "bus arguments (python-can; default: an in-process virtual channel)")
 
-    cmp_ = sub.add_parser(
-        "compare", allow_abbrev=False, help="HIL runs of several controllers on the same profile",
-        description="Run the hil scenario once per controller (same profile, plant, noise seed) into "
-                    "--out/<name>, write --out/compare.json (the metrics of each) and --out/figure2.png "
-                    "with the runs overlaid as in the paper's Figure 2 (explicit red, exact blue, "
-                    "reference black).")
-    _add_tree(cmp_, required=False)
-    cmp_.add_argument("--controllers", metavar="NAMES", default="explicit,exact",
-                      help="comma-separated controller names, e.g. explicit,exact,relay "
-                           "(default: explicit,exact)")
-    _add_hil_options(cmp_, "output directory: one sub-directory per controller (created if missing)")
-    _add_configs(cmp_)
-    _add_bus(cmp_, "bus arguments (python-can; default: an in-process virtual channel)")
+    # ``compare`` is owned by runtime/compare.py (several controllers, evaluation against the
+    # exact solver); it registers its own sub-parser with a ``func`` default
+    try:
+        from .compare import add_parser as add_compare_parser
+    except ImportError as exc:  # pragma: no cover - only while runtime/compare.py is broken
+        logging.getLogger(__name__).warning("compare subcommand unavailable: %s", exc)
+    else:
+        add_compare_parser(sub)
 
     play = sub.add_parser(
         "play", allow_abbrev=False, help="play a reference profile as the TCU (ClutchReference frames)",
@@ -390,30 +385,6 @@ def _hil_kwargs(args, problem, runtime) -> dict:
                 velocity=args.velocity, duration=args.duration, bus_log=args.bus_log, plot=not args.no_plot)
 
 
-def _cmd_compare(args) -> int:
-    from .hil import compare_controllers
-
-    problem, runtime = _configs(args)
-    names = [n.strip() for n in args.controllers.split(",") if n.strip()]
-    if not names:
-        raise _UsageError("--controllers: give at least one controller name")
-    out = compare_controllers(args.tree, args.profile, names, out_dir=args.out,
-                              **_hil_kwargs(args, problem, runtime))
-    cols = ("tracking_rms_m", "max_position_m", "constraint_violations", "valve_switches",
-            "failsafe_cycles", "infeasible_cycles", "out_of_domain_cycles")
-    print(f"{'controller':12s}" + "".join(f"{c:>24s}" for c in cols))
-    for name, m in out["metrics"].items():
-        cells = []
-        for c in cols:
-            v = m.get(c)
-            cells.append(f"{'n/a' if v is None else (format(v, '.6f') if isinstance(v, float) else v):>24}")
-        print(f"{name:12s}" + "".join(cells))
-    for label, key in (("compare", "compare"), ("plot", "plot")):
-        if key in out["files"]:
-            print(f"{label + ':':15s}{out['files'][key]}")
-    return EXIT_OK
-
-
 def _cmd_play(args) -> int:
     import signal
     import threading
@@ -485,8 +456,8 @@ def _cmd_check(args) -> int:
     return EXIT_OK
 
 
-_COMMANDS = {"run": _cmd_run, "hil": _cmd_hil, "compare": _cmd_compare, "play": _cmd_play,
-             "metrics": _cmd_metrics, "check": _cmd_check}
+_COMMANDS = {"run": _cmd_run, "hil": _cmd_hil, "play": _cmd_play, "metrics": _cmd_metrics,
+             "check": _cmd_check}
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
@@ -498,7 +469,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     from .errors import QempcRuntimeError
 
     try:
-        return _COMMANDS[args.command](args)
+        command = _COMMANDS.get(args.command) or args.func   # compare: runtime.compare.cmd_compare
+        return command(args)
     except (_UsageError, QempcRuntimeError) as exc:
         print(f"qempc-runtime: error: {exc}", file=sys.stderr)
         return EXIT_USAGE

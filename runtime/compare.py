@@ -57,7 +57,7 @@ from .errors import ConfigError, ProfileError, QempcRuntimeError
 from .profiles import ReferenceProfile, load_profile
 
 __all__ = ["random_profile", "resolve_profile", "run_compare", "add_parser", "cmd_compare",
-           "write_markdown", "plot_comparison", "COLORS"]
+           "write_markdown", "plot_comparison"]
 
 log = logging.getLogger(__name__)
 
@@ -65,9 +65,6 @@ _REPO = Path(__file__).resolve().parents[1]
 DEFAULT_TREE = _REPO / "trees" / "clutch.npz"
 DEFAULT_PROBLEM = _REPO / "configs" / "clutch.toml"
 
-#: Figure colours: the paper's (explicit red, exact blue, reference black) plus the baselines.
-COLORS = {"explicit": "tab:red", "exact": "tab:blue", "relay": "tab:green", "minlp": "tab:orange",
-          "reference": "k"}
 VELOCITY_SOURCES = ("estimator", "truth", "both")
 
 
@@ -438,48 +435,19 @@ def write_markdown(comparison: Mapping[str, Any], path: str | Path, *,
 
 def plot_comparison(runs: Mapping[str, Mapping[str, Any]], png: str | Path, *, y_max: float = 0.025,
                     title: Optional[str] = None) -> Path:
-    """Paper Figure 2 with several controllers: w_v(p_A, u) vs time (left), y and r vs time (right).
+    """Paper Figure 2 with several controllers (:func:`runtime.plots.plot_figure2_compare`).
 
-    ``runs``: ``{name: {"cycles": record, "truth": truth}}``; explicit red, exact
-    blue, reference black, relay green, minlp orange, others grey.
+    ``runs``: ``{name: {"cycles": record, "truth": truth}}``; colours of
+    ``runtime.hil.COLOURS`` (explicit red, exact blue, relay green, minlp
+    magenta; reference black). ``exact`` is drawn first so that the explicit
+    controller's red line lies on top of it, as in the paper.
     """
-    import matplotlib
+    from .hil import COLOURS
+    from .plots import plot_figure2_compare
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, (ax_w, ax_y) = plt.subplots(1, 2, figsize=(12, 4.4))
     order = sorted(runs, key=lambda n: {"exact": 0, "relay": 1, "minlp": 2, "explicit": 3}.get(n, 4))
-    for name in order:
-        run = runs[name]
-        color = COLORS.get(name, "0.5")
-        lw = 1.8 if name == "exact" else 1.0
-        truth = run.get("truth")
-        if truth is not None and len(truth.get("t", ())):
-            t, y, w = truth["t"], truth["y"], truth["w_v"]
-        else:
-            c = run["cycles"]
-            t, y, w = c["t"], c["y"], np.full(len(c["t"]), np.nan)
-        ax_w.plot(t, 1e3 * np.asarray(w), color=color, lw=lw, label=name)
-        ax_y.plot(t, 1e3 * np.asarray(y), color=color, lw=lw, label=name)
-    c0 = runs[order[0]]["cycles"]
-    ax_y.step(c0["t"], 1e3 * np.asarray(c0["r"]), where="post", color=COLORS["reference"], lw=1.0,
-              label="reference r")
-    ax_y.axhline(1e3 * y_max, color="0.5", ls="--", lw=0.8, label="$y_{max}$")
-    ax_w.set_xlabel("time [s]")
-    ax_w.set_ylabel("valve flow $w_v(p_A, u)$ [g/s]")
-    ax_y.set_xlabel("time [s]")
-    ax_y.set_ylabel("clutch actuator position y [mm]")
-    for ax in (ax_w, ax_y):
-        ax.grid(True, alpha=0.3)
-        ax.legend(loc="upper right", fontsize="small")
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    png = Path(png)
-    fig.savefig(png, dpi=120)
-    plt.close(fig)
-    return png
+    return plot_figure2_compare({n: (runs[n]["cycles"], runs[n].get("truth")) for n in order}, png,
+                                colours=COLOURS, y_max=y_max, title=title)
 
 
 # --------------------------------------------------------------------------- CLI
@@ -491,7 +459,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                     "through the same lockstep HIL (runtime loop, CAN contract, full 5th-order plant, "
                     "same noise seed) and compare metrics computed from the recorded data. Writes "
                     "DIR/comparison.json, DIR/comparison.md, DIR/comparison.png (paper Figure 2: "
-                    "explicit red, exact blue, reference black, relay green) and one run directory "
+                    "explicit red, exact blue, reference black, relay green, minlp magenta) and one run directory "
                     "per controller.")
     p.add_argument("--profile", metavar="NAME|FILE|random", default="clutch-typical",
                    help="clutch-typical, steps, a .toml/.csv file, or random (seeded steps and ramps "

@@ -330,6 +330,10 @@ def run_hil(tree: Optional[str | os.PathLike], profile: str | os.PathLike | Refe
             else:
                 rt_clock = RealtimeClock()
                 _warm_up_plant(params)
+                if rcfg.rt.enabled:  # before the threads start, so they inherit the policy
+                    from .rt import apply_rt
+
+                    apply_rt(rcfg.rt)
                 stack.enter_context(loop.gc)  # collect + freeze now, not when the plant already runs
                 stack.callback(sys.setswitchinterval, sys.getswitchinterval())
                 sys.setswitchinterval(SWITCH_INTERVAL)

@@ -342,14 +342,14 @@ class ControlLoop:
 
     def cycle(self, now: float, triggered: bool) -> list:
         """Run one control cycle at loop time ``now`` (frames already drained); returns its record row."""
-        perf = time.perf_counter
-        t_start = perf()
-        wall = time.time()
-        if self._t0 is None:
-            self._t0 = now
-        if self._pending_row is not None:
+        if self._pending_row is not None:  # the previous row (its truth frame never came)
             self._write_row(self._pending_row)
             self._pending_row = None
+        perf = time.perf_counter
+        wall = time.time()
+        t_start = perf()
+        if self._t0 is None:
+            self._t0 = now
         c = self.counters
         store = self.store
         faults = self.watchdog.check(store, now) | self.rejects.check()

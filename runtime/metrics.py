@@ -19,9 +19,11 @@ z, u_cmd, u_applied, w_v`` of ``plant_emulator.recorder``; read here with
   ``lost_frames``;
 - ``compute_time_us``, ``reaction_latency_ms``, ``period_jitter_ms``
   (|period - Ts|): each ``{p50, p99, max}``;
-- ``velocity_estimate_rms_m_s`` / ``velocity_estimate_max_abs_m_s``: the
-  estimate against PlantTruth.Velocity of the same sample, over the cycles
-  where both exist and the controller was running.
+- ``velocity_estimate_rms_m_s`` / ``_max_abs_m_s`` / ``_bias_m_s`` (mean):
+  the estimate minus PlantTruth.Velocity of the same sample, over the cycles
+  where both exist and the controller was running (the closed-loop difference
+  between estimated and true velocity; ``qempc-runtime hil --velocity truth``
+  runs the same loop on the true velocity for comparison).
 
 NaN never reaches the JSON (``None`` instead).
 """
@@ -124,6 +126,7 @@ def compute_metrics(cycles: Mapping[str, np.ndarray], truth: Optional[Mapping[st
     dv = (v - vt)[sel]
     out["velocity_estimate_rms_m_s"] = _rms(dv)
     out["velocity_estimate_max_abs_m_s"] = float(np.max(np.abs(dv))) if dv.size else None
+    out["velocity_estimate_bias_m_s"] = float(np.mean(dv)) if dv.size else None
     out["velocity_estimate_samples"] = int(dv.size)
     return _clean(out)
 

@@ -23,7 +23,7 @@ from dbc.codec import DecodedFrame, Fault
 
 from .config import valve_levels
 
-__all__ = ["Mode", "Fault", "FrameStore", "StateBuilder", "resolve", "ACTION_LEAF"]
+__all__ = ["Mode", "Fault", "FrameStore", "StateBuilder", "resolve", "action_value", "ACTION_LEAF"]
 
 
 def _mode_enum() -> type[enum.IntEnum]:

@@ -265,14 +265,17 @@ def test_controller_plant_and_tcu_as_three_processes(tiny, tmp_path):
     three_processes(args, tiny, tmp_path)
 
 
-def test_cli_compare_runs_each_controller_and_overlays_figure2(tiny, tmp_path):
+def test_compare_controllers_runs_each_controller_and_overlays_figure2(tiny, tmp_path):
+    from runtime.hil import compare_controllers
+
     out = tmp_path / "cmp"
-    p = _cli("compare", "--tree", tiny, "--controllers", "explicit,relay", "--profile", "steps",
-             "--duration", "0.6", "--out", out)
-    assert p.returncode == 0, p.stderr
+    res = compare_controllers(tiny, "steps", ["explicit", "relay"], out_dir=out, problem=CLUTCH_TOML,
+                              duration=0.6)
     table = json.loads((out / "compare.json").read_text())
-    assert set(table) == {"explicit", "relay"}
+    assert set(table) == {"explicit", "relay"} == set(res["metrics"])
     assert table["explicit"]["controller"] == "explicit" and table["relay"]["controller"] == "relay"
     assert table["explicit"]["cycles"] == table["relay"]["cycles"] == 61
     assert (out / "figure2.png").stat().st_size > 0 and (out / "relay" / "cycles.csv").exists()
-    assert f"plot:          {out / 'figure2.png'}" in p.stdout
+    # the CLI's compare subcommand is runtime.compare's (registered by runtime.cli)
+    p = _cli("compare", "--help")
+    assert p.returncode == 0 and "--controllers" in p.stdout

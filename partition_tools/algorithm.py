@@ -50,7 +50,8 @@ Every rule only considers axes that can still be split (both halves at least
 ``min_size`` wide, normalised per axis) and, with ``max_aspect``, skips an axis
 whose side is already ``max_aspect`` times shorter than the longest splittable
 side. A box whose depth is ``max_depth`` or that has no splittable axis is at
-the size limit.
+the size limit; error-driven splits stop earlier, at ``max_depth_tolerance``, so
+the depth left over refines only the boundary of the feasible set.
 """
 from __future__ import annotations
 
@@ -73,6 +74,7 @@ BUILDER_DEFAULTS: dict[str, Any] = {
     "scales": [0.5],
     "min_size": 1.0 / 64.0,
     "max_depth": 17,
+    "max_depth_tolerance": None,
     "max_aspect": 16.0,
     "min_size_infeasible": 0.25,
 }
@@ -89,6 +91,7 @@ class Settings:
     scales: tuple = (0.5,)
     min_size: tuple = ()  #: normalised minimum side per axis (filled by from_tables)
     max_depth: int = 17
+    max_depth_tolerance: int = 17  #: depth beyond which only feasibility splits (rule 1) go on
     max_aspect: float = 16.0
     min_size_infeasible: float = 0.25  #: all of V_0 infeasible and every side <= this: infeasible leaf
     tolerance_table: dict = field(default_factory=dict)  #: raw [tolerance] table (hashed)
@@ -147,12 +150,16 @@ class Settings:
         md = b["max_depth"]
         if isinstance(md, bool) or not isinstance(md, int) or not 1 <= md <= 64:
             raise ConfigError(f"{source}: [builder] max_depth: must be an integer in 1..64, got {md!r}")
+        mt = md if b["max_depth_tolerance"] is None else b["max_depth_tolerance"]
+        if isinstance(mt, bool) or not isinstance(mt, int) or not 1 <= mt <= md:
+            raise ConfigError(f"{source}: [builder] max_depth_tolerance: must be an integer in "
+                              f"1..max_depth ({md}), got {mt!r}")
         ma = num("builder", "max_aspect", b["max_aspect"], 1.0)
         mi = num("builder", "min_size_infeasible", b["min_size_infeasible"], 0.0)
         if mi > 1.0:
             raise ConfigError(f"{source}: [builder] min_size_infeasible: must be in [0, 1], got {mi!r}")
         return cls(eps_a=eps_a, eps_r=eps_r, split_rule=rule, scales=scales, min_size=ms,
-                   max_depth=int(md), max_aspect=ma, min_size_infeasible=mi, tolerance_table=tol,
+                   max_depth=int(md), max_depth_tolerance=int(mt), max_aspect=ma, min_size_infeasible=mi, tolerance_table=tol,
                    builder_table=bld)
 
     def min_cells(self) -> np.ndarray:
@@ -242,6 +249,12 @@ def _bisect_legal(st: BoxState, s: Settings) -> np.ndarray:
 def at_size_limit(st: BoxState, s: Settings) -> bool:
     """Step 5's size test: maximum depth reached or no axis can be bisected."""
     return st.depth >= s.max_depth or not np.any(_bisect_legal(st, s))
+
+
+def at_tolerance_limit(st: BoxState, s: Settings) -> bool:
+    """Step 7's limit: error-driven splits (Procedure 4, rule 3) stop at ``max_depth_tolerance``,
+    so the remaining depth budget goes to feasibility splits (rule 1) at the boundary of X_f."""
+    return st.depth >= s.max_depth_tolerance or at_size_limit(st, s)
 
 
 def _allowed_axes(st: BoxState, s: Settings) -> np.ndarray:
@@ -433,7 +446,7 @@ def decide_screened_out(st: BoxState, s: Settings) -> Decision:
 def decide_procedure2(st: BoxState, s: Settings) -> Decision:
     """Steps 6-7, after Procedure 2 (``st.K``, ``st.p2_feasible``, ``st.J`` set)."""
     tol = tolerance(st.V, s)
-    limit = at_size_limit(st, s)
+    limit = at_tolerance_limit(st, s)
     if not st.p2_feasible:
         if limit:
             return Leaf(LEAF_NO_COMMON, fallback_sequence(st), math.nan, tol)

@@ -50,7 +50,7 @@ from runtime.errors import ArtifactError
 from runtime.tree import (LEAF_ABOVE_TOLERANCE, LEAF_OK, TreeArtifact, atomic_savez, no_move_value,
                           problem_hash, read_npz, settings_hash)
 
-from .algorithm import (BoxState, Leaf, Settings, at_size_limit, candidate_sequences, common_optimum,
+from .algorithm import (BoxState, Leaf, Settings, at_tolerance_limit, candidate_sequences, common_optimum,
                         decide_points, decide_procedure2, decide_screened_out, tolerance)
 from .errors import BuildError, ConfigError
 from .points import grid_points, grid_to_physical, point_keys, GRID_FULL
@@ -431,7 +431,7 @@ class Builder:
                     warm = self.node_warm.a[b]
                     warm = warm if np.all(np.isin(warm, self.levels)) else None
                     p2_items.append((grid_to_physical(G, self.box_lo, self.box_hi), st.V, st.U, warm,
-                                     tolerance(st.V, s), not at_size_limit(st, s),
+                                     tolerance(st.V, s), not at_tolerance_limit(st, s),
                                      s.split_rule != "longest"))
                     p2_owner.append(len(states))
             states.append((b, st, dec))

@@ -5,7 +5,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: demo test install clean
+.PHONY: demo test test-socketcan install clean
 
 install: $(STAMP)
 
@@ -16,10 +16,14 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(PY) -m plant_emulator run --scenario open-loop --out out/demo
+	$(PY) -m runtime hil --tree trees/clutch.npz --profile clutch-typical --clock realtime --out out/demo
 
 test: $(STAMP)
 	$(PY) -m pytest -q
+
+# SocketCAN tests on a real vcan0 inside a throw-away VM (this kernel has no CAN).
+test-socketcan: $(STAMP)
+	../shared/vcan-vm/run-in-vcan-vm.sh $(PY) -m pytest -q -m socketcan tests/
 
 clean:
 	rm -rf $(VENV) out build *.egg-info

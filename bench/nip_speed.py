@@ -18,7 +18,6 @@ Usage: ``python bench/nip_speed.py [--config configs/clutch.toml] [--points 1000
 from __future__ import annotations
 
 import argparse
-import itertools
 import json
 import os
 import platform
@@ -32,6 +31,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from partition_tools.problem import load_problem  # noqa: E402
+from partition_tools.procedure2 import box_points as procedure1_points  # noqa: E402
 from partition_tools.solver import (enumerate_all, evaluate_sequences, procedure2,  # noqa: E402
                                     procedure3, solve_points, warmup)
 
@@ -42,18 +42,6 @@ def stats_ms(seconds) -> dict:
         return {}
     return {"median": round(float(np.median(a)), 4), "p95": round(float(np.percentile(a, 95)), 4),
             "max": round(float(a.max()), 4), "mean": round(float(a.mean()), 4), "n": int(a.size)}
-
-
-def procedure1_points(lo, hi) -> np.ndarray:
-    c = 0.5 * (lo + hi)
-    pts = [c]
-    pts += [np.where(np.array(v) == 1, hi, lo) for v in itertools.product((0, 1), repeat=lo.size)]
-    for i in range(lo.size):
-        for s in (lo[i], hi[i]):
-            q = c.copy()
-            q[i] = s
-            pts.append(q)
-    return np.array(pts)
 
 
 def time_each(problem, X, warm=None):

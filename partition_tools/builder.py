@@ -39,7 +39,6 @@ import math
 import multiprocessing
 import os
 import time
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
@@ -54,6 +53,7 @@ from .algorithm import (BoxState, Leaf, Settings, at_tolerance_limit, candidate_
                         decide_points, decide_procedure2, decide_screened_out, tolerance)
 from .errors import BuildError, ConfigError
 from .points import grid_points, grid_to_physical, point_keys, GRID_FULL
+from .problem import load_toml
 
 log = logging.getLogger(__name__)
 
@@ -87,14 +87,7 @@ class BuildConfig:
 
     @classmethod
     def from_toml(cls, path: str | os.PathLike) -> "BuildConfig":
-        try:
-            with open(path, "rb") as fh:
-                data = tomllib.load(fh)
-        except FileNotFoundError:
-            raise ConfigError(f"{path}: config file not found") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"{path}: invalid TOML: {exc}") from None
-        return cls.from_mapping(data, str(path))
+        return cls.from_mapping(load_toml(path), str(path))
 
     def replace(self, **tables: Mapping[str, Any]) -> "BuildConfig":
         """A copy with some tables replaced (e.g. a sub-box or a coarser tolerance)."""

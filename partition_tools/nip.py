@@ -213,6 +213,38 @@ def _order_key(ls, theta, xt, c, s_child, remaining):
     return c + ORDER_LOOKAHEAD * remaining * ls(s_child, xt, theta)
 
 
+@numba.njit(cache=True, inline="always")
+def _insert_ordered(key_k, order_k, j):
+    """Insert child j into order_k[:j] (sorted by key_k); stable: ties keep level order."""
+    m = j
+    while m > 0 and key_k[order_k[m - 1]] > key_k[j]:
+        order_k[m] = order_k[m - 1]
+        m -= 1
+    order_k[m] = j
+
+
+@numba.njit(cache=True, inline="always")
+def _visit(c, k, j, N, best, have, seq, best_seq):
+    """Visit child j (partial cost or bound c) at depth k of a depth-first search.
+
+    Sets seq[k] = j unless c is cut or above ``best``. At a leaf (k = N - 1) the
+    incumbent is replaced when (c, seq) is lexicographically smaller.
+    Returns (descend, best, have): descend is True for an internal node to expand.
+    """
+    if c == _INF or c > best:
+        return False, best, have
+    seq[k] = j
+    if c == best and have and _lex_greater(seq, best_seq, k + 1):
+        return False, best, have  # equal bound but every leaf below is lexicographically larger
+    if k == N - 1:
+        if c < best or not have or _lex_less(seq, best_seq, N):
+            for i in range(N):
+                best_seq[i] = seq[i]
+            return False, c, True
+        return False, best, have
+    return True, best, have
+
+
 @numba.njit(cache=True)
 def _bnb_point(init, step, ls, lu, lt, out, ref, theta, xt, levels, N, ymin, ymax, delta,
                warm, S, CS, cc, key, order, pos, acc, seq, best_seq, cand, sb):
@@ -261,12 +293,7 @@ def _bnb_point(init, step, ls, lu, lt, out, ref, theta, xt, levels, N, ymin, yma
                              ymin, ymax, delta, r, CS[0, j], best)
         nodes += n
         key[0, j] = _order_key(ls, theta, xt, cc[0, j], CS[0, j], N - 1)
-        # insertion sort (stable: ties keep level order)
-        m = j
-        while m > 0 and key[0, order[0, m - 1]] > key[0, j]:
-            order[0, m] = order[0, m - 1]
-            m -= 1
-        order[0, m] = j
+        _insert_ordered(key[0], order[0], j)
     pos[0] = 0
     while k >= 0:
         if pos[k] >= L:
@@ -275,17 +302,8 @@ def _bnb_point(init, step, ls, lu, lt, out, ref, theta, xt, levels, N, ymin, yma
         j = order[k, pos[k]]
         pos[k] += 1
         c = cc[k, j]
-        if c == _INF or c > best:
-            continue
-        seq[k] = j
-        if c == best and have and _lex_greater(seq, best_seq, k + 1):
-            continue  # equal bound but every leaf below is lexicographically larger
-        if k == N - 1:
-            if c < best or not have or _lex_less(seq, best_seq, N):
-                best = c
-                have = True
-                for i in range(N):
-                    best_seq[i] = seq[i]
+        descend, best, have = _visit(c, k, j, N, best, have, seq, best_seq)
+        if not descend:
             continue
         # descend
         kk = k + 1
@@ -298,11 +316,7 @@ def _bnb_point(init, step, ls, lu, lt, out, ref, theta, xt, levels, N, ymin, yma
                                    ymin, ymax, delta, r, CS[kk, jj], best)
             nodes += n
             key[kk, jj] = _order_key(ls, theta, xt, cc[kk, jj], CS[kk, jj], N - 1 - kk)
-            m = jj
-            while m > 0 and key[kk, order[kk, m - 1]] > key[kk, jj]:
-                order[kk, m] = order[kk, m - 1]
-                m -= 1
-            order[kk, m] = jj
+            _insert_ordered(key[kk], order[kk], jj)
         pos[kk] = 0
         k = kk
     return best, have, nodes

@@ -35,6 +35,7 @@ import functools
 import hashlib
 import json
 import math
+import os
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -316,18 +317,22 @@ def _box(t: _Table, n: int, names: tuple) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
-def _read_config(config: str | Path | Mapping[str, Any]) -> tuple[dict, str]:
-    if isinstance(config, Mapping):
-        return dict(config), "<config>"
-    path = Path(config)
+def load_toml(path: str | os.PathLike) -> dict:
+    """The parsed TOML file; ConfigError (naming ``path``) if missing or invalid."""
     try:
         with open(path, "rb") as fh:
-            data = tomllib.load(fh)
+            return tomllib.load(fh)
     except FileNotFoundError:
         raise ConfigError(f"{path}: config file not found") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: invalid TOML: {exc}") from None
-    return data, str(path)
+
+
+def _read_config(config: str | Path | Mapping[str, Any]) -> tuple[dict, str]:
+    if isinstance(config, Mapping):
+        return dict(config), "<config>"
+    path = Path(config)
+    return load_toml(path), str(path)
 
 
 def _tables(data: Mapping[str, Any], source: str) -> tuple[Mapping, Mapping]:

@@ -29,6 +29,7 @@ and V exactly as returned by :func:`~partition_tools.nip.solve_points`.
 from __future__ import annotations
 
 import functools
+import itertools
 import math
 from typing import NamedTuple
 
@@ -37,8 +38,8 @@ import numpy as np
 from numba import types as nt
 
 from .errors import SolverError
-from .nip import (_IM, _IV, _M, _V, _child, _lex_greater, _lex_less, _points, _rollout, _unpack,
-                  evaluate_sequence, jit_entry, kernel_addresses)
+from .nip import (_IM, _IV, _M, _V, _child, _insert_ordered, _lex_less, _points, _rollout, _unpack,
+                  _visit, evaluate_sequence, jit_entry, kernel_addresses)
 from .problem import Problem
 
 __all__ = ["Procedure2Result", "procedure2", "procedure3", "STATUS_OPTIMAL", "STATUS_INFEASIBLE",
@@ -184,11 +185,7 @@ def _p2_core_py(fa, theta, X, levels, N, ns, ymin, ymax, delta, Vs, cands, limit
             nodes += n
             cc[kk, jj] = b
             key[kk, jj] = kb
-            m = jj
-            while m > 0 and key[kk, order[kk, m - 1]] > kb:
-                order[kk, m] = order[kk, m - 1]
-                m -= 1
-            order[kk, m] = jj
+            _insert_ordered(key[kk], order[kk], jj)
         pos[kk] = 0
         k = kk
         descended = False
@@ -198,18 +195,8 @@ def _p2_core_py(fa, theta, X, levels, N, ns, ymin, ymax, delta, Vs, cands, limit
                 continue
             j = order[k, pos[k]]
             pos[k] += 1
-            c = cc[k, j]
-            if c == _INF or c > best:
-                continue
-            seq[k] = j
-            if c == best and have and _lex_greater(seq, best_seq, k + 1):
-                continue
-            if k == N - 1:
-                if c < best or not have or _lex_less(seq, best_seq, N):
-                    best = c
-                    have = True
-                    for i in range(N):
-                        best_seq[i] = seq[i]
+            descend, best, have = _visit(cc[k, j], k, j, N, best, have, seq, best_seq)
+            if not descend:
                 continue
             kk = k + 1
             for i in range(P):
@@ -384,3 +371,21 @@ def procedure3(J, V) -> float:
     if np.any(np.isinf(J)):
         return math.inf
     return float(np.max(J - V))
+
+
+def box_points(lo, hi) -> np.ndarray:
+    """Centre, 2^n vertices and 2n facet centres of the box [lo, hi], shape (1 + 2^n + 2n, n).
+
+    The Procedure-1 point set at the box's own coordinates (not snapped to a grid of X
+    as :func:`partition_tools.points.procedure1` does); for tests and benchmarks.
+    """
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    c = 0.5 * (lo + hi)
+    pts = [c]
+    pts += [np.where(np.array(v) == 1, hi, lo) for v in itertools.product((0, 1), repeat=lo.size)]
+    for i in range(lo.size):
+        for s in (lo[i], hi[i]):
+            q = c.copy()
+            q[i] = s
+            pts.append(q)
+    return np.array(pts)

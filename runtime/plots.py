@@ -30,6 +30,26 @@ def _plt():
     return plt
 
 
+def _save(plt, fig, png: str | os.PathLike) -> Path:
+    """Lay out, write the PNG (creating its folder), close the figure; return the path."""
+    fig.tight_layout()
+    out = Path(png)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        fig.savefig(out, dpi=110)
+    finally:
+        plt.close(fig)
+    return out
+
+
+def _label_figure2(ax_w, ax_y) -> None:
+    """Axis labels of the two Figure-2 panels (flow, position)."""
+    ax_w.set_xlabel("time [s]")
+    ax_w.set_ylabel("valve flow $w_v(p_A, u)$ [g/s]")
+    ax_y.set_xlabel("time [s]")
+    ax_y.set_ylabel("clutch actuator position y [mm]")
+
+
 def plot_figure2(cycles: Mapping[str, np.ndarray], png: str | os.PathLike, *,
                  truth: Optional[Mapping[str, np.ndarray]] = None,
                  flow: Optional[Callable[[float, int], float]] = None,
@@ -48,27 +68,17 @@ def plot_figure2(cycles: Mapping[str, np.ndarray], png: str | os.PathLike, *,
                  for pa, u in zip(cycles["p_A"], cycles["u"])]
             ax_w.step(t, 1e3 * np.asarray(w), where="post", color="r", lw=1.0, label=label)
         tt, yy = t, np.asarray(cycles["y"], dtype=float)
-    ax_w.set_xlabel("time [s]")
-    ax_w.set_ylabel("valve flow $w_v(p_A, u)$ [g/s]")
+    _label_figure2(ax_w, ax_y)
     ax_w.grid(True, alpha=0.3)
     ax_w.legend(loc="upper right", fontsize="small")
     ax_y.plot(tt, 1e3 * yy, color="r", lw=1.2, label=label)
     ax_y.step(t, 1e3 * r, where="post", color="k", lw=1.0, label="reference r")
     ax_y.axhline(1e3 * y_max, color="0.5", ls="--", lw=0.8, label="$y_{max}$")
-    ax_y.set_xlabel("time [s]")
-    ax_y.set_ylabel("clutch actuator position y [mm]")
     ax_y.grid(True, alpha=0.3)
     ax_y.legend(loc="best", fontsize="small")
     if title:
         fig.suptitle(title)
-    fig.tight_layout()
-    out = Path(png)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        fig.savefig(out, dpi=110)
-    finally:
-        plt.close(fig)
-    return out
+    return _save(plt, fig, png)
 
 
 def plot_velocity(cycles: Mapping[str, np.ndarray], png: str | os.PathLike,
@@ -91,14 +101,7 @@ def plot_velocity(cycles: Mapping[str, np.ndarray], png: str | os.PathLike,
     ax_d.grid(True, alpha=0.3)
     if title:
         ax.set_title(title)
-    fig.tight_layout()
-    out = Path(png)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        fig.savefig(out, dpi=110)
-    finally:
-        plt.close(fig)
-    return out
+    return _save(plt, fig, png)
 
 
 def plot_figure2_compare(runs: Mapping[str, tuple], png: str | os.PathLike, *,
@@ -121,20 +124,10 @@ def plot_figure2_compare(runs: Mapping[str, tuple], png: str | os.PathLike, *,
                       label="reference r")
             ref_drawn = True
     ax_y.axhline(1e3 * y_max, color="0.5", ls="--", lw=0.8, label="$y_{max}$")
-    ax_w.set_xlabel("time [s]")
-    ax_w.set_ylabel("valve flow $w_v(p_A, u)$ [g/s]")
-    ax_y.set_xlabel("time [s]")
-    ax_y.set_ylabel("clutch actuator position y [mm]")
+    _label_figure2(ax_w, ax_y)
     for ax in (ax_w, ax_y):
         ax.grid(True, alpha=0.3)
         ax.legend(loc="best", fontsize="small")
     if title:
         fig.suptitle(title)
-    fig.tight_layout()
-    out = Path(png)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        fig.savefig(out, dpi=110)
-    finally:
-        plt.close(fig)
-    return out
+    return _save(plt, fig, png)

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from partition_tools.errors import SolverError
+from partition_tools.procedure2 import box_points as procedure1_points
 from partition_tools.problem import (DOUBLE_INTEGRATOR_CONFIG, clutch_problem,
                                      double_integrator_problem, problem_from_config)
 from partition_tools.solver import (enumerate_all, evaluate_sequence, evaluate_sequences,
@@ -47,20 +48,6 @@ def clutch6():
 @pytest.fixture(scope="module")
 def di():
     return double_integrator_problem()
-
-
-def procedure1_points(lo, hi):
-    """Centre, 2^n vertices and 2n facet centres of the box [lo, hi]."""
-    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-    c = 0.5 * (lo + hi)
-    pts = [c]
-    pts += [np.where(np.array(v) == 1, hi, lo) for v in itertools.product((0, 1), repeat=lo.size)]
-    for i in range(lo.size):
-        for s in (lo[i], hi[i]):
-            q = c.copy()
-            q[i] = s
-            pts.append(q)
-    return np.array(pts)
 
 
 def assert_same_solutions(a, b):

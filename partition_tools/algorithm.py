@@ -151,9 +151,10 @@ class Settings:
         if isinstance(md, bool) or not isinstance(md, int) or not 1 <= md <= 64:
             raise ConfigError(f"{source}: [builder] max_depth: must be an integer in 1..64, got {md!r}")
         mt = md if b["max_depth_tolerance"] is None else b["max_depth_tolerance"]
-        if isinstance(mt, bool) or not isinstance(mt, int) or not 1 <= mt <= md:
-            raise ConfigError(f"{source}: [builder] max_depth_tolerance: must be an integer in "
-                              f"1..max_depth ({md}), got {mt!r}")
+        if isinstance(mt, bool) or not isinstance(mt, int) or mt < 1:
+            raise ConfigError(f"{source}: [builder] max_depth_tolerance: must be an integer >= 1, "
+                              f"got {mt!r}")
+        mt = min(mt, md)  # a smaller max_depth (e.g. --set builder.max_depth=8) caps both
         ma = num("builder", "max_aspect", b["max_aspect"], 1.0)
         mi = num("builder", "min_size_infeasible", b["min_size_infeasible"], 0.0)
         if mi > 1.0:

@@ -271,3 +271,48 @@ def test_dask_executor_gives_the_same_tree(di_tree):
         tree = build(di_config(), executor=client.get_executor(), progress=False)
     for name, arr in di_tree.arrays().items():
         np.testing.assert_array_equal(arr, tree.arrays()[name], err_msg=name)
+
+
+def test_max_depth_tolerance_defaults_caps_and_rejects():
+    """Error splits stop at max_depth_tolerance (default: max_depth); a smaller
+    max_depth caps it; nonsense values are refused naming the key."""
+    from partition_tools.algorithm import Settings
+    from partition_tools.errors import ConfigError
+
+    assert Settings.from_tables({}, {"max_depth": 15}, n_dim=4).max_depth_tolerance == 15
+    s = Settings.from_tables({}, {"max_depth": 17, "max_depth_tolerance": 13}, n_dim=4)
+    assert (s.max_depth, s.max_depth_tolerance) == (17, 13)
+    assert Settings.from_tables({}, {"max_depth": 8, "max_depth_tolerance": 13}, n_dim=4).max_depth_tolerance == 8
+    for bad in (0, True, 2.5):
+        with pytest.raises(ConfigError, match="max_depth_tolerance"):
+            Settings.from_tables({}, {"max_depth_tolerance": bad}, n_dim=4)
+
+
+def test_shipped_tree_splits_beyond_the_error_depth_only_at_the_feasibility_boundary():
+    """In the shipped clutch tree every subtree rooted below max_depth_tolerance holds an
+    infeasible leaf: the extra levels refine only the boundary of the feasible set."""
+    import tomllib
+    from pathlib import Path
+
+    from runtime.tree import LEAF_INFEASIBLE, TreeArtifact
+
+    root = Path(__file__).resolve().parents[1]
+    tree = TreeArtifact.load(root / "trees" / "clutch.npz")
+    cfg = tomllib.loads((root / "configs" / "clutch.toml").read_text())["builder"]
+    limit = cfg["max_depth_tolerance"]
+    assert tree.depth > limit
+    dim, left, right = tree.split_dim, tree.left, tree.right  # leaf: dim -1, left = leaf index
+    n = len(dim)
+    depth = np.zeros(n, dtype=int)
+    for i in range(n):
+        if dim[i] >= 0:
+            depth[left[i]] = depth[right[i]] = depth[i] + 1
+    has_infeasible = np.zeros(n, dtype=bool)
+    for i in range(n - 1, -1, -1):  # children have larger indices than their parent
+        if dim[i] < 0:
+            has_infeasible[i] = tree.leaf_status[left[i]] == LEAF_INFEASIBLE
+        else:
+            has_infeasible[i] = has_infeasible[left[i]] or has_infeasible[right[i]]
+    deep_internal = [i for i in range(n) if dim[i] >= 0 and depth[i] >= limit]
+    assert deep_internal, "no node was split beyond max_depth_tolerance"
+    assert all(has_infeasible[i] for i in deep_internal)

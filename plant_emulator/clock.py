@@ -84,6 +84,20 @@ class Clock(abc.ABC):
         return self._stop.is_set()
 
     @staticmethod
+    def _step(node: "PlantNode", stats: "ClockStats", on_sample) -> None:
+        """Advance the plant one sample, count it and call the per-sample callback."""
+        node.step_sample()
+        stats.samples += 1
+        if on_sample is not None:
+            on_sample(node.t)
+
+    def _finish(self, node: "PlantNode", stats: "ClockStats", wall0: float) -> None:
+        """Close the statistics of a run started at perf_counter() == wall0."""
+        stats.sim_time = node.t
+        stats.wall_time = time.perf_counter() - wall0
+        stats.stopped = self.stop_requested
+
+    @staticmethod
     def _n_samples(node: "PlantNode", duration: Optional[float]) -> Optional[int]:
         if duration is None:
             return None
@@ -131,13 +145,8 @@ class LockstepClock(Clock):
                 stats.answer_timeouts += 1
                 log.warning("lockstep: no ValveCommand within %.3f s after the sample at t = %.3f s",
                             self.answer_timeout, node.t)
-            node.step_sample()
-            stats.samples += 1
-            if on_sample is not None:
-                on_sample(node.t)
-        stats.sim_time = node.t
-        stats.wall_time = time.perf_counter() - wall0
-        stats.stopped = self.stop_requested
+            self._step(node, stats, on_sample)
+        self._finish(node, stats, wall0)
         return stats
 
 
@@ -190,13 +199,8 @@ class RealtimeClock(Clock):
                 stats.overruns += 1
                 log.debug("realtime: sample %d started %.3f ms late", k, 1e3 * lateness)
             stats.max_lateness = max(stats.max_lateness, lateness)
-            node.step_sample()
-            stats.samples += 1
-            if on_sample is not None:
-                on_sample(node.t)
-        stats.sim_time = node.t
-        stats.wall_time = time.perf_counter() - wall0
-        stats.stopped = self.stop_requested
+            self._step(node, stats, on_sample)
+        self._finish(node, stats, wall0)
         if stats.overruns:
             log.warning("realtime: %d of %d samples overran (worst %.3f ms late)",
                         stats.overruns, stats.samples, 1e3 * stats.max_lateness)

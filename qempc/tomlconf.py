@@ -1,0 +1,174 @@
+"""The one strict TOML reader of the project.
+
+``read_toml`` parses a file and turns every way it can fail (missing,
+a directory, not UTF-8, invalid TOML, unreadable) into one ``ConfigError``
+naming the file. ``Table`` reads one table with typed getters whose errors
+name the file, table and key, and ``finish`` refuses unknown keys, so a typo
+never falls back to a default silently.
+
+Every package passes its own ``ConfigError`` subclass as ``error`` so callers
+catch the package's error class.
+"""
+from __future__ import annotations
+
+import math
+import os
+import tomllib
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from .errors import ConfigError
+
+REQUIRED: Any = object()
+"""Default marker: the key must be present."""
+
+
+def read_toml(path: str | os.PathLike, what: str = "config",
+              error: type[ConfigError] = ConfigError) -> dict:
+    """Parse the TOML file ``path``; ``error`` naming the file on any failure."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError:
+        raise error(f"{path}: {what} file not found") from None
+    except IsADirectoryError:
+        raise error(f"{path}: {what} path is a directory") from None
+    except UnicodeDecodeError as exc:
+        raise error(f"{path}: not UTF-8 text (byte {exc.start}); TOML files must be UTF-8") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise error(f"{path}: invalid TOML: {exc}") from None
+    except RecursionError:
+        raise error(f"{path}: invalid TOML: nested too deeply") from None
+    except OSError as exc:
+        raise error(f"{path}: cannot read {what}: {exc.strerror or exc}") from None
+
+
+def _is_number(value: Any) -> bool:
+    return not isinstance(value, bool) and isinstance(value, (int, float))
+
+
+class Table:
+    """Strict typed reader of one TOML table.
+
+    ``data`` is the parsed table (``None`` reads as empty), ``table`` its
+    name as written in messages (``"problem"`` -> ``[problem]``), ``source``
+    the file or ``"<config>"``.
+    """
+
+    def __init__(self, data: Any, table: str, source: str,
+                 error: type[ConfigError] = ConfigError) -> None:
+        self.error = error
+        if data is None:
+            data = {}
+        if not isinstance(data, Mapping):
+            raise error(f"{source}: [{table}] must be a table")
+        self.data = dict(data)
+        self.table = table
+        self.source = source
+        self.used: set[str] = set()
+
+    def where(self, key: str) -> str:
+        """``"<source>: [<table>] <key>"`` for messages."""
+        return f"{self.source}: [{self.table}] {key}"
+
+    def err(self, key: str, msg: str) -> ConfigError:
+        """The package's ``ConfigError`` for ``key``."""
+        return self.error(f"{self.where(key)}: {msg}")
+
+    def has(self, key: str) -> bool:
+        return key in self.data
+
+    def raw(self, key: str, default: Any = REQUIRED) -> Any:
+        """The value as parsed (``default`` when absent; REQUIRED: an error)."""
+        self.used.add(key)
+        if key not in self.data:
+            if default is REQUIRED:
+                raise self.err(key, "missing required key")
+            return default
+        return self.data[key]
+
+    def number(self, key: str, default: Any = REQUIRED, *, lo: float | None = None,
+               hi: float | None = None, lo_open: bool = False, hi_open: bool = False,
+               allow_inf: bool = False) -> float:
+        """A float in [lo, hi] (open ends with ``lo_open`` / ``hi_open``)."""
+        value = self.raw(key, default)
+        if not _is_number(value) or math.isnan(value) or (math.isinf(value) and not allow_inf):
+            raise self.err(key, f"expected a finite number, got {value!r}")
+        value = float(value)
+        if lo is not None and (value < lo or (lo_open and value == lo)):
+            raise self.err(key, f"must be {'>' if lo_open else '>='} {lo}, got {value!r}")
+        if hi is not None and (value > hi or (hi_open and value == hi)):
+            raise self.err(key, f"must be {'<' if hi_open else '<='} {hi}, got {value!r}")
+        return value
+
+    def integer(self, key: str, default: Any = REQUIRED, *, lo: int | None = None,
+                hi: int | None = None) -> int:
+        """An integer in [lo, hi]."""
+        value = self.raw(key, default)
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise self.err(key, f"expected an integer, got {value!r}")
+        if lo is not None and value < lo:
+            raise self.err(key, f"must be >= {lo}, got {value!r}")
+        if hi is not None and value > hi:
+            raise self.err(key, f"must be <= {hi}, got {value!r}")
+        return int(value)
+
+    def boolean(self, key: str, default: Any = REQUIRED) -> bool:
+        value = self.raw(key, default)
+        if not isinstance(value, bool):
+            raise self.err(key, f"expected true or false, got {value!r}")
+        return value
+
+    def string(self, key: str, default: Any = REQUIRED, *, choices: tuple[str, ...] | None = None,
+               upper: bool = False) -> str:
+        """A non-empty string, optionally upper-cased and one of ``choices``."""
+        value = self.raw(key, default)
+        if not isinstance(value, str) or not value:
+            raise self.err(key, f"expected a non-empty string, got {value!r}")
+        if upper:
+            value = value.upper()
+        if choices is not None and value not in choices:
+            raise self.err(key, f"expected one of {', '.join(choices)}, got {value!r}")
+        return value
+
+    def vector(self, key: str, length: int | None = None, default: Any = REQUIRED) -> list[float]:
+        """A list of finite numbers (of ``length`` entries when given)."""
+        value = self.raw(key, default)
+        if not isinstance(value, (list, tuple)) or (length is not None and len(value) != length):
+            what = f"{length} numbers" if length is not None else "numbers"
+            raise self.err(key, f"expected a list of {what}, got {value!r}")
+        for i, item in enumerate(value):
+            if not _is_number(item) or not math.isfinite(item):
+                raise self.err(key, f"entry {i}: expected a finite number, got {item!r}")
+        return [float(v) for v in value]
+
+    def int_list(self, key: str, default: Any = REQUIRED, *, nonempty: bool = False,
+                 distinct: bool = False, lo: int | None = None, hi: int | None = None) -> list[int]:
+        """A list of integers, each in [lo, hi]."""
+        value = self.raw(key, default)
+        if not isinstance(value, (list, tuple)) or any(isinstance(v, bool) or not isinstance(v, int)
+                                                        for v in value):
+            raise self.err(key, f"expected a list of integers, got {value!r}")
+        if nonempty and not value:
+            raise self.err(key, "expected a non-empty list of integers, got []")
+        for item in value:
+            if (lo is not None and item < lo) or (hi is not None and item > hi):
+                raise self.err(key, f"entries must be integers in [{lo}, {hi}], got {item!r}")
+        if distinct and len(set(value)) != len(value):
+            raise self.err(key, f"entries must be distinct, got {value!r}")
+        return [int(v) for v in value]
+
+    def table_value(self, key: str) -> dict:
+        """A sub-table (empty when absent)."""
+        value = self.raw(key, {})
+        if not isinstance(value, Mapping):
+            raise self.err(key, "must be a table")
+        return dict(value)
+
+    def finish(self) -> None:
+        """Refuse keys no getter asked for (typos)."""
+        unknown = sorted(set(self.data) - self.used)
+        if unknown:
+            raise self.error(f"{self.source}: [{self.table}] unknown key(s): {', '.join(unknown)}")

@@ -1,24 +1,34 @@
 """Clutch plant emulator: physics of the electropneumatic clutch and its CAN plant node.
 
-- :mod:`.params` (``ClutchParams``), :mod:`.physics` (full 5th-order and 3rd-order models);
-- :mod:`.node` (``PlantNode``, ``NodeConfig``, ``InjectedFault``): the plant on a CAN bus;
+- :mod:`.params` (``ClutchParams``), :mod:`.physics` (full 5th-order and 3rd-order models;
+  valve values from the DBC);
+- :mod:`.node` (``PlantNode``): the plant on a CAN bus; :mod:`.nodeconfig` (``NodeConfig``,
+  ``[node]`` of ``configs/plant.toml``); :mod:`.faults` (``InjectedFault``, ``FaultInjector``);
 - :mod:`.clock` (``LockstepClock``, ``RealtimeClock``): what drives the node;
 - :mod:`.scenarios` (valve sequences, scripted commander, ``run_open_loop``, ``serve``),
-  :mod:`.recorder`, :mod:`.plots`, :mod:`.cli` (``qempc-plant``).
+  :mod:`.recorder`, :mod:`.plots`, :mod:`.cli` (``qempc-plant``);
+- :mod:`.errors`: ``PlantEmulatorError`` and its subclasses (rooted in ``qempc.QempcError``).
 
-Submodules are imported on first use so that importing the physics does not load
-python-can, cantools or matplotlib.
+Imports point one way, from the bottom up: ``errors``, ``_toml`` (TOML through
+``qempc.tomlconf``) -> ``params`` -> ``physics``; ``faults`` -> ``nodeconfig`` -> ``node``
+(which also uses ``params`` and ``physics``); ``clock`` needs only ``errors`` (it knows a
+node by the ``ClockedNode`` Protocol); ``recorder`` -> ``plots``; ``scenarios`` and ``cli``
+on top. Of the project it uses ``qempc`` and ``dbc`` only. Submodules are imported on
+first use, so ``import plant_emulator`` loads nothing else; the physics loads the DBC
+(cantools, python-can) for its valve values, never matplotlib.
 """
 from __future__ import annotations
 
 import importlib
 
-__all__ = ["ClutchParams", "PlantNode", "NodeConfig", "InjectedFault", "LockstepClock",
-           "RealtimeClock", "Recorder"]
+__all__ = ["ClutchParams", "PlantNode", "NodeConfig", "InjectedFault", "FaultInjector",
+           "LockstepClock", "RealtimeClock", "Recorder", "PlantEmulatorError"]
 
 _LAZY = {
-    "ClutchParams": "params", "PlantNode": "node", "NodeConfig": "node", "InjectedFault": "node",
+    "ClutchParams": "params", "PlantNode": "node", "NodeConfig": "nodeconfig",
+    "InjectedFault": "faults", "FaultInjector": "faults",
     "LockstepClock": "clock", "RealtimeClock": "clock", "Recorder": "recorder",
+    "PlantEmulatorError": "errors",
 }
 
 

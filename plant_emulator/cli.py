@@ -13,98 +13,81 @@ Bus selection is python-can's own (``can.cli.add_bus_arguments``): ``-i/--interf
 from python-can's configuration (``CAN_INTERFACE`` / ``CAN_CHANNEL`` /
 ``CAN_CONFIG`` environment, ``~/.canrc``, ``can.ini``).
 
-Exit status: 0 success, 1 runtime failure, 2 bad arguments, files or
-configuration, 130 interrupted (``run`` only; for ``serve`` Ctrl-C is the normal end).
+Argument types, logging and the mapping of errors to exit status are
+:mod:`qempc.cli`'s. Exit status: 0 success, 1 runtime failure (CAN, OS, a
+recording that cannot be written), 2 bad arguments, files or configuration, 130
+interrupted (``run`` only; for ``serve`` Ctrl-C is the normal end).
 """
 from __future__ import annotations
 
 import argparse
 import contextlib
-import logging
+import os
 import signal
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Optional, Sequence
 
-EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+import can
+import can.cli
+import can.io.logger
+import can.util
 
+from qempc.cli import (EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK, UsageError, add_verbosity,
+                       non_negative_float, positive_float, run_command, seed, setup_logging)
 
-class _UsageError(Exception):
-    """Bad arguments, files or configuration: printed, exit status 2."""
+from .clock import Clock, LockstepClock, RealtimeClock
+from .errors import RecordingError
+from .nodeconfig import NodeConfig
+from .params import ClutchParams
+from .scenarios import BUILTIN_SEQUENCES, RunResult, load_sequence, run_open_loop, serve
 
-
-def _number(strict: bool):
-    """argparse type: a finite float > 0 (strict) or >= 0."""
-    bound = "> 0" if strict else ">= 0"
-
-    def parse(text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-        if not ((value > 0.0) if strict else (value >= 0.0)) or value == float("inf"):
-            raise argparse.ArgumentTypeError(f"must be a finite number {bound}, got {text!r}")
-        return value
-
-    return parse
-
-
-_positive, _non_negative = _number(strict=True), _number(strict=False)
-
-
-def _seed(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
-    return value
+PROG = "qempc-plant"
 
 
 def _add_common(p: argparse.ArgumentParser, default_clock: str) -> None:
-    import can.cli
-
+    """The plant, clock, output and bus options of ``run`` and ``serve``."""
     g = p.add_argument_group("plant")
     g.add_argument("--config", metavar="TOML", type=Path, default=None,
                    help="clutch parameters: the [plant] table of this TOML file, e.g. "
-                        "configs/clutch.toml (default: the built-in parameter set, equal to that file)")
+                        "configs/clutch.toml; a file without [plant] is refused "
+                        "(default: the built-in parameter set, equal to that file)")
     g.add_argument("--node-config", metavar="TOML", type=Path, default=None,
                    help="node settings: the [node] table (noise, seed, valve delay, hold time, "
-                        "command timeout, faults, ...) of this TOML file, e.g. configs/plant.toml "
-                        "(default: built-in settings, equal to that file)")
-    g.add_argument("--seed", type=_seed, default=None,
+                        "command timeout, faults, ...) of this TOML file, e.g. configs/plant.toml; a file "
+                        "without [node] or with other tables is refused (default: built-in settings, "
+                        "equal to that file)")
+    g.add_argument("--seed", type=seed, default=None,
                    help="seed of the sensor noise (overrides the node config)")
     g.add_argument("--no-noise", action="store_true",
                    help="publish noise-free sensor values (quantized by the DBC only)")
-    g.add_argument("--valve-delay", metavar="S", type=_non_negative, default=None,
+    g.add_argument("--valve-delay", metavar="S", type=non_negative_float, default=None,
                    help="valve switching delay in s (overrides both configs; default 0.005)")
-    g.add_argument("--hold-time", metavar="S", type=_positive, default=None,
+    g.add_argument("--hold-time", metavar="S", type=positive_float, default=None,
                    help="keep the last valid valve state this long without valid commands, "
                         "then close both valves (overrides the node config; default 0.05)")
     g.add_argument("--clock", choices=("lockstep", "realtime"), default=default_clock,
                    help="lockstep: simulated time advances one 10 ms sample per ValveCommand answer "
                         "(deterministic, faster than real time); realtime: samples on absolute "
                         f"time.monotonic deadlines (HIL with a separate controller) (default: {default_clock})")
-    g.add_argument("--answer-timeout", metavar="S", type=_non_negative, default=None,
+    g.add_argument("--answer-timeout", metavar="S", type=non_negative_float, default=None,
                    help="lockstep clock: wall seconds to wait for each ValveCommand answer "
                         "(0: do not wait; default from the node config, 1.0)")
     g.add_argument("--bus-log", metavar="NAME", default="bus.blf",
                    help="file name (in --out) of the bus log written by can.Logger; the suffix picks "
                         "the format: .blf, .asc, .log, .csv, .trc, ... (default: bus.blf)")
     g.add_argument("--no-plot", action="store_true", help="do not write plot.png")
-    g.add_argument("-v", "--verbose", action="count", default=0,
-                   help="more log output on stderr (-v info, -vv debug)")
+    add_verbosity(p)
     can.cli.add_bus_arguments(p, group_title="bus arguments (python-can; missing values come "
                                              "from CAN_INTERFACE/CAN_CHANNEL or the python-can config file)")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from .scenarios import BUILTIN_SEQUENCES
-
+    """The ``qempc-plant`` parser with its ``run`` and ``serve`` subcommands."""
     parser = argparse.ArgumentParser(
-        prog="qempc-plant", allow_abbrev=False,
+        prog=PROG, allow_abbrev=False,
         description="Electropneumatic clutch plant emulator on a CAN bus (full 5th-order model, "
                     "DBC contract: ValveCommand in; ClutchPosition, ClutchPressure, PlantTruth out).",
         epilog="Examples: qempc-plant run --scenario open-loop --sequence stroke --out out/stroke "
@@ -123,7 +106,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="valve script: a built-in name (" + ", ".join(BUILTIN_SEQUENCES) + ") or a "
                           ".csv file of 'time,valve' rows / a .toml file of [[step]] time/valve tables; "
                           "valve 1|2|3 or VENT|HOLD|FILL (default: fill-hold-vent)")
-    run.add_argument("--duration", metavar="S", type=_positive, default=None,
+    run.add_argument("--duration", metavar="S", type=positive_float, default=None,
                      help="simulated seconds (default: the sequence's duration, 2 s for the built-ins)")
     run.add_argument("--out", metavar="DIR", type=Path, required=True,
                      help="output directory (created if missing). Without bus arguments and without "
@@ -134,7 +117,7 @@ def build_parser() -> argparse.ArgumentParser:
         "serve", allow_abbrev=False, help="run the plant alone on a bus for an external controller (until Ctrl-C)",
         description="Run the plant alone on a bus for an external controller until --duration or "
                     "Ctrl-C/SIGTERM; with --out also record (truth.csv, bus log, plot, summary).")
-    srv.add_argument("--duration", metavar="S", type=_positive, default=None,
+    srv.add_argument("--duration", metavar="S", type=positive_float, default=None,
                      help="simulated seconds (default: until Ctrl-C / SIGTERM)")
     srv.add_argument("--out", metavar="DIR", type=Path, default=None,
                      help="output directory for the recording and bus log (default: record nothing)")
@@ -142,63 +125,52 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _load_configs(args: argparse.Namespace):
-    from .errors import PlantEmulatorError
-    from .node import NodeConfig
-    from .params import ClutchParams, ParameterError
-
-    try:
-        params = ClutchParams.from_toml(args.config) if args.config is not None else ClutchParams()
-        config = NodeConfig.from_toml(args.node_config) if args.node_config is not None else NodeConfig()
-        changes = {}
-        if args.seed is not None:
-            changes["seed"] = args.seed
-        if args.no_noise:
-            changes.update(position_noise=0.0, pressure_noise=0.0)
-        if args.valve_delay is not None:
-            changes["valve_delay"] = args.valve_delay
-        if args.hold_time is not None:
-            changes["hold_time"] = args.hold_time
-        if args.answer_timeout is not None:
-            changes["answer_timeout"] = args.answer_timeout
-        if changes:
-            config = config.replace(**changes)
-    except (ParameterError, PlantEmulatorError) as exc:
-        raise _UsageError(str(exc)) from None
-    return params, config
+def _load_configs(args: argparse.Namespace) -> tuple[ClutchParams, NodeConfig]:
+    """Clutch parameters and node settings from the files given (strict) and the overrides."""
+    params = ClutchParams.from_toml(args.config, strict=True) if args.config is not None else ClutchParams()
+    config = (NodeConfig.from_toml(args.node_config, strict=True) if args.node_config is not None
+              else NodeConfig())
+    changes: dict[str, object] = {}
+    if args.seed is not None:
+        changes["seed"] = args.seed
+    if args.no_noise:
+        changes.update(position_noise=0.0, pressure_noise=0.0)
+    if args.valve_delay is not None:
+        changes["valve_delay"] = args.valve_delay
+    if args.hold_time is not None:
+        changes["hold_time"] = args.hold_time
+    if args.answer_timeout is not None:
+        changes["answer_timeout"] = args.answer_timeout
+    return params, (config.replace(**changes) if changes else config)
 
 
 def _check_bus_log_name(name: str) -> None:
-    import can.io.logger
-
+    """Refuse a ``--bus-log`` that is not a plain file name of a format can.Logger writes."""
     suffixes = [x.lower() for x in Path(name).suffixes]
     if suffixes[-1:] == [".gz"]:
         suffixes = suffixes[:-1]
     writers = getattr(can.io.logger, "MESSAGE_WRITERS", None)
     if Path(name).name != name or not suffixes:
-        raise _UsageError(f"--bus-log {name!r}: give a plain file name with a suffix, e.g. bus.blf")
+        raise UsageError(f"--bus-log {name!r}: give a plain file name with a suffix, e.g. bus.blf")
     if writers is not None and suffixes[-1] not in writers:
-        raise _UsageError(f"--bus-log {name!r}: can.Logger cannot write {suffixes[-1]!r} files "
+        raise UsageError(f"--bus-log {name!r}: can.Logger cannot write {suffixes[-1]!r} files "
                           f"(known: {', '.join(sorted(writers))})")
 
 
-def _make_clock(args: argparse.Namespace, config):
-    from .clock import LockstepClock, RealtimeClock
-
+def _make_clock(args: argparse.Namespace, config: NodeConfig) -> Clock:
     if args.clock == "lockstep":
         return LockstepClock(answer_timeout=config.answer_timeout)
     return RealtimeClock(late_tolerance=config.late_tolerance)
 
 
-def _open_bus(args: argparse.Namespace, stack: contextlib.ExitStack):
-    import can.cli
-
+def _open_bus(args: argparse.Namespace, stack: contextlib.ExitStack) -> can.BusABC:
+    """The python-can bus of the bus arguments, shut down when ``stack`` closes."""
     try:
         bus = can.cli.create_bus_from_namespace(args)
     except argparse.ArgumentError as exc:
         cause = exc.__cause__ if exc.__cause__ is not None else exc
         given = {k: getattr(args, k) for k in ("interface", "channel", "bitrate") if k in args}
-        raise _UsageError(f"cannot open the CAN bus {given or '(from python-can configuration)'}: "
+        raise UsageError(f"cannot open the CAN bus {given or '(from python-can configuration)'}: "
                           f"{type(cause).__name__}: {cause}") from None
     stack.callback(bus.shutdown)
     return bus
@@ -206,11 +178,6 @@ def _open_bus(args: argparse.Namespace, stack: contextlib.ExitStack):
 
 def _default_to_virtual(args: argparse.Namespace) -> None:
     """``run`` is self-contained: without any bus configuration use a private virtual channel."""
-    import os
-
-    import can
-    import can.util
-
     if "interface" in args:
         return
     try:
@@ -221,21 +188,21 @@ def _default_to_virtual(args: argparse.Namespace) -> None:
     args.interface = "virtual"
     if "channel" not in args:
         args.channel = f"qempc-plant-{os.getpid()}"
-    print(f"qempc-plant: no CAN bus configured: using python-can's virtual interface "
+    print(f"{PROG}: no CAN bus configured: using python-can's virtual interface "
           f"(channel {args.channel})", file=sys.stderr)
 
 
 @contextlib.contextmanager
-def _stop_on_signals(clock):
+def _stop_on_signals(clock: Clock) -> Iterator[list[int]]:
     """First SIGINT/SIGTERM: ask the clock to stop after the current sample; second: KeyboardInterrupt."""
     hits = []
 
-    def handler(signum, frame):
+    def handler(signum: int, frame: object) -> None:
         hits.append(signum)
         if len(hits) > 1:
             raise KeyboardInterrupt
         clock.stop()
-        print(f"qempc-plant: {signal.Signals(signum).name}: stopping after the current sample "
+        print(f"{PROG}: {signal.Signals(signum).name}: stopping after the current sample "
               "(again to abort)", file=sys.stderr)
 
     previous = {}
@@ -251,7 +218,7 @@ def _stop_on_signals(clock):
             signal.signal(sig, old)
 
 
-def _print_result(result, wall: float) -> None:
+def _print_result(result: RunResult, wall: float) -> None:
     node, clk = result.summary["node"], result.summary["clock"]
     print(f"simulated {clk['sim_time']:.3f} s in {clk['wall_time']:.3f} s wall ({clk['clock']} clock, "
           f"{clk['samples']} samples); {wall:.2f} s with setup, files and plot")
@@ -261,6 +228,8 @@ def _print_result(result, wall: float) -> None:
         print(f"overruns: {clk['overruns']} (worst {1e3 * clk['max_lateness']:.2f} ms late)")
     if clk.get("answer_timeouts"):
         print(f"lockstep answer timeouts: {clk['answer_timeouts']}")
+    if node.get("rx_errors"):
+        print(f"receive errors (counted, skipped): {node['rx_errors']}")
     for label, path in (("recording", result.recording), ("bus log", result.bus_log),
                         ("plot", result.plot), ("summary", result.summary_file)):
         if path is not None:
@@ -268,20 +237,11 @@ def _print_result(result, wall: float) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from .errors import PlantEmulatorError
-    from .scenarios import load_sequence, run_open_loop, serve
-
+    """``run`` / ``serve``: check everything given, open the bus(es), run, print where the files are."""
     params, config = _load_configs(args)
-    sequence = None
-    if args.command == "run":
-        try:
-            sequence = load_sequence(args.sequence)
-        except PlantEmulatorError as exc:
-            raise _UsageError(str(exc)) from None
-        if args.out.exists() and not args.out.is_dir():
-            raise _UsageError(f"--out {args.out}: exists and is not a directory")
-    elif args.out is not None and args.out.exists() and not args.out.is_dir():
-        raise _UsageError(f"--out {args.out}: exists and is not a directory")
+    sequence = load_sequence(args.sequence) if args.command == "run" else None
+    if args.out is not None and args.out.exists() and not args.out.is_dir():
+        raise UsageError(f"--out {args.out}: exists and is not a directory")
     _check_bus_log_name(args.bus_log)
     clock = _make_clock(args, config)
 
@@ -297,48 +257,37 @@ def _run(args: argparse.Namespace) -> int:
                                    params=params, config=config, bus_log=args.bus_log,
                                    plot=not args.no_plot)
         else:
-            print("qempc-plant: serving the plant on the bus "
+            print(f"{PROG}: serving the plant on the bus "
                   f"({args.clock} clock); Ctrl-C to stop", file=sys.stderr)
             result = serve(node_bus, clock, args.duration, args.out, params=params, config=config,
                            bus_log=args.bus_log, plot=not args.no_plot)
         wall = time.perf_counter() - wall0
     _print_result(result, wall)
     if hits and args.command == "run":
-        print("qempc-plant: interrupted; files hold what was simulated", file=sys.stderr)
+        print(f"{PROG}: interrupted; files hold what was simulated", file=sys.stderr)
         return EXIT_INTERRUPTED
     return EXIT_OK
 
 
-def main(argv: Optional[Sequence[str]] = None) -> int:
-    """Entry point of ``qempc-plant``; returns the exit status."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=(logging.WARNING, logging.INFO, logging.DEBUG)[min(args.verbose, 2)],
-                        format="%(levelname)s %(name)s: %(message)s")
-    from .errors import PlantConfigError, PlantEmulatorError, ScenarioError
-    from .params import ParameterError
+def _command(args: argparse.Namespace) -> int:
+    """:func:`_run`, with a recording that cannot be written a runtime failure (status 1).
 
+    Every other error is mapped by :func:`qempc.cli.run_command`: bad arguments,
+    files and configuration (``QempcError``) 2, CAN and OS errors 1.
+    """
     try:
         return _run(args)
-    except (_UsageError, PlantConfigError, ScenarioError, ParameterError) as exc:
-        print(f"qempc-plant: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    except KeyboardInterrupt:
-        print("qempc-plant: aborted; recording and bus log were flushed and closed", file=sys.stderr)
-        return EXIT_INTERRUPTED
-    except PlantEmulatorError as exc:
-        print(f"qempc-plant: error: {exc}", file=sys.stderr)
+    except RecordingError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
         return EXIT_FAILURE
-    except (OSError, ImportError) as exc:
-        print(f"qempc-plant: error: {type(exc).__name__}: {exc}", file=sys.stderr)
-        return EXIT_FAILURE
-    except Exception as exc:  # can.CanError and friends from the bus backend
-        import can
 
-        if isinstance(exc, can.CanError):
-            print(f"qempc-plant: CAN error: {exc}", file=sys.stderr)
-            return EXIT_FAILURE
-        raise
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Entry point of ``qempc-plant``; returns the exit status."""
+    args = build_parser().parse_args(argv)
+    setup_logging(args.verbose)
+    return run_command(PROG, _command, args,
+                       interrupted="aborted; recording and bus log were flushed and closed")
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -1,4 +1,5 @@
-"""Clocks that drive a :class:`plant_emulator.node.PlantNode`.
+"""Clocks that drive a plant node (:class:`plant_emulator.node.PlantNode`, or anything
+with the :class:`ClockedNode` methods).
 
 Two ways to let simulated time pass:
 
@@ -13,8 +14,10 @@ Two ways to let simulated time pass:
   deadline ``t0 + k * Ts`` on :func:`time.monotonic` (never a sum of relative
   sleeps, so there is no drift). Between deadlines the node blocks on the bus
   and applies each command at its arrival time. Late samples (overruns) are
-  counted and caught up, never skipped. For hardware-in-the-loop runs with a
-  separate controller process.
+  counted and caught up, never skipped; while behind schedule the frames
+  already waiting are still handled before every sample (at the latest at the
+  sample's deadline), so a late plant keeps following its controller. For
+  hardware-in-the-loop runs with a separate controller process.
 
 Both run the same node API (``start``, ``step_sample``, ``poll_commands``,
 ``receive``, ``handle_message``); a harness that wants its own loop (e.g. an
@@ -29,17 +32,38 @@ import logging
 import threading
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Callable, Optional
+from typing import Any, Callable, Optional, Protocol
 
 from .errors import PlantConfigError
-
-if TYPE_CHECKING:  # pragma: no cover
-    from .node import PlantNode
 
 log = logging.getLogger(__name__)
 
 #: Callback after each publication: ``on_sample(t)`` with the node's simulated time [s].
 SampleCallback = Callable[[float], None]
+#: Frames the realtime clock handles at most per late sample (a flooded bus cannot stall the plant).
+MAX_LATE_FRAMES = 1000
+
+
+class ClockedNode(Protocol):
+    """What a clock drives: the node API of :class:`plant_emulator.node.PlantNode`."""
+
+    t: float
+    sample_time: float
+
+    def start(self) -> Any:
+        """Publish sample 0."""
+
+    def step_sample(self) -> Any:
+        """Simulate one sample and publish the next."""
+
+    def poll_commands(self, timeout: float = 0.0) -> int:
+        """Handle the waiting frames (waiting up to ``timeout`` s for a command); number of commands."""
+
+    def receive(self, timeout: float = 0.0) -> Any:
+        """One frame from the bus or None."""
+
+    def handle_message(self, msg: Any, arrival_time: Optional[float] = None) -> Any:
+        """Apply one received frame at ``arrival_time`` (simulated s)."""
 
 
 @dataclass
@@ -84,21 +108,21 @@ class Clock(abc.ABC):
         return self._stop.is_set()
 
     @staticmethod
-    def _step(node: "PlantNode", stats: "ClockStats", on_sample) -> None:
+    def _step(node: ClockedNode, stats: "ClockStats", on_sample) -> None:
         """Advance the plant one sample, count it and call the per-sample callback."""
         node.step_sample()
         stats.samples += 1
         if on_sample is not None:
             on_sample(node.t)
 
-    def _finish(self, node: "PlantNode", stats: "ClockStats", wall0: float) -> None:
+    def _finish(self, node: ClockedNode, stats: "ClockStats", wall0: float) -> None:
         """Close the statistics of a run started at perf_counter() == wall0."""
         stats.sim_time = node.t
         stats.wall_time = time.perf_counter() - wall0
         stats.stopped = self.stop_requested
 
     @staticmethod
-    def _n_samples(node: "PlantNode", duration: Optional[float]) -> Optional[int]:
+    def _n_samples(node: ClockedNode, duration: Optional[float]) -> Optional[int]:
         if duration is None:
             return None
         if not duration >= 0.0:
@@ -106,7 +130,7 @@ class Clock(abc.ABC):
         return int(round(duration / node.sample_time))
 
     @abc.abstractmethod
-    def run(self, node: "PlantNode", duration: Optional[float] = None,
+    def run(self, node: ClockedNode, duration: Optional[float] = None,
             on_sample: Optional[SampleCallback] = None) -> ClockStats:
         """Start ``node`` (publishes sample 0) and simulate ``round(duration / Ts)`` samples.
 
@@ -132,7 +156,7 @@ class LockstepClock(Clock):
             raise PlantConfigError(f"answer_timeout: must be >= 0 s or None, got {answer_timeout!r}")
         self.answer_timeout = answer_timeout or 0.0
 
-    def run(self, node: "PlantNode", duration: Optional[float] = None,
+    def run(self, node: ClockedNode, duration: Optional[float] = None,
             on_sample: Optional[SampleCallback] = None) -> ClockStats:
         stats = ClockStats(clock=self.name)
         n = self._n_samples(node, duration)
@@ -168,7 +192,7 @@ class RealtimeClock(Clock):
         self.late_tolerance = late_tolerance
         self.time_source = time_source
 
-    def run(self, node: "PlantNode", duration: Optional[float] = None,
+    def run(self, node: ClockedNode, duration: Optional[float] = None,
             on_sample: Optional[SampleCallback] = None) -> ClockStats:
         stats = ClockStats(clock=self.name)
         n = self._n_samples(node, duration)
@@ -184,14 +208,7 @@ class RealtimeClock(Clock):
         while (n is None or k < n) and not self.stop_requested:
             k += 1
             deadline = t0 + k * ts
-            # serve the bus until the deadline: commands take effect at their arrival time
-            while not self.stop_requested:
-                remaining = deadline - now()
-                if remaining <= 0.0:
-                    break
-                msg = node.receive(timeout=min(remaining, 0.1))
-                if msg is not None:
-                    node.handle_message(msg, arrival_time=now() - t0)
+            self._serve_until(node, deadline, t0)
             if self.stop_requested:
                 break
             lateness = now() - deadline
@@ -205,6 +222,26 @@ class RealtimeClock(Clock):
             log.warning("realtime: %d of %d samples overran (worst %.3f ms late)",
                         stats.overruns, stats.samples, 1e3 * stats.max_lateness)
         return stats
+
+    def _serve_until(self, node: ClockedNode, deadline: float, t0: float) -> None:
+        """Handle frames as they arrive until ``deadline``, then the ones already waiting.
+
+        Commands take effect at their arrival time (``now - t0``), at the latest
+        at the deadline: when the clock is behind schedule the waiting frames are
+        still read (up to :data:`MAX_LATE_FRAMES`), as arriving at the deadline.
+        """
+        now = self.time_source
+        late_frames = 0
+        while not self.stop_requested and late_frames < MAX_LATE_FRAMES:
+            remaining = deadline - now()
+            msg = node.receive(timeout=min(remaining, 0.1) if remaining > 0.0 else 0.0)
+            if msg is None:
+                if remaining <= 0.0:
+                    return
+                continue
+            if remaining <= 0.0:
+                late_frames += 1
+            node.handle_message(msg, arrival_time=min(now(), deadline) - t0)
 
 
 class PeriodicTimer:

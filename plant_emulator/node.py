@@ -17,11 +17,14 @@ a controller over any python-can bus through the DBC codec
   last valid command, then closes both valves (applied valve 0 CLOSED, the
   HOLD flow) until a valid command arrives (and its delay has passed).
   Before the first valid command the valves are closed;
+- survives whatever the bus does: a failing ``bus.recv`` (e.g. udp_multicast's
+  "could not unpack received message") or ``bus.send`` is counted
+  (``stats.rx_errors`` / ``stats.tx_errors``) and logged rate-limited;
 - records the ground truth (a :class:`plant_emulator.recorder.Recorder`) and
   every frame sent or received (any ``can.Listener``, e.g. ``can.Logger``);
-- injects faults (:class:`InjectedFault`): stop publishing a message, corrupt
-  its CRC, repeat its AliveCounter, send it with a wrong length, bias a signal,
-  each in a time window.
+- injects faults on its frames (:mod:`plant_emulator.faults`).
+
+Settings are a :class:`plant_emulator.nodeconfig.NodeConfig`.
 
 Time: ``node.t`` is the simulated time [s]; sample k is at ``k * sample_time``.
 Frame timestamps (sent frames and the bus log) are simulated time. The node
@@ -46,294 +49,45 @@ import copy
 import logging
 import math
 import time
-import tomllib
 from collections import deque
-from dataclasses import dataclass, field, fields
-from pathlib import Path
-from typing import TYPE_CHECKING, Any, Iterable, Mapping, Optional
+from dataclasses import dataclass, field
+from typing import Optional, Protocol, Sequence
 
 import can
 import numpy as np
 
+import dbc
+from dbc.codec import DecodedFrame, EncodeError, FrameDecoder, FrameEncoder, FrameError
+
 from .errors import PlantConfigError
+from .faults import TIME_EPS as _EPS
+from .faults import FaultInjector
+from .nodeconfig import PUBLISHED, STATE_NAMES, NodeConfig
 from .params import ClutchParams
 from .physics import HOLD, full_advance, valve_flow
 
-if TYPE_CHECKING:  # pragma: no cover
-    from .clock import Clock, ClockStats
+__all__ = ["PlantNode", "NodeStats", "CLOSED", "COMMAND", "PUBLISHED"]
 
 log = logging.getLogger(__name__)
 
-#: Applied valve value meaning "both valves closed after a command timeout" (PlantTruth.AppliedValve).
-CLOSED = 0
-#: Messages the node publishes by default.
-PUBLISHED: tuple[str, ...] = ("ClutchPosition", "ClutchPressure", "PlantTruth")
 COMMAND = "ValveCommand"
-_EPS = 1e-9
-
-#: Fault kinds of :class:`InjectedFault`.
-FAULT_KINDS = ("drop", "corrupt_crc", "repeat_counter", "wrong_length", "bias")
+#: Applied valve value meaning "both valves closed after a command timeout" (PlantTruth.AppliedValve).
+CLOSED = dbc.choices("PlantTruth", "AppliedValve")["CLOSED"]
 
 
-# --------------------------------------------------------------------------- faults
+class GroundTruthSink(Protocol):
+    """Where the node writes ground-truth rows (:data:`plant_emulator.recorder.COLUMNS`)."""
 
-@dataclass(frozen=True)
-class InjectedFault:
-    """One fault on one message during ``start <= t < stop`` (simulated seconds).
-
-    kinds: ``drop`` (the frame is not sent and its AliveCounter does not
-    advance: a sender that falls silent), ``corrupt_crc`` (the Crc byte is
-    inverted), ``repeat_counter`` (fresh data sent with the previous
-    AliveCounter, valid CRC), ``wrong_length`` (the last data byte is cut off),
-    ``bias`` (``value`` in SI units added to ``signal`` before encoding).
-    """
-
-    kind: str
-    message: str
-    start: float = 0.0
-    stop: float = math.inf
-    signal: Optional[str] = None
-    value: float = 0.0
-
-    def __post_init__(self) -> None:
-        if self.kind not in FAULT_KINDS:
-            raise PlantConfigError(f"fault kind {self.kind!r}: must be one of {', '.join(FAULT_KINDS)}")
-        import dbc
-        try:
-            msg = dbc.load_database().get_message_by_name(self.message)
-        except KeyError:
-            raise PlantConfigError(f"fault {self.kind}: unknown message {self.message!r}") from None
-        if not (isinstance(self.start, (int, float)) and isinstance(self.stop, (int, float))
-                and 0.0 <= self.start < self.stop):
-            raise PlantConfigError(f"fault {self.kind} on {self.message}: need 0 <= start < stop, "
-                                   f"got start={self.start!r}, stop={self.stop!r}")
-        if self.kind == "bias":
-            from dbc.codec import COUNTER_SIGNAL, CRC_SIGNAL
-
-            names = [s.name for s in msg.signals if s.name not in (CRC_SIGNAL, COUNTER_SIGNAL)]
-            if self.signal not in names:
-                raise PlantConfigError(f"fault bias on {self.message}: signal must be one of "
-                                       f"{', '.join(names)}, got {self.signal!r}")
-            if (not isinstance(self.value, (int, float)) or isinstance(self.value, bool)
-                    or not math.isfinite(self.value)):
-                raise PlantConfigError(f"fault bias on {self.message}.{self.signal}: value must be finite")
-        elif self.signal is not None:
-            raise PlantConfigError(f"fault {self.kind}: 'signal' applies to bias faults only")
-
-    def active(self, t: float) -> bool:
-        return self.start - _EPS <= t < self.stop - _EPS
-
-    @classmethod
-    def from_mapping(cls, values: Mapping[str, Any], where: str = "fault") -> "InjectedFault":
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise PlantConfigError(f"{where}: unknown key(s) {', '.join(unknown)} "
-                                   f"(expected {', '.join(sorted(known))})")
-        for key in ("kind", "message"):
-            if not isinstance(values.get(key), str):
-                raise PlantConfigError(f"{where}: {key!r} must be a string")
-        try:
-            return cls(**dict(values))
-        except PlantConfigError as exc:
-            raise PlantConfigError(f"{where}: {exc}") from None
-        except TypeError as exc:
-            raise PlantConfigError(f"{where}: {exc}") from None
+    def write(self, row: Sequence[float]) -> None: ...
 
 
-class FaultInjector:
-    """Encodes frames through the codec with the active :class:`InjectedFault` s applied.
+def _whole_multiple(long: float, short: float) -> Optional[int]:
+    """``long / short`` if it is a whole number >= 1 (to 1e-6), else None."""
+    ratio = long / short
+    if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
+        return None
+    return int(round(ratio))
 
-    ``applied[(kind, message)]`` counts the frames each fault changed (or dropped).
-    """
-
-    def __init__(self, faults: Iterable[InjectedFault] = ()) -> None:
-        import dbc
-        from dbc.codec import CRC_SIGNAL
-
-        self.faults = tuple(faults)
-        self.applied: collections.Counter[tuple[str, str]] = collections.Counter()
-        self._db = dbc.load_database()
-        self._crc_signal = CRC_SIGNAL
-        self._last_counter: dict[str, int] = {}
-        self._track_counter = {f.message for f in self.faults if f.kind == "repeat_counter"}
-
-    def encode(self, encoder, name: str, signals: Mapping[str, float], t: float,
-               clamp=None) -> Optional[can.Message]:
-        """``encoder.encode(name, signals)`` with the faults active at t; None: dropped.
-
-        ``clamp(name, signal, value)``, if given, is applied after any bias (a
-        saturating sensor).
-        """
-        from dbc.codec import COUNTER_SIGNAL
-
-        active = [f for f in self.faults if f.message == name and f.active(t)]
-        kinds = {f.kind for f in active}
-        if "drop" in kinds:
-            self.applied[("drop", name)] += 1
-            return None
-        values = dict(signals)
-        for f in active:
-            if f.kind == "bias":
-                values[f.signal] = values[f.signal] + f.value
-                self.applied[("bias", name)] += 1
-        if clamp is not None:
-            values = {s: clamp(name, s, v) for s, v in values.items()}
-        counter = None
-        if "repeat_counter" in kinds and name in self._last_counter:
-            counter = self._last_counter[name]
-            self.applied[("repeat_counter", name)] += 1
-        msg = encoder.encode(name, values, counter=counter)
-        m = self._db.get_message_by_name(name)
-        if name in self._track_counter:
-            self._last_counter[name] = int(m.decode(bytes(msg.data), decode_choices=False,
-                                                    scaling=False)[COUNTER_SIGNAL])
-        if "corrupt_crc" in kinds:
-            data = bytearray(msg.data)
-            data[m.get_signal_by_name(self._crc_signal).start // 8] ^= 0xFF
-            msg.data = data
-            self.applied[("corrupt_crc", name)] += 1
-        if "wrong_length" in kinds:
-            msg.data = bytearray(msg.data[:-1])
-            msg.dlc = len(msg.data)
-            self.applied[("wrong_length", name)] += 1
-        return msg
-
-
-# --------------------------------------------------------------------------- config
-
-@dataclass(frozen=True)
-class NodeConfig:
-    """Settings of the plant node (``[node]`` of ``configs/plant.toml``); SI units.
-
-    :param dt: internal integration step of the full model [s].
-    :param sample_time: base period [s]; None: the shortest cycle time of the
-        published messages (10 ms). Every cycle time must be a multiple of it.
-    :param record_period: ground-truth row period [s], divides sample_time; None: sample_time.
-    :param seed: seed of the sensor noise (None: not reproducible).
-    :param position_noise: standard deviation of the position sensor noise [m].
-    :param pressure_noise: standard deviation of the pressure sensor noise [Pa].
-    :param valve_delay: command-to-valve delay [s]; None: ``ClutchParams.valve_delay``.
-    :param hold_time: after the last valid command the last valve state is kept
-        this long, then both valves close [s]; must exceed the valve delay.
-    :param command_timeout: a command is missing (counted as ``timeout``) when
-        no valid one arrived for this long [s]; None: 2.5 ValveCommand cycles.
-    :param publish: messages to publish (subset of :data:`PUBLISHED`).
-    :param log_interval: at most one warning per reason per this many simulated seconds.
-    :param answer_timeout: lockstep clock: wall seconds to wait for each answer.
-    :param late_tolerance: realtime clock: lateness counted as overrun [s]; None: Ts/10.
-    :param initial: initial state ``{"y", "v", "p_A", "p_B", "z"}``; missing
-        entries: released clutch at rest at ambient pressure.
-    :param faults: injected faults on the published frames.
-    """
-
-    dt: float = 1e-4
-    sample_time: Optional[float] = None
-    record_period: Optional[float] = 1e-3
-    seed: Optional[int] = 0
-    position_noise: float = 5e-6
-    pressure_noise: float = 200.0
-    valve_delay: Optional[float] = None
-    hold_time: float = 0.05
-    command_timeout: Optional[float] = None
-    publish: tuple[str, ...] = PUBLISHED
-    log_interval: float = 1.0
-    answer_timeout: float = 1.0
-    late_tolerance: Optional[float] = None
-    initial: Mapping[str, float] = field(default_factory=dict)
-    faults: tuple[InjectedFault, ...] = ()
-
-    def __post_init__(self) -> None:
-        def number(name: str, optional: bool = False, positive: bool = True) -> None:
-            value = getattr(self, name)
-            if value is None and optional:
-                return
-            if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
-                raise PlantConfigError(f"{name}: must be a finite number, got {value!r}")
-            if (value <= 0.0) if positive else (value < 0.0):
-                raise PlantConfigError(f"{name}: must be {'>' if positive else '>='} 0, got {value!r}")
-            object.__setattr__(self, name, float(value))
-
-        number("dt")
-        number("sample_time", optional=True)
-        number("record_period", optional=True)
-        number("position_noise", positive=False)
-        number("pressure_noise", positive=False)
-        number("valve_delay", optional=True, positive=False)
-        number("hold_time")
-        number("command_timeout", optional=True)
-        number("log_interval", positive=False)
-        number("answer_timeout", positive=False)
-        number("late_tolerance", optional=True, positive=False)
-        if self.seed is not None and (not isinstance(self.seed, int) or isinstance(self.seed, bool)
-                                      or self.seed < 0):
-            raise PlantConfigError(f"seed: must be an integer >= 0 or absent, got {self.seed!r}")
-        publish = tuple(self.publish) if not isinstance(self.publish, str) else (self.publish,)
-        bad = [m for m in publish if m not in PUBLISHED]
-        if bad or len(set(publish)) != len(publish):
-            raise PlantConfigError(f"publish: messages must be distinct names of {', '.join(PUBLISHED)}, "
-                                   f"got {list(publish)!r}")
-        object.__setattr__(self, "publish", publish)
-        unknown = sorted(set(self.initial) - {"y", "v", "p_A", "p_B", "z"})
-        if unknown:
-            raise PlantConfigError(f"initial: unknown state(s) {', '.join(unknown)} (expected y, v, p_A, p_B, z)")
-        for key, value in self.initial.items():
-            if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
-                raise PlantConfigError(f"initial.{key}: must be a finite number, got {value!r}")
-        object.__setattr__(self, "initial", dict(self.initial))
-        faults = tuple(f if isinstance(f, InjectedFault) else InjectedFault.from_mapping(f, f"faults[{i}]")
-                       for i, f in enumerate(self.faults))
-        object.__setattr__(self, "faults", faults)
-
-    def replace(self, **changes: Any) -> "NodeConfig":
-        import dataclasses
-        return dataclasses.replace(self, **changes)
-
-    @classmethod
-    def from_mapping(cls, values: Mapping[str, Any], where: str = "[node]") -> "NodeConfig":
-        """From a mapping of field names (``faults``: list of tables); unknown keys raise."""
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise PlantConfigError(f"{where}: unknown setting(s) {', '.join(unknown)}")
-        values = dict(values)
-        if "faults" in values:
-            if not isinstance(values["faults"], (list, tuple)):
-                raise PlantConfigError(f"{where}: faults must be a list of tables")
-            faults = []
-            for i, f in enumerate(values["faults"]):
-                if isinstance(f, Mapping):
-                    f = InjectedFault.from_mapping(f, f"{where} faults[{i}]")
-                elif not isinstance(f, InjectedFault):
-                    raise PlantConfigError(f"{where} faults[{i}]: must be a table")
-                faults.append(f)
-            values["faults"] = tuple(faults)
-        if "initial" in values and not isinstance(values["initial"], Mapping):
-            raise PlantConfigError(f"{where}: initial must be a table")
-        try:
-            return cls(**values)
-        except PlantConfigError as exc:
-            raise PlantConfigError(f"{where}: {exc}") from None
-
-    @classmethod
-    def from_toml(cls, path: str | Path, table: str = "node") -> "NodeConfig":
-        """Load ``[node]`` (with ``[node.initial]`` and ``[[node.faults]]``) of a TOML file."""
-        try:
-            with open(path, "rb") as fh:
-                data = tomllib.load(fh)
-        except FileNotFoundError:
-            raise PlantConfigError(f"{path}: config file not found") from None
-        except OSError as exc:
-            raise PlantConfigError(f"{path}: cannot read config: {exc}") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise PlantConfigError(f"{path}: invalid TOML: {exc}") from None
-        section = data.get(table, {})
-        if not isinstance(section, dict):
-            raise PlantConfigError(f"{path}: [{table}] must be a table")
-        return cls.from_mapping(section, where=f"{path} [{table}]")
-
-
-# --------------------------------------------------------------------------- node
 
 class _RateLimitedLog:
     """At most one warning per key per ``interval`` (simulated) seconds, with a suppressed count."""
@@ -345,6 +99,7 @@ class _RateLimitedLog:
         self._suppressed: collections.Counter[str] = collections.Counter()
 
     def warning(self, key: str, t: float, text: str) -> None:
+        """Log ``text`` at simulated time ``t`` unless ``key`` was logged less than ``interval`` ago."""
         last = self._last.get(key)
         if last is not None and t - last < self.interval:
             self._suppressed[key] += 1
@@ -359,13 +114,23 @@ class NodeStats:
     """Counters of a node run (see :meth:`PlantNode.summary`)."""
 
     samples: int = 0
+    """Samples simulated (``step_sample`` calls)."""
     frames_sent: collections.Counter = field(default_factory=collections.Counter)
+    """Frames put on the bus, per message name."""
     frames_received: int = 0
+    """Frames handled (any id, valid or not)."""
     commands_valid: int = 0
+    """ValveCommand frames accepted."""
     commands_lost: int = 0
+    """ValveCommand frames missing by the AliveCounter jumps of accepted ones."""
     ignored_frames: int = 0
+    """Frames that are not ValveCommand (decoded or not)."""
     failsafe_entries: int = 0
+    """Times both valves closed after ``hold_time`` without a valid command."""
     tx_errors: int = 0
+    """Frames ``bus.send`` failed to send."""
+    rx_errors: int = 0
+    """Calls of ``bus.recv`` that raised (the frame, if any, is lost)."""
 
 
 class PlantNode:
@@ -391,11 +156,9 @@ class PlantNode:
     """
 
     def __init__(self, bus: can.BusABC, params: Optional[ClutchParams] = None,
-                 config: Optional[NodeConfig] = None, *, recorder=None,
-                 bus_log: Optional[can.Listener] = None, encoder=None, decoder=None) -> None:
-        import dbc
-        from dbc.codec import FrameDecoder, FrameEncoder
-
+                 config: Optional[NodeConfig] = None, *, recorder: Optional[GroundTruthSink] = None,
+                 bus_log: Optional[can.Listener] = None, encoder: Optional[FrameEncoder] = None,
+                 decoder: Optional[FrameDecoder] = None) -> None:
         self.bus = bus
         self.params = params if params is not None else ClutchParams()
         self.config = config if config is not None else NodeConfig()
@@ -404,48 +167,15 @@ class PlantNode:
         self.encoder = encoder if encoder is not None else FrameEncoder()
         self.decoder = decoder if decoder is not None else FrameDecoder()
         self._prm = self.params.as_array()
-        cfg = self.config
-        db = dbc.load_database()
-
-        cycles = {name: dbc.cycle_time(name) for name in cfg.publish}
-        ts = (cfg.sample_time if cfg.sample_time is not None
-              else min(cycles.values(), default=dbc.cycle_time(COMMAND)))
-        self.sample_time = ts
-        self._period_ticks: dict[str, int] = {}
-        for name, cycle in cycles.items():
-            ratio = cycle / ts
-            if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
-                raise PlantConfigError(f"sample_time: {ts} s does not divide the {name} cycle time {cycle} s")
-            self._period_ticks[name] = int(round(ratio))
-        rp = cfg.record_period if cfg.record_period is not None else ts
-        n_rec = ts / rp
-        if abs(n_rec - round(n_rec)) > 1e-6 or round(n_rec) < 1:
-            raise PlantConfigError(f"record_period: {rp} s must divide sample_time {ts} s")
-        self._n_record = int(round(n_rec))
-        if cfg.dt > ts:
-            raise PlantConfigError(f"dt: {cfg.dt} s exceeds sample_time {ts} s")
-        self.valve_delay = self.params.valve_delay if cfg.valve_delay is None else cfg.valve_delay
-        if not cfg.hold_time > self.valve_delay:
-            raise PlantConfigError(f"hold_time: {cfg.hold_time} s must exceed the valve delay {self.valve_delay} s")
-        self.command_timeout = (2.5 * dbc.cycle_time(COMMAND) if cfg.command_timeout is None
-                                else cfg.command_timeout)
-
-        cmd = db.get_message_by_name(COMMAND)
-        self._command_id = cmd.frame_id
-        self._ranges = {}
-        for name in cfg.publish:
-            for sig in db.get_message_by_name(name).signals:
-                self._ranges[(name, sig.name)] = (sig.minimum, sig.maximum)
-
-        init = {"y": self.params.y_stop_min, "v": 0.0, "p_A": self.params.P_0,
-                "p_B": self.params.P_0, "z": 0.0, **cfg.initial}
-        self._x = np.array([init["y"], init["v"], init["p_A"], init["p_B"], init["z"]], dtype=np.float64)
+        self._set_schedule(self.config)
+        self._set_contract(self.config)
+        self._x = self._initial_state(self.config)
         # load/compile the numba physics now, not in the first (realtime) sample
-        full_advance(self._x.copy(), HOLD, cfg.dt, cfg.dt, self._prm)
+        full_advance(self._x.copy(), HOLD, self.config.dt, self.config.dt, self._prm)
         valve_flow(self._x[2], HOLD, self._prm)
-        self._rng = np.random.default_rng(cfg.seed)
-        self.faults = FaultInjector(cfg.faults)
-        self._warn = _RateLimitedLog(log, cfg.log_interval)
+        self._rng = np.random.default_rng(self.config.seed)
+        self.faults = FaultInjector(self.config.faults)
+        self._warn = _RateLimitedLog(log, self.config.log_interval)
 
         self.t = 0.0
         self.k = 0
@@ -458,6 +188,46 @@ class PlantNode:
         self._missing = False
         self.rejections: collections.Counter[str] = collections.Counter()
         self.stats = NodeStats()
+
+    def _set_schedule(self, cfg: NodeConfig) -> None:
+        """Sample time, publication periods, record rows per sample, valve delay and timeouts."""
+        cycles = {name: dbc.cycle_time(name) for name in cfg.publish}
+        ts = (cfg.sample_time if cfg.sample_time is not None
+              else min(cycles.values(), default=dbc.cycle_time(COMMAND)))
+        self.sample_time = ts
+        self._period_ticks: dict[str, int] = {}
+        for name, cycle in cycles.items():
+            ticks = _whole_multiple(cycle, ts)
+            if ticks is None:
+                raise PlantConfigError(f"sample_time: {ts} s does not divide the {name} cycle time {cycle} s")
+            self._period_ticks[name] = ticks
+        rp = cfg.record_period if cfg.record_period is not None else ts
+        n_record = _whole_multiple(ts, rp)
+        if n_record is None:
+            raise PlantConfigError(f"record_period: {rp} s must divide sample_time {ts} s")
+        self._n_record = n_record
+        if cfg.dt > ts:
+            raise PlantConfigError(f"dt: {cfg.dt} s exceeds sample_time {ts} s")
+        self.valve_delay = self.params.valve_delay if cfg.valve_delay is None else cfg.valve_delay
+        if not cfg.hold_time > self.valve_delay:
+            raise PlantConfigError(f"hold_time: {cfg.hold_time} s must exceed the valve delay {self.valve_delay} s")
+        self.command_timeout = (2.5 * dbc.cycle_time(COMMAND) if cfg.command_timeout is None
+                                else cfg.command_timeout)
+
+    def _set_contract(self, cfg: NodeConfig) -> None:
+        """The ValveCommand frame id and the DBC range of every published signal."""
+        db = dbc.load_database()
+        self._command_id = db.get_message_by_name(COMMAND).frame_id
+        self._ranges: dict[tuple[str, str], tuple[Optional[float], Optional[float]]] = {}
+        for name in cfg.publish:
+            for sig in db.get_message_by_name(name).signals:
+                self._ranges[(name, sig.name)] = (sig.minimum, sig.maximum)
+
+    def _initial_state(self, cfg: NodeConfig) -> np.ndarray:
+        """``[y, v, p_A, p_B, z]``: released clutch at rest at ambient pressure, overridden by ``initial``."""
+        init = {"y": self.params.y_stop_min, "v": 0.0, "p_A": self.params.P_0,
+                "p_B": self.params.P_0, "z": 0.0, **cfg.initial}
+        return np.array([init[name] for name in STATE_NAMES], dtype=np.float64)
 
     # ------------------------------------------------------------------ state
     @property
@@ -504,8 +274,19 @@ class PlantNode:
         return self._publish()
 
     def receive(self, timeout: float = 0.0) -> Optional[can.Message]:
-        """One frame from the bus (``bus.recv(timeout)``), not yet handled."""
-        return self.bus.recv(timeout=timeout)
+        """One frame from the bus (``bus.recv(timeout)``), not yet handled; None: none arrived.
+
+        A failing ``bus.recv`` (a garbled datagram, a ``can.CanError``, a backend
+        error) must not end a run: it is counted in ``stats.rx_errors``, logged
+        rate-limited and reads as "no frame".
+        """
+        try:
+            return self.bus.recv(timeout=timeout)
+        except Exception as exc:  # noqa: BLE001 - whatever the backend raises, the plant goes on
+            self.stats.rx_errors += 1
+            self._warn.warning("rx", self.t, f"receiving failed: {type(exc).__name__}: {exc}")
+            log.debug("bus.recv failed", exc_info=True)
+            return None
 
     def poll_commands(self, timeout: float = 0.0) -> int:
         """Handle every frame waiting on the bus, at arrival time ``t``.
@@ -518,24 +299,23 @@ class PlantNode:
         n_cmd = 0
         while True:
             wait = 0.0 if n_cmd else max(0.0, deadline - time.perf_counter())
-            msg = self.bus.recv(timeout=wait)
+            msg = self.receive(timeout=wait)
             if msg is None:
                 if n_cmd or wait <= 0.0:
                     return n_cmd
                 continue
-            if msg.arbitration_id == self._command_id and not msg.is_extended_id:
+            if self._is_command(msg):
                 n_cmd += 1
             self.handle_message(msg)
 
-    def handle_message(self, msg: can.Message, arrival_time: Optional[float] = None):
+    def handle_message(self, msg: can.Message,
+                       arrival_time: Optional[float] = None) -> Optional[DecodedFrame]:
         """Decode one received frame and apply it if it is a valid ValveCommand.
 
         ``arrival_time`` [s, simulated] defaults to ``t`` (never earlier than
         ``t``). Returns the :class:`dbc.codec.DecodedFrame` (None: rejected).
         Other messages are ignored; rejected ValveCommand frames are counted.
         """
-        from dbc.codec import FrameError
-
         arrival = self.t if arrival_time is None else max(self.t, arrival_time)
         self.stats.frames_received += 1
         if self.bus_log is not None:
@@ -544,7 +324,7 @@ class PlantNode:
             logged.is_rx = True
             logged.channel = None   # one bus per log; backend channel names break some formats
             self.bus_log.on_message_received(logged)
-        is_command = msg.arbitration_id == self._command_id and not msg.is_extended_id
+        is_command = self._is_command(msg)
         try:
             frame = self.decoder.decode(msg)
         except FrameError as exc:
@@ -570,10 +350,6 @@ class PlantNode:
         self._pending.append((arrival + self.valve_delay, valve))
         return frame
 
-    def run(self, clock: "Clock", duration: Optional[float] = None, on_sample=None) -> "ClockStats":
-        """``clock.run(self, duration, on_sample)``: standalone loop (see :mod:`plant_emulator.clock`)."""
-        return clock.run(self, duration, on_sample)
-
     def summary(self) -> dict:
         """Counters of the run so far, JSON-serialisable."""
         s = self.stats
@@ -582,11 +358,14 @@ class PlantNode:
             "frames_sent": dict(s.frames_sent), "frames_received": s.frames_received,
             "commands_valid": s.commands_valid, "commands_lost": s.commands_lost,
             "rejections": dict(self.rejections), "ignored_frames": s.ignored_frames,
-            "failsafe_entries": s.failsafe_entries, "tx_errors": s.tx_errors,
+            "failsafe_entries": s.failsafe_entries, "tx_errors": s.tx_errors, "rx_errors": s.rx_errors,
             "faults_applied": {f"{k}:{m}": n for (k, m), n in self.faults.applied.items()},
         }
 
     # ------------------------------------------------------------------ internals
+    def _is_command(self, msg: can.Message) -> bool:
+        return msg.arbitration_id == self._command_id and not msg.is_extended_id
+
     def _update_valve(self, t: float) -> None:
         """Apply the valve switches due at or before t (effects, then the hold-time close)."""
         while self._pending and self._pending[0][0] <= t + _EPS:
@@ -653,8 +432,6 @@ class PlantNode:
         return {"Velocity": x[1], "FrictionState": x[4], "AppliedValve": self.applied_valve}
 
     def _publish(self) -> list[can.Message]:
-        from dbc.codec import EncodeError
-
         sent = []
         for name in self.config.publish:
             if self.k % self._period_ticks[name]:

@@ -1,23 +1,38 @@
 """The clutch actuator parameter set (one source for every model in the project).
 
 Defaults are those of ``shared/clutch-parameters.md``; :data:`PARAMETER_STATUS`
-marks each as sourced, derived or estimate. All values are SI.
+marks each as sourced, derived or estimate. All values are SI. Every way of
+building a :class:`ClutchParams` (constructor, mapping, TOML) is validated by
+``__post_init__``: finite numbers, physical ranges (:data:`POSITIVE`,
+:data:`NON_NEGATIVE`, :data:`RATIOS`) and the geometry of the chambers.
 """
 from __future__ import annotations
 
 import dataclasses
-import math
+import os
 from dataclasses import dataclass, fields
-from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
 
-import tomllib
+from qempc.tomlconf import Table
 
+from ._toml import dataclass_from_table, is_finite_number, read_table
+from .errors import ParameterError
 
-class ParameterError(ValueError):
-    """A clutch parameter is missing, unknown or physically invalid."""
+__all__ = ["ClutchParams", "ParameterError", "PARAMETER_STATUS", "N_PARAMS", "CLUTCH_FILE_TABLES"]
+
+#: Fields that must be > 0: masses, areas, pressures, temperature, gas constant,
+#: volumes, density, conductances, friction force, stiffness and smoothing widths.
+POSITIVE = ("M", "A_A", "A_B", "P_0", "P_S", "T_0", "R", "V_A0", "V_B0", "rho_0",
+            "C_v_in", "C_v_out", "C_r", "F_C", "K_z", "sigma_full", "sigma_mpc")
+#: Fields that must be >= 0: load coefficients, damping and the valve delay.
+NON_NEGATIVE = ("K_l", "L_l", "M_l", "D_v", "D_zdot", "valve_delay")
+#: Critical pressure ratios, in (0, 1).
+RATIOS = ("B_v_in", "B_v_out", "B_r")
+#: Top-level tables of a clutch config file (``configs/clutch.toml``): ``[plant]`` is
+#: read here, the others belong to the offline problem definition.
+CLUTCH_FILE_TABLES = ("plant", "problem", "tolerance", "builder")
 
 
 @dataclass(frozen=True)
@@ -57,22 +72,28 @@ class ClutchParams:
     def __post_init__(self) -> None:
         for f in fields(self):
             value = getattr(self, f.name)
-            if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
+            if not is_finite_number(value):
                 raise ParameterError(f"{f.name}: must be a finite number, got {value!r}")
             object.__setattr__(self, f.name, float(value))
-        positive = ("M", "A_A", "A_B", "P_0", "P_S", "T_0", "R", "V_A0", "V_B0", "rho_0",
-                    "C_v_in", "C_v_out", "C_r", "F_C", "K_z", "sigma_full", "sigma_mpc")
-        for name in positive:
+        self._check_ranges()
+        self._check_geometry()
+
+    def _check_ranges(self) -> None:
+        """Each field in its physical range (:data:`POSITIVE`, :data:`NON_NEGATIVE`, :data:`RATIOS`)."""
+        for name in POSITIVE:
             if getattr(self, name) <= 0.0:
                 raise ParameterError(f"{name}: must be > 0, got {getattr(self, name)!r}")
-        for name in ("K_l", "L_l", "M_l", "D_v", "D_zdot", "valve_delay"):
+        for name in NON_NEGATIVE:
             if getattr(self, name) < 0.0:
                 raise ParameterError(f"{name}: must be >= 0, got {getattr(self, name)!r}")
-        for name in ("B_v_in", "B_v_out", "B_r"):
+        for name in RATIOS:
             if not 0.0 < getattr(self, name) < 1.0:
                 raise ParameterError(f"{name}: critical pressure ratio must be in (0, 1), got {getattr(self, name)!r}")
         if not max(self.B_v_in, self.B_v_out, self.B_r) < self.r_laminar < 1.0:
             raise ParameterError(f"r_laminar: must lie between the critical ratios and 1, got {self.r_laminar!r}")
+
+    def _check_geometry(self) -> None:
+        """Supply above ambient, end stops ordered, both chamber volumes positive over the stroke."""
         if self.P_S <= self.P_0:
             raise ParameterError(f"P_S: supply pressure {self.P_S} Pa must exceed ambient P_0 = {self.P_0} Pa")
         if self.y_stop_max <= self.y_stop_min:
@@ -115,25 +136,23 @@ class ClutchParams:
         return cls(**dict(values))
 
     @classmethod
-    def from_toml(cls, path: str | Path, table: str = "plant") -> "ClutchParams":
-        """Load the ``[plant]`` table of a TOML file (missing table or keys: defaults).
+    def from_table(cls, table: Table) -> "ClutchParams":
+        """From a :class:`qempc.tomlconf.Table` (missing keys: defaults); errors name file, table, key."""
+        return dataclass_from_table(cls, table)
 
-        Errors name the file, the table and the field.
+    @classmethod
+    def from_toml(cls, path: str | os.PathLike, table: str = "plant", *,
+                  strict: bool = False) -> "ClutchParams":
+        """Load the ``[plant]`` table of a TOML file (missing keys: defaults).
+
+        ``strict=False``: a missing table reads as the defaults. ``strict=True``
+        (what ``qempc-plant --config`` uses): the file must hold ``[plant]`` and no
+        table outside :data:`CLUTCH_FILE_TABLES`. Errors name the file, the table
+        and the field.
         """
-        try:
-            with open(path, "rb") as fh:
-                data = tomllib.load(fh)
-        except FileNotFoundError:
-            raise ParameterError(f"{path}: config file not found") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ParameterError(f"{path}: invalid TOML: {exc}") from None
-        section = data.get(table, {})
-        if not isinstance(section, dict):
-            raise ParameterError(f"{path}: [{table}] must be a table")
-        try:
-            return cls.from_mapping(section)
-        except ParameterError as exc:
-            raise ParameterError(f"{path}: [{table}] {exc}") from None
+        allowed = CLUTCH_FILE_TABLES if strict else None
+        return cls.from_table(read_table(path, table, "clutch parameter", ParameterError,
+                                         allowed=allowed))
 
 
 #: Index of every field in :meth:`ClutchParams.as_array` (compile-time constants for numba).
@@ -155,3 +174,4 @@ PARAMETER_STATUS: dict[str, str] = {
     "r_laminar": "estimate (numerical)",
 }
 assert set(PARAMETER_STATUS) == set(_NAMES)
+assert set(POSITIVE + NON_NEGATIVE + RATIOS) <= set(_NAMES)

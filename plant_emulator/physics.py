@@ -5,8 +5,10 @@ Both the full 5th-order model (16)-(24) and the simplified 3rd-order MPC model
 parameter vector ``prm = ClutchParams.as_array()`` and is numba-compilable.
 The integrators work on scalars and tuples (no per-step allocation).
 
-Valve states (the quantized input u): 1 = VENT, 2 = HOLD, 3 = FILL (any other
-value: both valves closed, like HOLD).
+Valve states (the quantized input u): ``VENT``, ``HOLD``, ``FILL`` (1, 2, 3), any
+other value: both valves closed, like HOLD. The values are those of the CAN
+contract (the choices of ``ValveCommand.ValveState`` in ``dbc/clutch.dbc``), read
+once at import time as plain ints, which numba compiles in as constants.
 """
 from __future__ import annotations
 
@@ -14,12 +16,21 @@ import math
 
 import numpy as np
 
+import dbc
+
 from ._jit import njit
 from .params import (I_AA, I_AB, I_BR, I_BVIN, I_BVOUT, I_CR, I_CVIN, I_CVOUT, I_DV, I_DZ,
                      I_FC, I_KL, I_KZ, I_LL, I_M, I_ML, I_P0, I_PS, I_R, I_RHO0, I_RLAM,
                      I_SIGF, I_SIGM, I_T0, I_VA0, I_VB0, I_YMAX, I_YMIN)
 
-VENT, HOLD, FILL = 1, 2, 3
+
+def _valve_values() -> tuple[int, int, int]:
+    """(VENT, HOLD, FILL) from the DBC choices of ``ValveCommand.ValveState``."""
+    choices = dbc.choices("ValveCommand", "ValveState")
+    return int(choices["VENT"]), int(choices["HOLD"]), int(choices["FILL"])
+
+
+VENT, HOLD, FILL = _valve_values()
 #: State indices of the full model.
 Y, V, PA, PB, Z = 0, 1, 2, 3, 4
 #: Default fixed step of the full-model integrator [s] (validated against Radau in the tests).

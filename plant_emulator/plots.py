@@ -11,6 +11,8 @@ from typing import Mapping, Optional
 
 import numpy as np
 
+import dbc
+
 from .errors import RecordingError
 from .recorder import load_recording
 
@@ -43,8 +45,9 @@ def plot_recording(recording: str | os.PathLike | Mapping[str, np.ndarray], png:
     ax_p.legend(loc="upper right")
     ax_u.step(t, data["u_cmd"], where="post", color="C3", label="commanded")
     ax_u.step(t, data["u_applied"], where="post", color="k", linestyle="--", label="applied")
-    ax_u.set_yticks([0, 1, 2, 3], ["CLOSED", "VENT", "HOLD", "FILL"])
-    ax_u.set_ylim(-0.4, 3.4)
+    valves = sorted(dbc.choices("PlantTruth", "AppliedValve").items(), key=lambda item: item[1])
+    ax_u.set_yticks([value for _, value in valves], [name for name, _ in valves])
+    ax_u.set_ylim(valves[0][1] - 0.4, valves[-1][1] + 0.4)
     ax_u.set_xlabel("time [s]")
     ax_u.grid(True, alpha=0.3)
     ax_u.legend(loc="upper right", fontsize="small")

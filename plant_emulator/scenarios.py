@@ -17,19 +17,32 @@ lockstep answer) or periodically in a thread (``start_periodic``).
 from __future__ import annotations
 
 import bisect
+import contextlib
 import csv
+import json
 import logging
 import threading
-import tomllib
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Optional, Sequence
+from typing import Optional
 
 import can
 
-from .clock import PeriodicTimer
+import dbc
+from dbc.codec import FrameEncoder
+from qempc.tomlconf import Table, read_toml
+
+from ._toml import RootTable
+from .clock import Clock, LockstepClock, PeriodicTimer, SampleCallback
 from .errors import RecordingError, ScenarioError
+from .faults import FaultInjector, InjectedFault
+from .node import PlantNode
+from .nodeconfig import NodeConfig
+from .params import ClutchParams
 from .physics import FILL, HOLD, VENT
+from .plots import plot_recording
+from .recorder import Recorder
 
 log = logging.getLogger(__name__)
 
@@ -156,29 +169,22 @@ def _load_csv(path: Path) -> ValveSequence:
 
 
 def _load_toml(path: Path) -> ValveSequence:
-    try:
-        with open(path, "rb") as fh:
-            data = tomllib.load(fh)
-    except OSError as exc:
-        raise ScenarioError(f"{path}: cannot read valve sequence: {exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"{path}: invalid TOML: {exc}") from None
-    unknown = sorted(set(data) - {"duration", "step", "name"})
-    if unknown:
-        raise ScenarioError(f"{path}: unknown key(s) {', '.join(unknown)} (expected duration, [[step]])")
-    steps = data.get("step")
+    top = RootTable(read_toml(path, "valve sequence", error=ScenarioError), str(path), ScenarioError)
+    steps = top.raw("step", None)
+    duration = top.raw("duration", None)
+    name = top.raw("name", path.name)
+    top.finish()
     if not isinstance(steps, list) or not steps:
         raise ScenarioError(f"{path}: needs [[step]] tables with time and valve")
     rows = []
     for i, step in enumerate(steps, start=1):
-        where = f"{path}: step {i}"
-        if not isinstance(step, dict) or set(step) != {"time", "valve"}:
-            raise ScenarioError(f"{where}: needs exactly the keys time and valve")
-        rows.append((_parse_time(step["time"], where), _parse_valve(step["valve"], where)))
-    duration = data.get("duration")
+        t = Table(step, f"step {i}", str(path), error=ScenarioError)
+        where = f"{path}: [step {i}]"
+        rows.append((_parse_time(t.raw("time"), where), _parse_valve(t.raw("valve"), where)))
+        t.finish()
     if duration is not None:
         duration = _parse_time(duration, f"{path}: duration")
-    return ValveSequence.from_rows(str(data.get("name", path.name)), rows, duration)
+    return ValveSequence.from_rows(str(name), rows, duration)
 
 
 def load_sequence(spec: str | Path) -> ValveSequence:
@@ -202,7 +208,7 @@ class ScriptedCommander:
 
     :param bus: its own python-can bus (on the node's channel).
     :param sequence: the valve script.
-    :param faults: optional :class:`plant_emulator.node.Fault` list applied to
+    :param faults: optional :class:`plant_emulator.faults.InjectedFault` s applied to
         the commands it sends (e.g. ``corrupt_crc`` on ``ValveCommand``), to test
         the node's handling of invalid commands.
     :param encoder: a :class:`dbc.codec.FrameEncoder` (default: a new one).
@@ -214,13 +220,8 @@ class ScriptedCommander:
     its bus are discarded (the commander is open loop).
     """
 
-    def __init__(self, bus: can.BusABC, sequence: ValveSequence, *, faults: Sequence = (),
-                 encoder=None) -> None:
-        import dbc
-        from dbc.codec import FrameEncoder
-
-        from .node import FaultInjector
-
+    def __init__(self, bus: can.BusABC, sequence: ValveSequence, *,
+                 faults: Sequence[InjectedFault] = (), encoder: Optional[FrameEncoder] = None) -> None:
         self.bus = bus
         self.sequence = sequence
         self.encoder = encoder if encoder is not None else FrameEncoder()
@@ -291,27 +292,21 @@ class RunResult:
 
 
 def _write_summary(path: Path, summary: dict) -> Path:
-    import json
-
     tmp = path.with_name(path.name + ".part")
     tmp.write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n")
     tmp.replace(path)
     return path
 
 
-def _run_node(node_bus: can.BusABC, clock, duration: Optional[float], out_dir: Optional[Path], *,
-              params=None, config=None, recording: str = "truth.csv", bus_log: str = "bus.blf",
-              on_sample=None, extra=None,
+def _run_node(node_bus: can.BusABC, clock: Clock, duration: Optional[float], out_dir: Optional[Path], *,
+              params: Optional[ClutchParams] = None, config: Optional[NodeConfig] = None,
+              recording: str = "truth.csv", bus_log: str = "bus.blf",
+              on_sample: Optional[SampleCallback] = None, extra: Optional[Callable[[], dict]] = None,
               plot_title: Optional[str] = None, plot: bool = True) -> RunResult:
     """Run a PlantNode on ``node_bus`` with ``clock``; recording, bus log and plot in out_dir.
 
     ``extra()`` returns more summary entries (called after the run).
     """
-    import contextlib
-
-    from .node import PlantNode
-    from .recorder import Recorder
-
     rec_path = log_path = png_path = sum_path = None
     with contextlib.ExitStack() as stack:
         recorder = logger = None
@@ -329,7 +324,6 @@ def _run_node(node_bus: can.BusABC, clock, duration: Optional[float], out_dir: O
     # recorder and bus log are flushed and closed here, on every exit path
     if out_dir is not None:
         if plot and rec_path is not None:
-            from .plots import plot_recording
             png_path = plot_recording(rec_path, out_dir / "plot.png", title=plot_title)
         summary["files"] = {"recording": str(rec_path), "bus_log": str(log_path),
                             "plot": str(png_path) if png_path else None}
@@ -338,9 +332,9 @@ def _run_node(node_bus: can.BusABC, clock, duration: Optional[float], out_dir: O
 
 
 def run_open_loop(node_bus: can.BusABC, commander_bus: can.BusABC, sequence: ValveSequence,
-                  clock, out_dir: str | Path, duration: Optional[float] = None, *,
-                  params=None, config=None, bus_log: str = "bus.blf",
-                  plot: bool = True) -> RunResult:
+                  clock: Clock, out_dir: str | Path, duration: Optional[float] = None, *,
+                  params: Optional[ClutchParams] = None, config: Optional[NodeConfig] = None,
+                  bus_log: str = "bus.blf", plot: bool = True) -> RunResult:
     """The open-loop scenario: a :class:`ScriptedCommander` on ``commander_bus``
     plays ``sequence`` to a :class:`PlantNode` on ``node_bus`` (same channel).
 
@@ -350,8 +344,6 @@ def run_open_loop(node_bus: can.BusABC, commander_bus: can.BusABC, sequence: Val
     by suffix: .blf/.asc/.log/...), ``plot.png`` and ``summary.json`` into out_dir.
     ``duration`` defaults to the sequence's duration.
     """
-    from .clock import LockstepClock
-
     duration = sequence.duration if duration is None else duration
     commander = ScriptedCommander(commander_bus, sequence)
     lockstep = isinstance(clock, LockstepClock)
@@ -374,9 +366,9 @@ def run_open_loop(node_bus: can.BusABC, commander_bus: can.BusABC, sequence: Val
     return result
 
 
-def serve(node_bus: can.BusABC, clock, duration: Optional[float] = None,
-          out_dir: Optional[str | Path] = None, *, params=None, config=None,
-          bus_log: str = "bus.blf", plot: bool = True) -> RunResult:
+def serve(node_bus: can.BusABC, clock: Clock, duration: Optional[float] = None,
+          out_dir: Optional[str | Path] = None, *, params: Optional[ClutchParams] = None,
+          config: Optional[NodeConfig] = None, bus_log: str = "bus.blf", plot: bool = True) -> RunResult:
     """Run the plant alone on ``node_bus`` for an external controller (until
     ``duration`` or ``clock.stop()``); with ``out_dir`` also record as :func:`run_open_loop`."""
     return _run_node(node_bus, clock, duration, Path(out_dir) if out_dir is not None else None,

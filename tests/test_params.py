@@ -126,6 +126,8 @@ def test_unknown_key_raises_naming_it() -> None:
     ("[plant]\nstroke = 0.03\n", "stroke"),
     ("[plant]\nM = \"heavy\"\n", "M"),
     ("[plant]\nV_B0 = 1e-4\n", "V_B0"),
+    ("[plant]\nM = 0\n", "M"),
+    ("[plant]\nT_0 = -1.0\n", "T_0"),
 ])
 def test_invalid_toml_values_name_file_and_field(tmp_path: Path, body: str, field: str) -> None:
     f = tmp_path / "bad.toml"
@@ -144,4 +146,56 @@ def test_unreadable_files(tmp_path: Path) -> None:
         ClutchParams.from_toml(f)
     f.write_text("plant = 3\n")
     with pytest.raises(ParameterError, match=r"\[plant\]"):
+        ClutchParams.from_toml(f)
+
+
+def test_parameter_error_is_in_the_project_hierarchy() -> None:
+    from qempc.errors import ConfigError, QempcError
+
+    from plant_emulator import errors
+
+    assert ParameterError is errors.ParameterError
+    assert issubclass(ParameterError, errors.PlantEmulatorError)
+    assert issubclass(ParameterError, ConfigError) and issubclass(ParameterError, ValueError)
+    assert issubclass(errors.PlantEmulatorError, QempcError)
+
+
+@pytest.mark.parametrize("name", P.POSITIVE)
+def test_physical_quantities_must_be_positive(name: str) -> None:
+    for value in (0.0, -1.0):
+        with pytest.raises(ParameterError, match=rf"^{name}: must be > 0"):
+            ClutchParams(**{name: value})
+
+
+@pytest.mark.parametrize("name", P.NON_NEGATIVE)
+def test_coefficients_must_not_be_negative(name: str) -> None:
+    assert getattr(ClutchParams(**{name: 0.0}), name) == 0.0
+    with pytest.raises(ParameterError, match=rf"^{name}: must be >= 0"):
+        ClutchParams(**{name: -1e-3})
+
+
+def test_zero_mass_in_toml_is_refused_naming_file_table_and_field(tmp_path: Path) -> None:
+    f = tmp_path / "clutch.toml"
+    f.write_text("[plant]\nM = 0\n")
+    with pytest.raises(ParameterError, match=r"clutch.toml: \[plant\] M: must be > 0, got 0.0"):
+        ClutchParams.from_toml(f)
+
+
+def test_strict_from_toml_refuses_other_kinds_of_file(tmp_path: Path) -> None:
+    assert ClutchParams.from_toml(CONFIG, strict=True) == ClutchParams()
+    for name in ("runtime.toml", "plant.toml"):
+        with pytest.raises(ParameterError, match=rf"{name}: no \[plant\] table"):
+            ClutchParams.from_toml(ROOT / "configs" / name, strict=True)
+        assert ClutchParams.from_toml(ROOT / "configs" / name) == ClutchParams()   # lenient
+    f = tmp_path / "p.toml"
+    f.write_text("[plant]\nF_C = 150\n[extra]\nx = 1\n")
+    with pytest.raises(ParameterError, match=r"p.toml: unknown table\(s\) extra"):
+        ClutchParams.from_toml(f, strict=True)
+    assert ClutchParams.from_toml(f).F_C == 150.0
+
+
+def test_non_utf8_file_is_a_clean_error(tmp_path: Path) -> None:
+    f = tmp_path / "latin1.toml"
+    f.write_bytes("[plant]\n# Kolbenmasse in \u00b5g\nM = 10.0\n".encode("latin-1"))
+    with pytest.raises(ParameterError, match="latin1.toml: not UTF-8"):
         ClutchParams.from_toml(f)

@@ -364,3 +364,13 @@ def test_compiled_equals_plain_python() -> None:
     assert compiled["jit"] and compiled["compiled"]
     assert not plain["jit"] and not plain["compiled"]
     assert plain["rows"] == compiled["rows"]  # bit for bit
+
+
+def test_valve_values_are_the_dbc_choices() -> None:
+    """VENT, HOLD, FILL come from the CAN contract and stay plain ints (numba constants)."""
+    import dbc
+
+    assert {"VENT": ph.VENT, "HOLD": ph.HOLD, "FILL": ph.FILL} == dbc.choices("ValveCommand", "ValveState")
+    assert all(type(u) is int for u in (ph.VENT, ph.HOLD, ph.FILL))
+    assert ph.valve_flow(P0, ph.FILL, PRM) > 0.0 > ph.valve_flow(2 * P0, ph.VENT, PRM)
+    assert ph.valve_flow(2 * P0, ph.HOLD, PRM) == 0.0

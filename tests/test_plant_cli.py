@@ -80,18 +80,24 @@ def test_help_explains_the_options():
     (["--sequence", "missing.csv"], "no such file"),
     (["--sequence", "{bad_csv}"], "bad.csv:2: valve must be"),
     (["--config", "{bad_toml}"], "invalid TOML"),
-    (["--node-config", "{unknown_key}"], "unknown setting(s) noise"),
+    (["--node-config", "{unknown_key}"], "[node] unknown key(s): noise"),
     (["--bus-log", "bus.xyz"], "cannot write '.xyz'"),
     (["--duration", "0"], "must be a finite number > 0"),
     (["--interface", "nope"], "invalid choice"),
     (["--hold-time", "0.001"], "hold_time"),
+    (["--config", "{runtime_toml}"], "runtime.toml: no [plant] table"),
+    (["--node-config", "{clutch_toml}"], "clutch.toml: no [node] table"),
+    (["--node-config", "{mixed_toml}"], "mixed.toml: unknown table(s) loop"),
 ])
 def test_bad_inputs_exit_2_with_a_clear_message(tmp_path, args, message):
     (tmp_path / "bad.csv").write_text("0.0,HOLD\n0.1,OPEN\n")
     (tmp_path / "bad.toml").write_text("[plant\n")
     (tmp_path / "unknown.toml").write_text("[node]\nnoise = 1.0\n")
+    (tmp_path / "mixed.toml").write_text("[node]\nseed = 1\n[loop]\nperiod = 0.01\n")
     args = [a.format(bad_csv=tmp_path / "bad.csv", bad_toml=tmp_path / "bad.toml",
-                     unknown_key=tmp_path / "unknown.toml") for a in args]
+                     unknown_key=tmp_path / "unknown.toml", mixed_toml=tmp_path / "mixed.toml",
+                     runtime_toml=ROOT / "configs" / "runtime.toml",
+                     clutch_toml=ROOT / "configs" / "clutch.toml") for a in args]
     r = plant("run", "--out", tmp_path / "out", *virtual(), *args)
     assert r.returncode == 2
     assert message in r.stderr and "Traceback" not in r.stderr

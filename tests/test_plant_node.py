@@ -11,12 +11,14 @@ import dbc
 from dbc.codec import FrameDecoder, FrameEncoder, FrameError, e2e_crc
 from plant_emulator.clock import LockstepClock, RealtimeClock
 from plant_emulator.errors import PlantConfigError, RecordingError, ScenarioError
-from plant_emulator.node import CLOSED, FaultInjector, InjectedFault, NodeConfig, PlantNode
+from plant_emulator.faults import FaultInjector, InjectedFault
+from plant_emulator.node import CLOSED, PlantNode
+from plant_emulator.nodeconfig import NodeConfig
 from plant_emulator.params import ClutchParams
 from plant_emulator.physics import FILL, HOLD, VENT, full_advance
 from plant_emulator.recorder import Recorder, load_recording
 from plant_emulator.scenarios import (BUILTIN_SEQUENCES, ScriptedCommander, ValveSequence,
-                                      load_sequence)
+                                      load_sequence, serve)
 
 TS = 0.01
 PUBLISHED = ("ClutchPosition", "ClutchPressure", "PlantTruth")
@@ -293,10 +295,94 @@ def test_clock_stop_ends_run_early(channel):
     assert stats.stopped and stats.samples == 10
 
 
+# ----------------------------------------------------------------- whatever the bus does
+
+class FlakyBus:
+    """A bus whose ``recv`` raises ``error`` once (like udp_multicast on a garbled datagram), then works."""
+
+    def __init__(self, bus, error):
+        self._bus = bus
+        self.error = error
+
+    def recv(self, timeout=None):
+        if self.error is not None:
+            error, self.error = self.error, None
+            raise error
+        return self._bus.recv(timeout=timeout)
+
+    def send(self, msg, timeout=None):
+        self._bus.send(msg, timeout)
+
+
+@pytest.mark.parametrize("error", [can.CanOperationError("could not unpack received message"),
+                                   can.CanError("bus error"), ValueError("garbage datagram")])
+def test_lockstep_survives_a_failing_recv(channel, error, caplog):
+    seq = ValveSequence.from_rows("fill", [(0.0, FILL)], 0.1)
+    with virtual_bus(channel) as plant_bus, virtual_bus(channel) as ctrl_bus:
+        node = PlantNode(FlakyBus(plant_bus, error), None, NodeConfig())
+        ctrl = ScriptedController(ctrl_bus, seq)
+        stats = LockstepClock(answer_timeout=1.0).run(node, 0.1, on_sample=ctrl.answer)
+    assert stats.samples == 10 and stats.answer_timeouts == 0
+    assert node.stats.rx_errors == 1 and node.summary()["rx_errors"] == 1
+    assert node.stats.commands_valid == 10 and node.applied_valve == FILL
+    assert f"receiving failed: {type(error).__name__}: {error}" in caplog.text
+
+
+def test_serve_survives_a_failing_recv(channel):
+    """The serve loop (realtime clock) counts the failed receive and goes on."""
+    with virtual_bus(channel) as plant_bus:
+        bus = FlakyBus(plant_bus, can.CanOperationError("could not unpack received message"))
+        result = serve(bus, RealtimeClock(), 0.05, None, plot=False)
+    assert result.summary["clock"]["samples"] == 5
+    assert result.summary["node"]["rx_errors"] == 1
+
+
+class LateTime:
+    """``time.monotonic`` stand-in: t0 = 0 at the first call, 1000 s later ever after (always behind)."""
+
+    def __init__(self):
+        self.calls = 0
+
+    def __call__(self):
+        self.calls += 1
+        return 0.0 if self.calls == 1 else 1000.0
+
+
+def test_realtime_clock_reads_the_bus_while_behind_schedule(channel):
+    seq = ValveSequence.from_rows("fill", [(0.0, FILL)], 0.1)
+    with virtual_bus(channel) as plant_bus, virtual_bus(channel) as ctrl_bus:
+        node = PlantNode(plant_bus, None, NodeConfig(position_noise=0.0, pressure_noise=0.0))
+        ctrl = ScriptedController(ctrl_bus, seq)
+        stats = RealtimeClock(time_source=LateTime()).run(node, 0.1, on_sample=ctrl.answer)
+    assert stats.samples == 10 and stats.overruns == 10
+    # every answer waiting at a (late) sample is handled, as arriving at that sample's deadline
+    assert node.stats.commands_valid == 10 and not node.rejections
+    assert node.applied_valve == FILL and node.x[2] > ClutchParams().P_0 + 1e4
+    assert node.time_since_valid_command == pytest.approx(0.0, abs=1e-9)   # the last one: at t = 0.1 s
+
+
+class FloodedBus:
+    """A bus that always has one more (foreign) frame waiting."""
+
+    def recv(self, timeout=None):
+        return can.Message(arbitration_id=0x7F0, is_extended_id=False, data=b"\x00")
+
+    def send(self, msg, timeout=None):
+        pass
+
+
+def test_realtime_clock_behind_schedule_is_not_stalled_by_a_flooded_bus():
+    from plant_emulator.clock import MAX_LATE_FRAMES
+
+    node = PlantNode(FloodedBus(), None, NodeConfig())
+    stats = RealtimeClock(time_source=LateTime()).run(node, 0.03)
+    assert stats.samples == 3 and node.stats.frames_received == 3 * MAX_LATE_FRAMES
+
+
 # ----------------------------------------------------------------- configuration and files
 
 def test_node_config_errors_name_the_setting(tmp_path):
-    with pytest.raises(PlantConfigError, match="unknown setting.*noise"):
+    with pytest.raises(PlantConfigError, match=r"\[node\] unknown key\(s\): noise"):
         NodeConfig.from_mapping({"noise": 1.0})
     with pytest.raises(PlantConfigError, match="hold_time"):
         with can.Bus(interface="virtual", channel=uuid.uuid4().hex) as bus:
@@ -309,7 +395,7 @@ def test_node_config_errors_name_the_setting(tmp_path):
         NodeConfig(position_noise=-1.0)
     bad = tmp_path / "plant.toml"
     bad.write_text("[node]\nseed = 'x'\n")
-    with pytest.raises(PlantConfigError, match=r"plant.toml \[node\]: seed"):
+    with pytest.raises(PlantConfigError, match=r"plant.toml: \[node\] seed"):
         NodeConfig.from_toml(bad)
     bad.write_text("[node\n")
     with pytest.raises(PlantConfigError, match="invalid TOML"):
@@ -321,6 +407,39 @@ def test_shipped_plant_config_equals_defaults():
 
     cfg = NodeConfig.from_toml(Path(__file__).parents[1] / "configs" / "plant.toml")
     assert cfg == NodeConfig(initial={"y": 0.0, "v": 0.0})
+
+
+def test_strict_node_config_refuses_other_kinds_of_file(tmp_path):
+    from pathlib import Path
+
+    configs = Path(__file__).parents[1] / "configs"
+    assert NodeConfig.from_toml(configs / "plant.toml", strict=True) == NodeConfig(initial={"y": 0.0, "v": 0.0})
+    for name in ("runtime.toml", "clutch.toml"):
+        with pytest.raises(PlantConfigError, match=rf"{name}: no \[node\] table"):
+            NodeConfig.from_toml(configs / name, strict=True)
+        assert NodeConfig.from_toml(configs / name) == NodeConfig()      # lenient: defaults
+    f = tmp_path / "node.toml"
+    f.write_text("[node]\nseed = 3\n[plant]\nM = 10.0\n")
+    with pytest.raises(PlantConfigError, match=r"unknown table\(s\) plant"):
+        NodeConfig.from_toml(f, strict=True)
+    f.write_text("[node]\nseed = 3\n[[node.faults]]\nkind = \"drop\"\nmessage = \"PlantTruth\"\nstart = 2\n")
+    cfg = NodeConfig.from_toml(f, strict=True)
+    assert cfg.seed == 3 and cfg.faults == (InjectedFault("drop", "PlantTruth", 2.0),)
+    f.write_text("[node]\nfaults = 3\n")
+    with pytest.raises(PlantConfigError, match=r"node.toml: \[node\] faults: must be a list of tables"):
+        NodeConfig.from_toml(f)
+
+
+def test_error_classes_and_contract_values():
+    from qempc.errors import ConfigError, QempcError
+
+    from plant_emulator.errors import PlantEmulatorError
+
+    for error in (PlantConfigError, ScenarioError):
+        assert issubclass(error, PlantEmulatorError) and issubclass(error, ConfigError)
+    assert issubclass(RecordingError, PlantEmulatorError) and issubclass(PlantEmulatorError, QempcError)
+    assert not issubclass(RecordingError, ConfigError)
+    assert CLOSED == dbc.choices("PlantTruth", "AppliedValve")["CLOSED"] == 0
 
 
 def test_sequences_from_files(tmp_path):
@@ -341,6 +460,15 @@ def test_sequences_from_files(tmp_path):
         load_sequence(csv)
     with pytest.raises(ScenarioError, match="not a built-in"):
         load_sequence("no-such-sequence")
+    for body, message in (("[[step]]\ntime = 0.0\n", r"seq.toml: \[step 1\] valve: missing required key"),
+                          ("[[step]]\ntime = 0.0\nvalve = 2\nopen = 1\n", r"\[step 1\] unknown key\(s\): open"),
+                          ("speed = 2\n[[step]]\ntime = 0.0\nvalve = 2\n", r"seq.toml: unknown key\(s\): speed"),
+                          ("duration = 1.0\n", r"seq.toml: needs \[\[step\]\] tables"),
+                          ("[[step]]\ntime = 0.0\nvalve = 4\n", r"seq.toml: \[step 1\]: valve must be"),
+                          ("[[step\n", "seq.toml: invalid TOML")):
+        toml.write_text(body)
+        with pytest.raises(ScenarioError, match=message):
+            load_sequence(toml)
 
 
 def test_recorder_flushes_every_row_and_reads_back(tmp_path):

@@ -1,0 +1,152 @@
+"""Fault injection on CAN frames: :class:`InjectedFault` and :class:`FaultInjector`.
+
+The plant node applies faults to the frames it publishes, and the scripted
+commander (or a test controller) to the ``ValveCommand`` frames it sends, to
+exercise the receivers' E2E checks: stop publishing a message, corrupt its
+CRC, repeat its AliveCounter, send it with a wrong length, bias a signal, each
+in a window of simulated time.
+"""
+from __future__ import annotations
+
+import collections
+import math
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, fields
+from typing import Any, Optional
+
+import can
+
+import dbc
+from dbc.codec import COUNTER_SIGNAL, CRC_SIGNAL, FrameEncoder
+
+from ._toml import is_finite_number
+from .errors import PlantConfigError
+
+__all__ = ["FAULT_KINDS", "TIME_EPS", "InjectedFault", "FaultInjector"]
+
+#: Fault kinds of :class:`InjectedFault`.
+FAULT_KINDS = ("drop", "corrupt_crc", "repeat_counter", "wrong_length", "bias")
+#: Tolerance of comparisons of simulated times [s] (sample instants are k * Ts in floating point).
+TIME_EPS = 1e-9
+
+#: ``clamp(message, signal, value)``: applied to every signal value after any bias.
+Clamp = Callable[[str, str, float], float]
+
+
+@dataclass(frozen=True)
+class InjectedFault:
+    """One fault on one message during ``start <= t < stop`` (simulated seconds).
+
+    kinds: ``drop`` (the frame is not sent and its AliveCounter does not
+    advance: a sender that falls silent), ``corrupt_crc`` (the Crc byte is
+    inverted), ``repeat_counter`` (fresh data sent with the previous
+    AliveCounter, valid CRC), ``wrong_length`` (the last data byte is cut off),
+    ``bias`` (``value`` in SI units added to ``signal`` before encoding).
+    """
+
+    kind: str
+    message: str
+    start: float = 0.0
+    stop: float = math.inf
+    signal: Optional[str] = None
+    value: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.kind not in FAULT_KINDS:
+            raise PlantConfigError(f"fault kind {self.kind!r}: must be one of {', '.join(FAULT_KINDS)}")
+        try:
+            msg = dbc.load_database().get_message_by_name(self.message)
+        except KeyError:
+            raise PlantConfigError(f"fault {self.kind}: unknown message {self.message!r}") from None
+        if not (isinstance(self.start, (int, float)) and isinstance(self.stop, (int, float))
+                and 0.0 <= self.start < self.stop):
+            raise PlantConfigError(f"fault {self.kind} on {self.message}: need 0 <= start < stop, "
+                                   f"got start={self.start!r}, stop={self.stop!r}")
+        if self.kind == "bias":
+            names = [s.name for s in msg.signals if s.name not in (CRC_SIGNAL, COUNTER_SIGNAL)]
+            if self.signal not in names:
+                raise PlantConfigError(f"fault bias on {self.message}: signal must be one of "
+                                       f"{', '.join(names)}, got {self.signal!r}")
+            if not is_finite_number(self.value):
+                raise PlantConfigError(f"fault bias on {self.message}.{self.signal}: value must be finite")
+        elif self.signal is not None:
+            raise PlantConfigError(f"fault {self.kind}: 'signal' applies to bias faults only")
+
+    def active(self, t: float) -> bool:
+        """True while simulated time ``t`` [s] lies in the fault's window."""
+        return self.start - TIME_EPS <= t < self.stop - TIME_EPS
+
+    @classmethod
+    def from_mapping(cls, values: Mapping[str, Any], where: str = "fault") -> "InjectedFault":
+        """From a table such as ``{"kind": "drop", "message": "ClutchPosition", ...}``; errors name ``where``."""
+        if not isinstance(values, Mapping):
+            raise PlantConfigError(f"{where}: must be a table, got {values!r}")
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise PlantConfigError(f"{where}: unknown key(s) {', '.join(unknown)} "
+                                   f"(expected {', '.join(sorted(known))})")
+        for key in ("kind", "message"):
+            if not isinstance(values.get(key), str):
+                raise PlantConfigError(f"{where}: {key!r} must be a string")
+        try:
+            return cls(**dict(values))
+        except (PlantConfigError, TypeError) as exc:
+            raise PlantConfigError(f"{where}: {exc}") from None
+
+
+class FaultInjector:
+    """Encodes frames through the codec with the active :class:`InjectedFault` s applied.
+
+    ``applied[(kind, message)]`` counts the frames each fault changed (or dropped).
+    """
+
+    def __init__(self, faults: Iterable[InjectedFault] = ()) -> None:
+        self.faults = tuple(faults)
+        self.applied: collections.Counter[tuple[str, str]] = collections.Counter()
+        self._db = dbc.load_database()
+        self._last_counter: dict[str, int] = {}
+        self._track_counter = {f.message for f in self.faults if f.kind == "repeat_counter"}
+
+    def encode(self, encoder: FrameEncoder, name: str, signals: Mapping[str, float], t: float,
+               clamp: Optional[Clamp] = None) -> Optional[can.Message]:
+        """``encoder.encode(name, signals)`` with the faults active at t; None: dropped.
+
+        ``clamp(name, signal, value)``, if given, is applied after any bias (a
+        saturating sensor).
+        """
+        active = [f for f in self.faults if f.message == name and f.active(t)]
+        kinds = {f.kind for f in active}
+        if "drop" in kinds:
+            self.applied[("drop", name)] += 1
+            return None
+        values = dict(signals)
+        for f in active:
+            if f.kind == "bias":
+                values[f.signal] = values[f.signal] + f.value
+                self.applied[("bias", name)] += 1
+        if clamp is not None:
+            values = {s: clamp(name, s, v) for s, v in values.items()}
+        counter = None
+        if "repeat_counter" in kinds and name in self._last_counter:
+            counter = self._last_counter[name]
+            self.applied[("repeat_counter", name)] += 1
+        msg = encoder.encode(name, values, counter=counter)
+        self._damage(msg, name, kinds)
+        return msg
+
+    def _damage(self, msg: can.Message, name: str, kinds: set[str]) -> None:
+        """Remember the counter sent; corrupt the CRC / cut the frame if those faults are active."""
+        m = self._db.get_message_by_name(name)
+        if name in self._track_counter:
+            self._last_counter[name] = int(m.decode(bytes(msg.data), decode_choices=False,
+                                                    scaling=False)[COUNTER_SIGNAL])
+        if "corrupt_crc" in kinds:
+            data = bytearray(msg.data)
+            data[m.get_signal_by_name(CRC_SIGNAL).start // 8] ^= 0xFF
+            msg.data = data
+            self.applied[("corrupt_crc", name)] += 1
+        if "wrong_length" in kinds:
+            msg.data = bytearray(msg.data[:-1])
+            msg.dlc = len(msg.data)
+            self.applied[("wrong_length", name)] += 1

@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(PY) -m runtime hil --tree trees/clutch.npz --profile clutch-typical --clock realtime --out out/demo
+	$(PY) -m hil run --tree trees/clutch.npz --profile clutch-typical --clock realtime --out out/demo
 
 test: $(STAMP)
 	$(PY) -m pytest -q

@@ -1,6 +1,6 @@
 """Real-time HIL benchmark of the control loop: compute time, reaction latency, deadline misses.
 
-A realtime-clock HIL run (``runtime.hil.run_hil``: the runtime loop, the plant
+A realtime-clock test-bench run (``hil.run.run_hil``: the runtime loop, the plant
 emulator and the TCU reference player in one process on python-can's virtual
 bus, each node with its own bus object) of ``--duration`` seconds (default 60)
 with the clutch-typical profile repeated, then a micro-benchmark of the bare
@@ -46,7 +46,7 @@ TARGETS = {"lookup_p99_us": 50.0, "reaction_latency_p99_ms": 1.0, "deadline_miss
 
 def repeated_profile(name: str, duration: float):
     """The built-in profile ``name`` repeated back to back until ``duration``."""
-    from runtime.profiles import ReferenceProfile, load_profile
+    from hil.profiles import ReferenceProfile, load_profile
 
     base = load_profile(name)
     points, t0 = [], 0.0
@@ -91,9 +91,9 @@ def main(argv=None) -> int:
     if args.duration < 60.0:
         print(f"note: --duration {args.duration} s is shorter than the 60 s of the benchmark", file=sys.stderr)
 
+    from hil.run import RunOptions, run_hil
     from runtime.config import load_problem_config, load_runtime_config
     from runtime.cyclelog import load_cycle_record
-    from runtime.hil import run_hil
     from runtime.tree import TreeArtifact
 
     problem = load_problem_config(ROOT / "configs" / "clutch.toml")
@@ -118,8 +118,8 @@ def main(argv=None) -> int:
 
     profile = repeated_profile(args.profile, args.duration)
     wall0 = time.perf_counter()
-    res = run_hil(tree_path, profile, out_dir=out, clock="realtime", problem=problem, runtime=runtime,
-                  bus_log=args.bus_log, plot=False)
+    res = run_hil(RunOptions(tree=tree_path, profile=profile, out_dir=out, clock="realtime", problem=problem,
+                             runtime=runtime, bus_log=args.bus_log, plot=False))
     wall = time.perf_counter() - wall0
     m = res.metrics
     cycles = load_cycle_record(out / "cycles.csv")

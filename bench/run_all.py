@@ -11,7 +11,7 @@ defaults):
   factor, ``loop_latency`` the real-time HIL loop compute time, reaction
   latency and deadline misses);
 - ``closed_loop``: lockstep HIL of explicit, exact and relay on
-  ``clutch-typical`` through ``runtime.compare.run_compare`` (same plant,
+  ``clutch-typical`` through ``hil.compare.run_compare`` (same plant,
   noise seed and loop): each controller's per-cycle compute time as the loop
   measured it, the wall time of the run and its real-time factor;
 - ``decision_time``: side by side on the *same* states (the x~ the exact
@@ -131,8 +131,8 @@ def quick_build(depth: int) -> tuple[dict, Path]:
 
 def decision_timing(tree_path: Path, X: np.ndarray, repeat: int, minlp_states: int,
                     minlp_time_limit: float) -> dict[str, Any]:
-    from partition_tools.online import ExactController
-    from partition_tools.problem import load_problem
+    from partition_tools.exact_controller import ExactController
+    from partition_tools.problems import load_problem
     from partition_tools.solver import solve_points
     from runtime.controllers import ExplicitController
     from runtime.relay import RelayController
@@ -209,7 +209,7 @@ def minlp_timing(problem, X: np.ndarray, V: np.ndarray, time_limit: float) -> di
         import casadi  # noqa: F401
     except ImportError as exc:
         return {"skipped": f"casadi not installed ({exc})"}
-    from partition_tools.online import MinlpController
+    from partition_tools.minlp_controller import MinlpController
 
     t0 = time.perf_counter()
     c = MinlpController(problem, time_limit=time_limit)
@@ -237,14 +237,14 @@ def minlp_timing(problem, X: np.ndarray, V: np.ndarray, time_limit: float) -> di
 
 
 def closed_loop(tree_path: Path) -> tuple[dict[str, Any], np.ndarray]:
-    from runtime.compare import run_compare
+    from hil.compare import run_compare
+    from hil.evaluation import run_rows, states
     from runtime.cyclelog import load_cycle_record
-    from runtime.evaluation import run_rows, states
 
     out = Path(tempfile.mkdtemp(prefix="qempc-bench-compare-"))
     comp = run_compare("clutch-typical", ["explicit", "exact", "relay"], out_dir=out, tree=tree_path,
                        problem=CONFIG, runtime=RUNTIME if RUNTIME.exists() else None,
-                       velocity_source="estimator", gap=False, plot=False)
+                       velocity="estimator", gap=False, plot=False)
     res = {}
     for name, m in comp.items():
         res[name] = {"compute_time_us": m["compute_time_us"], "run_wall_time_s": m["run_wall_time_s"],
@@ -304,7 +304,7 @@ def main(argv=None) -> int:
         doc["closed_loop"], X = closed_loop(tree_path)
     if "decision_time" not in skip:
         if X is None or len(X) == 0:
-            from partition_tools.problem import load_problem
+            from partition_tools.problems import load_problem
 
             X = load_problem(CONFIG).random_points(300, 0)
         n_minlp = 0 if args.no_minlp else args.minlp_states

@@ -1,25 +1,27 @@
-"""qempc runtime: the online side of the explicit approximate MPC.
+"""qempc runtime: what runs on the vehicle (the online side of the explicit approximate MPC).
 
 Modules (import what you need; importing the package imports nothing else):
 
 - :mod:`runtime.tree`: the tree artifact format and its evaluator;
+  :mod:`runtime.artifact`: loading an artifact verified against the problem;
 - :mod:`runtime.controllers`: ``Controller`` base, ``Decision``,
-  ``ExplicitController``, the lazy name registry, ``load_tree`` (verified);
+  ``ExplicitController``, the entry-point registry (group ``qempc.controllers``);
+  :mod:`runtime.relay`: the relay baseline controller;
+- :mod:`runtime.config`: the problem file and the runtime settings;
+  :mod:`runtime.contract`: message names, valve and mode values from the DBC;
 - :mod:`runtime.estimator`: the velocity Kalman filter;
-- :mod:`runtime.state`, :mod:`runtime.watchdog`: extended state, modes,
-  fault bits, message freshness;
-- :mod:`runtime.loop`: the real-time control loop (``ControlLoop``);
+- :mod:`runtime.state`, :mod:`runtime.watchdog`: frame store, extended state,
+  out-of-domain / infeasible actions, message freshness;
+- :mod:`runtime.loop`: the real-time control loop (``ControlLoop``), sending
+  through :mod:`runtime.sender`;
+- :mod:`runtime.cyclelog`: the per-cycle record (``CycleRow``, ``CycleLog``);
+  :mod:`runtime.stats`: running percentiles; :mod:`runtime.jsonsafe`: JSON output;
 - :mod:`runtime.rt`: optional real-time process settings;
-- :mod:`runtime.cyclelog`, :mod:`runtime.metrics`, :mod:`runtime.plots`:
-  records, metrics and plots of runs;
-- :mod:`runtime.profiles`, :mod:`runtime.hil`: reference profiles and the
-  hardware-in-the-loop harness (the only module that uses the plant emulator,
-  lazily);
-- :mod:`runtime.cli`: ``qempc-runtime`` (also ``python -m runtime``).
+- :mod:`runtime.bus`: the CAN bus from python-can's arguments;
+  :mod:`runtime.cli`: ``qempc-runtime`` (``run``, ``check``; also ``python -m runtime``).
 
-The runtime imports only ``dbc``, python-can, cantools and numpy (matplotlib
-lazily for plots); never ``plant_emulator`` or ``partition_tools`` on the
-control path.
+The runtime imports only ``qempc``, ``dbc``, python-can, cantools, numpy and
+the standard library; optional controllers are loaded by name only when selected.
 """
 
 __version__ = "0.1.0"

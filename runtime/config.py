@@ -1,167 +1,46 @@
 """Configuration of the runtime: the problem file and the runtime settings.
 
-Two TOML files:
+Two TOML files, read with the one strict reader :mod:`qempc.tomlconf`:
 
 - the *problem* file (``configs/clutch.toml``): its raw ``[plant]`` and
   ``[problem]`` tables are hashed with :func:`runtime.tree.problem_hash` and
   compared with the tree artifact; from ``[problem]`` the runtime takes the
   sampling time ``Ts``, the error saturation ``e_sat`` (eq. (30)), the input
   levels and the box X; from ``[plant]`` the few constants the velocity
-  estimator needs (M, A_A, P_0, K_l, L_l, M_l, D_v, F_C).
+  estimator needs (:meth:`ProblemConfig.plant_constant`: a missing one is a
+  ``ConfigError`` naming it; there are no fallback values).
 - the *runtime* file (``configs/runtime.toml``): controller, failsafe, loop,
   watchdog, estimator, send, real-time and log settings. Every key is
   optional (defaults below); unknown keys are errors so typos do not pass
   silently.
 
-Valve and mode names are those of the DBC value tables (``VENT``, ``HOLD``,
-``FILL``; ``INIT`` ... ``STOPPED``).
+Default paths come from :mod:`qempc.paths`. Valve and mode names are those of
+the DBC value tables (:mod:`runtime.contract`).
 """
 from __future__ import annotations
 
 import dataclasses
-import math
-import tomllib
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Optional
 
+import qempc.paths
+from qempc.tomlconf import Table, read_toml
+
+from .contract import valve_value
 from .errors import ConfigError
 
 __all__ = [
     "ProblemConfig", "RuntimeConfig", "ControllerSettings", "FailsafeSettings", "LoopSettings",
     "WatchdogSettings", "EstimatorSettings", "SendSettings", "RtSettings", "LogSettings",
-    "load_problem_config", "load_runtime_config", "read_toml", "valve_levels", "valve_value",
-    "DEFAULT_PROBLEM_CONFIG", "DEFAULT_RUNTIME_CONFIG",
+    "load_problem_config", "load_runtime_config", "runtime_config_from_mapping",
+    "default_runtime_config_path", "ACTIONS",
 ]
 
-DEFAULT_PROBLEM_CONFIG = Path("configs/clutch.toml")
-DEFAULT_RUNTIME_CONFIG = Path("configs/runtime.toml")
 
-#: Fallback valve value table (the DBC's ValveCommand.ValveState choices are authoritative).
-_VALVES_FALLBACK = {"VENT": 1, "HOLD": 2, "FILL": 3}
-
-
-def valve_levels() -> dict[str, int]:
-    """``{name: value}`` of the valve states, from the DBC value table of ``ValveCommand.ValveState``."""
-    try:
-        import dbc
-
-        table = dbc.choices("ValveCommand", "ValveState")
-        if table:
-            return {k.upper(): int(v) for k, v in table.items()}
-    except Exception:  # pragma: no cover - dbc always present in a full checkout
-        pass
-    return dict(_VALVES_FALLBACK)
-
-
-def valve_value(name: str | int, where: str) -> int:
-    """The valve value of a name (``"HOLD"``) or int; ConfigError naming ``where`` otherwise."""
-    levels = valve_levels()
-    if isinstance(name, bool):
-        raise ConfigError(f"{where}: expected a valve name {sorted(levels)}, got {name!r}")
-    if isinstance(name, int):
-        if name in levels.values():
-            return name
-        raise ConfigError(f"{where}: valve value {name} is not one of {sorted(levels.values())}")
-    if isinstance(name, str) and name.upper() in levels:
-        return levels[name.upper()]
-    raise ConfigError(f"{where}: expected a valve name {sorted(levels)}, got {name!r}")
-
-
-def read_toml(path: str | Path, what: str = "config") -> dict:
-    """Parse a TOML file; ConfigError naming the file on any problem."""
-    path = Path(path)
-    try:
-        with open(path, "rb") as fh:
-            return tomllib.load(fh)
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: {what} file not found") from None
-    except IsADirectoryError:
-        raise ConfigError(f"{path}: {what} path is a directory") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: invalid TOML: {exc}") from None
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read {what}: {exc.strerror or exc}") from None
-
-
-class _Table:
-    """Strict typed reader of one TOML table (errors name file, table and key)."""
-
-    def __init__(self, data: Any, table: str, source: str) -> None:
-        if data is None:
-            data = {}
-        if not isinstance(data, Mapping):
-            raise ConfigError(f"{source}: [{table}] must be a table")
-        self.data = dict(data)
-        self.table = table
-        self.source = source
-        self.used: set[str] = set()
-
-    def where(self, key: str) -> str:
-        return f"{self.source}: [{self.table}] {key}"
-
-    def has(self, key: str) -> bool:
-        return key in self.data
-
-    def raw(self, key: str, default: Any = None) -> Any:
-        self.used.add(key)
-        return self.data.get(key, default)
-
-    def number(self, key: str, default: float, *, lo: float | None = None,
-               hi: float | None = None, lo_open: bool = False) -> float:
-        value = self.raw(key, default)
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise ConfigError(f"{self.where(key)}: expected a finite number, got {value!r}")
-        value = float(value)
-        if lo is not None and (value < lo or (lo_open and value == lo)):
-            raise ConfigError(f"{self.where(key)}: must be {'>' if lo_open else '>='} {lo}, got {value}")
-        if hi is not None and value > hi:
-            raise ConfigError(f"{self.where(key)}: must be <= {hi}, got {value}")
-        return value
-
-    def integer(self, key: str, default: int, *, lo: int | None = None, hi: int | None = None) -> int:
-        value = self.raw(key, default)
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{self.where(key)}: expected an integer, got {value!r}")
-        if lo is not None and value < lo:
-            raise ConfigError(f"{self.where(key)}: must be >= {lo}, got {value}")
-        if hi is not None and value > hi:
-            raise ConfigError(f"{self.where(key)}: must be <= {hi}, got {value}")
-        return int(value)
-
-    def boolean(self, key: str, default: bool) -> bool:
-        value = self.raw(key, default)
-        if not isinstance(value, bool):
-            raise ConfigError(f"{self.where(key)}: expected true or false, got {value!r}")
-        return value
-
-    def string(self, key: str, default: str, choices: tuple[str, ...] | None = None,
-               upper: bool = False) -> str:
-        value = self.raw(key, default)
-        if not isinstance(value, str) or not value:
-            raise ConfigError(f"{self.where(key)}: expected a non-empty string, got {value!r}")
-        if upper:
-            value = value.upper()
-        if choices is not None and value not in choices:
-            raise ConfigError(f"{self.where(key)}: expected one of {', '.join(choices)}, got {value!r}")
-        return value
-
-    def int_list(self, key: str, default: list[int]) -> list[int]:
-        value = self.raw(key, default)
-        if not isinstance(value, list) or any(isinstance(v, bool) or not isinstance(v, int) for v in value):
-            raise ConfigError(f"{self.where(key)}: expected a list of integers, got {value!r}")
-        return [int(v) for v in value]
-
-    def table_value(self, key: str) -> dict:
-        value = self.raw(key, {})
-        if not isinstance(value, Mapping):
-            raise ConfigError(f"{self.where(key)}: must be a table")
-        return dict(value)
-
-    def finish(self) -> None:
-        unknown = sorted(set(self.data) - self.used)
-        if unknown:
-            raise ConfigError(f"{self.source}: [{self.table}] unknown key(s): {', '.join(unknown)}")
+def _table(data: Any, name: str, source: str) -> Table:
+    return Table(data, name, source, ConfigError)
 
 
 # ---------------------------------------------------------------------------
@@ -188,58 +67,34 @@ class ProblemConfig:
 
         return problem_hash(self.plant, self.problem)
 
-    def plant_value(self, name: str, default: float) -> float:
-        """A numeric ``[plant]`` constant (the plant emulator's defaults when the key is absent)."""
-        value = self.plant.get(name, default)
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise ConfigError(f"{self.source}: [plant] {name}: expected a finite number, got {value!r}")
-        return float(value)
+    def plant_constant(self, name: str) -> float:
+        """A numeric ``[plant]`` constant; ``ConfigError`` naming the key when missing or not a number."""
+        return _table(self.plant, "plant", self.source).number(name)
 
 
-def _vector(data: Mapping, key: str, n: int, source: str) -> tuple[float, ...]:
-    value = data.get(key)
-    if (not isinstance(value, list) or len(value) != n
-            or any(isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) for v in value)):
-        raise ConfigError(f"{source}: [problem] {key}: expected {n} finite numbers, got {value!r}")
-    return tuple(float(v) for v in value)
-
-
-def load_problem_config(path: str | Path = DEFAULT_PROBLEM_CONFIG) -> ProblemConfig:
-    """Read the problem file (``[plant]`` and ``[problem]`` tables are required)."""
+def load_problem_config(path: str | os.PathLike | None = None) -> ProblemConfig:
+    """Read the problem file (default ``qempc.paths.config("clutch.toml")``); ``[plant]`` and
+    ``[problem]`` are required."""
+    path = qempc.paths.config("clutch.toml") if path is None else path
     source = str(path)
-    data = read_toml(path, "problem config")
-    plant = data.get("plant")
-    problem = data.get("problem")
-    if not isinstance(plant, dict):
-        raise ConfigError(f"{source}: missing [plant] table")
-    if not isinstance(problem, dict):
-        raise ConfigError(f"{source}: missing [problem] table")
-
-    def num(key: str, lo_open: float | None = None) -> float:
-        value = problem.get(key)
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise ConfigError(f"{source}: [problem] {key}: expected a finite number, got {value!r}")
-        if lo_open is not None and not value > lo_open:
-            raise ConfigError(f"{source}: [problem] {key}: must be > {lo_open}, got {value!r}")
-        return float(value)
-
-    ts = num("Ts", 0.0)
-    e_sat = num("e_sat", 0.0)
-    levels = problem.get("levels")
-    if (not isinstance(levels, list) or not levels
-            or any(isinstance(v, bool) or not isinstance(v, int) for v in levels)):
-        raise ConfigError(f"{source}: [problem] levels: expected a list of integers, got {levels!r}")
-    box_lo = _vector(problem, "box_lo", 4, source)
-    box_hi = _vector(problem, "box_hi", 4, source)
+    data = read_toml(path, "problem config", error=ConfigError)
+    for name in ("plant", "problem"):
+        if not isinstance(data.get(name), dict):
+            raise ConfigError(f"{source}: missing [{name}] table")
+    t = _table(data["problem"], "problem", source)
+    ts = t.number("Ts", lo=0.0, lo_open=True)
+    e_sat = t.number("e_sat", lo=0.0, lo_open=True)
+    levels = t.int_list("levels", nonempty=True)
+    box_lo = tuple(t.vector("box_lo", 4))
+    box_hi = tuple(t.vector("box_hi", 4))
     for i, (lo, hi) in enumerate(zip(box_lo, box_hi)):
         if not lo < hi:
             raise ConfigError(f"{source}: [problem] box_lo[{i}] = {lo} must be < box_hi[{i}] = {hi}")
-    y_min = num("y_min")
-    y_max = num("y_max")
+    y_min, y_max = t.number("y_min"), t.number("y_max")
     if not y_min < y_max:
         raise ConfigError(f"{source}: [problem] y_min = {y_min} must be < y_max = {y_max}")
-    return ProblemConfig(source=source, plant=dict(plant), problem=dict(problem), Ts=ts, e_sat=e_sat,
-                         levels=tuple(int(v) for v in levels), box_lo=box_lo, box_hi=box_hi,
+    return ProblemConfig(source=source, plant=dict(data["plant"]), problem=dict(data["problem"]), Ts=ts,
+                         e_sat=e_sat, levels=tuple(levels), box_lo=box_lo, box_hi=box_hi,
                          y_min=y_min, y_max=y_max)
 
 
@@ -403,10 +258,93 @@ class RuntimeConfig:
 
     @property
     def failsafe_valve(self) -> int:
+        """The value of ``[failsafe] valve``."""
         return valve_value(self.failsafe.valve, "[failsafe] valve")
 
 
 _SECTIONS = ("controller", "failsafe", "loop", "watchdog", "estimator", "send", "rt", "log")
+
+
+def _controller(t: Table, d: ControllerSettings) -> ControllerSettings:
+    return ControllerSettings(
+        name=t.string("name", d.name),
+        out_of_domain=t.string("out_of_domain", d.out_of_domain, choices=ACTIONS, upper=True),
+        infeasible=t.string("infeasible", d.infeasible, choices=ACTIONS, upper=True),
+        domain_margin=t.number("domain_margin", d.domain_margin, lo=0.0, hi=1.0),
+        options={key: t.table_value(key) for key in list(t.data) if isinstance(t.data[key], Mapping)},
+    )
+
+
+def _failsafe(t: Table, d: FailsafeSettings) -> FailsafeSettings:
+    return FailsafeSettings(
+        valve=t.string("valve", d.valve, choices=("HOLD", "VENT", "FILL"), upper=True),
+        resume_cycles=t.integer("resume_cycles", d.resume_cycles, lo=0, hi=1000),
+    )
+
+
+def _loop(t: Table, d: LoopSettings) -> LoopSettings:
+    return LoopSettings(
+        trigger=t.string("trigger", d.trigger, choices=("ClutchPosition",)),
+        trigger_grace=t.number("trigger_grace", d.trigger_grace, lo=0.05, hi=0.95),
+        sync_wait=t.number("sync_wait", d.sync_wait, lo=0.0, hi=0.005),
+        reaction_deadline=t.number("reaction_deadline", d.reaction_deadline, lo=0.0, lo_open=True),
+        status=t.boolean("status", d.status),
+    )
+
+
+def _watchdog(t: Table, d: WatchdogSettings) -> WatchdogSettings:
+    timeouts = dict(d.timeouts)
+    for name in list(t.data):
+        if name not in timeouts:
+            raise ConfigError(f"{t.source}: [watchdog] {name}: unknown message "
+                              f"(known: {', '.join(sorted(timeouts))})")
+        timeouts[name] = t.integer(name, timeouts[name], lo=0, hi=1000)
+    return WatchdogSettings(timeouts=timeouts)
+
+
+def _estimator(t: Table, d: EstimatorSettings) -> EstimatorSettings:
+    def positive(key: str) -> float:
+        return t.number(key, getattr(d, key), lo=0.0, lo_open=True)
+
+    return EstimatorSettings(
+        model=t.string("model", d.model, choices=("pressure", "kinematic")),
+        position_noise=positive("position_noise"),
+        disturbance_noise=positive("disturbance_noise"),
+        friction_smoothing=positive("friction_smoothing"),
+        initial_velocity_std=positive("initial_velocity_std"),
+        initial_disturbance_std=positive("initial_disturbance_std"),
+    )
+
+
+def _send(t: Table, d: SendSettings) -> SendSettings:
+    return SendSettings(
+        retries=t.integer("retries", d.retries, lo=0, hi=10),
+        backoff=t.number("backoff", d.backoff, lo=0.0, hi=0.01),
+        timeout=t.number("timeout", d.timeout, lo=0.0, hi=0.01),
+        max_skip_cycles=t.integer("max_skip_cycles", d.max_skip_cycles, lo=0, hi=10000),
+    )
+
+
+def _rt(t: Table, d: RtSettings) -> RtSettings:
+    return RtSettings(
+        enabled=t.boolean("enabled", d.enabled),
+        priority=t.integer("priority", d.priority, lo=0, hi=99),
+        cpus=tuple(t.int_list("cpus", list(d.cpus))),
+        mlockall=t.boolean("mlockall", d.mlockall),
+        gc=t.string("gc", d.gc, choices=("freeze", "disable", "keep")),
+    )
+
+
+def _log(t: Table, d: LogSettings) -> LogSettings:
+    return LogSettings(
+        max_bytes=t.integer("max_bytes", d.max_bytes, lo=4096),
+        backups=t.integer("backups", d.backups, lo=0, hi=100000),
+        flush_every=t.integer("flush_every", d.flush_every, lo=1),
+    )
+
+
+_READERS = {"controller": _controller, "failsafe": _failsafe, "loop": _loop, "watchdog": _watchdog,
+            "estimator": _estimator, "send": _send, "rt": _rt, "log": _log}
 
 
 def runtime_config_from_mapping(data: Mapping[str, Any], source: str = "<mapping>") -> RuntimeConfig:
@@ -414,96 +352,23 @@ def runtime_config_from_mapping(data: Mapping[str, Any], source: str = "<mapping
     unknown = sorted(set(data) - set(_SECTIONS))
     if unknown:
         raise ConfigError(f"{source}: unknown table(s): {', '.join(unknown)} (known: {', '.join(_SECTIONS)})")
-    d = RuntimeConfig()
-
-    t = _Table(data.get("controller"), "controller", source)
-    dc = d.controller
-    controller = ControllerSettings(
-        name=t.string("name", dc.name),
-        out_of_domain=t.string("out_of_domain", dc.out_of_domain, ACTIONS, upper=True),
-        infeasible=t.string("infeasible", dc.infeasible, ACTIONS, upper=True),
-        domain_margin=t.number("domain_margin", dc.domain_margin, lo=0.0, hi=1.0),
-        options={key: t.table_value(key) for key in list(t.data) if isinstance(t.data[key], Mapping)},
-    )
-    t.finish()
-
-    t = _Table(data.get("failsafe"), "failsafe", source)
-    failsafe = FailsafeSettings(
-        valve=t.string("valve", d.failsafe.valve, ("HOLD", "VENT", "FILL"), upper=True),
-        resume_cycles=t.integer("resume_cycles", d.failsafe.resume_cycles, lo=0, hi=1000),
-    )
-    t.finish()
-
-    t = _Table(data.get("loop"), "loop", source)
-    dl = d.loop
-    loop = LoopSettings(
-        trigger=t.string("trigger", dl.trigger, ("ClutchPosition",)),
-        trigger_grace=t.number("trigger_grace", dl.trigger_grace, lo=0.05, hi=0.95),
-        sync_wait=t.number("sync_wait", dl.sync_wait, lo=0.0, hi=0.005),
-        reaction_deadline=t.number("reaction_deadline", dl.reaction_deadline, lo=0.0, lo_open=True),
-        status=t.boolean("status", dl.status),
-    )
-    t.finish()
-
-    t = _Table(data.get("watchdog"), "watchdog", source)
-    timeouts = dict(d.watchdog.timeouts)
-    for name in list(t.data):
-        if name not in timeouts:
-            raise ConfigError(f"{source}: [watchdog] {name}: unknown message "
-                              f"(known: {', '.join(sorted(timeouts))})")
-        timeouts[name] = t.integer(name, timeouts[name], lo=0, hi=1000)
-    t.finish()
-    watchdog = WatchdogSettings(timeouts=timeouts)
-
-    t = _Table(data.get("estimator"), "estimator", source)
-    de = d.estimator
-    estimator = EstimatorSettings(
-        model=t.string("model", de.model, ("pressure", "kinematic")),
-        position_noise=t.number("position_noise", de.position_noise, lo=0.0, lo_open=True),
-        disturbance_noise=t.number("disturbance_noise", de.disturbance_noise, lo=0.0, lo_open=True),
-        friction_smoothing=t.number("friction_smoothing", de.friction_smoothing, lo=0.0, lo_open=True),
-        initial_velocity_std=t.number("initial_velocity_std", de.initial_velocity_std, lo=0.0, lo_open=True),
-        initial_disturbance_std=t.number("initial_disturbance_std", de.initial_disturbance_std, lo=0.0,
-                                         lo_open=True),
-    )
-    t.finish()
-
-    t = _Table(data.get("send"), "send", source)
-    ds = d.send
-    send = SendSettings(
-        retries=t.integer("retries", ds.retries, lo=0, hi=10),
-        backoff=t.number("backoff", ds.backoff, lo=0.0, hi=0.01),
-        timeout=t.number("timeout", ds.timeout, lo=0.0, hi=0.01),
-        max_skip_cycles=t.integer("max_skip_cycles", ds.max_skip_cycles, lo=0, hi=10000),
-    )
-    t.finish()
-
-    t = _Table(data.get("rt"), "rt", source)
-    dr = d.rt
-    rt = RtSettings(
-        enabled=t.boolean("enabled", dr.enabled),
-        priority=t.integer("priority", dr.priority, lo=0, hi=99),
-        cpus=tuple(t.int_list("cpus", list(dr.cpus))),
-        mlockall=t.boolean("mlockall", dr.mlockall),
-        gc=t.string("gc", dr.gc, ("freeze", "disable", "keep")),
-    )
-    t.finish()
-
-    t = _Table(data.get("log"), "log", source)
-    dg = d.log
-    log = LogSettings(
-        max_bytes=t.integer("max_bytes", dg.max_bytes, lo=4096),
-        backups=t.integer("backups", dg.backups, lo=0, hi=100000),
-        flush_every=t.integer("flush_every", dg.flush_every, lo=1),
-    )
-    t.finish()
-
-    return RuntimeConfig(source=source, controller=controller, failsafe=failsafe, loop=loop,
-                         watchdog=watchdog, estimator=estimator, send=send, rt=rt, log=log)
+    defaults = RuntimeConfig()
+    sections: dict[str, Any] = {}
+    for name in _SECTIONS:
+        t = _table(data.get(name), name, source)
+        sections[name] = _READERS[name](t, getattr(defaults, name))
+        t.finish()
+    return RuntimeConfig(source=source, **sections)
 
 
-def load_runtime_config(path: str | Path | None = DEFAULT_RUNTIME_CONFIG) -> RuntimeConfig:
-    """Read the runtime file; ``None`` gives the defaults."""
+def default_runtime_config_path() -> Optional[Path]:
+    """``qempc.paths.config("runtime.toml")`` if that file exists, else None (built-in defaults)."""
+    path = qempc.paths.config("runtime.toml")
+    return path if path.is_file() else None
+
+
+def load_runtime_config(path: str | os.PathLike | None = None) -> RuntimeConfig:
+    """Read the runtime file; ``None`` gives the built-in defaults."""
     if path is None:
         return RuntimeConfig()
-    return runtime_config_from_mapping(read_toml(path, "runtime config"), str(path))
+    return runtime_config_from_mapping(read_toml(path, "runtime config", error=ConfigError), str(path))

@@ -1,11 +1,14 @@
-"""Controllers: the abstract base, the explicit (tree) controller and a lazy registry.
+"""Controllers: the abstract base, the explicit (tree) controller and the registry.
 
-Like python-can's ``BusABC`` / ``can.interfaces.BACKENDS``: :class:`Controller`
-is the abstract base, implementations are found by *name* through
-:data:`CONTROLLERS` (``name -> "module:Class"``), imported only when selected
-(:func:`controller_class`), so optional controllers (``exact``/``minlp`` from
-``partition_tools.online``) never load unless configured. A configuration may
-also give ``"package.module:Class"`` directly.
+Like python-can's ``BusABC`` and its interface registry: :class:`Controller`
+is the abstract base; implementations are found by *name* through the
+entry-point group ``qempc.controllers`` (:data:`ENTRY_POINT_GROUP`; each
+installed package registers its own controllers there, the runtime names no
+other package) and imported only when selected (:func:`controller_class`).
+A configuration may also give ``"package.module:Class"`` directly, and
+:func:`register_controller` adds a name at run time. An entry point whose
+optional dependency is missing raises a :class:`ControllerError` naming the
+extra to install (e.g. ``pip install 'qempc[tools]'``).
 
 A controller maps the extended state x~ = [e, v, p_A, r] (SI) to a
 :class:`Decision`. It does not decide what to do off the nominal path: the
@@ -21,16 +24,21 @@ from __future__ import annotations
 
 import abc
 import importlib
-import math
+import re
 from dataclasses import dataclass, field
+from importlib import metadata
 from pathlib import Path
 from typing import Any, NamedTuple, Optional, Sequence
 
-from .errors import ArtifactMismatch, ControllerError
+from .artifact import load_tree
+from .errors import ControllerError
 
-__all__ = ["Decision", "Controller", "ExplicitController", "ControllerContext", "CONTROLLERS",
-           "register_controller", "controller_class", "create_controller", "load_tree",
-           "NO_LEAF"]
+__all__ = ["Decision", "Controller", "ExplicitController", "ControllerContext", "ENTRY_POINT_GROUP",
+           "register_controller", "known_controllers", "controller_class", "create_controller",
+           "load_tree", "NO_LEAF"]
+
+#: Entry-point group of the controllers that can be selected by name.
+ENTRY_POINT_GROUP = "qempc.controllers"
 
 #: Leaf index reported when no leaf was evaluated (ControllerStatus.LeafIndex 0xFFFFFF).
 NO_LEAF = -1
@@ -120,15 +128,18 @@ class ExplicitController(Controller):
         self._evaluate = tree.evaluate
 
     @property
-    def box(self):
+    def box(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """The tree's box X."""
         return self._box
 
     def decide(self, xt: Sequence[float]) -> Decision:
+        """Tree lookup: the first move of the leaf's sequence."""
         leaf, clamped = self._evaluate(xt)
         return Decision(self._u[leaf], leaf, self._depth[leaf], clamped, self._feasible[leaf])
 
     @classmethod
     def from_config(cls, context: ControllerContext) -> "ExplicitController":
+        """The controller of the verified tree (no options)."""
         if context.tree is None:
             raise ControllerError("controller 'explicit' needs a tree artifact (--tree)")
         if context.options:
@@ -136,106 +147,75 @@ class ExplicitController(Controller):
         return cls(context.tree)
 
     def describe(self) -> dict:
+        """Regions, depth and problem hash of the tree."""
         t = self.tree
         return {"controller": self.name, "regions": int(t.n_leaves), "depth": int(t.depth),
                 "problem_hash": t.problem_hash[:16]}
 
 
-#: name -> "module:Class"; imported lazily by :func:`controller_class`.
-CONTROLLERS: dict[str, str] = {
-    "explicit": "runtime.controllers:ExplicitController",
-    "relay": "runtime.relay:RelayController",
-    "exact": "partition_tools.online:ExactController",
-    "minlp": "partition_tools.online:MinlpController",
-}
+#: Names added with :func:`register_controller` (``name -> "module:Class"``).
+_REGISTERED: dict[str, str] = {}
+
+
+def _entry_points() -> dict[str, metadata.EntryPoint]:
+    return {ep.name: ep for ep in metadata.entry_points(group=ENTRY_POINT_GROUP)}
 
 
 def register_controller(name: str, target: str) -> None:
-    """Add (or replace) a registry entry ``name -> "module:Class"``."""
+    """Add (or replace) a name ``-> "module:Class"`` for this process (before the entry points)."""
     if ":" not in target:
         raise ControllerError(f"controller target {target!r} must be 'module:Class'")
-    CONTROLLERS[name] = target
+    _REGISTERED[name] = target
 
 
-def controller_class(name: str) -> type[Controller]:
-    """The class of a registry name or ``"module:Class"``, imported now (ControllerError if not)."""
-    target = CONTROLLERS.get(name, name)
-    if ":" not in target:
-        raise ControllerError(f"unknown controller {name!r}; known: {', '.join(sorted(CONTROLLERS))} "
-                              "(or give 'module:Class')")
+def known_controllers() -> dict[str, str]:
+    """Every selectable name -> ``"module:Class"`` (entry points, then registered names)."""
+    out = {name: ep.value for name, ep in _entry_points().items()}
+    out.update(_REGISTERED)
+    return dict(sorted(out.items()))
+
+
+def _missing_extra(dist: Optional[metadata.Distribution], missing: str) -> Optional[str]:
+    """``"dist[extra]"`` whose requirements provide the top-level module ``missing``, if any."""
+    if dist is None or not missing:
+        return None
+    wanted = missing.split(".")[0].lower().replace("-", "_")
+    for req in dist.requires or ():
+        spec, _, marker = req.partition(";")
+        name = re.match(r"\s*([A-Za-z0-9_.\-]+)", spec)
+        extra = re.search(r"extra\s*==\s*[\"']([^\"']+)[\"']", marker)
+        if name and extra and name.group(1).lower().replace("-", "_") == wanted:
+            return f"{dist.metadata['Name']}[{extra.group(1)}]"
+    return None
+
+
+def _import_target(name: str, target: str, dist: Optional[metadata.Distribution] = None) -> Any:
     module_name, _, attr = target.partition(":")
     try:
         module = importlib.import_module(module_name)
     except ImportError as exc:
+        extra = _missing_extra(dist, getattr(exc, "name", None) or "")
+        if extra is not None:
+            raise ControllerError(f"controller {name!r} needs the optional package {exc.name!r}, "
+                                  f"which is not installed: pip install '{extra}'") from None
         raise ControllerError(f"controller {name!r}: cannot import {module_name} ({exc})") from None
     try:
-        cls = getattr(module, attr)
+        return getattr(module, attr)
     except AttributeError:
         raise ControllerError(f"controller {name!r}: {module_name} has no {attr}") from None
+
+
+def controller_class(name: str) -> type[Controller]:
+    """The class of a registered name or ``"module:Class"``, imported now (ControllerError if not)."""
+    entry = None if name in _REGISTERED else _entry_points().get(name)
+    target = entry.value if entry is not None else _REGISTERED.get(name, name)
+    if ":" not in target:
+        raise ControllerError(f"unknown controller {name!r}; known: {', '.join(known_controllers())} "
+                              "(or give 'module:Class')")
+    cls = _import_target(name, target, entry.dist if entry is not None else None)
     if not (isinstance(cls, type) and issubclass(cls, Controller)):
         raise ControllerError(f"controller {name!r}: {target} is not a runtime.controllers.Controller")
     return cls
-
-
-# ---------------------------------------------------------------------------
-# tree artifact verification
-# ---------------------------------------------------------------------------
-def _same(a: Any, b: Any) -> bool:
-    if isinstance(a, bool) or isinstance(b, bool):
-        return a is b or a == b
-    if isinstance(a, (int, float)) and isinstance(b, (int, float)):
-        return float(a) == float(b) or (math.isnan(float(a)) and math.isnan(float(b)))
-    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
-        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
-    return a == b
-
-
-def _table_diff(built: Any, configured: dict, table: str, limit: int = 8) -> list[str]:
-    """Human-readable differences of one table (tree header vs configuration)."""
-    if not isinstance(built, dict):
-        return []
-    out = []
-    for key in sorted(set(built) | set(configured)):
-        if key not in configured:
-            out.append(f"[{table}] {key}: tree has {built[key]!r}, the config has no such key")
-        elif key not in built:
-            out.append(f"[{table}] {key}: config has {configured[key]!r}, the tree has no such key")
-        elif not _same(built[key], configured[key]):
-            out.append(f"[{table}] {key}: tree {built[key]!r} != config {configured[key]!r}")
-    if len(out) > limit:
-        out = out[:limit] + [f"... and {len(out) - limit} more"]
-    return out
-
-
-def load_tree(path: str | Path, problem: Any):
-    """Load a tree artifact and verify it belongs to ``problem`` (a ``ProblemConfig``).
-
-    Checks (through ``TreeArtifact.load`` / ``check_matches``): schema,
-    checksum, shapes; problem hash of the raw ``[plant]`` + ``[problem]``
-    tables, box X, levels and horizon. A mismatch raises ``ArtifactMismatch``
-    whose message says what differs (key by key when the tree header records
-    its problem definition).
-    """
-    from .tree import TreeArtifact
-
-    tree = TreeArtifact.load(path)
-    expected = problem.problem_hash()
-    horizon = problem.problem.get("horizon")
-    try:
-        tree.check_matches(problem_hash=expected, box=(problem.box_lo, problem.box_hi),
-                           levels=problem.levels,
-                           horizon=int(horizon) if isinstance(horizon, int) else None)
-    except ArtifactMismatch as exc:
-        details = []
-        definition = tree.header.get("problem") or {}
-        if isinstance(definition, dict):
-            details += _table_diff(definition.get("plant"), problem.plant, "plant")
-            details += _table_diff(definition.get("problem"), problem.problem, "problem")
-        msg = f"{path}: tree does not match {problem.source}: {exc}"
-        if details:
-            msg += "; differences: " + "; ".join(details)
-        raise ArtifactMismatch(msg) from None
-    return tree
 
 
 def create_controller(settings: Any, problem: Any, tree_path: str | Path | None = None) -> Controller:

@@ -20,9 +20,12 @@ Columns (:data:`COLUMNS`; SI units, NaN where not available):
 ``period_ms``      time since the previous cycle start [ms]
 ``deadline_miss``  1 if this cycle missed its reaction deadline
 ``lost``           position frames lost (AliveCounter jumps) since the previous cycle
-``v_true``         PlantTruth.Velocity of the same sample (HIL only) [m/s]
-``u_applied``      PlantTruth.AppliedValve (HIL only)
 =================  ==========================================================
+
+The loop makes one :data:`CycleRow` per cycle, a ``NamedTuple`` generated
+from :data:`COLUMNS` (so ``row.mode``, never a position). :class:`CycleLog`
+writes rows of any column list (``columns``): a recorder that adds columns of
+its own (e.g. ground truth joined to the cycles) uses the same writer.
 
 Rows are buffered by the file object and flushed every ``flush_every`` rows
 and on :meth:`CycleLog.close` (every exit path of the loop closes it), so no
@@ -37,20 +40,24 @@ from __future__ import annotations
 import os
 import re
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Iterable, NamedTuple, Sequence
 
 import numpy as np
 
-__all__ = ["COLUMNS", "CycleLog", "load_cycle_record", "rotated_files"]
+__all__ = ["COLUMNS", "INTEGER_COLUMNS", "CycleRow", "CycleLog", "load_cycle_record", "rotated_files"]
 
 COLUMNS: tuple[str, ...] = (
     "cycle", "t", "wall", "trigger", "y", "e", "v", "p_A", "p_B", "r", "leaf", "depth", "u",
     "clamped", "feasible", "mode", "faults", "compute_us", "latency_ms", "period_ms",
-    "deadline_miss", "lost", "v_true", "u_applied",
+    "deadline_miss", "lost",
 )
-_INT = frozenset({"cycle", "trigger", "leaf", "depth", "u", "clamped", "feasible", "mode", "faults",
-                  "deadline_miss", "lost"})
-_HEADER = ",".join(COLUMNS) + "\n"
+#: Columns written as integers.
+INTEGER_COLUMNS = frozenset({"cycle", "trigger", "leaf", "depth", "u", "clamped", "feasible", "mode",
+                             "faults", "deadline_miss", "lost"})
+
+#: One cycle of the record: fields named and ordered as :data:`COLUMNS`.
+CycleRow = NamedTuple("CycleRow", [(name, int if name in INTEGER_COLUMNS else float) for name in COLUMNS])
+CycleRow.__doc__ = "One row of the cycle record (fields: :data:`COLUMNS`; SI units, NaN where not available)."
 
 
 def _fmt(value: float) -> str:
@@ -66,11 +73,17 @@ class CycleLog:
     :param max_bytes: rotate when the current file reaches this size.
     :param backups: rotated files kept (0: none; the current file restarts empty).
     :param flush_every: flush the file every this many rows.
+    :param columns: the column names (default :data:`COLUMNS`).
+    :param integer: the columns written as integers (default :data:`INTEGER_COLUMNS`).
     """
 
     def __init__(self, path: str | os.PathLike, max_bytes: int = 50_000_000, backups: int = 20,
-                 flush_every: int = 100) -> None:
+                 flush_every: int = 100, *, columns: Sequence[str] = COLUMNS,
+                 integer: Iterable[str] = INTEGER_COLUMNS) -> None:
         self.path = Path(path)
+        self.columns = tuple(columns)
+        self._int = [name in frozenset(integer) for name in self.columns]
+        self._header = ",".join(self.columns) + "\n"
         self.max_bytes = int(max_bytes)
         self.backups = int(backups)
         self.flush_every = max(1, int(flush_every))
@@ -79,21 +92,16 @@ class CycleLog:
         self.closed = False
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._fh = open(self.path, "w", newline="", buffering=1 << 16)
-        self._fh.write(_HEADER)
-        self._bytes = len(_HEADER)
+        self._fh.write(self._header)
+        self._bytes = len(self._header)
         self._since_flush = 0
 
     def write(self, row: Sequence[float]) -> None:
-        """Append one row in the order of :data:`COLUMNS` (ints for the integer columns)."""
+        """Append one row in the order of ``columns`` (ints for the integer columns)."""
         if self.closed:
             return
-        parts = []
-        for name, value in zip(COLUMNS, row):
-            if name in _INT:
-                parts.append(str(int(value)))
-            else:
-                parts.append(_fmt(value))
-        line = ",".join(parts) + "\n"
+        line = ",".join(str(int(value)) if is_int else _fmt(value)
+                        for value, is_int in zip(row, self._int)) + "\n"
         self._fh.write(line)
         self._bytes += len(line)
         self.rows += 1
@@ -104,10 +112,12 @@ class CycleLog:
             self._rotate()
 
     def write_many(self, rows: Iterable[Sequence[float]]) -> None:
+        """Append several rows."""
         for row in rows:
             self.write(row)
 
     def flush(self) -> None:
+        """Flush the current file."""
         if not self.closed and not self._fh.closed:
             self._fh.flush()
         self._since_flush = 0
@@ -129,8 +139,8 @@ class CycleLog:
             os.replace(self.path, self._rotated(1))
         self.rotations += 1
         self._fh = open(self.path, "w", newline="", buffering=1 << 16)
-        self._fh.write(_HEADER)
-        self._bytes = len(_HEADER)
+        self._fh.write(self._header)
+        self._bytes = len(self._header)
 
     def close(self) -> None:
         """Flush and close (idempotent)."""

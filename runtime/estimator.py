@@ -42,12 +42,10 @@ import numpy as np
 
 from .config import EstimatorSettings, ProblemConfig
 
-__all__ = ["VelocityEstimator", "expm", "discretize"]
+__all__ = ["VelocityEstimator", "expm", "discretize", "PLANT_CONSTANTS"]
 
-# ClutchParams defaults (used when [plant] lacks a key; the emulator uses the same values)
-_PLANT_DEFAULTS = {"M": 10.0, "A_A": 0.0123, "A_B": 0.0115, "P_0": 1.013e5, "K_l": 4000.0,
-                   "L_l": 500.0, "M_l": 20000.0, "D_v": 2000.0, "F_C": 200.0,
-                   "y_stop_min": 0.0, "y_stop_max": 0.030}
+#: The ``[plant]`` constants the filter uses (read from the problem config, no fallback values).
+PLANT_CONSTANTS = ("M", "A_A", "A_B", "P_0", "K_l", "L_l", "M_l", "D_v", "F_C", "y_stop_min", "y_stop_max")
 
 
 def expm(a: np.ndarray) -> np.ndarray:
@@ -68,7 +66,7 @@ def expm(a: np.ndarray) -> np.ndarray:
     return result
 
 
-def discretize(c: float, ts: float, q: float):
+def discretize(c: float, ts: float, q: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Exact discretisation of y' = v, v' = -c v + a(t) + d, d' = w over ts.
 
     Returns ``(phi, g0, g1, qd)``: transition (3x3), effect of the input value
@@ -105,14 +103,15 @@ class VelocityEstimator:
     """Kalman filter for position/velocity from position (and pressure) measurements.
 
     :param settings: ``[estimator]`` settings.
-    :param problem: the problem config (``Ts`` and the ``[plant]`` constants).
+    :param problem: the problem config (``Ts`` and the ``[plant]`` constants of
+        :data:`PLANT_CONSTANTS`; a missing one raises ``ConfigError`` naming it).
     """
 
     def __init__(self, settings: EstimatorSettings, problem: ProblemConfig) -> None:
         self.settings = settings
         self.model = settings.model
         self.ts = problem.Ts
-        pv = {k: problem.plant_value(k, v) for k, v in _PLANT_DEFAULTS.items()}
+        pv = {k: problem.plant_constant(k) for k in PLANT_CONSTANTS}
         self._m = pv["M"]
         self._aa = pv["A_A"]
         self._ab = pv["A_B"]

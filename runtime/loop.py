@@ -11,23 +11,32 @@ cycle sends the failsafe valve state when the position is stale (see
 :mod:`runtime.watchdog`). Blocking happens only in ``bus.recv(timeout=...)``
 with the timeout computed from the absolute deadline.
 
-Each cycle:
+Receiving: the queue is drained (``bus.recv(timeout=0)`` until empty), every
+frame decoded through the codec (CRC, AliveCounter, length, id, range); the
+latest *valid* frame per message is kept, older queued ones are superseded;
+rejections are counted per reason. If the trigger arrived before the same
+sample's ``ClutchPressure`` frame, the loop waits at most ``[loop] sync_wait``.
 
-1. drains the receive queue (``bus.recv(timeout=0)`` until empty) decoding
-   every frame through the codec (CRC, AliveCounter, length, id, range);
-   the latest *valid* frame per message is kept, older queued ones are
-   superseded; rejections are counted per reason;
-2. if the trigger arrived before the same sample's ``ClutchPressure`` frame,
-   waits at most ``[loop] sync_wait`` for it;
-3. checks the watchdogs; builds x~ = [e, v, p_A, r] (velocity from the Kalman
-   filter, e saturated to +-e_sat); asks the controller; applies the
-   out-of-domain / infeasible actions (compute time = this step);
-4. sends ``ValveCommand`` (frames pre-encoded by the codec for every valve
-   state and AliveCounter, so no encoding on the critical path; retried with
-   back-off on ``CanError``), then both ``ControllerStatus`` pages; reaction
-   latency = time the valve frame was sent minus the trigger frame's receive
-   timestamp;
-5. after the sends: bus log, cycle record, statistics, GC slack work.
+One cycle (:meth:`ControlLoop.cycle`) is five named steps:
+
+1. **read inputs** (``_read_inputs``): watchdog and rejection fault bits, the
+   latest position, pressures and reference;
+2. **build the state** (``_build_state``): velocity from the Kalman filter
+   (or its extrapolation while coasting), x~ = [e, v, p_A, r] with e
+   saturated to +-e_sat, the domain check;
+3. **decide** (``_decide``): the controller's decision, the configured
+   out-of-domain / infeasible actions, failsafe and the settling cycles
+   before control resumes (compute time = steps 1-3);
+4. **actuate** (``_actuate``): ``ValveCommand`` first (pre-encoded frames,
+   retried with back-off on ``CanError``, :mod:`runtime.sender`), then both
+   ``ControllerStatus`` pages; reaction latency = valve frame sent minus the
+   trigger frame's receive timestamp;
+5. **record** (``_record``): bus log, statistics and the typed cycle row
+   (:data:`runtime.cyclelog.CycleRow`) to the record sink.
+
+Two optional hooks let a test bench observe and evaluate without being on the
+control path: ``frame_tap`` sees every valid frame received, and
+``velocity_source`` may replace the estimated velocity (see :class:`ControlLoop`).
 
 Two ways to drive it: :meth:`ControlLoop.run` (blocking, real time, until
 ``duration`` / ``stop()`` / Ctrl-C / SIGTERM) and :meth:`ControlLoop.service`
@@ -39,39 +48,54 @@ never dies of them.
 """
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import signal
 import threading
 import time
 from dataclasses import asdict, dataclass
-from typing import Any, Callable, Optional
+from typing import Any, Callable, Iterator, Optional, Protocol, Sequence
 
 import can
 
-from dbc.codec import Fault, FrameDecoder, FrameEncoder, FrameError
+from dbc.codec import DecodedFrame, Fault, FrameDecoder, FrameEncoder, FrameError
 
 from .config import ProblemConfig, RuntimeConfig
+from .contract import POSITION, PRESSURE, REFERENCE, Mode
 from .controllers import Controller, Decision
-from .cyclelog import CycleLog
+from .cyclelog import CycleRow
 from .estimator import VelocityEstimator
-from .metrics import RunningStats
 from .rt import GcGuard, apply_rt
-from .state import FrameStore, Mode, StateBuilder, action_value, resolve
+from .sender import Sender
+from .state import FrameStore, StateBuilder, action_value, resolve
+from .stats import RunningStats
 from .watchdog import MessageWatchdog, RejectionWatch
 
-__all__ = ["ControlLoop", "LoopCounters", "POSITION", "PRESSURE", "REFERENCE", "TRUTH"]
+__all__ = ["ControlLoop", "LoopCounters", "RecordSink", "FrameTap", "VelocitySource"]
 
 log = logging.getLogger(__name__)
 
-POSITION, PRESSURE, REFERENCE, TRUTH = "ClutchPosition", "ClutchPressure", "ClutchReference", "PlantTruth"
-VALVE, STATUS = "ValveCommand", "ControllerStatus"
-NO_LEAF_RAW = 16777215
 _NAN = math.nan
 _TIMEOUT_BITS = int(Fault.POSITION_TIMEOUT | Fault.PRESSURE_TIMEOUT | Fault.REFERENCE_TIMEOUT)
 _F_SEND = int(Fault.SEND_ERROR)
 _F_MISS = int(Fault.DEADLINE_MISS)
 _F_EST = int(Fault.ESTIMATOR_RESET)
+
+#: ``frame_tap(frame)``: called with every valid frame the loop received, after storing it.
+FrameTap = Callable[[DecodedFrame], None]
+#: ``velocity_source()``: a velocity [m/s] replacing the estimate in a triggered cycle, or None.
+VelocitySource = Callable[[], Optional[float]]
+
+
+class RecordSink(Protocol):
+    """Where the cycle rows go (a :class:`~runtime.cyclelog.CycleLog`, or a recorder wrapping one)."""
+
+    def write(self, row: Sequence[float]) -> None:
+        """One cycle row (in the order of :data:`runtime.cyclelog.COLUMNS`)."""
+
+    def close(self) -> None:
+        """Flush and close (called by :meth:`ControlLoop.close`)."""
 
 
 @dataclass
@@ -101,6 +125,34 @@ class LoopCounters:
         return asdict(self)
 
 
+@dataclass(slots=True)
+class _Cycle:
+    """What one cycle read, built, decided and sent (filled step by step; NaN where not available)."""
+
+    now: float
+    wall: float
+    triggered: bool
+    faults: int = 0
+    steps: int = 0
+    lost: int = 0
+    usable: bool = False
+    y: float = _NAN
+    e: float = _NAN
+    v: float = _NAN
+    p_a: float = _NAN
+    p_b: float = _NAN
+    r: float = _NAN
+    leaf: int = -1
+    depth: int = 0
+    clamped: int = 0
+    feasible: int = 0
+    u: int = 0
+    mode: int = int(Mode.INIT)
+    compute: float = 0.0
+    latency: float = _NAN
+    miss: int = 0
+
+
 class ControlLoop:
     """The runtime's control loop on one python-can bus.
 
@@ -108,79 +160,76 @@ class ControlLoop:
     :param controller: a :class:`~runtime.controllers.Controller`.
     :param problem: the problem config (Ts, e_sat, box, [plant] constants).
     :param config: runtime settings (default: built-in defaults).
-    :param cycle_log: optional :class:`~runtime.cyclelog.CycleLog` (owned: closed by :meth:`close`).
+    :param cycle_log: optional :class:`RecordSink` getting every :class:`~runtime.cyclelog.CycleRow`,
+        e.g. a :class:`~runtime.cyclelog.CycleLog` (owned: closed by :meth:`close`).
     :param bus_log: optional ``can.Listener`` such as ``can.Logger("bus.blf")``
         getting every frame received and sent (owned: stopped by :meth:`close`).
     :param clock: monotonic time source of :meth:`run` [s].
-    :param velocity_from_truth: TEST ONLY: control with PlantTruth.Velocity of the
-        sample instead of the estimate (to measure what estimation costs in HIL).
     :param deadline_check: count reaction latencies above ``[loop] reaction_deadline``
         as deadline misses (False for lockstep simulation, whose wall-clock
         timing is not real time; latencies are still measured).
+    :param frame_tap: optional observer hook, called with every valid decoded
+        frame the loop receives right after it is stored (a test bench joins
+        messages the loop does not use to the cycle record this way); it must
+        not block and has no effect on the control.
+    :param velocity_source: optional evaluation hook, called in every triggered
+        cycle after the estimator update: a number replaces the estimated
+        velocity in x~ (to measure what estimation costs), None keeps the
+        estimate. The estimator runs either way.
     """
 
     def __init__(self, bus: can.BusABC, controller: Controller, problem: ProblemConfig,
-                 config: Optional[RuntimeConfig] = None, *, cycle_log: Optional[CycleLog] = None,
+                 config: Optional[RuntimeConfig] = None, *, cycle_log: Optional[RecordSink] = None,
                  bus_log: Optional[can.Listener] = None, clock: Callable[[], float] = time.monotonic,
                  encoder: Optional[FrameEncoder] = None, decoder: Optional[FrameDecoder] = None,
-                 velocity_from_truth: bool = False, deadline_check: bool = True) -> None:
+                 deadline_check: bool = True, frame_tap: Optional[FrameTap] = None,
+                 velocity_source: Optional[VelocitySource] = None) -> None:
         self.bus = bus
         self.controller = controller
         self.problem = problem
-        self.config = config if config is not None else RuntimeConfig()
-        cfg = self.config
+        self.config = cfg = config if config is not None else RuntimeConfig()
         self.cycle_log = cycle_log
         self.bus_log = bus_log
         self.clock = clock
         self.encoder = encoder if encoder is not None else FrameEncoder()
         self.decoder = decoder if decoder is not None else FrameDecoder()
+        self.frame_tap = frame_tap
+        self.velocity_source = velocity_source
+        self.deadline_check = bool(deadline_check)
         self.ts = problem.Ts
         self.grace = cfg.loop.trigger_grace * self.ts
         self.sync_wait = cfg.loop.sync_wait
         self.reaction_deadline = cfg.loop.reaction_deadline
-        self.status_enabled = cfg.loop.status
 
-        # ValveCommand frames pre-encoded by the codec for every (state, AliveCounter) pair:
-        # the latency-critical send then needs no encoding (the loop owns this counter)
-        from .config import valve_levels
-
-        self._valve_frames: dict[tuple[int, int], bytes] = {}
-        for u in sorted(set(valve_levels().values())):
-            for ctr in range(16):
-                m = self.encoder.encode(VALVE, {"ValveState": u}, counter=ctr)
-                self._valve_frames[(u, ctr)] = bytes(m.data)
-                self._valve_id, self._valve_dlc = m.arbitration_id, m.dlc
-        self._valve_ctr = 0
-
+        self.counters = LoopCounters()
+        self.failsafe_valve = cfg.failsafe_valve
+        self.sender = Sender(bus, self.encoder, cfg.send, self.counters, self.failsafe_valve,
+                             cfg.loop.status, log_tx=self._log_tx)
         self.store = FrameStore()
         self.estimator = VelocityEstimator(cfg.estimator, problem)
         box = controller.box or (problem.box_lo, problem.box_hi)
         self.builder = StateBuilder(problem.e_sat, box, cfg.controller.domain_margin)
         self.watchdog = MessageWatchdog(cfg.watchdog.timeouts, cfg.loop.trigger_grace, self.decoder)
         self.rejects = RejectionWatch(self.decoder)
-        self.failsafe_valve = cfg.failsafe_valve
         self.hold = action_value("HOLD")
         self.ood_action = action_value(cfg.controller.out_of_domain)
         self.infeasible_action = action_value(cfg.controller.infeasible)
         self.resume_cycles = cfg.failsafe.resume_cycles
         self.coast_allowed = cfg.watchdog.timeouts.get(POSITION, 0) > 0
-        self.velocity_from_truth = bool(velocity_from_truth)
-        self.deadline_check = bool(deadline_check)
 
-        self.counters = LoopCounters()
         self.compute_us = RunningStats()
         self.latency_ms = RunningStats()
         self.jitter_ms = RunningStats()
         self.mode = int(Mode.INIT)
         self.faults = 0
         self.last_u = self.failsafe_valve
-        self.last_decision = None
+        self.last_decision: Optional[Decision] = None
         self.ever_ran = False
         self.closed = False
         self.started = False
         self._stop = threading.Event()
 
-        # per-cycle bookkeeping
+        # schedule and trigger bookkeeping
         self._t0: Optional[float] = None
         self._deadline: Optional[float] = None
         self._last_cycle_t: Optional[float] = None
@@ -190,17 +239,12 @@ class ControlLoop:
         self._pos_stamp = _NAN
         self._pos_rx = _NAN
         self._pres_since_pos = False
-        self._truth_slot = None
-        self._pending_row: Optional[list] = None
         self._rx_buffer: list[can.Message] = []
+        # failsafe / resume bookkeeping
         self._resume = self.resume_cycles
         self._in_failsafe = True
-        self._send_failed = False
-        self._status_skip = 0
-        self._status_backoff = 0
         self._coast_steps = 0
         self._est_resets_seen = 0
-        self._send_timeout = cfg.send.timeout if cfg.send.timeout > 0 else 0.0
         #: garbage-collector guard of the loop ([rt] gc; applies also without [rt] enabled)
         self.gc = GcGuard(cfg.rt.gc)
         self.rt_report = None
@@ -218,8 +262,10 @@ class ControlLoop:
             frame = self.decoder.decode(msg)
         except FrameError:
             return False
-        name = frame.name
         self.store.put(frame, now)
+        if self.frame_tap is not None:
+            self.frame_tap(frame)
+        name = frame.name
         if name == POSITION:
             if self._pos_new:
                 self.counters.superseded_position_frames += 1
@@ -230,20 +276,9 @@ class ControlLoop:
             self._pos_stamp = msg.timestamp
             self._pos_rx = now
             self._pres_since_pos = False
-            self._truth_slot = None
-            if self._pending_row is not None:
-                self._write_row(self._pending_row)
-                self._pending_row = None
             return True
         if name == PRESSURE:
             self._pres_since_pos = True
-        elif name == TRUTH:
-            if self._pending_row is not None:
-                self._fill_truth(self._pending_row, frame)
-                self._write_row(self._pending_row)
-                self._pending_row = None
-            else:
-                self._truth_slot = frame
         return False
 
     def _recv(self, timeout: float) -> Optional[can.Message]:
@@ -267,213 +302,166 @@ class ControlLoop:
                 return triggered or self._pos_new
             triggered |= self._handle(msg, now)
 
-    # ------------------------------------------------------------------ send
-    def _send(self, msg: can.Message, critical: bool) -> Optional[float]:
-        """Send with retries (critical) or once; returns the wall time sent, None if it failed."""
-        attempts = 1 + (self.config.send.retries if critical else 0)
-        delay = self.config.send.backoff
-        for i in range(attempts):
-            try:
-                self.bus.send(msg, timeout=self._send_timeout)
-                return time.time()
-            except (can.CanError, OSError) as exc:
-                self.counters.send_errors += 1
-                self._send_failed = True
-                if self.counters.send_errors == 1 or self.counters.send_errors % 1000 == 0:
-                    log.warning("send error (%d so far): %s", self.counters.send_errors, exc)
-                if i + 1 < attempts:
-                    self.counters.send_retries += 1
-                    if delay > 0:
-                        time.sleep(delay)
-                    delay *= 2.0
-        self.counters.send_failures += 1
-        return None
-
-    def _valve_message(self, u: int) -> can.Message:
-        """The next ValveCommand frame (pre-encoded by the codec, AliveCounter advanced)."""
-        data = self._valve_frames.get((u, self._valve_ctr))
-        if data is None:  # pragma: no cover - u comes from the levels / configured actions
-            log.error("ValveCommand %r is not a valve state; sending the failsafe state", u)
-            data = self._valve_frames[(self.failsafe_valve, self._valve_ctr)]
-        self._valve_ctr = (self._valve_ctr + 1) & 0x0F
-        return can.Message(arbitration_id=self._valve_id, is_extended_id=False, dlc=self._valve_dlc,
-                           data=data, check=False)
-
-    def _send_status(self, mode: int, faults: int, leaf: int, compute: float, final: bool = False) -> None:
-        if not self.status_enabled:
-            return
-        if self._status_skip > 0 and not final:
-            self._status_skip -= 1
-            self.counters.status_skipped += 1
-            return
-        try:
-            frames = self.encoder.encode_pages(STATUS, {
-                "Mode": int(mode), "FaultBits": int(faults) & 0xFFFF,
-                "LeafIndex": NO_LEAF_RAW if leaf < 0 else min(int(leaf), NO_LEAF_RAW - 1),
-                "ComputeTime": min(max(compute, 0.0), 0.065535),
-                "DeadlineMisses": min(self.counters.deadline_misses, 65535)})
-        except Exception as exc:  # pragma: no cover - values are clamped to the DBC ranges
-            log.error("ControllerStatus not encoded: %s", exc)
-            return
-        for frame in frames:
-            sent = self._send(frame, critical=final)
-            if sent is None:
-                self._status_backoff = min(max(1, 2 * self._status_backoff), self.config.send.max_skip_cycles)
-                self._status_skip = self._status_backoff
-                return
-            frame.timestamp = sent
-            self._log_tx(frame)
-        self._status_backoff = 0
-
     def _log_tx(self, msg: can.Message) -> None:
         if self.bus_log is not None:
             msg.is_rx = False
             self._rx_buffer.append(msg)
 
-    # ------------------------------------------------------------------ the cycle
-    def _fill_truth(self, row: list, frame) -> None:
-        s = frame.signals
-        row[22] = float(s.get("Velocity", _NAN))
-        row[23] = float(s.get("AppliedValve", -1))
-
-    def _write_row(self, row: list) -> None:
-        if self.cycle_log is not None:
-            self.cycle_log.write(row)
-
-    def cycle(self, now: float, triggered: bool) -> list:
-        """Run one control cycle at loop time ``now`` (frames already drained); returns its record row."""
-        if self._pending_row is not None:  # the previous row (its truth frame never came)
-            self._write_row(self._pending_row)
-            self._pending_row = None
-        perf = time.perf_counter
-        wall = time.time()
-        t_start = perf()
-        if self._t0 is None:
-            self._t0 = now
-        c = self.counters
-        store = self.store
-        faults = self.watchdog.check(store, now) | self.rejects.check()
-        if self._send_failed:
-            faults |= _F_SEND
-            self._send_failed = False
-        steps, lost = self._pos_steps, self._pos_lost
-        self._pos_new = False
-        self._pos_steps = self._pos_lost = 0
-
-        y = e = v = p_a = p_b = r = _NAN
-        leaf, depth, clamped, feasible = -1, 0, 0, 0
-        healthy = not (faults & _TIMEOUT_BITS)
-        if healthy and (triggered or self.coast_allowed):
-            frames = store.frames
-            p = frames[PRESSURE].signals
-            p_a, p_b = p["PressureA"], p["PressureB"]
-            r = frames[REFERENCE].signals["Reference"]
-            est = self.estimator
-            if triggered:
-                y = frames[POSITION].signals["Position"]
-                if not est.valid:
-                    faults |= _F_EST
-                v = est.update(y, p_a, p_b, steps)
-                if self.velocity_from_truth and TRUTH in frames:
-                    v = frames[TRUTH].signals["Velocity"]
-                if est.resets != self._est_resets_seen:
-                    self._est_resets_seen = c.estimator_resets = est.resets
-                    faults |= _F_EST
-                    self._resume = max(self._resume, self.resume_cycles)
-                self._coast_steps = 0
-            elif est.valid:
-                self._coast_steps += 1
-                y, v = est.extrapolate(self._coast_steps)
-                c.coasting_cycles += 1
-            else:
-                healthy = False
-        if healthy and not math.isnan(y):
-            xt, ood = self.builder.build(y, v, p_a, r)
-            e = xt[0]
-            try:
-                if self._in_failsafe and self._resume == self.resume_cycles:
-                    self.controller.reset()
-                d = self.controller.decide(xt)
-                u, mode, f = resolve(d, ood, self.ood_action, self.infeasible_action, self.hold)
-            except Exception as exc:  # a controller bug must not stop the valve commands
-                c.controller_errors += 1
-                if c.controller_errors == 1 or c.controller_errors % 1000 == 0:
-                    log.error("controller %s failed (%d so far): %r; failsafe valve", self.controller.name,
-                              c.controller_errors, exc)
-                d = Decision(self.failsafe_valve, -1, 0, False, False)
-                u, mode, f = self.failsafe_valve, Mode.FAILSAFE, 0
-                self._resume = max(self._resume, 1)
-            self.last_decision = d
-            faults |= f
-            leaf, depth, clamped, feasible = d.leaf, d.depth, int(d.clamped), int(d.feasible)
-            if self._resume > 0:
-                self._resume -= 1
-                u = self.failsafe_valve
-                mode = Mode.FAILSAFE if self.ever_ran else Mode.INIT
-            else:
-                self._in_failsafe = False
-                self.ever_ran = True
-        else:
-            u = self.failsafe_valve
-            mode = Mode.FAILSAFE if self.ever_ran else Mode.INIT
-            if not self._in_failsafe:
-                log.warning("failsafe: valves %s (faults 0x%04X)", self.failsafe_valve, faults)
-            self._in_failsafe = True
-            self._resume = self.resume_cycles
-            self.estimator.invalidate()
-            self._coast_steps = 0
-        compute = perf() - t_start
-
-        # --- send: the valve command first
-        valve_msg = self._valve_message(int(u))
-        sent = self._send(valve_msg, critical=True)
-        latency = (sent - self._pos_stamp) if (triggered and sent is not None) else _NAN
-        miss = 0
-        if triggered and self.deadline_check and (sent is None or latency > self.reaction_deadline):
-            miss = 1
-            c.deadline_misses += 1
-            faults |= _F_MISS
-        mode = int(mode)
-        if mode == Mode.FAILSAFE:
-            c.failsafe_cycles += 1
-        if sent is not None:
-            valve_msg.timestamp = sent
-            self._log_tx(valve_msg)
-        self._send_status(mode, faults, leaf, compute)
-        self.mode, self.faults, self.last_u = mode, faults, int(u)
-
-        # --- after the sends: logs and statistics
+    def _flush_bus_log(self) -> None:
         if self.bus_log is not None and self._rx_buffer:
             for m in self._rx_buffer:
                 self.bus_log.on_message_received(m)
             self._rx_buffer.clear()
-        period = (now - self._last_cycle_t) if self._last_cycle_t is not None else _NAN
-        self._last_cycle_t = now
-        c.cycles += 1
-        if triggered:
-            c.triggered_cycles += 1
-            self.latency_ms.add(1e3 * latency)
+
+    # ------------------------------------------------------------------ the cycle
+    def cycle(self, now: float, triggered: bool) -> CycleRow:
+        """Run one control cycle at loop time ``now`` (frames already drained); returns its record row.
+
+        The steps: read the inputs, build the state, decide, actuate, record.
+        """
+        c = _Cycle(now=now, wall=time.time(), triggered=triggered)
+        t_start = time.perf_counter()
+        if self._t0 is None:
+            self._t0 = now
+        self._read_inputs(c)
+        state = self._build_state(c)
+        self._decide(c, state)
+        c.compute = time.perf_counter() - t_start
+        self._actuate(c)
+        return self._record(c)
+
+    def _read_inputs(self, c: _Cycle) -> None:
+        """Fault bits (watchdogs, rejections, send failures) and the latest measurements."""
+        c.faults = self.watchdog.check(self.store, c.now) | self.rejects.check()
+        if self.sender.take_failure():
+            c.faults |= _F_SEND
+        c.steps, c.lost = self._pos_steps, self._pos_lost
+        self._pos_new = False
+        self._pos_steps = self._pos_lost = 0
+        c.usable = not (c.faults & _TIMEOUT_BITS) and (c.triggered or self.coast_allowed)
+        if c.usable:
+            frames = self.store.frames
+            p = frames[PRESSURE].signals
+            c.p_a, c.p_b = p["PressureA"], p["PressureB"]
+            c.r = frames[REFERENCE].signals["Reference"]
+            if c.triggered:
+                c.y = frames[POSITION].signals["Position"]
+
+    def _build_state(self, c: _Cycle) -> Optional[tuple[list[float], bool]]:
+        """(x~, out of domain) from the measurements and the velocity estimate; None: no state."""
+        if not c.usable:
+            return None
+        est = self.estimator
+        if c.triggered:
+            if not est.valid:
+                c.faults |= _F_EST
+            c.v = est.update(c.y, c.p_a, c.p_b, c.steps)
+            if self.velocity_source is not None:
+                v = self.velocity_source()
+                if v is not None:
+                    c.v = v
+            if est.resets != self._est_resets_seen:
+                self._est_resets_seen = self.counters.estimator_resets = est.resets
+                c.faults |= _F_EST
+                self._resume = max(self._resume, self.resume_cycles)
+            self._coast_steps = 0
+        elif est.valid:
+            self._coast_steps += 1
+            c.y, c.v = est.extrapolate(self._coast_steps)
+            self.counters.coasting_cycles += 1
         else:
-            c.watchdog_cycles += 1
-        self.compute_us.add(1e6 * compute)
+            return None
+        if math.isnan(c.y):
+            return None
+        xt, ood = self.builder.build(c.y, c.v, c.p_a, c.r)
+        c.e = xt[0]
+        return xt, ood
+
+    def _decide(self, c: _Cycle, state: Optional[tuple[list[float], bool]]) -> None:
+        """Valve command and mode: the controller's move, or the failsafe valve."""
+        if state is None:
+            self._failsafe(c)
+            return
+        d, u, mode, faults = self._ask_controller(*state)
+        self.last_decision = d
+        c.faults |= faults
+        c.leaf, c.depth, c.clamped, c.feasible = d.leaf, d.depth, int(d.clamped), int(d.feasible)
+        if self._resume > 0:   # settling after a failsafe period: the move is not applied yet
+            self._resume -= 1
+            u = self.failsafe_valve
+            mode = Mode.FAILSAFE if self.ever_ran else Mode.INIT
+        else:
+            self._in_failsafe = False
+            self.ever_ran = True
+        c.u, c.mode = u, mode
+
+    def _ask_controller(self, xt: list[float], ood: bool) -> tuple[Decision, int, int, int]:
+        """(decision, valve command, mode, fault bits); a failing controller gives the failsafe valve."""
+        try:
+            if self._in_failsafe and self._resume == self.resume_cycles:
+                self.controller.reset()
+            d = self.controller.decide(xt)
+            u, mode, faults = resolve(d, ood, self.ood_action, self.infeasible_action, self.hold)
+            return d, u, mode, faults
+        except Exception as exc:  # a controller bug must not stop the valve commands
+            n = self.counters.controller_errors = self.counters.controller_errors + 1
+            if n == 1 or n % 1000 == 0:
+                log.error("controller %s failed (%d so far): %r; failsafe valve", self.controller.name, n, exc)
+            self._resume = max(self._resume, 1)
+            return Decision(self.failsafe_valve, -1, 0, False, False), self.failsafe_valve, Mode.FAILSAFE, 0
+
+    def _failsafe(self, c: _Cycle) -> None:
+        """No usable state: failsafe valve, estimator dropped, control resumes after settling."""
+        c.u = self.failsafe_valve
+        c.mode = Mode.FAILSAFE if self.ever_ran else Mode.INIT
+        if not self._in_failsafe:
+            log.warning("failsafe: valves %s (faults 0x%04X)", self.failsafe_valve, c.faults)
+        self._in_failsafe = True
+        self._resume = self.resume_cycles
+        self.estimator.invalidate()
+        self._coast_steps = 0
+
+    def _actuate(self, c: _Cycle) -> None:
+        """Send the valve command (reaction latency, deadline miss), then the status pages."""
+        sent = self.sender.send_valve(c.u)
+        if c.triggered and sent is not None:
+            c.latency = sent - self._pos_stamp
+        if c.triggered and self.deadline_check and (sent is None or c.latency > self.reaction_deadline):
+            c.miss = 1
+            self.counters.deadline_misses += 1
+            c.faults |= _F_MISS
+        c.mode = int(c.mode)
+        if c.mode == Mode.FAILSAFE:
+            self.counters.failsafe_cycles += 1
+        self.sender.send_status(c.mode, c.faults, c.leaf, c.compute)
+        self.mode, self.faults, self.last_u = c.mode, c.faults, int(c.u)
+
+    def _record(self, c: _Cycle) -> CycleRow:
+        """After the sends: bus log, statistics, the cycle row (to the record sink)."""
+        self._flush_bus_log()
+        period = (c.now - self._last_cycle_t) if self._last_cycle_t is not None else _NAN
+        self._last_cycle_t = c.now
+        n = self.counters
+        n.cycles += 1
+        if c.triggered:
+            n.triggered_cycles += 1
+            self.latency_ms.add(1e3 * c.latency)
+        else:
+            n.watchdog_cycles += 1
+        self.compute_us.add(1e6 * c.compute)
         if period == period:
             self.jitter_ms.add(1e3 * abs(period - self.ts))
-        row = [c.cycles - 1, now - self._t0, wall, 1 if triggered else 0,
-               y, e, v, p_a, p_b, r, leaf, depth, int(u), clamped, feasible, mode, faults,
-               1e6 * compute, 1e3 * latency, 1e3 * period if period == period else _NAN, miss,
-               lost, _NAN, -1]
-        if triggered and self._truth_slot is None and TRUTH in store.frames:
-            self._pending_row = row   # this sample's PlantTruth frame has not arrived yet
-        else:
-            if triggered and self._truth_slot is not None:
-                self._fill_truth(row, self._truth_slot)
-                self._truth_slot = None
-            self._write_row(row)
+        row = CycleRow(n.cycles - 1, c.now - self._t0, c.wall, 1 if c.triggered else 0,
+                       c.y, c.e, c.v, c.p_a, c.p_b, c.r, c.leaf, c.depth, int(c.u), c.clamped, c.feasible,
+                       c.mode, c.faults, 1e6 * c.compute, 1e3 * c.latency,
+                       1e3 * period if period == period else _NAN, c.miss, c.lost)
+        if self.cycle_log is not None:
+            self.cycle_log.write(row)
         return row
 
-    # ------------------------------------------------------------------ drivers
+    # ------------------------------------------------------------------ schedule
     def start(self, now: Optional[float] = None) -> None:
-        """Apply the real-time settings and arm the deadline watchdog (idempotent)."""
+        """Arm the deadline watchdog (idempotent)."""
         if self.started:
             return
         self.started = True
@@ -482,7 +470,32 @@ class ControlLoop:
         log.info("control loop started: %s, Ts = %.1f ms, failsafe %d", self.controller.describe(),
                  1e3 * self.ts, self.failsafe_valve)
 
-    def service(self, now: float, wait: float = 0.0) -> Optional[list]:
+    def _triggered_cycle(self, now: float) -> CycleRow:
+        row = self.cycle(now, True)
+        self._deadline = self._pos_rx + self.ts + self.grace
+        return row
+
+    def _watchdog_cycle(self, now: float) -> CycleRow:
+        row = self.cycle(now, False)
+        self._deadline += self.ts
+        if self._deadline <= now:
+            self._deadline = now + self.ts
+        return row
+
+    def _wait_for_sample(self, now: float, wait: float) -> bool:
+        """Block up to ``wait`` wall seconds for the sample's position and pressure frames."""
+        triggered = False
+        end = time.perf_counter() + wait
+        while not (self._pos_new and self._pres_since_pos):
+            remaining = end - time.perf_counter()
+            if remaining <= 0.0:
+                break
+            msg = self._recv(remaining)
+            if msg is not None:
+                triggered |= self._handle(msg, now)
+        return triggered | self.drain(now)
+
+    def service(self, now: float, wait: float = 0.0) -> Optional[CycleRow]:
         """Step at the caller's time ``now``: drain; run the cycle if a trigger came
         or the watchdog deadline passed. Returns the row or None.
 
@@ -496,25 +509,11 @@ class ControlLoop:
             self.start(now)
         triggered = self.drain(now)
         if wait > 0.0 and not (self._pos_new and self._pres_since_pos):
-            end = time.perf_counter() + wait
-            while not (self._pos_new and self._pres_since_pos):
-                remaining = end - time.perf_counter()
-                if remaining <= 0.0:
-                    break
-                msg = self._recv(remaining)
-                if msg is not None:
-                    triggered |= self._handle(msg, now)
-            triggered |= self.drain(now)
+            triggered |= self._wait_for_sample(now, wait)
         if triggered:
-            row = self.cycle(now, True)
-            self._deadline = self._pos_rx + self.ts + self.grace
-            return row
+            return self._triggered_cycle(now)
         if now >= self._deadline - 1e-12:
-            row = self.cycle(now, False)
-            self._deadline += self.ts
-            if self._deadline <= now:
-                self._deadline = now + self.ts
-            return row
+            return self._watchdog_cycle(now)
         return None
 
     def stop(self) -> None:
@@ -536,13 +535,11 @@ class ControlLoop:
                 self._handle(msg, self.clock())
         return self.clock()
 
-    def run(self, duration: Optional[float] = None, max_cycles: Optional[int] = None,
-            handle_signals: bool = True) -> LoopCounters:
-        """Run in real time until ``duration`` [s], ``max_cycles``, :meth:`stop`,
-        Ctrl-C or SIGTERM; always ends through :meth:`close`."""
-        clock = self.clock
+    @contextlib.contextmanager
+    def _stop_on_signals(self, enabled: bool) -> Iterator[None]:
+        """SIGINT/SIGTERM stop the loop after the current cycle (a second one raises KeyboardInterrupt)."""
         previous: dict = {}
-        if handle_signals and threading.current_thread() is threading.main_thread():
+        if enabled and threading.current_thread() is threading.main_thread():
             hits: list[int] = []
 
             def handler(signum, frame):  # noqa: ARG001
@@ -557,49 +554,56 @@ class ControlLoop:
                 except (ValueError, OSError):  # pragma: no cover
                     pass
         try:
-            self.rt_report = apply_rt(self.config.rt)
-            with self.gc:
-                t_start = clock()
-                self.start(t_start)
-                end = math.inf if duration is None else t_start + duration
-                while not self._stop.is_set():
-                    now = clock()
-                    if now >= end or (max_cycles is not None and self.counters.cycles >= max_cycles):
-                        break
-                    timeout = min(self._deadline, end) - now
-                    msg = self._recv(timeout) if timeout > 0 else None
-                    if self._stop.is_set():
-                        break
-                    now = clock()
-                    if msg is not None:
-                        if not self._handle(msg, now):
-                            continue
-                        self.drain(now)
-                        now = self._sync_pressure(now)
-                        self.cycle(now, True)
-                        self._deadline = self._pos_rx + self.ts + self.grace
-                        self.gc.idle()
-                    elif now >= self._deadline:
-                        self.drain(now)
-                        if self._pos_new:  # arrived right at the deadline
-                            now = self._sync_pressure(now)
-                            self.cycle(now, True)
-                            self._deadline = self._pos_rx + self.ts + self.grace
-                        else:
-                            self.cycle(now, False)
-                            self._deadline += self.ts
-                            if self._deadline <= now:
-                                self._deadline = now + self.ts
-                        self.gc.idle()
-        except KeyboardInterrupt:
-            log.info("interrupted")
+            yield
         finally:
-            self.close()
             for sig, old in previous.items():
                 try:
                     signal.signal(sig, old)
                 except (ValueError, OSError):  # pragma: no cover
                     pass
+
+    def _run_until(self, end: float, max_cycles: Optional[int]) -> None:
+        """The real-time schedule: a cycle per trigger frame, watchdog cycles on absolute deadlines."""
+        clock = self.clock
+        while not self._stop.is_set():
+            now = clock()
+            if now >= end or (max_cycles is not None and self.counters.cycles >= max_cycles):
+                return
+            timeout = min(self._deadline, end) - now
+            msg = self._recv(timeout) if timeout > 0 else None
+            if self._stop.is_set():
+                return
+            now = clock()
+            if msg is not None:
+                if not self._handle(msg, now):
+                    continue
+                self.drain(now)
+                self._triggered_cycle(self._sync_pressure(now))
+            elif now >= self._deadline:
+                self.drain(now)
+                if self._pos_new:  # arrived right at the deadline
+                    self._triggered_cycle(self._sync_pressure(now))
+                else:
+                    self._watchdog_cycle(now)
+            else:
+                continue
+            self.gc.idle()
+
+    def run(self, duration: Optional[float] = None, max_cycles: Optional[int] = None,
+            handle_signals: bool = True) -> LoopCounters:
+        """Run in real time until ``duration`` [s], ``max_cycles``, :meth:`stop`,
+        Ctrl-C or SIGTERM; always ends through :meth:`close`."""
+        with self._stop_on_signals(handle_signals):
+            try:
+                self.rt_report = apply_rt(self.config.rt)
+                with self.gc:
+                    t_start = self.clock()
+                    self.start(t_start)
+                    self._run_until(math.inf if duration is None else t_start + duration, max_cycles)
+            except KeyboardInterrupt:
+                log.info("interrupted")
+            finally:
+                self.close()
         return self.counters
 
     # ------------------------------------------------------------------ shutdown
@@ -610,24 +614,14 @@ class ControlLoop:
         self.closed = True
         try:
             try:
-                msg = self._valve_message(int(self.failsafe_valve))
-                sent = self._send(msg, critical=True)
-                if sent is not None:
-                    msg.timestamp = sent
-                    self._log_tx(msg)
-                self._send_status(int(Mode.STOPPED), self.faults, -1, 0.0, final=True)
+                self.sender.send_valve(self.failsafe_valve)
+                self.sender.send_status(int(Mode.STOPPED), self.faults, -1, 0.0, final=True)
             except Exception as exc:  # never let shutdown fail before the logs are closed
                 log.error("final failsafe/status not sent: %s", exc)
             self.mode = int(Mode.STOPPED)
         finally:
             try:
-                if self._pending_row is not None:
-                    self._write_row(self._pending_row)
-                    self._pending_row = None
-                if self.bus_log is not None:
-                    for m in self._rx_buffer:
-                        self.bus_log.on_message_received(m)
-                    self._rx_buffer.clear()
+                self._flush_bus_log()
             finally:
                 try:
                     if self.cycle_log is not None:

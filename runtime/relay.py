@@ -2,7 +2,7 @@
 
 A three-level hysteresis relay (FILL / HOLD / VENT) on the *predicted* position
 error, with a pressure-hold band. It is the comparison baseline of
-``qempc-runtime compare`` and runs through exactly the same runtime loop, CAN
+the controller comparison and runs through exactly the same runtime loop, CAN
 contract and plant as the explicit controller.
 
 The law, per sample, on the extended state x~ = [e, v, p_A, r] (e = r - y):
@@ -31,8 +31,8 @@ Defaults (:data:`DEFAULTS`), tuned the way an engineer would: two grids over
 (band_abs, band_rel, t_lead, hysteresis), first {0.15, 0.25, 0.4} mm x
 {2, 4} % x {5, 12, 20} ms x {0.3, 0.6}, then around the best {0.4, 0.6} mm x
 {4, 6} % x {10, 15} ms x {0.6, 0.8}, each setting run in closed loop on the
-full 5th-order plant with the deployed velocity estimator (lockstep HIL,
-``qempc-runtime compare --controllers relay`` on ``steps`` and
+full 5th-order plant with the deployed velocity estimator (lockstep test bench,
+the comparison with ``--controllers relay`` on ``steps`` and
 ``clutch-typical``), picking the setting with the lowest closed-loop cost
 (28) summed over both profiles (each normalised by the exact NMPC's) that
 also keeps the valve switching and air use low:
@@ -59,16 +59,12 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from .contract import Valve
+from .controllers import Controller, Decision
 from .errors import ConfigError
 
-try:  # the runtime's controller base (runtime/controllers.py)
-    from .controllers import Controller, Decision
-except ImportError:  # pragma: no cover - only while the runtime is being written
-    Controller = object  # type: ignore[assignment,misc]
-    Decision = None  # type: ignore[assignment]
-
-#: Valve states of the DBC value table (1 VENT, 2 HOLD, 3 FILL).
-VENT, HOLD, FILL = 1, 2, 3
+#: Valve states (``ValveCommand.ValveState`` of the DBC), as plain ints for the decision.
+VENT, HOLD, FILL = int(Valve.VENT), int(Valve.HOLD), int(Valve.FILL)
 
 
 @dataclass(frozen=True)
@@ -118,7 +114,7 @@ class RelaySettings:
 DEFAULTS = RelaySettings()
 
 
-class RelayController(Controller):  # type: ignore[misc,valid-type]
+class RelayController(Controller):
     """Hysteresis relay with velocity lead and pressure-hold band (see the module doc).
 
     ``decide(xt)`` with ``xt = [e, v, p_A, r]`` returns a ``Decision`` with
@@ -179,7 +175,8 @@ class RelayController(Controller):  # type: ignore[misc,valid-type]
         self._state = u
         return u
 
-    def decide(self, xt: np.ndarray):
+    def decide(self, xt: np.ndarray) -> Decision:
+        """The relay law on x~ = [e, v, p_A, r] (HOLD, not feasible, for a non-finite state)."""
         xt = np.asarray(xt, dtype=float)
         if xt.shape != (4,):
             raise ValueError(f"xt: expected shape (4,) = [e, v, p_A, r], got {xt.shape}")
@@ -192,7 +189,5 @@ class RelayController(Controller):  # type: ignore[misc,valid-type]
         return self._decision(u, feasible=True)
 
     @staticmethod
-    def _decision(u: int, feasible: bool):
-        if Decision is None:  # pragma: no cover
-            return u
+    def _decision(u: int, feasible: bool) -> Decision:
         return Decision(u=u, leaf=-1, depth=0, clamped=False, feasible=feasible)

@@ -9,31 +9,19 @@
 - :func:`resolve` turns a :class:`~runtime.controllers.Decision` into the
   valve command, mode and fault bits, applying the configured actions for
   out-of-domain states and infeasible leaves.
-- :data:`Mode` (ControllerStatus.Mode) and :data:`Fault` (FaultBits) come from
-  the DBC (value table / FaultBits comment) so names and numbers are the contract's.
+- modes (:class:`runtime.contract.Mode`) and fault bits (``dbc.codec.Fault``)
+  come from the DBC, so names and numbers are the contract's.
 """
 from __future__ import annotations
 
-import enum
 import math
 from typing import Optional, Sequence
 
-import dbc
 from dbc.codec import DecodedFrame, Fault
 
-from .config import valve_levels
+from .contract import Mode, valve_levels
 
-__all__ = ["Mode", "Fault", "FrameStore", "StateBuilder", "resolve", "action_value", "ACTION_LEAF"]
-
-
-def _mode_enum() -> type[enum.IntEnum]:
-    table = dbc.choices("ControllerStatus", "Mode")
-    return enum.IntEnum("Mode", {name: value for name, value in sorted(table.items(), key=lambda kv: kv[1])},
-                        module=__name__)
-
-
-#: Controller mode (ControllerStatus.Mode): INIT, RUN, FAILSAFE, OUT_OF_DOMAIN, INFEASIBLE, STOPPED.
-Mode = _mode_enum()
+__all__ = ["FrameStore", "StateBuilder", "resolve", "action_value", "ACTION_LEAF"]
 
 #: Action value meaning "apply the leaf's move anyway".
 ACTION_LEAF = -1
@@ -51,12 +39,14 @@ class FrameStore:
         self.updates: dict[str, int] = {}
 
     def put(self, frame: DecodedFrame, now: float) -> None:
+        """Keep ``frame`` as the latest of its message, received at loop time ``now``."""
         name = frame.name
         self.frames[name] = frame
         self.rx_time[name] = now
         self.updates[name] = self.updates.get(name, 0) + 1
 
     def get(self, name: str) -> Optional[DecodedFrame]:
+        """The latest valid frame of ``name`` (None if none)."""
         return self.frames.get(name)
 
     def age(self, name: str, now: float) -> float:
@@ -65,6 +55,7 @@ class FrameStore:
         return math.inf if t is None else now - t
 
     def value(self, name: str, signal: str) -> float:
+        """A signal of the latest valid frame of ``name``."""
         return self.frames[name].signals[signal]
 
     def drop(self, name: str) -> None:

@@ -33,8 +33,8 @@ feasible (a best-effort fallback, not a certified move) and otherwise filled
 with the header's ``no_move`` value (0 unless 0 is a level). The runtime must
 use ``leaf_feasible`` to decide.
 
-This module imports only numpy and the standard library: it is the runtime's
-side of the contract and is also used by ``partition_tools`` to write trees.
+This module imports only numpy, the standard library and :mod:`qempc`: it is the runtime's
+side of the contract and is also used by the offline tools to write trees.
 """
 from __future__ import annotations
 
@@ -48,7 +48,10 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from .errors import ArtifactError, ArtifactMismatch
+from qempc.tomlconf import read_toml
+
+from .errors import ArtifactError, ArtifactMismatch, ConfigError
+from .jsonsafe import jsonable
 
 SCHEMA = "qempc-tree"
 SCHEMA_VERSION = 1
@@ -127,15 +130,7 @@ def settings_hash(tolerance: Mapping[str, Any], builder: Mapping[str, Any]) -> s
 
 def config_hashes(path: str | os.PathLike) -> tuple[str, str]:
     """(problem_hash, settings_hash) of a TOML config file (missing tables count as empty)."""
-    import tomllib
-
-    try:
-        with open(path, "rb") as fh:
-            cfg = tomllib.load(fh)
-    except FileNotFoundError:
-        raise ArtifactError(f"{path}: config file not found") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ArtifactError(f"{path}: invalid TOML: {exc}") from None
+    cfg = read_toml(path, "config", error=ConfigError)
     return (problem_hash(cfg.get("plant", {}), cfg.get("problem", {})),
             settings_hash(cfg.get("tolerance", {}), cfg.get("builder", {})))
 
@@ -592,24 +587,8 @@ class TreeArtifact:
 
 def canonical_json_preserving(obj: Any) -> str:
     """Deterministic JSON (sorted keys) that keeps ints as ints (for headers)."""
-    return json.dumps(_jsonable(obj), sort_keys=True, separators=(",", ":"), ensure_ascii=True,
+    return json.dumps(jsonable(obj, keep_nan=True), sort_keys=True, separators=(",", ":"), ensure_ascii=True,
                       allow_nan=True)
-
-
-def _jsonable(obj: Any) -> Any:
-    if obj is None or isinstance(obj, (bool, str, int, float)):
-        return obj
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, np.floating):
-        return float(obj)
-    if isinstance(obj, Mapping):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple, np.ndarray)):
-        return [_jsonable(v) for v in obj]
-    return str(obj)
 
 
 # --------------------------------------------------------------------------- npz helpers

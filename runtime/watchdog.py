@@ -25,19 +25,20 @@ import logging
 from typing import Mapping
 
 import dbc
-from dbc.codec import Fault
+from dbc.codec import BadCrc, CounterError, Fault
 
+from .contract import POSITION, PRESSURE, REFERENCE
 from .state import FrameStore
 
-__all__ = ["MessageWatchdog", "RejectionWatch", "TIMEOUT_FAULTS"]
+__all__ = ["MessageWatchdog", "RejectionWatch", "TIMEOUT_FAULTS", "COUNTER_REASONS"]
 
 log = logging.getLogger(__name__)
 
 #: message -> the FaultBits bit set while it is stale
 TIMEOUT_FAULTS: dict[str, int] = {
-    "ClutchPosition": int(Fault.POSITION_TIMEOUT),
-    "ClutchPressure": int(Fault.PRESSURE_TIMEOUT),
-    "ClutchReference": int(Fault.REFERENCE_TIMEOUT),
+    POSITION: int(Fault.POSITION_TIMEOUT),
+    PRESSURE: int(Fault.PRESSURE_TIMEOUT),
+    REFERENCE: int(Fault.REFERENCE_TIMEOUT),
 }
 
 
@@ -91,10 +92,20 @@ class MessageWatchdog:
         return not any(self.stale.values())
 
 
-class RejectionWatch:
-    """FaultBits for codec rejections since the previous cycle."""
+def _reasons(error: type) -> set[str]:
+    """The rejection reasons of a codec error class and its subclasses."""
+    return {error.reason} | {r for sub in error.__subclasses__() for r in _reasons(sub)}
 
-    _BITS = {"bad_crc": int(Fault.CRC_ERROR), "counter": int(Fault.COUNTER_ERROR)}
+
+#: The rejection reasons of the codec's AliveCounter check.
+COUNTER_REASONS = frozenset(_reasons(CounterError))
+
+
+class RejectionWatch:
+    """FaultBits for codec rejections since the previous cycle (CRC, AliveCounter check)."""
+
+    _BITS = {**dict.fromkeys(_reasons(BadCrc), int(Fault.CRC_ERROR)),
+             **dict.fromkeys(COUNTER_REASONS, int(Fault.COUNTER_ERROR))}
 
     def __init__(self, decoder) -> None:
         self.decoder = decoder

@@ -1,4 +1,4 @@
-"""qempc-runtime compare: explicit vs exact on a short profile, metrics recomputed from the recordings."""
+"""qempc-hil compare: explicit vs exact on a short profile, metrics recomputed from the recordings."""
 from __future__ import annotations
 
 import json
@@ -8,26 +8,26 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from hil.compare import run_compare
+from hil.evaluation import reference_moves, step_metrics
+from hil.profiles import ReferenceProfile, random_profile, resolve_profile
+from hil.recorder import load_run
 from plant_emulator.params import ClutchParams
 from plant_emulator.physics import FILL, VENT, valve_flow
-from runtime.compare import random_profile, resolve_profile, run_compare
-from runtime.cyclelog import load_cycle_record
-from runtime.evaluation import reference_moves, step_metrics
-from runtime.metrics import load_truth
-from runtime.profiles import ReferenceProfile
+from runtime.contract import Mode
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "configs" / "clutch.toml"
 SHIPPED_TREE = ROOT / "trees" / "clutch.npz"
-MODE_RUN, MODE_INFEASIBLE = 1, 4
+MODE_RUN, MODE_INFEASIBLE = Mode.RUN, Mode.INFEASIBLE
 
 
 @pytest.fixture(scope="module")
 def tree_path(tmp_path_factory) -> Path:
     """The shipped tree if it matches the configuration, else a quickly built coarse one."""
     if SHIPPED_TREE.exists():
+        from runtime.artifact import load_tree
         from runtime.config import load_problem_config
-        from runtime.controllers import load_tree
         from runtime.errors import ArtifactError
 
         try:
@@ -53,12 +53,12 @@ PROFILE = ReferenceProfile.from_breakpoints("short-step", [(0.0, 0.003), (0.1, 0
 def comparison(tree_path, tmp_path_factory):
     out = tmp_path_factory.mktemp("compare")
     result = run_compare(PROFILE, ["explicit", "exact"], out_dir=out, tree=tree_path, problem=CONFIG,
-                         runtime=None, velocity_source="estimator", plant_seed=0, plot=True)
+                         runtime=None, velocity="estimator", plant_seed=0, plot=True)
     return out, result
 
 
 def _records(out: Path, name: str):
-    return load_cycle_record(out / name / "cycles.csv"), load_truth(out / name / "truth.csv")
+    return load_run(out / name)
 
 
 def test_outputs_are_written(comparison):
@@ -104,7 +104,7 @@ def test_closed_loop_cost_is_recomputed_from_the_cycle_record(comparison):
 
 
 def test_first_move_difference_is_recomputed_with_the_exact_solver(comparison):
-    from partition_tools.problem import load_problem
+    from partition_tools.problems import load_problem
     from partition_tools.solver import solve_points
 
     out, result = comparison

@@ -1,4 +1,4 @@
-"""Controllers: the explicit tree controller, the lazy registry and tree verification."""
+"""Controllers: the explicit tree controller, the entry-point registry and tree verification."""
 from __future__ import annotations
 
 import subprocess
@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 
 from runtime.config import ControllerSettings, load_problem_config
-from runtime.controllers import (CONTROLLERS, Controller, ControllerContext, Decision,
-                                 ExplicitController, controller_class, create_controller, load_tree,
-                                 register_controller)
+from runtime import controllers
+from runtime.artifact import load_tree
+from runtime.controllers import (Controller, ControllerContext, Decision, ExplicitController,
+                                 controller_class, create_controller, known_controllers, register_controller)
 from runtime.errors import ArtifactError, ArtifactMismatch, ControllerError
 from test_runtime_support import CLUTCH_TOML, FILL, HOLD, ROOT, VENT, tiny_tree, write_tiny_tree
 
@@ -62,12 +63,49 @@ def test_registry_loads_by_name_lazily_and_rejects_unknown_names():
         controller_class("no_such_package.mod:Thing")
     with pytest.raises(ControllerError, match="not a runtime.controllers.Controller"):
         controller_class("runtime.config:RuntimeConfig")
-    assert CONTROLLERS["exact"].startswith("partition_tools.online:")
     register_controller("mine", "runtime.controllers:ExplicitController")
     try:
-        assert controller_class("mine") is ExplicitController
+        assert controller_class("mine") is ExplicitController and "mine" in known_controllers()
     finally:
-        del CONTROLLERS["mine"]
+        del controllers._REGISTERED["mine"]
+
+
+def test_the_registry_is_the_entry_point_group():
+    from importlib.metadata import entry_points
+
+    group = {ep.name: ep.value for ep in entry_points(group=controllers.ENTRY_POINT_GROUP)}
+    assert {"explicit", "relay", "exact", "minlp"} <= set(group)
+    assert known_controllers() == dict(sorted(group.items()))
+    assert group["explicit"] == "runtime.controllers:ExplicitController"
+    with pytest.raises(ControllerError, match="known: exact, explicit, minlp, relay"):
+        controller_class("nope")
+
+
+class _EntryPoint:
+    """An entry point of the installed distribution (name, "module:attr", distribution)."""
+
+    def __init__(self, name, value, dist):
+        self.name, self.value, self.dist = name, value, dist
+
+
+def test_a_missing_optional_dependency_names_the_extra_to_install(monkeypatch, tmp_path):
+    from importlib.metadata import distribution
+
+    (tmp_path / "needs_numba_ctrl.py").write_text(   # as if numba (the tools extra) were not installed
+        "raise ModuleNotFoundError(\"No module named 'numba'\", name='numba')\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    dist = distribution("qempc")
+    fake = _EntryPoint("fancy", "needs_numba_ctrl:Fancy", dist)
+    monkeypatch.setattr(controllers, "_entry_points", lambda: {"fancy": fake})
+    with pytest.raises(ControllerError, match=r"controller 'fancy' needs the optional package 'numba', "
+                                              r"which is not installed: pip install 'qempc\[tools\]'"):
+        controller_class("fancy")
+    fake.value = "no_such_module_at_all:Thing"          # a module that is simply missing
+    with pytest.raises(ControllerError, match="controller 'fancy': cannot import no_such_module_at_all"):
+        controller_class("fancy")
+    assert controllers._missing_extra(dist, "casadi") == "qempc[minlp]"
+    assert controllers._missing_extra(dist, "scipy.optimize") == "qempc[tools]"
+    assert controllers._missing_extra(dist, "numpy") is None
 
 
 def test_optional_controllers_are_not_imported_unless_selected():

@@ -19,7 +19,8 @@ from runtime.config import RuntimeConfig, load_problem_config
 from runtime.controllers import ExplicitController
 from runtime.cyclelog import CycleLog, load_cycle_record
 from runtime.loop import ControlLoop
-from runtime.state import Mode
+from runtime.watchdog import COUNTER_REASONS
+from runtime.contract import Mode
 from test_runtime_support import CLUTCH_TOML, FILL, HOLD, VENT, tiny_tree
 
 TS = 0.01
@@ -105,7 +106,7 @@ def run_samples(loop, node, n, y=0.010, r=0.010, t0=0.0, **sample_kw):
 def test_healthy_cycles_send_valve_and_both_status_pages(channel, problem):
     loop, node, bus = make_loop(channel, problem)
     rows = run_samples(loop, node, 5, y=0.006, r=0.010)    # e = +4 mm -> FILL after settling
-    assert all(r is not None and r[3] == 1 for r in rows)  # all triggered by the position frame
+    assert all(r is not None and r.trigger == 1 for r in rows)  # all triggered by the position frame
     # resume_cycles = 2: the first two cycles keep the failsafe valve (estimator settling, Mode INIT)
     assert node.valves == [HOLD, HOLD, FILL, FILL, FILL]
     modes = [s["Mode"] for s in node.status]
@@ -115,16 +116,16 @@ def test_healthy_cycles_send_valve_and_both_status_pages(channel, problem):
     assert pages == [0, 1] * 5
     assert node.status[0]["FaultBits"] & Fault.ESTIMATOR_RESET   # first cycle initialises the filter
     leaf_pages = [s for s in node.status if s["StatusPage"] == 0]
-    assert all(s["LeafIndex"] == rows[-1][10] for s in leaf_pages[2:])
+    assert all(s["LeafIndex"] == rows[-1].leaf for s in leaf_pages[2:])
     loop.close()
 
 
 def test_error_saturation_state_and_velocity_estimate(channel, problem):
     loop, node, bus = make_loop(channel, problem)
     rows = run_samples(loop, node, 4, y=0.002, r=0.020)    # r - y = 18 mm is saturated to e_sat
-    e = [row[5] for row in rows]
+    e = [row.e for row in rows]
     assert e == pytest.approx([problem.e_sat] * 4)
-    assert all(abs(row[6]) < 0.05 for row in rows)          # at rest: the estimate stays small
+    assert all(abs(row.v) < 0.05 for row in rows)          # at rest: the estimate stays small
     loop.close()
 
 
@@ -135,7 +136,7 @@ def test_latest_valid_frame_is_used_old_queued_frames_are_not(channel, problem):
     node.sample(0.0104, 0.010)
     node.sample(0.0102, 0.010)
     row = loop.service(3 * TS)
-    assert row[4] == pytest.approx(0.0102, abs=2e-6)
+    assert row.y == pytest.approx(0.0102, abs=2e-6)
     assert loop.counters.superseded_position_frames == 1
     # both frames went through the filter (one step each), the reference is the latest too
     assert loop.counters.lost_position_frames == 0
@@ -152,19 +153,19 @@ def test_failsafe_within_one_cycle_when_position_stops_and_recovery(channel, pro
     assert loop.service(t) is None
     # ... and at the deadline t + grace*Ts the watchdog sends the failsafe valve
     row = loop.service(t + 0.5 * TS)
-    assert row is not None and row[3] == 0
+    assert row is not None and row.trigger == 0
     assert node.collect()[-1] == HOLD
-    assert row[15] == Mode.FAILSAFE and row[16] & Fault.POSITION_TIMEOUT
+    assert row.mode == Mode.FAILSAFE and row.faults & Fault.POSITION_TIMEOUT
     assert node.status[-1]["Mode"] == Mode.FAILSAFE
     # while frames stay away, a failsafe command every Ts
     for k in range(1, 4):
         node.sample(0.006, 0.010, position=False)
         row = loop.service(t + (k + 0.5) * TS)
-        assert row[15] == Mode.FAILSAFE
+        assert row.mode == Mode.FAILSAFE
     n_before = len(node.collect())
     # frames return: resume_cycles (2) settling cycles, then control again
     rows = run_samples(loop, node, 4, y=0.006, r=0.010, t0=t + 4 * TS)
-    assert [r[15] for r in rows] == [Mode.FAILSAFE, Mode.FAILSAFE, Mode.RUN, Mode.RUN]
+    assert [r.mode for r in rows] == [Mode.FAILSAFE, Mode.FAILSAFE, Mode.RUN, Mode.RUN]
     assert node.valves[n_before:] == [HOLD, HOLD, FILL, FILL]
     assert loop.watchdog.timeouts["ClutchPosition"] == 1
     assert loop.estimator.valid
@@ -181,16 +182,16 @@ def test_pressure_and_reference_timeouts_go_failsafe(channel, problem):
         node.bus.send(node.enc.encode("ClutchReference", {"Reference": 0.010}))
         node.bus.send(node.enc.encode("ClutchPosition", {"Position": 0.006}))
         rows.append(loop.service(t + k * TS))
-    assert rows[0][15] == Mode.RUN
-    assert rows[1][15] == Mode.FAILSAFE and rows[1][16] & Fault.PRESSURE_TIMEOUT
+    assert rows[0].mode == Mode.RUN
+    assert rows[1].mode == Mode.FAILSAFE and rows[1].faults & Fault.PRESSURE_TIMEOUT
     # the reference may miss 2 frames
     rows = []
     for k in range(4):
         node.bus.send(node.enc.encode("ClutchPosition", {"Position": 0.006}))
         node.bus.send(node.enc.encode("ClutchPressure", {"PressureA": P_HOLD, "PressureB": 101300.0}))
         rows.append(loop.service(t + (3 + k) * TS))
-    assert [bool(r[16] & Fault.REFERENCE_TIMEOUT) for r in rows] == [False, False, True, True]
-    assert rows[3][15] == Mode.FAILSAFE
+    assert [bool(r.faults & Fault.REFERENCE_TIMEOUT) for r in rows] == [False, False, True, True]
+    assert rows[3].mode == Mode.FAILSAFE
     assert node.collect()[-1] == HOLD
     loop.close()
 
@@ -208,7 +209,7 @@ def _corrupt(msg, kind):
 @pytest.mark.parametrize("kind,reason,bit", [
     ("crc", "bad_crc", Fault.CRC_ERROR),
     ("length", "bad_length", 0),
-    ("counter", "counter", Fault.COUNTER_ERROR),
+    ("counter", COUNTER_REASONS, Fault.COUNTER_ERROR),
 ])
 def test_bad_position_frames_are_rejected_counted_and_lead_to_failsafe(channel, problem, kind, reason, bit):
     loop, node, bus = make_loop(channel, problem)
@@ -222,10 +223,11 @@ def test_bad_position_frames_are_rejected_counted_and_lead_to_failsafe(channel, 
     node.bus.send(node.enc.encode("ClutchPressure", {"PressureA": P_HOLD, "PressureB": 101300.0}))
     assert loop.service(t) is None                      # a rejected frame does not trigger
     row = loop.service(t + 0.5 * TS)                     # the watchdog cycle
-    assert loop.decoder.rejections[reason] == 1
-    assert row[15] == Mode.FAILSAFE and row[16] & Fault.POSITION_TIMEOUT
+    reasons = reason if isinstance(reason, frozenset) else {reason}
+    assert sum(n for r, n in loop.decoder.rejections.items() if r in reasons) == 1
+    assert row.mode == Mode.FAILSAFE and row.faults & Fault.POSITION_TIMEOUT
     if bit:
-        assert row[16] & bit
+        assert row.faults & bit
     assert node.collect()[-1] == HOLD
     loop.close()
 
@@ -242,7 +244,7 @@ def test_unknown_ids_error_frames_and_wrong_frames_are_ignored_and_counted(chann
     assert loop.decoder.rejections["unknown_id"] == 2
     assert loop.decoder.rejections["bad_length"] == 1
     assert loop.counters.error_frames == 1
-    assert row[15] == Mode.RUN                           # one bad pressure frame is tolerated
+    assert row.mode == Mode.RUN                           # one bad pressure frame is tolerated
     loop.close()
 
 
@@ -251,8 +253,8 @@ def test_out_of_domain_and_infeasible_actions(channel, problem):
     loop, node, bus = make_loop(channel, problem)
     run_samples(loop, node, 3, y=0.020, r=0.022)
     row = run_samples(loop, node, 1, y=0.020, r=0.030, t0=3 * TS)[0]
-    assert row[15] == Mode.OUT_OF_DOMAIN and row[16] & Fault.OUT_OF_DOMAIN
-    assert row[12] == HOLD and row[13] == 1              # default action HOLD; x~ was clamped
+    assert row.mode == Mode.OUT_OF_DOMAIN and row.faults & Fault.OUT_OF_DOMAIN
+    assert row.u == HOLD and row.clamped == 1              # default action HOLD; x~ was clamped
     assert node.status[-1]["Mode"] == Mode.OUT_OF_DOMAIN
     loop.close()
     # inside the margin (p_A = 9.6 bar > P_S): clamped into the box and controlled normally
@@ -260,14 +262,14 @@ def test_out_of_domain_and_infeasible_actions(channel, problem):
     cfg = RuntimeConfig().replace(estimator__model="kinematic")
     loop, node, bus = make_loop(channel + "a", problem, cfg)
     rows = run_samples(loop, node, 4, y=0.006, r=0.010, p_a=9.6e5)
-    assert rows[-1][15] == Mode.RUN and rows[-1][13] == 1 and rows[-1][12] == FILL
+    assert rows[-1].mode == Mode.RUN and rows[-1].clamped == 1 and rows[-1].u == FILL
     loop.close()
     # infeasible leaf (tiny tree: r > 23.5 mm) with the action configured to VENT
     cfg = RuntimeConfig().replace(controller__infeasible="VENT")
     loop, node, bus = make_loop(channel + "b", problem, cfg)
     rows = run_samples(loop, node, 4, y=0.0235, r=0.0238)
-    assert rows[-1][15] == Mode.INFEASIBLE and rows[-1][16] & Fault.INFEASIBLE_LEAF
-    assert rows[-1][14] == 0 and rows[-1][12] == VENT
+    assert rows[-1].mode == Mode.INFEASIBLE and rows[-1].faults & Fault.INFEASIBLE_LEAF
+    assert rows[-1].feasible == 0 and rows[-1].u == VENT
     assert node.status[-1]["Mode"] == Mode.INFEASIBLE
     loop.close()
 
@@ -315,7 +317,7 @@ def test_send_errors_are_counted_retried_and_the_loop_survives(channel, problem)
     bus.fail = 0
     rows = run_samples(loop, node, 3, y=0.006, r=0.010, t0=8 * TS)
     assert node.valves[-1] == FILL
-    assert any(r[16] & Fault.SEND_ERROR for r in rows[:1]) or loop.counters.send_errors >= 10
+    assert any(r.faults & Fault.SEND_ERROR for r in rows[:1]) or loop.counters.send_errors >= 10
     assert loop.counters.cycles == 11
     loop.close()
 
@@ -410,10 +412,10 @@ def test_a_failing_controller_gives_failsafe_cycles_not_a_dead_loop(channel, pro
     loop = ControlLoop(bus, Exploding(tiny_tree()), problem, RuntimeConfig())
     run_samples(loop, node, 4, y=0.006, r=0.010)
     rows = run_samples(loop, node, 3, y=0.012, r=0.010, t0=4 * TS)     # e < 0: the controller raises
-    assert [r[15] for r in rows] == [Mode.FAILSAFE] * 3 and node.valves[-3:] == [HOLD] * 3
+    assert [r.mode for r in rows] == [Mode.FAILSAFE] * 3 and node.valves[-3:] == [HOLD] * 3
     assert loop.counters.controller_errors == 3
     rows = run_samples(loop, node, 3, y=0.006, r=0.010, t0=7 * TS)     # healthy again
-    assert rows[-1][15] == Mode.RUN and node.valves[-1] == FILL
+    assert rows[-1].mode == Mode.RUN and node.valves[-1] == FILL
     loop.close()
 
 
@@ -448,10 +450,46 @@ def test_lost_position_frames_are_counted_and_predicted_over(channel, problem):
     loop, node, bus = make_loop(channel, problem)
     run_samples(loop, node, 4, y=0.006, r=0.010)                  # counters 0..3
     node.bus.send(node.enc.encode("ClutchReference", {"Reference": 0.010}))
-    node.bus.send(node.enc.encode("ClutchPosition", {"Position": 0.006}, counter=6))   # 4, 5 lost
+    node.bus.send(node.enc.encode("ClutchPosition", {"Position": 0.006}, counter=5))   # 4 lost
     node.bus.send(node.enc.encode("ClutchPressure", {"PressureA": P_HOLD, "PressureB": 101300.0}))
     row = loop.service(4 * TS)
-    assert row[21] == 2 and loop.counters.lost_position_frames == 2
-    assert loop.decoder.lost["ClutchPosition"] == 2
-    assert row[15] == Mode.RUN                                     # valid frame: control goes on
+    assert row.lost == 1 and loop.counters.lost_position_frames == 1
+    assert loop.decoder.lost["ClutchPosition"] == 1
+    assert row.mode == Mode.RUN                                     # valid frame: control goes on
+    loop.close()
+
+
+def test_the_cycle_row_is_a_typed_record_of_the_column_list(channel, problem, tmp_path):
+    from runtime.cyclelog import COLUMNS, CycleRow
+
+    loop, node, bus = make_loop(channel, problem, cycle_log=CycleLog(tmp_path / "c.csv"))
+    rows = run_samples(loop, node, 3, y=0.006, r=0.010)
+    loop.close()
+    assert CycleRow._fields == COLUMNS and all(isinstance(r, CycleRow) for r in rows)
+    assert [r.cycle for r in rows] == [0, 1, 2] and rows[-1].u == FILL and rows[-1].mode == Mode.RUN
+    on_disk = load_cycle_record(tmp_path / "c.csv")
+    assert tuple(on_disk) == COLUMNS                      # the loop records no plant ground truth
+    assert list(on_disk["u"]) == [r.u for r in rows]
+
+
+def test_frame_tap_sees_every_valid_frame_and_velocity_source_replaces_the_estimate(channel, problem):
+    seen: list[str] = []
+    source = {"v": None}
+    loop, node, bus = make_loop(channel, problem, frame_tap=lambda f: seen.append(f.name),
+                                velocity_source=lambda: source["v"])
+    rows = run_samples(loop, node, 3, y=0.006, r=0.010, truth_v=0.02)
+    # None keeps the estimator's velocity (at rest: small), the loop never reads PlantTruth itself
+    assert all(abs(r.v) < 0.05 and r.v != 0.02 for r in rows)
+    assert seen.count("PlantTruth") == 3 and seen.count("ClutchPosition") == 3
+    assert seen.count("ClutchReference") == seen.count("ClutchPressure") == 3
+    source["v"] = 0.031
+    rows = run_samples(loop, node, 2, y=0.006, r=0.010, t0=3 * TS)
+    assert [r.v for r in rows] == [0.031, 0.031]          # the hook's number is the controller's v
+    assert loop.estimator.valid                           # the estimator still runs
+    # a watchdog cycle (no trigger) does not ask the hook
+    node.sample(0.006, 0.010, position=False)
+    assert loop.service(5 * TS) is None
+    source["v"] = 9.0
+    row = loop.service(5.5 * TS)
+    assert row.trigger == 0 and row.v != 9.0
     loop.close()

@@ -15,13 +15,14 @@ from pathlib import Path
 import numpy as np
 
 from runtime.config import load_problem_config
+from runtime.contract import Valve
 from runtime.tree import LEAF_INFEASIBLE, LEAF_OK, TreeArtifact
 
 ROOT = Path(__file__).resolve().parents[1]
 CLUTCH_TOML = ROOT / "configs" / "clutch.toml"
 RUNTIME_TOML = ROOT / "configs" / "runtime.toml"
 SHIPPED_TREE = ROOT / "trees" / "clutch.npz"
-VENT, HOLD, FILL = 1, 2, 3
+VENT, HOLD, FILL = int(Valve.VENT), int(Valve.HOLD), int(Valve.FILL)
 
 
 def tiny_tree(problem_hash: str | None = None, config: Path = CLUTCH_TOML, horizon: int | None = None,

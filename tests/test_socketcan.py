@@ -57,7 +57,7 @@ def _cmd(tool: str, *args) -> list[str]:
     exe = BIN / tool
     if exe.exists():
         return [str(exe), *map(str, args)]
-    module = {"qempc-runtime": "runtime", "qempc-plant": "plant_emulator"}[tool]
+    module = {"qempc-runtime": "runtime", "qempc-hil": "hil", "qempc-plant": "plant_emulator"}[tool]
     return [sys.executable, "-m", module, *map(str, args)]
 
 
@@ -74,7 +74,7 @@ def _wait_for(path: Path, min_size: int, timeout: float) -> None:
 def test_cli_hil_lockstep_over_vcan0(tree, tmp_path):
     """Runtime, plant and TCU each on their own SocketCAN socket on vcan0, lockstep."""
     out = tmp_path / "hil"
-    p = subprocess.run(_cmd("qempc-runtime", "hil", "--tree", tree, "--profile", "clutch-typical",
+    p = subprocess.run(_cmd("qempc-hil", "run", "--tree", tree, "--profile", "clutch-typical",
                             "--clock", "lockstep", "--duration", 1.0, "--out", out, "--no-plot",
                             "-i", "socketcan", "-c", CHANNEL),
                        cwd=ROOT, capture_output=True, text=True, timeout=900)
@@ -96,7 +96,7 @@ def test_cli_hil_lockstep_over_vcan0(tree, tmp_path):
 @requires_vcan
 def test_runtime_plant_and_tcu_in_separate_processes_over_vcan0(tree, tmp_path):
     """qempc-runtime run, qempc-plant serve (lockstep: it waits for each answer, so the
-    emulated VM's slowness does not matter) and qempc-runtime play as three processes."""
+    emulated VM's slowness does not matter) and qempc-hil play as three processes."""
     three_processes(["-i", "socketcan", "-c", CHANNEL], tree, tmp_path)
 
 
@@ -114,7 +114,7 @@ def three_processes(bus: list[str], tree: Path, tmp_path: Path) -> None:
     procs = [runtime]
     try:
         _wait_for(cycles, 200, 300)            # the runtime is up (its watchdog cycles are logged)
-        tcu = subprocess.Popen(_cmd("qempc-runtime", "play", "--profile", "clutch-typical",
+        tcu = subprocess.Popen(_cmd("qempc-hil", "play", "--profile", "clutch-typical",
                                     "--duration", 3600, *bus),
                                cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         procs.append(tcu)

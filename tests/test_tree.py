@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import json
-import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -81,6 +80,17 @@ def test_config_hashes_match_raw_tables():
     ph, sh = config_hashes(ROOT / "configs" / "clutch.toml")
     assert ph == problem_hash(cfg["plant"], cfg["problem"])
     assert sh == settings_hash(cfg["tolerance"], cfg["builder"])
+
+
+def test_config_hashes_read_through_the_strict_toml_reader(tmp_path):
+    from runtime.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="config file not found"):
+        config_hashes(tmp_path / "none.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[plant\n")
+    with pytest.raises(ConfigError, match="bad.toml: invalid TOML"):
+        config_hashes(bad)
 
 
 # --------------------------------------------------------------------------- evaluator
@@ -257,11 +267,11 @@ def test_levels_containing_zero_use_another_no_move():
     assert set(np.unique(tree.leaf_u[tree.leaf_feasible])) <= {-1, 0, 1}
 
 
-def test_runtime_tree_imports_only_numpy_and_stdlib():
+def test_runtime_tree_imports_only_numpy_stdlib_and_qempc():
     import ast
     import sys
 
-    for mod in ("tree.py", "export_c.py"):
+    for mod in ("tree.py", "jsonsafe.py"):
         src = (ROOT / "runtime" / mod).read_text()
         for node in ast.walk(ast.parse(src)):
             names = []
@@ -271,4 +281,4 @@ def test_runtime_tree_imports_only_numpy_and_stdlib():
                 names = [node.module or ""] if node.level == 0 else []
             for name in names:
                 top = name.split(".")[0]
-                assert top == "numpy" or top in sys.stdlib_module_names, f"{mod} imports {name}"
+                assert top in ("numpy", "qempc") or top in sys.stdlib_module_names, f"{mod} imports {name}"

@@ -2,23 +2,27 @@
 
 Left: valve mass flow w_v(p_A, u) into chamber A vs time; right: position y
 with the reference r vs time (and the constraint y_max). Inputs are the
-recorded data: the cycle record (r, u, p_A, measured y) and, in HIL runs, the
-plant's truth recording (y and w_v of the full model at its record rate).
+recorded data: the cycle record (r, u, p_A, measured y) and, in bench runs,
+the plant's truth recording (y and w_v of the full model at its record rate).
 Without a truth recording the flow is taken from ``flow(p_A, u)`` if given,
-else only the position panel has data.
+else only the position panel has data. :func:`plot_comparison` overlays
+several controllers in the paper's colours (:data:`COLOURS`).
 
 matplotlib (``tools`` extra) is imported only inside the functions, with the
-Agg backend; the runtime's control path never imports this module.
+Agg backend.
 """
 from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Callable, Mapping, Optional
+from typing import Any, Callable, Mapping, Optional
 
 import numpy as np
 
-__all__ = ["plot_figure2", "plot_velocity", "plot_figure2_compare"]
+__all__ = ["plot_figure2", "plot_velocity", "plot_figure2_compare", "plot_comparison", "COLOURS"]
+
+#: Colours of Figure 2 of the paper: explicit red, exact blue (reference black); relay green, minlp magenta.
+COLOURS = {"explicit": "r", "exact": "b", "relay": "g", "minlp": "m"}
 
 
 def _plt():
@@ -131,3 +135,17 @@ def plot_figure2_compare(runs: Mapping[str, tuple], png: str | os.PathLike, *,
     if title:
         fig.suptitle(title)
     return _save(plt, fig, png)
+
+
+def plot_comparison(runs: Mapping[str, Mapping[str, Any]], png: str | Path, *, y_max: float = 0.025,
+                    title: Optional[str] = None) -> Path:
+    """Paper Figure 2 with several controllers (:func:`plot_figure2_compare`).
+
+    ``runs``: ``{name: {"cycles": record, "truth": truth}}``; colours of
+    :data:`COLOURS` (explicit red, exact blue, relay green, minlp magenta;
+    reference black). ``exact`` is drawn first so that the explicit
+    controller's red line lies on top of it, as in the paper.
+    """
+    order = sorted(runs, key=lambda n: {"exact": 0, "relay": 1, "minlp": 2, "explicit": 3}.get(n, 4))
+    return plot_figure2_compare({n: (runs[n]["cycles"], runs[n].get("truth")) for n in order}, png,
+                                colours=COLOURS, y_max=y_max, title=title)

@@ -1,4 +1,4 @@
-"""Reference profiles r(t) for the TCU reference player (HIL runs).
+"""Reference profiles r(t) for the TCU reference player of the test bench.
 
 A profile is a list of breakpoints ``(t, r)`` joined by straight lines, with
 explicit *step markers*: a breakpoint marked ``step`` holds the previous value
@@ -12,6 +12,8 @@ Built-in profiles (:data:`BUILTIN`), all in metres:
     slow ramp down to 2 mm (1.7-2.7 s); hold.
 ``steps`` (4.0 s): steps every 0.5 s across the range
     2 -> 8 -> 15 -> 22 -> 10 -> 4 -> 18 -> 1 mm.
+``random`` (:func:`random_profile`, ``--profile random --seed N`` or
+    ``random:N``): seeded steps and ramps over the whole reference range.
 
 Files (``--profile FILE``):
 
@@ -33,16 +35,18 @@ from __future__ import annotations
 
 import csv
 import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Iterable, Optional, Sequence
 
 import numpy as np
 
+from qempc.tomlconf import read_toml
+
 from .errors import ProfileError
 
-__all__ = ["ReferenceProfile", "BUILTIN", "load_profile", "builtin_profile"]
+__all__ = ["ReferenceProfile", "BUILTIN", "load_profile", "builtin_profile", "random_profile",
+           "resolve_profile"]
 
 #: Values the ClutchReference frame can carry [m] (DBC range of Reference).
 R_RANGE = (-0.01, 0.05)
@@ -118,6 +122,7 @@ class ReferenceProfile:
         return t, np.array([self.value(float(x)) for x in t])
 
     def as_dict(self) -> dict:
+        """The profile as plain JSON values."""
         return {"name": self.name, "duration": self.duration, "times": list(self.times),
                 "values": list(self.values), "steps": list(self.steps)}
 
@@ -153,6 +158,7 @@ BUILTIN: dict[str, ReferenceProfile] = {
 
 
 def builtin_profile(name: str) -> ReferenceProfile:
+    """A built-in profile by name (``ProfileError`` listing the names otherwise)."""
     try:
         return BUILTIN[name]
     except KeyError:
@@ -161,11 +167,7 @@ def builtin_profile(name: str) -> ReferenceProfile:
 
 
 def _load_toml(path: Path) -> ReferenceProfile:
-    try:
-        with open(path, "rb") as fh:
-            data = tomllib.load(fh)
-    except tomllib.TOMLDecodeError as exc:
-        raise ProfileError(f"{path}: invalid TOML: {exc}") from None
+    data = read_toml(path, "profile", error=ProfileError)
     unknown = sorted(set(data) - {"name", "duration", "points", "point", "description"})
     if unknown:
         raise ProfileError(f"{path}: unknown key(s): {', '.join(unknown)}")
@@ -236,3 +238,62 @@ def load_profile(spec: str | Path) -> ReferenceProfile:
         except OSError as exc:
             raise ProfileError(f"{path}: cannot read profile: {exc}") from None
     return builtin_profile(s)
+
+
+def random_profile(seed: int, *, duration: float = 4.0, r_min: float = 0.001, r_max: float = 0.023,
+                   min_change: float = 0.002, hold: tuple[float, float] = (0.25, 0.6),
+                   ramp: tuple[float, float] = (0.1, 0.5), p_step: float = 0.5) -> ReferenceProfile:
+    """A seeded random sequence of reference steps and ramps over [r_min, r_max] [m].
+
+    Starts at ``r_min`` (the engaged clutch, like ``clutch-typical``: the plant
+    starts at rest at y = 0 with ambient pressure, and a first reference more
+    than e_sat away makes P2 infeasible at the saturated error (30), so the
+    runtime would HOLD there for ever); then repeatedly holds for U(hold) s and
+    moves to a new random level at least ``min_change`` away, by a step
+    (probability ``p_step``) or a ramp of U(ramp) s, until ``duration``.
+    Same seed, same profile.
+    """
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ProfileError(f"random profile: seed must be an integer >= 0, got {seed!r}")
+    if not (0.0 < r_min < r_max) or not min_change < (r_max - r_min):
+        raise ProfileError(f"random profile: bad range r_min={r_min}, r_max={r_max}, min_change={min_change}")
+    rng = np.random.default_rng(int(seed))
+    level = float(r_min)
+    points: list[tuple] = [(0.0, level)]
+    t = 0.0
+    while True:
+        t += float(rng.uniform(*hold))
+        if t >= duration:
+            break
+        while True:
+            new = float(rng.uniform(r_min, r_max))
+            if abs(new - level) >= min_change:
+                break
+        if rng.random() < p_step:
+            points.append((round(t, 4), new, "step"))
+        else:
+            points.append((round(t, 4), level))
+            t += float(rng.uniform(*ramp))
+            if t >= duration:
+                t = duration
+            points.append((round(t, 4), new))
+        level = new
+    return ReferenceProfile.from_breakpoints(f"random-{int(seed)}", points, duration=duration,
+                                             source=f"random --seed {seed}")
+
+
+def resolve_profile(spec: str | ReferenceProfile, seed: Optional[int] = None,
+                    duration: Optional[float] = None) -> ReferenceProfile:
+    """A profile from a built-in name, a file, ``random`` (with ``seed``) or ``random:N``."""
+    if isinstance(spec, ReferenceProfile):
+        return spec
+    s = str(spec)
+    if s == "random" or s.startswith("random:"):
+        if s.startswith("random:"):
+            try:
+                seed = int(s.split(":", 1)[1])
+            except ValueError:
+                raise ProfileError(f"profile {s!r}: expected random:SEED with an integer seed") from None
+        kw = {} if duration is None else {"duration": float(duration)}
+        return random_profile(1 if seed is None else int(seed), **kw)
+    return load_profile(s)

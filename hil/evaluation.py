@@ -1,14 +1,12 @@
 """Evaluation of a closed-loop run, from its recorded data only.
 
-Everything here is computed from the per-cycle record (``cycles.csv``,
-:func:`runtime.cyclelog.load_cycle_record`) and the plant's ground-truth
-recording (``truth.csv``, :func:`runtime.metrics.load_truth`: the full
-5th-order model at its record rate, columns ``t, y, v, p_A, p_B, z, u_cmd,
-u_applied, w_v``), so anyone can recompute the numbers of a
-``qempc-runtime compare`` run from its directory. numpy only (runtime rule):
-the valve-flow formula (22)-(24) is *passed in* (``flow(p_A, u) -> kg/s``, the
-plant emulator's ``valve_flow`` in the comparison harness), like
-:func:`runtime.plots.plot_figure2` does.
+Everything here is computed from the per-cycle record (``cycles.csv``) and
+the plant's ground-truth recording (``truth.csv``: the full 5th-order model
+at its record rate, columns ``t, y, v, p_A, p_B, z, u_cmd, u_applied, w_v``;
+both read with :func:`hil.recorder.load_run`), so anyone can recompute the
+numbers of a ``qempc-hil compare`` run from its directory. The valve-flow
+formula (22)-(24) is *passed in* (``flow(p_A, u) -> kg/s``, the plant
+emulator's ``valve_flow`` in :mod:`hil.compare`).
 
 Definitions
 -----------
@@ -64,12 +62,17 @@ from typing import Any, Callable, Mapping, Optional, Sequence
 
 import numpy as np
 
-from .metrics import MODE_INFEASIBLE, MODE_RUN, compute_metrics, percentiles
+from runtime.contract import Mode, Valve
+from runtime.stats import percentiles
+
+from .errors import ConfigError
+from .metrics import compute_metrics
 
 __all__ = ["closed_loop_cost", "air_consumption", "reference_moves", "step_metrics",
-           "first_move_difference", "evaluate_run", "gap", "w_span", "VENT", "HOLD", "FILL"]
+           "first_move_difference", "run_rows", "states", "evaluate_run", "gap", "decision_difference",
+           "w_span"]
 
-VENT, HOLD, FILL = 1, 2, 3
+VENT, FILL = int(Valve.VENT), int(Valve.FILL)
 
 #: Settling band: max(SETTLE_REL * |step|, SETTLE_ABS).
 SETTLE_REL = 0.05
@@ -81,7 +84,7 @@ def w_span(plant: Mapping[str, Any]) -> float:
     try:
         return float(plant["rho_0"]) * (float(plant["C_v_in"]) + float(plant["C_v_out"])) * float(plant["P_S"])
     except KeyError as exc:
-        raise KeyError(f"[plant] {exc.args[0]}: needed for the flow normalisation w_span of (28)") from None
+        raise ConfigError(f"[plant] {exc.args[0]}: needed for the flow normalisation w_span of (28)") from None
 
 
 def _col(rec: Mapping[str, np.ndarray], name: str) -> np.ndarray:
@@ -199,7 +202,7 @@ def first_move_difference(cycles: Mapping[str, np.ndarray], exact_first_move: np
 def run_rows(cycles: Mapping[str, np.ndarray]) -> np.ndarray:
     """Indices of the cycles where the controller was consulted in-domain (mode RUN or INFEASIBLE, finite x~)."""
     mode = _col(cycles, "mode")
-    ok = (mode == MODE_RUN) | (mode == MODE_INFEASIBLE)
+    ok = (mode == Mode.RUN) | (mode == Mode.INFEASIBLE)
     for c in ("e", "v", "p_A", "r"):
         ok &= np.isfinite(_col(cycles, c))
     return np.flatnonzero(ok)
@@ -216,7 +219,7 @@ def evaluate_run(cycles: Mapping[str, np.ndarray], truth: Optional[Mapping[str, 
                  flow: Callable[[float, int], float], plant: Mapping[str, Any], ts: float,
                  Q: float = 1.0, R: float = 0.1, y_min: float = 0.0, y_max: float = 0.025,
                  controller: str = "") -> dict[str, Any]:
-    """Every metric of one run: :func:`runtime.metrics.compute_metrics` plus the ones above.
+    """Every metric of one run: :func:`hil.metrics.compute_metrics` plus the ones above.
 
     Adds ``closed_loop_cost`` (+ ``_per_sample``, ``_samples``), ``air_supply_kg``,
     ``air_exhaust_kg``, ``steps`` (per move), ``max_overshoot_m``,

@@ -1,0 +1,320 @@
+"""``qempc-hil``: the test bench (plant emulator + runtime + TCU reference player).
+
+Subcommands (each a thin layer over a library function):
+
+- ``run``: one closed-loop run for a scripted reference profile
+  (:func:`hil.run.run_hil`); writes the bus log, the cycle record,
+  ``metrics.json`` and a Figure-2 style plot to ``--out``;
+- ``compare``: several controllers (explicit, exact, relay, minlp) through the
+  same lockstep run, compared (:func:`hil.compare.run_compare`);
+- ``play``: the TCU reference player alone (for runs with separate processes);
+- ``metrics``: recompute ``metrics.json`` from a run directory's recordings.
+
+``run`` uses an in-process ``virtual`` channel unless python-can bus arguments
+are given (``-i socketcan -c vcan0``); ``play`` takes what is not given from
+python-can's configuration. Exit status (:func:`qempc.cli.run_command`): 0
+success, 1 runtime failure, 2 bad arguments, tree, configuration, profile or
+bus (one line on stderr, no traceback), 130 interrupted.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+from pathlib import Path
+from typing import Optional, Sequence
+
+from qempc.cli import (EXIT_INTERRUPTED, EXIT_OK, UsageError, add_verbosity, positive_float, run_command,
+                       seed, setup_logging)
+from runtime.bus import add_bus_arguments, bus_given, open_bus
+from runtime.cli import add_config_arguments, add_tree_argument, load_configs
+from runtime.config import default_runtime_config_path, load_problem_config
+
+from .rig import CLOCKS, VELOCITY_SOURCES
+
+__all__ = ["main", "build_parser"]
+
+PROG = "qempc-hil"
+PROFILE_HELP = ("reference profile: clutch-typical (3 s: 1 mm, disengage to 20 mm in 0.2 s, hold, back to "
+                "the 12 mm touch point, slow ramp to 2 mm), steps (4 s of steps across the range), "
+                "random:N (seeded steps and ramps), or a .toml/.csv file of (t, r) breakpoints with "
+                "optional step markers (default: clutch-typical)")
+
+
+def _fault(text: str) -> dict:
+    """KIND:MESSAGE[:START[:STOP]] or bias:MESSAGE:SIGNAL:VALUE[:START[:STOP]]."""
+    parts = text.split(":")
+    try:
+        if parts[0] == "bias":
+            if len(parts) < 4:
+                raise ValueError
+            out = {"kind": "bias", "message": parts[1], "signal": parts[2], "value": float(parts[3])}
+            rest = parts[4:]
+        else:
+            if len(parts) < 2:
+                raise ValueError
+            out = {"kind": parts[0], "message": parts[1]}
+            rest = parts[2:]
+        if len(rest) > 2:
+            raise ValueError
+        if rest:
+            out["start"] = float(rest[0])
+        if len(rest) > 1:
+            out["stop"] = float(rest[1])
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"fault {text!r}: expected KIND:MESSAGE[:START[:STOP]] (kinds drop, corrupt_crc, "
+            "repeat_counter, wrong_length) or bias:MESSAGE:SIGNAL:VALUE[:START[:STOP]]") from None
+    return out
+
+
+def _add_run_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--profile", metavar="NAME|FILE", default="clutch-typical", help=PROFILE_HELP)
+    p.add_argument("--clock", choices=CLOCKS, default="lockstep",
+                   help="lockstep: simulated time, deterministic and faster than real time; "
+                        "realtime: 10 ms samples on absolute monotonic deadlines, real timing "
+                        "(default: lockstep)")
+    p.add_argument("--out", metavar="DIR", type=Path, required=True,
+                   help="output directory (created if missing)")
+    p.add_argument("--duration", metavar="S", type=positive_float, default=None,
+                   help="simulated seconds (default: the profile's duration)")
+    p.add_argument("--plant-config", metavar="TOML", type=Path, default=None,
+                   help="plant node settings: the [node] table (noise, seed, valve delay, hold "
+                        "time, faults) of e.g. configs/plant.toml (default: built-in settings)")
+    p.add_argument("--seed", type=seed, default=None, help="seed of the plant's sensor noise")
+    p.add_argument("--no-noise", action="store_true", help="noise-free sensors (DBC quantization only)")
+    p.add_argument("--fault", metavar="SPEC", type=_fault, action="append", default=[],
+                   help="inject a plant fault, KIND:MESSAGE[:START[:STOP]] with KIND drop, "
+                        "corrupt_crc, repeat_counter or wrong_length, or "
+                        "bias:MESSAGE:SIGNAL:VALUE[:START[:STOP]] (SI units, simulated seconds); "
+                        "repeatable, e.g. --fault drop:ClutchPosition:1.0:1.2")
+    p.add_argument("--velocity", choices=VELOCITY_SOURCES, default="estimator",
+                   help="velocity given to the controller: the runtime's Kalman estimate, or (lockstep "
+                        "only, for comparison) the plant's true velocity (default: estimator)")
+    p.add_argument("--bus-log", metavar="NAME", default="bus.blf",
+                   help="file name (in --out) of the bus log; the suffix picks the format "
+                        "(.blf, .asc, .log, ...) (default: bus.blf)")
+    p.add_argument("--no-plot", action="store_true", help="do not write the PNG plots")
+
+
+def _add_run(sub) -> None:
+    run = sub.add_parser(
+        "run", allow_abbrev=False, help="closed loop with the plant emulator and a reference player",
+        description="Test-bench run: the controller, the plant emulator (full 5th-order model) and a "
+                    "TCU reference player on one bus (an in-process virtual channel unless bus "
+                    "arguments are given, e.g. -i socketcan -c vcan0). Writes to --out: cycles.csv, "
+                    "truth.csv, the bus log, metrics.json, summary.json, figure2.png (valve flow and "
+                    "position vs time, paper Figure 2 style) and velocity.png.")
+    add_tree_argument(run, required=False)
+    _add_run_options(run)
+    add_config_arguments(run)
+    add_bus_arguments(run, "bus arguments (python-can; default: an in-process virtual channel)")
+    run.set_defaults(func=cmd_run)
+
+
+def _add_compare(sub) -> None:
+    p = sub.add_parser(
+        "compare", allow_abbrev=False, help="run several controllers on the same plant and reference",
+        description="Run each controller (explicit tree, exact online NMPC, relay baseline, minlp) "
+                    "through the same lockstep run (runtime loop, CAN contract, full 5th-order plant, "
+                    "same noise seed) and compare metrics computed from the recorded data. Writes "
+                    "DIR/comparison.json, DIR/comparison.md, DIR/comparison.png (paper Figure 2: "
+                    "explicit red, exact blue, reference black, relay green, minlp magenta) and one "
+                    "run directory per controller.")
+    p.add_argument("--profile", metavar="NAME|FILE|random", default="clutch-typical",
+                   help="clutch-typical, steps, a .toml/.csv file, or random (seeded steps and ramps "
+                        "over the reference range, see --seed) (default: clutch-typical)")
+    p.add_argument("--seed", type=seed, default=1, help="seed of the random profile (default: 1)")
+    p.add_argument("--controllers", metavar="LIST", default="explicit,exact,relay",
+                   help="comma-separated controller names (default: explicit,exact,relay)")
+    p.add_argument("--out", metavar="DIR", type=Path, required=True, help="output directory")
+    p.add_argument("--tree", metavar="NPZ", type=Path, default=None,
+                   help="tree artifact of the explicit controller (default: trees/clutch.npz)")
+    p.add_argument("--config", metavar="TOML", type=Path, default=None,
+                   help="problem file (default: configs/clutch.toml)")
+    p.add_argument("--runtime-config", metavar="TOML", type=Path, default=None,
+                   help="runtime settings, incl. [controller.relay] etc. (default: configs/runtime.toml "
+                        "if it exists)")
+    p.add_argument("--velocity", choices=VELOCITY_SOURCES + ("both",), default="both",
+                   help="velocity given to the controllers: estimator (deployed), truth (PlantTruth, "
+                        "test bench only) or both (two runs each; default)")
+    p.add_argument("--duration", metavar="S", type=positive_float, default=None,
+                   help="simulated seconds (default: the profile's duration)")
+    p.add_argument("--plant-seed", type=seed, default=0, help="seed of the plant's sensor noise (default: 0)")
+    p.add_argument("--no-noise", action="store_true", help="noise-free sensors")
+    p.add_argument("--option", metavar="NAME.KEY=VALUE", action="append", default=[],
+                   help="controller option, e.g. relay.t_lead=0.02 or minlp.time_limit=2 (repeatable)")
+    p.add_argument("--no-gap", action="store_true",
+                   help="do not solve the exact problem at the recorded states (first-move difference)")
+    p.add_argument("--no-plot", action="store_true", help="no comparison.png")
+    add_verbosity(p)
+    p.set_defaults(func=cmd_compare)
+
+
+def _add_play_and_metrics(sub) -> None:
+    play = sub.add_parser(
+        "play", allow_abbrev=False, help="play a reference profile as the TCU (ClutchReference frames)",
+        description="Send ClutchReference = r(t) of a profile every 10 ms on absolute deadlines "
+                    "(the TCU side of a run with separate processes), until the profile ends "
+                    "(or --duration), Ctrl-C or SIGTERM.")
+    play.add_argument("--profile", metavar="NAME|FILE", default="clutch-typical",
+                      help="built-in profile name or .toml/.csv file (default: clutch-typical)")
+    play.add_argument("--duration", metavar="S", type=positive_float, default=None,
+                      help="seconds to play (default: the profile's duration; the last value is held)")
+    add_verbosity(play)
+    add_bus_arguments(play, "bus arguments (python-can; missing values come from CAN_INTERFACE/CAN_CHANNEL "
+                            "or the python-can config file)")
+    play.set_defaults(func=cmd_play)
+
+    met = sub.add_parser(
+        "metrics", allow_abbrev=False, help="recompute metrics.json from a run directory",
+        description="Recompute the metrics of a run from its recorded data only (cycles.csv and, "
+                    "if present, truth.csv) and print them (and write them with --write).")
+    met.add_argument("dir", metavar="DIR", type=Path, help="run directory (the --out of run)")
+    met.add_argument("--write", action="store_true", help="also write DIR/metrics.json")
+    met.add_argument("--truth", metavar="CSV", type=Path, default=None,
+                     help="plant ground-truth recording (default: DIR/truth.csv if present), e.g. the "
+                          "truth.csv of 'qempc-plant serve --out'")
+    met.add_argument("--config", metavar="TOML", type=Path, default=None,
+                     help="problem file for Ts and [y_min, y_max] (default: configs/clutch.toml)")
+    add_verbosity(met)
+    met.set_defaults(func=cmd_metrics)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``qempc-hil`` argument parser."""
+    parser = argparse.ArgumentParser(
+        prog=PROG, allow_abbrev=False,
+        description="Test bench of the explicit MPC: the runtime, the plant emulator and a TCU "
+                    "reference player on one CAN bus; runs, comparisons and their metrics.",
+        epilog="Examples: qempc-hil run --tree trees/clutch.npz --profile clutch-typical --clock realtime "
+               "--out out/demo;  qempc-hil compare --profile steps --out out/compare")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    _add_run(sub)
+    _add_compare(sub)
+    _add_play_and_metrics(sub)
+    return parser
+
+
+# --------------------------------------------------------------------------- commands
+def _fmt(v: Optional[float], fmt: str, scale: float = 1.0) -> str:
+    return "n/a" if v is None else format(scale * v, fmt)
+
+
+def _print_run(result) -> None:
+    m = result.metrics
+    lat, comp = m["reaction_latency_ms"], m["compute_time_us"]
+    print(f"{m['profile']} ({m['clock']}, {m['controller']}): {m['cycles']} cycles, "
+          f"{m['duration_s']:.2f} s")
+    print(f"position {_fmt(m['min_position_m'], '.3f', 1e3)} .. {_fmt(m['max_position_m'], '.3f', 1e3)} mm, "
+          f"constraint violations {m['constraint_violations']}, tracking RMS "
+          f"{_fmt(m['tracking_rms_m'], '.3f', 1e3)} mm, valve switches {m['valve_switches']}")
+    print(f"failsafe cycles {m['failsafe_cycles']}, deadline misses {m['deadline_misses']}, "
+          f"compute p99 {_fmt(comp['p99'], '.1f')} us, reaction latency p99 {_fmt(lat['p99'], '.3f')} ms, "
+          f"velocity estimate RMS {_fmt(m['velocity_estimate_rms_m_s'], '.4f')} m/s")
+    for label, key in (("metrics", "metrics"), ("plot", "plot"), ("velocity plot", "velocity_plot"),
+                       ("cycle record", "cycles"), ("truth", "truth"), ("bus log", "bus_log"),
+                       ("summary", "summary")):
+        if key in result.files:
+            print(f"{label + ':':15s}{result.files[key]}")
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    """``run``: one closed-loop run; prints its key figures and where the files are."""
+    from .run import RunOptions, run_hil
+
+    problem, runtime = load_configs(args)
+    if args.out.exists() and not args.out.is_dir():
+        raise UsageError(f"--out {args.out}: exists and is not a directory")
+    factory = (lambda: open_bus(args)) if bus_given(args) else None
+    result = run_hil(RunOptions(
+        tree=args.tree, profile=args.profile, out_dir=args.out, clock=args.clock, problem=problem,
+        runtime=runtime, bus_factory=factory, node_config=args.plant_config, seed=args.seed,
+        noise=not args.no_noise, faults=tuple(args.fault), velocity=args.velocity, duration=args.duration,
+        bus_log=args.bus_log, plot=not args.no_plot))
+    _print_run(result)
+    if result.summary.get("interrupted"):
+        print(f"{PROG}: interrupted; the files hold what was run", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    return EXIT_OK
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    """``compare``: run, then print a short JSON summary."""
+    from .compare import parse_options, run_compare
+
+    comparison = run_compare(
+        args.profile, args.controllers.split(","), out_dir=args.out, tree=args.tree, problem=args.config,
+        runtime=args.runtime_config or default_runtime_config_path(), seed=args.seed,
+        velocity=args.velocity, duration=args.duration, noise=not args.no_noise, plant_seed=args.plant_seed,
+        controller_options=parse_options(args.option), gap=not args.no_gap, plot=not args.no_plot)
+    keys = ("closed_loop_cost", "tracking_rms_m", "constraint_violations", "valve_switches", "air_supply_kg")
+    summary = {n: {k: m.get(k) for k in keys} for n, m in comparison.items()}
+    for n, m in comparison.items():
+        if "gap_vs_exact" in m:
+            summary[n]["closed_loop_cost_vs_exact_rel"] = m["gap_vs_exact"]["closed_loop_cost"]["rel"]
+        if "first_move_vs_exact" in m:
+            summary[n]["first_move_diff_fraction"] = m["first_move_vs_exact"]["first_move_diff_fraction"]
+    print(json.dumps({"out": str(args.out), "summary": summary}, indent=2, sort_keys=True))
+    return EXIT_OK
+
+
+def cmd_play(args: argparse.Namespace) -> int:
+    """``play``: the reference player on the bus until the profile ends, Ctrl-C or SIGTERM."""
+    from .player import ReferencePlayer
+    from .profiles import resolve_profile
+
+    profile = resolve_profile(args.profile)
+    duration = profile.duration if args.duration is None else args.duration
+    bus = open_bus(args)
+    done = threading.Event()
+    previous = {}
+
+    def handler(signum, frame):  # noqa: ARG001
+        done.set()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        previous[sig] = signal.signal(sig, handler)
+    try:
+        player = ReferencePlayer(bus, profile)
+        thread = player.start(duration)
+        while thread.is_alive() and not done.is_set():
+            thread.join(0.05)
+        player.stop()
+    finally:
+        for sig, old in previous.items():
+            signal.signal(sig, old)
+        bus.shutdown()
+    print(json.dumps({"profile": profile.name, "sent": player.sent, "send_errors": player.send_errors}))
+    return EXIT_OK
+
+
+def cmd_metrics(args: argparse.Namespace) -> int:
+    """``metrics``: recompute (and with ``--write`` store) the metrics of a run directory."""
+    from .metrics import compute_metrics, write_metrics
+    from .recorder import load_run
+
+    problem = load_problem_config(args.config)
+    if not (args.dir / "cycles.csv").exists():
+        raise UsageError(f"{args.dir / 'cycles.csv'}: no cycle record")
+    if args.truth is not None and not args.truth.exists():
+        raise UsageError(f"--truth {args.truth}: no such file")
+    cycles, truth = load_run(args.dir, args.truth)
+    metrics = compute_metrics(cycles, truth, ts=problem.Ts, y_min=problem.y_min, y_max=problem.y_max)
+    if args.write:
+        old = {}
+        if (args.dir / "metrics.json").exists():
+            old = json.loads((args.dir / "metrics.json").read_text())
+        write_metrics({**{k: v for k, v in old.items() if k not in metrics}, **metrics},
+                      args.dir / "metrics.json")
+    print(json.dumps(metrics, indent=2, sort_keys=True))
+    return EXIT_OK
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Entry point of ``qempc-hil``; returns the exit status."""
+    args = build_parser().parse_args(argv)
+    setup_logging(args.verbose)
+    return run_command(PROG, args.func, args, interrupted="interrupted; logs were flushed and closed")

@@ -1,0 +1,128 @@
+"""Run metrics computed from the recorded data only (so anyone can re-check them).
+
+Inputs: the per-cycle record (:func:`runtime.cyclelog.load_cycle_record`;
+on the bench with the ``v_true`` / ``u_applied`` columns of
+:mod:`hil.recorder`) and, in bench runs, the plant's ground-truth recording
+(columns ``t, y, v, p_A, p_B, z, u_cmd, u_applied, w_v`` of
+``plant_emulator.recorder``; :func:`hil.recorder.load_run`).
+
+:func:`compute_metrics` returns the ``metrics.json`` dictionary:
+
+- ``cycles``, ``duration_s`` (last minus first cycle time);
+- ``min_position_m`` / ``max_position_m`` and ``constraint_violations``: from
+  the truth (full 5th-order model) when given, else from the measured
+  position; a violation is a truth sample outside ``[y_min, y_max]``;
+- ``tracking_rms_m``, ``tracking_iae_m_s`` (sum of |r - y| Ts): reference
+  and measured position of the triggered cycles;
+- ``valve_switches`` (changes of the sent command), ``deadline_misses``,
+  ``failsafe_cycles``, ``out_of_domain_cycles``, ``infeasible_cycles``,
+  ``clamped_cycles``, ``watchdog_cycles`` (cycles without trigger frame),
+  ``lost_frames``;
+- ``compute_time_us``, ``reaction_latency_ms``, ``period_jitter_ms``
+  (|period - Ts|): each ``{p50, p99, max}``;
+- ``velocity_estimate_rms_m_s`` / ``_max_abs_m_s`` / ``_bias_m_s`` (mean):
+  the estimate minus PlantTruth.Velocity of the same sample, over the cycles
+  where both exist and the controller was running (the closed-loop difference
+  between estimated and true velocity; ``qempc-hil run --velocity truth``
+  runs the same loop on the true velocity for comparison). A record without
+  ``v_true`` (a vehicle run) has none.
+
+NaN never reaches the JSON (``None`` instead).
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Mapping, Optional
+
+import numpy as np
+
+from runtime.contract import Mode
+from runtime.jsonsafe import jsonable, write_json
+from runtime.stats import percentiles
+
+__all__ = ["compute_metrics", "write_metrics"]
+
+
+def _rms(a: np.ndarray) -> Optional[float]:
+    return float(np.sqrt(np.mean(a * a))) if a.size else None
+
+
+def _col(rec: Mapping[str, np.ndarray], name: str) -> np.ndarray:
+    return np.asarray(rec[name], dtype=float)
+
+
+def _position(cycles: Mapping[str, np.ndarray], truth: Optional[Mapping[str, np.ndarray]],
+              y_min: float, y_max: float) -> dict[str, Any]:
+    """Position range and constraint violations (truth when given, else the measured position)."""
+    if truth is not None and len(truth.get("y", ())) > 0:
+        yt = _col(truth, "y")
+        return {"position_source": "truth", "min_position_m": float(np.min(yt)),
+                "max_position_m": float(np.max(yt)),
+                "constraint_violations": int(np.count_nonzero((yt < y_min) | (yt > y_max))),
+                "truth_samples": int(yt.size)}
+    y = _col(cycles, "y")
+    yf = y[np.isfinite(y)]
+    return {"position_source": "measured", "min_position_m": float(yf.min()) if yf.size else None,
+            "max_position_m": float(yf.max()) if yf.size else None,
+            "constraint_violations": int(np.count_nonzero((yf < y_min) | (yf > y_max))),
+            "truth_samples": 0}
+
+
+def _tracking(cycles: Mapping[str, np.ndarray], trig: np.ndarray, ts: float) -> dict[str, Any]:
+    y, r = _col(cycles, "y"), _col(cycles, "r")
+    err = (r - y)[trig & np.isfinite(y) & np.isfinite(r)]
+    return {"tracking_rms_m": _rms(err), "tracking_iae_m_s": float(np.sum(np.abs(err)) * ts),
+            "tracking_max_abs_m": float(np.max(np.abs(err))) if err.size else None}
+
+
+def _counts(cycles: Mapping[str, np.ndarray], trig: np.ndarray, mode: np.ndarray) -> dict[str, Any]:
+    u = _col(cycles, "u")
+    uf = u[np.isfinite(u)]
+    return {"valve_switches": int(np.count_nonzero(np.diff(uf) != 0)) if uf.size > 1 else 0,
+            "deadline_misses": int(np.nansum(cycles["deadline_miss"])),
+            "failsafe_cycles": int(np.count_nonzero(mode == Mode.FAILSAFE)),
+            "out_of_domain_cycles": int(np.count_nonzero(mode == Mode.OUT_OF_DOMAIN)),
+            "infeasible_cycles": int(np.count_nonzero(mode == Mode.INFEASIBLE)),
+            "clamped_cycles": int(np.nansum(cycles["clamped"])),
+            "watchdog_cycles": int(np.count_nonzero(~trig)),
+            "lost_frames": int(np.nansum(cycles["lost"]))}
+
+
+def _timing(cycles: Mapping[str, np.ndarray], trig: np.ndarray, ts: float) -> dict[str, Any]:
+    return {"compute_time_us": percentiles(cycles["compute_us"]),
+            "reaction_latency_ms": percentiles(_col(cycles, "latency_ms")[trig]),
+            "period_jitter_ms": percentiles(np.abs(_col(cycles, "period_ms") - 1e3 * ts))}
+
+
+def _velocity_estimate(cycles: Mapping[str, np.ndarray], mode: np.ndarray) -> dict[str, Any]:
+    """The estimate minus the true velocity over the running cycles (none without ``v_true``)."""
+    v = _col(cycles, "v")
+    vt = _col(cycles, "v_true") if "v_true" in cycles else np.full(v.shape, np.nan)
+    running = np.isin(mode, (int(Mode.RUN), int(Mode.OUT_OF_DOMAIN), int(Mode.INFEASIBLE)))
+    dv = (v - vt)[running & np.isfinite(v) & np.isfinite(vt)]
+    return {"velocity_estimate_rms_m_s": _rms(dv),
+            "velocity_estimate_max_abs_m_s": float(np.max(np.abs(dv))) if dv.size else None,
+            "velocity_estimate_bias_m_s": float(np.mean(dv)) if dv.size else None,
+            "velocity_estimate_samples": int(dv.size)}
+
+
+def compute_metrics(cycles: Mapping[str, np.ndarray], truth: Optional[Mapping[str, np.ndarray]] = None,
+                    *, ts: float = 0.01, y_min: float = 0.0, y_max: float = 0.025) -> dict[str, Any]:
+    """The metrics dictionary (module doc) from a cycle record and an optional truth recording."""
+    n = int(len(cycles["cycle"]))
+    t = _col(cycles, "t")
+    mode = _col(cycles, "mode")
+    trig = _col(cycles, "trigger") == 1
+    out: dict[str, Any] = {"cycles": n, "duration_s": float(t[-1] - t[0]) if n else 0.0}
+    out.update(_position(cycles, truth, y_min, y_max))
+    out.update(_tracking(cycles, trig, ts))
+    out.update(_counts(cycles, trig, mode))
+    out.update(_timing(cycles, trig, ts))
+    out.update(_velocity_estimate(cycles, mode))
+    return jsonable(out)
+
+
+def write_metrics(metrics: Mapping[str, Any], path: str | os.PathLike) -> Path:
+    """Write ``metrics.json`` (sorted keys, no NaN)."""
+    return write_json(path, dict(metrics))

@@ -1,0 +1,119 @@
+"""The cycle record of a bench run: the loop's rows joined with the plant's ground truth.
+
+The runtime's cycle record (:data:`runtime.cyclelog.COLUMNS`) knows nothing of
+the plant. On the bench the plant also publishes ``PlantTruth`` (true
+velocity, applied valve) each sample; :class:`TruthRecorder` sees every frame
+the loop receives (the loop's ``frame_tap``) and writes each triggered cycle's
+row with the ``PlantTruth`` values of the *same* sample appended
+(:data:`TRUTH_COLUMNS`: ``v_true`` [m/s], ``u_applied``; NaN / -1 for
+watchdog cycles and when the plant sends no truth). When the truth frame of a
+sample arrives after its cycle ran (a real bus), the row waits for it until
+the next sample's position frame, the next row or :meth:`TruthRecorder.close`.
+Its :meth:`TruthRecorder.velocity` is the loop's ``velocity_source`` of a
+``--velocity truth`` run.
+
+:func:`load_run` reads a run directory back: ``cycles.csv`` (this record) and
+``truth.csv`` (the plant's 1 kHz recording, read with
+``plant_emulator.recorder.load_recording``, the one reader of that format).
+"""
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+from typing import Optional, Sequence
+
+import numpy as np
+
+from dbc.codec import DecodedFrame
+from plant_emulator.recorder import load_recording
+from runtime.contract import POSITION
+from runtime.cyclelog import COLUMNS as LOOP_COLUMNS
+from runtime.cyclelog import INTEGER_COLUMNS as LOOP_INTEGER_COLUMNS
+from runtime.cyclelog import CycleLog, load_cycle_record
+
+__all__ = ["TRUTH", "TRUTH_COLUMNS", "COLUMNS", "TruthRecorder", "load_run"]
+
+#: The plant's ground-truth message (test bench only).
+TRUTH = "PlantTruth"
+#: Columns appended to the loop's record.
+TRUTH_COLUMNS: tuple[str, ...] = ("v_true", "u_applied")
+#: The columns of a bench run's ``cycles.csv``.
+COLUMNS: tuple[str, ...] = LOOP_COLUMNS + TRUTH_COLUMNS
+_NO_TRUTH = (math.nan, -1)
+_TRIGGER = LOOP_COLUMNS.index("trigger")
+
+
+def _truth_values(frame: Optional[DecodedFrame]) -> tuple[float, int]:
+    if frame is None:
+        return _NO_TRUTH
+    s = frame.signals
+    return float(s.get("Velocity", math.nan)), int(s.get("AppliedValve", -1))
+
+
+class TruthRecorder:
+    """A record sink of the control loop that joins ``PlantTruth`` to each triggered cycle.
+
+    :param path: the ``cycles.csv`` to write (a :class:`runtime.cyclelog.CycleLog`
+        with :data:`COLUMNS`; rotation arguments as there).
+    """
+
+    def __init__(self, path: str | os.PathLike, max_bytes: int = 50_000_000, backups: int = 20,
+                 flush_every: int = 100) -> None:
+        self.log = CycleLog(path, max_bytes, backups, flush_every, columns=COLUMNS,
+                            integer=LOOP_INTEGER_COLUMNS | {"u_applied"})
+        self._pending: Optional[Sequence[float]] = None   # a row waiting for its truth frame
+        self._slot: Optional[DecodedFrame] = None          # a truth frame waiting for its row
+        self._latest: Optional[DecodedFrame] = None        # the latest truth frame seen
+
+    # the loop's hooks -----------------------------------------------------
+    def observe(self, frame: DecodedFrame) -> None:
+        """``frame_tap``: a new position frame starts a sample; a truth frame completes one."""
+        if frame.name == POSITION:
+            self._slot = None
+            self._flush()
+        elif frame.name == TRUTH:
+            self._latest = frame
+            if self._pending is not None:
+                self._write(self._pending, frame)
+                self._pending = None
+            else:
+                self._slot = frame
+
+    def velocity(self) -> Optional[float]:
+        """``velocity_source``: the latest ``PlantTruth.Velocity`` (None before the first)."""
+        return None if self._latest is None else self._latest.signals["Velocity"]
+
+    # the record sink -------------------------------------------------------
+    def write(self, row: Sequence[float]) -> None:
+        """A cycle row of the loop (written now, or when its sample's truth frame comes)."""
+        self._flush()
+        if not row[_TRIGGER]:
+            self._write(row, None)
+        elif self._slot is None and self._latest is not None:
+            self._pending = row
+        else:
+            self._write(row, self._slot)
+            self._slot = None
+
+    def close(self) -> None:
+        """Write a row still waiting (without truth), flush and close the file."""
+        self._flush()
+        self.log.close()
+
+    def _flush(self) -> None:
+        if self._pending is not None:
+            self._write(self._pending, None)
+            self._pending = None
+
+    def _write(self, row: Sequence[float], truth: Optional[DecodedFrame]) -> None:
+        self.log.write(tuple(row) + _truth_values(truth))
+
+
+def load_run(run_dir: str | os.PathLike, truth: str | os.PathLike | None = None
+             ) -> tuple[dict[str, np.ndarray], Optional[dict[str, np.ndarray]]]:
+    """(cycle record, truth recording or None) of a run directory (``truth``: another recording)."""
+    run_dir = Path(run_dir)
+    cycles = load_cycle_record(run_dir / "cycles.csv")
+    truth_path = Path(truth) if truth is not None else run_dir / "truth.csv"
+    return cycles, (load_recording(truth_path) if truth_path.exists() else None)

@@ -1,0 +1,271 @@
+"""The rig: plant emulator, control loop and TCU reference player on one bus.
+
+:class:`RunOptions` says what to run (the options of ``qempc-hil run``),
+:class:`Setup` is what they resolve to (configs, profile, plant parameters,
+node settings, the controller), and :class:`Rig` builds the three nodes, each
+with its own bus on one channel (an in-process python-can ``virtual`` channel
+with a unique name by default; ``bus_factory`` gives real ones, e.g. SocketCAN):
+
+- the plant (``plant_emulator.node.PlantNode``: full 5th-order model) with its
+  ground-truth recording (``truth.csv``) and the bus log;
+- the controller (``runtime.loop.ControlLoop``) recording its cycles through a
+  :class:`hil.recorder.TruthRecorder` (``cycles.csv`` with ``PlantTruth``
+  joined), which is also its velocity source in ``--velocity truth`` runs;
+- the TCU (:class:`hil.player.ReferencePlayer`).
+
+How time passes is the driver's business (:mod:`hil.drivers`). Closing the rig
+closes the loop (failsafe valve, final status), the recordings, the logs and
+the buses, on every exit path.
+"""
+from __future__ import annotations
+
+import contextlib
+import os
+import time
+import uuid
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Optional, Sequence
+
+import can
+
+import dbc
+from plant_emulator.nodeconfig import NodeConfig
+from plant_emulator.node import PlantNode
+from plant_emulator.params import ClutchParams
+from plant_emulator.recorder import Recorder
+from runtime.config import ProblemConfig, RuntimeConfig, load_problem_config, load_runtime_config
+from runtime.contract import VALVE
+from runtime.controllers import Controller, create_controller
+from runtime.loop import ControlLoop
+
+from .errors import ConfigError, HilError
+from .player import ReferencePlayer
+from .profiles import ReferenceProfile, resolve_profile
+from .recorder import TruthRecorder
+
+__all__ = ["RunOptions", "Setup", "Rig", "CLOCKS", "VELOCITY_SOURCES", "virtual_bus_factory"]
+
+CLOCKS = ("lockstep", "realtime")
+#: Velocity given to the controller: the runtime's estimate, or the plant's true velocity.
+VELOCITY_SOURCES = ("estimator", "truth")
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """One bench run (the options of ``qempc-hil run``).
+
+    :param tree: tree artifact (required by the ``explicit`` controller).
+    :param profile: built-in name, ``random:N``, ``.toml``/``.csv`` file or a :class:`ReferenceProfile`.
+    :param out_dir: output directory (created if missing).
+    :param clock: ``lockstep`` (simulated time, deterministic) or ``realtime``.
+    :param problem: problem config or its path (default ``configs/clutch.toml``; ``[plant]``
+        also parameterises the plant).
+    :param runtime: runtime config or its path (None: built-in defaults).
+    :param controller: controller name overriding ``[controller] name``.
+    :param bus_factory: makes one bus per node (default: a new virtual channel).
+    :param node_config: plant node settings (``NodeConfig``, mapping or TOML path).
+    :param seed: seed of the plant's sensor noise; ``noise=False``: noise-free sensors.
+    :param faults: extra plant faults (``InjectedFault`` s or mappings).
+    :param velocity: ``estimator`` (Kalman filter) or ``truth`` (PlantTruth.Velocity;
+        lockstep only, to measure what the estimation costs in closed loop).
+    :param duration: simulated seconds (default: the profile's duration).
+    :param bus_log: file name (in ``out_dir``) of the bus log; the suffix picks the format.
+    :param plot: write ``figure2.png`` and ``velocity.png``.
+    :param lockstep_wait: lockstep with a given ``bus_factory`` (asynchronous delivery):
+        wall seconds to wait for each sample's frames at the controller and the answer at the plant.
+    """
+
+    tree: Optional[str | os.PathLike] = None
+    profile: str | os.PathLike | ReferenceProfile = "clutch-typical"
+    out_dir: str | os.PathLike = "out/hil"
+    clock: str = "lockstep"
+    problem: ProblemConfig | str | os.PathLike | None = None
+    runtime: RuntimeConfig | str | os.PathLike | None = None
+    controller: Optional[str] = None
+    bus_factory: Optional[Callable[[], can.BusABC]] = None
+    node_config: Any = None
+    seed: Optional[int] = None
+    noise: bool = True
+    faults: Sequence = ()
+    velocity: str = "estimator"
+    duration: Optional[float] = None
+    bus_log: str = "bus.blf"
+    plot: bool = True
+    lockstep_wait: float = 2.0
+
+    def check(self) -> None:
+        """``ConfigError`` for an unknown clock or velocity source or a bad bus-log name."""
+        if self.clock not in CLOCKS:
+            raise ConfigError(f"clock must be one of {', '.join(CLOCKS)}, got {self.clock!r}")
+        if self.velocity not in VELOCITY_SOURCES:
+            raise ConfigError(f"velocity must be one of {', '.join(VELOCITY_SOURCES)}, got {self.velocity!r}")
+        if self.velocity == "truth" and self.clock != "lockstep":
+            raise ConfigError("velocity 'truth' needs the lockstep clock (the truth frame must be there "
+                              "when the cycle runs)")
+        name = self.bus_log
+        if Path(name).name != name or not Path(name).suffix:
+            raise ConfigError(f"bus log {name!r}: give a plain file name with a suffix (.blf, .asc, .log)")
+
+
+def _node_config(spec: Any, seed: Optional[int], noise: bool, faults: Sequence) -> NodeConfig:
+    if spec is None:
+        cfg = NodeConfig()
+    elif isinstance(spec, NodeConfig):
+        cfg = spec
+    elif isinstance(spec, Mapping):
+        cfg = NodeConfig.from_mapping(spec)
+    else:
+        cfg = NodeConfig.from_toml(spec)
+    changes: dict[str, Any] = {}
+    if seed is not None:
+        changes["seed"] = seed
+    if not noise:
+        changes.update(position_noise=0.0, pressure_noise=0.0)
+    if faults:
+        changes["faults"] = tuple(cfg.faults) + tuple(faults)
+    return cfg.replace(**changes) if changes else cfg
+
+
+@dataclass(frozen=True)
+class Setup:
+    """What the options of a run resolve to (validated before any bus is opened)."""
+
+    problem: ProblemConfig
+    runtime: RuntimeConfig
+    profile: ReferenceProfile
+    duration: float
+    params: ClutchParams
+    node_config: NodeConfig
+    controller: Controller
+
+    @classmethod
+    def from_options(cls, o: RunOptions) -> "Setup":
+        """Load and check configs, profile, plant settings and the controller."""
+        o.check()
+        prob = o.problem if isinstance(o.problem, ProblemConfig) else load_problem_config(o.problem)
+        rcfg = o.runtime if isinstance(o.runtime, RuntimeConfig) else load_runtime_config(o.runtime)
+        if o.controller is not None:
+            rcfg = rcfg.replace(controller__name=o.controller)
+        prof = resolve_profile(o.profile)
+        duration = prof.duration if o.duration is None else float(o.duration)
+        if not duration > 0:
+            raise ConfigError(f"duration must be > 0 s, got {duration}")
+        params = ClutchParams.from_mapping(prob.plant)
+        ncfg = _node_config(o.node_config, o.seed, o.noise, o.faults)
+        ctrl = create_controller(rcfg.controller, prob, o.tree)
+        return cls(problem=prob, runtime=rcfg, profile=prof, duration=duration, params=params,
+                   node_config=ncfg, controller=ctrl)
+
+    @property
+    def samples(self) -> int:
+        """Samples simulated after the one at t = 0."""
+        return int(round(self.duration / self.problem.Ts))
+
+
+def virtual_bus_factory(channel: Optional[str] = None) -> Callable[[], can.BusABC]:
+    """A factory of python-can ``virtual`` buses on one (unique by default) channel."""
+    chan = channel or f"qempc-hil-{uuid.uuid4().hex[:8]}"
+
+    def make() -> can.BusABC:
+        return can.Bus(interface="virtual", channel=chan, receive_own_messages=False)
+
+    make.channel = chan  # type: ignore[attr-defined]
+    return make
+
+
+class Rig:
+    """Plant, control loop and reference player of one run, wired to their buses and files.
+
+    :param files: ``cycles``, ``truth`` and ``bus_log`` paths.
+    :param bus_factory: one bus per node (None: a new virtual channel).
+    :param velocity: the controller's velocity source (``estimator`` or ``truth``).
+    :param realtime: real-time run (reaction deadlines are checked).
+    :param lockstep_wait: see :class:`RunOptions` (used with a given ``bus_factory`` only).
+    """
+
+    def __init__(self, setup: Setup, files: Mapping[str, Path], *,
+                 bus_factory: Optional[Callable[[], can.BusABC]] = None, velocity: str = "estimator",
+                 realtime: bool = False, lockstep_wait: float = 2.0) -> None:
+        self.setup = setup
+        #: wall seconds to wait for frames in lockstep (0 on the in-process virtual bus)
+        self.delivery_wait = 0.0 if bus_factory is None else float(lockstep_wait)
+        self._factory = bus_factory or virtual_bus_factory()
+        self._valve_id = dbc.message(VALVE).frame_id
+        self._stack = contextlib.ExitStack()
+        try:
+            self._build(files, velocity, realtime)
+        except BaseException:
+            self._stack.close()
+            raise
+
+    def _open_bus(self, role: str) -> can.BusABC:
+        try:
+            bus = self._factory()
+        except (can.CanError, OSError, ValueError, ImportError) as exc:
+            raise HilError(f"cannot open the {role} bus: {type(exc).__name__}: {exc}") from None
+        self._stack.callback(bus.shutdown)
+        return bus
+
+    def _build(self, files: Mapping[str, Path], velocity: str, realtime: bool) -> None:
+        s = self.setup
+        plant_bus, ctrl_bus, tcu_bus = (self._open_bus(role) for role in ("plant", "controller", "TCU"))
+        truth = self._stack.enter_context(Recorder(files["truth"], flush_every=200))
+        try:
+            bus_log = can.Logger(str(files["bus_log"]))
+        except (ValueError, OSError) as exc:
+            raise HilError(f"{files['bus_log']}: cannot open the bus log: {exc}") from None
+        self._stack.callback(bus_log.stop)
+        self.node = PlantNode(plant_bus, s.params, s.node_config, recorder=truth, bus_log=bus_log)
+        if abs(self.node.sample_time - s.problem.Ts) > 1e-12:
+            raise HilError(f"plant sample time {self.node.sample_time} s differs from [problem] Ts "
+                           f"{s.problem.Ts} s")
+        log = s.runtime.log
+        self.recorder = TruthRecorder(files["cycles"], log.max_bytes, log.backups, log.flush_every)
+        self.loop = ControlLoop(ctrl_bus, s.controller, s.problem, s.runtime, cycle_log=self.recorder,
+                                deadline_check=realtime, frame_tap=self.recorder.observe,
+                                velocity_source=self.recorder.velocity if velocity == "truth" else None)
+        self._stack.callback(self.loop.close)
+        self.player = ReferencePlayer(tcu_bus, s.profile)
+
+    # ------------------------------------------------------------------ lockstep steps
+    def controller_turn(self, t: float) -> float:
+        """Service the loop at sample time ``t`` and, if no trigger came, at its watchdog
+        deadline; returns the time of the cycle that answered."""
+        if self.loop.service(t, wait=self.delivery_wait) is not None:
+            return t
+        t_cycle = t + self.loop.grace
+        self.loop.service(t_cycle)
+        return t_cycle
+
+    def deliver_answers(self, at: float, wait: Optional[float] = None) -> int:
+        """Hand the frames waiting at the plant to it as arrived at ``at`` (simulated s), waiting
+        up to ``wait`` wall seconds (default ``delivery_wait``) for the ValveCommand; returns the
+        number of ValveCommand frames handed over."""
+        wait = self.delivery_wait if wait is None else wait
+        end = time.perf_counter() + wait
+        n_valve = 0
+        while True:
+            timeout = 0.0 if n_valve else max(0.0, end - time.perf_counter())
+            msg = self.node.receive(timeout=timeout)
+            if msg is None:
+                return n_valve
+            n_valve += msg.arbitration_id == self._valve_id
+            self.node.handle_message(msg, arrival_time=at)
+
+    # ------------------------------------------------------------------ the end
+    def summary(self) -> dict[str, Any]:
+        """The nodes' counters (plant, loop, player)."""
+        return {"node": self.node.summary(), "loop": self.loop.summary(),
+                "player": {"sent": self.player.sent, "send_errors": self.player.send_errors}}
+
+    def close(self) -> None:
+        """Close the loop, the recordings, the logs and the buses (idempotent)."""
+        self._stack.close()
+
+    def __enter__(self) -> "Rig":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()

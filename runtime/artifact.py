@@ -1,0 +1,72 @@
+"""A tree artifact verified against the problem configuration.
+
+:func:`load_tree` loads an artifact (:meth:`runtime.tree.TreeArtifact.load`:
+schema, checksum, shapes) and refuses one of another problem with an
+``ArtifactMismatch`` that says, key by key, what differs.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+from .errors import ArtifactMismatch
+from .tree import TreeArtifact
+
+__all__ = ["load_tree"]
+
+
+def _same(a: Any, b: Any) -> bool:
+    if isinstance(a, bool) or isinstance(b, bool):
+        return a is b or a == b
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)):
+        return float(a) == float(b) or (math.isnan(float(a)) and math.isnan(float(b)))
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+    return a == b
+
+
+def _table_diff(built: Any, configured: dict, table: str, limit: int = 8) -> list[str]:
+    """Human-readable differences of one table (tree header vs configuration)."""
+    if not isinstance(built, dict):
+        return []
+    out = []
+    for key in sorted(set(built) | set(configured)):
+        if key not in configured:
+            out.append(f"[{table}] {key}: tree has {built[key]!r}, the config has no such key")
+        elif key not in built:
+            out.append(f"[{table}] {key}: config has {configured[key]!r}, the tree has no such key")
+        elif not _same(built[key], configured[key]):
+            out.append(f"[{table}] {key}: tree {built[key]!r} != config {configured[key]!r}")
+    if len(out) > limit:
+        out = out[:limit] + [f"... and {len(out) - limit} more"]
+    return out
+
+
+def load_tree(path: str | Path, problem: Any) -> TreeArtifact:
+    """Load a tree artifact and verify it belongs to ``problem`` (a ``ProblemConfig``).
+
+    Checks (through ``TreeArtifact.load`` / ``check_matches``): schema,
+    checksum, shapes; problem hash of the raw ``[plant]`` + ``[problem]``
+    tables, box X, levels and horizon. A mismatch raises ``ArtifactMismatch``
+    whose message says what differs (key by key when the tree header records
+    its problem definition).
+    """
+    tree = TreeArtifact.load(path)
+    expected = problem.problem_hash()
+    horizon = problem.problem.get("horizon")
+    try:
+        tree.check_matches(problem_hash=expected, box=(problem.box_lo, problem.box_hi),
+                           levels=problem.levels,
+                           horizon=int(horizon) if isinstance(horizon, int) else None)
+    except ArtifactMismatch as exc:
+        details = []
+        definition = tree.header.get("problem") or {}
+        if isinstance(definition, dict):
+            details += _table_diff(definition.get("plant"), problem.plant, "plant")
+            details += _table_diff(definition.get("problem"), problem.problem, "problem")
+        msg = f"{path}: tree does not match {problem.source}: {exc}"
+        if details:
+            msg += "; differences: " + "; ".join(details)
+        raise ArtifactMismatch(msg) from None
+    return tree

@@ -1,0 +1,58 @@
+"""The facts of the CAN contract the runtime uses, taken from the DBC once.
+
+- message names of the loop (:data:`POSITION`, :data:`PRESSURE`,
+  :data:`REFERENCE`, :data:`VALVE`, :data:`STATUS`);
+- :class:`Valve` (``ValveCommand.ValveState``: VENT, HOLD, FILL) and
+  :class:`Mode` (``ControllerStatus.Mode``: INIT, RUN, FAILSAFE,
+  OUT_OF_DOMAIN, INFEASIBLE, STOPPED): ``IntEnum`` s built from the DBC value
+  tables, so names and numbers are the contract's and nowhere else;
+- :data:`NO_LEAF_RAW`: the ``LeafIndex`` sent when no leaf was evaluated.
+"""
+from __future__ import annotations
+
+import enum
+
+import dbc
+
+__all__ = ["POSITION", "PRESSURE", "REFERENCE", "VALVE", "STATUS", "Valve", "Mode", "NO_LEAF_RAW",
+           "valve_levels", "valve_value"]
+
+POSITION, PRESSURE, REFERENCE = "ClutchPosition", "ClutchPressure", "ClutchReference"
+VALVE, STATUS = "ValveCommand", "ControllerStatus"
+
+#: ControllerStatus.LeafIndex when no leaf was evaluated (all 24 bits set).
+NO_LEAF_RAW = 16777215
+
+
+def _enum(name: str, message: str, signal: str) -> type[enum.IntEnum]:
+    table = dbc.choices(message, signal)
+    members = {label.upper(): value for label, value in sorted(table.items(), key=lambda kv: kv[1])}
+    return enum.IntEnum(name, members, module=__name__)
+
+
+#: Valve states of ``ValveCommand.ValveState``: VENT, HOLD, FILL.
+Valve = _enum("Valve", VALVE, "ValveState")
+
+#: Controller mode (``ControllerStatus.Mode``): INIT, RUN, FAILSAFE, OUT_OF_DOMAIN, INFEASIBLE, STOPPED.
+Mode = _enum("Mode", STATUS, "Mode")
+
+
+def valve_levels() -> dict[str, int]:
+    """``{name: value}`` of the valve states (the DBC value table of ``ValveCommand.ValveState``)."""
+    return {v.name: int(v) for v in Valve}
+
+
+def valve_value(name: str | int, where: str) -> int:
+    """The valve value of a name (``"HOLD"``) or int; ``ConfigError`` naming ``where`` otherwise."""
+    from .errors import ConfigError
+
+    levels = valve_levels()
+    if isinstance(name, bool):
+        raise ConfigError(f"{where}: expected a valve name {sorted(levels)}, got {name!r}")
+    if isinstance(name, int):
+        if name in levels.values():
+            return name
+        raise ConfigError(f"{where}: valve value {name} is not one of {sorted(levels.values())}")
+    if isinstance(name, str) and name.upper() in levels:
+        return levels[name.upper()]
+    raise ConfigError(f"{where}: expected a valve name {sorted(levels)}, got {name!r}")

@@ -30,8 +30,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from partition_tools.problem import load_problem  # noqa: E402
-from partition_tools.procedure2 import box_points as procedure1_points  # noqa: E402
+from partition_tools.points import box_points as procedure1_points  # noqa: E402
+from partition_tools.problems import load_problem  # noqa: E402
 from partition_tools.solver import (enumerate_all, evaluate_sequences, procedure2,  # noqa: E402
                                     procedure3, solve_points, warmup)
 

@@ -25,7 +25,7 @@ box, its point set V_0 and the exact solutions there:
   with J - V* <= eps(X_0) at every point; if there is none, K_0 would fail
   step 7 (or not exist) and the box is bisected as in step 7 without running
   Procedure 2. At the size limit the screen decides which sequence the leaf
-  keeps (see :func:`partition_tools.builder.box_task`);
+  keeps (see :func:`partition_tools.workers.box_task`);
 * step 7: Procedure 3 eps_0 against eps(X_0) = max(eps_a, eps_r min_{V_0} V*);
   eps_0 <= eps(X_0) -> leaf, else **Procedure 4** bisection (at the size limit:
   leaf marked ``LEAF_ABOVE_TOLERANCE``).
@@ -55,16 +55,19 @@ the depth left over refines only the boundary of the feasible set.
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Any, Mapping, Sequence, Union
 
 import numpy as np
 
+from qempc.tomlconf import Table
 from runtime.tree import LEAF_ABOVE_TOLERANCE, LEAF_INFEASIBLE, LEAF_NO_COMMON, LEAF_OK
 
 from .errors import ConfigError
 from .points import GRID_FULL, validate_scales
+from .problem import Problem
 
 SPLIT_RULES = ("error", "lookahead", "longest")
 
@@ -103,65 +106,27 @@ class Settings:
         """Validate the raw tables; errors name the file, table and key."""
         tol = dict(tolerance or {})
         bld = dict(builder or {})
-        unknown = sorted(set(tol) - set(TOLERANCE_DEFAULTS))
-        if unknown:
-            raise ConfigError(f"{source}: [tolerance] unknown key(s): {', '.join(unknown)}")
-        unknown = sorted(set(bld) - set(BUILDER_DEFAULTS))
-        if unknown:
-            raise ConfigError(f"{source}: [builder] unknown key(s): {', '.join(unknown)} "
-                              f"(known: {', '.join(sorted(BUILDER_DEFAULTS))})")
-        t = {**TOLERANCE_DEFAULTS, **tol}
-        b = {**BUILDER_DEFAULTS, **bld}
-
-        def num(table, key, value, lo=None, strict=False):
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-                raise ConfigError(f"{source}: [{table}] {key}: must be a finite number, got {value!r}")
-            if lo is not None and (value <= lo if strict else value < lo):
-                raise ConfigError(f"{source}: [{table}] {key}: must be {'>' if strict else '>='} {lo}, "
-                                  f"got {value!r}")
-            return float(value)
-
-        eps_a = num("tolerance", "eps_a", t["eps_a"], 0.0)
-        eps_r = num("tolerance", "eps_r", t["eps_r"], 0.0)
+        t = Table(tol, "tolerance", source, error=ConfigError)
+        eps_a = t.number("eps_a", TOLERANCE_DEFAULTS["eps_a"], lo=0.0)
+        eps_r = t.number("eps_r", TOLERANCE_DEFAULTS["eps_r"], lo=0.0)
+        t.finish()
         if eps_a <= 0.0 and eps_r <= 0.0:
-            raise ConfigError(f"{source}: [tolerance] eps_a: eps_a or eps_r must be > 0")
-        rule = b["split_rule"]
-        if rule not in SPLIT_RULES:
-            raise ConfigError(f"{source}: [builder] split_rule: must be one of {', '.join(SPLIT_RULES)}, "
-                              f"got {rule!r}")
-        scales = b["scales"]
-        if not isinstance(scales, (list, tuple)):
-            raise ConfigError(f"{source}: [builder] scales: must be a list of numbers in (0, 1), got {scales!r}")
-        try:
-            scales = tuple(validate_scales([num("builder", "scales", s) for s in scales]))
-        except ValueError as exc:
-            raise ConfigError(f"{source}: [builder] scales: {exc}") from None
-        ms = b["min_size"]
-        if isinstance(ms, (list, tuple)):
-            if len(ms) != n_dim:
-                raise ConfigError(f"{source}: [builder] min_size: need {n_dim} entries (one per axis) "
-                                  f"or one number, got {len(ms)}")
-            ms = tuple(num("builder", "min_size", v, 0.0, strict=True) for v in ms)
-        else:
-            ms = (num("builder", "min_size", ms, 0.0, strict=True),) * n_dim
-        if any(v > 0.5 for v in ms) or any(v * GRID_FULL < 16 for v in ms):
-            raise ConfigError(f"{source}: [builder] min_size: normalised sizes must lie in "
-                              f"[{16 / GRID_FULL:.3g}, 0.5], got {list(ms)}")
-        md = b["max_depth"]
-        if isinstance(md, bool) or not isinstance(md, int) or not 1 <= md <= 64:
-            raise ConfigError(f"{source}: [builder] max_depth: must be an integer in 1..64, got {md!r}")
-        mt = md if b["max_depth_tolerance"] is None else b["max_depth_tolerance"]
-        if isinstance(mt, bool) or not isinstance(mt, int) or mt < 1:
-            raise ConfigError(f"{source}: [builder] max_depth_tolerance: must be an integer >= 1, "
-                              f"got {mt!r}")
-        mt = min(mt, md)  # a smaller max_depth (e.g. --set builder.max_depth=8) caps both
-        ma = num("builder", "max_aspect", b["max_aspect"], 1.0)
-        mi = num("builder", "min_size_infeasible", b["min_size_infeasible"], 0.0)
-        if mi > 1.0:
-            raise ConfigError(f"{source}: [builder] min_size_infeasible: must be in [0, 1], got {mi!r}")
-        return cls(eps_a=eps_a, eps_r=eps_r, split_rule=rule, scales=scales, min_size=ms,
-                   max_depth=int(md), max_depth_tolerance=int(mt), max_aspect=ma, min_size_infeasible=mi, tolerance_table=tol,
-                   builder_table=bld)
+            raise t.err("eps_a", "eps_a or eps_r must be > 0")
+        b = Table(bld, "builder", source, error=ConfigError)
+        md = b.integer("max_depth", BUILDER_DEFAULTS["max_depth"], lo=1, hi=64)
+        mt = b.raw("max_depth_tolerance", None)
+        mt = md if mt is None else b.integer("max_depth_tolerance", lo=1)
+        settings = cls(
+            eps_a=eps_a, eps_r=eps_r,
+            split_rule=b.string("split_rule", BUILDER_DEFAULTS["split_rule"], choices=SPLIT_RULES),
+            scales=_scales(b), min_size=_min_size(b, n_dim), max_depth=md,
+            max_depth_tolerance=min(mt, md),  # a smaller max_depth (--set builder.max_depth=8) caps both
+            max_aspect=b.number("max_aspect", BUILDER_DEFAULTS["max_aspect"], lo=1.0),
+            min_size_infeasible=b.number("min_size_infeasible", BUILDER_DEFAULTS["min_size_infeasible"],
+                                         lo=0.0, hi=1.0),
+            tolerance_table=tol, builder_table=bld)
+        b.finish()
+        return settings
 
     def min_cells(self) -> np.ndarray:
         """Minimum box side per axis in grid cells."""
@@ -169,6 +134,29 @@ class Settings:
 
     def tables(self) -> dict:
         return {"tolerance": dict(self.tolerance_table), "builder": dict(self.builder_table)}
+
+
+def _scales(b: Table) -> tuple:
+    """``[builder] scales``: inner-box scales of Procedure 1, in (0, 1), decreasing."""
+    values = b.vector("scales", None, BUILDER_DEFAULTS["scales"])
+    try:
+        return tuple(validate_scales(values))
+    except ValueError as exc:
+        raise b.err("scales", str(exc)) from None
+
+
+def _min_size(b: Table, n_dim: int) -> tuple:
+    """``[builder] min_size``: one normalised size for every axis, or one per axis."""
+    ms = b.raw("min_size", BUILDER_DEFAULTS["min_size"])
+    if isinstance(ms, (list, tuple)):
+        if len(ms) != n_dim:
+            raise b.err("min_size", f"need {n_dim} entries (one per axis) or one number, got {len(ms)}")
+        ms = tuple(b.vector("min_size", n_dim))
+    else:
+        ms = (b.number("min_size", BUILDER_DEFAULTS["min_size"], lo=0.0, lo_open=True),) * n_dim
+    if any(v <= 0.0 or v > 0.5 for v in ms) or any(v * GRID_FULL < 16 for v in ms):
+        raise b.err("min_size", f"normalised sizes must lie in [{16 / GRID_FULL:.3g}, 0.5], got {list(ms)}")
+    return ms
 
 
 # --------------------------------------------------------------------------- decisions
@@ -551,32 +539,24 @@ def _screen_py(init, step, ls, lu, lt, out, ref, theta, X, levels, N, ns, ymin, 
     return False, steps
 
 
-_SCREEN = None
+@functools.cache
+def compiled_screen():
+    """Compile (or load from the on-disk cache) the tolerance screen, once per process."""
+    import numba
+    from numba import types as nt
 
+    from .bnb import IVEC, KERNEL_TYPES, MAT, VEC
 
-def _compiled_screen():
-    global _SCREEN
-    if _SCREEN is None:
-        import numba
-        from numba import types as nt
-
-        from .problem import (SIG_INIT, SIG_OUTPUT, SIG_REFERENCE, SIG_STAGE_INPUT, SIG_STAGE_STATE,
-                              SIG_STEP, SIG_TERMINAL)
-
-        fns = tuple(nt.FunctionType(sig) for sig in (SIG_INIT, SIG_STEP, SIG_STAGE_STATE, SIG_STAGE_INPUT,
-                                                     SIG_TERMINAL, SIG_OUTPUT, SIG_REFERENCE))
-        V, M, IV = nt.float64[::1], nt.float64[:, ::1], nt.int64[::1]
-        sig = nt.Tuple((nt.boolean, nt.int64))(*fns, V, M, IV, nt.int64, nt.int64, nt.float64, nt.float64,
-                                                nt.float64, V, IV, IV)
-        _SCREEN = numba.njit(sig, cache=True)(_screen_py)
-    return _SCREEN
+    sig = nt.Tuple((nt.boolean, nt.int64))(*KERNEL_TYPES, VEC, MAT, IVEC, nt.int64, nt.int64, nt.float64,
+                                            nt.float64, nt.float64, VEC, IVEC, IVEC)
+    return numba.njit(sig, cache=True)(_screen_py)
 
 
 #: relative slack of the screening thresholds (keeps the screen on the safe side of rounding)
 SCREEN_SLACK = 1e-9
 
 
-def screen_tolerance(problem, X: np.ndarray, V: np.ndarray, tol: float,
+def screen_tolerance(problem: Problem, X: np.ndarray, V: np.ndarray, tol: float,
                      prefer: np.ndarray | None = None) -> tuple[bool, np.ndarray | None, int]:
     """Is there one sequence K with J(K, v_i) - V*(v_i) <= tol and G(K, v_i) <= 0 at every point?
 
@@ -595,7 +575,7 @@ def screen_tolerance(problem, X: np.ndarray, V: np.ndarray, tol: float,
     if prefer is not None and np.all(np.isin(prefer, levels)):
         pref = np.searchsorted(levels, np.asarray(prefer, dtype=np.int64)).astype(np.int64)
     K = np.zeros(N, dtype=np.int64)
-    found, steps = _compiled_screen()(*problem.kernels, np.ascontiguousarray(problem.theta, dtype=np.float64),
+    found, steps = compiled_screen()(*problem.kernels, np.ascontiguousarray(problem.theta, dtype=np.float64),
                                       X, levels, N, problem.n_state, problem.y_min, problem.y_max,
                                       float(problem.delta), thr, pref, K)
     return bool(found), (levels[K].astype(np.int8) if found else None), int(steps)

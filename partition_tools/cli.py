@@ -6,10 +6,13 @@ Each subcommand is a thin layer over a library function:
 * ``inspect``   -> :meth:`runtime.tree.TreeArtifact.summary`
 * ``validate``  -> :func:`partition_tools.validate.validate_tree`
 * ``plot``      -> :func:`partition_tools.plot.plot_slice`
-* ``export-c``  -> :func:`runtime.export_c.export_c`
+* ``export-c``  -> :func:`partition_tools.export_c.export_c`
 
-Errors (bad config, corrupt artifact, bad arguments) print one line
-``qempc-partition: error: ...`` and exit with status 2.
+Argument types, logging and the mapping of errors to exit status are
+:mod:`qempc.cli`'s: bad arguments, configs or artifacts print one line
+``qempc-partition: error: ...`` and exit with status 2; OS failures 1; an
+interrupted build 130 (with the command that resumes it); a closed pipe
+(``qempc-partition inspect TREE | head -1``) ends quietly.
 """
 from __future__ import annotations
 
@@ -19,41 +22,40 @@ import logging
 import sys
 import time
 import tomllib
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
-from runtime.errors import QempcRuntimeError
-
-from .errors import PartitionToolsError
+from qempc.cli import (EXIT_INTERRUPTED, EXIT_OK, UsageError, add_verbosity, count, int_at_least,
+                       non_negative_float, run_command, seed, setup_logging)
+from runtime.tree import TreeArtifact
 
 PROG = "qempc-partition"
-EXIT_ERROR = 2
-
-
-class CliError(PartitionToolsError):
-    """A command-line argument is invalid."""
 
 
 def _parse_set(items: Sequence[str]) -> list[tuple[str, str, Any]]:
     """``TABLE.KEY=VALUE`` (VALUE in TOML syntax) -> (table, key, value)."""
+    from .build_config import TABLES
+
     out = []
     for item in items:
         if "=" not in item or "." not in item.split("=", 1)[0]:
-            raise CliError(f"--set {item!r}: expected TABLE.KEY=VALUE, e.g. builder.max_depth=12")
+            raise UsageError(f"--set {item!r}: expected TABLE.KEY=VALUE, e.g. builder.max_depth=12")
         lhs, rhs = item.split("=", 1)
         table, key = lhs.strip().split(".", 1)
-        if table not in ("plant", "problem", "tolerance", "builder"):
-            raise CliError(f"--set {item!r}: table must be plant, problem, tolerance or builder")
+        if table not in TABLES:
+            raise UsageError(f"--set {item!r}: table must be plant, problem, tolerance or builder")
         try:
             value = tomllib.loads(f"v = {rhs.strip()}")["v"]
         except tomllib.TOMLDecodeError:
-            raise CliError(f"--set {item!r}: {rhs!r} is not a TOML value (strings need quotes)") from None
+            raise UsageError(f"--set {item!r}: {rhs!r} is not a TOML value (strings need quotes)") from None
         out.append((table, key.strip(), value))
     return out
 
 
 def _config(path: str, sets: Sequence[str] = ()):
-    from .builder import BuildConfig
+    """The :class:`BuildConfig` of ``path`` with the ``--set`` overrides applied."""
+    from .build_config import BuildConfig
 
     cfg = BuildConfig.from_toml(path)
     changes: dict[str, dict] = {}
@@ -62,14 +64,9 @@ def _config(path: str, sets: Sequence[str] = ()):
     return cfg.replace(**changes) if changes else cfg
 
 
-def _load_tree(path: str):
-    from runtime.tree import TreeArtifact
-
-    return TreeArtifact.load(path)
-
-
 # --------------------------------------------------------------------------- commands
 def cmd_build(args: argparse.Namespace) -> int:
+    """Run Algorithm 1 and write the artifact; an interrupt says how to resume."""
     from .builder import build, default_checkpoint
 
     cfg = _config(args.config, args.set)
@@ -86,27 +83,22 @@ def cmd_build(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted; continue from the last checkpoint with: "
               f"{PROG} build --config {args.config} --out {args.out} --resume", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
     s = tree.summary()
     print(f"wrote {out}: {s['regions']} regions ({s['feasible_regions']} feasible, "
           f"{s['within_tolerance_regions']} within tolerance), depth {s['depth']}, "
           f"{time.perf_counter() - t0:.1f} s")
-    return 0
-
-
-def _inspect_data(tree, path: str) -> dict:
-    s = tree.summary()
-    s["path"] = str(path)
-    s["size_bytes"] = Path(path).stat().st_size
-    return s
+    return EXIT_OK
 
 
 def cmd_inspect(args: argparse.Namespace) -> int:
-    tree = _load_tree(args.tree)
-    s = _inspect_data(tree, args.tree)
+    """Print the artifact's summary (text or JSON)."""
+    s = TreeArtifact.load(args.tree).summary()
+    s["path"] = str(args.tree)
+    s["size_bytes"] = Path(args.tree).stat().st_size
     if args.json:
         print(json.dumps(s, indent=2, sort_keys=True))
-        return 0
+        return EXIT_OK
     names = [f"{n} [{u}]" for n, u in zip(s["param_names"], s["param_units"])]
     print(f"{s['path']}: {s['size_bytes']} bytes, schema {s['schema_version']}")
     print(f"  regions            {s['regions']} ({s['feasible_regions']} feasible, "
@@ -126,32 +118,12 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     for b in s["eps_histogram"]:
         hi = "inf" if b["hi"] is None else f"{b['hi']:g}"
         print(f"    [{b['lo']:g}, {hi}): {b['count']}")
-    return 0
+    return EXIT_OK
 
 
-def cmd_validate(args: argparse.Namespace) -> int:
-    from .builder import BuildConfig
-    from .validate import validate_tree
-
-    tree = _load_tree(args.tree)
-    if args.config:
-        cfg = _config(args.config)
-    else:
-        tables = tree.header.get("problem") or {}
-        if "problem" not in tables:
-            raise CliError(f"{args.tree}: the tree header has no problem definition; pass --config")
-        cfg = BuildConfig.from_mapping(tables, source=f"{args.tree} (header)")
-    if args.samples < 1:
-        raise CliError("--samples must be >= 1")
-    res = validate_tree(tree, cfg, samples=args.samples, seed=args.seed, workers=args.workers,
-                        worst=args.worst)
-    if args.out:
-        Path(args.out).write_text(json.dumps(res, indent=2, sort_keys=True) + "\n")
-    if args.json:
-        print(json.dumps(res, indent=2, sort_keys=True))
-        return 0
+def _print_validation(path: str, res: dict) -> None:
     q = res["error_quantiles"]
-    print(f"{args.tree}: {res['samples']} samples (seed {res['seed']}), {res['feasible_points']} feasible for P2")
+    print(f"{path}: {res['samples']} samples (seed {res['seed']}), {res['feasible_points']} feasible for P2")
     print(f"  K_0 feasible          {res['feasible_fraction']:.4f} of the feasible points")
     print(f"  within eps(x)         {res['within_tolerance_fraction']:.4f}")
     print(f"  within leaf tolerance {res['within_leaf_tolerance_fraction']:.4f}")
@@ -162,42 +134,54 @@ def cmd_validate(args: argparse.Namespace) -> int:
     for w in res["worst_points"]:
         err = "K_0 infeasible" if w["error"] is None else f"error {w['error']:.3g} (eps {w['eps_x']:.3g})"
         print(f"    leaf {w['leaf']}: {err} at " + ", ".join(f"{k}={v:.6g}" for k, v in w["x"].items()))
-    return 0
+
+
+def cmd_validate(args: argparse.Namespace) -> int:
+    """Check the tree against the exact solver at random points (text or JSON report)."""
+    from .build_config import BuildConfig
+    from .validate import validate_tree
+
+    tree = TreeArtifact.load(args.tree)
+    if args.config:
+        cfg = _config(args.config)
+    else:
+        tables = tree.header.get("problem") or {}
+        if "problem" not in tables:
+            raise UsageError(f"{args.tree}: the tree header has no problem definition; pass --config")
+        cfg = BuildConfig.from_mapping(tables, source=f"{args.tree} (header)")
+    res = validate_tree(tree, cfg, samples=args.samples, seed=args.seed, workers=args.workers,
+                        worst=args.worst)
+    if args.out:
+        Path(args.out).write_text(json.dumps(res, indent=2, sort_keys=True) + "\n")
+    if args.json:
+        print(json.dumps(res, indent=2, sort_keys=True))
+    else:
+        _print_validation(args.tree, res)
+    return EXIT_OK
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
+    """Draw a 2-D slice of the partition."""
     from .plot import parse_slice, plot_slice
 
-    tree = _load_tree(args.tree)
-    fixed = parse_slice(args.slice, tree.param_names)
-    out = plot_slice(tree, fixed, args.out)
+    tree = TreeArtifact.load(args.tree)
+    out = plot_slice(tree, parse_slice(args.slice, tree.param_names), args.out)
     print(f"wrote {out}")
-    return 0
+    return EXIT_OK
 
 
 def cmd_export_c(args: argparse.Namespace) -> int:
-    from runtime.export_c import export_c
+    """Write the tree as C99 source."""
+    from .export_c import export_c
 
-    tree = _load_tree(args.tree)
-    try:
-        h, c = export_c(tree, args.out, prefix=args.prefix)
-    except ValueError as exc:
-        raise CliError(str(exc)) from None
+    tree = TreeArtifact.load(args.tree)
+    h, c = export_c(tree, args.out, prefix=args.prefix)
     print(f"wrote {h} and {c} ({tree.n_leaves} regions, {tree.n_nodes} nodes, depth {tree.depth})")
-    return 0
+    return EXIT_OK
 
 
 # --------------------------------------------------------------------------- parser
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog=PROG,
-        description="Explicit approximate MPC partitions (paper Algorithm 1): build a k-d tree "
-                    "artifact from a TOML config, inspect, validate it against the exact solver, "
-                    "plot 2-D slices and export it as C.")
-    p.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"],
-                   help="logging level on stderr (INFO prints one line per wave of the build)")
-    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
-
+def _add_build(sub: argparse._SubParsersAction) -> None:
     b = sub.add_parser("build", help="build the partition (Algorithm 1) and write the tree artifact",
                        description="Run Algorithm 1 on the box X of [problem] with the [tolerance] and "
                                    "[builder] settings of the config; write the .npz tree artifact. "
@@ -205,16 +189,16 @@ def build_parser() -> argparse.ArgumentParser:
                                    "--chunk-points, nor on interrupting and resuming.")
     b.add_argument("--config", required=True, help="TOML file with [plant], [problem], [tolerance], [builder]")
     b.add_argument("--out", required=True, help="output artifact (.npz)")
-    b.add_argument("--workers", type=int, default=None,
+    b.add_argument("--workers", type=count, default=None,
                    help="worker processes (default: all cores; 1 = run in this process)")
     b.add_argument("--resume", action="store_true",
                    help="continue an interrupted build from its checkpoint (same config required)")
     b.add_argument("--checkpoint", default=None, help="checkpoint file (default: OUT with .ckpt.npz)")
-    b.add_argument("--checkpoint-interval", type=float, default=60.0, metavar="S",
+    b.add_argument("--checkpoint-interval", type=non_negative_float, default=60.0, metavar="S",
                    help="seconds between checkpoints, written at wave boundaries (default 60; 0 = every wave)")
-    b.add_argument("--wave-size", type=int, default=1024, metavar="BOXES",
+    b.add_argument("--wave-size", type=count, default=1024, metavar="BOXES",
                    help="open boxes processed together per wave (default 1024)")
-    b.add_argument("--chunk-points", type=int, default=48, metavar="P",
+    b.add_argument("--chunk-points", type=count, default=48, metavar="P",
                    help="points per solver task sent to a worker (default 48)")
     b.add_argument("--set", action="append", default=[], metavar="TABLE.KEY=VALUE",
                    help="override a config value (TOML syntax), e.g. --set builder.max_depth=12 "
@@ -223,6 +207,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--no-progress", action="store_true", help="no progress bar")
     b.set_defaults(func=cmd_build)
 
+
+def _add_inspect(sub: argparse._SubParsersAction) -> None:
     i = sub.add_parser("inspect", help="summarise a tree artifact",
                        description="Regions (= leaves), worst-case comparisons (depth), feasible and "
                                    "infeasible regions, eps_0 histogram, file size, build time, settings.")
@@ -230,23 +216,28 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--json", action="store_true", help="print JSON instead of text")
     i.set_defaults(func=cmd_inspect)
 
+
+def _add_validate(sub: argparse._SubParsersAction) -> None:
     v = sub.add_parser("validate", help="check a tree against the exact solver at random points",
                        description="Sample X uniformly (seeded), solve P2 exactly at every sample and "
                                    "compare with the tree's constant sequence K_0: fraction feasible, "
                                    "fraction within eps(x) = max(eps_a, eps_r V*(x)), error quantiles "
                                    "and the worst points.")
     v.add_argument("tree", help="tree artifact (.npz)")
-    v.add_argument("--samples", type=int, default=10000, help="number of random points (default 10000)")
-    v.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    v.add_argument("--samples", type=count, default=10000, help="number of random points (default 10000)")
+    v.add_argument("--seed", type=seed, default=0, help="random seed (default 0)")
     v.add_argument("--config", default=None,
                    help="TOML config of the problem (default: the definition stored in the tree); "
                         "the tree must match it")
-    v.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
-    v.add_argument("--worst", type=int, default=10, help="number of worst points listed (default 10)")
+    v.add_argument("--workers", type=count, default=None, help="worker processes (default: all cores)")
+    v.add_argument("--worst", type=int_at_least(0), default=10,
+                   help="number of worst points listed (default 10)")
     v.add_argument("--json", action="store_true", help="print JSON instead of text")
     v.add_argument("--out", default=None, help="also write the JSON report to this file")
     v.set_defaults(func=cmd_validate)
 
+
+def _add_plot(sub: argparse._SubParsersAction) -> None:
     pl = sub.add_parser("plot", help="plot a 2-D slice of the partition",
                         description="Fix all parameters but two and draw the regions of that slice "
                                     "with their edges, coloured by the first move u.")
@@ -257,6 +248,8 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--out", required=True, help="image file (.png, .svg, .pdf)")
     pl.set_defaults(func=cmd_plot)
 
+
+def _add_export_c(sub: argparse._SubParsersAction) -> None:
     e = sub.add_parser("export-c", help="export the tree as C99 source for an ECU",
                        description="Write PREFIX.h and PREFIX.c: const arrays and a lookup function "
                                    "with the same comparisons as the Python evaluator.")
@@ -264,22 +257,37 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--out", required=True, help="output directory")
     e.add_argument("--prefix", default="qempc_tree", help="C identifier prefix (default qempc_tree)")
     e.set_defaults(func=cmd_export_c)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``qempc-partition`` parser with its five subcommands."""
+    p = argparse.ArgumentParser(
+        prog=PROG,
+        description="Explicit approximate MPC partitions (paper Algorithm 1): build a k-d tree "
+                    "artifact from a TOML config, inspect, validate it against the exact solver, "
+                    "plot 2-D slices and export it as C.")
+    add_verbosity(p)
+    p.add_argument("--log-level", default=None, choices=["DEBUG", "INFO", "WARNING", "ERROR"],
+                   help="logging level on stderr, instead of -v (INFO prints one line per wave of the build)")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for add in (_add_build, _add_inspect, _add_validate, _add_plot, _add_export_c):
+        add(sub)
     return p
 
 
+def _run(args: argparse.Namespace) -> int:
+    status = args.func(args)
+    sys.stdout.flush()  # a closed pipe fails here, inside run_command, not at interpreter exit
+    return status
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=getattr(logging, args.log_level), stream=sys.stderr,
-                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    try:
-        return int(args.func(args) or 0)
-    except (PartitionToolsError, QempcRuntimeError) as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return EXIT_ERROR
-    except OSError as exc:
-        print(f"{PROG}: error: {exc.filename or ''}: {exc.strerror or exc}", file=sys.stderr)
-        return EXIT_ERROR
+    """Entry point of ``qempc-partition``; returns the exit status."""
+    args = build_parser().parse_args(argv)
+    setup_logging(args.verbose)
+    if args.log_level:
+        logging.getLogger().setLevel(args.log_level)
+    return run_command(PROG, _run, args)
 
 
 if __name__ == "__main__":  # pragma: no cover

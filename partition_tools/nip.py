@@ -5,7 +5,9 @@ One compiled depth-first branch and bound over U^B = (U^A)^N serves every
 functions with the fixed signatures of :mod:`partition_tools.problem`) reach
 the compiled code as first-class function values (passed as addresses), so the
 solver is compiled once (explicit signature, ``cache=True``, ``nogil=True``)
-and shared by all instances.
+and shared by all instances. The building blocks it shares with Procedure 2
+(the addresses, the cost fold, the depth-first bookkeeping) are in
+:mod:`partition_tools.bnb`.
 
 Exactness and determinism
 -------------------------
@@ -36,171 +38,28 @@ from __future__ import annotations
 import functools
 import math
 import os
-import warnings
 from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
-import numpy as np
-
-from .errors import SolverError
-from .problem import (SIG_INIT, SIG_OUTPUT, SIG_REFERENCE, SIG_STAGE_INPUT, SIG_STAGE_STATE,
-                      SIG_STEP, SIG_TERMINAL, Problem)
-
 import numba
-from llvmlite import ir as _llir
+import numpy as np
 from numba import types as nt
-from numba.core import cgutils as _cgutils
-from numba.experimental.function_type import _get_jit_address, _get_wrapper_address
-from numba.core.errors import NumbaExperimentalFeatureWarning
-from numba.extending import intrinsic as _intrinsic
+from numpy.typing import ArrayLike
 
-# first-class function types are "experimental" in numba; we rely on them knowingly
-warnings.filterwarnings("ignore", category=NumbaExperimentalFeatureWarning)
+from .bnb import (BVEC, IMAT, IVEC, MAT, VEC, as_points, child, insert_ordered, jit_entry, lex_less,
+                  kernel_addresses, next_child, rollout, unpack_kernels, visit)
+from .errors import SolverError
+from .problem import Problem
 
 __all__ = ["PointSolutions", "solve_points", "evaluate_sequence", "enumerate_all",
-           "evaluate_sequences", "warmup"]
-
-_SIGS = (SIG_INIT, SIG_STEP, SIG_STAGE_STATE, SIG_STAGE_INPUT, SIG_TERMINAL, SIG_OUTPUT,
-         SIG_REFERENCE)
-_FN = tuple(nt.FunctionType(sig) for sig in _SIGS)
-_V = nt.float64[::1]
-_M = nt.float64[:, ::1]
-_IV = nt.int64[::1]
-_IM = nt.int64[:, ::1]
-_BV = nt.boolean[::1]
+           "evaluate_sequences", "ORDER_LOOKAHEAD"]
 
 _INF = math.inf
 
 
 # ---------------------------------------------------------------------------
-# kernels as function addresses
+# compiled search (the shared building blocks are in partition_tools.bnb)
 # ---------------------------------------------------------------------------
-# Passing numba dispatchers as arguments costs ~40 us each per call (address
-# lookup in Python) and defeats the on-disk cache. Instead the entry points take
-# an int64 array ``fa`` (7, 2) of [cfunc-wrapper address, jit address] per
-# kernel (computed once per process by :func:`kernel_addresses`) and rebuild
-# the first-class function values in compiled code. This relies on numba's
-# FunctionType data model {c_addr, py_addr, jit_addr} (numba >= 0.59).
-def _caster(fnty):
-    @_intrinsic
-    def cast(typingctx, c_addr, jit_addr):
-        def codegen(context, builder, signature, args):
-            sfunc = _cgutils.create_struct_proxy(fnty)(context, builder)
-            vp = context.get_value_type(nt.voidptr)
-            sfunc.c_addr = builder.inttoptr(args[0], vp)
-            sfunc.py_addr = _llir.Constant(vp, None)
-            sfunc.jit_addr = builder.inttoptr(args[1], vp)
-            return sfunc._getvalue()
-        return fnty(nt.int64, nt.int64), codegen
-    return cast
-
-
-(_as_init, _as_step, _as_stage_state, _as_stage_input, _as_terminal, _as_output,
- _as_reference) = (_caster(ft) for ft in _FN)
-
-
-@functools.cache
-def _addresses_of(kernels) -> np.ndarray:
-    rows = []
-    for disp, sig in zip(kernels, _SIGS):
-        rows.append((_get_wrapper_address(disp, sig), _get_jit_address(disp, sig)))
-    return np.array(rows, dtype=np.int64)
-
-
-def kernel_addresses(problem: Problem) -> np.ndarray:
-    """(7, 2) int64 addresses of the problem's compiled kernels (this process only)."""
-    return _addresses_of(problem.kernels)
-
-
-# ---------------------------------------------------------------------------
-# compiled building blocks (inlined into the explicitly typed entry points)
-# ---------------------------------------------------------------------------
-@numba.njit(cache=True, inline="always")
-def _child(step, ls, lu, lt, out, theta, xt, s, u, acc, last, ymin, ymax, delta, r, s_out, best):
-    """Evaluate one child: s_out = f(s, u); returns (partial cost, stepped).
-
-    The cost is inf if the child is cut (constraint, non-finite) or if already
-    acc + l_u(s, u) > best (then the model is not stepped: stepped = 0).
-    """
-    c = acc + lu(s, u, xt, theta)
-    if c > best:
-        return _INF, 0
-    step(s, u, theta, s_out)
-    y = out(s_out, theta)
-    if not (y >= ymin and y <= ymax):
-        return _INF, 1
-    if last:
-        if delta < _INF and not (abs(y - r) <= delta):
-            return _INF, 1
-        c = c + lt(s_out, xt, theta)
-    else:
-        c = c + ls(s_out, xt, theta)
-    if not (c < _INF):  # inf or nan
-        return _INF, 1
-    return c, 1
-
-
-@numba.njit(cache=True, inline="always")
-def _rollout(init, step, ls, lu, lt, out, ref, theta, xt, levels, seq, N, ymin, ymax, delta,
-             sa, sb, full):
-    """Cost and feasibility of the level-index sequence ``seq`` at xt.
-
-    ``full``: keep integrating and summing after a violation (returns the whole
-    cost with feasible False); otherwise stop at the first violation and return
-    (inf, False). The cost is the same left fold as in the tree.
-    """
-    init(xt, theta, sa)
-    r = ref(xt, theta)
-    c = ls(sa, xt, theta)
-    feasible = True
-    for k in range(N):
-        u = levels[seq[k]]
-        c = c + lu(sa, u, xt, theta)
-        step(sa, u, theta, sb)
-        y = out(sb, theta)
-        if not (y >= ymin and y <= ymax):
-            feasible = False
-        if k == N - 1:
-            if delta < _INF and not (abs(y - r) <= delta):
-                feasible = False
-            c = c + lt(sb, xt, theta)
-        else:
-            c = c + ls(sb, xt, theta)
-        if not feasible and not full:
-            return _INF, False
-        for i in range(sa.shape[0]):
-            sa[i] = sb[i]
-    if not (c < _INF):
-        return c, False
-    return c, feasible
-
-
-@numba.njit(cache=True, inline="always")
-def _unpack(fa):
-    return (_as_init(fa[0, 0], fa[0, 1]), _as_step(fa[1, 0], fa[1, 1]),
-            _as_stage_state(fa[2, 0], fa[2, 1]), _as_stage_input(fa[3, 0], fa[3, 1]),
-            _as_terminal(fa[4, 0], fa[4, 1]), _as_output(fa[5, 0], fa[5, 1]),
-            _as_reference(fa[6, 0], fa[6, 1]))
-
-
-@numba.njit(cache=True, inline="always")
-def _lex_less(a, b, n):
-    """a[:n] < b[:n] lexicographically."""
-    for i in range(n):
-        if a[i] != b[i]:
-            return a[i] < b[i]
-    return False
-
-
-@numba.njit(cache=True, inline="always")
-def _lex_greater(a, b, n):
-    """a[:n] > b[:n] lexicographically."""
-    for i in range(n):
-        if a[i] != b[i]:
-            return a[i] > b[i]
-    return False
-
-
 #: Child order heuristic: partial cost + ORDER_LOOKAHEAD x (remaining stages) x l_s(child),
 #: i.e. "the child's tracking error persists". Only the visiting order (speed) depends on it.
 ORDER_LOOKAHEAD = 2.0
@@ -211,38 +70,6 @@ def _order_key(ls, theta, xt, c, s_child, remaining):
     if c == _INF or remaining == 0:
         return c
     return c + ORDER_LOOKAHEAD * remaining * ls(s_child, xt, theta)
-
-
-@numba.njit(cache=True, inline="always")
-def _insert_ordered(key_k, order_k, j):
-    """Insert child j into order_k[:j] (sorted by key_k); stable: ties keep level order."""
-    m = j
-    while m > 0 and key_k[order_k[m - 1]] > key_k[j]:
-        order_k[m] = order_k[m - 1]
-        m -= 1
-    order_k[m] = j
-
-
-@numba.njit(cache=True, inline="always")
-def _visit(c, k, j, N, best, have, seq, best_seq):
-    """Visit child j (partial cost or bound c) at depth k of a depth-first search.
-
-    Sets seq[k] = j unless c is cut or above ``best``. At a leaf (k = N - 1) the
-    incumbent is replaced when (c, seq) is lexicographically smaller.
-    Returns (descend, best, have): descend is True for an internal node to expand.
-    """
-    if c == _INF or c > best:
-        return False, best, have
-    seq[k] = j
-    if c == best and have and _lex_greater(seq, best_seq, k + 1):
-        return False, best, have  # equal bound but every leaf below is lexicographically larger
-    if k == N - 1:
-        if c < best or not have or _lex_less(seq, best_seq, N):
-            for i in range(N):
-                best_seq[i] = seq[i]
-            return False, c, True
-        return False, best, have
-    return True, best, have
 
 
 @numba.njit(cache=True)
@@ -275,10 +102,10 @@ def _bnb_point(init, step, ls, lu, lt, out, ref, theta, xt, levels, N, ymin, yma
             for k in range(N - 1):
                 cand[k] = warm[k + 1]
             cand[N - 1] = warm[N - 1]
-        c, f = _rollout(init, step, ls, lu, lt, out, ref, theta, xt, levels, cand, N,
-                        ymin, ymax, delta, S[0], sb, False)
+        c, f = rollout(init, step, ls, lu, lt, out, ref, theta, xt, levels, cand, N,
+                       ymin, ymax, delta, S[0], sb, False)
         nodes += N
-        if f and (c < best or (c == best and _lex_less(cand, best_seq, N))):
+        if f and (c < best or (c == best and lex_less(cand, best_seq, N))):
             best = c
             have = True
             for k in range(N):
@@ -289,20 +116,18 @@ def _bnb_point(init, step, ls, lu, lt, out, ref, theta, xt, levels, N, ymin, yma
     k = 0
     # expand the root
     for j in range(L):
-        cc[0, j], n = _child(step, ls, lu, lt, out, theta, xt, S[0], levels[j], acc[0], N == 1,
-                             ymin, ymax, delta, r, CS[0, j], best)
+        cc[0, j], n = child(step, ls, lu, lt, out, theta, xt, S[0], levels[j], acc[0], N == 1,
+                            ymin, ymax, delta, r, CS[0, j], best)
         nodes += n
         key[0, j] = _order_key(ls, theta, xt, cc[0, j], CS[0, j], N - 1)
-        _insert_ordered(key[0], order[0], j)
+        insert_ordered(key[0], order[0], j)
     pos[0] = 0
-    while k >= 0:
-        if pos[k] >= L:
-            k -= 1
-            continue
-        j = order[k, pos[k]]
-        pos[k] += 1
+    while True:
+        k, j = next_child(k, L, pos, order)
+        if k < 0:
+            break
         c = cc[k, j]
-        descend, best, have = _visit(c, k, j, N, best, have, seq, best_seq)
+        descend, best, have = visit(c, k, j, N, best, have, seq, best_seq)
         if not descend:
             continue
         # descend
@@ -312,18 +137,18 @@ def _bnb_point(init, step, ls, lu, lt, out, ref, theta, xt, levels, N, ymin, yma
         acc[kk] = c
         last = kk == N - 1
         for jj in range(L):
-            cc[kk, jj], n = _child(step, ls, lu, lt, out, theta, xt, S[kk], levels[jj], c, last,
-                                   ymin, ymax, delta, r, CS[kk, jj], best)
+            cc[kk, jj], n = child(step, ls, lu, lt, out, theta, xt, S[kk], levels[jj], c, last,
+                                  ymin, ymax, delta, r, CS[kk, jj], best)
             nodes += n
             key[kk, jj] = _order_key(ls, theta, xt, cc[kk, jj], CS[kk, jj], N - 1 - kk)
-            _insert_ordered(key[kk], order[kk], jj)
+            insert_ordered(key[kk], order[kk], jj)
         pos[kk] = 0
         k = kk
     return best, have, nodes
 
 
 def _solve_batch_py(fa, theta, X, levels, N, ns, ymin, ymax, delta, warm, V, U, feas, nodes):
-    init, step, ls, lu, lt, out, ref = _unpack(fa)
+    init, step, ls, lu, lt, out, ref = unpack_kernels(fa)
     P = X.shape[0]
     L = levels.shape[0]
     S = np.empty((N + 1, ns))
@@ -351,7 +176,7 @@ def _enumerate_batch_py(fa, theta, X, levels, N, ns, ymin, ymax, delta, V, U, fe
     """Brute force over all L^N sequences, DFS sharing prefixes (no pruning except
     infeasible prefixes, which cannot lead to feasible leaves). Same fold, same
     lexicographic tie-breaking (sequences visited in lexicographic order, strict <)."""
-    init, step, ls, lu, lt, out, ref = _unpack(fa)
+    init, step, ls, lu, lt, out, ref = unpack_kernels(fa)
     P = X.shape[0]
     L = levels.shape[0]
     S = np.empty((N + 1, ns))
@@ -373,8 +198,8 @@ def _enumerate_batch_py(fa, theta, X, levels, N, ns, ymin, ymax, delta, V, U, fe
             if seq[k] >= L:
                 k -= 1
                 continue
-            c, _ = _child(step, ls, lu, lt, out, theta, xt, S[k], levels[seq[k]], acc[k], k == N - 1,
-                          ymin, ymax, delta, r, S[k + 1], _INF)
+            c, _ = child(step, ls, lu, lt, out, theta, xt, S[k], levels[seq[k]], acc[k], k == N - 1,
+                         ymin, ymax, delta, r, S[k + 1], _INF)
             n += 1
             if c == _INF:
                 continue
@@ -397,38 +222,32 @@ def _enumerate_batch_py(fa, theta, X, levels, N, ns, ymin, ymax, delta, V, U, fe
 
 def _evaluate_batch_py(fa, theta, X, levels, seqs, N, ns, ymin, ymax, delta, J, feas):
     """J[s, p], feas[s, p] of every sequence s (rows of seqs) at every point p (full cost)."""
-    init, step, ls, lu, lt, out, ref = _unpack(fa)
+    init, step, ls, lu, lt, out, ref = unpack_kernels(fa)
     sa = np.empty(ns)
     sb = np.empty(ns)
     for s in range(seqs.shape[0]):
         for p in range(X.shape[0]):
-            c, f = _rollout(init, step, ls, lu, lt, out, ref, theta, X[p], levels, seqs[s], N,
-                            ymin, ymax, delta, sa, sb, True)
+            c, f = rollout(init, step, ls, lu, lt, out, ref, theta, X[p], levels, seqs[s], N,
+                           ymin, ymax, delta, sa, sb, True)
             J[s, p] = c
             feas[s, p] = f
 
 
-_SIG_SOLVE = nt.void(_IM, _V, _M, _IV, nt.int64, nt.int64, nt.float64, nt.float64, nt.float64,
-                     _IM, _V, _IM, _BV, _IV)
-_SIG_ENUM = nt.void(_IM, _V, _M, _IV, nt.int64, nt.int64, nt.float64, nt.float64, nt.float64,
-                    _V, _IM, _BV, _IV)
-_SIG_EVAL = nt.void(_IM, _V, _M, _IV, _IM, nt.int64, nt.int64, nt.float64, nt.float64, nt.float64,
-                    _M, nt.boolean[:, ::1])
+_SIG_SOLVE = nt.void(IMAT, VEC, MAT, IVEC, nt.int64, nt.int64, nt.float64, nt.float64, nt.float64,
+                     IMAT, VEC, IMAT, BVEC, IVEC)
+_SIG_ENUM = nt.void(IMAT, VEC, MAT, IVEC, nt.int64, nt.int64, nt.float64, nt.float64, nt.float64,
+                    VEC, IMAT, BVEC, IVEC)
+_SIG_EVAL = nt.void(IMAT, VEC, MAT, IVEC, IMAT, nt.int64, nt.int64, nt.float64, nt.float64, nt.float64,
+                    MAT, nt.boolean[:, ::1])
 
 
 @functools.cache
-def _compiled(name: str):
-    """Compile (or load from the on-disk cache) one entry point, once per process."""
+def compiled_entry(name: str):
+    """Compile (or load from the on-disk cache) the entry point ``"solve"``, ``"enumerate"``
+    or ``"evaluate"``, once per process."""
     py, sig = {"solve": (_solve_batch_py, _SIG_SOLVE), "enumerate": (_enumerate_batch_py, _SIG_ENUM),
                "evaluate": (_evaluate_batch_py, _SIG_EVAL)}[name]
     return jit_entry(py, sig)
-
-
-def jit_entry(py, sig):
-    """njit(sig, cache=True, nogil=True) without numba's 'experimental feature' warnings."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", NumbaExperimentalFeatureWarning)
-        return numba.njit(sig, cache=True, nogil=True)(py)
 
 
 # ---------------------------------------------------------------------------
@@ -450,18 +269,7 @@ class PointSolutions(NamedTuple):
     nodes: np.ndarray
 
 
-def _points(problem: Problem, X) -> np.ndarray:
-    X = np.ascontiguousarray(np.asarray(X, dtype=np.float64))
-    if X.ndim == 1 and X.shape[0] == problem.n_params:
-        X = X[None, :]
-    if X.ndim != 2 or X.shape[1] != problem.n_params:
-        raise SolverError(f"X must have shape (P, {problem.n_params}), got {X.shape}")
-    if not np.all(np.isfinite(X)):
-        raise SolverError("X contains non-finite values")
-    return X
-
-
-def _sequences(problem: Problem, K, name: str) -> np.ndarray:
+def _sequences(problem: Problem, K: ArrayLike, name: str) -> np.ndarray:
     K = np.asarray(K)
     N = problem.horizon
     if K.ndim == 1:
@@ -494,7 +302,7 @@ def _run_points(problem: Problem, entry: str, X: np.ndarray, warm_idx: np.ndarra
     feas = np.zeros(P, dtype=np.bool_)
     nodes = np.zeros(P, dtype=np.int64)
     if P:
-        fn = _compiled(entry)
+        fn = compiled_entry(entry)
         head = (kernel_addresses(problem), np.ascontiguousarray(problem.theta, dtype=np.float64))
         tail = (problem.levels, N, problem.n_state, problem.y_min, problem.y_max, problem.delta)
 
@@ -519,7 +327,7 @@ def _run_points(problem: Problem, entry: str, X: np.ndarray, warm_idx: np.ndarra
     return PointSolutions(V, _to_values(problem, U, feas), feas, nodes)
 
 
-def _warm_indices(problem: Problem, warm, P: int) -> np.ndarray:
+def _warm_indices(problem: Problem, warm: ArrayLike | None, P: int) -> np.ndarray:
     N = problem.horizon
     warm_idx = np.full((P, N), -1, dtype=np.int64)
     if warm is not None:
@@ -534,7 +342,8 @@ def _warm_indices(problem: Problem, warm, P: int) -> np.ndarray:
     return warm_idx
 
 
-def solve_points(problem: Problem, X, warm=None, *, threads: int | None = 1) -> PointSolutions:
+def solve_points(problem: Problem, X: ArrayLike, warm: ArrayLike | None = None, *,
+                 threads: int | None = 1) -> PointSolutions:
     """Global optimum of P2 at each point (exact branch and bound).
 
     Parameters
@@ -553,11 +362,11 @@ def solve_points(problem: Problem, X, warm=None, *, threads: int | None = 1) -> 
     PointSolutions(V (P,), U (P, N) int8, feasible (P,) bool, nodes (P,) int64).
     Infeasible points: V = +inf, feasible False, U row all ``problem.no_move``.
     """
-    X = _points(problem, X)
+    X = as_points(problem, X)
     return _run_points(problem, "solve", X, _warm_indices(problem, warm, X.shape[0]), threads)
 
 
-def enumerate_all(problem: Problem, X, *, threads: int | None = 1) -> PointSolutions:
+def enumerate_all(problem: Problem, X: ArrayLike, *, threads: int | None = 1) -> PointSolutions:
     """Brute-force reference: every one of the L^N sequences at every point.
 
     Same outputs and conventions as :func:`solve_points` (a DFS over the full
@@ -565,11 +374,11 @@ def enumerate_all(problem: Problem, X, *, threads: int | None = 1) -> PointSolut
     are not extended, which cannot hide a feasible sequence). ``nodes`` is the
     number of model steps (88573 for an all-feasible 3^10 tree).
     """
-    X = _points(problem, X)
+    X = as_points(problem, X)
     return _run_points(problem, "enumerate", X, None, threads)
 
 
-def evaluate_sequences(problem: Problem, K, X) -> tuple[np.ndarray, np.ndarray]:
+def evaluate_sequences(problem: Problem, K: ArrayLike, X: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
     """Cost and feasibility of S sequences at P points.
 
     K: (S, N) or (N,) level values; X: (P, n). Returns (J (S, P) float64,
@@ -577,19 +386,19 @@ def evaluate_sequences(problem: Problem, K, X) -> tuple[np.ndarray, np.ndarray]:
     is infeasible (check ``feasible``); it is computed with exactly the fold used
     by the solver, so ``J == V*`` bit for bit for the optimal sequence.
     """
-    X = _points(problem, X)
+    X = as_points(problem, X)
     seqs = _sequences(problem, K, "K")
     J = np.empty((seqs.shape[0], X.shape[0]))
     feas = np.empty((seqs.shape[0], X.shape[0]), dtype=np.bool_)
     if X.shape[0] and seqs.shape[0]:
-        _compiled("evaluate")(kernel_addresses(problem), np.ascontiguousarray(problem.theta),
+        compiled_entry("evaluate")(kernel_addresses(problem), np.ascontiguousarray(problem.theta),
                               X, problem.levels, seqs,
                               problem.horizon, problem.n_state, problem.y_min, problem.y_max,
                               problem.delta, J, feas)
     return J, feas
 
 
-def evaluate_sequence(problem: Problem, K, X) -> tuple[np.ndarray, np.ndarray]:
+def evaluate_sequence(problem: Problem, K: ArrayLike, X: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
     """Cost J(K, x~) and feasibility G(K, x~) <= 0 of one sequence at P points.
 
     K: (N,) level values; X: (P, n). Returns (J (P,) float64, feasible (P,) bool).
@@ -601,15 +410,3 @@ def evaluate_sequence(problem: Problem, K, X) -> tuple[np.ndarray, np.ndarray]:
         raise SolverError(f"K must have shape (N,) = ({problem.horizon},), got {K.shape}")
     J, feas = evaluate_sequences(problem, K, X)
     return J[0], feas[0]
-
-
-def warmup(problem: Problem | None = None) -> None:
-    """Compile (or load from cache) every entry point now, e.g. before forking workers."""
-    for name in ("solve", "enumerate", "evaluate"):
-        _compiled(name)
-    from . import procedure2 as _p2
-
-    _p2._compiled_p2()
-    if problem is not None:
-        X = problem.random_points(1, 0)
-        solve_points(problem, X)

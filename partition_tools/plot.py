@@ -13,13 +13,14 @@ from typing import Mapping
 
 import numpy as np
 
+from plant_emulator.physics import FILL, HOLD, VENT
 from runtime.tree import LEAF_ABOVE_TOLERANCE, TreeArtifact
 
 from .errors import PartitionToolsError
 
 #: colours of the clutch valve states (others get a colormap)
-_LEVEL_COLOURS = {1: "#4c72b0", 2: "#dddd88", 3: "#c44e52"}
-_LEVEL_NAMES = {1: "VENT", 2: "HOLD", 3: "FILL"}
+_LEVEL_COLOURS = {VENT: "#4c72b0", HOLD: "#dddd88", FILL: "#c44e52"}
+_LEVEL_NAMES = {VENT: "VENT", HOLD: "HOLD", FILL: "FILL"}
 
 
 def parse_slice(text: str, names: list[str]) -> dict[str, float]:
@@ -89,7 +90,7 @@ def plot_slice(tree: TreeArtifact, fixed: Mapping[str, float], out: str | os.Pat
         ax.add_collection(PatchCollection(rects, facecolor=face, edgecolor="k", linewidth=0.3,
                                           hatch=hatch))
         label = ("infeasible" if u is None else f"u={u}" + (f" {_LEVEL_NAMES[u]}" if u in _LEVEL_NAMES
-                                                            and set(tree.levels) == {1, 2, 3} else "")
+                                                            and set(tree.levels) == set(_LEVEL_NAMES) else "")
                  + (" (above tolerance)" if above else ""))
         handles.append(Patch(facecolor=face, edgecolor="k", hatch=hatch, label=f"{label}: {len(rects)}"))
     a, b = free

@@ -13,9 +13,12 @@ grid row's bytes are the key of the point-solution cache.
 """
 from __future__ import annotations
 
+import itertools
 from typing import Sequence
 
 import numpy as np
+
+from .errors import SolverError
 
 GRID_BITS = 40
 GRID_FULL = 1 << GRID_BITS  #: grid coordinate of the upper face of X
@@ -26,9 +29,9 @@ def validate_scales(scales: Sequence[float]) -> list[float]:
     out = [float(s) for s in scales]
     for s in out:
         if not 0.0 < s < 1.0:
-            raise ValueError(f"inner box scale {s} must lie in (0, 1)")
+            raise SolverError(f"inner box scale {s} must lie in (0, 1)")
     if any(b >= a for a, b in zip(out, out[1:])):
-        raise ValueError(f"inner box scales {out} must be strictly decreasing (nested boxes)")
+        raise SolverError(f"inner box scales {out} must be strictly decreasing (nested boxes)")
     return out
 
 
@@ -45,7 +48,7 @@ def grid_points(ilo: np.ndarray, ihi: np.ndarray, scales: Sequence[float] = (0.5
     n = ilo.shape[0]
     width = ihi - ilo
     if np.any(width <= 0):
-        raise ValueError(f"empty grid box [{ilo.tolist()}, {ihi.tolist()}]")
+        raise SolverError(f"empty grid box [{ilo.tolist()}, {ihi.tolist()}]")
     c = ilo + width // 2
     rows = [c[None, :]]
     bits = (np.arange(2 ** n)[:, None] >> np.arange(n)[None, :]) & 1  # (2^n, n)
@@ -102,9 +105,9 @@ def procedure1(lo: Sequence[float], hi: Sequence[float], scales: Sequence[float]
     X_lo = lo if X_lo is None else np.asarray(X_lo, dtype=np.float64)
     X_hi = hi if X_hi is None else np.asarray(X_hi, dtype=np.float64)
     if lo.shape != hi.shape or lo.ndim != 1 or np.any(lo >= hi):
-        raise ValueError(f"box [{lo.tolist()}, {hi.tolist()}] is empty or malformed")
+        raise SolverError(f"box [{lo.tolist()}, {hi.tolist()}] is empty or malformed")
     if np.any(lo < X_lo) or np.any(hi > X_hi):
-        raise ValueError("box is not inside X")
+        raise SolverError("box is not inside X")
     g = grid_points(physical_to_grid(lo, X_lo, X_hi), physical_to_grid(hi, X_lo, X_hi),
                     validate_scales(scales))
     return grid_to_physical(g, X_lo, X_hi)
@@ -114,3 +117,21 @@ def point_keys(g: np.ndarray) -> list[bytes]:
     """Cache keys (bytes of the little-endian int64 grid rows)."""
     g = np.ascontiguousarray(g, dtype="<i8")
     return [row.tobytes() for row in g]
+
+
+def box_points(lo: Sequence[float], hi: Sequence[float]) -> np.ndarray:
+    """Centre, 2^n vertices and 2n facet centres of the box [lo, hi], shape (1 + 2^n + 2n, n).
+
+    The Procedure-1 point set (no inner boxes) at the box's own coordinates, not snapped
+    to a grid of X as :func:`procedure1` does; for tests and benchmarks.
+    """
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    c = 0.5 * (lo + hi)
+    pts = [c]
+    pts += [np.where(np.array(v) == 1, hi, lo) for v in itertools.product((0, 1), repeat=lo.size)]
+    for i in range(lo.size):
+        for s in (lo[i], hi[i]):
+            q = c.copy()
+            q[i] = s
+            pts.append(q)
+    return np.array(pts)

@@ -29,17 +29,18 @@ and V exactly as returned by :func:`~partition_tools.nip.solve_points`.
 from __future__ import annotations
 
 import functools
-import itertools
 import math
 from typing import NamedTuple
 
 import numba
 import numpy as np
 from numba import types as nt
+from numpy.typing import ArrayLike
 
+from .bnb import (IMAT, IVEC, MAT, VEC, as_points, child, insert_ordered, jit_entry, kernel_addresses,
+                  lex_less, next_child, rollout, unpack_kernels, visit)
 from .errors import SolverError
-from .nip import (_IM, _IV, _M, _V, _child, _insert_ordered, _lex_less, _points, _rollout, _unpack,
-                  _visit, evaluate_sequence, jit_entry, kernel_addresses)
+from .nip import evaluate_sequence
 from .problem import Problem
 
 __all__ = ["Procedure2Result", "procedure2", "procedure3", "STATUS_OPTIMAL", "STATUS_INFEASIBLE",
@@ -75,8 +76,8 @@ def _eval_child(step, ls, lu, lt, out, theta, X, Vs, sum_vs, perm, S_k, A_k, u, 
     thr = best + _MARGIN * abs(best)
     for q in range(P):
         i = perm[q]
-        c, _ = _child(step, ls, lu, lt, out, theta, X[i], S_k[i], u, A_k[i], last,
-                      ymin, ymax, delta, R[i], CS_kj[i], _INF)
+        c, _ = child(step, ls, lu, lt, out, theta, X[i], S_k[i], u, A_k[i], last,
+                     ymin, ymax, delta, R[i], CS_kj[i], _INF)
         CA_kj[i] = c
         stop = c == _INF
         if not stop:
@@ -105,7 +106,7 @@ def _p2_core_py(fa, theta, X, levels, N, ns, ymin, ymax, delta, Vs, cands, limit
     status 0: optimal; 1: infeasible; 2: a feasible candidate exists but every
     sequence has F > limit (K = best candidate, F its objective).
     """
-    init, step, ls, lu, lt, out, ref = _unpack(fa)
+    init, step, ls, lu, lt, out, ref = unpack_kernels(fa)
     P = X.shape[0]
     L = levels.shape[0]
     nodes = 0
@@ -130,8 +131,8 @@ def _p2_core_py(fa, theta, X, levels, N, ns, ymin, ymax, delta, Vs, cands, limit
         ok = True
         for q in range(P):
             i = perm[q]
-            c, f = _rollout(init, step, ls, lu, lt, out, ref, theta, X[i], levels, cand, N,
-                            ymin, ymax, delta, sa, sb, False)
+            c, f = rollout(init, step, ls, lu, lt, out, ref, theta, X[i], levels, cand, N,
+                           ymin, ymax, delta, sa, sb, False)
             nodes += N
             cj[i] = c
             if f:
@@ -147,7 +148,7 @@ def _p2_core_py(fa, theta, X, levels, N, ns, ymin, ymax, delta, Vs, cands, limit
         f_sum = 0.0
         for i in range(P):  # exact F: the fold in index order
             f_sum = f_sum + cj[i]
-        if f_sum < best or (f_sum == best and _lex_less(cand, best_seq, N)):
+        if f_sum < best or (f_sum == best and lex_less(cand, best_seq, N)):
             best = f_sum
             have = True
             for k in range(N):
@@ -185,17 +186,15 @@ def _p2_core_py(fa, theta, X, levels, N, ns, ymin, ymax, delta, Vs, cands, limit
             nodes += n
             cc[kk, jj] = b
             key[kk, jj] = kb
-            _insert_ordered(key[kk], order[kk], jj)
+            insert_ordered(key[kk], order[kk], jj)
         pos[kk] = 0
         k = kk
         descended = False
-        while k >= 0:
-            if pos[k] >= L:
-                k -= 1
-                continue
-            j = order[k, pos[k]]
-            pos[k] += 1
-            descend, best, have = _visit(cc[k, j], k, j, N, best, have, seq, best_seq)
+        while True:
+            k, j = next_child(k, L, pos, order)
+            if k < 0:
+                break
+            descend, best, have = visit(cc[k, j], k, j, N, best, have, seq, best_seq)
             if not descend:
                 continue
             kk = k + 1
@@ -222,12 +221,13 @@ def _p2_core_py(fa, theta, X, levels, N, ns, ymin, ymax, delta, Vs, cands, limit
 
 
 _SIG_P2 = nt.Tuple((nt.float64, nt.int64, nt.int64))(
-    _IM, _V, _M, _IV, nt.int64, nt.int64, nt.float64, nt.float64, nt.float64, _V, _IM,
-    nt.float64, _IV)
+    IMAT, VEC, MAT, IVEC, nt.int64, nt.int64, nt.float64, nt.float64, nt.float64, VEC, IMAT,
+    nt.float64, IVEC)
 
 
 @functools.cache
-def _compiled_p2():
+def compiled_procedure2():
+    """Compile (or load from the on-disk cache) the Procedure 2 search, once per process."""
     return jit_entry(_p2_core_py, _SIG_P2)
 
 
@@ -259,7 +259,7 @@ class Procedure2Result(_P2Fields):
         return self
 
 
-def _candidate_rows(problem: Problem, U, warm, N: int) -> np.ndarray:
+def _candidate_rows(problem: Problem, U: ArrayLike | None, warm: ArrayLike | None, N: int) -> np.ndarray:
     rows = []
     for extra, name in ((U, "U"), (warm, "warm")):
         if extra is None:
@@ -282,7 +282,24 @@ def _candidate_rows(problem: Problem, U, warm, N: int) -> np.ndarray:
     return np.ascontiguousarray(uniq[rank], dtype=np.int64)
 
 
-def procedure2(problem: Problem, X, V, U=None, warm=None, *, gap_limit: float | None = None,
+def _fast_path(problem: Problem, X: np.ndarray, V: np.ndarray,
+               U: ArrayLike | None) -> tuple[np.ndarray, bool, np.ndarray] | None:
+    """(K, True, J) when the lexicographically largest point optimum attains V* at every
+    point (then it is the exact answer, see the module doc), else None."""
+    if U is None:
+        return None
+    Ua = np.asarray(U)
+    if Ua.shape != (X.shape[0], problem.horizon) or not np.isin(Ua, problem.levels).all():
+        return None
+    M = Ua[np.lexsort(Ua.T[::-1])[-1]].astype(np.int8)
+    J, feas = evaluate_sequence(problem, M, X)
+    if feas.all() and np.array_equal(J, V):
+        return M, True, J
+    return None
+
+
+def procedure2(problem: Problem, X: ArrayLike, V: ArrayLike, U: ArrayLike | None = None,
+               warm: ArrayLike | None = None, *, gap_limit: float | None = None,
                info: dict | None = None) -> Procedure2Result:
     """Procedure 2, eq. (13): the best single sequence K_0 for all points of a box.
 
@@ -313,7 +330,7 @@ def procedure2(problem: Problem, X, V, U=None, warm=None, *, gap_limit: float | 
     clutch), J all +inf, status "infeasible".
     Otherwise J_i = J(K_0, v_i), bit-identical to ``evaluate_sequence``.
     """
-    X = _points(problem, X)
+    X = as_points(problem, X)
     P, N = X.shape[0], problem.horizon
     V = np.asarray(V, dtype=np.float64).reshape(-1)
     if V.shape != (P,):
@@ -330,29 +347,23 @@ def procedure2(problem: Problem, X, V, U=None, warm=None, *, gap_limit: float | 
 
     def infeasible(nodes=0):
         return result(np.full(N, problem.no_move, dtype=np.int8), False, np.full(P, np.inf),
-                      STATUS_INFEASIBLE,
-                      math.inf, nodes)
+                      STATUS_INFEASIBLE, math.inf, nodes)
 
     if P == 0 or np.any(np.isinf(V)):
         return infeasible()
     sum_v = 0.0
     for v in V.tolist():  # the same left fold as the compiled code
         sum_v = sum_v + v
-    # ---- fast path: the lexicographically largest point optimum at every point
-    if U is not None:
-        Ua = np.asarray(U)
-        if Ua.shape == (P, N) and np.isin(Ua, problem.levels).all():
-            M = Ua[np.lexsort(Ua.T[::-1])[-1]].astype(np.int8)
-            J, feas = evaluate_sequence(problem, M, X)
-            if feas.all() and np.array_equal(J, V):
-                return result(M, True, J, STATUS_OPTIMAL, 0.0, N * P)
+    fast = _fast_path(problem, X, V, U)
+    if fast is not None:
+        return result(*fast, STATUS_OPTIMAL, 0.0, N * P)
     cands = _candidate_rows(problem, U, warm, N)
     Vs = np.ascontiguousarray(V - 1e-12 * V)  # rounding-safe lower bounds of J_i
     limit = math.inf if gap_limit is None else sum_v + float(gap_limit)
     K_idx = np.zeros(N, dtype=np.int64)
-    best, status, nodes = _compiled_p2()(kernel_addresses(problem), np.ascontiguousarray(problem.theta),
-                                         X, problem.levels, N, problem.n_state, problem.y_min,
-                                         problem.y_max, problem.delta, Vs, cands, limit, K_idx)
+    best, status, nodes = compiled_procedure2()(kernel_addresses(problem), np.ascontiguousarray(problem.theta),
+                                                X, problem.levels, N, problem.n_state, problem.y_min,
+                                                problem.y_max, problem.delta, Vs, cands, limit, K_idx)
     if _STATUS[status] == STATUS_INFEASIBLE:
         return infeasible(nodes)
     K = problem.levels[K_idx].astype(np.int8)
@@ -362,7 +373,7 @@ def procedure2(problem: Problem, X, V, U=None, warm=None, *, gap_limit: float | 
     return result(K, True, J, _STATUS[status], best - sum_v, nodes)
 
 
-def procedure3(J, V) -> float:
+def procedure3(J: ArrayLike, V: ArrayLike) -> float:
     """Procedure 3, eq. (15): eps_0 = max_i (J_i - V_i); +inf if any J_i is +inf."""
     J = np.asarray(J, dtype=np.float64).reshape(-1)
     V = np.asarray(V, dtype=np.float64).reshape(-1)
@@ -371,21 +382,3 @@ def procedure3(J, V) -> float:
     if np.any(np.isinf(J)):
         return math.inf
     return float(np.max(J - V))
-
-
-def box_points(lo, hi) -> np.ndarray:
-    """Centre, 2^n vertices and 2n facet centres of the box [lo, hi], shape (1 + 2^n + 2n, n).
-
-    The Procedure-1 point set at the box's own coordinates (not snapped to a grid of X
-    as :func:`partition_tools.points.procedure1` does); for tests and benchmarks.
-    """
-    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-    c = 0.5 * (lo + hi)
-    pts = [c]
-    pts += [np.where(np.array(v) == 1, hi, lo) for v in itertools.product((0, 1), repeat=lo.size)]
-    for i in range(lo.size):
-        for s in (lo[i], hi[i]):
-            q = c.copy()
-            q[i] = s
-            pts.append(q)
-    return np.array(pts)

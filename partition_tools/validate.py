@@ -14,37 +14,27 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import math
-import os
 import time
+from collections.abc import Iterable, Sequence
 from typing import Any
 
 import numpy as np
 
 from runtime.tree import LEAF_OK, TreeArtifact
 
-from .algorithm import TOLERANCE_DEFAULTS, BUILDER_DEFAULTS
-from .builder import BuildConfig, InlineExecutor, _init_worker, solve_task
-from .points import grid_points, physical_to_grid, grid_to_physical, validate_scales
+from .algorithm import BUILDER_DEFAULTS, TOLERANCE_DEFAULTS
+from .build_config import BuildConfig
+from .points import grid_points, grid_to_physical, physical_to_grid, validate_scales
+from .problem import Problem
+from .solver import evaluate_sequence
+from .workers import make_executor, solve_task
 
 
-def _executor(config: BuildConfig, executor, workers):
-    if executor is not None:
-        return executor, False, max(1, workers or os.cpu_count() or 1)
-    w = workers or os.cpu_count() or 1
-    if w == 1:
-        return InlineExecutor(), True, 1
-    import multiprocessing
-
-    ref = (config.problem_hash, config.problem_tables)
-    ex = cf.ProcessPoolExecutor(max_workers=w, mp_context=multiprocessing.get_context("forkserver"),
-                                initializer=_init_worker, initargs=(ref,))
-    return ex, True, w
-
-
-def solve_many(config: BuildConfig, X: np.ndarray, *, executor=None, workers=None, chunk: int = 64):
+def solve_many(config: BuildConfig, X: np.ndarray, *, executor: cf.Executor | None = None,
+               workers: int | None = None, chunk: int = 64) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(V, U, feasible) of the exact solver at the rows of X, in parallel."""
-    ex, owned, w = _executor(config, executor, workers)
     ref = (config.problem_hash, config.problem_tables)
+    ex, owned, w = make_executor(ref, executor, workers)
     try:
         P = X.shape[0]
         c = max(1, min(chunk, math.ceil(P / (4 * w))))
@@ -64,10 +54,9 @@ def _tolerance_of(tree: TreeArtifact) -> tuple[float, float]:
     return float(tol["eps_a"]), float(tol["eps_r"])
 
 
-def sequence_costs(problem, tree: TreeArtifact, X: np.ndarray, leaves: np.ndarray):
+def sequence_costs(problem: Problem, tree: TreeArtifact, X: np.ndarray,
+                   leaves: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """J(K_0(leaf), x) and feasibility for every row (grouped by leaf)."""
-    from .solver import evaluate_sequence
-
     J = np.full(X.shape[0], np.inf)
     F = np.zeros(X.shape[0], dtype=bool)
     order = np.argsort(leaves, kind="stable")
@@ -85,7 +74,8 @@ def sequence_costs(problem, tree: TreeArtifact, X: np.ndarray, leaves: np.ndarra
 
 
 def validate_tree(tree: TreeArtifact, config: BuildConfig, *, samples: int = 10000, seed: int = 0,
-                  executor=None, workers: int | None = None, worst: int = 10) -> dict[str, Any]:
+                  executor: cf.Executor | None = None, workers: int | None = None,
+                  worst: int = 10) -> dict[str, Any]:
     """Dense seeded random validation of ``tree`` against the exact solver of ``config``."""
     t0 = time.perf_counter()
     problem = config.make_problem()
@@ -150,7 +140,7 @@ def validate_tree(tree: TreeArtifact, config: BuildConfig, *, samples: int = 100
     }
 
 
-def leaf_point_sets(tree: TreeArtifact, scales=None) -> list[np.ndarray]:
+def leaf_point_sets(tree: TreeArtifact, scales: Sequence[float] | None = None) -> list[np.ndarray]:
     """V_0 (physical) of every leaf, regenerated on the build's grid (bitwise as in the build)."""
     if scales is None:
         scales = tree.settings.get("builder", {}).get("scales", BUILDER_DEFAULTS["scales"])
@@ -161,7 +151,8 @@ def leaf_point_sets(tree: TreeArtifact, scales=None) -> list[np.ndarray]:
     return [grid_to_physical(grid_points(a, b, scales), tree.box_lo, tree.box_hi) for a, b in zip(glo, ghi)]
 
 
-def check_leaves(tree: TreeArtifact, config: BuildConfig, leaves=None, *, executor=None,
+def check_leaves(tree: TreeArtifact, config: BuildConfig, leaves: Iterable[int] | None = None, *,
+                 executor: cf.Executor | None = None,
                  workers: int | None = None) -> dict[str, Any]:
     """Re-check leaves on their V_0 with the solver.
 
@@ -170,8 +161,6 @@ def check_leaves(tree: TreeArtifact, config: BuildConfig, leaves=None, *, execut
     (a LEAF_OK leaf with max (J - V*) > tolerance on V_0, or its recorded eps or
     tolerance not reproduced), and the number of leaves checked.
     """
-    from .solver import evaluate_sequence
-
     problem = config.make_problem()
     pts = leaf_point_sets(tree)
     idx = range(tree.n_leaves) if leaves is None else leaves

@@ -10,7 +10,8 @@ import pytest
 
 from partition_tools.algorithm import (BoxState, Leaf, Settings, SplitNode, decide_points,
                                        decide_procedure2, screen_tolerance, tolerance)
-from partition_tools.builder import BuildConfig, Builder, build
+from partition_tools.build_config import BuildConfig
+from partition_tools.builder import Builder, build
 from partition_tools.errors import BuildError, ConfigError
 from partition_tools.points import (GRID_FULL, grid_points, grid_to_physical, physical_to_grid,
                                     point_keys, procedure1)
@@ -186,6 +187,7 @@ def test_screen_matches_brute_force_on_small_instance():
 
 
 # --------------------------------------------------------------------------- whole builds
+@pytest.mark.slow
 def test_small_instance_tree_against_brute_force(di_tree):
     """Every feasible leaf: K_0 feasible at all its V_0 points and (LEAF_OK) within its
     tolerance of the brute-force optimum there; dense samples mostly within tolerance."""
@@ -222,6 +224,7 @@ def test_small_instance_tree_against_brute_force(di_tree):
     assert good / inside.sum() > 0.9
 
 
+@pytest.mark.slow
 def test_workers_and_wave_size_do_not_change_the_tree(di_tree):
     cfg = di_config()
     two = build(cfg, workers=2, progress=False, wave_size=37, chunk_points=5)
@@ -229,6 +232,7 @@ def test_workers_and_wave_size_do_not_change_the_tree(di_tree):
         np.testing.assert_array_equal(arr, two.arrays()[name], err_msg=name)
 
 
+@pytest.mark.slow
 def test_interrupted_build_resumes_to_identical_tree(tmp_path, di_tree):
     cfg = di_config()
     ckpt = tmp_path / "di.ckpt.npz"
@@ -247,6 +251,7 @@ def test_interrupted_build_resumes_to_identical_tree(tmp_path, di_tree):
         Builder(cfg, workers=1, progress=False, checkpoint=tmp_path / "none.npz").run(resume=True)
 
 
+@pytest.mark.slow
 def test_coarse_clutch_build_every_leaf_checks_out():
     """A small clutch build (sub-box of X, coarse tolerance): every feasible leaf is feasible at
     its V_0 points and LEAF_OK leaves meet their tolerance there (recomputed with the solver)."""
@@ -264,6 +269,7 @@ def test_coarse_clutch_build_every_leaf_checks_out():
     assert res["infeasible_K0"] == [] and res["above_tolerance"] == [] and res["eps_mismatch"] == []
 
 
+@pytest.mark.slow
 def test_dask_executor_gives_the_same_tree(di_tree):
     distributed = pytest.importorskip("dask.distributed")
     with distributed.Client(processes=False, n_workers=1, threads_per_worker=2,

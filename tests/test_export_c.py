@@ -1,4 +1,4 @@
-"""runtime.export_c: the generated C lookup returns the same leaves as Python."""
+"""partition_tools.export_c: the generated C lookup returns the same leaves as Python."""
 from __future__ import annotations
 
 import shutil
@@ -7,7 +7,8 @@ import subprocess
 import numpy as np
 import pytest
 
-from runtime.export_c import export_c, generate_c
+from partition_tools.errors import ExportError
+from partition_tools.export_c import export_c, generate_c
 
 from test_tree import random_tree
 
@@ -89,5 +90,5 @@ def test_generated_header_states_sizes_and_hash():
     assert f"#define ECU_TREE_DEPTH {tree.depth}" in header
     assert tree.problem_hash in header
     assert "ecu_tree_lookup" in source and "malloc" not in source
-    with pytest.raises(ValueError, match="identifier"):
+    with pytest.raises(ExportError, match="identifier"):
         generate_c(tree, prefix="bad-name")

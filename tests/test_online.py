@@ -1,4 +1,5 @@
-"""Online controllers (partition_tools/online.py): exact NMPC and the CasADi/Bonmin MINLP."""
+"""Online controllers: exact NMPC (partition_tools/exact_controller.py), the CasADi/Bonmin MINLP
+(partition_tools/minlp_controller.py) and its model on another backend (symbolic_model.py)."""
 from __future__ import annotations
 
 import math
@@ -7,9 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from partition_tools import online
-from partition_tools.problem import load_problem, problem_from_config
+from partition_tools.controller_support import shift_sequence
+from partition_tools.exact_controller import ExactController
+from partition_tools.minlp_controller import MinlpController
+from partition_tools.problems import load_problem, problem_from_config
 from partition_tools.solver import evaluate_sequence, solve_points
+from partition_tools.symbolic_model import FLOAT_OPS, SymbolicClutch, Valves, psi
 from plant_emulator import physics
 from plant_emulator.params import ClutchParams
 from runtime.controllers import Controller, ControllerContext, Decision, controller_class
@@ -25,7 +29,7 @@ def problem():
 
 @pytest.fixture(scope="module")
 def exact(problem):
-    return online.ExactController(problem)
+    return ExactController(problem)
 
 
 def trajectory_states(problem, n: int = 25, seed: int = 3) -> np.ndarray:
@@ -41,9 +45,14 @@ def trajectory_states(problem, n: int = 25, seed: int = 3) -> np.ndarray:
 
 
 def test_registry_loads_the_online_controllers_lazily():
-    assert controller_class("exact") is online.ExactController
-    assert controller_class("minlp") is online.MinlpController
-    assert issubclass(online.ExactController, Controller)
+    from importlib.metadata import entry_points
+
+    registered = {ep.name: ep.value for ep in entry_points(group="qempc.controllers")}
+    assert registered["exact"] == "partition_tools.exact_controller:ExactController"
+    assert registered["minlp"] == "partition_tools.minlp_controller:MinlpController"
+    assert controller_class("exact") is ExactController
+    assert controller_class("minlp") is MinlpController
+    assert issubclass(ExactController, Controller) and issubclass(MinlpController, Controller)
 
 
 def test_exact_decision_is_solve_points_first_move(problem, exact):
@@ -73,49 +82,76 @@ def test_exact_warm_start_is_the_shifted_previous_optimum(problem, exact):
     exact.decide(x)
     seq = exact.last_sequence
     np.testing.assert_array_equal(exact.warm(), np.concatenate([seq[1:], seq[-1:]]))
-    assert online.shift_sequence(None) is None
+    assert shift_sequence(None) is None
 
 
 def test_exact_from_runtime_config_uses_the_same_problem(problem):
     from runtime.config import load_problem_config
 
     pc = load_problem_config(CONFIG)
-    c = online.ExactController.from_config(ControllerContext(problem=pc, options={}))
+    c = ExactController.from_config(ControllerContext(problem=pc, options={}))
     assert c.problem.hash() == problem.hash()
     assert c.problem.definition() == problem.definition()
     with pytest.raises(Exception, match="unknown key"):
-        online.ExactController.from_config(ControllerContext(problem=pc, options={"horizon": 5}))
+        ExactController.from_config(ControllerContext(problem=pc, options={"horizon": 5}))
 
 
 # ---------------------------------------------------------------------------
-# the backend-generic model formulas equal the numba physics
+# the model on another backend is the numba physics and the problem's own kernels
 # ---------------------------------------------------------------------------
-def test_generic_formulas_equal_the_plant_physics(problem):
+def test_float_instance_of_the_symbolic_model_equals_the_plant_physics(problem):
     prm = ClutchParams.from_mapping(problem.plant)
     a = prm.as_array()
+    m = SymbolicClutch(problem, FLOAT_OPS)
     X = problem.random_points(200, 7)
     # include the laminar band and both flow directions
     extra = np.array([[0.0, 0.0, p, 0.01] for p in (0.99 * prm.P_S, 0.999 * prm.P_S, 1.002 * prm.P_0, 0.9 * prm.P_0)])
     for x in np.vstack([X, extra]):
         y = x[3] - x[0]
         for u in (physics.VENT, physics.HOLD, physics.FILL):
-            w = online.valve_flow_generic(x[2], u, prm)
+            w = m.valve_flow(x[2], u)
             assert w == physics.valve_flow(x[2], u, a)
-            assert online.simplified_rhs_generic(y, x[1], x[2], w, prm, online.FLOAT_OPS) == \
-                pytest.approx(physics.simplified_rhs(y, x[1], x[2], u, a), rel=1e-13, abs=1e-12)
+            valves = Valves(float(u == physics.FILL), float(u == physics.VENT))
+            assert m.valve_flow(x[2], valves) == w
+            assert m.rhs(y, x[1], x[2], u) == pytest.approx(physics.simplified_rhs(y, x[1], x[2], u, a),
+                                                             rel=1e-13, abs=1e-12)
+            assert m.rhs(y, x[1], x[2], valves) == tuple(physics.simplified_rhs(y, x[1], x[2], u, a))
 
 
-def test_generic_rk4_equals_simplified_step_away_from_the_friction_band(problem):
+def test_branch_free_psi_equals_the_physics_bit_for_bit(problem):
     prm = ClutchParams.from_mapping(problem.plant)
-    a = prm.as_array()
+    b, r_lam = prm.B_v_in, prm.r_laminar
+    ratios = np.concatenate([np.linspace(0.0, 1.2, 241), [b, r_lam, 1.0, np.nextafter(r_lam, 1.0)]])
+    for r in ratios:
+        assert psi(float(r), b, r_lam, FLOAT_OPS) == physics.psi(float(r), b, r_lam)
+
+
+def test_symbolic_cost_is_the_problems_own_kernels(problem):
+    """The float instance of l_s, l_u, l_N and s_0 equals the compiled kernels of the problem."""
+    m = SymbolicClutch(problem, FLOAT_OPS)
+    k, theta = problem.kernels, problem.theta
+    for x in problem.random_points(50, 11):
+        s = np.empty(3)
+        k.init(x, theta, s)
+        assert m.initial_state(x) == s.tolist()
+        assert m.stage_state(list(s), x) == k.stage_state(s, x, theta)
+        assert m.terminal(list(s), x) == k.terminal(s, x, theta)
+        for u in (physics.VENT, physics.HOLD, physics.FILL):
+            valves = Valves(float(u == physics.FILL), float(u == physics.VENT))
+            assert m.stage_input(list(s), valves, x) == k.stage_input(s, u, x, theta)
+
+
+def test_symbolic_sample_equals_simplified_step_away_from_the_friction_band(problem):
+    a = ClutchParams.from_mapping(problem.plant).as_array()
     n_sub = problem.spec["substeps"]
+    m = SymbolicClutch(problem, FLOAT_OPS)
+    assert m.substeps == n_sub
     # samples without a velocity reversal (no event refinement in simplified_step)
     cases = [(0.005, 0.1, 8e5, physics.FILL), (0.015, -0.1, 1.5e5, physics.VENT),
              (0.005, 0.1, 6e5, physics.HOLD), (0.015, -0.1, 2e5, physics.HOLD)]
     for y, v, p_a, u in cases:
         ref = physics.simplified_step(y, v, p_a, u, problem.Ts, n_sub, a)
-        got = online.rk4_sample(y, v, p_a, lambda p, u=u: online.valve_flow_generic(p, u, prm),
-                                problem.Ts, n_sub, prm, online.FLOAT_OPS)
+        got = m.sample(y, v, p_a, u)
         assert np.sign(ref[1]) == np.sign(v)
         assert got == pytest.approx(ref, rel=1e-12)
 
@@ -135,7 +171,7 @@ def _short_problem(horizon: int = 4):
 def test_minlp_returns_feasible_sequences_no_better_than_the_exact_optimum(tmp_path):
     pytest.importorskip("casadi")
     pb = _short_problem(4)  # short horizon and no C compilation: seconds, not minutes
-    c = online.MinlpController(pb, compile="none", time_limit=20.0)
+    c = MinlpController(pb, compile="none", time_limit=20.0)
     assert c.compiled_library is None
     X = np.array([[0.003, 0.0, 4.0e5, 0.010],
                   [-0.002, 0.02, 4.5e5, 0.015],
@@ -163,8 +199,8 @@ def test_minlp_options_are_validated():
     from runtime.errors import ControllerError
 
     with pytest.raises(ControllerError, match="unknown key"):
-        online.MinlpController.from_config(ControllerContext(options={"horizon": 3}))
+        MinlpController.from_config(ControllerContext(options={"horizon": 3}))
     with pytest.raises(ControllerError, match="substeps"):
-        online.MinlpController(_short_problem(2), substeps=0, compile="none")
+        MinlpController(_short_problem(2), substeps=0, compile="none")
     with pytest.raises(ControllerError, match="algorithm"):
-        online.MinlpController(_short_problem(2), algorithm="simplex", compile="none")
+        MinlpController(_short_problem(2), algorithm="simplex", compile="none")

@@ -102,3 +102,31 @@ def test_help_documents_every_subcommand():
                          text=True, check=True).stdout
     for opt in ("--config", "--out", "--workers", "--resume", "--checkpoint", "--set"):
         assert opt in out
+
+
+def test_closed_pipe_ends_quietly():
+    """``qempc-partition inspect TREE | head -1``: the reader is gone, no traceback, status 0."""
+    proc = subprocess.Popen([sys.executable, "-m", "partition_tools", "inspect", str(ROOT / "trees" / "clutch.npz")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT)
+    proc.stdout.close()  # before the command writes anything
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=60) == 0, err
+    assert err == ""
+
+
+@pytest.mark.parametrize("argv", [
+    ["build", "--config", str(DI_CONFIG), "--out", "x.npz", "--workers", "0"],
+    ["build", "--config", str(DI_CONFIG), "--out", "x.npz", "--wave-size", "-3"],
+    ["validate", "tree.npz", "--samples", "0"],
+    ["validate", "tree.npz", "--seed", "-1"],
+])
+def test_bad_numbers_are_usage_errors(argv, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2
+    assert "must be >=" in capsys.readouterr().err
+
+
+def test_verbosity_option(built, capsys):
+    assert main(["-v", "inspect", str(built), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["regions"] > 0

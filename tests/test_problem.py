@@ -12,8 +12,9 @@ import pytest
 
 from partition_tools.errors import ConfigError, PartitionToolsError
 from partition_tools.nip import evaluate_sequence
-from partition_tools.problem import (DOUBLE_INTEGRATOR_CONFIG, Problem, clutch_problem,
-                                     double_integrator_problem, load_problem, problem_from_config)
+from partition_tools.problem import Problem
+from partition_tools.problems import (DOUBLE_INTEGRATOR_CONFIG, clutch_problem, double_integrator_problem,
+                                      load_problem, problem_from_config)
 from plant_emulator.params import ClutchParams
 from plant_emulator.physics import simplified_step, valve_flow
 

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from partition_tools.errors import SolverError
-from partition_tools.procedure2 import box_points as procedure1_points
-from partition_tools.problem import (DOUBLE_INTEGRATOR_CONFIG, clutch_problem,
-                                     double_integrator_problem, problem_from_config)
+from partition_tools.points import box_points as procedure1_points
+from partition_tools.problems import (DOUBLE_INTEGRATOR_CONFIG, clutch_problem,
+                                      double_integrator_problem, problem_from_config)
 from partition_tools.solver import (enumerate_all, evaluate_sequence, evaluate_sequences,
                                     procedure2, procedure3, solve_points)
 
@@ -63,6 +63,7 @@ def assert_same_solutions(a, b):
 # ---------------------------------------------------------------------------
 # solve_points == enumerate_all
 # ---------------------------------------------------------------------------
+@pytest.mark.slow  # ~15 s: brute force of 3^10 sequences at 200 points
 def test_clutch_branch_and_bound_equals_enumeration_of_all_3_to_10(clutch):
     X = clutch.random_points(200, 2024)  # box vertices / facets: test_exact_ties_...
     bnb = solve_points(clutch, X)
@@ -225,6 +226,7 @@ def test_procedure2_equals_brute_force_double_integrator(di):
     assert any(outcomes) and not all(outcomes)  # feasible and infeasible boxes
 
 
+@pytest.mark.slow
 def test_procedure2_equals_brute_force_clutch_n6(clutch6):
     rng = np.random.default_rng(21)
     n_checked = 0
@@ -239,6 +241,7 @@ def test_procedure2_equals_brute_force_clutch_n6(clutch6):
     assert n_checked == 12 and n_nonzero_gap >= 3
 
 
+@pytest.mark.slow
 def test_procedure2_fast_path_and_gap_limit(clutch6):
     rng = np.random.default_rng(3)
     saw_fast = saw_limit = 0

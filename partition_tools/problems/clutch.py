@@ -1,0 +1,144 @@
+"""The clutch problem of paper section 4.2 (cost (28), constraints (29)).
+
+Model: the 3rd-order model (25)-(27) of :mod:`plant_emulator.physics`
+(``simplified_step``), x~ = [e, v, p_A, r], y_0 = r - e, model state
+s = [y, v, p_A]. The kernels below are the problem's model and cost; the
+online MINLP (:mod:`partition_tools.minlp_controller`) evaluates the same
+Python functions on CasADi symbols.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from plant_emulator.errors import ParameterError
+from plant_emulator.params import ClutchParams
+from plant_emulator.physics import FILL, HOLD, VENT, simplified_step, valve_flow
+from qempc import paths
+
+from ..problem import (Problem, ProblemTables, make_problem, module_kernels, read_box, read_common_keys,
+                       read_problem_tables)
+from ..errors import ConfigError
+
+__all__ = ["NAME", "clutch_problem", "from_tables", "PARAM_NAMES", "PARAM_UNITS", "STATE_NAMES"]
+
+NAME = "clutch"
+PARAM_NAMES = ("e", "v", "p_A", "r")
+PARAM_UNITS = ("m", "m/s", "Pa", "m")
+STATE_NAMES = ("y", "v", "p_A")
+
+# theta layout of the clutch kernels: [Ts, n_sub, Q, R, P, w_span, prm...]
+_C_TS, _C_NSUB, _C_Q, _C_R, _C_P, _C_WSPAN, _C_PRM = range(7)
+
+
+# -- the kernels (signatures: partition_tools.problem.SIG_*) ---------------------
+def init(xt, theta, s):
+    """s_0 = [y_0, v, p_A] with y_0 = r - e."""
+    s[0] = xt[3] - xt[0]  # y_0 = r - e
+    s[1] = xt[1]
+    s[2] = xt[2]
+
+
+def step(s, u, theta, s_out):
+    """One sample of the 3rd-order model (25)-(27)."""
+    y, v, p = simplified_step(s[0], s[1], s[2], u, theta[_C_TS], int(theta[_C_NSUB]), theta[_C_PRM:])
+    s_out[0] = y
+    s_out[1] = v
+    s_out[2] = p
+
+
+def stage_state(s, xt, theta):
+    """Q ((y - r) / r)^2."""
+    r = xt[3]
+    e = (s[0] - r) / r
+    return theta[_C_Q] * e * e
+
+
+def stage_input(s, u, xt, theta):
+    """R (w_v(p_A, u) / w_span)^2."""
+    w = valve_flow(s[2], u, theta[_C_PRM:]) / theta[_C_WSPAN]
+    return theta[_C_R] * w * w
+
+
+def terminal(s, xt, theta):
+    """P ((y_N - r) / r)^2."""
+    r = xt[3]
+    e = (s[0] - r) / r
+    return theta[_C_P] * e * e
+
+
+def output(s, theta):
+    """y."""
+    return s[0]
+
+
+def reference(xt, theta):
+    """r (the last entry of x~)."""
+    return xt[3]
+
+
+def _plant(tables: ProblemTables) -> ClutchParams:
+    try:
+        return ClutchParams.from_table(tables.plant_table())
+    except ParameterError as exc:  # names the file and [plant] already
+        raise ConfigError(str(exc)) from None
+
+
+def _clutch_box(t, e_sat: float) -> tuple[np.ndarray, np.ndarray]:
+    """box_lo / box_hi with the clutch's own conditions (r > 0, p_A > 0, |e| <= e_sat)."""
+    lo, hi = read_box(t, PARAM_NAMES)
+    if lo[3] <= 0.0:
+        raise t.err("box_lo", f"entry 3 (r) must be > 0 (cost (28) divides by r), got {lo[3]!r}")
+    if lo[2] <= 0.0:
+        raise t.err("box_lo", f"entry 2 (p_A) must be > 0 Pa, got {lo[2]!r}")
+    if lo[0] < -e_sat or hi[0] > e_sat:
+        raise t.err("box_lo" if lo[0] < -e_sat else "box_hi",
+                    f"entry 0 (e) must lie in [-e_sat, e_sat] = +-{e_sat}, eq. (30)")
+    return lo, hi
+
+
+def from_tables(tables: ProblemTables) -> Problem:
+    """The clutch problem of already read tables (see :func:`clutch_problem`)."""
+    prm = _plant(tables)
+    t = tables.problem
+    name = t.string("name", NAME)
+    if name != NAME:
+        raise t.err("name", f"clutch_problem needs name = \"clutch\", got {name!r}")
+    spec: dict[str, Any] = {"name": name}
+    spec.update(read_common_keys(t))
+    spec["substeps"] = t.integer("substeps", lo=1)
+    spec["e_sat"] = t.number("e_sat", 0.005, lo=0.0, lo_open=True)
+    bad = sorted(set(spec["levels"]) - {VENT, HOLD, FILL})
+    if bad:
+        raise t.err("levels", f"clutch valve states are {VENT} VENT, {HOLD} HOLD, {FILL} FILL; got {bad}")
+    lo, hi = _clutch_box(t, spec["e_sat"])
+    spec["box_lo"] = lo.tolist()
+    spec["box_hi"] = hi.tolist()
+    theta = np.concatenate([[spec["Ts"], float(spec["substeps"]), spec["Q"], spec["R"], spec["P"],
+                             prm.w_span], prm.as_array()]).astype(np.float64)
+    plant = {f.name: getattr(prm, f.name) for f in dataclasses.fields(prm)}
+    return make_problem(tables, spec, plant, param_names=PARAM_NAMES, param_units=PARAM_UNITS,
+                        state_names=STATE_NAMES, theta=theta, kernels=module_kernels(__name__),
+                        description="electropneumatic clutch actuator, 3rd-order model (25)-(27), "
+                                    "cost (28)")
+
+
+def clutch_problem(config: str | os.PathLike | Mapping[str, Any] | None = None) -> Problem:
+    """The clutch problem of paper section 4.2 from a config (path or parsed dict).
+
+    Model: the 3rd-order model (25)-(27), ``plant_emulator.physics.simplified_step``
+    with ``Ts`` and ``substeps`` of ``[problem]`` and the parameters of ``[plant]``
+    (missing keys: defaults of ``ClutchParams``); ``config=None``: the shipped
+    ``clutch.toml`` (``qempc.paths.config``). x~ = [e, v, p_A, r], y_0 = r - e,
+    model state s = [y, v, p_A]. Cost (28)::
+
+        J = sum_{k=0}^{N-1} [Q((y_k - r)/r)^2 + R(w_v(p_A,k, u_k)/w_span)^2] + P((y_N - r)/r)^2
+
+    with w_span = 2 rho_0 C_v P_S (``ClutchParams.w_span``). Constraints (29):
+    y_min <= y_k <= y_max, k = 1..N, optional ``delta`` for (6).
+    """
+    return from_tables(read_problem_tables(paths.config("clutch.toml") if config is None else config))

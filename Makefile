@@ -5,7 +5,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: demo test test-socketcan install clean
+.PHONY: demo test test-slow test-socketcan install clean
 
 install: $(STAMP)
 
@@ -18,12 +18,22 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(PY) -m hil run --tree trees/clutch.npz --profile clutch-typical --clock realtime --out out/demo
 
+# the default suite (< 2 min on 2 cores); the tests marked slow run in test-slow (CI runs both)
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -m 'not slow and not socketcan'
+
+test-slow: $(STAMP)
+	$(PY) -m pytest -q -m 'slow and not socketcan'
 
 # SocketCAN tests on a real vcan0 inside a throw-away VM (this kernel has no CAN).
+VCAN_VM ?= ../shared/vcan-vm/run-in-vcan-vm.sh
 test-socketcan: $(STAMP)
-	../shared/vcan-vm/run-in-vcan-vm.sh $(PY) -m pytest -q -m socketcan tests/
+	@if [ -x "$(VCAN_VM)" ]; then \
+	  "$(VCAN_VM)" $(PY) -m pytest -q -m socketcan tests/; \
+	else \
+	  echo "test-socketcan: skipped: $(VCAN_VM) not found (set VCAN_VM=..., or run"; \
+	  echo "  '$(PY) -m pytest -m socketcan tests/' on a Linux machine with vcan0 up)"; \
+	fi
 
 clean:
 	rm -rf $(VENV) out build *.egg-info

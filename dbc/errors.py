@@ -1,15 +1,32 @@
 """Exception hierarchy of the CAN contract (python-can style: one small tree).
 
-``DbcError`` > ``ContractError`` (the DBC lacks what the codec needs),
-``EncodeError`` (also a ``ValueError``) and ``FrameError`` (a received frame is
-rejected) > ``UnknownFrameId``, ``BadFrameType``, ``BadLength``, ``BadCrc``,
-``CounterError``, ``SignalOutOfRange``. Every ``FrameError`` carries a short
-``reason`` (the key of ``FrameDecoder.rejections``), ``frame_id`` and ``name``.
+``DbcError`` (a :class:`qempc.errors.QempcError`) > ``ContractError`` (the DBC
+lacks what the codec needs), ``EncodeError`` (also a ``ValueError``) and
+``FrameError`` (a received frame is rejected)::
+
+    FrameError
+    +-- UnknownFrameId     unknown_id
+    +-- BadFrameType       error_frame / remote_frame / can_fd_frame
+    +-- BadLength          bad_length
+    +-- BadCrc             bad_crc
+    +-- CounterError       (E2E profile 1 counter check, never raised itself)
+    |   +-- RepeatedCounter    counter         the AliveCounter did not advance
+    |   +-- WrongSequence      wrong_sequence  it jumped further than allowed
+    |   +-- Resynchronising    sync            in sequence again, not yet trusted
+    +-- SignalOutOfRange   out_of_range
+
+Every ``FrameError`` carries a short ``reason`` (the key of
+``FrameDecoder.rejections``, shown on the right), ``frame_id`` and ``name``. A
+repeated counter keeps the reason ``counter`` it had before the profile 1 check.
 """
 from __future__ import annotations
 
+from typing import Any
 
-class DbcError(Exception):
+from qempc.errors import QempcError
+
+
+class DbcError(QempcError):
     """Base class of every error of the ``dbc`` package."""
 
 
@@ -22,9 +39,18 @@ class EncodeError(DbcError, ValueError):
 
 
 class FrameError(DbcError):
-    """A received CAN frame violates the contract and is rejected."""
+    """A received CAN frame violates the contract and is rejected.
+
+    Subclasses name their ``reason`` in the class statement
+    (``class BadCrc(FrameError, reason="bad_crc")``); an instance may refine it.
+    """
 
     reason = "frame_error"
+
+    def __init_subclass__(cls, reason: str | None = None, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        if reason is not None:
+            cls.reason = reason
 
     def __init__(self, text: str, *, frame_id: int | None = None, name: str | None = None,
                  reason: str | None = None) -> None:
@@ -35,37 +61,38 @@ class FrameError(DbcError):
             self.reason = reason
 
 
-class UnknownFrameId(FrameError):
+class UnknownFrameId(FrameError, reason="unknown_id"):
     """The arbitration id (or an extended id) is not in the database."""
 
-    reason = "unknown_id"
 
-
-class BadFrameType(FrameError):
+class BadFrameType(FrameError, reason="bad_frame_type"):
     """Error, remote or CAN FD frame where a classical data frame is expected."""
 
-    reason = "bad_frame_type"
 
-
-class BadLength(FrameError):
+class BadLength(FrameError, reason="bad_length"):
     """DLC / payload length differs from the message length in the database."""
 
-    reason = "bad_length"
 
-
-class BadCrc(FrameError):
+class BadCrc(FrameError, reason="bad_crc"):
     """The E2E CRC does not match the payload and data id."""
 
-    reason = "bad_crc"
+
+class CounterError(FrameError, reason="counter"):
+    """The AliveCounter check (E2E profile 1) rejected the frame; see the subclasses."""
 
 
-class CounterError(FrameError):
-    """AliveCounter repeated (or jumped further than the allowed gap)."""
-
-    reason = "counter"
+class RepeatedCounter(CounterError, reason="counter"):
+    """The AliveCounter equals the last one received: a repeated or frozen frame."""
 
 
-class SignalOutOfRange(FrameError):
+class WrongSequence(CounterError, reason="wrong_sequence"):
+    """The AliveCounter jumped by more than the allowed delta (lost frames, a replay,
+    a second sender); the receiver resynchronises on this frame."""
+
+
+class Resynchronising(CounterError, reason="sync"):
+    """In sequence after a wrong sequence, but fewer than ``sync_frames`` frames yet."""
+
+
+class SignalOutOfRange(FrameError, reason="out_of_range"):
     """A decoded signal lies outside the DBC minimum/maximum."""
-
-    reason = "out_of_range"

@@ -1,7 +1,8 @@
 """The CAN contract of qempc: ``clutch.dbc`` and small accessors to it.
 
 The DBC is the only place where frame ids, scaling, ranges, cycle times,
-counters and E2E data ids are defined; :mod:`dbc.codec` encodes/decodes with them.
+counters, E2E data ids and the receivers' allowed counter jumps are defined;
+:mod:`dbc.codec` encodes/decodes with them.
 """
 from __future__ import annotations
 
@@ -16,10 +17,15 @@ from cantools.database.can import Database, Message
 
 from .errors import ContractError
 
-__all__ = ["DBC_PATH", "load_database", "message", "cycle_time", "data_id", "choices"]
+__all__ = ["DBC_PATH", "load_database", "message", "cycle_time", "data_id", "max_delta_counter",
+           "choices"]
 
 #: Message attribute holding the 16-bit E2E data id.
 DATA_ID_ATTRIBUTE = "E2EDataId"
+#: Message attribute holding the largest AliveCounter delta a receiver accepts (E2E profile 1).
+MAX_DELTA_ATTRIBUTE = "E2EMaxDeltaCounter"
+#: ``E2EMaxDeltaCounter`` of a message without the attribute: at most 1 lost frame between two.
+DEFAULT_MAX_DELTA_COUNTER = 2
 
 
 def _resource_path(filename: str) -> Path:
@@ -62,16 +68,28 @@ def cycle_time(name: str | Message, db: Database | None = None) -> float:
     return msg.cycle_time / 1000.0
 
 
+def _int_attribute(msg: Message, attribute: str, lo: int, hi: int, default: int | None) -> int:
+    """Integer message attribute in [lo, hi]; ``default`` when unset (None: required)."""
+    attrs = msg.dbc.attributes if msg.dbc is not None else {}
+    if attribute not in attrs:
+        if default is None:
+            raise ContractError(f"message {msg.name!r} has no {attribute} attribute")
+        return default
+    value = int(attrs[attribute].value)
+    if not lo <= value <= hi:
+        raise ContractError(f"message {msg.name!r}: {attribute} {value} is not in {lo}..{hi}")
+    return value
+
+
 def data_id(name: str | Message, db: Database | None = None) -> int:
     """16-bit E2E data id of a message (attribute ``E2EDataId``, must be set explicitly)."""
-    msg = message(name, db)
-    attrs = msg.dbc.attributes if msg.dbc is not None else {}
-    if DATA_ID_ATTRIBUTE not in attrs:
-        raise ContractError(f"message {msg.name!r} has no {DATA_ID_ATTRIBUTE} attribute")
-    value = int(attrs[DATA_ID_ATTRIBUTE].value)
-    if not 0 <= value <= 0xFFFF:
-        raise ContractError(f"message {msg.name!r}: {DATA_ID_ATTRIBUTE} {value} is not 16 bit")
-    return value
+    return _int_attribute(message(name, db), DATA_ID_ATTRIBUTE, 0, 0xFFFF, None)
+
+
+def max_delta_counter(name: str | Message, db: Database | None = None) -> int:
+    """Largest accepted AliveCounter delta of a message (attribute ``E2EMaxDeltaCounter``,
+    1..15; default :data:`DEFAULT_MAX_DELTA_COUNTER`)."""
+    return _int_attribute(message(name, db), MAX_DELTA_ATTRIBUTE, 1, 15, DEFAULT_MAX_DELTA_COUNTER)
 
 
 def choices(name: str | Message, signal: str, db: Database | None = None) -> dict[str, int]:

@@ -1,20 +1,43 @@
 """The one encoder/decoder of the CAN contract, with E2E counter and CRC.
 
-E2E scheme (AUTOSAR E2E Profile-1-like, defined in ``clutch.dbc``):
+E2E scheme (AUTOSAR E2E profile 1 style, defined in ``clutch.dbc``):
 
 * every message has ``Crc`` (8 bit, byte-aligned; byte 0 in clutch.dbc) and
   ``AliveCounter`` (4 bit, 0..15, wraps), both filled by :class:`FrameEncoder`;
-* ``AliveCounter`` increments by one per sent frame of that message; a receiver
-  rejects a repeated counter and reports a jump of ``d`` as ``d - 1`` lost frames
-  (jumps larger than ``max_counter_gap`` are rejected, the receiver then resyncs);
+* ``AliveCounter`` increments by one per sent frame of that message;
 * ``Crc`` = CRC-8 SAE J1850 (poly 0x1D, init 0xFF, xorout 0xFF, not reflected,
   check 0x4B for ``b"123456789"``) over all payload bytes except the Crc byte,
   in order, followed by the message's 16-bit data id (attribute ``E2EDataId``),
   low byte then high byte.
 
-Everything per message (id, length, scaling, ranges, choices, data id) is read
-from the cantools database; nothing is hard-coded here except the two E2E
-signal names. Encoders/decoders are not thread-safe: one per thread.
+The receiver (:class:`FrameDecoder`) runs the E2E profile 1 check per message
+(:class:`E2EReceiver`, statuses :class:`E2EStatus`). With ``delta`` the counter
+step since the last frame in sequence and ``allowed`` = ``max_delta_counter``
+(attribute ``E2EMaxDeltaCounter``, default 2) plus one per receive cycle without
+any frame of the message (:meth:`FrameDecoder.check`) and per frame of it whose
+CRC or length was wrong since then (at most 15):
+
+==============================  ==================  =========================
+first frame (or after reset)    INITIAL             accepted
+delta 0                         REPEATED            rejected, ``counter``
+1 <= delta <= allowed           OK / OK_SOME_LOST   accepted, ``delta - 1`` lost
+delta > allowed                 WRONG_SEQUENCE      rejected, ``wrong_sequence``
+in sequence after that, the
+first ``sync_frames`` (2)       SYNC                rejected, ``sync``
+CRC or length wrong             WRONG_CRC           rejected, ``bad_crc`` ...
+cycle without any frame         NO_NEW_DATA         (:meth:`FrameDecoder.check`)
+==============================  ==================  =========================
+
+A wrong sequence moves the reference to the frame that caused it (as profile 1
+does), so two interleaved streams (a replay beside the live sender) keep each
+other in WRONG_SEQUENCE: neither is accepted until one of them stops. A replay
+whose counters equal the live ones (a multiple of 16 frames old) reads as
+REPEATED frames; with ``max_no_new_or_repeated=0`` every repeated frame also
+costs a resynchronisation, so of such a stream at most its first frame is accepted.
+
+Everything per message (id, length, scaling, ranges, choices, data id, allowed
+delta) is read from the cantools database; nothing is hard-coded here except
+the two E2E signal names. Encoders/decoders are not thread-safe: one per thread.
 """
 from __future__ import annotations
 
@@ -24,7 +47,7 @@ import logging
 import math
 import numbers
 import re
-from collections.abc import Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 
 import can
@@ -35,12 +58,16 @@ from cantools.database.namedsignalvalue import NamedSignalValue
 
 from . import data_id as _data_id
 from . import load_database
+from . import max_delta_counter as _max_delta_counter
 from .errors import (BadCrc, BadFrameType, BadLength, ContractError, CounterError, DbcError,
-                     EncodeError, FrameError, SignalOutOfRange, UnknownFrameId)
+                     EncodeError, FrameError, RepeatedCounter, Resynchronising, SignalOutOfRange,
+                     UnknownFrameId, WrongSequence)
 
 __all__ = ["crc8_j1850", "e2e_crc", "FrameEncoder", "FrameDecoder", "DecodedFrame", "Fault",
+           "E2EStatus", "E2EReceiver", "COUNTER_REASONS", "DEFAULT_SYNC_FRAMES",
            "DbcError", "ContractError", "EncodeError", "FrameError", "UnknownFrameId",
-           "BadFrameType", "BadLength", "BadCrc", "CounterError", "SignalOutOfRange"]
+           "BadFrameType", "BadLength", "BadCrc", "CounterError", "RepeatedCounter",
+           "WrongSequence", "Resynchronising", "SignalOutOfRange"]
 
 log = logging.getLogger(__name__)
 
@@ -48,6 +75,10 @@ CRC_SIGNAL = "Crc"
 COUNTER_SIGNAL = "AliveCounter"
 COUNTER_MODULO = 16
 _E2E = frozenset((CRC_SIGNAL, COUNTER_SIGNAL))
+#: Consecutive frames in sequence a receiver rejects after a wrong sequence (default).
+DEFAULT_SYNC_FRAMES = 2
+#: The ``FrameError.reason`` s of the AliveCounter check (all :class:`CounterError`).
+COUNTER_REASONS = frozenset((RepeatedCounter.reason, WrongSequence.reason, Resynchronising.reason))
 
 SignalValue = float | int | str
 
@@ -242,36 +273,192 @@ class DecodedFrame:
     frame_id: int = field(default=0)
 
 
+class E2EStatus(enum.Enum):
+    """Outcome of the E2E profile 1 check of one message (AUTOSAR ``E2E_P01STATUS_*``)."""
+
+    OK = "ok"
+    OK_SOME_LOST = "ok_some_lost"
+    INITIAL = "initial"
+    REPEATED = "repeated"
+    WRONG_SEQUENCE = "wrong_sequence"
+    SYNC = "sync"
+    WRONG_CRC = "wrong_crc"
+    NO_NEW_DATA = "no_new_data"
+
+    @property
+    def accepted(self) -> bool:
+        """True for the statuses whose frame is used: OK, OK_SOME_LOST, INITIAL."""
+        return self in _ACCEPTED
+
+
+_ACCEPTED = frozenset((E2EStatus.OK, E2EStatus.OK_SOME_LOST, E2EStatus.INITIAL))
+
+
+@dataclass(slots=True)
+class E2EReceiver:
+    """The E2E profile 1 receive state of one message (rules: the module docstring).
+
+    ``status`` is the outcome of the latest frame or :meth:`check`,
+    ``outcomes`` counts every outcome, ``missed`` the receive cycles without a
+    frame and the corrupted frames since the last frame in sequence (each widens
+    ``allowed_delta`` by one), ``sync_remaining`` the frames still to be
+    rejected in a resynchronisation, ``lost`` the frames lost before the latest
+    one. ``max_no_new_or_repeated`` (None: off) is profile 1's
+    MaxNoNewOrRepeatedData: after more REPEATED / NO_NEW_DATA outcomes than
+    that, the next frame in sequence starts a resynchronisation.
+    """
+
+    name: str
+    max_delta_counter: int
+    sync_frames: int
+    max_no_new_or_repeated: int | None = None
+    status: E2EStatus = E2EStatus.NO_NEW_DATA
+    last_counter: int | None = None
+    sync_remaining: int = 0
+    missed: int = 0
+    lost: int = 0
+    outcomes: collections.Counter = field(default_factory=collections.Counter)
+    _stale: int = 0
+    _fresh: bool = False
+
+    @property
+    def allowed_delta(self) -> int:
+        """The largest AliveCounter delta the next frame may have."""
+        return min(self.max_delta_counter + self.missed, COUNTER_MODULO - 1)
+
+    def _set(self, status: E2EStatus) -> E2EStatus:
+        self.status = status
+        self.outcomes[status] += 1
+        if status is E2EStatus.REPEATED or status is E2EStatus.NO_NEW_DATA:
+            self._stale = min(self._stale + 1, 255)
+        return status
+
+    def _miss(self) -> None:
+        self.missed = min(self.missed + 1, COUNTER_MODULO - 1)
+
+    def corrupted(self) -> E2EStatus:
+        """A frame of this message arrived with a wrong CRC or length (its counter is unknown)."""
+        self._fresh = True
+        self._miss()
+        return self._set(E2EStatus.WRONG_CRC)
+
+    def receive(self, counter: int) -> E2EStatus:
+        """Check the AliveCounter of a frame with a valid CRC; sets ``lost``."""
+        self._fresh = True
+        self.lost = 0
+        if self.last_counter is None:
+            self.last_counter, self.missed, self.sync_remaining, self._stale = counter, 0, 0, 0
+            return self._set(E2EStatus.INITIAL)
+        delta = (counter - self.last_counter) % COUNTER_MODULO
+        if delta == 0:
+            return self._set(E2EStatus.REPEATED)
+        in_sequence = delta <= self.allowed_delta
+        stale, self._stale = self._stale, 0
+        self.last_counter, self.missed = counter, 0
+        if not in_sequence:
+            self.sync_remaining = self.sync_frames
+            return self._set(E2EStatus.WRONG_SEQUENCE)
+        if self.max_no_new_or_repeated is not None and stale > self.max_no_new_or_repeated:
+            self.sync_remaining = self.sync_frames
+        if self.sync_remaining:
+            self.sync_remaining -= 1
+            return self._set(E2EStatus.SYNC)
+        self.lost = delta - 1
+        return self._set(E2EStatus.OK if delta == 1 else E2EStatus.OK_SOME_LOST)
+
+    def check(self) -> E2EStatus:
+        """Once per receive cycle: NO_NEW_DATA if no frame came since the previous call
+        (and the next frame may jump one step further), else the latest frame's status."""
+        if self._fresh:
+            self._fresh = False
+            return self.status
+        self._miss()
+        return self._set(E2EStatus.NO_NEW_DATA)
+
+    def reset(self) -> None:
+        """Forget the counter state: the next frame is INITIAL (``outcomes`` are kept)."""
+        self.last_counter, self.sync_remaining, self.missed, self.lost = None, 0, 0, 0
+        self.status, self._fresh, self._stale = E2EStatus.NO_NEW_DATA, False, 0
+
+
+def _per_message(value: int | Mapping[str, int] | None, names: list[str], what: str,
+                 lo: int, hi: int, default: Callable[[str], int | None]) -> dict[str, int | None]:
+    """``{message: setting}``: one int for all, a mapping for some (others ``default``)."""
+    given = value if isinstance(value, Mapping) else {n: value for n in names if value is not None}
+    unknown = sorted(set(given) - set(names))
+    if unknown:
+        raise ValueError(f"{what}: unknown message(s) {unknown}; known: {sorted(names)}")
+    out = {n: given[n] if n in given else default(n) for n in names}
+    for name, n in out.items():
+        if n is not None and (isinstance(n, bool) or not isinstance(n, int) or not lo <= n <= hi):
+            raise ValueError(f"{what} of {name}: {n!r} not an integer in {lo}..{hi}")
+    return out
+
+
 class FrameDecoder:
     """Validates and decodes received frames (id, type, length, CRC, counter, ranges).
 
+    :param db: the contract (default :func:`dbc.load_database`).
+    :param max_delta_counter: largest accepted AliveCounter delta (1..15): one int
+        for every message, or ``{message: int}``; default per message its DBC
+        attribute ``E2EMaxDeltaCounter`` (2: at most 1 lost frame between two).
+    :param sync_frames: frames in sequence rejected after a wrong sequence
+        (0..255, int or ``{message: int}``; default 2).
+    :param max_no_new_or_repeated: profile 1's MaxNoNewOrRepeatedData (0..254,
+        int or ``{message: int}``; default None: off); e.g. 0 makes any repeated
+        frame (a replay with the live counters) cost a resynchronisation.
+
     Rejections raise a :class:`FrameError` subclass and are counted in
     ``rejections[reason]``; accepted frames in ``accepted``, lost frames (counter
-    jumps) per message in ``lost``. The counter state of a message advances with
-    every frame whose CRC is valid (also when a signal is then out of range); a
-    jump beyond ``max_counter_gap`` is rejected and the receiver resynchronises.
+    jumps) per message in ``lost``. The E2E state of each message is
+    :meth:`receiver` (status and outcome counters); call :meth:`check` (or
+    :meth:`check_all`) once per receive cycle to detect NO_NEW_DATA. The counter
+    state advances with every frame whose CRC is valid, also when a signal is then
+    out of range.
     """
 
-    def __init__(self, db: Database | None = None, max_counter_gap: int = COUNTER_MODULO - 1) -> None:
-        if not 1 <= max_counter_gap < COUNTER_MODULO:
-            raise ValueError(f"max_counter_gap {max_counter_gap} not in 1..{COUNTER_MODULO - 1}")
+    def __init__(self, db: Database | None = None, *,
+                 max_delta_counter: int | Mapping[str, int] | None = None,
+                 sync_frames: int | Mapping[str, int] = DEFAULT_SYNC_FRAMES,
+                 max_no_new_or_repeated: int | Mapping[str, int] | None = None) -> None:
         self.db = db if db is not None else load_database()
-        self.max_counter_gap = max_counter_gap
         self._layouts = _layouts(self.db)
-        self._names = {lay.message.name for lay in self._layouts.values()}
-        self._last: dict[str, int] = {}
+        names = [lay.message.name for lay in self._layouts.values()]
+        deltas = _per_message(max_delta_counter, names, "max_delta_counter", 1, COUNTER_MODULO - 1,
+                              lambda n: _max_delta_counter(n, self.db))
+        syncs = _per_message(sync_frames, names, "sync_frames", 0, 255,
+                             lambda n: DEFAULT_SYNC_FRAMES)
+        stale = _per_message(max_no_new_or_repeated, names, "max_no_new_or_repeated", 0, 254,
+                             lambda n: None)
+        self._rx = {n: E2EReceiver(n, deltas[n], syncs[n], stale[n]) for n in names}
         self.rejections: collections.Counter[str] = collections.Counter()
         self.lost: collections.Counter[str] = collections.Counter()
         self.accepted = 0
 
+    def receiver(self, name: str) -> E2EReceiver:
+        """The E2E receive state of message ``name`` (KeyError if unknown)."""
+        try:
+            return self._rx[name]
+        except KeyError:
+            raise KeyError(f"unknown message {name!r}") from None
+
+    def status(self, name: str) -> E2EStatus:
+        """The E2E status of message ``name``: its latest frame's or :meth:`check`'s."""
+        return self.receiver(name).status
+
+    def check(self, name: str) -> E2EStatus:
+        """Once per receive cycle of ``name``: NO_NEW_DATA if no frame of it arrived since the
+        previous call (the allowed delta then grows by one), else its latest status."""
+        return self.receiver(name).check()
+
+    def check_all(self, names: Iterable[str] | None = None) -> dict[str, E2EStatus]:
+        """:meth:`check` of several messages (default: all)."""
+        return {n: self.check(n) for n in (self._rx if names is None else names)}
+
     def reset(self, name: str | None = None) -> None:
-        """Forget the counter state of one message (or all), e.g. after a timeout."""
-        if name is None:
-            self._last.clear()
-        elif name in self._names:
-            self._last.pop(name, None)
-        else:
-            raise KeyError(f"unknown message {name!r}")
+        """Forget the counter state of one message (or all): the next frame is INITIAL."""
+        for rx in (self._rx.values() if name is None else (self.receiver(name),)):
+            rx.reset()
 
     def decode(self, msg: can.Message) -> DecodedFrame:
         """Validate and decode one frame; raises a :class:`FrameError` subclass."""
@@ -286,7 +473,8 @@ class FrameDecoder:
             self.lost[frame.name] += frame.lost
         return frame
 
-    def _decode(self, msg: can.Message) -> DecodedFrame:
+    def _layout_of(self, msg: can.Message) -> _Layout:
+        """The layout of a classical data frame with a known standard id."""
         fid = msg.arbitration_id
         for flag, kind in ((msg.is_error_frame, "error"), (msg.is_remote_frame, "remote"),
                            (msg.is_fd, "CAN FD")):
@@ -297,45 +485,63 @@ class FrameDecoder:
         if lay is None:
             kind = "extended" if msg.is_extended_id else "standard"
             raise UnknownFrameId(f"unknown {kind} frame id 0x{fid:X}", frame_id=fid)
-        m = lay.message
+        return lay
+
+    def _decode(self, msg: can.Message) -> DecodedFrame:
+        lay = self._layout_of(msg)
+        m, fid = lay.message, lay.message.frame_id
+        rx = self._rx[m.name]
         ctx = {"frame_id": fid, "name": m.name}
-        if msg.dlc != m.length or len(msg.data) != m.length:
+        data = bytes(msg.data or b"")
+        if msg.dlc != m.length or len(data) != m.length:
+            rx.corrupted()
             raise BadLength(f"{m.name} (0x{fid:03X}): expected {m.length} bytes, got dlc "
-                            f"{msg.dlc} with {len(msg.data)} data bytes", **ctx)
-        data = bytes(msg.data)
+                            f"{msg.dlc} with {len(data)} data bytes", **ctx)
         want = lay.crc(data)
         if data[lay.crc_byte] != want:
+            rx.corrupted()
             raise BadCrc(f"{m.name} (0x{fid:03X}): CRC expected 0x{want:02X}, "
                          f"got 0x{data[lay.crc_byte]:02X}", **ctx)
         try:
             raw = m.decode(data, decode_choices=False, scaling=False)
         except cantools.database.DecodeError as exc:
+            rx.corrupted()
             raise SignalOutOfRange(f"{m.name} (0x{fid:03X}): {exc}", **ctx) from exc
         counter = int(raw.pop(COUNTER_SIGNAL))
         raw.pop(CRC_SIGNAL)
-        lost = self._check_counter(m.name, fid, counter)
+        lost = self._check_counter(rx, fid, counter)
+        self._check_ranges(lay, raw)
+        signals = {k: lay.conversions[k].raw_to_scaled(v, False) for k, v in raw.items()}
+        return DecodedFrame(m.name, signals, msg.timestamp, counter, lost, fid)
+
+    @staticmethod
+    def _check_counter(rx: E2EReceiver, fid: int, counter: int) -> int:
+        """Lost frames before this one; raises the :class:`CounterError` of a rejected counter."""
+        last, allowed = rx.last_counter, rx.allowed_delta
+        status = rx.receive(counter)
+        if status.accepted:
+            return rx.lost
+        where = f"{rx.name} (0x{fid:03X}): AliveCounter"
+        ctx = {"frame_id": fid, "name": rx.name}
+        if status is E2EStatus.REPEATED:
+            raise RepeatedCounter(f"{where} {counter} repeated", **ctx)
+        if status is E2EStatus.WRONG_SEQUENCE:
+            delta = (counter - last) % COUNTER_MODULO
+            raise WrongSequence(f"{where} jumped {last} -> {counter}, delta {delta} > {allowed}: "
+                                f"wrong sequence, resynchronising over {rx.sync_frames} frames", **ctx)
+        done = rx.sync_frames - rx.sync_remaining
+        raise Resynchronising(f"{where} {counter} in sequence, resynchronising "
+                              f"({done} of {rx.sync_frames} frames)", **ctx)
+
+    @staticmethod
+    def _check_ranges(lay: _Layout, raw: Mapping[str, int]) -> None:
+        """Raise :class:`SignalOutOfRange` for a raw value outside its DBC range (choices allowed)."""
+        m = lay.message
         for sname, value in raw.items():
             lo, hi = lay.limits[sname]
             if not lo <= value <= hi and value not in lay.choice_raws[sname]:
                 sig = m.get_signal_by_name(sname)
                 raise SignalOutOfRange(
-                    f"{m.name}.{sname} (0x{fid:03X}): raw {value} -> "
+                    f"{m.name}.{sname} (0x{m.frame_id:03X}): raw {value} -> "
                     f"{sig.conversion.raw_to_scaled(value, False)} {sig.unit or ''} outside "
-                    f"[{sig.minimum}, {sig.maximum}]", **ctx)
-        signals = {k: lay.conversions[k].raw_to_scaled(v, False) for k, v in raw.items()}
-        return DecodedFrame(m.name, signals, msg.timestamp, counter, lost, fid)
-
-    def _check_counter(self, name: str, fid: int, counter: int) -> int:
-        """Lost frames since the last accepted counter; raises on repeat/too large jump."""
-        last = self._last.get(name)
-        self._last[name] = counter
-        if last is None:
-            return 0
-        delta = (counter - last) % COUNTER_MODULO
-        if delta == 0:
-            raise CounterError(f"{name} (0x{fid:03X}): AliveCounter {counter} repeated",
-                               frame_id=fid, name=name)
-        if delta > self.max_counter_gap:
-            raise CounterError(f"{name} (0x{fid:03X}): AliveCounter jumped {last} -> {counter}, "
-                               f"gap {delta} > {self.max_counter_gap}", frame_id=fid, name=name)
-        return delta - 1
+                    f"[{sig.minimum}, {sig.maximum}]", frame_id=m.frame_id, name=m.name)

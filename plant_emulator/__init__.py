@@ -1,7 +1,8 @@
 """Clutch plant emulator: physics of the electropneumatic clutch and its CAN plant node.
 
 - :mod:`.params` (``ClutchParams``), :mod:`.physics` (full 5th-order and 3rd-order models;
-  valve values from the DBC);
+  valve values from the DBC); :mod:`.predictor` (``ClutchPredictor``: the design model over
+  the valve delay, entry point ``qempc.predictors`` ``clutch``);
 - :mod:`.node` (``PlantNode``): the plant on a CAN bus; :mod:`.nodeconfig` (``NodeConfig``,
   ``[node]`` of ``configs/plant.toml``); :mod:`.faults` (``InjectedFault``, ``FaultInjector``);
 - :mod:`.clock` (``LockstepClock``, ``RealtimeClock``): what drives the node;
@@ -10,23 +11,24 @@
 - :mod:`.errors`: ``PlantEmulatorError`` and its subclasses (rooted in ``qempc.QempcError``).
 
 Imports point one way, from the bottom up: ``errors``, ``_toml`` (TOML through
-``qempc.tomlconf``) -> ``params`` -> ``physics``; ``faults`` -> ``nodeconfig`` -> ``node``
-(which also uses ``params`` and ``physics``); ``clock`` needs only ``errors`` (it knows a
-node by the ``ClockedNode`` Protocol); ``recorder`` -> ``plots``; ``scenarios`` and ``cli``
-on top. Of the project it uses ``qempc`` and ``dbc`` only. Submodules are imported on
-first use, so ``import plant_emulator`` loads nothing else; the physics loads the DBC
-(cantools, python-can) for its valve values, never matplotlib.
+``qempc.tomlconf``) -> ``params`` -> ``physics`` -> ``predictor``; ``faults`` ->
+``nodeconfig`` -> ``node`` (which also uses ``params`` and ``physics``); ``clock`` needs
+only ``errors`` (it knows a node by the ``ClockedNode`` Protocol); ``recorder`` ->
+``plots``; ``scenarios`` and ``cli`` on top. Of the project it uses ``qempc`` and ``dbc``
+only. Submodules are imported on first use, so ``import plant_emulator`` loads nothing
+else; the physics loads the DBC (cantools, python-can) for its valve values, never
+matplotlib.
 """
 from __future__ import annotations
 
 import importlib
 
-__all__ = ["ClutchParams", "PlantNode", "NodeConfig", "InjectedFault", "FaultInjector",
-           "LockstepClock", "RealtimeClock", "Recorder", "PlantEmulatorError"]
+__all__ = ["ClutchParams", "ClutchPredictor", "PlantNode", "NodeConfig", "InjectedFault",
+           "FaultInjector", "LockstepClock", "RealtimeClock", "Recorder", "PlantEmulatorError"]
 
 _LAZY = {
-    "ClutchParams": "params", "PlantNode": "node", "NodeConfig": "nodeconfig",
-    "InjectedFault": "faults", "FaultInjector": "faults",
+    "ClutchParams": "params", "ClutchPredictor": "predictor", "PlantNode": "node",
+    "NodeConfig": "nodeconfig", "InjectedFault": "faults", "FaultInjector": "faults",
     "LockstepClock": "clock", "RealtimeClock": "clock", "Recorder": "recorder",
     "PlantEmulatorError": "errors",
 }

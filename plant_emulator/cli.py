@@ -6,12 +6,17 @@ Subcommands (thin layers over :mod:`plant_emulator.scenarios`):
   same bus; writes the ground-truth recording, the bus log, a plot and a
   summary into ``--out`` and prints where they are.
 - ``serve``: the plant alone on a bus for an external controller, until
-  ``--duration`` or Ctrl-C / SIGTERM.
+  ``--duration`` or Ctrl-C / SIGTERM; a status line a second on stderr
+  (:class:`plant_emulator.status.StatusLine`; ``--quiet``: none).
 
 Bus selection is python-can's own (``can.cli.add_bus_arguments``): ``-i/--interface``,
 ``-c/--channel``, ``--bitrate``, ``--bus-kwargs`` ...; what is not given comes
 from python-can's configuration (``CAN_INTERFACE`` / ``CAN_CHANNEL`` /
-``CAN_CONFIG`` environment, ``~/.canrc``, ``can.ini``).
+``CAN_CONFIG`` environment, a config file of ``can.util.CONFIG_FILES`` such as
+``~/.canrc``). A bus that cannot be
+opened is one line naming the next step (:func:`bus_hint`): no bus given, no
+SocketCAN (Errno 97: how to create vcan0, or ``-i virtual`` / ``-i udp_multicast``),
+no such device.
 
 Argument types, logging and the mapping of errors to exit status are
 :mod:`qempc.cli`'s. Exit status: 0 success, 1 runtime failure (CAN, OS, a
@@ -22,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import errno
 import os
 import signal
 import sys
@@ -43,8 +49,15 @@ from .errors import RecordingError
 from .nodeconfig import NodeConfig
 from .params import ClutchParams
 from .scenarios import BUILTIN_SEQUENCES, RunResult, load_sequence, run_open_loop, serve
+from .status import StatusLine
 
 PROG = "qempc-plant"
+
+#: How to get a virtual SocketCAN bus (Linux, root).
+VCAN_SETUP = "sudo modprobe vcan; sudo ip link add dev vcan0 type vcan; sudo ip link set up vcan0"
+#: The interfaces that need no SocketCAN.
+NO_SOCKETCAN = ("-i virtual (plant and controller in one process) or -i udp_multicast "
+                "(separate processes on this machine; needs msgpack)")
 
 
 def _add_common(p: argparse.ArgumentParser, default_clock: str) -> None:
@@ -121,6 +134,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="simulated seconds (default: until Ctrl-C / SIGTERM)")
     srv.add_argument("--out", metavar="DIR", type=Path, default=None,
                      help="output directory for the recording and bus log (default: record nothing)")
+    srv.add_argument("-q", "--quiet", action="store_true",
+                     help="no status line (by default one line a second on stderr: valve, y, p_A, "
+                          "frame rates per message, rejected frames by reason)")
     _add_common(srv, "realtime")
     return parser
 
@@ -163,6 +179,33 @@ def _make_clock(args: argparse.Namespace, config: NodeConfig) -> Clock:
     return RealtimeClock(late_tolerance=config.late_tolerance)
 
 
+def bus_hint(cause: BaseException, channel: object = None) -> str:
+    """The next step for a bus that could not be opened ("" when there is none to give)."""
+    if isinstance(cause, can.CanInterfaceNotImplementedError) and "No interface" in str(cause):
+        return no_bus_hint()
+    if not isinstance(cause, OSError):
+        return ""
+    if cause.errno == errno.EAFNOSUPPORT:
+        return (f"SocketCAN is not available on this system (no PF_CAN sockets: a kernel without the "
+                f"can modules, or a container). Create a virtual SocketCAN bus: {VCAN_SETUP}; "
+                f"or use {NO_SOCKETCAN}")
+    if cause.errno == errno.ENODEV:
+        return (f"there is no CAN network device {channel!r}: for a virtual one: {VCAN_SETUP}; "
+                f"list the devices with 'ip link show type can' / 'ip link show type vcan'")
+    if cause.errno == errno.ENETDOWN:
+        return f"the CAN network device {channel!r} is down: sudo ip link set up {channel}"
+    return ""
+
+
+def no_bus_hint() -> str:
+    """Which flags, environment variables or python-can config files choose the bus."""
+    files = ", ".join(getattr(can.util, "CONFIG_FILES", ["~/.canrc"]))
+    return ("choose the bus with -i/--interface and -c/--channel (e.g. -i socketcan -c vcan0, or "
+            f"{NO_SOCKETCAN}), or set CAN_INTERFACE and CAN_CHANNEL, or put interface = ... and "
+            f"channel = ... in the [default] section of a python-can config file ({files}, "
+            "or the file named by CAN_CONFIG)")
+
+
 def _open_bus(args: argparse.Namespace, stack: contextlib.ExitStack) -> can.BusABC:
     """The python-can bus of the bus arguments, shut down when ``stack`` closes."""
     try:
@@ -170,21 +213,28 @@ def _open_bus(args: argparse.Namespace, stack: contextlib.ExitStack) -> can.BusA
     except argparse.ArgumentError as exc:
         cause = exc.__cause__ if exc.__cause__ is not None else exc
         given = {k: getattr(args, k) for k in ("interface", "channel", "bitrate") if k in args}
+        hint = bus_hint(cause, given.get("channel"))
         raise UsageError(f"cannot open the CAN bus {given or '(from python-can configuration)'}: "
-                          f"{type(cause).__name__}: {cause}") from None
+                          f"{type(cause).__name__}: {cause}" + (f". {hint}" if hint else "")) from None
     stack.callback(bus.shutdown)
     return bus
 
 
-def _default_to_virtual(args: argparse.Namespace) -> None:
-    """``run`` is self-contained: without any bus configuration use a private virtual channel."""
+def _bus_configured(args: argparse.Namespace) -> bool:
+    """An interface is given by the arguments, the environment or a python-can config file."""
     if "interface" in args:
-        return
+        return True
     try:
         can.util.load_config()
-        return                       # CAN_INTERFACE / config file name an interface
+        return True
     except can.CanInterfaceNotImplementedError:
-        pass
+        return False
+
+
+def _default_to_virtual(args: argparse.Namespace) -> None:
+    """``run`` is self-contained: without any bus configuration use a private virtual channel."""
+    if _bus_configured(args):
+        return
     args.interface = "virtual"
     if "channel" not in args:
         args.channel = f"qempc-plant-{os.getpid()}"
@@ -218,6 +268,10 @@ def _stop_on_signals(clock: Clock) -> Iterator[list[int]]:
             signal.signal(sig, old)
 
 
+def _status_to_stderr(line: str) -> None:
+    print(f"{PROG}: {line}", file=sys.stderr, flush=True)
+
+
 def _print_result(result: RunResult, wall: float) -> None:
     node, clk = result.summary["node"], result.summary["clock"]
     print(f"simulated {clk['sim_time']:.3f} s in {clk['wall_time']:.3f} s wall ({clk['clock']} clock, "
@@ -247,6 +301,8 @@ def _run(args: argparse.Namespace) -> int:
 
     if args.command == "run":
         _default_to_virtual(args)
+    elif not _bus_configured(args):
+        raise UsageError(f"cannot open the CAN bus: no interface given; {no_bus_hint()}")
     with contextlib.ExitStack() as stack:
         node_bus = _open_bus(args, stack)
         hits = stack.enter_context(_stop_on_signals(clock))
@@ -257,10 +313,11 @@ def _run(args: argparse.Namespace) -> int:
                                    params=params, config=config, bus_log=args.bus_log,
                                    plot=not args.no_plot)
         else:
-            print(f"{PROG}: serving the plant on the bus "
+            print(f"{PROG}: serving the plant on {node_bus.channel_info} "
                   f"({args.clock} clock); Ctrl-C to stop", file=sys.stderr)
+            status = None if args.quiet else StatusLine(_status_to_stderr)
             result = serve(node_bus, clock, args.duration, args.out, params=params, config=config,
-                           bus_log=args.bus_log, plot=not args.no_plot)
+                           bus_log=args.bus_log, plot=not args.no_plot, monitor=status)
         wall = time.perf_counter() - wall0
     _print_result(result, wall)
     if hits and args.command == "run":

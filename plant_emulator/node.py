@@ -10,7 +10,9 @@ a controller over any python-can bus through the DBC codec
 - publishes ``ClutchPosition``, ``ClutchPressure`` and ``PlantTruth`` at their
   DBC cycle times, with seeded Gaussian sensor noise, clamped to the DBC
   signal ranges (a saturating sensor);
-- invalid commands (bad CRC, repeated counter, wrong length, out of range)
+- invalid commands (bad CRC, AliveCounter repeated / out of sequence /
+  resynchronising (the codec's E2E profile 1 check, one receive cycle per
+  ValveCommand cycle), wrong length, out of range)
   and missing ones (no valid command for ``command_timeout``) are counted per
   reason in :attr:`PlantNode.rejections` and logged rate-limited. Like a real
   actuator it keeps the last valid valve state for ``hold_time`` s after the
@@ -119,12 +121,14 @@ class NodeStats:
     """Frames put on the bus, per message name."""
     frames_received: int = 0
     """Frames handled (any id, valid or not)."""
+    ignored_frames: int = 0
+    """Frames that are not ValveCommand (decoded or not)."""
+    received: collections.Counter = field(default_factory=collections.Counter)
+    """Frames handled per message name (``"unknown"``: an id outside the DBC), valid or not."""
     commands_valid: int = 0
     """ValveCommand frames accepted."""
     commands_lost: int = 0
     """ValveCommand frames missing by the AliveCounter jumps of accepted ones."""
-    ignored_frames: int = 0
-    """Frames that are not ValveCommand (decoded or not)."""
     failsafe_entries: int = 0
     """Times both valves closed after ``hold_time`` without a valid command."""
     tx_errors: int = 0
@@ -151,7 +155,7 @@ class PlantNode:
     ``[y, v, p_A, p_B, z]`` (read only), ``sample_time``, ``valve_delay``,
     ``commanded_valve`` (last valid command, 0 before any), ``applied_valve``
     (0 CLOSED, 1 VENT, 2 HOLD, 3 FILL), ``rejections`` (Counter: bad_crc,
-    counter, bad_length, out_of_range, bad_frame_type, timeout), ``stats``
+    counter (repeated), wrong_sequence, sync, bad_length, out_of_range, bad_frame_type, timeout), ``stats``
     (:class:`NodeStats`), ``faults`` (:class:`FaultInjector`).
     """
 
@@ -213,11 +217,13 @@ class PlantNode:
             raise PlantConfigError(f"hold_time: {cfg.hold_time} s must exceed the valve delay {self.valve_delay} s")
         self.command_timeout = (2.5 * dbc.cycle_time(COMMAND) if cfg.command_timeout is None
                                 else cfg.command_timeout)
+        self._command_ticks = max(1, round(dbc.cycle_time(COMMAND) / ts))
 
     def _set_contract(self, cfg: NodeConfig) -> None:
         """The ValveCommand frame id and the DBC range of every published signal."""
         db = dbc.load_database()
         self._command_id = db.get_message_by_name(COMMAND).frame_id
+        self._names_by_id = {m.frame_id: m.name for m in db.messages}
         self._ranges: dict[tuple[str, str], tuple[Optional[float], Optional[float]]] = {}
         for name in cfg.publish:
             for sig in db.get_message_by_name(name).signals:
@@ -269,6 +275,8 @@ class PlantNode:
         self.t = self.k * ts
         self._update_valve(self.t)
         self._check_missing()
+        if self.k % self._command_ticks == 0:
+            self.decoder.check(COMMAND)     # E2E: a command cycle without any frame widens the counter window
         self._record()
         self.stats.samples += 1
         return self._publish()
@@ -318,6 +326,7 @@ class PlantNode:
         """
         arrival = self.t if arrival_time is None else max(self.t, arrival_time)
         self.stats.frames_received += 1
+        self.stats.received[self._message_name(msg)] += 1
         if self.bus_log is not None:
             logged = copy.copy(msg)
             logged.timestamp = arrival
@@ -356,6 +365,7 @@ class PlantNode:
         return {
             "t": self.t, "samples": s.samples,
             "frames_sent": dict(s.frames_sent), "frames_received": s.frames_received,
+            "frames_received_by_message": dict(s.received),
             "commands_valid": s.commands_valid, "commands_lost": s.commands_lost,
             "rejections": dict(self.rejections), "ignored_frames": s.ignored_frames,
             "failsafe_entries": s.failsafe_entries, "tx_errors": s.tx_errors, "rx_errors": s.rx_errors,
@@ -363,6 +373,11 @@ class PlantNode:
         }
 
     # ------------------------------------------------------------------ internals
+    def _message_name(self, msg: can.Message) -> str:
+        """The DBC name of a frame's id (``"unknown"`` for other ids and extended frames)."""
+        name = None if msg.is_extended_id else self._names_by_id.get(msg.arbitration_id)
+        return name or "unknown"
+
     def _is_command(self, msg: can.Message) -> bool:
         return msg.arbitration_id == self._command_id and not msg.is_extended_id
 

@@ -25,7 +25,7 @@ import threading
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
+from typing import Optional, Protocol
 
 import can
 
@@ -298,14 +298,33 @@ def _write_summary(path: Path, summary: dict) -> Path:
     return path
 
 
+class NodeMonitor(Protocol):
+    """Watches a running node (e.g. :class:`plant_emulator.status.StatusLine`)."""
+
+    def attach(self, node: PlantNode) -> None: ...
+
+    def __call__(self, t: float) -> None: ...
+
+
+def _with_monitor(on_sample: Optional[SampleCallback], monitor: NodeMonitor) -> SampleCallback:
+    """``on_sample`` (if any), then the monitor, after every sample."""
+    def both(t: float) -> None:
+        if on_sample is not None:
+            on_sample(t)
+        monitor(t)
+    return both
+
+
 def _run_node(node_bus: can.BusABC, clock: Clock, duration: Optional[float], out_dir: Optional[Path], *,
               params: Optional[ClutchParams] = None, config: Optional[NodeConfig] = None,
               recording: str = "truth.csv", bus_log: str = "bus.blf",
               on_sample: Optional[SampleCallback] = None, extra: Optional[Callable[[], dict]] = None,
-              plot_title: Optional[str] = None, plot: bool = True) -> RunResult:
+              plot_title: Optional[str] = None, plot: bool = True,
+              monitor: Optional[NodeMonitor] = None) -> RunResult:
     """Run a PlantNode on ``node_bus`` with ``clock``; recording, bus log and plot in out_dir.
 
-    ``extra()`` returns more summary entries (called after the run).
+    ``extra()`` returns more summary entries (called after the run); ``monitor``
+    is attached to the node and called after every sample.
     """
     rec_path = log_path = png_path = sum_path = None
     with contextlib.ExitStack() as stack:
@@ -319,6 +338,9 @@ def _run_node(node_bus: can.BusABC, clock: Clock, duration: Optional[float], out
             except (ValueError, OSError) as exc:
                 raise RecordingError(f"{log_path}: cannot open the bus log: {exc}") from None
         node = PlantNode(node_bus, params, config, recorder=recorder, bus_log=logger)
+        if monitor is not None:
+            monitor.attach(node)
+            on_sample = _with_monitor(on_sample, monitor)
         stats = clock.run(node, duration, on_sample)
         summary = {"node": node.summary(), "clock": stats.as_dict(), **(extra() if extra else {})}
     # recorder and bus log are flushed and closed here, on every exit path
@@ -368,9 +390,11 @@ def run_open_loop(node_bus: can.BusABC, commander_bus: can.BusABC, sequence: Val
 
 def serve(node_bus: can.BusABC, clock: Clock, duration: Optional[float] = None,
           out_dir: Optional[str | Path] = None, *, params: Optional[ClutchParams] = None,
-          config: Optional[NodeConfig] = None, bus_log: str = "bus.blf", plot: bool = True) -> RunResult:
+          config: Optional[NodeConfig] = None, bus_log: str = "bus.blf", plot: bool = True,
+          monitor: Optional[NodeMonitor] = None) -> RunResult:
     """Run the plant alone on ``node_bus`` for an external controller (until
-    ``duration`` or ``clock.stop()``); with ``out_dir`` also record as :func:`run_open_loop`."""
+    ``duration`` or ``clock.stop()``); with ``out_dir`` also record as :func:`run_open_loop`;
+    ``monitor`` (e.g. a :class:`plant_emulator.status.StatusLine`) watches the node."""
     return _run_node(node_bus, clock, duration, Path(out_dir) if out_dir is not None else None,
-                     params=params, config=config, bus_log=bus_log, plot=plot,
+                     params=params, config=config, bus_log=bus_log, plot=plot, monitor=monitor,
                      plot_title=f"plant served ({clock.name} clock)", extra=lambda: {"scenario": "serve"})

@@ -310,25 +310,28 @@ def test_repeated_counter_rejected_then_sequence_continues():
         dec.reset("Nope")
 
 
-def test_counter_jump_reports_lost_frames_and_gap_is_configurable():
+def test_counter_jump_reports_lost_frames_and_max_delta_is_configurable():
     enc = FrameEncoder()
-    msgs = [enc.encode("ClutchReference", {"Reference": 0.02}) for _ in range(6)]
-    dec = FrameDecoder()
+    msgs = [enc.encode("ClutchReference", {"Reference": 0.02}) for _ in range(8)]
+    dec = FrameDecoder()                               # E2EMaxDeltaCounter 2 from the DBC
     dec.decode(msgs[0])
-    assert dec.decode(msgs[4]).lost == 3 and dec.lost["ClutchReference"] == 3
-    strict = FrameDecoder(max_counter_gap=2)
-    strict.decode(msgs[0])
-    assert strict.decode(msgs[2]).lost == 1
-    with pytest.raises(CounterError, match="gap 3 > 2"):
-        strict.decode(msgs[5])
-    # the receiver resynchronised on the jump: the next frame in sequence is accepted
-    assert strict.decode(enc.encode("ClutchReference", {"Reference": 0.02})).lost == 0
+    assert dec.decode(msgs[2]).lost == 1 and dec.lost["ClutchReference"] == 1
+    with pytest.raises(CounterError, match=r"jumped 2 -> 5, delta 3 > 2: wrong sequence"):
+        dec.decode(msgs[5])
+    # resynchronising on the jump: 2 frames in sequence are rejected, then accepted
+    for m in msgs[6:8]:
+        with pytest.raises(CounterError, match="resynchronising"):
+            dec.decode(m)
+    assert dec.decode(enc.encode("ClutchReference", {"Reference": 0.02})).lost == 0
+    wide = FrameDecoder(max_delta_counter={"ClutchReference": 4})
+    wide.decode(msgs[0])
+    assert wide.decode(msgs[4]).lost == 3
     with pytest.raises(ValueError):
-        FrameDecoder(max_counter_gap=16)
+        FrameDecoder(max_delta_counter=16)
 
 
 def test_counters_wrap_mod_16_per_message():
-    enc, dec = FrameEncoder(), FrameDecoder(max_counter_gap=1)
+    enc, dec = FrameEncoder(), FrameDecoder(max_delta_counter=1)
     for i in range(40):
         pos = dec.decode(enc.encode("ClutchPosition", {"Position": 0.0}))
         assert pos.counter == i % 16 and pos.lost == 0

@@ -1,6 +1,7 @@
 """``qempc-plant`` (python -m plant_emulator) as a user runs it: subprocesses of this interpreter."""
 from __future__ import annotations
 
+import errno
 import json
 import os
 import signal
@@ -14,7 +15,12 @@ import can
 import numpy as np
 import pytest
 
+from dbc.codec import FrameEncoder
+from plant_emulator import cli
+from plant_emulator.node import PlantNode
+from plant_emulator.nodeconfig import NodeConfig
 from plant_emulator.recorder import load_recording
+from plant_emulator.status import StatusLine
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -108,6 +114,11 @@ def test_without_bus_configuration_run_uses_virtual_and_serve_refuses(tmp_path):
     env["CAN_CONFIG"] = "{}"
     r = plant("serve", "--duration", "0.1", env=env)
     assert r.returncode == 2 and "cannot open the CAN bus" in r.stderr and "Traceback" not in r.stderr
+    # the message names every way to choose the bus
+    for way in ("no interface given", "-i/--interface", "-c/--channel", "CAN_INTERFACE", "CAN_CHANNEL",
+                "python-can config file", "~/.canrc", "CAN_CONFIG", "-i udp_multicast"):
+        assert way in r.stderr, way
+    assert r.stderr.count("\n") == 1
     r = plant("run", "--duration", "0.05", "--no-plot", "--out", tmp_path / "demo", env=env)
     assert r.returncode == 0 and "virtual interface" in r.stderr
     assert json.loads((tmp_path / "demo" / "summary.json").read_text())["node"]["commands_valid"] == 5
@@ -156,6 +167,70 @@ def test_serve_realtime_stops_on_sigterm_and_flushes_everything(tmp_path):
     assert len(rec["t"]) == 10 * samples + 1 and rec["t"][-1] == pytest.approx(samples * 0.01)
     logged = list(can.LogReader(str(out / "bus.blf")))
     assert len(logged) == 3 * (samples + 1) == sum(summary["node"]["frames_sent"].values())
+
+
+@pytest.mark.parametrize("code, text, steps", [
+    (errno.EAFNOSUPPORT, "Address family not supported by protocol",
+     ["SocketCAN is not available", cli.VCAN_SETUP, "-i virtual", "-i udp_multicast"]),
+    (errno.ENODEV, "No such device", ["no CAN network device 'vcan0'", cli.VCAN_SETUP]),
+    (errno.ENETDOWN, "Network is down", ["sudo ip link set up vcan0"]),
+])
+def test_socketcan_errors_name_the_next_step(monkeypatch, capsys, code, text, steps):
+    def no_socketcan(*args, **kwargs):
+        raise OSError(code, text)
+
+    monkeypatch.setattr(can, "Bus", no_socketcan)
+    rc = cli.main(["serve", "--duration", "0.1", "--interface", "socketcan", "--channel", "vcan0"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "Traceback" not in err and err.count("\n") == 1
+    assert f"cannot open the CAN bus {{'interface': 'socketcan', 'channel': 'vcan0'}}: OSError: [Errno {code}]" in err
+    for step in steps:
+        assert step in err, step
+    assert "sudo modprobe vcan; sudo ip link add dev vcan0 type vcan; sudo ip link set up vcan0" in cli.VCAN_SETUP
+
+
+def test_status_line_reports_valve_position_pressure_rates_and_rejections():
+    channel = f"status-{uuid.uuid4().hex}"
+    lines, now = [], [0.0]
+    with can.Bus(interface="virtual", channel=channel) as plant_bus, \
+            can.Bus(interface="virtual", channel=channel) as ctrl_bus:
+        node = PlantNode(plant_bus, None, NodeConfig(position_noise=0.0, pressure_noise=0.0))
+        status = StatusLine(lines.append, interval=1.0, clock=lambda: now[0])
+        status.attach(node)
+        assert "waiting for ValveCommand on Virtual bus channel" in status.line(1.0)
+        enc = FrameEncoder()
+        node.start()
+        for k in range(150):
+            msg = enc.encode("ValveCommand", {"ValveState": "FILL"})
+            if k == 50:                      # one corrupted frame beside the valid one
+                ctrl_bus.send(can.Message(arbitration_id=msg.arbitration_id, is_extended_id=False,
+                                          data=bytes([msg.data[0] ^ 0xFF]) + bytes(msg.data[1:])))
+            ctrl_bus.send(msg)
+            node.poll_commands(timeout=1.0)
+            node.step_sample()
+            now[0] = (k + 1) / 100
+            status(node.t)
+            if k == 99:
+                x = node.x
+    assert len(lines) == 1 and status.lines == 1
+    line = lines[0]
+    assert line.startswith("t=1.00 s  valve FILL  ")
+    assert f"y={1e3 * x[0]:.2f} mm  p_A={1e-5 * x[2]:.2f} bar" in line and x[2] > 3e5
+    assert "sent/s ClutchPosition 101, ClutchPressure 101, PlantTruth 101" in line
+    assert "received/s ValveCommand 101" in line
+    assert "rejected bad_crc 1 | command timeouts 0" in line and "waiting" not in line
+
+
+def test_serve_prints_a_status_line_a_second_unless_quiet(tmp_path):
+    args = ("serve", "--duration", "1.5", "--no-plot", *virtual())
+    r = plant(*args)
+    assert r.returncode == 0, r.stderr
+    status = [line for line in r.stderr.splitlines() if "sent/s" in line]
+    assert 1 <= len(status) <= 2
+    assert "valve CLOSED  y=0.00 mm  p_A=1.01 bar  (waiting for ValveCommand on Virtual bus" in status[0]
+    assert "sent/s ClutchPosition" in status[0] and "rejected none | command timeouts 1" in status[0]
+    quiet = plant(*args, "--quiet")
+    assert quiet.returncode == 0 and "sent/s" not in quiet.stderr
 
 
 @pytest.mark.socketcan

@@ -37,7 +37,8 @@ class ScriptedController:
     """Test controller: records every frame it receives, answers each sample with a command.
 
     ``faults`` corrupt its commands (through the node's FaultInjector); ``raw``
-    maps a sample time to a hand-made frame sent instead of the scripted one.
+    maps a sample time to a function of the controller's encoder giving a
+    hand-made frame, sent instead of the scripted one.
     """
 
     def __init__(self, bus, sequence, faults=(), raw=None):
@@ -58,7 +59,7 @@ class ScriptedController:
         self.drain()
         key = round(t / TS)
         if key in self.raw:
-            msg = self.raw[key]
+            msg = self.raw[key](self.encoder)
         else:
             msg = self.faults.encode(self.encoder, "ValveCommand",
                                      {"ValveState": self.sequence.valve_at(t)}, t)
@@ -158,10 +159,12 @@ def test_same_seed_same_frames_other_log_format(channel, tmp_path):
         assert len(list(can.LogReader(str(d / name)))) == 3 * 31 + 30
 
 
-def _out_of_range_command():
-    """A ValveCommand with a valid CRC and counter but raw ValveState 0 (not expressible)."""
+def _out_of_range_command(encoder):
+    """The next ValveCommand (valid CRC, AliveCounter in sequence) with raw ValveState 0 (not expressible)."""
     m = dbc.message("ValveCommand")
-    data = bytearray(m.encode({"Crc": 0, "AliveCounter": 5, "ValveState": 0}, strict=False))
+    good = encoder.encode("ValveCommand", {"ValveState": HOLD})
+    raw = m.decode(bytes(good.data), decode_choices=False, scaling=False)
+    data = bytearray(m.encode({**raw, "ValveState": 0}, scaling=False, strict=False))
     data[m.get_signal_by_name("Crc").start // 8] = e2e_crc("ValveCommand", data)
     return can.Message(arbitration_id=m.frame_id, is_extended_id=False, data=data)
 
@@ -177,7 +180,7 @@ def test_invalid_and_missing_commands_counted_hold_then_close(channel, tmp_path)
     with virtual_bus(channel) as plant_bus, virtual_bus(channel) as ctrl_bus, \
             Recorder(tmp_path / "truth.npz") as rec:
         node = PlantNode(plant_bus, None, config, recorder=rec)
-        ctrl = ScriptedController(ctrl_bus, seq, faults, raw={140: _out_of_range_command()})
+        ctrl = ScriptedController(ctrl_bus, seq, faults, raw={140: _out_of_range_command})
         node.start()
         for _ in range(200):
             ctrl.answer(node.t)

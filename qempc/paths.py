@@ -3,20 +3,29 @@
 A name without a directory (``"clutch.toml"``) is looked up in ``./configs``
 (a user's edited copy in the working directory) first, then in the files
 shipped with the package. An explicit path is used as given.
+
+The shipped files are package data (``qempc.configs``, ``qempc.trees``, mapped
+onto the checkout's ``configs/`` and ``trees/`` in ``pyproject.toml``), so an
+installed copy finds them through :mod:`importlib.resources` from any directory.
 """
 from __future__ import annotations
 
 import os
+from importlib import resources
 from pathlib import Path
 
 _ROOT = Path(__file__).resolve().parents[1]
+KINDS = ("configs", "trees")
 
 
 def shipped_dir(kind: str) -> Path:
-    """The shipped ``configs`` or ``trees`` directory."""
-    if kind not in ("configs", "trees"):
-        raise ValueError(f"kind must be 'configs' or 'trees', got {kind!r}")
-    return _ROOT / kind
+    """The shipped ``configs`` or ``trees`` directory (checkout or installed package)."""
+    if kind not in KINDS:
+        raise ValueError(f"kind must be one of {', '.join(KINDS)}, got {kind!r}")
+    checkout = _ROOT / kind
+    if checkout.is_dir():
+        return checkout
+    return Path(str(resources.files(f"qempc.{kind}").joinpath("")))
 
 
 def shipped(kind: str, name: str) -> Path:

@@ -58,7 +58,7 @@ except ImportError:  # pragma: no cover
 __all__ = [
     "Problem", "Kernels", "ProblemTables", "compile_kernels", "module_kernels", "read_problem_tables",
     "read_common_keys", "read_box", "make_problem", "SIG_INIT", "SIG_STEP", "SIG_STAGE_STATE",
-    "SIG_STAGE_INPUT", "SIG_TERMINAL", "SIG_OUTPUT", "SIG_REFERENCE", "KERNEL_SIGNATURES",
+    "SIG_STAGE_INPUT", "SIG_TERMINAL", "SIG_OUTPUT", "SIG_REFERENCE", "KERNEL_SIGNATURES", "KERNEL_ARITY",
 ]
 
 # ---------------------------------------------------------------------------
@@ -111,8 +111,45 @@ def compile_kernels(**pyfuncs: Callable) -> Kernels:
     missing = [name for name in Kernels._fields if name not in pyfuncs]
     if missing:
         raise TypeError(f"compile_kernels: missing kernel(s) {', '.join(missing)}")
-    return Kernels(*(numba.njit(sig, cache=True)(pyfuncs[name])
+    return Kernels(*(_compile_kernel(name, pyfuncs[name], sig)
                      for name, sig in zip(Kernels._fields, KERNEL_SIGNATURES)))
+
+
+#: Number of arguments of each kernel, in :class:`Kernels` order (see the SIG_* docs).
+KERNEL_ARITY = {"init": 3, "step": 4, "stage_state": 3, "stage_input": 4, "terminal": 3, "output": 2,
+                "reference": 2}
+
+
+def _kernel_label(name: str, func: Any) -> str:
+    qual = getattr(func, "__qualname__", None) or repr(func)
+    return f"kernel {name!r} ({getattr(func, '__module__', '?')}.{qual})"
+
+
+def _compile_kernel(name: str, func: Any, sig: Any) -> Callable:
+    """njit one kernel; a wrong arity or a numba typing/compile error is a ConfigError naming it."""
+    label = _kernel_label(name, func)
+    if not callable(func):
+        raise ConfigError(f"{label} is not callable")
+    import inspect
+    try:
+        params = inspect.signature(func).parameters.values()
+    except (TypeError, ValueError):
+        params = None
+    if params is not None:
+        positional = [p for p in params if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD)]
+        if (len(positional) != KERNEL_ARITY[name]
+                or any(p.kind in (p.VAR_POSITIONAL, p.VAR_KEYWORD, p.KEYWORD_ONLY) for p in params)):
+            raise ConfigError(f"{label} must take exactly {KERNEL_ARITY[name]} positional arguments "
+                              f"(signature {sig}), got {len(positional)}")
+    try:
+        return numba.njit(sig, cache=True)(func)
+    except numba.core.errors.NumbaError as exc:
+        lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+        lines = [line for line in lines if not line.startswith("Failed in nopython mode pipeline")]
+        text = " ".join(lines)
+        text = text if len(text) <= 400 else text[:397] + "..."
+        raise ConfigError(f"{label} does not compile with numba as {sig}: "
+                          f"{type(exc).__name__}: {text}") from exc
 
 
 @functools.cache
@@ -120,6 +157,9 @@ def module_kernels(module_name: str) -> Kernels:
     """The compiled kernels of a problem module: its functions named like the fields of
     :class:`Kernels` (``init``, ``step``, ...), compiled once per process."""
     module = sys.modules[module_name]
+    missing = [name for name in Kernels._fields if not hasattr(module, name)]
+    if missing:
+        raise ConfigError(f"problem module {module_name!r} has no kernel function(s) {', '.join(missing)}")
     return compile_kernels(**{name: getattr(module, name) for name in Kernels._fields})
 
 

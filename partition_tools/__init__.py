@@ -16,6 +16,8 @@ module                          concern
 ``checkpoint``, ``builder``
 ``validate``, ``plot``,         checking, drawing and exporting a tree artifact
 ``export_c``
+``compress``                    merging sibling regions with the same first move and
+                                feasible flag (the runtime's view) before shipping
 ``exact_controller``,           the online baselines ``exact`` and ``minlp`` (registered as
 ``minlp_controller``,           ``qempc.controllers`` entry points), their shared helpers and
 ``controller_support``,         the model on CasADi symbols

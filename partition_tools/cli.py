@@ -1,10 +1,11 @@
-"""``qempc-partition``: build, inspect, validate, plot and export explicit MPC trees.
+"""``qempc-partition``: build, inspect, validate, compress, plot and export explicit MPC trees.
 
 Each subcommand is a thin layer over a library function:
 
 * ``build``     -> :func:`partition_tools.builder.build`
 * ``inspect``   -> :meth:`runtime.tree.TreeArtifact.summary`
 * ``validate``  -> :func:`partition_tools.validate.validate_tree`
+* ``compress``  -> :func:`partition_tools.compress.compress`
 * ``plot``      -> :func:`partition_tools.plot.plot_slice`
 * ``export-c``  -> :func:`partition_tools.export_c.export_c`
 
@@ -96,6 +97,8 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     s = TreeArtifact.load(args.tree).summary()
     s["path"] = str(args.tree)
     s["size_bytes"] = Path(args.tree).stat().st_size
+    comp = s["stats"].get("compressed")
+    s["compressed"] = comp if isinstance(comp, dict) else None
     if args.json:
         print(json.dumps(s, indent=2, sort_keys=True))
         return EXIT_OK
@@ -113,6 +116,13 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     print(f"  problem hash       {s['problem_hash']}")
     print(f"  settings hash      {s['settings_hash']}")
     print(f"  build time         {s['build_time_s']} s")
+    comp = s["compressed"]
+    if comp:
+        print(f"  compressed         from {comp['from_checksum']} ({comp['regions_before']} -> "
+              f"{comp['regions']} regions, depth {comp['depth_before']} -> {comp['depth']}; "
+              f"merged: same {comp['merge_key']})")
+    else:
+        print("  compressed         no")
     print(f"  settings           {json.dumps(s['settings'], sort_keys=True)}")
     print("  eps_0 histogram (feasible regions):")
     for b in s["eps_histogram"]:
@@ -123,11 +133,21 @@ def cmd_inspect(args: argparse.Namespace) -> int:
 
 def _print_validation(path: str, res: dict) -> None:
     q = res["error_quantiles"]
-    print(f"{path}: {res['samples']} samples (seed {res['seed']}), {res['feasible_points']} feasible for P2")
-    print(f"  K_0 feasible          {res['feasible_fraction']:.4f} of the feasible points")
-    print(f"  within eps(x)         {res['within_tolerance_fraction']:.4f}")
-    print(f"  within leaf tolerance {res['within_leaf_tolerance_fraction']:.4f}")
-    print(f"  first move = u*       {res['first_move_equal_fraction']:.4f}")
+
+    def f(v):
+        return "n/a" if v is None else f"{v:.4f}"
+
+    print(f"{path}: {res['samples']} samples (seed {res['seed']}), {res['feasible_points']} feasible for P2"
+          + (f"; compressed from {res['compressed_from'][:16]}..." if res["compressed"] else ""))
+    print("  of the points where P2 is feasible:")
+    print(f"  leaf feasible         {f(res['leaf_feasible_fraction'])}")
+    print(f"  first move = u*       {f(res['first_move_equal_fraction'])} (in a feasible leaf)")
+    print(f"  K_0 feasible          {f(res['feasible_fraction'])} (P2 and the leaf's K_0 feasible)")
+    print(f"  within eps(x)         {f(res['within_tolerance_fraction'])}")
+    print(f"  within leaf tolerance {f(res['within_leaf_tolerance_fraction'])}")
+    if res["compressed"]:
+        print("  (compressed tree: the K_0 figures use the merged leaves' representative sequences; "
+              "the first-move figures equal the uncompressed tree's)")
     print("  error J - V*          " + ", ".join(f"{k} {v:.3g}" for k, v in q.items()))
     print(f"  feasible points in infeasible regions: {res['points_in_infeasible_leaves_but_feasible']}")
     print(f"  worst points (first {len(res['worst_points'])}):")
@@ -177,6 +197,26 @@ def cmd_export_c(args: argparse.Namespace) -> int:
     tree = TreeArtifact.load(args.tree)
     h, c = export_c(tree, args.out, prefix=args.prefix)
     print(f"wrote {h} and {c} ({tree.n_leaves} regions, {tree.n_nodes} nodes, depth {tree.depth})")
+    return EXIT_OK
+
+
+def cmd_compress(args: argparse.Namespace) -> int:
+    """Merge sibling subtrees with the same first move and feasible flag; write the result."""
+    from .compress import compress
+
+    src, out = Path(args.tree), Path(args.out)
+    if out.exists() and src.exists() and out.resolve() == src.resolve():
+        raise UsageError(f"--out {args.out} is the input tree; write the compressed tree to another file")
+    tree = TreeArtifact.load(src)
+    small, st = compress(tree)
+    small.save(out)
+    if args.json:
+        print(json.dumps({"path": str(out), **st.as_dict()}, indent=2, sort_keys=True))
+        return EXIT_OK
+    print(f"wrote {out}: {st.regions_before} -> {st.regions_after} regions "
+          f"({st.feasible_regions_before} -> {st.feasible_regions_after} feasible), "
+          f"{st.nodes_before} -> {st.nodes_after} nodes, depth {st.depth_before} -> {st.depth_after}; "
+          f"compressed from {st.from_checksum}")
     return EXIT_OK
 
 
@@ -237,6 +277,21 @@ def _add_validate(sub: argparse._SubParsersAction) -> None:
     v.set_defaults(func=cmd_validate)
 
 
+def _add_compress(sub: argparse._SubParsersAction) -> None:
+    c = sub.add_parser("compress", help="merge sibling regions with the same first move and feasible flag",
+                       description="Collapse, bottom-up until nothing changes, every subtree whose regions "
+                                   "all have the same first move u and the same feasible flag into one "
+                                   "region. The runtime's command and mode are unchanged at every point; "
+                                   "the depth does not grow; the problem and settings hashes stay. A "
+                                   "merged region keeps the record (sequence K_0, eps, tolerance, status) "
+                                   "of its part with the worst status, then the largest eps. The header's "
+                                   "stats.compressed records the input's checksum.")
+    c.add_argument("tree", help="tree artifact (.npz)")
+    c.add_argument("--out", required=True, help="compressed artifact (.npz); not the input file")
+    c.add_argument("--json", action="store_true", help="print the counts as JSON")
+    c.set_defaults(func=cmd_compress)
+
+
 def _add_plot(sub: argparse._SubParsersAction) -> None:
     pl = sub.add_parser("plot", help="plot a 2-D slice of the partition",
                         description="Fix all parameters but two and draw the regions of that slice "
@@ -260,17 +315,17 @@ def _add_export_c(sub: argparse._SubParsersAction) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The ``qempc-partition`` parser with its five subcommands."""
+    """The ``qempc-partition`` parser with its six subcommands."""
     p = argparse.ArgumentParser(
         prog=PROG,
         description="Explicit approximate MPC partitions (paper Algorithm 1): build a k-d tree "
                     "artifact from a TOML config, inspect, validate it against the exact solver, "
-                    "plot 2-D slices and export it as C.")
+                    "compress it, plot 2-D slices and export it as C.")
     add_verbosity(p)
     p.add_argument("--log-level", default=None, choices=["DEBUG", "INFO", "WARNING", "ERROR"],
                    help="logging level on stderr, instead of -v (INFO prints one line per wave of the build)")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for add in (_add_build, _add_inspect, _add_validate, _add_plot, _add_export_c):
+    for add in (_add_build, _add_inspect, _add_validate, _add_compress, _add_plot, _add_export_c):
         add(sub)
     return p
 

@@ -2,13 +2,15 @@
 
 :func:`validate_tree` samples X densely (seeded, uniform), solves P2 exactly at
 every sample (in parallel, same executors as the builder), evaluates the tree's
-constant sequence K_0 of the sample's leaf and reports how often K_0 is
-feasible and within the tolerance eps(x) = max(eps_a, eps_r V*(x)) of the
-optimum, error quantiles and the worst points.
+constant sequence K_0 of the sample's leaf and reports how often the leaf is
+flagged feasible and its first move is optimal, how often K_0 is feasible and
+within the tolerance eps(x) = max(eps_a, eps_r V*(x)) of the optimum, error
+quantiles and the worst points.
 
 :func:`check_leaves` recomputes, for every leaf, the point set V_0 of
 Procedure 1 and checks with the solver that the leaf's K_0 is feasible there
-and meets the leaf's tolerance (what Algorithm 1 promises).
+and meets the leaf's tolerance (what Algorithm 1 promises); not for compressed
+trees, whose merged leaves were never checked as a whole.
 """
 from __future__ import annotations
 
@@ -16,6 +18,7 @@ import concurrent.futures as cf
 import math
 import time
 from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -24,6 +27,7 @@ from runtime.tree import LEAF_OK, TreeArtifact
 
 from .algorithm import BUILDER_DEFAULTS, TOLERANCE_DEFAULTS
 from .build_config import BuildConfig
+from .errors import SolverError
 from .points import grid_points, grid_to_physical, physical_to_grid, validate_scales
 from .problem import Problem
 from .solver import evaluate_sequence
@@ -73,18 +77,59 @@ def sequence_costs(problem: Problem, tree: TreeArtifact, X: np.ndarray,
     return J, F
 
 
+@dataclass(frozen=True)
+class ValidationPoints:
+    """Seeded uniform samples of X and the exact solution of P2 at each (reusable across trees
+    of the same problem and box, e.g. a tree and its compressed version)."""
+
+    X: np.ndarray  #: (P, n) samples
+    V: np.ndarray  #: (P,) optimal cost V*(x) (inf where infeasible)
+    U: np.ndarray  #: (P, N) optimal sequence
+    feasible: np.ndarray  #: (P,) P2 feasible at x
+    seed: int
+
+
+def validation_points(tree: TreeArtifact, config: BuildConfig, *, samples: int = 10000, seed: int = 0,
+                      executor: cf.Executor | None = None,
+                      workers: int | None = None) -> ValidationPoints:
+    """``samples`` uniform points of the tree's box X (seeded) solved exactly."""
+    rng = np.random.default_rng(seed)
+    X = tree.box_lo + rng.random((int(samples), tree.n_dim)) * (tree.box_hi - tree.box_lo)
+    V, U, feas = solve_many(config, X, executor=executor, workers=workers)
+    return ValidationPoints(X, V, U, feas, int(seed))
+
+
 def validate_tree(tree: TreeArtifact, config: BuildConfig, *, samples: int = 10000, seed: int = 0,
                   executor: cf.Executor | None = None, workers: int | None = None,
-                  worst: int = 10) -> dict[str, Any]:
-    """Dense seeded random validation of ``tree`` against the exact solver of ``config``."""
+                  worst: int = 10, points: ValidationPoints | None = None) -> dict[str, Any]:
+    """Dense seeded random validation of ``tree`` against the exact solver of ``config``.
+
+    ``points`` (from :func:`validation_points`) reuses solved samples; ``samples`` and
+    ``seed`` are then ignored.
+
+    Two kinds of statistics (fractions are of the points where P2 is feasible):
+
+    * first move and feasible flag only -- what the runtime uses, unchanged by
+      :func:`partition_tools.compress.compress_tree`: ``leaf_feasible_fraction``
+      (the point's leaf is flagged feasible), ``first_move_equal_fraction`` (flagged
+      feasible and ``leaf_u`` = u*_0), ``points_in_infeasible_leaves_but_feasible``,
+      ``points_in_feasible_leaves_but_P2_infeasible``;
+    * the leaf's whole sequence K_0: ``feasible_fraction`` (flagged feasible and K_0
+      feasible at x), ``within_tolerance_fraction`` (and within eps(x)),
+      ``within_leaf_tolerance_fraction``, the error quantiles and the worst points. In a
+      compressed tree a merged leaf's K_0 is a representative's (see
+      :mod:`partition_tools.compress`), so validate the uncompressed tree for these.
+    """
     t0 = time.perf_counter()
     problem = config.make_problem()
     tree.check_matches(problem_hash=config.problem_hash, box=(problem.box_lo, problem.box_hi),
                        levels=problem.levels.tolist(), horizon=problem.horizon)
     eps_a, eps_r = _tolerance_of(tree)
-    rng = np.random.default_rng(seed)
-    X = tree.box_lo + rng.random((int(samples), tree.n_dim)) * (tree.box_hi - tree.box_lo)
-    V, U, feas = solve_many(config, X, executor=executor, workers=workers)
+    if points is None:
+        points = validation_points(tree, config, samples=samples, seed=seed, executor=executor,
+                                   workers=workers)
+    X, V, U, feas = points.X, points.V, points.U, points.feasible
+    samples, seed = X.shape[0], points.seed
     leaves = tree.evaluate_many(X)
     J, KF = sequence_costs(problem, tree, X, leaves)
     leaf_feas = tree.leaf_feasible[leaves]
@@ -108,6 +153,9 @@ def validate_tree(tree: TreeArtifact, config: BuildConfig, *, samples: int = 100
         out["mean"] = float(np.mean(a))
         return out
 
+    def frac(mask):
+        return (float(np.count_nonzero(mask)) / nf) if nf else None
+
     # worst points: K_0 infeasible where P2 is feasible first, then the largest err / eps(x)
     score = np.where(feas & ~ok_k, np.inf, np.where(both, err / eps_x, -np.inf))
     worst_idx = [int(i) for i in np.argsort(-score, kind="stable")[:worst] if score[i] > -np.inf]
@@ -119,25 +167,39 @@ def validate_tree(tree: TreeArtifact, config: BuildConfig, *, samples: int = 100
         "error": (float(err[i]) if np.isfinite(err[i]) else None), "eps_x": float(eps_x[i]),
         "U_star": U[i].tolist(), "K0": tree.leaf_sequence[leaves[i]].tolist(),
     } for i in worst_idx]
-    first_move_same = both & (tree.leaf_u[leaves] == U[:, 0])
+    # the first move the runtime applies, in a leaf flagged feasible, equals P2's
+    first_move_same = feas & leaf_feas & (tree.leaf_u[leaves] == U[:, 0])
+    compressed = tree.stats.get("compressed")
     return {
         "samples": int(samples),
         "seed": int(seed),
+        "compressed": isinstance(compressed, dict),
+        "compressed_from": compressed.get("from_checksum") if isinstance(compressed, dict) else None,
         "feasible_points": nf,
         "infeasible_points": int(samples) - nf,
-        "feasible_fraction": (float(np.count_nonzero(feas & ok_k)) / nf) if nf else None,
-        "within_tolerance_fraction": (float(np.count_nonzero(within)) / nf) if nf else None,
-        "within_leaf_tolerance_fraction": (float(np.count_nonzero(within_leaf)) / nf) if nf else None,
-        "first_move_equal_fraction": (float(np.count_nonzero(first_move_same)) / nf) if nf else None,
+        # first move / feasible flag
+        "leaf_feasible_fraction": frac(feas & leaf_feas),
+        "first_move_equal_fraction": frac(first_move_same),
         "points_in_infeasible_leaves_but_feasible": int(np.count_nonzero(feas & ~leaf_feas)),
-        "points_in_feasible_leaves_K0_infeasible": int(np.count_nonzero(feas & leaf_feas & ~KF)),
         "points_in_feasible_leaves_but_P2_infeasible": int(np.count_nonzero(~feas & leaf_feas)),
+        # the whole sequence K_0
+        "feasible_fraction": frac(feas & ok_k),
+        "within_tolerance_fraction": frac(within),
+        "within_leaf_tolerance_fraction": frac(within_leaf),
+        "points_in_feasible_leaves_K0_infeasible": int(np.count_nonzero(feas & leaf_feas & ~KF)),
         "error_quantiles": quant(e),
         "relative_error_quantiles": quant(rel),
         "tolerance": {"eps_a": eps_a, "eps_r": eps_r},
         "worst_points": worst_points,
         "time_s": round(time.perf_counter() - t0, 3),
     }
+
+
+#: keys of :func:`validate_tree`'s report that depend only on ``leaf_u`` and ``leaf_feasible``
+#: (identical for a tree and its compressed version on the same points)
+FIRST_MOVE_KEYS = ("samples", "seed", "feasible_points", "infeasible_points", "leaf_feasible_fraction",
+                   "first_move_equal_fraction", "points_in_infeasible_leaves_but_feasible",
+                   "points_in_feasible_leaves_but_P2_infeasible")
 
 
 def leaf_point_sets(tree: TreeArtifact, scales: Sequence[float] | None = None) -> list[np.ndarray]:
@@ -161,6 +223,9 @@ def check_leaves(tree: TreeArtifact, config: BuildConfig, leaves: Iterable[int] 
     (a LEAF_OK leaf with max (J - V*) > tolerance on V_0, or its recorded eps or
     tolerance not reproduced), and the number of leaves checked.
     """
+    if isinstance(tree.stats.get("compressed"), dict):
+        raise SolverError(f"{tree!r} is compressed: a merged leaf's sequence is a representative's, "
+                          "not checked on the merged box; check the uncompressed tree")
     problem = config.make_problem()
     pts = leaf_point_sets(tree)
     idx = range(tree.n_leaves) if leaves is None else leaves

@@ -54,6 +54,7 @@ def test_validate_json(built, capsys):
     assert main(["validate", str(built), "--samples", "400", "--json", "--workers", "1"]) == 0
     res = json.loads(capsys.readouterr().out)
     for key in ("samples", "feasible_points", "feasible_fraction", "within_tolerance_fraction",
+                "leaf_feasible_fraction", "first_move_equal_fraction", "compressed",
                 "error_quantiles", "worst_points"):
         assert key in res
     assert res["samples"] == 400
@@ -96,7 +97,7 @@ def test_errors_exit_2_without_traceback(built, tmp_path, capsys):
 def test_help_documents_every_subcommand():
     out = subprocess.run([sys.executable, "-m", "partition_tools", "--help"], capture_output=True, text=True,
                          check=True).stdout
-    for cmd in ("build", "inspect", "validate", "plot", "export-c"):
+    for cmd in ("build", "inspect", "validate", "compress", "plot", "export-c"):
         assert cmd in out
     out = subprocess.run([sys.executable, "-m", "partition_tools", "build", "--help"], capture_output=True,
                          text=True, check=True).stdout

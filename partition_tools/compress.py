@@ -105,8 +105,9 @@ def _rank(tree: TreeArtifact) -> tuple[list[int], list[float]]:
     return rank, eps
 
 
-def compress(tree: TreeArtifact) -> tuple[TreeArtifact, CompressionStats]:
-    """The compressed artifact and its :class:`CompressionStats` (see the module docstring)."""
+def _merge_keys(tree: TreeArtifact) -> tuple[list[Any], list[int]]:
+    """Bottom-up (children have larger indices than their parent): ``key[i]`` is the common
+    (u, feasible) of every leaf below node i, or None; ``rep[i]`` its representative leaf."""
     m = tree.n_nodes
     dim = tree.split_dim.tolist()
     lft = tree.left.tolist()
@@ -114,9 +115,6 @@ def compress(tree: TreeArtifact) -> tuple[TreeArtifact, CompressionStats]:
     u = tree.leaf_u.tolist()
     feas = tree.leaf_feasible.tolist()
     rank, eps = _rank(tree)
-
-    # Bottom-up (children have larger indices than their parent): key[i] is the common
-    # (u, feasible) of every leaf below node i, or None; rep[i] the representative leaf.
     key: list[Any] = [None] * m
     rep = [-1] * m
     for i in range(m - 1, -1, -1):
@@ -130,12 +128,15 @@ def compress(tree: TreeArtifact) -> tuple[TreeArtifact, CompressionStats]:
             key[i] = key[a]
             ra, rb = rep[a], rep[b]
             # worst status, then largest eps, then the lower leaf index
-            ka = (rank[ra], eps[ra], -ra)
-            kb = (rank[rb], eps[rb], -rb)
-            rep[i] = ra if ka >= kb else rb
+            rep[i] = ra if (rank[ra], eps[ra], -ra) >= (rank[rb], eps[rb], -rb) else rb
+    return key, rep
 
-    # Keep the nodes reachable without passing a collapsed node; keep their relative order
-    # (so children still come after their parent) and number the new leaves in node order.
+
+def _kept_nodes(tree: TreeArtifact, key: list[Any]) -> tuple[list[int], list[bool]]:
+    """Nodes reachable without passing a collapsed node (in their old order) and the collapse flags."""
+    m = tree.n_nodes
+    lft = tree.left.tolist()
+    rgt = tree.right.tolist()
     keep = [False] * m
     collapsed = [False] * m
     stack = [0]
@@ -147,7 +148,12 @@ def compress(tree: TreeArtifact) -> tuple[TreeArtifact, CompressionStats]:
         else:
             stack.append(lft[i])
             stack.append(rgt[i])
-    old_nodes = [i for i in range(m) if keep[i]]
+    return [i for i in range(m) if keep[i]], collapsed
+
+
+def _renumber(tree: TreeArtifact, old_nodes: list[int], collapsed: list[bool],
+              rep: list[int]) -> dict[str, np.ndarray]:
+    """The arrays of the compressed tree; new leaves numbered in node order."""
     new_id = {old: k for k, old in enumerate(old_nodes)}
     M = len(old_nodes)
     split_dim = np.empty(M, np.int8)
@@ -155,50 +161,52 @@ def compress(tree: TreeArtifact) -> tuple[TreeArtifact, CompressionStats]:
     left = np.empty(M, np.int32)
     right = np.empty(M, np.int32)
     leaf_src: list[int] = []
-    sv = tree.split_value
+    dim, lft, rgt, sv = tree.split_dim, tree.left, tree.right, tree.split_value
     for k, old in enumerate(old_nodes):
         if collapsed[old]:
             split_dim[k] = -1
             left[k] = len(leaf_src)
             right[k] = -1
-            split_value[k] = 0.0  # unused at a leaf (built trees store 0)
-            leaf_src.append(rep[old])
+            leaf_src.append(rep[old])   # split_value stays 0 at a leaf (as built trees store)
         else:
             split_dim[k] = dim[old]
             split_value[k] = sv[old]
-            left[k] = new_id[lft[old]]
-            right[k] = new_id[rgt[old]]
+            left[k] = new_id[int(lft[old])]
+            right[k] = new_id[int(rgt[old])]
     src = np.asarray(leaf_src, dtype=np.int64)
-    if M == m and is_compressed(tree):
-        return tree, _stats(tree, tree, tree.checksum)  # nothing to merge: idempotent
+    return {"split_dim": split_dim, "split_value": split_value, "left": left, "right": right,
+            "box_lo": tree.box_lo, "box_hi": tree.box_hi,
+            "leaf_u": tree.leaf_u[src], "leaf_sequence": tree.leaf_sequence[src],
+            "leaf_eps": tree.leaf_eps[src], "leaf_tolerance": tree.leaf_tolerance[src],
+            "leaf_status": tree.leaf_status[src], "leaf_feasible": tree.leaf_feasible[src]}
 
-    arrays = {
-        "split_dim": split_dim, "split_value": split_value, "left": left, "right": right,
-        "box_lo": tree.box_lo, "box_hi": tree.box_hi,
-        "leaf_u": tree.leaf_u[src], "leaf_sequence": tree.leaf_sequence[src],
-        "leaf_eps": tree.leaf_eps[src], "leaf_tolerance": tree.leaf_tolerance[src],
-        "leaf_status": tree.leaf_status[src], "leaf_feasible": tree.leaf_feasible[src],
-    }
-    # depth after (for the header) without building the artifact twice
-    depth = [0] * M
-    for k in range(M):
+
+def _depth(arrays: dict[str, np.ndarray]) -> int:
+    """Depth of the tree given by the node arrays (children after their parent)."""
+    split_dim, left, right = arrays["split_dim"], arrays["left"], arrays["right"]
+    depth = [0] * split_dim.size
+    for k in range(split_dim.size):
         if split_dim[k] >= 0:
             depth[int(left[k])] = depth[int(right[k])] = depth[k] + 1
-    depth_after = max(depth)
+    return max(depth)
 
-    from_checksum = tree.checksum
+
+def _compressed_stats(tree: TreeArtifact, arrays: dict[str, np.ndarray]) -> dict:
+    """The header's ``stats`` of the compressed tree, with its ``compressed`` record."""
     old_stats = tree.stats
     prev = old_stats.get("compressed") if isinstance(old_stats.get("compressed"), dict) else None
+    n_leaves = int(arrays["leaf_u"].size)
+    n_nodes = int(arrays["split_dim"].size)
     n_feas = int(np.count_nonzero(arrays["leaf_feasible"]))
     stats = dict(old_stats)
-    stats["regions"] = int(src.size)
-    stats["nodes"] = int(M)
+    stats["regions"] = n_leaves
+    stats["nodes"] = n_nodes
     stats["regions_ok"] = int(np.count_nonzero(arrays["leaf_status"] == LEAF_OK))
     stats["compressed"] = {
-        "from_checksum": from_checksum,
+        "from_checksum": tree.checksum,
         # the checksum of the tree as built (differs from from_checksum only when a
         # compressed tree is compressed again)
-        "build_checksum": prev["build_checksum"] if prev else from_checksum,
+        "build_checksum": prev["build_checksum"] if prev else tree.checksum,
         "merge_key": MERGE_KEY,
         "representative": REPRESENTATIVE_RULE,
         "regions_before": tree.n_leaves if not prev else prev["regions_before"],
@@ -206,16 +214,26 @@ def compress(tree: TreeArtifact) -> tuple[TreeArtifact, CompressionStats]:
         "depth_before": tree.depth if not prev else prev["depth_before"],
         "feasible_regions_before": (int(np.count_nonzero(tree.leaf_feasible)) if not prev
                                     else prev["feasible_regions_before"]),
-        "regions": int(src.size),
-        "nodes": int(M),
-        "depth": int(depth_after),
+        "regions": n_leaves,
+        "nodes": n_nodes,
+        "depth": _depth(arrays),
         "feasible_regions": n_feas,
-        "infeasible_regions": int(src.size) - n_feas,
+        "infeasible_regions": n_leaves - n_feas,
     }
+    return stats
+
+
+def compress(tree: TreeArtifact) -> tuple[TreeArtifact, CompressionStats]:
+    """The compressed artifact and its :class:`CompressionStats` (see the module docstring)."""
+    key, rep = _merge_keys(tree)
+    old_nodes, collapsed = _kept_nodes(tree, key)
+    if len(old_nodes) == tree.n_nodes and is_compressed(tree):
+        return tree, _stats(tree, tree, tree.checksum)  # nothing to merge: idempotent
+    arrays = _renumber(tree, old_nodes, collapsed, rep)
     header = dict(tree.header)
-    header["stats"] = stats
+    header["stats"] = _compressed_stats(tree, arrays)
     out = TreeArtifact(arrays, header)
-    return out, _stats(tree, out, from_checksum)
+    return out, _stats(tree, out, tree.checksum)
 
 
 def _stats(before: TreeArtifact, after: TreeArtifact, from_checksum: str) -> CompressionStats:

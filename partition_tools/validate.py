@@ -99,6 +99,31 @@ def validation_points(tree: TreeArtifact, config: BuildConfig, *, samples: int =
     return ValidationPoints(X, V, U, feas, int(seed))
 
 
+def _quantiles(a: np.ndarray) -> dict[str, float]:
+    """q50/q90/q99/q99.9, max and mean of ``a`` (empty dict for no values)."""
+    if a.size == 0:
+        return {}
+    out = {f"q{q:g}": float(np.percentile(a, q)) for q in (50, 90, 99, 99.9)}
+    out["max"] = float(np.max(a))
+    out["mean"] = float(np.mean(a))
+    return out
+
+
+def _worst_points(tree: TreeArtifact, X, leaves, V, U, J, err, eps_x, feas, ok_k, both,
+                  worst: int) -> list[dict[str, Any]]:
+    """K_0 infeasible where P2 is feasible first, then the largest err / eps(x)."""
+    score = np.where(feas & ~ok_k, np.inf, np.where(both, err / eps_x, -np.inf))
+    worst_idx = [int(i) for i in np.argsort(-score, kind="stable")[:worst] if score[i] > -np.inf]
+    names = tree.param_names
+    return [{
+        "x": {n: float(v) for n, v in zip(names, X[i])}, "leaf": int(leaves[i]),
+        "leaf_status": int(tree.leaf_status[leaves[i]]), "V_star": float(V[i]),
+        "J_tree": (float(J[i]) if np.isfinite(J[i]) else None), "K0_feasible": bool(ok_k[i]),
+        "error": (float(err[i]) if np.isfinite(err[i]) else None), "eps_x": float(eps_x[i]),
+        "U_star": U[i].tolist(), "K0": tree.leaf_sequence[leaves[i]].tolist(),
+    } for i in worst_idx]
+
+
 def validate_tree(tree: TreeArtifact, config: BuildConfig, *, samples: int = 10000, seed: int = 0,
                   executor: cf.Executor | None = None, workers: int | None = None,
                   worst: int = 10, points: ValidationPoints | None = None) -> dict[str, Any]:
@@ -143,30 +168,11 @@ def validate_tree(tree: TreeArtifact, config: BuildConfig, *, samples: int = 100
     nf = int(np.count_nonzero(feas))
     e = err[both]
     rel = e / np.maximum(V[both], 1e-300)
-    qs = [50, 90, 99, 99.9]
-
-    def quant(a):
-        if a.size == 0:
-            return {}
-        out = {f"q{q:g}": float(np.percentile(a, q)) for q in qs}
-        out["max"] = float(np.max(a))
-        out["mean"] = float(np.mean(a))
-        return out
 
     def frac(mask):
         return (float(np.count_nonzero(mask)) / nf) if nf else None
 
-    # worst points: K_0 infeasible where P2 is feasible first, then the largest err / eps(x)
-    score = np.where(feas & ~ok_k, np.inf, np.where(both, err / eps_x, -np.inf))
-    worst_idx = [int(i) for i in np.argsort(-score, kind="stable")[:worst] if score[i] > -np.inf]
-    names = tree.param_names
-    worst_points = [{
-        "x": {n: float(v) for n, v in zip(names, X[i])}, "leaf": int(leaves[i]),
-        "leaf_status": int(tree.leaf_status[leaves[i]]), "V_star": float(V[i]),
-        "J_tree": (float(J[i]) if np.isfinite(J[i]) else None), "K0_feasible": bool(ok_k[i]),
-        "error": (float(err[i]) if np.isfinite(err[i]) else None), "eps_x": float(eps_x[i]),
-        "U_star": U[i].tolist(), "K0": tree.leaf_sequence[leaves[i]].tolist(),
-    } for i in worst_idx]
+    worst_points = _worst_points(tree, X, leaves, V, U, J, err, eps_x, feas, ok_k, both, worst)
     # the first move the runtime applies, in a leaf flagged feasible, equals P2's
     first_move_same = feas & leaf_feas & (tree.leaf_u[leaves] == U[:, 0])
     compressed = tree.stats.get("compressed")
@@ -187,8 +193,8 @@ def validate_tree(tree: TreeArtifact, config: BuildConfig, *, samples: int = 100
         "within_tolerance_fraction": frac(within),
         "within_leaf_tolerance_fraction": frac(within_leaf),
         "points_in_feasible_leaves_K0_infeasible": int(np.count_nonzero(feas & leaf_feas & ~KF)),
-        "error_quantiles": quant(e),
-        "relative_error_quantiles": quant(rel),
+        "error_quantiles": _quantiles(e),
+        "relative_error_quantiles": _quantiles(rel),
         "tolerance": {"eps_a": eps_a, "eps_r": eps_r},
         "worst_points": worst_points,
         "time_s": round(time.perf_counter() - t0, 3),

@@ -6,10 +6,13 @@ bus, each node with its own bus object) of ``--duration`` seconds (default 60)
 with the clutch-typical profile repeated, then a micro-benchmark of the bare
 tree lookup on the states the loop actually saw. Prints one JSON document:
 
-- ``compute_time_us``: per cycle, state build (Kalman update, x~, domain check)
-  + tree lookup + mode resolution (the loop's own measurement);
+- ``compute_time_us``: per cycle, state build (Kalman update, the valve-delay
+  prediction of ``[predictor]``, x~, domain check) + tree lookup + mode
+  resolution (the loop's own measurement); ``delay_compensation``: the
+  predictor and delay used (None: off);
 - ``lookup_us``: ``TreeArtifact.evaluate`` alone (median of repeated calls per
-  recorded state, then percentiles over the states);
+  recorded state - the state the controller was given, predicted over the
+  valve delay when compensated -, then percentiles over the states);
 - ``reaction_latency_ms``: ClutchPosition frame timestamp (virtual bus: the
   plant's send time) to the ValveCommand frame sent, which includes the frame
   transfer between threads, decoding every queued frame and waiting at most
@@ -93,7 +96,7 @@ def main(argv=None) -> int:
 
     from hil.run import RunOptions, run_hil
     from runtime.config import load_problem_config, load_runtime_config
-    from runtime.cyclelog import load_cycle_record
+    from runtime.cyclelog import controller_state, load_cycle_record
     from runtime.tree import TreeArtifact
 
     problem = load_problem_config(ROOT / "configs" / "clutch.toml")
@@ -124,8 +127,9 @@ def main(argv=None) -> int:
     m = res.metrics
     cycles = load_cycle_record(out / "cycles.csv")
     tree = TreeArtifact.load(tree_path)
-    ok = np.isfinite(cycles["e"]) & (cycles["leaf"] >= 0)
-    states = np.column_stack([cycles[c][ok] for c in ("e", "v", "p_A", "r")])
+    x = controller_state(cycles)
+    ok = np.all(np.isfinite(x), axis=1) & (cycles["leaf"] >= 0)
+    states = x[ok]
     if len(states) > 2000:
         states = states[np.linspace(0, len(states) - 1, 2000).astype(int)]
     lookup = lookup_timing(tree, states)
@@ -139,6 +143,7 @@ def main(argv=None) -> int:
         "regions": tree.n_leaves,
         "depth": tree.depth,
         "compute_time_us": m["compute_time_us"],
+        "delay_compensation": res.summary["loop"].get("delay_compensation"),
         "lookup_us": lookup,
         "reaction_latency_ms": m["reaction_latency_ms"],
         "period_jitter_ms": m["period_jitter_ms"],

@@ -11,14 +11,18 @@ defaults):
   factor, ``loop_latency`` the real-time HIL loop compute time, reaction
   latency and deadline misses);
 - ``closed_loop``: lockstep HIL of explicit, exact and relay on
-  ``clutch-typical`` through ``hil.compare.run_compare`` (same plant,
-  noise seed and loop): each controller's per-cycle compute time as the loop
-  measured it, the wall time of the run and its real-time factor;
+  ``clutch-typical`` through ``hil.compare.run_compare`` (same plant and
+  loop, noise seeds 0..``--noise-seeds``-1, default 1: this section times
+  the controllers; ``qempc-hil compare`` evaluates them on 5 seeds):
+  each controller's per-cycle compute time as the loop measured it (pooled
+  over the seeds), the wall time of a run and its real-time factor, and the
+  closed-loop cost (mean over the seeds);
 - ``decision_time``: side by side on the *same* states (the x~ the exact
   controller's HIL run recorded), per decision: the tree lookup
   (``TreeArtifact.evaluate`` and the whole ``ExplicitController.decide``,
   median of repeated calls per state), the exact online NMPC
-  (``ExactController.decide`` in record order, i.e. warm-started with the
+  (``ExactController.decide`` in record order - at the recorded states the
+  controller was given, predicted over the valve delay -, i.e. warm-started with the
   shifted previous optimum as in closed loop, and cold ``solve_points``), the
   relay, and the online MINLP (CasADi + Bonmin) on ``--minlp-states`` states
   spread evenly over the record, with its optimality gap against the exact
@@ -32,7 +36,7 @@ defaults):
 Usage::
 
     .venv/bin/python bench/run_all.py [--out bench/results.json] [--tree trees/clutch.npz]
-        [--loop-seconds 10] [--minlp-states 15] [--no-minlp] [--full]
+        [--loop-seconds 10] [--minlp-states 15] [--no-minlp] [--noise-seeds 1] [--full]
 
 Timings depend on the machine and its load (``load_average`` is recorded at
 start and end).
@@ -236,27 +240,31 @@ def minlp_timing(problem, X: np.ndarray, V: np.ndarray, time_limit: float) -> di
             "found_exact_optimum": optimal, "gap_abs": pct(gaps), "gap_rel": pct(rel)}
 
 
-def closed_loop(tree_path: Path) -> tuple[dict[str, Any], np.ndarray]:
-    from hil.compare import run_compare
+def closed_loop(tree_path: Path, noise_seeds: int = 1) -> tuple[dict[str, Any], np.ndarray]:
+    from hil.compare import run_compare, run_dir
     from hil.evaluation import run_rows, states
     from runtime.cyclelog import load_cycle_record
 
     out = Path(tempfile.mkdtemp(prefix="qempc-bench-compare-"))
     comp = run_compare("clutch-typical", ["explicit", "exact", "relay"], out_dir=out, tree=tree_path,
                        problem=CONFIG, runtime=RUNTIME if RUNTIME.exists() else None,
-                       velocity="estimator", gap=False, plot=False)
+                       velocity="estimator", gap=False, plot=False, noise_seeds=noise_seeds)
     res = {}
     for name, m in comp.items():
         res[name] = {"compute_time_us": m["compute_time_us"], "run_wall_time_s": m["run_wall_time_s"],
                      "real_time_factor": m["duration_s"] / m["run_wall_time_s"],
-                     "closed_loop_cost": m["closed_loop_cost"], "cycles": m["cycles"]}
+                     "closed_loop_cost": m["closed_loop_cost"], "closed_loop_cost_min": m["closed_loop_cost_min"],
+                     "closed_loop_cost_max": m["closed_loop_cost_max"],
+                     "closed_loop_cost_after_startup": m["closed_loop_cost_after_startup"],
+                     "delay_compensation": m.get("delay_compensation"), "seeds": m["seeds"],
+                     "cycles": m["cycles"]}
     res["ratios"] = {
         "exact_vs_explicit_compute_p50": ratio(res["exact"]["compute_time_us"]["p50"],
                                                res["explicit"]["compute_time_us"]["p50"]),
         "exact_vs_explicit_compute_p99": ratio(res["exact"]["compute_time_us"]["p99"],
                                                res["explicit"]["compute_time_us"]["p99"]),
     }
-    cycles = load_cycle_record(out / "exact" / "cycles.csv")
+    cycles = load_cycle_record(run_dir(out, "exact", "estimator", comp["exact"]["seeds"][0]) / "cycles.csv")
     return res, states(cycles, run_rows(cycles))
 
 
@@ -273,6 +281,9 @@ def main(argv=None) -> int:
     ap.add_argument("--build-depth", type=int, default=7, help="max_depth of the quick build")
     ap.add_argument("--full", action="store_true", help="the sub-benchmarks' own default settings")
     ap.add_argument("--skip", default="", help="comma-separated sections to skip")
+    ap.add_argument("--noise-seeds", type=int, default=1,
+                    help="plant noise seeds 0..N-1 of the closed_loop section (default 1: it times the "
+                         "controllers; qempc-hil compare evaluates them on 5)")
     args = ap.parse_args(argv)
     skip = {s.strip() for s in args.skip.split(",") if s.strip()}
 
@@ -301,7 +312,7 @@ def main(argv=None) -> int:
                                       if short else ["--tree", str(tree_path)], 3600)
     X = None
     if "closed_loop" not in skip:
-        doc["closed_loop"], X = closed_loop(tree_path)
+        doc["closed_loop"], X = closed_loop(tree_path, max(1, args.noise_seeds))
     if "decision_time" not in skip:
         if X is None or len(X) == 0:
             from partition_tools.problems import load_problem

@@ -26,8 +26,8 @@ import threading
 from pathlib import Path
 from typing import Optional, Sequence
 
-from qempc.cli import (EXIT_INTERRUPTED, EXIT_OK, UsageError, add_verbosity, positive_float, run_command,
-                       seed, setup_logging)
+from qempc.cli import (EXIT_INTERRUPTED, EXIT_OK, UsageError, add_verbosity, count, positive_float,
+                       run_command, seed, setup_logging)
 from runtime.bus import add_bus_arguments, bus_given, open_bus
 from runtime.cli import add_config_arguments, add_tree_argument, load_configs
 from runtime.config import default_runtime_config_path, load_problem_config
@@ -68,6 +68,17 @@ def _fault(text: str) -> dict:
             f"fault {text!r}: expected KIND:MESSAGE[:START[:STOP]] (kinds drop, corrupt_crc, "
             "repeat_counter, wrong_length) or bias:MESSAGE:SIGNAL:VALUE[:START[:STOP]]") from None
     return out
+
+
+def _seed_list(text: str) -> list[int]:
+    """argparse type of ``--plant-seeds``: comma-separated integers >= 0."""
+    from .compare import parse_seeds
+    from .errors import ConfigError
+
+    try:
+        return parse_seeds(text)
+    except ConfigError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def _add_run_options(p: argparse.ArgumentParser) -> None:
@@ -118,11 +129,12 @@ def _add_compare(sub) -> None:
     p = sub.add_parser(
         "compare", allow_abbrev=False, help="run several controllers on the same plant and reference",
         description="Run each controller (explicit tree, exact online NMPC, relay baseline, minlp) "
-                    "through the same lockstep run (runtime loop, CAN contract, full 5th-order plant, "
-                    "same noise seed) and compare metrics computed from the recorded data. Writes "
-                    "DIR/comparison.json, DIR/comparison.md, DIR/comparison.png (paper Figure 2: "
-                    "explicit red, exact blue, reference black, relay green, minlp magenta) and one "
-                    "run directory per controller.")
+                    "through the same lockstep runs (runtime loop, CAN contract, full 5th-order plant) on "
+                    "several plant sensor-noise seeds (every controller on every seed) and compare "
+                    "metrics computed from the recorded data: mean, min and max over the seeds. Writes "
+                    "DIR/comparison.json, DIR/comparison.md, DIR/comparison.png (paper Figure 2 of the "
+                    "first seed: explicit red, exact blue, reference black, relay green, minlp magenta) "
+                    "and one run directory per controller and seed (DIR/<controller>/seed<S>).")
     p.add_argument("--profile", metavar="NAME|FILE|random", default="clutch-typical",
                    help="clutch-typical, steps, a .toml/.csv file, or random (seeded steps and ramps "
                         "over the reference range, see --seed) (default: clutch-typical)")
@@ -142,7 +154,11 @@ def _add_compare(sub) -> None:
                         "test bench only) or both (two runs each; default)")
     p.add_argument("--duration", metavar="S", type=positive_float, default=None,
                    help="simulated seconds (default: the profile's duration)")
-    p.add_argument("--plant-seed", type=seed, default=0, help="seed of the plant's sensor noise (default: 0)")
+    seeds = p.add_mutually_exclusive_group()
+    seeds.add_argument("--noise-seeds", metavar="N", type=count, default=None,
+                       help="run every controller on the plant sensor-noise seeds 0..N-1 (default: 5)")
+    seeds.add_argument("--plant-seeds", metavar="LIST", type=_seed_list, default=None,
+                       help="run every controller on these plant sensor-noise seeds, e.g. 0,1,2")
     p.add_argument("--no-noise", action="store_true", help="noise-free sensors")
     p.add_argument("--option", metavar="NAME.KEY=VALUE", action="append", default=[],
                    help="controller option, e.g. relay.t_lead=0.02 or minlp.time_limit=2 (repeatable)")
@@ -209,7 +225,8 @@ def _print_run(result) -> None:
     print(f"{m['profile']} ({m['clock']}, {m['controller']}): {m['cycles']} cycles, "
           f"{m['duration_s']:.2f} s")
     print(f"position {_fmt(m['min_position_m'], '.3f', 1e3)} .. {_fmt(m['max_position_m'], '.3f', 1e3)} mm, "
-          f"constraint violations {m['constraint_violations']}, tracking RMS "
+          f"constraint violations {m['constraint_violations']} ({_fmt(m.get('time_above_y_max_s'), '.1f', 1e3)} ms "
+          f"above y_max, {_fmt(m.get('time_below_y_min_s'), '.1f', 1e3)} ms below y_min), tracking RMS "
           f"{_fmt(m['tracking_rms_m'], '.3f', 1e3)} mm, valve switches {m['valve_switches']}")
     print(f"failsafe cycles {m['failsafe_cycles']}, deadline misses {m['deadline_misses']}, "
           f"compute p99 {_fmt(comp['p99'], '.1f')} us, reaction latency p99 {_fmt(lat['p99'], '.3f')} ms, "
@@ -243,14 +260,18 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_compare(args: argparse.Namespace) -> int:
     """``compare``: run, then print a short JSON summary."""
-    from .compare import parse_options, run_compare
+    from .compare import DEFAULT_NOISE_SEEDS, parse_options, run_compare
 
     comparison = run_compare(
         args.profile, args.controllers.split(","), out_dir=args.out, tree=args.tree, problem=args.config,
         runtime=args.runtime_config or default_runtime_config_path(), seed=args.seed,
-        velocity=args.velocity, duration=args.duration, noise=not args.no_noise, plant_seed=args.plant_seed,
+        velocity=args.velocity, duration=args.duration, noise=not args.no_noise,
+        noise_seeds=args.noise_seeds or DEFAULT_NOISE_SEEDS, plant_seeds=args.plant_seeds,
         controller_options=parse_options(args.option), gap=not args.no_gap, plot=not args.no_plot)
-    keys = ("closed_loop_cost", "tracking_rms_m", "constraint_violations", "valve_switches", "air_supply_kg")
+    keys = ("closed_loop_cost", "closed_loop_cost_min", "closed_loop_cost_max",
+            "closed_loop_cost_after_startup", "closed_loop_cost_after_startup_min",
+            "closed_loop_cost_after_startup_max", "tracking_rms_m", "constraint_violations",
+            "valve_switches", "supply_air_g", "max_position_m", "time_above_y_max_s", "seeds")
     summary = {n: {k: m.get(k) for k in keys} for n, m in comparison.items()}
     for n, m in comparison.items():
         if "gap_vs_exact" in m:

@@ -25,9 +25,14 @@ delay; failsafe/HOLD commands included; a value other than VENT/FILL has
 w_v = 0), ``w_v`` the valve flow (22)-(24) and ``w_span = w_max - w_min =
 rho_0 (C_v,in + C_v,out) P_S``. Q and R are the problem's weights. There is no
 terminal term. ``closed_loop_cost_per_sample`` is J_cl divided by the number of
-cycles summed.
+cycles summed. ``closed_loop_cost_after_startup`` is the same sum over the
+cycles with loop time ``t >= STARTUP_S`` (0.1 s) only: the first cycles (the
+settling cycles at y = 0 with r = 1 mm, then the lift-off) cost the same for
+every controller and are about half of the total on ``clutch-typical``.
+Both use the *measured* y and p_A (columns ``y``, ``p_A``), also when the
+controller decided at a state predicted over the valve delay.
 
-Air consumption (``air_supply_kg``): mass through the supply valve, the
+Air consumption (``air_supply_kg``; ``supply_air_g`` the same in g): mass through the supply valve, the
 integral of the truth's ``w_v`` over the truth intervals whose
 ``u_applied`` is FILL, rectangle rule with the value at the start of each
 interval (``sum w_v[i] (t[i+1] - t[i])``). ``air_exhaust_kg`` likewise for
@@ -47,13 +52,16 @@ max(settle_rel |r_to - r_from|, settle_abs)`` up to the end of the window
 (``None``: not settled within the window).
 
 First-move difference (:func:`first_move_difference`): over the cycles in
-which the controller was consulted with an in-domain state (mode RUN, or
+which the controller was consulted and its move applied (mode RUN - with the
+explicit controller's ``CLAMP`` that includes states off its box -, or
 INFEASIBLE: the controller had no feasible move and the runtime applied its
 ``infeasible`` action - that applied command is what is compared), the
 fraction whose recorded command differs from the exact optimum's first move
-u*_0(x~_k) at the *same* recorded state x~_k = [e, v, p_A, r] (the caller
-supplies u*_0; cycles where P2 itself is infeasible at x~_k are excluded and
-counted). Failsafe, init and out-of-domain cycles are not compared.
+u*_0(x~_k) at the *same* state x~_k = [e, v, p_A, r] the controller was given
+(:func:`states`: the state predicted over the valve delay when the loop
+compensated it, else the measured one; the caller supplies u*_0; cycles where
+P2 itself is infeasible at x~_k are excluded and counted). Failsafe, init and
+out-of-domain (overridden) cycles are not compared.
 """
 from __future__ import annotations
 
@@ -63,6 +71,7 @@ from typing import Any, Callable, Mapping, Optional, Sequence
 import numpy as np
 
 from runtime.contract import Mode, Valve
+from runtime.cyclelog import controller_state
 from runtime.stats import percentiles
 
 from .errors import ConfigError
@@ -70,9 +79,12 @@ from .metrics import compute_metrics
 
 __all__ = ["closed_loop_cost", "air_consumption", "reference_moves", "step_metrics",
            "first_move_difference", "run_rows", "states", "evaluate_run", "gap", "decision_difference",
-           "w_span"]
+           "w_span", "STARTUP_S"]
 
 VENT, FILL = int(Valve.VENT), int(Valve.FILL)
+
+#: Start-up excluded from ``closed_loop_cost_after_startup`` [s of loop time].
+STARTUP_S = 0.1
 
 #: Settling band: max(SETTLE_REL * |step|, SETTLE_ABS).
 SETTLE_REL = 0.05
@@ -200,19 +212,19 @@ def first_move_difference(cycles: Mapping[str, np.ndarray], exact_first_move: np
 
 
 def run_rows(cycles: Mapping[str, np.ndarray]) -> np.ndarray:
-    """Indices of the cycles where the controller was consulted in-domain (mode RUN or INFEASIBLE, finite x~)."""
+    """Indices of the cycles whose applied command is the controller's (mode RUN or INFEASIBLE, finite x~)."""
     mode = _col(cycles, "mode")
     ok = (mode == Mode.RUN) | (mode == Mode.INFEASIBLE)
-    for c in ("e", "v", "p_A", "r"):
-        ok &= np.isfinite(_col(cycles, c))
+    ok &= np.all(np.isfinite(controller_state(cycles)), axis=1)
     return np.flatnonzero(ok)
 
 
 def states(cycles: Mapping[str, np.ndarray], rows: Optional[np.ndarray] = None) -> np.ndarray:
-    """The recorded x~ = [e, v, p_A, r] of the given cycles, shape (P, 4)."""
+    """The x~ = [e, v, p_A, r] the controller was given in the given cycles, shape (P, 4)
+    (:func:`runtime.cyclelog.controller_state`: predicted over the valve delay, or measured)."""
     if rows is None:
         rows = run_rows(cycles)
-    return np.column_stack([_col(cycles, c)[rows] for c in ("e", "v", "p_A", "r")])
+    return controller_state(cycles)[rows]
 
 
 def evaluate_run(cycles: Mapping[str, np.ndarray], truth: Optional[Mapping[str, np.ndarray]], *,
@@ -221,8 +233,9 @@ def evaluate_run(cycles: Mapping[str, np.ndarray], truth: Optional[Mapping[str, 
                  controller: str = "") -> dict[str, Any]:
     """Every metric of one run: :func:`hil.metrics.compute_metrics` plus the ones above.
 
-    Adds ``closed_loop_cost`` (+ ``_per_sample``, ``_samples``), ``air_supply_kg``,
-    ``air_exhaust_kg``, ``steps`` (per move), ``max_overshoot_m``,
+    Adds ``closed_loop_cost`` (+ ``_per_sample``, ``_samples``),
+    ``closed_loop_cost_after_startup`` (cycles with t >= :data:`STARTUP_S`), ``air_supply_kg``,
+    ``supply_air_g``, ``air_exhaust_kg``, ``steps`` (per move), ``max_overshoot_m``,
     ``mean_settling_time_s``, ``unsettled_moves``, and ``leaf_depth`` ({p50, p99,
     max, mean} of the comparisons made, cycles with a leaf) for tree controllers.
     """
@@ -232,7 +245,11 @@ def evaluate_run(cycles: Mapping[str, np.ndarray], truth: Optional[Mapping[str, 
     out["closed_loop_cost"] = J
     out["closed_loop_cost_samples"] = n
     out["closed_loop_cost_per_sample"] = J / n if n else None
+    after = _col(cycles, "t") >= STARTUP_S - 1e-9
+    out["closed_loop_cost_after_startup"] = float(np.nansum(stage[after]))
+    out["startup_s"] = STARTUP_S
     out.update(air_consumption(truth))
+    out["supply_air_g"] = None if out["air_supply_kg"] is None else 1e3 * out["air_supply_kg"]
     steps = step_metrics(cycles, truth)
     out["steps"] = steps
     ov = [s["overshoot_m"] for s in steps if s["overshoot_m"] is not None]

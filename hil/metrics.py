@@ -12,11 +12,17 @@ on the bench with the ``v_true`` / ``u_applied`` columns of
 - ``min_position_m`` / ``max_position_m`` and ``constraint_violations``: from
   the truth (full 5th-order model) when given, else from the measured
   position; a violation is a truth sample outside ``[y_min, y_max]``;
+  ``time_above_y_max_s`` / ``time_below_y_min_s``: the time spent above
+  ``y_max`` / below ``y_min``, the number of such samples times the sample
+  interval (the truth's record interval, 1 ms; the cycle time Ts for the
+  measured position);
 - ``tracking_rms_m``, ``tracking_iae_m_s`` (sum of |r - y| Ts): reference
   and measured position of the triggered cycles;
 - ``valve_switches`` (changes of the sent command), ``deadline_misses``,
-  ``failsafe_cycles``, ``out_of_domain_cycles``, ``infeasible_cycles``,
-  ``clamped_cycles``, ``watchdog_cycles`` (cycles without trigger frame),
+  ``failsafe_cycles``, ``out_of_domain_cycles`` (Mode OUT_OF_DOMAIN: the
+  move was overridden), ``off_domain_cycles`` (fault bit OUT_OF_DOMAIN: the
+  state was off the controller's domain by more than the margin, whatever the
+  action), ``infeasible_cycles``, ``clamped_cycles``, ``watchdog_cycles`` (cycles without trigger frame),
   ``lost_frames``;
 - ``compute_time_us``, ``reaction_latency_ms``, ``period_jitter_ms``
   (|period - Ts|): each ``{p50, p99, max}``;
@@ -37,6 +43,7 @@ from typing import Any, Mapping, Optional
 
 import numpy as np
 
+from dbc.codec import Fault
 from runtime.contract import Mode
 from runtime.jsonsafe import jsonable, write_json
 from runtime.stats import percentiles
@@ -52,21 +59,29 @@ def _col(rec: Mapping[str, np.ndarray], name: str) -> np.ndarray:
     return np.asarray(rec[name], dtype=float)
 
 
+def _sample_interval(t: np.ndarray, default: float) -> float:
+    dt = np.diff(t[np.isfinite(t)])
+    dt = dt[dt > 0]
+    return float(np.median(dt)) if dt.size else default
+
+
 def _position(cycles: Mapping[str, np.ndarray], truth: Optional[Mapping[str, np.ndarray]],
-              y_min: float, y_max: float) -> dict[str, Any]:
-    """Position range and constraint violations (truth when given, else the measured position)."""
+              y_min: float, y_max: float, ts: float) -> dict[str, Any]:
+    """Position range, constraint violations and time outside [y_min, y_max]
+    (truth when given, else the measured position)."""
     if truth is not None and len(truth.get("y", ())) > 0:
-        yt = _col(truth, "y")
-        return {"position_source": "truth", "min_position_m": float(np.min(yt)),
-                "max_position_m": float(np.max(yt)),
-                "constraint_violations": int(np.count_nonzero((yt < y_min) | (yt > y_max))),
-                "truth_samples": int(yt.size)}
-    y = _col(cycles, "y")
-    yf = y[np.isfinite(y)]
-    return {"position_source": "measured", "min_position_m": float(yf.min()) if yf.size else None,
+        yf = _col(truth, "y")
+        source, dt, n_truth = "truth", _sample_interval(_col(truth, "t"), ts), int(yf.size)
+    else:
+        y = _col(cycles, "y")
+        yf = y[np.isfinite(y)]
+        source, dt, n_truth = "measured", ts, 0
+    above, below = int(np.count_nonzero(yf > y_max)), int(np.count_nonzero(yf < y_min))
+    return {"position_source": source, "min_position_m": float(yf.min()) if yf.size else None,
             "max_position_m": float(yf.max()) if yf.size else None,
-            "constraint_violations": int(np.count_nonzero((yf < y_min) | (yf > y_max))),
-            "truth_samples": 0}
+            "constraint_violations": above + below,
+            "time_above_y_max_s": above * dt, "time_below_y_min_s": below * dt,
+            "truth_samples": n_truth}
 
 
 def _tracking(cycles: Mapping[str, np.ndarray], trig: np.ndarray, ts: float) -> dict[str, Any]:
@@ -83,6 +98,8 @@ def _counts(cycles: Mapping[str, np.ndarray], trig: np.ndarray, mode: np.ndarray
             "deadline_misses": int(np.nansum(cycles["deadline_miss"])),
             "failsafe_cycles": int(np.count_nonzero(mode == Mode.FAILSAFE)),
             "out_of_domain_cycles": int(np.count_nonzero(mode == Mode.OUT_OF_DOMAIN)),
+            "off_domain_cycles": int(np.count_nonzero(
+                (np.nan_to_num(_col(cycles, "faults")).astype(np.int64) & int(Fault.OUT_OF_DOMAIN)) != 0)),
             "infeasible_cycles": int(np.count_nonzero(mode == Mode.INFEASIBLE)),
             "clamped_cycles": int(np.nansum(cycles["clamped"])),
             "watchdog_cycles": int(np.count_nonzero(~trig)),
@@ -115,7 +132,7 @@ def compute_metrics(cycles: Mapping[str, np.ndarray], truth: Optional[Mapping[st
     mode = _col(cycles, "mode")
     trig = _col(cycles, "trigger") == 1
     out: dict[str, Any] = {"cycles": n, "duration_s": float(t[-1] - t[0]) if n else 0.0}
-    out.update(_position(cycles, truth, y_min, y_max))
+    out.update(_position(cycles, truth, y_min, y_max, ts))
     out.update(_tracking(cycles, trig, ts))
     out.update(_counts(cycles, trig, mode))
     out.update(_timing(cycles, trig, ts))

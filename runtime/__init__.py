@@ -10,6 +10,8 @@ Modules (import what you need; importing the package imports nothing else):
 - :mod:`runtime.config`: the problem file and the runtime settings;
   :mod:`runtime.contract`: message names, valve and mode values from the DBC;
 - :mod:`runtime.estimator`: the velocity Kalman filter;
+  :mod:`runtime.predictor`: valve-delay compensation (the design model over the
+  valve delay, from the entry-point group ``qempc.predictors``);
 - :mod:`runtime.state`, :mod:`runtime.watchdog`: frame store, extended state,
   out-of-domain / infeasible actions, message freshness;
 - :mod:`runtime.loop`: the real-time control loop (``ControlLoop``), sending
@@ -21,7 +23,8 @@ Modules (import what you need; importing the package imports nothing else):
   :mod:`runtime.cli`: ``qempc-runtime`` (``run``, ``check``; also ``python -m runtime``).
 
 The runtime imports only ``qempc``, ``dbc``, python-can, cantools, numpy and
-the standard library; optional controllers are loaded by name only when selected.
+the standard library; optional controllers and the predictor are loaded by name
+only when selected.
 """
 
 __version__ = "0.1.0"

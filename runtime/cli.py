@@ -39,9 +39,9 @@ def add_config_arguments(p: argparse.ArgumentParser) -> None:
                         "hash, box X, levels, horizon); Ts, e_sat and the estimator's plant constants "
                         "come from it (default: configs/clutch.toml)")
     g.add_argument("--runtime-config", metavar="TOML", type=Path, default=None,
-                   help="runtime settings: [controller], [failsafe], [loop], [watchdog], [estimator], "
-                        "[send], [rt], [log] (default: configs/runtime.toml if it exists, else built-in "
-                        "defaults equal to that file)")
+                   help="runtime settings: [controller], [predictor] (valve-delay compensation), "
+                        "[failsafe], [loop], [watchdog], [estimator], [send], [rt], [log] (default: "
+                        "configs/runtime.toml if it exists, else built-in defaults equal to that file)")
     g.add_argument("--controller", metavar="NAME", default=None,
                    help="controller by registry name (explicit, relay, exact, minlp: entry points of "
                         "the group qempc.controllers) or 'module:Class'; overrides [controller] name "

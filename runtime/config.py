@@ -9,8 +9,8 @@ Two TOML files, read with the one strict reader :mod:`qempc.tomlconf`:
   levels and the box X; from ``[plant]`` the few constants the velocity
   estimator needs (:meth:`ProblemConfig.plant_constant`: a missing one is a
   ``ConfigError`` naming it; there are no fallback values).
-- the *runtime* file (``configs/runtime.toml``): controller, failsafe, loop,
-  watchdog, estimator, send, real-time and log settings. Every key is
+- the *runtime* file (``configs/runtime.toml``): controller, predictor (valve-delay
+  compensation), failsafe, loop, watchdog, estimator, send, real-time and log settings. Every key is
   optional (defaults below); unknown keys are errors so typos do not pass
   silently.
 
@@ -32,10 +32,10 @@ from .contract import valve_value
 from .errors import ConfigError
 
 __all__ = [
-    "ProblemConfig", "RuntimeConfig", "ControllerSettings", "FailsafeSettings", "LoopSettings",
-    "WatchdogSettings", "EstimatorSettings", "SendSettings", "RtSettings", "LogSettings",
+    "ProblemConfig", "RuntimeConfig", "ControllerSettings", "PredictorSettings", "FailsafeSettings",
+    "LoopSettings", "WatchdogSettings", "EstimatorSettings", "SendSettings", "RtSettings", "LogSettings",
     "load_problem_config", "load_runtime_config", "runtime_config_from_mapping",
-    "default_runtime_config_path", "ACTIONS",
+    "default_runtime_config_path", "ACTIONS", "OUT_OF_DOMAIN_ACTIONS",
 ]
 
 
@@ -101,9 +101,12 @@ def load_problem_config(path: str | os.PathLike | None = None) -> ProblemConfig:
 # ---------------------------------------------------------------------------
 # runtime file (configs/runtime.toml)
 # ---------------------------------------------------------------------------
-#: Actions for out-of-domain states and infeasible leaves: a valve name, or
-#: ``LEAF`` (apply the leaf's first move anyway; for out-of-domain: the leaf of the clamped state).
+#: Actions for infeasible leaves: a valve name, or ``LEAF`` (apply the leaf's first move anyway).
 ACTIONS = ("HOLD", "VENT", "FILL", "LEAF")
+#: Actions of a controller *with a domain* (the explicit controller: its tree's box) for a state
+#: outside that domain by more than ``domain_margin``: ``CLAMP`` (the controller's own move at the
+#: state clamped into the domain; ``LEAF`` is accepted as an older name of it) or a valve name.
+OUT_OF_DOMAIN_ACTIONS = ("CLAMP", "HOLD", "VENT", "FILL")
 
 
 @dataclass(frozen=True)
@@ -111,20 +114,64 @@ class ControllerSettings:
     """``[controller]``: which controller, and what to do off the nominal path.
 
     ``name``: registry name (``explicit``, ``relay``, ``exact``, ``minlp``) or
-    ``"module:Class"``. ``out_of_domain`` / ``infeasible``: ``HOLD`` | ``VENT``
-    | ``FILL`` | ``LEAF``. ``domain_margin``: a state outside the tree's box by
-    at most this fraction of the box width (per dimension) is clamped into the
-    box and controlled normally (flagged ``clamped``); further out it is
-    OUT_OF_DOMAIN. (e is saturated to +-e_sat before, so it never is.)
+    ``"module:Class"``.
+
+    The domain rules apply only to a controller that *has* a domain
+    (:attr:`runtime.controllers.Controller.domain`: the explicit controller's is
+    its tree's box X; the online controllers ``exact``, ``minlp`` and the
+    ``relay`` have none and always get their own move, Mode RUN):
+
+    - ``domain_margin``: a state outside the domain by at most this fraction of
+      the box width (per dimension) is clamped into it and controlled normally
+      (Mode RUN, flagged ``clamped``, no fault bit). (e is saturated to +-e_sat
+      before, so it never leaves the box.)
+    - ``out_of_domain``: further out than the margin. ``CLAMP`` (default): the
+      same as inside the margin - the leaf of the state clamped into the box -
+      with Mode RUN and ``clamped``, but the fault bit OUT_OF_DOMAIN is set so
+      the condition is visible on the bus. ``HOLD`` | ``VENT`` | ``FILL``: that
+      valve state instead, Mode OUT_OF_DOMAIN and the fault bit. ``LEAF`` is
+      read as ``CLAMP``. (Measured, issue 11: CLAMP is far better than HOLD on
+      the ``random`` and ``steps`` profiles, where the piston's velocity leaves
+      the box in large downward steps.)
+
+    ``infeasible``: action for a decision without a feasible move (an
+    infeasible tree leaf, or an online solver without a solution): ``HOLD`` |
+    ``VENT`` | ``FILL`` | ``LEAF`` (the leaf's move anyway).
     ``options``: per-controller sub-tables ``[controller.<name>]`` (e.g.
     ``[controller.relay]``); the selected controller gets its own table.
     """
 
     name: str = "explicit"
-    out_of_domain: str = "HOLD"
+    out_of_domain: str = "CLAMP"
     infeasible: str = "HOLD"
     domain_margin: float = 0.05
     options: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class PredictorSettings:
+    """``[predictor]``: valve-delay compensation in the "build the state" step.
+
+    A command sent now acts ``delay`` s later; until then the valves do what the
+    command in flight (the last ``ValveCommand`` sent) says. With a predictor the
+    loop predicts the state ``(y, v, p_A)`` over ``delay`` with that command and
+    gives the controller x~ at the predicted state (for every controller whose
+    class says ``predicts_delay``; the relay has its own lead and does not).
+
+    ``name``: an entry point of the group ``qempc.predictors`` (``clutch``: the
+    clutch's 3rd-order design model, built from the problem file's ``[plant]``
+    table), ``"module:Class"``, or ``"none"`` (no compensation).
+    ``delay``: seconds to predict over, 0 <= delay <= Ts (None, the default: the
+    predictor's ``valve_delay``, i.e. ``[plant] valve_delay`` of the problem file).
+    """
+
+    name: str = "clutch"
+    delay: Optional[float] = None
+
+    @property
+    def enabled(self) -> bool:
+        """False for ``name = "none"``."""
+        return self.name.lower() != "none"
 
 
 @dataclass(frozen=True)
@@ -238,6 +285,7 @@ class RuntimeConfig:
 
     source: str = "<defaults>"
     controller: ControllerSettings = field(default_factory=ControllerSettings)
+    predictor: PredictorSettings = field(default_factory=PredictorSettings)
     failsafe: FailsafeSettings = field(default_factory=FailsafeSettings)
     loop: LoopSettings = field(default_factory=LoopSettings)
     watchdog: WatchdogSettings = field(default_factory=WatchdogSettings)
@@ -262,17 +310,33 @@ class RuntimeConfig:
         return valve_value(self.failsafe.valve, "[failsafe] valve")
 
 
-_SECTIONS = ("controller", "failsafe", "loop", "watchdog", "estimator", "send", "rt", "log")
+_SECTIONS = ("controller", "predictor", "failsafe", "loop", "watchdog", "estimator", "send", "rt", "log")
 
 
 def _controller(t: Table, d: ControllerSettings) -> ControllerSettings:
     return ControllerSettings(
         name=t.string("name", d.name),
-        out_of_domain=t.string("out_of_domain", d.out_of_domain, choices=ACTIONS, upper=True),
+        out_of_domain=_out_of_domain(t, d.out_of_domain),
         infeasible=t.string("infeasible", d.infeasible, choices=ACTIONS, upper=True),
         domain_margin=t.number("domain_margin", d.domain_margin, lo=0.0, hi=1.0),
         options={key: t.table_value(key) for key in list(t.data) if isinstance(t.data[key], Mapping)},
     )
+
+
+def _out_of_domain(t: Table, default: str) -> str:
+    value = t.string("out_of_domain", default, upper=True)
+    value = "CLAMP" if value == "LEAF" else value
+    if value not in OUT_OF_DOMAIN_ACTIONS:
+        raise t.err("out_of_domain", f"expected one of {', '.join(OUT_OF_DOMAIN_ACTIONS)}, got {value!r}")
+    return value
+
+
+def _predictor(t: Table, d: PredictorSettings) -> PredictorSettings:
+    name = t.string("name", d.name)
+    if name.lower() == "none":
+        name = "none"
+    delay = t.number("delay", lo=0.0) if t.has("delay") else d.delay
+    return PredictorSettings(name=name, delay=delay)
 
 
 def _failsafe(t: Table, d: FailsafeSettings) -> FailsafeSettings:
@@ -343,7 +407,7 @@ def _log(t: Table, d: LogSettings) -> LogSettings:
     )
 
 
-_READERS = {"controller": _controller, "failsafe": _failsafe, "loop": _loop, "watchdog": _watchdog,
+_READERS = {"controller": _controller, "predictor": _predictor, "failsafe": _failsafe, "loop": _loop, "watchdog": _watchdog,
             "estimator": _estimator, "send": _send, "rt": _rt, "log": _log}
 
 

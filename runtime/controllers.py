@@ -13,7 +13,12 @@ extra to install (e.g. ``pip install 'qempc[tools]'``).
 A controller maps the extended state x~ = [e, v, p_A, r] (SI) to a
 :class:`Decision`. It does not decide what to do off the nominal path: the
 loop applies the configured action for out-of-domain states and infeasible
-leaves (:mod:`runtime.state`).
+leaves (:mod:`runtime.state`). Only a controller with a :attr:`Controller.domain`
+can be out of domain: the explicit controller (its tree's box X). The online
+controllers (``exact``, ``minlp``) and the relay have none, so the loop never
+overrides their move for the state's sake. :attr:`Controller.predicts_delay`
+says whether the loop gives the controller the state predicted over the valve
+delay (``[predictor]``; every controller but the relay).
 
 Construction goes through :meth:`Controller.from_config` with a
 :class:`ControllerContext` (problem config, options of ``[controller.<name>]``
@@ -35,7 +40,7 @@ from .errors import ControllerError
 
 __all__ = ["Decision", "Controller", "ExplicitController", "ControllerContext", "ENTRY_POINT_GROUP",
            "register_controller", "known_controllers", "controller_class", "create_controller",
-           "load_tree", "NO_LEAF"]
+           "load_tree", "NO_LEAF", "import_target"]
 
 #: Entry-point group of the controllers that can be selected by name.
 ENTRY_POINT_GROUP = "qempc.controllers"
@@ -78,6 +83,11 @@ class Controller(abc.ABC):
     name: str = "controller"
     #: whether :func:`create_controller` must load and verify a tree artifact
     requires_tree: bool = False
+    #: whether the loop gives :meth:`decide` the state predicted over the valve delay with the
+    #: command in flight (``[predictor]``) instead of the measured one. True for the model-based
+    #: controllers (explicit, exact, minlp: their design model has no valve delay); a controller
+    #: with its own lead compensation (the relay) sets False.
+    predicts_delay: bool = True
 
     @abc.abstractmethod
     def decide(self, xt: Sequence[float]) -> Decision:
@@ -87,8 +97,15 @@ class Controller(abc.ABC):
         """Forget internal state (called when control resumes after a failsafe period)."""
 
     @property
-    def box(self) -> Optional[tuple[Sequence[float], Sequence[float]]]:
-        """The domain (lo, hi) the controller is valid on; None: the problem's box X."""
+    def domain(self) -> Optional[tuple[Sequence[float], Sequence[float]]]:
+        """The box (lo, hi) of x~ the controller is valid on, or None (default): valid everywhere.
+
+        None for every controller that solves online or needs no box (exact,
+        minlp, relay): the loop never applies the out-of-domain action to it. A
+        controller with a domain must itself clamp a state outside it (and say
+        so in :attr:`Decision.clamped`); the loop applies ``[controller]
+        out_of_domain`` beyond ``domain_margin``.
+        """
         return None
 
     @classmethod
@@ -128,8 +145,8 @@ class ExplicitController(Controller):
         self._evaluate = tree.evaluate
 
     @property
-    def box(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
-        """The tree's box X."""
+    def domain(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """The tree's box X (the tree clamps a state outside it)."""
         return self._box
 
     def decide(self, xt: Sequence[float]) -> Decision:
@@ -189,20 +206,28 @@ def _missing_extra(dist: Optional[metadata.Distribution], missing: str) -> Optio
     return None
 
 
-def _import_target(name: str, target: str, dist: Optional[metadata.Distribution] = None) -> Any:
+def import_target(name: str, target: str, dist: Optional[metadata.Distribution] = None, *,
+                  kind: str = "controller", error: type[Exception] = ControllerError,
+                  fix: str = "") -> Any:
+    """The object ``"module:attr"`` of a registry entry ``name``, imported now.
+
+    An ``ImportError`` becomes ``error``: naming the extra to install when the
+    missing module is an optional dependency of ``dist``, else the module that
+    cannot be imported and ``fix`` (what to do about it).
+    """
     module_name, _, attr = target.partition(":")
     try:
         module = importlib.import_module(module_name)
     except ImportError as exc:
         extra = _missing_extra(dist, getattr(exc, "name", None) or "")
         if extra is not None:
-            raise ControllerError(f"controller {name!r} needs the optional package {exc.name!r}, "
-                                  f"which is not installed: pip install '{extra}'") from None
-        raise ControllerError(f"controller {name!r}: cannot import {module_name} ({exc})") from None
+            raise error(f"{kind} {name!r} needs the optional package {exc.name!r}, "
+                        f"which is not installed: pip install '{extra}'") from None
+        raise error(f"{kind} {name!r}: cannot import {module_name} ({exc}){fix}") from None
     try:
         return getattr(module, attr)
     except AttributeError:
-        raise ControllerError(f"controller {name!r}: {module_name} has no {attr}") from None
+        raise error(f"{kind} {name!r}: {module_name} has no {attr}{fix}") from None
 
 
 def controller_class(name: str) -> type[Controller]:
@@ -212,7 +237,7 @@ def controller_class(name: str) -> type[Controller]:
     if ":" not in target:
         raise ControllerError(f"unknown controller {name!r}; known: {', '.join(known_controllers())} "
                               "(or give 'module:Class')")
-    cls = _import_target(name, target, entry.dist if entry is not None else None)
+    cls = import_target(name, target, entry.dist if entry is not None else None)
     if not (isinstance(cls, type) and issubclass(cls, Controller)):
         raise ControllerError(f"controller {name!r}: {target} is not a runtime.controllers.Controller")
     return cls

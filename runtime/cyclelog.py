@@ -8,7 +8,8 @@ Columns (:data:`COLUMNS`; SI units, NaN where not available):
 ``wall``           wall-clock time (``time.time()``) at the cycle start
 ``trigger``        1: triggered by a position frame, 0: run by the deadline watchdog
 ``y``              measured position [m]
-``e v p_A r``      the extended state x~ given to the controller (e saturated)
+``e v p_A r``      the measured extended state x~: e = r - y (saturated), the
+                   velocity estimate, the measured p_A, the reference
 ``p_B``            measured chamber B pressure [Pa]
 ``leaf depth``     leaf evaluated (-1: none) and comparisons made
 ``u``              valve command sent (1 VENT, 2 HOLD, 3 FILL)
@@ -20,7 +21,15 @@ Columns (:data:`COLUMNS`; SI units, NaN where not available):
 ``period_ms``      time since the previous cycle start [ms]
 ``deadline_miss``  1 if this cycle missed its reaction deadline
 ``lost``           position frames lost (AliveCounter jumps) since the previous cycle
+``y_pred e_pred``  with valve-delay compensation (``[predictor]``): the state
+``v_pred p_A_pred``  predicted over the delay with the command in flight, and
+                   e = r - y_pred (saturated); the controller got
+                   x~ = [e_pred, v_pred, p_A_pred, r]. NaN without compensation
+                   (then it got [e, v, p_A, r])
 =================  ==========================================================
+
+Metrics and costs use the measured columns (``y``, ``p_A``); the state the
+controller decided on is :func:`controller_state` of a row set.
 
 The loop makes one :data:`CycleRow` per cycle, a ``NamedTuple`` generated
 from :data:`COLUMNS` (so ``row.mode``, never a position). :class:`CycleLog`
@@ -44,13 +53,18 @@ from typing import Iterable, NamedTuple, Sequence
 
 import numpy as np
 
-__all__ = ["COLUMNS", "INTEGER_COLUMNS", "CycleRow", "CycleLog", "load_cycle_record", "rotated_files"]
+__all__ = ["COLUMNS", "INTEGER_COLUMNS", "CycleRow", "CycleLog", "load_cycle_record", "rotated_files",
+           "PREDICTED_STATE_COLUMNS", "MEASURED_STATE_COLUMNS", "controller_state"]
 
 COLUMNS: tuple[str, ...] = (
     "cycle", "t", "wall", "trigger", "y", "e", "v", "p_A", "p_B", "r", "leaf", "depth", "u",
     "clamped", "feasible", "mode", "faults", "compute_us", "latency_ms", "period_ms",
-    "deadline_miss", "lost",
+    "deadline_miss", "lost", "y_pred", "e_pred", "v_pred", "p_A_pred",
 )
+#: The columns of the state the controller was given when the delay compensation was on.
+PREDICTED_STATE_COLUMNS: tuple[str, ...] = ("e_pred", "v_pred", "p_A_pred", "r")
+#: The columns of the measured extended state.
+MEASURED_STATE_COLUMNS: tuple[str, ...] = ("e", "v", "p_A", "r")
 #: Columns written as integers.
 INTEGER_COLUMNS = frozenset({"cycle", "trigger", "leaf", "depth", "u", "clamped", "feasible", "mode",
                              "faults", "deadline_miss", "lost"})
@@ -200,3 +214,19 @@ def load_cycle_record(path: str | os.PathLike) -> dict[str, np.ndarray]:
     assert header is not None
     arr = np.vstack(chunks) if chunks else np.empty((0, len(header)))
     return {name: arr[:, i] for i, name in enumerate(header)}
+
+
+def controller_state(record: dict[str, np.ndarray]) -> np.ndarray:
+    """The x~ = [e, v, p_A, r] each cycle's controller was given, shape (n, 4).
+
+    The predicted state (``e_pred, v_pred, p_A_pred, r``) where the record has it
+    (finite ``e_pred``), else the measured one (``e, v, p_A, r``; also for records
+    written before the prediction columns existed).
+    """
+    measured = np.column_stack([np.asarray(record[c], dtype=float) for c in MEASURED_STATE_COLUMNS])
+    if "e_pred" not in record:
+        return measured
+    pred = np.column_stack([np.asarray(record[c], dtype=float) for c in PREDICTED_STATE_COLUMNS])
+    use = np.isfinite(pred[:, 0])
+    measured[use] = pred[use]
+    return measured

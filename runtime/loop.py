@@ -22,8 +22,12 @@ One cycle (:meth:`ControlLoop.cycle`) is five named steps:
 1. **read inputs** (``_read_inputs``): watchdog and rejection fault bits, the
    latest position, pressures and reference;
 2. **build the state** (``_build_state``): velocity from the Kalman filter
-   (or its extrapolation while coasting), x~ = [e, v, p_A, r] with e
-   saturated to +-e_sat, the domain check;
+   (or its extrapolation while coasting); with delay compensation
+   (``[predictor]``, for a controller whose class ``predicts_delay``) the
+   state (y, v, p_A) predicted over the valve delay with the command in
+   flight (the last ``ValveCommand`` sent, :mod:`runtime.predictor`);
+   x~ = [e, v, p_A, r] of that state with e saturated to +-e_sat; the domain
+   check (only for a controller with a ``domain``: the explicit controller);
 3. **decide** (``_decide``): the controller's decision, the configured
    out-of-domain / infeasible actions, failsafe and the settling cycles
    before control resumes (compute time = steps 1-3);
@@ -32,7 +36,9 @@ One cycle (:meth:`ControlLoop.cycle`) is five named steps:
    ``ControllerStatus`` pages; reaction latency = valve frame sent minus the
    trigger frame's receive timestamp;
 5. **record** (``_record``): bus log, statistics and the typed cycle row
-   (:data:`runtime.cyclelog.CycleRow`) to the record sink.
+   (:data:`runtime.cyclelog.CycleRow`) to the record sink: the *measured*
+   y, v, p_A (and e = r - y of them), the predicted state the controller saw
+   in the ``*_pred`` columns.
 
 Two optional hooks let a test bench observe and evaluate without being on the
 control path: ``frame_tap`` sees every valid frame received, and
@@ -66,13 +72,14 @@ from .contract import POSITION, PRESSURE, REFERENCE, Mode
 from .controllers import Controller, Decision
 from .cyclelog import CycleRow
 from .estimator import VelocityEstimator
+from .predictor import DelayCompensation, create_compensation
 from .rt import GcGuard, apply_rt
 from .sender import Sender
 from .state import FrameStore, StateBuilder, action_value, resolve
 from .stats import RunningStats
 from .watchdog import MessageWatchdog, RejectionWatch
 
-__all__ = ["ControlLoop", "LoopCounters", "RecordSink", "FrameTap", "VelocitySource"]
+__all__ = ["ControlLoop", "LoopCounters", "RecordSink", "FrameTap", "VelocitySource", "FROM_CONFIG"]
 
 log = logging.getLogger(__name__)
 
@@ -86,6 +93,8 @@ _F_EST = int(Fault.ESTIMATOR_RESET)
 FrameTap = Callable[[DecodedFrame], None]
 #: ``velocity_source()``: a velocity [m/s] replacing the estimate in a triggered cycle, or None.
 VelocitySource = Callable[[], Optional[float]]
+#: ``ControlLoop(predictor=FROM_CONFIG)`` (the default): the delay compensation of ``[predictor]``.
+FROM_CONFIG: Any = object()
 
 
 class RecordSink(Protocol):
@@ -142,6 +151,10 @@ class _Cycle:
     p_a: float = _NAN
     p_b: float = _NAN
     r: float = _NAN
+    y_pred: float = _NAN
+    e_pred: float = _NAN
+    v_pred: float = _NAN
+    p_a_pred: float = _NAN
     leaf: int = -1
     depth: int = 0
     clamped: int = 0
@@ -176,6 +189,10 @@ class ControlLoop:
         cycle after the estimator update: a number replaces the estimated
         velocity in x~ (to measure what estimation costs), None keeps the
         estimate. The estimator runs either way.
+    :param predictor: the valve-delay compensation: :data:`FROM_CONFIG` (default:
+        ``[predictor]`` of ``config``, loaded through :func:`runtime.predictor.create_compensation`),
+        a :class:`runtime.predictor.DelayCompensation`, or None (none). It is applied only when
+        the controller's class ``predicts_delay``.
     """
 
     def __init__(self, bus: can.BusABC, controller: Controller, problem: ProblemConfig,
@@ -183,7 +200,7 @@ class ControlLoop:
                  bus_log: Optional[can.Listener] = None, clock: Callable[[], float] = time.monotonic,
                  encoder: Optional[FrameEncoder] = None, decoder: Optional[FrameDecoder] = None,
                  deadline_check: bool = True, frame_tap: Optional[FrameTap] = None,
-                 velocity_source: Optional[VelocitySource] = None) -> None:
+                 velocity_source: Optional[VelocitySource] = None, predictor: Any = FROM_CONFIG) -> None:
         self.bus = bus
         self.controller = controller
         self.problem = problem
@@ -207,8 +224,13 @@ class ControlLoop:
                              cfg.loop.status, log_tx=self._log_tx)
         self.store = FrameStore()
         self.estimator = VelocityEstimator(cfg.estimator, problem)
-        box = controller.box or (problem.box_lo, problem.box_hi)
-        self.builder = StateBuilder(problem.e_sat, box, cfg.controller.domain_margin)
+        #: the controller's domain (None: online / box-free controllers are never out of domain)
+        self.domain = controller.domain
+        self.builder = StateBuilder(problem.e_sat, self.domain, cfg.controller.domain_margin)
+        if predictor is FROM_CONFIG:
+            predictor = create_compensation(cfg.predictor, problem) if controller.predicts_delay else None
+        #: the delay compensation applied (None: the controller gets the measured state)
+        self.compensation: Optional[DelayCompensation] = predictor if controller.predicts_delay else None
         self.watchdog = MessageWatchdog(cfg.watchdog.timeouts, cfg.loop.trigger_grace, self.decoder)
         self.rejects = RejectionWatch(self.decoder)
         self.hold = action_value("HOLD")
@@ -223,6 +245,12 @@ class ControlLoop:
         self.mode = int(Mode.INIT)
         self.faults = 0
         self.last_u = self.failsafe_valve
+        #: the valve command in flight: the last ValveCommand actually sent (the plant's valves
+        #: are assumed in the failsafe state before the first one)
+        self.u_in_flight = self.failsafe_valve
+        if self.compensation is not None:
+            self.compensation.warm_up(0.5 * (problem.y_min + problem.y_max), problem.box_lo[2],
+                                      self.u_in_flight)
         self.last_decision: Optional[Decision] = None
         self.ever_ran = False
         self.closed = False
@@ -373,8 +401,15 @@ class ControlLoop:
             return None
         if math.isnan(c.y):
             return None
-        xt, ood = self.builder.build(c.y, c.v, c.p_a, c.r)
-        c.e = xt[0]
+        comp = self.compensation
+        if comp is None:
+            xt, ood = self.builder.build(c.y, c.v, c.p_a, c.r)
+            c.e = xt[0]
+            return xt, ood
+        c.e = self.builder.build(c.y, c.v, c.p_a, c.r)[0][0]    # measured (for the record)
+        c.y_pred, c.v_pred, c.p_a_pred = comp.predict(c.y, c.v, c.p_a, self.u_in_flight)
+        xt, ood = self.builder.build(c.y_pred, c.v_pred, c.p_a_pred, c.r)
+        c.e_pred = xt[0]
         return xt, ood
 
     def _decide(self, c: _Cycle, state: Optional[tuple[list[float], bool]]) -> None:
@@ -424,6 +459,8 @@ class ControlLoop:
     def _actuate(self, c: _Cycle) -> None:
         """Send the valve command (reaction latency, deadline miss), then the status pages."""
         sent = self.sender.send_valve(c.u)
+        if sent is not None:
+            self.u_in_flight = int(c.u)
         if c.triggered and sent is not None:
             c.latency = sent - self._pos_stamp
         if c.triggered and self.deadline_check and (sent is None or c.latency > self.reaction_deadline):
@@ -454,7 +491,8 @@ class ControlLoop:
         row = CycleRow(n.cycles - 1, c.now - self._t0, c.wall, 1 if c.triggered else 0,
                        c.y, c.e, c.v, c.p_a, c.p_b, c.r, c.leaf, c.depth, int(c.u), c.clamped, c.feasible,
                        c.mode, c.faults, 1e6 * c.compute, 1e3 * c.latency,
-                       1e3 * period if period == period else _NAN, c.miss, c.lost)
+                       1e3 * period if period == period else _NAN, c.miss, c.lost,
+                       c.y_pred, c.e_pred, c.v_pred, c.p_a_pred)
         if self.cycle_log is not None:
             self.cycle_log.write(row)
         return row
@@ -467,8 +505,10 @@ class ControlLoop:
         self.started = True
         now = self.clock() if now is None else now
         self._deadline = now + self.ts + self.grace
-        log.info("control loop started: %s, Ts = %.1f ms, failsafe %d", self.controller.describe(),
-                 1e3 * self.ts, self.failsafe_valve)
+        log.info("control loop started: %s, Ts = %.1f ms, failsafe %d, delay compensation %s, domain %s",
+                 self.controller.describe(), 1e3 * self.ts, self.failsafe_valve,
+                 "off" if self.compensation is None else self.compensation.describe(),
+                 "none" if self.domain is None else "the controller's box")
 
     def _triggered_cycle(self, now: float) -> CycleRow:
         row = self.cycle(now, True)
@@ -647,5 +687,7 @@ class ControlLoop:
             "reaction_latency_ms": self.latency_ms.summary(),
             "period_jitter_ms": self.jitter_ms.summary(),
             "mode": int(self.mode),
+            "delay_compensation": None if self.compensation is None else self.compensation.describe(),
+            "domain": None if self.domain is None else [list(self.domain[0]), list(self.domain[1])],
             "rt": self.rt_report.as_dict() if self.rt_report is not None else None,
         }

@@ -48,6 +48,10 @@ also keeps the valve switching and air use low:
 - ``p_fill_max = 8.5 bar`` abs, ``p_vent_min = 1.1 bar`` abs (supply 9.5 bar,
   ambient 1.013 bar).
 
+The relay gets the *measured* state: it has no domain (the loop never overrides
+its move) and no valve-delay prediction (``predicts_delay = False``; its lead
+``t_lead`` covers the delay and was tuned without the prediction).
+
 The controller is stateful (the hysteresis needs the previous output);
 :meth:`RelayController.reset` clears it. It imports numpy only (runtime rule).
 """
@@ -123,6 +127,10 @@ class RelayController(Controller):
     """
 
     name = "relay"
+    #: the relay has its own lead compensation (``t_lead``) and was tuned on the measured state:
+    #: the loop's valve-delay prediction is not applied to it (with it the relay degrades,
+    #: issue 11: 8.4 -> 19.9 on clutch-typical). It has no domain either (base default None).
+    predicts_delay = False
 
     def __init__(self, settings: RelaySettings | Mapping[str, Any] | None = None, **kwargs: Any) -> None:
         if settings is None or isinstance(settings, Mapping):

@@ -4,11 +4,15 @@
   when it was received on the loop clock (older queued frames are replaced,
   never used).
 - :class:`StateBuilder` makes x~ = [e, v, p_A, r] with e = r - y saturated to
-  +-e_sat (eq. (30)) and says whether x~ lies outside the controller's box by
-  more than the configured margin (OUT_OF_DOMAIN).
+  +-e_sat (eq. (30)) and, for a controller with a domain, says whether x~ lies
+  outside it by more than the configured margin (out of domain). A controller
+  without a domain (``domain`` None: the online exact/MINLP solvers, the relay)
+  is never out of domain.
 - :func:`resolve` turns a :class:`~runtime.controllers.Decision` into the
   valve command, mode and fault bits, applying the configured actions for
-  out-of-domain states and infeasible leaves.
+  out-of-domain states (``CLAMP``: the controller's own move at the clamped
+  state, Mode RUN, fault bit OUT_OF_DOMAIN; or a valve state with Mode
+  OUT_OF_DOMAIN) and infeasible decisions.
 - modes (:class:`runtime.contract.Mode`) and fault bits (``dbc.codec.Fault``)
   come from the DBC, so names and numbers are the contract's.
 """
@@ -21,10 +25,15 @@ from dbc.codec import DecodedFrame, Fault
 
 from .contract import Mode, valve_levels
 
-__all__ = ["FrameStore", "StateBuilder", "resolve", "action_value", "ACTION_LEAF"]
+__all__ = ["FrameStore", "StateBuilder", "resolve", "action_value", "ACTION_LEAF", "ACTION_CLAMP"]
 
-#: Action value meaning "apply the leaf's move anyway".
+#: Action value meaning "apply the leaf's move anyway" (``[controller] infeasible = "LEAF"``).
 ACTION_LEAF = -1
+#: Action value meaning "the controller's move at the state clamped into its domain"
+#: (``[controller] out_of_domain = "CLAMP"``).
+ACTION_CLAMP = -2
+_F_OOD = int(Fault.OUT_OF_DOMAIN)
+_F_INFEASIBLE = int(Fault.INFEASIBLE_LEAF)
 
 
 class FrameStore:
@@ -68,14 +77,20 @@ class StateBuilder:
     """x~ = [e, v, p_A, r] with the saturation (30) and the domain check.
 
     :param e_sat: error saturation [m] (``[problem] e_sat``).
-    :param box: (lo, hi) the controller is valid on (4 entries each).
+    :param domain: (lo, hi) the controller is valid on (4 entries each), or None:
+        the controller has no domain and a state is never out of domain.
     :param margin: fraction of each box width by which x~ may lie outside the
-        box and still be controlled (it is clamped by the controller).
+        domain and still count as inside (the controller clamps it).
     """
 
-    def __init__(self, e_sat: float, box: tuple[Sequence[float], Sequence[float]], margin: float) -> None:
+    def __init__(self, e_sat: float, domain: Optional[tuple[Sequence[float], Sequence[float]]],
+                 margin: float) -> None:
         self.e_sat = float(e_sat)
-        lo, hi = box
+        self.domain = domain
+        if domain is None:
+            self.lo = self.hi = self.outer_lo = self.outer_hi = None
+            return
+        lo, hi = domain
         self.lo = [float(v) for v in lo]
         self.hi = [float(v) for v in hi]
         widths = [h - low for low, h in zip(self.lo, self.hi)]
@@ -83,7 +98,7 @@ class StateBuilder:
         self.outer_hi = [h + margin * w for h, w in zip(self.hi, widths)]
 
     def build(self, y: float, v: float, p_a: float, r: float) -> tuple[list[float], bool]:
-        """(x~, out_of_domain)."""
+        """(x~, out_of_domain); out_of_domain is always False without a domain."""
         e = r - y
         es = self.e_sat
         if e > es:
@@ -92,33 +107,50 @@ class StateBuilder:
             e = -es
         xt = [e, v, p_a, r]
         olo, ohi = self.outer_lo, self.outer_hi
+        if olo is None:
+            return xt, False
         ood = not (olo[0] <= e <= ohi[0] and olo[1] <= v <= ohi[1]
                    and olo[2] <= p_a <= ohi[2] and olo[3] <= r <= ohi[3])
         return xt, ood
 
     def outside(self, xt: Sequence[float]) -> list[int]:
-        """Indices of the entries of x~ outside the box plus margin (for messages)."""
+        """Indices of the entries of x~ outside the domain plus margin (for messages; [] without one)."""
+        if self.outer_lo is None:
+            return []
         return [i for i, v in enumerate(xt) if not self.outer_lo[i] <= v <= self.outer_hi[i]]
 
 
 def action_value(name: str) -> int:
-    """Valve value of a configured action name, or :data:`ACTION_LEAF`."""
-    if name.upper() == "LEAF":
+    """Valve value of a configured action name, :data:`ACTION_LEAF` or :data:`ACTION_CLAMP`."""
+    key = name.upper()
+    if key == "LEAF":
         return ACTION_LEAF
-    return valve_levels()[name.upper()]
+    if key == "CLAMP":
+        return ACTION_CLAMP
+    return valve_levels()[key]
 
 
 def resolve(decision, out_of_domain: bool, ood_action: int, infeasible_action: int,
             hold: int) -> tuple[int, int, int]:
-    """(valve command, mode, fault bits) for a decision of a healthy cycle."""
+    """(valve command, mode, fault bits) for a decision of a healthy cycle.
+
+    Out of domain with a valve action: that valve, Mode OUT_OF_DOMAIN. Out of
+    domain with :data:`ACTION_CLAMP` (or the older :data:`ACTION_LEAF`): the
+    decision is used as if in the domain (it was taken at the clamped state) and
+    only the fault bit OUT_OF_DOMAIN is added. Then an infeasible decision gets
+    the infeasible action (Mode INFEASIBLE), a feasible one its move (Mode RUN).
+    """
+    faults = 0
     if out_of_domain:
-        u = decision.u if ood_action == ACTION_LEAF else ood_action
-        if u == 0:
-            u = hold
-        return u, Mode.OUT_OF_DOMAIN, int(Fault.OUT_OF_DOMAIN)
+        if ood_action not in (ACTION_CLAMP, ACTION_LEAF):
+            return ood_action, Mode.OUT_OF_DOMAIN, _F_OOD
+        faults = _F_OOD
     if not decision.feasible:
         u = decision.u if infeasible_action == ACTION_LEAF else infeasible_action
         if u == 0:
             u = hold
-        return u, Mode.INFEASIBLE, int(Fault.INFEASIBLE_LEAF)
-    return decision.u, Mode.RUN, 0
+        return u, Mode.INFEASIBLE, _F_INFEASIBLE | faults
+    u = decision.u
+    if u == 0:
+        u = hold
+    return u, Mode.RUN, faults

@@ -278,14 +278,48 @@ def test_compare_runs_each_controller_through_the_one_pipeline(tiny, tmp_path):
 
     out = tmp_path / "cmp"
     table = run_compare("steps", ["explicit", "relay"], out_dir=out, tree=tiny, problem=CLUTCH_TOML,
-                        duration=0.6, gap=False)
+                        duration=0.6, gap=False, plant_seeds=[0, 3])
     assert json.loads((out / "comparison.json").read_text()) == table
     assert set(table) == {"explicit", "relay"}
     assert table["explicit"]["controller"] == "explicit" and table["relay"]["controller"] == "relay"
     assert table["explicit"]["cycles"] == table["relay"]["cycles"] == 61
-    assert (out / "comparison.png").stat().st_size > 0 and (out / "relay" / "cycles.csv").exists()
+    assert table["explicit"]["seeds"] == table["relay"]["seeds"] == [0, 3]
+    assert (out / "comparison.png").stat().st_size > 0
+    for name in ("explicit", "relay"):
+        for s in (0, 3):
+            assert (out / name / f"seed{s}" / "cycles.csv").exists()
+        assert [m["seed"] for m in table[name]["per_seed"]] == [0, 3]
+    # the relay is never predicted over the delay, the explicit controller is (default [predictor])
+    assert table["relay"]["delay_compensation"] is None
+    assert table["explicit"]["delay_compensation"] == {"predictor": "clutch", "delay_s": 0.005}
+    assert table["explicit"]["runtime_actions"]["domain"] == "box"
+    assert table["relay"]["runtime_actions"]["domain"] == "none"
     p = _cli("compare", "--help")
     assert p.returncode == 0 and "--controllers" in p.stdout and "estimator,truth,both" in p.stdout
+    assert "--noise-seeds" in p.stdout and "--plant-seeds" in p.stdout
+    p = _cli("compare", "--out", tmp_path / "x", "--noise-seeds", "2", "--plant-seeds", "0,1")
+    assert p.returncode == 2 and "not allowed with argument" in p.stderr
+    p = _cli("compare", "--out", tmp_path / "x", "--plant-seeds", "0,0")
+    assert p.returncode == 2 and "plant seeds given twice" in p.stderr
+    p = _cli("compare", "--out", tmp_path / "x", "--noise-seeds", "0")
+    assert p.returncode == 2 and "must be >= 1" in p.stderr
+
+
+def test_time_outside_the_position_limits_is_counted_at_the_truths_sample_rate():
+    t = np.round(np.arange(0, 101) * 1e-3, 9)
+    y = np.full(t.shape, 0.010)
+    y[10:17] = 0.0252            # 7 samples above y_max = 25 mm
+    y[50:52] = -0.0001           # 2 below y_min = 0
+    cycles = {"cycle": np.arange(11.0), "t": np.arange(11) * TS, "trigger": np.ones(11), "y": np.full(11, 0.01),
+              "r": np.full(11, 0.01), "u": np.full(11, 2.0), "mode": np.ones(11), "deadline_miss": np.zeros(11),
+              "clamped": np.zeros(11), "lost": np.zeros(11), "faults": np.zeros(11), "compute_us": np.ones(11),
+              "latency_ms": np.ones(11), "period_ms": np.full(11, 10.0), "v": np.zeros(11)}
+    m = compute_metrics(cycles, {"t": t, "y": y}, ts=TS, y_min=0.0, y_max=0.025)
+    assert m["constraint_violations"] == 9 and m["max_position_m"] == pytest.approx(0.0252)
+    assert m["time_above_y_max_s"] == pytest.approx(7e-3) and m["time_below_y_min_s"] == pytest.approx(2e-3)
+    cycles["y"][3] = 0.026
+    m = compute_metrics(cycles, None, ts=TS, y_min=0.0, y_max=0.025)     # measured: at Ts
+    assert m["time_above_y_max_s"] == pytest.approx(0.01) and m["time_below_y_min_s"] == 0.0
 
 
 def test_velocity_truth_runs_the_loop_on_the_plants_velocity(tiny, tmp_path):

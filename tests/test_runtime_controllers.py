@@ -38,7 +38,7 @@ def test_explicit_controller_decides_the_first_move_of_the_leaf_sequence():
     # the infeasible region: no move, not feasible
     d = ctrl.decide([0.0, 0.0, 3e5, 0.0239])
     assert not d.feasible and d.u == 0
-    assert ctrl.box == (tuple(tree.box_lo), tuple(tree.box_hi))
+    assert ctrl.domain == (tuple(tree.box_lo), tuple(tree.box_hi))
 
 
 def test_explicit_controller_agrees_with_the_tree_on_random_points():

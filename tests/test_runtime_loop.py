@@ -16,7 +16,7 @@ import pytest
 
 from dbc.codec import Fault, FrameDecoder, FrameEncoder, FrameError
 from runtime.config import RuntimeConfig, load_problem_config
-from runtime.controllers import ExplicitController
+from runtime.controllers import Controller, Decision, ExplicitController
 from runtime.cyclelog import CycleLog, load_cycle_record
 from runtime.loop import ControlLoop
 from runtime.watchdog import COUNTER_REASONS
@@ -249,20 +249,31 @@ def test_unknown_ids_error_frames_and_wrong_frames_are_ignored_and_counted(chann
 
 
 def test_out_of_domain_and_infeasible_actions(channel, problem):
-    # out of domain: r = 30 mm is above the box (24 mm) by more than the 5 % margin
-    loop, node, bus = make_loop(channel, problem)
+    # out of domain: r = 30 mm is above the box (24 mm) by more than the 5 % margin; action HOLD
+    cfg = RuntimeConfig().replace(controller__out_of_domain="HOLD")
+    loop, node, bus = make_loop(channel, problem, cfg)
     run_samples(loop, node, 3, y=0.020, r=0.022)
     row = run_samples(loop, node, 1, y=0.020, r=0.030, t0=3 * TS)[0]
     assert row.mode == Mode.OUT_OF_DOMAIN and row.faults & Fault.OUT_OF_DOMAIN
-    assert row.u == HOLD and row.clamped == 1              # default action HOLD; x~ was clamped
+    assert row.u == HOLD and row.clamped == 1              # action HOLD; x~ was clamped
     assert node.status[-1]["Mode"] == Mode.OUT_OF_DOMAIN
     loop.close()
+    # the default CLAMP: the leaf of the clamped state (here the tiny tree's infeasible leaf,
+    # r > 23.5 mm: the infeasible action HOLD), the fault bit shows the state is off the box
+    loop, node, bus = make_loop(channel + "c", problem)
+    run_samples(loop, node, 3, y=0.020, r=0.022)
+    row = run_samples(loop, node, 1, y=0.020, r=0.030, t0=3 * TS)[0]
+    assert row.mode == Mode.INFEASIBLE and row.faults & Fault.OUT_OF_DOMAIN and row.clamped == 1
+    assert row.u == HOLD and row.feasible == 0
+    loop.close()
     # inside the margin (p_A = 9.6 bar > P_S): clamped into the box and controlled normally
-    # (kinematic filter: with the pressure model a static piston at 9.6 bar is inconsistent data)
+    # (kinematic filter and no delay prediction: a static piston at 9.6 bar is inconsistent data
+    # for the pressure model, and the design model would predict it flying off in 5 ms)
     cfg = RuntimeConfig().replace(estimator__model="kinematic")
-    loop, node, bus = make_loop(channel + "a", problem, cfg)
+    loop, node, bus = make_loop(channel + "a", problem, cfg, predictor=None)
     rows = run_samples(loop, node, 4, y=0.006, r=0.010, p_a=9.6e5)
     assert rows[-1].mode == Mode.RUN and rows[-1].clamped == 1 and rows[-1].u == FILL
+    assert rows[-1].faults & Fault.OUT_OF_DOMAIN == 0     # within the margin: no fault bit
     loop.close()
     # infeasible leaf (tiny tree: r > 23.5 mm) with the action configured to VENT
     cfg = RuntimeConfig().replace(controller__infeasible="VENT")
@@ -271,6 +282,96 @@ def test_out_of_domain_and_infeasible_actions(channel, problem):
     assert rows[-1].mode == Mode.INFEASIBLE and rows[-1].faults & Fault.INFEASIBLE_LEAF
     assert rows[-1].feasible == 0 and rows[-1].u == VENT
     assert node.status[-1]["Mode"] == Mode.INFEASIBLE
+    loop.close()
+
+
+#: a velocity far below the box X (v_lo = -0.05 m/s, margin 5 % of 0.2 m/s: -0.06 m/s), as full
+#: VENT reaches in a big downward step; injected through the loop's velocity hook
+V_FAR = -0.09
+
+
+@pytest.mark.parametrize("action, u_want, mode_want", [
+    ("CLAMP", FILL, Mode.RUN),        # the leaf at v clamped to -0.05 m/s, e = +4 mm: FILL
+    ("HOLD", HOLD, Mode.OUT_OF_DOMAIN),
+    ("VENT", VENT, Mode.OUT_OF_DOMAIN),
+])
+def test_the_explicit_controllers_off_box_action_is_the_configured_one(channel, problem, action, u_want,
+                                                                       mode_want):
+    cfg = RuntimeConfig().replace(controller__out_of_domain=action)
+    loop, node, bus = make_loop(channel, problem, cfg, velocity_source=lambda: V_FAR, predictor=None)
+    assert loop.domain == loop.controller.domain == (problem.box_lo, problem.box_hi)
+    rows = run_samples(loop, node, 4, y=0.006, r=0.010)
+    row = rows[-1]
+    assert row.v == V_FAR and row.e == pytest.approx(0.004)
+    assert row.u == u_want and row.mode == mode_want and node.valves[-1] == u_want
+    assert row.faults & Fault.OUT_OF_DOMAIN and row.clamped == 1
+    if action == "CLAMP":   # exactly the tree's move at the clamped state
+        assert row.u == loop.controller.decide([row.e, -0.05, row.p_A, row.r]).u
+    loop.close()
+
+
+class Constant(Controller):
+    """An online stand-in: no domain, always the same move (records what it was given)."""
+
+    name = "constant"
+
+    def __init__(self, u):
+        self.u, self.seen = u, []
+
+    def decide(self, xt):
+        self.seen.append(list(xt))
+        return Decision(self.u, -1, 0, False, True)
+
+
+def _far_outside_x(loop, node):
+    """Cycles at a state far outside X in v (-0.09 m/s), p_A (9.6 bar > P_S) and r (30 mm > 24 mm)."""
+    return run_samples(loop, node, 4, y=0.010, r=0.030, p_a=9.6e5)
+
+
+@pytest.mark.parametrize("action", ["HOLD", "CLAMP"])
+def test_an_online_controller_is_never_overridden_by_the_trees_domain(channel, problem, action):
+    cfg = RuntimeConfig().replace(controller__out_of_domain=action, estimator__model="kinematic")
+    for i, u in enumerate((FILL, VENT)):
+        ctrl = Constant(u)
+        assert ctrl.domain is None
+        loop = ControlLoop(vbus(channel + str(i)), ctrl, problem, cfg, velocity_source=lambda: V_FAR,
+                           predictor=None)
+        node = Node(vbus(channel + str(i)))
+        rows = _far_outside_x(loop, node)
+        assert loop.domain is None and loop.builder.outside(ctrl.seen[-1]) == []
+        assert ctrl.seen[-1] == [0.005, V_FAR, 9.6e5, 0.030]           # unclamped, e saturated
+        assert [r.mode for r in rows[2:]] == [Mode.RUN] * 2 and [r.u for r in rows[2:]] == [u] * 2
+        assert all(r.faults & Fault.OUT_OF_DOMAIN == 0 and r.clamped == 0 for r in rows)
+        loop.close()
+    # the relay (no domain, no prediction) likewise: its own move far outside X, Mode RUN
+    from runtime.relay import RelayController
+
+    relay = RelayController()
+    loop = ControlLoop(vbus(channel + "r"), relay, problem, cfg, velocity_source=lambda: V_FAR)
+    node = Node(vbus(channel + "r"))
+    rows = _far_outside_x(loop, node)
+    assert loop.domain is None and loop.compensation is None
+    assert rows[-1].mode == Mode.RUN and rows[-1].faults & Fault.OUT_OF_DOMAIN == 0
+    assert rows[-1].u == HOLD        # e_lead = 5 mm + 0.9 mm > band, but p_A >= p_fill_max: HOLD
+    loop.close()
+
+
+def test_the_exact_controller_gets_its_own_move_far_outside_x(channel, problem):
+    pytest.importorskip("partition_tools.exact_controller")
+    from partition_tools.solver import solve_points
+    from runtime.controllers import controller_class
+
+    ctrl = controller_class("exact")(problem=CLUTCH_TOML)
+    assert ctrl.domain is None and ctrl.predicts_delay
+    cfg = RuntimeConfig().replace(controller__out_of_domain="HOLD")
+    loop = ControlLoop(vbus(channel), ctrl, problem, cfg, velocity_source=lambda: V_FAR, predictor=None)
+    node = Node(vbus(channel))
+    rows = run_samples(loop, node, 4, y=0.010, r=0.010)
+    for row in rows[2:]:
+        x = np.array([[row.e, row.v, row.p_A, row.r]])
+        assert row.v == V_FAR and row.mode == Mode.RUN and row.faults & Fault.OUT_OF_DOMAIN == 0
+        sol = solve_points(ctrl.problem, x)
+        assert sol.feasible[0] and row.u == int(sol.U[0, 0])      # the solver's move, not HOLD
     loop.close()
 
 

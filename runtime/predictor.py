@@ -1,0 +1,132 @@
+"""Valve-delay compensation: the predictor registry and its use in "build the state".
+
+A valve command sent now acts ``delay`` s later (the valves' switching delay,
+``[plant] valve_delay``); until then the valves do what the command *in flight*
+says (the last ``ValveCommand`` sent). The loop therefore predicts the state
+``(y, v, p_A)`` over the delay with that command and gives the controller x~
+at the predicted state (:attr:`runtime.controllers.Controller.predicts_delay`;
+the record keeps the measured state, the prediction in its own columns).
+
+The model is found by *name* in the entry-point group ``qempc.predictors``
+(:data:`ENTRY_POINT_GROUP`; ``clutch`` is the clutch's 3rd-order design model,
+registered by the package that owns it), or given as ``"module:Class"``; the
+runtime names no other package. A predictor class provides (:class:`Predictor`):
+
+- ``from_plant_table(plant) -> predictor`` (the ``[plant]`` table of the problem file);
+- ``predict(y, v, p_a, u, duration) -> (y, v, p_a)``;
+- ``valve_delay`` (s): the default prediction horizon.
+
+It must do its compiling / allocating at construction (the loop calls
+``predict`` once more there, as a warm-up), not in the first control cycle.
+"""
+from __future__ import annotations
+
+import math
+from importlib import metadata
+from typing import Any, Optional, Protocol, runtime_checkable
+
+from .config import PredictorSettings, ProblemConfig
+from .controllers import import_target
+from .errors import ConfigError
+
+__all__ = ["ENTRY_POINT_GROUP", "Predictor", "DelayCompensation", "known_predictors", "predictor_class",
+           "create_compensation"]
+
+#: Entry-point group of the predictors that can be selected by name (``[predictor] name``).
+ENTRY_POINT_GROUP = "qempc.predictors"
+
+_FIX = ('; install the package that provides it (e.g. pip install -e . in the qempc source tree) or '
+        'switch the compensation off with [predictor] name = "none"')
+
+
+@runtime_checkable
+class Predictor(Protocol):
+    """What the loop needs of a predictor (see the module doc)."""
+
+    valve_delay: float
+
+    def predict(self, y: float, v: float, p_a: float, u: int, duration: float) -> tuple[float, float, float]:
+        """``(y, v, p_A)`` after ``duration`` s with valve state ``u``."""
+
+
+def _entry_points() -> dict[str, metadata.EntryPoint]:
+    return {ep.name: ep for ep in metadata.entry_points(group=ENTRY_POINT_GROUP)}
+
+
+def known_predictors() -> dict[str, str]:
+    """Every selectable name -> ``"module:Class"`` (the entry points of :data:`ENTRY_POINT_GROUP`)."""
+    return dict(sorted((name, ep.value) for name, ep in _entry_points().items()))
+
+
+def predictor_class(name: str) -> Any:
+    """The class of an entry-point name or ``"module:Class"``, imported now (``ConfigError`` if not)."""
+    entry = _entry_points().get(name)
+    target = entry.value if entry is not None else name
+    if ":" not in target:
+        known = ", ".join(known_predictors()) or "(none registered: is the qempc package installed?)"
+        raise ConfigError(f"[predictor] name: unknown predictor {name!r}; known: {known}, or 'none', or "
+                          f"'module:Class'{_FIX if not known_predictors() else ''}")
+    cls = import_target(name, target, entry.dist if entry is not None else None, kind="[predictor]",
+                        error=ConfigError, fix=_FIX)
+    if not callable(getattr(cls, "from_plant_table", None)):
+        raise ConfigError(f"[predictor] {name!r}: {target} has no from_plant_table(plant) constructor")
+    return cls
+
+
+class DelayCompensation:
+    """A predictor bound to a delay: ``predict(y, v, p_a, u)`` over :attr:`delay` s.
+
+    :param predictor: a :class:`Predictor`.
+    :param delay: prediction horizon [s], 0 <= delay <= ``ts`` (None: the predictor's ``valve_delay``).
+    :param ts: the sampling time; one command in flight covers at most one sample.
+    :param name: for messages and :meth:`describe`.
+    """
+
+    __slots__ = ("predictor", "delay", "name", "_predict")
+
+    def __init__(self, predictor: Any, delay: Optional[float], ts: float, name: str = "predictor") -> None:
+        if not callable(getattr(predictor, "predict", None)):
+            raise ConfigError(f"[predictor] {name!r}: {type(predictor).__name__} has no predict()")
+        if delay is None:
+            delay = getattr(predictor, "valve_delay", None)
+            where = f"the valve_delay of predictor {name!r}"
+        else:
+            where = "[predictor] delay"
+        if isinstance(delay, bool) or not isinstance(delay, (int, float)) or not math.isfinite(delay):
+            raise ConfigError(f"{where}: expected a finite number of seconds, got {delay!r}")
+        if not 0.0 <= delay <= ts:
+            raise ConfigError(f"{where}: {delay!r} s must be in [0, Ts = {ts} s] (one command in flight)")
+        self.predictor = predictor
+        self.delay = float(delay)
+        self.name = name
+        self._predict = predictor.predict
+
+    def predict(self, y: float, v: float, p_a: float, u: int) -> tuple[float, float, float]:
+        """The state :attr:`delay` s ahead with valve state ``u``."""
+        return self._predict(y, v, p_a, u, self.delay)
+
+    def warm_up(self, y: float, p_a: float, u: int) -> None:
+        """One prediction (outside the loop), so the first control cycle compiles nothing."""
+        self._predict(y, 0.0, p_a, u, self.delay)
+
+    def describe(self) -> dict:
+        return {"predictor": self.name, "delay_s": self.delay}
+
+
+def create_compensation(settings: PredictorSettings, problem: ProblemConfig) -> Optional[DelayCompensation]:
+    """The configured delay compensation (None for ``name = "none"``).
+
+    Loads the predictor class by name, builds it from ``problem.plant`` and
+    checks the delay; every failure is a :class:`ConfigError` naming the fix.
+    """
+    if not settings.enabled:
+        return None
+    cls = predictor_class(settings.name)
+    try:
+        predictor = cls.from_plant_table(problem.plant)
+    except ConfigError:
+        raise
+    except Exception as exc:  # the predictor's own validation error (e.g. a bad [plant] value)
+        raise ConfigError(f"[predictor] {settings.name!r}: cannot be built from [plant] of "
+                          f"{problem.source}: {exc}") from None
+    return DelayCompensation(predictor, settings.delay, problem.Ts, settings.name)

@@ -80,6 +80,10 @@ BUILDER_DEFAULTS: dict[str, Any] = {
     "max_depth_tolerance": None,
     "max_aspect": 16.0,
     "min_size_infeasible": 0.25,
+    "focus": None,
+    "focus_width": None,
+    "focus_max_depth_tolerance": None,
+    "max_depth_boundary": None,
 }
 TOLERANCE_DEFAULTS: dict[str, Any] = {"eps_a": 0.001, "eps_r": 0.02}
 
@@ -97,6 +101,10 @@ class Settings:
     max_depth_tolerance: int = 17  #: depth beyond which only feasibility splits (rule 1) go on
     max_aspect: float = 16.0
     min_size_infeasible: float = 0.25  #: all of V_0 infeasible and every side <= this: infeasible leaf
+    focus: str | None = None  #: a region of the problem (``Problem.regions``) with its own depth budget
+    focus_width: tuple = ()  #: the region's size parameters (passed to its test)
+    focus_max_depth_tolerance: int = 17  #: error-driven splits stop here inside the focus region
+    max_depth_boundary: int = 17  #: feasibility splits (rule 1) stop here outside the focus region
     tolerance_table: dict = field(default_factory=dict)  #: raw [tolerance] table (hashed)
     builder_table: dict = field(default_factory=dict)  #: raw [builder] table (hashed)
 
@@ -124,6 +132,7 @@ class Settings:
             max_aspect=b.number("max_aspect", BUILDER_DEFAULTS["max_aspect"], lo=1.0),
             min_size_infeasible=b.number("min_size_infeasible", BUILDER_DEFAULTS["min_size_infeasible"],
                                          lo=0.0, hi=1.0),
+            **_focus(b, md, min(mt, md)),
             tolerance_table=tol, builder_table=bld)
         b.finish()
         return settings
@@ -134,6 +143,23 @@ class Settings:
 
     def tables(self) -> dict:
         return {"tolerance": dict(self.tolerance_table), "builder": dict(self.builder_table)}
+
+
+def _focus(b: Table, max_depth: int, max_depth_tolerance: int) -> dict:
+    """The region-dependent depth budget: ``focus``, ``focus_width``,
+    ``focus_max_depth_tolerance`` and ``max_depth_boundary`` (all optional)."""
+    boundary = b.raw("max_depth_boundary", None)
+    boundary = max_depth if boundary is None else b.integer("max_depth_boundary", lo=1, hi=max_depth)
+    focus = b.raw("focus", None)
+    if focus is None:
+        for key in ("focus_width", "focus_max_depth_tolerance"):
+            if b.raw(key, None) is not None:
+                raise b.err(key, "needs [builder] focus (the name of a region of the problem)")
+        return {"max_depth_boundary": boundary}
+    return {"focus": b.string("focus"), "focus_width": tuple(b.vector("focus_width")),
+            "focus_max_depth_tolerance": b.integer("focus_max_depth_tolerance", max_depth_tolerance,
+                                                   lo=max_depth_tolerance, hi=max_depth),
+            "max_depth_boundary": boundary}
 
 
 def _scales(b: Table) -> tuple:
@@ -201,6 +227,7 @@ class BoxState:
     cand_J: np.ndarray | None = None  #: (S, Q)
     cand_F: np.ndarray | None = None  #: (S, Q) bool
     no_move: int = 0  #: value marking "no move" in a sequence (not a level)
+    focus: bool = False  #: the box meets the focus region (``[builder] focus``)
 
 
 def tolerance(V: np.ndarray, s: Settings) -> float:
@@ -240,10 +267,17 @@ def at_size_limit(st: BoxState, s: Settings) -> bool:
     return st.depth >= s.max_depth or not np.any(_bisect_legal(st, s))
 
 
+def at_boundary_limit(st: BoxState, s: Settings) -> bool:
+    """Step 5 for rule-1 (feasibility) splits: the size limit, or ``max_depth_boundary``
+    outside the focus region."""
+    return at_size_limit(st, s) or (not st.focus and st.depth >= s.max_depth_boundary)
+
+
 def at_tolerance_limit(st: BoxState, s: Settings) -> bool:
     """Step 7's limit: error-driven splits (Procedure 4, rule 3) stop at ``max_depth_tolerance``,
     so the remaining depth budget goes to feasibility splits (rule 1) at the boundary of X_f."""
-    return st.depth >= s.max_depth_tolerance or at_size_limit(st, s)
+    limit = s.focus_max_depth_tolerance if st.focus else s.max_depth_tolerance
+    return st.depth >= limit or at_size_limit(st, s)
 
 
 def _allowed_axes(st: BoxState, s: Settings) -> np.ndarray:
@@ -419,7 +453,7 @@ def decide_points(st: BoxState, s: Settings) -> Decision | None:
         return None
     all_infeasible = not np.any(st.feasible)
     small = np.all((st.ihi - st.ilo) <= s.min_size_infeasible * GRID_FULL)
-    if at_size_limit(st, s) or (all_infeasible and small):
+    if at_boundary_limit(st, s) or (all_infeasible and small):
         tol = tolerance(st.V[st.feasible], s) if np.any(st.feasible) else math.nan
         return Leaf(LEAF_INFEASIBLE, fallback_sequence(st), math.nan, tol)
     return _rule1(st, s)

@@ -53,7 +53,7 @@ from .build_config import BuildConfig
 from .build_state import LEAF as _LEAF
 from .build_state import Nodes, PointCache
 from .checkpoint import default_checkpoint, read_checkpoint, write_checkpoint
-from .errors import BuildError
+from .errors import BuildError, ConfigError
 from .points import GRID_FULL, grid_points, grid_to_physical, point_keys
 from .workers import BoxItem, box_task, make_executor, solve_task
 
@@ -99,6 +99,7 @@ class Builder:
         self.levels = [int(v) for v in p.levels.tolist()]
         self.no_move = no_move_value(self.levels)
         self.settings = config.make_settings(self.n)
+        self._focus = self._focus_test(p, self.settings)
         self.box_lo = np.asarray(p.box_lo, dtype=np.float64)
         self.box_hi = np.asarray(p.box_hi, dtype=np.float64)
         self.ref = (config.problem_hash, config.problem_tables)
@@ -201,7 +202,8 @@ class Builder:
             idx = self.cache.rows(box.keys)
             st = BoxState(ilo=self.nodes["node_lo"][box.node].copy(), ihi=self.nodes["node_hi"][box.node].copy(),
                           depth=int(self.nodes["node_depth"][box.node]), G=box.G, V=cV[idx].copy(),
-                          U=cU[idx].copy(), feasible=cF[idx].copy(), no_move=self.no_move)
+                          U=cU[idx].copy(), feasible=cF[idx].copy(), no_move=self.no_move,
+                          focus=self._in_focus(box.node))
             dec = decide_points(st, s)
             if dec is None:
                 K = common_optimum(st.U, st.feasible)
@@ -216,6 +218,25 @@ class Builder:
         if items:
             self._procedure2(ex, n_workers, bar, items, owners, decided)
         return decided
+
+    @staticmethod
+    def _focus_test(problem, settings):
+        """The region test named by ``[builder] focus`` (None without a focus)."""
+        if settings.focus is None:
+            return None
+        if settings.focus not in problem.regions:
+            known = ", ".join(sorted(problem.regions)) or "none"
+            raise ConfigError(f"[builder] focus: problem {problem.name!r} has no region "
+                              f"{settings.focus!r} (regions: {known})")
+        return problem.regions[settings.focus]
+
+    def _in_focus(self, node: int) -> bool:
+        """Whether the box of ``node`` meets the focus region (``[builder] focus``)."""
+        if self._focus is None:
+            return False
+        lo = grid_to_physical(self.nodes["node_lo"][node][None, :], self.box_lo, self.box_hi)[0]
+        hi = grid_to_physical(self.nodes["node_hi"][node][None, :], self.box_lo, self.box_hi)[0]
+        return bool(self._focus(lo, hi, self.settings.focus_width))
 
     def _box_item(self, box: _Box, st: BoxState) -> BoxItem:
         s = self.settings

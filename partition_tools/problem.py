@@ -195,6 +195,10 @@ class Problem:
     description: str = ""
     #: the raw ``[plant]`` / ``[problem]`` tables as read (for :meth:`source_hash`)
     raw: dict = dataclasses.field(default_factory=dict)
+    #: named regions of X for a region-dependent depth budget (``[builder] focus``):
+    #: ``name -> test(lo, hi, width) -> bool``, True when the box [lo, hi] (SI, (n,))
+    #: meets the region; ``width`` is ``[builder] focus_width``
+    regions: dict = dataclasses.field(default_factory=dict)
 
     # -- sizes ---------------------------------------------------------------
     @property
@@ -346,7 +350,7 @@ def read_box(t: Table, names: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
 
 def make_problem(tables: ProblemTables, spec: dict, plant: dict, *, param_names: tuple,
                  param_units: tuple, state_names: tuple, theta: np.ndarray, kernels: Kernels,
-                 description: str) -> Problem:
+                 description: str, regions: dict | None = None) -> Problem:
     """The :class:`Problem` of a resolved ``spec`` (common keys, ``box_lo``/``box_hi`` lists)."""
     tables.problem.finish()
     return Problem(
@@ -356,4 +360,4 @@ def make_problem(tables: ProblemTables, spec: dict, plant: dict, *, param_names:
         param_names=param_names, param_units=param_units,
         box_lo=np.array(spec["box_lo"], dtype=np.float64), box_hi=np.array(spec["box_hi"], dtype=np.float64),
         state_names=state_names, Ts=spec["Ts"], theta=np.asarray(theta, dtype=np.float64),
-        kernels=kernels, description=description, raw=tables.raw)
+        kernels=kernels, description=description, raw=tables.raw, regions=dict(regions or {}))

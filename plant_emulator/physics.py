@@ -86,6 +86,13 @@ def clutch_load(y: float, prm: np.ndarray) -> float:
 
 
 @njit(error_model="numpy")
+def holding_pressure(y: float, prm: np.ndarray) -> float:
+    """p_eq(y) = P_0 + f_l(y) / A_A [Pa]: the chamber pressure that holds the piston at rest at y
+    against the clutch load (chamber B at ambient, no friction)."""
+    return prm[I_P0] + clutch_load(y, prm) / prm[I_AA]
+
+
+@njit(error_model="numpy")
 def chamber_a_pressure_rate(y: float, v: float, p_a: float, w: float, prm: np.ndarray) -> float:
     """(18)/(27): dp_A/dt [Pa/s] for position y, velocity v, inflow w."""
     vol = prm[I_VA0] + prm[I_AA] * y

@@ -9,6 +9,7 @@ Python functions on CasADi symbols.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 from collections.abc import Mapping
 from typing import Any
@@ -16,8 +17,8 @@ from typing import Any
 import numpy as np
 
 from plant_emulator.errors import ParameterError
-from plant_emulator.params import ClutchParams
-from plant_emulator.physics import FILL, HOLD, VENT, simplified_step, valve_flow
+from plant_emulator.params import I_KL as _I_KL, I_LL as _I_LL, I_ML as _I_ML, ClutchParams
+from plant_emulator.physics import FILL, HOLD, VENT, holding_pressure, simplified_step, valve_flow
 from qempc import paths
 
 from ..problem import (Problem, ProblemTables, make_problem, module_kernels, read_box, read_common_keys,
@@ -101,6 +102,29 @@ def _clutch_box(t, e_sat: float) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
+def _holding_pressure_range(y_lo: float, y_hi: float, prm: np.ndarray) -> tuple[float, float]:
+    """min and max of p_eq(y) over [y_lo, y_hi] (f_l has one maximum, at ln(K_l L_l / M_l) / L_l)."""
+    ys = [y_lo, y_hi]
+    k_l, l_l, m_l = prm[_I_KL], prm[_I_LL], prm[_I_ML]
+    if m_l > 0.0 and k_l * l_l > m_l:
+        y_star = float(np.log(k_l * l_l / m_l) / l_l)
+        if y_lo < y_star < y_hi:
+            ys.append(y_star)
+    values = [holding_pressure(y, prm) for y in ys]
+    return min(values), max(values)
+
+
+def operating_tube(prm: np.ndarray, lo: np.ndarray, hi: np.ndarray, width: tuple) -> bool:
+    """Whether the box [lo, hi] of x~ = [e, v, p_A, r] meets the operating tube
+    |e| <= width[0], |v| <= width[1], |p_A - p_eq(r - e)| <= width[2], where the closed loop
+    spends its time near the reference (p_eq: :func:`plant_emulator.physics.holding_pressure`)."""
+    w_e, w_v, w_p = (float(w) for w in width)
+    if lo[0] > w_e or hi[0] < -w_e or lo[1] > w_v or hi[1] < -w_v:
+        return False
+    p_min, p_max = _holding_pressure_range(lo[3] - hi[0], hi[3] - lo[0], prm)
+    return lo[2] <= p_max + w_p and hi[2] >= p_min - w_p
+
+
 def from_tables(tables: ProblemTables) -> Problem:
     """The clutch problem of already read tables (see :func:`clutch_problem`)."""
     prm = _plant(tables)
@@ -124,7 +148,8 @@ def from_tables(tables: ProblemTables) -> Problem:
     return make_problem(tables, spec, plant, param_names=PARAM_NAMES, param_units=PARAM_UNITS,
                         state_names=STATE_NAMES, theta=theta, kernels=module_kernels(__name__),
                         description="electropneumatic clutch actuator, 3rd-order model (25)-(27), "
-                                    "cost (28)")
+                                    "cost (28)",
+                        regions={"operating_tube": functools.partial(operating_tube, prm.as_array())})
 
 
 def clutch_problem(config: str | os.PathLike | Mapping[str, Any] | None = None) -> Problem:

@@ -7,8 +7,13 @@ Subcommands (each a thin layer over a library function):
   ``metrics.json`` and a Figure-2 style plot to ``--out``;
 - ``compare``: several controllers (explicit, exact, relay, minlp) through the
   same lockstep run, compared (:func:`hil.compare.run_compare`);
-- ``play``: the TCU reference player alone (for runs with separate processes);
-- ``metrics``: recompute ``metrics.json`` from a run directory's recordings.
+- ``play``: the TCU reference player alone (for runs with separate processes),
+  with a status line a second on stderr (profile, time, r, frames sent;
+  ``--quiet``: none);
+- ``metrics``: recompute ``metrics.json`` from a run directory's recordings;
+- ``describe`` (also ``run --describe``): the columns of ``cycles.csv`` and
+  ``truth.csv`` and the keys of ``metrics.json``, with units
+  (:func:`hil.report.describe_outputs`).
 
 ``run`` uses an in-process ``virtual`` channel unless python-can bus arguments
 are given (``-i socketcan -c vcan0``); ``play`` takes what is not given from
@@ -23,6 +28,7 @@ import json
 import signal
 import sys
 import threading
+import time
 from pathlib import Path
 from typing import Optional, Sequence
 
@@ -31,6 +37,7 @@ from qempc.cli import (EXIT_INTERRUPTED, EXIT_OK, UsageError, add_verbosity, cou
 from runtime.bus import add_bus_arguments, bus_given, open_bus
 from runtime.cli import add_config_arguments, add_tree_argument, load_configs
 from runtime.config import default_runtime_config_path, load_problem_config
+from runtime.contract import REFERENCE
 
 from .rig import CLOCKS, VELOCITY_SOURCES
 
@@ -110,6 +117,19 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-plot", action="store_true", help="do not write the PNG plots")
 
 
+class _DescribeAction(argparse.Action):
+    """``--describe``: print the output files' columns and metric keys with units, exit 0 (like ``--version``)."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS, help=None):
+        super().__init__(option_strings=option_strings, dest=dest, default=default, nargs=0, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        from .report import describe_outputs
+
+        sys.stdout.write(describe_outputs())
+        parser.exit()
+
+
 def _add_run(sub) -> None:
     run = sub.add_parser(
         "run", allow_abbrev=False, help="closed loop with the plant emulator and a reference player",
@@ -118,6 +138,9 @@ def _add_run(sub) -> None:
                     "arguments are given, e.g. -i socketcan -c vcan0). Writes to --out: cycles.csv, "
                     "truth.csv, the bus log, metrics.json, summary.json, figure2.png (valve flow and "
                     "position vs time, paper Figure 2 style) and velocity.png.")
+    run.add_argument("--describe", action=_DescribeAction,
+                     help="print the columns of cycles.csv and truth.csv and the keys of metrics.json "
+                          "with their units, and exit")
     add_tree_argument(run, required=False)
     _add_run_options(run)
     add_config_arguments(run)
@@ -179,6 +202,9 @@ def _add_play_and_metrics(sub) -> None:
                       help="built-in profile name or .toml/.csv file (default: clutch-typical)")
     play.add_argument("--duration", metavar="S", type=positive_float, default=None,
                       help="seconds to play (default: the profile's duration; the last value is held)")
+    play.add_argument("-q", "--quiet", action="store_true",
+                      help="no status line (by default one line a second on stderr: profile, time, "
+                           "reference r in mm, frames sent)")
     add_verbosity(play)
     add_bus_arguments(play, "bus arguments (python-can; missing values come from CAN_INTERFACE/CAN_CHANNEL "
                             "or the python-can config file)")
@@ -197,6 +223,13 @@ def _add_play_and_metrics(sub) -> None:
                      help="problem file for Ts and [y_min, y_max] (default: configs/clutch.toml)")
     add_verbosity(met)
     met.set_defaults(func=cmd_metrics)
+
+    desc = sub.add_parser(
+        "describe", allow_abbrev=False, help="the columns of cycles.csv / truth.csv and the metrics.json keys",
+        description="Print the columns of a run's cycles.csv (runtime.cyclelog.COLUMNS and the bench's "
+                    "PlantTruth columns) and truth.csv and the keys of metrics.json, each with its unit "
+                    "(the same as 'run --describe').")
+    desc.set_defaults(func=cmd_describe, verbose=0)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -282,6 +315,19 @@ def cmd_compare(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+#: Wall seconds between two status lines of ``play``.
+STATUS_INTERVAL = 1.0
+
+
+def play_status(player, t: float, duration: float) -> str:
+    """The status line of ``play`` at ``t`` seconds since the start: profile, time, r, frames sent."""
+    line = (f"{player.profile.name}  t={t:.2f} / {duration:.2f} s  r={1e3 * player.profile.value(t):.2f} mm  "
+            f"sent {player.sent} {REFERENCE}")
+    if player.send_errors:
+        line += f", send errors {player.send_errors}"
+    return f"{line} on {getattr(player.bus, 'channel_info', 'the bus')}"
+
+
 def cmd_play(args: argparse.Namespace) -> int:
     """``play``: the reference player on the bus until the profile ends, Ctrl-C or SIGTERM."""
     from .player import ReferencePlayer
@@ -300,9 +346,16 @@ def cmd_play(args: argparse.Namespace) -> int:
         previous[sig] = signal.signal(sig, handler)
     try:
         player = ReferencePlayer(bus, profile)
+        t0 = time.monotonic()
         thread = player.start(duration)
+        next_status = t0 + STATUS_INTERVAL
         while thread.is_alive() and not done.is_set():
             thread.join(0.05)
+            now = time.monotonic()
+            if not args.quiet and now >= next_status and thread.is_alive():
+                print(play_status(player, min(now - t0, duration), duration), file=sys.stderr, flush=True)
+                while next_status <= now:
+                    next_status += STATUS_INTERVAL
         player.stop()
     finally:
         for sig, old in previous.items():
@@ -331,6 +384,14 @@ def cmd_metrics(args: argparse.Namespace) -> int:
         write_metrics({**{k: v for k, v in old.items() if k not in metrics}, **metrics},
                       args.dir / "metrics.json")
     print(json.dumps(metrics, indent=2, sort_keys=True))
+    return EXIT_OK
+
+
+def cmd_describe(args: argparse.Namespace) -> int:  # noqa: ARG001
+    """``describe``: the output files' columns and the metric keys, with units."""
+    from .report import describe_outputs
+
+    sys.stdout.write(describe_outputs())
     return EXIT_OK
 
 

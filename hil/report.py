@@ -6,6 +6,14 @@ the seeds, a sum for counts, pooled percentiles for timings - followed by
 ``[min, max]`` over the seeds where there is more than one), the same for the
 runs with the true velocity (``--velocity both``) and the overshoot / settling
 time of every reference move of the first seed's runs.
+
+:func:`describe_outputs` is ``qempc-hil describe`` (and ``run --describe``):
+the columns of a run's ``cycles.csv`` (:data:`runtime.cyclelog.COLUMNS` and the
+bench's :data:`hil.recorder.TRUTH_COLUMNS`) and ``truth.csv``
+(:data:`plant_emulator.recorder.COLUMNS`) and the keys of ``metrics.json``,
+each with its unit and meaning (:data:`CYCLE_COLUMN_UNITS`,
+:data:`TRUTH_COLUMN_UNITS`, :data:`METRIC_UNITS`). The column names come from
+those modules; a column without an entry here is listed as undocumented.
 """
 from __future__ import annotations
 
@@ -13,9 +21,16 @@ import math
 from pathlib import Path
 from typing import Any, Mapping, Optional, Sequence
 
-from .profiles import ReferenceProfile
+import dbc
+from dbc.codec import Fault
+from plant_emulator.recorder import COLUMNS as TRUTH_FILE_COLUMNS
+from runtime.contract import Mode, Valve
 
-__all__ = ["write_markdown", "cell"]
+from .profiles import ReferenceProfile
+from .recorder import COLUMNS as CYCLE_COLUMNS
+
+__all__ = ["write_markdown", "cell", "describe_outputs", "CYCLE_COLUMN_UNITS", "TRUTH_COLUMN_UNITS",
+           "METRIC_UNITS"]
 
 
 #: Rows of the Markdown table: (label, key path, scale, format, per-seed spread shown).
@@ -158,3 +173,122 @@ def write_markdown(comparison: Mapping[str, Any], path: str | Path, *,
     path = Path(path)
     path.write_text("\n".join(lines) + "\n")
     return path
+
+
+# --------------------------------------------------------------------------- describe
+def _named(enum_cls, extra: str = "") -> str:
+    return ", ".join(f"{int(m)} {m.name}" for m in enum_cls) + extra
+
+
+#: ``PlantTruth.AppliedValve`` (0 CLOSED, 1 VENT, 2 HOLD, 3 FILL), from the DBC.
+_APPLIED = ", ".join(f"{v} {k}" for k, v in sorted(dbc.choices("PlantTruth", "AppliedValve").items(),
+                                                   key=lambda kv: kv[1]))
+
+
+def _cycle_units() -> dict[str, tuple[str, str]]:
+    """(unit, meaning) of the cycle-record columns (names and values of the DBC where they are codes)."""
+    faults = ", ".join(f"{int(f)} {f.name}" for f in Fault)
+    return {
+        "cycle": ("-", "cycle index (0, 1, ...)"),
+        "t": ("s", "loop clock at the cycle start, since the loop started"),
+        "wall": ("s", "wall-clock time at the cycle start (Unix time, time.time())"),
+        "trigger": ("0/1", "1: triggered by a ClutchPosition frame, 0: run by the deadline watchdog"),
+        "y": ("m", "measured position"),
+        "e": ("m", "e = r - y (saturated to the tree's box), of the measured state x~"),
+        "v": ("m/s", "velocity estimate (Kalman filter; the true velocity with --velocity truth)"),
+        "p_A": ("Pa", "measured chamber A pressure (absolute)"),
+        "p_B": ("Pa", "measured chamber B pressure (absolute)"),
+        "r": ("m", "reference (ClutchReference)"),
+        "leaf": ("-", "leaf evaluated (-1: none)"),
+        "depth": ("-", "comparisons made in the tree lookup"),
+        "u": ("valve", "valve command sent: " + _named(Valve)),
+        "clamped": ("0/1", "x~ had to be clamped into the tree's box"),
+        "feasible": ("0/1", "the leaf is feasible"),
+        "mode": ("mode", "ControllerStatus.Mode: " + _named(Mode)),
+        "faults": ("bits", "ControllerStatus.FaultBits, the sum of: " + faults),
+        "compute_us": ("us", "state build + lookup time"),
+        "latency_ms": ("ms", "trigger frame received -> ValveCommand sent"),
+        "period_ms": ("ms", "time since the previous cycle start"),
+        "deadline_miss": ("0/1", "this cycle missed its reaction deadline"),
+        "lost": ("frames", "position frames lost (AliveCounter jumps) since the previous cycle"),
+        "y_pred": ("m", "position predicted over the valve delay (NaN without delay compensation)"),
+        "e_pred": ("m", "r - y_pred (saturated): the e the controller got with delay compensation"),
+        "v_pred": ("m/s", "velocity predicted over the valve delay"),
+        "p_A_pred": ("Pa", "chamber A pressure predicted over the valve delay"),
+        "v_true": ("m/s", "PlantTruth.Velocity of the same sample (test bench only; NaN: none)"),
+        "u_applied": ("valve", f"PlantTruth.AppliedValve of the same sample ({_APPLIED}; -1: none)"),
+    }
+
+
+#: ``cycles.csv`` column -> (unit, meaning) (code values and names from the DBC).
+CYCLE_COLUMN_UNITS: dict[str, tuple[str, str]] = _cycle_units()
+
+#: ``truth.csv`` (the plant's 1 kHz ground truth) column -> (unit, meaning).
+TRUTH_COLUMN_UNITS: dict[str, tuple[str, str]] = {
+    "t": ("s", "simulated time"),
+    "y": ("m", "position (full 5th-order model)"),
+    "v": ("m/s", "velocity"),
+    "p_A": ("Pa", "chamber A pressure (absolute)"),
+    "p_B": ("Pa", "chamber B pressure (absolute)"),
+    "z": ("m", "LuGre friction state"),
+    "u_cmd": ("valve", "last valid commanded valve (0 before the first valid command)"),
+    "u_applied": ("valve", f"valve state acting on the plant ({_APPLIED})"),
+    "w_v": ("kg/s", "valve mass flow into chamber A"),
+}
+
+_P = "{p50, p99, max}"
+#: ``metrics.json`` key -> (unit, meaning) (:func:`hil.metrics.compute_metrics` and ``qempc-hil run``).
+METRIC_UNITS: dict[str, tuple[str, str]] = {
+    "cycles": ("-", "cycles recorded"),
+    "duration_s": ("s", "last minus first cycle time"),
+    "position_source": ("text", "'truth' (full model, 1 kHz) or 'measured': source of the position metrics"),
+    "min_position_m": ("m", "minimum position"),
+    "max_position_m": ("m", "maximum position"),
+    "constraint_violations": ("samples", "position samples outside [y_min, y_max]"),
+    "time_above_y_max_s": ("s", "time spent above y_max"),
+    "time_below_y_min_s": ("s", "time spent below y_min"),
+    "truth_samples": ("samples", "samples of the truth recording (0: none)"),
+    "tracking_rms_m": ("m", "RMS of r - y over the triggered cycles"),
+    "tracking_iae_m_s": ("m s", "sum of |r - y| Ts"),
+    "tracking_max_abs_m": ("m", "maximum |r - y|"),
+    "valve_switches": ("-", "changes of the sent valve command"),
+    "deadline_misses": ("cycles", "cycles that missed their reaction deadline"),
+    "failsafe_cycles": ("cycles", "cycles in Mode FAILSAFE"),
+    "out_of_domain_cycles": ("cycles", "cycles in Mode OUT_OF_DOMAIN (the move was overridden)"),
+    "off_domain_cycles": ("cycles", "cycles with fault bit OUT_OF_DOMAIN (state off the domain by more than "
+                                    "the margin)"),
+    "infeasible_cycles": ("cycles", "cycles in Mode INFEASIBLE"),
+    "clamped_cycles": ("cycles", "cycles whose state was clamped into the tree's box"),
+    "watchdog_cycles": ("cycles", "cycles run by the deadline watchdog (no trigger frame)"),
+    "lost_frames": ("frames", "position frames lost (AliveCounter jumps)"),
+    "compute_time_us": ("us", f"state build + lookup time, {_P}"),
+    "reaction_latency_ms": ("ms", f"trigger frame received -> ValveCommand sent, {_P}"),
+    "period_jitter_ms": ("ms", f"|cycle period - Ts|, {_P}"),
+    "velocity_estimate_rms_m_s": ("m/s", "RMS of the velocity estimate minus PlantTruth.Velocity"),
+    "velocity_estimate_max_abs_m_s": ("m/s", "maximum |estimate - true velocity|"),
+    "velocity_estimate_bias_m_s": ("m/s", "mean of estimate - true velocity"),
+    "velocity_estimate_samples": ("cycles", "cycles with both an estimate and the true velocity"),
+    "profile": ("text", "reference profile name"),
+    "clock": ("text", "lockstep or realtime"),
+    "controller": ("text", "controller name (explicit, exact, relay, minlp, ...)"),
+    "velocity_source": ("text", "estimator or truth: the velocity given to the controller"),
+}
+
+
+def _rows(names: Sequence[str], units: Mapping[str, tuple[str, str]]) -> list[str]:
+    width = max(len(n) for n in names)
+    uwidth = max(len(units.get(n, ("?", ""))[0]) for n in names)
+    return [f"  {n:<{width}}  {units[n][0]:<{uwidth}}  {units[n][1]}" if n in units
+            else f"  {n:<{width}}  {'?':<{uwidth}}  (undocumented)" for n in names]
+
+
+def describe_outputs() -> str:
+    """The text of ``qempc-hil describe``: the files' columns and the metric keys, with units."""
+    lines = ["cycles.csv: one row per control cycle (runtime.cyclelog.COLUMNS, then the bench's PlantTruth "
+             "columns); SI units, NaN where not available", *_rows(CYCLE_COLUMNS, CYCLE_COLUMN_UNITS), "",
+             "truth.csv: the plant's ground truth at its record rate (1 kHz by default; "
+             "plant_emulator.recorder.COLUMNS)",
+             *_rows(TRUTH_FILE_COLUMNS, TRUTH_COLUMN_UNITS), "",
+             "metrics.json: computed from the recorded data only (qempc-hil metrics DIR recomputes it); "
+             "null where not available", *_rows(list(METRIC_UNITS), METRIC_UNITS)]
+    return "\n".join(lines) + "\n"

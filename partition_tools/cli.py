@@ -6,7 +6,8 @@ Each subcommand is a thin layer over a library function:
 * ``inspect``   -> :meth:`runtime.tree.TreeArtifact.summary`
 * ``validate``  -> :func:`partition_tools.validate.validate_tree`
 * ``compress``  -> :func:`partition_tools.compress.compress`
-* ``plot``      -> :func:`partition_tools.plot.plot_slice`
+* ``plot``      -> :func:`partition_tools.plot.plot_slice` (``--show first-move``) /
+  :func:`partition_tools.plot.plot_error` (``--show error``)
 * ``export-c``  -> :func:`partition_tools.export_c.export_c`
 
 Argument types, logging and the mapping of errors to exit status are
@@ -181,12 +182,26 @@ def cmd_validate(args: argparse.Namespace) -> int:
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
-    """Draw a 2-D slice of the partition."""
-    from .plot import parse_slice, plot_slice
+    """Draw a 2-D slice of the partition: the first move, or the error J - V* at samples."""
+    from .plot import parse_slice, plot_error, plot_slice, slice_errors, tree_config
 
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        raise UsageError("plot needs matplotlib, part of the tools extra: pip install 'qempc[tools]'") from None
     tree = TreeArtifact.load(args.tree)
-    out = plot_slice(tree, parse_slice(args.slice, tree.param_names), args.out)
-    print(f"wrote {out}")
+    fixed = parse_slice(args.slice, tree.param_names)
+    if args.show == "error":
+        errors = slice_errors(tree, tree_config(tree, args.config), fixed, samples=args.samples,
+                              seed=args.seed, threads=args.workers)
+        out = plot_error(tree, fixed, errors, args.out)
+        err = errors.error[errors.valid]
+        print(f"wrote {out}: {args.samples} samples, {err.size} with an error (max "
+              f"{err.max() if err.size else float('nan'):.3g}), "
+              f"{int((~errors.leaf_feasible).sum())} in infeasible leaves")
+    else:
+        out = plot_slice(tree, fixed, args.out)
+        print(f"wrote {out}")
     return EXIT_OK
 
 
@@ -293,14 +308,28 @@ def _add_compress(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_plot(sub: argparse._SubParsersAction) -> None:
-    pl = sub.add_parser("plot", help="plot a 2-D slice of the partition",
-                        description="Fix all parameters but two and draw the regions of that slice "
-                                    "with their edges, coloured by the first move u.")
+    pl = sub.add_parser("plot", help="plot a 2-D slice of the partition: first move or error J - V*",
+                        description="Fix all parameters but two and draw that slice (axes in mm, mm/s and "
+                                    "bar; the tree stores SI). --show first-move: the regions with their "
+                                    "edges, a colour per first move (valve state), infeasible regions "
+                                    "cross-hatched. --show error: seeded uniform samples of the slice, the "
+                                    "exact problem solved at each, the error J - V* of the region's "
+                                    "sequence coloured on a log scale, samples in infeasible regions marked.")
     pl.add_argument("tree", help="tree artifact (.npz)")
     pl.add_argument("--slice", default="", metavar="NAME=VALUE,...",
                     help='values of all but two parameters in SI units, e.g. "v=0,r=0.012" for the '
                          'clutch (omit for a 2-D tree)')
     pl.add_argument("--out", required=True, help="image file (.png, .svg, .pdf)")
+    pl.add_argument("--show", choices=("first-move", "error"), default="first-move",
+                    help="first-move: the partition's first move (default); error: J - V* at samples")
+    pl.add_argument("--samples", type=count, default=2000,
+                    help="--show error: samples of the slice (default 2000)")
+    pl.add_argument("--seed", type=seed, default=0, help="--show error: random seed (default 0)")
+    pl.add_argument("--config", default=None,
+                    help="--show error: TOML config of the problem (default: the definition stored in "
+                         "the tree); the tree must match it")
+    pl.add_argument("--workers", type=count, default=None,
+                    help="--show error: solver threads (default: all cores)")
     pl.set_defaults(func=cmd_plot)
 
 

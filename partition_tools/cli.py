@@ -72,7 +72,8 @@ def cmd_build(args: argparse.Namespace) -> int:
     from .builder import build, default_checkpoint
 
     cfg = _config(args.config, args.set)
-    out = Path(args.out)
+    final = Path(args.out)
+    out = full_tree_path(final) if args.compress else final
     ckpt = Path(args.checkpoint) if args.checkpoint else default_checkpoint(out)
     if not args.resume and ckpt.exists():
         print(f"{PROG}: note: overwriting the old checkpoint {ckpt} (use --resume to continue it)",
@@ -90,7 +91,19 @@ def cmd_build(args: argparse.Namespace) -> int:
     print(f"wrote {out}: {s['regions']} regions ({s['feasible_regions']} feasible, "
           f"{s['within_tolerance_regions']} within tolerance), depth {s['depth']}, "
           f"{time.perf_counter() - t0:.1f} s")
+    if args.compress:
+        from .compress import compress
+
+        small, st = compress(tree)
+        small.save(final)
+        print(f"wrote {final}: compressed {st.regions_before} -> {st.regions_after} regions, "
+              f"depth {st.depth_after} (validate the full tree {out} for the K_0 figures)")
     return EXIT_OK
+
+
+def full_tree_path(out: Path) -> Path:
+    """Where ``build --compress`` keeps the uncompressed tree: ``NAME-full.npz`` beside ``out``."""
+    return out.with_name(f"{out.stem}-full{out.suffix or '.npz'}")
 
 
 def cmd_inspect(args: argparse.Namespace) -> int:
@@ -246,6 +259,9 @@ def _add_build(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--out", required=True, help="output artifact (.npz)")
     b.add_argument("--workers", type=count, default=None,
                    help="worker processes (default: all cores; 1 = run in this process)")
+    b.add_argument("--compress", action="store_true",
+                   help="write the compressed tree (same first move and feasible flag everywhere) "
+                        "to --out and keep the full tree as NAME-full.npz beside it")
     b.add_argument("--resume", action="store_true",
                    help="continue an interrupted build from its checkpoint (same config required)")
     b.add_argument("--checkpoint", default=None, help="checkpoint file (default: OUT with .ckpt.npz)")

@@ -131,3 +131,21 @@ def test_bad_numbers_are_usage_errors(argv, capsys):
 def test_verbosity_option(built, capsys):
     assert main(["-v", "inspect", str(built), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["regions"] > 0
+
+
+def test_build_compress_writes_the_compressed_tree_and_keeps_the_full_one(tmp_path, built):
+    out = tmp_path / "di.npz"
+    rc = main(["build", "--config", str(DI_CONFIG), "--out", str(out), "--workers", "1", "--no-progress",
+               "--compress", "--set", "tolerance.eps_a=0.02", "--set", "builder.max_depth=12"])
+    assert rc == 0
+    full, small = TreeArtifact.load(tmp_path / "di-full.npz"), TreeArtifact.load(out)
+    plain = TreeArtifact.load(built)   # the same partition as without --compress
+    for name in ("split_dim", "split_value", "left", "right", "leaf_u", "leaf_sequence", "leaf_feasible"):
+        assert np.array_equal(getattr(full, name), getattr(plain, name)), name
+    assert small.n_leaves < full.n_leaves and small.depth <= full.depth
+    assert small.stats["compressed"]["from_checksum"] == full.checksum
+    rng = np.random.default_rng(0)
+    X = full.box_lo + rng.random((2000, full.box_lo.size)) * (full.box_hi - full.box_lo)
+    a, b = full.evaluate_many(X), small.evaluate_many(X)
+    assert np.array_equal(full.leaf_u[a], small.leaf_u[b])
+    assert np.array_equal(full.leaf_feasible[a], small.leaf_feasible[b])

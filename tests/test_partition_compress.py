@@ -28,7 +28,7 @@ from runtime.tree import (LEAF_ABOVE_TOLERANCE, LEAF_INFEASIBLE, LEAF_NO_COMMON,
 
 ROOT = Path(__file__).resolve().parents[1]
 DI_CONFIG = ROOT / "configs" / "double_integrator.toml"
-SHIPPED = ROOT / "trees" / "clutch.npz"
+SHIPPED = ROOT / "trees" / "clutch-paper.npz"   # the paper-budget tree, uncompressed
 
 #: cycle-record columns that may differ between the two trees (region numbering, timing)
 UNCOMPARED = {"leaf", "depth", "wall", "compute_us", "latency_ms", "period_ms", "deadline_miss"}
@@ -327,3 +327,19 @@ def test_checked_in_tree_is_untouched(tmp_path):
     shutil.copy(SHIPPED, tmp_path / "copy.npz")
     compress_tree(TreeArtifact.load(tmp_path / "copy.npz")).save(tmp_path / "out.npz")
     assert SHIPPED.read_bytes() == before
+
+
+def test_the_shipped_tree_is_the_compressed_full_build():
+    """trees/clutch.npz is `build --compress` of configs/clutch.toml; trees/clutch-full.npz the full
+    tree it came from: same first move and feasible flag on 20 000 points in and around X."""
+    full = TreeArtifact.load(ROOT / "trees" / "clutch-full.npz")
+    shipped = TreeArtifact.load(ROOT / "trees" / "clutch.npz")
+    assert shipped.stats["compressed"]["from_checksum"] == full.checksum
+    assert shipped.n_leaves <= 10871 < full.n_leaves and shipped.depth <= 20
+    assert shipped.problem_hash == full.problem_hash and shipped.settings_hash == full.settings_hash
+    rng = np.random.default_rng(7)
+    lo, hi = full.box_lo, full.box_hi
+    X = lo - 0.05 * (hi - lo) + rng.random((20_000, lo.size)) * 1.1 * (hi - lo)
+    a, b = full.evaluate_many(X), shipped.evaluate_many(X)
+    assert np.array_equal(full.leaf_u[a], shipped.leaf_u[b])
+    assert np.array_equal(full.leaf_feasible[a], shipped.leaf_feasible[b])

@@ -19,6 +19,7 @@ interrupted build 130 (with the command that resumes it); a closed pipe
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import sys
@@ -80,9 +81,11 @@ def cmd_build(args: argparse.Namespace) -> int:
               file=sys.stderr)
     t0 = time.perf_counter()
     try:
-        tree = build(cfg, out=out, resume=args.resume, checkpoint=ckpt, workers=args.workers,
-                     wave_size=args.wave_size, chunk_points=args.chunk_points,
-                     checkpoint_interval=args.checkpoint_interval, progress=not args.no_progress)
+        with _executor(args.scheduler) as (executor, n_workers):
+            tree = build(cfg, out=out, resume=args.resume, checkpoint=ckpt, executor=executor,
+                         workers=n_workers if executor is not None else args.workers,
+                         wave_size=args.wave_size, chunk_points=args.chunk_points,
+                         checkpoint_interval=args.checkpoint_interval, progress=not args.no_progress)
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted; continue from the last checkpoint with: "
               f"{PROG} build --config {args.config} --out {args.out} --resume", file=sys.stderr)
@@ -99,6 +102,18 @@ def cmd_build(args: argparse.Namespace) -> int:
         print(f"wrote {final}: compressed {st.regions_before} -> {st.regions_after} regions, "
               f"depth {st.depth_after} (validate the full tree {out} for the K_0 figures)")
     return EXIT_OK
+
+
+@contextlib.contextmanager
+def _executor(scheduler: str | None):
+    """(executor, workers) of ``--scheduler`` (a dask cluster), or (None, None): the process pool."""
+    if scheduler is None:
+        yield None, None
+        return
+    from .cluster import dask_executor
+
+    with dask_executor(scheduler) as pair:
+        yield pair
 
 
 def full_tree_path(out: Path) -> Path:
@@ -259,6 +274,9 @@ def _add_build(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--out", required=True, help="output artifact (.npz)")
     b.add_argument("--workers", type=count, default=None,
                    help="worker processes (default: all cores; 1 = run in this process)")
+    b.add_argument("--scheduler", default=None, metavar="ADDRESS|local[:N]",
+                   help="run on a dask.distributed cluster: a scheduler address (tcp://host:8786) or "
+                        "local[:N] for N local worker processes (default: a process pool, --workers)")
     b.add_argument("--compress", action="store_true",
                    help="write the compressed tree (same first move and feasible flag everywhere) "
                         "to --out and keep the full tree as NAME-full.npz beside it")

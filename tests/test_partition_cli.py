@@ -149,3 +149,21 @@ def test_build_compress_writes_the_compressed_tree_and_keeps_the_full_one(tmp_pa
     a, b = full.evaluate_many(X), small.evaluate_many(X)
     assert np.array_equal(full.leaf_u[a], small.leaf_u[b])
     assert np.array_equal(full.leaf_feasible[a], small.leaf_feasible[b])
+
+
+@pytest.mark.slow
+def test_build_on_a_local_dask_cluster_of_worker_processes_gives_the_same_tree(tmp_path, built):
+    pytest.importorskip("dask.distributed")
+    out = tmp_path / "di.npz"
+    rc = main(["build", "--config", str(DI_CONFIG), "--out", str(out), "--scheduler", "local:2",
+               "--no-progress", "--set", "tolerance.eps_a=0.02", "--set", "builder.max_depth=12"])
+    assert rc == 0
+    a, b = TreeArtifact.load(out), TreeArtifact.load(built)
+    for name in ("split_dim", "split_value", "left", "right", "leaf_u", "leaf_sequence", "leaf_feasible"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+
+
+def test_build_with_a_bad_scheduler_is_a_one_line_error(tmp_path, capsys):
+    rc = main(["build", "--config", str(DI_CONFIG), "--out", str(tmp_path / "x.npz"), "--scheduler", "local:0",
+               "--no-progress"])
+    assert rc == 2 and "local:N" in capsys.readouterr().err

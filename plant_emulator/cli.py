@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import errno
 import os
 import signal
 import sys
@@ -39,9 +38,9 @@ from typing import Optional, Sequence
 import can
 import can.cli
 import can.io.logger
-import can.util
 
-from qempc.cli import (EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK, UsageError, add_verbosity,
+from qempc.cli import (EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK, NO_SOCKETCAN, VCAN_SETUP,  # noqa: F401
+                       UsageError, add_verbosity, bus_configured, bus_hint, no_bus_hint,
                        non_negative_float, positive_float, run_command, seed, setup_logging)
 
 from .clock import Clock, LockstepClock, RealtimeClock
@@ -52,13 +51,6 @@ from .scenarios import BUILTIN_SEQUENCES, RunResult, load_sequence, run_open_loo
 from .status import StatusLine
 
 PROG = "qempc-plant"
-
-#: How to get a virtual SocketCAN bus (Linux, root).
-VCAN_SETUP = "sudo modprobe vcan; sudo ip link add dev vcan0 type vcan; sudo ip link set up vcan0"
-#: The interfaces that need no SocketCAN.
-NO_SOCKETCAN = ("-i virtual (plant and controller in one process) or -i udp_multicast "
-                "(separate processes on this machine; needs msgpack)")
-
 
 def _add_common(p: argparse.ArgumentParser, default_clock: str) -> None:
     """The plant, clock, output and bus options of ``run`` and ``serve``."""
@@ -179,33 +171,6 @@ def _make_clock(args: argparse.Namespace, config: NodeConfig) -> Clock:
     return RealtimeClock(late_tolerance=config.late_tolerance)
 
 
-def bus_hint(cause: BaseException, channel: object = None) -> str:
-    """The next step for a bus that could not be opened ("" when there is none to give)."""
-    if isinstance(cause, can.CanInterfaceNotImplementedError) and "No interface" in str(cause):
-        return no_bus_hint()
-    if not isinstance(cause, OSError):
-        return ""
-    if cause.errno == errno.EAFNOSUPPORT:
-        return (f"SocketCAN is not available on this system (no PF_CAN sockets: a kernel without the "
-                f"can modules, or a container). Create a virtual SocketCAN bus: {VCAN_SETUP}; "
-                f"or use {NO_SOCKETCAN}")
-    if cause.errno == errno.ENODEV:
-        return (f"there is no CAN network device {channel!r}: for a virtual one: {VCAN_SETUP}; "
-                f"list the devices with 'ip link show type can' / 'ip link show type vcan'")
-    if cause.errno == errno.ENETDOWN:
-        return f"the CAN network device {channel!r} is down: sudo ip link set up {channel}"
-    return ""
-
-
-def no_bus_hint() -> str:
-    """Which flags, environment variables or python-can config files choose the bus."""
-    files = ", ".join(getattr(can.util, "CONFIG_FILES", ["~/.canrc"]))
-    return ("choose the bus with -i/--interface and -c/--channel (e.g. -i socketcan -c vcan0, or "
-            f"{NO_SOCKETCAN}), or set CAN_INTERFACE and CAN_CHANNEL, or put interface = ... and "
-            f"channel = ... in the [default] section of a python-can config file ({files}, "
-            "or the file named by CAN_CONFIG)")
-
-
 def _open_bus(args: argparse.Namespace, stack: contextlib.ExitStack) -> can.BusABC:
     """The python-can bus of the bus arguments, shut down when ``stack`` closes."""
     try:
@@ -220,15 +185,7 @@ def _open_bus(args: argparse.Namespace, stack: contextlib.ExitStack) -> can.BusA
     return bus
 
 
-def _bus_configured(args: argparse.Namespace) -> bool:
-    """An interface is given by the arguments, the environment or a python-can config file."""
-    if "interface" in args:
-        return True
-    try:
-        can.util.load_config()
-        return True
-    except can.CanInterfaceNotImplementedError:
-        return False
+_bus_configured = bus_configured
 
 
 def _default_to_virtual(args: argparse.Namespace) -> None:

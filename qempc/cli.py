@@ -14,7 +14,13 @@ nothing                                     0       what the command prints
 ``OSError``                                 1       ``prog: error: ...``
 ``KeyboardInterrupt``                       130     the command's stop message
 ``BrokenPipeError`` (``prog ... | head``)   0       nothing
+``ModuleNotFoundError`` of an extra         2       ``prog: error: ...`` + the pip command
 ==========================================  ======  ==========================
+
+A CAN bus that cannot be opened gets the next step from :func:`bus_hint`
+(no SocketCAN: how to create vcan0 or which interface needs none; no such or a
+down device) and :func:`no_bus_hint` (no bus given: which flags, environment
+variables or python-can config files choose it); both CLIs that open a bus use them.
 """
 from __future__ import annotations
 
@@ -28,6 +34,12 @@ from typing import Any
 from .errors import QempcError
 
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+
+#: How to get a virtual SocketCAN bus (Linux, root).
+VCAN_SETUP = "sudo modprobe vcan; sudo ip link add dev vcan0 type vcan; sudo ip link set up vcan0"
+#: The interfaces that need no SocketCAN.
+NO_SOCKETCAN = ("-i virtual (plant and controller in one process) or -i udp_multicast "
+                "(separate processes on this machine; needs msgpack: pip install 'qempc[multicast]')")
 
 
 class UsageError(QempcError):
@@ -87,10 +99,70 @@ def setup_logging(verbose: int) -> None:
     logging.basicConfig(level=level, stream=sys.stderr, format="%(levelname)s %(name)s: %(message)s")
 
 
+def bus_hint(cause: BaseException, channel: object = None) -> str:
+    """The next step for a bus that could not be opened ("" when there is none to give)."""
+    import errno
+
+    import can
+
+    if isinstance(cause, can.CanInterfaceNotImplementedError) and "No interface" in str(cause):
+        return no_bus_hint()
+    if isinstance(cause, ImportError) or "msgpack" in str(cause):
+        return "the udp_multicast interface needs msgpack: pip install 'qempc[multicast]' (or pip install msgpack)"
+    if not isinstance(cause, OSError):
+        return ""
+    if cause.errno == errno.EAFNOSUPPORT:
+        return (f"SocketCAN is not available on this system (no PF_CAN sockets: a kernel without the "
+                f"can modules, or a container). Create a virtual SocketCAN bus: {VCAN_SETUP}; "
+                f"or use {NO_SOCKETCAN}")
+    if cause.errno == errno.ENODEV:
+        return (f"there is no CAN network device {channel!r}: for a virtual one: {VCAN_SETUP}; "
+                f"list the devices with 'ip link show type can' / 'ip link show type vcan'")
+    if cause.errno == errno.ENETDOWN:
+        return f"the CAN network device {channel!r} is down: sudo ip link set up {channel}"
+    return ""
+
+
+def no_bus_hint() -> str:
+    """Which flags, environment variables or python-can config files choose the bus."""
+    import can.util
+
+    files = ", ".join(getattr(can.util, "CONFIG_FILES", ["~/.canrc"]))
+    return ("choose the bus with -i/--interface and -c/--channel (e.g. -i socketcan -c vcan0, or "
+            f"{NO_SOCKETCAN}), or set CAN_INTERFACE and CAN_CHANNEL, or put interface = ... and "
+            f"channel = ... in the [default] section of a python-can config file ({files}, "
+            "or the file named by CAN_CONFIG)")
+
+
+def bus_configured(args: argparse.Namespace) -> bool:
+    """An interface is given by the arguments, the environment or a python-can config file."""
+    if "interface" in args and getattr(args, "interface", None):
+        return True
+    import can
+    import can.util
+
+    try:
+        can.util.load_config()
+        return True
+    except can.CanInterfaceNotImplementedError:
+        return False
+
+
 def _quiet_stdout() -> None:
     """stdout was closed by the reader (``| head``): send the rest to /dev/null."""
     devnull = os.open(os.devnull, os.O_WRONLY)
     os.dup2(devnull, sys.stdout.fileno())
+
+
+#: optional packages -> the extra of pyproject.toml that installs them
+EXTRAS = {"numba": "tools", "llvmlite": "tools", "scipy": "tools", "matplotlib": "tools", "tqdm": "tools",
+          "dask": "tools", "distributed": "tools", "casadi": "minlp", "msgpack": "multicast"}
+
+
+def missing_extra(exc: ModuleNotFoundError) -> str | None:
+    """The extra that provides the missing module of ``exc`` (None: not an optional package)."""
+    name = (exc.name or "").split(".")[0]
+    return EXTRAS.get(name)
 
 
 def run_command(prog: str, command: Callable[[Any], int | None], args: Any,
@@ -107,6 +179,13 @@ def run_command(prog: str, command: Callable[[Any], int | None], args: Any,
     except BrokenPipeError:
         _quiet_stdout()
         return EXIT_OK
+    except ModuleNotFoundError as exc:
+        extra = missing_extra(exc)
+        if extra is None:
+            raise
+        print(f"{prog}: error: this needs {exc.name}, part of the {extra} extra: "
+              f"pip install 'qempc[{extra}]'", file=sys.stderr)
+        return EXIT_USAGE
     except Exception as exc:  # noqa: BLE001 - CLI boundary: one line, no traceback
         import can
 

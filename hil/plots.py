@@ -96,6 +96,33 @@ def _flow_of(trace: Trace, flow: Optional[Callable[[float, int], float]]):
     return None
 
 
+def _label_panels(axes, ax_valves, ax_y, ax_w, ax_p, ax_mode, traces, y_max: Optional[float],
+                  t_end: float) -> None:
+    """Axis labels, ticks, limits, grid and the legend (outside the data) of the closed-loop figure."""
+    if y_max is not None:
+        ax_y.axhline(1e3 * y_max, color="0.5", ls="--", lw=0.8, label="$y_{max}$")
+    ax_y.set_ylabel(PANEL_LABELS["position"])
+    ax_w.set_ylabel(PANEL_LABELS["flow"])
+    ax_p.set_ylabel(PANEL_LABELS["pressure"])
+    ax_mode.set_yticks([int(m) for m in Mode], [m.name for m in Mode], fontsize="small")
+    ax_mode.set_ylim(min(Mode) - 0.5, max(Mode) + 0.5)
+    ax_mode.invert_yaxis()  # INIT, RUN at the top: the normal modes first
+    ax_mode.set_ylabel(PANEL_LABELS["mode"])
+    ax_mode.set_xlabel("time [s]")
+    for ax in axes:
+        ax.grid(True, alpha=0.3)
+        ax.tick_params(labelsize="small")
+    for ax in ax_valves:
+        ax.grid(True, axis="y", alpha=0.3)
+    if t_end > 0:
+        ax_mode.set_xlim(0.0, t_end)
+    handles, labels = ax_y.get_legend_handles_labels()
+    names = {tr.name for tr in traces}  # the controllers first, then the reference and y_max
+    order = sorted(range(len(labels)), key=lambda j: (labels[j] not in names, j))
+    ax_y.legend([handles[j] for j in order], [labels[j] for j in order], loc="upper left",
+                bbox_to_anchor=(1.01, 1.0), fontsize="small", borderaxespad=0.0)
+
+
 def closed_loop_figure(traces: Sequence[Trace], *, y_max: Optional[float] = 0.025,
                        flow: Optional[Callable[[float, int], float]] = None,
                        title: Optional[str] = None):
@@ -152,28 +179,7 @@ def closed_loop_figure(traces: Sequence[Trace], *, y_max: Optional[float] = 0.02
         offset = 0.0 if k == 1 else 0.24 * (i / (k - 1) - 0.5)
         ax_mode.step(t, _arr(c, "mode") + offset, where="post", color=tr.colour, lw=1.0)
 
-    if y_max is not None:
-        ax_y.axhline(1e3 * y_max, color="0.5", ls="--", lw=0.8, label="$y_{max}$")
-    ax_y.set_ylabel(PANEL_LABELS["position"])
-    ax_w.set_ylabel(PANEL_LABELS["flow"])
-    ax_p.set_ylabel(PANEL_LABELS["pressure"])
-    ax_mode.set_yticks([int(m) for m in Mode], [m.name for m in Mode], fontsize="small")
-    ax_mode.set_ylim(min(Mode) - 0.5, max(Mode) + 0.5)
-    ax_mode.invert_yaxis()  # INIT, RUN at the top: the normal modes first
-    ax_mode.set_ylabel(PANEL_LABELS["mode"])
-    ax_mode.set_xlabel("time [s]")
-    for ax in axes:
-        ax.grid(True, alpha=0.3)
-        ax.tick_params(labelsize="small")
-    for ax in ax_valves:
-        ax.grid(True, axis="y", alpha=0.3)
-    if t_end > 0:
-        ax_mode.set_xlim(0.0, t_end)
-    handles, labels = ax_y.get_legend_handles_labels()
-    names = {tr.name for tr in traces}  # the controllers first, then the reference and y_max
-    order = sorted(range(len(labels)), key=lambda j: (labels[j] not in names, j))
-    ax_y.legend([handles[j] for j in order], [labels[j] for j in order], loc="upper left",
-                bbox_to_anchor=(1.01, 1.0), fontsize="small", borderaxespad=0.0)
+    _label_panels(axes, ax_valves, ax_y, ax_w, ax_p, ax_mode, traces, y_max, t_end)
     fig.align_ylabels([ax_y, ax_w, ax_p, ax_mode])
     if title:
         fig.suptitle(title)

@@ -8,7 +8,14 @@ on the bench with the ``v_true`` / ``u_applied`` columns of
 
 :func:`compute_metrics` returns the ``metrics.json`` dictionary:
 
-- ``cycles``, ``duration_s`` (last minus first cycle time);
+- ``cycles``, ``duration_s`` (last minus first cycle time): every cycle of the
+  record, all its rotated files (``cycles.N.csv``) included;
+- ``record_complete``, ``cycles_missing``, ``truth_missing_s``: whether the
+  files hold the whole run. Rotation keeps ``[log] backups`` files: cycles
+  of deleted older files (the record starts after cycle 0) or rows dropped by
+  write errors (gaps in ``cycle``) are counted in ``cycles_missing``, and a
+  truth recording that starts after t = 0 misses ``truth_missing_s``; the
+  other metrics then cover only what is on disk (a warning is logged);
 - ``min_position_m`` / ``max_position_m`` and ``constraint_violations``: from
   the truth (full 5th-order model) when given, else from the measured
   position; a violation is a truth sample outside ``[y_min, y_max]``;
@@ -37,6 +44,7 @@ NaN never reaches the JSON (``None`` instead).
 """
 from __future__ import annotations
 
+import logging
 import os
 from pathlib import Path
 from typing import Any, Mapping, Optional
@@ -45,10 +53,13 @@ import numpy as np
 
 from dbc.codec import Fault
 from runtime.contract import Mode
+from runtime.cyclelog import record_gaps
 from runtime.jsonsafe import jsonable, write_json
 from runtime.stats import percentiles
 
 __all__ = ["compute_metrics", "write_metrics"]
+
+log = logging.getLogger(__name__)
 
 
 def _rms(a: np.ndarray) -> Optional[float]:
@@ -124,6 +135,23 @@ def _velocity_estimate(cycles: Mapping[str, np.ndarray], mode: np.ndarray) -> di
             "velocity_estimate_samples": int(dv.size)}
 
 
+def _completeness(cycles: Mapping[str, np.ndarray], truth: Optional[Mapping[str, np.ndarray]]
+                  ) -> dict[str, Any]:
+    """Whether the record holds the whole run (module doc)."""
+    gaps = record_gaps(dict(cycles))
+    missing = gaps["first_cycle"] + gaps["missing_cycles"]
+    truth_missing = 0.0
+    if truth is not None and len(truth.get("t", ())) > 0:
+        t = _col(truth, "t")
+        dt = _sample_interval(t, 1e-3)
+        truth_missing = float(t[0]) if t[0] > 0.5 * dt else 0.0
+    complete = missing == 0 and truth_missing == 0.0
+    if not complete:
+        log.warning("the record is incomplete: %d cycles missing (older rotated files deleted or rows "
+                    "dropped), truth starts %.3f s late; the metrics cover the rest", missing, truth_missing)
+    return {"record_complete": complete, "cycles_missing": missing, "truth_missing_s": truth_missing}
+
+
 def compute_metrics(cycles: Mapping[str, np.ndarray], truth: Optional[Mapping[str, np.ndarray]] = None,
                     *, ts: float = 0.01, y_min: float = 0.0, y_max: float = 0.025) -> dict[str, Any]:
     """The metrics dictionary (module doc) from a cycle record and an optional truth recording."""
@@ -132,6 +160,7 @@ def compute_metrics(cycles: Mapping[str, np.ndarray], truth: Optional[Mapping[st
     mode = _col(cycles, "mode")
     trig = _col(cycles, "trigger") == 1
     out: dict[str, Any] = {"cycles": n, "duration_s": float(t[-1] - t[0]) if n else 0.0}
+    out.update(_completeness(cycles, truth))
     out.update(_position(cycles, truth, y_min, y_max, ts))
     out.update(_tracking(cycles, trig, ts))
     out.update(_counts(cycles, trig, mode))

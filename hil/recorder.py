@@ -12,9 +12,16 @@ the next sample's position frame, the next row or :meth:`TruthRecorder.close`.
 Its :meth:`TruthRecorder.velocity` is the loop's ``velocity_source`` of a
 ``--velocity truth`` run.
 
+:class:`TruthLog` writes the plant's 1 kHz ground truth (``truth.csv``,
+the columns of ``plant_emulator.recorder.COLUMNS``) like the cycle record:
+committed every second, rotated at ``[log] max_bytes`` keeping ``[log] backups``
+files (:class:`runtime.cyclelog.CycleLog`), never raising into the run.
+
 :func:`load_run` reads a run directory back: ``cycles.csv`` (this record) and
-``truth.csv`` (the plant's 1 kHz recording, read with
-``plant_emulator.recorder.load_recording``, the one reader of that format).
+``truth.csv``, each with all its rotated files in order
+(:func:`runtime.cyclelog.load_csv_record`). Rotated files that were deleted
+(more than ``backups``) are not there to count: :func:`hil.metrics.compute_metrics`
+says so (``record_complete``, ``cycles_missing``).
 """
 from __future__ import annotations
 
@@ -26,13 +33,14 @@ from typing import Optional, Sequence
 import numpy as np
 
 from dbc.codec import DecodedFrame
+from plant_emulator.recorder import COLUMNS as PLANT_COLUMNS
 from plant_emulator.recorder import load_recording
 from runtime.contract import POSITION
 from runtime.cyclelog import COLUMNS as LOOP_COLUMNS
 from runtime.cyclelog import INTEGER_COLUMNS as LOOP_INTEGER_COLUMNS
-from runtime.cyclelog import CycleLog, load_cycle_record
+from runtime.cyclelog import CycleLog, load_csv_record, load_cycle_record
 
-__all__ = ["TRUTH", "TRUTH_COLUMNS", "COLUMNS", "TruthRecorder", "load_run"]
+__all__ = ["TRUTH", "TRUTH_COLUMNS", "COLUMNS", "TruthRecorder", "TruthLog", "load_run", "load_truth"]
 
 #: The plant's ground-truth message (test bench only).
 TRUTH = "PlantTruth"
@@ -41,6 +49,8 @@ TRUTH_COLUMNS: tuple[str, ...] = ("v_true", "u_applied")
 #: The columns of a bench run's ``cycles.csv``.
 COLUMNS: tuple[str, ...] = LOOP_COLUMNS + TRUTH_COLUMNS
 _NO_TRUTH = (math.nan, -1)
+#: Integer columns of the plant's ground-truth recording.
+TRUTH_INTEGER_COLUMNS = frozenset({"u_cmd", "u_applied"})
 _TRIGGER = LOOP_COLUMNS.index("trigger")
 
 
@@ -110,10 +120,33 @@ class TruthRecorder:
         self.log.write(tuple(row) + _truth_values(truth))
 
 
+class TruthLog(CycleLog):
+    """The plant's ground-truth recording (``truth.csv``), rotated and crash-safe like the cycle record.
+
+    A ``GroundTruthSink`` of ``plant_emulator.node.PlantNode`` (``write(row)``); rows are
+    committed every ``flush_every`` rows (1000: one second at 1 kHz).
+    """
+
+    def __init__(self, path: str | os.PathLike, max_bytes: int = 50_000_000, backups: int = 20,
+                 flush_every: int = 1000) -> None:
+        super().__init__(path, max_bytes, backups, flush_every, columns=PLANT_COLUMNS,
+                         integer=TRUTH_INTEGER_COLUMNS)
+
+
+def load_truth(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """A ground-truth recording with its rotated files (``.csv``; an ``.npz`` via the plant's reader)."""
+    path = Path(path)
+    if path.suffix.lower() != ".csv":
+        return load_recording(path)
+    rec = load_csv_record(path, "truth recording")
+    return {c: (a.astype(np.int64) if c in TRUTH_INTEGER_COLUMNS else a) for c, a in rec.items()}
+
+
 def load_run(run_dir: str | os.PathLike, truth: str | os.PathLike | None = None
              ) -> tuple[dict[str, np.ndarray], Optional[dict[str, np.ndarray]]]:
-    """(cycle record, truth recording or None) of a run directory (``truth``: another recording)."""
+    """(cycle record, truth recording or None) of a run directory (``truth``: another recording),
+    each with all its rotated files."""
     run_dir = Path(run_dir)
     cycles = load_cycle_record(run_dir / "cycles.csv")
     truth_path = Path(truth) if truth is not None else run_dir / "truth.csv"
-    return cycles, (load_recording(truth_path) if truth_path.exists() else None)
+    return cycles, (load_truth(truth_path) if truth_path.exists() else None)

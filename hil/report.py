@@ -241,6 +241,11 @@ _P = "{p50, p99, max}"
 METRIC_UNITS: dict[str, tuple[str, str]] = {
     "cycles": ("-", "cycles recorded"),
     "duration_s": ("s", "last minus first cycle time"),
+    "record_complete": ("bool", "the files hold every cycle and all the truth of the run (rotated "
+                                "files included); false: see cycles_missing / truth_missing_s"),
+    "cycles_missing": ("cycles", "cycles not on disk: older rotated files deleted ([log] backups) or "
+                                 "rows dropped by write errors"),
+    "truth_missing_s": ("s", "time at the start of the run missing from the truth recording"),
     "position_source": ("text", "'truth' (full model, 1 kHz) or 'measured': source of the position metrics"),
     "min_position_m": ("m", "minimum position"),
     "max_position_m": ("m", "maximum position"),

@@ -7,13 +7,17 @@ with its own bus on one channel (an in-process python-can ``virtual`` channel
 with a unique name by default; ``bus_factory`` gives real ones, e.g. SocketCAN):
 
 - the plant (``plant_emulator.node.PlantNode``: full 5th-order model) with its
-  ground-truth recording (``truth.csv``) and the bus log;
+  ground-truth recording (``truth.csv``, :class:`hil.recorder.TruthLog`) and the bus
+  log (:class:`runtime.logs.BusLog`: every frame the plant sent or received, stamped from
+  one clock: the wall clock at the start plus the monotonic time in a real-time run, plus
+  the simulated time in lockstep; committed every second, rotated);
 - the controller (``runtime.loop.ControlLoop``) recording its cycles through a
   :class:`hil.recorder.TruthRecorder` (``cycles.csv`` with ``PlantTruth``
   joined), which is also its velocity source in ``--velocity truth`` runs;
 - the TCU (:class:`hil.player.ReferencePlayer`).
 
-How time passes is the driver's business (:mod:`hil.drivers`). Closing the rig
+Every log rotates at the runtime config's ``[log] max_bytes`` keeping ``[log] backups``
+files. How time passes is the driver's business (:mod:`hil.drivers`). Closing the rig
 closes the loop (failsafe valve, final status), the recordings, the logs and
 the buses, on every exit path.
 """
@@ -34,16 +38,16 @@ import dbc
 from plant_emulator.nodeconfig import NodeConfig
 from plant_emulator.node import PlantNode
 from plant_emulator.params import ClutchParams
-from plant_emulator.recorder import Recorder
 from runtime.config import ProblemConfig, RuntimeConfig, load_problem_config, load_runtime_config
 from runtime.contract import VALVE
 from runtime.controllers import Controller, create_controller
+from runtime.logs import BusLog, LogClock, bus_echoes, check_bus_log_name
 from runtime.loop import ControlLoop
 
 from .errors import ConfigError, HilError
 from .player import ReferencePlayer
 from .profiles import ReferenceProfile, resolve_profile
-from .recorder import TruthRecorder
+from .recorder import TruthLog, TruthRecorder
 
 __all__ = ["RunOptions", "Setup", "Rig", "CLOCKS", "VELOCITY_SOURCES", "virtual_bus_factory"]
 
@@ -107,6 +111,10 @@ class RunOptions:
         name = self.bus_log
         if Path(name).name != name or not Path(name).suffix:
             raise ConfigError(f"bus log {name!r}: give a plain file name with a suffix (.blf, .asc, .log)")
+        try:
+            check_bus_log_name(name)
+        except ValueError as exc:
+            raise ConfigError(f"bus log {name!r}: {exc}") from None
 
 
 def _node_config(spec: Any, seed: Optional[int], noise: bool, faults: Sequence) -> NodeConfig:
@@ -211,17 +219,27 @@ class Rig:
     def _build(self, files: Mapping[str, Path], velocity: str, realtime: bool) -> None:
         s = self.setup
         plant_bus, ctrl_bus, tcu_bus = (self._open_bus(role) for role in ("plant", "controller", "TCU"))
-        truth = self._stack.enter_context(Recorder(files["truth"], flush_every=200))
+        log = s.runtime.log
         try:
-            bus_log = can.Logger(str(files["bus_log"]))
+            truth = TruthLog(files["truth"], log.max_bytes, log.backups)
+        except OSError as exc:
+            raise HilError(f"{files['truth']}: cannot write the recording: {exc}") from None
+        self._stack.callback(truth.close)
+        self.truth = truth
+        #: the one clock of the run's logs
+        self.clock = LogClock()
+        try:
+            bus_log = BusLog(files["bus_log"], max_bytes=log.max_bytes, backups=log.backups,
+                             clock=self.clock, timestamps="now" if realtime else "offset",
+                             echoes=bus_echoes(plant_bus))
         except (ValueError, OSError) as exc:
             raise HilError(f"{files['bus_log']}: cannot open the bus log: {exc}") from None
         self._stack.callback(bus_log.stop)
+        self.bus_log = bus_log
         self.node = PlantNode(plant_bus, s.params, s.node_config, recorder=truth, bus_log=bus_log)
         if abs(self.node.sample_time - s.problem.Ts) > 1e-12:
             raise HilError(f"plant sample time {self.node.sample_time} s differs from [problem] Ts "
                            f"{s.problem.Ts} s")
-        log = s.runtime.log
         self.recorder = TruthRecorder(files["cycles"], log.max_bytes, log.backups, log.flush_every)
         self.loop = ControlLoop(ctrl_bus, s.controller, s.problem, s.runtime, cycle_log=self.recorder,
                                 deadline_check=realtime, frame_tap=self.recorder.observe,
@@ -258,7 +276,13 @@ class Rig:
     def summary(self) -> dict[str, Any]:
         """The nodes' counters (plant, loop, player)."""
         return {"node": self.node.summary(), "loop": self.loop.summary(),
-                "player": {"sent": self.player.sent, "send_errors": self.player.send_errors}}
+                "player": {"sent": self.player.sent, "send_errors": self.player.send_errors},
+                "logs": self.log_stats()}
+
+    def log_stats(self) -> dict[str, Any]:
+        """Counters of the run's logs (frames / rows on disk, dropped, rotations, complete)."""
+        return {"cycles": self.recorder.log.stats(), "truth": self.truth.stats(),
+                "bus_log": self.bus_log.stats()}
 
     def close(self) -> None:
         """Close the loop, the recordings, the logs and the buses (idempotent)."""

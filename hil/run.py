@@ -9,13 +9,26 @@
 
 Output directory: ``cycles.csv`` (cycle record with PlantTruth joined),
 ``truth.csv`` (plant ground truth, full model at 1 kHz), the bus log
-(``bus.blf`` by default; every frame the plant sent or received, simulated
-timestamps), ``metrics.json``, ``summary.json``, ``figure2.png`` (paper
-Figure 2 style) and ``velocity.png``.
+(``bus.blf`` by default; every frame the plant sent or received, absolute
+timestamps from one clock, :mod:`runtime.logs`), ``metrics.json``,
+``summary.json``, ``figure2.png`` (paper Figure 2 style) and ``velocity.png``.
+Every log is committed every second and rotated at ``[log] max_bytes``
+(``cycles.1.csv``, ``truth.1.csv``, ``bus.1.blf``, ...); the metrics count the
+cycles of all rotated files and say when some are gone (``record_complete``).
+
+Signals: called in the main thread, :func:`run_hil` handles SIGINT/SIGTERM
+itself while it runs: the first ends the run after the current sample (the
+files hold what was run, the summary says ``interrupted``); later ones are only
+noted, so nothing can cut the closing of the logs; KeyboardInterrupt is raised
+only after that (see :func:`run_hil`).
 """
 from __future__ import annotations
 
+import contextlib
+import itertools
 import logging
+import os
+import signal
 import threading
 import time
 from dataclasses import dataclass, field
@@ -75,9 +88,11 @@ def _drive(setup: Setup, options: RunOptions, files: dict[str, Path],
         except KeyboardInterrupt:
             stats["interrupted"] = True
         rig.loop.close()
+        stats["signals"] = list(rig.loop.stop_signals)   # those the realtime loop's handler took
         stats["wall_time_s"] = time.perf_counter() - wall0
         stats.update(rig.summary())
-    return stats   # every bus, log and recording is closed and flushed here
+    stats["logs"] = rig.log_stats()   # every bus, log and recording is closed and flushed here
+    return stats
 
 
 def _plots(setup: Setup, options: RunOptions, cycles: dict, truth: Optional[dict], metrics: dict,
@@ -95,15 +110,65 @@ def _plots(setup: Setup, options: RunOptions, cycles: dict, truth: Optional[dict
         log.warning("no plot (matplotlib missing: %s)", exc)
 
 
+@contextlib.contextmanager
+def _stop_on_signals(stop_event: threading.Event):
+    """SIGINT/SIGTERM set ``stop_event`` (once); repeated ones are noted, never raised (main thread only)."""
+    hits: list[int] = []
+    count = itertools.count()
+
+    def handler(signum: int, frame: object) -> None:  # noqa: ARG001
+        n = next(count)        # one C call: a nested handler run gets another number
+        hits.append(signum)
+        if n == 0:             # once: a handler run inside the first Event.set() would deadlock
+            stop_event.set()
+        elif n == 1:
+            with contextlib.suppress(OSError):
+                os.write(2, b"qempc-hil: already stopping; the logs are being closed, not cut\n")
+
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            with contextlib.suppress(ValueError, OSError):
+                previous[sig] = signal.signal(sig, handler)
+    try:
+        yield hits
+    finally:
+        for sig, old in previous.items():
+            with contextlib.suppress(ValueError, OSError):
+                signal.signal(sig, old)
+
+
 def run_hil(options: RunOptions, stop_event: Optional[threading.Event] = None) -> HilResult:
     """Run the closed loop for a reference profile and write everything to ``options.out_dir``.
 
-    ``stop_event`` ends the run early (the files hold what was run).
+    ``stop_event`` ends the run early (the files hold what was run). In the main thread
+    SIGINT/SIGTERM end it the same way (module docstring); then, once every file is
+    closed and ``metrics.json`` / ``summary.json`` are written (no plots), KeyboardInterrupt
+    is raised so a caller (``qempc-hil run``, a comparison of many runs) stops too, unless
+    the caller gave its own ``stop_event`` (then it gets the result, ``interrupted``).
     """
+    own = stop_event is None
+    stop_event = threading.Event() if own else stop_event
+    try:
+        with _stop_on_signals(stop_event) as hits:
+            result = _run_hil(options, stop_event, hits)
+    finally:
+        if own:
+            stop_event.set()   # releases the realtime driver's watcher thread
+    if hits and own:
+        raise KeyboardInterrupt
+    return result
+
+
+def _run_hil(options: RunOptions, stop_event: threading.Event, hits: list[int]) -> HilResult:
     setup = Setup.from_options(options)
     out = Path(options.out_dir)
     files = _output_files(out, options.bus_log)
     stats = _drive(setup, options, files, stop_event)
+    hits[:0] = stats.pop("signals", [])
+    if hits:
+        stats["interrupted"] = True
+        stats["stopped_by"] = signal.Signals(hits[0]).name
 
     cycles, truth = load_run(out)
     prob = setup.problem
@@ -114,6 +179,6 @@ def run_hil(options: RunOptions, stop_event: Optional[threading.Event] = None) -
     summary = {"profile": setup.profile.as_dict(), "controller": setup.controller.describe(),
                "clock": options.clock, **stats, "files": {k: str(v) for k, v in files.items()}}
     write_json(files["summary"], summary)
-    if options.plot:
+    if options.plot and not hits:
         _plots(setup, options, cycles, truth, metrics, out, files)
     return HilResult(out_dir=out, metrics=metrics, summary=summary, files=files)

@@ -1,26 +1,31 @@
-"""Opening the CAN bus from python-can's command-line arguments.
+"""Opening the CAN bus from python-can's command-line arguments, and the bus log.
 
 Bus selection is python-can's own (``can.cli.add_bus_arguments``):
 ``-i/--interface``, ``-c/--channel``, ``-b/--bitrate``, ``--bus-kwargs`` ...;
 what is not given comes from python-can's configuration
 (``CAN_INTERFACE``/``CAN_CHANNEL``/``CAN_CONFIG`` environment, ``~/.canrc``,
-``can.ini``). Failures become one-line errors (:class:`BusSetupError`,
-:class:`qempc.cli.UsageError`).
+``can.ini``). Failures become one-line errors with the next step
+(:class:`BusSetupError`, :class:`qempc.cli.UsageError`; hints from
+:func:`qempc.cli.bus_hint` / :func:`qempc.cli.no_bus_hint`).
+
+:func:`bus_logger` makes the crash-safe, rotated bus log
+(:class:`runtime.logs.BusLog`).
 """
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import Optional
+from typing import Any, Optional
 
 import can
 import can.cli
 
-from qempc.cli import UsageError
+from qempc.cli import UsageError, bus_configured, bus_hint, no_bus_hint
 
 from .errors import BusSetupError
+from .logs import BusLog, LogClock
 
-__all__ = ["add_bus_arguments", "bus_given", "open_bus", "bus_logger"]
+__all__ = ["add_bus_arguments", "bus_given", "open_bus", "bus_logger", "bus_configured"]
 
 _BUS_KEYS = ("channel", "interface", "bitrate", "fd", "data_bitrate", "timing", "bus_kwargs", "can_filters")
 
@@ -36,22 +41,33 @@ def bus_given(args: argparse.Namespace) -> bool:
 
 
 def open_bus(args: argparse.Namespace) -> can.BusABC:
-    """The bus of the parsed arguments; :class:`BusSetupError` when it cannot be opened."""
+    """The bus of the parsed arguments; :class:`BusSetupError` (with the next step) when it
+    cannot be opened, :class:`UsageError` when no bus is chosen anywhere."""
+    if not bus_configured(args):
+        raise UsageError(f"no CAN bus given: {no_bus_hint()}")
+    given = {k: getattr(args, k) for k in ("interface", "channel", "bitrate") if k in args}
     try:
         return can.cli.create_bus_from_namespace(args)
     except argparse.ArgumentError as exc:
-        cause = exc.__cause__ if exc.__cause__ is not None else exc
-        given = {k: getattr(args, k) for k in ("interface", "channel", "bitrate") if k in args}
-        raise BusSetupError(f"cannot open the CAN bus {given or '(from python-can configuration)'}: "
-                            f"{type(cause).__name__}: {cause}") from None
+        cause: BaseException = exc.__cause__ if exc.__cause__ is not None else exc
+    except (can.CanError, OSError, ImportError, ValueError) as exc:
+        cause = exc
+    hint = bus_hint(cause, given.get("channel"))
+    raise BusSetupError(f"cannot open the CAN bus {given or '(from python-can configuration)'}: "
+                        f"{type(cause).__name__}: {cause}" + (f". {hint}" if hint else "")) from None
 
 
-def bus_logger(path: Optional[Path]) -> Optional[can.Listener]:
-    """python-can's ``Logger`` for ``path`` (format from the suffix), or None."""
+def bus_logger(path: Optional[Path], *, max_bytes: int = 50_000_000, backups: int = 20,
+               flush_interval: float = 1.0, clock: Optional[LogClock] = None,
+               bus: Any = None) -> Optional[BusLog]:
+    """The bus log for ``path`` (format from the suffix; None: no log). ``bus``: the bus it logs,
+    to know whether it hands our own frames back (udp_multicast)."""
     if path is None:
         return None
+    from .logs import bus_echoes
+
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        return can.Logger(str(path))
+        return BusLog(path, max_bytes=max_bytes, backups=backups, flush_interval=flush_interval,
+                      clock=clock, echoes=bus is not None and bus_echoes(bus))
     except (ValueError, OSError) as exc:
         raise UsageError(f"--bus-log {path}: {exc}") from None

@@ -10,9 +10,17 @@ Two TOML files, read with the one strict reader :mod:`qempc.tomlconf`:
   estimator needs (:meth:`ProblemConfig.plant_constant`: a missing one is a
   ``ConfigError`` naming it; there are no fallback values).
 - the *runtime* file (``configs/runtime.toml``): controller, predictor (valve-delay
-  compensation), failsafe, loop, watchdog, estimator, send, real-time and log settings. Every key is
-  optional (defaults below); unknown keys are errors so typos do not pass
-  silently.
+  compensation), failsafe, constraint recovery, sensor plausibility, loop, watchdog, estimator,
+  send, real-time and log settings. Every key is optional (defaults below); unknown keys are
+  errors so typos do not pass silently.
+
+The problem file's physical values are range-checked when it is read
+(:func:`load_problem_config`): ``[problem] Ts`` in (0, 1] s (a ``Ts = 10`` typo
+for 0.01 is refused), ``e_sat`` > 0, and the ``[plant]`` constants the runtime
+reads (:data:`PLANT_RANGES`: masses, areas, pressures positive, friction and
+spring constants >= 0, ``y_stop_min < y_stop_max``, ``P_S > P_0``,
+``0 <= valve_delay <= Ts``); a bad value is a ``ConfigError`` naming the key, never
+a ``ZeroDivisionError`` later.
 
 Default paths come from :mod:`qempc.paths`. Valve and mode names are those of
 the DBC value tables (:mod:`runtime.contract`).
@@ -34,7 +42,7 @@ from .errors import ConfigError
 __all__ = [
     "ProblemConfig", "RuntimeConfig", "ControllerSettings", "PredictorSettings", "FailsafeSettings",
     "LoopSettings", "WatchdogSettings", "EstimatorSettings", "SendSettings", "RtSettings", "LogSettings",
-    "load_problem_config", "load_runtime_config", "runtime_config_from_mapping",
+    "RecoverySettings", "PlausibilitySettings", "PLANT_RANGES", "TS_MAX", "load_problem_config", "load_runtime_config", "runtime_config_from_mapping",
     "default_runtime_config_path", "ACTIONS", "OUT_OF_DOMAIN_ACTIONS",
 ]
 
@@ -72,6 +80,36 @@ class ProblemConfig:
         return _table(self.plant, "plant", self.source).number(name)
 
 
+#: Largest accepted ``[problem] Ts`` [s] (the clutch samples at 10 ms; a second is already absurd).
+TS_MAX = 1.0
+
+#: Range of each ``[plant]`` constant the runtime reads (estimator, predictor, plausibility):
+#: ``(lo, lo_open)``; checked when present (a missing one is named when it is read).
+PLANT_RANGES: dict[str, tuple[float, bool]] = {
+    "M": (0.0, True), "A_A": (0.0, True), "A_B": (0.0, True), "P_0": (0.0, True), "P_S": (0.0, True),
+    "T_0": (0.0, True), "R": (0.0, True), "V_A0": (0.0, True), "V_B0": (0.0, True), "rho_0": (0.0, True),
+    "K_l": (0.0, False), "L_l": (0.0, False), "M_l": (0.0, False), "D_v": (0.0, False),
+    "F_C": (0.0, False), "C_v_in": (0.0, False), "C_v_out": (0.0, False), "C_r": (0.0, False),
+    "valve_delay": (0.0, False),
+}
+
+
+def _check_plant(t: Table, ts: float) -> None:
+    """Range checks of the ``[plant]`` constants (:data:`PLANT_RANGES`) and their relations."""
+    for key, (lo, lo_open) in PLANT_RANGES.items():
+        if t.has(key):
+            t.number(key, lo=lo, lo_open=lo_open)
+    if t.has("valve_delay"):
+        t.number("valve_delay", lo=0.0, hi=ts)
+    if t.has("y_stop_min") and t.has("y_stop_max"):
+        lo, hi = t.number("y_stop_min"), t.number("y_stop_max")
+        if not lo < hi:
+            raise t.err("y_stop_min", f"must be < y_stop_max = {hi}, got {lo!r}")
+    if t.has("P_0") and t.has("P_S") and not t.number("P_S") > t.number("P_0"):
+        raise t.err("P_S", f"supply pressure must be above the ambient P_0 = {t.number('P_0')}, "
+                           f"got {t.number('P_S')!r}")
+
+
 def load_problem_config(path: str | os.PathLike | None = None) -> ProblemConfig:
     """Read the problem file (default ``qempc.paths.config("clutch.toml")``); ``[plant]`` and
     ``[problem]`` are required."""
@@ -82,7 +120,8 @@ def load_problem_config(path: str | os.PathLike | None = None) -> ProblemConfig:
         if not isinstance(data.get(name), dict):
             raise ConfigError(f"{source}: missing [{name}] table")
     t = _table(data["problem"], "problem", source)
-    ts = t.number("Ts", lo=0.0, lo_open=True)
+    ts = t.number("Ts", lo=0.0, lo_open=True, hi=TS_MAX)
+    _check_plant(_table(data["plant"], "plant", source), ts)
     e_sat = t.number("e_sat", lo=0.0, lo_open=True)
     levels = t.int_list("levels", nonempty=True)
     box_lo = tuple(t.vector("box_lo", 4))
@@ -136,7 +175,9 @@ class ControllerSettings:
 
     ``infeasible``: action for a decision without a feasible move (an
     infeasible tree leaf, or an online solver without a solution): ``HOLD`` |
-    ``VENT`` | ``FILL`` | ``LEAF`` (the leaf's move anyway).
+    ``VENT`` | ``FILL`` | ``LEAF`` (the leaf's move anyway). Outside [y_min,
+    y_max] the constraint recovery (:class:`RecoverySettings`) overrides both
+    actions (VENT above y_max, FILL below y_min).
     ``options``: per-controller sub-tables ``[controller.<name>]`` (e.g.
     ``[controller.relay]``); the selected controller gets its own table.
     """
@@ -181,6 +222,42 @@ class FailsafeSettings:
 
     valve: str = "HOLD"
     resume_cycles: int = 2
+
+
+@dataclass(frozen=True)
+class RecoverySettings:
+    """``[recovery]``: drive a state outside the constraint set back into it (:mod:`runtime.recovery`).
+
+    When the controller's decision is infeasible (an infeasible tree leaf, an online solver
+    without a solution) or the state is out of its domain, and the *measured* y is above
+    ``[problem] y_max + margin``: VENT; below ``y_min - margin``: FILL; otherwise the configured
+    ``[controller] infeasible`` action. FILL is never sent while y > y_max (any decision).
+    ``margin`` [m] keeps sensor noise at a bound from switching the recovery (default
+    3e-5 m = 6 x the 5 um position noise); ``enabled = false`` turns the rule off.
+    """
+
+    enabled: bool = True
+    margin: float = 3.0e-5
+
+
+@dataclass(frozen=True)
+class PlausibilitySettings:
+    """``[plausibility]``: physical plausibility of the sensor data (:mod:`runtime.plausibility`).
+
+    A position outside the stroke ``[y_stop_min - stroke_margin, y_stop_max + stroke_margin]``
+    (``[plant]`` of the problem file), a position step faster than ``max_velocity`` [m/s], a
+    pressure outside ``[p_min, P_S + p_margin]`` [Pa abs], or a position unchanged to the last bit
+    for ``stuck_cycles`` consecutive samples while FILL or VENT was commanded and y is farther than
+    ``stop_band`` [m] from an end stop, is a fault: failsafe valve, the sensor's timeout fault bit.
+    """
+
+    enabled: bool = True
+    stroke_margin: float = 1.0e-3
+    max_velocity: float = 0.5
+    p_min: float = 5.0e4
+    p_margin: float = 5.0e4
+    stuck_cycles: int = 5
+    stop_band: float = 5.0e-4
 
 
 @dataclass(frozen=True)
@@ -287,6 +364,8 @@ class RuntimeConfig:
     controller: ControllerSettings = field(default_factory=ControllerSettings)
     predictor: PredictorSettings = field(default_factory=PredictorSettings)
     failsafe: FailsafeSettings = field(default_factory=FailsafeSettings)
+    recovery: RecoverySettings = field(default_factory=RecoverySettings)
+    plausibility: PlausibilitySettings = field(default_factory=PlausibilitySettings)
     loop: LoopSettings = field(default_factory=LoopSettings)
     watchdog: WatchdogSettings = field(default_factory=WatchdogSettings)
     estimator: EstimatorSettings = field(default_factory=EstimatorSettings)
@@ -310,7 +389,7 @@ class RuntimeConfig:
         return valve_value(self.failsafe.valve, "[failsafe] valve")
 
 
-_SECTIONS = ("controller", "predictor", "failsafe", "loop", "watchdog", "estimator", "send", "rt", "log")
+_SECTIONS = ("controller", "predictor", "failsafe", "recovery", "plausibility", "loop", "watchdog", "estimator", "send", "rt", "log")
 
 
 def _controller(t: Table, d: ControllerSettings) -> ControllerSettings:
@@ -343,6 +422,23 @@ def _failsafe(t: Table, d: FailsafeSettings) -> FailsafeSettings:
     return FailsafeSettings(
         valve=t.string("valve", d.valve, choices=("HOLD", "VENT", "FILL"), upper=True),
         resume_cycles=t.integer("resume_cycles", d.resume_cycles, lo=0, hi=1000),
+    )
+
+
+def _recovery(t: Table, d: RecoverySettings) -> RecoverySettings:
+    return RecoverySettings(enabled=t.boolean("enabled", d.enabled),
+                            margin=t.number("margin", d.margin, lo=0.0, hi=0.005))
+
+
+def _plausibility(t: Table, d: PlausibilitySettings) -> PlausibilitySettings:
+    return PlausibilitySettings(
+        enabled=t.boolean("enabled", d.enabled),
+        stroke_margin=t.number("stroke_margin", d.stroke_margin, lo=0.0, hi=0.01),
+        max_velocity=t.number("max_velocity", d.max_velocity, lo=0.0, lo_open=True, hi=100.0),
+        p_min=t.number("p_min", d.p_min, lo=0.0),
+        p_margin=t.number("p_margin", d.p_margin, lo=0.0),
+        stuck_cycles=t.integer("stuck_cycles", d.stuck_cycles, lo=2, hi=1000),
+        stop_band=t.number("stop_band", d.stop_band, lo=0.0, hi=0.01),
     )
 
 
@@ -407,7 +503,8 @@ def _log(t: Table, d: LogSettings) -> LogSettings:
     )
 
 
-_READERS = {"controller": _controller, "predictor": _predictor, "failsafe": _failsafe, "loop": _loop, "watchdog": _watchdog,
+_READERS = {"controller": _controller, "predictor": _predictor, "failsafe": _failsafe, "recovery": _recovery,
+            "plausibility": _plausibility, "loop": _loop, "watchdog": _watchdog,
             "estimator": _estimator, "send": _send, "rt": _rt, "log": _log}
 
 

@@ -10,6 +10,7 @@ everything the runtime raises on bad input::
         +-- ConfigError (+ qempc ConfigError)   a runtime or problem setting
         |   +-- ControllerError     unknown controller name, cannot be loaded or built
         +-- BusSetupError           the CAN bus cannot be opened with the given arguments
+        +-- RecordError             a recorded log (cycle CSV, ...) is missing or malformed
 
 Messages name the field, file or frame that is wrong; the CLI turns each into
 one line on stderr and exit status 2 (:func:`qempc.cli.run_command`).
@@ -20,7 +21,7 @@ from qempc.errors import ConfigError as _QempcConfigError
 from qempc.errors import QempcError
 
 __all__ = ["QempcRuntimeError", "ArtifactError", "ArtifactMismatch", "ConfigError", "ControllerError",
-           "BusSetupError"]
+           "BusSetupError", "RecordError"]
 
 
 class QempcRuntimeError(QempcError):
@@ -45,3 +46,7 @@ class ControllerError(ConfigError):
 
 class BusSetupError(QempcRuntimeError):
     """The CAN bus cannot be opened with the given python-can arguments."""
+
+
+class RecordError(QempcRuntimeError):
+    """A recorded log (cycle record, recording) is missing, truncated or malformed."""

@@ -20,7 +20,12 @@ sample's ``ClutchPressure`` frame, the loop waits at most ``[loop] sync_wait``.
 One cycle (:meth:`ControlLoop.cycle`) is five named steps:
 
 1. **read inputs** (``_read_inputs``): watchdog and rejection fault bits, the
-   latest position, pressures and reference;
+   per-cycle E2E check of the codec (``FrameDecoder.check`` of position,
+   pressure and reference: NO_NEW_DATA; a REPEATED / WRONG_SEQUENCE / SYNC
+   outcome on the position or pressure stream fails the cycle safe, see
+   :class:`runtime.watchdog.E2EWatch`), the latest position, pressures and
+   reference and their physical plausibility (:mod:`runtime.plausibility`: an
+   implausible value fails the cycle safe);
 2. **build the state** (``_build_state``): velocity from the Kalman filter
    (or its extrapolation while coasting); with delay compensation
    (``[predictor]``, for a controller whose class ``predicts_delay``) the
@@ -29,11 +34,14 @@ One cycle (:meth:`ControlLoop.cycle`) is five named steps:
    x~ = [e, v, p_A, r] of that state with e saturated to +-e_sat; the domain
    check (only for a controller with a ``domain``: the explicit controller);
 3. **decide** (``_decide``): the controller's decision, the configured
-   out-of-domain / infeasible actions, failsafe and the settling cycles
-   before control resumes (compute time = steps 1-3);
+   out-of-domain / infeasible actions, the constraint recovery outside
+   [y_min, y_max] (:mod:`runtime.recovery`: VENT above y_max, FILL below
+   y_min for an infeasible or off-domain decision), failsafe and the settling
+   cycles before control resumes (compute time = steps 1-3);
 4. **actuate** (``_actuate``): ``ValveCommand`` first (pre-encoded frames,
    retried with back-off on ``CanError``, :mod:`runtime.sender`), then both
-   ``ControllerStatus`` pages; reaction latency = valve frame sent minus the
+   ``ControllerStatus`` pages (with SEND_ERROR when the valve command of the
+   cycle needed a retry); reaction latency = valve frame sent minus the
    trigger frame's receive timestamp;
 5. **record** (``_record``): bus log, statistics and the typed cycle row
    (:data:`runtime.cyclelog.CycleRow`) to the record sink: the *measured*
@@ -55,6 +63,7 @@ never dies of them.
 from __future__ import annotations
 
 import contextlib
+import itertools
 import logging
 import math
 import signal
@@ -72,12 +81,14 @@ from .contract import POSITION, PRESSURE, REFERENCE, Mode
 from .controllers import Controller, Decision
 from .cyclelog import CycleRow
 from .estimator import VelocityEstimator
+from .plausibility import PlausibilityCheck
 from .predictor import DelayCompensation, create_compensation
+from .recovery import Recovery
 from .rt import GcGuard, apply_rt
 from .sender import Sender
 from .state import FrameStore, StateBuilder, action_value, resolve
 from .stats import RunningStats
-from .watchdog import MessageWatchdog, RejectionWatch
+from .watchdog import E2EWatch, MessageWatchdog, RejectionWatch
 
 __all__ = ["ControlLoop", "LoopCounters", "RecordSink", "FrameTap", "VelocitySource", "FROM_CONFIG"]
 
@@ -88,6 +99,7 @@ _TIMEOUT_BITS = int(Fault.POSITION_TIMEOUT | Fault.PRESSURE_TIMEOUT | Fault.REFE
 _F_SEND = int(Fault.SEND_ERROR)
 _F_MISS = int(Fault.DEADLINE_MISS)
 _F_EST = int(Fault.ESTIMATOR_RESET)
+_F_COUNTER = int(Fault.COUNTER_ERROR)
 
 #: ``frame_tap(frame)``: called with every valid frame the loop received, after storing it.
 FrameTap = Callable[[DecodedFrame], None]
@@ -95,6 +107,12 @@ FrameTap = Callable[[DecodedFrame], None]
 VelocitySource = Callable[[], Optional[float]]
 #: ``ControlLoop(predictor=FROM_CONFIG)`` (the default): the delay compensation of ``[predictor]``.
 FROM_CONFIG: Any = object()
+
+
+def _log_stamp(bus_log: Any) -> float:
+    """The bus log's clock now (a :class:`runtime.logs.BusLog`); 0.0 for another listener."""
+    stamp = getattr(bus_log, "stamp", None)
+    return stamp() if stamp is not None else 0.0
 
 
 class RecordSink(Protocol):
@@ -129,6 +147,12 @@ class LoopCounters:
     sync_timeouts: int = 0
     estimator_resets: int = 0
     controller_errors: int = 0
+    #: failsafe cycles for a REPEATED / WRONG_SEQUENCE / SYNC outcome on a sensor stream
+    sequence_failsafe_cycles: int = 0
+    #: failsafe cycles for an implausible position or pressure (per check: summary "plausibility")
+    implausible_cycles: int = 0
+    #: cycles the constraint recovery set the valve (VENT above y_max, FILL below y_min, no FILL)
+    recovery_cycles: int = 0
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -195,6 +219,9 @@ class ControlLoop:
         the controller's class ``predicts_delay``.
     """
 
+    #: the signals :meth:`run` received (its own handlers: ``handle_signals=True``)
+    stop_signals: Sequence[int] = ()
+
     def __init__(self, bus: can.BusABC, controller: Controller, problem: ProblemConfig,
                  config: Optional[RuntimeConfig] = None, *, cycle_log: Optional[RecordSink] = None,
                  bus_log: Optional[can.Listener] = None, clock: Callable[[], float] = time.monotonic,
@@ -233,6 +260,10 @@ class ControlLoop:
         self.compensation: Optional[DelayCompensation] = predictor if controller.predicts_delay else None
         self.watchdog = MessageWatchdog(cfg.watchdog.timeouts, cfg.loop.trigger_grace, self.decoder)
         self.rejects = RejectionWatch(self.decoder)
+        #: the per-cycle E2E check (NO_NEW_DATA) and the sequence errors of the sensor streams
+        self.e2e = E2EWatch(self.decoder)
+        self.plausibility = PlausibilityCheck(cfg.plausibility, problem)
+        self.recovery = Recovery(cfg.recovery, problem)
         self.hold = action_value("HOLD")
         self.ood_action = action_value(cfg.controller.out_of_domain)
         self.infeasible_action = action_value(cfg.controller.infeasible)
@@ -267,7 +298,10 @@ class ControlLoop:
         self._pos_stamp = _NAN
         self._pos_rx = _NAN
         self._pres_since_pos = False
-        self._rx_buffer: list[can.Message] = []
+        self._rx_buffer: list[tuple[float, can.Message]] = []   # (log stamp, frame) of the cycle
+        #: records a failing log sink dropped (by "cycle log" / "bus log"); errors closing a log
+        self.log_dropped: dict[str, int] = {}
+        self.log_close_errors: list[str] = []
         # failsafe / resume bookkeeping
         self._resume = self.resume_cycles
         self._in_failsafe = True
@@ -282,7 +316,7 @@ class ControlLoop:
         """Decode one received frame into the store; True if it is a new valid trigger frame."""
         self.counters.frames_received += 1
         if self.bus_log is not None:
-            self._rx_buffer.append(msg)
+            self._rx_buffer.append((_log_stamp(self.bus_log), msg))
         if msg.is_error_frame:
             self.counters.error_frames += 1
             return False
@@ -333,13 +367,37 @@ class ControlLoop:
     def _log_tx(self, msg: can.Message) -> None:
         if self.bus_log is not None:
             msg.is_rx = False
-            self._rx_buffer.append(msg)
+            self._rx_buffer.append((_log_stamp(self.bus_log), msg))
 
     def _flush_bus_log(self) -> None:
-        if self.bus_log is not None and self._rx_buffer:
-            for m in self._rx_buffer:
-                self.bus_log.on_message_received(m)
-            self._rx_buffer.clear()
+        """The frames of the cycle to the bus log, in the order they were received and sent.
+
+        A :class:`runtime.logs.BusLog` gets each frame with the time the loop handled it
+        (one clock for rx and tx); any other listener gets the frame as it is. A log that
+        fails never reaches the control: the frames are dropped and counted.
+        """
+        buf = self._rx_buffer
+        if self.bus_log is None or not buf:
+            return
+        bus_log = self.bus_log
+        stamped = getattr(bus_log, "log", None)
+        try:
+            if stamped is not None:
+                for stamp, m in buf:
+                    stamped(m, stamp)
+            else:
+                for _, m in buf:
+                    bus_log.on_message_received(m)
+        except Exception as exc:  # noqa: BLE001 - logging must never stop control
+            self._log_failure("bus log", exc, len(buf))
+        buf.clear()
+
+    def _log_failure(self, what: str, exc: BaseException, lost: int) -> None:
+        """A log sink raised: count the records lost, warn on the first of an episode."""
+        n = self.log_dropped[what] = self.log_dropped.get(what, 0) + lost
+        if n == lost or n % 10000 < lost:
+            log.warning("%s failed (%s: %s): %d records dropped so far, control goes on",
+                        what, type(exc).__name__, exc, n)
 
     # ------------------------------------------------------------------ the cycle
     def cycle(self, now: float, triggered: bool) -> CycleRow:
@@ -361,12 +419,19 @@ class ControlLoop:
     def _read_inputs(self, c: _Cycle) -> None:
         """Fault bits (watchdogs, rejections, send failures) and the latest measurements."""
         c.faults = self.watchdog.check(self.store, c.now) | self.rejects.check()
+        broken = self.e2e.check()      # once per cycle, after draining (NO_NEW_DATA)
         if self.sender.take_failure():
             c.faults |= _F_SEND
         c.steps, c.lost = self._pos_steps, self._pos_lost
         self._pos_new = False
         self._pos_steps = self._pos_lost = 0
         c.usable = not (c.faults & _TIMEOUT_BITS) and (c.triggered or self.coast_allowed)
+        if broken:     # a sensor stream out of sequence (replay, second sender): failsafe now
+            c.faults |= _F_COUNTER
+            c.usable = False
+            self.counters.sequence_failsafe_cycles += 1
+            if POSITION in broken:
+                self.plausibility.forget_position()
         if c.usable:
             frames = self.store.frames
             p = frames[PRESSURE].signals
@@ -374,6 +439,12 @@ class ControlLoop:
             c.r = frames[REFERENCE].signals["Reference"]
             if c.triggered:
                 c.y = frames[POSITION].signals["Position"]
+            bits = self.plausibility.check(c.y if c.triggered else None, c.now, c.steps, self.u_in_flight,
+                                           c.p_a, c.p_b)
+            if bits:
+                c.faults |= bits
+                c.usable = False
+                self.counters.implausible_cycles += 1
 
     def _build_state(self, c: _Cycle) -> Optional[tuple[list[float], bool]]:
         """(x~, out of domain) from the measurements and the velocity estimate; None: no state."""
@@ -417,7 +488,8 @@ class ControlLoop:
         if state is None:
             self._failsafe(c)
             return
-        d, u, mode, faults = self._ask_controller(*state)
+        xt, ood = state
+        d, u, mode, faults, ok = self._ask_controller(xt, ood)
         self.last_decision = d
         c.faults |= faults
         c.leaf, c.depth, c.clamped, c.feasible = d.leaf, d.depth, int(d.clamped), int(d.feasible)
@@ -428,22 +500,29 @@ class ControlLoop:
         else:
             self._in_failsafe = False
             self.ever_ran = True
+        if ok:   # the constraint recovery outside [y_min, y_max]: on the measured y only, so it
+            # applies in the settling cycles too (not after a controller error)
+            u, mode, bits = self.recovery.apply(c.y, u, mode, 0, ood or not d.feasible)
+            c.faults |= bits
+            self.counters.recovery_cycles = self.recovery.cycles
         c.u, c.mode = u, mode
 
-    def _ask_controller(self, xt: list[float], ood: bool) -> tuple[Decision, int, int, int]:
-        """(decision, valve command, mode, fault bits); a failing controller gives the failsafe valve."""
+    def _ask_controller(self, xt: list[float], ood: bool) -> tuple[Decision, int, int, int, bool]:
+        """(decision, valve command, mode, fault bits, ok); a failing controller gives the failsafe
+        valve (ok False)."""
         try:
             if self._in_failsafe and self._resume == self.resume_cycles:
                 self.controller.reset()
             d = self.controller.decide(xt)
             u, mode, faults = resolve(d, ood, self.ood_action, self.infeasible_action, self.hold)
-            return d, u, mode, faults
+            return d, u, mode, faults, True
         except Exception as exc:  # a controller bug must not stop the valve commands
             n = self.counters.controller_errors = self.counters.controller_errors + 1
             if n == 1 or n % 1000 == 0:
                 log.error("controller %s failed (%d so far): %r; failsafe valve", self.controller.name, n, exc)
             self._resume = max(self._resume, 1)
-            return Decision(self.failsafe_valve, -1, 0, False, False), self.failsafe_valve, Mode.FAILSAFE, 0
+            return (Decision(self.failsafe_valve, -1, 0, False, False), self.failsafe_valve, Mode.FAILSAFE, 0,
+                    False)
 
     def _failsafe(self, c: _Cycle) -> None:
         """No usable state: failsafe valve, estimator dropped, control resumes after settling."""
@@ -461,6 +540,8 @@ class ControlLoop:
         sent = self.sender.send_valve(c.u)
         if sent is not None:
             self.u_in_flight = int(c.u)
+        if self.sender.take_failure():   # the valve command needed a retry or failed: say so now
+            c.faults |= _F_SEND
         if c.triggered and sent is not None:
             c.latency = sent - self._pos_stamp
         if c.triggered and self.deadline_check and (sent is None or c.latency > self.reaction_deadline):
@@ -494,7 +575,10 @@ class ControlLoop:
                        1e3 * period if period == period else _NAN, c.miss, c.lost,
                        c.y_pred, c.e_pred, c.v_pred, c.p_a_pred)
         if self.cycle_log is not None:
-            self.cycle_log.write(row)
+            try:
+                self.cycle_log.write(row)
+            except Exception as exc:  # noqa: BLE001 - logging must never stop control
+                self._log_failure("cycle log", exc, 1)
         return row
 
     # ------------------------------------------------------------------ schedule
@@ -577,16 +661,21 @@ class ControlLoop:
 
     @contextlib.contextmanager
     def _stop_on_signals(self, enabled: bool) -> Iterator[None]:
-        """SIGINT/SIGTERM stop the loop after the current cycle (a second one raises KeyboardInterrupt)."""
+        """SIGINT/SIGTERM stop the loop after the current cycle; repeated ones change nothing (the
+        shutdown, :meth:`close`, runs to its end: failsafe valve, final status, logs closed)."""
         previous: dict = {}
         if enabled and threading.current_thread() is threading.main_thread():
-            hits: list[int] = []
+            count = itertools.count()
+            self.stop_signals = signals_seen = []
 
             def handler(signum, frame):  # noqa: ARG001
-                hits.append(signum)
-                self._stop.set()
-                if len(hits) > 1:
-                    raise KeyboardInterrupt
+                signals_seen.append(signum)
+                # never raise: a repeated signal must not cut the shutdown (closing the logs). Set
+                # the event in the first run only (next() is one C call, so a handler nested in this
+                # one gets another number): a handler run inside the first one's Event.set() would
+                # deadlock
+                if next(count) == 0:
+                    self._stop.set()
 
             for sig in (signal.SIGINT, signal.SIGTERM):
                 try:
@@ -648,7 +737,9 @@ class ControlLoop:
 
     # ------------------------------------------------------------------ shutdown
     def close(self) -> None:
-        """Failsafe valve, final status (STOPPED), flush and close the logs (idempotent)."""
+        """Failsafe valve, final status (STOPPED), flush and close the logs (idempotent, never raises
+        for a log: a log that cannot be closed is reported in :attr:`log_dropped` and the log's own
+        counters, see :meth:`log_stats`)."""
         if self.closed:
             return
         self.closed = True
@@ -664,11 +755,40 @@ class ControlLoop:
                 self._flush_bus_log()
             finally:
                 try:
-                    if self.cycle_log is not None:
-                        self.cycle_log.close()
+                    self._close_sink("cycle log", self.cycle_log, "close")
                 finally:
-                    if self.bus_log is not None:
-                        self.bus_log.stop()
+                    self._close_sink("bus log", self.bus_log, "stop")
+
+    def _close_sink(self, what: str, sink: Any, method: str) -> None:
+        if sink is None:
+            return
+        try:
+            getattr(sink, method)()
+        except Exception as exc:  # noqa: BLE001 - reported, the other log is closed too
+            self._log_failure(what, exc, 0)
+            self.log_close_errors.append(f"{what}: {type(exc).__name__}: {exc}")
+
+    def log_stats(self) -> dict[str, Any]:
+        """The logs' counters (``stats()`` of a :class:`runtime.cyclelog.CycleLog` /
+        :class:`runtime.logs.BusLog`), records dropped by a failing sink, close errors."""
+        out: dict[str, Any] = {}
+        for what, sink in (("cycle_log", self.cycle_log), ("bus_log", self.bus_log)):
+            stats = getattr(sink, "stats", None)
+            if callable(stats):
+                try:
+                    out[what] = stats()
+                except Exception:  # noqa: BLE001  pragma: no cover
+                    pass
+        out["dropped_by_loop"] = dict(self.log_dropped)
+        out["close_errors"] = list(self.log_close_errors)
+        return out
+
+    def logs_complete(self) -> bool:
+        """Every record given to the logs is on disk (and they are closed, if :meth:`close` ran)."""
+        if self.log_dropped or self.log_close_errors:
+            return False
+        return all(getattr(sink, "complete", True) for sink in (self.cycle_log, self.bus_log)
+                   if sink is not None)
 
     def __enter__(self) -> "ControlLoop":
         return self
@@ -690,4 +810,8 @@ class ControlLoop:
             "delay_compensation": None if self.compensation is None else self.compensation.describe(),
             "domain": None if self.domain is None else [list(self.domain[0]), list(self.domain[1])],
             "rt": self.rt_report.as_dict() if self.rt_report is not None else None,
+            "e2e": self.e2e.summary(),
+            "plausibility": self.plausibility.summary(),
+            "recovery": self.recovery.summary(),
+            "logs": self.log_stats(),
         }

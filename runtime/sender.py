@@ -3,9 +3,16 @@
 :class:`Sender` holds the ValveCommand frames pre-encoded by the codec for
 every valve state and AliveCounter (the latency-critical send needs no
 encoding), sends with retries and back-off on ``CanError`` (``[send]``), and
-skips status frames for a while (doubling) when sends keep failing so the
-valve command keeps priority. Every frame sent goes to the bus log (if any)
-through the loop's ``log_tx`` callback. Send errors are counted, never raised.
+skips status frames for a while (doubling, at most ``max_skip_cycles``) while
+the valve command of the cycle needed retries or failed, so the valve command
+keeps priority on a congested bus. As soon as a cycle's valve command goes out
+at the first attempt (the bus takes frames again) the status frames of that
+cycle are sent: they resume in the first cycle after an outage. A status frame
+carries the fault bits of every status that was skipped or failed since the
+last one that reached the bus, and SEND_ERROR for the failure that caused the
+back-off, so the fault that made the status fall silent is on the bus once it
+speaks again. Every frame sent goes to the bus log (if any) through the loop's
+``log_tx`` callback. Send errors are counted, never raised.
 """
 from __future__ import annotations
 
@@ -15,7 +22,7 @@ from typing import Callable, Optional
 
 import can
 
-from dbc.codec import FrameEncoder
+from dbc.codec import Fault, FrameEncoder
 
 from .config import SendSettings
 from .contract import NO_LEAF_RAW, STATUS, VALVE, valve_levels
@@ -23,6 +30,8 @@ from .contract import NO_LEAF_RAW, STATUS, VALVE, valve_levels
 __all__ = ["Sender"]
 
 log = logging.getLogger(__name__)
+
+_F_SEND = int(Fault.SEND_ERROR)
 
 
 class Sender:
@@ -54,6 +63,10 @@ class Sender:
         self._valve_ctr = 0
         self._status_skip = 0
         self._status_backoff = 0
+        #: the latest valve command went out at its first attempt
+        self.valve_clean = True
+        #: fault bits of the status frames skipped or failed since the last one sent
+        self.pending_faults = 0
 
     def take_failure(self) -> bool:
         """Whether a send failed since the last call (and clear the flag)."""
@@ -95,22 +108,29 @@ class Sender:
     def send_valve(self, u: int) -> Optional[float]:
         """Send the valve command ``u`` (critical: with retries); the wall time sent or None."""
         msg = self.valve_message(int(u))
+        errors = self.counters.send_errors
         sent = self.send(msg, critical=True)
+        self.valve_clean = sent is not None and self.counters.send_errors == errors
         if sent is not None:
             self._logged(msg, sent)
         return sent
 
     def send_status(self, mode: int, faults: int, leaf: int, compute: float, final: bool = False) -> None:
-        """Both ControllerStatus pages (skipped while sends fail, unless ``final``)."""
+        """Both ControllerStatus pages (skipped while the valve command needs retries, unless
+        ``final``), with the fault bits of the statuses skipped or failed before."""
         if not self.status_enabled:
             return
-        if self._status_skip > 0 and not final:
+        faults = (int(faults) | self.pending_faults) & 0xFFFF
+        if self.valve_clean or final:
+            self._status_skip = 0
+        elif self._status_skip > 0:
             self._status_skip -= 1
             self.counters.status_skipped += 1
+            self.pending_faults = faults | _F_SEND
             return
         try:
             frames = self.encoder.encode_pages(STATUS, {
-                "Mode": int(mode), "FaultBits": int(faults) & 0xFFFF,
+                "Mode": int(mode), "FaultBits": faults,
                 "LeafIndex": NO_LEAF_RAW if leaf < 0 else min(int(leaf), NO_LEAF_RAW - 1),
                 "ComputeTime": min(max(compute, 0.0), 0.065535),
                 "DeadlineMisses": min(self.counters.deadline_misses, 65535)})
@@ -122,9 +142,11 @@ class Sender:
             if sent is None:
                 self._status_backoff = min(max(1, 2 * self._status_backoff), self.settings.max_skip_cycles)
                 self._status_skip = self._status_backoff
+                self.pending_faults = faults | _F_SEND
                 return
             self._logged(frame, sent)
         self._status_backoff = 0
+        self.pending_faults = 0
 
     def _logged(self, msg: can.Message, sent: float) -> None:
         if self.log_tx is not None:

@@ -12,7 +12,9 @@
   valve command, mode and fault bits, applying the configured actions for
   out-of-domain states (``CLAMP``: the controller's own move at the clamped
   state, Mode RUN, fault bit OUT_OF_DOMAIN; or a valve state with Mode
-  OUT_OF_DOMAIN) and infeasible decisions.
+  OUT_OF_DOMAIN) and infeasible decisions. Outside [y_min, y_max] the loop
+  then applies the constraint recovery (:mod:`runtime.recovery`: VENT above
+  y_max, FILL below y_min, never FILL above y_max).
 - modes (:class:`runtime.contract.Mode`) and fault bits (``dbc.codec.Fault``)
   come from the DBC, so names and numbers are the contract's.
 """

@@ -147,6 +147,64 @@ def _checksum(header_bytes: bytes, arrays: Mapping[str, np.ndarray]) -> str:
     return h.hexdigest()
 
 
+# --------------------------------------------------------------------------- header checks
+#: Deepest nesting of lists/objects accepted in a header (the real ones nest 4 levels).
+MAX_HEADER_DEPTH = 32
+
+
+def _check_nesting(obj: Any, source: str) -> None:
+    """ArtifactError if ``obj`` nests lists/dicts deeper than :data:`MAX_HEADER_DEPTH` (iterative)."""
+    stack = [(obj, 0)]
+    while stack:
+        item, depth = stack.pop()
+        if isinstance(item, Mapping):
+            children = list(item.values())
+        elif isinstance(item, (list, tuple)):
+            children = list(item)
+        else:
+            continue
+        if depth >= MAX_HEADER_DEPTH:
+            raise ArtifactError(f"{source}: header nests deeper than {MAX_HEADER_DEPTH} levels")
+        stack.extend((c, depth + 1) for c in children)
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _describe(v: Any) -> str:
+    text = json.dumps(v) if isinstance(v, (str, int, float, bool, type(None))) else type(v).__name__
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def _check_header_types(h: Mapping[str, Any], source: str) -> None:
+    """ArtifactError naming the first header field of the wrong type."""
+    def bad(key: str, expected: str) -> None:
+        raise ArtifactError(f"{source}: header field {key!r}: expected {expected}, got {_describe(h[key])}")
+
+    if not isinstance(h["schema"], str):
+        bad("schema", "a string")
+    if not _is_int(h["schema_version"]):
+        bad("schema_version", "an integer")
+    for key in ("param_names", "param_units"):
+        v = h[key]
+        if not isinstance(v, list) or not all(isinstance(x, str) for x in v):
+            bad(key, "a list of strings")
+    v = h["levels"]
+    if not isinstance(v, list) or not v or not all(_is_int(x) for x in v):
+        bad("levels", "a non-empty list of integers")
+    if not _is_int(h["no_move"]):
+        bad("no_move", "an integer")
+    if not _is_int(h["horizon"]) or h["horizon"] < 1:
+        bad("horizon", "an integer >= 1")
+    for key in ("problem_hash", "settings_hash"):
+        if not isinstance(h[key], str):
+            bad(key, "a string (hex sha256)")
+    for key in ("settings", "problem", "stats"):
+        if key in h and not isinstance(h[key], dict):
+            bad(key, "a JSON object")
+
+
 # --------------------------------------------------------------------------- artifact
 class TreeArtifact:
     """A validated k-d tree partition with its leaf data, header and evaluator.
@@ -171,6 +229,7 @@ class TreeArtifact:
     def __init__(self, arrays: Mapping[str, np.ndarray], header: Mapping[str, Any], *,
                  source: str = "<memory>") -> None:
         self._source = source
+        _check_nesting(header, source)
         self.header: dict[str, Any] = json.loads(canonical_json_preserving(header))
         self._arrays: dict[str, np.ndarray] = {}
         for name, (dtype, _) in _ARRAYS.items():
@@ -240,6 +299,7 @@ class TreeArtifact:
         for key in _REQUIRED_HEADER:
             if key not in h:
                 self._fail(f"header field {key!r} missing")
+        _check_header_types(h, self._source)
         if h["schema"] != SCHEMA:
             self._fail(f"schema {h['schema']!r} is not {SCHEMA!r}")
         if h["schema_version"] != SCHEMA_VERSION:
@@ -566,6 +626,9 @@ class TreeArtifact:
             header = json.loads(header_bytes.decode("utf-8"))
         except (UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise ArtifactError(f"{src}: header is not valid JSON ({exc})") from None
+        except RecursionError:
+            raise ArtifactError(f"{src}: header JSON nests too deeply (more than "
+                                f"{MAX_HEADER_DEPTH} levels allowed)") from None
         if not isinstance(header, dict):
             raise ArtifactError(f"{src}: header is not a JSON object")
         if header.get("schema") != SCHEMA:

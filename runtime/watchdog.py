@@ -1,4 +1,4 @@
-"""Watchdogs of the control loop: message freshness and frame rejections.
+"""Watchdogs of the control loop: message freshness, E2E sequence and frame rejections.
 
 :class:`MessageWatchdog` supervises the messages the controller needs
 (``ClutchPosition``, ``ClutchPressure``, ``ClutchReference``). ``[watchdog]
@@ -11,26 +11,41 @@ deadline of that cycle (within one cycle). A message that becomes stale is
 logged once, counted in :attr:`MessageWatchdog.timeouts` and its last value is
 no longer used; it is logged again when it recovers. The decoder's AliveCounter
 state is deliberately *not* reset on a timeout: a sender that froze and repeats
-its last frame must stay rejected (a counter jump after a real gap is accepted
-by the codec as lost frames).
+its last frame must stay rejected.
 
-:class:`RejectionWatch` turns the codec's rejection counters (bad CRC,
-repeated/jumping AliveCounter, wrong length, out of range, unknown id) into
-the FaultBits of the cycles in which they happened.
+:class:`E2EWatch` runs the codec's per-cycle E2E profile 1 check
+(``FrameDecoder.check``: NO_NEW_DATA when no frame of a message came since the
+previous cycle, which widens the counter delta the next frame may have by one)
+once per cycle for ``ClutchPosition``, ``ClutchPressure`` and ``ClutchReference``
+after the queue was drained, and says which *sensor* stream (position,
+pressure) had a REPEATED, WRONG_SEQUENCE or SYNC outcome since the previous
+cycle: the loop then sends the failsafe valve in that same cycle, whatever
+``[watchdog]`` allows for lost frames (a stream out of sequence is not a lost
+frame: it is a second sender, a replay or a reset sender; the codec accepts
+its frames again only after ``sync_frames`` in sequence). A counter jump after
+a real gap is accepted only within the delta the NO_NEW_DATA cycles allowed;
+a larger one is WRONG_SEQUENCE. Every outcome is counted per message
+(:meth:`E2EWatch.summary`).
+
+:class:`RejectionWatch` turns the codec's rejection counters (bad CRC, every
+AliveCounter reason of ``dbc.codec.COUNTER_REASONS``: repeated, wrong sequence,
+resynchronising; wrong length, out of range, unknown id) into the FaultBits of
+the cycles in which they happened.
 """
 from __future__ import annotations
 
 import collections
 import logging
-from typing import Mapping
+from typing import Iterable, Mapping
 
 import dbc
-from dbc.codec import BadCrc, CounterError, Fault
+from dbc.codec import COUNTER_REASONS, BadCrc, E2EStatus, Fault
 
 from .contract import POSITION, PRESSURE, REFERENCE
 from .state import FrameStore
 
-__all__ = ["MessageWatchdog", "RejectionWatch", "TIMEOUT_FAULTS", "COUNTER_REASONS"]
+__all__ = ["MessageWatchdog", "RejectionWatch", "E2EWatch", "TIMEOUT_FAULTS", "COUNTER_REASONS",
+           "SEQUENCE_ERRORS"]
 
 log = logging.getLogger(__name__)
 
@@ -97,12 +112,9 @@ def _reasons(error: type) -> set[str]:
     return {error.reason} | {r for sub in error.__subclasses__() for r in _reasons(sub)}
 
 
-#: The rejection reasons of the codec's AliveCounter check.
-COUNTER_REASONS = frozenset(_reasons(CounterError))
-
-
 class RejectionWatch:
-    """FaultBits for codec rejections since the previous cycle (CRC, AliveCounter check)."""
+    """FaultBits for codec rejections since the previous cycle: CRC_ERROR for ``bad_crc``,
+    COUNTER_ERROR for every reason of ``dbc.codec.COUNTER_REASONS``."""
 
     _BITS = {**dict.fromkeys(_reasons(BadCrc), int(Fault.CRC_ERROR)),
              **dict.fromkeys(COUNTER_REASONS, int(Fault.COUNTER_ERROR))}
@@ -121,3 +133,58 @@ class RejectionWatch:
                     bits |= self._BITS.get(reason, 0)
             self._last = dict(rej)
         return bits
+
+
+#: E2E outcomes of a frame that mean the stream is not one sender in sequence.
+SEQUENCE_ERRORS = frozenset((E2EStatus.REPEATED, E2EStatus.WRONG_SEQUENCE, E2EStatus.SYNC))
+
+
+class E2EWatch:
+    """The per-cycle E2E check of the supervised messages (see the module docstring).
+
+    :param decoder: the loop's ``FrameDecoder``.
+    :param names: the messages checked once per cycle.
+    :param strict: the messages whose sequence errors fail the cycle safe (the sensor streams).
+    """
+
+    def __init__(self, decoder, names: Iterable[str] = (POSITION, PRESSURE, REFERENCE),
+                 strict: Iterable[str] = (POSITION, PRESSURE)) -> None:
+        self.decoder = decoder
+        self.names = tuple(names)
+        self.strict = tuple(n for n in strict if n in self.names)
+        self._seen = {n: self._errors(n) for n in self.strict}
+        #: cycles in which a strict stream had a sequence error (each one a failsafe cycle)
+        self.broken_cycles: collections.Counter[str] = collections.Counter()
+        #: the latest cycle's status per message
+        self.status: dict[str, E2EStatus] = {}
+
+    def _errors(self, name: str) -> int:
+        outcomes = self.decoder.receiver(name).outcomes
+        return sum(outcomes[s] for s in SEQUENCE_ERRORS)
+
+    def check(self) -> tuple[str, ...]:
+        """Once per cycle, after draining: ``decoder.check`` of every message; returns the strict
+        messages with a REPEATED / WRONG_SEQUENCE / SYNC outcome since the previous call."""
+        check = self.decoder.check
+        for name in self.names:
+            self.status[name] = check(name)
+        broken = []
+        for name in self.strict:
+            n = self._errors(name)
+            if n != self._seen[name]:
+                self._seen[name] = n
+                broken.append(name)
+                self.broken_cycles[name] += 1
+        return tuple(broken)
+
+    def summary(self) -> dict[str, dict[str, int]]:
+        """Every E2E outcome counted per message (frames and NO_NEW_DATA cycles), plus the
+        failsafe cycles of sequence errors (``"failsafe_cycles"``)."""
+        out = {}
+        for name in self.names:
+            outcomes = self.decoder.receiver(name).outcomes
+            row = {s.value: int(outcomes[s]) for s in E2EStatus}
+            if name in self.strict:
+                row["failsafe_cycles"] = int(self.broken_cycles[name])
+            out[name] = row
+        return out

@@ -294,31 +294,51 @@ def test_max_depth_tolerance_defaults_caps_and_rejects():
             Settings.from_tables({}, {"max_depth_tolerance": bad}, n_dim=4)
 
 
-def test_shipped_tree_splits_beyond_the_error_depth_only_at_the_feasibility_boundary():
-    """In the shipped clutch tree every subtree rooted below max_depth_tolerance holds an
-    infeasible leaf: the extra levels refine only the boundary of the feasible set."""
-    import tomllib
-    from pathlib import Path
-
-    from runtime.tree import LEAF_INFEASIBLE, TreeArtifact
-
-    root = Path(__file__).resolve().parents[1]
-    tree = TreeArtifact.load(root / "trees" / "clutch.npz")
-    cfg = tomllib.loads((root / "configs" / "clutch.toml").read_text())["builder"]
-    limit = cfg["max_depth_tolerance"]
-    assert tree.depth > limit
+def _deep_nodes(tree, limit: int):
+    """Internal nodes at depth >= limit, whether their subtree holds an infeasible leaf, node boxes."""
     dim, left, right = tree.split_dim, tree.left, tree.right  # leaf: dim -1, left = leaf index
     n = len(dim)
     depth = np.zeros(n, dtype=int)
-    for i in range(n):
+    lo = np.tile(tree.box_lo, (n, 1))
+    hi = np.tile(tree.box_hi, (n, 1))
+    for i in range(n):   # children have larger indices than their parent
         if dim[i] >= 0:
-            depth[left[i]] = depth[right[i]] = depth[i] + 1
+            a, b, d = left[i], right[i], dim[i]
+            depth[a] = depth[b] = depth[i] + 1
+            lo[a], hi[a], lo[b], hi[b] = lo[i], hi[i], lo[i], hi[i]
+            hi[a, d] = lo[b, d] = tree.split_value[i]
     has_infeasible = np.zeros(n, dtype=bool)
-    for i in range(n - 1, -1, -1):  # children have larger indices than their parent
+    for i in range(n - 1, -1, -1):
         if dim[i] < 0:
             has_infeasible[i] = tree.leaf_status[left[i]] == LEAF_INFEASIBLE
         else:
             has_infeasible[i] = has_infeasible[left[i]] or has_infeasible[right[i]]
-    deep_internal = [i for i in range(n) if dim[i] >= 0 and depth[i] >= limit]
-    assert deep_internal, "no node was split beyond max_depth_tolerance"
-    assert all(has_infeasible[i] for i in deep_internal)
+    deep = [i for i in range(n) if dim[i] >= 0 and depth[i] >= limit]
+    return deep, has_infeasible, lo, hi
+
+
+def test_paper_budget_tree_splits_beyond_the_error_depth_only_at_the_feasibility_boundary():
+    """In the paper-budget tree every subtree rooted below max_depth_tolerance holds an
+    infeasible leaf: the extra levels refine only the boundary of the feasible set."""
+    tree = TreeArtifact.load(ROOT / "trees" / "clutch-paper.npz")
+    limit = BuildConfig.from_toml(ROOT / "configs" / "clutch-paper.toml").builder["max_depth_tolerance"]
+    assert tree.depth > limit
+    deep, has_infeasible, _, _ = _deep_nodes(tree, limit)
+    assert deep, "no node was split beyond max_depth_tolerance"
+    assert all(has_infeasible[i] for i in deep)
+
+
+def test_shipped_tree_splits_for_the_error_beyond_depth_13_only_in_the_operating_tube():
+    """The shipped (full) tree: below max_depth_tolerance a subtree either holds an infeasible
+    leaf (the boundary) or its box meets the operating tube of [builder] focus."""
+    from partition_tools.problems import load_problem
+
+    cfg = BuildConfig.from_toml(ROOT / "configs" / "clutch.toml")
+    tree = TreeArtifact.load(ROOT / "trees" / "clutch-full.npz")
+    b = cfg.builder
+    tube = load_problem(ROOT / "configs" / "clutch.toml").regions[b["focus"]]
+    deep, has_infeasible, lo, hi = _deep_nodes(tree, b["max_depth_tolerance"])
+    in_tube = [i for i in deep if not has_infeasible[i]]
+    assert in_tube, "no error split beyond max_depth_tolerance"
+    assert all(tube(lo[i], hi[i], b["focus_width"]) for i in in_tube)
+    assert tree.depth == b["focus_max_depth_tolerance"] == 20

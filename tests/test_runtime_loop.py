@@ -93,11 +93,13 @@ def make_loop(channel, problem, config=None, tree=None, **kw):
     return loop, node, bus
 
 
-def run_samples(loop, node, n, y=0.010, r=0.010, t0=0.0, **sample_kw):
-    """n triggered cycles at t0, t0 + Ts, ...; returns the rows."""
+def run_samples(loop, node, n, y=0.010, r=0.010, t0=0.0, dither=False, **sample_kw):
+    """n triggered cycles at t0, t0 + Ts, ...; returns the rows. ``dither``: add 1 um to every
+    other sample (a live sensor; a position frozen to the last bit while the valves are open
+    is a stuck sensor for the plausibility check)."""
     rows = []
     for k in range(n):
-        node.sample(y, r, **sample_kw)
+        node.sample(y + (1e-6 if dither and (round(t0 / TS) + k) % 2 else 0.0), r, **sample_kw)
         rows.append(loop.service(t0 + k * TS))
     node.collect()
     return rows
@@ -402,21 +404,21 @@ def test_send_errors_are_counted_retried_and_the_loop_survives(channel, problem)
     node = Node(vbus(channel))
     cfg = RuntimeConfig().replace(send__backoff=0.0)
     loop = ControlLoop(bus, ExplicitController(tiny_tree()), problem, cfg)
-    run_samples(loop, node, 3, y=0.006, r=0.010)
+    run_samples(loop, node, 3, y=0.006, r=0.010, dither=True)
     # one failure: the valve command goes out on the first retry
     bus.fail = 1
-    run_samples(loop, node, 1, y=0.006, r=0.010, t0=3 * TS)
+    run_samples(loop, node, 1, y=0.006, r=0.010, t0=3 * TS, dither=True)
     assert loop.counters.send_errors == 1 and loop.counters.send_retries == 1
     assert loop.counters.send_failures == 0
     assert node.valves[-1] == FILL
     # a burst longer than the retries: the command of that cycle is lost, the loop goes on
     bus.fail = 10
     for k in range(4, 8):
-        run_samples(loop, node, 1, y=0.006, r=0.010, t0=k * TS)
+        run_samples(loop, node, 1, y=0.006, r=0.010, t0=k * TS, dither=True)
     assert loop.counters.send_failures >= 1
     assert loop.counters.status_skipped >= 1           # status backs off while sends fail
     bus.fail = 0
-    rows = run_samples(loop, node, 3, y=0.006, r=0.010, t0=8 * TS)
+    rows = run_samples(loop, node, 3, y=0.006, r=0.010, t0=8 * TS, dither=True)
     assert node.valves[-1] == FILL
     assert any(r.faults & Fault.SEND_ERROR for r in rows[:1]) or loop.counters.send_errors >= 10
     assert loop.counters.cycles == 11
@@ -512,7 +514,7 @@ def test_a_failing_controller_gives_failsafe_cycles_not_a_dead_loop(channel, pro
     node = Node(vbus(channel))
     loop = ControlLoop(bus, Exploding(tiny_tree()), problem, RuntimeConfig())
     run_samples(loop, node, 4, y=0.006, r=0.010)
-    rows = run_samples(loop, node, 3, y=0.012, r=0.010, t0=4 * TS)     # e < 0: the controller raises
+    rows = run_samples(loop, node, 3, y=0.0101, r=0.010, t0=4 * TS)    # e < 0: the controller raises
     assert [r.mode for r in rows] == [Mode.FAILSAFE] * 3 and node.valves[-3:] == [HOLD] * 3
     assert loop.counters.controller_errors == 3
     rows = run_samples(loop, node, 3, y=0.006, r=0.010, t0=7 * TS)     # healthy again

@@ -282,3 +282,64 @@ def test_runtime_tree_imports_only_numpy_stdlib_and_qempc():
             for name in names:
                 top = name.split(".")[0]
                 assert top in ("numpy", "qempc") or top in sys.stdlib_module_names, f"{mod} imports {name}"
+
+
+# ------------------------------------------------------------------------ bad headers (issue 9)
+def _with_raw_header(path: Path, out: Path, header_bytes: bytes) -> Path:
+    """Replace the header by raw bytes with a valid checksum (a well-formed file with a bad header)."""
+    from runtime.tree import _checksum
+
+    with np.load(path, allow_pickle=False) as npz:
+        arrays = {k: npz[k] for k in npz.files}
+    arrays.pop("header")
+    arrays.pop("checksum")
+    arrays["checksum"] = np.frombuffer(_checksum(header_bytes, arrays).encode(), np.uint8)
+    arrays["header"] = np.frombuffer(header_bytes, np.uint8)
+    np.savez_compressed(out, **arrays)
+    return out
+
+
+@pytest.mark.parametrize("field, value, expected", [
+    ("horizon", "ten", "an integer >= 1"),
+    ("horizon", 0, "an integer >= 1"),
+    ("horizon", True, "an integer >= 1"),
+    ("levels", "abc", "a non-empty list of integers"),
+    ("levels", [1, "2", 3], "a non-empty list of integers"),
+    ("param_names", 5, "a list of strings"),
+    ("param_units", [1, 2, 3], "a list of strings"),
+    ("no_move", None, "an integer"),
+    ("problem_hash", 7, "a string"),
+    ("schema_version", "1", None),
+    ("stats", [1], "a JSON object"),
+])
+def test_wrongly_typed_header_fields_are_an_artifact_error_naming_the_field(tmp_path, field, value, expected):
+    path = random_tree(12).save(tmp_path / "t.npz")
+
+    def mutate(h, a):
+        h[field] = value
+    bad = _with_header(path, tmp_path / "bad.npz", mutate)      # checksum valid
+    with pytest.raises(ArtifactError) as info:
+        TreeArtifact.load(bad)
+    msg = str(info.value)
+    if expected is None:                                       # refused by the schema version check
+        assert "schema version" in msg
+    else:
+        assert f"header field {field!r}" in msg and expected in msg
+    assert "\n" not in msg
+
+
+def test_deeply_nested_header_json_is_an_artifact_error(tmp_path):
+    path = random_tree(13).save(tmp_path / "t.npz")
+    with np.load(path, allow_pickle=False) as npz:
+        header = json.loads(npz["header"].tobytes())
+    text = json.dumps(header, sort_keys=True)
+    for depth in (100, 200_000):         # deeper than allowed; deeper than Python's recursion limit
+        deep = text[:-1] + ', "zz": ' + "[" * depth + "]" * depth + "}"
+        bad = _with_raw_header(path, tmp_path / f"deep{depth}.npz", deep.encode())
+        with pytest.raises(ArtifactError, match="nests"):
+            TreeArtifact.load(bad)
+    with pytest.raises(ArtifactError, match="nests"):
+        nested: list = []
+        for _ in range(50):
+            nested = [nested]
+        TreeArtifact(random_tree(13).arrays(), {**random_tree(13).header, "stats": {"x": nested}})

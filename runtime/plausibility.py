@@ -1,0 +1,165 @@
+"""Physical plausibility of the sensor data (``[plausibility]`` of the runtime config).
+
+The E2E check of the codec says a frame is intact and in sequence; it cannot
+say that its *value* is one a clutch piston can have. Four checks run in the
+"read inputs" step of every cycle on the measurements of that cycle; the
+thresholds are documented in ``configs/runtime.toml`` and default to values
+derived from the plant's range (``[plant]`` of the problem file):
+
+``stroke``
+    the position outside the stroke ``[y_stop_min - stroke_margin,
+    y_stop_max + stroke_margin]`` (default margin 1 mm: -1..31 mm for the
+    0..30 mm stroke; the DBC range -10..50 mm is wider).
+``rate``
+    ``|y - y_ref| / dt > max_velocity`` (default 0.5 m/s, twice the fastest
+    piston speed of the plant: full-supply FILL from the released stop reaches
+    0.23 m/s, closed-loop runs 0.20 m/s), with ``y_ref`` the previous in-stroke
+    position sample and ``dt`` the time since it (at least the number of
+    sample steps the AliveCounter says times Ts).
+``pressure``
+    p_A or p_B outside ``[p_min, P_S + p_margin]`` (default 0.5 bar .. 10 bar
+    absolute: below half the ambient pressure or above the supply plus 0.5 bar
+    is not a pneumatic chamber).
+``stuck``
+    the position unchanged *to the last bit* for ``stuck_cycles`` (default 5)
+    consecutive samples while FILL or VENT was the command in flight for each of
+    them and y is farther than ``stop_band`` (0.5 mm) from an end stop: with the
+    valves open the piston moves (the friction breakaway takes 1-2 cycles of
+    pressure build-up), and a live sensor with 5 um noise at 1 um resolution
+    repeats a value five times in a row with a probability of about 1e-6. The
+    fault is latched until the position changes.
+
+Each failed check is counted (:attr:`PlausibilityCheck.counts`, per check)
+and gives the fault bit of the sensor (the DBC has no plausibility bit:
+``POSITION_TIMEOUT`` for the position checks, ``PRESSURE_TIMEOUT`` for the
+pressures: the value is treated as if the frame had not come); the loop then
+sends the failsafe valve in that same cycle and control resumes after
+``[failsafe] resume_cycles`` plausible cycles.
+"""
+from __future__ import annotations
+
+import collections
+import logging
+from typing import Optional
+
+from dbc.codec import Fault
+
+from .config import PlausibilitySettings, ProblemConfig
+from .contract import Valve
+
+__all__ = ["PlausibilityCheck", "CHECKS"]
+
+log = logging.getLogger(__name__)
+
+#: The names of the checks (keys of :attr:`PlausibilityCheck.counts`).
+CHECKS = ("stroke", "rate", "pressure", "stuck")
+_F_POS = int(Fault.POSITION_TIMEOUT)
+_F_PRES = int(Fault.PRESSURE_TIMEOUT)
+_MOVING = frozenset((int(Valve.FILL), int(Valve.VENT)))
+
+
+class PlausibilityCheck:
+    """The four checks of the module docstring on one measurement stream.
+
+    :param settings: ``[plausibility]``.
+    :param problem: the problem config (``[plant] y_stop_min``, ``y_stop_max``, ``P_S`` and ``Ts``).
+    """
+
+    def __init__(self, settings: PlausibilitySettings, problem: ProblemConfig) -> None:
+        self.settings = s = settings
+        self.enabled = bool(s.enabled)
+        self.ts = float(problem.Ts)
+        stop_lo, stop_hi = problem.plant_constant("y_stop_min"), problem.plant_constant("y_stop_max")
+        self.stops = (stop_lo, stop_hi)
+        #: accepted position range [m]
+        self.y_range = (stop_lo - s.stroke_margin, stop_hi + s.stroke_margin)
+        #: accepted pressure range [Pa abs]
+        self.p_range = (s.p_min, problem.plant_constant("P_S") + s.p_margin)
+        self.v_max = s.max_velocity
+        self.stuck_cycles = s.stuck_cycles
+        self.stop_band = s.stop_band
+        #: failed checks since start, per check name
+        self.counts: collections.Counter[str] = collections.Counter({name: 0 for name in CHECKS})
+        #: the check that failed in the latest call of each stream (None: plausible)
+        self.last_position: Optional[str] = None
+        self.last_pressure: Optional[str] = None
+        self._y_ref: Optional[float] = None
+        self._t_ref = 0.0
+        self._steps = 0
+        self._y_last: Optional[float] = None
+        self._same = 0
+        self._stuck = False
+
+    def position(self, y: float, now: float, steps: int, u_in_flight: int) -> Optional[str]:
+        """Check one new position sample [m] at loop time ``now`` [s], ``steps`` sample periods
+        after the previous one, with ``u_in_flight`` the valve command acting until it;
+        returns the name of the failed check or None."""
+        if not self.enabled:
+            return None
+        fail = self._position(y, now, max(int(steps), 1), u_in_flight)
+        self.last_position = fail
+        if fail is not None:
+            self._count(fail, f"position {1e3 * y:.3f} mm")
+        return fail
+
+    def _position(self, y: float, now: float, steps: int, u: int) -> Optional[str]:
+        lo, hi = self.y_range
+        if not (lo <= y <= hi):          # also NaN
+            self._steps += steps
+            self._y_last, self._same = None, 0
+            return "stroke"
+        # stuck: unchanged to the last bit while the valves say the piston must move
+        if y == self._y_last:
+            if u in _MOVING and self.stops[0] + self.stop_band < y < self.stops[1] - self.stop_band:
+                self._same += 1
+            else:
+                self._same = 0
+            if self._same >= self.stuck_cycles:
+                self._stuck = True
+        else:
+            self._same, self._stuck = 0, False
+        self._y_last = y
+        # rate against the previous in-stroke sample
+        y_ref, self._steps = self._y_ref, self._steps + steps
+        dt = max(self._steps * self.ts, now - self._t_ref)
+        self._y_ref, self._t_ref, steps_ref, self._steps = y, now, self._steps, 0
+        if self._stuck:
+            return "stuck"
+        if y_ref is not None and steps_ref > 0 and abs(y - y_ref) > self.v_max * dt:
+            return "rate"
+        return None
+
+    def pressure(self, p_a: float, p_b: float) -> Optional[str]:
+        """Check the chamber pressures [Pa abs] of this cycle; the failed check's name or None."""
+        if not self.enabled:
+            return None
+        lo, hi = self.p_range
+        fail = None if (lo <= p_a <= hi and lo <= p_b <= hi) else "pressure"
+        self.last_pressure = fail
+        if fail is not None:
+            self._count(fail, f"pressures {p_a:.0f} / {p_b:.0f} Pa")
+        return fail
+
+    def check(self, y: Optional[float], now: float, steps: int, u_in_flight: int,
+              p_a: float, p_b: float) -> int:
+        """Both streams of one cycle (``y`` None: no new position sample); the fault bits."""
+        bits = 0
+        if y is not None and self.position(y, now, steps, u_in_flight) is not None:
+            bits |= _F_POS
+        if self.pressure(p_a, p_b) is not None:
+            bits |= _F_PRES
+        return bits
+
+    def forget_position(self) -> None:
+        """The position stream was interrupted (timeout, sequence error): drop the stuck history
+        (the rate reference is kept, its ``dt`` grows with the time since it)."""
+        self._y_last, self._same = None, 0
+
+    def _count(self, name: str, what: str) -> None:
+        n = self.counts[name] = self.counts[name] + 1
+        if n == 1 or n % 1000 == 0:
+            log.warning("implausible %s (%s check, %d so far): failsafe", what, name, n)
+
+    def summary(self) -> dict[str, int]:
+        """Failed checks per name (JSON-able)."""
+        return dict(self.counts)

@@ -1,0 +1,95 @@
+"""Constraint recovery: a state outside the feasible set is driven back into it.
+
+The tree's infeasible leaves (and an online solver without a solution) say
+"no move keeps y in [y_min, y_max] over the horizon"; the configured
+``[controller] infeasible`` action (default HOLD) is right *inside* the limits
+but wrong *outside* them: on the clutch, HOLD above y_max keeps the air in
+chamber A and the piston stays above the limit (a 22 mm hold sat at 26 mm for
+seconds with HOLD, issue 9). The recovery rule (``[recovery]``) replaces the
+action by a valve state that is safe by construction:
+
+===========================================  ===================================
+measured y                                   valve command
+===========================================  ===================================
+decision infeasible or state off-domain,     **VENT**: the exhaust can only lower
+and y > y_max + margin                       p_A, so the force balance moves the
+                                             piston down (the spring pushes back)
+decision infeasible or state off-domain,     **FILL**: the supply can only raise
+and y < y_min - margin                       p_A, the piston moves up
+any decision with FILL while y > y_max       HOLD (FILL is never sent above y_max)
+otherwise                                    the decision / configured action
+===========================================  ===================================
+
+The rule reads only the *measured* position (never the predicted state or the
+velocity estimate), so it holds whatever the estimator does. ``margin``
+(default 30 um, 6 x the position noise) keeps sensor noise at a limit (the
+released end stop is y_min = 0) from switching it. A recovery cycle is
+visible on the bus: Mode INFEASIBLE (infeasible decision) or OUT_OF_DOMAIN
+(otherwise), never RUN, with the fault bit OUT_OF_DOMAIN (y is outside the
+constraint set), and counted (:attr:`Recovery.cycles`). It applies to every
+cycle with a usable, plausible measurement, also to the settling cycles after
+a start or a failsafe period (they need the estimator to settle, the rule does
+not; it replaces the failsafe valve there too): not to failsafe cycles
+(no usable measurement) or after a controller error.
+"""
+from __future__ import annotations
+
+from typing import Optional
+
+from dbc.codec import Fault
+
+from .config import ProblemConfig, RecoverySettings
+from .contract import Mode, Valve
+
+__all__ = ["Recovery"]
+
+_VENT, _HOLD, _FILL = int(Valve.VENT), int(Valve.HOLD), int(Valve.FILL)
+_F_OOD = int(Fault.OUT_OF_DOMAIN)
+
+
+class Recovery:
+    """The recovery rule of the module docstring.
+
+    :param settings: ``[recovery]`` (``enabled``, ``margin``).
+    :param problem: the problem config (``[problem] y_min``, ``y_max``).
+    """
+
+    def __init__(self, settings: Optional[RecoverySettings], problem: ProblemConfig) -> None:
+        settings = settings if settings is not None else RecoverySettings()
+        self.enabled = bool(settings.enabled)
+        self.y_min, self.y_max = float(problem.y_min), float(problem.y_max)
+        self.margin = float(settings.margin)
+        #: cycles in which the rule set the valve command, in all and per kind: VENT above y_max,
+        #: FILL below y_min, HOLD instead of a FILL above y_max
+        self.cycles = 0
+        self.vent_cycles = 0
+        self.fill_cycles = 0
+        self.no_fill_cycles = 0
+
+    def apply(self, y: float, u: int, mode: int, faults: int, off_nominal: bool) -> tuple[int, int, int]:
+        """(valve, mode, fault bits) after the rule, for the measured ``y`` [m] and the resolved
+        ``u``, ``mode``, ``faults`` of a decision; ``off_nominal``: infeasible or off-domain."""
+        if not self.enabled or not y == y:      # NaN: nothing to recover from (no state)
+            return u, mode, faults
+        if y > self.y_max:
+            if off_nominal and y > self.y_max + self.margin:
+                self.vent_cycles += 1
+                return self._recover(_VENT, mode, faults)
+            if u == _FILL:
+                self.no_fill_cycles += 1
+                return self._recover(_HOLD, mode, faults)
+            return u, mode, faults
+        if off_nominal and y < self.y_min - self.margin:
+            self.fill_cycles += 1
+            return self._recover(_FILL, mode, faults)
+        return u, mode, faults
+
+    def _recover(self, u: int, mode: int, faults: int) -> tuple[int, int, int]:
+        self.cycles += 1
+        mode = Mode.INFEASIBLE if mode == Mode.INFEASIBLE else Mode.OUT_OF_DOMAIN
+        return u, mode, faults | _F_OOD
+
+    def summary(self) -> dict[str, int]:
+        """Counters (JSON-able)."""
+        return {"cycles": self.cycles, "vent_cycles": self.vent_cycles, "fill_cycles": self.fill_cycles,
+                "no_fill_cycles": self.no_fill_cycles}

@@ -247,7 +247,33 @@ class ControlLoop:
 
         self.counters = LoopCounters()
         self.failsafe_valve = cfg.failsafe_valve
-        self.sender = Sender(bus, self.encoder, cfg.send, self.counters, self.failsafe_valve,
+        self._build_supervision(cfg, problem, controller, predictor)
+
+        self.compute_us = RunningStats()
+        self.latency_ms = RunningStats()
+        self.jitter_ms = RunningStats()
+        self.mode = int(Mode.INIT)
+        self.faults = 0
+        self.last_u = self.failsafe_valve
+        #: the valve command in flight: the last ValveCommand actually sent (the plant's valves
+        #: are assumed in the failsafe state before the first one)
+        self.u_in_flight = self.failsafe_valve
+        if self.compensation is not None:
+            self.compensation.warm_up(0.5 * (problem.y_min + problem.y_max), problem.box_lo[2],
+                                      self.u_in_flight)
+        self.last_decision: Optional[Decision] = None
+        self.ever_ran = False
+        self.closed = False
+        self.started = False
+        self._stop = threading.Event()
+
+        self._reset_bookkeeping()
+
+
+    def _build_supervision(self, cfg: RuntimeConfig, problem: ProblemConfig, controller: Controller,
+                           predictor: Any) -> None:
+        """The parts of the loop around the controller: sender, state, compensation, watchdogs."""
+        self.sender = Sender(self.bus, self.encoder, cfg.send, self.counters, self.failsafe_valve,
                              cfg.loop.status, log_tx=self._log_tx)
         self.store = FrameStore()
         self.estimator = VelocityEstimator(cfg.estimator, problem)
@@ -270,24 +296,8 @@ class ControlLoop:
         self.resume_cycles = cfg.failsafe.resume_cycles
         self.coast_allowed = cfg.watchdog.timeouts.get(POSITION, 0) > 0
 
-        self.compute_us = RunningStats()
-        self.latency_ms = RunningStats()
-        self.jitter_ms = RunningStats()
-        self.mode = int(Mode.INIT)
-        self.faults = 0
-        self.last_u = self.failsafe_valve
-        #: the valve command in flight: the last ValveCommand actually sent (the plant's valves
-        #: are assumed in the failsafe state before the first one)
-        self.u_in_flight = self.failsafe_valve
-        if self.compensation is not None:
-            self.compensation.warm_up(0.5 * (problem.y_min + problem.y_max), problem.box_lo[2],
-                                      self.u_in_flight)
-        self.last_decision: Optional[Decision] = None
-        self.ever_ran = False
-        self.closed = False
-        self.started = False
-        self._stop = threading.Event()
-
+    def _reset_bookkeeping(self) -> None:
+        """Schedule, trigger, failsafe and log bookkeeping of a new loop."""
         # schedule and trigger bookkeeping
         self._t0: Optional[float] = None
         self._deadline: Optional[float] = None
@@ -308,7 +318,7 @@ class ControlLoop:
         self._coast_steps = 0
         self._est_resets_seen = 0
         #: garbage-collector guard of the loop ([rt] gc; applies also without [rt] enabled)
-        self.gc = GcGuard(cfg.rt.gc)
+        self.gc = GcGuard(self.config.rt.gc)
         self.rt_report = None
 
     # ------------------------------------------------------------------ receive

@@ -3,8 +3,9 @@
 Bus selection is python-can's own (``can.cli.add_bus_arguments``):
 ``-i/--interface``, ``-c/--channel``, ``-b/--bitrate``, ``--bus-kwargs`` ...;
 what is not given comes from python-can's configuration
-(``CAN_INTERFACE``/``CAN_CHANNEL``/``CAN_CONFIG`` environment, ``~/.canrc``,
-``can.ini``). Failures become one-line errors with the next step
+(``CAN_INTERFACE``/``CAN_CHANNEL``/``CAN_CONFIG`` environment, then the files of
+``can.util.CONFIG_FILES``: ``~/can.conf``, ``/etc/can.conf``, ``~/.can``, ``~/.canrc``
+on Linux; ``can.ini`` only on Windows). Failures become one-line errors with the next step
 (:class:`BusSetupError`, :class:`qempc.cli.UsageError`; hints from
 :func:`qempc.cli.bus_hint` / :func:`qempc.cli.no_bus_hint`).
 

@@ -147,18 +147,21 @@ class Settings:
 
 def _focus(b: Table, max_depth: int, max_depth_tolerance: int) -> dict:
     """The region-dependent depth budget: ``focus``, ``focus_width``,
-    ``focus_max_depth_tolerance`` and ``max_depth_boundary`` (all optional)."""
+    ``focus_max_depth_tolerance`` and ``max_depth_boundary`` (all optional; like
+    ``max_depth_tolerance``, a smaller ``max_depth`` caps the depths)."""
     boundary = b.raw("max_depth_boundary", None)
-    boundary = max_depth if boundary is None else b.integer("max_depth_boundary", lo=1, hi=max_depth)
+    boundary = max_depth if boundary is None else min(b.integer("max_depth_boundary", lo=1), max_depth)
     focus = b.raw("focus", None)
     if focus is None:
         for key in ("focus_width", "focus_max_depth_tolerance"):
             if b.raw(key, None) is not None:
                 raise b.err(key, "needs [builder] focus (the name of a region of the problem)")
         return {"max_depth_boundary": boundary}
+    depth = b.integer("focus_max_depth_tolerance", max_depth_tolerance, lo=1)
+    if depth < b.integer("max_depth_tolerance", max_depth, lo=1) and depth < max_depth:
+        raise b.err("focus_max_depth_tolerance", f"must be >= max_depth_tolerance, got {depth}")
     return {"focus": b.string("focus"), "focus_width": tuple(b.vector("focus_width")),
-            "focus_max_depth_tolerance": b.integer("focus_max_depth_tolerance", max_depth_tolerance,
-                                                   lo=max_depth_tolerance, hi=max_depth),
+            "focus_max_depth_tolerance": max(min(depth, max_depth), max_depth_tolerance),
             "max_depth_boundary": boundary}
 
 

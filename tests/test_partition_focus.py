@@ -40,13 +40,13 @@ def test_settings_read_the_focus_keys_and_default_to_the_paper_budget():
     assert plain.focus is None and plain.max_depth_boundary == 17
 
 
-def test_settings_refuse_focus_keys_without_a_focus_and_depths_beyond_max_depth():
+def test_settings_refuse_focus_keys_without_a_focus_and_a_smaller_max_depth_caps_the_depths():
     with pytest.raises(ConfigError, match=r"\[builder\] focus_width: needs \[builder\] focus"):
         Settings.from_tables({}, {"focus_width": [1.0]}, 4, "c.toml")
-    with pytest.raises(ConfigError, match=r"\[builder\] focus_max_depth_tolerance"):
-        Settings.from_tables({}, {**FOCUS, "focus_max_depth_tolerance": 21}, 4, "c.toml")
-    with pytest.raises(ConfigError, match=r"\[builder\] max_depth_boundary"):
-        Settings.from_tables({}, {**FOCUS, "max_depth_boundary": 25}, 4, "c.toml")
+    with pytest.raises(ConfigError, match=r"\[builder\] focus_max_depth_tolerance: must be >= max_depth_tol"):
+        Settings.from_tables({}, {**FOCUS, "focus_max_depth_tolerance": 12}, 4, "c.toml")
+    s = Settings.from_tables({}, {**FOCUS, "max_depth": 8}, 4, "c.toml")   # e.g. --set builder.max_depth=8
+    assert (s.max_depth, s.max_depth_tolerance, s.focus_max_depth_tolerance, s.max_depth_boundary) == (8, 8, 8, 8)
 
 
 def test_error_splits_go_deeper_inside_the_focus_region_only():

@@ -24,6 +24,7 @@ bus (one line on stderr, no traceback), 130 interrupted.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import signal
 import sys
@@ -396,7 +397,20 @@ def cmd_describe(args: argparse.Namespace) -> int:  # noqa: ARG001
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    """Entry point of ``qempc-hil``; returns the exit status."""
-    args = build_parser().parse_args(argv)
-    setup_logging(args.verbose)
-    return run_command(PROG, args.func, args, interrupted="interrupted; logs were flushed and closed")
+    """Entry point of ``qempc-hil``; returns the exit status.
+
+    A run interrupted by Ctrl-C closes its files before the interrupt reaches here
+    (:func:`hil.run.run_hil`). Called as the console script (``argv`` None), SIGINT and
+    SIGTERM are ignored once the command has returned, so a late Ctrl-C cannot turn a
+    clean end into a traceback or exit -2 during interpreter exit.
+    """
+    try:
+        args = build_parser().parse_args(argv)
+        setup_logging(args.verbose)
+        return run_command(PROG, args.func, args,
+                           interrupted="interrupted; the files of the run so far were closed")
+    finally:
+        if argv is None:
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                with contextlib.suppress(ValueError):
+                    signal.signal(sig, signal.SIG_IGN)

@@ -165,7 +165,7 @@ def test_repeated_ctrl_c_of_a_realtime_bench_run_closes_every_log(tmp_path):
             p.kill()
             p.communicate()
     assert p.returncode == 130 and "Traceback" not in err, err
-    assert err.strip().splitlines()[-1] == "qempc-hil: interrupted; logs were flushed and closed"
+    assert err.strip().splitlines()[-1] == "qempc-hil: interrupted; the files of the run so far were closed"
     summary = json.loads((out / "summary.json").read_text())
     assert summary["interrupted"] and summary["stopped_by"] == "SIGINT"
     n = summary["loop"]["counters"]["cycles"]

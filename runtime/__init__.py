@@ -13,14 +13,18 @@ Modules (import what you need; importing the package imports nothing else):
   :mod:`runtime.predictor`: valve-delay compensation (the design model over the
   valve delay, from the entry-point group ``qempc.predictors``);
 - :mod:`runtime.state`, :mod:`runtime.watchdog`: frame store, extended state,
-  out-of-domain / infeasible actions, message freshness;
+  out-of-domain / infeasible actions, message freshness and the E2E check;
+  :mod:`runtime.plausibility`: stroke, rate, pressure and stuck-sensor checks;
+  :mod:`runtime.recovery`: the action that drives an infeasible state back;
 - :mod:`runtime.loop`: the real-time control loop (``ControlLoop``), sending
   through :mod:`runtime.sender`;
 - :mod:`runtime.cyclelog`: the per-cycle record (``CycleRow``, ``CycleLog``);
+  :mod:`runtime.logs`: the log clock, crash-safe rotated files and the bus log;
+  :mod:`runtime.status`: the status line of ``qempc-runtime run``;
   :mod:`runtime.stats`: running percentiles; :mod:`runtime.jsonsafe`: JSON output;
 - :mod:`runtime.rt`: optional real-time process settings;
 - :mod:`runtime.bus`: the CAN bus from python-can's arguments;
-  :mod:`runtime.cli`: ``qempc-runtime`` (``run``, ``check``; also ``python -m runtime``).
+  :mod:`runtime.cli`: ``qempc-runtime`` (``run``, ``check``, ``files``; also ``python -m runtime``).
 
 The runtime imports only ``qempc``, ``dbc``, python-can, cantools, numpy and
 the standard library; optional controllers and the predictor are loaded by name

@@ -19,13 +19,14 @@ sample's ``ClutchPressure`` frame, the loop waits at most ``[loop] sync_wait``.
 
 One cycle (:meth:`ControlLoop.cycle`) is five named steps:
 
-1. **read inputs** (``_read_inputs``): watchdog and rejection fault bits, the
+1. **read inputs** (``_read_inputs``): watchdog and rejection fault bits,
+   LOG_WRITE_ERROR while a log is failing (:meth:`ControlLoop.log_fault`), the
    per-cycle E2E check of the codec (``FrameDecoder.check`` of position,
    pressure and reference: NO_NEW_DATA; a REPEATED / WRONG_SEQUENCE / SYNC
    outcome on the position or pressure stream fails the cycle safe, see
    :class:`runtime.watchdog.E2EWatch`), the latest position, pressures and
    reference and their physical plausibility (:mod:`runtime.plausibility`: an
-   implausible value fails the cycle safe);
+   implausible value fails the cycle safe, fault bit SENSOR_IMPLAUSIBLE);
 2. **build the state** (``_build_state``): velocity from the Kalman filter
    (or its extrapolation while coasting); with delay compensation
    (``[predictor]``, for a controller whose class ``predicts_delay``) the
@@ -36,7 +37,8 @@ One cycle (:meth:`ControlLoop.cycle`) is five named steps:
 3. **decide** (``_decide``): the controller's decision, the configured
    out-of-domain / infeasible actions, the constraint recovery outside
    [y_min, y_max] (:mod:`runtime.recovery`: VENT above y_max, FILL below
-   y_min for an infeasible or off-domain decision), failsafe and the settling
+   y_min for an infeasible or off-domain decision, fault bit
+   CONSTRAINT_RECOVERY), failsafe and the settling
    cycles before control resumes (compute time = steps 1-3);
 4. **actuate** (``_actuate``): ``ValveCommand`` first (pre-encoded frames,
    retried with back-off on ``CanError``, :mod:`runtime.sender`), then both
@@ -100,6 +102,7 @@ _F_SEND = int(Fault.SEND_ERROR)
 _F_MISS = int(Fault.DEADLINE_MISS)
 _F_EST = int(Fault.ESTIMATOR_RESET)
 _F_COUNTER = int(Fault.COUNTER_ERROR)
+_F_LOG = int(Fault.LOG_WRITE_ERROR)
 
 #: ``frame_tap(frame)``: called with every valid frame the loop received, after storing it.
 FrameTap = Callable[[DecodedFrame], None]
@@ -311,6 +314,7 @@ class ControlLoop:
         self._rx_buffer: list[tuple[float, can.Message]] = []   # (log stamp, frame) of the cycle
         #: records a failing log sink dropped (by "cycle log" / "bus log"); errors closing a log
         self.log_dropped: dict[str, int] = {}
+        self._log_raising: set[str] = set()    # sinks whose latest call raised ("cycle log", "bus log")
         self.log_close_errors: list[str] = []
         # failsafe / resume bookkeeping
         self._resume = self.resume_cycles
@@ -400,14 +404,28 @@ class ControlLoop:
                     bus_log.on_message_received(m)
         except Exception as exc:  # noqa: BLE001 - logging must never stop control
             self._log_failure("bus log", exc, len(buf))
+        else:
+            self._log_raising.discard("bus log")
         buf.clear()
 
     def _log_failure(self, what: str, exc: BaseException, lost: int) -> None:
         """A log sink raised: count the records lost, warn on the first of an episode."""
         n = self.log_dropped[what] = self.log_dropped.get(what, 0) + lost
+        self._log_raising.add(what)
         if n == lost or n % 10000 < lost:
             log.warning("%s failed (%s: %s): %d records dropped so far, control goes on",
                         what, type(exc).__name__, exc, n)
+
+    def log_fault(self) -> bool:
+        """A log is failing at the moment: its latest call raised (the records are counted in
+        :attr:`log_dropped`) or the sink itself reports ``fault`` (a
+        :class:`runtime.cyclelog.CycleLog` / :class:`runtime.logs.BusLog` dropping records).
+        Gives the fault bit LOG_WRITE_ERROR of every cycle while it lasts; a failure in the
+        record step of a cycle shows from the next cycle's status on."""
+        if self._log_raising:
+            return True
+        return any(getattr(sink, "fault", False) is True for sink in (self.cycle_log, self.bus_log)
+                   if sink is not None)
 
     # ------------------------------------------------------------------ the cycle
     def cycle(self, now: float, triggered: bool) -> CycleRow:
@@ -432,6 +450,8 @@ class ControlLoop:
         broken = self.e2e.check()      # once per cycle, after draining (NO_NEW_DATA)
         if self.sender.take_failure():
             c.faults |= _F_SEND
+        if self.log_fault():
+            c.faults |= _F_LOG
         c.steps, c.lost = self._pos_steps, self._pos_lost
         self._pos_new = False
         self._pos_steps = self._pos_lost = 0
@@ -589,6 +609,8 @@ class ControlLoop:
                 self.cycle_log.write(row)
             except Exception as exc:  # noqa: BLE001 - logging must never stop control
                 self._log_failure("cycle log", exc, 1)
+            else:
+                self._log_raising.discard("cycle log")
         return row
 
     # ------------------------------------------------------------------ schedule

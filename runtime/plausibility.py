@@ -30,11 +30,13 @@ derived from the plant's range (``[plant]`` of the problem file):
     fault is latched until the position changes.
 
 Each failed check is counted (:attr:`PlausibilityCheck.counts`, per check)
-and gives the fault bit of the sensor (the DBC has no plausibility bit:
-``POSITION_TIMEOUT`` for the position checks, ``PRESSURE_TIMEOUT`` for the
-pressures: the value is treated as if the frame had not come); the loop then
-sends the failsafe valve in that same cycle and control resumes after
-``[failsafe] resume_cycles`` plausible cycles.
+and gives the fault bit ``SENSOR_IMPLAUSIBLE`` (bit 10 of
+``ControllerStatus.FaultBits``; an implausible value is not a timeout, so the
+``POSITION_TIMEOUT`` / ``PRESSURE_TIMEOUT`` bits stay clear); the value is
+treated as if the frame had not come: the loop sends the failsafe valve in
+that same cycle and control resumes after ``[failsafe] resume_cycles``
+plausible cycles. Which sensor failed is in :attr:`PlausibilityCheck.last_position`
+/ :attr:`PlausibilityCheck.last_pressure` and the log warning.
 """
 from __future__ import annotations
 
@@ -53,8 +55,8 @@ log = logging.getLogger(__name__)
 
 #: The names of the checks (keys of :attr:`PlausibilityCheck.counts`).
 CHECKS = ("stroke", "rate", "pressure", "stuck")
-_F_POS = int(Fault.POSITION_TIMEOUT)
-_F_PRES = int(Fault.PRESSURE_TIMEOUT)
+#: The fault bit of a failed check (either stream).
+_F_IMPLAUSIBLE = int(Fault.SENSOR_IMPLAUSIBLE)
 _MOVING = frozenset((int(Valve.FILL), int(Valve.VENT)))
 
 
@@ -142,12 +144,13 @@ class PlausibilityCheck:
 
     def check(self, y: Optional[float], now: float, steps: int, u_in_flight: int,
               p_a: float, p_b: float) -> int:
-        """Both streams of one cycle (``y`` None: no new position sample); the fault bits."""
+        """Both streams of one cycle (``y`` None: no new position sample); the fault bits
+        (``SENSOR_IMPLAUSIBLE`` if any check failed, else 0)."""
         bits = 0
         if y is not None and self.position(y, now, steps, u_in_flight) is not None:
-            bits |= _F_POS
+            bits = _F_IMPLAUSIBLE
         if self.pressure(p_a, p_b) is not None:
-            bits |= _F_PRES
+            bits = _F_IMPLAUSIBLE
         return bits
 
     def forget_position(self) -> None:

@@ -25,8 +25,10 @@ velocity estimate), so it holds whatever the estimator does. ``margin``
 (default 30 um, 6 x the position noise) keeps sensor noise at a limit (the
 released end stop is y_min = 0) from switching it. A recovery cycle is
 visible on the bus: Mode INFEASIBLE (infeasible decision) or OUT_OF_DOMAIN
-(otherwise), never RUN, with the fault bit OUT_OF_DOMAIN (y is outside the
-constraint set), and counted (:attr:`Recovery.cycles`). It applies to every
+(otherwise), never RUN, with the fault bits CONSTRAINT_RECOVERY (bit 11: the
+rule overrode the valve command, any of the three rows above) and
+OUT_OF_DOMAIN (y is outside the constraint set), and counted
+(:attr:`Recovery.cycles`). It applies to every
 cycle with a usable, plausible measurement, also to the settling cycles after
 a start or a failsafe period (they need the estimator to settle, the rule does
 not; it replaces the failsafe valve there too): not to failsafe cycles
@@ -45,6 +47,7 @@ __all__ = ["Recovery"]
 
 _VENT, _HOLD, _FILL = int(Valve.VENT), int(Valve.HOLD), int(Valve.FILL)
 _F_OOD = int(Fault.OUT_OF_DOMAIN)
+_F_RECOVERY = int(Fault.CONSTRAINT_RECOVERY)
 
 
 class Recovery:
@@ -87,7 +90,7 @@ class Recovery:
     def _recover(self, u: int, mode: int, faults: int) -> tuple[int, int, int]:
         self.cycles += 1
         mode = Mode.INFEASIBLE if mode == Mode.INFEASIBLE else Mode.OUT_OF_DOMAIN
-        return u, mode, faults | _F_OOD
+        return u, mode, faults | _F_OOD | _F_RECOVERY
 
     def summary(self) -> dict[str, int]:
         """Counters (JSON-able)."""

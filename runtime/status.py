@@ -39,7 +39,7 @@ _I = {name: i for i, name in enumerate(COLUMNS)}
 
 
 def fault_names(bits: int) -> str:
-    """``"POSITION_TIMEOUT, SEND_ERROR"`` (``"none"`` for 0; unknown bits as ``bit12``)."""
+    """``"POSITION_TIMEOUT, SEND_ERROR"`` (``"none"`` for 0; unknown bits as ``bit13``)."""
     bits = int(bits)
     names = [f.name for f in Fault if f.value & bits and f.name]
     known = 0

@@ -136,10 +136,20 @@ def test_counts_and_choices():
 def test_fault_flag_from_dbc_comment():
     names = ["POSITION_TIMEOUT", "PRESSURE_TIMEOUT", "REFERENCE_TIMEOUT", "CRC_ERROR",
              "COUNTER_ERROR", "OUT_OF_DOMAIN", "SEND_ERROR", "INFEASIBLE_LEAF", "DEADLINE_MISS",
-             "ESTIMATOR_RESET"]
+             "ESTIMATOR_RESET", "SENSOR_IMPLAUSIBLE", "CONSTRAINT_RECOVERY", "LOG_WRITE_ERROR"]
     assert [f.name for f in Fault] == names
-    assert [int(f) for f in Fault] == [1 << i for i in range(10)]
+    assert [int(f) for f in Fault] == [1 << i for i in range(13)]
     assert int(Fault.CRC_ERROR | Fault.DEADLINE_MISS) == 0x108
+    assert (int(Fault.SENSOR_IMPLAUSIBLE), int(Fault.CONSTRAINT_RECOVERY), int(Fault.LOG_WRITE_ERROR)) == (
+        0x400, 0x800, 0x1000)
+
+
+def test_new_fault_bits_round_trip_in_controller_status():
+    bits = Fault.SENSOR_IMPLAUSIBLE | Fault.CONSTRAINT_RECOVERY | Fault.LOG_WRITE_ERROR
+    enc, dec = FrameEncoder(), FrameDecoder()
+    for frame in enc.encode_pages("ControllerStatus", {"Mode": 2, "FaultBits": int(bits), "LeafIndex": 1,
+                                                       "ComputeTime": 1e-4, "DeadlineMisses": 0}):
+        assert Fault(dec.decode(frame).signals["FaultBits"]) == bits
 
 
 def test_crc8_j1850_check_value():

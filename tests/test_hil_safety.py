@@ -19,6 +19,7 @@ from hil.profiles import ReferenceProfile
 from hil.recorder import load_run
 from hil.run import RunOptions, run_hil
 from plant_emulator.nodeconfig import NodeConfig
+from dbc.codec import Fault
 from runtime.contract import Mode
 from test_runtime_support import CLUTCH_TOML, SHIPPED_TREE, VENT
 
@@ -55,6 +56,7 @@ def test_a_plant_started_above_y_max_is_driven_back_below_it(tmp_path, y0, p_a0,
     assert np.all(c["u"][above] == VENT)
     assert np.all(np.isin(c["mode"][above], (Mode.INFEASIBLE, Mode.OUT_OF_DOMAIN)))
     assert np.all(c["faults"][above].astype(int) & 0x20)                 # OUT_OF_DOMAIN bit
+    assert np.all(c["faults"][above].astype(int) & int(Fault.CONSTRAINT_RECOVERY))   # the rule acted
     loop = res.summary["loop"]
     assert loop["recovery"]["vent_cycles"] == np.count_nonzero(above) >= 1
     assert loop["counters"]["recovery_cycles"] == loop["recovery"]["cycles"]

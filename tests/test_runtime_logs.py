@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 import runtime.logs
-from dbc.codec import FrameEncoder
+from dbc.codec import Fault, FrameDecoder, FrameEncoder
 from runtime.config import RuntimeConfig, load_problem_config
 from runtime.controllers import ExplicitController
 from runtime.cyclelog import COLUMNS, CycleLog, load_cycle_record
@@ -268,6 +268,41 @@ def test_logging_never_stops_control_on_a_full_disk(tmp_path, disk, caplog):
     assert list(load_cycle_record(tmp_path / "cycles.csv")["cycle"]) == list(range(10))
 
 
+def test_a_failing_log_sets_log_write_error_in_the_status_frames_while_it_lasts(tmp_path, disk):
+    """The disk is full in cycles 10..29: the ControllerStatus frames say LOG_WRITE_ERROR while the
+    logs drop records, and no longer once both write again."""
+    problem = load_problem_config(CLUTCH_TOML)
+    chan = f"logs3-{os.getpid()}-{random.randrange(1 << 30)}"
+    ctrl_bus = can.Bus(interface="virtual", channel=chan)
+    plant = can.Bus(interface="virtual", channel=chan)
+    enc, dec = FrameEncoder(), FrameDecoder(max_delta_counter=15, sync_frames=0)
+    cycle_log = CycleLog(tmp_path / "cycles.csv", flush_every=5)
+    bus_log = BusLog(tmp_path / "bus.log", flush_interval=0.0)
+    loop = ControlLoop(ctrl_bus, ExplicitController(tiny_tree()), problem, RuntimeConfig(),
+                       cycle_log=cycle_log, bus_log=bus_log, deadline_check=False)
+    rows, status = [], {}          # status: cycle -> FaultBits of its ControllerStatus pages
+    try:
+        for k in range(60):
+            disk.full = 10 <= k < 30
+            for m in _peer_frames(enc, 0.006, 0.010):
+                plant.send(m)
+            rows.append(loop.service(k * TS))
+            while (m := plant.recv(0.0)) is not None:
+                if m.arbitration_id == 0x300:
+                    status.setdefault(k, []).append(int(dec.decode(m).signals["FaultBits"]))
+        loop.close()
+    finally:
+        ctrl_bus.shutdown()
+        plant.shutdown()
+    flagged = [bool(r.faults & Fault.LOG_WRITE_ERROR) for r in rows]
+    assert not any(flagged[:11])                   # the first failure is in cycle 10's record step
+    assert all(flagged[15:30])                     # both logs failing
+    assert not any(flagged[40:]) and not loop.log_fault()   # both write again
+    assert [k for k, bits in status.items() if all(b & Fault.LOG_WRITE_ERROR for b in bits)] == \
+        [k for k, f in enumerate(flagged) if f]    # the sent frames say the same
+    assert not loop.logs_complete() and cycle_log.dropped > 0 and bus_log.dropped > 0
+
+
 class RaisingFile:
     """A file object of a foreign bus logger whose writes fail (a full disk)."""
 
@@ -298,17 +333,22 @@ def test_a_foreign_log_sink_that_raises_is_counted_not_fatal(tmp_path):
     loop = ControlLoop(ctrl_bus, ExplicitController(tiny_tree()), problem, RuntimeConfig(),
                        cycle_log=Sink(), bus_log=logger, deadline_check=False)
     enc = FrameEncoder()
+    rows = []
     try:
         for k in range(20):
             for m in _peer_frames(enc, 0.006, 0.010):
                 plant.send(m)
-            assert loop.service(k * TS) is not None
+            rows.append(loop.service(k * TS))
+            assert rows[-1] is not None
         loop.close()
     finally:
         ctrl_bus.shutdown()
         plant.shutdown()
     assert loop.counters.cycles == 20
     assert loop.log_dropped["cycle log"] == 20 and loop.log_dropped["bus log"] >= 20 * 6
+    # the sinks raise in the record step of every cycle: LOG_WRITE_ERROR from the next cycle on
+    assert not rows[0].faults & Fault.LOG_WRITE_ERROR
+    assert all(r.faults & Fault.LOG_WRITE_ERROR for r in rows[1:]) and loop.log_fault()
     assert loop.log_close_errors and not loop.logs_complete()
 
 

@@ -79,8 +79,11 @@ def test_pressure(problem):
     assert pc.pressure(3.9e5, 10.1e5) == "pressure"
     assert pc.pressure(float("nan"), 1.013e5) == "pressure"
     assert pc.counts["pressure"] == 3
-    assert pc.check(None, 0.0, 1, HOLD, 3.9e5, 0.3e5) == int(Fault.PRESSURE_TIMEOUT)
-    assert pc.check(45 * MM, 0.0, 1, HOLD, 3.9e5, 1e5) == int(Fault.POSITION_TIMEOUT)
+    # the precise bit: an implausible value is not a timeout
+    assert pc.check(None, 0.0, 1, HOLD, 3.9e5, 0.3e5) == int(Fault.SENSOR_IMPLAUSIBLE)
+    assert pc.check(45 * MM, 0.0, 1, HOLD, 3.9e5, 1e5) == int(Fault.SENSOR_IMPLAUSIBLE)
+    assert pc.check(45 * MM, 0.0, 1, HOLD, 3.9e5, 0.3e5) == int(Fault.SENSOR_IMPLAUSIBLE)
+    assert pc.check(10 * MM, 0.0, 1, HOLD, 3.9e5, 1e5) == 0
 
 
 def test_stuck_needs_open_valves_for_every_unchanged_sample_and_is_latched(problem):

@@ -141,8 +141,12 @@ def test_an_infeasible_leaf_outside_the_limits_is_recovered(problem, tree, y, in
         assert row.feasible == 0 and row.u == u_want and row.mode == Mode.INFEASIBLE
         assert row.faults & Fault.INFEASIBLE_LEAF
         assert bool(row.faults & Fault.OUT_OF_DOMAIN) == outside
+        assert bool(row.faults & Fault.CONSTRAINT_RECOVERY) == (n_recovery > 0)   # the rule overrode u
     assert [u for _, u in node.valves[2:]] == [u_want] * 3
     assert node.status[-1][1]["Mode"] == Mode.INFEASIBLE
+    # on the bus: CONSTRAINT_RECOVERY in the sent ControllerStatus frames exactly in recovery cycles
+    recovered = [bool(s["FaultBits"] & Fault.CONSTRAINT_RECOVERY) for _, s in node.status]
+    assert sum(recovered) == 2 * n_recovery           # both pages of each recovery cycle
     assert loop.summary()["recovery"]["cycles"] == loop.counters.recovery_cycles == n_recovery
     # the two settling cycles at the start (failsafe valve HOLD, Mode INIT) recover as well: the
     # rule reads only the measured y, not the estimator that is settling
@@ -185,6 +189,7 @@ def test_an_online_controller_reporting_infeasible_above_y_max_vents(problem, u,
     loop, node = make_loop(problem, config=cfg, controller=Constant(u, feasible), predictor=None)
     rows = run(loop, node, 0, 4, y=25.5 * MM, r=20 * MM)
     assert [r.u for r in rows[2:]] == [u_want] * 2 and rows[-1].mode == mode_want
+    assert bool(rows[-1].faults & Fault.CONSTRAINT_RECOVERY) == (u_want != u)   # overridden only
     loop.close()
 
 
@@ -195,6 +200,7 @@ def test_an_off_domain_state_above_y_max_vents_instead_of_the_clamped_leaf(probl
     row = rows[-1]
     assert row.clamped == 1 and row.feasible == 1 and row.u == VENT
     assert row.mode == Mode.OUT_OF_DOMAIN and row.faults & Fault.OUT_OF_DOMAIN
+    assert row.faults & Fault.CONSTRAINT_RECOVERY
     loop.close()
     # the same state inside the limits keeps CLAMP's move (Mode RUN)
     loop, node = make_loop(problem, tree, velocity_source=lambda: -0.09, predictor=None)
@@ -325,7 +331,9 @@ def test_an_implausible_position_reaches_the_failsafe_valve_in_its_own_cycle(pro
     run(loop, node, 0, 4, y=6 * MM, r=10 * MM)
     row, t = step(loop, node, 4, y_bad, 10 * MM)
     assert row.trigger == 1 and t == pytest.approx(4 * TS)   # a valid frame: its own cycle, 40 ms
-    assert row.mode == Mode.FAILSAFE and row.faults & Fault.POSITION_TIMEOUT
+    assert row.mode == Mode.FAILSAFE and row.faults & Fault.SENSOR_IMPLAUSIBLE
+    assert not row.faults & (Fault.POSITION_TIMEOUT | Fault.PRESSURE_TIMEOUT)   # a valid frame came
+    assert node.status[-1][1]["FaultBits"] & Fault.SENSOR_IMPLAUSIBLE            # ... on the bus
     assert node.valve_at(4 * TS) == [HOLD]
     assert loop.summary()["plausibility"][check] == 1 and loop.counters.implausible_cycles == 1
     rows = run(loop, node, 5, 4, y=y_after, r=10 * MM)
@@ -343,7 +351,10 @@ def test_a_frozen_position_with_valid_counters_fails_safe_after_stuck_cycles(pro
     frozen = 6 * MM   # cycle 4's value (no dither on even cycles)
     rows = [step(loop, node, k, frozen, 10 * MM)[0] for k in range(5, 15)]
     assert [r.u for r in rows[:4]] == [FILL] * 4
-    assert rows[4].mode == Mode.FAILSAFE and rows[4].faults & Fault.POSITION_TIMEOUT
+    assert rows[4].mode == Mode.FAILSAFE and rows[4].faults & Fault.SENSOR_IMPLAUSIBLE
+    assert not rows[4].faults & Fault.POSITION_TIMEOUT
+    assert all(r.faults & Fault.SENSOR_IMPLAUSIBLE for r in rows[4:])         # latched
+    assert not any(r.faults & Fault.SENSOR_IMPLAUSIBLE for r in rows[:4])
     assert node.valve_at(9 * TS) == [HOLD]
     assert all(r.mode == Mode.FAILSAFE and r.u == HOLD for r in rows[4:])
     assert loop.summary()["plausibility"]["stuck"] == 6
@@ -365,7 +376,9 @@ def test_an_implausible_pressure_fails_safe(problem, tree, p_a, p_b):
     loop, node = make_loop(problem, tree)
     run(loop, node, 0, 4, y=6 * MM, r=10 * MM)
     row, _ = step(loop, node, 4, 6 * MM, 10 * MM, p_a=p_a, p_b=p_b)
-    assert row.mode == Mode.FAILSAFE and row.faults & Fault.PRESSURE_TIMEOUT
+    assert row.mode == Mode.FAILSAFE and row.faults & Fault.SENSOR_IMPLAUSIBLE
+    assert not row.faults & (Fault.POSITION_TIMEOUT | Fault.PRESSURE_TIMEOUT)
+    assert node.status[-1][1]["FaultBits"] & Fault.SENSOR_IMPLAUSIBLE
     assert node.valve_at(4 * TS) == [HOLD]
     assert loop.summary()["plausibility"]["pressure"] == 1
     loop.close()

@@ -256,7 +256,7 @@ class PlausibilitySettings:
     max_velocity: float = 0.5
     p_min: float = 5.0e4
     p_margin: float = 5.0e4
-    stuck_cycles: int = 5
+    stuck_cycles: int = 2
     stop_band: float = 5.0e-4
 
 

@@ -21,12 +21,16 @@ derived from the plant's range (``[plant]`` of the problem file):
     absolute: below half the ambient pressure or above the supply plus 0.5 bar
     is not a pneumatic chamber).
 ``stuck``
-    the position unchanged *to the last bit* for ``stuck_cycles`` (default 5)
+    the position unchanged *to the last bit* for ``stuck_cycles`` (default 2)
     consecutive samples while FILL or VENT was the command in flight for each of
     them and y is farther than ``stop_band`` (0.5 mm) from an end stop: with the
-    valves open the piston moves (the friction breakaway takes 1-2 cycles of
-    pressure build-up), and a live sensor with 5 um noise at 1 um resolution
-    repeats a value five times in a row with a probability of about 1e-6. The
+    valves open the piston moves and a live sensor's reading changes, so a frozen
+    sensor reaches the failsafe valve 2 cycles after it froze. Measured with the
+    default: 0 false alarms in 60 closed-loop runs (clutch-typical, steps, random 1
+    and 2; explicit, exact, relay; noise seeds 0-4; costs bit-identical to runs with
+    5). A sensor without noise at a piston held by static friction (1-2 cycles of
+    pressure build-up) may need 3-5; a false alarm costs the failsafe valve for
+    ``[failsafe] resume_cycles``. The
     fault is latched until the position changes.
 
 Each failed check is counted (:attr:`PlausibilityCheck.counts`, per check)

@@ -85,11 +85,16 @@ class Node:
         return self.valves
 
 
+#: the scripted samples of these tests repeat positions while FILL is commanded; the stuck-sensor
+#: check with its default (2 samples) is tested in tests/test_runtime_safety.py
+LOOP_CONFIG = RuntimeConfig().replace(plausibility__stuck_cycles=5)
+
+
 def make_loop(channel, problem, config=None, tree=None, **kw):
     bus = vbus(channel)
     node = Node(vbus(channel))
     ctrl = ExplicitController(tree or tiny_tree())
-    loop = ControlLoop(bus, ctrl, problem, config or RuntimeConfig(), **kw)
+    loop = ControlLoop(bus, ctrl, problem, config or LOOP_CONFIG, **kw)
     return loop, node, bus
 
 
@@ -252,7 +257,7 @@ def test_unknown_ids_error_frames_and_wrong_frames_are_ignored_and_counted(chann
 
 def test_out_of_domain_and_infeasible_actions(channel, problem):
     # out of domain: r = 30 mm is above the box (24 mm) by more than the 5 % margin; action HOLD
-    cfg = RuntimeConfig().replace(controller__out_of_domain="HOLD")
+    cfg = LOOP_CONFIG.replace(controller__out_of_domain="HOLD")
     loop, node, bus = make_loop(channel, problem, cfg)
     run_samples(loop, node, 3, y=0.020, r=0.022)
     row = run_samples(loop, node, 1, y=0.020, r=0.030, t0=3 * TS)[0]
@@ -271,14 +276,14 @@ def test_out_of_domain_and_infeasible_actions(channel, problem):
     # inside the margin (p_A = 9.6 bar > P_S): clamped into the box and controlled normally
     # (kinematic filter and no delay prediction: a static piston at 9.6 bar is inconsistent data
     # for the pressure model, and the design model would predict it flying off in 5 ms)
-    cfg = RuntimeConfig().replace(estimator__model="kinematic")
+    cfg = LOOP_CONFIG.replace(estimator__model="kinematic")
     loop, node, bus = make_loop(channel + "a", problem, cfg, predictor=None)
     rows = run_samples(loop, node, 4, y=0.006, r=0.010, p_a=9.6e5)
     assert rows[-1].mode == Mode.RUN and rows[-1].clamped == 1 and rows[-1].u == FILL
     assert rows[-1].faults & Fault.OUT_OF_DOMAIN == 0     # within the margin: no fault bit
     loop.close()
     # infeasible leaf (tiny tree: r > 23.5 mm) with the action configured to VENT
-    cfg = RuntimeConfig().replace(controller__infeasible="VENT")
+    cfg = LOOP_CONFIG.replace(controller__infeasible="VENT")
     loop, node, bus = make_loop(channel + "b", problem, cfg)
     rows = run_samples(loop, node, 4, y=0.0235, r=0.0238)
     assert rows[-1].mode == Mode.INFEASIBLE and rows[-1].faults & Fault.INFEASIBLE_LEAF
@@ -299,7 +304,7 @@ V_FAR = -0.09
 ])
 def test_the_explicit_controllers_off_box_action_is_the_configured_one(channel, problem, action, u_want,
                                                                        mode_want):
-    cfg = RuntimeConfig().replace(controller__out_of_domain=action)
+    cfg = LOOP_CONFIG.replace(controller__out_of_domain=action)
     loop, node, bus = make_loop(channel, problem, cfg, velocity_source=lambda: V_FAR, predictor=None)
     assert loop.domain == loop.controller.domain == (problem.box_lo, problem.box_hi)
     rows = run_samples(loop, node, 4, y=0.006, r=0.010)
@@ -332,7 +337,7 @@ def _far_outside_x(loop, node):
 
 @pytest.mark.parametrize("action", ["HOLD", "CLAMP"])
 def test_an_online_controller_is_never_overridden_by_the_trees_domain(channel, problem, action):
-    cfg = RuntimeConfig().replace(controller__out_of_domain=action, estimator__model="kinematic")
+    cfg = LOOP_CONFIG.replace(controller__out_of_domain=action, estimator__model="kinematic")
     for i, u in enumerate((FILL, VENT)):
         ctrl = Constant(u)
         assert ctrl.domain is None
@@ -365,7 +370,7 @@ def test_the_exact_controller_gets_its_own_move_far_outside_x(channel, problem):
 
     ctrl = controller_class("exact")(problem=CLUTCH_TOML)
     assert ctrl.domain is None and ctrl.predicts_delay
-    cfg = RuntimeConfig().replace(controller__out_of_domain="HOLD")
+    cfg = LOOP_CONFIG.replace(controller__out_of_domain="HOLD")
     loop = ControlLoop(vbus(channel), ctrl, problem, cfg, velocity_source=lambda: V_FAR, predictor=None)
     node = Node(vbus(channel))
     rows = run_samples(loop, node, 4, y=0.010, r=0.010)
@@ -402,7 +407,7 @@ def test_send_errors_are_counted_retried_and_the_loop_survives(channel, problem)
     inner = vbus(channel)
     bus = FailingSendBus(inner)
     node = Node(vbus(channel))
-    cfg = RuntimeConfig().replace(send__backoff=0.0)
+    cfg = LOOP_CONFIG.replace(send__backoff=0.0)
     loop = ControlLoop(bus, ExplicitController(tiny_tree()), problem, cfg)
     run_samples(loop, node, 3, y=0.006, r=0.010, dither=True)
     # one failure: the valve command goes out on the first retry
@@ -447,7 +452,7 @@ def test_ctrl_c_in_run_sends_failsafe_final_status_and_flushes_logs(channel, pro
     node = Node(vbus(channel))
     logger = can.Logger(str(tmp_path / "bus.asc"))
     cycle_log = CycleLog(tmp_path / "cycles.csv", flush_every=10_000)   # nothing flushed before the end
-    loop = ControlLoop(bus, ExplicitController(tiny_tree()), problem, RuntimeConfig(),
+    loop = ControlLoop(bus, ExplicitController(tiny_tree()), problem, LOOP_CONFIG,
                        cycle_log=cycle_log, bus_log=logger)
     bus.loop = loop
     stop = threading.Event()
@@ -483,7 +488,7 @@ def test_ctrl_c_in_run_sends_failsafe_final_status_and_flushes_logs(channel, pro
 def test_stop_from_another_thread_and_watchdog_cycles_without_any_frames(channel, problem, tmp_path):
     bus = vbus(channel)
     peer = Node(vbus(channel))
-    loop = ControlLoop(bus, ExplicitController(tiny_tree()), problem, RuntimeConfig(),
+    loop = ControlLoop(bus, ExplicitController(tiny_tree()), problem, LOOP_CONFIG,
                        cycle_log=CycleLog(tmp_path / "c.csv"))
     def stopper():   # stop from another thread once a few watchdog cycles ran
         while loop.counters.cycles < 5 and not loop.closed:
@@ -539,7 +544,7 @@ class BrokenBus(FailingSendBus):
 def test_an_unexpected_error_still_flushes_and_closes_the_logs(channel, problem, tmp_path):
     bus = BrokenBus(vbus(channel), after=15)
     logger = can.Logger(str(tmp_path / "bus.log"))
-    loop = ControlLoop(bus, ExplicitController(tiny_tree()), problem, RuntimeConfig(),
+    loop = ControlLoop(bus, ExplicitController(tiny_tree()), problem, LOOP_CONFIG,
                        cycle_log=CycleLog(tmp_path / "c.csv", flush_every=10_000), bus_log=logger)
     with pytest.raises(RuntimeError, match="driver exploded"):
         loop.run(duration=30.0, handle_signals=False)

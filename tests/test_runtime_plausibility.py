@@ -26,7 +26,7 @@ def test_the_default_thresholds_come_from_the_plants_range(problem):
     pc = check(problem)
     assert pc.y_range == pytest.approx((-1 * MM, 31 * MM))          # stroke 0..30 mm + 1 mm
     assert pc.p_range == pytest.approx((0.5e5, 10.0e5))              # 0.5 bar .. P_S + 0.5 bar
-    assert pc.v_max == 0.5 and pc.stuck_cycles == 5 and pc.stop_band == 0.5 * MM
+    assert pc.v_max == 0.5 and pc.stuck_cycles == 2 and pc.stop_band == 0.5 * MM
     assert RuntimeConfig().plausibility == PlausibilitySettings()
     assert set(pc.summary()) == set(CHECKS) and sum(pc.summary().values()) == 0
 
@@ -87,7 +87,7 @@ def test_pressure(problem):
 
 
 def test_stuck_needs_open_valves_for_every_unchanged_sample_and_is_latched(problem):
-    pc = check(problem)
+    pc = check(problem, stuck_cycles=5)
     y = 10 * MM
     assert pc.position(y, 0.00, 1, FILL) is None
     outcomes = [pc.position(y, 0.01 * k, 1, FILL) for k in range(1, 6)]
@@ -95,10 +95,13 @@ def test_stuck_needs_open_valves_for_every_unchanged_sample_and_is_latched(probl
     assert pc.position(y, 0.06, 1, HOLD) == "stuck"                 # latched while frozen
     assert pc.position(y + 1e-6, 0.07, 1, HOLD) is None             # one bit of change clears it
     # HOLD in between restarts the count; VENT counts like FILL
-    pc = check(problem)
+    pc = check(problem, stuck_cycles=5)
     seq = [FILL, FILL, FILL, HOLD, VENT, VENT, VENT, VENT, VENT]
     out = [pc.position(y, 0.01 * k, 1, u) for k, u in enumerate(seq)]
     assert out == [None] * 8 + ["stuck"]
+    # the default: the 2nd unchanged sample
+    pc = check(problem)
+    assert [pc.position(y, 0.01 * k, 1, FILL) for k in range(3)] == [None, None, "stuck"]
 
 
 @pytest.mark.parametrize("y", [0.0, 0.4 * MM, 29.6 * MM, 30.0 * MM])

@@ -26,6 +26,10 @@ from test_runtime_support import CLUTCH_TOML, FILL, HOLD, VENT, tiny_tree
 
 TS = 0.01
 
+#: these tests script constant positions while FILL is commanded; the stuck-sensor check with
+#: its default (2 samples) is tested in tests/test_runtime_safety.py
+SCRIPTED = RuntimeConfig().replace(plausibility__stuck_cycles=5)
+
 
 class FakePredictor:
     """y += 1 mm per valve value, v += 0.01 m/s, p_A += 1 kPa per valve value; counts its calls."""
@@ -101,7 +105,7 @@ def test_the_controller_decides_at_the_state_predicted_with_the_command_in_fligh
     assert comp.delay == 0.005 and comp.describe() == {"predictor": "fake", "delay_s": 0.005}
     ctrl = Spy()
     a, b = buses()
-    loop = ControlLoop(a, ctrl, problem, RuntimeConfig(), predictor=comp,
+    loop = ControlLoop(a, ctrl, problem, SCRIPTED, predictor=comp,
                        cycle_log=CycleLog(tmp_path / "c.csv"))
     assert loop.compensation is comp
     assert len(fake.calls) == 1          # the warm-up, at construction (nothing compiles in the loop)
@@ -131,7 +135,7 @@ def test_the_controller_decides_at_the_state_predicted_with_the_command_in_fligh
 def test_a_failed_valve_send_leaves_the_command_in_flight_unchanged(problem, buses):
     comp = DelayCompensation(FakePredictor(), 0.004, TS, "fake")
     a, b = buses()
-    loop = ControlLoop(a, Spy(), problem, RuntimeConfig(), predictor=comp)
+    loop = ControlLoop(a, Spy(), problem, SCRIPTED, predictor=comp)
     node = Node(b)
     cycles(loop, node, 4, y=0.006, r=0.010)
     assert loop.u_in_flight == FILL
@@ -146,7 +150,7 @@ def test_the_relay_and_none_get_the_measured_state(problem, buses, tmp_path):
     # the relay has its own lead: no prediction even when one is configured and given
     a, b = buses()
     fake = FakePredictor()
-    loop = ControlLoop(a, RelayController(), problem, RuntimeConfig(),
+    loop = ControlLoop(a, RelayController(), problem, SCRIPTED,
                        predictor=DelayCompensation(fake, None, TS, "fake"))
     assert loop.compensation is None and not RelayController.predicts_delay
     rows = cycles(loop, Node(b), 4, y=0.006, r=0.010)
@@ -264,7 +268,7 @@ def test_the_clutch_predictor_is_the_registered_design_model(problem):
 def test_the_explicit_controller_gets_the_clutch_prediction_by_default(problem, buses):
     pytest.importorskip("plant_emulator.predictor")
     a, b = buses()
-    loop = ControlLoop(a, ExplicitController(tiny_tree()), problem, RuntimeConfig())
+    loop = ControlLoop(a, ExplicitController(tiny_tree()), problem, SCRIPTED)
     assert loop.compensation is not None and loop.compensation.name == "clutch"
     rows = cycles(loop, Node(b), 5, y=0.006, r=0.010)
     loop.close()

@@ -229,7 +229,7 @@ def test_the_loop_checks_each_message_once_per_cycle_and_counts_the_outcomes(pro
     # two cycles without a reference frame (the TCU's frames are lost: its counter runs on)
     for k in (4, 5):
         node.enc.encode("ClutchReference", {"Reference": 0.010})        # not sent
-        node.send("ClutchPosition", {"Position": 0.006})
+        node.send("ClutchPosition", {"Position": 0.006 + k * 1e-6})     # a live sensor moves
         node.send("ClutchPressure", {"PressureA": P_HOLD, "PressureB": P_0})
         assert loop.service(k * TS).mode == Mode.RUN
     # the next reference jumps 3 counts: accepted (2 + the 2 NO_NEW_DATA cycles), 2 frames lost
@@ -344,20 +344,21 @@ def test_an_implausible_position_reaches_the_failsafe_valve_in_its_own_cycle(pro
 
 def test_a_frozen_position_with_valid_counters_fails_safe_after_stuck_cycles(problem, tree):
     """Live until cycle 4, then the same position to the last bit with valid counters while FILL
-    is commanded: the 5th unchanged sample (cycle 9, t = 90 ms) sends the failsafe valve, and it
-    stays failsafe (latched) while the sensor stays frozen (before: FILL for ever)."""
+    is commanded: the 2nd unchanged sample (cycle 6, t = 60 ms: 2 cycles after the freeze) sends
+    the failsafe valve, and it stays failsafe (latched) while the sensor stays frozen (before:
+    FILL for ever)."""
     loop, node = make_loop(problem, tree)
     run(loop, node, 0, 5, y=6 * MM, r=10 * MM)
     frozen = 6 * MM   # cycle 4's value (no dither on even cycles)
     rows = [step(loop, node, k, frozen, 10 * MM)[0] for k in range(5, 15)]
-    assert [r.u for r in rows[:4]] == [FILL] * 4
-    assert rows[4].mode == Mode.FAILSAFE and rows[4].faults & Fault.SENSOR_IMPLAUSIBLE
-    assert not rows[4].faults & Fault.POSITION_TIMEOUT
-    assert all(r.faults & Fault.SENSOR_IMPLAUSIBLE for r in rows[4:])         # latched
-    assert not any(r.faults & Fault.SENSOR_IMPLAUSIBLE for r in rows[:4])
-    assert node.valve_at(9 * TS) == [HOLD]
-    assert all(r.mode == Mode.FAILSAFE and r.u == HOLD for r in rows[4:])
-    assert loop.summary()["plausibility"]["stuck"] == 6
+    assert [r.u for r in rows[:1]] == [FILL]
+    assert rows[1].mode == Mode.FAILSAFE and rows[1].faults & Fault.SENSOR_IMPLAUSIBLE
+    assert not rows[1].faults & Fault.POSITION_TIMEOUT
+    assert all(r.faults & Fault.SENSOR_IMPLAUSIBLE for r in rows[1:])         # latched
+    assert not any(r.faults & Fault.SENSOR_IMPLAUSIBLE for r in rows[:1])
+    assert node.valve_at(6 * TS) == [HOLD]
+    assert all(r.mode == Mode.FAILSAFE and r.u == HOLD for r in rows[1:])
+    assert loop.summary()["plausibility"]["stuck"] == 9
     # the sensor moves again: control after the settling cycles
     rows = run(loop, node, 15, 4, y=6.01 * MM, r=10 * MM)
     assert [r.mode for r in rows] == [Mode.FAILSAFE, Mode.FAILSAFE, Mode.RUN, Mode.RUN]

@@ -27,8 +27,10 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import re
 import sys
 from collections.abc import Callable
+from importlib import metadata
 from typing import Any
 
 from .errors import QempcError
@@ -154,15 +156,28 @@ def _quiet_stdout() -> None:
     os.dup2(devnull, sys.stdout.fileno())
 
 
-#: optional packages -> the extra of pyproject.toml that installs them
-EXTRAS = {"numba": "tools", "llvmlite": "tools", "scipy": "tools", "matplotlib": "tools", "tqdm": "tools",
-          "dask": "tools", "distributed": "tools", "casadi": "minlp", "msgpack": "multicast"}
+def extra_providing(dist: "metadata.Distribution | None", missing: str) -> str | None:
+    """``"dist[extra]"`` whose requirements provide the top-level module ``missing``, if any
+    (read from the installed package's metadata, so it follows ``pyproject.toml``)."""
+    if dist is None or not missing:
+        return None
+    wanted = missing.split(".")[0].lower().replace("-", "_")
+    for req in dist.requires or ():
+        spec, _, marker = req.partition(";")
+        name = re.match(r"\s*([A-Za-z0-9_.\-]+)", spec)
+        extra = re.search(r"extra\s*==\s*[\"']([^\"']+)[\"']", marker)
+        if name and extra and name.group(1).lower().replace("-", "_") == wanted:
+            return f"{dist.metadata['Name']}[{extra.group(1)}]"
+    return None
 
 
 def missing_extra(exc: ModuleNotFoundError) -> str | None:
-    """The extra that provides the missing module of ``exc`` (None: not an optional package)."""
-    name = (exc.name or "").split(".")[0]
-    return EXTRAS.get(name)
+    """``"qempc[extra]"`` that installs the module ``exc`` misses (None: not an optional package)."""
+    try:
+        dist = metadata.distribution("qempc")
+    except metadata.PackageNotFoundError:
+        return None
+    return extra_providing(dist, exc.name or "")
 
 
 def run_command(prog: str, command: Callable[[Any], int | None], args: Any,
@@ -183,8 +198,8 @@ def run_command(prog: str, command: Callable[[Any], int | None], args: Any,
         extra = missing_extra(exc)
         if extra is None:
             raise
-        print(f"{prog}: error: this needs {exc.name}, part of the {extra} extra: "
-              f"pip install 'qempc[{extra}]'", file=sys.stderr)
+        print(f"{prog}: error: this needs {exc.name}, an optional package: pip install '{extra}'",
+              file=sys.stderr)
         return EXIT_USAGE
     except Exception as exc:  # noqa: BLE001 - CLI boundary: one line, no traceback
         import can

@@ -36,7 +36,7 @@ def shipped(kind: str, name: str) -> Path:
 def find(kind: str, name: str | os.PathLike) -> Path:
     """``./<kind>/<name>`` if it exists, else the shipped file (an explicit path as given)."""
     path = Path(name)
-    if path.parent != Path("."):
+    if os.sep in str(name) or (os.altsep and os.altsep in str(name)):   # "./x.toml", "dir/x.toml"
         return path
     local = Path(kind) / path
     return local if local.exists() else shipped(kind, path.name)

@@ -29,11 +29,12 @@ from __future__ import annotations
 
 import abc
 import importlib
-import re
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
 from typing import Any, NamedTuple, Optional, Sequence
+
+from qempc.cli import extra_providing
 
 from .artifact import load_tree
 from .errors import ControllerError
@@ -192,20 +193,6 @@ def known_controllers() -> dict[str, str]:
     return dict(sorted(out.items()))
 
 
-def _missing_extra(dist: Optional[metadata.Distribution], missing: str) -> Optional[str]:
-    """``"dist[extra]"`` whose requirements provide the top-level module ``missing``, if any."""
-    if dist is None or not missing:
-        return None
-    wanted = missing.split(".")[0].lower().replace("-", "_")
-    for req in dist.requires or ():
-        spec, _, marker = req.partition(";")
-        name = re.match(r"\s*([A-Za-z0-9_.\-]+)", spec)
-        extra = re.search(r"extra\s*==\s*[\"']([^\"']+)[\"']", marker)
-        if name and extra and name.group(1).lower().replace("-", "_") == wanted:
-            return f"{dist.metadata['Name']}[{extra.group(1)}]"
-    return None
-
-
 def import_target(name: str, target: str, dist: Optional[metadata.Distribution] = None, *,
                   kind: str = "controller", error: type[Exception] = ControllerError,
                   fix: str = "") -> Any:
@@ -219,7 +206,7 @@ def import_target(name: str, target: str, dist: Optional[metadata.Distribution] 
     try:
         module = importlib.import_module(module_name)
     except ImportError as exc:
-        extra = _missing_extra(dist, getattr(exc, "name", None) or "")
+        extra = extra_providing(dist, getattr(exc, "name", None) or "")
         if extra is not None:
             raise error(f"{kind} {name!r} needs the optional package {exc.name!r}, "
                         f"which is not installed: pip install '{extra}'") from None

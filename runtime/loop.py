@@ -493,6 +493,7 @@ class ControlLoop:
                 self._est_resets_seen = self.counters.estimator_resets = est.resets
                 c.faults |= _F_EST
                 self._resume = max(self._resume, self.resume_cycles)
+                self._in_failsafe = True   # the controller is reset when control resumes
             self._coast_steps = 0
         elif est.valid:
             self._coast_steps += 1
@@ -532,7 +533,8 @@ class ControlLoop:
             self.ever_ran = True
         if ok:   # the constraint recovery outside [y_min, y_max]: on the measured y only, so it
             # applies in the settling cycles too (not after a controller error)
-            u, mode, bits = self.recovery.apply(c.y, u, mode, 0, ood or not d.feasible)
+            y_measured = c.y if c.triggered else math.nan   # coasting: y is an extrapolation
+            u, mode, bits = self.recovery.apply(y_measured, u, mode, 0, ood or not d.feasible)
             c.faults |= bits
             self.counters.recovery_cycles = self.recovery.cycles
         c.u, c.mode = u, mode
@@ -550,7 +552,8 @@ class ControlLoop:
             n = self.counters.controller_errors = self.counters.controller_errors + 1
             if n == 1 or n % 1000 == 0:
                 log.error("controller %s failed (%d so far): %r; failsafe valve", self.controller.name, n, exc)
-            self._resume = max(self._resume, 1)
+            self._in_failsafe = True   # settle, and reset the controller, as after any failsafe period
+            self._resume = self.resume_cycles + 1   # (+1: _decide counts this cycle down already)
             return (Decision(self.failsafe_valve, -1, 0, False, False), self.failsafe_valve, Mode.FAILSAFE, 0,
                     False)
 

@@ -158,7 +158,7 @@ class PlausibilityCheck:
         return bits
 
     def forget_position(self) -> None:
-        """The position stream was interrupted (timeout, sequence error): drop the stuck history
+        """The position stream was interrupted (the loop calls it on a sequence error): drop the stuck history
         (the rate reference is kept, its ``dt`` grows with the time since it)."""
         self._y_last, self._same = None, 0
 

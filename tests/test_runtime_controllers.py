@@ -8,6 +8,8 @@ import tomllib
 import numpy as np
 import pytest
 
+from qempc.cli import extra_providing
+
 from runtime.config import ControllerSettings, load_problem_config
 from runtime import controllers
 from runtime.artifact import load_tree
@@ -103,9 +105,9 @@ def test_a_missing_optional_dependency_names_the_extra_to_install(monkeypatch, t
     fake.value = "no_such_module_at_all:Thing"          # a module that is simply missing
     with pytest.raises(ControllerError, match="controller 'fancy': cannot import no_such_module_at_all"):
         controller_class("fancy")
-    assert controllers._missing_extra(dist, "casadi") == "qempc[minlp]"
-    assert controllers._missing_extra(dist, "scipy.optimize") == "qempc[tools]"
-    assert controllers._missing_extra(dist, "numpy") is None
+    assert extra_providing(dist, "casadi") == "qempc[minlp]"
+    assert extra_providing(dist, "scipy.optimize") == "qempc[tools]"
+    assert extra_providing(dist, "numpy") is None
 
 
 def test_optional_controllers_are_not_imported_unless_selected():

@@ -508,6 +508,12 @@ def test_stop_from_another_thread_and_watchdog_cycles_without_any_frames(channel
 class Exploding(ExplicitController):
     """A controller whose decide raises for negative errors (a bug)."""
 
+    resets = 0
+
+    def reset(self):
+        self.resets += 1
+        super().reset()
+
     def decide(self, xt):
         if xt[0] < 0:
             raise ZeroDivisionError("bug")
@@ -522,8 +528,11 @@ def test_a_failing_controller_gives_failsafe_cycles_not_a_dead_loop(channel, pro
     rows = run_samples(loop, node, 3, y=0.0101, r=0.010, t0=4 * TS)    # e < 0: the controller raises
     assert [r.mode for r in rows] == [Mode.FAILSAFE] * 3 and node.valves[-3:] == [HOLD] * 3
     assert loop.counters.controller_errors == 3
+    resets = loop.controller.resets
     rows = run_samples(loop, node, 3, y=0.006, r=0.010, t0=7 * TS)     # healthy again
-    assert rows[-1].mode == Mode.RUN and node.valves[-1] == FILL
+    # settling for [failsafe] resume_cycles (2) as after any failsafe period, controller reset
+    assert [r.mode for r in rows] == [Mode.FAILSAFE, Mode.FAILSAFE, Mode.RUN] and node.valves[-1] == FILL
+    assert loop.controller.resets == resets + 1
     loop.close()
 
 

@@ -54,6 +54,7 @@ def _wait_for(p: subprocess.Popen, needle: str) -> str:
             return "".join(seen)
 
 
+@pytest.mark.slow
 def test_plant_runtime_and_player_close_the_loop_over_udp_multicast(group, tmp_path):
     procs = []
     try:

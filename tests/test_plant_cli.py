@@ -221,6 +221,7 @@ def test_status_line_reports_valve_position_pressure_rates_and_rejections():
     assert "rejected bad_crc 1 | command timeouts 0" in line and "waiting" not in line
 
 
+@pytest.mark.slow
 def test_serve_prints_a_status_line_a_second_unless_quiet(tmp_path):
     args = ("serve", "--duration", "1.5", "--no-plot", *virtual())
     r = plant(*args)

@@ -7,7 +7,9 @@ box, its point set V_0 and the exact solutions there:
 
 * step 3: V_0 by Procedure 1 (:mod:`partition_tools.points`);
 * step 4/5: if P2 is infeasible at some point of V_0: at the size limit the box
-  becomes an infeasible leaf (so does a box infeasible at *every* point of V_0
+  becomes an infeasible leaf, or with ``boundary_leaves = "feasible_points"`` a
+  boundary leaf when Procedure 2 on the points of V_0 where P2 is feasible finds
+  a common K_0 (:func:`decide_boundary`; so does a box infeasible at *every* point of V_0
   once its sides are at most ``min_size_infeasible``, normalised: the paper
   would refine such boxes down to the minimum size), else it is split by
   **heuristic rule 1**:
@@ -63,13 +65,16 @@ from typing import Any, Mapping, Sequence, Union
 import numpy as np
 
 from qempc.tomlconf import Table
-from runtime.tree import LEAF_ABOVE_TOLERANCE, LEAF_INFEASIBLE, LEAF_NO_COMMON, LEAF_OK
+from runtime.tree import LEAF_ABOVE_TOLERANCE, LEAF_BOUNDARY, LEAF_INFEASIBLE, LEAF_NO_COMMON, LEAF_OK
 
 from .errors import ConfigError
 from .points import GRID_FULL, validate_scales
 from .problem import Problem
 
 SPLIT_RULES = ("error", "lookahead", "longest")
+#: what a box at the size limit with some infeasible points of V_0 becomes: an infeasible
+#: leaf (the paper), or a boundary leaf with K_0 from the feasible points (see decide_boundary)
+BOUNDARY_LEAVES = ("infeasible", "feasible_points")
 
 #: Defaults of the [builder] table (the clutch config states every key explicitly).
 BUILDER_DEFAULTS: dict[str, Any] = {
@@ -84,6 +89,7 @@ BUILDER_DEFAULTS: dict[str, Any] = {
     "focus_width": None,
     "focus_max_depth_tolerance": None,
     "max_depth_boundary": None,
+    "boundary_leaves": "infeasible",
 }
 TOLERANCE_DEFAULTS: dict[str, Any] = {"eps_a": 0.001, "eps_r": 0.02}
 
@@ -105,6 +111,7 @@ class Settings:
     focus_width: tuple = ()  #: the region's size parameters (passed to its test)
     focus_max_depth_tolerance: int = 17  #: error-driven splits stop here inside the focus region
     max_depth_boundary: int = 17  #: feasibility splits (rule 1) stop here outside the focus region
+    boundary_leaves: str = "infeasible"  #: one of :data:`BOUNDARY_LEAVES`
     tolerance_table: dict = field(default_factory=dict)  #: raw [tolerance] table (hashed)
     builder_table: dict = field(default_factory=dict)  #: raw [builder] table (hashed)
 
@@ -132,6 +139,8 @@ class Settings:
             max_aspect=b.number("max_aspect", BUILDER_DEFAULTS["max_aspect"], lo=1.0),
             min_size_infeasible=b.number("min_size_infeasible", BUILDER_DEFAULTS["min_size_infeasible"],
                                          lo=0.0, hi=1.0),
+            boundary_leaves=b.string("boundary_leaves", BUILDER_DEFAULTS["boundary_leaves"],
+                                     choices=BOUNDARY_LEAVES),
             **_focus(b, md, min(mt, md)),
             tolerance_table=tol, builder_table=bld)
         b.finish()
@@ -450,16 +459,40 @@ def fallback_sequence(st: BoxState) -> np.ndarray:
     return np.full(st.U.shape[1], st.no_move, dtype=np.int8)
 
 
-def decide_points(st: BoxState, s: Settings) -> Decision | None:
-    """Steps 4-5. None: every point is feasible, run Procedure 2 (step 6)."""
+#: :func:`decide_points`' answer for a boundary box: run Procedure 2 on its feasible points
+BOUNDARY = "boundary"
+
+
+def decide_points(st: BoxState, s: Settings) -> Decision | str | None:
+    """Steps 4-5. None: every point is feasible, run Procedure 2 (step 6);
+    :data:`BOUNDARY`: a box at the size limit with feasible and infeasible points
+    (``boundary_leaves = "feasible_points"``), run Procedure 2 on the feasible ones
+    and finish with :func:`decide_boundary`."""
     if np.all(st.feasible):
         return None
     all_infeasible = not np.any(st.feasible)
     small = np.all((st.ihi - st.ilo) <= s.min_size_infeasible * GRID_FULL)
     if at_boundary_limit(st, s) or (all_infeasible and small):
-        tol = tolerance(st.V[st.feasible], s) if np.any(st.feasible) else math.nan
-        return Leaf(LEAF_INFEASIBLE, fallback_sequence(st), math.nan, tol)
+        if not all_infeasible and s.boundary_leaves == "feasible_points":
+            return BOUNDARY
+        return _infeasible_leaf(st, s)
     return _rule1(st, s)
+
+
+def _infeasible_leaf(st: BoxState, s: Settings) -> Leaf:
+    tol = tolerance(st.V[st.feasible], s) if np.any(st.feasible) else math.nan
+    return Leaf(LEAF_INFEASIBLE, fallback_sequence(st), math.nan, tol)
+
+
+def decide_boundary(st: BoxState, s: Settings) -> Leaf:
+    """A boundary box at the size limit after Procedure 2 on the points of V_0 where P2 is
+    feasible (``st.K``, ``st.p2_feasible``; ``st.J`` on those points): a boundary leaf
+    keeping K_0, with eps_0 and eps(X_0) of those points, or an infeasible leaf if there
+    is no common K_0."""
+    if not st.p2_feasible:
+        return _infeasible_leaf(st, s)
+    V = st.V[st.feasible]
+    return Leaf(LEAF_BOUNDARY, np.array(st.K, dtype=np.int8), error_estimate(st.J, V), tolerance(V, s))
 
 
 def decide_screened_out(st: BoxState, s: Settings) -> Decision:

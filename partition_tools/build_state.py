@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from runtime.tree import LEAF_ABOVE_TOLERANCE
+from runtime.tree import status_feasible
 
 from .algorithm import Leaf
 from .points import point_keys
@@ -143,7 +143,7 @@ class Nodes(Columns):
         """(leaves, feasible leaves, infeasible leaves)."""
         st = self["leaf_status"]
         leaf = self["node_kind"] == LEAF
-        feas = leaf & (st <= LEAF_ABOVE_TOLERANCE) & (st >= 0)
+        feas = leaf & status_feasible(st)
         return int(np.count_nonzero(leaf)), int(np.count_nonzero(feas)), int(np.count_nonzero(leaf & ~feas))
 
 

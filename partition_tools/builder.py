@@ -47,8 +47,8 @@ import numpy as np
 
 from runtime.tree import LEAF_OK, TreeArtifact, no_move_value
 
-from .algorithm import (BoxState, Decision, Leaf, at_tolerance_limit, common_optimum, decide_points,
-                        decide_procedure2, decide_screened_out, tolerance)
+from .algorithm import (BOUNDARY, BoxState, Decision, Leaf, at_tolerance_limit, common_optimum,
+                        decide_boundary, decide_points, decide_procedure2, decide_screened_out, tolerance)
 from .build_config import BuildConfig
 from .build_state import LEAF as _LEAF
 from .build_state import Nodes, PointCache
@@ -205,14 +205,16 @@ class Builder:
                           U=cU[idx].copy(), feasible=cF[idx].copy(), no_move=self.no_move,
                           focus=self._in_focus(box.node))
             dec = decide_points(st, s)
-            if dec is None:
-                K = common_optimum(st.U, st.feasible)
+            if dec is None or dec == BOUNDARY:
+                finish = decide_procedure2 if dec is None else decide_boundary
+                f = st.feasible
+                K = common_optimum(st.U[f], f[f])
                 if K is not None:  # exact solution of (13) without search (see algorithm)
-                    st.K, st.p2_feasible, st.J = K, True, st.V.copy()
+                    st.K, st.p2_feasible, st.J = K, True, st.V[f].copy()
                     self.stats["procedure2_shortcuts"] += 1
-                    dec = decide_procedure2(st, s)
+                    dec = finish(st, s)
                 else:
-                    items.append(self._box_item(box, st))
+                    items.append(self._box_item(box, st, boundary=dec == BOUNDARY))
                     owners.append(len(decided))
             decided.append(_Decided(box.node, st, dec))
         if items:
@@ -238,12 +240,16 @@ class Builder:
         hi = grid_to_physical(self.nodes["node_hi"][node][None, :], self.box_lo, self.box_hi)[0]
         return bool(self._focus(lo, hi, self.settings.focus_width))
 
-    def _box_item(self, box: _Box, st: BoxState) -> BoxItem:
+    def _box_item(self, box: _Box, st: BoxState, boundary: bool = False) -> BoxItem:
+        """The box's Procedure 2 work; a boundary box (a leaf either way) on its feasible points."""
         s = self.settings
         warm = self.nodes["node_warm"][box.node]
         warm = warm if np.all(np.isin(warm, self.levels)) else None
-        return BoxItem(grid_to_physical(box.G, self.box_lo, self.box_hi), st.V, st.U, warm,
-                       tolerance(st.V, s), not at_tolerance_limit(st, s), s.split_rule != "longest")
+        f = st.feasible if boundary else slice(None)
+        X = grid_to_physical(box.G[f], self.box_lo, self.box_hi)
+        splittable = not boundary and not at_tolerance_limit(st, s)
+        return BoxItem(X, st.V[f], st.U[f], warm, tolerance(st.V[f], s), splittable,
+                       s.split_rule != "longest", boundary)
 
     def _procedure2(self, ex: cf.Executor, n_workers: int, bar: Any, items: list[BoxItem],
                     owners: list[int], decided: list[_Decided]) -> None:
@@ -257,7 +263,7 @@ class Builder:
             res.extend(f.result())
             if bar is not None:
                 bar.set_postfix_str(self._postfix(f"procedure2 {len(res)}/{nb}"), refresh=False)
-        for pos, r in zip(owners, res):
+        for pos, item, r in zip(owners, items, res):
             b, st, _ = decided[pos]
             st.cand, st.cand_J, st.cand_F = r.cand, r.cand_J, r.cand_F
             self.stats["procedure2_nodes"] += r.nodes
@@ -266,7 +272,8 @@ class Builder:
                 decided[pos] = _Decided(b, st, decide_screened_out(st, s))
             else:
                 st.K, st.p2_feasible, st.J = r.K, r.feasible, r.J
-                decided[pos] = _Decided(b, st, decide_procedure2(st, s))
+                finish = decide_boundary if item.boundary else decide_procedure2
+                decided[pos] = _Decided(b, st, finish(st, s))
 
     def _postfix(self, extra: str = "") -> str:
         _, feas, infeas = self.nodes.leaf_counts()

@@ -136,7 +136,7 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     print(f"  regions            {s['regions']} ({s['feasible_regions']} feasible, "
           f"{s['infeasible_regions']} infeasible)")
     print(f"  within tolerance   {s['within_tolerance_regions']} (above: {s['above_tolerance_regions']}, "
-          f"no common sequence: {s['no_common_sequence_regions']})")
+          f"no common sequence: {s['no_common_sequence_regions']}, boundary: {s['boundary_regions']})")
     print(f"  depth              {s['depth']} comparisons worst case (mean {s['mean_leaf_depth']:.2f})")
     print(f"  first move         {s['regions_by_first_move']}")
     print(f"  parameters         {', '.join(names)}")

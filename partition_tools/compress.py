@@ -44,7 +44,7 @@ from typing import Any
 
 import numpy as np
 
-from runtime.tree import (LEAF_ABOVE_TOLERANCE, LEAF_INFEASIBLE, LEAF_NO_COMMON, LEAF_OK,
+from runtime.tree import (LEAF_ABOVE_TOLERANCE, LEAF_BOUNDARY, LEAF_INFEASIBLE, LEAF_NO_COMMON, LEAF_OK,
                           TreeArtifact)
 
 __all__ = ["CompressionStats", "compress_tree", "compress", "is_compressed", "MERGE_KEY",
@@ -56,7 +56,7 @@ MERGE_KEY = "leaf_u and leaf_feasible"
 REPRESENTATIVE_RULE = "worst status, then largest leaf_eps, then lowest leaf index"
 
 #: status -> rank; higher is worse (only compared among leaves with the same feasible flag)
-_STATUS_RANK = {LEAF_OK: 0, LEAF_ABOVE_TOLERANCE: 1, LEAF_NO_COMMON: 0, LEAF_INFEASIBLE: 1}
+_STATUS_RANK = {LEAF_OK: 0, LEAF_ABOVE_TOLERANCE: 1, LEAF_BOUNDARY: 2, LEAF_NO_COMMON: 0, LEAF_INFEASIBLE: 1}
 
 
 @dataclass(frozen=True)

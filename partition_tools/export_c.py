@@ -87,6 +87,7 @@ def _header(tree: TreeArtifact, prefix: str, ct: str) -> str:
 #define {P}_LEAF_ABOVE_TOLERANCE 1
 #define {P}_LEAF_INFEASIBLE 2
 #define {P}_LEAF_NO_COMMON 3
+#define {P}_LEAF_BOUNDARY 4
 
 extern const double {prefix}_box_lo[{P}_N_DIM];
 extern const double {prefix}_box_hi[{P}_N_DIM];
@@ -107,7 +108,8 @@ extern const float {prefix}_leaf_eps[{P}_N_LEAVES];
 /* First move u of the leaf ({P}_NO_MOVE for a bad index or no move available). */
 int8_t {prefix}_u(int32_t leaf);
 
-/* 1 if the leaf's sequence is feasible on its point set (status OK or ABOVE_TOLERANCE). */
+/* 1 if the leaf offers a feasible move (status OK, ABOVE_TOLERANCE or BOUNDARY: K_0 feasible at
+   the points of its point set where the problem is feasible). */
 int {prefix}_feasible(int32_t leaf);
 
 #endif /* {P}_H */
@@ -200,7 +202,8 @@ int {prefix}_feasible(int32_t leaf)
     if (leaf < 0 || leaf >= {P}_N_LEAVES) {{
         return 0;
     }}
-    return {prefix}_leaf_status[leaf] <= {P}_LEAF_ABOVE_TOLERANCE;
+    return {prefix}_leaf_status[leaf] <= {P}_LEAF_ABOVE_TOLERANCE
+        || {prefix}_leaf_status[leaf] == {P}_LEAF_BOUNDARY;
 }}
 """
 

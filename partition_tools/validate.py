@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from runtime.tree import LEAF_OK, TreeArtifact
+from runtime.tree import LEAF_BOUNDARY, LEAF_OK, TreeArtifact
 
 from .algorithm import BUILDER_DEFAULTS, TOLERANCE_DEFAULTS
 from .build_config import BuildConfig
@@ -225,7 +225,8 @@ def check_leaves(tree: TreeArtifact, config: BuildConfig, leaves: Iterable[int] 
     """Re-check leaves on their V_0 with the solver.
 
     Returns counts and the indices of failures: ``infeasible_K0`` (a feasible
-    leaf whose K_0 violates a constraint at a point of V_0), ``above_tolerance``
+    leaf whose K_0 violates a constraint at a point of V_0; for a boundary leaf,
+    at a point where P2 is feasible), ``above_tolerance``
     (a LEAF_OK leaf with max (J - V*) > tolerance on V_0, or its recorded eps or
     tolerance not reproduced), and the number of leaves checked.
     """
@@ -248,7 +249,9 @@ def check_leaves(tree: TreeArtifact, config: BuildConfig, leaves: Iterable[int] 
         v, f = V[pos:pos + len(X)], F[pos:pos + len(X)]
         pos += len(X)
         J, KF = evaluate_sequence(problem, tree.leaf_sequence[i], X)
-        if not (KF.all() and f.all()):
+        if tree.leaf_status[i] == LEAF_BOUNDARY:  # K_0 is promised where P2 is feasible
+            J, KF, v, f = J[f], KF[f], v[f], f[f]
+        if not (f.size and KF.all() and f.all()):
             bad_feas.append(i)
             continue
         eps0 = float(np.max(J - v))

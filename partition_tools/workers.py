@@ -68,6 +68,7 @@ class BoxItem(NamedTuple):
     tol: float  #: eps(X_0)
     splittable: bool  #: not at the tolerance limit (may be bisected)
     want_candidates: bool  #: return the lookahead candidates if the box will be split
+    boundary: bool = False  #: a boundary box: the points are those of V_0 where P2 is feasible
 
 
 class BoxResult(NamedTuple):

@@ -1,6 +1,7 @@
 """The explicit controller's artifact: a binary k-d tree over the box X.
 
-Format (schema ``qempc-tree`` version 1), one ``.npz`` written with
+Format (schema ``qempc-tree`` version 2; version 1, which has no
+:data:`LEAF_BOUNDARY`, is read too), one ``.npz`` written with
 ``np.savez_compressed`` and read with ``allow_pickle=False``:
 
 =================  =============  ==================================================
@@ -18,8 +19,10 @@ array              dtype, shape   meaning
 ``leaf_eps``       float64 (L,)   error estimate eps_0 of Procedure 3 (NaN if none)
 ``leaf_tolerance`` float64 (L,)   tolerance eps(X_0) the leaf was checked against
 ``leaf_status``    int8 (L,)      :data:`LEAF_OK`, :data:`LEAF_ABOVE_TOLERANCE`,
-                                  :data:`LEAF_INFEASIBLE`, :data:`LEAF_NO_COMMON`
-``leaf_feasible``  bool (L,)      K_0 is feasible at every point of V_0
+                                  :data:`LEAF_INFEASIBLE`, :data:`LEAF_NO_COMMON`,
+                                  :data:`LEAF_BOUNDARY`
+``leaf_feasible``  bool (L,)      K_0 is feasible at every point of V_0 where P2 is
+                                  feasible (status in :data:`FEASIBLE_STATUSES`)
 =================  =============  ==================================================
 
 The header holds ``schema``, ``schema_version``, ``param_names``,
@@ -27,6 +30,9 @@ The header holds ``schema``, ``schema_version``, ``param_names``,
 ``settings`` (the raw ``[tolerance]`` and ``[builder]`` tables), ``problem``
 (the problem definition) and ``stats`` (build statistics).
 
+A boundary leaf (status 4) is a box at the size limit that straddles the
+boundary of the feasible set: P2 is infeasible at some points of V_0 and K_0
+(Procedure 2 on the others) is feasible at every point where P2 is.
 Leaves of an infeasible box (status 2 or 3) have ``leaf_feasible`` False;
 their sequence is the optimal sequence at the box centre when that point is
 feasible (a best-effort fallback, not a certified move) and otherwise filled
@@ -54,14 +60,25 @@ from .errors import ArtifactError, ArtifactMismatch, ConfigError
 from .jsonsafe import jsonable
 
 SCHEMA = "qempc-tree"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+#: versions this module reads (version 1 has no boundary leaves)
+READABLE_VERSIONS = (1, 2)
 
 LEAF_OK = 0  #: K_0 feasible on V_0 and eps_0 <= tolerance
 LEAF_ABOVE_TOLERANCE = 1  #: K_0 feasible on V_0 but eps_0 > tolerance (minimum size / maximum depth reached)
 LEAF_INFEASIBLE = 2  #: problem P2 infeasible at some point of V_0
 LEAF_NO_COMMON = 3  #: P2 feasible at every point of V_0 but no common constant K_0 exists
+LEAF_BOUNDARY = 4  #: P2 infeasible at some points of V_0; K_0 feasible at the others (size limit)
 LEAF_STATUS_NAMES = {LEAF_OK: "ok", LEAF_ABOVE_TOLERANCE: "above_tolerance",
-                     LEAF_INFEASIBLE: "infeasible", LEAF_NO_COMMON: "no_common_sequence"}
+                     LEAF_INFEASIBLE: "infeasible", LEAF_NO_COMMON: "no_common_sequence",
+                     LEAF_BOUNDARY: "boundary"}
+#: statuses of leaves whose K_0 is a feasible move (``leaf_feasible``)
+FEASIBLE_STATUSES = (LEAF_OK, LEAF_ABOVE_TOLERANCE, LEAF_BOUNDARY)
+
+
+def status_feasible(status: np.ndarray) -> np.ndarray:
+    """``leaf_feasible`` of leaves with these statuses (bool array of the same shape)."""
+    return np.isin(np.asarray(status), FEASIBLE_STATUSES)
 
 #: name -> (dtype, "nodes" | "leaves" | "dims" | "leaves x horizon")
 _ARRAYS: dict[str, tuple[np.dtype, str]] = {
@@ -256,7 +273,7 @@ class TreeArtifact:
         """Assemble (and validate) an artifact from arrays of any integer/float dtype."""
         leaf_status = np.asarray(leaf_status, dtype=np.int8)
         if leaf_feasible is None:
-            leaf_feasible = leaf_status <= LEAF_ABOVE_TOLERANCE
+            leaf_feasible = status_feasible(leaf_status)
         leaf_sequence = np.asarray(leaf_sequence, dtype=np.int8)
         if leaf_sequence.ndim != 2:
             raise ArtifactError("<memory>: leaf_sequence must be 2-D (leaves x horizon)")
@@ -302,9 +319,9 @@ class TreeArtifact:
         _check_header_types(h, self._source)
         if h["schema"] != SCHEMA:
             self._fail(f"schema {h['schema']!r} is not {SCHEMA!r}")
-        if h["schema_version"] != SCHEMA_VERSION:
+        if h["schema_version"] not in READABLE_VERSIONS:
             self._fail(f"schema version {h['schema_version']!r} not supported (this runtime reads "
-                       f"version {SCHEMA_VERSION})")
+                       f"versions {', '.join(map(str, READABLE_VERSIONS))})")
         m = self.split_dim.shape[0] if self.split_dim.ndim == 1 else -1
         L = self.leaf_u.shape[0] if self.leaf_u.ndim == 1 else -1
         n = self.box_lo.shape[0] if self.box_lo.ndim == 1 else -1
@@ -364,9 +381,10 @@ class TreeArtifact:
             self._fail("a feasible leaf has no control move")
         if np.any(self.leaf_u != self.leaf_sequence[:, 0]):
             self._fail("leaf_u differs from the first move of leaf_sequence")
-        if np.any((self.leaf_status < LEAF_OK) | (self.leaf_status > LEAF_NO_COMMON)):
-            self._fail("leaf_status outside 0..3")
-        if np.any(feas != (self.leaf_status <= LEAF_ABOVE_TOLERANCE)):
+        top = LEAF_BOUNDARY if self.header["schema_version"] >= 2 else LEAF_NO_COMMON
+        if np.any((self.leaf_status < LEAF_OK) | (self.leaf_status > top)):
+            self._fail(f"leaf_status outside 0..{top}")
+        if np.any(feas != status_feasible(self.leaf_status)):
             self._fail("leaf_feasible disagrees with leaf_status")
 
     def _prepare(self) -> None:
@@ -579,6 +597,7 @@ class TreeArtifact:
             "within_tolerance_regions": int(np.count_nonzero(st == LEAF_OK)),
             "above_tolerance_regions": int(np.count_nonzero(st == LEAF_ABOVE_TOLERANCE)),
             "no_common_sequence_regions": int(np.count_nonzero(st == LEAF_NO_COMMON)),
+            "boundary_regions": int(np.count_nonzero(st == LEAF_BOUNDARY)),
             "regions_by_first_move": u_counts,
             "eps_histogram": hist,
             "eps_max": float(np.max(eps)) if eps.size else None,
@@ -633,9 +652,9 @@ class TreeArtifact:
             raise ArtifactError(f"{src}: header is not a JSON object")
         if header.get("schema") != SCHEMA:
             raise ArtifactError(f"{src}: not a {SCHEMA} artifact (schema {header.get('schema')!r})")
-        if header.get("schema_version") != SCHEMA_VERSION:
+        if header.get("schema_version") not in READABLE_VERSIONS:
             raise ArtifactError(f"{src}: schema version {header.get('schema_version')!r} not supported "
-                                f"(this runtime reads version {SCHEMA_VERSION})")
+                                f"(this runtime reads versions {', '.join(map(str, READABLE_VERSIONS))})")
         expected = _checksum(header_bytes, data)
         got = checksum.tobytes().decode("ascii", errors="replace") if checksum.dtype == np.uint8 else "?"
         if got != expected:

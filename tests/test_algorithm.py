@@ -8,15 +8,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from partition_tools.algorithm import (BoxState, Leaf, Settings, SplitNode, decide_points,
-                                       decide_procedure2, screen_tolerance, tolerance)
+from partition_tools.algorithm import (BOUNDARY, BoxState, Leaf, Settings, SplitNode, decide_boundary,
+                                       decide_points, decide_procedure2, screen_tolerance, tolerance)
 from partition_tools.build_config import BuildConfig
 from partition_tools.builder import Builder, build
 from partition_tools.errors import BuildError, ConfigError
 from partition_tools.points import (GRID_FULL, grid_points, grid_to_physical, physical_to_grid,
                                     point_keys, procedure1)
 from partition_tools.validate import check_leaves, leaf_point_sets
-from runtime.tree import LEAF_ABOVE_TOLERANCE, LEAF_INFEASIBLE, LEAF_NO_COMMON, LEAF_OK, TreeArtifact
+from runtime.tree import (LEAF_ABOVE_TOLERANCE, LEAF_BOUNDARY, LEAF_INFEASIBLE, LEAF_NO_COMMON, LEAF_OK,
+                          TreeArtifact)
 
 ROOT = Path(__file__).resolve().parents[1]
 DI_CONFIG = ROOT / "configs" / "double_integrator.toml"
@@ -26,6 +27,18 @@ CLUTCH_CONFIG = ROOT / "configs" / "clutch.toml"
 def di_config(**builder) -> BuildConfig:
     cfg = BuildConfig.from_toml(DI_CONFIG)
     return cfg.replace(builder={**cfg.builder, **builder}) if builder else cfg
+
+
+def clutch_small(**builder) -> BuildConfig:
+    """The clutch on a small box at the stroke's end (y = r - e up to 29 mm > y_max): a
+    coarse, quick build with a feasibility boundary."""
+    cfg = BuildConfig.from_toml(CLUTCH_CONFIG)
+    prob = {**cfg.problem, "box_lo": [-0.005, -0.02, 300000.0, 0.020],
+            "box_hi": [0.005, 0.05, 600000.0, 0.024]}
+    base = {k: v for k, v in cfg.builder.items() if not k.startswith(("focus", "boundary"))}
+    return cfg.replace(problem=prob, tolerance={"eps_a": 0.05, "eps_r": 0.2},
+                       builder={**base, "max_depth": 6, "max_depth_tolerance": 4, "max_depth_boundary": 6,
+                                "min_size": 0.0625, **builder})
 
 
 @pytest.fixture(scope="module")
@@ -126,6 +139,41 @@ def test_all_infeasible_small_box_stops_early():
     assert isinstance(decide_points(_state([], width=GRID_FULL // 2), s), SplitNode)
     leaf = decide_points(_state([], width=GRID_FULL // 4), s)
     assert isinstance(leaf, Leaf) and leaf.status == LEAF_INFEASIBLE
+
+
+def test_boundary_box_at_the_size_limit_keeps_K0_of_its_feasible_points():
+    paper = Settings.from_tables({}, {"min_size": 1 / 64, "min_size_infeasible": 0.0}, 2)
+    s = Settings.from_tables({}, {"min_size": 1 / 64, "min_size_infeasible": 0.0,
+                                  "boundary_leaves": "feasible_points"}, 2)
+    st = _state([0, 1, 2], depth=17)
+    assert decide_points(st, paper).status == LEAF_INFEASIBLE  # the paper's default
+    assert decide_points(st, s) == BOUNDARY
+    assert isinstance(decide_points(_state([0, 1, 2]), s), SplitNode)  # not at the limit: rule 1
+    assert decide_points(_state([], depth=17), s).status == LEAF_INFEASIBLE  # nothing feasible
+    st.V = np.where(st.feasible, [2.0, 1.0, 3.0] + [np.inf] * (st.G.shape[0] - 3), np.inf)
+    st.K, st.p2_feasible, st.J = np.array([1, 2, 3], np.int8), True, np.array([2.0, 1.5, 3.0])
+    leaf = decide_boundary(st, s)
+    assert leaf.status == LEAF_BOUNDARY and leaf.sequence.tolist() == [1, 2, 3]
+    assert leaf.eps == pytest.approx(0.5) and leaf.tolerance == pytest.approx(max(0.001, 0.02 * 1.0))
+    st.p2_feasible = False  # no common sequence on the feasible points
+    assert decide_boundary(st, s).status == LEAF_INFEASIBLE
+    with pytest.raises(ConfigError, match="boundary_leaves"):
+        Settings.from_tables({}, {"boundary_leaves": "maybe"}, 2)
+
+
+def test_boundary_leaves_give_the_feasible_states_of_infeasible_leaves_a_checked_move():
+    paper = build(clutch_small(), workers=1, progress=False)
+    tree = build(clutch_small(boundary_leaves="feasible_points"), workers=1, progress=False)
+    np.testing.assert_array_equal(tree.split_dim, paper.split_dim)  # same partition
+    np.testing.assert_array_equal(tree.split_value, paper.split_value)
+    changed = tree.leaf_status != paper.leaf_status
+    assert np.count_nonzero(tree.leaf_status == LEAF_BOUNDARY) > 10
+    assert np.all(paper.leaf_status[changed] == LEAF_INFEASIBLE)
+    assert np.all(tree.leaf_status[changed] == LEAF_BOUNDARY)
+    report = check_leaves(tree, clutch_small(boundary_leaves="feasible_points"),
+                          np.flatnonzero(changed), workers=1)
+    assert report["checked"] == np.count_nonzero(changed)
+    assert report["infeasible_K0"] == [] and report["eps_mismatch"] == []
 
 
 def test_step7_tolerance_and_limits():

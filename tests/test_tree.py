@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from runtime.errors import ArtifactError, ArtifactMismatch
-from runtime.tree import (LEAF_INFEASIBLE, LEAF_OK, SCHEMA_VERSION, TreeArtifact, canonical_json,
+from runtime.tree import (LEAF_BOUNDARY, LEAF_INFEASIBLE, LEAF_OK, SCHEMA_VERSION, TreeArtifact, canonical_json,
                           config_hashes, no_move_value, problem_hash, settings_hash)
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -40,7 +40,8 @@ def random_tree(seed: int = 0, n: int = 3, n_leaves: int = 60, N: int = 4, level
     leaf_of = {node: k for k, node in enumerate(leaf_nodes)}
     L = len(leaf_nodes)
     seq = rng.choice(np.array(levels), size=(L, N)).astype(np.int8)
-    status = np.where(rng.random(L) < 0.2, LEAF_INFEASIBLE, LEAF_OK).astype(np.int8)
+    draw = rng.random(L)  # a fifth infeasible, a tenth boundary leaves (feasible), the rest ok
+    status = np.select([draw < 0.2, draw < 0.3], [LEAF_INFEASIBLE, LEAF_BOUNDARY], LEAF_OK).astype(np.int8)
     seq[status == LEAF_INFEASIBLE] = no_move_value(levels)
     return TreeArtifact.from_arrays(
         split_dim=[nd["dim"] for nd in nodes],
@@ -245,6 +246,26 @@ def test_load_refuses_wrong_schema_and_bad_structure(tmp_path):
         a.pop("leaf_u")
     with pytest.raises(ArtifactError, match="missing"):
         TreeArtifact.load(_with_header(path, tmp_path / "m.npz", missing))
+
+
+def test_version_1_trees_load_but_may_not_hold_boundary_leaves(tmp_path):
+    tree = random_tree(12)
+    assert np.any(tree.leaf_status == LEAF_BOUNDARY) and tree.header["schema_version"] == 2
+    assert np.all(tree.leaf_feasible[tree.leaf_status == LEAF_BOUNDARY])
+    path = tree.save(tmp_path / "t.npz")
+
+    def v1(h, a):
+        h["schema_version"] = 1
+    with pytest.raises(ArtifactError, match=r"leaf_status outside 0\.\.3"):
+        TreeArtifact.load(_with_header(path, tmp_path / "v1.npz", v1))
+
+    def v1_without_boundary(h, a):
+        h["schema_version"] = 1
+        st = a["leaf_status"].copy()
+        st[st == LEAF_BOUNDARY] = LEAF_OK
+        return {"leaf_status": st}
+    old = TreeArtifact.load(_with_header(path, tmp_path / "v1ok.npz", v1_without_boundary))
+    np.testing.assert_array_equal(old.leaf_feasible, tree.leaf_feasible)
 
 
 def test_check_matches_names_what_differs(tmp_path):

@@ -7,6 +7,8 @@ Subcommands (each a thin layer over a library function):
   ``metrics.json`` and a Figure-2 style plot to ``--out``;
 - ``compare``: several controllers (explicit, exact, relay, minlp) through the
   same lockstep run, compared (:func:`hil.compare.run_compare`);
+- ``suite``: ``compare`` on several profiles, summarised against the exact
+  NMPC over all of them (:func:`hil.suite.run_suite`);
 - ``play``: the TCU reference player alone (for runs with separate processes),
   with a status line a second on stderr (profile, time, r, frames sent;
   ``--quiet``: none);
@@ -163,6 +165,30 @@ def _add_compare(sub) -> None:
                    help="clutch-typical, steps, a .toml/.csv file, or random (seeded steps and ramps "
                         "over the reference range, see --seed) (default: clutch-typical)")
     p.add_argument("--seed", type=seed, default=1, help="seed of the random profile (default: 1)")
+    _add_comparison_options(p, velocity_default="both")
+    p.set_defaults(func=cmd_compare)
+
+
+def _add_suite(sub) -> None:
+    p = sub.add_parser(
+        "suite", allow_abbrev=False, help="compare controllers over several reference profiles",
+        description="Run the comparison of 'compare' on every profile of a list (same controllers, runtime "
+                    "rules and noise seeds) and summarise each controller against a reference controller "
+                    "over all of them: per profile the cost, cost after start-up and valve switches as "
+                    "ratios to the reference; over the profiles their geometric mean and worst, how many "
+                    "profiles are within 3 % of the reference and below the relay. Writes DIR/<profile>/ "
+                    "(each a 'compare' directory), DIR/suite.json and DIR/suite.md.")
+    p.add_argument("--profiles", metavar="LIST", default="clutch-typical,steps,random:1-6",
+                   help="comma-separated profiles as for compare --profile; random:A-B is random:A ... "
+                        "random:B (default: clutch-typical,steps,random:1-6)")
+    p.add_argument("--reference", metavar="NAME", default="exact",
+                   help="the controller the ratios are taken against (default: exact)")
+    _add_comparison_options(p, velocity_default="estimator")
+    p.set_defaults(func=cmd_suite)
+
+
+def _add_comparison_options(p: argparse.ArgumentParser, velocity_default: str) -> None:
+    """The options ``compare`` and ``suite`` share (controllers, files, seeds, options)."""
     p.add_argument("--controllers", metavar="LIST", default="explicit,exact,relay",
                    help="comma-separated controller names (default: explicit,exact,relay)")
     p.add_argument("--out", metavar="DIR", type=Path, required=True, help="output directory")
@@ -173,9 +199,9 @@ def _add_compare(sub) -> None:
     p.add_argument("--runtime-config", metavar="TOML", type=Path, default=None,
                    help="runtime settings, incl. [controller.relay] etc. (default: configs/runtime.toml "
                         "if it exists)")
-    p.add_argument("--velocity", choices=VELOCITY_SOURCES + ("both",), default="both",
+    p.add_argument("--velocity", choices=VELOCITY_SOURCES + ("both",), default=velocity_default,
                    help="velocity given to the controllers: estimator (deployed), truth (PlantTruth, "
-                        "test bench only) or both (two runs each; default)")
+                        f"test bench only) or both (two runs each) (default: {velocity_default})")
     p.add_argument("--duration", metavar="S", type=positive_float, default=None,
                    help="simulated seconds (default: the profile's duration)")
     seeds = p.add_mutually_exclusive_group()
@@ -190,7 +216,6 @@ def _add_compare(sub) -> None:
                    help="do not solve the exact problem at the recorded states (first-move difference)")
     p.add_argument("--no-plot", action="store_true", help="no comparison.png")
     add_verbosity(p)
-    p.set_defaults(func=cmd_compare)
 
 
 def _add_play_and_metrics(sub) -> None:
@@ -244,6 +269,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     _add_run(sub)
     _add_compare(sub)
+    _add_suite(sub)
     _add_play_and_metrics(sub)
     return parser
 
@@ -292,16 +318,34 @@ def cmd_run(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _comparison_kwargs(args: argparse.Namespace) -> dict:
+    """The keyword arguments of :func:`hil.compare.run_compare` from the shared options."""
+    from .compare import DEFAULT_NOISE_SEEDS, parse_options
+
+    return dict(tree=args.tree, problem=args.config, runtime=args.runtime_config or default_runtime_config_path(),
+                velocity=args.velocity, duration=args.duration, noise=not args.no_noise,
+                noise_seeds=args.noise_seeds or DEFAULT_NOISE_SEEDS, plant_seeds=args.plant_seeds,
+                controller_options=parse_options(args.option), gap=not args.no_gap, plot=not args.no_plot)
+
+
+def cmd_suite(args: argparse.Namespace) -> int:
+    """``suite``: run every profile, then print the summary as JSON."""
+    from .suite import parse_profiles, run_suite
+
+    controllers = args.controllers.split(",")
+    result = run_suite(parse_profiles(args.profiles), controllers, out_dir=args.out,
+                       reference=args.reference, **_comparison_kwargs(args))
+    print(json.dumps({"out": str(args.out), "seeds": result["seeds"], "summary": result["summary"]},
+                     indent=2, sort_keys=True))
+    return EXIT_OK
+
+
 def cmd_compare(args: argparse.Namespace) -> int:
     """``compare``: run, then print a short JSON summary."""
-    from .compare import DEFAULT_NOISE_SEEDS, parse_options, run_compare
+    from .compare import run_compare
 
-    comparison = run_compare(
-        args.profile, args.controllers.split(","), out_dir=args.out, tree=args.tree, problem=args.config,
-        runtime=args.runtime_config or default_runtime_config_path(), seed=args.seed,
-        velocity=args.velocity, duration=args.duration, noise=not args.no_noise,
-        noise_seeds=args.noise_seeds or DEFAULT_NOISE_SEEDS, plant_seeds=args.plant_seeds,
-        controller_options=parse_options(args.option), gap=not args.no_gap, plot=not args.no_plot)
+    comparison = run_compare(args.profile, args.controllers.split(","), out_dir=args.out, seed=args.seed,
+                             **_comparison_kwargs(args))
     keys = ("closed_loop_cost", "closed_loop_cost_min", "closed_loop_cost_max",
             "closed_loop_cost_after_startup", "closed_loop_cost_after_startup_min",
             "closed_loop_cost_after_startup_max", "tracking_rms_m", "constraint_violations",

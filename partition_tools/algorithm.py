@@ -7,12 +7,14 @@ box, its point set V_0 and the exact solutions there:
 
 * step 3: V_0 by Procedure 1 (:mod:`partition_tools.points`);
 * step 4/5: if P2 is infeasible at some point of V_0: at the size limit the box
-  becomes an infeasible leaf, or with ``boundary_leaves = "feasible_points"`` a
-  boundary leaf when Procedure 2 on the points of V_0 where P2 is feasible finds
-  a common K_0 (:func:`decide_boundary`; so does a box infeasible at *every* point of V_0
+  becomes an infeasible leaf (so does a box infeasible at *every* point of V_0
   once its sides are at most ``min_size_infeasible``, normalised: the paper
   would refine such boxes down to the minimum size), else it is split by
-  **heuristic rule 1**:
+  **heuristic rule 1**. With ``boundary_leaves = "feasible_points"`` a box at the
+  size limit with some feasible points becomes a *boundary leaf* instead when
+  Procedure 2 on those points finds a common K_0 (:func:`decide_boundary`): the
+  states of the box that the exact NMPC can control get a move checked there.
+  Rule 1:
   infeasible centre -> bisection through the centre; only the centre feasible
   -> 2^n boxes through the centre (as successive binary splits); otherwise a
   hyperplane through a feasible point that best separates the feasible from

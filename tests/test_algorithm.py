@@ -343,7 +343,8 @@ def test_max_depth_tolerance_defaults_caps_and_rejects():
 
 
 def _deep_nodes(tree, limit: int):
-    """Internal nodes at depth >= limit, whether their subtree holds an infeasible leaf, node boxes."""
+    """Internal nodes at depth >= limit, whether their subtree holds an infeasible or a boundary
+    leaf (the feasibility boundary), node boxes."""
     dim, left, right = tree.split_dim, tree.left, tree.right  # leaf: dim -1, left = leaf index
     n = len(dim)
     depth = np.zeros(n, dtype=int)
@@ -358,7 +359,7 @@ def _deep_nodes(tree, limit: int):
     has_infeasible = np.zeros(n, dtype=bool)
     for i in range(n - 1, -1, -1):
         if dim[i] < 0:
-            has_infeasible[i] = tree.leaf_status[left[i]] == LEAF_INFEASIBLE
+            has_infeasible[i] = tree.leaf_status[left[i]] in (LEAF_INFEASIBLE, LEAF_BOUNDARY)
         else:
             has_infeasible[i] = has_infeasible[left[i]] or has_infeasible[right[i]]
     deep = [i for i in range(n) if dim[i] >= 0 and depth[i] >= limit]

@@ -377,6 +377,23 @@ def test_paper_budget_tree_splits_beyond_the_error_depth_only_at_the_feasibility
     assert all(has_infeasible[i] for i in deep)
 
 
+def test_shipped_tree_gives_a_feasible_K0_where_the_exact_nmpc_is_feasible():
+    """Boundary leaves: on 400 seeded samples of X the full shipped tree's K_0 is feasible at >= 99 %
+    of the points where P2 is (10 000 samples: 99.99 %, README); its feasible leaves check out on V_0."""
+    from partition_tools.validate import validate_tree
+
+    cfg = BuildConfig.from_toml(CLUTCH_CONFIG)
+    tree = TreeArtifact.load(ROOT / "trees" / "clutch-full.npz")
+    assert np.count_nonzero(tree.leaf_status == LEAF_BOUNDARY) > 1000
+    rep = validate_tree(tree, cfg, samples=400, seed=3, workers=1)
+    assert rep["feasible_points"] > 200 and rep["feasible_fraction"] >= 0.99
+    assert rep["points_in_infeasible_leaves_but_feasible"] <= 0.01 * rep["feasible_points"]
+    rng = np.random.default_rng(4)
+    some = rng.choice(np.flatnonzero(tree.leaf_status == LEAF_BOUNDARY), 20, replace=False)
+    res = check_leaves(tree, cfg, some, workers=1)
+    assert res["checked"] == 20 and res["infeasible_K0"] == [] and res["eps_mismatch"] == []
+
+
 def test_shipped_tree_splits_for_the_error_beyond_depth_13_only_in_the_operating_tube():
     """The shipped (full) tree: below max_depth_tolerance a subtree either holds an infeasible
     leaf (the boundary) or its box meets the operating tube of [builder] focus."""

@@ -76,6 +76,28 @@ def test_c_lookup_matches_python(tmp_path):
     assert res[:, 1].any() and not res[:, 1].all()
 
 
+def test_c_lookup_of_the_shipped_tree_matches_python(tmp_path):
+    """trees/clutch.npz (20 levels, boundary leaves) exported, compiled and looked up in C:
+    the same leaf, clamped flag, first move and feasible flag as the Python runtime."""
+    from pathlib import Path
+
+    from runtime.tree import LEAF_BOUNDARY, TreeArtifact
+
+    tree = TreeArtifact.load(Path(__file__).resolve().parents[1] / "trees" / "clutch.npz")
+    assert np.any(tree.leaf_status == LEAF_BOUNDARY)
+    exe = _compile(tree, tmp_path)
+    rng = np.random.default_rng(25)
+    span = tree.box_hi - tree.box_lo
+    X = tree.box_lo - 0.05 * span + rng.random((4000, 4)) * 1.1 * span
+    res = _run(exe, X)
+    leaves = tree.evaluate_many(X)
+    np.testing.assert_array_equal(res[:, 0], leaves)
+    np.testing.assert_array_equal(res[:, 1], [int(tree.evaluate(x)[1]) for x in X])
+    np.testing.assert_array_equal(res[:, 2], tree.leaf_u[leaves])
+    np.testing.assert_array_equal(res[:, 3], tree.leaf_feasible[leaves].astype(int))
+    assert res[:, 3].any() and not res[:, 3].all()
+
+
 def test_c_lookup_nan_returns_minus_one(tmp_path):
     tree = random_tree(23)
     exe = _compile(tree, tmp_path)

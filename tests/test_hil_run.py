@@ -206,14 +206,15 @@ def test_clutch_typical_closed_loop_with_the_shipped_tree(tmp_path):
     - constraint: no sample of the full model (1 kHz truth) outside [0, 0.025] m: the
       constraint (29) of the design must hold on the plant the controller was *not*
       designed on (5th-order, LuGre friction, chamber B, valve delay) [peak 20.0-21.6 mm];
-    - tracking RMS < 1.5 mm over the whole profile [1.0-1.14 mm; the exact online MPC gets
-      0.68 mm]: the profile has a 19 mm ramp in 0.2 s that the actuator follows with a lag,
-      and the first 0.3 s (r = 1 mm from the released stop) fall into an *infeasible* region
-      of the tree where the default action HOLD keeps the piston at 0 mm (1 mm error);
+    - tracking RMS < 1.5 mm over the whole profile [0.87-1.14 mm; the exact online MPC gets
+      0.66 mm]: the profile has a 19 mm ramp in 0.2 s that the actuator follows with a lag;
+      the first 0.3 s hold r = 1 mm from the released stop (the first trees left the piston
+      at 0 mm there, in an infeasible region; the shipped tree is within 0.07 mm of 1 mm
+      from 0.1 s on);
     - at the end of the holds the position is near the reference: within 0.5 mm at 20 mm
-      [0.07-0.38 mm] and at the final 2 mm [0.27-0.37 mm], within 1.5 mm at the 12 mm touch
-      point [0.45-1.15 mm], where a coarse tree may end in a leaf above tolerance that holds a
-      little above the reference (the exact MPC reaches 0.12 mm: tighten with the final tree);
+      [0.07-0.38 mm] and at the final 2 mm [0.13-0.37 mm], within 1.5 mm at the 12 mm touch
+      point [0.28-1.15 mm], where a coarse tree may end in a leaf above tolerance that holds a
+      little above the reference (the exact MPC reaches 0.12 mm);
     - no failsafe and no watchdog cycle (every sample controlled), velocity estimate RMS
       < 0.02 m/s against PlantTruth.Velocity [0.010-0.013 m/s; the true velocity carries the
       ~70 Hz pre-sliding oscillation of the LuGre friction that 100 Hz samples cannot resolve].

@@ -38,6 +38,7 @@ from qempc.cli import extra_providing
 
 from .artifact import load_tree
 from .errors import ControllerError
+from .tree import LEAF_BOUNDARY
 
 __all__ = ["Decision", "Controller", "ExplicitController", "ControllerContext", "ENTRY_POINT_GROUP",
            "register_controller", "known_controllers", "controller_class", "create_controller",
@@ -56,7 +57,10 @@ class Decision(NamedTuple):
     ``u``: valve state (1 VENT, 2 HOLD, 3 FILL; 0: no move available),
     ``leaf``: index of the region evaluated (-1: none), ``depth``: comparisons
     made, ``clamped``: x~ had to be clamped into the controller's box,
-    ``feasible``: the move is certified feasible (tree leaf status).
+    ``feasible``: the move is certified feasible (tree leaf status),
+    ``boundary``: a boundary leaf (K_0 checked only at the points of the leaf where
+    the problem is feasible): outside [y_min, y_max] the loop's constraint recovery
+    treats the decision as it treats an infeasible one.
     """
 
     u: int
@@ -64,6 +68,7 @@ class Decision(NamedTuple):
     depth: int
     clamped: bool
     feasible: bool
+    boundary: bool = False
 
 
 @dataclass
@@ -138,6 +143,7 @@ class ExplicitController(Controller):
         seq = tree.leaf_sequence
         self._u = [int(v) for v in seq[:, 0].tolist()]
         self._feasible = [bool(v) for v in tree.leaf_feasible.tolist()]
+        self._boundary = [bool(v) for v in (tree.leaf_status == LEAF_BOUNDARY).tolist()]
         depth = getattr(tree, "leaf_depth", None)
         self._depth = ([int(v) for v in depth.tolist()] if depth is not None
                        else [int(tree.depth)] * len(self._u))
@@ -153,7 +159,8 @@ class ExplicitController(Controller):
     def decide(self, xt: Sequence[float]) -> Decision:
         """Tree lookup: the first move of the leaf's sequence."""
         leaf, clamped = self._evaluate(xt)
-        return Decision(self._u[leaf], leaf, self._depth[leaf], clamped, self._feasible[leaf])
+        return Decision(self._u[leaf], leaf, self._depth[leaf], clamped, self._feasible[leaf],
+                        self._boundary[leaf])
 
     @classmethod
     def from_config(cls, context: ControllerContext) -> "ExplicitController":

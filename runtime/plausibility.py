@@ -13,9 +13,11 @@ derived from the plant's range (``[plant]`` of the problem file):
 ``rate``
     ``|y - y_ref| / dt > max_velocity`` (default 0.5 m/s, twice the fastest
     piston speed of the plant: full-supply FILL from the released stop reaches
-    0.23 m/s, closed-loop runs 0.20 m/s), with ``y_ref`` the previous in-stroke
-    position sample and ``dt`` the time since it (at least the number of
-    sample steps the AliveCounter says times Ts).
+    0.23 m/s, closed-loop runs 0.20 m/s), with ``y_ref`` the last in-stroke
+    position sample that passed this check and ``dt`` the time since it (at
+    least the number of sample steps the AliveCounter says times Ts): one
+    spike is one rejection, and a real jump (after lost frames) is accepted as
+    soon as the time since the reference makes it reachable.
 ``pressure``
     p_A or p_B outside ``[p_min, P_S + p_margin]`` (default 0.5 bar .. 10 bar
     absolute: below half the ambient pressure or above the supply plus 0.5 bar
@@ -125,15 +127,13 @@ class PlausibilityCheck:
         else:
             self._same, self._stuck = 0, False
         self._y_last = y
-        # rate against the previous in-stroke sample
+        # rate against the last in-stroke sample that passed it (a spike is not the reference)
         y_ref, self._steps = self._y_ref, self._steps + steps
         dt = max(self._steps * self.ts, now - self._t_ref)
-        self._y_ref, self._t_ref, steps_ref, self._steps = y, now, self._steps, 0
-        if self._stuck:
-            return "stuck"
-        if y_ref is not None and steps_ref > 0 and abs(y - y_ref) > self.v_max * dt:
+        if y_ref is not None and self._steps > 0 and abs(y - y_ref) > self.v_max * dt:
             return "rate"
-        return None
+        self._y_ref, self._t_ref, self._steps = y, now, 0
+        return "stuck" if self._stuck else None
 
     def pressure(self, p_a: float, p_b: float) -> Optional[str]:
         """Check the chamber pressures [Pa abs] of this cycle; the failed check's name or None."""

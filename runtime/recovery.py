@@ -11,14 +11,18 @@ action by a valve state that is safe by construction:
 ===========================================  ===================================
 measured y                                   valve command
 ===========================================  ===================================
-decision infeasible or state off-domain,     **VENT**: the exhaust can only lower
-and y > y_max + margin                       p_A, so the force balance moves the
+decision infeasible, from a boundary leaf    **VENT**: the exhaust can only lower
+or state off-domain, and y > y_max + margin  p_A, so the force balance moves the
                                              piston down (the spring pushes back)
-decision infeasible or state off-domain,     **FILL**: the supply can only raise
-and y < y_min - margin                       p_A, the piston moves up
+decision infeasible, from a boundary leaf    **FILL**: the supply can only raise
+or state off-domain, and y < y_min - margin  p_A, the piston moves up
 any decision with FILL while y > y_max       HOLD (FILL is never sent above y_max)
 otherwise                                    the decision / configured action
 ===========================================  ===================================
+
+A boundary leaf of the tree (:data:`runtime.tree.LEAF_BOUNDARY`) has a move
+checked only at its points where the problem is feasible; outside [y_min, y_max]
+the state is not one of them, so the rule takes over as for an infeasible leaf.
 
 The rule reads only the *measured* position (never the predicted state or the
 velocity estimate), so it holds whatever the estimator does. ``margin``
@@ -71,7 +75,8 @@ class Recovery:
 
     def apply(self, y: float, u: int, mode: int, faults: int, off_nominal: bool) -> tuple[int, int, int]:
         """(valve, mode, fault bits) after the rule, for the measured ``y`` [m] and the resolved
-        ``u``, ``mode``, ``faults`` of a decision; ``off_nominal``: infeasible or off-domain."""
+        ``u``, ``mode``, ``faults`` of a decision; ``off_nominal``: infeasible, from a boundary leaf
+        or off-domain."""
         if not self.enabled or not y == y:      # NaN: nothing to recover from (no state)
             return u, mode, faults
         if y > self.y_max:

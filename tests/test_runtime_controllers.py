@@ -54,6 +54,24 @@ def test_explicit_controller_agrees_with_the_tree_on_random_points():
         assert d.leaf == leaf and d.u == tree.leaf_u[leaf]
 
 
+def test_explicit_controller_flags_the_decisions_of_boundary_leaves():
+    from test_tree import random_tree
+
+    from runtime.tree import LEAF_BOUNDARY
+
+    tree = random_tree(31, n_leaves=200)
+    ctrl = ExplicitController(tree)
+    rng = np.random.default_rng(2)
+    X = tree.box_lo + rng.random((500, 3)) * (tree.box_hi - tree.box_lo)
+    seen = set()
+    for x, leaf in zip(X, tree.evaluate_many(X)):
+        d = ctrl.decide(list(x))
+        assert d.feasible == bool(tree.leaf_feasible[leaf])
+        assert d.boundary == (tree.leaf_status[leaf] == LEAF_BOUNDARY)
+        seen.add((d.feasible, d.boundary))
+    assert seen == {(True, False), (True, True), (False, False)}
+
+
 def test_registry_loads_by_name_lazily_and_rejects_unknown_names():
     assert controller_class("explicit") is ExplicitController
     relay = controller_class("relay")

@@ -61,10 +61,12 @@ def test_rate_against_the_previous_in_stroke_sample(problem):
     assert pc.position(10 * MM, 0.00, 1, HOLD) is None
     assert pc.position(14.9 * MM, 0.01, 1, HOLD) is None            # 0.49 m/s
     assert pc.position(20.0 * MM, 0.02, 1, HOLD) == "rate"          # 0.51 m/s
-    assert pc.position(20.1 * MM, 0.03, 1, HOLD) is None            # consistent with the new value
-    assert pc.position(45 * MM, 0.04, 1, HOLD) == "stroke"          # an out-of-stroke spike ...
-    assert pc.position(20.2 * MM, 0.05, 1, HOLD) is None            # ... is not the rate reference
-    assert pc.counts == {"stroke": 1, "rate": 1, "pressure": 0, "stuck": 0}
+    assert pc.position(20.1 * MM, 0.03, 1, HOLD) is None            # 0.26 m/s since 14.9 mm: reachable
+    assert pc.position(26.0 * MM, 0.04, 1, HOLD) == "rate"          # a one-sample spike ...
+    assert pc.position(20.2 * MM, 0.05, 1, HOLD) is None            # ... is rejected once, not twice
+    assert pc.position(45 * MM, 0.06, 1, HOLD) == "stroke"          # an out-of-stroke spike ...
+    assert pc.position(20.3 * MM, 0.07, 1, HOLD) is None            # ... is not the rate reference
+    assert pc.counts == {"stroke": 1, "rate": 2, "pressure": 0, "stuck": 0}
     # lost frames: the AliveCounter says 3 sample steps since the previous one, 3 x the distance
     for steps, want in ((1, "rate"), (3, None)):
         pc = check(problem)

@@ -167,15 +167,29 @@ def test_recovery_can_be_turned_off(problem, tree):
 
 
 class Constant(Controller):
-    """An online stand-in (no domain): always the same move, feasible or not."""
+    """An online stand-in (no domain): always the same move, feasible or not (or from a boundary leaf)."""
 
     name = "constant"
 
-    def __init__(self, u, feasible):
-        self.u, self.feasible = u, feasible
+    def __init__(self, u, feasible, boundary=False):
+        self.u, self.feasible, self.boundary = u, feasible, boundary
 
     def decide(self, xt):
-        return Decision(self.u, -1, 0, False, self.feasible)
+        return Decision(self.u, -1, 0, False, self.feasible, self.boundary)
+
+
+@pytest.mark.parametrize("y, u, u_want, mode_want", [
+    (25.5 * MM, HOLD, VENT, Mode.OUT_OF_DOMAIN),   # above y_max: recovered like an infeasible leaf
+    (-0.2 * MM, VENT, FILL, Mode.OUT_OF_DOMAIN),   # below y_min: FILL
+    (22.0 * MM, HOLD, HOLD, Mode.RUN),             # inside the limits: the leaf's move
+])
+def test_a_boundary_leaf_outside_the_limits_is_recovered(problem, y, u, u_want, mode_want):
+    cfg = RuntimeConfig().replace(estimator__model="kinematic")
+    loop, node = make_loop(problem, config=cfg, controller=Constant(u, True, boundary=True), predictor=None)
+    rows = run(loop, node, 0, 4, y=y, r=20 * MM, p_a=P_0 if y < 0 else P_HOLD)
+    assert [r.u for r in rows[2:]] == [u_want] * 2 and rows[-1].mode == mode_want and rows[-1].feasible == 1
+    assert bool(rows[-1].faults & Fault.CONSTRAINT_RECOVERY) == (u_want != u)
+    loop.close()
 
 
 @pytest.mark.parametrize("u, feasible, u_want, mode_want", [

@@ -333,8 +333,9 @@ def cmd_suite(args: argparse.Namespace) -> int:
     from .suite import parse_profiles, run_suite
 
     controllers = args.controllers.split(",")
+    versus = "relay" if "relay" in (c.strip() for c in controllers) else None
     result = run_suite(parse_profiles(args.profiles), controllers, out_dir=args.out,
-                       reference=args.reference, **_comparison_kwargs(args))
+                       reference=args.reference, versus=versus, **_comparison_kwargs(args))
     print(json.dumps({"out": str(args.out), "seeds": result["seeds"], "summary": result["summary"]},
                      indent=2, sort_keys=True))
     return EXIT_OK

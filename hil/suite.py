@@ -38,6 +38,7 @@ from runtime.jsonsafe import write_json
 
 from .compare import run_compare
 from .errors import ConfigError
+from .profiles import resolve_profile
 
 __all__ = ["parse_profiles", "profile_dir", "suite_row", "summarize", "run_suite", "write_suite_markdown",
            "WITHIN"]
@@ -115,6 +116,7 @@ def summarize(rows: Mapping[str, Mapping[str, Mapping[str, Any]]], versus: str |
         s["constraint_violations"] = sum(int(r.get("constraint_violations") or 0) for r in own.values())
         if versus and versus != name:
             below = [p for p, r in own.items() if versus in rows[p]
+                     and r["closed_loop_cost"] is not None and rows[p][versus]["closed_loop_cost"] is not None
                      and r["closed_loop_cost"] < rows[p][versus]["closed_loop_cost"]]
             s[f"below_{versus}"] = len(below)
         out[name] = s
@@ -126,9 +128,17 @@ def run_suite(profiles: Sequence[str], controllers: Sequence[str] = ("explicit",
               **compare: Any) -> dict[str, Any]:
     """:func:`hil.compare.run_compare` on every profile (same ``compare`` keyword arguments), then the
     rows against ``reference`` and the summary; writes ``suite.json`` and ``suite.md``. Returns the
-    ``suite.json`` dictionary."""
+    ``suite.json`` dictionary. ``reference`` and ``versus`` (None: no such count) must be among the
+    controllers, and every profile must resolve, before anything runs (``ConfigError``)."""
     if not profiles:
         raise ConfigError("suite: no profiles")
+    controllers = [c.strip() for c in controllers]
+    for role, name in (("reference", reference), ("versus", versus)):
+        if name is not None and name not in controllers:
+            raise ConfigError(f"suite: the {role} controller {name!r} is not among the controllers "
+                              f"{','.join(controllers)}")
+    for p in profiles:   # every profile is checked before the first run
+        resolve_profile(p)
     out = Path(out_dir)
     dirs = [profile_dir(p) for p in profiles]
     if len(set(dirs)) != len(dirs):
@@ -140,9 +150,8 @@ def run_suite(profiles: Sequence[str], controllers: Sequence[str] = ("explicit",
         ref = comp.get(reference)
         rows[prof] = {n: suite_row(m, ref) for n, m in comp.items()}
         seeds = seeds or next(iter(comp.values())).get("seeds")
-    result = {"reference": reference if reference in controllers else None, "versus": versus,
-              "seeds": seeds, "controllers": list(controllers), "profiles": rows,
-              "summary": summarize(rows, versus if versus in controllers else None)}
+    result = {"reference": reference, "versus": versus, "seeds": seeds, "controllers": controllers,
+              "profiles": rows, "summary": summarize(rows, versus)}
     write_json(out / "suite.json", result)
     write_suite_markdown(result, out / "suite.md")
     return result

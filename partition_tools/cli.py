@@ -244,7 +244,7 @@ def cmd_export_c(args: argparse.Namespace) -> int:
 
 
 def cmd_compress(args: argparse.Namespace) -> int:
-    """Merge sibling subtrees with the same first move and feasible flag; write the result."""
+    """Merge sibling subtrees with the same first move, feasible and boundary flag; write the result."""
     from .compress import compress
 
     src, out = Path(args.tree), Path(args.out)
@@ -278,8 +278,8 @@ def _add_build(sub: argparse._SubParsersAction) -> None:
                    help="run on a dask.distributed cluster: a scheduler address (tcp://host:8786) or "
                         "local[:N] for N local worker processes (default: a process pool, --workers)")
     b.add_argument("--compress", action="store_true",
-                   help="write the compressed tree (same first move and feasible flag everywhere) "
-                        "to --out and keep the full tree as NAME-full.npz beside it")
+                   help="write the compressed tree (same first move, feasible and boundary flag "
+                        "everywhere) to --out and keep the full tree as NAME-full.npz beside it")
     b.add_argument("--resume", action="store_true",
                    help="continue an interrupted build from its checkpoint (same config required)")
     b.add_argument("--checkpoint", default=None, help="checkpoint file (default: OUT with .ckpt.npz)")
@@ -327,9 +327,9 @@ def _add_validate(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_compress(sub: argparse._SubParsersAction) -> None:
-    c = sub.add_parser("compress", help="merge sibling regions with the same first move and feasible flag",
+    c = sub.add_parser("compress", help="merge sibling regions with the same first move, feasible and boundary flag",
                        description="Collapse, bottom-up until nothing changes, every subtree whose regions "
-                                   "all have the same first move u and the same feasible flag into one "
+                                   "all have the same first move u, feasible flag and boundary flag into one "
                                    "region. The runtime's command and mode are unchanged at every point; "
                                    "the depth does not grow; the problem and settings hashes stay. A "
                                    "merged region keeps the record (sequence K_0, eps, tolerance, status) "

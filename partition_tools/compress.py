@@ -1,18 +1,20 @@
 """Compression of a tree artifact: merge sibling subtrees the runtime cannot tell apart.
 
-The runtime reads two things from a leaf: the first move ``leaf_u`` (the valve
-command) and ``leaf_feasible`` (RUN or INFEASIBLE mode, and the infeasible
-action). :func:`compress_tree` collapses every subtree whose leaves all carry
-the same pair ``(leaf_u, leaf_feasible)`` into one leaf, bottom-up: two sibling
-leaves with equal pairs become one leaf, which may then merge with its own
-sibling, and so on until no merge applies (the fixpoint of pairwise sibling
-merging is exactly "a subtree collapses iff all of its leaves share the pair").
-Infeasible leaves therefore merge only with infeasible leaves with the same
-stored move, feasible only with feasible.
+The runtime reads three things from a leaf: the first move ``leaf_u`` (the valve
+command), ``leaf_feasible`` (RUN or INFEASIBLE mode, and the infeasible
+action) and whether it is a boundary leaf (``leaf_status`` :data:`LEAF_BOUNDARY`:
+the constraint recovery outside [y_min, y_max]). :func:`compress_tree` collapses
+every subtree whose leaves all carry the same key ``(leaf_u, leaf_feasible,
+boundary)`` into one leaf, bottom-up: two sibling leaves with equal keys become
+one leaf, which may then merge with its own sibling, and so on until no merge
+applies (the fixpoint of pairwise sibling merging is exactly "a subtree
+collapses iff all of its leaves share the key"). Infeasible leaves therefore
+merge only with infeasible leaves with the same stored move, feasible only with
+feasible, boundary only with boundary.
 
 Guarantee: for every point x (clamped into X like the evaluator does),
-``compressed.leaf_u[compressed.evaluate(x)]`` and ``leaf_feasible`` equal the
-uncompressed tree's, bit for bit: a merged leaf's box is the union of the
+``compressed.leaf_u[compressed.evaluate(x)]``, ``leaf_feasible`` and the boundary
+flag equal the uncompressed tree's, bit for bit: a merged leaf's box is the union of the
 boxes it replaces, and the surviving split nodes keep their dimension,
 threshold and order. Depth never increases; the box X, levels, horizon,
 problem and settings hashes are unchanged (the tree still matches its config).
@@ -20,7 +22,8 @@ problem and settings hashes are unchanged (the tree still matches its config).
 The merged leaf's record (``leaf_sequence``, ``leaf_eps``, ``leaf_tolerance``,
 ``leaf_status``) is copied from one *representative* of the merged leaves:
 the one with the worst status (``above_tolerance`` before ``ok`` for feasible
-leaves, ``infeasible`` before ``no_common_sequence`` for infeasible ones),
+leaves that are not boundary leaves, ``infeasible`` before ``no_common_sequence``
+for infeasible ones; boundary leaves merge only among themselves),
 among those the largest ``leaf_eps`` (NaN counts lowest), and on a tie the
 leftmost (lowest original leaf index). So a merged leaf is ``ok`` only if all
 its parts were, and its eps is the largest eps among the parts with that
@@ -51,7 +54,7 @@ __all__ = ["CompressionStats", "compress_tree", "compress", "is_compressed", "ME
            "REPRESENTATIVE_RULE"]
 
 #: What two leaves must share to be merged (recorded in the header).
-MERGE_KEY = "leaf_u and leaf_feasible"
+MERGE_KEY = "leaf_u, leaf_feasible and leaf_status == boundary"
 #: How the merged leaf's record is chosen (recorded in the header).
 REPRESENTATIVE_RULE = "worst status, then largest leaf_eps, then lowest leaf index"
 
@@ -107,20 +110,21 @@ def _rank(tree: TreeArtifact) -> tuple[list[int], list[float]]:
 
 def _merge_keys(tree: TreeArtifact) -> tuple[list[Any], list[int]]:
     """Bottom-up (children have larger indices than their parent): ``key[i]`` is the common
-    (u, feasible) of every leaf below node i, or None; ``rep[i]`` its representative leaf."""
+    (u, feasible, boundary) of every leaf below node i, or None; ``rep[i]`` its representative leaf."""
     m = tree.n_nodes
     dim = tree.split_dim.tolist()
     lft = tree.left.tolist()
     rgt = tree.right.tolist()
     u = tree.leaf_u.tolist()
     feas = tree.leaf_feasible.tolist()
+    bnd = (tree.leaf_status == LEAF_BOUNDARY).tolist()
     rank, eps = _rank(tree)
     key: list[Any] = [None] * m
     rep = [-1] * m
     for i in range(m - 1, -1, -1):
         if dim[i] < 0:
             leaf = lft[i]
-            key[i] = (u[leaf], feas[leaf])
+            key[i] = (u[leaf], feas[leaf], bnd[leaf])
             rep[i] = leaf
             continue
         a, b = lft[i], rgt[i]
@@ -246,5 +250,5 @@ def _stats(before: TreeArtifact, after: TreeArtifact, from_checksum: str) -> Com
 
 
 def compress_tree(tree: TreeArtifact) -> TreeArtifact:
-    """The compressed artifact (same first move and feasible flag everywhere; see :func:`compress`)."""
+    """The compressed artifact (same first move, feasible flag and boundary flag everywhere; see :func:`compress`)."""
     return compress(tree)[0]

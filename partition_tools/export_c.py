@@ -112,6 +112,10 @@ int8_t {prefix}_u(int32_t leaf);
    the points of its point set where the problem is feasible). */
 int {prefix}_feasible(int32_t leaf);
 
+/* 1 if the leaf is a boundary leaf: its move is checked only where the problem is feasible, so
+   outside the output constraints treat it like an infeasible leaf (the runtime's recovery). */
+int {prefix}_boundary(int32_t leaf);
+
 #endif /* {P}_H */
 """
 
@@ -204,6 +208,14 @@ int {prefix}_feasible(int32_t leaf)
     }}
     return {prefix}_leaf_status[leaf] <= {P}_LEAF_ABOVE_TOLERANCE
         || {prefix}_leaf_status[leaf] == {P}_LEAF_BOUNDARY;
+}}
+
+int {prefix}_boundary(int32_t leaf)
+{{
+    if (leaf < 0 || leaf >= {P}_N_LEAVES) {{
+        return 0;
+    }}
+    return {prefix}_leaf_status[leaf] == {P}_LEAF_BOUNDARY;
 }}
 """
 

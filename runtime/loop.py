@@ -534,7 +534,8 @@ class ControlLoop:
         if ok:   # the constraint recovery outside [y_min, y_max]: on the measured y only, so it
             # applies in the settling cycles too (not after a controller error)
             y_measured = c.y if c.triggered else math.nan   # coasting: y is an extrapolation
-            u, mode, bits = self.recovery.apply(y_measured, u, mode, 0, ood or not d.feasible or d.boundary)
+            boundary = getattr(d, "boundary", False)   # a plug-in's decision may not have the field
+            u, mode, bits = self.recovery.apply(y_measured, u, mode, 0, ood or not d.feasible or boundary)
             c.faults |= bits
             self.counters.recovery_cycles = self.recovery.cycles
         c.u, c.mode = u, mode

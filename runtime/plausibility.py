@@ -15,9 +15,11 @@ derived from the plant's range (``[plant]`` of the problem file):
     piston speed of the plant: full-supply FILL from the released stop reaches
     0.23 m/s, closed-loop runs 0.20 m/s), with ``y_ref`` the last in-stroke
     position sample that passed this check and ``dt`` the time since it (at
-    least the number of sample steps the AliveCounter says times Ts): one
-    spike is one rejection, and a real jump (after lost frames) is accepted as
-    soon as the time since the reference makes it reachable.
+    least the number of sample steps the AliveCounter says times Ts). A sample
+    that is reachable from the last rejected one is accepted too and becomes the
+    reference (the reference was the outlier, e.g. a spike in the very first
+    sample, or the piston really moved while frames were lost): one spike costs
+    one rejection wherever it falls.
 ``pressure``
     p_A or p_B outside ``[p_min, P_S + p_margin]`` (default 0.5 bar .. 10 bar
     absolute: below half the ambient pressure or above the supply plus 0.5 bar
@@ -94,6 +96,9 @@ class PlausibilityCheck:
         self._y_ref: Optional[float] = None
         self._t_ref = 0.0
         self._steps = 0
+        #: the last sample the rate check rejected, its time and the sample steps since it
+        self._cand: Optional[tuple[float, float]] = None
+        self._cand_steps = 0
         self._y_last: Optional[float] = None
         self._same = 0
         self._stuck = False
@@ -114,6 +119,7 @@ class PlausibilityCheck:
         lo, hi = self.y_range
         if not (lo <= y <= hi):          # also NaN
             self._steps += steps
+            self._cand_steps += steps
             self._y_last, self._same = None, 0
             return "stroke"
         # stuck: unchanged to the last bit while the valves say the piston must move
@@ -129,11 +135,20 @@ class PlausibilityCheck:
         self._y_last = y
         # rate against the last in-stroke sample that passed it (a spike is not the reference)
         y_ref, self._steps = self._y_ref, self._steps + steps
-        dt = max(self._steps * self.ts, now - self._t_ref)
-        if y_ref is not None and self._steps > 0 and abs(y - y_ref) > self.v_max * dt:
-            return "rate"
+        if y_ref is not None and not self._reachable(y, y_ref, self._t_ref, self._steps, now):
+            cand, self._cand_steps = self._cand, self._cand_steps + steps
+            if cand is None or not self._reachable(y, cand[0], cand[1], self._cand_steps, now):
+                self._cand, self._cand_steps = (y, now), 0
+                return "rate"
+            # two samples agree with each other, not with the reference: the reference was the outlier
         self._y_ref, self._t_ref, self._steps = y, now, 0
+        self._cand, self._cand_steps = None, 0
         return "stuck" if self._stuck else None
+
+    def _reachable(self, y: float, y0: float, t0: float, steps: int, now: float) -> bool:
+        """Whether y is within ``max_velocity`` of y0, ``steps`` samples (or now - t0 s) after it."""
+        dt = max(steps * self.ts, now - t0)
+        return steps <= 0 or abs(y - y0) <= self.v_max * dt
 
     def pressure(self, p_a: float, p_b: float) -> Optional[str]:
         """Check the chamber pressures [Pa abs] of this cycle; the failed check's name or None."""

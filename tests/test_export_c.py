@@ -10,6 +10,7 @@ import pytest
 from partition_tools.errors import ExportError
 from partition_tools.export_c import export_c, generate_c
 
+from runtime.tree import LEAF_BOUNDARY
 from test_tree import random_tree
 
 HARNESS = r"""
@@ -29,7 +30,8 @@ int main(void)
         }
         {
             int32_t leaf = qempc_tree_lookup(x, &clamped);
-            printf("%ld %d %d %d\n", (long)leaf, clamped, (int)qempc_tree_u(leaf), qempc_tree_feasible(leaf));
+            printf("%ld %d %d %d %d\n", (long)leaf, clamped, (int)qempc_tree_u(leaf), qempc_tree_feasible(leaf),
+                   qempc_tree_boundary(leaf));
         }
     }
 }
@@ -73,7 +75,8 @@ def test_c_lookup_matches_python(tmp_path):
     np.testing.assert_array_equal(res[:, 1], [int(e[1]) for e in expect])
     np.testing.assert_array_equal(res[:, 2], tree.leaf_u[res[:, 0]])
     np.testing.assert_array_equal(res[:, 3], tree.leaf_feasible[res[:, 0]].astype(int))
-    assert res[:, 1].any() and not res[:, 1].all()
+    np.testing.assert_array_equal(res[:, 4], (tree.leaf_status[res[:, 0]] == LEAF_BOUNDARY).astype(int))
+    assert res[:, 1].any() and not res[:, 1].all() and res[:, 4].any()
 
 
 def test_c_lookup_of_the_shipped_tree_matches_python(tmp_path):
@@ -81,7 +84,7 @@ def test_c_lookup_of_the_shipped_tree_matches_python(tmp_path):
     the same leaf, clamped flag, first move and feasible flag as the Python runtime."""
     from pathlib import Path
 
-    from runtime.tree import LEAF_BOUNDARY, TreeArtifact
+    from runtime.tree import TreeArtifact
 
     tree = TreeArtifact.load(Path(__file__).resolve().parents[1] / "trees" / "clutch.npz")
     assert np.any(tree.leaf_status == LEAF_BOUNDARY)
@@ -95,14 +98,15 @@ def test_c_lookup_of_the_shipped_tree_matches_python(tmp_path):
     np.testing.assert_array_equal(res[:, 1], [int(tree.evaluate(x)[1]) for x in X])
     np.testing.assert_array_equal(res[:, 2], tree.leaf_u[leaves])
     np.testing.assert_array_equal(res[:, 3], tree.leaf_feasible[leaves].astype(int))
-    assert res[:, 3].any() and not res[:, 3].all()
+    np.testing.assert_array_equal(res[:, 4], (tree.leaf_status[leaves] == LEAF_BOUNDARY).astype(int))
+    assert res[:, 3].any() and not res[:, 3].all() and res[:, 4].any()
 
 
 def test_c_lookup_nan_returns_minus_one(tmp_path):
     tree = random_tree(23)
     exe = _compile(tree, tmp_path)
     res = _run(exe, [[float("nan"), 0.0, 15.0]])
-    assert res[0, 0] == -1 and res[0, 2] == tree.no_move and res[0, 3] == 0
+    assert res[0, 0] == -1 and res[0, 2] == tree.no_move and res[0, 3] == 0 and res[0, 4] == 0
 
 
 def test_generated_header_states_sizes_and_hash():

@@ -68,7 +68,15 @@ def test_suite_cli_runs_every_profile_and_writes_the_tables(tmp_path):
     assert "| random:3 | explicit |" in (out / "suite.md").read_text()
 
 
-def test_suite_cli_refuses_a_bad_profile_list_with_exit_2(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "hil", "suite", "--profiles", "random:4-1", "--out",
-                           str(tmp_path / "x")], capture_output=True, text=True, cwd=ROOT, timeout=120)
-    assert proc.returncode == 2 and "empty range" in proc.stderr and "Traceback" not in proc.stderr
+@pytest.mark.parametrize("args, message", [
+    (["--profiles", "random:4-1"], "empty range"),
+    (["--profiles", "steps,no-such-profile"], "no-such-profile"),          # checked before steps runs
+    (["--controllers", "explicit,relay"], "reference controller 'exact'"),  # default reference missing
+    (["--reference", "exactt"], "exactt"),
+])
+def test_suite_cli_refuses_bad_arguments_with_exit_2_before_any_run(tmp_path, args, message):
+    out = tmp_path / "x"
+    proc = subprocess.run([sys.executable, "-m", "hil", "suite", *args, "--out", str(out)],
+                          capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert proc.returncode == 2 and message in proc.stderr and "Traceback" not in proc.stderr
+    assert not (out / "steps").exists() and not (out / "clutch-typical").exists()

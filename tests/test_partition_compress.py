@@ -23,7 +23,7 @@ from partition_tools.compress import REPRESENTATIVE_RULE, compress, compress_tre
 from partition_tools.errors import SolverError
 from partition_tools.validate import FIRST_MOVE_KEYS, check_leaves, validate_tree, validation_points
 from runtime.controllers import ExplicitController
-from runtime.tree import (LEAF_ABOVE_TOLERANCE, LEAF_INFEASIBLE, LEAF_NO_COMMON, LEAF_OK,
+from runtime.tree import (LEAF_ABOVE_TOLERANCE, LEAF_BOUNDARY, LEAF_INFEASIBLE, LEAF_NO_COMMON, LEAF_OK,
                           TreeArtifact)
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -75,6 +75,7 @@ def _assert_same_for_runtime(a: TreeArtifact, b: TreeArtifact, X: np.ndarray) ->
     la, lb = a.evaluate_many(X), b.evaluate_many(X)
     assert np.array_equal(a.leaf_u[la], b.leaf_u[lb])
     assert np.array_equal(a.leaf_feasible[la], b.leaf_feasible[lb])
+    assert np.array_equal(a.leaf_status[la] == LEAF_BOUNDARY, b.leaf_status[lb] == LEAF_BOUNDARY)
 
 
 # --------------------------------------------------------------------------- the shipped tree
@@ -340,6 +341,22 @@ def test_the_shipped_tree_is_the_compressed_full_build():
     rng = np.random.default_rng(7)
     lo, hi = full.box_lo, full.box_hi
     X = lo - 0.05 * (hi - lo) + rng.random((20_000, lo.size)) * 1.1 * (hi - lo)
-    a, b = full.evaluate_many(X), shipped.evaluate_many(X)
-    assert np.array_equal(full.leaf_u[a], shipped.leaf_u[b])
-    assert np.array_equal(full.leaf_feasible[a], shipped.leaf_feasible[b])
+    _assert_same_for_runtime(full, shipped, X)
+    assert np.count_nonzero(shipped.leaf_status == LEAF_BOUNDARY) > 0
+
+
+def test_boundary_leaves_merge_only_with_boundary_leaves():
+    """A v2 tree with every leaf status: the runtime's three leaf facts (move, feasible, boundary)
+    survive compression everywhere, so the constraint recovery sees the same boundary flag."""
+    from test_tree import random_tree
+
+    tree = random_tree(41, n_leaves=400, levels=(1, 2))   # two levels: many equal first moves
+    small = compress_tree(tree)
+    assert small.n_leaves < tree.n_leaves
+    rng = np.random.default_rng(42)
+    X = tree.box_lo + rng.random((20_000, tree.n_dim)) * (tree.box_hi - tree.box_lo)
+    _assert_same_for_runtime(tree, small, X)
+    ca, cb = ExplicitController(tree), ExplicitController(small)
+    for x in X[::50]:
+        da, db = ca.decide(x.tolist()), cb.decide(x.tolist())
+        assert (da.u, da.feasible, da.boundary) == (db.u, db.feasible, db.boundary)

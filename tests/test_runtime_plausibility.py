@@ -67,6 +67,14 @@ def test_rate_against_the_previous_in_stroke_sample(problem):
     assert pc.position(45 * MM, 0.06, 1, HOLD) == "stroke"          # an out-of-stroke spike ...
     assert pc.position(20.3 * MM, 0.07, 1, HOLD) is None            # ... is not the rate reference
     assert pc.counts == {"stroke": 1, "rate": 2, "pressure": 0, "stuck": 0}
+    # a spike in the very first sample is the reference: the next true sample is rejected once,
+    # the one after it agrees with that one and re-anchors the check
+    pc = check(problem)
+    assert pc.position(25.0 * MM, 0.00, 1, HOLD) is None
+    assert pc.position(10.0 * MM, 0.01, 1, HOLD) == "rate"
+    assert pc.position(10.1 * MM, 0.02, 1, HOLD) is None
+    assert pc.position(10.2 * MM, 0.03, 1, HOLD) is None
+    assert pc.counts["rate"] == 1
     # lost frames: the AliveCounter says 3 sample steps since the previous one, 3 x the distance
     for steps, want in ((1, "rate"), (3, None)):
         pc = check(problem)

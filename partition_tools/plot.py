@@ -9,7 +9,7 @@ looks at first:
   move u, a colour per valve state with a legend by name (VENT / HOLD / FILL,
   the DBC's names via :class:`runtime.contract.Valve`, for a tree with the
   clutch's levels; ``u=<value>`` otherwise); infeasible leaves grey and
-  cross-hatched, leaves above tolerance hatched;
+  cross-hatched, leaves above tolerance hatched (//), boundary leaves dotted (..);
 * :func:`error_figure` (``--show error``): seeded uniform samples of the slice
   (:func:`slice_errors`), the exact problem P2 solved at each with the
   partition tools' solver (:func:`partition_tools.solver.solve_points`), the
@@ -30,7 +30,7 @@ from typing import Mapping, Optional
 import numpy as np
 
 from runtime.contract import Valve
-from runtime.tree import LEAF_ABOVE_TOLERANCE, TreeArtifact
+from runtime.tree import LEAF_ABOVE_TOLERANCE, LEAF_BOUNDARY, TreeArtifact
 
 from .errors import PartitionToolsError
 
@@ -48,6 +48,12 @@ ERROR_FLOOR = 1e-6
 #: colours of the clutch valve states (others get a colormap)
 _LEVEL_COLOURS = {int(Valve.VENT): "#4c72b0", int(Valve.HOLD): "#dddd88", int(Valve.FILL): "#c44e52"}
 
+
+
+#: feasible leaves drawn apart: 0 within tolerance, 1 above tolerance (hatched //), 2 boundary (..)
+_KINDS = {LEAF_ABOVE_TOLERANCE: 1, LEAF_BOUNDARY: 2}
+_KIND_HATCH = {0: None, 1: "//", 2: ".."}
+_KIND_LABEL = {0: "", 1: ", above tolerance", 2: ", boundary leaf"}
 
 def display_unit(unit: str) -> tuple[str, float]:
     """(display unit, factor from SI) of a stored unit (unknown units: as stored, factor 1)."""
@@ -181,19 +187,19 @@ def first_move_figure(tree: TreeArtifact, fixed: Mapping[str, float], *, title: 
     groups: dict[tuple, list] = {}
     for k, leaf in enumerate(idx):
         feas = bool(tree.leaf_feasible[leaf])
-        above = int(tree.leaf_status[leaf]) == LEAF_ABOVE_TOLERANCE
-        groups.setdefault((int(tree.leaf_u[leaf]) if feas else None, above), []).append(rects[k])
+        kind = _KINDS.get(int(tree.leaf_status[leaf]), 0)
+        groups.setdefault((int(tree.leaf_u[leaf]) if feas else None, kind), []).append(rects[k])
     handles = []
-    for (u, above), group in sorted(groups.items(), key=lambda kv: (kv[0][0] is None, kv[0][0] or 0, kv[0][1])):
+    for (u, kind), group in sorted(groups.items(), key=lambda kv: (kv[0][0] is None, kv[0][0] or 0, kv[0][1])):
         face = "#bbbbbb" if u is None else colours[u]
-        hatch = "xx" if u is None else ("//" if above else None)
+        hatch = "xx" if u is None else _KIND_HATCH[kind]
         coll = PatchCollection(group, facecolor=face, edgecolor="k", linewidth=0.3, hatch=hatch)
         if hatch and hasattr(coll, "set_hatch_linewidth"):  # matplotlib >= 3.10: lighter hatching
             coll.set_hatch_linewidth(0.5)
         ax.add_collection(coll)
         label = "infeasible" if u is None else f"{names[u]}" + (f" (u={u})" if names[u] != f"u={u}" else "")
-        if above:
-            label += ", above tolerance"
+        if u is not None:
+            label += _KIND_LABEL[kind]
         handles.append(Patch(facecolor=face, edgecolor="k", hatch=hatch,
                              label=f"{label}: {len(group)} region{'s' if len(group) != 1 else ''}"))
     fixed_txt = _fixed_text(tree, fixed)

@@ -11,7 +11,7 @@ pytest.importorskip("matplotlib")
 from partition_tools import plot  # noqa: E402
 from partition_tools.cli import main  # noqa: E402
 from partition_tools.solver import solve_points  # noqa: E402
-from runtime.tree import TreeArtifact  # noqa: E402
+from runtime.tree import LEAF_BOUNDARY, TreeArtifact  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 TREE = ROOT / "trees" / "clutch.npz"
@@ -70,9 +70,11 @@ def test_first_move_figure_in_mm_and_bar_with_a_legend_by_valve_name(tree):
         texts = [t.get_text() for t in ax.get_legend().get_texts()]
         for name in ("VENT (u=1)", "HOLD (u=2)", "FILL (u=3)", "infeasible"):
             assert any(t.startswith(name) for t in texts), (name, texts)
-        # every region of the slice is drawn once, counted in the legend
+        # every region of the slice is drawn once, counted in the legend; boundary leaves apart
         counts = sum(int(t.rsplit(": ", 1)[1].split()[0]) for t in texts)
         assert counts == len(idx) == sum(len(c.get_paths()) for c in ax.collections)
+        n_boundary = sum(int(t.rsplit(": ", 1)[1].split()[0]) for t in texts if "boundary leaf" in t)
+        assert n_boundary == int(np.count_nonzero(tree.leaf_status[idx] == LEAF_BOUNDARY)) > 0
     finally:
         _close(fig)
 

@@ -26,6 +26,16 @@ The law, per sample, on the extended state x~ = [e, v, p_A, r] (e = r - y):
    ``p_fill_max`` more air only compresses the stroke end (and wastes supply
    air), below ``p_vent_min`` the chamber is essentially at ambient and the
    exhaust valve would only be switched for nothing.
+4. Stroke guard. VENT (HOLD at ``p_vent_min``) replaces the move once the
+   position expected ``stroke_lead`` seconds ahead, ``y + stroke_lead * v``,
+   reaches the problem's ``y_max`` (:meth:`RelayController.from_config` takes
+   it from ``[problem]``). Without it the relay overshoots a step to 22.7 mm
+   past y_max = 25 mm (``random --seed 6``: 20 truth samples above y_max over
+   noise seeds 0-4). ``stroke_lead = 0.03 s`` is the shortest of {0.02, 0.03,
+   0.05} s that keeps every seed of the 14 comparison profiles below y_max
+   (0.02 s leaves the 20 samples); it changes the relay's cost by a geometric
+   mean of +0.7 % over those profiles (from -19 % on ``random --seed 11`` to
+   +28 % on ``random --seed 12``).
 
 Defaults (:data:`DEFAULTS`), tuned the way an engineer would: two grids over
 (band_abs, band_rel, t_lead, hysteresis), first {0.15, 0.25, 0.4} mm x
@@ -64,7 +74,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from .contract import Valve
-from .controllers import Controller, Decision
+from .controllers import Controller, ControllerContext, Decision
 from .errors import ConfigError
 
 #: Valve states (``ValveCommand.ValveState`` of the DBC), as plain ints for the decision.
@@ -81,6 +91,7 @@ class RelaySettings:
     t_lead: float = 0.010  #: velocity lead time [s]
     p_fill_max: float = 8.5e5  #: no FILL at or above this chamber-A pressure [Pa abs]
     p_vent_min: float = 1.1e5  #: no VENT at or below this chamber-A pressure [Pa abs]
+    stroke_lead: float = 0.03  #: VENT once y + stroke_lead * v reaches y_max [s] (0: no guard)
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -96,6 +107,8 @@ class RelaySettings:
             raise ConfigError(f"[controller.relay] hysteresis: must be in [0, 1), got {self.hysteresis!r}")
         if self.t_lead < 0.0:
             raise ConfigError(f"[controller.relay] t_lead: must be >= 0 s, got {self.t_lead!r}")
+        if self.stroke_lead < 0.0:
+            raise ConfigError(f"[controller.relay] stroke_lead: must be >= 0 s, got {self.stroke_lead!r}")
         if not self.p_vent_min < self.p_fill_max:
             raise ConfigError("[controller.relay] p_vent_min: must be below p_fill_max "
                               f"({self.p_vent_min!r} >= {self.p_fill_max!r})")
@@ -132,7 +145,12 @@ class RelayController(Controller):
     #: issue 11: 8.4 -> 19.9 on clutch-typical). It has no domain either (base default None).
     predicts_delay = False
 
-    def __init__(self, settings: RelaySettings | Mapping[str, Any] | None = None, **kwargs: Any) -> None:
+    def __init__(self, settings: RelaySettings | Mapping[str, Any] | None = None, *,
+                 y_max: float | None = None, **kwargs: Any) -> None:
+        if y_max is not None and not (isinstance(y_max, (int, float)) and math.isfinite(y_max)):
+            raise ConfigError(f"relay: y_max must be a finite number [m] or None, got {y_max!r}")
+        #: the upper output constraint the stroke guard keeps to [m] (None: no guard)
+        self.y_max: float | None = None if y_max is None else float(y_max)
         if settings is None or isinstance(settings, Mapping):
             merged = dict(settings or {})
             merged.update(kwargs)
@@ -141,6 +159,12 @@ class RelayController(Controller):
             settings = RelaySettings.from_mapping({**settings.as_dict(), **kwargs})
         self.settings: RelaySettings = settings
         self._state = HOLD
+
+    @classmethod
+    def from_config(cls, context: ControllerContext) -> "RelayController":
+        """From ``[controller.relay]``, with the stroke guard at the problem's ``y_max``."""
+        y_max = getattr(context.problem, "y_max", None)
+        return cls(dict(context.options), y_max=y_max)
 
     def reset(self) -> None:
         """Forget the hysteresis state (next decision starts from HOLD)."""
@@ -193,8 +217,17 @@ class RelayController(Controller):
             # a non-finite state never selects a flow: close both valves
             self._state = HOLD
             return self._decision(HOLD, feasible=False)
-        u = self.switch(self.lead_error(e, v), p_a, r)
+        u = self.stroke_guard(self.switch(self.lead_error(e, v), p_a, r), r - e, v, p_a)
         return self._decision(u, feasible=True)
+
+    def stroke_guard(self, u: int, y: float, v: float, p_a: float) -> int:
+        """VENT instead of ``u`` once ``y + stroke_lead * v`` reaches :attr:`y_max` (HOLD at ``p_vent_min``)."""
+        s = self.settings
+        if self.y_max is None or s.stroke_lead == 0.0 or y + s.stroke_lead * v < self.y_max:
+            return u
+        u = VENT if p_a > s.p_vent_min else HOLD
+        self._state = u
+        return u
 
     @staticmethod
     def _decision(u: int, feasible: bool) -> Decision:

@@ -10,7 +10,8 @@ array              dtype, shape   meaning
 ``header``         uint8 (H,)     UTF-8 JSON header (see below)
 ``checksum``       uint8 (64,)    hex sha256 over the header and every array
 ``split_dim``      int8 (M,)      split dimension of node i, ``-1`` for a leaf
-``split_value``    float64 (M,)   threshold: ``x[d] <= value`` goes left, else right
+``split_value``    float64 (M,)   threshold: ``x[d] <= value`` goes left, else right;
+                                  strictly inside the node's box in dimension d
 ``left``           int32 (M,)     left child (> i); for a leaf: its leaf index
 ``right``          int32 (M,)     right child (> i); ``-1`` for a leaf
 ``box_lo/box_hi``  float64 (n,)   the box X the tree covers
@@ -167,6 +168,22 @@ def _checksum(header_bytes: bytes, arrays: Mapping[str, np.ndarray]) -> str:
 # --------------------------------------------------------------------------- header checks
 #: Deepest nesting of lists/objects accepted in a header (the real ones nest 4 levels).
 MAX_HEADER_DEPTH = 32
+
+
+def _node_boxes(split_dim, split_value, left, right, box_lo, box_hi) -> tuple[np.ndarray, np.ndarray]:
+    """Bounds (lo, hi) of every node's box, shape (m, n); children must follow their parent."""
+    dim = [int(v) for v in np.asarray(split_dim).tolist()]
+    val = np.asarray(split_value, dtype=np.float64).tolist()
+    lft = [int(v) for v in np.asarray(left).tolist()]
+    rgt = [int(v) for v in np.asarray(right).tolist()]
+    lo = [list(map(float, box_lo))] + [None] * (len(dim) - 1)
+    hi = [list(map(float, box_hi))] + [None] * (len(dim) - 1)
+    for i, d in enumerate(dim):
+        if d >= 0:
+            a, b = lft[i], rgt[i]
+            lo[a], hi[a] = lo[i], hi[i][:d] + [val[i]] + hi[i][d + 1:]
+            lo[b], hi[b] = lo[i][:d] + [val[i]] + lo[i][d + 1:], hi[i]
+    return np.array(lo, dtype=np.float64), np.array(hi, dtype=np.float64)
 
 
 def _check_nesting(obj: Any, source: str) -> None:
@@ -386,6 +403,14 @@ class TreeArtifact:
             self._fail(f"leaf_status outside 0..{top}")
         if np.any(feas != status_feasible(self.leaf_status)):
             self._fail("leaf_feasible disagrees with leaf_status")
+        lo, hi = _node_boxes(self.split_dim, self.split_value, lft, rgt, self.box_lo, self.box_hi)
+        at = np.flatnonzero(internal)
+        v = self.split_value[at]
+        outside = ~((lo[at, d[at]] < v) & (v < hi[at, d[at]]))
+        if np.any(outside):
+            i = int(at[np.argmax(outside)])
+            self._fail(f"node {i}: split value {self.split_value[i]!r} of dimension {d[i]} is not strictly "
+                       f"inside the node's box ({lo[i, d[i]]!r}, {hi[i, d[i]]!r})")
 
     def _prepare(self) -> None:
         """Python-list copies for the scalar hot path; depths."""
@@ -397,6 +422,8 @@ class TreeArtifact:
         self._lo_l = [float(v) for v in self.box_lo.tolist()]
         self._hi_l = [float(v) for v in self.box_hi.tolist()]
         self._n = len(self._lo_l)
+        #: (split_dim, split_value, left, right) per node: one index per level in :meth:`evaluate`
+        self._nodes = list(zip(self._dim_l, self._val_l, self._left_l, self._right_l))
         node_depth = np.zeros(m, dtype=np.int64)
         dim, lft, rgt = self._dim_l, self._left_l, self._right_l
         nd = [0] * m
@@ -476,33 +503,29 @@ class TreeArtifact:
 
     # ------------------------------------------------------------------ evaluation
     def evaluate(self, x: Sequence[float]) -> tuple[int, bool]:
-        """Leaf index of the point x and whether x had to be clamped into X.
+        """Leaf index of the point x and whether x lies outside X (is clamped into it).
 
-        At most :attr:`depth` comparisons after clamping; ``x[d] <= split_value``
-        goes left. Raises ValueError for NaN or a wrong length.
+        At most :attr:`depth` comparisons; ``x[d] <= split_value`` goes left.
+        Every split lies strictly inside its node's box (checked at load), so a
+        point outside X descends to the leaf of its clamped point without being
+        clamped. Raises ValueError for NaN or a wrong length.
         """
-        lo, hi = self._lo_l, self._hi_l
         if len(x) != self._n:
             raise ValueError(f"point has {len(x)} coordinates, the tree is {self._n}-D")
-        xs = [float(v) for v in x]
+        if type(x) is not list:
+            x = [float(v) for v in x]
+        lo, hi = self._lo_l, self._hi_l
         clamped = False
         for k in range(self._n):
-            v = xs[k]
-            if not lo[k] <= v <= hi[k]:
-                if v < lo[k]:
-                    xs[k] = lo[k]
-                elif v > hi[k]:
-                    xs[k] = hi[k]
-                else:
+            if not lo[k] <= x[k] <= hi[k]:
+                if x[k] != x[k]:
                     raise ValueError(f"coordinate {k} ({self.header['param_names'][k]}) is NaN")
                 clamped = True
-        dim, val, lft, rgt = self._dim_l, self._val_l, self._left_l, self._right_l
-        i = 0
-        d = dim[0]
+        nodes = self._nodes
+        d, v, left, right = nodes[0]
         while d >= 0:
-            i = lft[i] if xs[d] <= val[i] else rgt[i]
-            d = dim[i]
-        return lft[i], clamped
+            d, v, left, right = nodes[left if x[d] <= v else right]
+        return left, clamped
 
     def clamp_many(self, X) -> tuple[np.ndarray, np.ndarray]:
         """Clamp rows of X into the box; returns (clamped X, per-row clamped flag)."""
@@ -532,24 +555,8 @@ class TreeArtifact:
 
     def leaf_boxes(self) -> tuple[np.ndarray, np.ndarray]:
         """Bounds (lo, hi) of every leaf's box, arrays of shape (L, n)."""
-        m, n = self.n_nodes, self._n
-        lo = np.empty((m, n))
-        hi = np.empty((m, n))
-        lo[0] = self.box_lo
-        hi[0] = self.box_hi
-        dim, val, lft, rgt = self._dim_l, self._val_l, self._left_l, self._right_l
-        for i in range(m):
-            d = dim[i]
-            if d >= 0:
-                a, b = lft[i], rgt[i]
-                lo[a] = lo[i]
-                hi[a] = hi[i]
-                lo[b] = lo[i]
-                hi[b] = hi[i]
-                hi[a, d] = val[i]
-                lo[b, d] = val[i]
-        nodes = self.leaf_node
-        return lo[nodes], hi[nodes]
+        lo, hi = _node_boxes(self.split_dim, self.split_value, self.left, self.right, self.box_lo, self.box_hi)
+        return lo[self.leaf_node], hi[self.leaf_node]
 
     # ------------------------------------------------------------------ matching
     def check_matches(self, *, problem_hash: str | None = None, box: tuple[Sequence[float], Sequence[float]] | None = None,

@@ -106,6 +106,42 @@ def test_pressure_hold_band():
     assert u_of(c, -3 * ON, p=1.21e5) == VENT
 
 
+def test_stroke_guard_vents_before_the_piston_reaches_y_max():
+    y_max = 0.025
+    c = relay(y_max=y_max, stroke_lead=0.03)
+    r = 0.0227  # a reference 2.3 mm below y_max, like random --seed 6
+    # far below the guard: the relay law (FILL for a large positive error)
+    assert u_of(c, 3 * ON, v=0.0, r=r) == FILL
+    # rising at 0.1 m/s, 3 mm below y_max: 3 mm ahead in 30 ms -> guard
+    y = y_max - 0.003
+    assert u_of(c, r - y, v=0.1 + TINY, r=r) == VENT
+    assert c.state == VENT
+    # the same state 1 mm lower is clear of the guard
+    c.reset()
+    assert u_of(c, r - (y - 0.001), v=0.1, r=r) == FILL
+    # at p_vent_min the guard holds instead of venting
+    c.reset()
+    assert u_of(c, r - y, v=0.2, p=DEFAULTS.p_vent_min, r=r) == HOLD
+    # no y_max (a bare RelayController) or stroke_lead = 0: no guard
+    assert u_of(relay(stroke_lead=0.03), r - y, v=0.2, r=r) == FILL
+    assert u_of(relay(y_max=y_max, stroke_lead=0.0), r - y, v=0.2, r=r) == FILL
+
+
+def test_stroke_guard_takes_y_max_from_the_problem():
+    from pathlib import Path
+
+    from runtime.config import load_problem_config
+
+    prob = load_problem_config(Path(__file__).resolve().parents[1] / "configs" / "clutch.toml")
+    c = RelayController.from_config(ControllerContext(problem=prob, options={"stroke_lead": 0.05}))
+    assert c.y_max == prob.y_max == 0.025 and c.settings.stroke_lead == 0.05
+    assert RelayController.from_config(ControllerContext()).y_max is None
+    with pytest.raises(ConfigError, match="stroke_lead"):
+        RelaySettings(stroke_lead=-0.01)
+    with pytest.raises(ConfigError, match="y_max"):
+        RelayController(y_max=math.nan)
+
+
 def test_non_finite_state_closes_the_valves():
     c = relay()
     assert u_of(c, 3 * ON) == FILL

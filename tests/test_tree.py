@@ -125,6 +125,21 @@ def test_evaluate_clamps_points_outside_and_rejects_nan():
         tree.evaluate([0.5, 0.0])
 
 
+def test_points_outside_x_get_the_leaf_of_their_clamped_point_from_any_sequence():
+    tree = random_tree(8, n_leaves=150)
+    rng = np.random.default_rng(9)
+    width = tree.box_hi - tree.box_lo
+    X = tree.box_lo - 2 * width + rng.random((2000, 3)) * 5 * width
+    Xc = np.clip(X, tree.box_lo, tree.box_hi)
+    outside = np.any(Xc != X, axis=1)
+    assert 0.5 < outside.mean() < 1.0
+    expect = [(reference_leaf(tree, xc), bool(o)) for xc, o in zip(Xc, outside)]
+    assert [tree.evaluate(x) for x in X] == expect  # numpy rows
+    assert [tree.evaluate(x.tolist()) for x in X] == expect  # lists of floats
+    assert [tree.evaluate(tuple(x)) for x in X] == expect
+    assert np.array_equal(tree.evaluate_many(X), [leaf for leaf, _ in expect])
+
+
 def test_evaluate_uses_at_most_depth_comparisons():
     tree = random_tree(4, n_leaves=200)
     # count comparisons by walking the lists like evaluate does
@@ -241,6 +256,15 @@ def test_load_refuses_wrong_schema_and_bad_structure(tmp_path):
         return {"right": right}
     with pytest.raises(ArtifactError, match="children"):
         TreeArtifact.load(_with_header(path, tmp_path / "d.npz", dangling))
+
+    def split_outside(h, a):
+        value = a["split_value"].copy()
+        child = int(a["left"][0])  # an internal node below the root's left half
+        assert a["split_dim"][child] >= 0
+        value[child] = 1e9  # beyond the box of its node: its right half would be empty
+        return {"split_value": value}
+    with pytest.raises(ArtifactError, match="strictly inside"):
+        TreeArtifact.load(_with_header(path, tmp_path / "o.npz", split_outside))
 
     def missing(h, a):
         a.pop("leaf_u")

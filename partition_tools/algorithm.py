@@ -77,6 +77,9 @@ SPLIT_RULES = ("error", "lookahead", "longest")
 #: what a box at the size limit with some infeasible points of V_0 becomes: an infeasible
 #: leaf (the paper), or a boundary leaf with K_0 from the feasible points (see decide_boundary)
 BOUNDARY_LEAVES = ("infeasible", "feasible_points")
+#: how a focus leaf above tolerance gets its sequence: Procedure 2 over all of V_0 (the paper),
+#: or refitted on the points of V_0 in the focus region (:mod:`partition_tools.refit`)
+LEAF_FITS = ("all", "focus")
 
 #: Defaults of the [builder] table (the clutch config states every key explicitly).
 BUILDER_DEFAULTS: dict[str, Any] = {
@@ -92,6 +95,7 @@ BUILDER_DEFAULTS: dict[str, Any] = {
     "focus_max_depth_tolerance": None,
     "max_depth_boundary": None,
     "boundary_leaves": "infeasible",
+    "leaf_fit": "all",
 }
 TOLERANCE_DEFAULTS: dict[str, Any] = {"eps_a": 0.001, "eps_r": 0.02}
 
@@ -114,6 +118,7 @@ class Settings:
     focus_max_depth_tolerance: int = 17  #: error-driven splits stop here inside the focus region
     max_depth_boundary: int = 17  #: feasibility splits (rule 1) stop here outside the focus region
     boundary_leaves: str = "infeasible"  #: one of :data:`BOUNDARY_LEAVES`
+    leaf_fit: str = "all"  #: one of :data:`LEAF_FITS` (``focus``: :mod:`partition_tools.refit`)
     tolerance_table: dict = field(default_factory=dict)  #: raw [tolerance] table (hashed)
     builder_table: dict = field(default_factory=dict)  #: raw [builder] table (hashed)
 
@@ -143,8 +148,11 @@ class Settings:
                                          lo=0.0, hi=1.0),
             boundary_leaves=b.string("boundary_leaves", BUILDER_DEFAULTS["boundary_leaves"],
                                      choices=BOUNDARY_LEAVES),
+            leaf_fit=b.string("leaf_fit", BUILDER_DEFAULTS["leaf_fit"], choices=LEAF_FITS),
             **_focus(b, md, min(mt, md)),
             tolerance_table=tol, builder_table=bld)
+        if settings.leaf_fit == "focus" and settings.focus is None:
+            raise b.err("leaf_fit", "\"focus\" needs [builder] focus (the name of a region of the problem)")
         b.finish()
         return settings
 

@@ -55,6 +55,7 @@ from .build_state import Nodes, PointCache
 from .checkpoint import default_checkpoint, read_checkpoint, write_checkpoint
 from .errors import BuildError, ConfigError
 from .points import GRID_FULL, grid_points, grid_to_physical, point_keys
+from .refit import refit_focus_leaves
 from .workers import BoxItem, box_task, make_executor, solve_task
 
 log = logging.getLogger(__name__)
@@ -375,7 +376,11 @@ class Builder:
                 bar.close()
             if owned:
                 ex.shutdown(wait=True, cancel_futures=True)
-        return self.to_tree(self.elapsed_before + time.perf_counter() - t_start, n_workers)
+        tree = self.to_tree(self.elapsed_before + time.perf_counter() - t_start, n_workers)
+        if self.settings.leaf_fit == "focus":
+            tree, _ = refit_focus_leaves(tree, self.config, self._focus, self.settings.focus_width,
+                                         executor=self._executor, workers=self.workers)
+        return tree
 
     # ------------------------------------------------------------------ result
     def to_tree(self, build_time_s: float, n_workers: int) -> TreeArtifact:

@@ -145,6 +145,10 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     print(f"  problem hash       {s['problem_hash']}")
     print(f"  settings hash      {s['settings_hash']}")
     print(f"  build time         {s['build_time_s']} s")
+    refit = s["stats"].get("refit")
+    if isinstance(refit, dict):
+        print(f"  leaf_fit focus     {refit.get('changed')} of {refit.get('leaves')} tube leaves above "
+              f"tolerance refitted ({refit.get('now_ok')} now within tolerance), {refit.get('time_s')} s")
     comp = s["compressed"]
     if comp:
         print(f"  compressed         from {comp['from_checksum']} ({comp['regions_before']} -> "

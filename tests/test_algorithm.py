@@ -35,7 +35,7 @@ def clutch_small(**builder) -> BuildConfig:
     cfg = BuildConfig.from_toml(CLUTCH_CONFIG)
     prob = {**cfg.problem, "box_lo": [-0.005, -0.02, 300000.0, 0.020],
             "box_hi": [0.005, 0.05, 600000.0, 0.024]}
-    base = {k: v for k, v in cfg.builder.items() if not k.startswith(("focus", "boundary"))}
+    base = {k: v for k, v in cfg.builder.items() if not k.startswith(("focus", "boundary", "leaf_fit"))}
     return cfg.replace(problem=prob, tolerance={"eps_a": 0.05, "eps_r": 0.2},
                        builder={**base, "max_depth": 6, "max_depth_tolerance": 4, "max_depth_boundary": 6,
                                 "min_size": 0.0625, **builder})

@@ -27,7 +27,9 @@ defaults):
   relay, and the online MINLP (CasADi + Bonmin) on ``--minlp-states`` states
   spread evenly over the record, with its optimality gap against the exact
   optimum and its failures;
-  ``ratios`` gives the speed-ups (e.g. ``exact_vs_lookup_p50``); the lookup and
+  ``ratios`` gives the speed-ups (e.g. ``exact_vs_lookup_p50``); beside the lookup,
+  the lookup as the runtime did it before 2026-12-20 (``lookup_clamp_then_descend_us``,
+  :func:`clamp_then_descend`), so its speed-up is measured in one run; the lookup and
   the cold exact solve are also timed on as many states drawn uniformly from X
   (``random_box_states``: the solver's effort depends on the state);
 - ``quick_build``: a coarse partition build (Algorithm 1, one worker):
@@ -116,6 +118,33 @@ def time_calls(fn, X: np.ndarray, repeat: int) -> np.ndarray:
     return out
 
 
+def clamp_then_descend(tree) -> Any:
+    """The lookup as the runtime did it until 2026-12-20 (clamp x into X, then one list per
+    array per level): timed beside ``tree.evaluate`` in the same run, so the speed-up is a
+    ratio that does not depend on the machine's speed that day (the 2026-12-15 run measured
+    this implementation at p50 1.23 us on the closed-loop states)."""
+    dim, val = tree.split_dim.tolist(), tree.split_value.tolist()
+    lft, rgt = tree.left.tolist(), tree.right.tolist()
+    lo, hi = tree.box_lo.tolist(), tree.box_hi.tolist()
+    n = len(lo)
+
+    def evaluate(x):
+        xs = [float(v) for v in x]
+        clamped = False
+        for k in range(n):
+            v = xs[k]
+            if not lo[k] <= v <= hi[k]:
+                xs[k] = lo[k] if v < lo[k] else hi[k]
+                clamped = True
+        i = 0
+        d = dim[0]
+        while d >= 0:
+            i = lft[i] if xs[d] <= val[i] else rgt[i]
+            d = dim[i]
+        return lft[i], clamped
+    return evaluate
+
+
 def quick_build(depth: int) -> tuple[dict, Path]:
     from partition_tools.builder import build
 
@@ -145,7 +174,11 @@ def decision_timing(tree_path: Path, X: np.ndarray, repeat: int, minlp_states: i
     problem = load_problem(CONFIG)
     tree = TreeArtifact.load(tree_path)
     explicit = ExplicitController(tree)
+    baseline = clamp_then_descend(tree)
+    if [baseline(x) for x in X] != [tree.evaluate(x) for x in X]:
+        raise AssertionError("the baseline lookup disagrees with TreeArtifact.evaluate")
     lookup = time_calls(tree.evaluate, X, repeat)
+    lookup_base = time_calls(baseline, X, repeat)
     decide = time_calls(explicit.decide, X, repeat)
     relay = RelayController()
     t_relay = time_calls(relay.decide, X, repeat)
@@ -169,7 +202,8 @@ def decision_timing(tree_path: Path, X: np.ndarray, repeat: int, minlp_states: i
     res: dict[str, Any] = {
         "states": int(len(X)), "tree": str(tree_path), "tree_regions": int(tree.n_leaves),
         "tree_depth": int(tree.depth),
-        "lookup_us": pct(lookup, 1e6), "explicit_decide_us": pct(decide, 1e6),
+        "lookup_us": pct(lookup, 1e6), "lookup_clamp_then_descend_us": pct(lookup_base, 1e6),
+        "explicit_decide_us": pct(decide, 1e6),
         "relay_decide_us": pct(t_relay, 1e6),
         "exact_decide_us": pct(t_exact, 1e6), "exact_nodes": pct(nodes),
         "exact_cold_us": pct(t_cold, 1e6),
@@ -177,12 +211,15 @@ def decision_timing(tree_path: Path, X: np.ndarray, repeat: int, minlp_states: i
     # the same comparison on states drawn uniformly from the box X (harder for the solver)
     R = problem.random_points(len(X), 0)
     lookup_r = time_calls(tree.evaluate, R, repeat)
+    lookup_r_base = time_calls(baseline, R, repeat)
     t_r = np.empty(len(R))
     for i, x in enumerate(R):
         t0 = perf()
         solve_points(problem, x[None, :])
         t_r[i] = perf() - t0
-    res["random_box_states"] = {"lookup_us": pct(lookup_r, 1e6), "exact_cold_us": pct(t_r, 1e6)}
+    res["random_box_states"] = {"lookup_us": pct(lookup_r, 1e6),
+                                "lookup_clamp_then_descend_us": pct(lookup_r_base, 1e6),
+                                "exact_cold_us": pct(t_r, 1e6)}
     mres = None
     if minlp_states > 0:
         sel = np.unique(np.linspace(0, len(X) - 1, min(minlp_states, len(X))).round().astype(int))
@@ -195,6 +232,11 @@ def decision_timing(tree_path: Path, X: np.ndarray, repeat: int, minlp_states: i
         "exact_vs_explicit_decide_p50": ratio(res["exact_decide_us"]["p50"], res["explicit_decide_us"]["p50"]),
         "exact_cold_vs_warm_p50": ratio(res["exact_cold_us"]["p50"], res["exact_decide_us"]["p50"]),
         "relay_vs_lookup_p50": ratio(res["relay_decide_us"]["p50"], res["lookup_us"]["p50"]),
+        "clamp_then_descend_vs_lookup_p50": ratio(res["lookup_clamp_then_descend_us"]["p50"],
+                                                  res["lookup_us"]["p50"]),
+        "random_box_clamp_then_descend_vs_lookup_p50": ratio(
+            res["random_box_states"]["lookup_clamp_then_descend_us"]["p50"],
+            res["random_box_states"]["lookup_us"]["p50"]),
         "random_box_exact_vs_lookup_p50": ratio(res["random_box_states"]["exact_cold_us"]["p50"],
                                                 res["random_box_states"]["lookup_us"]["p50"]),
         "random_box_exact_vs_lookup_mean": ratio(res["random_box_states"]["exact_cold_us"]["mean"],

@@ -167,7 +167,8 @@ def decision_timing(tree_path: Path, X: np.ndarray, repeat: int, minlp_states: i
     from partition_tools.exact_controller import ExactController
     from partition_tools.problems import load_problem
     from partition_tools.solver import solve_points
-    from runtime.controllers import ExplicitController
+    from runtime.config import load_problem_config
+    from runtime.controllers import ControllerContext, ExplicitController
     from runtime.relay import RelayController
     from runtime.tree import TreeArtifact
 
@@ -180,7 +181,7 @@ def decision_timing(tree_path: Path, X: np.ndarray, repeat: int, minlp_states: i
     lookup = time_calls(tree.evaluate, X, repeat)
     lookup_base = time_calls(baseline, X, repeat)
     decide = time_calls(explicit.decide, X, repeat)
-    relay = RelayController()
+    relay = RelayController.from_config(ControllerContext(problem=load_problem_config(CONFIG)))  # with its guard
     t_relay = time_calls(relay.decide, X, repeat)
 
     exact = ExactController(problem)

@@ -378,8 +378,11 @@ class Builder:
                 ex.shutdown(wait=True, cancel_futures=True)
         tree = self.to_tree(self.elapsed_before + time.perf_counter() - t_start, n_workers)
         if self.settings.leaf_fit == "focus":
-            tree, _ = refit_focus_leaves(tree, self.config, self._focus, self.settings.focus_width,
-                                         executor=self._executor, workers=self.workers)
+            try:
+                tree, _ = refit_focus_leaves(tree, self.config, self._focus, self.settings.focus_width,
+                                             executor=self._executor, workers=self.workers)
+            except cf.BrokenExecutor as exc:
+                raise BuildError(f"a worker process died during the tube refit ({exc}); build again") from None
         return tree
 
     # ------------------------------------------------------------------ result

@@ -60,7 +60,8 @@ class RefitStats:
 
 def _best_sequence(problem: Any, X: np.ndarray, V: np.ndarray, U: np.ndarray, K0: np.ndarray,
                    inside: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(sequence, its J at X) of the candidate rule above; K0 itself when nothing beats it."""
+    """(sequence, its J at X) of the candidate rule above (an exact tie of both sums goes to the
+    lexicographically smaller sequence, which need not be K0)."""
     cands = np.unique(np.concatenate([U, K0[None, :]]).astype(np.int8), axis=0)  # sorted rows
     best, best_J, best_key = K0, None, None
     for c in cands:

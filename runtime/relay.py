@@ -29,7 +29,8 @@ The law, per sample, on the extended state x~ = [e, v, p_A, r] (e = r - y):
 4. Stroke guard. VENT (HOLD at ``p_vent_min``) replaces the move once the
    position expected ``stroke_lead`` seconds ahead, ``y + stroke_lead * v``,
    reaches the problem's ``y_max`` (:meth:`RelayController.from_config` takes
-   it from ``[problem]``). Without it the relay overshoots a step to 22.7 mm
+   it and ``e_sat`` from ``[problem]``; y = r - e, so not while e is saturated
+   at ``e_sat``, where y is only known to lie below r - e_sat). Without it the relay overshoots a step to 22.7 mm
    past y_max = 25 mm (``random --seed 6``: 20 truth samples above y_max over
    noise seeds 0-4). ``stroke_lead = 0.03 s`` is the shortest of {0.02, 0.03,
    0.05} s that keeps every seed of the 14 comparison profiles below y_max
@@ -68,6 +69,7 @@ The controller is stateful (the hysteresis needs the previous output);
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import asdict, dataclass, fields
 from typing import Any, Mapping
 
@@ -76,6 +78,16 @@ import numpy as np
 from .contract import Valve
 from .controllers import Controller, ControllerContext, Decision
 from .errors import ConfigError
+
+
+def _optional_number(name: str, value: Any) -> float | None:
+    """None, or a finite real number as float (``ConfigError`` naming ``name`` otherwise)."""
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
+        raise ConfigError(f"relay: {name} must be a finite number [m] or None, got {value!r}")
+    return float(value)
+
 
 #: Valve states (``ValveCommand.ValveState`` of the DBC), as plain ints for the decision.
 VENT, HOLD, FILL = int(Valve.VENT), int(Valve.HOLD), int(Valve.FILL)
@@ -146,11 +158,11 @@ class RelayController(Controller):
     predicts_delay = False
 
     def __init__(self, settings: RelaySettings | Mapping[str, Any] | None = None, *,
-                 y_max: float | None = None, **kwargs: Any) -> None:
-        if y_max is not None and not (isinstance(y_max, (int, float)) and math.isfinite(y_max)):
-            raise ConfigError(f"relay: y_max must be a finite number [m] or None, got {y_max!r}")
+                 y_max: float | None = None, e_sat: float | None = None, **kwargs: Any) -> None:
         #: the upper output constraint the stroke guard keeps to [m] (None: no guard)
-        self.y_max: float | None = None if y_max is None else float(y_max)
+        self.y_max: float | None = _optional_number("y_max", y_max)
+        #: the loop's saturation of e [m]: at e >= e_sat the position is unknown (None: never saturated)
+        self.e_sat: float | None = _optional_number("e_sat", e_sat)
         if settings is None or isinstance(settings, Mapping):
             merged = dict(settings or {})
             merged.update(kwargs)
@@ -162,9 +174,9 @@ class RelayController(Controller):
 
     @classmethod
     def from_config(cls, context: ControllerContext) -> "RelayController":
-        """From ``[controller.relay]``, with the stroke guard at the problem's ``y_max``."""
-        y_max = getattr(context.problem, "y_max", None)
-        return cls(dict(context.options), y_max=y_max)
+        """From ``[controller.relay]``, with the stroke guard at the problem's ``y_max`` (and ``e_sat``)."""
+        return cls(dict(context.options), y_max=getattr(context.problem, "y_max", None),
+                   e_sat=getattr(context.problem, "e_sat", None))
 
     def reset(self) -> None:
         """Forget the hysteresis state (next decision starts from HOLD)."""
@@ -217,13 +229,18 @@ class RelayController(Controller):
             # a non-finite state never selects a flow: close both valves
             self._state = HOLD
             return self._decision(HOLD, feasible=False)
-        u = self.stroke_guard(self.switch(self.lead_error(e, v), p_a, r), r - e, v, p_a)
+        u = self.stroke_guard(self.switch(self.lead_error(e, v), p_a, r), e, v, p_a, r)
         return self._decision(u, feasible=True)
 
-    def stroke_guard(self, u: int, y: float, v: float, p_a: float) -> int:
-        """VENT instead of ``u`` once ``y + stroke_lead * v`` reaches :attr:`y_max` (HOLD at ``p_vent_min``)."""
+    def stroke_guard(self, u: int, e: float, v: float, p_a: float, r: float) -> int:
+        """VENT instead of ``u`` once ``y + stroke_lead * v`` (y = r - e) reaches :attr:`y_max`
+        (HOLD at ``p_vent_min``). Not at ``e >= e_sat``: the loop saturates e there, so y is only
+        known to lie below r - e_sat. The VENT becomes the relay's state, so the hysteresis
+        then vents on down to ``band_off`` like after any VENT."""
         s = self.settings
-        if self.y_max is None or s.stroke_lead == 0.0 or y + s.stroke_lead * v < self.y_max:
+        if self.y_max is None or s.stroke_lead == 0.0 or (self.e_sat is not None and e >= self.e_sat):
+            return u
+        if (r - e) + s.stroke_lead * v < self.y_max:
             return u
         u = VENT if p_a > s.p_vent_min else HOLD
         self._state = u

@@ -170,6 +170,10 @@ def _checksum(header_bytes: bytes, arrays: Mapping[str, np.ndarray]) -> str:
 MAX_HEADER_DEPTH = 32
 
 
+#: the element types of a point list :meth:`TreeArtifact.evaluate` uses as it is
+_FLOAT_ONLY = {float}
+
+
 def _node_boxes(split_dim, split_value, left, right, box_lo, box_hi) -> tuple[np.ndarray, np.ndarray]:
     """Bounds (lo, hi) of every node's box, shape (m, n); children must follow their parent."""
     dim = [int(v) for v in np.asarray(split_dim).tolist()]
@@ -512,8 +516,8 @@ class TreeArtifact:
         """
         if len(x) != self._n:
             raise ValueError(f"point has {len(x)} coordinates, the tree is {self._n}-D")
-        if type(x) is not list:
-            x = [float(v) for v in x]
+        if type(x) is not list or set(map(type, x)) != _FLOAT_ONLY:
+            x = [float(v) for v in x]  # e.g. numpy float32, which would compare in float32
         lo, hi = self._lo_l, self._hi_l
         clamped = False
         for k in range(self._n):

@@ -76,7 +76,7 @@ def test_a_refitted_leaf_is_feasible_everywhere_and_no_worse_in_the_tube(full, c
         J0, F0 = evaluate_sequence(p, k0, X)
         assert F.all() and F0.all()  # the certificate: feasible at every point of V_0
         tube_err, tube_err0 = np.sum((J - s.V)[inside]), np.sum((J0 - s.V)[inside])
-        assert tube_err < tube_err0  # better where the closed loop passes (a tie would keep K_0)
+        assert tube_err < tube_err0  # better where the closed loop passes (no exact ties here)
         assert np.sum(J - s.V) >= np.sum(J0 - s.V) - 1e-12  # Procedure 2 stays the best over all of V_0
         assert full.leaf_eps[i] == pytest.approx(float(np.max(J - s.V)), rel=1e-12)
     report = check_leaves(full, config, [i for i, *_ in sample], workers=1)

@@ -122,6 +122,10 @@ def test_stroke_guard_vents_before_the_piston_reaches_y_max():
     # at p_vent_min the guard holds instead of venting
     c.reset()
     assert u_of(c, r - y, v=0.2, p=DEFAULTS.p_vent_min, r=r) == HOLD
+    # e saturated at e_sat: y is somewhere below r - e_sat, the guard cannot tell (no VENT)
+    low = relay(y_max=y_max, e_sat=0.005, stroke_lead=0.03)
+    assert u_of(low, 0.005, v=0.25, r=0.024) == FILL  # y = 12 mm at 0.25 m/s, seen as 19 mm
+    assert u_of(low, 0.0049, v=0.25, r=0.024) == VENT  # not saturated: y = 19.1 mm, 26.6 mm ahead
     # no y_max (a bare RelayController) or stroke_lead = 0: no guard
     assert u_of(relay(stroke_lead=0.03), r - y, v=0.2, r=r) == FILL
     assert u_of(relay(y_max=y_max, stroke_lead=0.0), r - y, v=0.2, r=r) == FILL
@@ -135,6 +139,10 @@ def test_stroke_guard_takes_y_max_from_the_problem():
     prob = load_problem_config(Path(__file__).resolve().parents[1] / "configs" / "clutch.toml")
     c = RelayController.from_config(ControllerContext(problem=prob, options={"stroke_lead": 0.05}))
     assert c.y_max == prob.y_max == 0.025 and c.settings.stroke_lead == 0.05
+    assert c.e_sat == prob.e_sat == 0.005
+    assert RelayController(y_max=np.float32(0.025)).y_max == pytest.approx(0.025)
+    with pytest.raises(ConfigError, match="y_max"):
+        RelayController(y_max=True)
     assert RelayController.from_config(ControllerContext()).y_max is None
     with pytest.raises(ConfigError, match="stroke_lead"):
         RelaySettings(stroke_lead=-0.01)

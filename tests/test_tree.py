@@ -137,6 +137,12 @@ def test_points_outside_x_get_the_leaf_of_their_clamped_point_from_any_sequence(
     assert [tree.evaluate(x) for x in X] == expect  # numpy rows
     assert [tree.evaluate(x.tolist()) for x in X] == expect  # lists of floats
     assert [tree.evaluate(tuple(x)) for x in X] == expect
+    # float32 values would compare in float32 against a float split: each is converted first
+    internal = np.flatnonzero(tree.split_dim >= 0)
+    X32 = np.tile(((tree.box_lo + tree.box_hi) / 2).astype(np.float32), (internal.size, 1))
+    X32[np.arange(internal.size), tree.split_dim[internal]] = tree.split_value[internal]  # rounded
+    expect32 = [tree.evaluate(x.astype(np.float64).tolist()) for x in X32]
+    assert [tree.evaluate(list(x)) for x in X32] == expect32 == [tree.evaluate(x) for x in X32]
     assert np.array_equal(tree.evaluate_many(X), [leaf for leaf, _ in expect])
 
 

@@ -54,7 +54,7 @@ from .build_state import LEAF as _LEAF
 from .build_state import Nodes, PointCache
 from .checkpoint import default_checkpoint, read_checkpoint, write_checkpoint
 from .errors import BuildError, ConfigError
-from .points import GRID_FULL, grid_points, grid_to_physical, point_keys
+from .points import GRID_FULL, grid_points, grid_to_physical, physical_to_grid, point_keys
 from .refit import refit_focus_leaves
 from .workers import BoxItem, box_task, make_executor, solve_task
 
@@ -222,6 +222,11 @@ class Builder:
             self._procedure2(ex, n_workers, bar, items, owners, decided)
         return decided
 
+    def _cached_solutions(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(V, U, feasible) at points of V_0 (physical, on the build's grid) from the point cache."""
+        rows = self.cache.rows(point_keys(physical_to_grid(X, self.box_lo, self.box_hi)))
+        return self.cache["cache_V"][rows], self.cache["cache_U"][rows], self.cache["cache_F"][rows]
+
     @staticmethod
     def _focus_test(problem, settings):
         """The region test named by ``[builder] focus`` (None without a focus)."""
@@ -378,11 +383,8 @@ class Builder:
                 ex.shutdown(wait=True, cancel_futures=True)
         tree = self.to_tree(self.elapsed_before + time.perf_counter() - t_start, n_workers)
         if self.settings.leaf_fit == "focus":
-            try:
-                tree, _ = refit_focus_leaves(tree, self.config, self._focus, self.settings.focus_width,
-                                             executor=self._executor, workers=self.workers)
-            except cf.BrokenExecutor as exc:
-                raise BuildError(f"a worker process died during the tube refit ({exc}); build again") from None
+            tree, _ = refit_focus_leaves(tree, self.config, self._focus, self.settings.focus_width,
+                                         solved=self._cached_solutions)
         return tree
 
     # ------------------------------------------------------------------ result

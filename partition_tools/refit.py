@@ -42,6 +42,8 @@ log = logging.getLogger(__name__)
 
 #: ``region(lo, hi, width) -> bool``, the problem's region test (``Problem.regions``)
 RegionTest = Callable[[np.ndarray, np.ndarray, Any], bool]
+#: ``solved(X (P, n)) -> (V (P,), U (P, N), feasible (P,))``: exact solutions of P2 at points of V_0
+Solutions = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]
 
 
 @dataclass(frozen=True)
@@ -76,13 +78,15 @@ def _best_sequence(problem: Any, X: np.ndarray, V: np.ndarray, U: np.ndarray, K0
 
 
 def refit_focus_leaves(tree: TreeArtifact, config: BuildConfig, region: RegionTest, width: Any, *,
-                       executor: cf.Executor | None = None,
+                       solved: Solutions | None = None, executor: cf.Executor | None = None,
                        workers: int | None = None) -> tuple[TreeArtifact, RefitStats]:
     """The tree with its focus leaves above tolerance refitted (module docstring), and stats.
 
     ``tree``: an uncompressed tree built from ``config``; ``region``/``width``: the focus
-    region test and its size parameters. V_0 is regenerated on the build's grid and
-    solved again with the exact solver (in parallel, like :func:`~.validate.solve_many`).
+    region test and its size parameters. V_0 is regenerated on the build's grid;
+    ``solved(X) -> (V, U, feasible)`` gives the exact solutions there (the builder passes
+    its point cache); default: solve again with the exact solver in parallel
+    (:func:`~.validate.solve_many` with ``executor``/``workers``).
     """
     t0 = time.perf_counter()
     lo, hi = tree.leaf_boxes()
@@ -95,7 +99,10 @@ def refit_focus_leaves(tree: TreeArtifact, config: BuildConfig, region: RegionTe
     if idx:
         pts = leaf_point_sets(tree)
         allX = np.concatenate([pts[i] for i in idx])
-        V, U, F = solve_many(config, allX, executor=executor, workers=workers)
+        if solved is None:
+            V, U, F = solve_many(config, allX, executor=executor, workers=workers)
+        else:
+            V, U, F = solved(allX)
         problem = config.make_problem()
         pos = 0
         for i in idx:

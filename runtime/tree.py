@@ -170,8 +170,20 @@ def _checksum(header_bytes: bytes, arrays: Mapping[str, np.ndarray]) -> str:
 MAX_HEADER_DEPTH = 32
 
 
-#: the element types of a point list :meth:`TreeArtifact.evaluate` uses as it is
-_FLOAT_ONLY = {float}
+def _leaf_edges(node_lo: np.ndarray, node_hi: np.ndarray, left: np.ndarray, split_dim: np.ndarray,
+                box_lo: np.ndarray, box_hi: np.ndarray) -> list[tuple]:
+    """Per leaf index: the bound checks of :meth:`TreeArtifact.evaluate` on the sides of its box
+    that lie on the boundary of X."""
+    leaf_nodes = np.flatnonzero(np.asarray(split_dim) < 0)
+    edges: list[tuple] = [()] * leaf_nodes.size
+    at_lo = node_lo[leaf_nodes] <= box_lo
+    at_hi = node_hi[leaf_nodes] >= box_hi
+    lo_l, hi_l = box_lo.tolist(), box_hi.tolist()
+    for j, node in enumerate(leaf_nodes.tolist()):
+        edges[int(left[node])] = tuple(
+            (k, lo_l[k] if at_lo[j, k] else -math.inf, hi_l[k] if at_hi[j, k] else math.inf)
+            for k in range(len(lo_l)) if at_lo[j, k] or at_hi[j, k])
+    return edges
 
 
 def _node_boxes(split_dim, split_value, left, right, box_lo, box_hi) -> tuple[np.ndarray, np.ndarray]:
@@ -408,6 +420,7 @@ class TreeArtifact:
         if np.any(feas != status_feasible(self.leaf_status)):
             self._fail("leaf_feasible disagrees with leaf_status")
         lo, hi = _node_boxes(self.split_dim, self.split_value, lft, rgt, self.box_lo, self.box_hi)
+        self._node_box_bounds = (lo, hi)  # for _prepare
         at = np.flatnonzero(internal)
         v = self.split_value[at]
         outside = ~((lo[at, d[at]] < v) & (v < hi[at, d[at]]))
@@ -428,6 +441,11 @@ class TreeArtifact:
         self._n = len(self._lo_l)
         #: (split_dim, split_value, left, right) per node: one index per level in :meth:`evaluate`
         self._nodes = list(zip(self._dim_l, self._val_l, self._left_l, self._right_l))
+        #: per leaf, (k, a, b) for each coordinate k where its box meets the boundary of X:
+        #: x is outside X iff not a <= x[k] <= b for one of them (a, b: the bound or -+inf)
+        self._edges = _leaf_edges(*self._node_box_bounds, self.left, self.split_dim, self.box_lo,
+                                  self.box_hi)
+        del self._node_box_bounds
         node_depth = np.zeros(m, dtype=np.int64)
         dim, lft, rgt = self._dim_l, self._left_l, self._right_l
         nd = [0] * m
@@ -512,24 +530,23 @@ class TreeArtifact:
         At most :attr:`depth` comparisons; ``x[d] <= split_value`` goes left.
         Every split lies strictly inside its node's box (checked at load), so a
         point outside X descends to the leaf of its clamped point without being
-        clamped. Raises ValueError for NaN or a wrong length.
+        clamped, and only the sides of the leaf's box on the boundary of X need a
+        check for "outside". Raises ValueError for NaN or a wrong length.
         """
         if len(x) != self._n:
             raise ValueError(f"point has {len(x)} coordinates, the tree is {self._n}-D")
-        if type(x) is not list or set(map(type, x)) != _FLOAT_ONLY:
-            x = [float(v) for v in x]  # e.g. numpy float32, which would compare in float32
-        lo, hi = self._lo_l, self._hi_l
-        clamped = False
-        for k in range(self._n):
-            if not lo[k] <= x[k] <= hi[k]:
-                if x[k] != x[k]:
-                    raise ValueError(f"coordinate {k} ({self.header['param_names'][k]}) is NaN")
-                clamped = True
+        x = list(map(float, x))  # floats: numpy float32 would compare in float32
         nodes = self._nodes
         d, v, left, right = nodes[0]
         while d >= 0:
             d, v, left, right = nodes[left if x[d] <= v else right]
-        return left, clamped
+        for k, a, b in self._edges[left]:
+            if not a <= x[k] <= b:
+                if any(c != c for c in x):
+                    k = next(i for i, c in enumerate(x) if c != c)
+                    raise ValueError(f"coordinate {k} ({self.header['param_names'][k]}) is NaN")
+                return left, True
+        return left, False
 
     def clamp_many(self, X) -> tuple[np.ndarray, np.ndarray]:
         """Clamp rows of X into the box; returns (clamped X, per-row clamped flag)."""

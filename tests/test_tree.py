@@ -121,6 +121,14 @@ def test_evaluate_clamps_points_outside_and_rejects_nan():
     assert tree.evaluate_many([[5.0, -10.0, 15.0]])[0] == leaf
     with pytest.raises(ValueError, match="NaN"):
         tree.evaluate([0.5, float("nan"), 15.0])
+    for k in range(3):  # NaN in any coordinate, wherever the other coordinates lead
+        for x in ([0.0, -2.0, 10.0], [1.0, 2.0, 20.0], [0.5, 0.1, 12.0]):
+            bad = list(x)
+            bad[k] = float("nan")
+            with pytest.raises(ValueError, match=f"coordinate {k} .*NaN"):
+                tree.evaluate(bad)
+    inf = float("inf")
+    assert tree.evaluate([inf, -inf, 15.0]) == (tree.evaluate([1.0, -2.0, 15.0])[0], True)
     with pytest.raises(ValueError, match="coordinates"):
         tree.evaluate([0.5, 0.0])
 

@@ -32,7 +32,10 @@ box, its point set V_0 and the exact solutions there:
   keeps (see :func:`partition_tools.workers.box_task`);
 * step 7: Procedure 3 eps_0 against eps(X_0) = max(eps_a, eps_r min_{V_0} V*);
   eps_0 <= eps(X_0) -> leaf, else **Procedure 4** bisection (at the size limit:
-  leaf marked ``LEAF_ABOVE_TOLERANCE``).
+  leaf marked ``LEAF_ABOVE_TOLERANCE``). With ``leaf_fit = "focus"`` the builder
+  refits those leaves of the focus region after the build
+  (:mod:`partition_tools.refit`: the feasible candidate with the least error at
+  the points of V_0 inside the region).
 
 Bisections go through the centre, orthogonal to an axis chosen by the
 ``split_rule`` of ``[builder]``:

@@ -33,7 +33,7 @@ import numpy as np
 from runtime.tree import LEAF_ABOVE_TOLERANCE, LEAF_OK, TreeArtifact
 
 from .build_config import BuildConfig
-from .solver import evaluate_sequence
+from .solver import evaluate_sequences
 from .validate import leaf_point_sets, solve_many
 
 __all__ = ["RefitStats", "refit_focus_leaves"]
@@ -65,10 +65,10 @@ def _best_sequence(problem: Any, X: np.ndarray, V: np.ndarray, U: np.ndarray, K0
     """(sequence, its J at X) of the candidate rule above (an exact tie of both sums goes to the
     lexicographically smaller sequence, which need not be K0)."""
     cands = np.unique(np.concatenate([U, K0[None, :]]).astype(np.int8), axis=0)  # sorted rows
+    Js, feasible = evaluate_sequences(problem, cands, X)
     best, best_J, best_key = K0, None, None
-    for c in cands:
-        J, feasible = evaluate_sequence(problem, c, X)
-        if not feasible.all():
+    for c, J, f in zip(cands, Js, feasible):
+        if not f.all():
             continue
         err = J - V
         key = (float(np.sum(err[inside])), float(np.sum(err)))

@@ -37,8 +37,10 @@ box, its point set V_0 and the exact solutions there:
   (:mod:`partition_tools.refit`: the feasible candidate with the least error at
   the points of V_0 inside the region).
 
-Bisections go through the centre, orthogonal to an axis chosen by the
-``split_rule`` of ``[builder]``:
+Bisections go through the centre of the box on the build's integer grid
+(:class:`~.points.Grid`: uniform, the paper, or piecewise linear through the
+``grid_knots`` of ``[builder]``, so that splits fall on the knots first),
+orthogonal to an axis chosen by the ``split_rule`` of ``[builder]``:
 
 ``longest``
     the longest side, normalised by the box X.
@@ -73,7 +75,7 @@ from qempc.tomlconf import Table
 from runtime.tree import LEAF_ABOVE_TOLERANCE, LEAF_BOUNDARY, LEAF_INFEASIBLE, LEAF_NO_COMMON, LEAF_OK
 
 from .errors import ConfigError
-from .points import GRID_FULL, validate_scales
+from .points import GRID_FULL, Grid, validate_scales
 from .problem import Problem
 
 SPLIT_RULES = ("error", "lookahead", "longest")
@@ -99,6 +101,7 @@ BUILDER_DEFAULTS: dict[str, Any] = {
     "max_depth_boundary": None,
     "boundary_leaves": "infeasible",
     "leaf_fit": "all",
+    "grid_knots": {},
 }
 TOLERANCE_DEFAULTS: dict[str, Any] = {"eps_a": 0.001, "eps_r": 0.02}
 
@@ -122,6 +125,7 @@ class Settings:
     max_depth_boundary: int = 17  #: feasibility splits (rule 1) stop here outside the focus region
     boundary_leaves: str = "infeasible"  #: one of :data:`BOUNDARY_LEAVES`
     leaf_fit: str = "all"  #: one of :data:`LEAF_FITS` (``focus``: :mod:`partition_tools.refit`)
+    grid_knots: tuple = ()  #: (axis name, knots) pairs of a non-uniform :class:`~.points.Grid`
     tolerance_table: dict = field(default_factory=dict)  #: raw [tolerance] table (hashed)
     builder_table: dict = field(default_factory=dict)  #: raw [builder] table (hashed)
 
@@ -152,6 +156,7 @@ class Settings:
             boundary_leaves=b.string("boundary_leaves", BUILDER_DEFAULTS["boundary_leaves"],
                                      choices=BOUNDARY_LEAVES),
             leaf_fit=b.string("leaf_fit", BUILDER_DEFAULTS["leaf_fit"], choices=LEAF_FITS),
+            grid_knots=_grid_knots(b),
             **_focus(b, md, min(mt, md)),
             tolerance_table=tol, builder_table=bld)
         if settings.leaf_fit == "focus" and settings.focus is None:
@@ -162,6 +167,13 @@ class Settings:
     def min_cells(self) -> np.ndarray:
         """Minimum box side per axis in grid cells."""
         return np.ceil(np.asarray(self.min_size) * GRID_FULL).astype(np.int64)
+
+    def grid(self, box_lo: Sequence[float], box_hi: Sequence[float], names: Sequence[str]) -> Grid:
+        """The grid of the box X with ``grid_knots`` (ConfigError naming the key if they do not fit X)."""
+        try:
+            return Grid.from_knots(box_lo, box_hi, names, dict(self.grid_knots))
+        except ValueError as exc:
+            raise ConfigError(f"[builder] grid_knots: {exc}") from None
 
     def tables(self) -> dict:
         return {"tolerance": dict(self.tolerance_table), "builder": dict(self.builder_table)}
@@ -185,6 +197,14 @@ def _focus(b: Table, max_depth: int, max_depth_tolerance: int) -> dict:
     return {"focus": b.string("focus"), "focus_width": tuple(b.vector("focus_width")),
             "focus_max_depth_tolerance": max(min(depth, max_depth), max_depth_tolerance),
             "max_depth_boundary": boundary}
+
+
+def _grid_knots(b: Table) -> tuple:
+    """``[builder] grid_knots``: axis name -> knots of the grid from box_lo to box_hi
+    (checked against the box by :meth:`Settings.grid`)."""
+    table = b.table_value("grid_knots")
+    sub = Table(table, "builder.grid_knots", b.source, error=ConfigError)
+    return tuple((str(name), tuple(sub.vector(name))) for name in table)
 
 
 def _scales(b: Table) -> tuple:

@@ -54,7 +54,7 @@ from .build_state import LEAF as _LEAF
 from .build_state import Nodes, PointCache
 from .checkpoint import default_checkpoint, read_checkpoint, write_checkpoint
 from .errors import BuildError, ConfigError
-from .points import GRID_FULL, grid_points, grid_to_physical, physical_to_grid, point_keys
+from .points import GRID_FULL, Grid, grid_points, point_keys
 from .refit import refit_focus_leaves
 from .workers import BoxItem, box_task, make_executor, solve_task
 
@@ -103,6 +103,7 @@ class Builder:
         self._focus = self._focus_test(p, self.settings)
         self.box_lo = np.asarray(p.box_lo, dtype=np.float64)
         self.box_hi = np.asarray(p.box_hi, dtype=np.float64)
+        self.grid = self.settings.grid(p.box_lo, p.box_hi, p.param_names)
         self.ref = (config.problem_hash, config.problem_tables)
         if workers is not None and workers < 1:
             raise BuildError(f"workers must be >= 1, got {workers}")
@@ -175,7 +176,7 @@ class Builder:
         keys = list(need)
         G = np.array([need[k][0] for k in keys], dtype=np.int64)
         W = np.array([need[k][1] for k in keys], dtype=np.int8)
-        X = grid_to_physical(G, self.box_lo, self.box_hi)
+        X = self.grid.to_physical(G)
         P = len(keys)
         chunk = max(1, min(self.chunk_points, math.ceil(P / (4 * n_workers))))
         futs = [ex.submit(solve_task, self.ref, X[i:i + chunk], W[i:i + chunk]) for i in range(0, P, chunk)]
@@ -224,7 +225,7 @@ class Builder:
 
     def _cached_solutions(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(V, U, feasible) at points of V_0 (physical, on the build's grid) from the point cache."""
-        rows = self.cache.rows(point_keys(physical_to_grid(X, self.box_lo, self.box_hi)))
+        rows = self.cache.rows(point_keys(self.grid.to_grid(X)))
         return self.cache["cache_V"][rows], self.cache["cache_U"][rows], self.cache["cache_F"][rows]
 
     @staticmethod
@@ -242,8 +243,8 @@ class Builder:
         """Whether the box of ``node`` meets the focus region (``[builder] focus``)."""
         if self._focus is None:
             return False
-        lo = grid_to_physical(self.nodes["node_lo"][node][None, :], self.box_lo, self.box_hi)[0]
-        hi = grid_to_physical(self.nodes["node_hi"][node][None, :], self.box_lo, self.box_hi)[0]
+        lo = self.grid.to_physical(self.nodes["node_lo"][node])
+        hi = self.grid.to_physical(self.nodes["node_hi"][node])
         return bool(self._focus(lo, hi, self.settings.focus_width))
 
     def _box_item(self, box: _Box, st: BoxState, boundary: bool = False) -> BoxItem:
@@ -252,7 +253,7 @@ class Builder:
         warm = self.nodes["node_warm"][box.node]
         warm = warm if np.all(np.isin(warm, self.levels)) else None
         f = st.feasible if boundary else slice(None)
-        X = grid_to_physical(box.G[f], self.box_lo, self.box_hi)
+        X = self.grid.to_physical(box.G[f])
         splittable = not boundary and not at_tolerance_limit(st, s)
         return BoxItem(X, st.V[f], st.U[f], warm, tolerance(st.V[f], s), splittable,
                        s.split_rule != "longest", boundary)
@@ -402,8 +403,7 @@ class Builder:
         dims = nodes["node_dim"].astype(np.int64)
         vals = np.zeros(m)
         internal = np.flatnonzero(~is_leaf)
-        d = dims[internal]
-        vals[internal] = grid_to_physical(nodes["node_val"][internal], self.box_lo[d], self.box_hi[d])
+        vals[internal] = self.grid.dims_to_physical(nodes["node_val"][internal], dims[internal])
         seq = nodes["leaf_seq"][leaf_nodes]
         status = nodes["leaf_status"][leaf_nodes]
         p = self.problem

@@ -7,14 +7,14 @@ centre (``scales``, e.g. ``[0.5]``; N_0 = len(scales)).
 Every box of the partition lives on an integer grid of 2^GRID_BITS cells per
 axis of X (normalised coordinates t = i / 2^GRID_BITS). Points are computed in
 integer grid coordinates (inner-box offsets rounded to the nearest cell), and
-mapped to physical coordinates by one fixed formula, so a vertex shared by two
+mapped to physical coordinates by one fixed formula (:class:`Grid`), so a vertex shared by two
 neighbouring boxes has bitwise identical grid and physical coordinates: the
 grid row's bytes are the key of the point-solution cache.
 """
 from __future__ import annotations
 
 import itertools
-from typing import Sequence
+from typing import Mapping, Sequence
 
 import numpy as np
 
@@ -22,6 +22,7 @@ from .errors import SolverError
 
 GRID_BITS = 40
 GRID_FULL = 1 << GRID_BITS  #: grid coordinate of the upper face of X
+MAX_SEGMENTS = 4096  #: most knot intervals of one axis of a :class:`Grid`
 
 
 def validate_scales(scales: Sequence[float]) -> list[float]:
@@ -70,27 +71,105 @@ def grid_points(ilo: np.ndarray, ihi: np.ndarray, scales: Sequence[float] = (0.5
     return pts[np.sort(first)]
 
 
-def grid_to_physical(g: np.ndarray, box_lo: np.ndarray, box_hi: np.ndarray) -> np.ndarray:
-    """Physical coordinates of grid coordinates (any shape ending in n).
+def _knots_problem(k: np.ndarray) -> str:
+    """What is wrong with one axis's knots ("" if nothing)."""
+    if k.ndim != 1 or not 2 <= k.size <= MAX_SEGMENTS + 1:
+        return f"need 2 to {MAX_SEGMENTS + 1} knots with the faces, got {np.size(k)}"
+    if not np.all(np.isfinite(k)) or np.any(np.diff(k) <= 0.0):
+        return f"knots must be finite and strictly increasing, got {k.tolist()}"
+    return ""
 
-    x = lo + (hi - lo) * (i / 2^GRID_BITS), with the faces exactly lo and hi;
-    monotone in i and deterministic, so equal grid rows give equal floats.
+
+class Grid:
+    """The integer grid of X: grid coordinate i in [0, 2^GRID_BITS] of axis d -> physical x_d.
+
+    Axis d is piecewise linear through its knots ``k_0 = lo_d < k_1 < ... < k_m = hi_d``,
+    knot j at t = j / m of the grid (t = i / 2^GRID_BITS); two knots (m = 1) give the
+    uniform grid x = lo + (hi - lo) t. Bisections of the grid therefore split at knots
+    first: knots closer together where the closed loop lives give narrower boxes there
+    at the same depth (``[builder] grid_knots``). The formula is fixed and monotone in i,
+    the faces are exactly lo and hi and the knots exactly k_j, so equal grid rows give
+    bitwise equal floats.
     """
-    g = np.asarray(g, dtype=np.int64)
-    lo = np.asarray(box_lo, dtype=np.float64)
-    hi = np.asarray(box_hi, dtype=np.float64)
-    t = g.astype(np.float64) / float(GRID_FULL)  # exact: i < 2^53
-    x = lo + (hi - lo) * t
-    x = np.where(g >= GRID_FULL, hi, x)
-    return np.where(g <= 0, lo, x)
 
+    def __init__(self, knots: Sequence[Sequence[float]]) -> None:
+        self.knots = tuple(np.array(k, dtype=np.float64) for k in knots)
+        for d, k in enumerate(self.knots):
+            problem = _knots_problem(k)
+            if problem:
+                raise ValueError(f"axis {d}: {problem}")
+        self.box_lo = np.array([k[0] for k in self.knots])
+        self.box_hi = np.array([k[-1] for k in self.knots])
 
-def physical_to_grid(x: np.ndarray, box_lo: np.ndarray, box_hi: np.ndarray) -> np.ndarray:
-    """Nearest grid coordinates of physical points (clipped to X)."""
-    lo = np.asarray(box_lo, dtype=np.float64)
-    hi = np.asarray(box_hi, dtype=np.float64)
-    t = (np.asarray(x, dtype=np.float64) - lo) / (hi - lo)
-    return np.clip(np.rint(t * GRID_FULL), 0, GRID_FULL).astype(np.int64)
+    @classmethod
+    def uniform(cls, box_lo: Sequence[float], box_hi: Sequence[float]) -> "Grid":
+        """The uniform grid of the box [box_lo, box_hi]."""
+        return cls([[a, b] for a, b in zip(np.asarray(box_lo, float), np.asarray(box_hi, float))])
+
+    @classmethod
+    def from_knots(cls, box_lo: Sequence[float], box_hi: Sequence[float], names: Sequence[str],
+                   knots: Mapping[str, Sequence[float]] | None) -> "Grid":
+        """The grid of X with interior ``knots`` (axis name -> increasing values strictly between
+        lo and hi) on some axes, uniform on the others. ValueError names the axis when a name is
+        unknown or its knots do not lie inside (lo, hi) in increasing order."""
+        lo, hi = np.asarray(box_lo, float), np.asarray(box_hi, float)
+        axes = [np.array([a, b]) for a, b in zip(lo, hi)]
+        for name, values in (knots or {}).items():
+            if name not in names:
+                raise ValueError(f"unknown axis {name!r} (axes: {', '.join(names)})")
+            d = list(names).index(name)
+            inner = np.array(values, dtype=np.float64)
+            if inner.ndim != 1 or not np.all((inner > lo[d]) & (inner < hi[d])):
+                raise ValueError(f"{name}: knots must lie strictly between box_lo {float(lo[d])!r} and "
+                                 f"box_hi {float(hi[d])!r}, got {inner.tolist()}")
+            full = np.concatenate([[lo[d]], inner, [hi[d]]])
+            problem = _knots_problem(full)
+            if problem:
+                raise ValueError(f"{name}: {problem}")
+            axes[d] = full
+        return cls(axes)
+
+    @property
+    def n_dim(self) -> int:
+        return len(self.knots)
+
+    def axis_to_physical(self, g: np.ndarray, d: int) -> np.ndarray:
+        """Physical values of grid coordinates ``g`` (any shape) of axis ``d``."""
+        g = np.asarray(g, dtype=np.int64)
+        k = self.knots[d]
+        m = k.size - 1
+        seg = np.clip((g * m) // GRID_FULL, 0, m - 1)  # exact integers: g m < 2^53
+        frac = (g * m - seg * GRID_FULL).astype(np.float64) / float(GRID_FULL)
+        x = k[seg] + (k[seg + 1] - k[seg]) * frac
+        x = np.where(g >= GRID_FULL, k[-1], x)
+        return np.where(g <= 0, k[0], x)
+
+    def to_physical(self, g: np.ndarray) -> np.ndarray:
+        """Physical coordinates of grid coordinates (any shape ending in n)."""
+        g = np.asarray(g, dtype=np.int64)
+        return np.stack([self.axis_to_physical(g[..., d], d) for d in range(self.n_dim)], axis=-1)
+
+    def dims_to_physical(self, g: np.ndarray, dims: np.ndarray) -> np.ndarray:
+        """Physical values of 1-D grid coordinates ``g``, entry j on axis ``dims[j]``."""
+        g = np.asarray(g, dtype=np.int64)
+        dims = np.asarray(dims, dtype=np.int64)
+        out = np.empty(g.shape, dtype=np.float64)
+        for d in np.unique(dims).tolist():
+            sel = dims == d
+            out[sel] = self.axis_to_physical(g[sel], d)
+        return out
+
+    def to_grid(self, x: np.ndarray) -> np.ndarray:
+        """Nearest grid coordinates of physical points (any shape ending in n; clipped to X)."""
+        x = np.asarray(x, dtype=np.float64)
+        out = np.empty(x.shape, dtype=np.int64)
+        for d, k in enumerate(self.knots):
+            m = k.size - 1
+            xd = x[..., d]
+            seg = np.clip(np.searchsorted(k, xd, side="right") - 1, 0, m - 1)
+            t = (seg + (xd - k[seg]) / (k[seg + 1] - k[seg])) / m
+            out[..., d] = np.clip(np.rint(t * GRID_FULL), 0, GRID_FULL).astype(np.int64)
+        return out
 
 
 def procedure1(lo: Sequence[float], hi: Sequence[float], scales: Sequence[float] = (0.5,), *,
@@ -108,9 +187,9 @@ def procedure1(lo: Sequence[float], hi: Sequence[float], scales: Sequence[float]
         raise SolverError(f"box [{lo.tolist()}, {hi.tolist()}] is empty or malformed")
     if np.any(lo < X_lo) or np.any(hi > X_hi):
         raise SolverError("box is not inside X")
-    g = grid_points(physical_to_grid(lo, X_lo, X_hi), physical_to_grid(hi, X_lo, X_hi),
-                    validate_scales(scales))
-    return grid_to_physical(g, X_lo, X_hi)
+    grid = Grid.uniform(X_lo, X_hi)
+    g = grid_points(grid.to_grid(lo), grid.to_grid(hi), validate_scales(scales))
+    return grid.to_physical(g)
 
 
 def point_keys(g: np.ndarray) -> list[bytes]:

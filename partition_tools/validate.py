@@ -17,7 +17,7 @@ from __future__ import annotations
 import concurrent.futures as cf
 import math
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
@@ -25,10 +25,10 @@ import numpy as np
 
 from runtime.tree import LEAF_BOUNDARY, LEAF_OK, TreeArtifact
 
-from .algorithm import BUILDER_DEFAULTS, TOLERANCE_DEFAULTS
+from .algorithm import TOLERANCE_DEFAULTS, Settings
 from .build_config import BuildConfig
 from .errors import SolverError
-from .points import grid_points, grid_to_physical, physical_to_grid, validate_scales
+from .points import grid_points
 from .problem import Problem
 from .solver import evaluate_sequence
 from .workers import make_executor, solve_task
@@ -208,15 +208,15 @@ FIRST_MOVE_KEYS = ("samples", "seed", "feasible_points", "infeasible_points", "l
                    "points_in_feasible_leaves_but_P2_infeasible")
 
 
-def leaf_point_sets(tree: TreeArtifact, scales: Sequence[float] | None = None) -> list[np.ndarray]:
-    """V_0 (physical) of every leaf, regenerated on the build's grid (bitwise as in the build)."""
-    if scales is None:
-        scales = tree.settings.get("builder", {}).get("scales", BUILDER_DEFAULTS["scales"])
-    scales = validate_scales(scales)
+def leaf_point_sets(tree: TreeArtifact) -> list[np.ndarray]:
+    """V_0 (physical) of every leaf, regenerated on the build's grid and ``scales`` (bitwise as
+    in the build)."""
+    settings = Settings.from_tables(tree.settings.get("tolerance"), tree.settings.get("builder"),
+                                    tree.n_dim, "the tree's settings")
+    grid = settings.grid(tree.box_lo, tree.box_hi, tree.param_names)
     lo, hi = tree.leaf_boxes()
-    glo = physical_to_grid(lo, tree.box_lo, tree.box_hi)
-    ghi = physical_to_grid(hi, tree.box_lo, tree.box_hi)
-    return [grid_to_physical(grid_points(a, b, scales), tree.box_lo, tree.box_hi) for a, b in zip(glo, ghi)]
+    return [grid.to_physical(grid_points(a, b, settings.scales))
+            for a, b in zip(grid.to_grid(lo), grid.to_grid(hi))]
 
 
 def check_leaves(tree: TreeArtifact, config: BuildConfig, leaves: Iterable[int] | None = None, *,

@@ -13,8 +13,7 @@ from partition_tools.algorithm import (BOUNDARY, BoxState, Leaf, Settings, Split
 from partition_tools.build_config import BuildConfig
 from partition_tools.builder import Builder, build
 from partition_tools.errors import BuildError, ConfigError
-from partition_tools.points import (GRID_FULL, grid_points, grid_to_physical, physical_to_grid,
-                                    point_keys, procedure1)
+from partition_tools.points import GRID_FULL, Grid, grid_points, point_keys, procedure1
 from partition_tools.validate import check_leaves, leaf_point_sets
 from runtime.tree import (LEAF_ABOVE_TOLERANCE, LEAF_BOUNDARY, LEAF_INFEASIBLE, LEAF_NO_COMMON, LEAF_OK,
                           TreeArtifact)
@@ -63,8 +62,13 @@ def test_procedure1_point_set():
         procedure1(lo, hi, scales=[0.3, 0.6])  # not nested
 
 
-def test_shared_points_of_neighbouring_boxes_are_bitwise_identical():
-    X_lo, X_hi = np.array([-0.005, -0.05, 101300.0, 0.0001]), np.array([0.005, 0.15, 950000.0, 0.024])
+X_LO, X_HI = np.array([-0.005, -0.05, 101300.0, 0.0001]), np.array([0.005, 0.15, 950000.0, 0.024])
+KNOTTED = Grid.from_knots(X_LO, X_HI, ("e", "v", "p_A", "r"),
+                          {"e": [-0.002, -0.0005, 0.0, 0.0005, 0.002], "p_A": [250000.0, 450000.0]})
+
+
+@pytest.mark.parametrize("grid", [Grid.uniform(X_LO, X_HI), KNOTTED], ids=["uniform", "knots"])
+def test_shared_points_of_neighbouring_boxes_are_bitwise_identical(grid):
     rng = np.random.default_rng(0)
     for _ in range(20):
         w = GRID_FULL >> int(rng.integers(2, 8))
@@ -76,15 +80,49 @@ def test_shared_points_of_neighbouring_boxes_are_bitwise_identical():
         a, b = grid_points(ilo, ihi), grid_points(jlo, jhi)
         shared = set(point_keys(a)) & set(point_keys(b))
         assert len(shared) >= 2 ** 3  # the vertices of the shared face at least
-        pa = {k: x for k, x in zip(point_keys(a), grid_to_physical(a, X_lo, X_hi))}
-        pb = {k: x for k, x in zip(point_keys(b), grid_to_physical(b, X_lo, X_hi))}
+        pa = {k: x for k, x in zip(point_keys(a), grid.to_physical(a))}
+        pb = {k: x for k, x in zip(point_keys(b), grid.to_physical(b))}
         for k in shared:
             assert pa[k].tobytes() == pb[k].tobytes()
-    # faces map exactly onto X and back
+    # faces map exactly onto X and back, every grid row round-trips
     g = np.array([[0, GRID_FULL, GRID_FULL // 3, 1]])
-    x = grid_to_physical(g, X_lo, X_hi)
-    assert x[0, 0] == X_lo[0] and x[0, 1] == X_hi[1]
-    np.testing.assert_array_equal(physical_to_grid(x, X_lo, X_hi), g)
+    x = grid.to_physical(g)
+    assert x[0, 0] == X_LO[0] and x[0, 1] == X_HI[1]
+    np.testing.assert_array_equal(grid.to_grid(x), g)
+    G = rng.integers(0, GRID_FULL + 1, (5000, 4))
+    np.testing.assert_array_equal(grid.to_grid(grid.to_physical(G)), G)
+    assert np.all(np.diff(grid.to_physical(np.sort(G, axis=0)), axis=0) >= 0)   # monotone
+
+
+def test_the_uniform_grid_is_the_affine_map_and_knots_place_the_bisections():
+    rng = np.random.default_rng(1)
+    G = rng.integers(0, GRID_FULL + 1, (1000, 4))
+    affine = X_LO + (X_HI - X_LO) * (G.astype(float) / GRID_FULL)
+    np.testing.assert_array_equal(Grid.uniform(X_LO, X_HI).to_physical(G), affine)
+    # e has 6 knot intervals: the grid's sixths are the knots, exactly
+    sixths = np.array([(GRID_FULL * j + 5) // 6 for j in range(7)])
+    assert KNOTTED.axis_to_physical(sixths, 0)[[0, 3, 6]].tolist() == [-0.005, 0.0, 0.005]
+    half, quarter = GRID_FULL // 2, GRID_FULL // 4
+    assert KNOTTED.axis_to_physical(np.array([half]), 0)[0] == 0.0   # the first bisection of e
+    # p_A's 3 intervals: the lowest third spans 1.013-2.5 bar, 8.5 bar over the grid elsewhere
+    assert KNOTTED.axis_to_physical(np.array([GRID_FULL // 3 + 1]), 2)[0] == pytest.approx(250000.0)
+    assert KNOTTED.dims_to_physical(np.array([half, quarter]), np.array([1, 0])).tolist() == \
+        [0.05, pytest.approx(-0.0005 - 0.0015 * 0.5)]
+
+
+@pytest.mark.parametrize("knots, match", [
+    ({"x": [0.0, 1.0]}, "unknown axis 'x'"),
+    ({"e": [0.001, 0.0]}, r"e: knots must be finite and strictly increasing, got \[-0.005, 0.001"),
+    ({"e": [-0.005, 0.0]}, r"e: knots must lie strictly between box_lo -0.005 and box_hi 0.005"),
+    ({"e": list(np.linspace(-0.004, 0.004, 5000))}, "e: need 2 to 4097 knots with the faces, got 5002")])
+def test_bad_grid_knots_are_refused_naming_the_axis(knots, match):
+    with pytest.raises(ValueError, match=match):
+        Grid.from_knots(X_LO, X_HI, ("e", "v", "p_A", "r"), knots)
+    s = Settings.from_tables({}, {"grid_knots": knots}, 4, "c.toml")
+    with pytest.raises(ConfigError, match=r"\[builder\] grid_knots: " + match):
+        s.grid(X_LO, X_HI, ("e", "v", "p_A", "r"))
+    with pytest.raises(ConfigError, match=r"c.toml: \[builder.grid_knots\] e: expected a list"):
+        Settings.from_tables({}, {"grid_knots": {"e": "fine"}}, 4, "c.toml")
 
 
 # --------------------------------------------------------------------------- decisions
@@ -218,7 +256,7 @@ def test_screen_matches_brute_force_on_small_instance():
     for _ in range(25):
         w = GRID_FULL >> int(rng.integers(2, 6))
         ilo = rng.integers(0, GRID_FULL - w, 2)
-        X = grid_to_physical(grid_points(ilo, ilo + w, [0.5]), problem.box_lo, problem.box_hi)
+        X = Grid.uniform(problem.box_lo, problem.box_hi).to_physical(grid_points(ilo, ilo + w, [0.5]))
         ref = enumerate_all(problem, X)
         if not ref.feasible.all():
             continue
@@ -270,6 +308,26 @@ def test_small_instance_tree_against_brute_force(di_tree):
         good += int(np.count_nonzero(F & (J - ref.V[rows] <= np.maximum(0.01, 0.05 * ref.V[rows]))))
     assert inside.sum() > 1000
     assert good / inside.sum() > 0.9
+
+
+def test_a_build_on_grid_knots_splits_at_them_and_its_leaves_check_out():
+    """[builder] grid_knots: the bisections of e fall on the knots +-0.1 (not dyadic in
+    [-1, 1]), every split is a grid point of depth <= max_depth, and the V_0 that
+    validation regenerates on that grid is the build's (check_leaves recomputes eps_0)."""
+    cfg = di_config(max_depth=8, grid_knots={"e": [-0.1, 0.0, 0.1]})
+    tree = build(cfg, workers=1, progress=False)
+    grid = cfg.make_settings(2).grid(tree.box_lo, tree.box_hi, tree.param_names)
+    internal = tree.split_dim >= 0
+    dims, values = tree.split_dim[internal].astype(np.int64), tree.split_value[internal]
+    g = grid.to_grid(np.where(dims[:, None] == np.arange(2), values[:, None], 0.0))[np.arange(dims.size), dims]
+    np.testing.assert_array_equal(grid.dims_to_physical(g, dims), values)
+    assert np.all(g % (GRID_FULL >> 8) == 0)
+    assert {-0.1, 0.1} <= set(values[dims == 0].tolist())
+    plain = build(di_config(max_depth=8), workers=1, progress=False)
+    assert not {-0.1, 0.1} & set(plain.split_value[plain.split_dim == 0].tolist())
+    res = check_leaves(tree, cfg, workers=1)
+    assert res["checked"] == int(np.count_nonzero(tree.leaf_feasible)) > 20
+    assert res["infeasible_K0"] == [] and res["eps_mismatch"] == []
 
 
 @pytest.mark.slow

@@ -86,7 +86,7 @@ BOUNDARY_LEAVES = ("infeasible", "feasible_points")
 #: or refitted on the points of V_0 in the focus region (:mod:`partition_tools.refit`)
 LEAF_FITS = ("all", "focus")
 
-#: Defaults of the [builder] table (the clutch config states every key explicitly).
+#: Defaults of the [builder] table (the clutch config states every key but grid_knots).
 BUILDER_DEFAULTS: dict[str, Any] = {
     "split_rule": "lookahead",
     "scales": [0.5],

@@ -43,7 +43,7 @@ Bisections go through the centre of the box on the build's integer grid
 orthogonal to an axis chosen by the ``split_rule`` of ``[builder]``:
 
 ``longest``
-    the longest side, normalised by the box X.
+    the longest side, normalised by the grid of X (by X itself on the uniform grid).
 ``error``
     the axis along which the point-wise error e_i = J(K_0, v_i) - V*(v_i)
     changes most between neighbouring points of V_0 (pairs of points that
@@ -56,7 +56,7 @@ orthogonal to an axis chosen by the ``split_rule`` of ``[builder]``:
     tolerance (a feasible candidate beats none).
 
 Every rule only considers axes that can still be split (both halves at least
-``min_size`` wide, normalised per axis) and, with ``max_aspect``, skips an axis
+``min_size`` wide, in grid fractions per axis) and, with ``max_aspect``, skips an axis
 whose side is already ``max_aspect`` times shorter than the longest splittable
 side. A box whose depth is ``max_depth`` or that has no splittable axis is at
 the size limit; error-driven splits stop earlier, at ``max_depth_tolerance``, so
@@ -126,6 +126,7 @@ class Settings:
     boundary_leaves: str = "infeasible"  #: one of :data:`BOUNDARY_LEAVES`
     leaf_fit: str = "all"  #: one of :data:`LEAF_FITS` (``focus``: :mod:`partition_tools.refit`)
     grid_knots: tuple = ()  #: (axis name, knots) pairs of a non-uniform :class:`~.points.Grid`
+    source: str = "<config>"  #: the file the tables came from (for messages)
     tolerance_table: dict = field(default_factory=dict)  #: raw [tolerance] table (hashed)
     builder_table: dict = field(default_factory=dict)  #: raw [builder] table (hashed)
 
@@ -158,7 +159,7 @@ class Settings:
             leaf_fit=b.string("leaf_fit", BUILDER_DEFAULTS["leaf_fit"], choices=LEAF_FITS),
             grid_knots=_grid_knots(b),
             **_focus(b, md, min(mt, md)),
-            tolerance_table=tol, builder_table=bld)
+            source=source, tolerance_table=tol, builder_table=bld)
         if settings.leaf_fit == "focus" and settings.focus is None:
             raise b.err("leaf_fit", "\"focus\" needs [builder] focus (the name of a region of the problem)")
         b.finish()
@@ -173,7 +174,7 @@ class Settings:
         try:
             return Grid.from_knots(box_lo, box_hi, names, dict(self.grid_knots))
         except ValueError as exc:
-            raise ConfigError(f"[builder] grid_knots: {exc}") from None
+            raise ConfigError(f"{self.source}: [builder] grid_knots: {exc}") from None
 
     def tables(self) -> dict:
         return {"tolerance": dict(self.tolerance_table), "builder": dict(self.builder_table)}

@@ -80,13 +80,31 @@ def _knots_problem(k: np.ndarray) -> str:
     return ""
 
 
+def _knots_resolution_problem(k: np.ndarray) -> str:
+    """Why knots ``k`` (faces included, valid by :func:`_knots_problem`) cannot carry the grid:
+    the number of intervals must be a power of two, so that bisections of the grid fall on
+    the knots, and each interval must hold its 2^GRID_BITS / m cells apart in float64."""
+    m = k.size - 1
+    if m & (m - 1):
+        return (f"{m - 1} knots give {m} intervals; use 2^j - 1 knots (1, 3, 7, 15, ...) so that "
+                f"the bisections fall on them")
+    cell = np.diff(k) * m / float(GRID_FULL)
+    ulp = np.spacing(np.maximum(np.abs(k[:-1]), np.abs(k[1:])))
+    narrow = np.flatnonzero(cell < 4.0 * ulp)
+    if narrow.size:
+        j = int(narrow[0])
+        return (f"the interval [{float(k[j])!r}, {float(k[j + 1])!r}] is too narrow: its grid cells are below "
+                f"4 ulp in float64")
+    return ""
+
+
 class Grid:
     """The integer grid of X: grid coordinate i in [0, 2^GRID_BITS] of axis d -> physical x_d.
 
     Axis d is piecewise linear through its knots ``k_0 = lo_d < k_1 < ... < k_m = hi_d``,
     knot j at t = j / m of the grid (t = i / 2^GRID_BITS); two knots (m = 1) give the
-    uniform grid x = lo + (hi - lo) t. Bisections of the grid therefore split at knots
-    first: knots closer together where the closed loop lives give narrower boxes there
+    uniform grid x = lo + (hi - lo) t. With m a power of two (:meth:`from_knots` requires
+    it), bisections of the grid therefore split at knots first: knots closer together where the closed loop lives give narrower boxes there
     at the same depth (``[builder] grid_knots``). The formula is fixed and monotone in i,
     the faces are exactly lo and hi and the knots exactly k_j, so equal grid rows give
     bitwise equal floats.
@@ -123,7 +141,7 @@ class Grid:
                 raise ValueError(f"{name}: knots must lie strictly between box_lo {float(lo[d])!r} and "
                                  f"box_hi {float(hi[d])!r}, got {inner.tolist()}")
             full = np.concatenate([[lo[d]], inner, [hi[d]]])
-            problem = _knots_problem(full)
+            problem = _knots_problem(full) or _knots_resolution_problem(full)
             if problem:
                 raise ValueError(f"{name}: {problem}")
             axes[d] = full

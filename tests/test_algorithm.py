@@ -64,7 +64,8 @@ def test_procedure1_point_set():
 
 X_LO, X_HI = np.array([-0.005, -0.05, 101300.0, 0.0001]), np.array([0.005, 0.15, 950000.0, 0.024])
 KNOTTED = Grid.from_knots(X_LO, X_HI, ("e", "v", "p_A", "r"),
-                          {"e": [-0.002, -0.0005, 0.0, 0.0005, 0.002], "p_A": [250000.0, 450000.0]})
+                          {"e": [-0.0025, -0.0012, -0.0005, 0.0, 0.0005, 0.0012, 0.0025],
+                           "p_A": [250000.0, 400000.0, 600000.0]})
 
 
 @pytest.mark.parametrize("grid", [Grid.uniform(X_LO, X_HI), KNOTTED], ids=["uniform", "knots"])
@@ -90,8 +91,11 @@ def test_shared_points_of_neighbouring_boxes_are_bitwise_identical(grid):
     assert x[0, 0] == X_LO[0] and x[0, 1] == X_HI[1]
     np.testing.assert_array_equal(grid.to_grid(x), g)
     G = rng.integers(0, GRID_FULL + 1, (5000, 4))
+    near = np.array([j * GRID_FULL // 8 + o for j in range(9) for o in range(-50, 51)
+                     if 0 <= j * GRID_FULL // 8 + o <= GRID_FULL])   # the cells around knots and faces
+    G = np.concatenate([G, np.repeat(near[:, None], 4, axis=1)])
     np.testing.assert_array_equal(grid.to_grid(grid.to_physical(G)), G)
-    assert np.all(np.diff(grid.to_physical(np.sort(G, axis=0)), axis=0) >= 0)   # monotone
+    assert np.all(np.diff(grid.to_physical(np.sort(G, axis=0)), axis=0) > 0)   # strictly monotone
 
 
 def test_the_uniform_grid_is_the_affine_map_and_knots_place_the_bisections():
@@ -99,27 +103,29 @@ def test_the_uniform_grid_is_the_affine_map_and_knots_place_the_bisections():
     G = rng.integers(0, GRID_FULL + 1, (1000, 4))
     affine = X_LO + (X_HI - X_LO) * (G.astype(float) / GRID_FULL)
     np.testing.assert_array_equal(Grid.uniform(X_LO, X_HI).to_physical(G), affine)
-    # e has 6 knot intervals: the grid's sixths are the knots, exactly
-    sixths = np.array([(GRID_FULL * j + 5) // 6 for j in range(7)])
-    assert KNOTTED.axis_to_physical(sixths, 0)[[0, 3, 6]].tolist() == [-0.005, 0.0, 0.005]
-    half, quarter = GRID_FULL // 2, GRID_FULL // 4
-    assert KNOTTED.axis_to_physical(np.array([half]), 0)[0] == 0.0   # the first bisection of e
-    # p_A's 3 intervals: the lowest third spans 1.013-2.5 bar, 8.5 bar over the grid elsewhere
-    assert KNOTTED.axis_to_physical(np.array([GRID_FULL // 3 + 1]), 2)[0] == pytest.approx(250000.0)
-    assert KNOTTED.dims_to_physical(np.array([half, quarter]), np.array([1, 0])).tolist() == \
-        [0.05, pytest.approx(-0.0005 - 0.0015 * 0.5)]
+    # e has 8 knot intervals, p_A 4: the bisections of the grid are the knots, exactly
+    eighths = np.arange(9) * (GRID_FULL // 8)
+    assert KNOTTED.axis_to_physical(eighths, 0).tolist() == [
+        -0.005, -0.0025, -0.0012, -0.0005, 0.0, 0.0005, 0.0012, 0.0025, 0.005]
+    assert KNOTTED.axis_to_physical(np.arange(5) * (GRID_FULL // 4), 2).tolist() == [
+        101300.0, 250000.0, 400000.0, 600000.0, 950000.0]
+    # between knots the map is linear: the middle of [0, 0.5] mm, and v stays uniform
+    assert KNOTTED.dims_to_physical(np.array([GRID_FULL // 2, 9 * GRID_FULL // 16]), np.array([1, 0])).tolist() \
+        == [0.05, 0.00025]
 
 
 @pytest.mark.parametrize("knots, match", [
     ({"x": [0.0, 1.0]}, "unknown axis 'x'"),
     ({"e": [0.001, 0.0]}, r"e: knots must be finite and strictly increasing, got \[-0.005, 0.001"),
     ({"e": [-0.005, 0.0]}, r"e: knots must lie strictly between box_lo -0.005 and box_hi 0.005"),
-    ({"e": list(np.linspace(-0.004, 0.004, 5000))}, "e: need 2 to 4097 knots with the faces, got 5002")])
+    ({"e": list(np.linspace(-0.004, 0.004, 5000))}, "e: need 2 to 4097 knots with the faces, got 5002"),
+    ({"e": [-0.001, 0.001]}, r"e: 2 knots give 3 intervals; use 2\^j - 1 knots"),
+    ({"p_A": [500000.0, 500000.00001, 500000.00002]}, r"p_A: the interval \[500000.0, 500000.00001\] is too narrow")])
 def test_bad_grid_knots_are_refused_naming_the_axis(knots, match):
     with pytest.raises(ValueError, match=match):
         Grid.from_knots(X_LO, X_HI, ("e", "v", "p_A", "r"), knots)
     s = Settings.from_tables({}, {"grid_knots": knots}, 4, "c.toml")
-    with pytest.raises(ConfigError, match=r"\[builder\] grid_knots: " + match):
+    with pytest.raises(ConfigError, match=r"c.toml: \[builder\] grid_knots: " + match):
         s.grid(X_LO, X_HI, ("e", "v", "p_A", "r"))
     with pytest.raises(ConfigError, match=r"c.toml: \[builder.grid_knots\] e: expected a list"):
         Settings.from_tables({}, {"grid_knots": {"e": "fine"}}, 4, "c.toml")
@@ -310,12 +316,15 @@ def test_small_instance_tree_against_brute_force(di_tree):
     assert good / inside.sum() > 0.9
 
 
-def test_a_build_on_grid_knots_splits_at_them_and_its_leaves_check_out():
+def test_a_build_on_grid_knots_splits_at_them_and_its_leaves_check_out(tmp_path):
     """[builder] grid_knots: the bisections of e fall on the knots +-0.1 (not dyadic in
     [-1, 1]), every split is a grid point of depth <= max_depth, and the V_0 that
-    validation regenerates on that grid is the build's (check_leaves recomputes eps_0)."""
+    validation regenerates on that grid from the saved tree is the build's (check_leaves
+    recomputes eps_0)."""
     cfg = di_config(max_depth=8, grid_knots={"e": [-0.1, 0.0, 0.1]})
-    tree = build(cfg, workers=1, progress=False)
+    build(cfg, out=tmp_path / "knots.npz", workers=1, progress=False)
+    tree = TreeArtifact.load(tmp_path / "knots.npz")
+    assert tree.settings["builder"]["grid_knots"] == {"e": [-0.1, 0.0, 0.1]}
     grid = cfg.make_settings(2).grid(tree.box_lo, tree.box_hi, tree.param_names)
     internal = tree.split_dim >= 0
     dims, values = tree.split_dim[internal].astype(np.int64), tree.split_value[internal]

@@ -54,7 +54,7 @@ from .build_state import LEAF as _LEAF
 from .build_state import Nodes, PointCache
 from .checkpoint import default_checkpoint, read_checkpoint, write_checkpoint
 from .errors import BuildError, ConfigError
-from .points import GRID_FULL, Grid, grid_points, point_keys
+from .points import GRID_FULL, grid_points, point_keys
 from .refit import refit_focus_leaves
 from .workers import BoxItem, box_task, make_executor, solve_task
 

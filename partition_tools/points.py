@@ -116,8 +116,6 @@ class Grid:
             problem = _knots_problem(k)
             if problem:
                 raise ValueError(f"axis {d}: {problem}")
-        self.box_lo = np.array([k[0] for k in self.knots])
-        self.box_hi = np.array([k[-1] for k in self.knots])
 
     @classmethod
     def uniform(cls, box_lo: Sequence[float], box_hi: Sequence[float]) -> "Grid":

@@ -102,6 +102,7 @@ BUILDER_DEFAULTS: dict[str, Any] = {
     "boundary_leaves": "infeasible",
     "leaf_fit": "all",
     "grid_knots": {},
+    "coordinates": None,
 }
 TOLERANCE_DEFAULTS: dict[str, Any] = {"eps_a": 0.001, "eps_r": 0.02}
 
@@ -126,6 +127,7 @@ class Settings:
     boundary_leaves: str = "infeasible"  #: one of :data:`BOUNDARY_LEAVES`
     leaf_fit: str = "all"  #: one of :data:`LEAF_FITS` (``focus``: :mod:`partition_tools.refit`)
     grid_knots: tuple = ()  #: (axis name, knots) pairs of a non-uniform :class:`~.points.Grid`
+    coordinates: str | None = None  #: a map of ``Problem.coordinates`` (:mod:`partition_tools.space`)
     source: str = "<config>"  #: the file the tables came from (for messages)
     tolerance_table: dict = field(default_factory=dict)  #: raw [tolerance] table (hashed)
     builder_table: dict = field(default_factory=dict)  #: raw [builder] table (hashed)
@@ -158,6 +160,7 @@ class Settings:
                                      choices=BOUNDARY_LEAVES),
             leaf_fit=b.string("leaf_fit", BUILDER_DEFAULTS["leaf_fit"], choices=LEAF_FITS),
             grid_knots=_grid_knots(b),
+            coordinates=b.string("coordinates") if b.raw("coordinates", None) is not None else None,
             **_focus(b, md, min(mt, md)),
             source=source, tolerance_table=tol, builder_table=bld)
         if settings.leaf_fit == "focus" and settings.focus is None:

@@ -56,6 +56,7 @@ from .checkpoint import default_checkpoint, read_checkpoint, write_checkpoint
 from .errors import BuildError, ConfigError
 from .points import GRID_FULL, grid_points, point_keys
 from .refit import refit_focus_leaves
+from .space import PartitionSpace
 from .workers import BoxItem, box_task, make_executor, solve_task
 
 log = logging.getLogger(__name__)
@@ -103,7 +104,8 @@ class Builder:
         self._focus = self._focus_test(p, self.settings)
         self.box_lo = np.asarray(p.box_lo, dtype=np.float64)
         self.box_hi = np.asarray(p.box_hi, dtype=np.float64)
-        self.grid = self.settings.grid(p.box_lo, p.box_hi, p.param_names)
+        self.space = PartitionSpace.of_problem(p, self.settings)
+        self.grid = self.space.grid
         self.ref = (config.problem_hash, config.problem_tables)
         if workers is not None and workers < 1:
             raise BuildError(f"workers must be >= 1, got {workers}")
@@ -176,7 +178,7 @@ class Builder:
         keys = list(need)
         G = np.array([need[k][0] for k in keys], dtype=np.int64)
         W = np.array([need[k][1] for k in keys], dtype=np.int8)
-        X = self.grid.to_physical(G)
+        X = self.space.problem_points(self.grid.to_physical(G))
         P = len(keys)
         chunk = max(1, min(self.chunk_points, math.ceil(P / (4 * n_workers))))
         futs = [ex.submit(solve_task, self.ref, X[i:i + chunk], W[i:i + chunk]) for i in range(0, P, chunk)]
@@ -223,9 +225,10 @@ class Builder:
             self._procedure2(ex, n_workers, bar, items, owners, decided)
         return decided
 
-    def _cached_solutions(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(V, U, feasible) at points of V_0 (physical, on the build's grid) from the point cache."""
-        rows = self.cache.rows(point_keys(self.grid.to_grid(X)))
+    def _cached_solutions(self, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(V, U, feasible) at points of V_0 (partition coordinates, on the build's grid) from the
+        point cache."""
+        rows = self.cache.rows(point_keys(self.grid.to_grid(Z)))
         return self.cache["cache_V"][rows], self.cache["cache_U"][rows], self.cache["cache_F"][rows]
 
     @staticmethod
@@ -243,8 +246,8 @@ class Builder:
         """Whether the box of ``node`` meets the focus region (``[builder] focus``)."""
         if self._focus is None:
             return False
-        lo = self.grid.to_physical(self.nodes["node_lo"][node])
-        hi = self.grid.to_physical(self.nodes["node_hi"][node])
+        lo, hi = self.space.problem_box(self.grid.to_physical(self.nodes["node_lo"][node]),
+                                        self.grid.to_physical(self.nodes["node_hi"][node]))
         return bool(self._focus(lo, hi, self.settings.focus_width))
 
     def _box_item(self, box: _Box, st: BoxState, boundary: bool = False) -> BoxItem:
@@ -253,7 +256,7 @@ class Builder:
         warm = self.nodes["node_warm"][box.node]
         warm = warm if np.all(np.isin(warm, self.levels)) else None
         f = st.feasible if boundary else slice(None)
-        X = self.grid.to_physical(box.G[f])
+        X = self.space.problem_points(self.grid.to_physical(box.G[f]))
         splittable = not boundary and not at_tolerance_limit(st, s)
         return BoxItem(X, st.V[f], st.U[f], warm, tolerance(st.V[f], s), splittable,
                        s.split_rule != "longest", boundary)
@@ -421,7 +424,7 @@ class Builder:
             leaf_status=status, param_names=list(p.param_names), param_units=list(p.param_units),
             levels=self.levels, problem_hash=self.config.problem_hash,
             settings_hash=self.config.settings_hash, settings=self.settings.tables(),
-            problem=self.config.problem_tables, stats=stats)
+            problem=self.config.problem_tables, stats=stats, coordinates=self.space.coordinates)
 
 
 def build(config: BuildConfig | Mapping[str, Any] | str | os.PathLike, *, out: str | os.PathLike | None = None,

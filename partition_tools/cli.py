@@ -141,6 +141,11 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     print(f"  first move         {s['regions_by_first_move']}")
     print(f"  parameters         {', '.join(names)}")
     print(f"  box X              {s['box_lo']} .. {s['box_hi']}")
+    coords = s["coordinates"]
+    if coords is not None:
+        print(f"  coordinates        {coords['name']} [{coords['unit']}] = {coords['description']} "
+              f"({coords['knots']} knots); splits in {coords['partition_box'][0]} .. "
+              f"{coords['partition_box'][1]}")
     print(f"  levels / horizon   {s['levels']} / {s['horizon']}")
     print(f"  problem hash       {s['problem_hash']}")
     print(f"  settings hash      {s['settings_hash']}")
@@ -222,7 +227,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
     except ImportError:
         raise UsageError("plot needs matplotlib, part of the tools extra: pip install 'qempc[tools]'") from None
     tree = TreeArtifact.load(args.tree)
-    fixed = parse_slice(args.slice, tree.param_names)
+    fixed = parse_slice(args.slice, tree.partition_names)
     if args.show == "error":
         errors = slice_errors(tree, tree_config(tree, args.config), fixed, samples=args.samples,
                               seed=args.seed, threads=args.workers)

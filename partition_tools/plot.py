@@ -19,6 +19,9 @@ looks at first:
 
 The axes are in display units (:data:`DISPLAY_UNITS`: m -> mm, m/s -> mm/s,
 Pa -> bar; others as stored) and labelled with them; the tree stays in SI.
+Slices are in the tree's partition coordinates (``tree.partition_names``: for a
+tree built with ``[builder] coordinates = "holding_pressure"``, ``dp_A`` instead of
+``p_A``), where its leaves are boxes.
 """
 from __future__ import annotations
 
@@ -91,24 +94,26 @@ def parse_slice(text: str, names: list[str]) -> dict[str, float]:
 
 
 def _check_fixed(tree: TreeArtifact, fixed: Mapping[str, float]) -> list[tuple[int, float]]:
-    names = tree.param_names
+    names = tree.partition_names
+    z_lo, z_hi = tree.partition_box
     fix = [(names.index(n), float(v)) for n, v in fixed.items()]
     for i, v in fix:
-        if not tree.box_lo[i] <= v <= tree.box_hi[i]:
-            raise PartitionToolsError(f"slice: {names[i]}={v} lies outside X "
-                                      f"[{tree.box_lo[i]}, {tree.box_hi[i]}]")
+        if not z_lo[i] <= v <= z_hi[i]:
+            raise PartitionToolsError(f"slice: {names[i]}={v} lies outside the partition box "
+                                      f"[{z_lo[i]}, {z_hi[i]}]")
     return fix
 
 
 def slice_leaves(tree: TreeArtifact, fixed: Mapping[str, float]):
     """Leaves cut by the slice: (leaf indices, lo (k, 2), hi (k, 2), free axis indices)."""
-    names = tree.param_names
+    names = tree.partition_names
     free = [i for i, n in enumerate(names) if n not in fixed]
     fix = _check_fixed(tree, fixed)
     lo, hi = tree.leaf_boxes()
+    z_lo = tree.partition_box[0]
     mask = np.ones(tree.n_leaves, dtype=bool)
-    for i, v in fix:  # the evaluator's convention: x <= split goes left
-        mask &= ((lo[:, i] < v) | ((lo[:, i] == v) & (v == tree.box_lo[i]))) & (v <= hi[:, i])
+    for i, v in fix:  # the evaluator's convention: z <= split goes left
+        mask &= ((lo[:, i] < v) | ((lo[:, i] == v) & (v == z_lo[i]))) & (v <= hi[:, i])
     idx = np.flatnonzero(mask)
     return idx, lo[idx][:, free], hi[idx][:, free], free
 
@@ -127,15 +132,15 @@ def _axis_scales(tree: TreeArtifact, free) -> list[tuple[str, float]]:
     """(axis label, factor) of the two free axes."""
     out = []
     for i in free:
-        unit, factor = display_unit(tree.param_units[i])
-        out.append((f"{tree.param_names[i]} [{unit}]", factor))
+        unit, factor = display_unit(tree.partition_units[i])
+        out.append((f"{tree.partition_names[i]} [{unit}]", factor))
     return out
 
 
 def _fixed_text(tree: TreeArtifact, fixed: Mapping[str, float]) -> str:
     parts = []
     for n, v in fixed.items():
-        unit, factor = display_unit(tree.param_units[tree.param_names.index(n)])
+        unit, factor = display_unit(tree.partition_units[tree.partition_names.index(n)])
         parts.append(f"{n}={v * factor:g} {unit}")
     return ", ".join(parts)
 
@@ -144,8 +149,9 @@ def _frame(ax, tree: TreeArtifact, free) -> tuple[float, float]:
     """Limits and labels of the slice axes in display units; returns the two factors."""
     (xlabel, fx), (ylabel, fy) = _axis_scales(tree, free)
     a, b = free
-    ax.set_xlim(tree.box_lo[a] * fx, tree.box_hi[a] * fx)
-    ax.set_ylim(tree.box_lo[b] * fy, tree.box_hi[b] * fy)
+    z_lo, z_hi = tree.partition_box
+    ax.set_xlim(z_lo[a] * fx, z_hi[a] * fx)
+    ax.set_ylim(z_lo[b] * fy, z_hi[b] * fy)
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     return fx, fy
@@ -222,7 +228,8 @@ def plot_slice(tree: TreeArtifact, fixed: Mapping[str, float], out: str | os.Pat
 class SliceErrors:
     """The exact solution at seeded samples of a slice and the tree's error there."""
 
-    X: np.ndarray            #: (P, n) samples (SI)
+    X: np.ndarray            #: (P, n) samples (SI), the parameters of P2
+    Z: np.ndarray            #: (P, n) the same samples in the tree's partition coordinates
     leaves: np.ndarray       #: (P,) leaf of each sample
     V: np.ndarray            #: (P,) V*(x), inf where P2 is infeasible
     J: np.ndarray            #: (P,) J(K_0(leaf), x), inf where K_0 is infeasible or missing
@@ -260,8 +267,9 @@ def tree_config(tree: TreeArtifact, config: str | os.PathLike | None = None):
 
 def slice_errors(tree: TreeArtifact, config, fixed: Mapping[str, float], *, samples: int = 2000,
                  seed: int = 0, threads: int | None = 1) -> SliceErrors:
-    """``samples`` seeded uniform points of the slice, P2 solved exactly at each
-    (:func:`partition_tools.solver.solve_points`) and the tree's K_0 evaluated there."""
+    """``samples`` seeded uniform points of the slice (in the partition coordinates; with
+    ``coordinates``, those whose parameters lie outside X are dropped), P2 solved exactly at
+    each (:func:`partition_tools.solver.solve_points`) and the tree's K_0 evaluated there."""
     from .solver import solve_points
     from .validate import sequence_costs
 
@@ -269,17 +277,24 @@ def slice_errors(tree: TreeArtifact, config, fixed: Mapping[str, float], *, samp
     tree.check_matches(problem_hash=config.problem_hash, box=(problem.box_lo, problem.box_hi),
                        levels=problem.levels.tolist(), horizon=problem.horizon)
     fix = _check_fixed(tree, fixed)
-    free = [i for i, n in enumerate(tree.param_names) if n not in fixed]
+    free = [i for i, n in enumerate(tree.partition_names) if n not in fixed]
     rng = np.random.default_rng(seed)
-    X = np.empty((int(samples), tree.n_dim))
+    z_lo, z_hi = tree.partition_box
+    Z = np.empty((int(samples), tree.n_dim))
     for i, v in fix:
-        X[:, i] = v
+        Z[:, i] = v
     for i in free:
-        X[:, i] = tree.box_lo[i] + rng.random(int(samples)) * (tree.box_hi[i] - tree.box_lo[i])
+        Z[:, i] = z_lo[i] + rng.random(int(samples)) * (z_hi[i] - z_lo[i])
+    if tree.coordinates is None:
+        X = Z.copy()
+    else:
+        X = tree.coordinates.inverse_many(Z)
+        keep = np.all((X >= tree.box_lo) & (X <= tree.box_hi), axis=1)
+        X, Z = X[keep], Z[keep]
     sol = solve_points(problem, X, threads=threads)
     leaves = tree.evaluate_many(X)
     J, KF = sequence_costs(problem, tree, X, leaves)
-    return SliceErrors(X=X, leaves=leaves, V=np.asarray(sol.V, dtype=float), J=J,
+    return SliceErrors(X=X, Z=Z, leaves=leaves, V=np.asarray(sol.V, dtype=float), J=J,
                        p2_feasible=np.asarray(sol.feasible, dtype=bool), k0_feasible=KF,
                        leaf_feasible=tree.leaf_feasible[leaves].astype(bool), seed=int(seed))
 
@@ -302,7 +317,7 @@ def error_figure(tree: TreeArtifact, fixed: Mapping[str, float], errors: SliceEr
     fx, fy = _frame(ax, tree, free)
     ax.add_collection(PatchCollection(_rectangles(lo, hi, fx, fy), facecolor="none", edgecolor="0.75",
                                       linewidth=0.3, zorder=1))
-    X, err = errors.X, errors.error
+    X, err = errors.Z, errors.error
     ok = errors.valid
     shown = np.maximum(err[ok], ERROR_FLOOR)
     vmax = max(float(shown.max()) if shown.size else 1.0, 10 * ERROR_FLOOR)

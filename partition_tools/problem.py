@@ -199,6 +199,9 @@ class Problem:
     #: ``name -> test(lo, hi, width) -> bool``, True when the box [lo, hi] (SI, (n,))
     #: meets the region; ``width`` is ``[builder] focus_width``
     regions: dict = dataclasses.field(default_factory=dict)
+    #: named partition coordinates (``[builder] coordinates``, :mod:`partition_tools.space`):
+    #: ``name -> runtime.coordinates.AxisOffset`` over the parameters x~
+    coordinates: dict = dataclasses.field(default_factory=dict)
 
     # -- sizes ---------------------------------------------------------------
     @property
@@ -350,7 +353,8 @@ def read_box(t: Table, names: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
 
 def make_problem(tables: ProblemTables, spec: dict, plant: dict, *, param_names: tuple,
                  param_units: tuple, state_names: tuple, theta: np.ndarray, kernels: Kernels,
-                 description: str, regions: dict | None = None) -> Problem:
+                 description: str, regions: dict | None = None,
+                 coordinates: dict | None = None) -> Problem:
     """The :class:`Problem` of a resolved ``spec`` (common keys, ``box_lo``/``box_hi`` lists)."""
     tables.problem.finish()
     return Problem(
@@ -360,4 +364,5 @@ def make_problem(tables: ProblemTables, spec: dict, plant: dict, *, param_names:
         param_names=param_names, param_units=param_units,
         box_lo=np.array(spec["box_lo"], dtype=np.float64), box_hi=np.array(spec["box_hi"], dtype=np.float64),
         state_names=state_names, Ts=spec["Ts"], theta=np.asarray(theta, dtype=np.float64),
-        kernels=kernels, description=description, raw=tables.raw, regions=dict(regions or {}))
+        kernels=kernels, description=description, raw=tables.raw, regions=dict(regions or {}),
+        coordinates=dict(coordinates or {}))

@@ -34,6 +34,7 @@ from runtime.tree import LEAF_ABOVE_TOLERANCE, LEAF_OK, TreeArtifact
 
 from .build_config import BuildConfig
 from .solver import evaluate_sequences
+from .space import PartitionSpace
 from .validate import leaf_point_sets, solve_many
 
 __all__ = ["RefitStats", "refit_focus_leaves"]
@@ -42,7 +43,8 @@ log = logging.getLogger(__name__)
 
 #: ``region(lo, hi, width) -> bool``, the problem's region test (``Problem.regions``)
 RegionTest = Callable[[np.ndarray, np.ndarray, Any], bool]
-#: ``solved(X (P, n)) -> (V (P,), U (P, N), feasible (P,))``: exact solutions of P2 at points of V_0
+#: ``solved(Z (P, n)) -> (V (P,), U (P, N), feasible (P,))``: exact solutions of P2 at points of
+#: V_0 (partition coordinates)
 Solutions = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]
 
 
@@ -83,30 +85,31 @@ def refit_focus_leaves(tree: TreeArtifact, config: BuildConfig, region: RegionTe
     """The tree with its focus leaves above tolerance refitted (module docstring), and stats.
 
     ``tree``: an uncompressed tree built from ``config``; ``region``/``width``: the focus
-    region test and its size parameters. V_0 is regenerated on the build's grid;
-    ``solved(X) -> (V, U, feasible)`` gives the exact solutions there (the builder passes
-    its point cache); default: solve again with the exact solver in parallel
-    (:func:`~.validate.solve_many` with ``executor``/``workers``).
+    region test and its size parameters. V_0 is regenerated on the build's grid (in the
+    partition coordinates z); ``solved(Z) -> (V, U, feasible)`` gives the exact solutions
+    there (the builder passes its point cache); default: solve again with the exact solver
+    in parallel (:func:`~.validate.solve_many` with ``executor``/``workers``).
     """
     t0 = time.perf_counter()
+    space = PartitionSpace.of_tree(tree)
     lo, hi = tree.leaf_boxes()
     idx = [i for i in np.flatnonzero(tree.leaf_status == LEAF_ABOVE_TOLERANCE).tolist()
-           if region(lo[i], hi[i], width)]
+           if region(*space.problem_box(lo[i], hi[i]), width)]
     seq = tree.leaf_sequence.copy()
     eps = tree.leaf_eps.copy()
     status = tree.leaf_status.copy()
     changed = now_ok = 0
     if idx:
         pts = leaf_point_sets(tree)
-        allX = np.concatenate([pts[i] for i in idx])
+        allZ = np.concatenate([pts[i] for i in idx])
         if solved is None:
-            V, U, F = solve_many(config, allX, executor=executor, workers=workers)
+            V, U, F = solve_many(config, space.problem_points(allZ), executor=executor, workers=workers)
         else:
-            V, U, F = solved(allX)
+            V, U, F = solved(allZ)
         problem = config.make_problem()
         pos = 0
         for i in idx:
-            X = pts[i]
+            X = space.problem_points(pts[i])
             v, u, f = V[pos:pos + len(X)], U[pos:pos + len(X)], F[pos:pos + len(X)]
             pos += len(X)
             inside = np.array([bool(region(x, x, width)) for x in X])

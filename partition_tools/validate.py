@@ -25,12 +25,13 @@ import numpy as np
 
 from runtime.tree import LEAF_BOUNDARY, LEAF_OK, TreeArtifact
 
-from .algorithm import TOLERANCE_DEFAULTS, Settings
+from .algorithm import TOLERANCE_DEFAULTS
 from .build_config import BuildConfig
 from .errors import SolverError
 from .points import grid_points
 from .problem import Problem
 from .solver import evaluate_sequence
+from .space import PartitionSpace
 from .workers import make_executor, solve_task
 
 
@@ -209,14 +210,13 @@ FIRST_MOVE_KEYS = ("samples", "seed", "feasible_points", "infeasible_points", "l
 
 
 def leaf_point_sets(tree: TreeArtifact) -> list[np.ndarray]:
-    """V_0 (physical) of every leaf, regenerated on the build's grid and ``scales`` (bitwise as
-    in the build)."""
-    settings = Settings.from_tables(tree.settings.get("tolerance"), tree.settings.get("builder"),
-                                    tree.n_dim, "the tree's settings")
-    grid = settings.grid(tree.box_lo, tree.box_hi, tree.param_names)
+    """V_0 of every leaf in the partition coordinates z, regenerated on the build's grid and
+    ``scales`` (bitwise as in the build); P2 is solved at ``PartitionSpace.of_tree(tree)
+    .problem_points`` of them."""
+    space = PartitionSpace.of_tree(tree)
+    grid, scales = space.grid, space.settings.scales
     lo, hi = tree.leaf_boxes()
-    return [grid.to_physical(grid_points(a, b, settings.scales))
-            for a, b in zip(grid.to_grid(lo), grid.to_grid(hi))]
+    return [grid.to_physical(grid_points(a, b, scales)) for a, b in zip(grid.to_grid(lo), grid.to_grid(hi))]
 
 
 def check_leaves(tree: TreeArtifact, config: BuildConfig, leaves: Iterable[int] | None = None, *,
@@ -234,7 +234,8 @@ def check_leaves(tree: TreeArtifact, config: BuildConfig, leaves: Iterable[int] 
         raise SolverError(f"{tree!r} is compressed: a merged leaf's sequence is a representative's, "
                           "not checked on the merged box; check the uncompressed tree")
     problem = config.make_problem()
-    pts = leaf_point_sets(tree)
+    space = PartitionSpace.of_tree(tree)
+    pts = [space.problem_points(Z) for Z in leaf_point_sets(tree)]
     idx = range(tree.n_leaves) if leaves is None else leaves
     idx = [int(i) for i in idx if tree.leaf_feasible[int(i)]]
     if not idx:

@@ -1,7 +1,8 @@
 """The explicit controller's artifact: a binary k-d tree over the box X.
 
-Format (schema ``qempc-tree`` version 2; version 1, which has no
-:data:`LEAF_BOUNDARY`, is read too), one ``.npz`` written with
+Format (schema ``qempc-tree`` version 3; versions 1, which has no
+:data:`LEAF_BOUNDARY`, and 2, which has no ``coordinates``, are read too; a tree is
+written with the lowest version that holds it), one ``.npz`` written with
 ``np.savez_compressed`` and read with ``allow_pickle=False``:
 
 =================  =============  ==================================================
@@ -10,11 +11,11 @@ array              dtype, shape   meaning
 ``header``         uint8 (H,)     UTF-8 JSON header (see below)
 ``checksum``       uint8 (64,)    hex sha256 over the header and every array
 ``split_dim``      int8 (M,)      split dimension of node i, ``-1`` for a leaf
-``split_value``    float64 (M,)   threshold: ``x[d] <= value`` goes left, else right;
+``split_value``    float64 (M,)   threshold: ``z[d] <= value`` goes left, else right;
                                   strictly inside the node's box in dimension d
 ``left``           int32 (M,)     left child (> i); for a leaf: its leaf index
 ``right``          int32 (M,)     right child (> i); ``-1`` for a leaf
-``box_lo/box_hi``  float64 (n,)   the box X the tree covers
+``box_lo/box_hi``  float64 (n,)   the box X of the parameter vector x the tree covers
 ``leaf_u``         int8 (L,)      first move u of K_0 (header ``no_move``: none)
 ``leaf_sequence``  int8 (L, N)    the whole constant sequence K_0
 ``leaf_eps``       float64 (L,)   error estimate eps_0 of Procedure 3 (NaN if none)
@@ -29,7 +30,14 @@ array              dtype, shape   meaning
 The header holds ``schema``, ``schema_version``, ``param_names``,
 ``param_units``, ``levels``, ``no_move``, ``horizon``, ``problem_hash``, ``settings_hash``,
 ``settings`` (the raw ``[tolerance]`` and ``[builder]`` tables), ``problem``
-(the problem definition) and ``stats`` (build statistics).
+(the problem definition), ``stats`` (build statistics) and, from version 3 and only
+if the tree partitions other coordinates than x, ``coordinates``
+(:meth:`runtime.coordinates.AxisOffset.header`).
+
+Coordinates: the tree partitions z = T(x) over the partition box Z (:attr:`partition_box`):
+z = x and Z = X without ``coordinates``, else one axis measured from a curve
+(:mod:`runtime.coordinates`). The splits and the leaf boxes are in z. A point x is
+clamped into X first, then mapped, then descends the tree.
 
 A boundary leaf (status 4) is a box at the size limit that straddles the
 boundary of the feasible set: P2 is infeasible at some points of V_0 and K_0
@@ -57,13 +65,16 @@ import numpy as np
 
 from qempc.tomlconf import read_toml
 
+from .coordinates import AxisOffset
 from .errors import ArtifactError, ArtifactMismatch, ConfigError
 from .jsonsafe import jsonable
 
 SCHEMA = "qempc-tree"
-SCHEMA_VERSION = 2
-#: versions this module reads (version 1 has no boundary leaves)
-READABLE_VERSIONS = (1, 2)
+SCHEMA_VERSION = 3
+#: versions this module reads (version 1 has no boundary leaves, version 2 no coordinates)
+READABLE_VERSIONS = (1, 2, 3)
+#: the version written for a tree without ``coordinates`` (readable by older runtimes)
+PLAIN_VERSION = 2
 
 LEAF_OK = 0  #: K_0 feasible on V_0 and eps_0 <= tolerance
 LEAF_ABOVE_TOLERANCE = 1  #: K_0 feasible on V_0 but eps_0 > tolerance (minimum size / maximum depth reached)
@@ -186,6 +197,50 @@ def _leaf_edges(node_lo: np.ndarray, node_hi: np.ndarray, left: np.ndarray, spli
     return edges
 
 
+def _mapped_lookup(lo: list[float], hi: list[float], coords: AxisOffset, names: list[str], nodes: list):
+    """``lookup(x) -> (leaf, clamped)`` of a tree with ``coordinates`` and these nodes: clamp x into
+    X, z = T(x) (the formula of :mod:`runtime.coordinates`), descend. Generated Python source with
+    X and the map's constants as literals (``repr`` of a float is exact), as ``dataclasses``
+    generates ``__init__``: one straight line per axis, about as fast as a lookup without a map."""
+    n = len(lo)
+    xs = ", ".join(f"x{k}" for k in range(n))
+    lines = ["def lookup(x, nodes=NODES, g=CURVE):",
+             f"    if len(x) != {n}:",
+             f"        raise ValueError(f'point has {{len(x)}} coordinates, the tree is {n}-D')",
+             f"    {xs}{',' if n == 1 else ''} = map(float, x)",
+             "    clamped = False"]
+    for k in range(n):
+        a, b = lo[k], hi[k]
+        lines += [f"    if not {a!r} <= x{k} <= {b!r}:",
+                  f"        if x{k} != x{k}:",
+                  f"            raise ValueError({f'coordinate {k} ({names[k]}) is NaN'!r})",
+                  f"        x{k} = {a!r} if x{k} < {a!r} else {b!r}",
+                  "        clamped = True"]
+    s = "0.0"
+    for j in range(n):
+        if coords.weights[j] != 0.0:
+            s = f"({s} + ({float(coords.weights[j])!r}) * x{j})"
+    last = coords.values.size - 2
+    k = coords.axis
+    z = ", ".join(f"x{j}" if j != k else f"x{j} - (g[i] + f * (g[i + 1] - g[i]))" for j in range(n))
+    lines += [f"    t = ({s} - ({coords.t0!r})) / {coords.dt!r}",
+              "    if t <= 0.0:",
+              "        i, f = 0, 0.0",
+              f"    elif t >= {last}:",
+              f"        i, f = {last}, min(t - {last}, 1.0)",
+              "    else:",
+              "        i = int(t)",
+              "        f = t - i",
+              f"    z = ({z},)",
+              "    d, v, left, right = nodes[0]",
+              "    while d >= 0:",
+              "        d, v, left, right = nodes[left if z[d] <= v else right]",
+              "    return left, clamped"]
+    namespace: dict[str, Any] = {"NODES": nodes, "CURVE": coords.values.tolist()}
+    exec(compile("\n".join(lines), "<qempc-tree mapped lookup>", "exec"), namespace)  # noqa: S102
+    return namespace["lookup"]
+
+
 def _node_boxes(split_dim, split_value, left, right, box_lo, box_hi) -> tuple[np.ndarray, np.ndarray]:
     """Bounds (lo, hi) of every node's box, shape (m, n); children must follow their parent."""
     dim = [int(v) for v in np.asarray(split_dim).tolist()]
@@ -302,8 +357,9 @@ class TreeArtifact:
                     param_names: Sequence[str], param_units: Sequence[str], levels: Sequence[int],
                     problem_hash: str, settings_hash: str, settings: Mapping[str, Any] | None = None,
                     problem: Mapping[str, Any] | None = None, stats: Mapping[str, Any] | None = None,
-                    leaf_feasible=None) -> "TreeArtifact":
-        """Assemble (and validate) an artifact from arrays of any integer/float dtype."""
+                    leaf_feasible=None, coordinates: AxisOffset | None = None) -> "TreeArtifact":
+        """Assemble (and validate) an artifact from arrays of any integer/float dtype; the splits
+        in the ``coordinates`` (None: in x itself)."""
         leaf_status = np.asarray(leaf_status, dtype=np.int8)
         if leaf_feasible is None:
             leaf_feasible = status_feasible(leaf_status)
@@ -326,7 +382,7 @@ class TreeArtifact:
         }
         header = {
             "schema": SCHEMA,
-            "schema_version": SCHEMA_VERSION,
+            "schema_version": SCHEMA_VERSION if coordinates is not None else PLAIN_VERSION,
             "param_names": list(param_names),
             "param_units": list(param_units),
             "levels": [int(v) for v in levels],
@@ -338,6 +394,8 @@ class TreeArtifact:
             "problem": dict(problem or {}),
             "stats": dict(stats or {}),
         }
+        if coordinates is not None:
+            header["coordinates"] = coordinates.header()
         return cls(arrays, header)
 
     # ------------------------------------------------------------------ validation
@@ -373,6 +431,8 @@ class TreeArtifact:
         if not (np.all(np.isfinite(self.box_lo)) and np.all(np.isfinite(self.box_hi))
                 and np.all(self.box_lo < self.box_hi)):
             self._fail(f"box X is empty or not finite: lo={self.box_lo.tolist()}, hi={self.box_hi.tolist()}")
+        self.coordinates = self._read_coordinates(n)
+        z_lo, z_hi = self.partition_box
         d = self.split_dim.astype(np.int64)
         internal = d >= 0
         leaf = ~internal
@@ -419,7 +479,7 @@ class TreeArtifact:
             self._fail(f"leaf_status outside 0..{top}")
         if np.any(feas != status_feasible(self.leaf_status)):
             self._fail("leaf_feasible disagrees with leaf_status")
-        lo, hi = _node_boxes(self.split_dim, self.split_value, lft, rgt, self.box_lo, self.box_hi)
+        lo, hi = _node_boxes(self.split_dim, self.split_value, lft, rgt, z_lo, z_hi)
         self._node_box_bounds = (lo, hi)  # for _prepare
         at = np.flatnonzero(internal)
         v = self.split_value[at]
@@ -428,6 +488,20 @@ class TreeArtifact:
             i = int(at[np.argmax(outside)])
             self._fail(f"node {i}: split value {self.split_value[i]!r} of dimension {d[i]} is not strictly "
                        f"inside the node's box ({lo[i, d[i]]!r}, {hi[i, d[i]]!r})")
+
+    def _read_coordinates(self, n: int) -> AxisOffset | None:
+        """The header's ``coordinates`` (None without), checked against the version and X."""
+        entry = self.header.get("coordinates")
+        if entry is None:
+            return None
+        if self.header["schema_version"] < 3:
+            self._fail(f"header field 'coordinates' needs schema version 3, the header says "
+                       f"{self.header['schema_version']}")
+        coords = AxisOffset.from_header(entry, n, self._source)
+        z_lo, z_hi = coords.image_box(self.box_lo, self.box_hi)
+        if not (np.all(np.isfinite(z_lo)) and np.all(np.isfinite(z_hi)) and np.all(z_lo < z_hi)):
+            self._fail(f"the partition box of the coordinates is not finite: {z_lo.tolist()}, {z_hi.tolist()}")
+        return coords
 
     def _prepare(self) -> None:
         """Python-list copies for the scalar hot path; depths."""
@@ -443,8 +517,11 @@ class TreeArtifact:
         self._nodes = list(zip(self._dim_l, self._val_l, self._left_l, self._right_l))
         #: per leaf, (k, a, b) for each coordinate k where its box meets the boundary of X:
         #: x is outside X iff not a <= x[k] <= b for one of them (a, b: the bound or -+inf)
-        self._edges = _leaf_edges(*self._node_box_bounds, self.left, self.split_dim, self.box_lo,
-                                  self.box_hi)
+        self._edges = (_leaf_edges(*self._node_box_bounds, self.left, self.split_dim, self.box_lo,
+                                   self.box_hi) if self.coordinates is None else [])
+        if self.coordinates is not None:  # replaces the method: the same contract, z = T(clamp(x))
+            self.evaluate = _mapped_lookup(self._lo_l, self._hi_l, self.coordinates, self.param_names,
+                                           self._nodes)
         del self._node_box_bounds
         node_depth = np.zeros(m, dtype=np.int64)
         dim, lft, rgt = self._dim_l, self._left_l, self._right_l
@@ -500,6 +577,34 @@ class TreeArtifact:
         return list(self.header["param_units"])
 
     @property
+    def partition_box(self) -> tuple[np.ndarray, np.ndarray]:
+        """The box Z the splits partition: X without ``coordinates``, else the box around T(X)."""
+        if self.coordinates is None:
+            return self.box_lo.copy(), self.box_hi.copy()
+        return self.coordinates.image_box(self.box_lo, self.box_hi)
+
+    @property
+    def partition_names(self) -> list[str]:
+        """Names of the coordinates z of the splits (the parameter names without ``coordinates``)."""
+        names = self.param_names
+        if self.coordinates is not None:
+            names[self.coordinates.axis] = self.coordinates.name
+        return names
+
+    @property
+    def partition_units(self) -> list[str]:
+        """Units of the coordinates z of the splits."""
+        units = self.param_units
+        if self.coordinates is not None:
+            units[self.coordinates.axis] = self.coordinates.unit
+        return units
+
+    def to_partition(self, X) -> np.ndarray:
+        """The partition coordinates z of the rows of X (P, n) (a copy without ``coordinates``)."""
+        X = np.asarray(X, dtype=np.float64)
+        return X.copy() if self.coordinates is None else self.coordinates.forward_many(X)
+
+    @property
     def problem_hash(self) -> str:
         return str(self.header["problem_hash"])
 
@@ -527,11 +632,14 @@ class TreeArtifact:
     def evaluate(self, x: Sequence[float]) -> tuple[int, bool]:
         """Leaf index of the point x and whether x lies outside X (is clamped into it).
 
-        At most :attr:`depth` comparisons; ``x[d] <= split_value`` goes left.
-        Every split lies strictly inside its node's box (checked at load), so a
-        point outside X descends to the leaf of its clamped point without being
-        clamped, and only the sides of the leaf's box on the boundary of X need a
-        check for "outside". Raises ValueError for NaN or a wrong length.
+        At most :attr:`depth` comparisons; ``z[d] <= split_value`` goes left.
+        Without ``coordinates`` (z = x), every split lies strictly inside its node's
+        box (checked at load), so a point outside X descends to the leaf of its
+        clamped point without being clamped, and only the sides of the leaf's box on
+        the boundary of X need a check for "outside". With ``coordinates``, x is
+        clamped into X and mapped to z first, by a function generated at load that
+        replaces this method (:func:`_mapped_lookup`). Raises ValueError for NaN or a
+        wrong length.
         """
         if len(x) != self._n:
             raise ValueError(f"point has {len(x)} coordinates, the tree is {self._n}-D")
@@ -561,6 +669,8 @@ class TreeArtifact:
     def evaluate_many(self, X) -> np.ndarray:
         """Leaf indices of the rows of X (P, n), clamped into X like :meth:`evaluate`."""
         Xc, _ = self.clamp_many(X)
+        if self.coordinates is not None:
+            Xc = self.coordinates.forward_many(Xc)
         P = Xc.shape[0]
         node = np.zeros(P, dtype=np.int64)
         rows = np.arange(P)
@@ -575,8 +685,8 @@ class TreeArtifact:
         return self.left[node].astype(np.int64)
 
     def leaf_boxes(self) -> tuple[np.ndarray, np.ndarray]:
-        """Bounds (lo, hi) of every leaf's box, arrays of shape (L, n)."""
-        lo, hi = _node_boxes(self.split_dim, self.split_value, self.left, self.right, self.box_lo, self.box_hi)
+        """Bounds (lo, hi) of every leaf's box in the partition coordinates z, arrays of shape (L, n)."""
+        lo, hi = _node_boxes(self.split_dim, self.split_value, self.left, self.right, *self.partition_box)
         return lo[self.leaf_node], hi[self.leaf_node]
 
     # ------------------------------------------------------------------ matching
@@ -633,6 +743,11 @@ class TreeArtifact:
             "param_units": self.param_units,
             "box_lo": self.box_lo.tolist(),
             "box_hi": self.box_hi.tolist(),
+            "coordinates": (None if self.coordinates is None else
+                            {"axis": self.coordinates.axis, "name": self.coordinates.name,
+                             "unit": self.coordinates.unit, "description": self.coordinates.description,
+                             "knots": int(self.coordinates.values.size),
+                             "partition_box": [v.tolist() for v in self.partition_box]}),
             "levels": self.levels,
             "horizon": self.horizon,
             "problem_hash": self.problem_hash,

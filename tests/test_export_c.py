@@ -56,18 +56,33 @@ def _run(exe, X):
     return np.array([[int(t) for t in line.split()] for line in out.splitlines()])
 
 
-def test_c_lookup_matches_python(tmp_path):
-    tree = random_tree(21, n_leaves=300)
+def _on_split_planes(tree, X):
+    """Rows of X moved exactly onto split planes (in z) and one ulp to either side."""
+    internal = np.flatnonzero(tree.split_dim >= 0)
+    c = tree.coordinates
+    for k, i in enumerate(internal[:200]):
+        d = tree.split_dim[i]
+        for j, v in enumerate((tree.split_value[i], np.nextafter(tree.split_value[i], np.inf),
+                               np.nextafter(tree.split_value[i], -np.inf))):
+            row = X[3 * k + j]
+            if c is not None and d == c.axis:  # z_k = v: x_k = v + g(s), then nudged by ulps
+                v = v + c.offset(c.argument(row))
+                for _ in range(j):
+                    v = np.nextafter(v, np.inf if j == 1 else -np.inf)
+            row[d] = v
+    return X
+
+
+@pytest.mark.parametrize("mapped", [False, True], ids=["x", "coordinates"])
+def test_c_lookup_matches_python(tmp_path, mapped):
+    from test_coordinates import offset_map
+
+    tree = random_tree(21, n_leaves=300, coordinates=offset_map(21) if mapped else None)
     exe = _compile(tree, tmp_path)
     rng = np.random.default_rng(22)
     span = tree.box_hi - tree.box_lo
     X = tree.box_lo - 0.1 * span + rng.random((3000, 3)) * 1.2 * span  # some outside X
-    internal = np.flatnonzero(tree.split_dim >= 0)
-    for k, i in enumerate(internal[:200]):  # exactly on split planes and one ulp around them
-        d = tree.split_dim[i]
-        X[3 * k, d] = tree.split_value[i]
-        X[3 * k + 1, d] = np.nextafter(tree.split_value[i], np.inf)
-        X[3 * k + 2, d] = np.nextafter(tree.split_value[i], -np.inf)
+    X = _on_split_planes(tree, X)
     res = _run(exe, X)
     expect = np.array([tree.evaluate(x) for x in X], dtype=object)
     np.testing.assert_array_equal(res[:, 0], tree.evaluate_many(X))

@@ -14,12 +14,15 @@ from runtime.tree import (LEAF_BOUNDARY, LEAF_INFEASIBLE, LEAF_OK, SCHEMA_VERSIO
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def random_tree(seed: int = 0, n: int = 3, n_leaves: int = 60, N: int = 4, levels=(1, 2, 3)) -> TreeArtifact:
-    """A random k-d tree over [0, 1] x [-2, 2] x ... built by repeated leaf splits."""
+def random_tree(seed: int = 0, n: int = 3, n_leaves: int = 60, N: int = 4, levels=(1, 2, 3),
+                coordinates=None) -> TreeArtifact:
+    """A random k-d tree over [0, 1] x [-2, 2] x ... built by repeated leaf splits (of the
+    partition box of ``coordinates``, a :class:`runtime.coordinates.AxisOffset`, if given)."""
     rng = np.random.default_rng(seed)
     lo = np.array([0.0, -2.0, 10.0][:n])
     hi = np.array([1.0, 2.0, 20.0][:n])
-    nodes = [{"lo": lo.copy(), "hi": hi.copy(), "dim": -1, "val": 0.0, "kids": None}]
+    zlo, zhi = (lo, hi) if coordinates is None else coordinates.image_box(lo, hi)
+    nodes = [{"lo": zlo.copy(), "hi": zhi.copy(), "dim": -1, "val": 0.0, "kids": None}]
     leaves = [0]
     while len(leaves) < n_leaves:
         i = leaves.pop(int(rng.integers(len(leaves))))
@@ -52,7 +55,7 @@ def random_tree(seed: int = 0, n: int = 3, n_leaves: int = 60, N: int = 4, level
         leaf_eps=rng.random(L) * 1e-3, leaf_tolerance=np.full(L, 1e-3), leaf_status=status,
         param_names=["a", "b", "c"][:n], param_units=["m", "m/s", "Pa"][:n], levels=levels,
         problem_hash="p" * 64, settings_hash="s" * 64, stats={"build_time_s": 1.5},
-        problem={"plant": {"M": 1.0}, "problem": {"horizon": N}})
+        problem={"plant": {"M": 1.0}, "problem": {"horizon": N}}, coordinates=coordinates)
 
 
 def reference_leaf(tree: TreeArtifact, x) -> int:

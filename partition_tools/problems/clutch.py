@@ -20,6 +20,7 @@ from plant_emulator.errors import ParameterError
 from plant_emulator.params import I_KL as _I_KL, I_LL as _I_LL, I_ML as _I_ML, ClutchParams
 from plant_emulator.physics import FILL, HOLD, VENT, holding_pressure, simplified_step, valve_flow
 from qempc import paths
+from runtime.coordinates import AxisOffset
 
 from ..problem import (Problem, ProblemTables, make_problem, module_kernels, read_box, read_common_keys,
                        read_problem_tables)
@@ -125,6 +126,22 @@ def operating_tube(prm: np.ndarray, lo: np.ndarray, hi: np.ndarray, width: tuple
     return lo[2] <= p_max + w_p and hi[2] >= p_min - w_p
 
 
+#: knot intervals of the holding-pressure curve of :func:`holding_pressure_coordinates`
+HOLDING_KNOTS = 256
+
+
+def holding_pressure_coordinates(prm: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> AxisOffset:
+    """Partition coordinates [e, v, dp_A, r] with dp_A = p_A - p_eq(r - e): the chamber pressure
+    above the one that holds the piston at rest (:func:`plant_emulator.physics.holding_pressure`),
+    p_eq piecewise linear through :data:`HOLDING_KNOTS` uniform intervals of y = r - e from 0 to
+    the largest y of the box X [lo, hi] (constant beyond). The operating tube is dp_A near 0."""
+    y_hi = float(hi[3] - lo[0])
+    dt = y_hi / HOLDING_KNOTS
+    values = [holding_pressure(i * dt, prm) for i in range(HOLDING_KNOTS + 1)]
+    return AxisOffset(axis=2, weights=[-1.0, 0.0, 0.0, 1.0], t0=0.0, dt=dt, values=values, name="dp_A",
+                      unit="Pa", description="p_A - p_eq(r - e)")
+
+
 def from_tables(tables: ProblemTables) -> Problem:
     """The clutch problem of already read tables (see :func:`clutch_problem`)."""
     prm = _plant(tables)
@@ -149,7 +166,8 @@ def from_tables(tables: ProblemTables) -> Problem:
                         state_names=STATE_NAMES, theta=theta, kernels=module_kernels(__name__),
                         description="electropneumatic clutch actuator, 3rd-order model (25)-(27), "
                                     "cost (28)",
-                        regions={"operating_tube": functools.partial(operating_tube, prm.as_array())})
+                        regions={"operating_tube": functools.partial(operating_tube, prm.as_array())},
+                        coordinates={"holding_pressure": holding_pressure_coordinates(prm.as_array(), lo, hi)})
 
 
 def clutch_problem(config: str | os.PathLike | Mapping[str, Any] | None = None) -> Problem:

@@ -1,0 +1,193 @@
+"""Partition coordinates that follow an operating tube: one axis measured from a curve.
+
+A tree may partition not the parameter vector x itself but z = T(x), where one axis k is
+replaced by its offset from a piecewise linear function of a linear combination of the others::
+
+    s   = sum_j w_j x_j              (w_k = 0; left fold over j = 0..n-1 in index order)
+    z_k = x_k - g(s),   z_j = x_j for j != k
+
+``g`` is given by its values ``values[i]`` at the uniform knots ``t0 + i dt`` (i = 0..K-1)
+and is constant beyond the first and last knot. Every implementation (this module, its
+vectorised form and the C export) evaluates it with the same IEEE double operations::
+
+    t = (s - t0) / dt;  i = clamp(floor(t), 0, K - 2);  f = clamp(t - i, 0, 1)
+    g = values[i] + f * (values[i + 1] - values[i])
+
+so a point lands in the same leaf everywhere. For the clutch, z_2 = p_A - p_eq(r - e): the
+chamber pressure above the pressure that holds the piston at rest, zero along the tube
+where the closed loop spends its time near the reference, whatever the reference.
+
+The map is a bijection (x_k = z_k + g(s), s does not involve x_k). The partition box Z is
+the box ``[lo_k - max(values), hi_k - min(values)]`` around the image of X (rounding is
+monotone, so the image of every float point of X lies inside it).
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from .errors import ArtifactError
+
+__all__ = ["AxisOffset", "KIND"]
+
+#: ``kind`` of the header entry ``coordinates``
+KIND = "axis_offset"
+#: most knots accepted (a header stays small)
+MAX_KNOTS = 65536
+
+
+class AxisOffset:
+    """z = T(x): axis ``axis`` minus g(w . x) (module docstring), with its name and unit.
+
+    ``weights`` (n,), ``values`` (K,) with K >= 2, ``dt`` > 0; every number finite.
+    ValueError names the first bad field.
+    """
+
+    def __init__(self, *, axis: int, weights: Sequence[float], t0: float, dt: float,
+                 values: Sequence[float], name: str, unit: str, description: str = "") -> None:
+        w = np.array(weights, dtype=np.float64)
+        v = np.array(values, dtype=np.float64)
+        if w.ndim != 1 or w.size < 2:
+            raise ValueError(f"weights must be a vector of >= 2 numbers, got shape {w.shape}")
+        if not (isinstance(axis, int) and 0 <= axis < w.size):
+            raise ValueError(f"axis must be an integer in [0, {w.size - 1}], got {axis!r}")
+        if not np.all(np.isfinite(w)) or w[axis] != 0.0 or not np.any(w != 0.0):
+            raise ValueError(f"weights must be finite, 0 at the axis {axis} and not all 0, got {w.tolist()}")
+        if v.ndim != 1 or not 2 <= v.size <= MAX_KNOTS or not np.all(np.isfinite(v)):
+            raise ValueError(f"values must be 2..{MAX_KNOTS} finite numbers, got shape {v.shape}")
+        if not (math.isfinite(t0) and math.isfinite(dt) and dt > 0.0):
+            raise ValueError(f"t0 must be finite and dt finite and > 0, got t0={t0!r}, dt={dt!r}")
+        if not (isinstance(name, str) and name and isinstance(unit, str)):
+            raise ValueError(f"name must be a non-empty string and unit a string, got {name!r}, {unit!r}")
+        self.axis = axis
+        self.weights = w
+        self.t0, self.dt = float(t0), float(dt)
+        self.values = v
+        self.name, self.unit, self.description = name, unit, str(description)
+        self._terms = [(j, float(w[j])) for j in range(w.size) if w[j] != 0.0]
+        self._v = v.tolist()
+        self._last = v.size - 2
+
+    @property
+    def n_dim(self) -> int:
+        return int(self.weights.size)
+
+    # ------------------------------------------------------------------ the function g
+    def offset(self, s: float) -> float:
+        """g(s) for one float (the formula of the module docstring)."""
+        t = (s - self.t0) / self.dt
+        i = min(max(math.floor(t), 0), self._last)
+        f = min(max(t - i, 0.0), 1.0)
+        v = self._v
+        return v[i] + f * (v[i + 1] - v[i])
+
+    def offsets(self, s: np.ndarray) -> np.ndarray:
+        """g(s) for an array (bitwise equal to :meth:`offset` per element)."""
+        t = (np.asarray(s, dtype=np.float64) - self.t0) / self.dt
+        i = np.clip(np.floor(t), 0, self._last).astype(np.int64)
+        f = np.clip(t - i, 0.0, 1.0)
+        return self.values[i] + f * (self.values[i + 1] - self.values[i])
+
+    def argument(self, x: Sequence[float]) -> float:
+        """s = w . x of one point (left fold in index order)."""
+        s = 0.0
+        for j, wj in self._terms:
+            s = s + wj * x[j]
+        return s
+
+    def arguments(self, X: np.ndarray) -> np.ndarray:
+        """s = w . x of the rows of X (P, n), bitwise equal to :meth:`argument` per row."""
+        s = np.zeros(X.shape[0])
+        for j, wj in self._terms:
+            s = s + wj * X[:, j]
+        return s
+
+    # ------------------------------------------------------------------ the map
+    def forward(self, x: Sequence[float]) -> list[float]:
+        """z = T(x) of one point (a new list)."""
+        z = list(x)
+        z[self.axis] = x[self.axis] - self.offset(self.argument(x))
+        return z
+
+    def forward_many(self, X: np.ndarray) -> np.ndarray:
+        """z = T(x) of the rows of X (P, n) (a new array)."""
+        X = np.asarray(X, dtype=np.float64)
+        Z = X.copy()
+        Z[:, self.axis] = X[:, self.axis] - self.offsets(self.arguments(X))
+        return Z
+
+    def inverse_many(self, Z: np.ndarray) -> np.ndarray:
+        """x = T^-1(z) of the rows of Z (P, n): x_k = z_k + g(s), s from the other axes."""
+        Z = np.asarray(Z, dtype=np.float64)
+        X = Z.copy()
+        X[:, self.axis] = Z[:, self.axis] + self.offsets(self.arguments(Z))
+        return X
+
+    def image_box(self, lo: Sequence[float], hi: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+        """The partition box Z (contains T(x) for every x in [lo, hi])."""
+        zlo, zhi = np.array(lo, dtype=np.float64), np.array(hi, dtype=np.float64)
+        zlo[self.axis] = zlo[self.axis] - float(self.values.max())
+        zhi[self.axis] = zhi[self.axis] - float(self.values.min())
+        return zlo, zhi
+
+    def preimage_box(self, zlo: Sequence[float], zhi: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+        """A box that contains T^-1 of the box [zlo, zhi] (g's range over the box's s range)."""
+        zlo, zhi = np.array(zlo, dtype=np.float64), np.array(zhi, dtype=np.float64)
+        s_lo = s_hi = 0.0
+        for j, wj in self._terms:
+            a, b = wj * zlo[j], wj * zhi[j]
+            s_lo, s_hi = s_lo + min(a, b), s_hi + max(a, b)
+        g = [self.offset(s_lo), self.offset(s_hi)]
+        i = np.arange(self.values.size)
+        knots = self.t0 + i * self.dt
+        g.extend(self.values[(knots > s_lo) & (knots < s_hi)].tolist())
+        zlo[self.axis] += min(g)
+        zhi[self.axis] += max(g)
+        return zlo, zhi
+
+    # ------------------------------------------------------------------ header
+    def header(self) -> dict[str, Any]:
+        """The tree header entry ``coordinates`` (plain JSON)."""
+        return {"kind": KIND, "axis": self.axis, "name": self.name, "unit": self.unit,
+                "description": self.description, "weights": self.weights.tolist(), "t0": self.t0,
+                "dt": self.dt, "values": self.values.tolist()}
+
+    @classmethod
+    def from_header(cls, entry: Any, n_dim: int, source: str) -> "AxisOffset":
+        """The map of a header entry, strictly: ArtifactError naming what is wrong."""
+        if not isinstance(entry, Mapping):
+            raise ArtifactError(f"{source}: header field 'coordinates' must be a JSON object")
+        keys = {"kind", "axis", "name", "unit", "description", "weights", "t0", "dt", "values"}
+        if set(entry) != keys:
+            raise ArtifactError(f"{source}: header field 'coordinates' must have the keys "
+                                f"{sorted(keys)}, got {sorted(entry)}")
+        if entry["kind"] != KIND:
+            raise ArtifactError(f"{source}: coordinates kind {entry['kind']!r} is not {KIND!r}")
+        for key in ("t0", "dt"):
+            if isinstance(entry[key], bool) or not isinstance(entry[key], (int, float)):
+                raise ArtifactError(f"{source}: coordinates {key} must be a number")
+        for key in ("weights", "values"):
+            if not isinstance(entry[key], list) or not all(
+                    isinstance(v, (int, float)) and not isinstance(v, bool) for v in entry[key]):
+                raise ArtifactError(f"{source}: coordinates {key} must be a list of numbers")
+        if len(entry["weights"]) != n_dim:
+            raise ArtifactError(f"{source}: coordinates has {len(entry['weights'])} weights for a "
+                                f"{n_dim}-D tree")
+        if not isinstance(entry["axis"], int) or isinstance(entry["axis"], bool):
+            raise ArtifactError(f"{source}: coordinates axis must be an integer")
+        try:
+            return cls(axis=entry["axis"], weights=entry["weights"], t0=float(entry["t0"]),
+                       dt=float(entry["dt"]), values=entry["values"], name=entry["name"],
+                       unit=entry["unit"], description=entry["description"])
+        except ValueError as exc:
+            raise ArtifactError(f"{source}: coordinates: {exc}") from None
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, AxisOffset) and self.header() == other.header()
+
+    def __repr__(self) -> str:
+        return (f"AxisOffset(axis={self.axis}, name={self.name!r}, knots={self.values.size}, "
+                f"{self.description or 'offset'})")

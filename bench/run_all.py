@@ -127,6 +127,7 @@ def clamp_then_descend(tree) -> Any:
     lft, rgt = tree.left.tolist(), tree.right.tolist()
     lo, hi = tree.box_lo.tolist(), tree.box_hi.tolist()
     n = len(lo)
+    coords = tree.coordinates  # a tree with coordinates: then z = T(x), as the runtime does
 
     def evaluate(x):
         xs = [float(v) for v in x]
@@ -136,6 +137,8 @@ def clamp_then_descend(tree) -> Any:
             if not lo[k] <= v <= hi[k]:
                 xs[k] = lo[k] if v < lo[k] else hi[k]
                 clamped = True
+        if coords is not None:
+            xs = coords.forward(xs)
         i = 0
         d = dim[0]
         while d >= 0:

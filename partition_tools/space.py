@@ -40,6 +40,10 @@ class PartitionSpace:
         if coordinates is None:
             self.z_lo, self.z_hi = self.x_lo.copy(), self.x_hi.copy()
         else:
+            try:
+                coordinates.check_box(self.x_lo, self.x_hi)
+            except ValueError as exc:
+                raise ConfigError(f"{settings.source}: [builder] coordinates: {exc}") from None
             self.z_lo, self.z_hi = coordinates.image_box(self.x_lo, self.x_hi)
             self.names[coordinates.axis] = coordinates.name
         self.grid: Grid = settings.grid(self.z_lo, self.z_hi, self.names)

@@ -18,8 +18,9 @@ chamber pressure above the pressure that holds the piston at rest, zero along th
 where the closed loop spends its time near the reference, whatever the reference.
 
 The map is a bijection (x_k = z_k + g(s), s does not involve x_k). The partition box Z is
-the box ``[lo_k - max(values), hi_k - min(values)]`` around the image of X (rounding is
-monotone, so the image of every float point of X lies inside it).
+the box ``[lo_k - max(values), hi_k - min(values)]`` around the image of X; rounding may put
+T(x) an ulp or two outside it, which the lookup sends to the leaf at that face (it descends
+by the splits only). :meth:`AxisOffset.check_box` makes sure s, t and g stay finite over X.
 """
 from __future__ import annotations
 
@@ -58,6 +59,10 @@ class AxisOffset:
             raise ValueError(f"weights must be finite, 0 at the axis {axis} and not all 0, got {w.tolist()}")
         if v.ndim != 1 or not 2 <= v.size <= MAX_KNOTS or not np.all(np.isfinite(v)):
             raise ValueError(f"values must be 2..{MAX_KNOTS} finite numbers, got shape {v.shape}")
+        with np.errstate(over="ignore"):
+            steps_finite = bool(np.all(np.isfinite(np.diff(v))))
+        if not steps_finite:
+            raise ValueError("values: the differences of neighbouring values overflow")
         if not (math.isfinite(t0) and math.isfinite(dt) and dt > 0.0):
             raise ValueError(f"t0 must be finite and dt finite and > 0, got t0={t0!r}, dt={dt!r}")
         if not (isinstance(name, str) and name and isinstance(unit, str)):
@@ -106,8 +111,29 @@ class AxisOffset:
         return s
 
     # ------------------------------------------------------------------ the map
+    def check_box(self, lo: Sequence[float], hi: Sequence[float]) -> None:
+        """ValueError unless s, t = (s - t0) / dt and the partition box stay finite over [lo, hi]."""
+        if len(lo) != self.n_dim or len(hi) != self.n_dim:
+            raise ValueError(f"a {self.n_dim}-D map for a {len(lo)}-D box")
+        s_lo, s_hi = self._argument_range(np.asarray(lo, float), np.asarray(hi, float))
+        t = [(s - self.t0) / self.dt for s in (s_lo, s_hi)]
+        z_lo, z_hi = self.image_box(lo, hi)
+        if not (all(map(math.isfinite, [s_lo, s_hi] + t)) and np.all(np.isfinite(z_lo))
+                and np.all(np.isfinite(z_hi)) and np.all(z_lo < z_hi)):
+            raise ValueError(f"over the box the argument s in [{s_lo!r}, {s_hi!r}], t in {t} or the "
+                             f"partition box is not finite")
+
+    def _argument_range(self, lo: np.ndarray, hi: np.ndarray) -> tuple[float, float]:
+        """[min, max] of s = w . x over the box [lo, hi] (left folds, so it bounds the rounded s)."""
+        s_lo = s_hi = 0.0
+        for j, wj in self._terms:
+            a, b = wj * float(lo[j]), wj * float(hi[j])
+            s_lo, s_hi = s_lo + min(a, b), s_hi + max(a, b)
+        return s_lo, s_hi
+
     def forward(self, x: Sequence[float]) -> list[float]:
-        """z = T(x) of one point (a new list)."""
+        """z = T(x) of one point (a new list of floats)."""
+        x = [float(v) for v in x]  # numpy float32 would compute in float32
         z = list(x)
         z[self.axis] = x[self.axis] - self.offset(self.argument(x))
         return z
@@ -136,10 +162,7 @@ class AxisOffset:
     def preimage_box(self, zlo: Sequence[float], zhi: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
         """A box that contains T^-1 of the box [zlo, zhi] (g's range over the box's s range)."""
         zlo, zhi = np.array(zlo, dtype=np.float64), np.array(zhi, dtype=np.float64)
-        s_lo = s_hi = 0.0
-        for j, wj in self._terms:
-            a, b = wj * zlo[j], wj * zhi[j]
-            s_lo, s_hi = s_lo + min(a, b), s_hi + max(a, b)
+        s_lo, s_hi = self._argument_range(zlo, zhi)
         g = [self.offset(s_lo), self.offset(s_hi)]
         i = np.arange(self.values.size)
         knots = self.t0 + i * self.dt
@@ -182,7 +205,7 @@ class AxisOffset:
             return cls(axis=entry["axis"], weights=entry["weights"], t0=float(entry["t0"]),
                        dt=float(entry["dt"]), values=entry["values"], name=entry["name"],
                        unit=entry["unit"], description=entry["description"])
-        except ValueError as exc:
+        except (ValueError, OverflowError) as exc:
             raise ArtifactError(f"{source}: coordinates: {exc}") from None
 
     def __eq__(self, other: object) -> bool:

@@ -225,7 +225,7 @@ def _mapped_lookup(lo: list[float], hi: list[float], coords: AxisOffset, names: 
     z = ", ".join(f"x{j}" if j != k else f"x{j} - (g[i] + f * (g[i + 1] - g[i]))" for j in range(n))
     lines += [f"    t = ({s} - ({coords.t0!r})) / {coords.dt!r}",
               "    if t <= 0.0:",
-              "        i, f = 0, 0.0",
+              "        i, f = 0, max(t, 0.0)",
               f"    elif t >= {last}:",
               f"        i, f = {last}, min(t - {last}, 1.0)",
               "    else:",
@@ -498,9 +498,13 @@ class TreeArtifact:
             self._fail(f"header field 'coordinates' needs schema version 3, the header says "
                        f"{self.header['schema_version']}")
         coords = AxisOffset.from_header(entry, n, self._source)
-        z_lo, z_hi = coords.image_box(self.box_lo, self.box_hi)
-        if not (np.all(np.isfinite(z_lo)) and np.all(np.isfinite(z_hi)) and np.all(z_lo < z_hi)):
-            self._fail(f"the partition box of the coordinates is not finite: {z_lo.tolist()}, {z_hi.tolist()}")
+        others = [nm for k, nm in enumerate(self.header["param_names"]) if k != coords.axis]
+        if coords.name in others:
+            self._fail(f"coordinates name {coords.name!r} is also the name of another parameter")
+        try:
+            coords.check_box(self.box_lo, self.box_hi)
+        except ValueError as exc:
+            self._fail(f"coordinates: {exc}")
         return coords
 
     def _prepare(self) -> None:

@@ -117,6 +117,11 @@ def test_coordinates_survive_save_and_load_and_are_covered_by_the_checksum(tmp_p
     (lambda h: h["coordinates"].update(t0=float("inf")), "t0 must be finite"),
     (lambda h: h["coordinates"].pop("unit"), "must have the keys"),
     (lambda h: h.update(coordinates=[1, 2]), "must be a JSON object"),
+    (lambda h: h["coordinates"].update(weights=[10 ** 400, 0.5, 0.0]), "coordinates: int too large"),
+    (lambda h: h["coordinates"].update(weights=[1e308, -1e308, 0.0]), r"argument s in \[-inf"),
+    (lambda h: h["coordinates"].update(dt=5e-324), "t in"),
+    (lambda h: h["coordinates"].update(values=[-1e308, 1e308, 0.0]), "differences of neighbouring values"),
+    (lambda h: h["coordinates"].update(name="a"), "'a' is also the name of another parameter"),
 ])
 def test_bad_coordinates_in_a_header_are_refused_with_the_reason(change, message):
     tree = random_tree(9, coordinates=offset_map())
@@ -124,6 +129,12 @@ def test_bad_coordinates_in_a_header_are_refused_with_the_reason(change, message
     change(header)
     with pytest.raises(ArtifactError, match=message):
         TreeArtifact(tree.arrays(), header)
+
+
+def test_forward_computes_in_double_for_float32_input():
+    c = offset_map()
+    x = np.array([0.3, 0.7, 13.6], dtype=np.float32)
+    assert c.forward(x) == c.forward([float(v) for v in x]) == c.forward_many(x[None].astype(float))[0].tolist()
 
 
 def test_a_split_outside_the_partition_box_is_refused():

@@ -133,3 +133,13 @@ def test_generated_header_states_sizes_and_hash():
     assert "ecu_tree_lookup" in source and "malloc" not in source
     with pytest.raises(ExportError, match="identifier"):
         generate_c(tree, prefix="bad-name")
+
+
+def test_names_cannot_end_the_comment_of_the_generated_header():
+    from runtime.coordinates import AxisOffset
+
+    c = AxisOffset(axis=2, weights=[1.0, 0.5, 0.0], t0=0.0, dt=0.5, values=[0.0, 1.0, 2.0], name="dc",
+                   unit="Pa", description="x */ int evil = 1; /*")
+    header, source = generate_c(random_tree(23, coordinates=c))
+    assert "int evil" not in header.split("*/", 1)[1]
+    assert "x * / int evil" in header

@@ -411,12 +411,12 @@ def test_max_depth_tolerance_defaults_caps_and_rejects():
 
 def _deep_nodes(tree, limit: int):
     """Internal nodes at depth >= limit, whether their subtree holds an infeasible or a boundary
-    leaf (the feasibility boundary), node boxes."""
+    leaf (the feasibility boundary), node boxes (in the partition coordinates)."""
     dim, left, right = tree.split_dim, tree.left, tree.right  # leaf: dim -1, left = leaf index
     n = len(dim)
     depth = np.zeros(n, dtype=int)
-    lo = np.tile(tree.box_lo, (n, 1))
-    hi = np.tile(tree.box_hi, (n, 1))
+    lo = np.tile(tree.partition_box[0], (n, 1))
+    hi = np.tile(tree.partition_box[1], (n, 1))
     for i in range(n):   # children have larger indices than their parent
         if dim[i] >= 0:
             a, b, d = left[i], right[i], dim[i]
@@ -461,17 +461,20 @@ def test_shipped_tree_gives_a_feasible_K0_where_the_exact_nmpc_is_feasible():
     assert res["checked"] == 20 and res["infeasible_K0"] == [] and res["eps_mismatch"] == []
 
 
-def test_shipped_tree_splits_for_the_error_beyond_depth_13_only_in_the_operating_tube():
+def test_shipped_tree_splits_for_the_error_beyond_max_depth_tolerance_only_in_the_operating_tube():
     """The shipped (full) tree: below max_depth_tolerance a subtree either holds an infeasible
-    leaf (the boundary) or its box meets the operating tube of [builder] focus."""
+    leaf (the boundary) or its box (mapped back to x, :class:`PartitionSpace`) meets the
+    operating tube of [builder] focus."""
     from partition_tools.problems import load_problem
+    from partition_tools.space import PartitionSpace
 
     cfg = BuildConfig.from_toml(ROOT / "configs" / "clutch.toml")
     tree = TreeArtifact.load(ROOT / "trees" / "clutch-full.npz")
+    space = PartitionSpace.of_tree(tree)
     b = cfg.builder
     tube = load_problem(ROOT / "configs" / "clutch.toml").regions[b["focus"]]
     deep, has_infeasible, lo, hi = _deep_nodes(tree, b["max_depth_tolerance"])
     in_tube = [i for i in deep if not has_infeasible[i]]
     assert in_tube, "no error split beyond max_depth_tolerance"
-    assert all(tube(lo[i], hi[i], b["focus_width"]) for i in in_tube)
+    assert all(tube(*space.problem_box(lo[i], hi[i]), b["focus_width"]) for i in in_tube)
     assert tree.depth == b["focus_max_depth_tolerance"] == 20

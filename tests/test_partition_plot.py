@@ -26,7 +26,7 @@ def tree():
 
 @pytest.fixture(scope="module")
 def errors(tree):
-    fixed = plot.parse_slice(SLICE, tree.param_names)
+    fixed = plot.parse_slice(SLICE, tree.partition_names)
     return plot.slice_errors(tree, plot.tree_config(tree), fixed, samples=80, seed=3, threads=1)
 
 
@@ -58,14 +58,15 @@ def test_cli_rejects_an_unknown_picture(tmp_path, capsys):
 
 
 def test_first_move_figure_in_mm_and_bar_with_a_legend_by_valve_name(tree):
-    fixed = plot.parse_slice(SLICE, tree.param_names)
+    fixed = plot.parse_slice(SLICE, tree.partition_names)
     idx, lo, hi, free = plot.slice_leaves(tree, fixed)
     fig = plot.first_move_figure(tree, fixed)
     try:
         ax = fig.axes[0]
-        assert (ax.get_xlabel(), ax.get_ylabel()) == ("e [mm]", "p_A [bar]")
+        assert (ax.get_xlabel(), ax.get_ylabel()) == ("e [mm]", "dp_A [bar]")  # the tube coordinates
         assert ax.get_xlim() == pytest.approx((-5.0, 5.0))          # e in [-5 mm, 5 mm]
-        assert ax.get_ylim() == pytest.approx((1.013, 9.5))         # p_A in [1.013 bar, 9.5 bar]
+        # dp_A = p_A - p_eq(r - e) from P_0 - max p_eq to P_S - P_0
+        assert ax.get_ylim() == pytest.approx((1.013 - 4.0827, 9.5 - 1.013), abs=1e-3)
         assert "v=0 mm/s, r=12 mm" in ax.get_title()
         texts = [t.get_text() for t in ax.get_legend().get_texts()]
         for name in ("VENT (u=1)", "HOLD (u=2)", "FILL (u=3)", "infeasible"):
@@ -81,7 +82,10 @@ def test_first_move_figure_in_mm_and_bar_with_a_legend_by_valve_name(tree):
 
 def test_slice_errors_are_the_exact_solvers(tree, errors):
     X = errors.X
-    assert X.shape == (80, 4) and np.all(X[:, 1] == 0.0) and np.all(X[:, 3] == 0.012)
+    # the samples of the slice in dp_A whose p_A lies in [P_0, P_S], as states
+    assert 40 <= X.shape[0] < 80 and X.shape[1] == 4
+    assert np.all(X[:, 1] == 0.0) and np.all(X[:, 3] == 0.012)
+    assert np.all((X[:, 2] >= 101300.0) & (X[:, 2] <= 950000.0))
     assert np.all((X[:, 0] >= -5e-3) & (X[:, 0] <= 5e-3))
     # V* is the solver's at the same points; the tree's sequence is never better than the optimum
     from partition_tools.build_config import BuildConfig
@@ -95,16 +99,16 @@ def test_slice_errors_are_the_exact_solvers(tree, errors):
 
 
 def test_error_figure_colours_the_error_and_marks_infeasible_leaves(tree, errors):
-    fixed = plot.parse_slice(SLICE, tree.param_names)
+    fixed = plot.parse_slice(SLICE, tree.partition_names)
     fig = plot.error_figure(tree, fixed, errors)
     try:
         ax, cbar_ax = fig.axes
-        assert (ax.get_xlabel(), ax.get_ylabel()) == ("e [mm]", "p_A [bar]")
+        assert (ax.get_xlabel(), ax.get_ylabel()) == ("e [mm]", "dp_A [bar]")
         assert cbar_ax.get_ylabel().startswith("error J - V*")
         coloured, *marked = [c for c in ax.collections if c.get_offsets().shape[0]][1:]
         ok = errors.valid
-        np.testing.assert_allclose(coloured.get_offsets(), np.column_stack([1e3 * errors.X[ok, 0],
-                                                                           1e-5 * errors.X[ok, 2]]))
+        np.testing.assert_allclose(coloured.get_offsets(), np.column_stack([1e3 * errors.Z[ok, 0],
+                                                                           1e-5 * errors.Z[ok, 2]]))
         np.testing.assert_allclose(coloured.get_array(), np.maximum(errors.error[ok], plot.ERROR_FLOOR))
         assert coloured.norm.vmin == plot.ERROR_FLOOR
         texts = [t.get_text() for t in ax.get_legend().get_texts()]

@@ -12,6 +12,7 @@ from partition_tools.errors import ConfigError
 from partition_tools.procedure2 import procedure2
 from partition_tools.refit import refit_focus_leaves
 from partition_tools.solver import evaluate_sequence, solve_points
+from partition_tools.space import PartitionSpace
 from partition_tools.validate import check_leaves, leaf_point_sets
 from runtime.tree import LEAF_ABOVE_TOLERANCE, TreeArtifact
 
@@ -51,17 +52,20 @@ def _sample_refitted(full: TreeArtifact, config: BuildConfig, k: int = 12):
     p = config.make_problem()
     tube = p.regions["operating_tube"]
     w = tuple(FOCUS["focus_width"])
+    space = PartitionSpace.of_tree(full)
     lo, hi = full.leaf_boxes()
     pts = leaf_point_sets(full)
     rng = np.random.default_rng(3)
     cands = [i for i in np.flatnonzero(full.leaf_status == LEAF_ABOVE_TOLERANCE).tolist()
-             if tube(lo[i], hi[i], w)]
+             if tube(*space.problem_box(lo[i], hi[i]), w)]
     out = []
     for i in rng.permutation(cands).tolist():
-        X = pts[i]
+        X = space.problem_points(pts[i])
         s = solve_points(p, X)
         k0 = procedure2(p, X, s.V, s.U).K
-        if not np.array_equal(k0, full.leaf_sequence[i]):
+        # Procedure 2's optimum is one of the refit's candidates (a point optimum): the build's
+        # K_0 may be another when the box was screened out as unable to meet the tolerance
+        if not np.array_equal(k0, full.leaf_sequence[i]) and (s.U == k0).all(axis=1).any():
             out.append((i, X, s, k0, np.array([tube(x, x, w) for x in X])))
         if len(out) == k:
             break
@@ -87,8 +91,9 @@ def test_a_refitted_leaf_is_feasible_everywhere_and_no_worse_in_the_tube(full, c
 def test_refitting_twice_changes_nothing(full, config):
     p, sample = _sample_refitted(full, config, k=3)
     idx = [i for i, *_ in sample]
+    space = PartitionSpace.of_tree(full)
     lo, hi = full.leaf_boxes()
-    boxes = [(lo[i], hi[i]) for i in idx]
+    boxes = [space.problem_box(lo[i], hi[i]) for i in idx]  # the region test sees x, not z
     tube = p.regions["operating_tube"]
 
     def only_sampled(a, b, w):

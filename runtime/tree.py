@@ -523,9 +523,7 @@ class TreeArtifact:
         #: x is outside X iff not a <= x[k] <= b for one of them (a, b: the bound or -+inf)
         self._edges = (_leaf_edges(*self._node_box_bounds, self.left, self.split_dim, self.box_lo,
                                    self.box_hi) if self.coordinates is None else [])
-        if self.coordinates is not None:  # replaces the method: the same contract, z = T(clamp(x))
-            self.evaluate = _mapped_lookup(self._lo_l, self._hi_l, self.coordinates, self.param_names,
-                                           self._nodes)
+        self._install_mapped_lookup()
         del self._node_box_bounds
         node_depth = np.zeros(m, dtype=np.int64)
         dim, lft, rgt = self._dim_l, self._left_l, self._right_l
@@ -545,6 +543,22 @@ class TreeArtifact:
         self.leaf_node[self.left[leaf_nodes]] = leaf_nodes
         self.leaf_node.setflags(write=False)
         self.depth = int(node_depth.max())
+
+    def _install_mapped_lookup(self) -> None:
+        """With ``coordinates``, replace :meth:`evaluate` by the generated lookup (same contract)."""
+        if self.coordinates is not None:
+            self.evaluate = _mapped_lookup(self._lo_l, self._hi_l, self.coordinates, self.param_names,
+                                           self._nodes)
+
+    def __getstate__(self) -> dict[str, Any]:
+        """Pickle without the generated lookup (it is made again on unpickling)."""
+        state = self.__dict__.copy()
+        state.pop("evaluate", None)
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._install_mapped_lookup()
 
     # ------------------------------------------------------------------ properties
     @property

@@ -131,6 +131,18 @@ def test_bad_coordinates_in_a_header_are_refused_with_the_reason(change, message
         TreeArtifact(tree.arrays(), header)
 
 
+def test_a_tree_with_coordinates_pickles_and_copies_with_its_lookup():
+    import copy
+    import pickle
+
+    tree = random_tree(11, n_leaves=200, coordinates=offset_map(11))
+    X = points(tree, 300)
+    expect = [tree.evaluate(x) for x in X]
+    for other in (pickle.loads(pickle.dumps(tree)), copy.deepcopy(tree)):
+        assert [other.evaluate(x) for x in X] == expect
+        assert np.array_equal(other.evaluate_many(X), tree.evaluate_many(X))
+
+
 def test_forward_computes_in_double_for_float32_input():
     c = offset_map()
     x = np.array([0.3, 0.7, 13.6], dtype=np.float32)

@@ -234,12 +234,13 @@ def check_leaves(tree: TreeArtifact, config: BuildConfig, leaves: Iterable[int] 
         raise SolverError(f"{tree!r} is compressed: a merged leaf's sequence is a representative's, "
                           "not checked on the merged box; check the uncompressed tree")
     problem = config.make_problem()
-    space = PartitionSpace.of_tree(tree)
-    pts = [space.problem_points(Z) for Z in leaf_point_sets(tree)]
     idx = range(tree.n_leaves) if leaves is None else leaves
     idx = [int(i) for i in idx if tree.leaf_feasible[int(i)]]
     if not idx:
         return {"checked": 0, "infeasible_K0": [], "above_tolerance": [], "eps_mismatch": []}
+    space = PartitionSpace.of_tree(tree)
+    zs = leaf_point_sets(tree)
+    pts = {i: space.problem_points(zs[i]) for i in idx}  # only the leaves checked
     allX = np.concatenate([pts[i] for i in idx])
     V, _, F = solve_many(config, allX, executor=executor, workers=workers)
     eps_a, eps_r = _tolerance_of(tree)

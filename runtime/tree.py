@@ -601,21 +601,21 @@ class TreeArtifact:
             return self.box_lo.copy(), self.box_hi.copy()
         return self.coordinates.image_box(self.box_lo, self.box_hi)
 
+    def _in_partition(self, values: list[str], mapped: str | None) -> list[str]:
+        """``values`` (one per parameter) with the mapped axis's entry replaced by ``mapped``."""
+        if self.coordinates is not None:
+            values[self.coordinates.axis] = mapped
+        return values
+
     @property
     def partition_names(self) -> list[str]:
         """Names of the coordinates z of the splits (the parameter names without ``coordinates``)."""
-        names = self.param_names
-        if self.coordinates is not None:
-            names[self.coordinates.axis] = self.coordinates.name
-        return names
+        return self._in_partition(self.param_names, self.coordinates and self.coordinates.name)
 
     @property
     def partition_units(self) -> list[str]:
         """Units of the coordinates z of the splits."""
-        units = self.param_units
-        if self.coordinates is not None:
-            units[self.coordinates.axis] = self.coordinates.unit
-        return units
+        return self._in_partition(self.param_units, self.coordinates and self.coordinates.unit)
 
     def to_partition(self, X) -> np.ndarray:
         """The partition coordinates z of the rows of X (P, n) (a copy without ``coordinates``)."""

@@ -20,10 +20,10 @@ demo: $(STAMP)
 
 # the default suite (< 2 min on 2 cores); the tests marked slow run in test-slow (CI runs both)
 test: $(STAMP)
-	$(PY) -m pytest -q -m 'not slow and not socketcan'
+	$(PY) -m pytest -q -m 'not slow'
 
 test-slow: $(STAMP)
-	$(PY) -m pytest -q -m 'slow and not socketcan'
+	$(PY) -m pytest -q -m slow
 
 # SocketCAN tests on a real vcan0 inside a throw-away VM (this kernel has no CAN).
 VCAN_VM ?= ../shared/vcan-vm/run-in-vcan-vm.sh

@@ -205,6 +205,7 @@ def test_boundary_box_at_the_size_limit_keeps_K0_of_its_feasible_points():
         Settings.from_tables({}, {"boundary_leaves": "maybe"}, 2)
 
 
+@pytest.mark.slow
 def test_boundary_leaves_give_the_feasible_states_of_infeasible_leaves_a_checked_move():
     paper = build(clutch_small(), workers=1, progress=False)
     tree = build(clutch_small(boundary_leaves="feasible_points"), workers=1, progress=False)
@@ -444,6 +445,7 @@ def test_paper_budget_tree_splits_beyond_the_error_depth_only_at_the_feasibility
     assert all(has_infeasible[i] for i in deep)
 
 
+@pytest.mark.slow
 def test_shipped_tree_gives_a_feasible_K0_where_the_exact_nmpc_is_feasible():
     """Boundary leaves: on 400 seeded samples of X the full shipped tree's K_0 is feasible at >= 99 %
     of the points where P2 is (10 000 samples: 99.99 %, README); its feasible leaves check out on V_0."""

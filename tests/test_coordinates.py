@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 from runtime.coordinates import AxisOffset
 from runtime.errors import ArtifactError
 from runtime.tree import PLAIN_VERSION, SCHEMA_VERSION, TreeArtifact
-from test_tree import random_tree
+from support import random_tree
 
 
 def offset_map(seed: int = 0) -> AxisOffset:

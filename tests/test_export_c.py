@@ -11,7 +11,7 @@ from partition_tools.errors import ExportError
 from partition_tools.export_c import export_c, generate_c
 
 from runtime.tree import LEAF_BOUNDARY
-from test_tree import random_tree
+from support import random_tree
 
 HARNESS = r"""
 #include <stdio.h>

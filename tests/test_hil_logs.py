@@ -17,12 +17,8 @@ from hil.recorder import load_run
 from hil.run import RunOptions, run_hil
 from runtime.config import RuntimeConfig
 from runtime.logs import read_bus_log, rotated_files
-from test_runtime_support import CLUTCH_TOML, ROOT, SHIPPED_TREE, write_tiny_tree
+from support import CLUTCH_TOML, ROOT, SHIPPED_TREE
 
-
-@pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    return write_tiny_tree(tmp_path_factory.mktemp("tree") / "tiny.npz")
 
 
 def test_the_demo_bus_log_reads_in_order_near_the_wall_clock(tmp_path):

@@ -20,7 +20,7 @@ from hil.recorder import load_run
 from hil.run import RunOptions, run_hil
 from runtime.contract import Mode
 from runtime.watchdog import COUNTER_REASONS
-from test_runtime_support import CLUTCH_TOML, HOLD, ROOT, SHIPPED_TREE, write_tiny_tree
+from support import CLUTCH_TOML, HOLD, ROOT, SHIPPED_TREE, write_tiny_tree
 
 TS = 0.01
 REQUIRED_KEYS = {"cycles", "duration_s", "min_position_m", "max_position_m", "constraint_violations",
@@ -28,10 +28,6 @@ REQUIRED_KEYS = {"cycles", "duration_s", "min_position_m", "max_position_m", "co
                  "failsafe_cycles", "compute_time_us", "reaction_latency_ms",
                  "velocity_estimate_rms_m_s"}
 
-
-@pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    return write_tiny_tree(tmp_path_factory.mktemp("tree") / "tiny.npz")
 
 
 def hil(tree, profile, out_dir, **kw):

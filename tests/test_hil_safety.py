@@ -21,7 +21,7 @@ from hil.run import RunOptions, run_hil
 from plant_emulator.nodeconfig import NodeConfig
 from dbc.codec import Fault
 from runtime.contract import Mode
-from test_runtime_support import CLUTCH_TOML, SHIPPED_TREE, VENT
+from support import CLUTCH_TOML, SHIPPED_TREE, VENT
 
 Y_MAX = 0.025
 

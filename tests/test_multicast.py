@@ -19,7 +19,7 @@ import pytest
 from runtime.cyclelog import load_cycle_record
 from runtime.contract import Mode
 from runtime.logs import read_bus_log
-from test_runtime_support import ROOT, SHIPPED_TREE
+from support import ROOT, SHIPPED_TREE
 
 
 @pytest.fixture

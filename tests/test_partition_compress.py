@@ -348,7 +348,7 @@ def test_the_shipped_tree_is_the_compressed_full_build():
 def test_boundary_leaves_merge_only_with_boundary_leaves():
     """A v2 tree with every leaf status: the runtime's three leaf facts (move, feasible, boundary)
     survive compression everywhere, so the constraint recovery sees the same boundary flag."""
-    from test_tree import random_tree
+    from support import random_tree
 
     tree = random_tree(41, n_leaves=400, levels=(1, 2))   # two levels: many equal first moves
     small = compress_tree(tree)

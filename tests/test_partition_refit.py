@@ -72,6 +72,7 @@ def _sample_refitted(full: TreeArtifact, config: BuildConfig, k: int = 12):
     return p, out
 
 
+@pytest.mark.slow
 def test_a_refitted_leaf_is_feasible_everywhere_and_no_worse_in_the_tube(full, config):
     p, sample = _sample_refitted(full, config)
     assert len(sample) == 12
@@ -88,6 +89,7 @@ def test_a_refitted_leaf_is_feasible_everywhere_and_no_worse_in_the_tube(full, c
     assert report["infeasible_K0"] == report["above_tolerance"] == report["eps_mismatch"] == []
 
 
+@pytest.mark.slow
 def test_refitting_twice_changes_nothing(full, config):
     p, sample = _sample_refitted(full, config, k=3)
     idx = [i for i, *_ in sample]

@@ -56,7 +56,7 @@ def test_errors_form_one_tree_rooted_in_qempc():
 def test_export_c_raises_the_packages_error():
     from partition_tools.errors import ExportError
     from partition_tools.export_c import generate_c
-    from test_tree import random_tree
+    from support import random_tree
 
     with pytest.raises(ExportError, match="not a C identifier"):
         generate_c(random_tree(3), prefix="9lives")

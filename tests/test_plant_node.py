@@ -24,10 +24,6 @@ TS = 0.01
 PUBLISHED = ("ClutchPosition", "ClutchPressure", "PlantTruth")
 
 
-@pytest.fixture
-def channel():
-    return f"plant-test-{uuid.uuid4().hex}"
-
 
 def virtual_bus(channel):
     return can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)

@@ -20,7 +20,7 @@ from dbc.codec import Fault, FrameEncoder
 from runtime import cli
 from runtime.cyclelog import COLUMNS
 from runtime.status import StatusLine, fault_names
-from test_runtime_support import ROOT, SHIPPED_TREE
+from support import ROOT, SHIPPED_TREE
 
 
 def run_cli(capsys, *argv):

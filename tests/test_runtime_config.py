@@ -16,7 +16,7 @@ from runtime.errors import ConfigError, QempcRuntimeError
 from runtime.jsonsafe import jsonable, write_json
 from runtime.state import StateBuilder
 from runtime.stats import RunningStats, percentiles
-from test_runtime_support import CLUTCH_TOML, RUNTIME_TOML
+from support import CLUTCH_TOML, RUNTIME_TOML
 
 MM = 1e-3
 

@@ -10,18 +10,14 @@ import pytest
 
 from qempc.cli import extra_providing
 
-from runtime.config import ControllerSettings, load_problem_config
+from runtime.config import ControllerSettings
 from runtime import controllers
 from runtime.artifact import load_tree
 from runtime.controllers import (Controller, ControllerContext, Decision, ExplicitController,
                                  controller_class, create_controller, known_controllers, register_controller)
 from runtime.errors import ArtifactError, ArtifactMismatch, ControllerError
-from test_runtime_support import CLUTCH_TOML, FILL, HOLD, ROOT, VENT, tiny_tree, write_tiny_tree
+from support import CLUTCH_TOML, FILL, HOLD, ROOT, VENT, tiny_tree, write_tiny_tree
 
-
-@pytest.fixture
-def problem():
-    return load_problem_config(CLUTCH_TOML)
 
 
 def test_explicit_controller_decides_the_first_move_of_the_leaf_sequence():
@@ -55,7 +51,7 @@ def test_explicit_controller_agrees_with_the_tree_on_random_points():
 
 
 def test_explicit_controller_flags_the_decisions_of_boundary_leaves():
-    from test_tree import random_tree
+    from support import random_tree
 
     from runtime.tree import LEAF_BOUNDARY
 

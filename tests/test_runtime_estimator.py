@@ -8,16 +8,11 @@ import pytest
 
 from plant_emulator.params import ClutchParams
 from plant_emulator.physics import FILL, HOLD, VENT, full_advance
-from runtime.config import EstimatorSettings, load_problem_config
+from runtime.config import EstimatorSettings
 from runtime.estimator import VelocityEstimator, discretize, expm
-from test_runtime_support import CLUTCH_TOML
 
 TS = 0.01
 
-
-@pytest.fixture(scope="module")
-def problem():
-    return load_problem_config(CLUTCH_TOML)
 
 
 def test_discretisation_is_exact():

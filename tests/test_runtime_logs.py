@@ -24,7 +24,7 @@ from runtime.controllers import ExplicitController
 from runtime.cyclelog import COLUMNS, CycleLog, load_cycle_record
 from runtime.logs import BusLog, CommitFile, LogClock, read_bus_log, rotated_files
 from runtime.loop import ControlLoop
-from test_runtime_support import CLUTCH_TOML, ROOT, SHIPPED_TREE, tiny_tree
+from support import CLUTCH_TOML, ROOT, SHIPPED_TREE, tiny_tree
 
 TS = 0.01
 P_HOLD = 3.0e5

@@ -8,81 +8,23 @@ depend on wall-clock timing.
 from __future__ import annotations
 
 import threading
-import uuid
 
 import can
 import numpy as np
 import pytest
 
-from dbc.codec import Fault, FrameDecoder, FrameEncoder, FrameError
-from runtime.config import RuntimeConfig, load_problem_config
+from dbc.codec import Fault
+from runtime.config import RuntimeConfig
 from runtime.controllers import Controller, Decision, ExplicitController
 from runtime.cyclelog import CycleLog, load_cycle_record
 from runtime.loop import ControlLoop
 from runtime.watchdog import COUNTER_REASONS
 from runtime.contract import Mode
-from test_runtime_support import CLUTCH_TOML, FILL, HOLD, VENT, tiny_tree
-
-TS = 0.01
-P_HOLD = 3.9e5  # about the holding pressure at mid stroke
+from support import (CLUTCH_TOML, FILL, HOLD, P_HOLD, TS, VENT, ScriptedNode as Node, tiny_tree,
+                     virtual_bus as vbus)
 
 
-@pytest.fixture
-def channel():
-    return f"rt-loop-{uuid.uuid4().hex}"
 
-
-@pytest.fixture
-def problem():
-    return load_problem_config(CLUTCH_TOML)
-
-
-_BUSES: list = []
-
-
-@pytest.fixture(autouse=True)
-def _shutdown_buses():
-    yield
-    while _BUSES:
-        _BUSES.pop().shutdown()
-
-
-def vbus(channel):
-    bus = can.Bus(interface="virtual", channel=channel)
-    _BUSES.append(bus)
-    return bus
-
-
-class Node:
-    """Plant + TCU stand-in on its own bus: sends sensor frames, collects the loop's frames."""
-
-    def __init__(self, bus):
-        self.bus = bus
-        self.enc = FrameEncoder()
-        self.dec = FrameDecoder()
-        self.valves: list[int] = []
-        self.status: list[dict] = []
-
-    def sample(self, y, r, p_a=P_HOLD, p_b=101300.0, *, position=True, truth_v=None):
-        self.bus.send(self.enc.encode("ClutchReference", {"Reference": r}))
-        if position:
-            self.bus.send(self.enc.encode("ClutchPosition", {"Position": y}))
-        self.bus.send(self.enc.encode("ClutchPressure", {"PressureA": p_a, "PressureB": p_b}))
-        if truth_v is not None:
-            self.bus.send(self.enc.encode("PlantTruth", {"Velocity": truth_v, "FrictionState": 0.0,
-                                                         "AppliedValve": 2}))
-
-    def collect(self):
-        while (msg := self.bus.recv(timeout=0.0)) is not None:
-            try:
-                f = self.dec.decode(msg)
-            except FrameError:
-                continue
-            if f.name == "ValveCommand":
-                self.valves.append(int(f.signals["ValveState"]))
-            elif f.name == "ControllerStatus":
-                self.status.append(dict(f.signals))
-        return self.valves
 
 
 #: the scripted samples of these tests repeat positions while FILL is commanded; the stuck-sensor

@@ -4,18 +4,14 @@ from __future__ import annotations
 import pytest
 
 from dbc.codec import Fault
-from runtime.config import PlausibilitySettings, RuntimeConfig, load_problem_config, runtime_config_from_mapping
+from runtime.config import PlausibilitySettings, RuntimeConfig, runtime_config_from_mapping
 from runtime.errors import ConfigError
 from runtime.plausibility import CHECKS, PlausibilityCheck
-from test_runtime_support import CLUTCH_TOML, FILL, HOLD, VENT
+from support import FILL, HOLD, VENT
 
 TS = 0.01
 MM = 1e-3
 
-
-@pytest.fixture(scope="module")
-def problem():
-    return load_problem_config(CLUTCH_TOML)
 
 
 def check(problem, **kw):

@@ -10,21 +10,17 @@ import math
 import uuid
 from importlib import metadata
 
-import can
 import numpy as np
 import pytest
 
-from runtime.config import PredictorSettings, RuntimeConfig, load_problem_config, runtime_config_from_mapping
+from runtime.config import PredictorSettings, RuntimeConfig, runtime_config_from_mapping
 from runtime.controllers import Controller, Decision, ExplicitController
 from runtime.cyclelog import CycleLog, controller_state, load_cycle_record
 from runtime.errors import ConfigError
 from runtime.loop import ControlLoop
 from runtime.predictor import DelayCompensation, create_compensation, known_predictors, predictor_class
 from runtime.relay import RelayController
-from test_runtime_loop import Node
-from test_runtime_support import CLUTCH_TOML, FILL, HOLD, VENT, tiny_tree
-
-TS = 0.01
+from support import FILL, HOLD, TS, VENT, ScriptedNode as Node, tiny_tree, virtual_bus
 
 #: these tests script constant positions while FILL is commanded; the stuck-sensor check with
 #: its default (2 samples) is tested in tests/test_runtime_safety.py
@@ -70,24 +66,15 @@ class Spy(Controller):
         return Decision(FILL if xt[0] > 0 else VENT, -1, 0, False, True)
 
 
-@pytest.fixture
-def problem():
-    return load_problem_config(CLUTCH_TOML)
-
 
 @pytest.fixture
 def buses():
-    made = []
-
+    """Make a pair of virtual buses on a fresh channel (closed by the conftest)."""
     def make():
         chan = f"rt-pred-{uuid.uuid4().hex}"
-        pair = can.Bus(interface="virtual", channel=chan), can.Bus(interface="virtual", channel=chan)
-        made.extend(pair)
-        return pair
+        return virtual_bus(chan), virtual_bus(chan)
 
-    yield make
-    for b in made:
-        b.shutdown()
+    return make
 
 
 def cycles(loop, node, n, y, r, p_a=3.9e5, t0=0.0):

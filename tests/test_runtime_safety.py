@@ -31,18 +31,9 @@ from runtime.controllers import Controller, Decision, ExplicitController
 from runtime.errors import ConfigError
 from runtime.loop import ControlLoop
 from runtime.watchdog import RejectionWatch
-from test_runtime_loop import _shutdown_buses, vbus  # noqa: F401 - the autouse fixture closes the buses
-from test_runtime_support import CLUTCH_TOML, FILL, HOLD, ROOT, VENT, tiny_tree
-
-TS = 0.01
-P_HOLD = 3.9e5
-P_0 = 101300.0
-MM = 1e-3
+from support import CLUTCH_TOML, FILL, HOLD, MM, P_0, P_HOLD, ROOT, TS, VENT, ScriptedNode, tiny_tree, virtual_bus as vbus
 
 
-@pytest.fixture(scope="module")
-def problem():
-    return load_problem_config(CLUTCH_TOML)
 
 
 @pytest.fixture(scope="module")
@@ -50,48 +41,10 @@ def tree():
     return tiny_tree()
 
 
-class Node:
-    """Plant + TCU stand-in: sends sensor frames, reads the loop's frames back tagged with loop time."""
-
-    def __init__(self, bus):
-        self.bus = bus
-        self.enc = FrameEncoder()
-        self.dec = FrameDecoder(max_delta_counter=15, sync_frames=0)   # a lenient reader: sees every frame
-        self.valves: list[tuple[float, int]] = []     # (loop time of the cycle, ValveState)
-        self.status: list[tuple[float, dict]] = []
-        self.sent: list[can.Message] = []
-
-    def send(self, name, signals, counter=None):
-        msg = self.enc.encode(name, signals, counter=counter)
-        self.bus.send(msg)
-        self.sent.append(msg)
-        return msg
-
-    def sample(self, y, r, p_a=P_HOLD, p_b=P_0, *, position=True, counter=None):
-        self.send("ClutchReference", {"Reference": r})
-        pos = self.send("ClutchPosition", {"Position": y}, counter) if position else None
-        self.send("ClutchPressure", {"PressureA": p_a, "PressureB": p_b})
-        return pos
-
-    def collect(self, t):
-        while (msg := self.bus.recv(timeout=0.0)) is not None:
-            try:
-                f = self.dec.decode(msg)
-            except FrameError:
-                continue
-            if f.name == "ValveCommand":
-                self.valves.append((t, int(f.signals["ValveState"])))
-            elif f.name == "ControllerStatus":
-                self.status.append((t, dict(f.signals)))
-
-    def valve_at(self, t):
-        return [u for tt, u in self.valves if abs(tt - t) < 1e-9]
-
-
 def make_loop(problem, tree=None, config=None, controller=None, **kw):
     channel = f"rt-safety-{uuid.uuid4().hex}"
     bus = vbus(channel)
-    node = Node(vbus(channel))
+    node = ScriptedNode(vbus(channel), lenient=True)
     ctrl = controller if controller is not None else ExplicitController(tree or tiny_tree())
     loop = ControlLoop(bus, ctrl, problem, config or RuntimeConfig(), **kw)
     return loop, node
@@ -142,10 +95,10 @@ def test_an_infeasible_leaf_outside_the_limits_is_recovered(problem, tree, y, in
         assert row.faults & Fault.INFEASIBLE_LEAF
         assert bool(row.faults & Fault.OUT_OF_DOMAIN) == outside
         assert bool(row.faults & Fault.CONSTRAINT_RECOVERY) == (n_recovery > 0)   # the rule overrode u
-    assert [u for _, u in node.valves[2:]] == [u_want] * 3
-    assert node.status[-1][1]["Mode"] == Mode.INFEASIBLE
+    assert node.valves[2:] == [u_want] * 3
+    assert node.status[-1]["Mode"] == Mode.INFEASIBLE
     # on the bus: CONSTRAINT_RECOVERY in the sent ControllerStatus frames exactly in recovery cycles
-    recovered = [bool(s["FaultBits"] & Fault.CONSTRAINT_RECOVERY) for _, s in node.status]
+    recovered = [bool(s["FaultBits"] & Fault.CONSTRAINT_RECOVERY) for s in node.status]
     assert sum(recovered) == 2 * n_recovery           # both pages of each recovery cycle
     assert loop.summary()["recovery"]["cycles"] == loop.counters.recovery_cycles == n_recovery
     # the two settling cycles at the start (failsafe valve HOLD, Mode INIT) recover as well: the
@@ -274,7 +227,7 @@ def test_a_counter_jump_reaches_the_failsafe_valve_within_half_a_cycle(problem, 
                                                       "ClutchReference": 2})
     loop, node = make_loop(problem, tree, cfg)
     run(loop, node, 0, 4, y=6 * MM, r=10 * MM)
-    assert node.valves[-1][1] == FILL
+    assert node.valves[-1] == FILL
     t_fault = 4 * TS
     _jump(node, 4, 8)
     assert loop.service(t_fault) is None                 # rejected: no trigger
@@ -304,7 +257,7 @@ def test_a_replay_beside_the_live_stream_never_controls_the_valves(problem, tree
         loop.service(k * TS)
         node.collect(k * TS)
     run(loop, node, 16, 4, y=6 * MM, r=10 * MM)
-    assert node.valves[-1][1] == FILL
+    assert node.valves[-1] == FILL
     rows = []
     for k in range(20, 26):
         node.bus.send(recorded[k % 16])                    # replay first, then the live sample
@@ -347,7 +300,7 @@ def test_an_implausible_position_reaches_the_failsafe_valve_in_its_own_cycle(pro
     assert row.trigger == 1 and t == pytest.approx(4 * TS)   # a valid frame: its own cycle, 40 ms
     assert row.mode == Mode.FAILSAFE and row.faults & Fault.SENSOR_IMPLAUSIBLE
     assert not row.faults & (Fault.POSITION_TIMEOUT | Fault.PRESSURE_TIMEOUT)   # a valid frame came
-    assert node.status[-1][1]["FaultBits"] & Fault.SENSOR_IMPLAUSIBLE            # ... on the bus
+    assert node.status[-1]["FaultBits"] & Fault.SENSOR_IMPLAUSIBLE            # ... on the bus
     assert node.valve_at(4 * TS) == [HOLD]
     assert loop.summary()["plausibility"][check] == 1 and loop.counters.implausible_cycles == 1
     rows = run(loop, node, 5, 4, y=y_after, r=10 * MM)
@@ -393,7 +346,7 @@ def test_an_implausible_pressure_fails_safe(problem, tree, p_a, p_b):
     row, _ = step(loop, node, 4, 6 * MM, 10 * MM, p_a=p_a, p_b=p_b)
     assert row.mode == Mode.FAILSAFE and row.faults & Fault.SENSOR_IMPLAUSIBLE
     assert not row.faults & (Fault.POSITION_TIMEOUT | Fault.PRESSURE_TIMEOUT)
-    assert node.status[-1][1]["FaultBits"] & Fault.SENSOR_IMPLAUSIBLE
+    assert node.status[-1]["FaultBits"] & Fault.SENSOR_IMPLAUSIBLE
     assert node.valve_at(4 * TS) == [HOLD]
     assert loop.summary()["plausibility"]["pressure"] == 1
     loop.close()
@@ -420,7 +373,7 @@ class FlakyBus(can.BusABC):
 def _flaky_loop(problem, tree, every=0):
     channel = f"rt-flaky-{uuid.uuid4().hex}"
     bus = FlakyBus(vbus(channel), every)
-    node = Node(vbus(channel))
+    node = ScriptedNode(vbus(channel), lenient=True)
     loop = ControlLoop(bus, ExplicitController(tree), problem, RuntimeConfig().replace(send__backoff=0.0))
     return loop, node, bus
 
@@ -431,7 +384,7 @@ def test_with_every_5th_send_failing_the_status_frames_carry_send_error(problem,
     assert loop.counters.send_errors >= 25
     # the cycles whose status frames carry the bit: every failure is reported in the next
     # status frame that reached the bus
-    flagged = sorted({t for t, s in node.status if s["FaultBits"] & Fault.SEND_ERROR})
+    flagged = sorted({t for t, s in node.tagged_status if s["FaultBits"] & Fault.SEND_ERROR})
     assert len(flagged) >= 25
     loop.close()
 
@@ -444,7 +397,7 @@ def test_status_frames_resume_in_the_first_cycle_after_an_outage(problem, tree):
     assert loop.counters.send_failures >= 20
     bus.down = False
     run(loop, node, 25, 3, y=6 * MM, r=10 * MM)
-    first = [s for t, s in node.status if t == pytest.approx(25 * TS)]
+    first = [s for t, s in node.tagged_status if t == pytest.approx(25 * TS)]
     assert len(first) == 2                                # both pages in the first cycle back
     assert all(s["FaultBits"] & Fault.SEND_ERROR for s in first)   # ... saying what happened
     assert node.valve_at(25 * TS) == [FILL]

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from test_runtime_support import ROOT, SHIPPED_TREE, write_tiny_tree
+from support import ROOT, SHIPPED_TREE, write_tiny_tree
 
 pytestmark = pytest.mark.socketcan
 CHANNEL = os.environ.get("QEMPC_VCAN", "vcan0")

@@ -8,54 +8,10 @@ import numpy as np
 import pytest
 
 from runtime.errors import ArtifactError, ArtifactMismatch
-from runtime.tree import (LEAF_BOUNDARY, LEAF_INFEASIBLE, LEAF_OK, SCHEMA_VERSION, TreeArtifact, canonical_json,
-                          config_hashes, no_move_value, problem_hash, settings_hash)
+from runtime.tree import (LEAF_BOUNDARY, LEAF_OK, SCHEMA_VERSION, TreeArtifact, canonical_json, config_hashes,
+                          no_move_value, problem_hash, settings_hash)
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def random_tree(seed: int = 0, n: int = 3, n_leaves: int = 60, N: int = 4, levels=(1, 2, 3),
-                coordinates=None) -> TreeArtifact:
-    """A random k-d tree over [0, 1] x [-2, 2] x ... built by repeated leaf splits (of the
-    partition box of ``coordinates``, a :class:`runtime.coordinates.AxisOffset`, if given)."""
-    rng = np.random.default_rng(seed)
-    lo = np.array([0.0, -2.0, 10.0][:n])
-    hi = np.array([1.0, 2.0, 20.0][:n])
-    zlo, zhi = (lo, hi) if coordinates is None else coordinates.image_box(lo, hi)
-    nodes = [{"lo": zlo.copy(), "hi": zhi.copy(), "dim": -1, "val": 0.0, "kids": None}]
-    leaves = [0]
-    while len(leaves) < n_leaves:
-        i = leaves.pop(int(rng.integers(len(leaves))))
-        d = int(rng.integers(n))
-        a, b = nodes[i]["lo"][d], nodes[i]["hi"][d]
-        v = float(a + (b - a) * rng.uniform(0.2, 0.8))
-        nodes[i]["dim"], nodes[i]["val"] = d, v
-        kids = []
-        for side in (0, 1):
-            clo, chi = nodes[i]["lo"].copy(), nodes[i]["hi"].copy()
-            (chi if side == 0 else clo)[d] = v
-            nodes.append({"lo": clo, "hi": chi, "dim": -1, "val": 0.0, "kids": None})
-            kids.append(len(nodes) - 1)
-            leaves.append(len(nodes) - 1)
-        nodes[i]["kids"] = kids
-    m = len(nodes)
-    leaf_nodes = [i for i in range(m) if nodes[i]["dim"] < 0]
-    leaf_of = {node: k for k, node in enumerate(leaf_nodes)}
-    L = len(leaf_nodes)
-    seq = rng.choice(np.array(levels), size=(L, N)).astype(np.int8)
-    draw = rng.random(L)  # a fifth infeasible, a tenth boundary leaves (feasible), the rest ok
-    status = np.select([draw < 0.2, draw < 0.3], [LEAF_INFEASIBLE, LEAF_BOUNDARY], LEAF_OK).astype(np.int8)
-    seq[status == LEAF_INFEASIBLE] = no_move_value(levels)
-    return TreeArtifact.from_arrays(
-        split_dim=[nd["dim"] for nd in nodes],
-        split_value=[nd["val"] for nd in nodes],
-        left=[nd["kids"][0] if nd["kids"] else leaf_of[i] for i, nd in enumerate(nodes)],
-        right=[nd["kids"][1] if nd["kids"] else -1 for nd in nodes],
-        box_lo=lo, box_hi=hi, leaf_u=seq[:, 0], leaf_sequence=seq,
-        leaf_eps=rng.random(L) * 1e-3, leaf_tolerance=np.full(L, 1e-3), leaf_status=status,
-        param_names=["a", "b", "c"][:n], param_units=["m", "m/s", "Pa"][:n], levels=levels,
-        problem_hash="p" * 64, settings_hash="s" * 64, stats={"build_time_s": 1.5},
-        problem={"plant": {"M": 1.0}, "problem": {"horizon": N}}, coordinates=coordinates)
+from support import ROOT, FILL, HOLD, VENT, random_tree, write_tiny_tree
 
 
 def reference_leaf(tree: TreeArtifact, x) -> int:
@@ -405,3 +361,14 @@ def test_deeply_nested_header_json_is_an_artifact_error(tmp_path):
         for _ in range(50):
             nested = [nested]
         TreeArtifact(random_tree(13).arrays(), {**random_tree(13).header, "stats": {"x": nested}})
+
+
+def test_tiny_tree_is_a_valid_artifact(tmp_path):
+    path = write_tiny_tree(tmp_path / "tiny.npz")
+    tree = TreeArtifact.load(path)
+    assert tree.n_leaves == 6
+    # FILL for a large positive error at rest, VENT for a large negative one, HOLD near zero
+    assert tree.leaf_u[tree.evaluate([0.004, 0.0, 3e5, 0.01])[0]] == FILL
+    assert tree.leaf_u[tree.evaluate([-0.004, 0.0, 3e5, 0.01])[0]] == VENT
+    assert tree.leaf_u[tree.evaluate([0.0, 0.0, 3e5, 0.01])[0]] == HOLD
+    assert not tree.leaf_feasible[tree.evaluate([0.0, 0.0, 3e5, 0.024])[0]]

@@ -1,0 +1,200 @@
+"""What the tests share: paths, valve values, a tiny hand-made tree, a random tree, the scripted
+sensor node and virtual buses that the ``conftest`` closes after every test.
+
+The tiny tree is a relay-like partition of the clutch box X (axis-aligned
+splits only): FILL when e > 0.3 mm (HOLD once v > 0.05 m/s), VENT when
+e < -0.3 mm (HOLD once v < -0.03 m/s), HOLD in between, and an *infeasible*
+leaf for r > 23.5 mm. It carries the problem hash of ``configs/clutch.toml``
+so the runtime accepts it; it is good enough to close the loop on the plant
+emulator (coarse tracking) for the watchdog and fault tests, which must not
+depend on the shipped tree.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import can
+import numpy as np
+
+from dbc.codec import FrameDecoder, FrameEncoder, FrameError
+from runtime.config import load_problem_config
+from runtime.contract import Valve
+from runtime.tree import LEAF_BOUNDARY, LEAF_INFEASIBLE, LEAF_OK, TreeArtifact, no_move_value
+
+ROOT = Path(__file__).resolve().parents[1]
+CLUTCH_TOML = ROOT / "configs" / "clutch.toml"
+RUNTIME_TOML = ROOT / "configs" / "runtime.toml"
+SHIPPED_TREE = ROOT / "trees" / "clutch.npz"
+VENT, HOLD, FILL = int(Valve.VENT), int(Valve.HOLD), int(Valve.FILL)
+
+
+def tiny_tree(problem_hash: str | None = None, config: Path = CLUTCH_TOML, horizon: int | None = None,
+              box=None) -> TreeArtifact:
+    """The tiny tree described in the module docstring (``problem_hash`` overrides the real one)."""
+    prob = load_problem_config(config)
+    n_h = int(prob.problem.get("horizon", 10)) if horizon is None else horizon
+    # (kind, payload): ("split", dim, value, left, right) or ("leaf", u, status)
+    spec = ("split", 3, 0.0235,
+            ("split", 0, -3e-4,
+             ("split", 1, -0.03, ("leaf", HOLD, LEAF_OK), ("leaf", VENT, LEAF_OK)),
+             ("split", 0, 3e-4,
+              ("leaf", HOLD, LEAF_OK),
+              ("split", 1, 0.05, ("leaf", FILL, LEAF_OK), ("leaf", HOLD, LEAF_OK)))),
+            ("leaf", 0, LEAF_INFEASIBLE))
+    split_dim, split_value, left, right = [], [], [], []
+    leaves: list[tuple[int, int]] = []
+
+    def emit(node) -> int:
+        i = len(split_dim)
+        split_dim.append(-1)
+        split_value.append(0.0)
+        left.append(-1)
+        right.append(-1)
+        if node[0] == "leaf":
+            left[i] = len(leaves)
+            leaves.append((node[1], node[2]))
+            return i
+        _, dim, value, lo, hi = node
+        split_dim[i] = dim
+        split_value[i] = value
+        left[i] = emit(lo)
+        right[i] = emit(hi)
+        return i
+
+    emit(spec)
+    u = np.array([lf[0] for lf in leaves])
+    status = np.array([lf[1] for lf in leaves])
+    seq = np.repeat(u[:, None], n_h, axis=1)
+    lo, hi = (prob.box_lo, prob.box_hi) if box is None else box
+    return TreeArtifact.from_arrays(
+        split_dim=split_dim, split_value=split_value, left=left, right=right,
+        box_lo=lo, box_hi=hi, leaf_u=u, leaf_sequence=seq,
+        leaf_eps=np.zeros(len(leaves)), leaf_tolerance=np.full(len(leaves), 1e-3), leaf_status=status,
+        param_names=["e", "v", "p_A", "r"], param_units=["m", "m/s", "Pa", "m"],
+        levels=list(prob.levels), problem_hash=problem_hash or prob.problem_hash(),
+        settings_hash="0" * 64, settings={}, problem={"plant": prob.plant, "problem": prob.problem},
+        stats={"note": "tiny hand-made test tree"})
+
+
+def write_tiny_tree(path: Path, **kwargs) -> Path:
+    tiny_tree(**kwargs).save(path)
+    return path
+
+
+def random_tree(seed: int = 0, n: int = 3, n_leaves: int = 60, N: int = 4, levels=(1, 2, 3),
+                coordinates=None) -> TreeArtifact:
+    """A random k-d tree over [0, 1] x [-2, 2] x ... built by repeated leaf splits (of the
+    partition box of ``coordinates``, a :class:`runtime.coordinates.AxisOffset`, if given)."""
+    rng = np.random.default_rng(seed)
+    lo = np.array([0.0, -2.0, 10.0][:n])
+    hi = np.array([1.0, 2.0, 20.0][:n])
+    zlo, zhi = (lo, hi) if coordinates is None else coordinates.image_box(lo, hi)
+    nodes = [{"lo": zlo.copy(), "hi": zhi.copy(), "dim": -1, "val": 0.0, "kids": None}]
+    leaves = [0]
+    while len(leaves) < n_leaves:
+        i = leaves.pop(int(rng.integers(len(leaves))))
+        d = int(rng.integers(n))
+        a, b = nodes[i]["lo"][d], nodes[i]["hi"][d]
+        v = float(a + (b - a) * rng.uniform(0.2, 0.8))
+        nodes[i]["dim"], nodes[i]["val"] = d, v
+        kids = []
+        for side in (0, 1):
+            clo, chi = nodes[i]["lo"].copy(), nodes[i]["hi"].copy()
+            (chi if side == 0 else clo)[d] = v
+            nodes.append({"lo": clo, "hi": chi, "dim": -1, "val": 0.0, "kids": None})
+            kids.append(len(nodes) - 1)
+            leaves.append(len(nodes) - 1)
+        nodes[i]["kids"] = kids
+    m = len(nodes)
+    leaf_nodes = [i for i in range(m) if nodes[i]["dim"] < 0]
+    leaf_of = {node: k for k, node in enumerate(leaf_nodes)}
+    L = len(leaf_nodes)
+    seq = rng.choice(np.array(levels), size=(L, N)).astype(np.int8)
+    draw = rng.random(L)  # a fifth infeasible, a tenth boundary leaves (feasible), the rest ok
+    status = np.select([draw < 0.2, draw < 0.3], [LEAF_INFEASIBLE, LEAF_BOUNDARY], LEAF_OK).astype(np.int8)
+    seq[status == LEAF_INFEASIBLE] = no_move_value(levels)
+    return TreeArtifact.from_arrays(
+        split_dim=[nd["dim"] for nd in nodes],
+        split_value=[nd["val"] for nd in nodes],
+        left=[nd["kids"][0] if nd["kids"] else leaf_of[i] for i, nd in enumerate(nodes)],
+        right=[nd["kids"][1] if nd["kids"] else -1 for nd in nodes],
+        box_lo=lo, box_hi=hi, leaf_u=seq[:, 0], leaf_sequence=seq,
+        leaf_eps=rng.random(L) * 1e-3, leaf_tolerance=np.full(L, 1e-3), leaf_status=status,
+        param_names=["a", "b", "c"][:n], param_units=["m", "m/s", "Pa"][:n], levels=levels,
+        problem_hash="p" * 64, settings_hash="s" * 64, stats={"build_time_s": 1.5},
+        problem={"plant": {"M": 1.0}, "problem": {"horizon": N}}, coordinates=coordinates)
+
+
+# --------------------------------------------------------------------------- the scripted node
+TS = 0.01
+P_HOLD = 3.9e5      # about the holding pressure at mid stroke
+P_0 = 101300.0      # atmospheric pressure [Pa]
+MM = 1e-3           # one millimetre [m]
+
+#: virtual buses opened by :func:`virtual_bus`; the conftest shuts them down after every test
+OPEN_BUSES: list[can.BusABC] = []
+
+
+def virtual_bus(channel: str) -> can.BusABC:
+    """A python-can ``virtual`` bus on ``channel``, shut down by the conftest after the test."""
+    bus = can.Bus(interface="virtual", channel=channel)
+    OPEN_BUSES.append(bus)
+    return bus
+
+
+class ScriptedNode:
+    """Plant + TCU stand-in on its own bus: sends sensor frames through the DBC codec and reads
+    back what the loop sends, each frame tagged with the loop time given to :meth:`collect`.
+
+    ``lenient``: a decoder that accepts every frame (no counter window, no resynchronisation).
+    """
+
+    def __init__(self, bus: can.BusABC, *, lenient: bool = False) -> None:
+        self.bus = bus
+        self.enc = FrameEncoder()
+        self.dec = FrameDecoder(max_delta_counter=15, sync_frames=0) if lenient else FrameDecoder()
+        self.tagged_valves: list[tuple[float | None, int]] = []   # (loop time of the cycle, ValveState)
+        self.tagged_status: list[tuple[float | None, dict]] = []
+        self.sent: list[can.Message] = []
+
+    @property
+    def valves(self) -> list[int]:
+        return [u for _, u in self.tagged_valves]
+
+    @property
+    def status(self) -> list[dict]:
+        return [s for _, s in self.tagged_status]
+
+    def send(self, name: str, signals: dict, counter: int | None = None) -> can.Message:
+        msg = self.enc.encode(name, signals, counter=counter)
+        self.bus.send(msg)
+        self.sent.append(msg)
+        return msg
+
+    def sample(self, y: float, r: float, p_a: float = P_HOLD, p_b: float = P_0, *, position: bool = True,
+               counter: int | None = None, truth_v: float | None = None) -> can.Message | None:
+        """One sample: reference, position (unless ``position`` is false), pressures, and the
+        plant truth if ``truth_v`` is given; returns the position frame."""
+        self.send("ClutchReference", {"Reference": r})
+        pos = self.send("ClutchPosition", {"Position": y}, counter) if position else None
+        self.send("ClutchPressure", {"PressureA": p_a, "PressureB": p_b})
+        if truth_v is not None:
+            self.send("PlantTruth", {"Velocity": truth_v, "FrictionState": 0.0, "AppliedValve": 2})
+        return pos
+
+    def collect(self, t: float | None = None) -> list[int]:
+        """Read every frame the loop sent so far, tagged with loop time ``t``; returns the valves."""
+        while (msg := self.bus.recv(timeout=0.0)) is not None:
+            try:
+                f = self.dec.decode(msg)
+            except FrameError:
+                continue
+            if f.name == "ValveCommand":
+                self.tagged_valves.append((t, int(f.signals["ValveState"])))
+            elif f.name == "ControllerStatus":
+                self.tagged_status.append((t, dict(f.signals)))
+        return self.valves
+
+    def valve_at(self, t: float) -> list[int]:
+        """The valve states sent in the cycle collected at loop time ``t``."""
+        return [u for tt, u in self.tagged_valves if tt is not None and abs(tt - t) < 1e-9]

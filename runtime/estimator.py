@@ -203,9 +203,7 @@ class VelocityEstimator:
             self._init(y, fnet)
             return 0.0
         x0, x1, x2 = self._x
-        p00, p01, p02, p11, p12, p22 = self._p
         f01, f02, f11, f12 = self._f01, self._f02, self._f11, self._f12
-        q00, q01, q02, q11, q12, q22 = self._q6
         y_lo, y_hi, tol = self._y_lo, self._y_hi, self._stop_tol
         for i in range(steps if steps > 1 else 1):
             if not pressure:
@@ -224,6 +222,20 @@ class VelocityEstimator:
                     x0, x1 = y_hi, min(x1, 0.0)
                 elif x0 < y_lo:
                     x0, x1 = y_lo, max(x1, 0.0)
+        self._fnet_prev = fnet
+        innov = y - x0
+        if innov > self.reset_innovation or innov < -self.reset_innovation:
+            self.resets += 1
+            self._init(y, fnet)
+            return 0.0
+        return self._kalman_update(y, innov, x0, x1, x2, steps)
+
+    def _kalman_update(self, y: float, innov: float, x0: float, x1: float, x2: float, steps: int) -> float:
+        """P predicted over ``steps`` periods, then the update of the predicted x with ``innov``; returns v."""
+        p00, p01, p02, p11, p12, p22 = self._p
+        f01, f02, f11, f12 = self._f01, self._f02, self._f11, self._f12
+        q00, q01, q02, q11, q12, q22 = self._q6
+        for _ in range(steps if steps > 1 else 1):
             # P = F P F' + Q with F = [[1, f01, f02], [0, f11, f12], [0, 0, 1]] (symmetric, 6 entries)
             a01 = p01 + f01 * p11 + f02 * p12
             a02 = p02 + f01 * p12 + f02 * p22
@@ -236,21 +248,15 @@ class VelocityEstimator:
                 f11 * a11 + f12 * a12 + q11,
                 a12 + q12,
                 p22 + q22)
-        self._fnet_prev = fnet
-        innov = y - x0
-        if innov > self.reset_innovation or innov < -self.reset_innovation:
-            self.resets += 1
-            self._init(y, fnet)
-            return 0.0
         s = 1.0 / (p00 + self._r)
         k0, k1, k2 = p00 * s, p01 * s, p02 * s
         x0 += k0 * innov
         x1 += k1 * innov
         x2 += k2 * innov
         # mechanical end stops: the piston cannot move into a stop it rests on
-        if x1 > 0.0 and y >= y_hi - tol:
+        if x1 > 0.0 and y >= self._y_hi - self._stop_tol:
             x1 = 0.0
-        elif x1 < 0.0 and y <= y_lo + tol:
+        elif x1 < 0.0 and y <= self._y_lo + self._stop_tol:
             x1 = 0.0
         # P = (I - K H) P, H = [1, 0, 0]
         self._p = (p00 - k0 * p00, p01 - k0 * p01, p02 - k0 * p02,

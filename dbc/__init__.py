@@ -56,8 +56,8 @@ def message(name: str | Message, db: Database | None = None) -> Message:
         return name
     try:
         return (db if db is not None else load_database()).get_message_by_name(name)
-    except KeyError:
-        raise ContractError(f"message {name!r} is not in the database") from None
+    except KeyError as exc:
+        raise ContractError(f"message {name!r} is not in the database") from exc
 
 
 def cycle_time(name: str | Message, db: Database | None = None) -> float:
@@ -97,6 +97,6 @@ def choices(name: str | Message, signal: str, db: Database | None = None) -> dic
     msg = message(name, db)
     try:
         sig = msg.get_signal_by_name(signal)
-    except KeyError:
-        raise ContractError(f"message {msg.name!r} has no signal {signal!r}") from None
+    except KeyError as exc:
+        raise ContractError(f"message {msg.name!r} has no signal {signal!r}") from exc
     return {str(label): int(value) for value, label in (sig.choices or {}).items()}

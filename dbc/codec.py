@@ -159,8 +159,8 @@ def e2e_crc(name: str, data: bytes | bytearray, db: Database | None = None) -> i
     db = db if db is not None else load_database()
     try:
         msg = db.get_message_by_name(name)
-    except KeyError:
-        raise ContractError(f"message {name!r} is not in the database") from None
+    except KeyError as exc:
+        raise ContractError(f"message {name!r} is not in the database") from exc
     return _layout(msg, db).crc(data)
 
 
@@ -202,8 +202,8 @@ class FrameEncoder:
     def _get(self, name: str) -> _Layout:
         try:
             return self._by_name[name]
-        except KeyError:
-            raise EncodeError(f"unknown message {name!r}; known: {sorted(self._by_name)}") from None
+        except KeyError as exc:
+            raise EncodeError(f"unknown message {name!r}; known: {sorted(self._by_name)}") from exc
 
     def encode(self, name: str, signals: Mapping[str, SignalValue], *,
                counter: int | None = None) -> can.Message:
@@ -439,8 +439,8 @@ class FrameDecoder:
         """The E2E receive state of message ``name`` (KeyError if unknown)."""
         try:
             return self._rx[name]
-        except KeyError:
-            raise KeyError(f"unknown message {name!r}") from None
+        except KeyError as exc:
+            raise KeyError(f"unknown message {name!r}") from exc
 
     def status(self, name: str) -> E2EStatus:
         """The E2E status of message ``name``: its latest frame's or :meth:`check`'s."""

@@ -177,7 +177,7 @@ class Settings:
         try:
             return Grid.from_knots(box_lo, box_hi, names, dict(self.grid_knots))
         except ValueError as exc:
-            raise ConfigError(f"{self.source}: [builder] grid_knots: {exc}") from None
+            raise ConfigError(f"{self.source}: [builder] grid_knots: {exc}") from exc
 
     def tables(self) -> dict:
         return {"tolerance": dict(self.tolerance_table), "builder": dict(self.builder_table)}
@@ -217,7 +217,7 @@ def _scales(b: Table) -> tuple:
     try:
         return tuple(validate_scales(values))
     except ValueError as exc:
-        raise b.err("scales", str(exc)) from None
+        raise b.err("scales", str(exc)) from exc
 
 
 def _min_size(b: Table, n_dim: int) -> tuple:

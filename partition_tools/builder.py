@@ -332,7 +332,7 @@ class Builder:
             self.nodes.load(data)
             self.cache.load(data)
         except (KeyError, ValueError) as exc:
-            raise BuildError(f"cannot resume: {path}: bad checkpoint arrays ({exc})") from None
+            raise BuildError(f"cannot resume: {path}: bad checkpoint arrays ({exc})") from exc
         self.open = [int(v) for v in data["open"].tolist()]
         self.waves = int(hdr["waves"])
         self.elapsed_before = float(hdr["elapsed_s"])
@@ -374,7 +374,7 @@ class Builder:
                     self._wave(ex, n_workers, bar)
                 except cf.BrokenExecutor as exc:
                     where = f"; continue with resume from {self.checkpoint}" if self.checkpoint else ""
-                    raise BuildError(f"a worker process died ({exc}){where}") from None
+                    raise BuildError(f"a worker process died ({exc}){where}") from exc
                 session_waves += 1
                 now = time.perf_counter()
                 if self.checkpoint is not None and self.open and now - last_ckpt >= self.checkpoint_interval:

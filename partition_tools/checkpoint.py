@@ -55,11 +55,11 @@ def read_checkpoint(path: str | os.PathLike, problem_hash: str,
     try:
         data = read_npz(path, required=("header", "node_lo", "open", "cache_G"))
     except ArtifactError as exc:
-        raise BuildError(f"cannot resume: {exc}") from None
+        raise BuildError(f"cannot resume: {exc}") from exc
     try:
         hdr = json.loads(data["header"].tobytes().decode())
-    except (UnicodeDecodeError, json.JSONDecodeError):
-        raise BuildError(f"cannot resume: {path}: checkpoint header is not JSON") from None
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise BuildError(f"cannot resume: {path}: checkpoint header is not JSON") from exc
     if hdr.get("kind") != CHECKPOINT_KIND or hdr.get("version") != CHECKPOINT_VERSION:
         raise BuildError(f"cannot resume: {path} is not a version {CHECKPOINT_VERSION} build checkpoint")
     for key, mine in (("problem_hash", problem_hash), ("settings_hash", settings_hash)):

@@ -35,8 +35,8 @@ def dask_executor(scheduler: str) -> Iterator[tuple[object, int]]:
     """(executor, number of workers) of the cluster named by ``scheduler``; closed on exit."""
     try:
         from dask.distributed import Client, LocalCluster
-    except ImportError:
-        raise BuildError("--scheduler needs dask.distributed: pip install 'qempc[tools]'") from None
+    except ImportError as exc:
+        raise BuildError("--scheduler needs dask.distributed: pip install 'qempc[tools]'") from exc
     with contextlib.ExitStack() as stack:
         if scheduler == "local" or scheduler.startswith("local:"):
             n = _local_workers(scheduler)
@@ -47,7 +47,7 @@ def dask_executor(scheduler: str) -> Iterator[tuple[object, int]]:
             try:
                 client = stack.enter_context(Client(scheduler, timeout=30))
             except (OSError, TimeoutError) as exc:
-                raise BuildError(f"--scheduler {scheduler}: cannot connect ({exc})") from None
+                raise BuildError(f"--scheduler {scheduler}: cannot connect ({exc})") from exc
         n = max(1, sum(w.get("nthreads", 1) for w in client.scheduler_info()["workers"].values()))
         log.info("dask cluster %s: %d worker threads", client.dashboard_link or scheduler, n)
         yield client.get_executor(), n

@@ -83,8 +83,8 @@ def parse_slice(text: str, names: list[str]) -> dict[str, float]:
             raise PartitionToolsError(f"slice: unknown parameter {name!r} (parameters: {', '.join(names)})")
         try:
             fixed[name] = float(value)
-        except ValueError:
-            raise PartitionToolsError(f"slice: {name}={value!r} is not a number") from None
+        except ValueError as exc:
+            raise PartitionToolsError(f"slice: {name}={value!r} is not a number") from exc
         if not np.isfinite(fixed[name]):
             raise PartitionToolsError(f"slice: {name} must be finite")
     if len(fixed) != len(names) - 2:

@@ -43,7 +43,7 @@ class PartitionSpace:
             try:
                 coordinates.check_box(self.x_lo, self.x_hi)
             except ValueError as exc:
-                raise ConfigError(f"{settings.source}: [builder] coordinates: {exc}") from None
+                raise ConfigError(f"{settings.source}: [builder] coordinates: {exc}") from exc
             self.z_lo, self.z_hi = coordinates.image_box(self.x_lo, self.x_hi)
             self.names[coordinates.axis] = coordinates.name
         self.grid: Grid = settings.grid(self.z_lo, self.z_hi, self.names)

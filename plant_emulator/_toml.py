@@ -57,7 +57,7 @@ def dataclass_from_table(cls: type[T], table: Table) -> T:
     try:
         return cls(**values)
     except table.error as exc:
-        raise table.error(f"{table.source}: [{table.table}] {exc}") from None
+        raise table.error(f"{table.source}: [{table.table}] {exc}") from exc
 
 
 class RootTable(Table):

@@ -56,8 +56,8 @@ class InjectedFault:
             raise PlantConfigError(f"fault kind {self.kind!r}: must be one of {', '.join(FAULT_KINDS)}")
         try:
             msg = dbc.load_database().get_message_by_name(self.message)
-        except KeyError:
-            raise PlantConfigError(f"fault {self.kind}: unknown message {self.message!r}") from None
+        except KeyError as exc:
+            raise PlantConfigError(f"fault {self.kind}: unknown message {self.message!r}") from exc
         if not (isinstance(self.start, (int, float)) and isinstance(self.stop, (int, float))
                 and 0.0 <= self.start < self.stop):
             raise PlantConfigError(f"fault {self.kind} on {self.message}: need 0 <= start < stop, "
@@ -92,7 +92,7 @@ class InjectedFault:
         try:
             return cls(**dict(values))
         except (PlantConfigError, TypeError) as exc:
-            raise PlantConfigError(f"{where}: {exc}") from None
+            raise PlantConfigError(f"{where}: {exc}") from exc
 
 
 class FaultInjector:

@@ -126,8 +126,8 @@ def _parse_valve(value: object, where: str) -> int:
             return VALVE_NAMES[text.upper()]
         try:
             u = int(text)
-        except ValueError:
-            raise ScenarioError(f"{where}: valve must be 1/2/3 or VENT/HOLD/FILL, got {value!r}") from None
+        except ValueError as exc:
+            raise ScenarioError(f"{where}: valve must be 1/2/3 or VENT/HOLD/FILL, got {value!r}") from exc
     else:
         raise ScenarioError(f"{where}: valve must be 1/2/3 or VENT/HOLD/FILL, got {value!r}")
     if u not in (VENT, HOLD, FILL):
@@ -140,8 +140,8 @@ def _parse_time(value: object, where: str) -> float:
         raise ScenarioError(f"{where}: time must be a number of seconds, got {value!r}")
     try:
         t = float(value)  # type: ignore[arg-type]
-    except (TypeError, ValueError):
-        raise ScenarioError(f"{where}: time must be a number of seconds, got {value!r}") from None
+    except (TypeError, ValueError) as exc:
+        raise ScenarioError(f"{where}: time must be a number of seconds, got {value!r}") from exc
     if not t >= 0.0 or t == float("inf"):
         raise ScenarioError(f"{where}: time must be a finite number >= 0 s, got {value!r}")
     return t
@@ -162,7 +162,7 @@ def _load_csv(path: Path) -> ValveSequence:
                     continue  # header
                 rows.append((_parse_time(fields[0], where), _parse_valve(fields[1], where)))
     except (OSError, UnicodeDecodeError) as exc:
-        raise ScenarioError(f"{path}: cannot read valve sequence: {exc}") from None
+        raise ScenarioError(f"{path}: cannot read valve sequence: {exc}") from exc
     if not rows:
         raise ScenarioError(f"{path}: no (time, valve) rows")
     return ValveSequence.from_rows(path.name, rows)
@@ -336,7 +336,7 @@ def _run_node(node_bus: can.BusABC, clock: Clock, duration: Optional[float], out
             try:
                 logger = stack.enter_context(can.Logger(str(log_path)))
             except (ValueError, OSError) as exc:
-                raise RecordingError(f"{log_path}: cannot open the bus log: {exc}") from None
+                raise RecordingError(f"{log_path}: cannot open the bus log: {exc}") from exc
         node = PlantNode(node_bus, params, config, recorder=recorder, bus_log=logger)
         if monitor is not None:
             monitor.attach(node)

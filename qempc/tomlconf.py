@@ -31,18 +31,18 @@ def read_toml(path: str | os.PathLike, what: str = "config",
     try:
         with open(path, "rb") as fh:
             return tomllib.load(fh)
-    except FileNotFoundError:
-        raise error(f"{path}: {what} file not found") from None
-    except IsADirectoryError:
-        raise error(f"{path}: {what} path is a directory") from None
+    except FileNotFoundError as exc:
+        raise error(f"{path}: {what} file not found") from exc
+    except IsADirectoryError as exc:
+        raise error(f"{path}: {what} path is a directory") from exc
     except UnicodeDecodeError as exc:
-        raise error(f"{path}: not UTF-8 text (byte {exc.start}); TOML files must be UTF-8") from None
+        raise error(f"{path}: not UTF-8 text (byte {exc.start}); TOML files must be UTF-8") from exc
     except tomllib.TOMLDecodeError as exc:
-        raise error(f"{path}: invalid TOML: {exc}") from None
-    except RecursionError:
-        raise error(f"{path}: invalid TOML: nested too deeply") from None
+        raise error(f"{path}: invalid TOML: {exc}") from exc
+    except RecursionError as exc:
+        raise error(f"{path}: invalid TOML: nested too deeply") from exc
     except OSError as exc:
-        raise error(f"{path}: cannot read {what}: {exc.strerror or exc}") from None
+        raise error(f"{path}: cannot read {what}: {exc.strerror or exc}") from exc
 
 
 def _is_number(value: Any) -> bool:

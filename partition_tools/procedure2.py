@@ -330,33 +330,14 @@ def procedure2(problem: Problem, X: ArrayLike, V: ArrayLike, U: ArrayLike | None
     clutch), J all +inf, status "infeasible".
     Otherwise J_i = J(K_0, v_i), bit-identical to ``evaluate_sequence``.
     """
-    X = as_points(problem, X)
+    X, V = _checked_inputs(problem, X, V, gap_limit)
     P, N = X.shape[0], problem.horizon
-    V = np.asarray(V, dtype=np.float64).reshape(-1)
-    if V.shape != (P,):
-        raise SolverError(f"V must have shape ({P},), got {V.shape}")
-    if np.any(np.isnan(V)) or np.any(V < 0):
-        raise SolverError("V must be >= 0 (and not NaN): optimal costs from solve_points")
-    if gap_limit is not None and not (gap_limit >= 0.0):
-        raise SolverError(f"gap_limit must be >= 0 or None, got {gap_limit!r}")
-
-    def result(K, feasible, J, status, gap, nodes):
-        if info is not None:
-            info.update(nodes=int(nodes), gap=float(gap), status=status)
-        return Procedure2Result(K, feasible, J, status, float(gap), int(nodes))
-
-    def infeasible(nodes=0):
-        return result(np.full(N, problem.no_move, dtype=np.int8), False, np.full(P, np.inf),
-                      STATUS_INFEASIBLE, math.inf, nodes)
-
     if P == 0 or np.any(np.isinf(V)):
-        return infeasible()
-    sum_v = 0.0
-    for v in V.tolist():  # the same left fold as the compiled code
-        sum_v = sum_v + v
+        return _infeasible(problem, P, info)
+    sum_v = _left_fold_sum(V)
     fast = _fast_path(problem, X, V, U)
     if fast is not None:
-        return result(*fast, STATUS_OPTIMAL, 0.0, N * P)
+        return _result(info, *fast, STATUS_OPTIMAL, 0.0, N * P)
     cands = _candidate_rows(problem, U, warm, N)
     Vs = np.ascontiguousarray(V - 1e-12 * V)  # rounding-safe lower bounds of J_i
     limit = math.inf if gap_limit is None else sum_v + float(gap_limit)
@@ -365,12 +346,49 @@ def procedure2(problem: Problem, X: ArrayLike, V: ArrayLike, U: ArrayLike | None
                                                 X, problem.levels, N, problem.n_state, problem.y_min,
                                                 problem.y_max, problem.delta, Vs, cands, limit, K_idx)
     if _STATUS[status] == STATUS_INFEASIBLE:
-        return infeasible(nodes)
+        return _infeasible(problem, P, info, nodes)
     K = problem.levels[K_idx].astype(np.int8)
     J, feas = evaluate_sequence(problem, K, X)
     if not feas.all():  # pragma: no cover - would be a solver bug
         raise AssertionError("procedure2: K_0 infeasible at some point")
-    return result(K, True, J, _STATUS[status], best - sum_v, nodes)
+    return _result(info, K, True, J, _STATUS[status], best - sum_v, nodes)
+
+
+def _checked_inputs(problem: Problem, X: ArrayLike, V: ArrayLike,
+                    gap_limit: float | None) -> tuple[np.ndarray, np.ndarray]:
+    """The points and V* of :func:`procedure2` as arrays; ``SolverError`` on a wrong V or gap_limit."""
+    X = as_points(problem, X)
+    P = X.shape[0]
+    V = np.asarray(V, dtype=np.float64).reshape(-1)
+    if V.shape != (P,):
+        raise SolverError(f"V must have shape ({P},), got {V.shape}")
+    if np.any(np.isnan(V)) or np.any(V < 0):
+        raise SolverError("V must be >= 0 (and not NaN): optimal costs from solve_points")
+    if gap_limit is not None and not (gap_limit >= 0.0):
+        raise SolverError(f"gap_limit must be >= 0 or None, got {gap_limit!r}")
+    return X, V
+
+
+def _left_fold_sum(V: np.ndarray) -> float:
+    """The sum of V added left to right, the same fold as the compiled code."""
+    sum_v = 0.0
+    for v in V.tolist():
+        sum_v = sum_v + v
+    return sum_v
+
+
+def _result(info: dict | None, K: np.ndarray, feasible: bool, J: np.ndarray, status: str, gap: float,
+            nodes: int) -> Procedure2Result:
+    """The :class:`Procedure2Result`, with ``info`` (if given) filled with nodes, gap and status."""
+    if info is not None:
+        info.update(nodes=int(nodes), gap=float(gap), status=status)
+    return Procedure2Result(K, feasible, J, status, float(gap), int(nodes))
+
+
+def _infeasible(problem: Problem, P: int, info: dict | None, nodes: int = 0) -> Procedure2Result:
+    """The infeasible answer for P points: K all ``problem.no_move``, J all +inf."""
+    return _result(info, np.full(problem.horizon, problem.no_move, dtype=np.int8), False, np.full(P, np.inf),
+                   STATUS_INFEASIBLE, math.inf, nodes)
 
 
 def procedure3(J: ArrayLike, V: ArrayLike) -> float:

@@ -44,14 +44,27 @@ DBC_PATH: Path = _resource_path("clutch.dbc")
 
 @functools.cache
 def load_database() -> Database:
-    """The contract database, loaded once with ``strict=True`` (shared, do not mutate)."""
+    """The contract database, loaded once with ``strict=True`` (shared, do not mutate).
+
+    :raises cantools.database.UnsupportedDatabaseFormatError: if ``clutch.dbc``
+        does not parse (a broken install).
+
+    >>> db = load_database()
+    >>> db is load_database()
+    True
+    >>> hex(db.get_message_by_name("ValveCommand").frame_id)
+    '0x100'
+    """
     db = cantools.database.load_file(str(DBC_PATH), strict=True)
     assert isinstance(db, Database)
     return db
 
 
 def message(name: str | Message, db: Database | None = None) -> Message:
-    """Message object by name (a ``Message`` is returned as is)."""
+    """Message object by name (a ``Message`` is returned as is).
+
+    :raises ContractError: if ``name`` is not a message of the database.
+    """
     if isinstance(name, Message):
         return name
     try:
@@ -61,7 +74,13 @@ def message(name: str | Message, db: Database | None = None) -> Message:
 
 
 def cycle_time(name: str | Message, db: Database | None = None) -> float:
-    """Cycle time of a message in seconds (attribute ``GenMsgCycleTime``, ms)."""
+    """Cycle time of a message in seconds (attribute ``GenMsgCycleTime``, ms).
+
+    :raises ContractError: if the message is unknown or has no ``GenMsgCycleTime``.
+
+    >>> cycle_time("ValveCommand")
+    0.01
+    """
     msg = message(name, db)
     if not msg.cycle_time:
         raise ContractError(f"message {msg.name!r} has no GenMsgCycleTime")
@@ -82,18 +101,38 @@ def _int_attribute(msg: Message, attribute: str, lo: int, hi: int, default: int 
 
 
 def data_id(name: str | Message, db: Database | None = None) -> int:
-    """16-bit E2E data id of a message (attribute ``E2EDataId``, must be set explicitly)."""
+    """16-bit E2E data id of a message (attribute ``E2EDataId``, must be set explicitly).
+
+    :raises ContractError: if the message is unknown, lacks the attribute or it
+        is not in 0..0xFFFF.
+    """
     return _int_attribute(message(name, db), DATA_ID_ATTRIBUTE, 0, 0xFFFF, None)
 
 
 def max_delta_counter(name: str | Message, db: Database | None = None) -> int:
     """Largest accepted AliveCounter delta of a message (attribute ``E2EMaxDeltaCounter``,
-    1..15; default :data:`DEFAULT_MAX_DELTA_COUNTER`)."""
+    1..15; default :data:`DEFAULT_MAX_DELTA_COUNTER`).
+
+    :raises ContractError: if the message is unknown or the attribute is not in 1..15.
+
+    >>> max_delta_counter("ValveCommand")
+    2
+    """
     return _int_attribute(message(name, db), MAX_DELTA_ATTRIBUTE, 1, 15, DEFAULT_MAX_DELTA_COUNTER)
 
 
 def choices(name: str | Message, signal: str, db: Database | None = None) -> dict[str, int]:
-    """Value table of a signal as ``{choice name: raw value}``."""
+    """Value table of a signal as ``{choice name: raw value}``.
+
+    :raises ContractError: if the message is unknown or has no signal ``signal``.
+
+    >>> choices("ValveCommand", "ValveState")
+    {'VENT': 1, 'HOLD': 2, 'FILL': 3}
+    >>> choices("ValveCommand", "Valve")
+    Traceback (most recent call last):
+    ...
+    dbc.errors.ContractError: message 'ValveCommand' has no signal 'Valve'
+    """
     msg = message(name, db)
     try:
         sig = msg.get_signal_by_name(signal)

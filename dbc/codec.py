@@ -97,7 +97,11 @@ _TABLE = _crc8_table(0x1D)
 
 
 def crc8_j1850(data: bytes) -> int:
-    """CRC-8 SAE J1850: poly 0x1D, init 0xFF, xorout 0xFF, not reflected."""
+    """CRC-8 SAE J1850: poly 0x1D, init 0xFF, xorout 0xFF, not reflected.
+
+    >>> hex(crc8_j1850(b"123456789"))  # the standard check value
+    '0x4b'
+    """
     crc = 0xFF
     for byte in data:
         crc = _TABLE[crc ^ byte]
@@ -155,7 +159,17 @@ def _layouts(db: Database) -> dict[int, _Layout]:
 
 
 def e2e_crc(name: str, data: bytes | bytearray, db: Database | None = None) -> int:
-    """The contract CRC of a payload of message ``name`` (the Crc byte itself is ignored)."""
+    """The contract CRC of a payload of message ``name`` (the Crc byte itself is ignored).
+
+    :raises ContractError: if ``name`` is not a message of the database (or it
+        lacks the E2E signals).
+
+    >>> frame = FrameEncoder().encode("ValveCommand", {"ValveState": "FILL"})
+    >>> e2e_crc("ValveCommand", frame.data) == frame.data[0]  # Crc is byte 0
+    True
+    >>> e2e_crc("ValveCommand", bytes(8)) == e2e_crc("ValveCommand", b"\\xff" + bytes(7))
+    True
+    """
     db = db if db is not None else load_database()
     try:
         msg = db.get_message_by_name(name)
@@ -192,7 +206,11 @@ def _plain(name: str, key: str, value: object) -> SignalValue:
 
 
 class FrameEncoder:
-    """Encodes signal dicts into ``can.Message``, filling AliveCounter and Crc."""
+    """Encodes signal dicts into ``can.Message``, filling AliveCounter and Crc.
+
+    :param db: the contract (default :func:`dbc.load_database`).
+    :raises ContractError: if a message of ``db`` lacks what the codec needs.
+    """
 
     def __init__(self, db: Database | None = None) -> None:
         self.db = db if db is not None else load_database()
@@ -211,6 +229,21 @@ class FrameEncoder:
 
         ``counter`` overrides the next AliveCounter (fault injection); the
         sequence continues from it.
+
+        :raises EncodeError: for an unknown message or signal, a value out of
+            range or not finite, a missing signal, ``AliveCounter``/``Crc`` in
+            ``signals`` or a ``counter`` outside 0..15.
+
+        >>> enc = FrameEncoder()
+        >>> frame = enc.encode("ValveCommand", {"ValveState": "FILL"})
+        >>> hex(frame.arbitration_id), frame.dlc
+        ('0x100', 8)
+        >>> enc.encode("ValveCommand", {"ValveState": 2}).data[1] & 0x0F  # AliveCounter
+        1
+        >>> enc.encode("ValveCommand", {"ValveState": 7})
+        Traceback (most recent call last):
+        ...
+        dbc.errors.EncodeError: cannot encode ValveCommand (0x100): ...
         """
         lay = self._get(name)
         reserved = _E2E & signals.keys()
@@ -236,6 +269,9 @@ class FrameEncoder:
         """Encode all signals of a (multiplexed) message: one frame per multiplexer value.
 
         ``signals`` holds every signal except the multiplexer; a plain message gives one frame.
+
+        :raises EncodeError: as :meth:`encode`, for nested multiplexing, a signal
+            missing from a page or a signal of no page.
         """
         msg = self._get(name).message
         muxes = [s for s in msg.signals if s.is_multiplexer]
@@ -407,6 +443,8 @@ class FrameDecoder:
     :param max_no_new_or_repeated: profile 1's MaxNoNewOrRepeatedData (0..254,
         int or ``{message: int}``; default None: off); e.g. 0 makes any repeated
         frame (a replay with the live counters) cost a resynchronisation.
+    :raises ValueError: if a setting names an unknown message or is out of range.
+    :raises ContractError: if a message of ``db`` lacks what the codec needs.
 
     Rejections raise a :class:`FrameError` subclass and are counted in
     ``rejections[reason]``; accepted frames in ``accepted``, lost frames (counter
@@ -436,7 +474,10 @@ class FrameDecoder:
         self.accepted = 0
 
     def receiver(self, name: str) -> E2EReceiver:
-        """The E2E receive state of message ``name`` (KeyError if unknown)."""
+        """The E2E receive state of message ``name``.
+
+        :raises KeyError: if ``name`` is not a message of the database.
+        """
         try:
             return self._rx[name]
         except KeyError as exc:
@@ -461,7 +502,30 @@ class FrameDecoder:
             rx.reset()
 
     def decode(self, msg: can.Message) -> DecodedFrame:
-        """Validate and decode one frame; raises a :class:`FrameError` subclass."""
+        """Validate and decode one frame (SI signals, choices as ints).
+
+        :raises UnknownFrameId: for an id not in the database or an extended id.
+        :raises BadFrameType: for an error, remote or CAN FD frame.
+        :raises BadLength: if DLC or payload length differ from the DBC's.
+        :raises BadCrc: if the E2E CRC does not match.
+        :raises CounterError: (:class:`RepeatedCounter`, :class:`WrongSequence`,
+            :class:`Resynchronising`) if the AliveCounter check rejects the frame.
+        :raises SignalOutOfRange: for a signal outside its DBC range.
+
+        Every rejection is a :class:`FrameError`, counted in ``rejections[reason]``.
+
+        >>> enc, dec = FrameEncoder(), FrameDecoder()
+        >>> dec.decode(enc.encode("ValveCommand", {"ValveState": "FILL"}))
+        DecodedFrame(name='ValveCommand', signals={'ValveState': 3}, timestamp=0.0, counter=0, lost=0, frame_id=256)
+        >>> bad = enc.encode("ValveCommand", {"ValveState": "VENT"})
+        >>> bad.data[1] ^= 0xF0  # corrupt the payload: the CRC no longer matches
+        >>> dec.decode(bad)
+        Traceback (most recent call last):
+        ...
+        dbc.errors.BadCrc: ValveCommand (0x100): CRC expected 0x..., got 0x...
+        >>> dec.rejections
+        Counter({'bad_crc': 1})
+        """
         try:
             frame = self._decode(msg)
         except FrameError as exc:

@@ -25,8 +25,26 @@ REQUIRED: Any = object()
 
 
 def read_toml(path: str | os.PathLike, what: str = "config",
-              error: type[ConfigError] = ConfigError) -> dict:
-    """Parse the TOML file ``path``; ``error`` naming the file on any failure."""
+              error: type[ConfigError] = ConfigError) -> dict[str, Any]:
+    """Parse the TOML file ``path``; ``error`` naming the file on any failure.
+
+    :param what: what the file is, for the messages (``"config"``, ``"plant config"``).
+    :param error: the package's :class:`ConfigError` subclass to raise.
+    :raises ConfigError: (``error``) if the file is missing, a directory, not
+        UTF-8, not valid TOML or unreadable; the message starts with the path.
+
+    >>> import pathlib, tempfile
+    >>> tmp = tempfile.TemporaryDirectory()
+    >>> path = pathlib.Path(tmp.name) / "demo.toml"
+    >>> _ = path.write_text('[problem]\\nhorizon = 4\\nts = 0.01\\n')
+    >>> read_toml(path)
+    {'problem': {'horizon': 4, 'ts': 0.01}}
+    >>> read_toml(path.with_name("missing.toml"))
+    Traceback (most recent call last):
+    ...
+    qempc.errors.ConfigError: .../missing.toml: config file not found
+    >>> tmp.cleanup()
+    """
     path = Path(path)
     try:
         with open(path, "rb") as fh:
@@ -45,7 +63,7 @@ def read_toml(path: str | os.PathLike, what: str = "config",
         raise error(f"{path}: cannot read {what}: {exc.strerror or exc}") from exc
 
 
-def _is_number(value: Any) -> bool:
+def _is_number(value: object) -> bool:
     return not isinstance(value, bool) and isinstance(value, (int, float))
 
 
@@ -54,10 +72,27 @@ class Table:
 
     ``data`` is the parsed table (``None`` reads as empty), ``table`` its
     name as written in messages (``"problem"`` -> ``[problem]``), ``source``
-    the file or ``"<config>"``.
+    the file or ``"<config>"``. Every getter raises ``error`` (the package's
+    :class:`ConfigError` subclass) naming source, table and key.
+
+    :raises ConfigError: (``error``) if ``data`` is not a table.
+
+    >>> t = Table({"horizon": 4, "ts": 0.01, "horizn": 5}, "problem", "demo.toml")
+    >>> t.integer("horizon", lo=1), t.number("ts", lo=0.0, lo_open=True)
+    (4, 0.01)
+    >>> t.string("solver", "bnb", choices=("bnb", "enum"))  # absent: the default
+    'bnb'
+    >>> t.finish()  # a typo is an error, not a silent default
+    Traceback (most recent call last):
+    ...
+    qempc.errors.ConfigError: demo.toml: [problem] unknown key(s): horizn
+    >>> Table({"ts": -1.0}, "problem", "demo.toml").number("ts", lo=0.0, lo_open=True)
+    Traceback (most recent call last):
+    ...
+    qempc.errors.ConfigError: demo.toml: [problem] ts: must be > 0.0, got -1.0
     """
 
-    def __init__(self, data: Any, table: str, source: str,
+    def __init__(self, data: object, table: str, source: str,
                  error: type[ConfigError] = ConfigError) -> None:
         self.error = error
         if data is None:
@@ -78,10 +113,14 @@ class Table:
         return self.error(f"{self.where(key)}: {msg}")
 
     def has(self, key: str) -> bool:
+        """True if ``key`` is in the table (it is not marked as used)."""
         return key in self.data
 
     def raw(self, key: str, default: Any = REQUIRED) -> Any:
-        """The value as parsed (``default`` when absent; REQUIRED: an error)."""
+        """The value as parsed (``default`` when absent; REQUIRED: an error).
+
+        :raises ConfigError: if ``key`` is absent and ``default`` is REQUIRED.
+        """
         self.used.add(key)
         if key not in self.data:
             if default is REQUIRED:
@@ -92,7 +131,11 @@ class Table:
     def number(self, key: str, default: Any = REQUIRED, *, lo: float | None = None,
                hi: float | None = None, lo_open: bool = False, hi_open: bool = False,
                allow_inf: bool = False) -> float:
-        """A float in [lo, hi] (open ends with ``lo_open`` / ``hi_open``)."""
+        """A float in [lo, hi] (open ends with ``lo_open`` / ``hi_open``).
+
+        :raises ConfigError: if the key is missing (no default), not a finite
+            number (infinity only with ``allow_inf``) or outside the bounds.
+        """
         value = self.raw(key, default)
         if not _is_number(value) or math.isnan(value) or (math.isinf(value) and not allow_inf):
             raise self.err(key, f"expected a finite number, got {value!r}")
@@ -105,7 +148,11 @@ class Table:
 
     def integer(self, key: str, default: Any = REQUIRED, *, lo: int | None = None,
                 hi: int | None = None) -> int:
-        """An integer in [lo, hi]."""
+        """An integer in [lo, hi].
+
+        :raises ConfigError: if the key is missing (no default), not an integer
+            (a bool is not) or outside the bounds.
+        """
         value = self.raw(key, default)
         if isinstance(value, bool) or not isinstance(value, int):
             raise self.err(key, f"expected an integer, got {value!r}")
@@ -116,6 +163,10 @@ class Table:
         return int(value)
 
     def boolean(self, key: str, default: Any = REQUIRED) -> bool:
+        """A bool (``true``/``false``).
+
+        :raises ConfigError: if the key is missing (no default) or not a bool.
+        """
         value = self.raw(key, default)
         if not isinstance(value, bool):
             raise self.err(key, f"expected true or false, got {value!r}")
@@ -123,7 +174,11 @@ class Table:
 
     def string(self, key: str, default: Any = REQUIRED, *, choices: tuple[str, ...] | None = None,
                upper: bool = False) -> str:
-        """A non-empty string, optionally upper-cased and one of ``choices``."""
+        """A non-empty string, optionally upper-cased and one of ``choices``.
+
+        :raises ConfigError: if the key is missing (no default), not a non-empty
+            string or not one of ``choices``.
+        """
         value = self.raw(key, default)
         if not isinstance(value, str) or not value:
             raise self.err(key, f"expected a non-empty string, got {value!r}")
@@ -134,7 +189,11 @@ class Table:
         return value
 
     def vector(self, key: str, length: int | None = None, default: Any = REQUIRED) -> list[float]:
-        """A list of finite numbers (of ``length`` entries when given)."""
+        """A list of finite numbers (of ``length`` entries when given).
+
+        :raises ConfigError: if the key is missing (no default), not a list of
+            ``length`` entries or an entry is not a finite number.
+        """
         value = self.raw(key, default)
         if not isinstance(value, (list, tuple)) or (length is not None and len(value) != length):
             what = f"{length} numbers" if length is not None else "numbers"
@@ -146,7 +205,12 @@ class Table:
 
     def int_list(self, key: str, default: Any = REQUIRED, *, nonempty: bool = False,
                  distinct: bool = False, lo: int | None = None, hi: int | None = None) -> list[int]:
-        """A list of integers, each in [lo, hi]."""
+        """A list of integers, each in [lo, hi].
+
+        :raises ConfigError: if the key is missing (no default), not a list of
+            integers, empty with ``nonempty``, an entry is out of bounds or
+            repeated with ``distinct``.
+        """
         value = self.raw(key, default)
         if not isinstance(value, (list, tuple)) or any(isinstance(v, bool) or not isinstance(v, int)
                                                         for v in value):
@@ -160,15 +224,21 @@ class Table:
             raise self.err(key, f"entries must be distinct, got {value!r}")
         return [int(v) for v in value]
 
-    def table_value(self, key: str) -> dict:
-        """A sub-table (empty when absent)."""
+    def table_value(self, key: str) -> dict[str, Any]:
+        """A sub-table (empty when absent).
+
+        :raises ConfigError: if the value is not a table.
+        """
         value = self.raw(key, {})
         if not isinstance(value, Mapping):
             raise self.err(key, "must be a table")
         return dict(value)
 
     def finish(self) -> None:
-        """Refuse keys no getter asked for (typos)."""
+        """Refuse keys no getter asked for (typos).
+
+        :raises ConfigError: naming every unknown key.
+        """
         unknown = sorted(set(self.data) - self.used)
         if unknown:
             raise self.error(f"{self.source}: [{self.table}] unknown key(s): {', '.join(unknown)}")

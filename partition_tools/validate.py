@@ -154,8 +154,32 @@ def validate_tree(tree: TreeArtifact, config: BuildConfig, *, samples: int = 100
     if points is None:
         points = validation_points(tree, config, samples=samples, seed=seed, executor=executor,
                                    workers=workers)
-    X, V, U, feas = points.X, points.V, points.U, points.feasible
-    samples, seed = X.shape[0], points.seed
+    checks = _check_points(problem, tree, points, eps_a, eps_r)
+    report = _report(tree, points, checks, eps_a, eps_r, worst)
+    report["time_s"] = round(time.perf_counter() - t0, 3)
+    return report
+
+
+@dataclass(frozen=True)
+class _PointChecks:
+    """Per validation point: its leaf, the cost J of the leaf's K_0 there and the masks of the report."""
+
+    leaves: np.ndarray
+    J: np.ndarray
+    KF: np.ndarray           # K_0 feasible at x
+    leaf_feas: np.ndarray    # the leaf is flagged feasible
+    ok_k: np.ndarray         # the tree offers a sequence and it is feasible at x
+    eps_x: np.ndarray        # the tolerance eps(x)
+    both: np.ndarray         # P2 feasible and ok_k
+    err: np.ndarray          # J - V* where both, else +inf
+    within: np.ndarray       # within eps(x)
+    within_leaf: np.ndarray  # within the leaf's tolerance
+
+
+def _check_points(problem: Problem, tree: TreeArtifact, points: ValidationPoints, eps_a: float,
+                  eps_r: float) -> _PointChecks:
+    """The tree's leaf and K_0 at every validation point compared with the exact optimum."""
+    X, V, feas = points.X, points.V, points.feasible
     leaves = tree.evaluate_many(X)
     J, KF = sequence_costs(problem, tree, X, leaves)
     leaf_feas = tree.leaf_feasible[leaves]
@@ -166,14 +190,23 @@ def validate_tree(tree: TreeArtifact, config: BuildConfig, *, samples: int = 100
     err[both] = J[both] - V[both]
     within = feas & ok_k & (err <= eps_x)
     within_leaf = feas & ok_k & (err <= tree.leaf_tolerance[leaves])
+    return _PointChecks(leaves, J, KF, leaf_feas, ok_k, eps_x, both, err, within, within_leaf)
+
+
+def _report(tree: TreeArtifact, points: ValidationPoints, c: _PointChecks, eps_a: float, eps_r: float,
+            worst: int) -> dict[str, Any]:
+    """The report of :func:`validate_tree` (without ``time_s``) from the checked points."""
+    X, V, U, feas = points.X, points.V, points.U, points.feasible
+    samples, seed = X.shape[0], points.seed
+    leaves, leaf_feas, ok_k, both = c.leaves, c.leaf_feas, c.ok_k, c.both
     nf = int(np.count_nonzero(feas))
-    e = err[both]
+    e = c.err[both]
     rel = e / np.maximum(V[both], 1e-300)
 
     def frac(mask):
         return (float(np.count_nonzero(mask)) / nf) if nf else None
 
-    worst_points = _worst_points(tree, X, leaves, V, U, J, err, eps_x, feas, ok_k, both, worst)
+    worst_points = _worst_points(tree, X, leaves, V, U, c.J, c.err, c.eps_x, feas, ok_k, both, worst)
     # the first move the runtime applies, in a leaf flagged feasible, equals P2's
     first_move_same = feas & leaf_feas & (tree.leaf_u[leaves] == U[:, 0])
     compressed = tree.stats.get("compressed")
@@ -191,14 +224,13 @@ def validate_tree(tree: TreeArtifact, config: BuildConfig, *, samples: int = 100
         "points_in_feasible_leaves_but_P2_infeasible": int(np.count_nonzero(~feas & leaf_feas)),
         # the whole sequence K_0
         "feasible_fraction": frac(feas & ok_k),
-        "within_tolerance_fraction": frac(within),
-        "within_leaf_tolerance_fraction": frac(within_leaf),
-        "points_in_feasible_leaves_K0_infeasible": int(np.count_nonzero(feas & leaf_feas & ~KF)),
+        "within_tolerance_fraction": frac(c.within),
+        "within_leaf_tolerance_fraction": frac(c.within_leaf),
+        "points_in_feasible_leaves_K0_infeasible": int(np.count_nonzero(feas & leaf_feas & ~c.KF)),
         "error_quantiles": _quantiles(e),
         "relative_error_quantiles": _quantiles(rel),
         "tolerance": {"eps_a": eps_a, "eps_r": eps_r},
         "worst_points": worst_points,
-        "time_s": round(time.perf_counter() - t0, 3),
     }
 
 

@@ -17,6 +17,14 @@ nothing                                     0       what the command prints
 ``ModuleNotFoundError`` of an extra         2       ``prog: error: ...`` + the pip command
 ==========================================  ======  ==========================
 
+With ``--debug`` (:func:`add_verbosity` adds it next to ``-v``) an error prints its full
+traceback, causes and contexts included, before the same line; the exit status stays.
+Library code keeps the cause of an error it translates (``raise ... from exc``); only a
+CLI drops it (``from None``), and ``--debug`` shows it again.
+
+:class:`HelpFormatter` is the one help formatter of every CLI: descriptions kept as
+written, and ``(default: ...)`` added to an option's help by argparse.
+
 A CAN bus that cannot be opened gets the next step from :func:`bus_hint`
 (no SocketCAN: how to create vcan0 or which interface needs none; no such or a
 down device) and :func:`no_bus_hint` (no bus given: which flags, environment
@@ -29,6 +37,8 @@ import logging
 import os
 import re
 import sys
+import textwrap
+import traceback
 from collections.abc import Callable
 from importlib import metadata
 from typing import Any
@@ -48,6 +58,41 @@ class UsageError(QempcError):
     """A command-line argument (or combination) is invalid."""
 
 
+class HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    """The help formatter of every qempc CLI (``formatter_class=HelpFormatter``).
+
+    Descriptions and epilogs keep their line breaks (each line wrapped to the terminal,
+    indented lines such as examples as written), and argparse adds ``(default: VALUE)``
+    to an option's help, once, when the default is worth saying: not when the help
+    already says one (``%(default)s`` or ``(default``), not for a flag (``-v``,
+    ``--quiet``) and not for a default of None (not given: the help says what that
+    means) or an empty list (a repeatable option).
+
+    >>> p = argparse.ArgumentParser(prog="demo", formatter_class=HelpFormatter)
+    >>> _ = p.add_argument("--samples", type=int, default=100, help="how many")
+    >>> _ = p.add_argument("--out", default=None, help="where (default: stdout)")
+    >>> text = p.format_help()
+    >>> "how many (default: 100)" in text, "(default: None)" in text
+    (True, False)
+    """
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text, default = action.help or "", action.default
+        if ("%(default)" in text or "(default" in text or action.nargs == 0 or default is None
+                or default is argparse.SUPPRESS or (isinstance(default, list) and not default)):
+            return action.help
+        return super()._get_help_string(action)
+
+    def _fill_text(self, text: str, width: int, indent: str) -> str:
+        out = []
+        for line in text.splitlines():
+            if not line.strip() or line.startswith((" ", "\t")):
+                out.append(indent + line if line.strip() else "")
+            else:
+                out.append(textwrap.fill(line, width, initial_indent=indent, subsequent_indent=indent))
+        return "\n".join(out)
+
+
 def _number(text: str) -> float:
     try:
         return float(text)
@@ -56,7 +101,16 @@ def _number(text: str) -> float:
 
 
 def positive_float(text: str) -> float:
-    """argparse type: a finite number > 0."""
+    """argparse type: a finite number > 0.
+
+    >>> positive_float("0.5")
+    0.5
+    >>> positive_float("0")
+    Traceback (most recent call last):
+    argparse.ArgumentTypeError: must be a finite number > 0, got '0'
+
+    :raises argparse.ArgumentTypeError: not a number, not finite or not > 0
+    """
     value = _number(text)
     if not 0.0 < value < float("inf"):
         raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
@@ -64,7 +118,13 @@ def positive_float(text: str) -> float:
 
 
 def non_negative_float(text: str) -> float:
-    """argparse type: a finite number >= 0."""
+    """argparse type: a finite number >= 0.
+
+    >>> non_negative_float("0")
+    0.0
+
+    :raises argparse.ArgumentTypeError: not a number, not finite or negative
+    """
     value = _number(text)
     if not 0.0 <= value < float("inf"):
         raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text!r}")
@@ -72,7 +132,17 @@ def non_negative_float(text: str) -> float:
 
 
 def int_at_least(lo: int) -> Callable[[str], int]:
-    """argparse type: an integer >= ``lo``."""
+    """argparse type: an integer >= ``lo`` (:data:`count`: >= 1, :data:`seed`: >= 0).
+
+    >>> int_at_least(1)("3")
+    3
+    >>> count("0")
+    Traceback (most recent call last):
+    argparse.ArgumentTypeError: must be >= 1, got '0'
+
+    The returned function raises :class:`argparse.ArgumentTypeError` for text that is
+    not an integer or is below ``lo``.
+    """
     def parse(text: str) -> int:
         try:
             value = int(text)
@@ -90,9 +160,13 @@ seed = int_at_least(0)
 
 
 def add_verbosity(parser: argparse.ArgumentParser) -> None:
-    """``-v`` (info) / ``-vv`` (debug); warnings only by default."""
+    """``-v`` (info) / ``-vv`` (debug), warnings only by default; ``--debug``: an error
+    prints its full traceback (:func:`run_command`)."""
     parser.add_argument("-v", "--verbose", action="count", default=0,
                         help="more log output (-v info, -vv debug)")
+    parser.add_argument("--debug", action="store_true",
+                        help="on an error, print its full traceback (causes included) before the "
+                             "one-line message; the exit status is the same")
 
 
 def setup_logging(verbose: int) -> None:
@@ -180,14 +254,30 @@ def missing_extra(exc: ModuleNotFoundError) -> str | None:
     return extra_providing(dist, exc.name or "")
 
 
+def print_traceback(exc: BaseException) -> None:
+    """The full traceback of ``exc`` on stderr, with every cause and context, also those a
+    ``raise ... from None`` hid."""
+    seen: set[int] = set()
+    cur: BaseException | None = exc
+    while cur is not None and id(cur) not in seen:
+        seen.add(id(cur))
+        cur.__suppress_context__ = False
+        cur = cur.__cause__ or cur.__context__
+    traceback.print_exception(type(exc), exc, exc.__traceback__, file=sys.stderr)
+
+
 def run_command(prog: str, command: Callable[[Any], int | None], args: Any,
                 interrupted: str = "interrupted") -> int:
-    """Run ``command(args)`` and map its outcome to an exit status (table above)."""
+    """Run ``command(args)`` and map its outcome to an exit status (table above); with
+    ``args.debug`` (``--debug``) an error's full traceback comes before its line.
+
+    :raises Exception: what the table does not map (a bug: Python prints its traceback),
+        including a ``ModuleNotFoundError`` of a module that no extra provides
+    """
     try:
         return int(command(args) or EXIT_OK)
     except QempcError as exc:
-        print(f"{prog}: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
+        return _report(prog, args, exc, f"error: {exc}", EXIT_USAGE)
     except KeyboardInterrupt:
         print(f"{prog}: {interrupted}", file=sys.stderr)
         return EXIT_INTERRUPTED
@@ -198,16 +288,21 @@ def run_command(prog: str, command: Callable[[Any], int | None], args: Any,
         extra = missing_extra(exc)
         if extra is None:
             raise
-        print(f"{prog}: error: this needs {exc.name}, an optional package: pip install '{extra}'",
-              file=sys.stderr)
-        return EXIT_USAGE
+        return _report(prog, args, exc, f"error: this needs {exc.name}, an optional package: "
+                                        f"pip install '{extra}'", EXIT_USAGE)
     except Exception as exc:  # noqa: BLE001 - CLI boundary: one line, no traceback
         import can
 
         if isinstance(exc, can.CanError):
-            print(f"{prog}: CAN error: {exc}", file=sys.stderr)
-            return EXIT_FAILURE
+            return _report(prog, args, exc, f"CAN error: {exc}", EXIT_FAILURE)
         if isinstance(exc, OSError):
-            print(f"{prog}: error: {type(exc).__name__}: {exc}", file=sys.stderr)
-            return EXIT_FAILURE
+            return _report(prog, args, exc, f"error: {type(exc).__name__}: {exc}", EXIT_FAILURE)
         raise
+
+
+def _report(prog: str, args: Any, exc: BaseException, line: str, status: int) -> int:
+    """Print the error's line (after its full traceback with ``--debug``); return ``status``."""
+    if getattr(args, "debug", False):
+        print_traceback(exc)
+    print(f"{prog}: {line}", file=sys.stderr)
+    return status

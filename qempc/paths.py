@@ -19,7 +19,13 @@ KINDS = ("configs", "trees")
 
 
 def shipped_dir(kind: str) -> Path:
-    """The shipped ``configs`` or ``trees`` directory (checkout or installed package)."""
+    """The shipped ``configs`` or ``trees`` directory (checkout or installed package).
+
+    >>> shipped_dir("trees").name
+    'trees'
+
+    :raises ValueError: ``kind`` is not one of :data:`KINDS`
+    """
     if kind not in KINDS:
         raise ValueError(f"kind must be one of {', '.join(KINDS)}, got {kind!r}")
     checkout = _ROOT / kind
@@ -29,12 +35,26 @@ def shipped_dir(kind: str) -> Path:
 
 
 def shipped(kind: str, name: str) -> Path:
-    """The shipped file ``name`` of ``kind`` (it may not exist)."""
+    """The shipped file ``name`` of ``kind`` (it may not exist).
+
+    >>> shipped("configs", "clutch.toml").is_file()
+    True
+
+    :raises ValueError: ``kind`` is not one of :data:`KINDS`
+    """
     return shipped_dir(kind) / name
 
 
 def find(kind: str, name: str | os.PathLike) -> Path:
-    """``./<kind>/<name>`` if it exists, else the shipped file (an explicit path as given)."""
+    """``./<kind>/<name>`` if it exists, else the shipped file (an explicit path as given).
+
+    >>> find("configs", "clutch.toml") in (Path("configs/clutch.toml"), shipped("configs", "clutch.toml"))
+    True
+    >>> find("configs", "./mine.toml").as_posix()            # a path: used as given
+    'mine.toml'
+
+    :raises ValueError: ``kind`` is not one of :data:`KINDS`
+    """
     path = Path(name)
     if os.sep in str(name) or (os.altsep and os.altsep in str(name)):   # "./x.toml", "dir/x.toml"
         return path
@@ -43,10 +63,19 @@ def find(kind: str, name: str | os.PathLike) -> Path:
 
 
 def config(name: str | os.PathLike = "clutch.toml") -> Path:
-    """A config file: ``config("runtime.toml")``."""
+    """A config file: ``./configs/<name>`` if it exists, else the shipped one.
+
+    >>> config("runtime.toml").name
+    'runtime.toml'
+    """
     return find("configs", name)
 
 
 def tree(name: str | os.PathLike = "clutch.npz") -> Path:
-    """A tree artifact: ``tree()`` is the shipped clutch partition."""
+    """A tree artifact: ``./trees/<name>`` if it exists, else the shipped one; ``tree()`` is
+    the clutch partition (what ``qempc-runtime check`` and ``run`` use without ``--tree``).
+
+    >>> tree().name
+    'clutch.npz'
+    """
     return find("trees", name)

@@ -36,9 +36,10 @@ from :data:`COLUMNS` (so ``row.mode``, never a position). :class:`CycleLog`
 writes rows of any column list (``columns``): a recorder that adds columns of
 its own (e.g. ground truth joined to the cycles) uses the same writer.
 
-Rows are collected in memory and committed to the file every ``flush_every``
-rows and on :meth:`CycleLog.close` (every exit path of the loop closes it)
-through :class:`runtime.logs.CommitFile`: a crash loses at most the rows since
+The file mechanics are the logging layer's (:class:`qempc.logfiles.CsvLog`, shared
+with the plant's ``truth.csv``). Rows are collected in memory and committed to the
+file every ``flush_every`` rows and on :meth:`CycleLog.close` (every exit path of the
+loop closes it): a crash loses at most the rows since
 the last commit (100 cycles = 1 s by default), every line on disk is complete,
 and a write that fails (a full disk) drops and counts the pending rows
 (``dropped``, a warning on the first failure) instead of raising into the
@@ -52,21 +53,19 @@ last line, as a crash can leave it, is skipped with a warning).
 """
 from __future__ import annotations
 
-import logging
 import os
-from pathlib import Path
-from typing import Any, Iterable, NamedTuple, Sequence
+from typing import Iterable, NamedTuple, Sequence
 
 import numpy as np
 
+from qempc.logfiles import CsvLog, LogReadError, load_csv_record
+# transitional: tests/test_runtime_config.py still imports rotated_files from here (see issue 19)
+from qempc.logfiles import rotated_files  # noqa: F401
+
 from .errors import RecordError
-from .logs import CommitFile, WriteFaults, rotate, rotated_files
 
-__all__ = ["COLUMNS", "INTEGER_COLUMNS", "CycleRow", "CycleLog", "load_cycle_record", "load_csv_record",
-           "rotated_files", "record_gaps", "PREDICTED_STATE_COLUMNS", "MEASURED_STATE_COLUMNS",
-           "controller_state"]
-
-log = logging.getLogger(__name__)
+__all__ = ["COLUMNS", "INTEGER_COLUMNS", "CycleRow", "CycleLog", "load_cycle_record", "record_gaps",
+           "PREDICTED_STATE_COLUMNS", "MEASURED_STATE_COLUMNS", "controller_state"]
 
 COLUMNS: tuple[str, ...] = (
     "cycle", "t", "wall", "trigger", "y", "e", "v", "p_A", "p_B", "r", "leaf", "depth", "u",
@@ -88,207 +87,34 @@ CycleRow = NamedTuple("CycleRow", [(name, int if name in INTEGER_COLUMNS else fl
 CycleRow.__doc__ = "One row of the cycle record (fields: :data:`COLUMNS`; SI units, NaN where not available)."
 
 
-def _fmt(value: float) -> str:
-    if value != value:  # NaN
-        return "nan"
-    return repr(float(value))
-
-
-class CycleLog(WriteFaults):
-    """Writes cycle rows to ``path`` (CSV) with size-based rotation; never raises once open.
+class CycleLog(CsvLog):
+    """The cycle record: a :class:`qempc.logfiles.CsvLog` of :data:`COLUMNS` (rotated, crash-safe).
 
     :param path: file name of the current file (``.csv``).
-    :param max_bytes: rotate when the current file reaches this size.
-    :param backups: rotated files kept (0: none; the current file restarts empty).
-    :param flush_every: commit the rows to the file every this many rows.
-    :param columns: the column names (default :data:`COLUMNS`).
+    :param max_bytes: rotate when the current file reaches this size (``[log] max_bytes``).
+    :param backups: rotated files kept (``[log] backups``).
+    :param flush_every: commit every this many rows (``[log] flush_every``).
+    :param columns: the column names (default :data:`COLUMNS`; a recorder adding columns of its
+        own passes its list).
     :param integer: the columns written as integers (default :data:`INTEGER_COLUMNS`).
-
-    ``rows`` counts the rows given, ``written`` those on disk, ``dropped`` those lost to
-    write errors (``last_error``); ``complete`` is False once any was dropped. Raises
-    ``OSError`` only when the first file cannot be created.
     """
-
-    what, unit = "the record", "rows"
 
     def __init__(self, path: str | os.PathLike, max_bytes: int = 50_000_000, backups: int = 20,
                  flush_every: int = 100, *, columns: Sequence[str] = COLUMNS,
                  integer: Iterable[str] = INTEGER_COLUMNS) -> None:
-        self.path = Path(path)
-        self.columns = tuple(columns)
-        self._int = [name in frozenset(integer) for name in self.columns]
-        self._header = ",".join(self.columns) + "\n"
-        self.max_bytes = int(max_bytes)
-        self.backups = int(backups)
-        self.flush_every = max(1, int(flush_every))
-        self.rows = 0
-        self.written = 0
-        self.rotations = 0
-        self.closed = False
-        self._init_faults()
-        self._need_rotate = False
-        self._since_flush = 0
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh: CommitFile | None = None
-        self._open()
-
-    def _open(self) -> None:
-        f = CommitFile(self.path)
-        f.write(self._header)
-        try:
-            f.commit()
-        except OSError:
-            f.close()
-            raise
-        self._fh = f
-
-    def write(self, row: Sequence[float]) -> None:
-        """Append one row in the order of ``columns`` (ints for the integer columns)."""
-        if self.closed:
-            return
-        try:
-            line = ",".join(str(int(value)) if is_int else _fmt(value)
-                            for value, is_int in zip(row, self._int)) + "\n"
-        except (TypeError, ValueError, OverflowError) as exc:   # a NaN in an integer column ...
-            self._error(exc, 1)
-            return
-        self.rows += 1
-        self._since_flush += 1
-        fh = self._fh
-        if fh is None:                       # no file (a rotation failed): retry now and then
-            self.dropped += 1
-            if self._since_flush >= self.flush_every:
-                self._since_flush = 0
-                self._reopen()
-            return
-        fh.write(line)
-        if self._since_flush >= self.flush_every or fh.committed + fh.pending >= self.max_bytes:
-            self.flush()
-
-    def write_many(self, rows: Iterable[Sequence[float]]) -> None:
-        """Append several rows."""
-        for row in rows:
-            self.write(row)
-
-    def flush(self) -> None:
-        """Commit the pending rows to the file (a failure drops and counts them)."""
-        n, self._since_flush = self._since_flush, 0
-        fh = self._fh
-        if self.closed or fh is None or fh.closed:
-            return
-        try:
-            wrote = fh.commit()
-        except OSError as exc:
-            self._error(exc, n)
-            return
-        self.written += n
-        self._written(wrote)
-        if fh.committed >= self.max_bytes:
-            self._rotate()
-
-    def _rotate(self) -> None:
-        self._need_rotate = True
-        self._reopen()
-
-    def _reopen(self) -> None:
-        try:
-            if self._need_rotate:
-                if self._fh is not None:
-                    fh, self._fh = self._fh, None
-                    fh.close()
-                rotate(self.path, self.backups)
-                self.rotations += 1
-                self._need_rotate = False
-            self._open()
-        except OSError as exc:
-            self._fh = None
-            self._error(exc, 0)
-
-    def close(self) -> None:
-        """Commit, fsync and close (idempotent; never raises)."""
-        if self.closed:
-            return
-        self.flush()
-        self.closed = True
-        fh, self._fh = self._fh, None
-        if fh is not None:
-            try:
-                fh.close()
-            except OSError as exc:
-                self._error(exc, 0)
-
-    def stats(self) -> dict[str, Any]:
-        """Counters for a run summary (JSON-able)."""
-        return {"path": str(self.path), "rows": self.rows, "written": self.written, "dropped": self.dropped,
-                "write_errors": self.write_errors, "rotations": self.rotations,
-                "files": len(rotated_files(self.path)), "complete": self.complete,
-                "last_error": self.last_error}
-
-    def __enter__(self) -> "CycleLog":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-
-def _read_csv_file(f: Path, header: list[str] | None) -> tuple[list[str], list[list[float]]]:
-    """(header, rows) of one CSV file; RecordError for anything malformed but a torn last line."""
-    try:
-        text = f.read_bytes().decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise RecordError(f"{f}: not a text record (byte {exc.start} is not UTF-8)") from None
-    except OSError as exc:
-        raise RecordError(f"{f}: cannot read: {exc.strerror or exc}") from None
-    lines = text.split("\n")
-    torn = lines[-1] != ""                  # no newline at the end: the last line may be cut
-    if len(lines) < 2:
-        raise RecordError(f"{f}: no header line of column names (the file ends inside it: "
-                          f"{lines[0][:60]!r})")
-    cols = lines[0].strip().split(",") if lines[0].strip() else []
-    if not cols or not all(c and c.replace("_", "").isalnum() for c in cols):
-        raise RecordError(f"{f}: no header line of column names (got {lines[0][:60]!r})")
-    if header is not None and cols != header:
-        raise RecordError(f"{f}: header differs from the rest of the record")
-    rows: list[list[float]] = []
-    body = lines[1:]
-    for k, ln in enumerate(body):
-        if not ln:
-            continue
-        values = ln.split(",")
-        last = k == len(body) - 1
-        try:
-            if len(values) != len(cols):
-                raise ValueError(f"{len(values)} values, the header names {len(cols)}")
-            rows.append([float(v) for v in values])
-        except ValueError as exc:
-            if last and torn:
-                log.warning("%s: line %d is incomplete (the run was killed?): skipped", f, k + 2)
-                continue
-            raise RecordError(f"{f}: line {k + 2}: {exc}") from None
-    return cols, rows
-
-
-def load_csv_record(path: str | os.PathLike, what: str = "record") -> dict[str, np.ndarray]:
-    """All rows of a (rotated) CSV log as ``{column: float array}``, oldest file first.
-
-    ``RecordError`` (one line: file, line, what is wrong) for a missing or malformed file.
-    """
-    files = rotated_files(path)
-    if not files:
-        raise RecordError(f"{path}: no {what}")
-    header: list[str] | None = None
-    chunks: list[list[float]] = []
-    for f in files:
-        header, rows = _read_csv_file(f, header)
-        chunks.extend(rows)
-    assert header is not None
-    arr = np.array(chunks, dtype=float).reshape(-1, len(header))
-    return {name: arr[:, i] for i, name in enumerate(header)}
+        super().__init__(path, columns, integer, max_bytes=max_bytes, backups=backups,
+                         flush_every=flush_every)
 
 
 def load_cycle_record(path: str | os.PathLike) -> dict[str, np.ndarray]:
-    """All rows of a (rotated) cycle record as ``{column: array}`` (float; ints exact)."""
-    rec = load_csv_record(path, "cycle record")
+    """All rows of a (rotated) cycle record as ``{column: array}`` (float; ints exact).
+
+    :raises runtime.errors.RecordError: a missing or malformed file, or one without the columns.
+    """
+    try:
+        rec = load_csv_record(path, "cycle record")
+    except LogReadError as exc:
+        raise RecordError(str(exc)) from exc
     missing = [c for c in COLUMNS if c not in rec and c not in _OPTIONAL_COLUMNS]
     if missing:
         raise RecordError(f"{path}: not a cycle record (no column {', '.join(missing[:5])}"

@@ -65,18 +65,18 @@ never dies of them.
 from __future__ import annotations
 
 import contextlib
-import itertools
 import logging
 import math
-import signal
 import threading
 import time
 from dataclasses import asdict, dataclass
-from typing import Any, Callable, Iterator, Optional, Protocol, Sequence
+from typing import Any, Callable, Optional, Sequence
 
 import can
 
 from dbc.codec import DecodedFrame, Fault, FrameDecoder, FrameEncoder, FrameError
+from qempc.logsinks import FrameSink, GuardedSink, close_all, frame_sink, record_sink
+from qempc.signals import graceful_stop
 
 from .config import ProblemConfig, RuntimeConfig
 from .contract import POSITION, PRESSURE, REFERENCE, Mode
@@ -85,14 +85,13 @@ from .cyclelog import CycleRow
 from .estimator import VelocityEstimator
 from .plausibility import PlausibilityCheck
 from .predictor import DelayCompensation, create_compensation
-from .recovery import Recovery
 from .rt import GcGuard, apply_rt
 from .sender import Sender
-from .state import FrameStore, StateBuilder, action_value, resolve
+from .state import DecisionPipeline, FrameStore, StateBuilder
 from .stats import RunningStats
 from .watchdog import E2EWatch, MessageWatchdog, RejectionWatch
 
-__all__ = ["ControlLoop", "LoopCounters", "RecordSink", "FrameTap", "VelocitySource", "FROM_CONFIG"]
+__all__ = ["ControlLoop", "LoopCounters", "FrameTap", "VelocitySource", "FROM_CONFIG"]
 
 log = logging.getLogger(__name__)
 
@@ -110,22 +109,6 @@ FrameTap = Callable[[DecodedFrame], None]
 VelocitySource = Callable[[], Optional[float]]
 #: ``ControlLoop(predictor=FROM_CONFIG)`` (the default): the delay compensation of ``[predictor]``.
 FROM_CONFIG: Any = object()
-
-
-def _log_stamp(bus_log: Any) -> float:
-    """The bus log's clock now (a :class:`runtime.logs.BusLog`); 0.0 for another listener."""
-    stamp = getattr(bus_log, "stamp", None)
-    return stamp() if stamp is not None else 0.0
-
-
-class RecordSink(Protocol):
-    """Where the cycle rows go (a :class:`~runtime.cyclelog.CycleLog`, or a recorder wrapping one)."""
-
-    def write(self, row: Sequence[float]) -> None:
-        """One cycle row (in the order of :data:`runtime.cyclelog.COLUMNS`)."""
-
-    def close(self) -> None:
-        """Flush and close (called by :meth:`ControlLoop.close`)."""
 
 
 @dataclass
@@ -200,10 +183,17 @@ class ControlLoop:
     :param controller: a :class:`~runtime.controllers.Controller`.
     :param problem: the problem config (Ts, e_sat, box, [plant] constants).
     :param config: runtime settings (default: built-in defaults).
-    :param cycle_log: optional :class:`RecordSink` getting every :class:`~runtime.cyclelog.CycleRow`,
-        e.g. a :class:`~runtime.cyclelog.CycleLog` (owned: closed by :meth:`close`).
-    :param bus_log: optional ``can.Listener`` such as ``can.Logger("bus.blf")``
-        getting every frame received and sent (owned: stopped by :meth:`close`).
+    :param cycle_log: optional sink getting every :class:`~runtime.cyclelog.CycleRow`: a
+        :class:`qempc.logsinks.LogSink` such as a :class:`~runtime.cyclelog.CycleLog`, or any
+        object with ``write(row)`` and ``close()`` (owned: closed by :meth:`close`).
+    :param bus_log: optional sink getting every frame received and sent: a
+        :class:`qempc.logsinks.FrameSink` such as a :class:`qempc.logfiles.BusLog` (stamped from
+        its clock when the loop handled the frame), or any ``can.Listener`` such as
+        ``can.Logger("bus.blf")`` (the frames as they are; owned: stopped by :meth:`close`).
+
+    The loop talks to its logs only through :class:`qempc.logsinks.GuardedSink` (``sinks``):
+    a sink that raises or reports a fault never stops the control (fault bit LOG_WRITE_ERROR,
+    :meth:`log_fault`; counters in :meth:`log_stats`).
     :param clock: monotonic time source of :meth:`run` [s].
     :param deadline_check: count reaction latencies above ``[loop] reaction_deadline``
         as deadline misses (False for lockstep simulation, whose wall-clock
@@ -226,8 +216,8 @@ class ControlLoop:
     stop_signals: Sequence[int] = ()
 
     def __init__(self, bus: can.BusABC, controller: Controller, problem: ProblemConfig,
-                 config: Optional[RuntimeConfig] = None, *, cycle_log: Optional[RecordSink] = None,
-                 bus_log: Optional[can.Listener] = None, clock: Callable[[], float] = time.monotonic,
+                 config: Optional[RuntimeConfig] = None, *, cycle_log: Optional[Any] = None,
+                 bus_log: Optional[FrameSink | can.Listener] = None, clock: Callable[[], float] = time.monotonic,
                  encoder: Optional[FrameEncoder] = None, decoder: Optional[FrameDecoder] = None,
                  deadline_check: bool = True, frame_tap: Optional[FrameTap] = None,
                  velocity_source: Optional[VelocitySource] = None, predictor: Any = FROM_CONFIG) -> None:
@@ -237,6 +227,7 @@ class ControlLoop:
         self.config = cfg = config if config is not None else RuntimeConfig()
         self.cycle_log = cycle_log
         self.bus_log = bus_log
+        self._attach_sinks(cycle_log, bus_log)
         self.clock = clock
         self.encoder = encoder if encoder is not None else FrameEncoder()
         self.decoder = decoder if decoder is not None else FrameDecoder()
@@ -264,14 +255,19 @@ class ControlLoop:
         if self.compensation is not None:
             self.compensation.warm_up(0.5 * (problem.y_min + problem.y_max), problem.box_lo[2],
                                       self.u_in_flight)
-        self.last_decision: Optional[Decision] = None
-        self.ever_ran = False
         self.closed = False
         self.started = False
         self._stop = threading.Event()
 
         self._reset_bookkeeping()
 
+    def _attach_sinks(self, cycle_log: Optional[Any], bus_log: Optional[FrameSink | can.Listener]) -> None:
+        """The loop's logs as guarded sinks (``sinks``: the cycle log, then the bus log)."""
+        self._cycle_sink = GuardedSink("cycle log", record_sink(cycle_log)) if cycle_log is not None else None
+        self._frames: Optional[FrameSink] = frame_sink(bus_log) if bus_log is not None else None
+        self._bus_sink = GuardedSink("bus log", self._frames) if self._frames is not None else None
+        #: the logs, as the loop talks to them (write, close, fault, stats)
+        self.sinks: list[GuardedSink] = [s for s in (self._cycle_sink, self._bus_sink) if s is not None]
 
     def _build_supervision(self, cfg: RuntimeConfig, problem: ProblemConfig, controller: Controller,
                            predictor: Any) -> None:
@@ -292,11 +288,9 @@ class ControlLoop:
         #: the per-cycle E2E check (NO_NEW_DATA) and the sequence errors of the sensor streams
         self.e2e = E2EWatch(self.decoder)
         self.plausibility = PlausibilityCheck(cfg.plausibility, problem)
-        self.recovery = Recovery(cfg.recovery, problem)
-        self.hold = action_value("HOLD")
-        self.ood_action = action_value(cfg.controller.out_of_domain)
-        self.infeasible_action = action_value(cfg.controller.infeasible)
-        self.resume_cycles = cfg.failsafe.resume_cycles
+        #: the valve decision, in order: decide -> resolve -> settle -> recover
+        self.decision = DecisionPipeline(controller, cfg, problem)
+        self.recovery = self.decision.recovery
         self.coast_allowed = cfg.watchdog.timeouts.get(POSITION, 0) > 0
 
     def _reset_bookkeeping(self) -> None:
@@ -312,13 +306,7 @@ class ControlLoop:
         self._pos_rx = _NAN
         self._pres_since_pos = False
         self._rx_buffer: list[tuple[float, can.Message]] = []   # (log stamp, frame) of the cycle
-        #: records a failing log sink dropped (by "cycle log" / "bus log"); errors closing a log
-        self.log_dropped: dict[str, int] = {}
-        self._log_raising: set[str] = set()    # sinks whose latest call raised ("cycle log", "bus log")
-        self.log_close_errors: list[str] = []
-        # failsafe / resume bookkeeping
-        self._resume = self.resume_cycles
-        self._in_failsafe = True
+        # coasting / estimator bookkeeping
         self._coast_steps = 0
         self._est_resets_seen = 0
         #: garbage-collector guard of the loop ([rt] gc; applies also without [rt] enabled)
@@ -329,8 +317,8 @@ class ControlLoop:
     def _handle(self, msg: can.Message, now: float) -> bool:
         """Decode one received frame into the store; True if it is a new valid trigger frame."""
         self.counters.frames_received += 1
-        if self.bus_log is not None:
-            self._rx_buffer.append((_log_stamp(self.bus_log), msg))
+        if self._frames is not None:
+            self._rx_buffer.append((self._frames.stamp(), msg))
         if msg.is_error_frame:
             self.counters.error_frames += 1
             return False
@@ -379,53 +367,46 @@ class ControlLoop:
             triggered |= self._handle(msg, now)
 
     def _log_tx(self, msg: can.Message) -> None:
-        if self.bus_log is not None:
+        if self._frames is not None:
             msg.is_rx = False
-            self._rx_buffer.append((_log_stamp(self.bus_log), msg))
+            self._rx_buffer.append((self._frames.stamp(), msg))
 
     def _flush_bus_log(self) -> None:
-        """The frames of the cycle to the bus log, in the order they were received and sent.
-
-        A :class:`runtime.logs.BusLog` gets each frame with the time the loop handled it
-        (one clock for rx and tx); any other listener gets the frame as it is. A log that
-        fails never reaches the control: the frames are dropped and counted.
-        """
+        """The frames of the cycle to the bus log, in the order they were received and sent
+        (a sink that fails never reaches the control: the frames are dropped and counted)."""
         buf = self._rx_buffer
-        if self.bus_log is None or not buf:
+        if self._bus_sink is None or not buf:
             return
-        bus_log = self.bus_log
-        stamped = getattr(bus_log, "log", None)
-        try:
-            if stamped is not None:
-                for stamp, m in buf:
-                    stamped(m, stamp)
-            else:
-                for _, m in buf:
-                    bus_log.on_message_received(m)
-        except Exception as exc:  # noqa: BLE001 - logging must never stop control
-            self._log_failure("bus log", exc, len(buf))
-        else:
-            self._log_raising.discard("bus log")
+        self._bus_sink.write_all(buf, len(buf))
         buf.clear()
 
-    def _log_failure(self, what: str, exc: BaseException, lost: int) -> None:
-        """A log sink raised: count the records lost, warn on the first of an episode."""
-        n = self.log_dropped[what] = self.log_dropped.get(what, 0) + lost
-        self._log_raising.add(what)
-        if n == lost or n % 10000 < lost:
-            log.warning("%s failed (%s: %s): %d records dropped so far, control goes on",
-                        what, type(exc).__name__, exc, n)
+    @property
+    def log_dropped(self) -> dict[str, int]:
+        """Records the loop lost to raising sinks, by sink (``"cycle log"``, ``"bus log"``)."""
+        return {s.name: s.dropped for s in self.sinks if s.dropped is not None}
+
+    @property
+    def log_close_errors(self) -> list[str]:
+        """What closing the sinks raised (``"bus log: OSError: ..."``)."""
+        return [s.close_error for s in self.sinks if s.close_error is not None]
+
+    @property
+    def last_decision(self) -> Optional[Decision]:
+        """The controller's latest decision (None before the first)."""
+        return self.decision.last_decision
+
+    @property
+    def ever_ran(self) -> bool:
+        """A controller move was ever applied."""
+        return self.decision.ever_ran
 
     def log_fault(self) -> bool:
         """A log is failing at the moment: its latest call raised (the records are counted in
         :attr:`log_dropped`) or the sink itself reports ``fault`` (a
-        :class:`runtime.cyclelog.CycleLog` / :class:`runtime.logs.BusLog` dropping records).
+        :class:`qempc.logfiles.CsvLog` / :class:`qempc.logfiles.BusLog` dropping records).
         Gives the fault bit LOG_WRITE_ERROR of every cycle while it lasts; a failure in the
         record step of a cycle shows from the next cycle's status on."""
-        if self._log_raising:
-            return True
-        return any(getattr(sink, "fault", False) is True for sink in (self.cycle_log, self.bus_log)
-                   if sink is not None)
+        return any(sink.fault for sink in self.sinks)
 
     # ------------------------------------------------------------------ the cycle
     def cycle(self, now: float, triggered: bool) -> CycleRow:
@@ -492,8 +473,7 @@ class ControlLoop:
             if est.resets != self._est_resets_seen:
                 self._est_resets_seen = self.counters.estimator_resets = est.resets
                 c.faults |= _F_EST
-                self._resume = max(self._resume, self.resume_cycles)
-                self._in_failsafe = True   # the controller is reset when control resumes
+                self.decision.settle_again()   # the controller is reset when control resumes
             self._coast_steps = 0
         elif est.valid:
             self._coast_steps += 1
@@ -515,57 +495,24 @@ class ControlLoop:
         return xt, ood
 
     def _decide(self, c: _Cycle, state: Optional[tuple[list[float], bool]]) -> None:
-        """Valve command and mode: the controller's move, or the failsafe valve."""
+        """Valve command and mode: the decision pipeline (:class:`runtime.state.DecisionPipeline`:
+        decide -> resolve -> settle -> recover), or the failsafe valve without a usable state."""
         if state is None:
             self._failsafe(c)
             return
         xt, ood = state
-        d, u, mode, faults, ok = self._ask_controller(xt, ood)
-        self.last_decision = d
+        y_measured = c.y if c.triggered else math.nan   # coasting: y is an extrapolation
+        d, c.u, c.mode, faults = self.decision.decide(xt, ood, y_measured)
         c.faults |= faults
         c.leaf, c.depth, c.clamped, c.feasible = d.leaf, d.depth, int(d.clamped), int(d.feasible)
-        if self._resume > 0:   # settling after a failsafe period: the move is not applied yet
-            self._resume -= 1
-            u = self.failsafe_valve
-            mode = Mode.FAILSAFE if self.ever_ran else Mode.INIT
-        else:
-            self._in_failsafe = False
-            self.ever_ran = True
-        if ok:   # the constraint recovery outside [y_min, y_max]: on the measured y only, so it
-            # applies in the settling cycles too (not after a controller error)
-            y_measured = c.y if c.triggered else math.nan   # coasting: y is an extrapolation
-            boundary = getattr(d, "boundary", False)   # a plug-in's decision may not have the field
-            u, mode, bits = self.recovery.apply(y_measured, u, mode, 0, ood or not d.feasible or boundary)
-            c.faults |= bits
-            self.counters.recovery_cycles = self.recovery.cycles
-        c.u, c.mode = u, mode
-
-    def _ask_controller(self, xt: list[float], ood: bool) -> tuple[Decision, int, int, int, bool]:
-        """(decision, valve command, mode, fault bits, ok); a failing controller gives the failsafe
-        valve (ok False)."""
-        try:
-            if self._in_failsafe and self._resume == self.resume_cycles:
-                self.controller.reset()
-            d = self.controller.decide(xt)
-            u, mode, faults = resolve(d, ood, self.ood_action, self.infeasible_action, self.hold)
-            return d, u, mode, faults, True
-        except Exception as exc:  # a controller bug must not stop the valve commands
-            n = self.counters.controller_errors = self.counters.controller_errors + 1
-            if n == 1 or n % 1000 == 0:
-                log.error("controller %s failed (%d so far): %r; failsafe valve", self.controller.name, n, exc)
-            self._in_failsafe = True   # settle, and reset the controller, as after any failsafe period
-            self._resume = self.resume_cycles + 1   # (+1: _decide counts this cycle down already)
-            return (Decision(self.failsafe_valve, -1, 0, False, False), self.failsafe_valve, Mode.FAILSAFE, 0,
-                    False)
+        self.counters.controller_errors = self.decision.controller_errors
+        self.counters.recovery_cycles = self.recovery.cycles
 
     def _failsafe(self, c: _Cycle) -> None:
         """No usable state: failsafe valve, estimator dropped, control resumes after settling."""
-        c.u = self.failsafe_valve
-        c.mode = Mode.FAILSAFE if self.ever_ran else Mode.INIT
-        if not self._in_failsafe:
+        c.u, c.mode, starts = self.decision.fail_safe()
+        if starts:
             log.warning("failsafe: valves %s (faults 0x%04X)", self.failsafe_valve, c.faults)
-        self._in_failsafe = True
-        self._resume = self.resume_cycles
         self.estimator.invalidate()
         self._coast_steps = 0
 
@@ -608,13 +555,8 @@ class ControlLoop:
                        c.mode, c.faults, 1e6 * c.compute, 1e3 * c.latency,
                        1e3 * period if period == period else _NAN, c.miss, c.lost,
                        c.y_pred, c.e_pred, c.v_pred, c.p_a_pred)
-        if self.cycle_log is not None:
-            try:
-                self.cycle_log.write(row)
-            except Exception as exc:  # noqa: BLE001 - logging must never stop control
-                self._log_failure("cycle log", exc, 1)
-            else:
-                self._log_raising.discard("cycle log")
+        if self._cycle_sink is not None:
+            self._cycle_sink.write_all((row,), 1)
         return row
 
     # ------------------------------------------------------------------ schedule
@@ -695,37 +637,13 @@ class ControlLoop:
                 self._handle(msg, self.clock())
         return self.clock()
 
-    @contextlib.contextmanager
-    def _stop_on_signals(self, enabled: bool) -> Iterator[None]:
-        """SIGINT/SIGTERM stop the loop after the current cycle; repeated ones change nothing (the
-        shutdown, :meth:`close`, runs to its end: failsafe valve, final status, logs closed)."""
-        previous: dict = {}
-        if enabled and threading.current_thread() is threading.main_thread():
-            count = itertools.count()
-            self.stop_signals = signals_seen = []
-
-            def handler(signum, frame):  # noqa: ARG001
-                signals_seen.append(signum)
-                # never raise: a repeated signal must not cut the shutdown (closing the logs). Set
-                # the event in the first run only (next() is one C call, so a handler nested in this
-                # one gets another number): a handler run inside the first one's Event.set() would
-                # deadlock
-                if next(count) == 0:
-                    self._stop.set()
-
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                try:
-                    previous[sig] = signal.signal(sig, handler)
-                except (ValueError, OSError):  # pragma: no cover
-                    pass
-        try:
-            yield
-        finally:
-            for sig, old in previous.items():
-                try:
-                    signal.signal(sig, old)
-                except (ValueError, OSError):  # pragma: no cover
-                    pass
+    def _stop_on_signals(self, enabled: bool, stack: contextlib.ExitStack) -> None:
+        """SIGINT/SIGTERM stop the loop after the current cycle (:func:`qempc.signals.graceful_stop`:
+        a repeated one changes nothing, the shutdown, :meth:`close`, runs to its end)."""
+        if enabled:
+            stop = stack.enter_context(graceful_stop(self._stop.set, prog="control loop",
+                                                     stopping="stopping after the current cycle"))
+            self.stop_signals = stop.signals
 
     def _run_until(self, end: float, max_cycles: Optional[int]) -> None:
         """The real-time schedule: a cycle per trigger frame, watchdog cycles on absolute deadlines."""
@@ -758,7 +676,8 @@ class ControlLoop:
             handle_signals: bool = True) -> LoopCounters:
         """Run in real time until ``duration`` [s], ``max_cycles``, :meth:`stop`,
         Ctrl-C or SIGTERM; always ends through :meth:`close`."""
-        with self._stop_on_signals(handle_signals):
+        with contextlib.ExitStack() as stack:
+            self._stop_on_signals(handle_signals, stack)
             try:
                 self.rt_report = apply_rt(self.config.rt)
                 with self.gc:
@@ -790,41 +709,23 @@ class ControlLoop:
             try:
                 self._flush_bus_log()
             finally:
-                try:
-                    self._close_sink("cycle log", self.cycle_log, "close")
-                finally:
-                    self._close_sink("bus log", self.bus_log, "stop")
-
-    def _close_sink(self, what: str, sink: Any, method: str) -> None:
-        if sink is None:
-            return
-        try:
-            getattr(sink, method)()
-        except Exception as exc:  # noqa: BLE001 - reported, the other log is closed too
-            self._log_failure(what, exc, 0)
-            self.log_close_errors.append(f"{what}: {type(exc).__name__}: {exc}")
+                close_all(self.sinks)
 
     def log_stats(self) -> dict[str, Any]:
-        """The logs' counters (``stats()`` of a :class:`runtime.cyclelog.CycleLog` /
-        :class:`runtime.logs.BusLog`), records dropped by a failing sink, close errors."""
+        """The logs' counters (``stats()`` of each sink, e.g. a :class:`runtime.cyclelog.CycleLog` /
+        :class:`qempc.logfiles.BusLog`), records dropped by a failing sink, close errors."""
         out: dict[str, Any] = {}
-        for what, sink in (("cycle_log", self.cycle_log), ("bus_log", self.bus_log)):
-            stats = getattr(sink, "stats", None)
-            if callable(stats):
-                try:
-                    out[what] = stats()
-                except Exception:  # noqa: BLE001  pragma: no cover
-                    pass
-        out["dropped_by_loop"] = dict(self.log_dropped)
-        out["close_errors"] = list(self.log_close_errors)
+        for sink in self.sinks:
+            stats = sink.stats()
+            if stats is not None:
+                out[sink.key] = stats
+        out["dropped_by_loop"] = self.log_dropped
+        out["close_errors"] = self.log_close_errors
         return out
 
     def logs_complete(self) -> bool:
         """Every record given to the logs is on disk (and they are closed, if :meth:`close` ran)."""
-        if self.log_dropped or self.log_close_errors:
-            return False
-        return all(getattr(sink, "complete", True) for sink in (self.cycle_log, self.bus_log)
-                   if sink is not None)
+        return all(sink.complete for sink in self.sinks)
 
     def __enter__(self) -> "ControlLoop":
         return self

@@ -15,19 +15,33 @@
   OUT_OF_DOMAIN) and infeasible decisions. Outside [y_min, y_max] the loop
   then applies the constraint recovery (:mod:`runtime.recovery`: VENT above
   y_max, FILL below y_min, never FILL above y_max).
+- :class:`DecisionPipeline` is **the valve decision, in one place and in order**:
+  the controller's decision, :func:`resolve`, the settling cycles after a start or
+  a failsafe period, then the constraint recovery (:class:`runtime.recovery.Recovery`).
+  The loop asks it once per cycle (:meth:`DecisionPipeline.decide`, or
+  :meth:`DecisionPipeline.fail_safe` when there is no usable state).
 - modes (:class:`runtime.contract.Mode`) and fault bits (``dbc.codec.Fault``)
   come from the DBC, so names and numbers are the contract's.
 """
 from __future__ import annotations
 
+import logging
 import math
-from typing import Optional, Sequence
+from typing import TYPE_CHECKING, Optional, Sequence
 
 from dbc.codec import DecodedFrame, Fault
 
 from .contract import Mode, valve_levels
+from .controllers import Controller, Decision
+from .recovery import Recovery
 
-__all__ = ["FrameStore", "StateBuilder", "resolve", "action_value", "ACTION_LEAF", "ACTION_CLAMP"]
+if TYPE_CHECKING:
+    from .config import ProblemConfig, RuntimeConfig
+
+__all__ = ["FrameStore", "StateBuilder", "resolve", "action_value", "ACTION_LEAF", "ACTION_CLAMP",
+           "DecisionPipeline", "ValveChoice"]
+
+log = logging.getLogger(__name__)
 
 #: Action value meaning "apply the leaf's move anyway" (``[controller] infeasible = "LEAF"``).
 ACTION_LEAF = -1
@@ -156,3 +170,96 @@ def resolve(decision, out_of_domain: bool, ood_action: int, infeasible_action: i
     if u == 0:
         u = hold
     return u, Mode.RUN, faults
+
+
+#: ``(decision, valve command, mode, fault bits)`` of one cycle's valve decision.
+ValveChoice = tuple[Decision, int, int, int]
+
+
+class DecisionPipeline:
+    """The valve decision of a cycle with a usable state, in this order (the one place):
+
+    1. **decide**: ``controller.decide(x~)`` (the controller is reset first when control
+       resumes after a failsafe period); a controller that raises gives the failsafe valve,
+       Mode FAILSAFE, and the settling starts again (steps 2-4 are skipped);
+    2. **resolve**: the configured out-of-domain / infeasible actions (:func:`resolve`);
+    3. **settle**: for ``[failsafe] resume_cycles`` cycles after a start or a failsafe
+       period the move is not applied: the failsafe valve, Mode INIT before control ever
+       ran, FAILSAFE after;
+    4. **recover**: the constraint recovery on the *measured* y (:class:`runtime.recovery.Recovery`),
+       also in the settling cycles.
+
+    :param controller: the controller.
+    :param config: ``[failsafe]``, ``[controller]`` actions and ``[recovery]``.
+    :param problem: the problem config (the constraint set of the recovery).
+    """
+
+    def __init__(self, controller: Controller, config: "RuntimeConfig", problem: "ProblemConfig") -> None:
+        self.controller = controller
+        self.failsafe_valve = config.failsafe_valve
+        self.resume_cycles = config.failsafe.resume_cycles
+        self.hold = action_value("HOLD")
+        self.ood_action = action_value(config.controller.out_of_domain)
+        self.infeasible_action = action_value(config.controller.infeasible)
+        self.recovery = Recovery(config.recovery, problem)
+        #: settling cycles left before the controller's move is applied
+        self.resume = self.resume_cycles
+        #: in a failsafe period (or before the first applied move): reset the controller on resuming
+        self.in_failsafe = True
+        #: a controller move was ever applied (the failsafe mode is INIT before, FAILSAFE after)
+        self.ever_ran = False
+        self.controller_errors = 0
+        self.last_decision: Optional[Decision] = None
+
+    def decide(self, xt: list[float], out_of_domain: bool, y_measured: float) -> ValveChoice:
+        """Steps 1-4 for x~ ``xt`` (``out_of_domain`` from the state builder) and the measured
+        position ``y_measured`` [m] (NaN: none this cycle, e.g. coasting)."""
+        choice = self._ask_controller(xt, out_of_domain)
+        d, u, mode, faults = choice if choice is not None else self._controller_failed()
+        self.last_decision = d
+        if self.resume > 0:    # 3. settling after a failsafe period: the move is not applied yet
+            self.resume -= 1
+            u = self.failsafe_valve
+            mode = Mode.FAILSAFE if self.ever_ran else Mode.INIT
+        else:
+            self.in_failsafe = False
+            self.ever_ran = True
+        if choice is not None:   # 4. the recovery (not after a controller error)
+            boundary = getattr(d, "boundary", False)   # a plug-in's decision may not have the field
+            u, mode, bits = self.recovery.apply(y_measured, u, mode, 0,
+                                                out_of_domain or not d.feasible or boundary)
+            faults |= bits
+        return d, u, mode, faults
+
+    def _ask_controller(self, xt: list[float], out_of_domain: bool) -> Optional[ValveChoice]:
+        """Steps 1-2; None: the controller raised."""
+        try:
+            if self.in_failsafe and self.resume == self.resume_cycles:
+                self.controller.reset()
+            d = self.controller.decide(xt)
+            u, mode, faults = resolve(d, out_of_domain, self.ood_action, self.infeasible_action, self.hold)
+            return d, u, mode, faults
+        except Exception as exc:  # a controller bug must not stop the valve commands
+            n = self.controller_errors = self.controller_errors + 1
+            if n == 1 or n % 1000 == 0:
+                log.error("controller %s failed (%d so far): %r; failsafe valve", self.controller.name, n, exc)
+            return None
+
+    def _controller_failed(self) -> ValveChoice:
+        """The failsafe valve; settle, and reset the controller, as after any failsafe period."""
+        self.in_failsafe = True
+        self.resume = self.resume_cycles + 1   # (+1: decide counts this cycle down already)
+        return Decision(self.failsafe_valve, -1, 0, False, False), self.failsafe_valve, Mode.FAILSAFE, 0
+
+    def fail_safe(self) -> tuple[int, int, bool]:
+        """No usable state: (failsafe valve, mode, whether this starts a failsafe period); control
+        resumes after the settling cycles."""
+        starts = not self.in_failsafe
+        self.in_failsafe = True
+        self.resume = self.resume_cycles
+        return self.failsafe_valve, (Mode.FAILSAFE if self.ever_ran else Mode.INIT), starts
+
+    def settle_again(self) -> None:
+        """The state was reset (the estimator): settle again before the next move, controller reset."""
+        self.resume = max(self.resume, self.resume_cycles)
+        self.in_failsafe = True

@@ -17,12 +17,12 @@ import can
 import numpy as np
 import pytest
 
-import runtime.logs
+import qempc.logfiles
 from dbc.codec import Fault, FrameDecoder, FrameEncoder
+from qempc.logfiles import BusLog, CommitFile, LogClock, read_bus_log, rotated_files
 from runtime.config import RuntimeConfig, load_problem_config
 from runtime.controllers import ExplicitController
 from runtime.cyclelog import COLUMNS, CycleLog, load_cycle_record
-from runtime.logs import BusLog, CommitFile, LogClock, read_bus_log, rotated_files
 from runtime.loop import ControlLoop
 from support import CLUTCH_TOML, ROOT, SHIPPED_TREE, tiny_tree
 
@@ -52,7 +52,7 @@ def _row(i):
 
 
 class DiskFull:
-    """``runtime.logs._write`` replacement: ENOSPC while ``full`` is set."""
+    """``qempc.logfiles._write`` replacement: ENOSPC while ``full`` is set."""
 
     def __init__(self) -> None:
         self.full = False
@@ -68,7 +68,7 @@ class DiskFull:
 @pytest.fixture
 def disk(monkeypatch):
     d = DiskFull()
-    monkeypatch.setattr(runtime.logs, "_write", d)
+    monkeypatch.setattr(qempc.logfiles, "_write", d)
     return d
 
 
@@ -129,8 +129,8 @@ def test_echoes_of_a_real_udp_multicast_bus(tmp_path):
     except Exception as exc:  # noqa: BLE001
         pytest.skip(f"multicast unavailable: {exc}")
     try:
-        assert runtime.logs.bus_echoes(a)
-        log = BusLog(tmp_path / "bus.log", echoes=runtime.logs.bus_echoes(a))
+        assert qempc.logfiles.bus_echoes(a)
+        log = BusLog(tmp_path / "bus.log", echoes=qempc.logfiles.bus_echoes(a))
         for i in range(5):
             m = _msg(i, rx=False)
             a.send(m)
@@ -176,7 +176,7 @@ def test_bus_log_rotates_keeps_backups_and_every_file_reads(tmp_path, suffix):
 def test_a_full_disk_drops_and_counts_bus_log_frames_and_the_file_stays_readable(tmp_path, disk, caplog):
     mono = FakeClock()
     log = BusLog(tmp_path / "bus.blf", flush_interval=0.1, clock=LogClock(monotonic=mono))
-    with caplog.at_level(logging.WARNING, logger="runtime.logs"):
+    with caplog.at_level(logging.WARNING, logger="qempc.logfiles"):
         for i in range(900):
             disk.full = 300 <= i < 600
             mono.t += 0.001
@@ -212,11 +212,11 @@ def test_commit_file_truncates_a_partial_write_back(tmp_path, monkeypatch):
     def half(fd, data):
         os.write(fd, bytes(data[:3]))      # a part reaches the disk, then it is full
         raise OSError(errno.ENOSPC, "No space left on device")
-    monkeypatch.setattr(runtime.logs, "_write", half)
+    monkeypatch.setattr(qempc.logfiles, "_write", half)
     f.write("partial line\n")
     with pytest.raises(OSError):
         f.commit()
-    monkeypatch.setattr(runtime.logs, "_write", os.write)
+    monkeypatch.setattr(qempc.logfiles, "_write", os.write)
     f.write("next\n")
     f.close()
     assert (tmp_path / "x").read_text() == "good\nnext\n"

@@ -10,8 +10,8 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-from collections.abc import Sequence
-from typing import Any, TypeVar
+from collections.abc import Mapping, Sequence
+from typing import TypeVar
 
 from qempc.errors import ConfigError
 from qempc.tomlconf import Table, read_toml
@@ -19,7 +19,7 @@ from qempc.tomlconf import Table, read_toml
 T = TypeVar("T")
 
 
-def is_finite_number(value: Any) -> bool:
+def is_finite_number(value: object) -> bool:
     """An int or float (not a bool), neither NaN nor infinite."""
     return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
@@ -27,6 +27,10 @@ def is_finite_number(value: Any) -> bool:
 def read_table(path: str | os.PathLike, table: str, what: str, error: type[ConfigError], *,
                allowed: Sequence[str] | None = None) -> Table:
     """The ``[table]`` of the TOML file ``path``; every error is ``error`` naming the file.
+
+    :raises ConfigError: (``error``) if the file cannot be read or parsed, the
+        table is not a table, or (``allowed``) ``[table]`` is missing or another
+        table is present.
 
     ``allowed=None``: a missing table reads as empty (defaults), other tables are
     ignored. Otherwise the file must hold ``[table]`` and no top-level entry
@@ -51,6 +55,8 @@ def dataclass_from_table(cls: type[T], table: Table) -> T:
     ``cls`` validates in ``__post_init__``, raising ``table.error`` with messages
     starting with the field name; they get the file and table prefixed here
     (``"<file>: [<table>] <field>: ..."``).
+
+    :raises ConfigError: (``table.error``) for an unknown key or a value ``cls`` refuses.
     """
     values = {f.name: table.raw(f.name) for f in dataclasses.fields(cls) if table.has(f.name)}
     table.finish()
@@ -63,7 +69,7 @@ def dataclass_from_table(cls: type[T], table: Table) -> T:
 class RootTable(Table):
     """A :class:`qempc.tomlconf.Table` over the top level of a file: messages name file and key."""
 
-    def __init__(self, data: dict, source: str, error: type[ConfigError]) -> None:
+    def __init__(self, data: Mapping[str, object], source: str, error: type[ConfigError]) -> None:
         super().__init__(data, "", source, error=error)
 
     def where(self, key: str) -> str:

@@ -32,9 +32,12 @@ import logging
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any, Callable, Optional, Protocol
+from typing import TYPE_CHECKING, Callable, Optional, Protocol
 
 from .errors import PlantConfigError
+
+if TYPE_CHECKING:
+    import can
 
 log = logging.getLogger(__name__)
 
@@ -50,19 +53,19 @@ class ClockedNode(Protocol):
     t: float
     sample_time: float
 
-    def start(self) -> Any:
+    def start(self) -> object:
         """Publish sample 0."""
 
-    def step_sample(self) -> Any:
+    def step_sample(self) -> object:
         """Simulate one sample and publish the next."""
 
     def poll_commands(self, timeout: float = 0.0) -> int:
         """Handle the waiting frames (waiting up to ``timeout`` s for a command); number of commands."""
 
-    def receive(self, timeout: float = 0.0) -> Any:
+    def receive(self, timeout: float = 0.0) -> Optional["can.Message"]:
         """One frame from the bus or None."""
 
-    def handle_message(self, msg: Any, arrival_time: Optional[float] = None) -> Any:
+    def handle_message(self, msg: "can.Message", arrival_time: Optional[float] = None) -> object:
         """Apply one received frame at ``arrival_time`` (simulated s)."""
 
 
@@ -108,7 +111,7 @@ class Clock(abc.ABC):
         return self._stop.is_set()
 
     @staticmethod
-    def _step(node: ClockedNode, stats: "ClockStats", on_sample) -> None:
+    def _step(node: ClockedNode, stats: "ClockStats", on_sample: Optional[SampleCallback]) -> None:
         """Advance the plant one sample, count it and call the per-sample callback."""
         node.step_sample()
         stats.samples += 1
@@ -136,6 +139,8 @@ class Clock(abc.ABC):
 
         ``duration=None`` runs until :meth:`stop`. ``on_sample(t)`` is called after
         every publication, including the one at t = 0.
+
+        :raises PlantConfigError: for a negative ``duration``.
         """
 
 
@@ -146,6 +151,7 @@ class LockstepClock(Clock):
         a ValveCommand frame (valid or not); on timeout the sample is simulated
         anyway with the command logic of the node (hold, then close) and counted
         in ``ClockStats.answer_timeouts``. ``None`` or 0: never wait.
+    :raises PlantConfigError: for a negative ``answer_timeout``.
     """
 
     name = "lockstep"
@@ -180,6 +186,7 @@ class RealtimeClock(Clock):
     :param late_tolerance: lateness [s] above which a sample counts as an
         overrun (default: a tenth of the sample time).
     :param time_source: monotonic time function (tests may inject one).
+    :raises PlantConfigError: for a negative ``late_tolerance``.
     """
 
     name = "realtime"
@@ -249,6 +256,17 @@ class PeriodicTimer:
 
     ``t0`` is the time of construction (or ``start``). A wake-up already past
     returns at once and counts in ``overruns``; deadlines never drift.
+
+    :raises PlantConfigError: for a ``period`` that is not > 0.
+
+    >>> now = [0.0]  # a simulated clock: sleeping advances it
+    >>> timer = PeriodicTimer(0.01, time_source=lambda: now[0],
+    ...                       sleep=lambda s: now.__setitem__(0, now[0] + s))
+    >>> timer.wait(), timer.wait(), round(timer.elapsed(), 9)
+    (1, 2, 0.02)
+    >>> now[0] += 0.05  # 50 ms late: the next wake-up returns at once
+    >>> timer.wait(), timer.overruns
+    (3, 1)
     """
 
     def __init__(self, period: float, start: Optional[float] = None,

@@ -12,7 +12,7 @@ import collections
 import math
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, fields
-from typing import Any, Optional
+from typing import Optional
 
 import can
 
@@ -42,6 +42,10 @@ class InjectedFault:
     inverted), ``repeat_counter`` (fresh data sent with the previous
     AliveCounter, valid CRC), ``wrong_length`` (the last data byte is cut off),
     ``bias`` (``value`` in SI units added to ``signal`` before encoding).
+
+    :raises PlantConfigError: for an unknown kind or message, a window without
+        ``0 <= start < stop``, a bias without a valid signal or finite value, or
+        a ``signal`` on another kind.
     """
 
     kind: str
@@ -77,8 +81,19 @@ class InjectedFault:
         return self.start - TIME_EPS <= t < self.stop - TIME_EPS
 
     @classmethod
-    def from_mapping(cls, values: Mapping[str, Any], where: str = "fault") -> "InjectedFault":
-        """From a table such as ``{"kind": "drop", "message": "ClutchPosition", ...}``; errors name ``where``."""
+    def from_mapping(cls, values: Mapping[str, object], where: str = "fault") -> "InjectedFault":
+        """From a table such as ``{"kind": "drop", "message": "ClutchPosition", ...}``.
+
+        :raises PlantConfigError: (messages starting with ``where``) for a value
+            that is not a table, an unknown key, and as the constructor.
+
+        >>> InjectedFault.from_mapping({"kind": "drop", "message": "ClutchPosition", "start": 0.5})
+        InjectedFault(kind='drop', message='ClutchPosition', start=0.5, stop=inf, signal=None, value=0.0)
+        >>> InjectedFault.from_mapping({"kind": "drop", "mesage": "ClutchPosition"}, "[[fault]] 1")
+        Traceback (most recent call last):
+        ...
+        plant_emulator.errors.PlantConfigError: [[fault]] 1: unknown key(s) mesage (expected ...)
+        """
         if not isinstance(values, Mapping):
             raise PlantConfigError(f"{where}: must be a table, got {values!r}")
         known = {f.name for f in fields(cls)}
@@ -99,6 +114,18 @@ class FaultInjector:
     """Encodes frames through the codec with the active :class:`InjectedFault` s applied.
 
     ``applied[(kind, message)]`` counts the frames each fault changed (or dropped).
+
+    >>> from dbc.codec import FrameDecoder, FrameEncoder
+    >>> injector = FaultInjector([InjectedFault("corrupt_crc", "ValveCommand", start=0.1)])
+    >>> enc, dec = FrameEncoder(), FrameDecoder()
+    >>> dec.decode(injector.encode(enc, "ValveCommand", {"ValveState": 3}, t=0.0)).signals
+    {'ValveState': 3}
+    >>> dec.decode(injector.encode(enc, "ValveCommand", {"ValveState": 3}, t=0.1))
+    Traceback (most recent call last):
+    ...
+    dbc.errors.BadCrc: ValveCommand (0x100): CRC expected 0x..., got 0x...
+    >>> injector.applied
+    Counter({('corrupt_crc', 'ValveCommand'): 1})
     """
 
     def __init__(self, faults: Iterable[InjectedFault] = ()) -> None:
@@ -114,6 +141,8 @@ class FaultInjector:
 
         ``clamp(name, signal, value)``, if given, is applied after any bias (a
         saturating sensor).
+
+        :raises dbc.codec.EncodeError: as :meth:`dbc.codec.FrameEncoder.encode`.
         """
         active = [f for f in self.faults if f.message == name and f.active(t)]
         kinds = {f.kind for f in active}

@@ -11,7 +11,7 @@ from __future__ import annotations
 import dataclasses
 import os
 from dataclasses import dataclass, fields
-from typing import Any, Mapping
+from typing import Mapping
 
 import numpy as np
 
@@ -37,7 +37,23 @@ CLUTCH_FILE_TABLES = ("plant", "problem", "tolerance", "builder")
 
 @dataclass(frozen=True)
 class ClutchParams:
-    """Physical parameters of the electropneumatic clutch actuator (SI units)."""
+    """Physical parameters of the electropneumatic clutch actuator (SI units).
+
+    Validated on construction (finite numbers, physical ranges, chamber geometry).
+
+    :raises ParameterError: naming the field that is not a finite number, out
+        of its range or inconsistent with the geometry.
+
+    >>> prm = ClutchParams().as_array()  # what the physics functions take
+    >>> prm.shape == (N_PARAMS,), prm.dtype
+    (True, dtype('float64'))
+    >>> ClutchParams().replace(M=12.0).M
+    12.0
+    >>> ClutchParams(M=-1.0)
+    Traceback (most recent call last):
+    ...
+    plant_emulator.errors.ParameterError: M: must be > 0, got -1.0
+    """
 
     M: float = 10.0  #: piston + rod mass [kg]
     A_A: float = 0.0123  #: chamber A area [m^2]
@@ -122,13 +138,20 @@ class ClutchParams:
         """The fields as a plain dict (field order), e.g. for the artifact's problem hash."""
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
-    def replace(self, **changes: Any) -> "ClutchParams":
-        """A copy with some fields changed (validated again)."""
+    def replace(self, **changes: float) -> "ClutchParams":
+        """A copy with some fields changed (validated again).
+
+        :raises ParameterError: if a changed value is invalid.
+        :raises TypeError: for a name that is not a field.
+        """
         return dataclasses.replace(self, **changes)
 
     @classmethod
-    def from_mapping(cls, values: Mapping[str, Any]) -> "ClutchParams":
-        """Build from a mapping of field names (missing: defaults); unknown names raise :class:`ParameterError`."""
+    def from_mapping(cls, values: Mapping[str, float]) -> "ClutchParams":
+        """Build from a mapping of field names (missing: defaults).
+
+        :raises ParameterError: for an unknown name or an invalid value.
+        """
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(values) - known)
         if unknown:
@@ -137,7 +160,11 @@ class ClutchParams:
 
     @classmethod
     def from_table(cls, table: Table) -> "ClutchParams":
-        """From a :class:`qempc.tomlconf.Table` (missing keys: defaults); errors name file, table, key."""
+        """From a :class:`qempc.tomlconf.Table` (missing keys: defaults).
+
+        :raises ConfigError: (the table's error class) for an unknown key or an
+            invalid value, naming file, table and key.
+        """
         return dataclass_from_table(cls, table)
 
     @classmethod
@@ -147,8 +174,12 @@ class ClutchParams:
 
         ``strict=False``: a missing table reads as the defaults. ``strict=True``
         (what ``qempc-plant --config`` uses): the file must hold ``[plant]`` and no
-        table outside :data:`CLUTCH_FILE_TABLES`. Errors name the file, the table
-        and the field.
+        table outside :data:`CLUTCH_FILE_TABLES`.
+
+        :raises ParameterError: if the file is missing or not valid TOML, for
+            an unknown key or an invalid value, and (``strict=True``) for a
+            missing ``[plant]`` or an unexpected table; messages name the file,
+            the table and the field.
         """
         allowed = CLUTCH_FILE_TABLES if strict else None
         return cls.from_table(read_table(path, table, "clutch parameter", ParameterError,

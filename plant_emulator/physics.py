@@ -43,6 +43,9 @@ def psi(r: float, b: float, r_lam: float) -> float:
 
     Linear (laminar) between r_lam and 1 so the flow is Lipschitz at r -> 1;
     0 for r >= 1.
+
+    >>> psi(0.3, 0.5, 0.995), psi(1.0, 0.5, 0.995)  # choked flow; no pressure drop
+    (1.0, 0.0)
     """
     if r <= b:
         return 1.0
@@ -65,7 +68,14 @@ def orifice_flow(p_src: float, p_ch: float, c: float, b: float, prm: np.ndarray)
 
 @njit(error_model="numpy")
 def valve_flow(p_a: float, u: int, prm: np.ndarray) -> float:
-    """w_v(p_A, u) of (22)-(24): flow into chamber A [kg/s] for valve state u."""
+    """w_v(p_A, u) of (22)-(24): flow into chamber A [kg/s] for valve state u.
+
+    >>> from plant_emulator.params import ClutchParams
+    >>> prm = ClutchParams().as_array()
+    >>> p_a = 3.0e5  # between ambient and supply pressure [Pa]
+    >>> valve_flow(p_a, FILL, prm) > 0.0, valve_flow(p_a, VENT, prm) < 0.0, valve_flow(p_a, HOLD, prm)
+    (True, True, 0.0)
+    """
     if u == FILL:
         return orifice_flow(prm[I_PS], p_a, prm[I_CVIN], prm[I_BVIN], prm)
     if u == VENT:

@@ -51,7 +51,19 @@ VALVE_NAMES = {"VENT": VENT, "HOLD": HOLD, "FILL": FILL}
 
 @dataclass(frozen=True)
 class ValveSequence:
-    """Piecewise-constant valve command: ``valves[i]`` from ``times[i]`` on [s]."""
+    """Piecewise-constant valve command: ``valves[i]`` from ``times[i]`` on [s].
+
+    :raises ScenarioError: for no rows, a negative or non-increasing time, a
+        valve other than VENT/HOLD/FILL or a duration <= 0.
+
+    >>> seq = ValveSequence.from_rows("demo", [(0.1, FILL), (0.2, HOLD), (0.8, VENT)])
+    >>> seq.duration, [seq.valve_at(t) for t in (0.0, 0.15, 0.5, 1.0)]  # HOLD before row 1
+    (1.3, [2, 3, 2, 1])
+    >>> ValveSequence.from_rows("demo", [(0.0, FILL), (0.1, 5)])
+    Traceback (most recent call last):
+    ...
+    plant_emulator.errors.ScenarioError: demo: row 2: valve must be 1 VENT, 2 HOLD or 3 FILL, got 5
+    """
 
     name: str
     times: tuple[float, ...]
@@ -74,7 +86,10 @@ class ValveSequence:
     @classmethod
     def from_rows(cls, name: str, rows: Iterable[tuple[float, int]],
                   duration: Optional[float] = None) -> "ValveSequence":
-        """From (time, valve) rows; duration defaults to the last time + 0.5 s."""
+        """From (time, valve) rows; duration defaults to the last time + 0.5 s.
+
+        :raises ScenarioError: as the constructor.
+        """
         rows = list(rows)
         times = tuple(float(t) for t, _ in rows)
         valves = tuple(int(u) for _, u in rows)
@@ -188,7 +203,18 @@ def _load_toml(path: Path) -> ValveSequence:
 
 
 def load_sequence(spec: str | Path) -> ValveSequence:
-    """A built-in sequence by name, or a ``.csv`` / ``.toml`` file of (time, valve) rows."""
+    """A built-in sequence by name, or a ``.csv`` / ``.toml`` file of (time, valve) rows.
+
+    :raises ScenarioError: for an unknown name that is no file, another suffix,
+        an unreadable file or a malformed row (naming file and line).
+
+    >>> load_sequence("stroke").valve_at(0.3) == FILL
+    True
+    >>> load_sequence("no-such-sequence")
+    Traceback (most recent call last):
+    ...
+    plant_emulator.errors.ScenarioError: unknown valve sequence 'no-such-sequence': not a built-in (...) and no such file
+    """
     if isinstance(spec, str) and spec in BUILTIN_SEQUENCES:
         return BUILTIN_SEQUENCES[spec]
     path = Path(spec)
@@ -365,6 +391,10 @@ def run_open_loop(node_bus: can.BusABC, commander_bus: can.BusABC, sequence: Val
     deadlines in a thread. Writes ``truth.csv``, the bus log (``bus_log``, format
     by suffix: .blf/.asc/.log/...), ``plot.png`` and ``summary.json`` into out_dir.
     ``duration`` defaults to the sequence's duration.
+
+    :raises RecordingError: if the bus log cannot be opened or the recording
+        cannot be written.
+    :raises PlantConfigError: for a negative ``duration``.
     """
     duration = sequence.duration if duration is None else duration
     commander = ScriptedCommander(commander_bus, sequence)
@@ -394,7 +424,11 @@ def serve(node_bus: can.BusABC, clock: Clock, duration: Optional[float] = None,
           monitor: Optional[NodeMonitor] = None) -> RunResult:
     """Run the plant alone on ``node_bus`` for an external controller (until
     ``duration`` or ``clock.stop()``); with ``out_dir`` also record as :func:`run_open_loop`;
-    ``monitor`` (e.g. a :class:`plant_emulator.status.StatusLine`) watches the node."""
+    ``monitor`` (e.g. a :class:`plant_emulator.status.StatusLine`) watches the node.
+
+    :raises RecordingError: as :func:`run_open_loop`.
+    :raises PlantConfigError: for a negative ``duration``.
+    """
     return _run_node(node_bus, clock, duration, Path(out_dir) if out_dir is not None else None,
                      params=params, config=config, bus_log=bus_log, plot=plot, monitor=monitor,
                      plot_title=f"plant served ({clock.name} clock)", extra=lambda: {"scenario": "serve"})

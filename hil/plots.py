@@ -18,7 +18,9 @@ and w_v of the full model at its record rate), which is drawn where present.
 Without a truth recording the flow is taken from ``flow(p_A, u)`` if given.
 :func:`plot_figure2` writes one run (``qempc-hil run``), :func:`plot_comparison`
 several controllers in the paper's colours (:data:`COLOURS`; ``qempc-hil
-compare``).
+compare``); any other controller gets the next colour of :data:`DEFAULT_CYCLE`
+and its own name as label (:func:`controller_colours`), so a new controller
+needs no entry here.
 
 matplotlib (``tools`` extra) is imported only inside the functions, with the
 Agg backend.
@@ -27,17 +29,21 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any, Callable, Mapping, NamedTuple, Optional, Sequence
+from typing import Any, Callable, Iterable, Mapping, NamedTuple, Optional, Sequence
 
 import numpy as np
 
 from runtime.contract import Mode, Valve
 
 __all__ = ["plot_figure2", "plot_velocity", "plot_figure2_compare", "plot_comparison", "closed_loop_figure",
-           "comparison_traces", "Trace", "COLOURS", "PANEL_LABELS"]
+           "comparison_traces", "controller_colours", "Trace", "COLOURS", "DEFAULT_CYCLE", "PANEL_LABELS"]
 
 #: Colours of Figure 2 of the paper: explicit red, exact blue (reference black); relay green, minlp magenta.
 COLOURS = {"explicit": "r", "exact": "b", "relay": "g", "minlp": "m"}
+
+#: Colours of any other controller, in turn: matplotlib's default cycle without its blue, green and red
+#: (C0, C2, C3: too close to exact, relay and explicit).
+DEFAULT_CYCLE = ("C1", "C9", "C5", "C4", "C8", "C6", "C7")
 
 #: y-labels of the panels of :func:`closed_loop_figure` (the valve panels add the controller's name).
 PANEL_LABELS = {"position": "clutch actuator\nposition y [mm]", "flow": "valve flow\n$w_v(p_A, u)$ [g/s]",
@@ -51,6 +57,21 @@ class Trace(NamedTuple):
     colour: str
     cycles: Mapping[str, np.ndarray]
     truth: Optional[Mapping[str, np.ndarray]] = None
+
+
+def controller_colours(names: Iterable[str]) -> dict[str, str]:
+    """Colour per controller name: :data:`COLOURS`, else the next of :data:`DEFAULT_CYCLE` (in turn)."""
+    out: dict[str, str] = {}
+    n_other = 0
+    for name in names:
+        if name in out:
+            continue
+        if name in COLOURS:
+            out[name] = COLOURS[name]
+        else:
+            out[name] = DEFAULT_CYCLE[n_other % len(DEFAULT_CYCLE)]
+            n_other += 1
+    return out
 
 
 def _plt():
@@ -137,53 +158,73 @@ def closed_loop_figure(traces: Sequence[Trace], *, y_max: Optional[float] = 0.02
     if not traces:
         raise ValueError("closed_loop_figure: no runs to draw")
     k = len(traces)
-    heights = [3.0, 1.5, 1.5] + [0.75] * k + [1.5]
-    fig, axes = plt.subplots(len(heights), 1, sharex=True, figsize=(11, 1.5 + 0.75 * sum(heights)),
-                             gridspec_kw={"height_ratios": heights}, layout="constrained")
-    ax_y, ax_w, ax_p = axes[0], axes[1], axes[2]
-    ax_valves, ax_mode = list(axes[3:3 + k]), axes[-1]
-
+    fig, panels = _figure_panels(plt, k)
     t_end = 0.0
     for i, tr in enumerate(traces):
-        c = tr.cycles
-        t = _arr(c, "t")
+        t = _arr(tr.cycles, "t")
         if t.size:
             t_end = max(t_end, float(np.nanmax(t)))
-        # position
-        if _has(tr.truth, "y"):
-            ax_y.plot(_arr(tr.truth, "t"), 1e3 * _arr(tr.truth, "y"), color=tr.colour, lw=1.1, label=tr.name)
-        else:
-            ax_y.plot(t, 1e3 * _arr(c, "y"), color=tr.colour, lw=1.1, label=tr.name)
-        if i == 0:
-            ax_y.step(t, 1e3 * _arr(c, "r"), where="post", color="k", lw=1.0, label="reference r",
-                      zorder=1.5)
-        # valve flow
-        fl = _flow_of(tr, flow)
-        if fl is not None:
-            tf, w, step = fl
-            (ax_w.step if step else ax_w.plot)(tf, 1e3 * w, color=tr.colour, lw=0.9,
-                                               **({"where": "post"} if step else {}))
-        # chamber pressure
-        if _has(tr.truth, "p_A"):
-            ax_p.plot(_arr(tr.truth, "t"), 1e-5 * _arr(tr.truth, "p_A"), color=tr.colour, lw=0.9)
-        else:
-            ax_p.plot(t, 1e-5 * _arr(c, "p_A"), color=tr.colour, lw=0.9)
-        # valve command sent
-        ax_v = ax_valves[i]
-        ax_v.step(t, _arr(c, "u"), where="post", color=tr.colour, lw=0.9)
-        ax_v.set_yticks([int(v) for v in Valve], [v.name for v in Valve])
-        ax_v.set_ylim(min(Valve) - 0.45, max(Valve) + 0.45)
-        ax_v.set_ylabel(f"{PANEL_LABELS['valve']}\n{tr.name}", color=tr.colour, rotation=0, ha="right",
-                        va="center", fontsize="small")
-        # mode, offset a little per controller so that equal modes stay visible
-        offset = 0.0 if k == 1 else 0.24 * (i / (k - 1) - 0.5)
-        ax_mode.step(t, _arr(c, "mode") + offset, where="post", color=tr.colour, lw=1.0)
-
-    _label_panels(axes, ax_valves, ax_y, ax_w, ax_p, ax_mode, traces, y_max, t_end)
-    fig.align_ylabels([ax_y, ax_w, ax_p, ax_mode])
+        _draw_trace(panels, tr, t, i, k, flow)
+    _label_panels(panels.axes, panels.valves, panels.y, panels.w, panels.p, panels.mode, traces, y_max, t_end)
+    fig.align_ylabels([panels.y, panels.w, panels.p, panels.mode])
     if title:
         fig.suptitle(title)
     return fig
+
+
+class _Panels(NamedTuple):
+    """The axes of :func:`closed_loop_figure`: all, position, flow, pressure, one valve panel each, mode."""
+
+    axes: Any
+    y: Any
+    w: Any
+    p: Any
+    valves: list
+    mode: Any
+
+
+def _figure_panels(plt, k: int) -> tuple[Any, _Panels]:
+    """The figure and its panels for ``k`` controllers (position, flow, pressure, k valves, mode)."""
+    heights = [3.0, 1.5, 1.5] + [0.75] * k + [1.5]
+    fig, axes = plt.subplots(len(heights), 1, sharex=True, figsize=(11, 1.5 + 0.75 * sum(heights)),
+                             gridspec_kw={"height_ratios": heights}, layout="constrained")
+    return fig, _Panels(axes, axes[0], axes[1], axes[2], list(axes[3:3 + k]), axes[-1])
+
+
+def _draw_trace(panels: _Panels, tr: Trace, t: np.ndarray, i: int, k: int,
+                flow: Optional[Callable[[float, int], float]]) -> None:
+    """Draw the ``i``-th of ``k`` runs (cycle times ``t``) into the panels, in its colour and with its name."""
+    c = tr.cycles
+    ax_y, ax_w, ax_p, ax_mode = panels.y, panels.w, panels.p, panels.mode
+    # position
+    if _has(tr.truth, "y"):
+        ax_y.plot(_arr(tr.truth, "t"), 1e3 * _arr(tr.truth, "y"), color=tr.colour, lw=1.1, label=tr.name)
+    else:
+        ax_y.plot(t, 1e3 * _arr(c, "y"), color=tr.colour, lw=1.1, label=tr.name)
+    if i == 0:
+        ax_y.step(t, 1e3 * _arr(c, "r"), where="post", color="k", lw=1.0, label="reference r",
+                  zorder=1.5)
+    # valve flow
+    fl = _flow_of(tr, flow)
+    if fl is not None:
+        tf, w, step = fl
+        (ax_w.step if step else ax_w.plot)(tf, 1e3 * w, color=tr.colour, lw=0.9,
+                                           **({"where": "post"} if step else {}))
+    # chamber pressure
+    if _has(tr.truth, "p_A"):
+        ax_p.plot(_arr(tr.truth, "t"), 1e-5 * _arr(tr.truth, "p_A"), color=tr.colour, lw=0.9)
+    else:
+        ax_p.plot(t, 1e-5 * _arr(c, "p_A"), color=tr.colour, lw=0.9)
+    # valve command sent
+    ax_v = panels.valves[i]
+    ax_v.step(t, _arr(c, "u"), where="post", color=tr.colour, lw=0.9)
+    ax_v.set_yticks([int(v) for v in Valve], [v.name for v in Valve])
+    ax_v.set_ylim(min(Valve) - 0.45, max(Valve) + 0.45)
+    ax_v.set_ylabel(f"{PANEL_LABELS['valve']}\n{tr.name}", color=tr.colour, rotation=0, ha="right",
+                    va="center", fontsize="small")
+    # mode, offset a little per controller so that equal modes stay visible
+    offset = 0.0 if k == 1 else 0.24 * (i / (k - 1) - 0.5)
+    ax_mode.step(t, _arr(c, "mode") + offset, where="post", color=tr.colour, lw=1.0)
 
 
 def plot_figure2(cycles: Mapping[str, np.ndarray], png: str | os.PathLike, *,
@@ -225,9 +266,8 @@ def plot_figure2_compare(runs: Mapping[str, tuple], png: str | os.PathLike, *,
                          title: Optional[str] = None) -> Path:
     """The closed-loop figure with several controllers overlaid: ``runs[name] = (cycles, truth)``."""
     plt = _plt()
-    colours = dict(colours or {})
-    traces = [Trace(name, colours.get(name, f"C{i + 2}"), cycles, truth)
-              for i, (name, (cycles, truth)) in enumerate(runs.items())]
+    colours = {**controller_colours(runs), **(colours or {})}
+    traces = [Trace(name, colours[name], cycles, truth) for name, (cycles, truth) in runs.items()]
     fig = closed_loop_figure(traces, y_max=y_max, title=title)
     return _save(plt, fig, png)
 
@@ -237,10 +277,10 @@ _DRAW_ORDER = {"exact": 0, "relay": 1, "minlp": 2, "explicit": 3}
 
 
 def comparison_traces(runs: Mapping[str, Mapping[str, Any]]) -> list[Trace]:
-    """The :class:`Trace` s of :func:`plot_comparison` (colours of :data:`COLOURS`, drawing order)."""
+    """The :class:`Trace` s of :func:`plot_comparison` (:func:`controller_colours`, drawing order)."""
     order = sorted(runs, key=lambda n: _DRAW_ORDER.get(n, 4))
-    return [Trace(n, COLOURS.get(n, f"C{i + 2}"), runs[n]["cycles"], runs[n].get("truth"))
-            for i, n in enumerate(order)]
+    colours = controller_colours(order)
+    return [Trace(n, colours[n], runs[n]["cycles"], runs[n].get("truth")) for n in order]
 
 
 def plot_comparison(runs: Mapping[str, Mapping[str, Any]], png: str | Path, *, y_max: float = 0.025,
@@ -249,7 +289,8 @@ def plot_comparison(runs: Mapping[str, Mapping[str, Any]], png: str | Path, *, y
 
     ``runs``: ``{name: {"cycles": record, "truth": truth}}``; colours of
     :data:`COLOURS` (explicit red, exact blue, relay green, minlp magenta;
-    reference black). ``exact`` is drawn first so that the explicit
+    reference black), any other controller the next of :data:`DEFAULT_CYCLE`
+    and its name as label. ``exact`` is drawn first so that the explicit
     controller's red line lies on top of it, as in the paper.
     """
     plt = _plt()

@@ -7,6 +7,11 @@
   OUT_OF_DOMAIN, INFEASIBLE, STOPPED): ``IntEnum`` s built from the DBC value
   tables, so names and numbers are the contract's and nowhere else;
 - :data:`NO_LEAF_RAW`: the ``LeafIndex`` sent when no leaf was evaluated.
+
+>>> [(v.name, int(v)) for v in Valve]
+[('VENT', 1), ('HOLD', 2), ('FILL', 3)]
+>>> Mode(2).name, Mode.RUN == 1
+('FAILSAFE', True)
 """
 from __future__ import annotations
 
@@ -38,12 +43,27 @@ Mode = _enum("Mode", STATUS, "Mode")
 
 
 def valve_levels() -> dict[str, int]:
-    """``{name: value}`` of the valve states (the DBC value table of ``ValveCommand.ValveState``)."""
+    """``{name: value}`` of the valve states (the DBC value table of ``ValveCommand.ValveState``).
+
+    >>> valve_levels()
+    {'VENT': 1, 'HOLD': 2, 'FILL': 3}
+    """
     return {v.name: int(v) for v in Valve}
 
 
 def valve_value(name: str | int, where: str) -> int:
-    """The valve value of a name (``"HOLD"``) or int; ``ConfigError`` naming ``where`` otherwise."""
+    """The valve value of a name (``"HOLD"``, any case) or int.
+
+    :raises runtime.errors.ConfigError: naming ``where`` for anything that is
+        not a valve state (a bool, another int, another name).
+
+    >>> valve_value("hold", "[failsafe] valve"), valve_value(3, "[failsafe] valve")
+    (2, 3)
+    >>> valve_value(7, "[failsafe] valve")
+    Traceback (most recent call last):
+    ...
+    runtime.errors.ConfigError: [failsafe] valve: valve value 7 is not one of [1, 2, 3]
+    """
     from .errors import ConfigError
 
     levels = valve_levels()

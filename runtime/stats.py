@@ -9,15 +9,24 @@ from __future__ import annotations
 import math
 import random
 from array import array
-from typing import Any, Optional
+from typing import TYPE_CHECKING, Optional
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
 
 __all__ = ["RunningStats", "percentiles"]
 
 
-def percentiles(values: Any) -> dict[str, Optional[float]]:
-    """``{p50, p99, max}`` of the finite values (None when there are none)."""
+def percentiles(values: ArrayLike) -> dict[str, Optional[float]]:
+    """``{p50, p99, max}`` of the finite values (None when there are none).
+
+    >>> percentiles([float(v) for v in range(101)] + [float("nan")])
+    {'p50': 50.0, 'p99': 99.0, 'max': 100.0}
+    >>> percentiles([])
+    {'p50': None, 'p99': None, 'max': None}
+    """
     a = np.asarray(values, dtype=float)
     a = a[np.isfinite(a)]
     if a.size == 0:
@@ -31,6 +40,13 @@ class RunningStats:
 
     Keeps every value up to ``capacity`` (default about 2.8 h at 100 Hz), then
     a uniform reservoir sample of that size; ``max`` and ``count`` stay exact.
+
+    >>> stats = RunningStats(capacity=10)
+    >>> for v in range(101):
+    ...     stats.add(float(v))
+    >>> stats.add(float("nan"))  # ignored
+    >>> stats.count, len(stats.values), stats.summary()["max"]
+    (101, 10, 100.0)
     """
 
     __slots__ = ("capacity", "values", "count", "max", "_rng")

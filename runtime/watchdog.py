@@ -39,7 +39,7 @@ import logging
 from typing import Iterable, Mapping
 
 import dbc
-from dbc.codec import COUNTER_REASONS, BadCrc, E2EStatus, Fault
+from dbc.codec import COUNTER_REASONS, BadCrc, E2EStatus, Fault, FrameDecoder, FrameError
 
 from .contract import POSITION, PRESSURE, REFERENCE
 from .state import FrameStore
@@ -63,9 +63,11 @@ class MessageWatchdog:
     :param missed: ``{message: frames that may be missing}``.
     :param grace: fraction of a cycle time added to the limit (trigger jitter).
     :param decoder: the loop's ``FrameDecoder`` (kept for diagnostics).
+    :raises dbc.ContractError: for a message that is not in the DBC or has no cycle time.
     """
 
-    def __init__(self, missed: Mapping[str, int], grace: float, decoder=None) -> None:
+    def __init__(self, missed: Mapping[str, int], grace: float,
+                 decoder: FrameDecoder | None = None) -> None:
         self.limits: dict[str, float] = {}
         for name, n in missed.items():
             self.limits[name] = (int(n) + float(grace)) * dbc.cycle_time(name) + 1e-9
@@ -104,10 +106,11 @@ class MessageWatchdog:
 
     @property
     def all_fresh(self) -> bool:
+        """True when no supervised message is stale."""
         return not any(self.stale.values())
 
 
-def _reasons(error: type) -> set[str]:
+def _reasons(error: type[FrameError]) -> set[str]:
     """The rejection reasons of a codec error class and its subclasses."""
     return {error.reason} | {r for sub in error.__subclasses__() for r in _reasons(sub)}
 
@@ -119,7 +122,7 @@ class RejectionWatch:
     _BITS = {**dict.fromkeys(_reasons(BadCrc), int(Fault.CRC_ERROR)),
              **dict.fromkeys(COUNTER_REASONS, int(Fault.COUNTER_ERROR))}
 
-    def __init__(self, decoder) -> None:
+    def __init__(self, decoder: FrameDecoder) -> None:
         self.decoder = decoder
         self._last: dict[str, int] = dict(decoder.rejections)
 
@@ -147,7 +150,7 @@ class E2EWatch:
     :param strict: the messages whose sequence errors fail the cycle safe (the sensor streams).
     """
 
-    def __init__(self, decoder, names: Iterable[str] = (POSITION, PRESSURE, REFERENCE),
+    def __init__(self, decoder: FrameDecoder, names: Iterable[str] = (POSITION, PRESSURE, REFERENCE),
                  strict: Iterable[str] = (POSITION, PRESSURE)) -> None:
         self.decoder = decoder
         self.names = tuple(names)

@@ -48,26 +48,34 @@ feasible (a best-effort fallback, not a certified move) and otherwise filled
 with the header's ``no_move`` value (0 unless 0 is a level). The runtime must
 use ``leaf_feasible`` to decide.
 
-This module imports only numpy, the standard library and :mod:`qempc`: it is the runtime's
-side of the contract and is also used by the offline tools to write trees.
+The jobs around the format live beside it: the checks (:mod:`runtime.tree_checks`, one
+function per kind), the node geometry and the generated lookup (:mod:`runtime.lookup`),
+the hashes (:mod:`runtime.hashing`) and the file I/O (:mod:`runtime.tree_io`). The schema
+and version are checked once, when a file is read (before its checksum, which a later
+version may compute differently); a header built in memory (:meth:`TreeArtifact.from_arrays`)
+carries this module's own. These modules import only numpy, the standard library and
+:mod:`qempc`: they are the runtime's side of the contract and are also used by the offline
+tools to write trees.
 """
 from __future__ import annotations
 
-import hashlib
 import json
-import math
 import os
-import tempfile
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
-from qempc.tomlconf import read_toml
-
 from .coordinates import AxisOffset
-from .errors import ArtifactError, ArtifactMismatch, ConfigError
-from .jsonsafe import jsonable
+from .errors import ArtifactError, ArtifactMismatch
+from .hashing import artifact_checksum, header_json
+from .lookup import leaf_edges, mapped_lookup, node_boxes, node_depths
+from .tree_checks import (check_box, check_checksum, check_children, check_header_types, check_leaf_nodes,
+                          check_levels, check_moves, check_names, check_nesting, check_parents, check_required,
+                          check_schema, check_shapes, check_split_dims, check_splits_inside, check_statuses,
+                          checked_arrays, read_coordinates)
+from .tree_io import decode_header, read_tree_file, write_tree_file
 
 SCHEMA = "qempc-tree"
 SCHEMA_VERSION = 3
@@ -119,197 +127,6 @@ def no_move_value(levels: Iterable[int]) -> int:
     return next(v for v in range(-128, 128) if v not in used)
 
 
-# --------------------------------------------------------------------------- hashes
-def _canonical(obj: Any) -> Any:
-    """Normalise a TOML-like value: every number becomes a float (-0.0 -> 0.0), keys strings."""
-    if obj is None or isinstance(obj, (bool, np.bool_, str)):
-        return bool(obj) if isinstance(obj, np.bool_) else obj
-    if isinstance(obj, (int, float, np.integer, np.floating)):
-        f = float(obj)
-        return 0.0 if f == 0.0 else f
-    if isinstance(obj, Mapping):
-        return {str(k): _canonical(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple, np.ndarray)):
-        return [_canonical(v) for v in obj]
-    return str(obj)  # TOML dates and times
-
-
-def canonical_json(obj: Any) -> str:
-    """Canonical JSON text: sorted keys, no whitespace, numbers as floats."""
-    return json.dumps(_canonical(obj), sort_keys=True, separators=(",", ":"), ensure_ascii=True,
-                      allow_nan=True)
-
-
-def _sha(tag: str, obj: Any) -> str:
-    return hashlib.sha256((tag + "\n" + canonical_json(obj)).encode("ascii")).hexdigest()
-
-
-def problem_hash(plant: Mapping[str, Any] | None, problem: Mapping[str, Any]) -> str:
-    """sha256 of the raw ``[plant]`` and ``[problem]`` TOML tables (canonical JSON).
-
-    ``M = 10`` and ``M = 10.0`` hash alike; key order and comments do not matter.
-    """
-    return _sha("qempc-problem", {"plant": dict(plant or {}), "problem": dict(problem)})
-
-
-def settings_hash(tolerance: Mapping[str, Any], builder: Mapping[str, Any]) -> str:
-    """sha256 of the raw ``[tolerance]`` and ``[builder]`` TOML tables (canonical JSON)."""
-    return _sha("qempc-settings", {"tolerance": dict(tolerance), "builder": dict(builder)})
-
-
-def config_hashes(path: str | os.PathLike) -> tuple[str, str]:
-    """(problem_hash, settings_hash) of a TOML config file (missing tables count as empty)."""
-    cfg = read_toml(path, "config", error=ConfigError)
-    return (problem_hash(cfg.get("plant", {}), cfg.get("problem", {})),
-            settings_hash(cfg.get("tolerance", {}), cfg.get("builder", {})))
-
-
-def _checksum(header_bytes: bytes, arrays: Mapping[str, np.ndarray]) -> str:
-    h = hashlib.sha256()
-    h.update(b"qempc-tree-checksum\n")
-    h.update(len(header_bytes).to_bytes(8, "little"))
-    h.update(header_bytes)
-    for name in sorted(arrays):
-        a = np.ascontiguousarray(arrays[name])
-        h.update(f"\n{name}|{a.dtype.str}|{a.shape}\n".encode("ascii"))
-        h.update(a.tobytes())
-    return h.hexdigest()
-
-
-# --------------------------------------------------------------------------- header checks
-#: Deepest nesting of lists/objects accepted in a header (the real ones nest 4 levels).
-MAX_HEADER_DEPTH = 32
-
-
-def _leaf_edges(node_lo: np.ndarray, node_hi: np.ndarray, left: np.ndarray, split_dim: np.ndarray,
-                box_lo: np.ndarray, box_hi: np.ndarray) -> list[tuple]:
-    """Per leaf index: the bound checks of :meth:`TreeArtifact.evaluate` on the sides of its box
-    that lie on the boundary of X."""
-    leaf_nodes = np.flatnonzero(np.asarray(split_dim) < 0)
-    edges: list[tuple] = [()] * leaf_nodes.size
-    at_lo = node_lo[leaf_nodes] <= box_lo
-    at_hi = node_hi[leaf_nodes] >= box_hi
-    lo_l, hi_l = box_lo.tolist(), box_hi.tolist()
-    for j, node in enumerate(leaf_nodes.tolist()):
-        edges[int(left[node])] = tuple(
-            (k, lo_l[k] if at_lo[j, k] else -math.inf, hi_l[k] if at_hi[j, k] else math.inf)
-            for k in range(len(lo_l)) if at_lo[j, k] or at_hi[j, k])
-    return edges
-
-
-def _mapped_lookup(lo: list[float], hi: list[float], coords: AxisOffset, names: list[str], nodes: list):
-    """``lookup(x) -> (leaf, clamped)`` of a tree with ``coordinates`` and these nodes: clamp x into
-    X, z = T(x) (the formula of :mod:`runtime.coordinates`), descend. Generated Python source with
-    X and the map's constants as literals (``repr`` of a float is exact), as ``dataclasses``
-    generates ``__init__``: one straight line per axis, about as fast as a lookup without a map."""
-    n = len(lo)
-    xs = ", ".join(f"x{k}" for k in range(n))
-    lines = ["def lookup(x, nodes=NODES, g=CURVE):",
-             f"    if len(x) != {n}:",
-             f"        raise ValueError(f'point has {{len(x)}} coordinates, the tree is {n}-D')",
-             f"    {xs}{',' if n == 1 else ''} = map(float, x)",
-             "    clamped = False"]
-    for k in range(n):
-        a, b = lo[k], hi[k]
-        lines += [f"    if not {a!r} <= x{k} <= {b!r}:",
-                  f"        if x{k} != x{k}:",
-                  f"            raise ValueError({f'coordinate {k} ({names[k]}) is NaN'!r})",
-                  f"        x{k} = {a!r} if x{k} < {a!r} else {b!r}",
-                  "        clamped = True"]
-    s = "0.0"
-    for j in range(n):
-        if coords.weights[j] != 0.0:
-            s = f"({s} + ({float(coords.weights[j])!r}) * x{j})"
-    last = coords.values.size - 2
-    k = coords.axis
-    z = ", ".join(f"x{j}" if j != k else f"x{j} - (g[i] + f * (g[i + 1] - g[i]))" for j in range(n))
-    lines += [f"    t = ({s} - ({coords.t0!r})) / {coords.dt!r}",
-              "    if t <= 0.0:",
-              "        i, f = 0, max(t, 0.0)",
-              f"    elif t >= {last}:",
-              f"        i, f = {last}, min(t - {last}, 1.0)",
-              "    else:",
-              "        i = int(t)",
-              "        f = t - i",
-              f"    z = ({z},)",
-              "    d, v, left, right = nodes[0]",
-              "    while d >= 0:",
-              "        d, v, left, right = nodes[left if z[d] <= v else right]",
-              "    return left, clamped"]
-    namespace: dict[str, Any] = {"NODES": nodes, "CURVE": coords.values.tolist()}
-    exec(compile("\n".join(lines), "<qempc-tree mapped lookup>", "exec"), namespace)  # noqa: S102
-    return namespace["lookup"]
-
-
-def _node_boxes(split_dim, split_value, left, right, box_lo, box_hi) -> tuple[np.ndarray, np.ndarray]:
-    """Bounds (lo, hi) of every node's box, shape (m, n); children must follow their parent."""
-    dim = [int(v) for v in np.asarray(split_dim).tolist()]
-    val = np.asarray(split_value, dtype=np.float64).tolist()
-    lft = [int(v) for v in np.asarray(left).tolist()]
-    rgt = [int(v) for v in np.asarray(right).tolist()]
-    lo = [list(map(float, box_lo))] + [None] * (len(dim) - 1)
-    hi = [list(map(float, box_hi))] + [None] * (len(dim) - 1)
-    for i, d in enumerate(dim):
-        if d >= 0:
-            a, b = lft[i], rgt[i]
-            lo[a], hi[a] = lo[i], hi[i][:d] + [val[i]] + hi[i][d + 1:]
-            lo[b], hi[b] = lo[i][:d] + [val[i]] + lo[i][d + 1:], hi[i]
-    return np.array(lo, dtype=np.float64), np.array(hi, dtype=np.float64)
-
-
-def _check_nesting(obj: Any, source: str) -> None:
-    """ArtifactError if ``obj`` nests lists/dicts deeper than :data:`MAX_HEADER_DEPTH` (iterative)."""
-    stack = [(obj, 0)]
-    while stack:
-        item, depth = stack.pop()
-        if isinstance(item, Mapping):
-            children = list(item.values())
-        elif isinstance(item, (list, tuple)):
-            children = list(item)
-        else:
-            continue
-        if depth >= MAX_HEADER_DEPTH:
-            raise ArtifactError(f"{source}: header nests deeper than {MAX_HEADER_DEPTH} levels")
-        stack.extend((c, depth + 1) for c in children)
-
-
-def _is_int(v: Any) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool)
-
-
-def _describe(v: Any) -> str:
-    text = json.dumps(v) if isinstance(v, (str, int, float, bool, type(None))) else type(v).__name__
-    return text if len(text) <= 40 else text[:37] + "..."
-
-
-def _check_header_types(h: Mapping[str, Any], source: str) -> None:
-    """ArtifactError naming the first header field of the wrong type."""
-    def bad(key: str, expected: str) -> None:
-        raise ArtifactError(f"{source}: header field {key!r}: expected {expected}, got {_describe(h[key])}")
-
-    if not isinstance(h["schema"], str):
-        bad("schema", "a string")
-    if not _is_int(h["schema_version"]):
-        bad("schema_version", "an integer")
-    for key in ("param_names", "param_units"):
-        v = h[key]
-        if not isinstance(v, list) or not all(isinstance(x, str) for x in v):
-            bad(key, "a list of strings")
-    v = h["levels"]
-    if not isinstance(v, list) or not v or not all(_is_int(x) for x in v):
-        bad("levels", "a non-empty list of integers")
-    if not _is_int(h["no_move"]):
-        bad("no_move", "an integer")
-    if not _is_int(h["horizon"]) or h["horizon"] < 1:
-        bad("horizon", "an integer >= 1")
-    for key in ("problem_hash", "settings_hash"):
-        if not isinstance(h[key], str):
-            bad(key, "a string (hex sha256)")
-    for key in ("settings", "problem", "stats"):
-        if key in h and not isinstance(h[key], dict):
-            bad(key, "a JSON object")
-
-
 # --------------------------------------------------------------------------- artifact
 class TreeArtifact:
     """A validated k-d tree partition with its leaf data, header and evaluator.
@@ -334,18 +151,10 @@ class TreeArtifact:
     def __init__(self, arrays: Mapping[str, np.ndarray], header: Mapping[str, Any], *,
                  source: str = "<memory>") -> None:
         self._source = source
-        _check_nesting(header, source)
-        self.header: dict[str, Any] = json.loads(canonical_json_preserving(header))
-        self._arrays: dict[str, np.ndarray] = {}
-        for name, (dtype, _) in _ARRAYS.items():
-            if name not in arrays:
-                raise ArtifactError(f"{source}: missing array {name!r}")
-            a = np.asarray(arrays[name])
-            if a.dtype != dtype:
-                raise ArtifactError(f"{source}: array {name!r} has dtype {a.dtype}, expected {dtype}")
-            a = np.array(a, dtype=dtype, order="C", copy=True)
-            a.setflags(write=False)
-            self._arrays[name] = a
+        check_nesting(header, source)
+        self.header: dict[str, Any] = json.loads(header_json(header))
+        self._arrays = checked_arrays(arrays, {name: dtype for name, (dtype, _) in _ARRAYS.items()}, source)
+        for name, a in self._arrays.items():
             setattr(self, name, a)
         self._validate()
         self._prepare()
@@ -366,20 +175,11 @@ class TreeArtifact:
         leaf_sequence = np.asarray(leaf_sequence, dtype=np.int8)
         if leaf_sequence.ndim != 2:
             raise ArtifactError("<memory>: leaf_sequence must be 2-D (leaves x horizon)")
-        arrays = {
-            "split_dim": np.asarray(split_dim, dtype=np.int8),
-            "split_value": np.asarray(split_value, dtype=np.float64),
-            "left": np.asarray(left, dtype=np.int32),
-            "right": np.asarray(right, dtype=np.int32),
-            "box_lo": np.asarray(box_lo, dtype=np.float64),
-            "box_hi": np.asarray(box_hi, dtype=np.float64),
-            "leaf_u": np.asarray(leaf_u, dtype=np.int8),
-            "leaf_sequence": leaf_sequence,
-            "leaf_eps": np.asarray(leaf_eps, dtype=np.float64),
-            "leaf_tolerance": np.asarray(leaf_tolerance, dtype=np.float64),
-            "leaf_status": leaf_status,
-            "leaf_feasible": np.asarray(leaf_feasible, dtype=np.bool_),
-        }
+        given = {"split_dim": split_dim, "split_value": split_value, "left": left, "right": right,
+                 "box_lo": box_lo, "box_hi": box_hi, "leaf_u": leaf_u, "leaf_sequence": leaf_sequence,
+                 "leaf_eps": leaf_eps, "leaf_tolerance": leaf_tolerance, "leaf_status": leaf_status,
+                 "leaf_feasible": leaf_feasible}
+        arrays = {name: np.asarray(given[name], dtype=dtype) for name, (dtype, _) in _ARRAYS.items()}
         header = {
             "schema": SCHEMA,
             "schema_version": SCHEMA_VERSION if coordinates is not None else PLAIN_VERSION,
@@ -399,117 +199,44 @@ class TreeArtifact:
         return cls(arrays, header)
 
     # ------------------------------------------------------------------ validation
-    def _fail(self, msg: str) -> None:
-        raise ArtifactError(f"{self._source}: {msg}")
-
     def _validate(self) -> None:
-        h = self.header
-        for key in _REQUIRED_HEADER:
-            if key not in h:
-                self._fail(f"header field {key!r} missing")
-        _check_header_types(h, self._source)
-        if h["schema"] != SCHEMA:
-            self._fail(f"schema {h['schema']!r} is not {SCHEMA!r}")
-        if h["schema_version"] not in READABLE_VERSIONS:
-            self._fail(f"schema version {h['schema_version']!r} not supported (this runtime reads "
-                       f"versions {', '.join(map(str, READABLE_VERSIONS))})")
-        m = self.split_dim.shape[0] if self.split_dim.ndim == 1 else -1
-        L = self.leaf_u.shape[0] if self.leaf_u.ndim == 1 else -1
-        n = self.box_lo.shape[0] if self.box_lo.ndim == 1 else -1
-        N = int(h["horizon"])
-        expect = {"nodes": (m,), "leaves": (L,), "dims": (n,), "leaves x horizon": (L, N)}
-        if m < 1 or L < 1 or n < 1 or N < 1:
-            self._fail(f"bad shapes: split_dim {self.split_dim.shape}, leaf_u {self.leaf_u.shape}, "
-                       f"box_lo {self.box_lo.shape}, horizon {N}")
-        for name, (_, kind) in _ARRAYS.items():
-            shape = self._arrays[name].shape
-            if shape != expect[kind]:
-                self._fail(f"array {name!r} has shape {shape}, expected {expect[kind]} ({kind})")
-        if len(h["param_names"]) != n or len(h["param_units"]) != n:
-            self._fail(f"header has {len(h['param_names'])} parameter names and "
-                       f"{len(h['param_units'])} units for a {n}-D box")
-        if not (np.all(np.isfinite(self.box_lo)) and np.all(np.isfinite(self.box_hi))
-                and np.all(self.box_lo < self.box_hi)):
-            self._fail(f"box X is empty or not finite: lo={self.box_lo.tolist()}, hi={self.box_hi.tolist()}")
-        self.coordinates = self._read_coordinates(n)
-        z_lo, z_hi = self.partition_box
+        """Every check of :mod:`runtime.tree_checks` but the file's schema and checksum."""
+        h, src = self.header, self._source
+        check_required(h, _REQUIRED_HEADER, src)
+        check_header_types(h, src)
+        _, n_leaves, n = check_shapes(self._arrays, {name: kind for name, (_, kind) in _ARRAYS.items()},
+                                      h["horizon"], src)
+        check_names(h, n, src)
+        check_box(self.box_lo, self.box_hi, src)
+        self.coordinates = read_coordinates(h, self.box_lo, self.box_hi, src)
+        self._check_nodes(n, n_leaves)
+        self._check_leaves()
+        self._node_box_bounds = node_boxes(self.split_dim, self.split_value, self.left, self.right,
+                                           *self.partition_box)  # for _prepare
+        check_splits_inside(self.split_dim, self.split_value, *self._node_box_bounds, src)
+
+    def _check_nodes(self, n: int, n_leaves: int) -> None:
+        """The arrays form a binary tree rooted at node 0 over the n-D box, one leaf node per record."""
         d = self.split_dim.astype(np.int64)
         internal = d >= 0
-        leaf = ~internal
-        idx = np.arange(m)
-        if np.any(d < -1) or np.any(d >= n):
-            self._fail(f"split_dim out of range [-1, {n - 1}] at node {int(np.argmax((d < -1) | (d >= n)))}")
-        lft = self.left.astype(np.int64)
-        rgt = self.right.astype(np.int64)
-        bad = internal & ((lft <= idx) | (lft >= m) | (rgt <= idx) | (rgt >= m))
-        if np.any(bad):
-            i = int(np.argmax(bad))
-            self._fail(f"node {i}: children ({lft[i]}, {rgt[i]}) must lie in ({i}, {m}) "
-                       "(children after their parent, no cycles)")
-        if not np.all(np.isfinite(self.split_value[internal])):
-            self._fail("split_value is not finite at some internal node")
-        if np.count_nonzero(leaf) != L:
-            self._fail(f"{np.count_nonzero(leaf)} leaf nodes but {L} leaf records")
-        leaf_ix = lft[leaf]
-        if leaf_ix.size and (leaf_ix.min() < 0 or leaf_ix.max() >= L
-                             or np.unique(leaf_ix).size != L):
-            self._fail("leaf indices are out of range or not a one-to-one mapping of leaf records")
-        if np.any(rgt[leaf] != -1):
-            self._fail("leaf nodes must have right == -1")
-        parents = np.bincount(np.concatenate([lft[internal], rgt[internal]]), minlength=m)
-        if parents[0] != 0 or np.any(parents[1:] != 1):
-            i = int(np.argmax(np.r_[parents[0] != 0, parents[1:] != 1]))
-            self._fail(f"node {i} is referenced by {parents[i]} parents (must be a tree rooted at 0)")
-        levels = [int(v) for v in h["levels"]]
-        no_move = h["no_move"]
-        if not levels or len(set(levels)) != len(levels) or any(not -128 <= v <= 127 for v in levels):
-            self._fail(f"levels {levels} must be distinct int8 values")
-        if no_move != no_move_value(levels):
-            self._fail(f"no_move {no_move!r} is not {no_move_value(levels)} for levels {levels}")
-        ok_seq = np.isin(self.leaf_sequence, np.array(levels + [no_move], dtype=np.int64))
-        if not np.all(ok_seq):
-            self._fail(f"leaf moves outside the levels {levels}")
-        feas = self.leaf_feasible
-        if not np.all(np.isin(self.leaf_sequence[feas], np.array(levels, dtype=np.int64))):
-            self._fail("a feasible leaf has no control move")
-        if np.any(self.leaf_u != self.leaf_sequence[:, 0]):
-            self._fail("leaf_u differs from the first move of leaf_sequence")
-        top = LEAF_BOUNDARY if self.header["schema_version"] >= 2 else LEAF_NO_COMMON
-        if np.any((self.leaf_status < LEAF_OK) | (self.leaf_status > top)):
-            self._fail(f"leaf_status outside 0..{top}")
-        if np.any(feas != status_feasible(self.leaf_status)):
-            self._fail("leaf_feasible disagrees with leaf_status")
-        lo, hi = _node_boxes(self.split_dim, self.split_value, lft, rgt, z_lo, z_hi)
-        self._node_box_bounds = (lo, hi)  # for _prepare
-        at = np.flatnonzero(internal)
-        v = self.split_value[at]
-        outside = ~((lo[at, d[at]] < v) & (v < hi[at, d[at]]))
-        if np.any(outside):
-            i = int(at[np.argmax(outside)])
-            self._fail(f"node {i}: split value {self.split_value[i]!r} of dimension {d[i]} is not strictly "
-                       f"inside the node's box ({lo[i, d[i]]!r}, {hi[i, d[i]]!r})")
+        lft, rgt = self.left.astype(np.int64), self.right.astype(np.int64)
+        check_split_dims(d, n, self._source)
+        check_children(internal, lft, rgt, self.split_value, self._source)
+        check_leaf_nodes(~internal, lft, rgt, n_leaves, self._source)
+        check_parents(internal, lft, rgt, self._source)
 
-    def _read_coordinates(self, n: int) -> AxisOffset | None:
-        """The header's ``coordinates`` (None without), checked against the version and X."""
-        entry = self.header.get("coordinates")
-        if entry is None:
-            return None
-        if self.header["schema_version"] < 3:
-            self._fail(f"header field 'coordinates' needs schema version 3, the header says "
-                       f"{self.header['schema_version']}")
-        coords = AxisOffset.from_header(entry, n, self._source)
-        others = [nm for k, nm in enumerate(self.header["param_names"]) if k != coords.axis]
-        if coords.name in others:
-            self._fail(f"coordinates name {coords.name!r} is also the name of another parameter")
-        try:
-            coords.check_box(self.box_lo, self.box_hi)
-        except ValueError as exc:
-            self._fail(f"coordinates: {exc}")
-        return coords
+    def _check_leaves(self) -> None:
+        """Levels, moves and statuses of the leaf records agree with the header and each other."""
+        levels = [int(v) for v in self.header["levels"]]
+        no_move = self.header["no_move"]
+        check_levels(levels, no_move, no_move_value(levels), self._source)
+        check_moves(self.leaf_sequence, self.leaf_u, self.leaf_feasible, levels, no_move, self._source)
+        top = LEAF_BOUNDARY if self.header["schema_version"] >= 2 else LEAF_NO_COMMON
+        check_statuses(self.leaf_status, self.leaf_feasible, top, status_feasible(self.leaf_status),
+                       self._source)
 
     def _prepare(self) -> None:
         """Python-list copies for the scalar hot path; depths."""
-        m = self.split_dim.shape[0]
         self._dim_l = [int(v) for v in self.split_dim.tolist()]
         self._val_l = [float(v) for v in self.split_value.tolist()]
         self._left_l = [int(v) for v in self.left.tolist()]
@@ -521,34 +248,26 @@ class TreeArtifact:
         self._nodes = list(zip(self._dim_l, self._val_l, self._left_l, self._right_l))
         #: per leaf, (k, a, b) for each coordinate k where its box meets the boundary of X:
         #: x is outside X iff not a <= x[k] <= b for one of them (a, b: the bound or -+inf)
-        self._edges = (_leaf_edges(*self._node_box_bounds, self.left, self.split_dim, self.box_lo,
-                                   self.box_hi) if self.coordinates is None else [])
+        self._edges = (leaf_edges(*self._node_box_bounds, self.left, self.split_dim, self.box_lo,
+                                  self.box_hi) if self.coordinates is None else [])
         self._install_mapped_lookup()
         del self._node_box_bounds
-        node_depth = np.zeros(m, dtype=np.int64)
-        dim, lft, rgt = self._dim_l, self._left_l, self._right_l
-        nd = [0] * m
-        for i in range(m):  # children > parent: one forward pass
-            if dim[i] >= 0:
-                nd[lft[i]] = nd[rgt[i]] = nd[i] + 1
-        node_depth[:] = nd
-        self.node_depth = node_depth
+        self.node_depth = node_depths(self._dim_l, self._left_l, self._right_l)
         self.node_depth.setflags(write=False)
         leaf_nodes = np.flatnonzero(self.split_dim < 0)
-        ld = np.empty(self.n_leaves, dtype=np.int64)
-        ld[self.left[leaf_nodes]] = node_depth[leaf_nodes]
-        self.leaf_depth = ld
+        self.leaf_depth = np.empty(self.n_leaves, dtype=np.int64)
+        self.leaf_depth[self.left[leaf_nodes]] = self.node_depth[leaf_nodes]
         self.leaf_depth.setflags(write=False)
         self.leaf_node = np.empty(self.n_leaves, dtype=np.int64)
         self.leaf_node[self.left[leaf_nodes]] = leaf_nodes
         self.leaf_node.setflags(write=False)
-        self.depth = int(node_depth.max())
+        self.depth = int(self.node_depth.max())
 
     def _install_mapped_lookup(self) -> None:
         """With ``coordinates``, replace :meth:`evaluate` by the generated lookup (same contract)."""
         if self.coordinates is not None:
-            self.evaluate = _mapped_lookup(self._lo_l, self._hi_l, self.coordinates, self.param_names,
-                                           self._nodes)
+            self.evaluate = mapped_lookup(self._lo_l, self._hi_l, self.coordinates, self.param_names,
+                                          self._nodes)
 
     def __getstate__(self) -> dict[str, Any]:
         """Pickle without the generated lookup (it is made again on unpickling)."""
@@ -640,7 +359,7 @@ class TreeArtifact:
 
     @property
     def checksum(self) -> str:
-        return _checksum(self._header_bytes(), self._arrays)
+        return artifact_checksum(self._header_bytes(), self._arrays)
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The stored arrays (read-only views) by name."""
@@ -656,7 +375,7 @@ class TreeArtifact:
         clamped point without being clamped, and only the sides of the leaf's box on
         the boundary of X need a check for "outside". With ``coordinates``, x is
         clamped into X and mapped to z first, by a function generated at load that
-        replaces this method (:func:`_mapped_lookup`). Raises ValueError for NaN or a
+        replaces this method (:func:`runtime.lookup.mapped_lookup`). Raises ValueError for NaN or a
         wrong length.
         """
         if len(x) != self._n:
@@ -704,7 +423,7 @@ class TreeArtifact:
 
     def leaf_boxes(self) -> tuple[np.ndarray, np.ndarray]:
         """Bounds (lo, hi) of every leaf's box in the partition coordinates z, arrays of shape (L, n)."""
-        lo, hi = _node_boxes(self.split_dim, self.split_value, self.left, self.right, *self.partition_box)
+        lo, hi = node_boxes(self.split_dim, self.split_value, self.left, self.right, *self.partition_box)
         return lo[self.leaf_node], hi[self.leaf_node]
 
     # ------------------------------------------------------------------ matching
@@ -732,95 +451,22 @@ class TreeArtifact:
         if diffs:
             raise ArtifactMismatch(f"{self._source}: tree does not match the configuration: " + "; ".join(diffs))
 
-    # ------------------------------------------------------------------ summary
-    def summary(self) -> dict[str, Any]:
-        """Plain-JSON description (what ``qempc-partition inspect --json`` prints)."""
-        st = self.leaf_status
-        feas = self.leaf_feasible
-        eps = self.leaf_eps[feas]
-        edges = [0.0, 1e-4, 2e-4, 5e-4, 1e-3, 2e-3, 5e-3, 1e-2, 2e-2, 5e-2, 0.1, math.inf]
-        counts, _ = np.histogram(eps[np.isfinite(eps)], bins=np.array(edges))
-        hist = [{"lo": edges[k], "hi": (edges[k + 1] if math.isfinite(edges[k + 1]) else None),
-                 "count": int(counts[k])} for k in range(len(counts))]
-        u_counts = {str(int(u)): int(np.count_nonzero(self.leaf_u[feas] == u)) for u in self.levels}
-        return {
-            "regions": self.n_leaves,
-            "nodes": self.n_nodes,
-            "depth": self.depth,
-            "mean_leaf_depth": float(np.mean(self.leaf_depth)),
-            "feasible_regions": int(np.count_nonzero(feas)),
-            "infeasible_regions": int(np.count_nonzero(~feas)),
-            "within_tolerance_regions": int(np.count_nonzero(st == LEAF_OK)),
-            "above_tolerance_regions": int(np.count_nonzero(st == LEAF_ABOVE_TOLERANCE)),
-            "no_common_sequence_regions": int(np.count_nonzero(st == LEAF_NO_COMMON)),
-            "boundary_regions": int(np.count_nonzero(st == LEAF_BOUNDARY)),
-            "regions_by_first_move": u_counts,
-            "eps_histogram": hist,
-            "eps_max": float(np.max(eps)) if eps.size else None,
-            "param_names": self.param_names,
-            "param_units": self.param_units,
-            "box_lo": self.box_lo.tolist(),
-            "box_hi": self.box_hi.tolist(),
-            "coordinates": (None if self.coordinates is None else
-                            {"axis": self.coordinates.axis, "name": self.coordinates.name,
-                             "unit": self.coordinates.unit, "description": self.coordinates.description,
-                             "knots": int(self.coordinates.values.size),
-                             "partition_box": [v.tolist() for v in self.partition_box]}),
-            "levels": self.levels,
-            "horizon": self.horizon,
-            "problem_hash": self.problem_hash,
-            "settings_hash": self.settings_hash,
-            "settings": self.settings,
-            "build_time_s": self.stats.get("build_time_s"),
-            "stats": self.stats,
-            "checksum": self.checksum,
-            "schema_version": self.header["schema_version"],
-        }
-
     # ------------------------------------------------------------------ I/O
     def _header_bytes(self) -> bytes:
-        return canonical_json_preserving(self.header).encode("utf-8")
+        return header_json(self.header).encode("utf-8")
 
     def save(self, path: str | os.PathLike) -> Path:
         """Write the artifact atomically (temporary file + rename); returns the path."""
-        path = Path(path)
-        header_bytes = self._header_bytes()
-        payload = dict(self._arrays)
-        payload["header"] = np.frombuffer(header_bytes, dtype=np.uint8)
-        payload["checksum"] = np.frombuffer(_checksum(header_bytes, self._arrays).encode("ascii"),
-                                            dtype=np.uint8)
-        atomic_savez(path, payload)
-        return path
+        return write_tree_file(path, self._header_bytes(), self._arrays)
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "TreeArtifact":
         """Read and verify an artifact; raises :class:`ArtifactError` with the reason."""
         src = str(path)
-        data = read_npz(path, required=tuple(_ARRAYS) + ("header", "checksum"))
-        header_bytes = data.pop("header")
-        if header_bytes.dtype != np.uint8 or header_bytes.ndim != 1:
-            raise ArtifactError(f"{src}: 'header' must be a 1-D uint8 array")
-        checksum = data.pop("checksum")
-        header_bytes = header_bytes.tobytes()
-        try:
-            header = json.loads(header_bytes.decode("utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise ArtifactError(f"{src}: header is not valid JSON ({exc})") from None
-        except RecursionError:
-            raise ArtifactError(f"{src}: header JSON nests too deeply (more than "
-                                f"{MAX_HEADER_DEPTH} levels allowed)") from None
-        if not isinstance(header, dict):
-            raise ArtifactError(f"{src}: header is not a JSON object")
-        if header.get("schema") != SCHEMA:
-            raise ArtifactError(f"{src}: not a {SCHEMA} artifact (schema {header.get('schema')!r})")
-        if header.get("schema_version") not in READABLE_VERSIONS:
-            raise ArtifactError(f"{src}: schema version {header.get('schema_version')!r} not supported "
-                                f"(this runtime reads versions {', '.join(map(str, READABLE_VERSIONS))})")
-        expected = _checksum(header_bytes, data)
-        got = checksum.tobytes().decode("ascii", errors="replace") if checksum.dtype == np.uint8 else "?"
-        if got != expected:
-            raise ArtifactError(f"{src}: checksum mismatch (stored {got[:16]}..., computed "
-                                f"{expected[:16]}...): the file is corrupt or was modified")
+        data, header_bytes, stored = read_tree_file(path, tuple(_ARRAYS))
+        header = decode_header(header_bytes, src)
+        check_schema(header, src, SCHEMA, READABLE_VERSIONS)
+        check_checksum(stored, artifact_checksum(header_bytes, data), src)
         return cls(data, header, source=src)
 
     def __repr__(self) -> str:
@@ -828,62 +474,6 @@ class TreeArtifact:
                 f"dims={self.param_names})")
 
 
-def canonical_json_preserving(obj: Any) -> str:
-    """Deterministic JSON (sorted keys) that keeps ints as ints (for headers)."""
-    return json.dumps(jsonable(obj, keep_nan=True), sort_keys=True, separators=(",", ":"), ensure_ascii=True,
-                      allow_nan=True)
-
-
-# --------------------------------------------------------------------------- npz helpers
-def atomic_savez(path: Path, payload: Mapping[str, np.ndarray], compress: bool = True) -> None:
-    """np.savez(_compressed) to ``path`` via a temporary file in the same directory + rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            (np.savez_compressed if compress else np.savez)(fh, **payload)
-            fh.flush()
-            os.fsync(fh.fileno())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; give the usual file mode
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-
-
-def read_npz(path: str | os.PathLike, required: Sequence[str] = ()) -> dict[str, np.ndarray]:
-    """Every array of an ``.npz`` (no pickle), with clear ArtifactErrors for bad files."""
-    src = str(path)
-    p = Path(path)
-    if not p.exists():
-        raise ArtifactError(f"{src}: no such file")
-    if not p.is_file():
-        raise ArtifactError(f"{src}: not a regular file")
-    try:
-        with open(p, "rb") as fh:
-            magic = fh.read(4)
-    except OSError as exc:
-        raise ArtifactError(f"{src}: cannot read ({exc.strerror})") from None
-    if magic != b"PK\x03\x04":
-        raise ArtifactError(f"{src}: not an npz archive" + (" (empty file)" if not magic else ""))
-    out: dict[str, np.ndarray] = {}
-    try:
-        with np.load(p, allow_pickle=False) as npz:
-            for name in npz.files:
-                out[name] = npz[name]
-    except ValueError as exc:
-        if "pickle" in str(exc).lower():
-            raise ArtifactError(f"{src}: contains pickled objects (refused)") from None
-        raise ArtifactError(f"{src}: truncated or corrupt npz archive ({exc})") from None
-    except Exception as exc:  # zipfile.BadZipFile, zlib.error, EOFError, CRC errors
-        raise ArtifactError(f"{src}: truncated or corrupt npz archive ({type(exc).__name__}: {exc})") from None
-    missing = [k for k in required if k not in out]
-    if missing:
-        raise ArtifactError(f"{src}: missing array(s) {', '.join(missing)}")
-    return out
+# TEMPORARY (removed before the final commit): old import paths while other files move
+from .hashing import problem_hash, settings_hash  # noqa: E402,F401
+from .tree_io import atomic_savez, read_npz  # noqa: E402,F401

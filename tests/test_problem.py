@@ -95,9 +95,11 @@ def test_definition_is_json_and_hash_tracks_every_value(clutch, clutch_config):
 
 
 def test_source_hash_is_the_artifact_problem_hash(clutch, clutch_config):
-    from runtime.tree import config_hashes
+    from partition_tools.build_config import BuildConfig
+    from runtime.config import load_problem_config
 
-    assert clutch.source_hash() == config_hashes(CLUTCH_TOML)[0]
+    assert clutch.source_hash() == BuildConfig.from_toml(CLUTCH_TOML).problem_hash
+    assert clutch.source_hash() == load_problem_config(CLUTCH_TOML).problem_hash()
     assert clutch.raw["problem"]["horizon"] == 10
     # spelling does not change the definition hash, but does change the raw-table hash
     cfg = copy.deepcopy(clutch_config)
@@ -272,3 +274,19 @@ def test_no_move_filler_matches_the_artifact_convention(clutch):
     d = double_integrator_problem()
     assert clutch.no_move == no_move_value(clutch.levels) == 0
     assert d.no_move == no_move_value(d.levels) == -128
+
+
+def test_config_file_hashes_are_the_hashes_of_the_raw_tables(tmp_path):
+    from partition_tools.build_config import BuildConfig
+    from runtime.hashing import problem_hash, settings_hash
+
+    cfg = tomllib.loads(CLUTCH_TOML.read_text())
+    built = BuildConfig.from_toml(CLUTCH_TOML)
+    assert built.problem_hash == problem_hash(cfg["plant"], cfg["problem"])
+    assert built.settings_hash == settings_hash(cfg["tolerance"], cfg["builder"])
+    with pytest.raises(ConfigError, match="config file not found"):
+        BuildConfig.from_toml(tmp_path / "none.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[plant\n")
+    with pytest.raises(ConfigError, match="bad.toml: invalid TOML"):
+        BuildConfig.from_toml(bad)

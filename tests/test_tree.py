@@ -1,4 +1,5 @@
-"""runtime.tree: artifact format, hashes, verification and the evaluator."""
+"""runtime.tree (with tree_checks, lookup, hashing, tree_io): artifact format, hashes, verification
+and the evaluator."""
 from __future__ import annotations
 
 import json
@@ -8,8 +9,8 @@ import numpy as np
 import pytest
 
 from runtime.errors import ArtifactError, ArtifactMismatch
-from runtime.tree import (LEAF_BOUNDARY, LEAF_OK, SCHEMA_VERSION, TreeArtifact, canonical_json, config_hashes,
-                          no_move_value, problem_hash, settings_hash)
+from runtime.hashing import artifact_checksum, canonical_json, problem_hash, settings_hash
+from runtime.tree import LEAF_BOUNDARY, LEAF_OK, SCHEMA_VERSION, TreeArtifact, no_move_value
 
 from support import ROOT, FILL, HOLD, VENT, random_tree, write_tiny_tree
 
@@ -31,26 +32,6 @@ def test_problem_hash_is_canonical():
     assert problem_hash({"M": 10.0}, {}) != problem_hash({"M": 10.000001}, {})
     assert problem_hash({"M": 1.0}, {}) != settings_hash({"M": 1.0}, {})
     assert canonical_json({"b": 1, "a": [True, "x"]}) == '{"a":[true,"x"],"b":1.0}'
-
-
-def test_config_hashes_match_raw_tables():
-    import tomllib
-
-    cfg = tomllib.loads((ROOT / "configs" / "clutch.toml").read_text())
-    ph, sh = config_hashes(ROOT / "configs" / "clutch.toml")
-    assert ph == problem_hash(cfg["plant"], cfg["problem"])
-    assert sh == settings_hash(cfg["tolerance"], cfg["builder"])
-
-
-def test_config_hashes_read_through_the_strict_toml_reader(tmp_path):
-    from runtime.errors import ConfigError
-
-    with pytest.raises(ConfigError, match="config file not found"):
-        config_hashes(tmp_path / "none.toml")
-    bad = tmp_path / "bad.toml"
-    bad.write_text("[plant\n")
-    with pytest.raises(ConfigError, match="bad.toml: invalid TOML"):
-        config_hashes(bad)
 
 
 # --------------------------------------------------------------------------- evaluator
@@ -140,7 +121,7 @@ def test_save_load_roundtrip_evaluates_identically(tmp_path):
     X = np.random.default_rng(7).uniform(-3, 21, size=(300, 3))
     np.testing.assert_array_equal(back.evaluate_many(X), tree.evaluate_many(X))
     assert [back.evaluate(x) for x in X[:50]] == [tree.evaluate(x) for x in X[:50]]
-    assert back.summary()["regions"] == 60
+    assert back.n_leaves == 60
     # no pickle anywhere: the archive loads with allow_pickle=False and has only plain dtypes
     with np.load(path, allow_pickle=False) as npz:
         assert all(npz[k].dtype != object for k in npz.files)
@@ -186,8 +167,6 @@ def test_load_refuses_checksum_mismatch(tmp_path):
 
 def _with_header(path: Path, out: Path, mutate) -> Path:
     """Rewrite the header (and a matching checksum) to test the structural checks."""
-    from runtime.tree import _checksum
-
     with np.load(path, allow_pickle=False) as npz:
         arrays = {k: npz[k] for k in npz.files}
     header = json.loads(arrays.pop("header").tobytes())
@@ -197,7 +176,7 @@ def _with_header(path: Path, out: Path, mutate) -> Path:
     hb = json.dumps(header, sort_keys=True).encode()
     arrays["header"] = np.frombuffer(hb, np.uint8)
     body = {k: v for k, v in arrays.items() if k != "header"}
-    arrays["checksum"] = np.frombuffer(_checksum(hb, body).encode(), np.uint8)
+    arrays["checksum"] = np.frombuffer(artifact_checksum(hb, body).encode(), np.uint8)
     np.savez_compressed(out, **arrays)
     return out
 
@@ -289,7 +268,8 @@ def test_runtime_tree_imports_only_numpy_stdlib_and_qempc():
     import ast
     import sys
 
-    for mod in ("tree.py", "jsonsafe.py"):
+    for mod in ("tree.py", "tree_checks.py", "lookup.py", "hashing.py", "tree_io.py", "coordinates.py",
+                "jsonsafe.py"):
         src = (ROOT / "runtime" / mod).read_text()
         for node in ast.walk(ast.parse(src)):
             names = []
@@ -305,13 +285,11 @@ def test_runtime_tree_imports_only_numpy_stdlib_and_qempc():
 # ------------------------------------------------------------------------ bad headers (issue 9)
 def _with_raw_header(path: Path, out: Path, header_bytes: bytes) -> Path:
     """Replace the header by raw bytes with a valid checksum (a well-formed file with a bad header)."""
-    from runtime.tree import _checksum
-
     with np.load(path, allow_pickle=False) as npz:
         arrays = {k: npz[k] for k in npz.files}
     arrays.pop("header")
     arrays.pop("checksum")
-    arrays["checksum"] = np.frombuffer(_checksum(header_bytes, arrays).encode(), np.uint8)
+    arrays["checksum"] = np.frombuffer(artifact_checksum(header_bytes, arrays).encode(), np.uint8)
     arrays["header"] = np.frombuffer(header_bytes, np.uint8)
     np.savez_compressed(out, **arrays)
     return out

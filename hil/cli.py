@@ -19,26 +19,33 @@ Subcommands (each a thin layer over a library function):
 
 ``run`` uses an in-process ``virtual`` channel unless python-can bus arguments
 are given (``-i socketcan -c vcan0``); ``play`` takes what is not given from
-python-can's configuration. Exit status (:func:`qempc.cli.run_command`): 0
-success, 1 runtime failure, 2 bad arguments, tree, configuration, profile or
-bus (one line on stderr, no traceback), 130 interrupted.
+python-can's configuration. ``run`` and ``compare`` without ``--tree`` use the tree
+:func:`qempc.paths.tree` finds (``./trees/clutch.npz`` if it exists, else the shipped
+one) for a controller that needs one.
+
+SIGINT / SIGTERM: ``run`` closes its files before it ends (:func:`hil.run.run_hil`),
+``play`` stops the player (:func:`qempc.signals.graceful_stop`: the first signal stops
+and says so, a second says "already stopping"). Exit status
+(:func:`qempc.cli.run_command`): 0 success, 1 runtime failure, 2 bad arguments, tree,
+configuration, profile or bus (one line on stderr, no traceback; ``--debug``: the
+traceback too), 130 interrupted.
 """
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
-import signal
 import sys
-import threading
 import time
 from pathlib import Path
 from typing import Optional, Sequence
 
-from qempc.cli import (EXIT_INTERRUPTED, EXIT_OK, UsageError, add_verbosity, count, positive_float,
-                       run_command, seed, setup_logging)
+from plant_emulator.faults import FAULT_KINDS
+from qempc.cli import (EXIT_INTERRUPTED, EXIT_OK, HelpFormatter, UsageError, add_verbosity, count,
+                       positive_float, run_command, seed, setup_logging)
+from qempc.signals import graceful_stop, ignore_late_signals
 from runtime.bus import add_bus_arguments, bus_given, open_bus
-from runtime.cli import add_config_arguments, add_tree_argument, load_configs
+from runtime.cli import (CONFIG_FOUND, TREE_FOUND, add_config_arguments, add_tree_argument, load_configs,
+                         tree_for)
 from runtime.config import default_runtime_config_path, load_problem_config
 from runtime.contract import REFERENCE
 
@@ -50,12 +57,25 @@ PROG = "qempc-hil"
 PROFILE_HELP = ("reference profile: clutch-typical (3 s: 1 mm, disengage to 20 mm in 0.2 s, hold, back to "
                 "the 12 mm touch point, slow ramp to 2 mm), steps (4 s of steps across the range), "
                 "random:N (seeded steps and ramps), or a .toml/.csv file of (t, r) breakpoints with "
-                "optional step markers (default: clutch-typical)")
+                "optional step markers")
+#: The fault kinds of ``--fault KIND:MESSAGE...`` (bias takes SIGNAL:VALUE too).
+WINDOW_KINDS = tuple(k for k in FAULT_KINDS if k != "bias")
+FAULT_SPEC = (f"KIND:MESSAGE[:START[:STOP]] with KIND {', '.join(WINDOW_KINDS)}, or "
+              "bias:MESSAGE:SIGNAL:VALUE[:START[:STOP]]")
 
 
 def _fault(text: str) -> dict:
-    """KIND:MESSAGE[:START[:STOP]] or bias:MESSAGE:SIGNAL:VALUE[:START[:STOP]]."""
+    """argparse type of ``--fault``: :data:`FAULT_SPEC` -> the table of a
+    :class:`plant_emulator.faults.InjectedFault`.
+
+    >>> _fault("drop:ClutchPosition:1.0:1.2")
+    {'kind': 'drop', 'message': 'ClutchPosition', 'start': 1.0, 'stop': 1.2}
+
+    :raises argparse.ArgumentTypeError: not of that form, or an unknown kind
+    """
     parts = text.split(":")
+    if parts[0] not in FAULT_KINDS:
+        raise argparse.ArgumentTypeError(f"fault {text!r}: unknown kind {parts[0]!r}; expected {FAULT_SPEC}")
     try:
         if parts[0] == "bias":
             if len(parts) < 4:
@@ -74,9 +94,7 @@ def _fault(text: str) -> dict:
         if len(rest) > 1:
             out["stop"] = float(rest[1])
     except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"fault {text!r}: expected KIND:MESSAGE[:START[:STOP]] (kinds drop, corrupt_crc, "
-            "repeat_counter, wrong_length) or bias:MESSAGE:SIGNAL:VALUE[:START[:STOP]]") from None
+        raise argparse.ArgumentTypeError(f"fault {text!r}: expected {FAULT_SPEC}") from None
     return out
 
 
@@ -95,8 +113,7 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--profile", metavar="NAME|FILE", default="clutch-typical", help=PROFILE_HELP)
     p.add_argument("--clock", choices=CLOCKS, default="lockstep",
                    help="lockstep: simulated time, deterministic and faster than real time; "
-                        "realtime: 10 ms samples on absolute monotonic deadlines, real timing "
-                        "(default: lockstep)")
+                        "realtime: 10 ms samples on absolute monotonic deadlines, real timing")
     p.add_argument("--out", metavar="DIR", type=Path, required=True,
                    help="output directory (created if missing)")
     p.add_argument("--duration", metavar="S", type=positive_float, default=None,
@@ -107,16 +124,14 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=seed, default=None, help="seed of the plant's sensor noise")
     p.add_argument("--no-noise", action="store_true", help="noise-free sensors (DBC quantization only)")
     p.add_argument("--fault", metavar="SPEC", type=_fault, action="append", default=[],
-                   help="inject a plant fault, KIND:MESSAGE[:START[:STOP]] with KIND drop, "
-                        "corrupt_crc, repeat_counter or wrong_length, or "
-                        "bias:MESSAGE:SIGNAL:VALUE[:START[:STOP]] (SI units, simulated seconds); "
+                   help=f"inject a plant fault, {FAULT_SPEC} (SI units, simulated seconds); "
                         "repeatable, e.g. --fault drop:ClutchPosition:1.0:1.2")
     p.add_argument("--velocity", choices=VELOCITY_SOURCES, default="estimator",
                    help="velocity given to the controller: the runtime's Kalman estimate, or (lockstep "
-                        "only, for comparison) the plant's true velocity (default: estimator)")
+                        "only, for comparison) the plant's true velocity")
     p.add_argument("--bus-log", metavar="NAME", default="bus.blf",
                    help="file name (in --out) of the bus log; the suffix picks the format "
-                        "(.blf, .asc, .log, ...) (default: bus.blf)")
+                        "(.blf, .asc, .log, ...)")
     p.add_argument("--no-plot", action="store_true", help="do not write the PNG plots")
 
 
@@ -136,6 +151,7 @@ class _DescribeAction(argparse.Action):
 def _add_run(sub) -> None:
     run = sub.add_parser(
         "run", allow_abbrev=False, help="closed loop with the plant emulator and a reference player",
+        formatter_class=HelpFormatter,
         description="Test-bench run: the controller, the plant emulator (full 5th-order model) and a "
                     "TCU reference player on one bus (an in-process virtual channel unless bus "
                     "arguments are given, e.g. -i socketcan -c vcan0). Writes to --out: cycles.csv, "
@@ -144,7 +160,7 @@ def _add_run(sub) -> None:
     run.add_argument("--describe", action=_DescribeAction,
                      help="print the columns of cycles.csv and truth.csv and the keys of metrics.json "
                           "with their units, and exit")
-    add_tree_argument(run, required=False)
+    add_tree_argument(run)
     _add_run_options(run)
     add_config_arguments(run)
     add_bus_arguments(run, "bus arguments (python-can; default: an in-process virtual channel)")
@@ -154,6 +170,7 @@ def _add_run(sub) -> None:
 def _add_compare(sub) -> None:
     p = sub.add_parser(
         "compare", allow_abbrev=False, help="run several controllers on the same plant and reference",
+        formatter_class=HelpFormatter,
         description="Run each controller (explicit tree, exact online NMPC, relay baseline, minlp) "
                     "through the same lockstep runs (runtime loop, CAN contract, full 5th-order plant) on "
                     "several plant sensor-noise seeds (every controller on every seed) and compare "
@@ -163,8 +180,8 @@ def _add_compare(sub) -> None:
                     "and one run directory per controller and seed (DIR/<controller>/seed<S>).")
     p.add_argument("--profile", metavar="NAME|FILE|random", default="clutch-typical",
                    help="clutch-typical, steps, a .toml/.csv file, or random (seeded steps and ramps "
-                        "over the reference range, see --seed) (default: clutch-typical)")
-    p.add_argument("--seed", type=seed, default=1, help="seed of the random profile (default: 1)")
+                        "over the reference range, see --seed)")
+    p.add_argument("--seed", type=seed, default=1, help="seed of the random profile")
     _add_comparison_options(p, velocity_default="both")
     p.set_defaults(func=cmd_compare)
 
@@ -172,6 +189,7 @@ def _add_compare(sub) -> None:
 def _add_suite(sub) -> None:
     p = sub.add_parser(
         "suite", allow_abbrev=False, help="compare controllers over several reference profiles",
+        formatter_class=HelpFormatter,
         description="Run the comparison of 'compare' on every profile of a list (same controllers, runtime "
                     "rules and noise seeds) and summarise each controller against a reference controller "
                     "over all of them: per profile the cost, cost after start-up and valve switches as "
@@ -180,28 +198,30 @@ def _add_suite(sub) -> None:
                     "(each a 'compare' directory), DIR/suite.json and DIR/suite.md.")
     p.add_argument("--profiles", metavar="LIST", default="clutch-typical,steps,random:1-6",
                    help="comma-separated profiles as for compare --profile; random:A-B is random:A ... "
-                        "random:B (default: clutch-typical,steps,random:1-6)")
+                        "random:B")
     p.add_argument("--reference", metavar="NAME", default="exact",
-                   help="the controller the ratios are taken against (default: exact)")
+                   help="the controller the ratios are taken against")
     _add_comparison_options(p, velocity_default="estimator")
     p.set_defaults(func=cmd_suite)
 
 
 def _add_comparison_options(p: argparse.ArgumentParser, velocity_default: str) -> None:
     """The options ``compare`` and ``suite`` share (controllers, files, seeds, options)."""
+    from runtime.controllers import known_controllers
+
     p.add_argument("--controllers", metavar="LIST", default="explicit,exact,relay",
-                   help="comma-separated controller names (default: explicit,exact,relay)")
+                   help=f"comma-separated controller names ({', '.join(known_controllers())})")
     p.add_argument("--out", metavar="DIR", type=Path, required=True, help="output directory")
     p.add_argument("--tree", metavar="NPZ", type=Path, default=None,
-                   help="tree artifact of the explicit controller (default: trees/clutch.npz)")
+                   help=f"tree artifact of the explicit controller (default: {TREE_FOUND})")
     p.add_argument("--config", metavar="TOML", type=Path, default=None,
-                   help="problem file (default: configs/clutch.toml)")
+                   help=f"problem file (default: {CONFIG_FOUND})")
     p.add_argument("--runtime-config", metavar="TOML", type=Path, default=None,
-                   help="runtime settings, incl. [controller.relay] etc. (default: configs/runtime.toml "
-                        "if it exists)")
+                   help="runtime settings, incl. [controller.relay] etc. (default: ./configs/runtime.toml "
+                        "if it exists, else the shipped one)")
     p.add_argument("--velocity", choices=VELOCITY_SOURCES + ("both",), default=velocity_default,
                    help="velocity given to the controllers: estimator (deployed), truth (PlantTruth, "
-                        f"test bench only) or both (two runs each) (default: {velocity_default})")
+                        "test bench only) or both (two runs each)")
     p.add_argument("--duration", metavar="S", type=positive_float, default=None,
                    help="simulated seconds (default: the profile's duration)")
     seeds = p.add_mutually_exclusive_group()
@@ -221,11 +241,12 @@ def _add_comparison_options(p: argparse.ArgumentParser, velocity_default: str) -
 def _add_play_and_metrics(sub) -> None:
     play = sub.add_parser(
         "play", allow_abbrev=False, help="play a reference profile as the TCU (ClutchReference frames)",
+        formatter_class=HelpFormatter,
         description="Send ClutchReference = r(t) of a profile every 10 ms on absolute deadlines "
                     "(the TCU side of a run with separate processes), until the profile ends "
                     "(or --duration), Ctrl-C or SIGTERM.")
     play.add_argument("--profile", metavar="NAME|FILE", default="clutch-typical",
-                      help="built-in profile name or .toml/.csv file (default: clutch-typical)")
+                      help="built-in profile name or .toml/.csv file")
     play.add_argument("--duration", metavar="S", type=positive_float, default=None,
                       help="seconds to play (default: the profile's duration; the last value is held)")
     play.add_argument("-q", "--quiet", action="store_true",
@@ -238,6 +259,7 @@ def _add_play_and_metrics(sub) -> None:
 
     met = sub.add_parser(
         "metrics", allow_abbrev=False, help="recompute metrics.json from a run directory",
+        formatter_class=HelpFormatter,
         description="Recompute the metrics of a run from its recorded data only (cycles.csv and, "
                     "if present, truth.csv) and print them (and write them with --write).")
     met.add_argument("dir", metavar="DIR", type=Path, help="run directory (the --out of run)")
@@ -246,26 +268,29 @@ def _add_play_and_metrics(sub) -> None:
                      help="plant ground-truth recording (default: DIR/truth.csv if present), e.g. the "
                           "truth.csv of 'qempc-plant serve --out'")
     met.add_argument("--config", metavar="TOML", type=Path, default=None,
-                     help="problem file for Ts and [y_min, y_max] (default: configs/clutch.toml)")
+                     help=f"problem file for Ts and [y_min, y_max] (default: {CONFIG_FOUND})")
     add_verbosity(met)
     met.set_defaults(func=cmd_metrics)
 
     desc = sub.add_parser(
         "describe", allow_abbrev=False, help="the columns of cycles.csv / truth.csv and the metrics.json keys",
+        formatter_class=HelpFormatter,
         description="Print the columns of a run's cycles.csv (runtime.cyclelog.COLUMNS and the bench's "
                     "PlantTruth columns) and truth.csv and the keys of metrics.json, each with its unit "
                     "(the same as 'run --describe').")
-    desc.set_defaults(func=cmd_describe, verbose=0)
+    add_verbosity(desc)
+    desc.set_defaults(func=cmd_describe)
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``qempc-hil`` argument parser."""
     parser = argparse.ArgumentParser(
-        prog=PROG, allow_abbrev=False,
+        prog=PROG, allow_abbrev=False, formatter_class=HelpFormatter,
         description="Test bench of the explicit MPC: the runtime, the plant emulator and a TCU "
                     "reference player on one CAN bus; runs, comparisons and their metrics.",
-        epilog="Examples: qempc-hil run --tree trees/clutch.npz --profile clutch-typical --clock realtime "
-               "--out out/demo;  qempc-hil compare --profile steps --out out/compare")
+        epilog="examples:\n"
+               "  qempc-hil run --profile clutch-typical --clock realtime --out out/demo\n"
+               "  qempc-hil compare --profile steps --out out/compare")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     _add_run(sub)
     _add_compare(sub)
@@ -307,7 +332,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise UsageError(f"--out {args.out}: exists and is not a directory")
     factory = (lambda: open_bus(args)) if bus_given(args) else None
     result = run_hil(RunOptions(
-        tree=args.tree, profile=args.profile, out_dir=args.out, clock=args.clock, problem=problem,
+        tree=tree_for(args.tree, runtime.controller.name), profile=args.profile, out_dir=args.out, clock=args.clock, problem=problem,
         runtime=runtime, bus_factory=factory, node_config=args.plant_config, seed=args.seed,
         noise=not args.no_noise, faults=tuple(args.fault), velocity=args.velocity, duration=args.duration,
         bus_log=args.bus_log, plot=not args.no_plot))
@@ -375,40 +400,41 @@ def play_status(player, t: float, duration: float) -> str:
 
 
 def cmd_play(args: argparse.Namespace) -> int:
-    """``play``: the reference player on the bus until the profile ends, Ctrl-C or SIGTERM."""
+    """``play``: the reference player on the bus until the profile ends, Ctrl-C or SIGTERM.
+
+    :raises hil.errors.ProfileError: an unknown profile or a bad profile file
+    :raises runtime.errors.BusSetupError: the bus cannot be opened
+    """
     from .player import ReferencePlayer
     from .profiles import resolve_profile
 
     profile = resolve_profile(args.profile)
     duration = profile.duration if args.duration is None else args.duration
     bus = open_bus(args)
-    done = threading.Event()
-    previous = {}
-
-    def handler(signum, frame):  # noqa: ARG001
-        done.set()
-
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        previous[sig] = signal.signal(sig, handler)
     try:
         player = ReferencePlayer(bus, profile)
-        t0 = time.monotonic()
-        thread = player.start(duration)
-        next_status = t0 + STATUS_INTERVAL
-        while thread.is_alive() and not done.is_set():
-            thread.join(0.05)
-            now = time.monotonic()
-            if not args.quiet and now >= next_status and thread.is_alive():
-                print(play_status(player, min(now - t0, duration), duration), file=sys.stderr, flush=True)
-                while next_status <= now:
-                    next_status += STATUS_INTERVAL
-        player.stop()
+        with graceful_stop(player.request_stop, prog=PROG, stopping="stopping the player") as stop:
+            _play(player, duration, args.quiet)
+            stop.finish()
     finally:
-        for sig, old in previous.items():
-            signal.signal(sig, old)
         bus.shutdown()
     print(json.dumps({"profile": profile.name, "sent": player.sent, "send_errors": player.send_errors}))
     return EXIT_OK
+
+
+def _play(player, duration: float, quiet: bool) -> None:
+    """Run the player to its end (or a stop request), with a status line a second unless ``quiet``."""
+    t0 = time.monotonic()
+    thread = player.start(duration)
+    next_status = t0 + STATUS_INTERVAL
+    while thread.is_alive():
+        thread.join(0.05)
+        now = time.monotonic()
+        if not quiet and now >= next_status and thread.is_alive():
+            print(play_status(player, min(now - t0, duration), duration), file=sys.stderr, flush=True)
+            while next_status <= now:
+                next_status += STATUS_INTERVAL
+    player.stop()
 
 
 def cmd_metrics(args: argparse.Namespace) -> int:
@@ -456,6 +482,4 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                            interrupted="interrupted; the files of the run so far were closed")
     finally:
         if argv is None:
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                with contextlib.suppress(ValueError):
-                    signal.signal(sig, signal.SIG_IGN)
+            ignore_late_signals()

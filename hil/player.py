@@ -75,8 +75,12 @@ class ReferencePlayer:
         self._thread.start()
         return self._thread
 
+    def request_stop(self) -> None:
+        """Ask the thread of :meth:`start` to end after its current frame (signal safe: no wait)."""
+        self._stop.set()
+
     def stop(self, timeout: float = 2.0) -> None:
         """Stop the thread of :meth:`start` (waits up to ``timeout`` s)."""
-        self._stop.set()
+        self.request_stop()
         if self._thread is not None:
             self._thread.join(timeout)

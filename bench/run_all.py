@@ -167,12 +167,9 @@ def quick_build(depth: int) -> tuple[dict, Path]:
 
 def decision_timing(tree_path: Path, X: np.ndarray, repeat: int, minlp_states: int,
                     minlp_time_limit: float) -> dict[str, Any]:
-    from partition_tools.exact_controller import ExactController
+    """Per decision on the same states X: tree lookup, explicit/relay/exact decide, MINLP; and the ratios."""
     from partition_tools.problems import load_problem
-    from partition_tools.solver import solve_points
-    from runtime.config import load_problem_config
-    from runtime.controllers import ControllerContext, ExplicitController
-    from runtime.relay import RelayController
+    from runtime.controllers import ExplicitController
     from runtime.tree import TreeArtifact
 
     problem = load_problem(CONFIG)
@@ -181,11 +178,46 @@ def decision_timing(tree_path: Path, X: np.ndarray, repeat: int, minlp_states: i
     baseline = clamp_then_descend(tree)
     if [baseline(x) for x in X] != [tree.evaluate(x) for x in X]:
         raise AssertionError("the baseline lookup disagrees with TreeArtifact.evaluate")
+    res: dict[str, Any] = {"states": int(len(X)), "tree": str(tree_path), "tree_regions": int(tree.n_leaves),
+                           "tree_depth": int(tree.depth)}
+    res.update(_lookup_and_relay_times(tree, baseline, explicit, X, repeat))
+    exact, V = _exact_times(problem, X)
+    res.update(exact)
+    # the same comparison on states drawn uniformly from the box X (harder for the solver)
+    res["random_box_states"] = _random_box_times(problem, tree, baseline, len(X), repeat)
+    mres = None
+    if minlp_states > 0:
+        sel = np.unique(np.linspace(0, len(X) - 1, min(minlp_states, len(X))).round().astype(int))
+        mres = minlp_timing(problem, X[sel], V[sel], minlp_time_limit)
+        res["minlp"] = mres
+    r = _decision_ratios(res)
+    if mres and mres.get("solve_time_s"):
+        r["minlp_vs_exact_p50"] = ratio(mres["solve_time_s"]["p50"] * 1e6, res["exact_decide_us"]["p50"])
+        r["minlp_vs_lookup_p50"] = ratio(mres["solve_time_s"]["p50"] * 1e6, res["lookup_us"]["p50"])
+    res["ratios"] = r
+    res["target_lookup_1000x_faster_than_exact_p50"] = (r["exact_vs_lookup_p50"] or 0) >= 1000
+    return res
+
+
+def _lookup_and_relay_times(tree, baseline, explicit, X: np.ndarray, repeat: int) -> dict[str, Any]:
+    """Percentiles [us] of the tree lookup (and its old version), ExplicitController and relay decide."""
+    from runtime.config import load_problem_config
+    from runtime.controllers import ControllerContext
+    from runtime.relay import RelayController
+
     lookup = time_calls(tree.evaluate, X, repeat)
     lookup_base = time_calls(baseline, X, repeat)
     decide = time_calls(explicit.decide, X, repeat)
     relay = RelayController.from_config(ControllerContext(problem=load_problem_config(CONFIG)))  # with its guard
     t_relay = time_calls(relay.decide, X, repeat)
+    return {"lookup_us": pct(lookup, 1e6), "lookup_clamp_then_descend_us": pct(lookup_base, 1e6),
+            "explicit_decide_us": pct(decide, 1e6), "relay_decide_us": pct(t_relay, 1e6)}
+
+
+def _exact_times(problem, X: np.ndarray) -> tuple[dict[str, Any], np.ndarray]:
+    """Percentiles of ExactController.decide in record order (warm) and of cold solves; and V* at X."""
+    from partition_tools.exact_controller import ExactController
+    from partition_tools.solver import solve_points
 
     exact = ExactController(problem)
     t_exact = np.empty(len(X))
@@ -203,33 +235,31 @@ def decision_timing(tree_path: Path, X: np.ndarray, repeat: int, minlp_states: i
         sol = solve_points(problem, x[None, :])
         t_cold[i] = perf() - t0
         V[i] = sol.V[0]
-    res: dict[str, Any] = {
-        "states": int(len(X)), "tree": str(tree_path), "tree_regions": int(tree.n_leaves),
-        "tree_depth": int(tree.depth),
-        "lookup_us": pct(lookup, 1e6), "lookup_clamp_then_descend_us": pct(lookup_base, 1e6),
-        "explicit_decide_us": pct(decide, 1e6),
-        "relay_decide_us": pct(t_relay, 1e6),
-        "exact_decide_us": pct(t_exact, 1e6), "exact_nodes": pct(nodes),
-        "exact_cold_us": pct(t_cold, 1e6),
-    }
-    # the same comparison on states drawn uniformly from the box X (harder for the solver)
-    R = problem.random_points(len(X), 0)
+    return {"exact_decide_us": pct(t_exact, 1e6), "exact_nodes": pct(nodes),
+            "exact_cold_us": pct(t_cold, 1e6)}, V
+
+
+def _random_box_times(problem, tree, baseline, n: int, repeat: int) -> dict[str, Any]:
+    """Lookup (both versions) and cold exact solve [us] on n states drawn uniformly from X (seed 0)."""
+    from partition_tools.solver import solve_points
+
+    R = problem.random_points(n, 0)
     lookup_r = time_calls(tree.evaluate, R, repeat)
     lookup_r_base = time_calls(baseline, R, repeat)
     t_r = np.empty(len(R))
+    perf = time.perf_counter
     for i, x in enumerate(R):
         t0 = perf()
         solve_points(problem, x[None, :])
         t_r[i] = perf() - t0
-    res["random_box_states"] = {"lookup_us": pct(lookup_r, 1e6),
-                                "lookup_clamp_then_descend_us": pct(lookup_r_base, 1e6),
-                                "exact_cold_us": pct(t_r, 1e6)}
-    mres = None
-    if minlp_states > 0:
-        sel = np.unique(np.linspace(0, len(X) - 1, min(minlp_states, len(X))).round().astype(int))
-        mres = minlp_timing(problem, X[sel], V[sel], minlp_time_limit)
-        res["minlp"] = mres
-    r = {
+    return {"lookup_us": pct(lookup_r, 1e6), "lookup_clamp_then_descend_us": pct(lookup_r_base, 1e6),
+            "exact_cold_us": pct(t_r, 1e6)}
+
+
+def _decision_ratios(res: dict[str, Any]) -> dict[str, Optional[float]]:
+    """The speed-ups of the ``decision_time`` section (without the MINLP's)."""
+    rb = res["random_box_states"]
+    return {
         "exact_vs_lookup_p50": ratio(res["exact_decide_us"]["p50"], res["lookup_us"]["p50"]),
         "exact_vs_lookup_mean": ratio(res["exact_decide_us"]["mean"], res["lookup_us"]["mean"]),
         "exact_vs_lookup_p99": ratio(res["exact_decide_us"]["p99"], res["lookup_us"]["p99"]),
@@ -238,20 +268,11 @@ def decision_timing(tree_path: Path, X: np.ndarray, repeat: int, minlp_states: i
         "relay_vs_lookup_p50": ratio(res["relay_decide_us"]["p50"], res["lookup_us"]["p50"]),
         "clamp_then_descend_vs_lookup_p50": ratio(res["lookup_clamp_then_descend_us"]["p50"],
                                                   res["lookup_us"]["p50"]),
-        "random_box_clamp_then_descend_vs_lookup_p50": ratio(
-            res["random_box_states"]["lookup_clamp_then_descend_us"]["p50"],
-            res["random_box_states"]["lookup_us"]["p50"]),
-        "random_box_exact_vs_lookup_p50": ratio(res["random_box_states"]["exact_cold_us"]["p50"],
-                                                res["random_box_states"]["lookup_us"]["p50"]),
-        "random_box_exact_vs_lookup_mean": ratio(res["random_box_states"]["exact_cold_us"]["mean"],
-                                                 res["random_box_states"]["lookup_us"]["mean"]),
+        "random_box_clamp_then_descend_vs_lookup_p50": ratio(rb["lookup_clamp_then_descend_us"]["p50"],
+                                                             rb["lookup_us"]["p50"]),
+        "random_box_exact_vs_lookup_p50": ratio(rb["exact_cold_us"]["p50"], rb["lookup_us"]["p50"]),
+        "random_box_exact_vs_lookup_mean": ratio(rb["exact_cold_us"]["mean"], rb["lookup_us"]["mean"]),
     }
-    if mres and mres.get("solve_time_s"):
-        r["minlp_vs_exact_p50"] = ratio(mres["solve_time_s"]["p50"] * 1e6, res["exact_decide_us"]["p50"])
-        r["minlp_vs_lookup_p50"] = ratio(mres["solve_time_s"]["p50"] * 1e6, res["lookup_us"]["p50"])
-    res["ratios"] = r
-    res["target_lookup_1000x_faster_than_exact_p50"] = (r["exact_vs_lookup_p50"] or 0) >= 1000
-    return res
 
 
 def minlp_timing(problem, X: np.ndarray, V: np.ndarray, time_limit: float) -> dict[str, Any]:

@@ -6,7 +6,8 @@ entry-point group ``qempc.controllers`` (:data:`ENTRY_POINT_GROUP`; each
 installed package registers its own controllers there, the runtime names no
 other package) and imported only when selected (:func:`controller_class`).
 A configuration may also give ``"package.module:Class"`` directly, and
-:func:`register_controller` adds a name at run time. An entry point whose
+:func:`register_controller` adds a name at run time (:data:`REGISTRY`, a
+:class:`runtime.registry.Registry`). An entry point whose
 optional dependency is missing raises a :class:`ControllerError` naming the
 extra to install (e.g. ``pip install 'qempc[tools]'``).
 
@@ -22,27 +23,26 @@ delay (``[predictor]``; every controller but the relay).
 
 Construction goes through :meth:`Controller.from_config` with a
 :class:`ControllerContext` (problem config, options of ``[controller.<name>]``
-and, for ``requires_tree`` controllers, the verified tree artifact);
+and, for controllers whose class says :attr:`Controller.requires_tree`, the
+verified tree artifact);
 :func:`create_controller` does the whole chain with clear errors.
 """
 from __future__ import annotations
 
 import abc
-import importlib
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from importlib import metadata
 from pathlib import Path
-from typing import Any, NamedTuple, Optional, Sequence
-
-from qempc.cli import extra_providing
+from typing import Any, NamedTuple, Optional
 
 from .artifact import load_tree
+from .config import ControllerSettings, ProblemConfig
 from .errors import ControllerError
-from .tree import LEAF_BOUNDARY
+from .registry import Registry
+from .tree import LEAF_BOUNDARY, TreeArtifact
 
-__all__ = ["Decision", "Controller", "ExplicitController", "ControllerContext", "ENTRY_POINT_GROUP",
-           "register_controller", "known_controllers", "controller_class", "create_controller",
-           "load_tree", "NO_LEAF", "import_target"]
+__all__ = ["Decision", "Controller", "ExplicitController", "ControllerContext", "ENTRY_POINT_GROUP", "REGISTRY",
+           "register_controller", "known_controllers", "controller_class", "create_controller", "NO_LEAF"]
 
 #: Entry-point group of the controllers that can be selected by name.
 ENTRY_POINT_GROUP = "qempc.controllers"
@@ -76,9 +76,9 @@ class ControllerContext:
     """What :meth:`Controller.from_config` gets: the problem config (``runtime.config.ProblemConfig``),
     the options table ``[controller.<name>]`` and the verified tree (None if not required/given)."""
 
-    problem: Any = None
-    options: dict = field(default_factory=dict)
-    tree: Any = None
+    problem: Optional[ProblemConfig] = None
+    options: dict[str, Any] = field(default_factory=dict)
+    tree: Optional[TreeArtifact] = None
     tree_path: Optional[str] = None
 
 
@@ -87,7 +87,8 @@ class Controller(abc.ABC):
 
     #: registry name
     name: str = "controller"
-    #: whether :func:`create_controller` must load and verify a tree artifact
+    #: whether the controller needs a tree artifact: :func:`create_controller` refuses to build it
+    #: without one, and the test bench gives it the tree of a comparison
     requires_tree: bool = False
     #: whether the loop gives :meth:`decide` the state predicted over the valve delay with the
     #: command in flight (``[predictor]``) instead of the measured one. True for the model-based
@@ -138,7 +139,7 @@ class ExplicitController(Controller):
     name = "explicit"
     requires_tree = True
 
-    def __init__(self, tree: Any) -> None:
+    def __init__(self, tree: TreeArtifact) -> None:
         self.tree = tree
         seq = tree.leaf_sequence
         self._u = [int(v) for v in seq[:, 0].tolist()]
@@ -178,70 +179,49 @@ class ExplicitController(Controller):
                 "problem_hash": t.problem_hash[:16]}
 
 
-#: Names added with :func:`register_controller` (``name -> "module:Class"``).
-_REGISTERED: dict[str, str] = {}
+def _unknown(name: str, known: Mapping[str, str]) -> str:
+    return f"unknown controller {name!r}; known: {', '.join(known)} (or give 'module:Class')"
 
 
-def _entry_points() -> dict[str, metadata.EntryPoint]:
-    return {ep.name: ep for ep in metadata.entry_points(group=ENTRY_POINT_GROUP)}
+#: The controllers selectable by name (:mod:`runtime.registry`).
+REGISTRY = Registry(ENTRY_POINT_GROUP, "controller", ControllerError, _unknown)
 
 
 def register_controller(name: str, target: str) -> None:
-    """Add (or replace) a name ``-> "module:Class"`` for this process (before the entry points)."""
-    if ":" not in target:
-        raise ControllerError(f"controller target {target!r} must be 'module:Class'")
-    _REGISTERED[name] = target
+    """Add (or replace) a name ``-> "module:Class"`` for this process (before the entry points).
+
+    :raises ControllerError: ``target`` is not ``"module:Class"``
+    """
+    REGISTRY.register(name, target)
 
 
 def known_controllers() -> dict[str, str]:
     """Every selectable name -> ``"module:Class"`` (entry points, then registered names)."""
-    out = {name: ep.value for name, ep in _entry_points().items()}
-    out.update(_REGISTERED)
-    return dict(sorted(out.items()))
+    return REGISTRY.known()
 
 
-def import_target(name: str, target: str, dist: Optional[metadata.Distribution] = None, *,
-                  kind: str = "controller", error: type[Exception] = ControllerError,
-                  fix: str = "") -> Any:
-    """The object ``"module:attr"`` of a registry entry ``name``, imported now.
-
-    An ``ImportError`` becomes ``error``: naming the extra to install when the
-    missing module is an optional dependency of ``dist``, else the module that
-    cannot be imported and ``fix`` (what to do about it).
-    """
-    module_name, _, attr = target.partition(":")
-    try:
-        module = importlib.import_module(module_name)
-    except ImportError as exc:
-        extra = extra_providing(dist, getattr(exc, "name", None) or "")
-        if extra is not None:
-            raise error(f"{kind} {name!r} needs the optional package {exc.name!r}, "
-                        f"which is not installed: pip install '{extra}'") from None
-        raise error(f"{kind} {name!r}: cannot import {module_name} ({exc}){fix}") from None
-    try:
-        return getattr(module, attr)
-    except AttributeError:
-        raise error(f"{kind} {name!r}: {module_name} has no {attr}{fix}") from None
+def _not_a_controller(obj: Any) -> Optional[str]:
+    ok = isinstance(obj, type) and issubclass(obj, Controller)
+    return None if ok else "is not a runtime.controllers.Controller"
 
 
 def controller_class(name: str) -> type[Controller]:
-    """The class of a registered name or ``"module:Class"``, imported now (ControllerError if not)."""
-    entry = None if name in _REGISTERED else _entry_points().get(name)
-    target = entry.value if entry is not None else _REGISTERED.get(name, name)
-    if ":" not in target:
-        raise ControllerError(f"unknown controller {name!r}; known: {', '.join(known_controllers())} "
-                              "(or give 'module:Class')")
-    cls = import_target(name, target, entry.dist if entry is not None else None)
-    if not (isinstance(cls, type) and issubclass(cls, Controller)):
-        raise ControllerError(f"controller {name!r}: {target} is not a runtime.controllers.Controller")
-    return cls
+    """The class of a registered name or ``"module:Class"``, imported now.
+
+    :raises ControllerError: unknown name, import failure, or not a :class:`Controller`
+    """
+    return REGISTRY.load(name, _not_a_controller)
 
 
-def create_controller(settings: Any, problem: Any, tree_path: str | Path | None = None) -> Controller:
-    """Build the configured controller (``settings``: ``ControllerSettings``).
+def create_controller(settings: ControllerSettings, problem: ProblemConfig,
+                      tree_path: str | Path | None = None) -> Controller:
+    """Build the configured controller.
 
     Loads and verifies the tree when the controller requires one (or when a
     path is given, for controllers that can use it).
+
+    :raises ControllerError: unknown name, no tree for a controller that needs one, bad options
+    :raises ArtifactError: the tree cannot be read or does not belong to ``problem``
     """
     cls = controller_class(settings.name)
     tree = None

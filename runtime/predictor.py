@@ -22,15 +22,15 @@ It must do its compiling / allocating at construction (the loop calls
 from __future__ import annotations
 
 import math
-from importlib import metadata
+from collections.abc import Mapping
 from typing import Any, Optional, Protocol, runtime_checkable
 
 from .config import PredictorSettings, ProblemConfig
-from .controllers import import_target
 from .errors import ConfigError
+from .registry import Registry
 
-__all__ = ["ENTRY_POINT_GROUP", "Predictor", "DelayCompensation", "known_predictors", "predictor_class",
-           "create_compensation"]
+__all__ = ["ENTRY_POINT_GROUP", "REGISTRY", "Predictor", "PredictorClass", "DelayCompensation", "known_predictors",
+           "predictor_class", "create_compensation"]
 
 #: Entry-point group of the predictors that can be selected by name (``[predictor] name``).
 ENTRY_POINT_GROUP = "qempc.predictors"
@@ -49,28 +49,38 @@ class Predictor(Protocol):
         """``(y, v, p_A)`` after ``duration`` s with valve state ``u``."""
 
 
-def _entry_points() -> dict[str, metadata.EntryPoint]:
-    return {ep.name: ep for ep in metadata.entry_points(group=ENTRY_POINT_GROUP)}
+class PredictorClass(Protocol):
+    """What the registry gives for a predictor name: a constructor from the ``[plant]`` table."""
+
+    def from_plant_table(self, plant: Mapping[str, Any]) -> Predictor:
+        """The predictor of a problem file's ``[plant]`` table."""
+
+
+def _unknown(name: str, known: Mapping[str, str]) -> str:
+    listed = ", ".join(known) or "(none registered: is the qempc package installed?)"
+    return (f"[predictor] name: unknown predictor {name!r}; known: {listed}, or 'none', or "
+            f"'module:Class'{_FIX if not known else ''}")
+
+
+#: The predictors selectable by name (:mod:`runtime.registry`).
+REGISTRY = Registry(ENTRY_POINT_GROUP, "[predictor]", ConfigError, _unknown, fix=_FIX)
 
 
 def known_predictors() -> dict[str, str]:
     """Every selectable name -> ``"module:Class"`` (the entry points of :data:`ENTRY_POINT_GROUP`)."""
-    return dict(sorted((name, ep.value) for name, ep in _entry_points().items()))
+    return REGISTRY.known()
 
 
-def predictor_class(name: str) -> Any:
-    """The class of an entry-point name or ``"module:Class"``, imported now (``ConfigError`` if not)."""
-    entry = _entry_points().get(name)
-    target = entry.value if entry is not None else name
-    if ":" not in target:
-        known = ", ".join(known_predictors()) or "(none registered: is the qempc package installed?)"
-        raise ConfigError(f"[predictor] name: unknown predictor {name!r}; known: {known}, or 'none', or "
-                          f"'module:Class'{_FIX if not known_predictors() else ''}")
-    cls = import_target(name, target, entry.dist if entry is not None else None, kind="[predictor]",
-                        error=ConfigError, fix=_FIX)
-    if not callable(getattr(cls, "from_plant_table", None)):
-        raise ConfigError(f"[predictor] {name!r}: {target} has no from_plant_table(plant) constructor")
-    return cls
+def _no_constructor(obj: Any) -> Optional[str]:
+    return None if callable(getattr(obj, "from_plant_table", None)) else "has no from_plant_table(plant) constructor"
+
+
+def predictor_class(name: str) -> PredictorClass:
+    """The class of an entry-point name or ``"module:Class"``, imported now.
+
+    :raises ConfigError: unknown name, import failure, or no ``from_plant_table``
+    """
+    return REGISTRY.load(name, _no_constructor)
 
 
 class DelayCompensation:
@@ -84,7 +94,7 @@ class DelayCompensation:
 
     __slots__ = ("predictor", "delay", "name", "_predict")
 
-    def __init__(self, predictor: Any, delay: Optional[float], ts: float, name: str = "predictor") -> None:
+    def __init__(self, predictor: Predictor, delay: Optional[float], ts: float, name: str = "predictor") -> None:
         if not callable(getattr(predictor, "predict", None)):
             raise ConfigError(f"[predictor] {name!r}: {type(predictor).__name__} has no predict()")
         if delay is None:

@@ -83,7 +83,7 @@ def test_registry_loads_by_name_lazily_and_rejects_unknown_names():
     try:
         assert controller_class("mine") is ExplicitController and "mine" in known_controllers()
     finally:
-        del controllers._REGISTERED["mine"]
+        del controllers.REGISTRY._registered["mine"]
 
 
 def test_the_registry_is_the_entry_point_group():
@@ -112,7 +112,7 @@ def test_a_missing_optional_dependency_names_the_extra_to_install(monkeypatch, t
     monkeypatch.syspath_prepend(str(tmp_path))
     dist = distribution("qempc")
     fake = _EntryPoint("fancy", "needs_numba_ctrl:Fancy", dist)
-    monkeypatch.setattr(controllers, "_entry_points", lambda: {"fancy": fake})
+    monkeypatch.setattr(controllers.REGISTRY, "entry_points", lambda: {"fancy": fake})
     with pytest.raises(ControllerError, match=r"controller 'fancy' needs the optional package 'numba', "
                                               r"which is not installed: pip install 'qempc\[tools\]'"):
         controller_class("fancy")

@@ -1,70 +1,19 @@
 """Relay baseline: what an engineer writes without an MPC.
 
-A three-level hysteresis relay (FILL / HOLD / VENT) on the *predicted* position
-error, with a pressure-hold band. It is the comparison baseline of
-the controller comparison and runs through exactly the same runtime loop, CAN
-contract and plant as the explicit controller.
+A three-level hysteresis relay (FILL / HOLD / VENT) on the velocity-lead error
+``e_lead = e - t_lead * v`` of x~ = [e, v, p_A, r], the comparison baseline; it runs
+through the same runtime loop, CAN contract and plant as the explicit controller.
+From HOLD it fills when ``e_lead > band_on(r)`` and vents when ``e_lead < -band_on(r)``,
+``band_on(r) = max(band_abs, band_rel * r)``, and returns to HOLD inside
+``band_off = hysteresis * band_on``. FILL becomes HOLD at p_A >= ``p_fill_max``, VENT
+becomes HOLD at p_A <= ``p_vent_min``, and a stroke guard vents once
+``y + stroke_lead * v`` reaches the problem's ``y_max``.
 
-The law, per sample, on the extended state x~ = [e, v, p_A, r] (e = r - y):
-
-1. Velocity lead. ``e_lead = e - t_lead * v`` is the error expected ``t_lead``
-   seconds ahead if the piston keeps its speed (de/dt = -v for a constant
-   reference). Filling/venting therefore stops *before* the target is reached,
-   which compensates the pneumatic lag (valve delay + pressure build-up + the
-   ~22 Hz air spring) that otherwise makes a bare relay overshoot.
-2. Hysteresis (deadband). The band scales with the reference because the
-   tracking objective (28) is relative, ``band(r) = max(band_abs, band_rel * r)``.
-   From HOLD the relay enters FILL when ``e_lead > band_on(r)`` and VENT when
-   ``e_lead < -band_on(r)``. It leaves FILL (to HOLD) only when
-   ``e_lead < band_off(r)`` and leaves VENT when ``e_lead > -band_off(r)``,
-   with ``band_off < band_on``: that inner band is the hysteresis which keeps
-   the valves from chattering on sensor noise around a band edge.
-   A direct FILL <-> VENT change happens when ``e_lead`` crosses the opposite
-   ``band_on`` edge.
-3. Pressure-hold band ``[p_vent_min, p_fill_max]``. FILL is replaced by HOLD
-   once p_A >= p_fill_max and VENT by HOLD once p_A <= p_vent_min: above
-   ``p_fill_max`` more air only compresses the stroke end (and wastes supply
-   air), below ``p_vent_min`` the chamber is essentially at ambient and the
-   exhaust valve would only be switched for nothing.
-4. Stroke guard. VENT (HOLD at ``p_vent_min``) replaces the move once the
-   position expected ``stroke_lead`` seconds ahead, ``y + stroke_lead * v``,
-   reaches the problem's ``y_max`` (:meth:`RelayController.from_config` takes
-   it and ``e_sat`` from ``[problem]``; y = r - e, so not while e is saturated
-   at ``e_sat``, where y is only known to lie below r - e_sat). Without it the relay overshoots a step to 22.7 mm
-   past y_max = 25 mm (``random --seed 6``: 20 truth samples above y_max over
-   noise seeds 0-4). ``stroke_lead = 0.03 s`` is the shortest of {0.02, 0.03,
-   0.05} s that keeps every seed of the 14 comparison profiles below y_max
-   (0.02 s leaves the 20 samples); it changes the relay's cost by a geometric
-   mean of +0.7 % over those profiles (from -19 % on ``random --seed 11`` to
-   +28 % on ``random --seed 12``).
-
-Defaults (:data:`DEFAULTS`), tuned the way an engineer would: two grids over
-(band_abs, band_rel, t_lead, hysteresis), first {0.15, 0.25, 0.4} mm x
-{2, 4} % x {5, 12, 20} ms x {0.3, 0.6}, then around the best {0.4, 0.6} mm x
-{4, 6} % x {10, 15} ms x {0.6, 0.8}, each setting run in closed loop on the
-full 5th-order plant with the deployed velocity estimator (lockstep test bench,
-the comparison with ``--controllers relay`` on ``steps`` and
-``clutch-typical``), picking the setting with the lowest closed-loop cost
-(28) summed over both profiles (each normalised by the exact NMPC's) that
-also keeps the valve switching and air use low:
-
-- ``band_abs = 0.6 mm``, ``band_rel = 0.06`` (band 0.6 mm, or 6% of r above
-  10 mm): narrower bands limit-cycle - with the ~5 mm/s velocity-estimate
-  noise and the 5 ms valve delay, one FILL/VENT sample moves the piston
-  0.1-0.3 mm at the holding pressure and the air spring (~22 Hz) overshoots;
-  a band relative to r matches the relative error of cost (28);
-- ``hysteresis = 0.6``: ``band_off = 0.6 band_on`` (0.36 mm at small r);
-- ``t_lead = 0.01 s``: one sample (plus the valve delay); longer leads
-  amplify the estimator noise, shorter ones overshoot;
-- ``p_fill_max = 8.5 bar`` abs, ``p_vent_min = 1.1 bar`` abs (supply 9.5 bar,
-  ambient 1.013 bar).
-
-The relay gets the *measured* state: it has no domain (the loop never overrides
-its move) and no valve-delay prediction (``predicts_delay = False``; its lead
-``t_lead`` covers the delay and was tuned without the prediction).
-
-The controller is stateful (the hysteresis needs the previous output);
-:meth:`RelayController.reset` clears it. It imports numpy only (runtime rule).
+Parameters (:class:`RelaySettings`, ``[controller.relay]``; defaults :data:`DEFAULTS`):
+``band_abs`` [m], ``band_rel`` [-], ``hysteresis`` [-], ``t_lead`` [s], ``p_fill_max``
+and ``p_vent_min`` [Pa abs], ``stroke_lead`` [s] (0: no guard). The relay gets the
+measured state (no domain, no valve-delay prediction) and is stateful
+(:meth:`RelayController.reset`). How the defaults were tuned: ``docs/relay.md``.
 """
 from __future__ import annotations
 

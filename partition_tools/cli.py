@@ -14,7 +14,8 @@ Argument types, logging and the mapping of errors to exit status are
 :mod:`qempc.cli`'s: bad arguments, configs or artifacts print one line
 ``qempc-partition: error: ...`` and exit with status 2; OS failures 1; an
 interrupted build 130 (with the command that resumes it); a closed pipe
-(``qempc-partition inspect TREE | head -1``) ends quietly.
+(``qempc-partition inspect TREE | head -1``) ends quietly. ``--debug`` (before the
+subcommand) prints an error's full traceback too.
 """
 from __future__ import annotations
 
@@ -29,8 +30,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from qempc.cli import (EXIT_INTERRUPTED, EXIT_OK, UsageError, add_verbosity, count, int_at_least,
-                       non_negative_float, run_command, seed, setup_logging)
+from qempc.cli import (EXIT_INTERRUPTED, EXIT_OK, HelpFormatter, UsageError, add_verbosity, count,
+                       int_at_least, non_negative_float, run_command, seed, setup_logging)
 from runtime.tree import TreeArtifact
 
 PROG = "qempc-partition"
@@ -275,6 +276,7 @@ def cmd_compress(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------- parser
 def _add_build(sub: argparse._SubParsersAction) -> None:
     b = sub.add_parser("build", help="build the partition (Algorithm 1) and write the tree artifact",
+                       formatter_class=HelpFormatter,
                        description="Run Algorithm 1 on the box X of [problem] with the [tolerance] and "
                                    "[builder] settings of the config; write the .npz tree artifact. "
                                    "The result does not depend on --workers, --wave-size or "
@@ -293,11 +295,11 @@ def _add_build(sub: argparse._SubParsersAction) -> None:
                    help="continue an interrupted build from its checkpoint (same config required)")
     b.add_argument("--checkpoint", default=None, help="checkpoint file (default: OUT with .ckpt.npz)")
     b.add_argument("--checkpoint-interval", type=non_negative_float, default=60.0, metavar="S",
-                   help="seconds between checkpoints, written at wave boundaries (default 60; 0 = every wave)")
+                   help="seconds between checkpoints, written at wave boundaries (0: every wave)")
     b.add_argument("--wave-size", type=count, default=1024, metavar="BOXES",
-                   help="open boxes processed together per wave (default 1024)")
+                   help="open boxes processed together per wave")
     b.add_argument("--chunk-points", type=count, default=48, metavar="P",
-                   help="points per solver task sent to a worker (default 48)")
+                   help="points per solver task sent to a worker")
     b.add_argument("--set", action="append", default=[], metavar="TABLE.KEY=VALUE",
                    help="override a config value (TOML syntax), e.g. --set builder.max_depth=12 "
                         "or --set 'problem.box_hi=[0.005, 0.15, 950000.0, 0.012]'; changes the hashes "
@@ -307,7 +309,7 @@ def _add_build(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_inspect(sub: argparse._SubParsersAction) -> None:
-    i = sub.add_parser("inspect", help="summarise a tree artifact",
+    i = sub.add_parser("inspect", help="summarise a tree artifact", formatter_class=HelpFormatter,
                        description="Regions (= leaves), worst-case comparisons (depth), feasible and "
                                    "infeasible regions, eps_0 histogram, file size, build time, settings.")
     i.add_argument("tree", help="tree artifact (.npz)")
@@ -317,19 +319,20 @@ def _add_inspect(sub: argparse._SubParsersAction) -> None:
 
 def _add_validate(sub: argparse._SubParsersAction) -> None:
     v = sub.add_parser("validate", help="check a tree against the exact solver at random points",
+                       formatter_class=HelpFormatter,
                        description="Sample X uniformly (seeded), solve P2 exactly at every sample and "
                                    "compare with the tree's constant sequence K_0: fraction feasible, "
                                    "fraction within eps(x) = max(eps_a, eps_r V*(x)), error quantiles "
                                    "and the worst points.")
     v.add_argument("tree", help="tree artifact (.npz)")
-    v.add_argument("--samples", type=count, default=10000, help="number of random points (default 10000)")
-    v.add_argument("--seed", type=seed, default=0, help="random seed (default 0)")
+    v.add_argument("--samples", type=count, default=10000, help="number of random points")
+    v.add_argument("--seed", type=seed, default=0, help="random seed")
     v.add_argument("--config", default=None,
                    help="TOML config of the problem (default: the definition stored in the tree); "
                         "the tree must match it")
     v.add_argument("--workers", type=count, default=None, help="worker processes (default: all cores)")
     v.add_argument("--worst", type=int_at_least(0), default=10,
-                   help="number of worst points listed (default 10)")
+                   help="number of worst points listed")
     v.add_argument("--json", action="store_true", help="print JSON instead of text")
     v.add_argument("--out", default=None, help="also write the JSON report to this file")
     v.set_defaults(func=cmd_validate)
@@ -337,6 +340,7 @@ def _add_validate(sub: argparse._SubParsersAction) -> None:
 
 def _add_compress(sub: argparse._SubParsersAction) -> None:
     c = sub.add_parser("compress", help="merge sibling regions with the same first move, feasible and boundary flag",
+                       formatter_class=HelpFormatter,
                        description="Collapse, bottom-up until nothing changes, every subtree whose regions "
                                    "all have the same first move u, feasible flag and boundary flag into one "
                                    "region. The runtime's command and mode are unchanged at every point; "
@@ -352,9 +356,14 @@ def _add_compress(sub: argparse._SubParsersAction) -> None:
 
 def _add_plot(sub: argparse._SubParsersAction) -> None:
     pl = sub.add_parser("plot", help="plot a 2-D slice of the partition: first move or error J - V*",
-                        description="Fix all parameters but two and draw that slice (axes in mm, mm/s and "
-                                    "bar; the tree stores SI). --show first-move: the regions with their "
-                                    "edges, a colour per first move (valve state), infeasible regions "
+                        formatter_class=HelpFormatter,
+                        description="Fix all parameters but two and draw that slice. The axes are the "
+                                    "tree's own parameters (its partition coordinates), labelled with "
+                                    "their names and units as the problem defines them; m, m/s and Pa "
+                                    "are drawn as mm, mm/s and bar, other units as stored (the tree "
+                                    "stores SI). --show first-move: the regions with their "
+                                    "edges, a colour per first move (VENT/HOLD/FILL for the clutch's "
+                                    "valve levels, u=<value> otherwise), infeasible regions "
                                     "cross-hatched. --show error: seeded uniform samples of the slice, the "
                                     "exact problem solved at each, the error J - V* of the region's "
                                     "sequence coloured on a log scale, samples in infeasible regions marked.")
@@ -364,10 +373,10 @@ def _add_plot(sub: argparse._SubParsersAction) -> None:
                          'clutch (omit for a 2-D tree)')
     pl.add_argument("--out", required=True, help="image file (.png, .svg, .pdf)")
     pl.add_argument("--show", choices=("first-move", "error"), default="first-move",
-                    help="first-move: the partition's first move (default); error: J - V* at samples")
+                    help="first-move: the partition's first move; error: J - V* at samples")
     pl.add_argument("--samples", type=count, default=2000,
-                    help="--show error: samples of the slice (default 2000)")
-    pl.add_argument("--seed", type=seed, default=0, help="--show error: random seed (default 0)")
+                    help="--show error: samples of the slice")
+    pl.add_argument("--seed", type=seed, default=0, help="--show error: random seed")
     pl.add_argument("--config", default=None,
                     help="--show error: TOML config of the problem (default: the definition stored in "
                          "the tree); the tree must match it")
@@ -377,19 +386,19 @@ def _add_plot(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_export_c(sub: argparse._SubParsersAction) -> None:
-    e = sub.add_parser("export-c", help="export the tree as C99 source for an ECU",
+    e = sub.add_parser("export-c", help="export the tree as C99 source for an ECU", formatter_class=HelpFormatter,
                        description="Write PREFIX.h and PREFIX.c: const arrays and a lookup function "
                                    "with the same comparisons as the Python evaluator.")
     e.add_argument("tree", help="tree artifact (.npz)")
     e.add_argument("--out", required=True, help="output directory")
-    e.add_argument("--prefix", default="qempc_tree", help="C identifier prefix (default qempc_tree)")
+    e.add_argument("--prefix", default="qempc_tree", help="C identifier prefix")
     e.set_defaults(func=cmd_export_c)
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``qempc-partition`` parser with its six subcommands."""
     p = argparse.ArgumentParser(
-        prog=PROG,
+        prog=PROG, formatter_class=HelpFormatter,
         description="Explicit approximate MPC partitions (paper Algorithm 1): build a k-d tree "
                     "artifact from a TOML config, inspect, validate it against the exact solver, "
                     "compress it, plot 2-D slices and export it as C.")

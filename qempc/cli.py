@@ -66,7 +66,7 @@ class HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefau
     to an option's help, once, when the default is worth saying: not when the help
     already says one (``%(default)s`` or ``(default``), not for a flag (``-v``,
     ``--quiet``) and not for a default of None (not given: the help says what that
-    means) or an empty list (a repeatable option).
+    means), an empty string or an empty list (a repeatable option).
 
     >>> p = argparse.ArgumentParser(prog="demo", formatter_class=HelpFormatter)
     >>> _ = p.add_argument("--samples", type=int, default=100, help="how many")
@@ -79,7 +79,7 @@ class HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefau
     def _get_help_string(self, action: argparse.Action) -> str | None:
         text, default = action.help or "", action.default
         if ("%(default)" in text or "(default" in text or action.nargs == 0 or default is None
-                or default is argparse.SUPPRESS or (isinstance(default, list) and not default)):
+                or default is argparse.SUPPRESS or (isinstance(default, (list, str)) and not default)):
             return action.help
         return super()._get_help_string(action)
 

@@ -37,6 +37,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any, Optional
 
 import numpy as np
 
@@ -82,7 +83,8 @@ def lookup_timing(tree, states: np.ndarray, repeat: int = 21) -> dict:
             "states": int(a.size)}
 
 
-def main(argv=None) -> int:
+def parse_args(argv=None) -> argparse.Namespace:
+    """The command line of the benchmark (a note on stderr when shorter than 60 s)."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--duration", type=float, default=60.0, help="seconds of real-time HIL (default 60)")
     ap.add_argument("--tree", type=Path, default=None, help="tree artifact (default trees/clutch.npz)")
@@ -93,10 +95,44 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.duration < 60.0:
         print(f"note: --duration {args.duration} s is shorter than the 60 s of the benchmark", file=sys.stderr)
+    return args
+
+
+def resolve_tree(tree: Optional[Path], out: Path) -> Optional[tuple[Path, str]]:
+    """(tree path, note for the JSON): ``tree``, else trees/clutch.npz, else a tiny test tree written to
+    ``out``; None (after an error message) when the given ``tree`` does not exist."""
+    tree_path = tree or (ROOT / "trees" / "clutch.npz")
+    tree_note = str(tree_path)
+    if not tree_path.exists():
+        if tree is not None:
+            print(f"error: {tree_path}: no such file", file=sys.stderr)
+            return None
+        from test_runtime_support import write_tiny_tree
+
+        tree_path = write_tiny_tree(out / "tiny-tree.npz")
+        tree_note = "tiny test tree (trees/clutch.npz not built yet)"
+    return tree_path, tree_note
+
+
+def recorded_states(cycles) -> np.ndarray:
+    """The controller states of the cycles with a leaf (at most 2000, evenly spread)."""
+    from runtime.cyclelog import controller_state
+
+    x = controller_state(cycles)
+    ok = np.all(np.isfinite(x), axis=1) & (cycles["leaf"] >= 0)
+    states = x[ok]
+    if len(states) > 2000:
+        states = states[np.linspace(0, len(states) - 1, 2000).astype(int)]
+    return states
+
+
+def main(argv=None) -> int:
+    """Run the benchmark and print its JSON document; 2 when the given tree does not exist."""
+    args = parse_args(argv)
 
     from hil.run import RunOptions, run_hil
     from runtime.config import load_problem_config, load_runtime_config
-    from runtime.cyclelog import controller_state, load_cycle_record
+    from runtime.cyclelog import load_cycle_record
     from runtime.tree import TreeArtifact
 
     problem = load_problem_config(ROOT / "configs" / "clutch.toml")
@@ -108,33 +144,30 @@ def main(argv=None) -> int:
     if out is None:
         tmp = tempfile.TemporaryDirectory(prefix="qempc-bench-")
         out = Path(tmp.name)
-    tree_path = args.tree or (ROOT / "trees" / "clutch.npz")
-    tree_note = str(tree_path)
-    if not tree_path.exists():
-        if args.tree is not None:
-            print(f"error: {tree_path}: no such file", file=sys.stderr)
-            return 2
-        from test_runtime_support import write_tiny_tree
-
-        tree_path = write_tiny_tree(out / "tiny-tree.npz")
-        tree_note = "tiny test tree (trees/clutch.npz not built yet)"
+    resolved = resolve_tree(args.tree, out)
+    if resolved is None:
+        return 2
+    tree_path, tree_note = resolved
 
     profile = repeated_profile(args.profile, args.duration)
     wall0 = time.perf_counter()
     res = run_hil(RunOptions(tree=tree_path, profile=profile, out_dir=out, clock="realtime", problem=problem,
                              runtime=runtime, bus_log=args.bus_log, plot=False))
     wall = time.perf_counter() - wall0
-    m = res.metrics
     cycles = load_cycle_record(out / "cycles.csv")
     tree = TreeArtifact.load(tree_path)
-    x = controller_state(cycles)
-    ok = np.all(np.isfinite(x), axis=1) & (cycles["leaf"] >= 0)
-    states = x[ok]
-    if len(states) > 2000:
-        states = states[np.linspace(0, len(states) - 1, 2000).astype(int)]
-    lookup = lookup_timing(tree, states)
+    lookup = lookup_timing(tree, recorded_states(cycles))
+    print(json.dumps(result_document(res, wall, tree, tree_note, lookup), indent=2))
+    if tmp is not None:
+        tmp.cleanup()
+    return 0
+
+
+def result_document(res, wall: float, tree, tree_note: str, lookup: dict) -> dict[str, Any]:
+    """The JSON document of the benchmark from the run's result, its wall time and the lookup timing."""
+    m = res.metrics
     clock = res.summary.get("clock", {})
-    result = {
+    return {
         "benchmark": "loop_latency",
         "duration_s": m["duration_s"],
         "wall_time_s": wall,
@@ -165,10 +198,6 @@ def main(argv=None) -> int:
         "platform": {"python": platform.python_version(), "machine": platform.machine(),
                      "cpus": os.cpu_count(), "load_avg": os.getloadavg() if hasattr(os, "getloadavg") else None},
     }
-    print(json.dumps(result, indent=2))
-    if tmp is not None:
-        tmp.cleanup()
-    return 0
 
 
 if __name__ == "__main__":

@@ -109,33 +109,46 @@ TOLERANCE_DEFAULTS: dict[str, Any] = {"eps_a": 0.001, "eps_r": 0.02}
 
 @dataclass(frozen=True)
 class Settings:
-    """Algorithm 1 settings from the ``[tolerance]`` and ``[builder]`` tables."""
+    """Algorithm 1 settings from the ``[tolerance]`` and ``[builder]`` tables.
+
+    >>> s = Settings.from_tables({"eps_a": 0.002}, {"max_depth": 8}, n_dim=4, source="demo.toml")
+    >>> s.eps_a, s.eps_r, s.max_depth, s.max_depth_tolerance, s.scales  # the rest: defaults
+    (0.002, 0.02, 8, 8, (0.5,))
+    >>> Settings.from_tables({}, {"max_dept": 8}, n_dim=4, source="demo.toml")
+    Traceback (most recent call last):
+    ...
+    partition_tools.errors.ConfigError: demo.toml: [builder] unknown key(s): max_dept
+    """
 
     eps_a: float = 0.001
     eps_r: float = 0.02
     split_rule: str = "lookahead"
-    scales: tuple = (0.5,)
-    min_size: tuple = ()  #: normalised minimum side per axis (filled by from_tables)
+    scales: tuple[float, ...] = (0.5,)
+    min_size: tuple[float, ...] = ()  #: normalised minimum side per axis (filled by from_tables)
     max_depth: int = 17
     max_depth_tolerance: int = 17  #: depth beyond which only feasibility splits (rule 1) go on
     max_aspect: float = 16.0
     min_size_infeasible: float = 0.25  #: all of V_0 infeasible and every side <= this: infeasible leaf
     focus: str | None = None  #: a region of the problem (``Problem.regions``) with its own depth budget
-    focus_width: tuple = ()  #: the region's size parameters (passed to its test)
+    focus_width: tuple[float, ...] = ()  #: the region's size parameters (passed to its test)
     focus_max_depth_tolerance: int = 17  #: error-driven splits stop here inside the focus region
     max_depth_boundary: int = 17  #: feasibility splits (rule 1) stop here outside the focus region
     boundary_leaves: str = "infeasible"  #: one of :data:`BOUNDARY_LEAVES`
     leaf_fit: str = "all"  #: one of :data:`LEAF_FITS` (``focus``: :mod:`partition_tools.refit`)
-    grid_knots: tuple = ()  #: (axis name, knots) pairs of a non-uniform :class:`~.points.Grid`
+    grid_knots: tuple[tuple[str, tuple[float, ...]], ...] = ()  #: (axis name, knots) pairs of a non-uniform :class:`~.points.Grid`
     coordinates: str | None = None  #: a map of ``Problem.coordinates`` (:mod:`partition_tools.space`)
     source: str = "<config>"  #: the file the tables came from (for messages)
-    tolerance_table: dict = field(default_factory=dict)  #: raw [tolerance] table (hashed)
-    builder_table: dict = field(default_factory=dict)  #: raw [builder] table (hashed)
+    tolerance_table: dict[str, Any] = field(default_factory=dict)  #: raw [tolerance] table (hashed)
+    builder_table: dict[str, Any] = field(default_factory=dict)  #: raw [builder] table (hashed)
 
     @classmethod
     def from_tables(cls, tolerance: Mapping[str, Any] | None, builder: Mapping[str, Any] | None,
                     n_dim: int, source: str = "<config>") -> "Settings":
-        """Validate the raw tables; errors name the file, table and key."""
+        """Validate the raw tables.
+
+        :raises ConfigError: naming the file, table and key of a missing,
+            unknown or invalid setting.
+        """
         tol = dict(tolerance or {})
         bld = dict(builder or {})
         t = Table(tol, "tolerance", source, error=ConfigError)
@@ -173,17 +186,21 @@ class Settings:
         return np.ceil(np.asarray(self.min_size) * GRID_FULL).astype(np.int64)
 
     def grid(self, box_lo: Sequence[float], box_hi: Sequence[float], names: Sequence[str]) -> Grid:
-        """The grid of the box X with ``grid_knots`` (ConfigError naming the key if they do not fit X)."""
+        """The grid of the box X with ``grid_knots``.
+
+        :raises ConfigError: naming ``[builder] grid_knots`` if the knots do not fit X.
+        """
         try:
             return Grid.from_knots(box_lo, box_hi, names, dict(self.grid_knots))
         except ValueError as exc:
             raise ConfigError(f"{self.source}: [builder] grid_knots: {exc}") from exc
 
-    def tables(self) -> dict:
+    def tables(self) -> dict[str, dict[str, Any]]:
+        """The raw ``[tolerance]`` and ``[builder]`` tables (what the artifact stores)."""
         return {"tolerance": dict(self.tolerance_table), "builder": dict(self.builder_table)}
 
 
-def _focus(b: Table, max_depth: int, max_depth_tolerance: int) -> dict:
+def _focus(b: Table, max_depth: int, max_depth_tolerance: int) -> dict[str, Any]:
     """The region-dependent depth budget: ``focus``, ``focus_width``,
     ``focus_max_depth_tolerance`` and ``max_depth_boundary`` (all optional; like
     ``max_depth_tolerance``, a smaller ``max_depth`` caps the depths)."""
@@ -203,7 +220,7 @@ def _focus(b: Table, max_depth: int, max_depth_tolerance: int) -> dict:
             "max_depth_boundary": boundary}
 
 
-def _grid_knots(b: Table) -> tuple:
+def _grid_knots(b: Table) -> tuple[tuple[str, tuple[float, ...]], ...]:
     """``[builder] grid_knots``: axis name -> knots of the grid from box_lo to box_hi
     (checked against the box by :meth:`Settings.grid`)."""
     table = b.table_value("grid_knots")
@@ -211,7 +228,7 @@ def _grid_knots(b: Table) -> tuple:
     return tuple((str(name), tuple(sub.vector(name))) for name in table)
 
 
-def _scales(b: Table) -> tuple:
+def _scales(b: Table) -> tuple[float, ...]:
     """``[builder] scales``: inner-box scales of Procedure 1, in (0, 1), decreasing."""
     values = b.vector("scales", None, BUILDER_DEFAULTS["scales"])
     try:
@@ -220,7 +237,7 @@ def _scales(b: Table) -> tuple:
         raise b.err("scales", str(exc)) from exc
 
 
-def _min_size(b: Table, n_dim: int) -> tuple:
+def _min_size(b: Table, n_dim: int) -> tuple[float, ...]:
     """``[builder] min_size``: one normalised size for every axis, or one per axis."""
     ms = b.raw("min_size", BUILDER_DEFAULTS["min_size"])
     if isinstance(ms, (list, tuple)):

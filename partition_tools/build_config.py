@@ -38,7 +38,19 @@ class BuildConfig:
 
     @classmethod
     def from_mapping(cls, cfg: Mapping[str, Any], source: str = "<config>") -> "BuildConfig":
-        """From a parsed config (other tables are ignored)."""
+        """From a parsed config (other tables are ignored).
+
+        :raises ConfigError: naming ``source`` if ``[problem]`` is missing or a
+            build table is not a table.
+
+        >>> cfg = BuildConfig.from_mapping({"problem": {"horizon": 3}, "notes": {}}, "demo.toml")
+        >>> cfg.problem, cfg.builder, cfg.source
+        ({'horizon': 3}, {}, 'demo.toml')
+        >>> BuildConfig.from_mapping({"plant": {}}, "demo.toml")
+        Traceback (most recent call last):
+        ...
+        partition_tools.errors.ConfigError: demo.toml: missing table [problem]
+        """
         for key in TABLES:
             if key in cfg and not isinstance(cfg[key], Mapping):
                 raise ConfigError(f"{source}: [{key}] must be a table")
@@ -50,7 +62,11 @@ class BuildConfig:
 
     @classmethod
     def from_toml(cls, path: str | os.PathLike) -> "BuildConfig":
-        """From a TOML file (ConfigError naming the file if it is missing or invalid)."""
+        """From a TOML file.
+
+        :raises ConfigError: naming the file if it is missing, not valid TOML or
+            lacks ``[problem]``.
+        """
         return cls.from_mapping(read_toml(path, "config", error=ConfigError), str(path))
 
     def replace(self, **tables: Mapping[str, Any]) -> "BuildConfig":
@@ -67,21 +83,32 @@ class BuildConfig:
 
     @property
     def problem_hash(self) -> str:
+        """sha256 of ``[plant]`` and ``[problem]`` (:func:`runtime.tree.problem_hash`)."""
         return problem_hash(self.plant, self.problem)
 
     @property
     def settings_hash(self) -> str:
+        """sha256 of ``[tolerance]`` and ``[builder]`` (:func:`runtime.tree.settings_hash`)."""
         return settings_hash(self.tolerance, self.builder)
 
     def make_problem(self) -> Problem:
-        """The problem of ``[plant]`` and ``[problem]`` (errors name ``source``)."""
+        """The problem of ``[plant]`` and ``[problem]``.
+
+        :raises ConfigError: naming ``source``, table and key of an invalid setting.
+        """
         return problem_from_tables(read_problem_tables(self.problem_tables, self.source))
 
     def make_settings(self, n_dim: int) -> Settings:
-        """The Algorithm 1 settings of ``[tolerance]`` and ``[builder]``."""
+        """The Algorithm 1 settings of ``[tolerance]`` and ``[builder]``.
+
+        :raises ConfigError: naming ``source``, table and key of an invalid setting.
+        """
         return Settings.from_tables(self.tolerance, self.builder, n_dim, self.source)
 
 
 def load_build_config(path: str | os.PathLike) -> BuildConfig:
-    """Read a TOML config with [plant], [problem], [tolerance] and [builder] tables."""
+    """Read a TOML config with [plant], [problem], [tolerance] and [builder] tables.
+
+    :raises ConfigError: as :meth:`BuildConfig.from_toml`.
+    """
     return BuildConfig.from_toml(path)

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -23,6 +23,12 @@ from runtime.tree import status_feasible
 
 from .algorithm import Leaf
 from .points import point_keys
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike, DTypeLike
+
+#: A column's fill value (what unwritten rows hold).
+Fill = int | float | bool
 
 __all__ = ["Columns", "Nodes", "PointCache", "OPEN", "INTERNAL", "LEAF"]
 
@@ -33,13 +39,13 @@ OPEN, INTERNAL, LEAF = 0, 1, 2
 class _Growing:
     """A growing 2-D/1-D numpy array (amortised append)."""
 
-    def __init__(self, width: int | None, dtype: Any, fill: Any = 0) -> None:
+    def __init__(self, width: int | None, dtype: DTypeLike, fill: Fill = 0) -> None:
         self.width, self.dtype, self.fill = width, np.dtype(dtype), fill
         shape = (64,) if width is None else (64, width)
         self.a = np.full(shape, fill, dtype=self.dtype)
         self.n = 0
 
-    def append(self, row: Any) -> int:
+    def append(self, row: ArrayLike) -> int:
         if self.n == self.a.shape[0]:
             shape = (2 * self.n,) + self.a.shape[1:]
             b = np.full(shape, self.fill, dtype=self.dtype)
@@ -67,7 +73,7 @@ class Columns:
     ``schema``: name -> (row width or None for scalars, dtype, fill value).
     """
 
-    def __init__(self, schema: Mapping[str, tuple[int | None, Any, Any]]) -> None:
+    def __init__(self, schema: Mapping[str, tuple[int | None, DTypeLike, Fill]]) -> None:
         self._cols = {name: _Growing(w, dt, fill) for name, (w, dt, fill) in schema.items()}
 
     def __getitem__(self, name: str) -> np.ndarray:
@@ -76,7 +82,7 @@ class Columns:
     def __len__(self) -> int:
         return next(iter(self._cols.values())).n
 
-    def append(self, **row: Any) -> int:
+    def append(self, **row: ArrayLike) -> int:
         """Add one row (every column named); returns its index."""
         if set(row) != set(self._cols):
             raise KeyError(f"row needs exactly the columns {sorted(self._cols)}, got {sorted(row)}")

@@ -41,7 +41,7 @@ import os
 import time
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
@@ -58,6 +58,9 @@ from .points import GRID_FULL, grid_points, point_keys
 from .refit import refit_focus_leaves
 from .space import PartitionSpace
 from .workers import BoxItem, box_task, make_executor, solve_task
+
+if TYPE_CHECKING:
+    from tqdm import tqdm
 
 log = logging.getLogger(__name__)
 
@@ -88,6 +91,9 @@ class Builder:
     cores, 1 = in-process), ``wave_size`` (boxes per wave), ``chunk_points``
     (points per solver task), ``checkpoint`` (path or None), ``checkpoint_interval``
     (seconds between checkpoints, 0 = every wave), ``progress`` (tqdm bar on stderr).
+
+    :raises ConfigError: if the config's problem or settings are invalid.
+    :raises BuildError: for ``workers`` < 1, ``wave_size`` or ``chunk_points`` < 1.
     """
 
     def __init__(self, config: BuildConfig, *, executor: cf.Executor | None = None,
@@ -326,7 +332,11 @@ class Builder:
                  len(self.cache))
 
     def load_checkpoint(self, path: str | os.PathLike) -> None:
-        """Continue from the state in ``path`` (BuildError if it belongs to another config)."""
+        """Continue from the state in ``path``.
+
+        :raises BuildError: (``cannot resume: ...``) if the checkpoint is missing,
+            corrupt or belongs to another problem or settings.
+        """
         hdr, data = read_checkpoint(path, self.config.problem_hash, self.config.settings_hash)
         try:
             self.nodes.load(data)
@@ -341,7 +351,7 @@ class Builder:
                  len(self.open), len(self.cache))
 
     # ------------------------------------------------------------------ run
-    def _progress_bar(self) -> Any:
+    def _progress_bar(self) -> "tqdm | None":
         """A tqdm bar on stderr, or None without ``progress``."""
         if not self.progress:
             return None
@@ -352,7 +362,11 @@ class Builder:
 
     def run(self, *, resume: bool = False, max_waves: int | None = None) -> TreeArtifact | None:
         """Build (or continue) the partition. Returns the tree, or None when stopped
-        after ``max_waves`` waves of this session (a checkpoint is then written)."""
+        after ``max_waves`` waves of this session (a checkpoint is then written).
+
+        :raises BuildError: if ``resume`` has no (valid) checkpoint to continue
+            from or a worker process died.
+        """
         if resume:
             if self.checkpoint is None:
                 raise BuildError("resume needs a checkpoint path")
@@ -393,7 +407,10 @@ class Builder:
 
     # ------------------------------------------------------------------ result
     def to_tree(self, build_time_s: float, n_workers: int) -> TreeArtifact:
-        """Assemble the finished partition as a :class:`TreeArtifact`."""
+        """Assemble the finished partition as a :class:`TreeArtifact`.
+
+        :raises BuildError: while boxes are still open.
+        """
         if self.open:
             raise BuildError(f"{len(self.open)} boxes are still open")
         nodes = self.nodes
@@ -434,6 +451,11 @@ def build(config: BuildConfig | Mapping[str, Any] | str | os.PathLike, *, out: s
     ``out``: write the artifact there (and checkpoints to ``OUT.ckpt.npz`` unless
     ``checkpoint`` is given; the checkpoint is removed after success).
     ``options``: see :class:`Builder` (executor, workers, wave_size, ...).
+
+    :raises ConfigError: if the config (file or mapping) is missing or invalid.
+    :raises BuildError: for bad options, a checkpoint that cannot be resumed or a
+        worker process that died.
+    :raises OSError: if the artifact cannot be written to ``out``.
     """
     if isinstance(config, (str, os.PathLike)):
         config = BuildConfig.from_toml(config)

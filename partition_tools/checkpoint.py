@@ -30,7 +30,11 @@ CHECKPOINT_VERSION = 1
 
 
 def default_checkpoint(out: str | os.PathLike) -> Path:
-    """``OUT.ckpt.npz`` next to the output artifact."""
+    """``OUT.ckpt.npz`` next to the output artifact.
+
+    >>> default_checkpoint("trees/clutch.npz").as_posix()
+    'trees/clutch.ckpt.npz'
+    """
     out = Path(out)
     name = out.name[:-4] if out.name.endswith(".npz") else out.name
     return out.with_name(name + ".ckpt.npz")
@@ -38,7 +42,10 @@ def default_checkpoint(out: str | os.PathLike) -> Path:
 
 def write_checkpoint(path: str | os.PathLike, header: Mapping[str, Any],
                      arrays: Mapping[str, np.ndarray]) -> None:
-    """Write ``header`` (completed with kind and version) and ``arrays`` atomically."""
+    """Write ``header`` (completed with kind and version) and ``arrays`` atomically.
+
+    :raises OSError: if the file cannot be written (no partial file is left).
+    """
     hdr = {"kind": CHECKPOINT_KIND, "version": CHECKPOINT_VERSION, **header}
     payload = {"header": np.frombuffer(json.dumps(hdr, sort_keys=True).encode(), dtype=np.uint8)}
     payload.update(arrays)
@@ -49,8 +56,8 @@ def read_checkpoint(path: str | os.PathLike, problem_hash: str,
                     settings_hash: str) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     """(header, arrays) of a checkpoint written for this problem and these settings.
 
-    BuildError (``cannot resume: ...``) for a missing or corrupt file, another
-    kind or version, or another problem / settings hash.
+    :raises BuildError: (``cannot resume: ...``) for a missing or corrupt file,
+        another kind or version, or another problem / settings hash.
     """
     try:
         data = read_npz(path, required=("header", "node_lo", "open", "cache_G"))

@@ -32,7 +32,11 @@ def _local_workers(spec: str) -> int:
 
 @contextlib.contextmanager
 def dask_executor(scheduler: str) -> Iterator[tuple[object, int]]:
-    """(executor, number of workers) of the cluster named by ``scheduler``; closed on exit."""
+    """(executor, number of workers) of the cluster named by ``scheduler``; closed on exit.
+
+    :raises BuildError: without dask.distributed, for a malformed ``local:N``, or
+        if the scheduler cannot be reached.
+    """
     try:
         from dask.distributed import Client, LocalCluster
     except ImportError as exc:

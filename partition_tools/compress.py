@@ -43,7 +43,7 @@ the representative rule). Everything else in the header is unchanged.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Optional
 
 import numpy as np
 
@@ -87,7 +87,8 @@ class CompressionStats:
         """regions_after / regions_before."""
         return self.regions_after / self.regions_before
 
-    def as_dict(self) -> dict[str, Any]:
+    def as_dict(self) -> dict[str, int | str]:
+        """The counts and checksums as a plain dict (the tree's ``stats['compressed']``)."""
         return {"regions_before": self.regions_before, "regions_after": self.regions_after,
                 "nodes_before": self.nodes_before, "nodes_after": self.nodes_after,
                 "depth_before": self.depth_before, "depth_after": self.depth_after,
@@ -108,7 +109,11 @@ def _rank(tree: TreeArtifact) -> tuple[list[int], list[float]]:
     return rank, eps
 
 
-def _merge_keys(tree: TreeArtifact) -> tuple[list[Any], list[int]]:
+#: (first move, feasible, boundary) common to every leaf below a node, or None
+_Key = Optional[tuple[int, bool, bool]]
+
+
+def _merge_keys(tree: TreeArtifact) -> tuple[list[_Key], list[int]]:
     """Bottom-up (children have larger indices than their parent): ``key[i]`` is the common
     (u, feasible, boundary) of every leaf below node i, or None; ``rep[i]`` its representative leaf."""
     m = tree.n_nodes
@@ -119,7 +124,7 @@ def _merge_keys(tree: TreeArtifact) -> tuple[list[Any], list[int]]:
     feas = tree.leaf_feasible.tolist()
     bnd = (tree.leaf_status == LEAF_BOUNDARY).tolist()
     rank, eps = _rank(tree)
-    key: list[Any] = [None] * m
+    key: list[_Key] = [None] * m
     rep = [-1] * m
     for i in range(m - 1, -1, -1):
         if dim[i] < 0:
@@ -136,7 +141,7 @@ def _merge_keys(tree: TreeArtifact) -> tuple[list[Any], list[int]]:
     return key, rep
 
 
-def _kept_nodes(tree: TreeArtifact, key: list[Any]) -> tuple[list[int], list[bool]]:
+def _kept_nodes(tree: TreeArtifact, key: list[_Key]) -> tuple[list[int], list[bool]]:
     """Nodes reachable without passing a collapsed node (in their old order) and the collapse flags."""
     m = tree.n_nodes
     lft = tree.left.tolist()
@@ -228,7 +233,13 @@ def _compressed_stats(tree: TreeArtifact, arrays: dict[str, np.ndarray]) -> dict
 
 
 def compress(tree: TreeArtifact) -> tuple[TreeArtifact, CompressionStats]:
-    """The compressed artifact and its :class:`CompressionStats` (see the module docstring)."""
+    """The compressed artifact and its :class:`CompressionStats` (see the module docstring).
+
+    Compressing a compressed tree returns it unchanged (idempotent).
+
+    :raises runtime.errors.ArtifactError: if the merged arrays do not form a valid
+        artifact (an internal error: the input passed the same checks).
+    """
     key, rep = _merge_keys(tree)
     old_nodes, collapsed = _kept_nodes(tree, key)
     if len(old_nodes) == tree.n_nodes and is_compressed(tree):

@@ -50,7 +50,11 @@ _LEAF_INDEX_T = "int32_t"
 
 
 def generate_c(tree: TreeArtifact, prefix: str = "qempc_tree") -> tuple[str, str]:
-    """(header text, source text) of the tree as C99."""
+    """(header text, source text) of the tree as C99.
+
+    :raises ExportError: if ``prefix`` is not a C identifier or an index does not
+        fit a 32-bit C integer.
+    """
     if not _IDENT.match(prefix):
         raise ExportError(f"prefix {prefix!r} is not a C identifier")
     # internal nodes use their children, leaf nodes their leaf index in `left`
@@ -267,7 +271,13 @@ def _coordinates_c(tree: TreeArtifact, prefix: str) -> str:
 
 
 def export_c(tree: TreeArtifact, out_dir: str | os.PathLike, prefix: str = "qempc_tree") -> tuple[Path, Path]:
-    """Write ``<out_dir>/<prefix>.h`` and ``.c``; returns both paths."""
+    """Write ``<out_dir>/<prefix>.h`` and ``.c``; returns both paths.
+
+    Each file is written to a temporary name and renamed, so a reader never sees half a file.
+
+    :raises ExportError: as :func:`generate_c`.
+    :raises OSError: if ``out_dir`` or the files cannot be written.
+    """
     header, source = generate_c(tree, prefix)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -361,6 +361,9 @@ def solve_points(problem: Problem, X: ArrayLike, warm: ArrayLike | None = None, 
     -------
     PointSolutions(V (P,), U (P, N) int8, feasible (P,) bool, nodes (P,) int64).
     Infeasible points: V = +inf, feasible False, U row all ``problem.no_move``.
+
+    :raises SolverError: if ``X`` is not (P, n) or not finite, ``warm`` has the
+        wrong shape or ``threads`` is not a non-negative integer or None.
     """
     X = as_points(problem, X)
     return _run_points(problem, "solve", X, _warm_indices(problem, warm, X.shape[0]), threads)
@@ -373,6 +376,8 @@ def enumerate_all(problem: Problem, X: ArrayLike, *, threads: int | None = 1) ->
     tree that shares prefixes; only prefixes that already violate a constraint
     are not extended, which cannot hide a feasible sequence). ``nodes`` is the
     number of model steps (88573 for an all-feasible 3^10 tree).
+
+    :raises SolverError: as :func:`solve_points`.
     """
     X = as_points(problem, X)
     return _run_points(problem, "enumerate", X, None, threads)
@@ -385,6 +390,8 @@ def evaluate_sequences(problem: Problem, K: ArrayLike, X: ArrayLike) -> tuple[np
     feasible (S, P) bool). J is the full cost (28) of the sequence even where it
     is infeasible (check ``feasible``); it is computed with exactly the fold used
     by the solver, so ``J == V*`` bit for bit for the optimal sequence.
+
+    :raises SolverError: if ``X`` is not (P, n) or not finite or ``K`` not (S, N) / (N,).
     """
     X = as_points(problem, X)
     seqs = _sequences(problem, K, "K")
@@ -404,6 +411,8 @@ def evaluate_sequence(problem: Problem, K: ArrayLike, X: ArrayLike) -> tuple[np.
     K: (N,) level values; X: (P, n). Returns (J (P,) float64, feasible (P,) bool).
     J is the full cost even where the sequence is infeasible (it is NOT +inf
     there; use ``feasible``). Bit-identical to the solver's V* for U*.
+
+    :raises SolverError: if ``K`` is not (N,) or ``X`` is not (P, n) or not finite.
     """
     K = np.asarray(K)
     if K.ndim != 1:

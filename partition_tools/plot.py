@@ -28,7 +28,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Mapping, Optional
+from typing import TYPE_CHECKING, Iterable, Mapping, Optional
 
 import numpy as np
 
@@ -36,6 +36,11 @@ from runtime.contract import Valve
 from runtime.tree import LEAF_ABOVE_TOLERANCE, LEAF_BOUNDARY, TreeArtifact
 
 from .errors import PartitionToolsError
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
+    from .build_config import BuildConfig
 
 __all__ = ["parse_slice", "slice_leaves", "plot_slice", "first_move_figure", "SliceErrors", "slice_errors",
            "error_figure", "plot_error", "tree_config", "display_unit", "level_names", "DISPLAY_UNITS",
@@ -59,12 +64,20 @@ _KIND_HATCH = {0: None, 1: "//", 2: ".."}
 _KIND_LABEL = {0: "", 1: ", above tolerance", 2: ", boundary leaf"}
 
 def display_unit(unit: str) -> tuple[str, float]:
-    """(display unit, factor from SI) of a stored unit (unknown units: as stored, factor 1)."""
+    """(display unit, factor from SI) of a stored unit (unknown units: as stored, factor 1).
+
+    >>> display_unit("Pa"), display_unit("K")
+    (('bar', 1e-05), ('K', 1.0))
+    """
     return DISPLAY_UNITS.get(unit, (unit, 1.0))
 
 
-def level_names(levels) -> dict[int, str]:
-    """Name of each input level: the DBC's valve names when the levels are the clutch's, else ``u=<value>``."""
+def level_names(levels: Iterable[int]) -> dict[int, str]:
+    """Name of each input level: the DBC's valve names when the levels are the clutch's, else ``u=<value>``.
+
+    >>> level_names([1, 2, 3]), level_names([0, 1])
+    ({1: 'VENT', 2: 'HOLD', 3: 'FILL'}, {0: 'u=0', 1: 'u=1'})
+    """
     levels = [int(u) for u in levels]
     valves = {int(v): v.name for v in Valve}
     if set(levels) == set(valves):
@@ -73,7 +86,19 @@ def level_names(levels) -> dict[int, str]:
 
 
 def parse_slice(text: str, names: list[str]) -> dict[str, float]:
-    """``"v=0,r=0.012"`` -> {"v": 0.0, "r": 0.012}; names must exist, n-2 of them fixed."""
+    """``"v=0,r=0.012"`` -> {"v": 0.0, "r": 0.012}; names must exist, n-2 of them fixed.
+
+    :raises PartitionToolsError: (``slice: ...``) for a part that is not
+        NAME=VALUE, an unknown name, a value that is not a finite number or
+        another number of fixed parameters than n - 2.
+
+    >>> parse_slice("v=0, r=0.012", ["e", "v", "p_A", "r"])
+    {'v': 0.0, 'r': 0.012}
+    >>> parse_slice("v=fast, r=0", ["e", "v", "p_A", "r"])
+    Traceback (most recent call last):
+    ...
+    partition_tools.errors.PartitionToolsError: slice: v='fast' is not a number
+    """
     fixed: dict[str, float] = {}
     for part in [p.strip() for p in text.split(",") if p.strip()]:
         if "=" not in part:
@@ -104,8 +129,12 @@ def _check_fixed(tree: TreeArtifact, fixed: Mapping[str, float]) -> list[tuple[i
     return fix
 
 
-def slice_leaves(tree: TreeArtifact, fixed: Mapping[str, float]):
-    """Leaves cut by the slice: (leaf indices, lo (k, 2), hi (k, 2), free axis indices)."""
+def slice_leaves(tree: TreeArtifact,
+                 fixed: Mapping[str, float]) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[int]]:
+    """Leaves cut by the slice: (leaf indices, lo (k, 2), hi (k, 2), free axis indices).
+
+    :raises PartitionToolsError: if a fixed value lies outside the partition box.
+    """
     names = tree.partition_names
     free = [i for i, n in enumerate(names) if n not in fixed]
     fix = _check_fixed(tree, fixed)
@@ -175,8 +204,13 @@ def _save(plt, fig, out: str | os.PathLike, dpi: int) -> Path:
 
 
 # --------------------------------------------------------------------------- first move
-def first_move_figure(tree: TreeArtifact, fixed: Mapping[str, float], *, title: Optional[str] = None):
-    """The first move over the slice (module docstring); returns the matplotlib Figure."""
+def first_move_figure(tree: TreeArtifact, fixed: Mapping[str, float], *,
+                      title: Optional[str] = None) -> "Figure":
+    """The first move over the slice (module docstring); returns the matplotlib Figure.
+
+    :raises PartitionToolsError: if a fixed value lies outside the partition box.
+    :raises ImportError: without matplotlib (the ``tools`` extra).
+    """
     plt = _plt()
     from matplotlib.collections import PatchCollection
     from matplotlib.patches import Patch
@@ -218,7 +252,12 @@ def first_move_figure(tree: TreeArtifact, fixed: Mapping[str, float], *, title: 
 
 def plot_slice(tree: TreeArtifact, fixed: Mapping[str, float], out: str | os.PathLike, *,
                title: str | None = None, dpi: int = 150) -> Path:
-    """Draw the first move over the slice and save it (PNG/SVG/PDF by the suffix of ``out``)."""
+    """Draw the first move over the slice and save it (PNG/SVG/PDF by the suffix of ``out``).
+
+    :raises PartitionToolsError: if a fixed value lies outside the partition box.
+    :raises ImportError: without matplotlib (the ``tools`` extra).
+    :raises OSError: if ``out`` cannot be written.
+    """
     fig = first_move_figure(tree, fixed, title=title)
     return _save(_plt(), fig, out, dpi)
 
@@ -252,9 +291,14 @@ class SliceErrors:
         return err
 
 
-def tree_config(tree: TreeArtifact, config: str | os.PathLike | None = None):
+def tree_config(tree: TreeArtifact, config: str | os.PathLike | None = None) -> "BuildConfig":
     """The :class:`~partition_tools.build_config.BuildConfig` of the tree's problem: ``config``
-    (a TOML file) if given, else the definition stored in the tree's header."""
+    (a TOML file) if given, else the definition stored in the tree's header.
+
+    :raises partition_tools.errors.ConfigError: if ``config`` is missing or invalid.
+    :raises PartitionToolsError: if there is no ``config`` and the header has no
+        problem definition.
+    """
     from .build_config import BuildConfig
 
     if config is not None:
@@ -265,11 +309,17 @@ def tree_config(tree: TreeArtifact, config: str | os.PathLike | None = None):
     return BuildConfig.from_mapping(tables, source="tree header")
 
 
-def slice_errors(tree: TreeArtifact, config, fixed: Mapping[str, float], *, samples: int = 2000,
-                 seed: int = 0, threads: int | None = 1) -> SliceErrors:
+def slice_errors(tree: TreeArtifact, config: "BuildConfig", fixed: Mapping[str, float], *,
+                 samples: int = 2000, seed: int = 0, threads: int | None = 1) -> SliceErrors:
     """``samples`` seeded uniform points of the slice (in the partition coordinates; with
     ``coordinates``, those whose parameters lie outside X are dropped), P2 solved exactly at
-    each (:func:`partition_tools.solver.solve_points`) and the tree's K_0 evaluated there."""
+    each (:func:`partition_tools.solver.solve_points`) and the tree's K_0 evaluated there.
+
+    :raises partition_tools.errors.ConfigError: if the config's problem is invalid.
+    :raises runtime.errors.ArtifactMismatch: if the tree was built for another
+        problem (hash, box, levels, horizon).
+    :raises PartitionToolsError: if a fixed value lies outside the partition box.
+    """
     from .solver import solve_points
     from .validate import sequence_costs
 
@@ -305,8 +355,12 @@ def _tolerance(tree: TreeArtifact) -> Optional[float]:
 
 
 def error_figure(tree: TreeArtifact, fixed: Mapping[str, float], errors: SliceErrors, *,
-                 title: Optional[str] = None):
-    """The error J - V* at the samples of the slice (module docstring); returns the matplotlib Figure."""
+                 title: Optional[str] = None) -> "Figure":
+    """The error J - V* at the samples of the slice (module docstring); returns the matplotlib Figure.
+
+    :raises PartitionToolsError: if a fixed value lies outside the partition box.
+    :raises ImportError: without matplotlib (the ``tools`` extra).
+    """
     plt = _plt()
     from matplotlib.collections import PatchCollection
     from matplotlib.colors import LogNorm
@@ -356,6 +410,11 @@ def error_figure(tree: TreeArtifact, fixed: Mapping[str, float], errors: SliceEr
 
 def plot_error(tree: TreeArtifact, fixed: Mapping[str, float], errors: SliceErrors, out: str | os.PathLike, *,
                title: str | None = None, dpi: int = 150) -> Path:
-    """Draw the error J - V* over the slice and save it (PNG/SVG/PDF by the suffix of ``out``)."""
+    """Draw the error J - V* over the slice and save it (PNG/SVG/PDF by the suffix of ``out``).
+
+    :raises PartitionToolsError: if a fixed value lies outside the partition box.
+    :raises ImportError: without matplotlib (the ``tools`` extra).
+    :raises OSError: if ``out`` cannot be written.
+    """
     fig = error_figure(tree, fixed, errors, title=title)
     return _save(_plt(), fig, out, dpi)

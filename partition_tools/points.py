@@ -26,7 +26,17 @@ MAX_SEGMENTS = 4096  #: most knot intervals of one axis of a :class:`Grid`
 
 
 def validate_scales(scales: Sequence[float]) -> list[float]:
-    """Inner-box scales as a list; each in (0, 1), strictly decreasing (nested boxes)."""
+    """Inner-box scales as a list; each in (0, 1), strictly decreasing (nested boxes).
+
+    :raises SolverError: for a scale outside (0, 1) or scales that do not decrease.
+
+    >>> validate_scales((0.5, 0.25))
+    [0.5, 0.25]
+    >>> validate_scales([0.5, 0.6])
+    Traceback (most recent call last):
+    ...
+    partition_tools.errors.SolverError: inner box scales [0.5, 0.6] must be strictly decreasing (nested boxes)
+    """
     out = [float(s) for s in scales]
     for s in out:
         if not 0.0 < s < 1.0:
@@ -43,6 +53,8 @@ def grid_points(ilo: np.ndarray, ihi: np.ndarray, scales: Sequence[float] = (0.5
     scale): 2^n vertices (bit d of the vertex number selects the upper face
     of axis d), then 2n facet centres (axis 0 lower, axis 0 upper, axis 1 ...).
     Duplicates (possible for boxes a few cells wide) are dropped, first kept.
+
+    :raises SolverError: for an empty grid box.
     """
     ilo = np.asarray(ilo, dtype=np.int64)
     ihi = np.asarray(ihi, dtype=np.int64)
@@ -108,6 +120,19 @@ class Grid:
     at the same depth (``[builder] grid_knots``). The formula is fixed and monotone in i,
     the faces are exactly lo and hi and the knots exactly k_j, so equal grid rows give
     bitwise equal floats.
+
+    :raises ValueError: naming the axis whose knots are not 2 to ``MAX_SEGMENTS + 1``
+        finite, strictly increasing values.
+
+    >>> import numpy as np
+    >>> grid = Grid.uniform([0.0, -1.0], [1.0, 1.0])
+    >>> grid.to_physical(np.array([[0, GRID_FULL // 2], [GRID_FULL, GRID_FULL]])).tolist()
+    [[0.0, 0.0], [1.0, 1.0]]
+    >>> grid.to_grid(np.array([0.5, 0.0])).tolist() == [GRID_FULL // 2, GRID_FULL // 2]
+    True
+    >>> knotted = Grid.from_knots([0.0], [1.0], ["y"], {"y": [0.1]})  # half the cells below 0.1
+    >>> knotted.axis_to_physical(np.array([GRID_FULL // 4, GRID_FULL // 2]), 0).tolist()
+    [0.05, 0.1]
     """
 
     def __init__(self, knots: Sequence[Sequence[float]]) -> None:
@@ -126,8 +151,16 @@ class Grid:
     def from_knots(cls, box_lo: Sequence[float], box_hi: Sequence[float], names: Sequence[str],
                    knots: Mapping[str, Sequence[float]] | None) -> "Grid":
         """The grid of X with interior ``knots`` (axis name -> increasing values strictly between
-        lo and hi) on some axes, uniform on the others. ValueError names the axis when a name is
-        unknown or its knots do not lie inside (lo, hi) in increasing order."""
+        lo and hi) on some axes, uniform on the others.
+
+        :raises ValueError: naming the axis when a name is unknown, its knots do not lie
+            inside (lo, hi) in increasing order, are not 2^j - 1 or are too close in float64.
+
+        >>> Grid.from_knots([0.0], [1.0], ["y"], {"y": [0.1, 0.2]})
+        Traceback (most recent call last):
+        ...
+        ValueError: y: 2 knots give 3 intervals; use 2^j - 1 knots (1, 3, 7, 15, ...) so that the bisections fall on them
+        """
         lo, hi = np.asarray(box_lo, float), np.asarray(box_hi, float)
         axes = [np.array([a, b]) for a, b in zip(lo, hi)]
         for name, values in (knots or {}).items():
@@ -147,6 +180,7 @@ class Grid:
 
     @property
     def n_dim(self) -> int:
+        """The number of axes."""
         return len(self.knots)
 
     def axis_to_physical(self, g: np.ndarray, d: int) -> np.ndarray:
@@ -194,6 +228,15 @@ def procedure1(lo: Sequence[float], hi: Sequence[float], scales: Sequence[float]
 
     The box is snapped to the grid of X = [X_lo, X_hi] (default: the box itself),
     so boxes of one partition produce bitwise identical shared points.
+
+    :raises SolverError: for an empty or malformed box, a box not inside X or
+        invalid ``scales``.
+
+    >>> V = procedure1([0.0, 0.0], [1.0, 1.0], scales=[0.5])
+    >>> V.shape  # centre, then 4 vertices and 4 facet centres of the box and of the inner box
+    (17, 2)
+    >>> V[:3].tolist()
+    [[0.5, 0.5], [0.0, 0.0], [1.0, 0.0]]
     """
     lo = np.asarray(lo, dtype=np.float64)
     hi = np.asarray(hi, dtype=np.float64)

@@ -26,13 +26,14 @@ import concurrent.futures as cf
 import logging
 import time
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Callable, Sequence
 
 import numpy as np
 
 from runtime.tree import LEAF_ABOVE_TOLERANCE, LEAF_OK, TreeArtifact
 
 from .build_config import BuildConfig
+from .problem import Problem
 from .solver import evaluate_sequences
 from .space import PartitionSpace
 from .validate import leaf_point_sets, solve_many
@@ -42,7 +43,7 @@ __all__ = ["RefitStats", "refit_focus_leaves"]
 log = logging.getLogger(__name__)
 
 #: ``region(lo, hi, width) -> bool``, the problem's region test (``Problem.regions``)
-RegionTest = Callable[[np.ndarray, np.ndarray, Any], bool]
+RegionTest = Callable[[np.ndarray, np.ndarray, Sequence[float]], bool]
 #: ``solved(Z (P, n)) -> (V (P,), U (P, N), feasible (P,))``: exact solutions of P2 at points of
 #: V_0 (partition coordinates)
 Solutions = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]
@@ -57,12 +58,13 @@ class RefitStats:
     now_ok: int
     time_s: float
 
-    def as_dict(self) -> dict[str, Any]:
+    def as_dict(self) -> dict[str, float]:
+        """The stats as a plain dict (``time_s`` rounded to ms), for the tree's header."""
         return {"leaves": self.leaves, "changed": self.changed, "now_ok": self.now_ok,
                 "time_s": round(self.time_s, 3)}
 
 
-def _best_sequence(problem: Any, X: np.ndarray, V: np.ndarray, U: np.ndarray, K0: np.ndarray,
+def _best_sequence(problem: Problem, X: np.ndarray, V: np.ndarray, U: np.ndarray, K0: np.ndarray,
                    inside: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(sequence, its J at X) of the candidate rule above (an exact tie of both sums goes to the
     lexicographically smaller sequence, which need not be K0)."""
@@ -79,7 +81,7 @@ def _best_sequence(problem: Any, X: np.ndarray, V: np.ndarray, U: np.ndarray, K0
     return best, best_J
 
 
-def refit_focus_leaves(tree: TreeArtifact, config: BuildConfig, region: RegionTest, width: Any, *,
+def refit_focus_leaves(tree: TreeArtifact, config: BuildConfig, region: RegionTest, width: Sequence[float], *,
                        solved: Solutions | None = None, executor: cf.Executor | None = None,
                        workers: int | None = None) -> tuple[TreeArtifact, RefitStats]:
     """The tree with its focus leaves above tolerance refitted (module docstring), and stats.
@@ -89,6 +91,9 @@ def refit_focus_leaves(tree: TreeArtifact, config: BuildConfig, region: RegionTe
     partition coordinates z); ``solved(Z) -> (V, U, feasible)`` gives the exact solutions
     there (the builder passes its point cache); default: solve again with the exact solver
     in parallel (:func:`~.validate.solve_many` with ``executor``/``workers``).
+
+    :raises partition_tools.errors.ConfigError: if the settings stored in the tree or the
+        config's problem are invalid.
     """
     t0 = time.perf_counter()
     space = PartitionSpace.of_tree(tree)

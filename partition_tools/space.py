@@ -11,6 +11,7 @@ outside X (it clamps before it maps).
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -20,6 +21,11 @@ from .algorithm import Settings
 from .errors import ConfigError
 from .points import Grid
 
+if TYPE_CHECKING:
+    from runtime.tree import TreeArtifact
+
+    from .problem import Problem
+
 __all__ = ["PartitionSpace"]
 
 
@@ -28,6 +34,9 @@ class PartitionSpace:
 
     ``box_lo``/``box_hi``: the problem's X (n,); ``coordinates``: the map or None;
     ``names``: the problem's parameter names.
+
+    :raises ConfigError: naming ``[builder] coordinates`` if the map does not fit
+        X, or ``[builder] grid_knots`` if the knots do not fit Z.
     """
 
     def __init__(self, box_lo: Sequence[float], box_hi: Sequence[float], names: Sequence[str],
@@ -49,8 +58,11 @@ class PartitionSpace:
         self.grid: Grid = settings.grid(self.z_lo, self.z_hi, self.names)
 
     @classmethod
-    def of_problem(cls, problem, settings: Settings) -> "PartitionSpace":
-        """The space of a build: ``[builder] coordinates`` names one of ``problem.coordinates``."""
+    def of_problem(cls, problem: "Problem", settings: Settings) -> "PartitionSpace":
+        """The space of a build: ``[builder] coordinates`` names one of ``problem.coordinates``.
+
+        :raises ConfigError: if the problem has no such coordinates, and as the constructor.
+        """
         coords = None
         if settings.coordinates is not None:
             if settings.coordinates not in problem.coordinates:
@@ -61,8 +73,11 @@ class PartitionSpace:
         return cls(problem.box_lo, problem.box_hi, problem.param_names, coords, settings)
 
     @classmethod
-    def of_tree(cls, tree) -> "PartitionSpace":
-        """The space a tree was built in (its settings, X and coordinates)."""
+    def of_tree(cls, tree: "TreeArtifact") -> "PartitionSpace":
+        """The space a tree was built in (its settings, X and coordinates).
+
+        :raises ConfigError: if the settings stored in the tree are invalid.
+        """
         settings = Settings.from_tables(tree.settings.get("tolerance"), tree.settings.get("builder"),
                                         tree.n_dim, "the tree's settings")
         return cls(tree.box_lo, tree.box_hi, tree.param_names, tree.coordinates, settings)

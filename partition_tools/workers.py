@@ -17,7 +17,7 @@ from __future__ import annotations
 import concurrent.futures as cf
 import multiprocessing
 import os
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 
@@ -90,7 +90,7 @@ class BoxResult(NamedTuple):
     cand_F: np.ndarray | None
 
 
-def _decide_box(p: Problem, item: BoxItem) -> tuple[str, Any, Any, Any, int]:
+def _decide_box(p: Problem, item: BoxItem) -> tuple[str, np.ndarray | None, bool | None, np.ndarray | None, int]:
     """Screen, then Procedure 2 as needed: (how, K, feasible, J, nodes) of one box."""
     X, V, U, tol = item.X, item.V, item.U, item.tol
     found, Ks, nodes = screen_tolerance(p, X, V, tol, prefer=U[0])

@@ -66,7 +66,15 @@ class ReferenceProfile:
     @classmethod
     def from_breakpoints(cls, name: str, points: Iterable[Sequence], duration: float | None = None,
                          source: str = "<profile>") -> "ReferenceProfile":
-        """From ``(t, r)`` or ``(t, r, "step"|"ramp"|bool)`` breakpoints."""
+        """From ``(t, r)`` or ``(t, r, "step"|"ramp"|bool)`` breakpoints.
+
+        >>> p = ReferenceProfile.from_breakpoints("demo", [(0.0, 0.001), (1.0, 0.003), (2.0, 0.010, "step")])
+        >>> p.value(0.5), p.value(1.999), p.value(2.0), p.duration
+        (0.002, 0.003, 0.01, 2.0)
+
+        :raises hil.errors.ProfileError: a malformed point, time going back, a reference
+            outside the ClutchReference range, no points or a bad duration
+        """
         times: list[float] = []
         values: list[float] = []
         steps: list[float] = []
@@ -101,7 +109,11 @@ class ReferenceProfile:
         return cls(name, tuple(times), tuple(values), float(duration), tuple(steps))
 
     def value(self, t: float) -> float:
-        """r(t) [m] (right-continuous at steps)."""
+        """r(t) [m] (right-continuous at steps; the first value before the start, the last after the end).
+
+        >>> round(BUILTIN["clutch-typical"].value(0.4), 6)    # half-way up the 0.3-0.5 s ramp, 1 -> 20 mm
+        0.0105
+        """
         ts, vs = self.times, self.values
         if t < ts[0]:
             return vs[0]
@@ -158,12 +170,18 @@ BUILTIN: dict[str, ReferenceProfile] = {
 
 
 def builtin_profile(name: str) -> ReferenceProfile:
-    """A built-in profile by name (``ProfileError`` listing the names otherwise)."""
+    """A built-in profile by name.
+
+    >>> builtin_profile("steps").duration
+    4.0
+
+    :raises hil.errors.ProfileError: an unknown name (the message lists the built-in ones)
+    """
     try:
         return BUILTIN[name]
-    except KeyError:
+    except KeyError as exc:
         raise ProfileError(f"unknown profile {name!r}; built-in: {', '.join(sorted(BUILTIN))} "
-                           "(or give a .toml/.csv file)") from None
+                           "(or give a .toml/.csv file)") from exc
 
 
 def _load_toml(path: Path) -> ReferenceProfile:
@@ -204,17 +222,17 @@ def _load_csv(path: Path) -> ReferenceProfile:
     try:
         it = header.index("t") if "t" in header else header.index("time")
         ir = header.index("r") if "r" in header else header.index("reference")
-    except ValueError:
+    except ValueError as exc:
         raise ProfileError(f"{path}: header must name the columns t (or time) and r (or reference), "
-                           f"got {rows[0]}") from None
+                           f"got {rows[0]}") from exc
     ik = header.index("kind") if "kind" in header else (header.index("step") if "step" in header else None)
     points = []
     for line, row in enumerate(rows[1:], start=2):
         try:
             t = float(row[it])
             r = float(row[ir])
-        except (ValueError, IndexError):
-            raise ProfileError(f"{path}: line {line}: expected numbers in columns t and r, got {row}") from None
+        except (ValueError, IndexError) as exc:
+            raise ProfileError(f"{path}: line {line}: expected numbers in columns t and r, got {row}") from exc
         kind = row[ik].strip() if ik is not None and ik < len(row) else ""
         if kind.lower() in ("1", "true", "yes"):
             kind = "step"
@@ -225,7 +243,11 @@ def _load_csv(path: Path) -> ReferenceProfile:
 
 
 def load_profile(spec: str | Path) -> ReferenceProfile:
-    """A built-in profile by name, or a ``.toml`` / ``.csv`` file."""
+    """A built-in profile by name, or a ``.toml`` / ``.csv`` file (module docstring).
+
+    :raises hil.errors.ProfileError: an unknown name, a missing or unreadable file, or a
+        file that is not a valid profile
+    """
     s = str(spec)
     if s in BUILTIN:
         return BUILTIN[s]
@@ -236,7 +258,7 @@ def load_profile(spec: str | Path) -> ReferenceProfile:
         try:
             return _load_toml(path) if path.suffix.lower() == ".toml" else _load_csv(path)
         except OSError as exc:
-            raise ProfileError(f"{path}: cannot read profile: {exc}") from None
+            raise ProfileError(f"{path}: cannot read profile: {exc}") from exc
     return builtin_profile(s)
 
 
@@ -252,6 +274,11 @@ def random_profile(seed: int, *, duration: float = 4.0, r_min: float = 0.001, r_
     moves to a new random level at least ``min_change`` away, by a step
     (probability ``p_step``) or a ramp of U(ramp) s, until ``duration``.
     Same seed, same profile.
+
+    >>> random_profile(3).times == random_profile(3).times, random_profile(3).name
+    (True, 'random-3')
+
+    :raises hil.errors.ProfileError: a seed that is not an integer >= 0, or a bad range
     """
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ProfileError(f"random profile: seed must be an integer >= 0, got {seed!r}")
@@ -284,7 +311,14 @@ def random_profile(seed: int, *, duration: float = 4.0, r_min: float = 0.001, r_
 
 def resolve_profile(spec: str | ReferenceProfile, seed: Optional[int] = None,
                     duration: Optional[float] = None) -> ReferenceProfile:
-    """A profile from a built-in name, a file, ``random`` (with ``seed``) or ``random:N``."""
+    """A profile from a built-in name, a file, ``random`` (with ``seed``) or ``random:N``.
+
+    >>> resolve_profile("random:7") == random_profile(7), resolve_profile("steps").name
+    (True, 'steps')
+
+    :raises hil.errors.ProfileError: as :func:`load_profile` and :func:`random_profile`,
+        or ``random:`` without an integer seed
+    """
     if isinstance(spec, ReferenceProfile):
         return spec
     s = str(spec)
@@ -292,8 +326,8 @@ def resolve_profile(spec: str | ReferenceProfile, seed: Optional[int] = None,
         if s.startswith("random:"):
             try:
                 seed = int(s.split(":", 1)[1])
-            except ValueError:
-                raise ProfileError(f"profile {s!r}: expected random:SEED with an integer seed") from None
+            except ValueError as exc:
+                raise ProfileError(f"profile {s!r}: expected random:SEED with an integer seed") from exc
         kw = {} if duration is None else {"duration": float(duration)}
         return random_profile(1 if seed is None else int(seed), **kw)
     return load_profile(s)

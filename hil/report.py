@@ -87,7 +87,14 @@ def _num(v: Any) -> Optional[float]:
 def cell(entry: Mapping[str, Any], path: tuple, scale: float = 1.0, fmt: str = "{:.4f}",
          spread: bool = True) -> str:
     """One table cell: the entry's value at ``path`` (several paths: joined by " / "), and with
-    ``spread`` the ``[min, max]`` of the same path over the entry's ``per_seed`` runs (2 seeds or more)."""
+    ``spread`` the ``[min, max]`` of the same path over the entry's ``per_seed`` runs (2 seeds or more).
+
+    >>> entry = {"rms": 0.002, "per_seed": [{"rms": 0.001}, {"rms": 0.003}]}
+    >>> cell(entry, ("rms",), 1e3, "{:.1f}")
+    '2.0 [1.0, 3.0]'
+    >>> cell(entry, ("missing",))
+    '-'
+    """
     paths = path if path and isinstance(path[0], tuple) else (path,)
     parts = []
     for p in paths:

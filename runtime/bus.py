@@ -42,8 +42,11 @@ def bus_given(args: argparse.Namespace) -> bool:
 
 
 def open_bus(args: argparse.Namespace) -> can.BusABC:
-    """The bus of the parsed arguments; :class:`BusSetupError` (with the next step) when it
-    cannot be opened, :class:`UsageError` when no bus is chosen anywhere."""
+    """The bus of the parsed arguments (python-can's ``create_bus_from_namespace``).
+
+    :raises qempc.cli.UsageError: no bus is chosen anywhere (arguments, environment, config files)
+    :raises runtime.errors.BusSetupError: the bus cannot be opened (the message gives the next step)
+    """
     if not bus_configured(args):
         raise UsageError(f"no CAN bus given: {no_bus_hint()}")
     given = {k: getattr(args, k) for k in ("interface", "channel", "bitrate") if k in args}
@@ -55,14 +58,17 @@ def open_bus(args: argparse.Namespace) -> can.BusABC:
         cause = exc
     hint = bus_hint(cause, given.get("channel"))
     raise BusSetupError(f"cannot open the CAN bus {given or '(from python-can configuration)'}: "
-                        f"{type(cause).__name__}: {cause}" + (f". {hint}" if hint else "")) from None
+                        f"{type(cause).__name__}: {cause}" + (f". {hint}" if hint else "")) from cause
 
 
 def bus_logger(path: Optional[Path], *, max_bytes: int = 50_000_000, backups: int = 20,
                flush_interval: float = 1.0, clock: Optional[LogClock] = None,
                bus: Any = None) -> Optional[BusLog]:
     """The bus log for ``path`` (format from the suffix; None: no log). ``bus``: the bus it logs,
-    to know whether it hands our own frames back (udp_multicast)."""
+    to know whether it hands our own frames back (udp_multicast).
+
+    :raises qempc.cli.UsageError: an unknown suffix or a file that cannot be opened
+    """
     if path is None:
         return None
     from .logs import bus_echoes
@@ -71,4 +77,4 @@ def bus_logger(path: Optional[Path], *, max_bytes: int = 50_000_000, backups: in
         return BusLog(path, max_bytes=max_bytes, backups=backups, flush_interval=flush_interval,
                       clock=clock, echoes=bus is not None and bus_echoes(bus))
     except (ValueError, OSError) as exc:
-        raise UsageError(f"--bus-log {path}: {exc}") from None
+        raise UsageError(f"--bus-log {path}: {exc}") from exc

@@ -103,7 +103,15 @@ def apply_rt(settings: RtSettings) -> RtReport:
 
 
 class GcGuard:
-    """Garbage-collector handling around the loop (``mode``: freeze | disable | keep)."""
+    """Garbage-collector handling around the loop (``mode``: freeze | disable | keep).
+
+    >>> import gc
+    >>> with GcGuard("disable") as guard:
+    ...     gc.isenabled(), guard.active
+    (False, True)
+
+    :raises ValueError: an unknown ``mode``
+    """
 
     def __init__(self, mode: str = "freeze", idle_every: int = 50) -> None:
         if mode not in ("freeze", "disable", "keep"):

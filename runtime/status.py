@@ -39,7 +39,13 @@ _I = {name: i for i, name in enumerate(COLUMNS)}
 
 
 def fault_names(bits: int) -> str:
-    """``"POSITION_TIMEOUT, SEND_ERROR"`` (``"none"`` for 0; unknown bits as ``bit13``)."""
+    """The names of the set fault bits (``"none"`` for 0; bits the DBC does not name as ``bit13``).
+
+    >>> fault_names(0)
+    'none'
+    >>> fault_names(1 | 1 << 13)
+    'POSITION_TIMEOUT, bit13'
+    """
     bits = int(bits)
     names = [f.name for f in Fault if f.value & bits and f.name]
     known = 0
@@ -50,6 +56,11 @@ def fault_names(bits: int) -> str:
 
 
 def mode_name(mode: int) -> str:
+    """The DBC's name of a ``ControllerStatus.Mode`` value.
+
+    >>> mode_name(1), mode_name(9)
+    ('RUN', 'mode 9')
+    """
     try:
         return Mode(int(mode)).name
     except ValueError:
@@ -57,6 +68,11 @@ def mode_name(mode: int) -> str:
 
 
 def valve_name(u: int) -> str:
+    """The DBC's name of a valve state.
+
+    >>> valve_name(3), valve_name(0)
+    ('FILL', 'valve 0')
+    """
     try:
         return Valve(int(u)).name
     except ValueError:

@@ -136,6 +136,26 @@ def test_the_formatter_keeps_line_breaks_and_wraps_long_lines():
     assert max(len(line) for line in epilog) <= 40
 
 
+# ------------------------------------------------------------------------ one list of names
+def test_the_bench_takes_its_fault_kinds_from_the_plant(capsys):
+    from hil.cli import _fault
+    from plant_emulator.faults import FAULT_KINDS
+
+    for kind in FAULT_KINDS:
+        spec = f"{kind}:ClutchPosition:S:0.1:1:2" if kind == "bias" else f"{kind}:ClutchPosition:1:2"
+        assert _fault(spec)["kind"] == kind
+    with pytest.raises(argparse.ArgumentTypeError, match="unknown kind 'melt'.*drop, corrupt_crc"):
+        _fault("melt:ClutchPosition")
+
+
+def test_the_runtime_names_the_registered_controllers(wide):
+    from runtime.cli import build_parser
+    from runtime.controllers import known_controllers
+
+    run = dict(_parsers(build_parser()))["qempc-runtime run"]
+    assert f"({', '.join(known_controllers())}:" in run.format_help()
+
+
 # ------------------------------------------------------------------------ doctests
 @pytest.mark.parametrize("module", ["qempc.cli", "qempc.paths", "runtime.status", "runtime.rt", "hil.profiles",
                                     "hil.report", "hil.cli"])

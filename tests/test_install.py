@@ -45,11 +45,20 @@ def test_check_and_a_3_s_bench_run_work_outside_the_checkout(vehicle_env, tmp_pa
     check = _run(vehicle_env, tmp_path, "qempc-runtime", "check", "--tree", str(tree))
     assert check.returncode == 0, check.stderr
     assert json.loads(check.stdout)["regions"] > 1000
-    run = _run(vehicle_env, tmp_path, "qempc-hil", "run", "--tree", str(tree), "--profile", "clutch-typical",
+    run = _run(vehicle_env, tmp_path, "qempc-hil", "run", "--profile", "clutch-typical",   # the shipped tree
                "--duration", "3", "--clock", "lockstep", "--out", str(tmp_path / "run"))
     assert run.returncode == 0, run.stderr
     metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert metrics["cycles"] == 301 and metrics["constraint_violations"] == 0
+
+
+def test_files_lists_and_copies_the_installed_dbc(vehicle_env, tmp_path):
+    files = _run(vehicle_env, tmp_path, "qempc-runtime", "files")
+    dbc_line = [ln for ln in files.stdout.splitlines() if ln.strip().endswith("clutch.dbc")]
+    assert files.returncode == 0 and len(dbc_line) == 1 and ROOT not in Path(dbc_line[0].strip()).parents
+    copy = _run(vehicle_env, tmp_path, "qempc-runtime", "files", "--copy", str(tmp_path / "mine"))
+    assert copy.returncode == 0, copy.stderr
+    assert (tmp_path / "mine" / "dbc" / "clutch.dbc").read_bytes() == (ROOT / "dbc" / "clutch.dbc").read_bytes()
 
 
 def test_offline_commands_name_the_extra_to_install(vehicle_env, tmp_path):

@@ -104,6 +104,29 @@ def test_files_prints_and_copies_the_shipped_configs_and_trees(capsys, tmp_path)
     assert (dest / "configs" / "runtime.toml").read_text() != "# edited\n"
 
 
+def test_files_lists_and_copies_the_dbc(capsys, tmp_path):
+    import dbc
+
+    code, out, _ = run_cli(capsys, "files")
+    assert code == 0 and f"dbc: {dbc.DBC_PATH.parent}" in out and f"  {dbc.DBC_PATH}" in out
+    code, out, _ = run_cli(capsys, "files", "--copy", str(tmp_path))
+    assert code == 0 and (tmp_path / "dbc" / "clutch.dbc").read_bytes() == dbc.DBC_PATH.read_bytes()
+
+
+# ------------------------------------------------------------------------ run without --tree
+def test_the_tree_is_found_like_check_finds_it_when_the_controller_needs_one():
+    assert cli.tree_for(None, "explicit") == qempc.paths.tree()
+    assert cli.tree_for(None, "relay") is None
+    assert cli.tree_for(ROOT / "x.npz", "relay") == ROOT / "x.npz"
+
+
+def test_run_without_tree_uses_the_shipped_tree(capsys):
+    code, out, err = run_cli(capsys, "run", "-i", "virtual", "-c", f"notree-{os.getpid()}", "--max-cycles", "3",
+                             "--quiet")
+    assert code == 0, err
+    assert "(explicit)" in err and json.loads(out)["counters"]["cycles"] == 3
+
+
 # ------------------------------------------------------------------------ bus errors
 def test_no_socketcan_says_how_to_create_vcan0_or_which_interface_to_use(capsys, monkeypatch):
     def no_pf_can(args):

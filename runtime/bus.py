@@ -10,7 +10,7 @@ on Linux; ``can.ini`` only on Windows). Failures become one-line errors with the
 :func:`qempc.cli.bus_hint` / :func:`qempc.cli.no_bus_hint`).
 
 :func:`bus_logger` makes the crash-safe, rotated bus log
-(:class:`runtime.logs.BusLog`).
+(:class:`qempc.logfiles.BusLog`).
 """
 from __future__ import annotations
 
@@ -22,9 +22,9 @@ import can
 import can.cli
 
 from qempc.cli import UsageError, bus_configured, bus_hint, no_bus_hint
+from qempc.logfiles import BusLog, LogClock, bus_echoes
 
 from .errors import BusSetupError
-from .logs import BusLog, LogClock
 
 __all__ = ["add_bus_arguments", "bus_given", "open_bus", "bus_logger", "bus_configured"]
 
@@ -71,8 +71,6 @@ def bus_logger(path: Optional[Path], *, max_bytes: int = 50_000_000, backups: in
     """
     if path is None:
         return None
-    from .logs import bus_echoes
-
     try:
         return BusLog(path, max_bytes=max_bytes, backups=backups, flush_interval=flush_interval,
                       clock=clock, echoes=bus is not None and bus_echoes(bus))

@@ -317,9 +317,10 @@ def _open_loop(args: argparse.Namespace, stack: contextlib.ExitStack, controller
     :raises qempc.cli.UsageError: a log cannot be opened
     :raises runtime.errors.BusSetupError: the bus cannot be opened
     """
+    from qempc.logfiles import LogClock, bus_echoes
+
     from .contract import STATUS, VALVE
     from .cyclelog import CycleLog
-    from .logs import LogClock, bus_echoes
     from .loop import ControlLoop
     from .status import StatusLine
 

@@ -18,7 +18,7 @@ import pytest
 
 from runtime.cyclelog import load_cycle_record
 from runtime.contract import Mode
-from runtime.logs import read_bus_log
+from qempc.logfiles import read_bus_log
 from support import ROOT, SHIPPED_TREE
 
 

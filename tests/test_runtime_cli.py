@@ -15,7 +15,7 @@ import pytest
 
 import qempc.cli
 import qempc.paths
-import runtime.logs
+import qempc.logfiles
 from dbc.codec import Fault, FrameEncoder
 from runtime import cli
 from runtime.cyclelog import COLUMNS
@@ -239,7 +239,7 @@ def test_a_log_that_could_not_be_written_is_said_and_fails_the_run(capsys, monke
         if calls["n"] > 1:
             raise OSError(errno.ENOSPC, "No space left on device")
         return os.write(fd, data)
-    monkeypatch.setattr(runtime.logs, "_write", fills_up)
+    monkeypatch.setattr(qempc.logfiles, "_write", fills_up)
     chan = f"full-{os.getpid()}-{random.randrange(1 << 30)}"
     code, out, err = run_cli(capsys, "run", "--tree", str(SHIPPED_TREE), "-i", "virtual", "-c", chan,
                              "--duration", "1.3", "--quiet", "--cycle-log", str(tmp_path / "c.csv"),

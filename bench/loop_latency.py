@@ -107,7 +107,7 @@ def resolve_tree(tree: Optional[Path], out: Path) -> Optional[tuple[Path, str]]:
         if tree is not None:
             print(f"error: {tree_path}: no such file", file=sys.stderr)
             return None
-        from test_runtime_support import write_tiny_tree
+        from support import write_tiny_tree
 
         tree_path = write_tiny_tree(out / "tiny-tree.npz")
         tree_note = "tiny test tree (trees/clutch.npz not built yet)"

@@ -44,7 +44,8 @@ controller's runs with the estimator's velocity (the deployed case; with
   the valve delay where the loop compensated it) against the exact solver
   (:mod:`hil.exact`), counts summed over the seeds (for ``exact`` itself this
   is a consistency check and must be 0);
-- ``open_loop_suboptimality`` (tree controllers): J(K_leaf, x~_k) - V*(x~_k)
+- ``open_loop_suboptimality`` (controllers that need a tree,
+  :attr:`runtime.controllers.Controller.requires_tree`): J(K_leaf, x~_k) - V*(x~_k)
   of the leaf sequence at the recorded states (pooled over the seeds);
 - ``gap_vs_exact`` (every controller but ``exact`` when exact was run):
   :func:`hil.evaluation.gap` of the seed means (closed-loop cost, after
@@ -68,21 +69,22 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Mapping, Optional, Sequence
+from typing import Any, Mapping, Optional, Sequence
 
 import numpy as np
 
 import qempc.paths
-from plant_emulator.params import ClutchParams
-from plant_emulator.physics import valve_flow
+from partition_tools.problem import Problem
+from partition_tools.problems import problem_from_config
 from runtime.config import ProblemConfig, RuntimeConfig, load_problem_config, load_runtime_config
+from runtime.controllers import controller_class
 from runtime.jsonsafe import jsonable, write_json
 from runtime.stats import percentiles
 
 from .errors import ConfigError
 from .evaluation import decision_difference, evaluate_run, first_move_difference, run_rows, states
 from .evaluation import gap as metric_gap
-from .exact import ExactReference, exact_reference
+from .exact import ExactReference
 from .profiles import ReferenceProfile, resolve_profile
 from .recorder import load_run
 from .report import write_markdown
@@ -118,12 +120,6 @@ _POOLED = {"compute_time_us": ("compute_us", "all"), "reaction_latency_ms": ("la
 #: Kept from the first seed's run (the same for every seed, or per-move detail).
 _FIRST = ("cycles", "duration_s", "profile", "velocity_source", "describe", "runtime_config",
           "runtime_actions", "delay_compensation", "controller", "position_source", "startup_s", "steps")
-
-
-def plant_flow(plant: Mapping[str, Any]) -> Callable[[float, int], float]:
-    """``flow(p_A, u)`` = the plant emulator's valve flow w_v (22)-(24) with the ``[plant]`` table."""
-    prm = ClutchParams.from_mapping(plant).as_array()
-    return lambda p_a, u: float(valve_flow(float(p_a), int(u), prm))
 
 
 def parse_options(items: Sequence[str]) -> dict[str, dict]:
@@ -181,7 +177,11 @@ class _Plan:
     runtime: RuntimeConfig
     tree: Path
     out: Path
+    #: P2 of the problem file (partition_tools): the cost (28) of the evaluation
+    nip: Problem
     exact: Optional[ExactReference]
+    #: the controllers whose class says ``requires_tree`` (they get :attr:`tree`)
+    tree_users: frozenset[str]
 
 
 def _with_options(rcfg: RuntimeConfig, controller_options: Optional[Mapping[str, Mapping[str, Any]]]
@@ -208,14 +208,16 @@ def _plan(profile: Any, controllers: Sequence[str], out_dir: Any, tree: Any, pro
     prob = problem if isinstance(problem, ProblemConfig) else load_problem_config(problem)
     rcfg = runtime if isinstance(runtime, RuntimeConfig) else load_runtime_config(runtime)
     tree_path = Path(tree) if tree is not None else qempc.paths.tree()
-    if "explicit" in names and not tree_path.exists():
-        raise ConfigError(f"{tree_path}: tree artifact not found (the explicit controller needs one; "
-                          "build it with qempc-partition build or pass --tree)")
+    tree_users = frozenset(n for n in names if controller_class(n).requires_tree)
+    if tree_users and not tree_path.exists():
+        raise ConfigError(f"{tree_path}: tree artifact not found (the {', '.join(sorted(tree_users))} "
+                          f"controller needs one; build it with qempc-partition build or pass --tree)")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     variants = {"estimator": ["estimator"], "truth": ["truth"], "both": ["estimator", "truth"]}[velocity]
+    nip = problem_from_config({"plant": dict(prob.plant), "problem": dict(prob.problem)}, prob.source)
     return _Plan(names, variants, seeds, prof, prob, _with_options(rcfg, controller_options), tree_path, out,
-                 exact_reference(prob) if with_exact else None)
+                 nip, ExactReference(nip) if with_exact else None, tree_users)
 
 
 def run_dir(out: Path, name: str, velocity: str, seed: int) -> Path:
@@ -223,20 +225,19 @@ def run_dir(out: Path, name: str, velocity: str, seed: int) -> Path:
     return Path(out) / (name if velocity == "estimator" else f"{name}@truth") / f"seed{seed}"
 
 
-def _run_one(plan: _Plan, name: str, velocity: str, seed: int, flow: Callable, *, duration: Optional[float],
+def _run_one(plan: _Plan, name: str, velocity: str, seed: int, *, duration: Optional[float],
              noise: bool) -> dict[str, Any]:
     """One lockstep run of one controller on one noise seed, evaluated: ``{metrics, cycles, truth}``."""
-    prob, rcfg = plan.problem, plan.runtime
+    uses_tree = name in plan.tree_users
+    rcfg = plan.runtime
     rdir = run_dir(plan.out, name, velocity, seed)
     t0 = time.perf_counter()
-    res = run_hil(RunOptions(tree=plan.tree if name == "explicit" else None, profile=plan.profile,
-                             out_dir=rdir, clock="lockstep", problem=prob, runtime=rcfg, controller=name,
+    res = run_hil(RunOptions(tree=plan.tree if uses_tree else None, profile=plan.profile,
+                             out_dir=rdir, clock="lockstep", problem=plan.problem, runtime=rcfg, controller=name,
                              seed=seed, noise=noise, duration=duration, velocity=velocity, plot=False))
     wall = time.perf_counter() - t0
     cycles, truth = load_run(rdir)
-    ev = evaluate_run(cycles, truth, flow=flow, plant=prob.plant, ts=prob.Ts,
-                      Q=float(prob.problem.get("Q", 1.0)), R=float(prob.problem.get("R", 0.1)),
-                      y_min=prob.y_min, y_max=prob.y_max, controller=name)
+    ev = evaluate_run(cycles, truth, problem=plan.nip, controller=name)
     loop = res.summary.get("loop") or {}
     ev.update({"seed": seed, "run_dir": str(rdir), "profile": plan.profile.name, "velocity_source": velocity,
                "describe": res.summary.get("controller"), "run_wall_time_s": wall,
@@ -250,7 +251,7 @@ def _run_one(plan: _Plan, name: str, velocity: str, seed: int, flow: Callable, *
         X = states(cycles, rows)
         u0, V = plan.exact.first_moves(X)
         ev["first_move_vs_exact"] = first_move_difference(cycles, u0, rows)
-        if name == "explicit":
+        if uses_tree:
             ev["open_loop_suboptimality"] = plan.exact.open_loop_suboptimality(plan.tree, cycles, rows, X, V)
     log.info("compare: %s (%s velocity, seed %d) done in %.1f s: J_cl = %.4g", name, velocity, seed, wall,
              ev["closed_loop_cost"])
@@ -414,7 +415,8 @@ def run_compare(profile: str | ReferenceProfile = "clutch-typical",
     """Run every controller on the same plant and profile, on every noise seed; write and return the comparison.
 
     :param profile: built-in name, file, ``random`` (uses ``seed``), ``random:N`` or a profile.
-    :param controllers: registry names (``explicit`` needs ``tree``, default ``trees/clutch.npz``).
+    :param controllers: registry names (those that need a tree, like ``explicit``, get ``tree``,
+        default ``trees/clutch.npz``).
     :param problem: problem config or its path (default ``configs/clutch.toml``).
     :param runtime: runtime config or its path (None: built-in defaults).
     :param seed: seed of the ``random`` profile (not of the noise).
@@ -432,8 +434,7 @@ def run_compare(profile: str | ReferenceProfile = "clutch-typical",
         seeds = seeds[:1]
     plan = _plan(profile, controllers, out_dir, tree, problem, runtime, seed, velocity, controller_options, gap,
                  seeds)
-    flow = plant_flow(plan.problem.plant)
-    runs = {(name, vs, s): _run_one(plan, name, vs, s, flow, duration=duration, noise=noise)
+    runs = {(name, vs, s): _run_one(plan, name, vs, s, duration=duration, noise=noise)
             for name in plan.names for vs in plan.variants for s in plan.seeds}
     comparison = _assemble(plan, runs)
     write_json(plan.out / "comparison.json", comparison)

@@ -4,9 +4,10 @@ Everything here is computed from the per-cycle record (``cycles.csv``) and
 the plant's ground-truth recording (``truth.csv``: the full 5th-order model
 at its record rate, columns ``t, y, v, p_A, p_B, z, u_cmd, u_applied, w_v``;
 both read with :func:`hil.recorder.load_run`), so anyone can recompute the
-numbers of a ``qempc-hil compare`` run from its directory. The valve-flow
-formula (22)-(24) is *passed in* (``flow(p_A, u) -> kg/s``, the plant
-emulator's ``valve_flow`` in :mod:`hil.compare`).
+numbers of a ``qempc-hil compare`` run from its directory. The cost (28) is
+the problem's (:meth:`partition_tools.problem.Problem.stage_cost`: the kernels
+of :mod:`partition_tools.problems.clutch`, the cost the solver and the tree
+use), *passed in* as the problem.
 
 Definitions
 -----------
@@ -23,8 +24,10 @@ of the same sample (column ``p_A``), ``r_k`` the reference of the cycle
 state the plant applies over the following sample, after its switching
 delay; failsafe/HOLD commands included; a value other than VENT/FILL has
 w_v = 0), ``w_v`` the valve flow (22)-(24) and ``w_span = w_max - w_min =
-rho_0 (C_v,in + C_v,out) P_S``. Q and R are the problem's weights. There is no
-terminal term. ``closed_loop_cost_per_sample`` is J_cl divided by the number of
+rho_0 (C_v,in + C_v,out) P_S``. Q, R and w_span are the problem's. The model
+state and parameters of cycle k are the record's columns named like the
+problem's (:attr:`~partition_tools.problem.Problem.state_names`, ``param_names``:
+``y, v, p_A`` and ``e, v, p_A, r``). There is no terminal term. ``closed_loop_cost_per_sample`` is J_cl divided by the number of
 cycles summed. ``closed_loop_cost_after_startup`` is the same sum over the
 cycles with loop time ``t >= STARTUP_S`` (0.1 s) only: the first cycles (the
 settling cycles at y = 0 with r = 1 mm, then the lift-off) cost the same for
@@ -66,20 +69,20 @@ out-of-domain (overridden) cycles are not compared.
 from __future__ import annotations
 
 import math
-from typing import Any, Callable, Mapping, Optional, Sequence
+from typing import Any, Mapping, Optional, Sequence
 
 import numpy as np
 
+from partition_tools.problem import Problem
 from runtime.contract import Mode, Valve
 from runtime.cyclelog import controller_state
 from runtime.stats import percentiles
 
-from .errors import ConfigError
 from .metrics import compute_metrics
 
 __all__ = ["closed_loop_cost", "air_consumption", "reference_moves", "step_metrics",
            "first_move_difference", "run_rows", "states", "evaluate_run", "gap", "decision_difference",
-           "w_span", "STARTUP_S"]
+           "STARTUP_S"]
 
 VENT, FILL = int(Valve.VENT), int(Valve.FILL)
 
@@ -91,30 +94,24 @@ SETTLE_REL = 0.05
 SETTLE_ABS = 2.0e-4
 
 
-def w_span(plant: Mapping[str, Any]) -> float:
-    """Flow normalisation of (28), rho_0 (C_v,in + C_v,out) P_S [kg/s], from a ``[plant]`` table."""
-    try:
-        return float(plant["rho_0"]) * (float(plant["C_v_in"]) + float(plant["C_v_out"])) * float(plant["P_S"])
-    except KeyError as exc:
-        raise ConfigError(f"[plant] {exc.args[0]}: needed for the flow normalisation w_span of (28)") from None
-
-
 def _col(rec: Mapping[str, np.ndarray], name: str) -> np.ndarray:
     return np.asarray(rec[name], dtype=float)
 
 
-def closed_loop_cost(cycles: Mapping[str, np.ndarray], flow: Callable[[float, int], float], *,
-                     wspan: float, Q: float = 1.0, R: float = 0.1) -> tuple[float, np.ndarray]:
+def _columns(cycles: Mapping[str, np.ndarray], names: Sequence[str]) -> np.ndarray:
+    """The columns ``names`` of the record as rows, shape (cycles, len(names)), C-contiguous float64."""
+    return np.ascontiguousarray(np.column_stack([_col(cycles, n) for n in names]))
+
+
+def closed_loop_cost(cycles: Mapping[str, np.ndarray], problem: Problem) -> tuple[float, np.ndarray]:
     """J_cl of the module doc and the per-cycle stage costs (NaN for cycles not summed)."""
     y, r, p_a, u = _col(cycles, "y"), _col(cycles, "r"), _col(cycles, "p_A"), _col(cycles, "u")
+    S, X = _columns(cycles, problem.state_names), _columns(cycles, problem.param_names)
     stage = np.full(y.shape, np.nan)
     ok = np.isfinite(y) & np.isfinite(r) & (r > 0) & np.isfinite(p_a)
     for k in np.flatnonzero(ok):
         uk = int(u[k]) if np.isfinite(u[k]) else 0
-        w = float(flow(float(p_a[k]), uk)) if uk in (VENT, FILL) else 0.0
-        e = (y[k] - r[k]) / r[k]
-        wn = w / wspan
-        stage[k] = Q * e * e + R * wn * wn
+        stage[k] = problem.stage_cost(S[k], uk, X[k])
     return float(np.nansum(stage)), stage
 
 
@@ -228,9 +225,7 @@ def states(cycles: Mapping[str, np.ndarray], rows: Optional[np.ndarray] = None) 
 
 
 def evaluate_run(cycles: Mapping[str, np.ndarray], truth: Optional[Mapping[str, np.ndarray]], *,
-                 flow: Callable[[float, int], float], plant: Mapping[str, Any], ts: float,
-                 Q: float = 1.0, R: float = 0.1, y_min: float = 0.0, y_max: float = 0.025,
-                 controller: str = "") -> dict[str, Any]:
+                 problem: Problem, controller: str = "") -> dict[str, Any]:
     """Every metric of one run: :func:`hil.metrics.compute_metrics` plus the ones above.
 
     Adds ``closed_loop_cost`` (+ ``_per_sample``, ``_samples``),
@@ -239,8 +234,8 @@ def evaluate_run(cycles: Mapping[str, np.ndarray], truth: Optional[Mapping[str, 
     ``mean_settling_time_s``, ``unsettled_moves``, and ``leaf_depth`` ({p50, p99,
     max, mean} of the comparisons made, cycles with a leaf) for tree controllers.
     """
-    out = compute_metrics(cycles, truth, ts=ts, y_min=y_min, y_max=y_max)
-    J, stage = closed_loop_cost(cycles, flow, wspan=w_span(plant), Q=Q, R=R)
+    out = compute_metrics(cycles, truth, ts=problem.Ts, y_min=problem.y_min, y_max=problem.y_max)
+    J, stage = closed_loop_cost(cycles, problem)
     n = int(np.count_nonzero(np.isfinite(stage)))
     out["closed_loop_cost"] = J
     out["closed_loop_cost_samples"] = n

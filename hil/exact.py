@@ -8,27 +8,23 @@ sequences at the same states (J(K_leaf, x~) - V*(x~)).
 """
 from __future__ import annotations
 
-import logging
 import os
-from typing import Any, Mapping, Optional
+from typing import Mapping, Optional
 
 import numpy as np
 
-from runtime.config import ProblemConfig
+from partition_tools.problem import Problem
+from partition_tools.solver import evaluate_sequence, solve_points
 from runtime.tree import TreeArtifact
 
-__all__ = ["ExactReference", "exact_reference"]
-
-log = logging.getLogger(__name__)
+__all__ = ["ExactReference"]
 
 
 class ExactReference:
-    """P2 of a problem config, solved point by point by ``partition_tools``."""
+    """P2 of a problem, solved point by point by ``partition_tools``."""
 
-    def __init__(self, problem: Any, solve_points: Any, evaluate_sequence: Any) -> None:
+    def __init__(self, problem: Problem) -> None:
         self.problem = problem
-        self._solve_points = solve_points
-        self._evaluate_sequence = evaluate_sequence
 
     def first_moves(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(u*_0 (P,), V* (P,)) of P2 at the rows of X, 0 / inf where infeasible.
@@ -41,7 +37,7 @@ class ExactReference:
         prev = None
         for i, x in enumerate(X):
             warm = None if prev is None else np.concatenate([prev[1:], prev[-1:]])[None, :]
-            sol = self._solve_points(self.problem, x[None, :], warm)
+            sol = solve_points(self.problem, x[None, :], warm)
             if sol.feasible[0]:
                 prev = sol.U[0].copy()
                 u0[i] = int(sol.U[0, 0])
@@ -60,7 +56,7 @@ class ExactReference:
             sel = np.flatnonzero(leaf == lf)
             if not tree.leaf_feasible[lf]:
                 continue
-            Jl, _ = self._evaluate_sequence(self.problem, tree.leaf_sequence[lf].astype(np.int64), X[sel])
+            Jl, _ = evaluate_sequence(self.problem, tree.leaf_sequence[lf].astype(np.int64), X[sel])
             J[sel] = Jl
         ok = np.isfinite(J) & np.isfinite(V)
         if not np.any(ok):
@@ -69,15 +65,3 @@ class ExactReference:
         rel = d / np.maximum(V[ok], 1e-12)
         return {"mean": float(np.mean(d)), "p99": float(np.percentile(d, 99)), "max": float(np.max(d)),
                 "relative_mean": float(np.mean(rel)), "samples": int(ok.sum())}
-
-
-def exact_reference(problem: ProblemConfig) -> Optional[ExactReference]:
-    """The exact reference of a problem config, or None when ``partition_tools`` cannot be imported."""
-    try:
-        from partition_tools.problems import problem_from_config
-        from partition_tools.solver import evaluate_sequence, solve_points
-    except ImportError as exc:
-        log.warning("partition_tools not importable (%s): no comparison against the exact solver", exc)
-        return None
-    nip = problem_from_config({"plant": dict(problem.plant), "problem": dict(problem.problem)})
-    return ExactReference(nip, solve_points, evaluate_sequence)

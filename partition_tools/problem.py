@@ -20,8 +20,11 @@ same solver and its on-disk compilation cache. Problem constants are packed in
 ``theta`` (float64 vector) which every kernel receives.
 
 This module is generic: the class, the kernel signatures and the reader of
-the ``[plant]`` / ``[problem]`` tables (:func:`read_problem_tables`,
-:func:`read_common_keys`). The instances live in :mod:`partition_tools.problems`
+the ``[plant]`` / ``[problem]`` tables (:func:`read_problem_tables`). The
+``[problem]`` keys every problem has are validated by the runtime's readers
+(:func:`runtime.config.read_common_keys`, :func:`runtime.config.read_box`: the
+runtime reads the same table), part of this module's API for problem authors
+(``examples/tank/tank.py``). The instances live in :mod:`partition_tools.problems`
 (the clutch of paper section 4.2 and a small double integrator), which also
 dispatches a config on its ``[problem] name``.
 
@@ -37,14 +40,16 @@ import json
 import math
 import os
 import sys
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import numpy as np
 
 from qempc.tomlconf import Table, read_toml
-from runtime.tree import problem_hash
+from runtime.config import read_box, read_common_keys
+from runtime.hashing import problem_hash
+from runtime.tree import no_move_value
 
 from .errors import ConfigError, SolverError
 
@@ -222,11 +227,8 @@ class Problem:
     @property
     def no_move(self) -> int:
         """The int8 filler of "no sequence" rows (infeasible points): 0 unless 0 is
-        a level, else the smallest free int8 (``runtime.tree.no_move_value``)."""
-        used = set(self.levels.tolist())
-        if 0 not in used:
-            return 0
-        return next(v for v in range(-128, 128) if v not in used)
+        a level, else the smallest free int8 (:func:`runtime.tree.no_move_value`)."""
+        return no_move_value(self.levels.tolist())
 
     @property
     def n_sequences(self) -> int:
@@ -240,7 +242,7 @@ class Problem:
         return {"plant": dict(self.plant), "problem": dict(self.spec)}
 
     def hash(self) -> str:
-        """``runtime.tree.problem_hash`` of :meth:`definition` (the resolved problem).
+        """:func:`runtime.hashing.problem_hash` of :meth:`definition` (the resolved problem).
 
         Two configs that differ only in spelling (a default written out, ``10``
         vs ``10.0``, key order) give the same hash.
@@ -248,12 +250,18 @@ class Problem:
         return problem_hash(dict(self.plant), dict(self.spec))
 
     def source_hash(self) -> str:
-        """``runtime.tree.problem_hash`` of the raw tables as read: equals
-        ``runtime.tree.config_hashes(path)[0]`` of the config file (the artifact's
+        """:func:`runtime.hashing.problem_hash` of the raw tables as read: equals
+        ``BuildConfig.from_toml(path).problem_hash`` of the config file (the artifact's
         ``problem_hash``)."""
         return problem_hash(dict(self.raw.get("plant", {})), dict(self.raw.get("problem", {})))
 
     # -- helpers -------------------------------------------------------------
+    def stage_cost(self, s: np.ndarray, u: int, xt: np.ndarray) -> float:
+        """The stage cost ``l_s(s) + l_u(s, u)`` at model state ``s`` (float64, C-contiguous),
+        input ``u`` and parameters ``xt``, by the compiled kernels (the cost the solver uses)."""
+        k = self.kernels
+        return k.stage_state(s, xt, self.theta) + k.stage_input(s, u, xt, self.theta)
+
     def random_points(self, n: int, seed: int | np.random.Generator = 0) -> np.ndarray:
         """``n`` points uniform in X, shape (n, n_params), float64 C-contiguous."""
         rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
@@ -317,38 +325,6 @@ def read_problem_tables(config: str | os.PathLike | Mapping[str, Any],
     problem = Table(data["problem"], "problem", where, error=ConfigError)
     return ProblemTables(plant=dict(plant), problem=problem,
                          raw={"plant": _plain(plant), "problem": _plain(problem.data)}, source=where)
-
-
-def read_common_keys(t: Table) -> dict[str, Any]:
-    """The ``[problem]`` keys every instance has (validated, resolved, JSON-able)."""
-    out: dict[str, Any] = {}
-    out["Ts"] = t.number("Ts", lo=0.0, lo_open=True)
-    out["horizon"] = t.integer("horizon", lo=1)
-    out["levels"] = sorted(t.int_list("levels", nonempty=True, distinct=True, lo=-128, hi=127))
-    if len(out["levels"]) < 2:
-        raise t.err("levels", "need at least 2 quantization levels")
-    if len(out["levels"]) ** out["horizon"] > 2 ** 62:
-        raise t.err("horizon", "L^N too large")
-    for key in ("Q", "R", "P"):
-        out[key] = t.number(key, lo=0.0)
-    out["y_min"] = t.number("y_min")
-    out["y_max"] = t.number("y_max")
-    if not out["y_min"] < out["y_max"]:
-        raise t.err("y_max", f"must exceed y_min ({out['y_max']!r} <= {out['y_min']!r})")
-    delta = t.number("delta", math.inf, lo=0.0, allow_inf=True)
-    out["delta"] = None if math.isinf(delta) else delta  # JSON-able: None = no constraint (6)
-    return out
-
-
-def read_box(t: Table, names: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
-    """``box_lo`` / ``box_hi`` of x~ (one entry per name), lo < hi entry by entry."""
-    n = len(names)
-    lo = np.array(t.vector("box_lo", n))
-    hi = np.array(t.vector("box_hi", n))
-    for i in range(n):
-        if not lo[i] < hi[i]:
-            raise t.err("box_hi", f"entry {i} ({names[i]}) must exceed box_lo ({hi[i]!r} <= {lo[i]!r})")
-    return lo, hi
 
 
 def make_problem(tables: ProblemTables, spec: dict, plant: dict, *, param_names: tuple,

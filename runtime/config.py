@@ -3,7 +3,7 @@
 Two TOML files, read with the one strict reader :mod:`qempc.tomlconf`:
 
 - the *problem* file (``configs/clutch.toml``): its raw ``[plant]`` and
-  ``[problem]`` tables are hashed with :func:`runtime.tree.problem_hash` and
+  ``[problem]`` tables are hashed with :func:`runtime.hashing.problem_hash` and
   compared with the tree artifact; from ``[problem]`` the runtime takes the
   sampling time ``Ts``, the error saturation ``e_sat`` (eq. (30)), the input
   levels and the box X; from ``[plant]`` the few constants the velocity
@@ -14,7 +14,12 @@ Two TOML files, read with the one strict reader :mod:`qempc.tomlconf`:
   send, real-time and log settings. Every key is optional (defaults below); unknown keys are
   errors so typos do not pass silently.
 
-The problem file's physical values are range-checked when it is read
+The ``[problem]`` table is validated by one set of readers, here because the
+runtime reads the same file the offline tools build from (``partition_tools``
+uses them for every problem): :func:`read_common_keys` (Ts, horizon, levels,
+Q, R, P, y_min, y_max, delta), :func:`read_box` (box X) and :func:`read_e_sat`
+(the clutch's error saturation, required: every shipped clutch config states
+it). The problem file's physical values are range-checked when it is read
 (:func:`load_problem_config`): ``[problem] Ts`` in (0, 1] s (a ``Ts = 10`` typo
 for 0.01 is refused), ``e_sat`` > 0, and the ``[plant]`` constants the runtime
 reads (:data:`PLANT_RANGES`: masses, areas, pressures positive, friction and
@@ -28,21 +33,28 @@ the DBC value tables (:mod:`runtime.contract`).
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, Optional
+from typing import Any, Optional
+
+import numpy as np
 
 import qempc.paths
 from qempc.tomlconf import Table, read_toml
 
 from .contract import valve_value
+from .cyclelog import MEASURED_STATE_COLUMNS
 from .errors import ConfigError
+from .hashing import problem_hash
 
 __all__ = [
     "ProblemConfig", "RuntimeConfig", "ControllerSettings", "PredictorSettings", "FailsafeSettings",
     "LoopSettings", "WatchdogSettings", "EstimatorSettings", "SendSettings", "RtSettings", "LogSettings",
-    "RecoverySettings", "PlausibilitySettings", "PLANT_RANGES", "TS_MAX", "load_problem_config", "load_runtime_config", "runtime_config_from_mapping",
+    "RecoverySettings", "PlausibilitySettings", "PLANT_RANGES", "TS_MAX", "read_common_keys", "read_box", "read_e_sat",
+    "load_problem_config", "load_runtime_config", "runtime_config_from_mapping",
     "default_runtime_config_path", "ACTIONS", "OUT_OF_DOMAIN_ACTIONS",
 ]
 
@@ -70,9 +82,7 @@ class ProblemConfig:
     y_max: float
 
     def problem_hash(self) -> str:
-        """``runtime.tree.problem_hash(plant, problem)`` of the raw tables."""
-        from .tree import problem_hash
-
+        """:func:`runtime.hashing.problem_hash` of the raw tables."""
         return problem_hash(self.plant, self.problem)
 
     def plant_constant(self, name: str) -> float:
@@ -110,9 +120,60 @@ def _check_plant(t: Table, ts: float) -> None:
                            f"got {t.number('P_S')!r}")
 
 
+def read_common_keys(t: Table, *, ts_max: float | None = None) -> dict[str, Any]:
+    """The ``[problem]`` keys every problem has (validated, resolved, JSON-able): ``Ts`` in
+    (0, ``ts_max``], ``horizon``, ``levels`` (sorted), ``Q``, ``R``, ``P``, ``y_min`` < ``y_max``,
+    ``delta`` (None: no terminal constraint (6)).
+
+    :raises qempc.errors.ConfigError: (the table's error class) naming the file, table and key
+    """
+    out: dict[str, Any] = {}
+    out["Ts"] = t.number("Ts", lo=0.0, lo_open=True, hi=ts_max)
+    out["horizon"] = t.integer("horizon", lo=1)
+    out["levels"] = sorted(t.int_list("levels", nonempty=True, distinct=True, lo=-128, hi=127))
+    if len(out["levels"]) < 2:
+        raise t.err("levels", "need at least 2 quantization levels")
+    if len(out["levels"]) ** out["horizon"] > 2 ** 62:
+        raise t.err("horizon", "L^N too large")
+    for key in ("Q", "R", "P"):
+        out[key] = t.number(key, lo=0.0)
+    out["y_min"] = t.number("y_min")
+    out["y_max"] = t.number("y_max")
+    if not out["y_min"] < out["y_max"]:
+        raise t.err("y_max", f"must exceed y_min ({out['y_max']!r} <= {out['y_min']!r})")
+    delta = t.number("delta", math.inf, lo=0.0, allow_inf=True)
+    out["delta"] = None if math.isinf(delta) else delta  # JSON-able: None = no constraint (6)
+    return out
+
+
+def read_box(t: Table, names: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+    """``box_lo`` / ``box_hi`` of x~ (one entry per name), lo < hi entry by entry.
+
+    :raises qempc.errors.ConfigError: (the table's error class) naming the key and the entry
+    """
+    n = len(names)
+    lo = np.array(t.vector("box_lo", n))
+    hi = np.array(t.vector("box_hi", n))
+    for i in range(n):
+        if not lo[i] < hi[i]:
+            raise t.err("box_hi", f"entry {i} ({names[i]}) must exceed box_lo ({hi[i]!r} <= {lo[i]!r})")
+    return lo, hi
+
+
+def read_e_sat(t: Table) -> float:
+    """``[problem] e_sat`` [m], the saturation of the error e, eq. (30): required, > 0.
+
+    :raises qempc.errors.ConfigError: (the table's error class) missing or not > 0
+    """
+    return t.number("e_sat", lo=0.0, lo_open=True)
+
+
 def load_problem_config(path: str | os.PathLike | None = None) -> ProblemConfig:
     """Read the problem file (default ``qempc.paths.config("clutch.toml")``); ``[plant]`` and
-    ``[problem]`` are required."""
+    ``[problem]`` are required.
+
+    :raises ConfigError: the file, a table or a key is missing or out of range (named)
+    """
     path = qempc.paths.config("clutch.toml") if path is None else path
     source = str(path)
     data = read_toml(path, "problem config", error=ConfigError)
@@ -120,21 +181,13 @@ def load_problem_config(path: str | os.PathLike | None = None) -> ProblemConfig:
         if not isinstance(data.get(name), dict):
             raise ConfigError(f"{source}: missing [{name}] table")
     t = _table(data["problem"], "problem", source)
-    ts = t.number("Ts", lo=0.0, lo_open=True, hi=TS_MAX)
-    _check_plant(_table(data["plant"], "plant", source), ts)
-    e_sat = t.number("e_sat", lo=0.0, lo_open=True)
-    levels = t.int_list("levels", nonempty=True)
-    box_lo = tuple(t.vector("box_lo", 4))
-    box_hi = tuple(t.vector("box_hi", 4))
-    for i, (lo, hi) in enumerate(zip(box_lo, box_hi)):
-        if not lo < hi:
-            raise ConfigError(f"{source}: [problem] box_lo[{i}] = {lo} must be < box_hi[{i}] = {hi}")
-    y_min, y_max = t.number("y_min"), t.number("y_max")
-    if not y_min < y_max:
-        raise ConfigError(f"{source}: [problem] y_min = {y_min} must be < y_max = {y_max}")
-    return ProblemConfig(source=source, plant=dict(data["plant"]), problem=dict(data["problem"]), Ts=ts,
-                         e_sat=e_sat, levels=tuple(levels), box_lo=box_lo, box_hi=box_hi,
-                         y_min=y_min, y_max=y_max)
+    spec = read_common_keys(t, ts_max=TS_MAX)
+    _check_plant(_table(data["plant"], "plant", source), spec["Ts"])
+    e_sat = read_e_sat(t)
+    box_lo, box_hi = read_box(t, MEASURED_STATE_COLUMNS)
+    return ProblemConfig(source=source, plant=dict(data["plant"]), problem=dict(data["problem"]), Ts=spec["Ts"],
+                         e_sat=e_sat, levels=tuple(spec["levels"]), box_lo=tuple(box_lo.tolist()),
+                         box_hi=tuple(box_hi.tolist()), y_min=spec["y_min"], y_max=spec["y_max"])
 
 
 # ---------------------------------------------------------------------------
@@ -152,8 +205,9 @@ OUT_OF_DOMAIN_ACTIONS = ("CLAMP", "HOLD", "VENT", "FILL")
 class ControllerSettings:
     """``[controller]``: which controller, and what to do off the nominal path.
 
-    ``name``: registry name (``explicit``, ``relay``, ``exact``, ``minlp``) or
-    ``"module:Class"``.
+    ``name``: a name of the controller registry
+    (:func:`runtime.controllers.known_controllers`: the entry points of the group
+    ``qempc.controllers``) or ``"module:Class"``.
 
     The domain rules apply only to a controller that *has* a domain
     (:attr:`runtime.controllers.Controller.domain`: the explicit controller's is

@@ -104,14 +104,14 @@ def test_source_hash_is_the_artifact_problem_hash(clutch, clutch_config):
     # spelling does not change the definition hash, but does change the raw-table hash
     cfg = copy.deepcopy(clutch_config)
     cfg["plant"]["M"] = 10  # int instead of 10.0
-    cfg["problem"]["e_sat"] = 0.005  # the default, written out (already explicit here)
+    cfg["problem"]["e_sat"] = 0.005  # the same value again
     cfg["plant"]["valve_delay"] = ClutchParams().valve_delay
     spelled = clutch_problem(cfg)
     assert spelled.hash() == clutch.hash()
     cfg2 = copy.deepcopy(clutch_config)
-    del cfg2["problem"]["e_sat"]  # default 0.005
-    assert clutch_problem(cfg2).hash() == clutch.hash()
-    assert clutch_problem(cfg2).source_hash() != clutch.source_hash()
+    del cfg2["problem"]["e_sat"]  # required, as in the runtime (runtime.config.read_e_sat)
+    with pytest.raises(ConfigError, match=r"\[problem\] e_sat: missing required key"):
+        clutch_problem(cfg2)
 
 
 def _plain_cost_28(xt, seq, prm: ClutchParams, Ts=0.01, n_sub=20, Q=1.0, R=0.1, P=1.0):
@@ -205,6 +205,7 @@ def test_terminal_constraint_delta():
     ("problem", "Q", -1.0, "[problem] Q"),
     ("problem", "R", "0.1", "[problem] R"),
     ("problem", "Ts", 0.0, "[problem] Ts"),
+    ("problem", "Ts", 10.0, "[problem] Ts: must be <= 1.0"),          # the runtime's TS_MAX
     ("problem", "y_max", -1.0, "[problem] y_max"),
     ("problem", "box_lo", [0.0, 0.0, 0.0], "[problem] box_lo"),
     ("problem", "box_hi", [0.005, 0.15, 950000.0, 0.00001], "[problem] box_hi"),

@@ -16,7 +16,8 @@ from runtime.errors import ConfigError, QempcRuntimeError
 from runtime.jsonsafe import jsonable, write_json
 from runtime.state import StateBuilder
 from runtime.stats import RunningStats, percentiles
-from support import CLUTCH_TOML, RUNTIME_TOML
+from runtime.tree import TreeArtifact
+from support import CLUTCH_TOML, RUNTIME_TOML, SHIPPED_TREE
 
 MM = 1e-3
 
@@ -60,13 +61,17 @@ def test_controller_sub_tables_are_the_controllers_options():
 def test_problem_config_and_its_errors(tmp_path):
     p = load_problem_config(CLUTCH_TOML)
     assert p.Ts == 0.01 and p.e_sat == 0.005 and p.levels == (1, 2, 3)
+    assert p.problem_hash() == TreeArtifact.load(SHIPPED_TREE).problem_hash
     assert p.box_lo[2] == 101300.0 and p.y_max == 0.025
     assert len(p.problem_hash()) == 64
     with pytest.raises(ConfigError, match="not found"):
         load_problem_config(tmp_path / "none.toml")
     bad = tmp_path / "bad.toml"
     bad.write_text("[plant]\n[problem]\nTs = 0.01\n")
-    with pytest.raises(ConfigError, match=r"\[problem\] e_sat"):
+    with pytest.raises(ConfigError, match=r"\[problem\] horizon: missing required key"):
+        load_problem_config(bad)
+    bad.write_text(CLUTCH_TOML.read_text().replace("e_sat = 0.005", ""))
+    with pytest.raises(ConfigError, match=r"\[problem\] e_sat: missing required key"):
         load_problem_config(bad)
     bad.write_text("not toml = = 1")
     with pytest.raises(ConfigError, match="invalid TOML"):

@@ -20,11 +20,11 @@ from plant_emulator.errors import ParameterError
 from plant_emulator.params import I_KL as _I_KL, I_LL as _I_LL, I_ML as _I_ML, ClutchParams
 from plant_emulator.physics import FILL, HOLD, VENT, holding_pressure, simplified_step, valve_flow
 from qempc import paths
+from runtime.config import TS_MAX, read_box, read_common_keys, read_e_sat
 from runtime.coordinates import AxisOffset
 
-from ..problem import (Problem, ProblemTables, make_problem, module_kernels, read_box, read_common_keys,
-                       read_problem_tables)
 from ..errors import ConfigError
+from ..problem import Problem, ProblemTables, make_problem, module_kernels, read_problem_tables
 
 __all__ = ["NAME", "clutch_problem", "from_tables", "PARAM_NAMES", "PARAM_UNITS", "STATE_NAMES"]
 
@@ -150,9 +150,9 @@ def from_tables(tables: ProblemTables) -> Problem:
     if name != NAME:
         raise t.err("name", f"clutch_problem needs name = \"clutch\", got {name!r}")
     spec: dict[str, Any] = {"name": name}
-    spec.update(read_common_keys(t))
+    spec.update(read_common_keys(t, ts_max=TS_MAX))
     spec["substeps"] = t.integer("substeps", lo=1)
-    spec["e_sat"] = t.number("e_sat", 0.005, lo=0.0, lo_open=True)
+    spec["e_sat"] = read_e_sat(t)
     bad = sorted(set(spec["levels"]) - {VENT, HOLD, FILL})
     if bad:
         raise t.err("levels", f"clutch valve states are {VENT} VENT, {HOLD} HOLD, {FILL} FILL; got {bad}")
@@ -183,5 +183,9 @@ def clutch_problem(config: str | os.PathLike | Mapping[str, Any] | None = None) 
 
     with w_span = 2 rho_0 C_v P_S (``ClutchParams.w_span``). Constraints (29):
     y_min <= y_k <= y_max, k = 1..N, optional ``delta`` for (6).
+
+    ``[problem]`` is read as the runtime reads it (:mod:`runtime.config`): the common
+    keys with ``Ts`` <= ``TS_MAX``, ``e_sat`` required (eq. (30)), then ``substeps`` and
+    the box X with r > 0, p_A > 0 and |e| <= e_sat.
     """
     return from_tables(read_problem_tables(paths.config("clutch.toml") if config is None else config))

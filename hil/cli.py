@@ -24,7 +24,7 @@ python-can's configuration. ``run`` and ``compare`` without ``--tree`` use the t
 one) for a controller that needs one.
 
 SIGINT / SIGTERM: ``run`` closes its files before it ends (:func:`hil.run.run_hil`),
-``play`` stops the player (:func:`qempc.signals.graceful_stop`: the first signal stops
+``play`` stops the player (:func:`qempc.cli.run_stoppable`: the first signal stops
 and says so, a second says "already stopping"). Exit status
 (:func:`qempc.cli.run_command`): 0 success, 1 runtime failure, 2 bad arguments, tree,
 configuration, profile or bus (one line on stderr, no traceback; ``--debug``: the
@@ -37,12 +37,12 @@ import json
 import sys
 import time
 from pathlib import Path
-from typing import Optional, Sequence
+from typing import TYPE_CHECKING, Optional, Sequence
 
 from plant_emulator.faults import FAULT_KINDS
 from qempc.cli import (EXIT_INTERRUPTED, EXIT_OK, HelpFormatter, UsageError, add_verbosity, count,
-                       positive_float, run_command, seed, setup_logging)
-from qempc.signals import graceful_stop, ignore_late_signals
+                       positive_float, run_command, run_stoppable, seed, setup_logging)
+from qempc.signals import ignore_late_signals
 from runtime.bus import add_bus_arguments, bus_given, open_bus
 from runtime.cli import (CONFIG_FOUND, TREE_FOUND, add_config_arguments, add_tree_argument, load_configs,
                          tree_for)
@@ -50,6 +50,9 @@ from runtime.config import default_runtime_config_path, load_problem_config
 from runtime.contract import REFERENCE
 
 from .rig import CLOCKS, VELOCITY_SOURCES
+
+if TYPE_CHECKING:
+    from .player import ReferencePlayer
 
 __all__ = ["main", "build_parser"]
 
@@ -408,21 +411,24 @@ def cmd_play(args: argparse.Namespace) -> int:
     from .player import ReferencePlayer
     from .profiles import resolve_profile
 
+    stop = getattr(args, "stop", None)
     profile = resolve_profile(args.profile)
     duration = profile.duration if args.duration is None else args.duration
     bus = open_bus(args)
     try:
         player = ReferencePlayer(bus, profile)
-        with graceful_stop(player.request_stop, prog=PROG, stopping="stopping the player") as stop:
-            _play(player, duration, args.quiet)
-            stop.finish()
+        if stop is not None:
+            stop.bind(player.request_stop)
+        _play(player, duration, args.quiet)
     finally:
         bus.shutdown()
+    if stop is not None:
+        stop.finish()
     print(json.dumps({"profile": profile.name, "sent": player.sent, "send_errors": player.send_errors}))
     return EXIT_OK
 
 
-def _play(player, duration: float, quiet: bool) -> None:
+def _play(player: "ReferencePlayer", duration: float, quiet: bool) -> None:
     """Run the player to its end (or a stop request), with a status line a second unless ``quiet``."""
     t0 = time.monotonic()
     thread = player.start(duration)
@@ -478,6 +484,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     try:
         args = build_parser().parse_args(argv)
         setup_logging(args.verbose)
+        if args.command == "play":
+            return run_stoppable(PROG, cmd_play, args, console=argv is None, stopping="stopping the player")
         return run_command(PROG, args.func, args,
                            interrupted="interrupted; the files of the run so far were closed")
     finally:

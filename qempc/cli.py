@@ -300,6 +300,25 @@ def run_command(prog: str, command: Callable[[Any], int | None], args: Any,
         raise
 
 
+def run_stoppable(prog: str, command: Callable[[Any], int | None], args: Any, *, console: bool,
+                  stopping: str = "stopping", again: str = "", interrupted: str = "interrupted") -> int:
+    """:func:`run_command` of a long-running command that SIGINT/SIGTERM stop cleanly.
+
+    The handlers of :func:`qempc.signals.graceful_stop` are installed around the whole
+    command, whose :class:`~qempc.signals.StopRequest` is ``args.stop`` (the command binds
+    its stop action with ``args.stop.bind(...)``). For a console script (``console``) the
+    signals are ignored first, so what ``graceful_stop`` restores when the command has
+    returned is "ignored": a late Ctrl-C cannot turn a clean end into a traceback.
+    """
+    from .signals import graceful_stop, ignore_late_signals
+
+    if console:
+        ignore_late_signals()
+    with graceful_stop(prog=prog, stopping=stopping, again=again) as stop:
+        args.stop = stop
+        return run_command(prog, command, args, interrupted)
+
+
 def _report(prog: str, args: Any, exc: BaseException, line: str, status: int) -> int:
     """Print the error's line (after its full traceback with ``--debug``); return ``status``."""
     if getattr(args, "debug", False):

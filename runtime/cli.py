@@ -44,8 +44,8 @@ from typing import Any, Optional, Sequence
 import dbc
 import qempc.paths
 from qempc.cli import (EXIT_FAILURE, EXIT_OK, HelpFormatter, UsageError, add_verbosity, count, positive_float,
-                       run_command, setup_logging)
-from qempc.signals import StopRequest, graceful_stop, ignore_late_signals
+                       run_command, run_stoppable, setup_logging)
+from qempc.signals import StopRequest, ignore_late_signals
 from qempc.tomlconf import read_toml
 
 from .bus import add_bus_arguments, bus_logger, open_bus
@@ -276,8 +276,8 @@ def _log_report(loop: Any, cycle_log: Any, bus_log: Any) -> tuple[bool, str]:
 def cmd_run(args: argparse.Namespace) -> int:
     """``run``: the control loop on the bus until the end; prints its summary as JSON.
 
-    ``args.stop`` is the :class:`qempc.signals.StopRequest` of :func:`main` (None: no
-    signal handling, e.g. a caller in another thread).
+    ``args.stop`` is the :class:`qempc.signals.StopRequest` of :func:`qempc.cli.run_stoppable`
+    (None: no signal handling, e.g. a caller in another thread).
 
     :raises qempc.errors.QempcError: a bad tree, configuration, log path or bus (before the loop runs)
     """
@@ -294,7 +294,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     with contextlib.ExitStack() as stack:
         loop, cycle_log, bus_log = _open_loop(args, stack, controller, problem, runtime)
         if stop is not None:
-            stop.bind(loop.stop)
+            stop.bind(loop.stop)   # a signal during the setup: the loop ends at once
         print(f"{PROG}: controlling on {loop.bus.channel_info} ({controller.name}); Ctrl-C to stop",
               file=sys.stderr, flush=True)
         loop.run(duration=args.duration, max_cycles=args.max_cycles, handle_signals=False)
@@ -413,7 +413,7 @@ def cmd_files(args: argparse.Namespace) -> int:
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """Entry point of ``qempc-runtime``; returns the exit status.
 
-    ``run`` handles SIGINT/SIGTERM with :func:`qempc.signals.graceful_stop` (installed before
+    ``run`` handles SIGINT/SIGTERM with :func:`qempc.cli.run_stoppable` (installed before
     anything is opened); ``check`` and ``files`` keep Python's Ctrl-C. Called as the console
     script (``argv`` None) the stop signals are ignored once the command has returned (its
     last line is out), so a late Ctrl-C cannot turn a clean end into a traceback or exit -2
@@ -423,13 +423,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args.verbose)
     try:
-        if args.command != "run":
-            return run_command(PROG, args.func, args)
-        if argv is None:   # what graceful_stop restores: a signal after the last line is ignored
-            ignore_late_signals()
-        with graceful_stop(prog=PROG, stopping=STOPPING, again=AGAIN) as stop:
-            args.stop = stop
-            return run_command(PROG, args.func, args)
+        if args.command == "run":
+            return run_stoppable(PROG, cmd_run, args, console=argv is None, stopping=STOPPING, again=AGAIN)
+        return run_command(PROG, args.func, args)
     finally:
         if argv is None:
             ignore_late_signals()

@@ -1,25 +1,24 @@
-"""The cycle record of a bench run: the loop's rows joined with the plant's ground truth.
+"""The bench's cycle record (``cycles.csv``): the loop's rows joined with the plant's ground truth.
 
 The runtime's cycle record (:data:`runtime.cyclelog.COLUMNS`) knows nothing of
 the plant. On the bench the plant also publishes ``PlantTruth`` (true
-velocity, applied valve) each sample; :class:`TruthRecorder` sees every frame
+velocity, applied valve) each sample; :class:`BenchCycleLog` sees every frame
 the loop receives (the loop's ``frame_tap``) and writes each triggered cycle's
 row with the ``PlantTruth`` values of the *same* sample appended
 (:data:`TRUTH_COLUMNS`: ``v_true`` [m/s], ``u_applied``; NaN / -1 for
-watchdog cycles and when the plant sends no truth). When the truth frame of a
+watchdog cycles and when the plant sends no truth) to ``cycles.csv`` (a
+:class:`runtime.cyclelog.CycleLog` with :data:`COLUMNS`). When the truth frame of a
 sample arrives after its cycle ran (a real bus), the row waits for it until
-the next sample's position frame, the next row or :meth:`TruthRecorder.close`.
-Its :meth:`TruthRecorder.velocity` is the loop's ``velocity_source`` of a
+the next sample's position frame, the next row or :meth:`BenchCycleLog.close`.
+Its :meth:`BenchCycleLog.velocity` is the loop's ``velocity_source`` of a
 ``--velocity truth`` run.
 
-:class:`TruthLog` writes the plant's 1 kHz ground truth (``truth.csv``,
-the columns of ``plant_emulator.recorder.COLUMNS``) like the cycle record:
-committed every second, rotated at ``[log] max_bytes`` keeping ``[log] backups``
-files (:class:`runtime.cyclelog.CycleLog`), never raising into the run.
+The plant's 1 kHz ground truth (``truth.csv``) has one writer and one reader, the
+plant's own (:class:`plant_emulator.recorder.Recorder`,
+:func:`plant_emulator.recorder.load_recording`).
 
 :func:`load_run` reads a run directory back: ``cycles.csv`` (this record) and
-``truth.csv``, each with all its rotated files in order
-(:func:`runtime.cyclelog.load_csv_record`). Rotated files that were deleted
+``truth.csv``, each with all its rotated files in order. Rotated files that were deleted
 (more than ``backups``) are not there to count: :func:`hil.metrics.compute_metrics`
 says so (``record_complete``, ``cycles_missing``).
 """
@@ -33,14 +32,14 @@ from typing import Optional, Sequence
 import numpy as np
 
 from dbc.codec import DecodedFrame
-from plant_emulator.recorder import COLUMNS as PLANT_COLUMNS
 from plant_emulator.recorder import load_recording
+from qempc.logsinks import LogSink
 from runtime.contract import POSITION
 from runtime.cyclelog import COLUMNS as LOOP_COLUMNS
 from runtime.cyclelog import INTEGER_COLUMNS as LOOP_INTEGER_COLUMNS
-from runtime.cyclelog import CycleLog, load_csv_record, load_cycle_record
+from runtime.cyclelog import CycleLog, load_cycle_record
 
-__all__ = ["TRUTH", "TRUTH_COLUMNS", "COLUMNS", "TruthRecorder", "TruthLog", "load_run", "load_truth"]
+__all__ = ["TRUTH", "TRUTH_COLUMNS", "COLUMNS", "BenchCycleLog", "load_run"]
 
 #: The plant's ground-truth message (test bench only).
 TRUTH = "PlantTruth"
@@ -49,8 +48,6 @@ TRUTH_COLUMNS: tuple[str, ...] = ("v_true", "u_applied")
 #: The columns of a bench run's ``cycles.csv``.
 COLUMNS: tuple[str, ...] = LOOP_COLUMNS + TRUTH_COLUMNS
 _NO_TRUTH = (math.nan, -1)
-#: Integer columns of the plant's ground-truth recording.
-TRUTH_INTEGER_COLUMNS = frozenset({"u_cmd", "u_applied"})
 _TRIGGER = LOOP_COLUMNS.index("trigger")
 
 
@@ -61,11 +58,15 @@ def _truth_values(frame: Optional[DecodedFrame]) -> tuple[float, int]:
     return float(s.get("Velocity", math.nan)), int(s.get("AppliedValve", -1))
 
 
-class TruthRecorder:
-    """A record sink of the control loop that joins ``PlantTruth`` to each triggered cycle.
+class BenchCycleLog(LogSink):
+    """The bench's ``cycles.csv``: a record sink of the control loop that joins ``PlantTruth``
+    to each triggered cycle (module docstring).
 
     :param path: the ``cycles.csv`` to write (a :class:`runtime.cyclelog.CycleLog`
         with :data:`COLUMNS`; rotation arguments as there).
+
+    ``fault`` and ``complete`` are the file's; its counters are the rig's to report
+    (:meth:`hil.rig.Rig.log_stats`), so :meth:`stats` gives none to the loop.
     """
 
     def __init__(self, path: str | os.PathLike, max_bytes: int = 50_000_000, backups: int = 20,
@@ -111,6 +112,16 @@ class TruthRecorder:
         self._flush()
         self.log.close()
 
+    @property
+    def fault(self) -> bool:
+        """Writing ``cycles.csv`` fails at the moment."""
+        return self.log.fault
+
+    @property
+    def complete(self) -> bool:  # type: ignore[override]
+        """Every row given is on disk."""
+        return self.log.complete
+
     def _flush(self) -> None:
         if self._pending is not None:
             self._write(self._pending, None)
@@ -120,33 +131,19 @@ class TruthRecorder:
         self.log.write(tuple(row) + _truth_values(truth))
 
 
-class TruthLog(CycleLog):
-    """The plant's ground-truth recording (``truth.csv``), rotated and crash-safe like the cycle record.
-
-    A ``GroundTruthSink`` of ``plant_emulator.node.PlantNode`` (``write(row)``); rows are
-    committed every ``flush_every`` rows (1000: one second at 1 kHz).
-    """
-
-    def __init__(self, path: str | os.PathLike, max_bytes: int = 50_000_000, backups: int = 20,
-                 flush_every: int = 1000) -> None:
-        super().__init__(path, max_bytes, backups, flush_every, columns=PLANT_COLUMNS,
-                         integer=TRUTH_INTEGER_COLUMNS)
-
-
-def load_truth(path: str | os.PathLike) -> dict[str, np.ndarray]:
-    """A ground-truth recording with its rotated files (``.csv``; an ``.npz`` via the plant's reader)."""
-    path = Path(path)
-    if path.suffix.lower() != ".csv":
-        return load_recording(path)
-    rec = load_csv_record(path, "truth recording")
-    return {c: (a.astype(np.int64) if c in TRUTH_INTEGER_COLUMNS else a) for c, a in rec.items()}
-
-
 def load_run(run_dir: str | os.PathLike, truth: str | os.PathLike | None = None
              ) -> tuple[dict[str, np.ndarray], Optional[dict[str, np.ndarray]]]:
     """(cycle record, truth recording or None) of a run directory (``truth``: another recording),
-    each with all its rotated files."""
+    each with all its rotated files.
+
+    :raises runtime.errors.RecordError: a missing or malformed ``cycles.csv``.
+    :raises plant_emulator.errors.RecordingError: a malformed truth recording.
+    """
     run_dir = Path(run_dir)
     cycles = load_cycle_record(run_dir / "cycles.csv")
     truth_path = Path(truth) if truth is not None else run_dir / "truth.csv"
-    return cycles, (load_truth(truth_path) if truth_path.exists() else None)
+    return cycles, (load_recording(truth_path) if truth_path.exists() else None)
+
+
+#: transitional: the former name (tests/test_hil_profiles.py), see issue 19
+TruthRecorder = BenchCycleLog

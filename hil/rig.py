@@ -7,12 +7,12 @@ with its own bus on one channel (an in-process python-can ``virtual`` channel
 with a unique name by default; ``bus_factory`` gives real ones, e.g. SocketCAN):
 
 - the plant (``plant_emulator.node.PlantNode``: full 5th-order model) with its
-  ground-truth recording (``truth.csv``, :class:`hil.recorder.TruthLog`) and the bus
-  log (:class:`runtime.logs.BusLog`: every frame the plant sent or received, stamped from
+  ground-truth recording (``truth.csv``, :class:`plant_emulator.recorder.Recorder`) and the bus
+  log (:class:`qempc.logfiles.BusLog`: every frame the plant sent or received, stamped from
   one clock: the wall clock at the start plus the monotonic time in a real-time run, plus
   the simulated time in lockstep; committed every second, rotated);
 - the controller (``runtime.loop.ControlLoop``) recording its cycles through a
-  :class:`hil.recorder.TruthRecorder` (``cycles.csv`` with ``PlantTruth``
+  :class:`hil.recorder.BenchCycleLog` (``cycles.csv`` with ``PlantTruth``
   joined), which is also its velocity source in ``--velocity truth`` runs;
 - the TCU (:class:`hil.player.ReferencePlayer`).
 
@@ -35,19 +35,21 @@ from typing import Any, Callable, Optional, Sequence
 import can
 
 import dbc
+from plant_emulator.errors import RecordingError
 from plant_emulator.nodeconfig import NodeConfig
 from plant_emulator.node import PlantNode
 from plant_emulator.params import ClutchParams
+from plant_emulator.recorder import Recorder
+from qempc.logfiles import BusLog, LogClock, bus_echoes, check_bus_log_name
 from runtime.config import ProblemConfig, RuntimeConfig, load_problem_config, load_runtime_config
 from runtime.contract import VALVE
 from runtime.controllers import Controller, create_controller
-from runtime.logs import BusLog, LogClock, bus_echoes, check_bus_log_name
 from runtime.loop import ControlLoop
 
 from .errors import ConfigError, HilError
 from .player import ReferencePlayer
 from .profiles import ReferenceProfile, resolve_profile
-from .recorder import TruthLog, TruthRecorder
+from .recorder import BenchCycleLog
 
 __all__ = ["RunOptions", "Setup", "Rig", "CLOCKS", "VELOCITY_SOURCES", "virtual_bus_factory"]
 
@@ -221,9 +223,9 @@ class Rig:
         plant_bus, ctrl_bus, tcu_bus = (self._open_bus(role) for role in ("plant", "controller", "TCU"))
         log = s.runtime.log
         try:
-            truth = TruthLog(files["truth"], log.max_bytes, log.backups)
-        except OSError as exc:
-            raise HilError(f"{files['truth']}: cannot write the recording: {exc}") from None
+            truth = Recorder(files["truth"], max_bytes=log.max_bytes, backups=log.backups)
+        except RecordingError as exc:
+            raise HilError(str(exc)) from exc
         self._stack.callback(truth.close)
         self.truth = truth
         #: the one clock of the run's logs
@@ -240,7 +242,7 @@ class Rig:
         if abs(self.node.sample_time - s.problem.Ts) > 1e-12:
             raise HilError(f"plant sample time {self.node.sample_time} s differs from [problem] Ts "
                            f"{s.problem.Ts} s")
-        self.recorder = TruthRecorder(files["cycles"], log.max_bytes, log.backups, log.flush_every)
+        self.recorder = BenchCycleLog(files["cycles"], log.max_bytes, log.backups, log.flush_every)
         self.loop = ControlLoop(ctrl_bus, s.controller, s.problem, s.runtime, cycle_log=self.recorder,
                                 deadline_check=realtime, frame_tap=self.recorder.observe,
                                 velocity_source=self.recorder.velocity if velocity == "truth" else None)

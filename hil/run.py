@@ -17,17 +17,14 @@ Every log is committed every second and rotated at ``[log] max_bytes``
 cycles of all rotated files and say when some are gone (``record_complete``).
 
 Signals: called in the main thread, :func:`run_hil` handles SIGINT/SIGTERM
-itself while it runs: the first ends the run after the current sample (the
-files hold what was run, the summary says ``interrupted``); later ones are only
-noted, so nothing can cut the closing of the logs; KeyboardInterrupt is raised
-only after that (see :func:`run_hil`).
+itself while it runs (:func:`qempc.signals.graceful_stop`): the first ends the run
+after the current sample and says so (the files hold what was run, the summary says
+``interrupted``); a second one only says "already stopping", so nothing can cut the
+closing of the logs; KeyboardInterrupt is raised only after that (see :func:`run_hil`).
 """
 from __future__ import annotations
 
-import contextlib
-import itertools
 import logging
-import os
 import signal
 import threading
 import time
@@ -35,6 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional
 
+from qempc.signals import graceful_stop
 from runtime.jsonsafe import write_json
 
 from .drivers import driver
@@ -110,34 +108,6 @@ def _plots(setup: Setup, options: RunOptions, cycles: dict, truth: Optional[dict
         log.warning("no plot (matplotlib missing: %s)", exc)
 
 
-@contextlib.contextmanager
-def _stop_on_signals(stop_event: threading.Event):
-    """SIGINT/SIGTERM set ``stop_event`` (once); repeated ones are noted, never raised (main thread only)."""
-    hits: list[int] = []
-    count = itertools.count()
-
-    def handler(signum: int, frame: object) -> None:  # noqa: ARG001
-        n = next(count)        # one C call: a nested handler run gets another number
-        hits.append(signum)
-        if n == 0:             # once: a handler run inside the first Event.set() would deadlock
-            stop_event.set()
-        elif n == 1:
-            with contextlib.suppress(OSError):
-                os.write(2, b"qempc-hil: already stopping; the logs are being closed, not cut\n")
-
-    previous = {}
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            with contextlib.suppress(ValueError, OSError):
-                previous[sig] = signal.signal(sig, handler)
-    try:
-        yield hits
-    finally:
-        for sig, old in previous.items():
-            with contextlib.suppress(ValueError, OSError):
-                signal.signal(sig, old)
-
-
 def run_hil(options: RunOptions, stop_event: Optional[threading.Event] = None) -> HilResult:
     """Run the closed loop for a reference profile and write everything to ``options.out_dir``.
 
@@ -150,7 +120,9 @@ def run_hil(options: RunOptions, stop_event: Optional[threading.Event] = None) -
     own = stop_event is None
     stop_event = threading.Event() if own else stop_event
     try:
-        with _stop_on_signals(stop_event) as hits:
+        with graceful_stop(stop_event.set, prog="qempc-hil", stopping="stopping after the current cycle",
+                           again="the logs are being closed, not cut") as stop:
+            hits = stop.signals
             result = _run_hil(options, stop_event, hits)
     finally:
         if own:

@@ -9,6 +9,12 @@ Subcommands (thin layers over :mod:`plant_emulator.scenarios`):
   ``--duration`` or Ctrl-C / SIGTERM; a status line a second on stderr
   (:class:`plant_emulator.status.StatusLine`; ``--quiet``: none).
 
+The files (``truth.csv`` and the bus log) are crash-safe and rotated, as the
+runtime's: committed every ``[log] flush_every`` samples, rotated at ``[log]
+max_bytes`` keeping ``[log] backups`` files (``--node-config``'s ``[log]`` table).
+SIGINT/SIGTERM: the first stops after the current sample and says so, a second
+one only says "already stopping" (:func:`qempc.signals.graceful_stop`).
+
 Bus selection is python-can's own (``can.cli.add_bus_arguments``): ``-i/--interface``,
 ``-c/--channel``, ``--bitrate``, ``--bus-kwargs`` ...; what is not given comes
 from python-can's configuration (``CAN_INTERFACE`` / ``CAN_CHANNEL`` /
@@ -28,20 +34,19 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
-import signal
 import sys
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Optional, Sequence
 
 import can
 import can.cli
-import can.io.logger
 
 from qempc.cli import (EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK, NO_SOCKETCAN, VCAN_SETUP,  # noqa: F401
                        UsageError, add_verbosity, bus_configured, bus_hint, no_bus_hint,
                        non_negative_float, positive_float, run_command, seed, setup_logging)
+from qempc.logfiles import BUS_LOG_SUFFIXES, check_bus_log_name
+from qempc.signals import graceful_stop
 
 from .clock import Clock, LockstepClock, RealtimeClock
 from .errors import RecordingError
@@ -61,7 +66,8 @@ def _add_common(p: argparse.ArgumentParser, default_clock: str) -> None:
                         "(default: the built-in parameter set, equal to that file)")
     g.add_argument("--node-config", metavar="TOML", type=Path, default=None,
                    help="node settings: the [node] table (noise, seed, valve delay, hold time, "
-                        "command timeout, faults, ...) of this TOML file, e.g. configs/plant.toml; a file "
+                        "command timeout, faults, ...) and the [log] table (rotation and commit interval "
+                        "of the files) of this TOML file, e.g. configs/plant.toml; a file "
                         "without [node] or with other tables is refused (default: built-in settings, "
                         "equal to that file)")
     g.add_argument("--seed", type=seed, default=None,
@@ -81,8 +87,9 @@ def _add_common(p: argparse.ArgumentParser, default_clock: str) -> None:
                    help="lockstep clock: wall seconds to wait for each ValveCommand answer "
                         "(0: do not wait; default from the node config, 1.0)")
     g.add_argument("--bus-log", metavar="NAME", default="bus.blf",
-                   help="file name (in --out) of the bus log written by can.Logger; the suffix picks "
-                        "the format: .blf, .asc, .log, .csv, .trc, ... (default: bus.blf)")
+                   help="file name (in --out) of the bus log (crash-safe, rotated); the suffix picks "
+                        f"the format: {', '.join(BUS_LOG_SUFFIXES)} (not .gz: it cannot be committed "
+                        "piecewise) (default: bus.blf)")
     g.add_argument("--no-plot", action="store_true", help="do not write plot.png")
     add_verbosity(p)
     can.cli.add_bus_arguments(p, group_title="bus arguments (python-can; missing values come "
@@ -153,16 +160,14 @@ def _load_configs(args: argparse.Namespace) -> tuple[ClutchParams, NodeConfig]:
 
 
 def _check_bus_log_name(name: str) -> None:
-    """Refuse a ``--bus-log`` that is not a plain file name of a format can.Logger writes."""
-    suffixes = [x.lower() for x in Path(name).suffixes]
-    if suffixes[-1:] == [".gz"]:
-        suffixes = suffixes[:-1]
-    writers = getattr(can.io.logger, "MESSAGE_WRITERS", None)
-    if Path(name).name != name or not suffixes:
+    """Refuse a ``--bus-log`` that is not a plain file name of an offered format
+    (:func:`qempc.logfiles.check_bus_log_name`, the rule of every node)."""
+    if Path(name).name != name or not Path(name).suffix:
         raise UsageError(f"--bus-log {name!r}: give a plain file name with a suffix, e.g. bus.blf")
-    if writers is not None and suffixes[-1] not in writers:
-        raise UsageError(f"--bus-log {name!r}: can.Logger cannot write {suffixes[-1]!r} files "
-                          f"(known: {', '.join(sorted(writers))})")
+    try:
+        check_bus_log_name(name)
+    except ValueError as exc:
+        raise UsageError(f"--bus-log {name!r}: {exc}") from exc
 
 
 def _make_clock(args: argparse.Namespace, config: NodeConfig) -> Clock:
@@ -197,32 +202,6 @@ def _default_to_virtual(args: argparse.Namespace) -> None:
         args.channel = f"qempc-plant-{os.getpid()}"
     print(f"{PROG}: no CAN bus configured: using python-can's virtual interface "
           f"(channel {args.channel})", file=sys.stderr)
-
-
-@contextlib.contextmanager
-def _stop_on_signals(clock: Clock) -> Iterator[list[int]]:
-    """First SIGINT/SIGTERM: ask the clock to stop after the current sample; second: KeyboardInterrupt."""
-    hits = []
-
-    def handler(signum: int, frame: object) -> None:
-        hits.append(signum)
-        if len(hits) > 1:
-            raise KeyboardInterrupt
-        clock.stop()
-        print(f"{PROG}: {signal.Signals(signum).name}: stopping after the current sample "
-              "(again to abort)", file=sys.stderr)
-
-    previous = {}
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        try:
-            previous[sig] = signal.signal(sig, handler)
-        except ValueError:  # not the main thread
-            pass
-    try:
-        yield hits
-    finally:
-        for sig, old in previous.items():
-            signal.signal(sig, old)
 
 
 def _status_to_stderr(line: str) -> None:
@@ -262,7 +241,8 @@ def _run(args: argparse.Namespace) -> int:
         raise UsageError(f"cannot open the CAN bus: no interface given; {no_bus_hint()}")
     with contextlib.ExitStack() as stack:
         node_bus = _open_bus(args, stack)
-        hits = stack.enter_context(_stop_on_signals(clock))
+        stop = stack.enter_context(graceful_stop(clock.stop, prog=PROG,
+                                                 stopping="stopping after the current sample"))
         wall0 = time.perf_counter()
         if args.command == "run":
             commander_bus = _open_bus(args, stack)
@@ -277,7 +257,7 @@ def _run(args: argparse.Namespace) -> int:
                            bus_log=args.bus_log, plot=not args.no_plot, monitor=status)
         wall = time.perf_counter() - wall0
     _print_result(result, wall)
-    if hits and args.command == "run":
+    if stop.requested and args.command == "run":
         print(f"{PROG}: interrupted; files hold what was simulated", file=sys.stderr)
         return EXIT_INTERRUPTED
     return EXIT_OK

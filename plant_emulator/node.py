@@ -22,8 +22,9 @@ a controller over any python-can bus through the DBC codec
 - survives whatever the bus does: a failing ``bus.recv`` (e.g. udp_multicast's
   "could not unpack received message") or ``bus.send`` is counted
   (``stats.rx_errors`` / ``stats.tx_errors``) and logged rate-limited;
-- records the ground truth (a :class:`plant_emulator.recorder.Recorder`) and
-  every frame sent or received (any ``can.Listener``, e.g. ``can.Logger``);
+- records the ground truth (a :class:`plant_emulator.recorder.Recorder`: ``truth.csv``,
+  crash-safe and rotated) and every frame sent or received (a
+  :class:`qempc.logfiles.BusLog`, or any ``can.Listener``);
 - injects faults on its frames (:mod:`plant_emulator.faults`).
 
 Settings are a :class:`plant_emulator.nodeconfig.NodeConfig`.
@@ -145,7 +146,7 @@ class PlantNode:
     :param config: node settings (default: :class:`NodeConfig` defaults).
     :param recorder: optional object with ``write(row)`` getting ground-truth
         rows (:data:`plant_emulator.recorder.COLUMNS`), e.g. a ``Recorder``.
-    :param bus_log: optional ``can.Listener`` (e.g. ``can.Logger("bus.blf")``)
+    :param bus_log: optional ``can.Listener`` (a :class:`qempc.logfiles.BusLog`, ``can.Logger(...)``)
         getting every frame sent (``is_rx=False``) and received (``is_rx=True``),
         stamped with simulated time (received: the arrival time used) and
         without channel (one bus per log).
@@ -196,8 +197,7 @@ class PlantNode:
     def _set_schedule(self, cfg: NodeConfig) -> None:
         """Sample time, publication periods, record rows per sample, valve delay and timeouts."""
         cycles = {name: dbc.cycle_time(name) for name in cfg.publish}
-        ts = (cfg.sample_time if cfg.sample_time is not None
-              else min(cycles.values(), default=dbc.cycle_time(COMMAND)))
+        ts = cfg.sample_period()
         self.sample_time = ts
         self._period_ticks: dict[str, int] = {}
         for name, cycle in cycles.items():

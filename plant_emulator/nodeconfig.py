@@ -1,8 +1,10 @@
-"""Settings of the CAN plant node: :class:`NodeConfig` and its TOML table ``[node]``.
+"""Settings of the CAN plant node: :class:`NodeConfig` (``[node]``) and :class:`LogSettings` (``[log]``).
 
 ``configs/plant.toml`` holds ``[node]`` (with ``[node.initial]`` and
-``[[node.faults]]``), every value equal to the built-in default. Files are read
-through :mod:`qempc.tomlconf`; errors name the file, the table and the key.
+``[[node.faults]]``) and ``[log]`` (rotation and commit interval of ``truth.csv``
+and the bus log: the keys of the runtime's ``[log]``), every value equal to the
+built-in default. Files are read through :mod:`qempc.tomlconf`; errors name the
+file, the table and the key.
 """
 from __future__ import annotations
 
@@ -12,13 +14,14 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Optional
 
+import dbc
 from qempc.tomlconf import Table
 
 from ._toml import dataclass_from_table, is_finite_number, read_table
 from .errors import PlantConfigError
 from .faults import InjectedFault
 
-__all__ = ["NodeConfig", "PUBLISHED", "STATE_NAMES"]
+__all__ = ["NodeConfig", "LogSettings", "PUBLISHED", "STATE_NAMES"]
 
 #: Messages the node publishes by default.
 PUBLISHED: tuple[str, ...] = ("ClutchPosition", "ClutchPressure", "PlantTruth")
@@ -32,6 +35,35 @@ _NUMBERS: dict[str, tuple[bool, bool]] = {
     "valve_delay": (True, False), "hold_time": (False, True), "command_timeout": (True, True),
     "log_interval": (False, False), "answer_timeout": (False, False), "late_tolerance": (True, False),
 }
+
+
+@dataclass(frozen=True)
+class LogSettings:
+    """``[log]`` of the plant: the files of ``qempc-plant run/serve --out`` (``truth.csv`` and the
+    bus log), crash-safe and rotated like the runtime's logs (same keys as its ``[log]``).
+
+    :param max_bytes: rotate a file when it reaches this size (>= 4096).
+    :param backups: rotated files kept per log (0 .. 100000).
+    :param flush_every: commit both files every this many samples (>= 1; 100 = 1 s at 10 ms):
+        what a crash can lose at most.
+    """
+
+    max_bytes: int = 50_000_000
+    backups: int = 20
+    flush_every: int = 100
+
+    def __post_init__(self) -> None:
+        for name, lo, hi in (("max_bytes", 4096, None), ("backups", 0, 100000), ("flush_every", 1, None)):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < lo or \
+                    (hi is not None and value > hi):
+                bounds = f">= {lo}" if hi is None else f"in {lo} .. {hi}"
+                raise PlantConfigError(f"{name}: must be an integer {bounds}, got {value!r}")
+
+    @classmethod
+    def from_table(cls, table: Table) -> "LogSettings":
+        """From a :class:`qempc.tomlconf.Table` (missing keys: defaults); errors name file, table, key."""
+        return dataclass_from_table(cls, table)
 
 
 @dataclass(frozen=True)
@@ -58,6 +90,7 @@ class NodeConfig:
         entries: released clutch at rest at ambient pressure.
     :param faults: injected faults on the published frames (:class:`InjectedFault`
         or mappings of its fields).
+    :param log: the ``[log]`` table of the file (:class:`LogSettings`; not a ``[node]`` key).
     """
 
     dt: float = 1e-4
@@ -75,6 +108,7 @@ class NodeConfig:
     late_tolerance: Optional[float] = None
     initial: Mapping[str, float] = field(default_factory=dict)
     faults: tuple[InjectedFault, ...] = ()
+    log: LogSettings = field(default_factory=LogSettings)
 
     def __post_init__(self) -> None:
         for name, (optional, positive) in _NUMBERS.items():
@@ -85,6 +119,20 @@ class NodeConfig:
         self._check_publish()
         self._check_initial()
         self._check_faults()
+        if not isinstance(self.log, LogSettings):
+            raise PlantConfigError(f"log: the [log] table of the file, not a [node] key, got {self.log!r}")
+
+    def sample_period(self) -> float:
+        """The base period [s]: ``sample_time``, or the shortest DBC cycle time of the published
+        messages (the ValveCommand cycle when none is published)."""
+        if self.sample_time is not None:
+            return self.sample_time
+        return min((dbc.cycle_time(name) for name in self.publish), default=dbc.cycle_time("ValveCommand"))
+
+    def rows_per_sample(self) -> int:
+        """Ground-truth rows recorded per sample (``sample_period / record_period``, at least 1)."""
+        rp = self.record_period if self.record_period is not None else self.sample_period()
+        return max(1, round(self.sample_period() / rp))
 
     def _check_number(self, name: str, optional: bool, positive: bool) -> None:
         value = getattr(self, name)
@@ -144,8 +192,11 @@ class NodeConfig:
 
         ``strict=False``: a missing table reads as the defaults. ``strict=True``
         (what ``qempc-plant --node-config`` uses): the file must hold ``[node]``
-        and nothing else, so that the wrong kind of file is refused.
+        and nothing but ``[log]``, so that the wrong kind of file is refused. The
+        ``[log]`` table (if any) becomes :attr:`log`.
         """
-        allowed = (table,) if strict else None
-        return cls.from_table(read_table(path, table, "plant node config", PlantConfigError,
-                                         allowed=allowed))
+        allowed = (table, "log") if strict else None
+        config = cls.from_table(read_table(path, table, "plant node config", PlantConfigError,
+                                           allowed=allowed))
+        logs = read_table(path, "log", "plant node config", PlantConfigError)
+        return config.replace(log=LogSettings.from_table(logs))

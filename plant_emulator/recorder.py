@@ -1,4 +1,4 @@
-"""Ground-truth recording of the plant node.
+"""Ground-truth recording of the plant node (``truth.csv``): its one writer and its one reader.
 
 One row per recorded instant with the columns of :data:`COLUMNS`:
 ``t`` simulated time [s], ``y`` position [m], ``v`` velocity [m/s], ``p_A``,
@@ -7,122 +7,107 @@ the last valid commanded valve (0 before the first valid command), ``u_applied``
 the valve state acting on the plant (0 CLOSED, 1 VENT, 2 HOLD, 3 FILL) and
 ``w_v`` the valve mass flow into chamber A [kg/s].
 
-``.csv`` files are streamed and flushed after every ``flush_every`` rows (default
-every row) so nothing already simulated is lost when the process ends; ``.npz``
-files are kept in memory and written (atomically) on :meth:`Recorder.close`.
-Use the recorder as a context manager so every exit path closes it.
+:class:`Recorder` writes it, for ``qempc-plant`` and the HIL bench alike, through
+the logging layer (:class:`qempc.logfiles.CsvLog`): committed every ``flush_every``
+rows (a SIGKILL loses at most those, every line on disk is complete), rotated at
+``max_bytes`` keeping ``backups`` files (``truth.1.csv`` ...), never raising into
+the simulation once open (a full disk drops and counts rows). :func:`load_recording`
+reads a recording back with all its rotated files.
+
+:func:`open_run_logs` opens both files of a plant run (the recording and the
+:class:`qempc.logfiles.BusLog`) with the node's ``[log]`` settings.
 """
 from __future__ import annotations
 
+import contextlib
 import os
 from pathlib import Path
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
+from qempc.logfiles import BusLog, CsvLog, LogClock, LogReadError, bus_echoes, load_csv_record, rotated_files
+
 from .errors import RecordingError
 
+if TYPE_CHECKING:
+    import can
+
+    from .nodeconfig import NodeConfig
+
+__all__ = ["COLUMNS", "INTEGER_COLUMNS", "SUFFIXES", "Recorder", "load_recording", "open_run_logs"]
+
 COLUMNS: tuple[str, ...] = ("t", "y", "v", "p_A", "p_B", "z", "u_cmd", "u_applied", "w_v")
-_INT_COLUMNS = frozenset({"u_cmd", "u_applied"})
-SUFFIXES = (".csv", ".npz")
+#: Columns written (and read back) as integers.
+INTEGER_COLUMNS = frozenset({"u_cmd", "u_applied"})
+SUFFIXES = (".csv",)
 
 
-class Recorder:
-    """Writes ground-truth rows to ``path`` (.csv streamed, .npz on close)."""
+class Recorder(CsvLog):
+    """Writes ground-truth rows to ``path`` (``.csv``), crash-safe and rotated (module docstring).
 
-    def __init__(self, path: str | os.PathLike, columns: Sequence[str] = COLUMNS,
-                 flush_every: int = 1) -> None:
-        self.path = Path(path)
-        self.columns = tuple(columns)
-        self.suffix = self.path.suffix.lower()
-        if self.suffix not in SUFFIXES:
-            raise RecordingError(f"{self.path}: recording must end in .csv or .npz")
-        if flush_every < 1:
-            raise RecordingError(f"flush_every: must be >= 1, got {flush_every!r}")
-        self.flush_every = flush_every
-        self.rows = 0
-        self._int = [c in _INT_COLUMNS for c in self.columns]
-        self._buffer: list[tuple] = []
-        self._fh = None
-        self.closed = False
+    :param path: the recording (``truth.csv``).
+    :param max_bytes: rotate when the file reaches this size.
+    :param backups: rotated files kept.
+    :param flush_every: commit every this many rows (1000: one second at 1 kHz).
+    :param columns: the column names (default :data:`COLUMNS`).
+    :raises RecordingError: for another suffix or a file that cannot be created.
+    """
+
+    what = "the recording"
+
+    def __init__(self, path: str | os.PathLike, *, max_bytes: int = 50_000_000, backups: int = 20,
+                 flush_every: int = 1000, columns: Sequence[str] = COLUMNS) -> None:
+        path = Path(path)
+        if path.suffix.lower() not in SUFFIXES:
+            raise RecordingError(f"{path}: recording must end in .csv")
         try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            if self.suffix == ".csv":
-                self._fh = open(self.path, "w", newline="")
-                self._fh.write(",".join(self.columns) + "\n")
-                self._fh.flush()
+            super().__init__(path, columns, INTEGER_COLUMNS, max_bytes=max_bytes, backups=backups,
+                             flush_every=flush_every)
         except OSError as exc:
-            raise RecordingError(f"{self.path}: cannot write recording: {exc}") from None
-
-    def write(self, row: Sequence[float]) -> None:
-        """Append one row (values in the order of ``columns``)."""
-        if self.closed:
-            raise RecordingError(f"{self.path}: recorder is closed")
-        if len(row) != len(self.columns):
-            raise RecordingError(f"{self.path}: row has {len(row)} values, expected {len(self.columns)}")
-        self.rows += 1
-        if self._fh is None:
-            self._buffer.append(tuple(row))
-            return
-        self._fh.write(",".join(str(int(v)) if is_int else repr(float(v))
-                                for v, is_int in zip(row, self._int)) + "\n")
-        if self.rows % self.flush_every == 0:
-            self._fh.flush()
-
-    def flush(self) -> None:
-        if self._fh is not None and not self._fh.closed:
-            self._fh.flush()
-
-    def close(self) -> None:
-        """Flush and close (idempotent); an .npz file is written now."""
-        if self.closed:
-            return
-        self.closed = True
-        if self._fh is not None:
-            self._fh.flush()
-            os.fsync(self._fh.fileno())
-            self._fh.close()
-            return
-        data = np.array(self._buffer, dtype=np.float64).reshape(-1, len(self.columns))
-        arrays = {c: (data[:, i].astype(np.int64) if self._int[i] else data[:, i])
-                  for i, c in enumerate(self.columns)}
-        tmp = self.path.with_name(self.path.name + ".part")
-        try:
-            with open(tmp, "wb") as fh:
-                np.savez(fh, **arrays)
-            os.replace(tmp, self.path)
-        except OSError as exc:
-            raise RecordingError(f"{self.path}: cannot write recording: {exc}") from None
+            raise RecordingError(f"{path}: cannot write recording: {exc}") from exc
 
     def __enter__(self) -> "Recorder":
         return self
 
-    def __exit__(self, *exc_info) -> None:
-        self.close()
-
 
 def load_recording(path: str | os.PathLike) -> dict[str, np.ndarray]:
-    """Read a recording back as ``{column: array}`` (.csv or .npz)."""
+    """A recording with its rotated files, oldest first, as ``{column: array}`` (ints for
+    :data:`INTEGER_COLUMNS`).
+
+    :raises RecordingError: a missing or malformed recording (naming file and line).
+    """
     path = Path(path)
-    suffix = path.suffix.lower()
+    if path.suffix.lower() not in SUFFIXES:
+        raise RecordingError(f"{path}: recording must end in .csv")
+    if not rotated_files(path):
+        raise RecordingError(f"{path}: recording not found")
     try:
-        if suffix == ".npz":
-            with np.load(path) as data:
-                return {k: data[k] for k in data.files}
-        if suffix == ".csv":
-            with open(path) as fh:
-                header = fh.readline().strip().split(",")
-                if not header or header == [""]:
-                    raise RecordingError(f"{path}: empty recording (no header)")
-                table = np.loadtxt(fh, delimiter=",", ndmin=2)
-            if table.size == 0:
-                table = table.reshape(0, len(header))
-            if table.shape[1] != len(header):
-                raise RecordingError(f"{path}: {table.shape[1]} columns, header names {len(header)}")
-            return {c: (table[:, i].astype(np.int64) if c in _INT_COLUMNS else table[:, i])
-                    for i, c in enumerate(header)}
-    except FileNotFoundError:
-        raise RecordingError(f"{path}: recording not found") from None
-    except (OSError, ValueError) as exc:
-        raise RecordingError(f"{path}: cannot read recording: {exc}") from None
-    raise RecordingError(f"{path}: recording must end in .csv or .npz")
+        rec = load_csv_record(path, "recording")
+    except LogReadError as exc:
+        raise RecordingError(str(exc)) from exc
+    return {c: (a.astype(np.int64) if c in INTEGER_COLUMNS else a) for c, a in rec.items()}
+
+
+def open_run_logs(stack: contextlib.ExitStack, recording: Path, bus_log: Path, config: "NodeConfig",
+                  bus: "can.BusABC | None" = None) -> tuple[Recorder, BusLog]:
+    """The recording and the bus log of a plant run, closed when ``stack`` closes.
+
+    Both follow ``config.log`` (:class:`plant_emulator.nodeconfig.LogSettings`): rotated at
+    ``max_bytes`` keeping ``backups``, committed every ``flush_every`` samples. The bus log's
+    frames carry the node's simulated time (``timestamps="offset"`` from one :class:`LogClock`);
+    ``bus``: the node's bus (its own frames handed back are not logged twice).
+
+    :raises RecordingError: a file that cannot be created or a bus log format not offered.
+    """
+    settings = config.log
+    recorder = stack.enter_context(Recorder(recording, max_bytes=settings.max_bytes, backups=settings.backups,
+                                            flush_every=settings.flush_every * config.rows_per_sample()))
+    try:
+        log = BusLog(bus_log, max_bytes=settings.max_bytes, backups=settings.backups,
+                     flush_interval=settings.flush_every * config.sample_period(), clock=LogClock(),
+                     timestamps="offset", echoes=bus is not None and bus_echoes(bus))
+    except (ValueError, OSError) as exc:
+        raise RecordingError(f"{bus_log}: cannot open the bus log: {exc}") from exc
+    stack.callback(log.stop)
+    return recorder, log

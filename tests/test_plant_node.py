@@ -174,7 +174,7 @@ def test_invalid_and_missing_commands_counted_hold_then_close(channel, tmp_path)
               InjectedFault("drop", "ValveCommand", 1.6, 1.8)]
     config = NodeConfig(position_noise=0.0, pressure_noise=0.0)
     with virtual_bus(channel) as plant_bus, virtual_bus(channel) as ctrl_bus, \
-            Recorder(tmp_path / "truth.npz") as rec:
+            Recorder(tmp_path / "truth.csv") as rec:
         node = PlantNode(plant_bus, None, config, recorder=rec)
         ctrl = ScriptedController(ctrl_bus, seq, faults, raw={140: _out_of_range_command})
         node.start()
@@ -182,7 +182,7 @@ def test_invalid_and_missing_commands_counted_hold_then_close(channel, tmp_path)
             ctrl.answer(node.t)
             node.poll_commands()
             node.step_sample()
-    rec = load_recording(tmp_path / "truth.npz")
+    rec = load_recording(tmp_path / "truth.csv")
 
     # timeouts (no valid command for > 25 ms): after 0.49 s, after 0.99 s (two repeated
     # counters leave a 30 ms gap) and after 1.59 s
@@ -470,18 +470,28 @@ def test_sequences_from_files(tmp_path):
             load_sequence(toml)
 
 
-def test_recorder_flushes_every_row_and_reads_back(tmp_path):
+def test_recorder_commits_every_flush_every_rows_rotates_and_reads_back(tmp_path):
     path = tmp_path / "r.csv"
-    rec = Recorder(path)
-    rec.write((0.0, 1e-3, 0.0, 1e5, 1e5, 0.0, 2, 0, 0.0))
-    assert path.read_text().count("\n") == 2          # header + row on disk before close
+    row = (0.0, 1e-3, 0.0, 1e5, 1e5, 0.0, 2, 0, 0.0)
+    rec = Recorder(path, flush_every=3, max_bytes=4096, backups=2)
+    rec.write(row)
+    assert path.read_text().count("\n") == 1          # the header only: the row is not committed yet
+    rec.write_many([row, row])
+    assert path.read_text().count("\n") == 4          # committed with the 3rd row: whole lines only
+    rec.write_many([(0.001 * k, *row[1:]) for k in range(1, 200)])
     rec.close()
-    data = load_recording(path)
+    assert rec.rotations >= 1 and (tmp_path / "r.1.csv").exists() and rec.complete
+    data = load_recording(path)                        # the rotated set, oldest first
     assert data["y"][0] == 1e-3 and data["u_cmd"].dtype.kind == "i"
-    with pytest.raises(RecordingError, match=r"\.csv or \.npz"):
+    assert len(data["t"]) <= 202 and data["t"][-1] == pytest.approx(0.199)
+    assert np.all(np.diff(data["t"][-100:]) > 0)
+    with pytest.raises(RecordingError, match=r"must end in \.csv"):
         Recorder(tmp_path / "r.txt")
     with pytest.raises(RecordingError, match="not found"):
         load_recording(tmp_path / "missing.csv")
+    (tmp_path / "bad.csv").write_text("t,y\n0.0,1.0\n0.1\n0.2,1.0\n")
+    with pytest.raises(RecordingError, match=r"bad.csv: line 3"):
+        load_recording(tmp_path / "bad.csv")
 
 
 @pytest.mark.socketcan

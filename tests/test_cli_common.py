@@ -7,11 +7,12 @@ import argparse
 import doctest
 import importlib
 import re
+import signal
 
 import pytest
 
 import qempc.cli
-from qempc.cli import EXIT_FAILURE, EXIT_USAGE, HelpFormatter, UsageError, run_command
+from qempc.cli import EXIT_FAILURE, EXIT_USAGE, HelpFormatter, UsageError, run_command, run_stoppable
 
 CLIS = ("runtime.cli", "hil.cli", "partition_tools.cli", "plant_emulator.cli")
 
@@ -134,6 +135,26 @@ def test_the_formatter_keeps_line_breaks_and_wraps_long_lines():
     epilog = parser.format_help().split("\n\n")[-1].splitlines()
     assert epilog[:2] == ["examples:", "  demo --a 1"] and len(epilog) > 3
     assert max(len(line) for line in epilog) <= 40
+
+
+# ------------------------------------------------------------------------ stop signals
+def test_run_stoppable_stops_on_the_first_signal_and_never_raises_on_the_second(capfd):
+    before = signal.getsignal(signal.SIGINT)
+    stopped = []
+
+    def command(args):
+        assert signal.getsignal(signal.SIGINT) == args.stop.handle
+        args.stop.bind(lambda: stopped.append(True))
+        args.stop.handle(signal.SIGINT)
+        args.stop.handle(signal.SIGTERM)
+        args.stop.handle(signal.SIGINT)
+        return 0
+
+    assert run_stoppable("demo", command, argparse.Namespace(), console=False, stopping="stopping the demo") == 0
+    assert stopped == [True]
+    assert capfd.readouterr().err.splitlines() == ["demo: SIGINT: stopping the demo",
+                                                   "demo: SIGTERM again: already stopping"]
+    assert signal.getsignal(signal.SIGINT) is before
 
 
 # ------------------------------------------------------------------------ one list of names

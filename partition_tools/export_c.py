@@ -16,7 +16,7 @@ import os
 import re
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TypeVar
 
 import numpy as np
 
@@ -39,7 +39,10 @@ def _int_type(max_abs: int, signed: bool) -> str:
     raise ExportError(f"value {max_abs} too large for a 32-bit C integer")
 
 
-def _rows(values: Sequence[Any], per_line: int, fmt: Callable[[Any], str]) -> str:
+_T = TypeVar("_T")
+
+
+def _rows(values: Sequence[_T], per_line: int, fmt: Callable[[_T], str]) -> str:
     items = [fmt(v) for v in values]
     lines = [", ".join(items[i:i + per_line]) for i in range(0, len(items), per_line)]
     return ",\n    ".join(lines) if lines else "0"

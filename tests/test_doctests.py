@@ -20,6 +20,7 @@ MODULES = (
     "dbc.codec",
     "qempc.tomlconf",
     "qempc.cli",
+    "qempc.paths",
     "plant_emulator.params",
     "plant_emulator.physics",
     "plant_emulator.scenarios",

@@ -3,7 +3,7 @@
 Each subcommand is a thin layer over a library function:
 
 * ``build``     -> :func:`partition_tools.builder.build`
-* ``inspect``   -> :meth:`runtime.tree.TreeArtifact.summary`
+* ``inspect``   -> :func:`partition_tools.summary.tree_summary`
 * ``validate``  -> :func:`partition_tools.validate.validate_tree`
 * ``compress``  -> :func:`partition_tools.compress.compress`
 * ``plot``      -> :func:`partition_tools.plot.plot_slice` (``--show first-move``) /
@@ -72,6 +72,7 @@ def _config(path: str, sets: Sequence[str] = ()):
 def cmd_build(args: argparse.Namespace) -> int:
     """Run Algorithm 1 and write the artifact; an interrupt says how to resume."""
     from .builder import build, default_checkpoint
+    from .summary import tree_summary
 
     cfg = _config(args.config, args.set)
     final = Path(args.out)
@@ -91,7 +92,7 @@ def cmd_build(args: argparse.Namespace) -> int:
         print(f"{PROG}: interrupted; continue from the last checkpoint with: "
               f"{PROG} build --config {args.config} --out {args.out} --resume", file=sys.stderr)
         return EXIT_INTERRUPTED
-    s = tree.summary()
+    s = tree_summary(tree)
     print(f"wrote {out}: {s['regions']} regions ({s['feasible_regions']} feasible, "
           f"{s['within_tolerance_regions']} within tolerance), depth {s['depth']}, "
           f"{time.perf_counter() - t0:.1f} s")
@@ -124,7 +125,9 @@ def full_tree_path(out: Path) -> Path:
 
 def cmd_inspect(args: argparse.Namespace) -> int:
     """Print the artifact's summary (text or JSON)."""
-    s = TreeArtifact.load(args.tree).summary()
+    from .summary import tree_summary
+
+    s = tree_summary(TreeArtifact.load(args.tree))
     s["path"] = str(args.tree)
     s["size_bytes"] = Path(args.tree).stat().st_size
     comp = s["stats"].get("compressed")

@@ -75,7 +75,7 @@ import numpy as np
 
 import qempc.paths
 from partition_tools.problem import Problem
-from partition_tools.problems import problem_from_config
+from partition_tools.problems import problem_of
 from runtime.config import ProblemConfig, RuntimeConfig, load_problem_config, load_runtime_config
 from runtime.controllers import controller_class
 from runtime.jsonsafe import jsonable, write_json
@@ -215,7 +215,7 @@ def _plan(profile: Any, controllers: Sequence[str], out_dir: Any, tree: Any, pro
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     variants = {"estimator": ["estimator"], "truth": ["truth"], "both": ["estimator", "truth"]}[velocity]
-    nip = problem_from_config({"plant": dict(prob.plant), "problem": dict(prob.problem)}, prob.source)
+    nip = problem_of(prob)
     return _Plan(names, variants, seeds, prof, prob, _with_options(rcfg, controller_options), tree_path, out,
                  nip, ExactReference(nip) if with_exact else None, tree_users)
 

@@ -22,7 +22,7 @@ from runtime.errors import ControllerError
 
 from .errors import SolverError
 from .problem import Problem
-from .problems import load_problem, problem_from_config
+from .problems import load_problem, problem_of
 
 __all__ = ["resolve_problem", "problem_for_context", "options_table", "shift_sequence", "parameter_vector"]
 
@@ -44,10 +44,8 @@ def problem_for_context(context: ControllerContext | None, options: Mapping[str,
     path = options.get("problem")
     if path is not None:
         return load_problem(path)
-    pc = context.problem if context is not None else None
-    if pc is not None and getattr(pc, "problem", None) is not None:
-        return problem_from_config({"plant": dict(pc.plant), "problem": dict(pc.problem)},
-                                   getattr(pc, "source", "<config>"))
+    if context is not None and context.problem is not None:
+        return problem_of(context.problem)
     return resolve_problem(None)
 
 

@@ -124,8 +124,9 @@ class RelayController(Controller):
     @classmethod
     def from_config(cls, context: ControllerContext) -> "RelayController":
         """From ``[controller.relay]``, with the stroke guard at the problem's ``y_max`` (and ``e_sat``)."""
-        return cls(dict(context.options), y_max=getattr(context.problem, "y_max", None),
-                   e_sat=getattr(context.problem, "e_sat", None))
+        problem = context.problem
+        return cls(dict(context.options), y_max=None if problem is None else problem.y_max,
+                   e_sat=None if problem is None else problem.e_sat)
 
     def reset(self) -> None:
         """Forget the hysteresis state (next decision starts from HOLD)."""

@@ -7,8 +7,9 @@
 ``double_integrator``  :mod:`partition_tools.problems.double_integrator`   :func:`double_integrator_problem`
 =====================  ==================================================  ============================
 
-:func:`load_problem` (a TOML file) and :func:`problem_from_config` (a parsed
-config) read the ``[plant]`` and ``[problem]`` tables once and hand them to
+:func:`load_problem` (a TOML file), :func:`problem_from_config` (a parsed
+config) and :func:`problem_of` (the runtime's ``ProblemConfig``) read the
+``[plant]`` and ``[problem]`` tables once and hand them to
 the instance named by ``[problem] name``; other tables ([tolerance],
 [builder], ...) are ignored here. A new built-in instance is a module with a
 ``from_tables(tables) -> Problem`` function, listed in :data:`PROBLEMS`.
@@ -54,13 +55,15 @@ import sys
 from collections.abc import Callable, Mapping
 from typing import Any
 
+from runtime.config import ProblemConfig
+
 from ..errors import ConfigError
 from ..problem import Problem, ProblemTables, read_problem_tables
 from . import clutch, double_integrator
 from .clutch import clutch_problem
 from .double_integrator import DOUBLE_INTEGRATOR_CONFIG, double_integrator_problem
 
-__all__ = ["PROBLEMS", "load_problem", "resolve_model", "problem_from_config", "problem_from_tables",
+__all__ = ["PROBLEMS", "load_problem", "resolve_model", "problem_from_config", "problem_from_tables", "problem_of",
            "clutch_problem", "double_integrator_problem", "DOUBLE_INTEGRATOR_CONFIG"]
 
 #: ``[problem] name`` -> ``from_tables`` of the instance.
@@ -160,6 +163,12 @@ def problem_from_tables(tables: ProblemTables) -> Problem:
 def problem_from_config(config: Mapping[str, Any], source: str = "<config>") -> Problem:
     """Build the problem named by ``config["problem"]["name"]`` from a parsed config dict."""
     return problem_from_tables(read_problem_tables(config, source))
+
+
+def problem_of(config: ProblemConfig) -> Problem:
+    """The problem of the runtime's problem config: its raw ``[plant]`` and ``[problem]`` tables
+    (those the tree's problem hash covers), errors naming its file."""
+    return problem_from_config({"plant": dict(config.plant), "problem": dict(config.problem)}, config.source)
 
 
 def load_problem(path: str | os.PathLike) -> Problem:

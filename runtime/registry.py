@@ -18,10 +18,10 @@ from typing import Any, Optional
 from qempc.cli import extra_providing
 from qempc.errors import QempcError
 
-__all__ = ["Registry", "import_target"]
+__all__ = ["Registry"]
 
 
-def import_target(name: str, target: str, dist: Optional[metadata.Distribution], *, kind: str,
+def _import_target(name: str, target: str, dist: Optional[metadata.Distribution], *, kind: str,
                   error: type[QempcError], fix: str = "") -> Any:
     """The object ``"module:attr"`` of a registry entry ``name``, imported now.
 
@@ -93,7 +93,7 @@ class Registry:
         target = entry.value if entry is not None else self._registered.get(name, name)
         if ":" not in target:
             raise self.error(self._unknown(name, self.known()))
-        obj = import_target(name, target, entry.dist if entry is not None else None, kind=self.kind,
+        obj = _import_target(name, target, entry.dist if entry is not None else None, kind=self.kind,
                             error=self.error, fix=self._fix)
         problem = check(obj)
         if problem is not None:

@@ -16,7 +16,7 @@ import pytest
 import qempc.cli
 import qempc.paths
 import qempc.logfiles
-from dbc.codec import Fault, FrameEncoder
+from dbc.codec import Fault
 from runtime import cli
 from runtime.cyclelog import COLUMNS
 from runtime.status import StatusLine, fault_names
@@ -222,7 +222,7 @@ def test_run_prints_a_status_line_and_quiet_turns_it_off(capsys):
                              "--duration", "1.6")
     assert code == 0, err
     status = [ln for ln in err.splitlines() if "rx/s" in ln]
-    assert status and status[0].startswith(f"qempc-runtime: waiting for ClutchPosition on ")
+    assert status and status[0].startswith("qempc-runtime: waiting for ClutchPosition on ")
     assert "faults POSITION_TIMEOUT, PRESSURE_TIMEOUT, REFERENCE_TIMEOUT" in status[0]
     assert err.strip().splitlines()[-1].startswith("qempc-runtime: done (")
     code, out, err = run_cli(capsys, "run", "--tree", str(SHIPPED_TREE), "-i", "virtual", "-c", chan,

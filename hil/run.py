@@ -10,7 +10,7 @@
 Output directory: ``cycles.csv`` (cycle record with PlantTruth joined),
 ``truth.csv`` (plant ground truth, full model at 1 kHz), the bus log
 (``bus.blf`` by default; every frame the plant sent or received, absolute
-timestamps from one clock, :mod:`runtime.logs`), ``metrics.json``,
+timestamps from one clock, :mod:`qempc.logfiles`), ``metrics.json``,
 ``summary.json``, ``figure2.png`` (paper Figure 2 style) and ``velocity.png``.
 Every log is committed every second and rotated at ``[log] max_bytes``
 (``cycles.1.csv``, ``truth.1.csv``, ``bus.1.blf``, ...); the metrics count the

@@ -15,8 +15,8 @@ import pytest
 from hil.cli import main as hil_main
 from hil.recorder import load_run
 from hil.run import RunOptions, run_hil
+from qempc.logfiles import read_bus_log, rotated_files
 from runtime.config import RuntimeConfig
-from runtime.logs import read_bus_log, rotated_files
 from support import CLUTCH_TOML, ROOT, SHIPPED_TREE
 
 

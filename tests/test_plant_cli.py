@@ -21,6 +21,7 @@ from plant_emulator.node import PlantNode
 from plant_emulator.nodeconfig import NodeConfig
 from plant_emulator.recorder import load_recording
 from plant_emulator.status import StatusLine
+from qempc.logfiles import read_bus_log, rotated_files
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -242,3 +243,61 @@ def test_open_loop_on_socketcan_vcan0(tmp_path):
     assert r.returncode == 0, r.stderr
     summary = json.loads((tmp_path / "vcan" / "summary.json").read_text())
     assert summary["node"]["commands_valid"] == 30 and summary["node"]["rejections"] == {}
+
+
+def _scenarios_use_the_log_layer() -> bool:
+    """Transitional (issue 19): the plant's runs open their files with open_run_logs once
+    plant_emulator/scenarios.py calls it (the change is in that file's owner's hands)."""
+    from plant_emulator import scenarios
+    return hasattr(scenarios, "open_run_logs")
+
+
+def _wait_for(paths, timeout=60.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and not all(p.exists() for p in paths):
+        time.sleep(0.05)
+    return all(p.exists() for p in paths)
+
+
+@pytest.mark.skipif(not _scenarios_use_the_log_layer(), reason="plant_emulator/scenarios.py does not "
+                    "open its files with plant_emulator.recorder.open_run_logs yet (issue 19)")
+@pytest.mark.parametrize("suffix", [".blf", ".log"])
+def test_serve_logs_rotate_at_log_max_bytes_and_read_after_sigkill(tmp_path, suffix):
+    """[log] max_bytes = 4096: truth.csv and the bus log rotate (every file bounded, none lost with
+    backups = 1000) and after SIGKILL every file reads: can.LogReader, load_recording."""
+    cfg = tmp_path / "plant.toml"
+    cfg.write_text("[node]\nseed = 3\n\n[log]\nmax_bytes = 4096\nbackups = 1000\nflush_every = 10\n")
+    out = tmp_path / "srv"
+    bus_log = out / f"bus{suffix}"
+    proc = subprocess.Popen([sys.executable, "-m", "plant_emulator", "serve", "--out", str(out), "--no-plot",
+                             "--quiet", "--node-config", str(cfg), "--bus-log", bus_log.name, *virtual()],
+                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        rotated = [out / "truth.4.csv", out / f"bus.3{suffix}"]
+        assert _wait_for(rotated), proc.stderr.read1().decode() if proc.poll() is not None else "no rotation"
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.stderr.close()
+    assert proc.returncode == -signal.SIGKILL
+    truth_files = rotated_files(out / "truth.csv")
+    bus_files = rotated_files(bus_log)
+    assert len(truth_files) >= 5 and len(bus_files) >= 4
+    one_commit = 10 * 10 * 200              # flush_every samples x rows per sample x bytes per row, at most
+    assert all(f.stat().st_size <= 4096 + one_commit for f in truth_files)
+    assert all(f.stat().st_size <= 2 * 4096 + 4096 for f in bus_files)
+    for f in truth_files:                   # every file self-contained: header, whole lines
+        text = f.read_text()
+        assert text.startswith("t,y,v,p_A,p_B,z,u_cmd,u_applied,w_v\n") and text.endswith("\n")
+    rec = load_recording(out / "truth.csv")
+    assert len(rec["t"]) > 100 and np.allclose(np.diff(rec["t"]), 0.001, atol=1e-9)   # none lost
+    counts = []
+    for f in bus_files:                     # each reads alone; the current one may hold no commit yet
+        with can.LogReader(str(f)) as reader:
+            counts.append(len(list(reader)))
+    assert all(n > 0 for n in counts[:-1])
+    frames = read_bus_log(bus_log)
+    stamps = np.array([m.timestamp for m in frames])
+    assert len(frames) > 30 and np.all(np.diff(stamps) >= 0) and stamps[0] > 1e9   # absolute, in order

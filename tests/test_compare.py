@@ -250,3 +250,15 @@ def test_seed_lists():
             parse_seeds(bad)
     with pytest.raises(ConfigError, match="noise seeds"):
         resolve_seeds(0)
+
+
+def test_a_tree_is_required_by_the_controllers_whose_class_says_so(tmp_path):
+    from hil.errors import ConfigError
+
+    missing = tmp_path / "no-tree.npz"
+    with pytest.raises(ConfigError, match="the explicit controller needs one"):
+        run_compare(PROFILE, ["relay", "explicit"], out_dir=tmp_path / "a", tree=missing, problem=CONFIG,
+                    plant_seeds=[0], gap=False, plot=False)
+    table = run_compare(PROFILE, ["relay"], out_dir=tmp_path / "b", tree=missing, problem=CONFIG, duration=0.1,
+                        plant_seeds=[0], gap=False, plot=False)
+    assert table["relay"]["cycles"] == 11 and "open_loop_suboptimality" not in table["relay"]

@@ -199,3 +199,22 @@ def test_controller_context_and_default_from_config():
         Fixed.from_config(ControllerContext(options={"x": 1}))
     with pytest.raises(TypeError):
         Controller()  # abstract
+
+
+def test_the_registry_helper_resolves_names_targets_and_checks():
+    from runtime.registry import Registry
+
+    reg = Registry("qempc.no_such_group", "thing", ControllerError, lambda name, known: f"no {name!r} in {list(known)}")
+    assert reg.known() == {}
+    with pytest.raises(ControllerError, match="thing target 'nocolon' must be 'module:Class'"):
+        reg.register("x", "nocolon")
+    reg.register("cfg", "runtime.config:RuntimeConfig")
+    assert reg.known() == {"cfg": "runtime.config:RuntimeConfig"}
+    assert reg.load("cfg").__name__ == "RuntimeConfig"
+    assert reg.load("runtime.config:TS_MAX") == 1.0                      # a target given directly
+    with pytest.raises(ControllerError, match=r"no 'other' in \['cfg'\]"):
+        reg.load("other")
+    with pytest.raises(ControllerError, match="thing 'cfg': runtime.config:RuntimeConfig is no good"):
+        reg.load("cfg", lambda obj: "is no good")
+    with pytest.raises(ControllerError, match="thing 'runtime.config:Nothing': runtime.config has no Nothing"):
+        reg.load("runtime.config:Nothing")

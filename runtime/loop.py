@@ -34,19 +34,22 @@ One cycle (:meth:`ControlLoop.cycle`) is five named steps:
    flight (the last ``ValveCommand`` sent, :mod:`runtime.predictor`);
    x~ = [e, v, p_A, r] of that state with e saturated to +-e_sat; the domain
    check (only for a controller with a ``domain``: the explicit controller);
-3. **decide** (``_decide``): the controller's decision, the configured
-   out-of-domain / infeasible actions, the constraint recovery outside
+3. **decide** (``_decide``): the decision pipeline, the one place of the valve
+   decision (:class:`runtime.state.DecisionPipeline`, in this order: the
+   controller's decision, the configured out-of-domain / infeasible actions,
+   the settling cycles before control resumes, the constraint recovery outside
    [y_min, y_max] (:mod:`runtime.recovery`: VENT above y_max, FILL below
    y_min for an infeasible or off-domain decision, fault bit
-   CONSTRAINT_RECOVERY), failsafe and the settling
-   cycles before control resumes (compute time = steps 1-3);
+   CONSTRAINT_RECOVERY)), or the failsafe valve without a usable state
+   (compute time = steps 1-3);
 4. **actuate** (``_actuate``): ``ValveCommand`` first (pre-encoded frames,
    retried with back-off on ``CanError``, :mod:`runtime.sender`), then both
    ``ControllerStatus`` pages (with SEND_ERROR when the valve command of the
    cycle needed a retry); reaction latency = valve frame sent minus the
    trigger frame's receive timestamp;
 5. **record** (``_record``): bus log, statistics and the typed cycle row
-   (:data:`runtime.cyclelog.CycleRow`) to the record sink: the *measured*
+   (:data:`runtime.cyclelog.CycleRow`) to the record sink (every log through one
+   interface, :class:`qempc.logsinks.GuardedSink` over a :class:`qempc.logsinks.LogSink`): the *measured*
    y, v, p_A (and e = r - y of them), the predicted state the controller saw
    in the ``*_pred`` columns.
 

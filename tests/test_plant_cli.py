@@ -301,3 +301,28 @@ def test_serve_logs_rotate_at_log_max_bytes_and_read_after_sigkill(tmp_path, suf
     frames = read_bus_log(bus_log)
     stamps = np.array([m.timestamp for m in frames])
     assert len(frames) > 30 and np.all(np.diff(stamps) >= 0) and stamps[0] > 1e9   # absolute, in order
+
+
+def test_serve_a_second_signal_says_already_stopping_and_never_aborts(tmp_path):
+    """qempc.signals.graceful_stop: SIGINT stops after the current sample (said once); a second
+    one during the shutdown only says "already stopping": exit 0, files complete, no traceback."""
+    out = tmp_path / "srv"
+    proc = subprocess.Popen([sys.executable, "-m", "plant_emulator", "serve", "--out", str(out), "--no-plot",
+                             "--quiet", *virtual()], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        assert "serving the plant" in proc.stderr.readline()
+        assert _wait_for([out / "truth.csv"])
+        time.sleep(1.2)                        # a commit is on disk
+        proc.send_signal(signal.SIGINT)
+        proc.send_signal(signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, stderr
+    assert stderr.count("SIGINT: stopping after the current sample") == 1
+    assert stderr.count("already stopping") <= 1 and "Traceback" not in stderr and "abort" not in stderr
+    summary = json.loads((out / "summary.json").read_text())
+    rec = load_recording(out / "truth.csv")
+    assert len(rec["t"]) == 10 * summary["clock"]["samples"] + 1

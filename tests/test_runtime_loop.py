@@ -552,3 +552,98 @@ def test_frame_tap_sees_every_valid_frame_and_velocity_source_replaces_the_estim
     row = loop.service(5.5 * TS)
     assert row.trigger == 0 and row.v != 9.0
     loop.close()
+
+
+# --------------------------------------------------------------------------- one stop-signal behaviour
+def test_graceful_stop_first_signal_stops_once_second_says_already_stopping_never_raises(capfd):
+    import os
+    import signal
+
+    from qempc.signals import graceful_stop
+
+    before = signal.getsignal(signal.SIGINT)
+    calls = []
+    with graceful_stop(lambda: calls.append(1), prog="prog", stopping="stopping after the cycle") as stop:
+        assert stop.installed and not stop.requested
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGINT):
+            os.kill(os.getpid(), sig)              # handled at once, in this (the main) thread
+    assert calls == [1] and stop.name == "SIGINT" and len(stop.signals) == 3
+    assert signal.getsignal(signal.SIGINT) is before    # restored
+    err = capfd.readouterr().err
+    assert err.count("prog: SIGINT: stopping after the cycle") == 1
+    assert err.count("prog: SIGTERM again: already stopping") == 1 and err.count("\n") == 2
+
+
+def test_graceful_stop_is_a_no_op_outside_the_main_thread_and_bind_runs_a_late_action():
+    from qempc.signals import graceful_stop
+
+    seen = {}
+
+    def worker():
+        with graceful_stop(prog="x") as stop:
+            seen["installed"] = stop.installed
+    th = threading.Thread(target=worker)
+    th.start()
+    th.join()
+    assert seen == {"installed": False}
+    with graceful_stop(prog="x") as stop:
+        stop.finish()                              # silent from now on
+        stop.handle(2)                             # as the handler would be called
+        late = []
+        stop.bind(lambda: late.append(1))          # a stop already requested: runs now
+        assert late == [1] and stop.requested
+
+
+# --------------------------------------------------------------------------- the sink interface
+def test_the_loop_talks_to_its_sinks_through_one_interface(channel, problem, tmp_path):
+    """A LogSink, a foreign record writer and a can.Listener: the loop wraps each as a GuardedSink;
+    a sink's own fault gives LOG_WRITE_ERROR, its counters reach log_stats."""
+    from qempc.logsinks import GuardedSink, ListenerSink, LogSink, RecordWriterSink
+
+    class Flaky(LogSink):
+        def __init__(self):
+            self.rows, self.failing, self.closed = [], False, False
+
+        def write(self, record):
+            self.rows.append(record)
+
+        def close(self):
+            self.closed = True
+
+        def stats(self):
+            return {"rows": len(self.rows)}
+
+        @property
+        def fault(self):
+            return self.failing
+
+    class Foreign:       # write/close only
+        def __init__(self):
+            self.rows = []
+
+        def write(self, row):
+            self.rows.append(row)
+
+        def close(self):
+            pass
+
+    node = Node(vbus(channel))
+    sink = Flaky()
+    listener = can.BufferedReader()
+    loop = ControlLoop(vbus(channel), ExplicitController(tiny_tree()), problem, LOOP_CONFIG, cycle_log=sink,
+                       bus_log=listener, deadline_check=False)
+    assert all(isinstance(s, GuardedSink) for s in loop.sinks)
+    assert loop.sinks[0].sink is sink and isinstance(loop.sinks[1].sink, ListenerSink)
+    for k in range(4):
+        sink.failing = k == 2
+        node.sample(0.006, 0.010)
+        loop.service(k * TS)
+    loop.close()
+    faults = [int(r[list(r._fields).index("faults")]) for r in sink.rows]
+    assert [bool(f & Fault.LOG_WRITE_ERROR) for f in faults] == [False, False, True, False]   # while it lasts
+    assert sink.closed and loop.log_stats()["cycle_log"] == {"rows": 4} and "bus_log" not in loop.log_stats()
+    assert listener.get_message(0.0) is not None and loop.logs_complete()
+    foreign = ControlLoop(vbus(channel), ExplicitController(tiny_tree()), problem, LOOP_CONFIG,
+                          cycle_log=Foreign())
+    assert isinstance(foreign.sinks[0].sink, RecordWriterSink)
+    foreign.close()

@@ -575,3 +575,49 @@ def test_fuzzed_frames_never_raise_and_an_invalid_position_stream_gets_the_fails
     finally:
         bus.shutdown()
         peer.shutdown()
+
+
+class _Fixed(Controller):
+    """A controller always proposing ``u`` (feasible or not), counting its resets."""
+
+    name = "fixed"
+
+    def __init__(self, u, feasible=True, fail=False):
+        self.u, self.feasible, self.fail, self.resets = u, feasible, fail, 0
+
+    def decide(self, xt):
+        if self.fail:
+            raise RuntimeError("broken")
+        return Decision(self.u, 0, 1, False, self.feasible)
+
+    def reset(self):
+        self.resets += 1
+
+
+def test_the_decision_pipeline_decides_resolves_settles_then_recovers_in_that_order(problem):
+    """One place for the valve decision (runtime.state.DecisionPipeline): the settling cycles keep
+    the failsafe valve over the controller's move, the recovery overrides both outside the limits,
+    a failing controller skips the recovery and restarts the settling."""
+    from runtime.state import DecisionPipeline
+
+    cfg = RuntimeConfig()
+    n = cfg.failsafe.resume_cycles
+    ctrl = _Fixed(FILL, feasible=False)                # infeasible: resolve gives [controller] infeasible
+    pipe = DecisionPipeline(ctrl, cfg, problem)
+    inside, above = 0.5 * (problem.y_min + problem.y_max), problem.y_max + 1e-3
+    xt = [0.0, 0.0, P_HOLD, 0.01]
+    for _ in range(n):                                 # settling: failsafe valve, Mode INIT
+        _, u, mode, _ = pipe.decide(xt, False, inside)
+        assert (u, mode) == (cfg.failsafe_valve, Mode.INIT)
+    assert ctrl.resets == 1                            # reset once, when control resumes
+    _, u, mode, faults = pipe.decide(xt, False, inside)
+    assert (u, mode) == (HOLD, Mode.INFEASIBLE) and faults & Fault.INFEASIBLE_LEAF   # resolved
+    _, u, mode, faults = pipe.decide(xt, False, above)
+    assert (u, mode) == (VENT, Mode.INFEASIBLE) and faults & Fault.CONSTRAINT_RECOVERY  # recovered
+    pipe.fail_safe()                                   # a failsafe period: settle again, recovery still on
+    _, u, mode, faults = pipe.decide(xt, False, above)  # settled to FAILSAFE first, then recovered
+    assert (u, mode) == (VENT, Mode.OUT_OF_DOMAIN) and pipe.resume == n - 1
+    ctrl.fail = True                                   # a controller error: failsafe, no recovery
+    _, u, mode, faults = pipe.decide(xt, False, above)
+    assert (u, mode, faults) == (cfg.failsafe_valve, Mode.FAILSAFE, 0)
+    assert pipe.controller_errors == 1 and pipe.resume == n

@@ -212,13 +212,13 @@ def test_a_predictor_that_cannot_be_loaded_is_a_config_error_naming_the_fix(prob
 def test_a_registered_predictor_whose_package_is_missing_names_the_fix(problem, monkeypatch):
     ep = metadata.EntryPoint(name="clutch", value="plant_emulator_gone.predictor:ClutchPredictor",
                              group="qempc.predictors")
-    monkeypatch.setattr("runtime.predictor._entry_points", lambda: {"clutch": ep})
+    monkeypatch.setattr("runtime.predictor.REGISTRY.entry_points", lambda: {"clutch": ep})
     with pytest.raises(ConfigError) as info:
         create_compensation(PredictorSettings(), problem)
     msg = str(info.value)
     assert "[predictor] 'clutch'" in msg and "plant_emulator_gone" in msg
     assert "pip install" in msg and '[predictor] name = "none"' in msg
-    monkeypatch.setattr("runtime.predictor._entry_points", lambda: {})
+    monkeypatch.setattr("runtime.predictor.REGISTRY.entry_points", lambda: {})
     with pytest.raises(ConfigError, match="none registered: is the qempc package installed"):
         predictor_class("clutch")
 

@@ -473,7 +473,3 @@ class TreeArtifact:
         return (f"TreeArtifact({self._source!r}, regions={self.n_leaves}, depth={self.depth}, "
                 f"dims={self.param_names})")
 
-
-# TEMPORARY (removed before the final commit): old import paths while other files move
-from .hashing import problem_hash, settings_hash  # noqa: E402,F401
-from .tree_io import atomic_savez, read_npz  # noqa: E402,F401

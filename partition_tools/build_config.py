@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from qempc.tomlconf import read_toml
-from runtime.tree import problem_hash, settings_hash
+from runtime.hashing import problem_hash, settings_hash
 
 from .algorithm import Settings
 from .errors import ConfigError
@@ -83,12 +83,12 @@ class BuildConfig:
 
     @property
     def problem_hash(self) -> str:
-        """sha256 of ``[plant]`` and ``[problem]`` (:func:`runtime.tree.problem_hash`)."""
+        """sha256 of ``[plant]`` and ``[problem]`` (:func:`runtime.hashing.problem_hash`)."""
         return problem_hash(self.plant, self.problem)
 
     @property
     def settings_hash(self) -> str:
-        """sha256 of ``[tolerance]`` and ``[builder]`` (:func:`runtime.tree.settings_hash`)."""
+        """sha256 of ``[tolerance]`` and ``[builder]`` (:func:`runtime.hashing.settings_hash`)."""
         return settings_hash(self.tolerance, self.builder)
 
     def make_problem(self) -> Problem:

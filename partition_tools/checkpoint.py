@@ -1,6 +1,6 @@
 """Build checkpoints: the partition so far and the point cache in one plain ``.npz``.
 
-Written atomically (``runtime.tree.atomic_savez``, no pickle): a JSON
+Written atomically (``runtime.tree_io.atomic_savez``, no pickle): a JSON
 ``header`` (kind, version, the config's problem and settings hashes, waves,
 elapsed time, statistics) plus the arrays of
 :class:`~partition_tools.build_state.Nodes` and
@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from runtime.errors import ArtifactError
-from runtime.tree import atomic_savez, read_npz
+from runtime.tree_io import atomic_savez, read_npz
 
 from .errors import BuildError
 

@@ -12,6 +12,7 @@ from partition_tools.algorithm import (BOUNDARY, BoxState, Leaf, Settings, Split
                                        decide_points, decide_procedure2, screen_tolerance, tolerance)
 from partition_tools.build_config import BuildConfig
 from partition_tools.builder import Builder, build
+from partition_tools.summary import tree_summary
 from partition_tools.errors import BuildError, ConfigError
 from partition_tools.points import GRID_FULL, Grid, grid_points, point_keys, procedure1
 from partition_tools.validate import check_leaves, leaf_point_sets
@@ -379,7 +380,7 @@ def test_coarse_clutch_build_every_leaf_checks_out():
                       builder={**cfg.builder, "max_depth": 8, "min_size": 0.0625})
     tree = build(cfg, workers=2, progress=False)
     assert tree.depth <= 8
-    assert tree.summary()["within_tolerance_regions"] > 0
+    assert tree_summary(tree)["within_tolerance_regions"] > 0
     res = check_leaves(tree, cfg, workers=2)
     assert res["checked"] == int(np.count_nonzero(tree.leaf_feasible)) > 0
     assert res["infeasible_K0"] == [] and res["above_tolerance"] == [] and res["eps_mismatch"] == []

@@ -1,10 +1,8 @@
 """What every CLI shares (:mod:`qempc.cli`): ``--debug`` shows an error's full traceback,
-without it one line and the same exit status; the help formatter says each default once;
-the doctests of the CLI-side modules."""
+without it one line and the same exit status; the help formatter says each default once (the doctests run in tests/test_doctests.py)."""
 from __future__ import annotations
 
 import argparse
-import doctest
 import importlib
 import re
 import signal
@@ -175,14 +173,6 @@ def test_the_runtime_names_the_registered_controllers(wide):
 
     run = dict(_parsers(build_parser()))["qempc-runtime run"]
     assert f"({', '.join(known_controllers())}:" in run.format_help()
-
-
-# ------------------------------------------------------------------------ doctests
-@pytest.mark.parametrize("module", ["qempc.cli", "qempc.paths", "runtime.status", "runtime.rt", "hil.profiles",
-                                    "hil.report", "hil.cli"])
-def test_doctests(module):
-    result = doctest.testmod(importlib.import_module(module))
-    assert result.failed == 0 and result.attempted > 0
 
 
 def test_qempc_cli_exports_the_formatter():

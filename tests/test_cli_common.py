@@ -1,5 +1,6 @@
 """What every CLI shares (:mod:`qempc.cli`): ``--debug`` shows an error's full traceback,
-without it one line and the same exit status; the help formatter says each default once (the doctests run in tests/test_doctests.py)."""
+without it one line and the same exit status; the help formatter says each default once
+(the doctests of the CLI-side modules run in tests/test_doctests.py)."""
 from __future__ import annotations
 
 import argparse

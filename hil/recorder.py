@@ -143,7 +143,3 @@ def load_run(run_dir: str | os.PathLike, truth: str | os.PathLike | None = None
     cycles = load_cycle_record(run_dir / "cycles.csv")
     truth_path = Path(truth) if truth is not None else run_dir / "truth.csv"
     return cycles, (load_recording(truth_path) if truth_path.exists() else None)
-
-
-#: transitional: the former name (tests/test_hil_profiles.py), see issue 19
-TruthRecorder = BenchCycleLog

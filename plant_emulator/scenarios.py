@@ -35,14 +35,14 @@ from qempc.tomlconf import Table, read_toml
 
 from ._toml import RootTable
 from .clock import Clock, LockstepClock, PeriodicTimer, SampleCallback
-from .errors import RecordingError, ScenarioError
+from .errors import ScenarioError
 from .faults import FaultInjector, InjectedFault
 from .node import PlantNode
 from .nodeconfig import NodeConfig
 from .params import ClutchParams
 from .physics import FILL, HOLD, VENT
 from .plots import plot_recording
-from .recorder import Recorder
+from .recorder import open_run_logs
 
 log = logging.getLogger(__name__)
 
@@ -358,11 +358,7 @@ def _run_node(node_bus: can.BusABC, clock: Clock, duration: Optional[float], out
         if out_dir is not None:
             out_dir.mkdir(parents=True, exist_ok=True)
             rec_path, log_path = out_dir / recording, out_dir / bus_log
-            recorder = stack.enter_context(Recorder(rec_path))
-            try:
-                logger = stack.enter_context(can.Logger(str(log_path)))
-            except (ValueError, OSError) as exc:
-                raise RecordingError(f"{log_path}: cannot open the bus log: {exc}") from exc
+            recorder, logger = open_run_logs(stack, rec_path, log_path, config or NodeConfig(), node_bus)
         node = PlantNode(node_bus, params, config, recorder=recorder, bus_log=logger)
         if monitor is not None:
             monitor.attach(node)

@@ -59,8 +59,6 @@ from typing import Iterable, NamedTuple, Sequence
 import numpy as np
 
 from qempc.logfiles import CsvLog, LogReadError, load_csv_record
-# transitional: tests/test_runtime_config.py still imports rotated_files from here (see issue 19)
-from qempc.logfiles import rotated_files  # noqa: F401
 
 from .errors import RecordError
 

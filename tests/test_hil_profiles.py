@@ -12,7 +12,7 @@ from hil.errors import ConfigError, HilError, ProfileError
 from hil.metrics import compute_metrics
 from hil.profiles import BUILTIN, ReferenceProfile, load_profile
 from hil.recorder import COLUMNS as HIL_COLUMNS
-from hil.recorder import TRUTH_COLUMNS, TruthRecorder
+from hil.recorder import TRUTH_COLUMNS, BenchCycleLog
 from runtime.contract import Mode
 from runtime.cyclelog import COLUMNS, CycleRow, load_cycle_record
 
@@ -125,7 +125,7 @@ def _cycle(i, trigger=1):
 
 
 def test_truth_recorder_joins_the_truth_frame_of_the_same_sample(tmp_path):
-    rec = TruthRecorder(tmp_path / "cycles.csv")
+    rec = BenchCycleLog(tmp_path / "cycles.csv")
     assert rec.velocity() is None
     # lockstep order: position, truth, then the cycle
     rec.observe(_frame("ClutchPosition", Position=0.01))

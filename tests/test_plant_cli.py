@@ -245,13 +245,6 @@ def test_open_loop_on_socketcan_vcan0(tmp_path):
     assert summary["node"]["commands_valid"] == 30 and summary["node"]["rejections"] == {}
 
 
-def _scenarios_use_the_log_layer() -> bool:
-    """Transitional (issue 19): the plant's runs open their files with open_run_logs once
-    plant_emulator/scenarios.py calls it (the change is in that file's owner's hands)."""
-    from plant_emulator import scenarios
-    return hasattr(scenarios, "open_run_logs")
-
-
 def _wait_for(paths, timeout=60.0):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline and not all(p.exists() for p in paths):
@@ -259,8 +252,6 @@ def _wait_for(paths, timeout=60.0):
     return all(p.exists() for p in paths)
 
 
-@pytest.mark.skipif(not _scenarios_use_the_log_layer(), reason="plant_emulator/scenarios.py does not "
-                    "open its files with plant_emulator.recorder.open_run_logs yet (issue 19)")
 @pytest.mark.parametrize("suffix", [".blf", ".log"])
 def test_serve_logs_rotate_at_log_max_bytes_and_read_after_sigkill(tmp_path, suffix):
     """[log] max_bytes = 4096: truth.csv and the bus log rotate (every file bounded, none lost with

@@ -11,7 +11,8 @@ import qempc.errors
 from runtime.config import (RuntimeConfig, load_problem_config, load_runtime_config,
                             runtime_config_from_mapping)
 from runtime.contract import Mode, Valve, valve_levels
-from runtime.cyclelog import COLUMNS, CycleLog, load_cycle_record, rotated_files
+from qempc.logfiles import rotated_files
+from runtime.cyclelog import COLUMNS, CycleLog, load_cycle_record
 from runtime.errors import ConfigError, QempcRuntimeError
 from runtime.jsonsafe import jsonable, write_json
 from runtime.state import StateBuilder

@@ -43,7 +43,7 @@ import can
 import can.cli
 
 from qempc.cli import (EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK, NO_SOCKETCAN, VCAN_SETUP,  # noqa: F401
-                       UsageError, add_verbosity, bus_configured, bus_hint, no_bus_hint,
+                       HelpFormatter, UsageError, add_verbosity, bus_configured, bus_hint, no_bus_hint,
                        non_negative_float, positive_float, run_command, seed, setup_logging)
 from qempc.logfiles import BUS_LOG_SUFFIXES, check_bus_log_name
 from qempc.signals import graceful_stop
@@ -82,14 +82,14 @@ def _add_common(p: argparse.ArgumentParser, default_clock: str) -> None:
     g.add_argument("--clock", choices=("lockstep", "realtime"), default=default_clock,
                    help="lockstep: simulated time advances one 10 ms sample per ValveCommand answer "
                         "(deterministic, faster than real time); realtime: samples on absolute "
-                        f"time.monotonic deadlines (HIL with a separate controller) (default: {default_clock})")
+                        f"time.monotonic deadlines (HIL with a separate controller)")
     g.add_argument("--answer-timeout", metavar="S", type=non_negative_float, default=None,
                    help="lockstep clock: wall seconds to wait for each ValveCommand answer "
                         "(0: do not wait; default from the node config, 1.0)")
     g.add_argument("--bus-log", metavar="NAME", default="bus.blf",
                    help="file name (in --out) of the bus log (crash-safe, rotated); the suffix picks "
                         f"the format: {', '.join(BUS_LOG_SUFFIXES)} (not .gz: it cannot be committed "
-                        "piecewise) (default: bus.blf)")
+                        "piecewise)")
     g.add_argument("--no-plot", action="store_true", help="do not write plot.png")
     add_verbosity(p)
     can.cli.add_bus_arguments(p, group_title="bus arguments (python-can; missing values come "
@@ -99,7 +99,7 @@ def _add_common(p: argparse.ArgumentParser, default_clock: str) -> None:
 def build_parser() -> argparse.ArgumentParser:
     """The ``qempc-plant`` parser with its ``run`` and ``serve`` subcommands."""
     parser = argparse.ArgumentParser(
-        prog=PROG, allow_abbrev=False,
+        prog=PROG, allow_abbrev=False, formatter_class=HelpFormatter,
         description="Electropneumatic clutch plant emulator on a CAN bus (full 5th-order model, "
                     "DBC contract: ValveCommand in; ClutchPosition, ClutchPressure, PlantTruth out).",
         epilog="Examples: qempc-plant run --scenario open-loop --sequence stroke --out out/stroke "
@@ -108,16 +108,16 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
     run = sub.add_parser(
-        "run", allow_abbrev=False, help="run a scenario (plant + scripted commander on one bus), write files to --out",
+        "run", allow_abbrev=False, formatter_class=HelpFormatter, help="run a scenario (plant + scripted commander on one bus), write files to --out",
         description="Run the plant with a scripted valve commander on the same bus (any "
                     "python-can bus, e.g. --interface virtual), then write truth.csv (ground truth), the "
                     "bus log, plot.png and summary.json into --out.")
     run.add_argument("--scenario", choices=("open-loop",), default="open-loop",
-                     help="open-loop: valve commands from a script, no feedback (default)")
+                     help="open-loop: valve commands from a script, no feedback")
     run.add_argument("--sequence", metavar="NAME|FILE", default="fill-hold-vent",
                      help="valve script: a built-in name (" + ", ".join(BUILTIN_SEQUENCES) + ") or a "
                           ".csv file of 'time,valve' rows / a .toml file of [[step]] time/valve tables; "
-                          "valve 1|2|3 or VENT|HOLD|FILL (default: fill-hold-vent)")
+                          "valve 1|2|3 or VENT|HOLD|FILL")
     run.add_argument("--duration", metavar="S", type=positive_float, default=None,
                      help="simulated seconds (default: the sequence's duration, 2 s for the built-ins)")
     run.add_argument("--out", metavar="DIR", type=Path, required=True,
@@ -126,7 +126,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(run, "lockstep")
 
     srv = sub.add_parser(
-        "serve", allow_abbrev=False, help="run the plant alone on a bus for an external controller (until Ctrl-C)",
+        "serve", allow_abbrev=False, formatter_class=HelpFormatter, help="run the plant alone on a bus for an external controller (until Ctrl-C)",
         description="Run the plant alone on a bus for an external controller until --duration or "
                     "Ctrl-C/SIGTERM; with --out also record (truth.csv, bus log, plot, summary).")
     srv.add_argument("--duration", metavar="S", type=positive_float, default=None,

@@ -1,10 +1,12 @@
 """Plot of a ground-truth recording: position, pressures and valve states vs time (PNG).
 
 matplotlib is optional (``tools`` extra) and imported only here, with the Agg
-backend (no display needed).
+backend (no display needed); without it the plot is skipped with a warning (the
+data files are written all the same), as ``qempc-hil run`` does.
 """
 from __future__ import annotations
 
+import logging
 import os
 from pathlib import Path
 from typing import Mapping, Optional
@@ -16,10 +18,16 @@ import dbc
 from .errors import RecordingError
 from .recorder import load_recording
 
+log = logging.getLogger(__name__)
+
 
 def plot_recording(recording: str | os.PathLike | Mapping[str, np.ndarray], png: str | os.PathLike,
-                   title: Optional[str] = None) -> Path:
-    """Write a 3-panel PNG (position [mm], p_A/p_B [bar], commanded/applied valve) and return its path."""
+                   title: Optional[str] = None) -> Optional[Path]:
+    """Write a 3-panel PNG (position [mm], p_A/p_B [bar], commanded/applied valve) and return its path;
+    None (and a warning) without matplotlib.
+
+    :raises RecordingError: if the recording lacks a column or the PNG cannot be written.
+    """
     data = load_recording(recording) if isinstance(recording, (str, os.PathLike)) else recording
     missing = [c for c in ("t", "y", "p_A", "p_B", "u_cmd", "u_applied") if c not in data]
     if missing:
@@ -29,7 +37,8 @@ def plot_recording(recording: str | os.PathLike | Mapping[str, np.ndarray], png:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError as exc:  # pragma: no cover - depends on extras
-        raise RecordingError(f"plotting needs matplotlib (the 'tools' extra): {exc}") from None
+        log.warning("no plot (matplotlib missing, the 'tools' extra: %s)", exc)
+        return None
 
     t = np.asarray(data["t"])
     fig, (ax_y, ax_p, ax_u) = plt.subplots(3, 1, sharex=True, figsize=(8, 7),
@@ -59,7 +68,7 @@ def plot_recording(recording: str | os.PathLike | Mapping[str, np.ndarray], png:
         out.parent.mkdir(parents=True, exist_ok=True)
         fig.savefig(out, dpi=110)
     except OSError as exc:
-        raise RecordingError(f"{out}: cannot write plot: {exc}") from None
+        raise RecordingError(f"{out}: cannot write plot: {exc}") from exc
     finally:
         plt.close(fig)
     return out

@@ -54,6 +54,19 @@ def test_open_loop_writes_recording_bus_log_plot_and_summary(tmp_path):
     assert summary["clock"]["clock"] == "lockstep" and summary["clock"]["samples"] == 50
 
 
+def test_without_matplotlib_the_run_writes_its_data_and_warns(tmp_path, monkeypatch, capsys, caplog):
+    """A vehicle install has no matplotlib: the plot is skipped with a warning, the run succeeds."""
+    monkeypatch.setitem(sys.modules, "matplotlib", None)     # import matplotlib -> ImportError
+    out = tmp_path / "novis"
+    rc = cli.main(["run", "--sequence", "stroke", "--duration", "0.2", "--out", str(out), "--interface",
+                   "virtual", "--channel", f"plant-nomatplotlib-{uuid.uuid4().hex}"])
+    assert rc == 0
+    assert (out / "truth.csv").is_file() and (out / "summary.json").is_file() and (out / "bus.blf").is_file()
+    assert not (out / "plot.png").exists()
+    assert "plot:" not in capsys.readouterr().out
+    assert any("no plot (matplotlib missing" in r.getMessage() for r in caplog.records)
+
+
 def test_open_loop_from_csv_sequence_with_config_files(tmp_path):
     seq = tmp_path / "seq.csv"
     seq.write_text("time,valve\n0.0,HOLD\n0.05,FILL\n0.1,HOLD\n")

@@ -104,11 +104,11 @@ def _fault(text: str) -> dict:
 def _seed_list(text: str) -> list[int]:
     """argparse type of ``--plant-seeds``: comma-separated integers >= 0."""
     from .compare import parse_seeds
-    from .errors import ConfigError
+    from .errors import HilConfigError
 
     try:
         return parse_seeds(text)
-    except ConfigError as exc:
+    except HilConfigError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 

@@ -81,7 +81,7 @@ from runtime.controllers import controller_class
 from runtime.jsonsafe import jsonable, write_json
 from runtime.stats import percentiles
 
-from .errors import ConfigError
+from .errors import HilConfigError
 from .evaluation import decision_difference, evaluate_run, first_move_difference, run_rows, states
 from .evaluation import gap as metric_gap
 from .exact import ExactReference
@@ -129,7 +129,7 @@ def parse_options(items: Sequence[str]) -> dict[str, dict]:
         key, sep, value = item.partition("=")
         name, dot, opt = key.partition(".")
         if not sep or not dot or not name or not opt:
-            raise ConfigError(f"--option {item!r}: expected CONTROLLER.KEY=VALUE, e.g. relay.t_lead=0.02")
+            raise HilConfigError(f"--option {item!r}: expected CONTROLLER.KEY=VALUE, e.g. relay.t_lead=0.02")
         try:
             parsed = json.loads(value)
         except json.JSONDecodeError:
@@ -143,7 +143,7 @@ def parse_seeds(text: str) -> list[int]:
     try:
         seeds = [int(part) for part in text.split(",") if part.strip()]
     except ValueError:
-        raise ConfigError(f"plant seeds {text!r}: expected comma-separated integers >= 0, e.g. 0,1,2") from None
+        raise HilConfigError(f"plant seeds {text!r}: expected comma-separated integers >= 0, e.g. 0,1,2") from None
     return resolve_seeds(plant_seeds=seeds)
 
 
@@ -153,15 +153,15 @@ def resolve_seeds(noise_seeds: Optional[int] = DEFAULT_NOISE_SEEDS,
     if plant_seeds is not None:
         seeds = [plant_seeds] if isinstance(plant_seeds, int) else list(plant_seeds)
         if not seeds:
-            raise ConfigError("plant seeds: the list is empty")
+            raise HilConfigError("plant seeds: the list is empty")
         for s in seeds:
             if isinstance(s, bool) or not isinstance(s, (int, np.integer)) or s < 0:
-                raise ConfigError(f"plant seeds: {s!r} is not an integer >= 0")
+                raise HilConfigError(f"plant seeds: {s!r} is not an integer >= 0")
         if len(set(seeds)) != len(seeds):
-            raise ConfigError(f"plant seeds given twice: {seeds}")
+            raise HilConfigError(f"plant seeds given twice: {seeds}")
         return [int(s) for s in seeds]
     if isinstance(noise_seeds, bool) or not isinstance(noise_seeds, (int, np.integer)) or noise_seeds < 1:
-        raise ConfigError(f"noise seeds: expected an integer >= 1, got {noise_seeds!r}")
+        raise HilConfigError(f"noise seeds: expected an integer >= 1, got {noise_seeds!r}")
     return list(range(int(noise_seeds)))
 
 
@@ -198,19 +198,19 @@ def _plan(profile: Any, controllers: Sequence[str], out_dir: Any, tree: Any, pro
           seed: Optional[int], velocity: str, controller_options: Any, with_exact: bool,
           seeds: list[int]) -> _Plan:
     if velocity not in VELOCITY_CHOICES:
-        raise ConfigError(f"velocity must be one of {', '.join(VELOCITY_CHOICES)}, got {velocity!r}")
+        raise HilConfigError(f"velocity must be one of {', '.join(VELOCITY_CHOICES)}, got {velocity!r}")
     names = [c.strip() for c in controllers if c.strip()]
     if not names:
-        raise ConfigError("no controllers given")
+        raise HilConfigError("no controllers given")
     if len(set(names)) != len(names):
-        raise ConfigError(f"controllers given twice: {names}")
+        raise HilConfigError(f"controllers given twice: {names}")
     prof = resolve_profile(profile, seed, None)
     prob = problem if isinstance(problem, ProblemConfig) else load_problem_config(problem)
     rcfg = runtime if isinstance(runtime, RuntimeConfig) else load_runtime_config(runtime)
     tree_path = Path(tree) if tree is not None else qempc.paths.tree()
     tree_users = frozenset(n for n in names if controller_class(n).requires_tree)
     if tree_users and not tree_path.exists():
-        raise ConfigError(f"{tree_path}: tree artifact not found (the {', '.join(sorted(tree_users))} "
+        raise HilConfigError(f"{tree_path}: tree artifact not found (the {', '.join(sorted(tree_users))} "
                           f"controller needs one; build it with qempc-partition build or pass --tree)")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -4,7 +4,7 @@
 
     QempcError
     +-- HilError                 the bench cannot be set up or run (buses, output directory)
-        +-- ConfigError (+ qempc ConfigError)   a bench setting or option
+        +-- HilConfigError (+ qempc ConfigError)   a bench setting or option
             +-- ProfileError     a reference profile (built-in name, CSV or TOML file)
 
 Errors of the packages the bench drives (``runtime``, ``plant_emulator``,
@@ -16,16 +16,16 @@ from __future__ import annotations
 from qempc.errors import ConfigError as _QempcConfigError
 from qempc.errors import QempcError
 
-__all__ = ["HilError", "ConfigError", "ProfileError"]
+__all__ = ["HilError", "HilConfigError", "ProfileError"]
 
 
 class HilError(QempcError):
     """The test bench cannot be set up or run."""
 
 
-class ConfigError(HilError, _QempcConfigError):
+class HilConfigError(HilError, _QempcConfigError):
     """A bench setting (clock, velocity source, controllers, duration, option) is invalid."""
 
 
-class ProfileError(ConfigError):
+class ProfileError(HilConfigError):
     """A reference profile (built-in name, CSV or TOML file) is unknown or malformed."""

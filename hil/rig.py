@@ -46,7 +46,7 @@ from runtime.contract import VALVE
 from runtime.controllers import Controller, create_controller
 from runtime.loop import ControlLoop
 
-from .errors import ConfigError, HilError
+from .errors import HilConfigError, HilError
 from .player import ReferencePlayer
 from .profiles import ReferenceProfile, resolve_profile
 from .recorder import BenchCycleLog
@@ -102,21 +102,21 @@ class RunOptions:
     lockstep_wait: float = 2.0
 
     def check(self) -> None:
-        """``ConfigError`` for an unknown clock or velocity source or a bad bus-log name."""
+        """``HilConfigError`` for an unknown clock or velocity source or a bad bus-log name."""
         if self.clock not in CLOCKS:
-            raise ConfigError(f"clock must be one of {', '.join(CLOCKS)}, got {self.clock!r}")
+            raise HilConfigError(f"clock must be one of {', '.join(CLOCKS)}, got {self.clock!r}")
         if self.velocity not in VELOCITY_SOURCES:
-            raise ConfigError(f"velocity must be one of {', '.join(VELOCITY_SOURCES)}, got {self.velocity!r}")
+            raise HilConfigError(f"velocity must be one of {', '.join(VELOCITY_SOURCES)}, got {self.velocity!r}")
         if self.velocity == "truth" and self.clock != "lockstep":
-            raise ConfigError("velocity 'truth' needs the lockstep clock (the truth frame must be there "
+            raise HilConfigError("velocity 'truth' needs the lockstep clock (the truth frame must be there "
                               "when the cycle runs)")
         name = self.bus_log
         if Path(name).name != name or not Path(name).suffix:
-            raise ConfigError(f"bus log {name!r}: give a plain file name with a suffix (.blf, .asc, .log)")
+            raise HilConfigError(f"bus log {name!r}: give a plain file name with a suffix (.blf, .asc, .log)")
         try:
             check_bus_log_name(name)
         except ValueError as exc:
-            raise ConfigError(f"bus log {name!r}: {exc}") from None
+            raise HilConfigError(f"bus log {name!r}: {exc}") from None
 
 
 def _node_config(spec: Any, seed: Optional[int], noise: bool, faults: Sequence) -> NodeConfig:
@@ -161,7 +161,7 @@ class Setup:
         prof = resolve_profile(o.profile)
         duration = prof.duration if o.duration is None else float(o.duration)
         if not duration > 0:
-            raise ConfigError(f"duration must be > 0 s, got {duration}")
+            raise HilConfigError(f"duration must be > 0 s, got {duration}")
         params = ClutchParams.from_mapping(prob.plant)
         ncfg = _node_config(o.node_config, o.seed, o.noise, o.faults)
         ctrl = create_controller(rcfg.controller, prob, o.tree)

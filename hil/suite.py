@@ -37,7 +37,7 @@ from typing import Any, Mapping, Sequence
 from runtime.jsonsafe import write_json
 
 from .compare import run_compare
-from .errors import ConfigError
+from .errors import HilConfigError
 from .profiles import resolve_profile
 
 __all__ = ["parse_profiles", "profile_dir", "suite_row", "summarize", "run_suite", "write_suite_markdown",
@@ -54,17 +54,17 @@ def parse_profiles(text: str) -> list[str]:
     out: list[str] = []
     for item in (s.strip() for s in str(text).split(",")):
         if not item:
-            raise ConfigError(f"profile list {text!r}: empty entry")
+            raise HilConfigError(f"profile list {text!r}: empty entry")
         m = _RANGE.match(item)
         if m:
             a, b = int(m.group(1)), int(m.group(2))
             if b < a:
-                raise ConfigError(f"profile list {text!r}: {item} is an empty range")
+                raise HilConfigError(f"profile list {text!r}: {item} is an empty range")
             out.extend(f"random:{k}" for k in range(a, b + 1))
         else:
             out.append(item)
     if len(set(out)) != len(out):
-        raise ConfigError(f"profile list {text!r} names a profile twice")
+        raise HilConfigError(f"profile list {text!r} names a profile twice")
     return out
 
 
@@ -129,20 +129,20 @@ def run_suite(profiles: Sequence[str], controllers: Sequence[str] = ("explicit",
     """:func:`hil.compare.run_compare` on every profile (same ``compare`` keyword arguments), then the
     rows against ``reference`` and the summary; writes ``suite.json`` and ``suite.md``. Returns the
     ``suite.json`` dictionary. ``reference`` and ``versus`` (None: no such count) must be among the
-    controllers, and every profile must resolve, before anything runs (``ConfigError``)."""
+    controllers, and every profile must resolve, before anything runs (``HilConfigError``)."""
     if not profiles:
-        raise ConfigError("suite: no profiles")
+        raise HilConfigError("suite: no profiles")
     controllers = [c.strip() for c in controllers]
     for role, name in (("reference", reference), ("versus", versus)):
         if name is not None and name not in controllers:
-            raise ConfigError(f"suite: the {role} controller {name!r} is not among the controllers "
+            raise HilConfigError(f"suite: the {role} controller {name!r} is not among the controllers "
                               f"{','.join(controllers)}")
     for p in profiles:   # every profile is checked before the first run
         resolve_profile(p)
     out = Path(out_dir)
     dirs = [profile_dir(p) for p in profiles]
     if len(set(dirs)) != len(dirs):
-        raise ConfigError(f"suite: two profiles would share a directory: {dirs}")
+        raise HilConfigError(f"suite: two profiles would share a directory: {dirs}")
     rows: dict[str, dict[str, Any]] = {}
     seeds = None
     for prof, d in zip(profiles, dirs):

@@ -74,7 +74,7 @@ import numpy as np
 from qempc.tomlconf import Table
 from runtime.tree import LEAF_ABOVE_TOLERANCE, LEAF_BOUNDARY, LEAF_INFEASIBLE, LEAF_NO_COMMON, LEAF_OK
 
-from .errors import ConfigError
+from .errors import PartitionConfigError
 from .points import GRID_FULL, Grid, validate_scales
 from .problem import Problem
 
@@ -117,7 +117,7 @@ class Settings:
     >>> Settings.from_tables({}, {"max_dept": 8}, n_dim=4, source="demo.toml")
     Traceback (most recent call last):
     ...
-    partition_tools.errors.ConfigError: demo.toml: [builder] unknown key(s): max_dept
+    partition_tools.errors.PartitionConfigError: demo.toml: [builder] unknown key(s): max_dept
     """
 
     eps_a: float = 0.001
@@ -146,18 +146,18 @@ class Settings:
                     n_dim: int, source: str = "<config>") -> "Settings":
         """Validate the raw tables.
 
-        :raises ConfigError: naming the file, table and key of a missing,
+        :raises PartitionConfigError: naming the file, table and key of a missing,
             unknown or invalid setting.
         """
         tol = dict(tolerance or {})
         bld = dict(builder or {})
-        t = Table(tol, "tolerance", source, error=ConfigError)
+        t = Table(tol, "tolerance", source, error=PartitionConfigError)
         eps_a = t.number("eps_a", TOLERANCE_DEFAULTS["eps_a"], lo=0.0)
         eps_r = t.number("eps_r", TOLERANCE_DEFAULTS["eps_r"], lo=0.0)
         t.finish()
         if eps_a <= 0.0 and eps_r <= 0.0:
             raise t.err("eps_a", "eps_a or eps_r must be > 0")
-        b = Table(bld, "builder", source, error=ConfigError)
+        b = Table(bld, "builder", source, error=PartitionConfigError)
         md = b.integer("max_depth", BUILDER_DEFAULTS["max_depth"], lo=1, hi=64)
         mt = b.raw("max_depth_tolerance", None)
         mt = md if mt is None else b.integer("max_depth_tolerance", lo=1)
@@ -188,12 +188,12 @@ class Settings:
     def grid(self, box_lo: Sequence[float], box_hi: Sequence[float], names: Sequence[str]) -> Grid:
         """The grid of the box X with ``grid_knots``.
 
-        :raises ConfigError: naming ``[builder] grid_knots`` if the knots do not fit X.
+        :raises PartitionConfigError: naming ``[builder] grid_knots`` if the knots do not fit X.
         """
         try:
             return Grid.from_knots(box_lo, box_hi, names, dict(self.grid_knots))
         except ValueError as exc:
-            raise ConfigError(f"{self.source}: [builder] grid_knots: {exc}") from exc
+            raise PartitionConfigError(f"{self.source}: [builder] grid_knots: {exc}") from exc
 
     def tables(self) -> dict[str, dict[str, Any]]:
         """The raw ``[tolerance]`` and ``[builder]`` tables (what the artifact stores)."""
@@ -224,7 +224,7 @@ def _grid_knots(b: Table) -> tuple[tuple[str, tuple[float, ...]], ...]:
     """``[builder] grid_knots``: axis name -> knots of the grid from box_lo to box_hi
     (checked against the box by :meth:`Settings.grid`)."""
     table = b.table_value("grid_knots")
-    sub = Table(table, "builder.grid_knots", b.source, error=ConfigError)
+    sub = Table(table, "builder.grid_knots", b.source, error=PartitionConfigError)
     return tuple((str(name), tuple(sub.vector(name))) for name in table)
 
 

@@ -16,7 +16,7 @@ from qempc.tomlconf import read_toml
 from runtime.hashing import problem_hash, settings_hash
 
 from .algorithm import Settings
-from .errors import ConfigError
+from .errors import PartitionConfigError
 from .problem import Problem, read_problem_tables
 from .problems import problem_from_tables
 
@@ -40,7 +40,7 @@ class BuildConfig:
     def from_mapping(cls, cfg: Mapping[str, Any], source: str = "<config>") -> "BuildConfig":
         """From a parsed config (other tables are ignored).
 
-        :raises ConfigError: naming ``source`` if ``[problem]`` is missing or a
+        :raises PartitionConfigError: naming ``source`` if ``[problem]`` is missing or a
             build table is not a table.
 
         >>> cfg = BuildConfig.from_mapping({"problem": {"horizon": 3}, "notes": {}}, "demo.toml")
@@ -49,13 +49,13 @@ class BuildConfig:
         >>> BuildConfig.from_mapping({"plant": {}}, "demo.toml")
         Traceback (most recent call last):
         ...
-        partition_tools.errors.ConfigError: demo.toml: missing table [problem]
+        partition_tools.errors.PartitionConfigError: demo.toml: missing table [problem]
         """
         for key in TABLES:
             if key in cfg and not isinstance(cfg[key], Mapping):
-                raise ConfigError(f"{source}: [{key}] must be a table")
+                raise PartitionConfigError(f"{source}: [{key}] must be a table")
         if "problem" not in cfg:
-            raise ConfigError(f"{source}: missing table [problem]")
+            raise PartitionConfigError(f"{source}: missing table [problem]")
         return cls(plant=dict(cfg.get("plant", {})), problem=dict(cfg["problem"]),
                    tolerance=dict(cfg.get("tolerance", {})), builder=dict(cfg.get("builder", {})),
                    source=source)
@@ -64,10 +64,10 @@ class BuildConfig:
     def from_toml(cls, path: str | os.PathLike) -> "BuildConfig":
         """From a TOML file.
 
-        :raises ConfigError: naming the file if it is missing, not valid TOML or
+        :raises PartitionConfigError: naming the file if it is missing, not valid TOML or
             lacks ``[problem]``.
         """
-        return cls.from_mapping(read_toml(path, "config", error=ConfigError), str(path))
+        return cls.from_mapping(read_toml(path, "config", error=PartitionConfigError), str(path))
 
     def replace(self, **tables: Mapping[str, Any]) -> "BuildConfig":
         """A copy with some tables replaced (e.g. a sub-box or a coarser tolerance)."""
@@ -94,14 +94,14 @@ class BuildConfig:
     def make_problem(self) -> Problem:
         """The problem of ``[plant]`` and ``[problem]``.
 
-        :raises ConfigError: naming ``source``, table and key of an invalid setting.
+        :raises PartitionConfigError: naming ``source``, table and key of an invalid setting.
         """
         return problem_from_tables(read_problem_tables(self.problem_tables, self.source))
 
     def make_settings(self, n_dim: int) -> Settings:
         """The Algorithm 1 settings of ``[tolerance]`` and ``[builder]``.
 
-        :raises ConfigError: naming ``source``, table and key of an invalid setting.
+        :raises PartitionConfigError: naming ``source``, table and key of an invalid setting.
         """
         return Settings.from_tables(self.tolerance, self.builder, n_dim, self.source)
 
@@ -109,6 +109,6 @@ class BuildConfig:
 def load_build_config(path: str | os.PathLike) -> BuildConfig:
     """Read a TOML config with [plant], [problem], [tolerance] and [builder] tables.
 
-    :raises ConfigError: as :meth:`BuildConfig.from_toml`.
+    :raises PartitionConfigError: as :meth:`BuildConfig.from_toml`.
     """
     return BuildConfig.from_toml(path)

@@ -53,7 +53,7 @@ from .build_config import BuildConfig
 from .build_state import LEAF as _LEAF
 from .build_state import Nodes, PointCache
 from .checkpoint import default_checkpoint, read_checkpoint, write_checkpoint
-from .errors import BuildError, ConfigError
+from .errors import BuildError, PartitionConfigError
 from .points import GRID_FULL, grid_points, point_keys
 from .refit import refit_focus_leaves
 from .space import PartitionSpace
@@ -92,7 +92,7 @@ class Builder:
     (points per solver task), ``checkpoint`` (path or None), ``checkpoint_interval``
     (seconds between checkpoints, 0 = every wave), ``progress`` (tqdm bar on stderr).
 
-    :raises ConfigError: if the config's problem or settings are invalid.
+    :raises PartitionConfigError: if the config's problem or settings are invalid.
     :raises BuildError: for ``workers`` < 1, ``wave_size`` or ``chunk_points`` < 1.
     """
 
@@ -244,7 +244,7 @@ class Builder:
             return None
         if settings.focus not in problem.regions:
             known = ", ".join(sorted(problem.regions)) or "none"
-            raise ConfigError(f"[builder] focus: problem {problem.name!r} has no region "
+            raise PartitionConfigError(f"[builder] focus: problem {problem.name!r} has no region "
                               f"{settings.focus!r} (regions: {known})")
         return problem.regions[settings.focus]
 
@@ -452,7 +452,7 @@ def build(config: BuildConfig | Mapping[str, Any] | str | os.PathLike, *, out: s
     ``checkpoint`` is given; the checkpoint is removed after success).
     ``options``: see :class:`Builder` (executor, workers, wave_size, ...).
 
-    :raises ConfigError: if the config (file or mapping) is missing or invalid.
+    :raises PartitionConfigError: if the config (file or mapping) is missing or invalid.
     :raises BuildError: for bad options, a checkpoint that cannot be resumed or a
         worker process that died.
     :raises OSError: if the artifact cannot be written to ``out``.

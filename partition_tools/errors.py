@@ -5,7 +5,7 @@ everything this package raises on purpose; messages name the file, table and
 key (or argument) that is wrong. Every CLI maps a ``QempcError`` to one line
 on stderr and exit status 2.
 
-- ``ConfigError``: a problem / builder setting (also a ``qempc`` ``ConfigError``
+- ``PartitionConfigError``: a problem / builder setting (also a ``qempc`` ``ConfigError``
   and a ``ValueError``);
 - ``SolverError``: bad arguments to the NIP solver or Procedures 1-3 (also a ``ValueError``);
 - ``BuildError``: the partition build cannot proceed (workers, checkpoints);
@@ -21,7 +21,7 @@ class PartitionToolsError(QempcError):
     """Base class of every error raised by ``partition_tools``."""
 
 
-class ConfigError(PartitionToolsError, _QempcConfigError):
+class PartitionConfigError(PartitionToolsError, _QempcConfigError):
     """A problem/builder configuration value is missing, unknown or invalid.
 
     The message names the file (when known), the table and the key, e.g.

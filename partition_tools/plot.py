@@ -295,7 +295,7 @@ def tree_config(tree: TreeArtifact, config: str | os.PathLike | None = None) -> 
     """The :class:`~partition_tools.build_config.BuildConfig` of the tree's problem: ``config``
     (a TOML file) if given, else the definition stored in the tree's header.
 
-    :raises partition_tools.errors.ConfigError: if ``config`` is missing or invalid.
+    :raises partition_tools.errors.PartitionConfigError: if ``config`` is missing or invalid.
     :raises PartitionToolsError: if there is no ``config`` and the header has no
         problem definition.
     """
@@ -315,7 +315,7 @@ def slice_errors(tree: TreeArtifact, config: "BuildConfig", fixed: Mapping[str, 
     ``coordinates``, those whose parameters lie outside X are dropped), P2 solved exactly at
     each (:func:`partition_tools.solver.solve_points`) and the tree's K_0 evaluated there.
 
-    :raises partition_tools.errors.ConfigError: if the config's problem is invalid.
+    :raises partition_tools.errors.PartitionConfigError: if the config's problem is invalid.
     :raises runtime.errors.ArtifactMismatch: if the tree was built for another
         problem (hash, box, levels, horizon).
     :raises PartitionToolsError: if a fixed value lies outside the partition box.

@@ -51,7 +51,7 @@ from runtime.config import read_box, read_common_keys
 from runtime.hashing import problem_hash
 from runtime.tree import no_move_value
 
-from .errors import ConfigError, SolverError
+from .errors import PartitionConfigError, SolverError
 
 try:  # numba is required for partition_tools (the ``tools`` extra)
     import numba
@@ -131,10 +131,10 @@ def _kernel_label(name: str, func: Any) -> str:
 
 
 def _compile_kernel(name: str, func: Any, sig: Any) -> Callable:
-    """njit one kernel; a wrong arity or a numba typing/compile error is a ConfigError naming it."""
+    """njit one kernel; a wrong arity or a numba typing/compile error is a PartitionConfigError naming it."""
     label = _kernel_label(name, func)
     if not callable(func):
-        raise ConfigError(f"{label} is not callable")
+        raise PartitionConfigError(f"{label} is not callable")
     import inspect
     try:
         params = inspect.signature(func).parameters.values()
@@ -144,7 +144,7 @@ def _compile_kernel(name: str, func: Any, sig: Any) -> Callable:
         positional = [p for p in params if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD)]
         if (len(positional) != KERNEL_ARITY[name]
                 or any(p.kind in (p.VAR_POSITIONAL, p.VAR_KEYWORD, p.KEYWORD_ONLY) for p in params)):
-            raise ConfigError(f"{label} must take exactly {KERNEL_ARITY[name]} positional arguments "
+            raise PartitionConfigError(f"{label} must take exactly {KERNEL_ARITY[name]} positional arguments "
                               f"(signature {sig}), got {len(positional)}")
     try:
         return numba.njit(sig, cache=True)(func)
@@ -153,7 +153,7 @@ def _compile_kernel(name: str, func: Any, sig: Any) -> Callable:
         lines = [line for line in lines if not line.startswith("Failed in nopython mode pipeline")]
         text = " ".join(lines)
         text = text if len(text) <= 400 else text[:397] + "..."
-        raise ConfigError(f"{label} does not compile with numba as {sig}: "
+        raise PartitionConfigError(f"{label} does not compile with numba as {sig}: "
                           f"{type(exc).__name__}: {text}") from exc
 
 
@@ -164,7 +164,7 @@ def module_kernels(module_name: str) -> Kernels:
     module = sys.modules[module_name]
     missing = [name for name in Kernels._fields if not hasattr(module, name)]
     if missing:
-        raise ConfigError(f"problem module {module_name!r} has no kernel function(s) {', '.join(missing)}")
+        raise PartitionConfigError(f"problem module {module_name!r} has no kernel function(s) {', '.join(missing)}")
     return compile_kernels(**{name: getattr(module, name) for name in Kernels._fields})
 
 
@@ -303,7 +303,7 @@ class ProblemTables:
 
     def plant_table(self) -> Table:
         """A strict reader of ``[plant]`` (for problems that are not the clutch)."""
-        return Table(self.plant, "plant", self.source, error=ConfigError)
+        return Table(self.plant, "plant", self.source, error=PartitionConfigError)
 
 
 def _plain(table: Mapping[str, Any]) -> dict:
@@ -316,13 +316,13 @@ def read_problem_tables(config: str | os.PathLike | Mapping[str, Any],
     if isinstance(config, Mapping):
         data, where = dict(config), source or "<config>"
     else:
-        data, where = read_toml(config, "config", error=ConfigError), source or str(config)
+        data, where = read_toml(config, "config", error=PartitionConfigError), source or str(config)
     if "problem" not in data:
-        raise ConfigError(f"{where}: missing table [problem]")
+        raise PartitionConfigError(f"{where}: missing table [problem]")
     plant = data.get("plant", {})
     if not isinstance(plant, Mapping):
-        raise ConfigError(f"{where}: [plant] must be a table")
-    problem = Table(data["problem"], "problem", where, error=ConfigError)
+        raise PartitionConfigError(f"{where}: [plant] must be a table")
+    problem = Table(data["problem"], "problem", where, error=PartitionConfigError)
     return ProblemTables(plant=dict(plant), problem=problem,
                          raw={"plant": _plain(plant), "problem": _plain(problem.data)}, source=where)
 

@@ -92,7 +92,7 @@ def refit_focus_leaves(tree: TreeArtifact, config: BuildConfig, region: RegionTe
     there (the builder passes its point cache); default: solve again with the exact solver
     in parallel (:func:`~.validate.solve_many` with ``executor``/``workers``).
 
-    :raises partition_tools.errors.ConfigError: if the settings stored in the tree or the
+    :raises partition_tools.errors.PartitionConfigError: if the settings stored in the tree or the
         config's problem are invalid.
     """
     t0 = time.perf_counter()

@@ -18,7 +18,7 @@ import numpy as np
 from runtime.coordinates import AxisOffset
 
 from .algorithm import Settings
-from .errors import ConfigError
+from .errors import PartitionConfigError
 from .points import Grid
 
 if TYPE_CHECKING:
@@ -35,7 +35,7 @@ class PartitionSpace:
     ``box_lo``/``box_hi``: the problem's X (n,); ``coordinates``: the map or None;
     ``names``: the problem's parameter names.
 
-    :raises ConfigError: naming ``[builder] coordinates`` if the map does not fit
+    :raises PartitionConfigError: naming ``[builder] coordinates`` if the map does not fit
         X, or ``[builder] grid_knots`` if the knots do not fit Z.
     """
 
@@ -52,7 +52,7 @@ class PartitionSpace:
             try:
                 coordinates.check_box(self.x_lo, self.x_hi)
             except ValueError as exc:
-                raise ConfigError(f"{settings.source}: [builder] coordinates: {exc}") from exc
+                raise PartitionConfigError(f"{settings.source}: [builder] coordinates: {exc}") from exc
             self.z_lo, self.z_hi = coordinates.image_box(self.x_lo, self.x_hi)
             self.names[coordinates.axis] = coordinates.name
         self.grid: Grid = settings.grid(self.z_lo, self.z_hi, self.names)
@@ -61,13 +61,13 @@ class PartitionSpace:
     def of_problem(cls, problem: "Problem", settings: Settings) -> "PartitionSpace":
         """The space of a build: ``[builder] coordinates`` names one of ``problem.coordinates``.
 
-        :raises ConfigError: if the problem has no such coordinates, and as the constructor.
+        :raises PartitionConfigError: if the problem has no such coordinates, and as the constructor.
         """
         coords = None
         if settings.coordinates is not None:
             if settings.coordinates not in problem.coordinates:
                 known = ", ".join(sorted(problem.coordinates)) or "none"
-                raise ConfigError(f"{settings.source}: [builder] coordinates: problem {problem.name!r} "
+                raise PartitionConfigError(f"{settings.source}: [builder] coordinates: problem {problem.name!r} "
                                   f"has no coordinates {settings.coordinates!r} (coordinates: {known})")
             coords = problem.coordinates[settings.coordinates]
         return cls(problem.box_lo, problem.box_hi, problem.param_names, coords, settings)
@@ -76,7 +76,7 @@ class PartitionSpace:
     def of_tree(cls, tree: "TreeArtifact") -> "PartitionSpace":
         """The space a tree was built in (its settings, X and coordinates).
 
-        :raises ConfigError: if the settings stored in the tree are invalid.
+        :raises PartitionConfigError: if the settings stored in the tree are invalid.
         """
         settings = Settings.from_tables(tree.settings.get("tolerance"), tree.settings.get("builder"),
                                         tree.n_dim, "the tree's settings")

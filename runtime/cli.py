@@ -51,7 +51,7 @@ from qempc.tomlconf import read_toml
 from .bus import add_bus_arguments, bus_logger, open_bus
 from .config import (ProblemConfig, RuntimeConfig, default_runtime_config_path, load_problem_config,
                      load_runtime_config)
-from .errors import ArtifactMismatch, ConfigError
+from .errors import ArtifactMismatch, RuntimeConfigError
 
 __all__ = ["main", "build_parser", "add_config_arguments", "add_tree_argument", "load_configs",
            "require_clutch", "tree_for", "TREE_FOUND", "CONFIG_FOUND"]
@@ -117,16 +117,16 @@ def require_clutch(tree: Optional[Path], config: Optional[Path]) -> None:
     The tree's header names its problem (``problem.problem.name``) and state
     (``param_names``); the problem file its ``[problem] name``.
 
-    :raises runtime.errors.ConfigError: the problem file is of another problem (or unreadable)
+    :raises runtime.errors.RuntimeConfigError: the problem file is of another problem (or unreadable)
     :raises runtime.errors.ArtifactMismatch: the tree is of another problem
     :raises runtime.errors.ArtifactError: the tree cannot be loaded
     """
     if config is not None and Path(config).is_file():
-        data = read_toml(config, "problem config", error=ConfigError)
+        data = read_toml(config, "problem config", error=RuntimeConfigError)
         problem = data.get("problem")
         name = problem.get("name") if isinstance(problem, dict) else None
         if isinstance(name, str) and name != CLUTCH:
-            raise ConfigError(f"{config}: [problem] name = {name!r}: {_CONTRACT}; use a clutch problem "
+            raise RuntimeConfigError(f"{config}: [problem] name = {name!r}: {_CONTRACT}; use a clutch problem "
                               f"file (default: {qempc.paths.config('clutch.toml')}); other problems' trees "
                               "are built, validated and exported with qempc-partition")
     if tree is None:
@@ -147,7 +147,7 @@ def require_clutch(tree: Optional[Path], config: Optional[Path]) -> None:
 def load_configs(args: argparse.Namespace) -> tuple[ProblemConfig, RuntimeConfig]:
     """The problem and runtime configs of ``--config`` / ``--runtime-config`` / ``--controller``.
 
-    :raises runtime.errors.ConfigError: a file cannot be read or has a wrong value
+    :raises runtime.errors.RuntimeConfigError: a file cannot be read or has a wrong value
     """
     problem = load_problem_config(args.config)
     rt_path = getattr(args, "runtime_config", None) or default_runtime_config_path()

@@ -8,7 +8,7 @@ Two TOML files, read with the one strict reader :mod:`qempc.tomlconf`:
   sampling time ``Ts``, the error saturation ``e_sat`` (eq. (30)), the input
   levels and the box X; from ``[plant]`` the few constants the velocity
   estimator needs (:meth:`ProblemConfig.plant_constant`: a missing one is a
-  ``ConfigError`` naming it; there are no fallback values).
+  ``RuntimeConfigError`` naming it; there are no fallback values).
 - the *runtime* file (``configs/runtime.toml``): controller, predictor (valve-delay
   compensation), failsafe, constraint recovery, sensor plausibility, loop, watchdog, estimator,
   send, real-time and log settings. Every key is optional (defaults below); unknown keys are
@@ -24,7 +24,7 @@ it). The problem file's physical values are range-checked when it is read
 for 0.01 is refused), ``e_sat`` > 0, and the ``[plant]`` constants the runtime
 reads (:data:`PLANT_RANGES`: masses, areas, pressures positive, friction and
 spring constants >= 0, ``y_stop_min < y_stop_max``, ``P_S > P_0``,
-``0 <= valve_delay <= Ts``); a bad value is a ``ConfigError`` naming the key, never
+``0 <= valve_delay <= Ts``); a bad value is a ``RuntimeConfigError`` naming the key, never
 a ``ZeroDivisionError`` later.
 
 Default paths come from :mod:`qempc.paths`. Valve and mode names are those of
@@ -47,7 +47,7 @@ from qempc.tomlconf import Table, read_toml
 
 from .contract import valve_value
 from .cyclelog import MEASURED_STATE_COLUMNS
-from .errors import ConfigError
+from .errors import RuntimeConfigError
 from .hashing import problem_hash
 
 __all__ = [
@@ -60,7 +60,7 @@ __all__ = [
 
 
 def _table(data: Any, name: str, source: str) -> Table:
-    return Table(data, name, source, ConfigError)
+    return Table(data, name, source, RuntimeConfigError)
 
 
 # ---------------------------------------------------------------------------
@@ -86,7 +86,7 @@ class ProblemConfig:
         return problem_hash(self.plant, self.problem)
 
     def plant_constant(self, name: str) -> float:
-        """A numeric ``[plant]`` constant; ``ConfigError`` naming the key when missing or not a number."""
+        """A numeric ``[plant]`` constant; ``RuntimeConfigError`` naming the key when missing or not a number."""
         return _table(self.plant, "plant", self.source).number(name)
 
 
@@ -172,14 +172,14 @@ def load_problem_config(path: str | os.PathLike | None = None) -> ProblemConfig:
     """Read the problem file (default ``qempc.paths.config("clutch.toml")``); ``[plant]`` and
     ``[problem]`` are required.
 
-    :raises ConfigError: the file, a table or a key is missing or out of range (named)
+    :raises RuntimeConfigError: the file, a table or a key is missing or out of range (named)
     """
     path = qempc.paths.config("clutch.toml") if path is None else path
     source = str(path)
-    data = read_toml(path, "problem config", error=ConfigError)
+    data = read_toml(path, "problem config", error=RuntimeConfigError)
     for name in ("plant", "problem"):
         if not isinstance(data.get(name), dict):
-            raise ConfigError(f"{source}: missing [{name}] table")
+            raise RuntimeConfigError(f"{source}: missing [{name}] table")
     t = _table(data["problem"], "problem", source)
     spec = read_common_keys(t, ts_max=TS_MAX)
     _check_plant(_table(data["plant"], "plant", source), spec["Ts"])
@@ -510,7 +510,7 @@ def _watchdog(t: Table, d: WatchdogSettings) -> WatchdogSettings:
     timeouts = dict(d.timeouts)
     for name in list(t.data):
         if name not in timeouts:
-            raise ConfigError(f"{t.source}: [watchdog] {name}: unknown message "
+            raise RuntimeConfigError(f"{t.source}: [watchdog] {name}: unknown message "
                               f"(known: {', '.join(sorted(timeouts))})")
         timeouts[name] = t.integer(name, timeouts[name], lo=0, hi=1000)
     return WatchdogSettings(timeouts=timeouts)
@@ -566,7 +566,7 @@ def runtime_config_from_mapping(data: Mapping[str, Any], source: str = "<mapping
     """Validate a parsed runtime TOML document (see the dataclasses for the keys)."""
     unknown = sorted(set(data) - set(_SECTIONS))
     if unknown:
-        raise ConfigError(f"{source}: unknown table(s): {', '.join(unknown)} (known: {', '.join(_SECTIONS)})")
+        raise RuntimeConfigError(f"{source}: unknown table(s): {', '.join(unknown)} (known: {', '.join(_SECTIONS)})")
     defaults = RuntimeConfig()
     sections: dict[str, Any] = {}
     for name in _SECTIONS:
@@ -586,4 +586,4 @@ def load_runtime_config(path: str | os.PathLike | None = None) -> RuntimeConfig:
     """Read the runtime file; ``None`` gives the built-in defaults."""
     if path is None:
         return RuntimeConfig()
-    return runtime_config_from_mapping(read_toml(path, "runtime config", error=ConfigError), str(path))
+    return runtime_config_from_mapping(read_toml(path, "runtime config", error=RuntimeConfigError), str(path))

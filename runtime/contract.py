@@ -54,7 +54,7 @@ def valve_levels() -> dict[str, int]:
 def valve_value(name: str | int, where: str) -> int:
     """The valve value of a name (``"HOLD"``, any case) or int.
 
-    :raises runtime.errors.ConfigError: naming ``where`` for anything that is
+    :raises runtime.errors.RuntimeConfigError: naming ``where`` for anything that is
         not a valve state (a bool, another int, another name).
 
     >>> valve_value("hold", "[failsafe] valve"), valve_value(3, "[failsafe] valve")
@@ -62,17 +62,17 @@ def valve_value(name: str | int, where: str) -> int:
     >>> valve_value(7, "[failsafe] valve")
     Traceback (most recent call last):
     ...
-    runtime.errors.ConfigError: [failsafe] valve: valve value 7 is not one of [1, 2, 3]
+    runtime.errors.RuntimeConfigError: [failsafe] valve: valve value 7 is not one of [1, 2, 3]
     """
-    from .errors import ConfigError
+    from .errors import RuntimeConfigError
 
     levels = valve_levels()
     if isinstance(name, bool):
-        raise ConfigError(f"{where}: expected a valve name {sorted(levels)}, got {name!r}")
+        raise RuntimeConfigError(f"{where}: expected a valve name {sorted(levels)}, got {name!r}")
     if isinstance(name, int):
         if name in levels.values():
             return name
-        raise ConfigError(f"{where}: valve value {name} is not one of {sorted(levels.values())}")
+        raise RuntimeConfigError(f"{where}: valve value {name} is not one of {sorted(levels.values())}")
     if isinstance(name, str) and name.upper() in levels:
         return levels[name.upper()]
-    raise ConfigError(f"{where}: expected a valve name {sorted(levels)}, got {name!r}")
+    raise RuntimeConfigError(f"{where}: expected a valve name {sorted(levels)}, got {name!r}")

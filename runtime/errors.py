@@ -7,7 +7,7 @@ everything the runtime raises on bad input::
     +-- QempcRuntimeError
         +-- ArtifactError           missing/corrupt tree artifact
         |   +-- ArtifactMismatch    a valid artifact of another problem (hash, box, levels)
-        +-- ConfigError (+ qempc ConfigError)   a runtime or problem setting
+        +-- RuntimeConfigError (+ qempc ConfigError)   a runtime or problem setting
         |   +-- ControllerError     unknown controller name, cannot be loaded or built
         +-- BusSetupError           the CAN bus cannot be opened with the given arguments
         +-- RecordError             a recorded log (cycle CSV, ...) is missing or malformed
@@ -20,7 +20,7 @@ from __future__ import annotations
 from qempc.errors import ConfigError as _QempcConfigError
 from qempc.errors import QempcError
 
-__all__ = ["QempcRuntimeError", "ArtifactError", "ArtifactMismatch", "ConfigError", "ControllerError",
+__all__ = ["QempcRuntimeError", "ArtifactError", "ArtifactMismatch", "RuntimeConfigError", "ControllerError",
            "BusSetupError", "RecordError"]
 
 
@@ -36,11 +36,11 @@ class ArtifactMismatch(ArtifactError):
     """A valid artifact that does not belong to the configured problem (hash, box, levels)."""
 
 
-class ConfigError(QempcRuntimeError, _QempcConfigError):
+class RuntimeConfigError(QempcRuntimeError, _QempcConfigError):
     """A runtime or problem configuration value is missing or invalid."""
 
 
-class ControllerError(ConfigError):
+class ControllerError(RuntimeConfigError):
     """A controller name is unknown or its implementation cannot be loaded/built."""
 
 

@@ -104,7 +104,7 @@ class VelocityEstimator:
 
     :param settings: ``[estimator]`` settings.
     :param problem: the problem config (``Ts`` and the ``[plant]`` constants of
-        :data:`PLANT_CONSTANTS`; a missing one raises ``ConfigError`` naming it).
+        :data:`PLANT_CONSTANTS`; a missing one raises ``RuntimeConfigError`` naming it).
     """
 
     def __init__(self, settings: EstimatorSettings, problem: ProblemConfig) -> None:

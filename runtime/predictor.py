@@ -26,7 +26,7 @@ from collections.abc import Mapping
 from typing import Any, Optional, Protocol, runtime_checkable
 
 from .config import PredictorSettings, ProblemConfig
-from .errors import ConfigError
+from .errors import RuntimeConfigError
 from .registry import Registry
 
 __all__ = ["ENTRY_POINT_GROUP", "REGISTRY", "Predictor", "PredictorClass", "DelayCompensation", "known_predictors",
@@ -63,7 +63,7 @@ def _unknown(name: str, known: Mapping[str, str]) -> str:
 
 
 #: The predictors selectable by name (:mod:`runtime.registry`).
-REGISTRY = Registry(ENTRY_POINT_GROUP, "[predictor]", ConfigError, _unknown, fix=_FIX)
+REGISTRY = Registry(ENTRY_POINT_GROUP, "[predictor]", RuntimeConfigError, _unknown, fix=_FIX)
 
 
 def known_predictors() -> dict[str, str]:
@@ -78,7 +78,7 @@ def _no_constructor(obj: Any) -> Optional[str]:
 def predictor_class(name: str) -> PredictorClass:
     """The class of an entry-point name or ``"module:Class"``, imported now.
 
-    :raises ConfigError: unknown name, import failure, or no ``from_plant_table``
+    :raises RuntimeConfigError: unknown name, import failure, or no ``from_plant_table``
     """
     return REGISTRY.load(name, _no_constructor)
 
@@ -96,16 +96,16 @@ class DelayCompensation:
 
     def __init__(self, predictor: Predictor, delay: Optional[float], ts: float, name: str = "predictor") -> None:
         if not callable(getattr(predictor, "predict", None)):
-            raise ConfigError(f"[predictor] {name!r}: {type(predictor).__name__} has no predict()")
+            raise RuntimeConfigError(f"[predictor] {name!r}: {type(predictor).__name__} has no predict()")
         if delay is None:
             delay = getattr(predictor, "valve_delay", None)
             where = f"the valve_delay of predictor {name!r}"
         else:
             where = "[predictor] delay"
         if isinstance(delay, bool) or not isinstance(delay, (int, float)) or not math.isfinite(delay):
-            raise ConfigError(f"{where}: expected a finite number of seconds, got {delay!r}")
+            raise RuntimeConfigError(f"{where}: expected a finite number of seconds, got {delay!r}")
         if not 0.0 <= delay <= ts:
-            raise ConfigError(f"{where}: {delay!r} s must be in [0, Ts = {ts} s] (one command in flight)")
+            raise RuntimeConfigError(f"{where}: {delay!r} s must be in [0, Ts = {ts} s] (one command in flight)")
         self.predictor = predictor
         self.delay = float(delay)
         self.name = name
@@ -127,16 +127,16 @@ def create_compensation(settings: PredictorSettings, problem: ProblemConfig) -> 
     """The configured delay compensation (None for ``name = "none"``).
 
     Loads the predictor class by name, builds it from ``problem.plant`` and
-    checks the delay; every failure is a :class:`ConfigError` naming the fix.
+    checks the delay; every failure is a :class:`RuntimeConfigError` naming the fix.
     """
     if not settings.enabled:
         return None
     cls = predictor_class(settings.name)
     try:
         predictor = cls.from_plant_table(problem.plant)
-    except ConfigError:
+    except RuntimeConfigError:
         raise
     except Exception as exc:  # the predictor's own validation error (e.g. a bad [plant] value)
-        raise ConfigError(f"[predictor] {settings.name!r}: cannot be built from [plant] of "
+        raise RuntimeConfigError(f"[predictor] {settings.name!r}: cannot be built from [plant] of "
                           f"{problem.source}: {exc}") from None
     return DelayCompensation(predictor, settings.delay, problem.Ts, settings.name)

@@ -26,15 +26,15 @@ import numpy as np
 
 from .contract import Valve
 from .controllers import Controller, ControllerContext, Decision
-from .errors import ConfigError
+from .errors import RuntimeConfigError
 
 
 def _optional_number(name: str, value: Any) -> float | None:
-    """None, or a finite real number as float (``ConfigError`` naming ``name`` otherwise)."""
+    """None, or a finite real number as float (``RuntimeConfigError`` naming ``name`` otherwise)."""
     if value is None:
         return None
     if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
-        raise ConfigError(f"relay: {name} must be a finite number [m] or None, got {value!r}")
+        raise RuntimeConfigError(f"relay: {name} must be a finite number [m] or None, got {value!r}")
     return float(value)
 
 
@@ -58,30 +58,30 @@ class RelaySettings:
         for f in fields(self):
             value = getattr(self, f.name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-                raise ConfigError(f"[controller.relay] {f.name}: must be a finite number, got {value!r}")
+                raise RuntimeConfigError(f"[controller.relay] {f.name}: must be a finite number, got {value!r}")
             object.__setattr__(self, f.name, float(value))
         if self.band_abs <= 0.0:
-            raise ConfigError(f"[controller.relay] band_abs: must be > 0 m, got {self.band_abs!r}")
+            raise RuntimeConfigError(f"[controller.relay] band_abs: must be > 0 m, got {self.band_abs!r}")
         if self.band_rel < 0.0:
-            raise ConfigError(f"[controller.relay] band_rel: must be >= 0, got {self.band_rel!r}")
+            raise RuntimeConfigError(f"[controller.relay] band_rel: must be >= 0, got {self.band_rel!r}")
         if not 0.0 <= self.hysteresis < 1.0:
-            raise ConfigError(f"[controller.relay] hysteresis: must be in [0, 1), got {self.hysteresis!r}")
+            raise RuntimeConfigError(f"[controller.relay] hysteresis: must be in [0, 1), got {self.hysteresis!r}")
         if self.t_lead < 0.0:
-            raise ConfigError(f"[controller.relay] t_lead: must be >= 0 s, got {self.t_lead!r}")
+            raise RuntimeConfigError(f"[controller.relay] t_lead: must be >= 0 s, got {self.t_lead!r}")
         if self.stroke_lead < 0.0:
-            raise ConfigError(f"[controller.relay] stroke_lead: must be >= 0 s, got {self.stroke_lead!r}")
+            raise RuntimeConfigError(f"[controller.relay] stroke_lead: must be >= 0 s, got {self.stroke_lead!r}")
         if not self.p_vent_min < self.p_fill_max:
-            raise ConfigError("[controller.relay] p_vent_min: must be below p_fill_max "
+            raise RuntimeConfigError("[controller.relay] p_vent_min: must be below p_fill_max "
                               f"({self.p_vent_min!r} >= {self.p_fill_max!r})")
 
     @classmethod
     def from_mapping(cls, values: Mapping[str, Any] | None) -> "RelaySettings":
-        """From a config table; unknown keys raise :class:`ConfigError` naming them."""
+        """From a config table; unknown keys raise :class:`RuntimeConfigError` naming them."""
         values = dict(values or {})
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(values) - known)
         if unknown:
-            raise ConfigError(f"[controller.relay] unknown key(s): {', '.join(unknown)} "
+            raise RuntimeConfigError(f"[controller.relay] unknown key(s): {', '.join(unknown)} "
                               f"(known: {', '.join(sorted(known))})")
         return cls(**values)
 

@@ -13,7 +13,7 @@ from partition_tools.algorithm import (BOUNDARY, BoxState, Leaf, Settings, Split
 from partition_tools.build_config import BuildConfig
 from partition_tools.builder import Builder, build
 from partition_tools.summary import tree_summary
-from partition_tools.errors import BuildError, ConfigError
+from partition_tools.errors import BuildError, PartitionConfigError
 from partition_tools.points import GRID_FULL, Grid, grid_points, point_keys, procedure1
 from partition_tools.validate import check_leaves, leaf_point_sets
 from runtime.tree import (LEAF_ABOVE_TOLERANCE, LEAF_BOUNDARY, LEAF_INFEASIBLE, LEAF_NO_COMMON, LEAF_OK,
@@ -126,9 +126,9 @@ def test_bad_grid_knots_are_refused_naming_the_axis(knots, match):
     with pytest.raises(ValueError, match=match):
         Grid.from_knots(X_LO, X_HI, ("e", "v", "p_A", "r"), knots)
     s = Settings.from_tables({}, {"grid_knots": knots}, 4, "c.toml")
-    with pytest.raises(ConfigError, match=r"c.toml: \[builder\] grid_knots: " + match):
+    with pytest.raises(PartitionConfigError, match=r"c.toml: \[builder\] grid_knots: " + match):
         s.grid(X_LO, X_HI, ("e", "v", "p_A", "r"))
-    with pytest.raises(ConfigError, match=r"c.toml: \[builder.grid_knots\] e: expected a list"):
+    with pytest.raises(PartitionConfigError, match=r"c.toml: \[builder.grid_knots\] e: expected a list"):
         Settings.from_tables({}, {"grid_knots": {"e": "fine"}}, 4, "c.toml")
 
 
@@ -202,7 +202,7 @@ def test_boundary_box_at_the_size_limit_keeps_K0_of_its_feasible_points():
     assert leaf.eps == pytest.approx(0.5) and leaf.tolerance == pytest.approx(max(0.001, 0.02 * 1.0))
     st.p2_feasible = False  # no common sequence on the feasible points
     assert decide_boundary(st, s).status == LEAF_INFEASIBLE
-    with pytest.raises(ConfigError, match="boundary_leaves"):
+    with pytest.raises(PartitionConfigError, match="boundary_leaves"):
         Settings.from_tables({}, {"boundary_leaves": "maybe"}, 2)
 
 
@@ -241,15 +241,15 @@ def test_step7_tolerance_and_limits():
 
 
 def test_settings_validation_names_the_key():
-    with pytest.raises(ConfigError, match=r"\[builder\] split_rule"):
+    with pytest.raises(PartitionConfigError, match=r"\[builder\] split_rule"):
         Settings.from_tables({}, {"split_rule": "random"}, 4, "c.toml")
-    with pytest.raises(ConfigError, match=r"\[builder\] min_size"):
+    with pytest.raises(PartitionConfigError, match=r"\[builder\] min_size"):
         Settings.from_tables({}, {"min_size": [0.1, 0.1]}, 4, "c.toml")
-    with pytest.raises(ConfigError, match=r"\[builder\] unknown key"):
+    with pytest.raises(PartitionConfigError, match=r"\[builder\] unknown key"):
         Settings.from_tables({}, {"max_dept": 3}, 4, "c.toml")
-    with pytest.raises(ConfigError, match=r"\[tolerance\] eps_a"):
+    with pytest.raises(PartitionConfigError, match=r"\[tolerance\] eps_a"):
         Settings.from_tables({"eps_a": "x"}, {}, 4, "c.toml")
-    with pytest.raises(ConfigError, match=r"\[builder\] max_depth"):
+    with pytest.raises(PartitionConfigError, match=r"\[builder\] max_depth"):
         Settings.from_tables({}, {"max_depth": 0}, 4, "c.toml")
 
 
@@ -400,14 +400,14 @@ def test_max_depth_tolerance_defaults_caps_and_rejects():
     """Error splits stop at max_depth_tolerance (default: max_depth); a smaller
     max_depth caps it; nonsense values are refused naming the key."""
     from partition_tools.algorithm import Settings
-    from partition_tools.errors import ConfigError
+    from partition_tools.errors import PartitionConfigError
 
     assert Settings.from_tables({}, {"max_depth": 15}, n_dim=4).max_depth_tolerance == 15
     s = Settings.from_tables({}, {"max_depth": 17, "max_depth_tolerance": 13}, n_dim=4)
     assert (s.max_depth, s.max_depth_tolerance) == (17, 13)
     assert Settings.from_tables({}, {"max_depth": 8, "max_depth_tolerance": 13}, n_dim=4).max_depth_tolerance == 8
     for bad in (0, True, 2.5):
-        with pytest.raises(ConfigError, match="max_depth_tolerance"):
+        with pytest.raises(PartitionConfigError, match="max_depth_tolerance"):
             Settings.from_tables({}, {"max_depth_tolerance": bad}, n_dim=4)
 
 

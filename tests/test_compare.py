@@ -239,24 +239,24 @@ def test_random_profile_is_seeded_and_spans_the_range():
 
 def test_seed_lists():
     from hil.compare import parse_seeds, resolve_seeds
-    from hil.errors import ConfigError
+    from hil.errors import HilConfigError
 
     assert resolve_seeds() == [0, 1, 2, 3, 4] and resolve_seeds(3) == [0, 1, 2]
     assert resolve_seeds(5, [4, 2]) == [4, 2] and resolve_seeds(5, 7) == [7]
     assert parse_seeds("0, 1,2") == [0, 1, 2]
     for bad, needle in (("0,x", "comma-separated integers"), ("1,1", "given twice"), ("-1", ">= 0"),
                         ("", "empty")):
-        with pytest.raises(ConfigError, match=needle):
+        with pytest.raises(HilConfigError, match=needle):
             parse_seeds(bad)
-    with pytest.raises(ConfigError, match="noise seeds"):
+    with pytest.raises(HilConfigError, match="noise seeds"):
         resolve_seeds(0)
 
 
 def test_a_tree_is_required_by_the_controllers_whose_class_says_so(tmp_path):
-    from hil.errors import ConfigError
+    from hil.errors import HilConfigError
 
     missing = tmp_path / "no-tree.npz"
-    with pytest.raises(ConfigError, match="the explicit controller needs one"):
+    with pytest.raises(HilConfigError, match="the explicit controller needs one"):
         run_compare(PROFILE, ["relay", "explicit"], out_dir=tmp_path / "a", tree=missing, problem=CONFIG,
                     plant_seeds=[0], gap=False, plot=False)
     table = run_compare(PROFILE, ["relay"], out_dir=tmp_path / "b", tree=missing, problem=CONFIG, duration=0.1,

@@ -8,7 +8,7 @@ import pytest
 
 import qempc.errors
 from dbc.codec import DecodedFrame
-from hil.errors import ConfigError, HilError, ProfileError
+from hil.errors import HilConfigError, HilError, ProfileError
 from hil.metrics import compute_metrics
 from hil.profiles import BUILTIN, ReferenceProfile, load_profile
 from hil.recorder import COLUMNS as HIL_COLUMNS
@@ -152,6 +152,6 @@ def test_truth_recorder_joins_the_truth_frame_of_the_same_sample(tmp_path):
 
 def test_bench_errors_are_qempc_errors():
     assert issubclass(HilError, qempc.errors.QempcError)
-    assert issubclass(ProfileError, ConfigError) and issubclass(ConfigError, qempc.errors.ConfigError)
+    assert issubclass(ProfileError, HilConfigError) and issubclass(HilConfigError, qempc.errors.ConfigError)
     with pytest.raises(qempc.errors.ConfigError):
         load_profile("typical")

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from hil.errors import ConfigError
+from hil.errors import HilConfigError
 from hil.suite import parse_profiles, profile_dir, suite_row, summarize
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -20,7 +20,7 @@ def test_profile_lists_expand_random_ranges_and_refuse_nonsense():
         "clutch-typical", "steps", "random:3", "random:4", "random:5"]
     assert parse_profiles("random:7") == ["random:7"]
     for bad in ("", "steps,,random:1", "random:5-3", "steps,steps", "random:1-2,random:2"):
-        with pytest.raises(ConfigError):
+        with pytest.raises(HilConfigError):
             parse_profiles(bad)
     assert profile_dir("random:12") == "random-12"
     assert profile_dir("profiles/my ramp.toml") == "my-ramp"

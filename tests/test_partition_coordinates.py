@@ -9,7 +9,7 @@ import pytest
 
 from partition_tools.build_config import BuildConfig
 from partition_tools.builder import Builder
-from partition_tools.errors import ConfigError
+from partition_tools.errors import PartitionConfigError
 from partition_tools.problems import load_problem
 from partition_tools.space import PartitionSpace
 from partition_tools.validate import check_leaves, leaf_point_sets
@@ -49,10 +49,10 @@ def test_holding_pressure_coordinates_measure_p_A_from_the_holding_pressure():
 def test_an_unknown_coordinates_name_is_refused_naming_the_known_ones():
     cfg = BuildConfig.from_toml(ROOT / "configs" / "clutch.toml")
     cfg = cfg.replace(builder={**cfg.builder, "coordinates": "polar"})
-    with pytest.raises(ConfigError, match=r"coordinates: problem 'clutch' has no coordinates 'polar' "
+    with pytest.raises(PartitionConfigError, match=r"coordinates: problem 'clutch' has no coordinates 'polar' "
                                           r"\(coordinates: holding_pressure\)"):
         Builder(cfg, workers=1, progress=False)
-    with pytest.raises(ConfigError, match=r"grid_knots: unknown axis 'p_A' \(axes: e, v, dp_A, r\)"):
+    with pytest.raises(PartitionConfigError, match=r"grid_knots: unknown axis 'p_A' \(axes: e, v, dp_A, r\)"):
         Builder(cfg.replace(builder={**cfg.builder, "coordinates": "holding_pressure",
                                      "grid_knots": {"p_A": [5e5]}}), workers=1, progress=False)
 

@@ -11,7 +11,7 @@ from partition_tools.algorithm import (BoxState, Leaf, Settings, SplitNode, at_t
                                        decide_points, decide_procedure2)
 from partition_tools.build_config import BuildConfig
 from partition_tools.builder import Builder
-from partition_tools.errors import ConfigError
+from partition_tools.errors import PartitionConfigError
 from partition_tools.points import GRID_FULL, grid_points
 from partition_tools.problems import load_problem
 from plant_emulator.params import ClutchParams
@@ -41,9 +41,9 @@ def test_settings_read_the_focus_keys_and_default_to_the_paper_budget():
 
 
 def test_settings_refuse_focus_keys_without_a_focus_and_a_smaller_max_depth_caps_the_depths():
-    with pytest.raises(ConfigError, match=r"\[builder\] focus_width: needs \[builder\] focus"):
+    with pytest.raises(PartitionConfigError, match=r"\[builder\] focus_width: needs \[builder\] focus"):
         Settings.from_tables({}, {"focus_width": [1.0]}, 4, "c.toml")
-    with pytest.raises(ConfigError, match=r"\[builder\] focus_max_depth_tolerance: must be >= max_depth_tol"):
+    with pytest.raises(PartitionConfigError, match=r"\[builder\] focus_max_depth_tolerance: must be >= max_depth_tol"):
         Settings.from_tables({}, {**FOCUS, "focus_max_depth_tolerance": 12}, 4, "c.toml")
     s = Settings.from_tables({}, {**FOCUS, "max_depth": 8}, 4, "c.toml")   # e.g. --set builder.max_depth=8
     assert (s.max_depth, s.max_depth_tolerance, s.focus_max_depth_tolerance, s.max_depth_boundary) == (8, 8, 8, 8)
@@ -88,5 +88,5 @@ def test_operating_tube_of_the_clutch_is_the_band_around_the_holding_pressure():
 def test_an_unknown_focus_region_is_refused_naming_the_known_ones():
     cfg = BuildConfig.from_toml(ROOT / "configs" / "clutch.toml")
     cfg = cfg.replace(builder={**cfg.builder, "focus": "nowhere", "focus_width": [1.0]})
-    with pytest.raises(ConfigError, match=r"no region 'nowhere' \(regions: operating_tube\)"):
+    with pytest.raises(PartitionConfigError, match=r"no region 'nowhere' \(regions: operating_tube\)"):
         Builder(cfg, workers=1, progress=False)

@@ -8,7 +8,7 @@ import pytest
 
 from partition_tools.algorithm import Settings
 from partition_tools.build_config import BuildConfig
-from partition_tools.errors import ConfigError
+from partition_tools.errors import PartitionConfigError
 from partition_tools.procedure2 import procedure2
 from partition_tools.refit import refit_focus_leaves
 from partition_tools.solver import evaluate_sequence, solve_points
@@ -33,9 +33,9 @@ def full() -> TreeArtifact:
 def test_leaf_fit_defaults_to_the_paper_and_focus_needs_a_region():
     assert Settings.from_tables({}, {}, 4).leaf_fit == "all"
     assert Settings.from_tables({}, {**FOCUS, "leaf_fit": "focus"}, 4).leaf_fit == "focus"
-    with pytest.raises(ConfigError, match=r"\[builder\] leaf_fit: .*needs \[builder\] focus"):
+    with pytest.raises(PartitionConfigError, match=r"\[builder\] leaf_fit: .*needs \[builder\] focus"):
         Settings.from_tables({}, {"leaf_fit": "focus"}, 4, "c.toml")
-    with pytest.raises(ConfigError, match=r"leaf_fit"):
+    with pytest.raises(PartitionConfigError, match=r"leaf_fit"):
         Settings.from_tables({}, {**FOCUS, "leaf_fit": "tube"}, 4, "c.toml")
     paper = BuildConfig.from_toml(ROOT / "configs" / "clutch-paper.toml").make_settings(4)
     assert paper.leaf_fit == "all"

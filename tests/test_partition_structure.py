@@ -39,12 +39,12 @@ def test_a_config_file_is_read_and_its_problem_table_parsed_once(monkeypatch):
 
 
 def test_errors_form_one_tree_rooted_in_qempc():
-    from partition_tools.errors import (BuildError, ConfigError, ExportError, PartitionToolsError,
+    from partition_tools.errors import (BuildError, PartitionConfigError, ExportError, PartitionToolsError,
                                         SolverError)
     from partition_tools.problems import DOUBLE_INTEGRATOR_CONFIG, problem_from_config
 
     assert issubclass(PartitionToolsError, QempcError)
-    assert issubclass(ConfigError, QempcConfigError) and issubclass(ConfigError, ValueError)
+    assert issubclass(PartitionConfigError, QempcConfigError) and issubclass(PartitionConfigError, ValueError)
     for cls in (BuildError, ExportError, SolverError):
         assert issubclass(cls, PartitionToolsError)
     cfg = copy.deepcopy(DOUBLE_INTEGRATOR_CONFIG)

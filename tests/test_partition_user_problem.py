@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from partition_tools.errors import ConfigError
+from partition_tools.errors import PartitionConfigError
 from partition_tools.problem import Problem
 from partition_tools.problems import load_problem
 
@@ -101,7 +101,7 @@ def test_bad_model_is_one_line_config_error(tmp_path, model, needle):
     assert r.returncode == 2, (r.stdout, r.stderr)
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0] and "[problem] model" in lines[0], r.stderr
-    with pytest.raises(ConfigError):
+    with pytest.raises(PartitionConfigError):
         load_problem(cfg)
 
 
@@ -109,5 +109,5 @@ def test_name_and_model_together_refused(tmp_path):
     cfg = tmp_path / "t.toml"
     shutil.copy(TANK.with_name("tank.py"), tmp_path / "tank.py")
     cfg.write_text(TANK.read_text().replace('model = "tank:problem"', 'model = "tank:problem"\nname = "tank"'))
-    with pytest.raises(ConfigError, match="either name"):
+    with pytest.raises(PartitionConfigError, match="either name"):
         load_problem(cfg)

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from partition_tools.errors import ConfigError, PartitionToolsError
+from partition_tools.errors import PartitionConfigError, PartitionToolsError
 from partition_tools.nip import evaluate_sequence
 from partition_tools.problem import Problem
 from partition_tools.problems import (DOUBLE_INTEGRATOR_CONFIG, clutch_problem, double_integrator_problem,
@@ -110,7 +110,7 @@ def test_source_hash_is_the_artifact_problem_hash(clutch, clutch_config):
     assert spelled.hash() == clutch.hash()
     cfg2 = copy.deepcopy(clutch_config)
     del cfg2["problem"]["e_sat"]  # required, as in the runtime (runtime.config.read_e_sat)
-    with pytest.raises(ConfigError, match=r"\[problem\] e_sat: missing required key"):
+    with pytest.raises(PartitionConfigError, match=r"\[problem\] e_sat: missing required key"):
         clutch_problem(cfg2)
 
 
@@ -221,7 +221,7 @@ def test_terminal_constraint_delta():
 def test_config_errors_name_the_key(clutch_config, table, key, value, needle):
     cfg = copy.deepcopy(clutch_config)
     cfg[table][key] = value
-    with pytest.raises(ConfigError) as exc:
+    with pytest.raises(PartitionConfigError) as exc:
         clutch_problem(cfg)
     assert needle in str(exc.value)
     assert isinstance(exc.value, PartitionToolsError) and isinstance(exc.value, ValueError)
@@ -230,29 +230,29 @@ def test_config_errors_name_the_key(clutch_config, table, key, value, needle):
 def test_missing_required_key(clutch_config):
     cfg = copy.deepcopy(clutch_config)
     del cfg["problem"]["horizon"]
-    with pytest.raises(ConfigError, match=r"\[problem\] horizon: missing required key"):
+    with pytest.raises(PartitionConfigError, match=r"\[problem\] horizon: missing required key"):
         clutch_problem(cfg)
 
 
 def test_file_level_errors(tmp_path):
-    with pytest.raises(ConfigError, match="config file not found"):
+    with pytest.raises(PartitionConfigError, match="config file not found"):
         load_problem(tmp_path / "nope.toml")
     bad = tmp_path / "bad.toml"
     bad.write_text("[problem\nname = 1\n")
-    with pytest.raises(ConfigError, match="invalid TOML"):
+    with pytest.raises(PartitionConfigError, match="invalid TOML"):
         load_problem(bad)
     no_table = tmp_path / "no_problem.toml"
     no_table.write_text("[plant]\nM = 10.0\n")
-    with pytest.raises(ConfigError, match=r"missing table \[problem\]"):
+    with pytest.raises(PartitionConfigError, match=r"missing table \[problem\]"):
         load_problem(no_table)
     unknown = _write_toml(tmp_path / "unknown.toml", {"problem": {"name": "tank"}})
-    with pytest.raises(ConfigError, match=r"\[problem\] name: unknown problem 'tank'"):
+    with pytest.raises(PartitionConfigError, match=r"\[problem\] name: unknown problem 'tank'"):
         load_problem(unknown)
     cfg = copy.deepcopy(DOUBLE_INTEGRATOR_CONFIG)
     cfg["plant"]["gain"] = 0.0
-    with pytest.raises(ConfigError, match=r"<config>: \[plant\] gain"):
+    with pytest.raises(PartitionConfigError, match=r"<config>: \[plant\] gain"):
         problem_from_config(cfg)
-    with pytest.raises(ConfigError, match=str(tmp_path / "di.toml").replace("\\", "\\\\")
+    with pytest.raises(PartitionConfigError, match=str(tmp_path / "di.toml").replace("\\", "\\\\")
                        + r": \[problem\] levels"):
         cfg = copy.deepcopy(DOUBLE_INTEGRATOR_CONFIG)
         cfg["problem"]["levels"] = [0]
@@ -285,9 +285,9 @@ def test_config_file_hashes_are_the_hashes_of_the_raw_tables(tmp_path):
     built = BuildConfig.from_toml(CLUTCH_TOML)
     assert built.problem_hash == problem_hash(cfg["plant"], cfg["problem"])
     assert built.settings_hash == settings_hash(cfg["tolerance"], cfg["builder"])
-    with pytest.raises(ConfigError, match="config file not found"):
+    with pytest.raises(PartitionConfigError, match="config file not found"):
         BuildConfig.from_toml(tmp_path / "none.toml")
     bad = tmp_path / "bad.toml"
     bad.write_text("[plant\n")
-    with pytest.raises(ConfigError, match="bad.toml: invalid TOML"):
+    with pytest.raises(PartitionConfigError, match="bad.toml: invalid TOML"):
         BuildConfig.from_toml(bad)

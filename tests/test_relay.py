@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from runtime.controllers import Controller, ControllerContext, Decision, controller_class
-from runtime.errors import ConfigError
+from runtime.errors import RuntimeConfigError
 from runtime.relay import DEFAULTS, FILL, HOLD, VENT, RelayController, RelaySettings
 
 R = 0.010  # reference [m]
@@ -141,12 +141,12 @@ def test_stroke_guard_takes_y_max_from_the_problem():
     assert c.y_max == prob.y_max == 0.025 and c.settings.stroke_lead == 0.05
     assert c.e_sat == prob.e_sat == 0.005
     assert RelayController(y_max=np.float32(0.025)).y_max == pytest.approx(0.025)
-    with pytest.raises(ConfigError, match="y_max"):
+    with pytest.raises(RuntimeConfigError, match="y_max"):
         RelayController(y_max=True)
     assert RelayController.from_config(ControllerContext()).y_max is None
-    with pytest.raises(ConfigError, match="stroke_lead"):
+    with pytest.raises(RuntimeConfigError, match="stroke_lead"):
         RelaySettings(stroke_lead=-0.01)
-    with pytest.raises(ConfigError, match="y_max"):
+    with pytest.raises(RuntimeConfigError, match="y_max"):
         RelayController(y_max=math.nan)
 
 
@@ -166,15 +166,15 @@ def test_defaults_and_config():
     c = RelayController.from_config(ControllerContext(options={"band_abs": 3e-4, "t_lead": 0.01}))
     assert c.settings.band_abs == 3e-4 and c.settings.t_lead == 0.01
     assert c.settings.band_rel == DEFAULTS.band_rel
-    with pytest.raises(ConfigError, match="unknown key.*band_ab\\b"):
+    with pytest.raises(RuntimeConfigError, match="unknown key.*band_ab\\b"):
         RelayController(band_ab=1e-4)
-    with pytest.raises(ConfigError, match="hysteresis"):
+    with pytest.raises(RuntimeConfigError, match="hysteresis"):
         RelaySettings(hysteresis=1.0)
-    with pytest.raises(ConfigError, match="band_abs"):
+    with pytest.raises(RuntimeConfigError, match="band_abs"):
         RelaySettings(band_abs=0.0)
-    with pytest.raises(ConfigError, match="t_lead"):
+    with pytest.raises(RuntimeConfigError, match="t_lead"):
         RelaySettings(t_lead="fast")
-    with pytest.raises(ConfigError, match="p_vent_min"):
+    with pytest.raises(RuntimeConfigError, match="p_vent_min"):
         RelaySettings(p_vent_min=9e5, p_fill_max=8e5)
 
 

@@ -13,7 +13,7 @@ from runtime.config import (RuntimeConfig, load_problem_config, load_runtime_con
 from runtime.contract import Mode, Valve, valve_levels
 from qempc.logfiles import rotated_files
 from runtime.cyclelog import COLUMNS, CycleLog, load_cycle_record
-from runtime.errors import ConfigError, QempcRuntimeError
+from runtime.errors import RuntimeConfigError, QempcRuntimeError
 from runtime.jsonsafe import jsonable, write_json
 from runtime.state import StateBuilder
 from runtime.stats import RunningStats, percentiles
@@ -48,7 +48,7 @@ def test_shipped_runtime_config_equals_the_built_in_defaults():
     ({"log": {"max_bytes": 10}}, "max_bytes: must be >= 4096"),
 ])
 def test_bad_runtime_settings_name_the_key(doc, needle):
-    with pytest.raises(ConfigError) as info:
+    with pytest.raises(RuntimeConfigError) as info:
         runtime_config_from_mapping(doc, "rt.toml")
     assert needle in str(info.value) and "rt.toml" in str(info.value)
 
@@ -65,17 +65,17 @@ def test_problem_config_and_its_errors(tmp_path):
     assert p.problem_hash() == TreeArtifact.load(SHIPPED_TREE).problem_hash
     assert p.box_lo[2] == 101300.0 and p.y_max == 0.025
     assert len(p.problem_hash()) == 64
-    with pytest.raises(ConfigError, match="not found"):
+    with pytest.raises(RuntimeConfigError, match="not found"):
         load_problem_config(tmp_path / "none.toml")
     bad = tmp_path / "bad.toml"
     bad.write_text("[plant]\n[problem]\nTs = 0.01\n")
-    with pytest.raises(ConfigError, match=r"\[problem\] horizon: missing required key"):
+    with pytest.raises(RuntimeConfigError, match=r"\[problem\] horizon: missing required key"):
         load_problem_config(bad)
     bad.write_text(CLUTCH_TOML.read_text().replace("e_sat = 0.005", ""))
-    with pytest.raises(ConfigError, match=r"\[problem\] e_sat: missing required key"):
+    with pytest.raises(RuntimeConfigError, match=r"\[problem\] e_sat: missing required key"):
         load_problem_config(bad)
     bad.write_text("not toml = = 1")
-    with pytest.raises(ConfigError, match="invalid TOML"):
+    with pytest.raises(RuntimeConfigError, match="invalid TOML"):
         load_problem_config(bad)
 
 
@@ -103,7 +103,7 @@ def test_valve_and_mode_values_are_the_dbc_value_tables():
 def test_plant_constants_come_from_the_problem_config_and_a_missing_one_is_named(tmp_path):
     p = load_problem_config(CLUTCH_TOML)
     assert p.plant_constant("M") == 10.0 and p.plant_constant("y_stop_max") == 0.030
-    with pytest.raises(ConfigError, match=r"\[plant\] no_such_constant: missing required key"):
+    with pytest.raises(RuntimeConfigError, match=r"\[plant\] no_such_constant: missing required key"):
         p.plant_constant("no_such_constant")
     # the estimator needs every constant it uses: no silent fallback to copied defaults
     from runtime.estimator import PLANT_CONSTANTS, VelocityEstimator
@@ -111,14 +111,14 @@ def test_plant_constants_come_from_the_problem_config_and_a_missing_one_is_named
     text = CLUTCH_TOML.read_text().replace("F_C = 200.0\n", "")
     cut = tmp_path / "cut.toml"
     cut.write_text(text)
-    with pytest.raises(ConfigError, match=r"cut.toml: \[plant\] F_C: missing required key"):
+    with pytest.raises(RuntimeConfigError, match=r"cut.toml: \[plant\] F_C: missing required key"):
         VelocityEstimator(RuntimeConfig().estimator, load_problem_config(cut))
     assert "F_C" in PLANT_CONSTANTS
 
 
 def test_runtime_errors_are_qempc_errors():
     assert issubclass(QempcRuntimeError, qempc.errors.QempcError)
-    assert issubclass(ConfigError, qempc.errors.ConfigError) and issubclass(ConfigError, QempcRuntimeError)
+    assert issubclass(RuntimeConfigError, qempc.errors.ConfigError) and issubclass(RuntimeConfigError, QempcRuntimeError)
     with pytest.raises(qempc.errors.ConfigError):
         runtime_config_from_mapping({"loop": {"bogus": 1}})
 

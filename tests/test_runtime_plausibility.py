@@ -5,7 +5,7 @@ import pytest
 
 from dbc.codec import Fault
 from runtime.config import PlausibilitySettings, RuntimeConfig, runtime_config_from_mapping
-from runtime.errors import ConfigError
+from runtime.errors import RuntimeConfigError
 from runtime.plausibility import CHECKS, PlausibilityCheck
 from support import FILL, HOLD, VENT
 
@@ -36,10 +36,10 @@ def test_each_threshold_is_configurable_and_a_bad_one_is_named():
                         ({"max_velocity": 0}, "[plausibility] max_velocity: must be > 0"),
                         ({"stroke_margin": -1e-3}, "[plausibility] stroke_margin: must be >= 0"),
                         ({"bogus": 1}, "[plausibility] unknown key(s): bogus")):
-        with pytest.raises(ConfigError) as info:
+        with pytest.raises(RuntimeConfigError) as info:
             runtime_config_from_mapping({"plausibility": doc}, "rt.toml")
         assert needle in str(info.value)
-    with pytest.raises(ConfigError) as info:
+    with pytest.raises(RuntimeConfigError) as info:
         runtime_config_from_mapping({"recovery": {"margin": -1.0}}, "rt.toml")
     assert "[recovery] margin: must be >= 0" in str(info.value)
 

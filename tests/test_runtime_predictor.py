@@ -16,7 +16,7 @@ import pytest
 from runtime.config import PredictorSettings, RuntimeConfig, runtime_config_from_mapping
 from runtime.controllers import Controller, Decision, ExplicitController
 from runtime.cyclelog import CycleLog, controller_state, load_cycle_record
-from runtime.errors import ConfigError
+from runtime.errors import RuntimeConfigError
 from runtime.loop import ControlLoop
 from runtime.predictor import DelayCompensation, create_compensation, known_predictors, predictor_class
 from runtime.relay import RelayController
@@ -182,7 +182,7 @@ def test_the_predictor_comes_from_the_config_by_name(problem, buses):
     ({"controller": {"out_of_domain": "IGNORE"}}, "out_of_domain: expected one of CLAMP, HOLD, VENT, FILL"),
 ])
 def test_bad_predictor_settings_name_the_key(doc, needle):
-    with pytest.raises(ConfigError) as info:
+    with pytest.raises(RuntimeConfigError) as info:
         runtime_config_from_mapping(doc, "rt.toml")
     assert needle in str(info.value) and "rt.toml" in str(info.value)
 
@@ -201,7 +201,7 @@ def test_leaf_is_read_as_clamp_and_clamp_is_the_default():
     ("test_runtime_predictor:Broken", "cannot be built from [plant]"),
 ])
 def test_a_predictor_that_cannot_be_loaded_is_a_config_error_naming_the_fix(problem, name, needle):
-    with pytest.raises(ConfigError) as info:
+    with pytest.raises(RuntimeConfigError) as info:
         create_compensation(PredictorSettings(name=name), problem)
     msg = str(info.value)
     assert needle in msg, msg
@@ -213,21 +213,21 @@ def test_a_registered_predictor_whose_package_is_missing_names_the_fix(problem, 
     ep = metadata.EntryPoint(name="clutch", value="plant_emulator_gone.predictor:ClutchPredictor",
                              group="qempc.predictors")
     monkeypatch.setattr("runtime.predictor.REGISTRY.entry_points", lambda: {"clutch": ep})
-    with pytest.raises(ConfigError) as info:
+    with pytest.raises(RuntimeConfigError) as info:
         create_compensation(PredictorSettings(), problem)
     msg = str(info.value)
     assert "[predictor] 'clutch'" in msg and "plant_emulator_gone" in msg
     assert "pip install" in msg and '[predictor] name = "none"' in msg
     monkeypatch.setattr("runtime.predictor.REGISTRY.entry_points", lambda: {})
-    with pytest.raises(ConfigError, match="none registered: is the qempc package installed"):
+    with pytest.raises(RuntimeConfigError, match="none registered: is the qempc package installed"):
         predictor_class("clutch")
 
 
 @pytest.mark.parametrize("delay", [0.0101, math.inf, math.nan])
 def test_the_delay_must_fit_one_sample(problem, delay):
-    with pytest.raises(ConfigError, match=r"\[predictor\] delay"):
+    with pytest.raises(RuntimeConfigError, match=r"\[predictor\] delay"):
         DelayCompensation(FakePredictor(), delay, TS, "fake")
-    with pytest.raises(ConfigError, match="valve_delay of predictor 'fake'"):
+    with pytest.raises(RuntimeConfigError, match="valve_delay of predictor 'fake'"):
         DelayCompensation(FakePredictor(valve_delay=delay), None, TS, "fake")
     assert DelayCompensation(FakePredictor(), 0.0, TS).delay == 0.0
 

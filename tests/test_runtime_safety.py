@@ -28,7 +28,7 @@ from dbc.codec import COUNTER_REASONS, E2EStatus, Fault, FrameDecoder, FrameEnco
 from runtime.config import RuntimeConfig, load_problem_config, runtime_config_from_mapping
 from runtime.contract import Mode
 from runtime.controllers import Controller, Decision, ExplicitController
-from runtime.errors import ConfigError
+from runtime.errors import RuntimeConfigError
 from runtime.loop import ControlLoop
 from runtime.watchdog import RejectionWatch
 from support import CLUTCH_TOML, FILL, HOLD, MM, P_0, P_HOLD, ROOT, TS, VENT, ScriptedNode, tiny_tree, virtual_bus as vbus
@@ -426,7 +426,7 @@ def _problem_file(tmp_path, old, new):
 ])
 def test_physical_parameters_out_of_range_are_refused_naming_the_key(tmp_path, old, new, needle):
     path = _problem_file(tmp_path, old, new)
-    with pytest.raises(ConfigError) as info:
+    with pytest.raises(RuntimeConfigError) as info:
         load_problem_config(path)
     assert needle in str(info.value) and str(path) in str(info.value)
 

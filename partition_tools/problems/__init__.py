@@ -41,7 +41,7 @@ directory of the TOML file, which is put on ``sys.path`` (and on
 from a file. A config without a file (a parsed dict, a tree header) only
 sees ``sys.path``: pass ``--config`` or set ``PYTHONPATH``.
 
-Every failure is a :class:`~partition_tools.errors.ConfigError` naming the
+Every failure is a :class:`~partition_tools.errors.PartitionConfigError` naming the
 file and key: module not importable, attribute missing or not callable,
 factory raising, a result that is not a :class:`Problem`, a kernel with the
 wrong number of arguments or that numba cannot compile with its signature.
@@ -57,7 +57,7 @@ from typing import Any
 
 from runtime.config import ProblemConfig
 
-from ..errors import ConfigError
+from ..errors import PartitionConfigError
 from ..problem import Problem, ProblemTables, read_problem_tables
 from . import clutch, double_integrator
 from .clutch import clutch_problem
@@ -131,7 +131,7 @@ def _user_problem(tables: ProblemTables) -> Problem:
     factory = resolve_model(model, tables)
     try:
         problem = factory(tables)
-    except ConfigError as exc:
+    except PartitionConfigError as exc:
         if str(exc).startswith(f"{tables.source}:"):
             raise
         raise t.err("model", f"factory {model!r}: {exc}") from exc  # e.g. a kernel that does not compile
@@ -174,7 +174,7 @@ def problem_of(config: ProblemConfig) -> Problem:
 def load_problem(path: str | os.PathLike) -> Problem:
     """Load the problem of a TOML file with ``[plant]`` and ``[problem]`` tables.
 
-    Errors raise :class:`~partition_tools.errors.ConfigError` naming the file,
+    Errors raise :class:`~partition_tools.errors.PartitionConfigError` naming the file,
     table and key.
     """
     return problem_from_tables(read_problem_tables(path))

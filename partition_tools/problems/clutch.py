@@ -23,7 +23,7 @@ from qempc import paths
 from runtime.config import TS_MAX, read_box, read_common_keys, read_e_sat
 from runtime.coordinates import AxisOffset
 
-from ..errors import ConfigError
+from ..errors import PartitionConfigError
 from ..problem import Problem, ProblemTables, make_problem, module_kernels, read_problem_tables
 
 __all__ = ["NAME", "clutch_problem", "from_tables", "PARAM_NAMES", "PARAM_UNITS", "STATE_NAMES"]
@@ -87,7 +87,7 @@ def _plant(tables: ProblemTables) -> ClutchParams:
     try:
         return ClutchParams.from_table(tables.plant_table())
     except ParameterError as exc:  # names the file and [plant] already
-        raise ConfigError(str(exc)) from None
+        raise PartitionConfigError(str(exc)) from None
 
 
 def _clutch_box(t, e_sat: float) -> tuple[np.ndarray, np.ndarray]:

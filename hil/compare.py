@@ -142,8 +142,8 @@ def parse_seeds(text: str) -> list[int]:
     """``"0,1,2"`` -> [0, 1, 2] (integers >= 0, no repeats)."""
     try:
         seeds = [int(part) for part in text.split(",") if part.strip()]
-    except ValueError:
-        raise HilConfigError(f"plant seeds {text!r}: expected comma-separated integers >= 0, e.g. 0,1,2") from None
+    except ValueError as exc:
+        raise HilConfigError(f"plant seeds {text!r}: expected comma-separated integers >= 0, e.g. 0,1,2") from exc
     return resolve_seeds(plant_seeds=seeds)
 
 

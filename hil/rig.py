@@ -116,7 +116,7 @@ class RunOptions:
         try:
             check_bus_log_name(name)
         except ValueError as exc:
-            raise HilConfigError(f"bus log {name!r}: {exc}") from None
+            raise HilConfigError(f"bus log {name!r}: {exc}") from exc
 
 
 def _node_config(spec: Any, seed: Optional[int], noise: bool, faults: Sequence) -> NodeConfig:
@@ -214,7 +214,7 @@ class Rig:
         try:
             bus = self._factory()
         except (can.CanError, OSError, ValueError, ImportError) as exc:
-            raise HilError(f"cannot open the {role} bus: {type(exc).__name__}: {exc}") from None
+            raise HilError(f"cannot open the {role} bus: {type(exc).__name__}: {exc}") from exc
         self._stack.callback(bus.shutdown)
         return bus
 
@@ -235,7 +235,7 @@ class Rig:
                              clock=self.clock, timestamps="now" if realtime else "offset",
                              echoes=bus_echoes(plant_bus))
         except (ValueError, OSError) as exc:
-            raise HilError(f"{files['bus_log']}: cannot open the bus log: {exc}") from None
+            raise HilError(f"{files['bus_log']}: cannot open the bus log: {exc}") from exc
         self._stack.callback(bus_log.stop)
         self.bus_log = bus_log
         self.node = PlantNode(plant_bus, s.params, s.node_config, recorder=truth, bus_log=bus_log)

@@ -183,7 +183,7 @@ class MinlpController(Controller):
         try:
             import casadi as ca
         except ImportError as exc:
-            raise ControllerError(f"controller 'minlp' needs casadi (install the 'minlp' extra): {exc}") from None
+            raise ControllerError(f"controller 'minlp' needs casadi (install the 'minlp' extra): {exc}") from exc
         problem = resolve_problem(problem)
         if problem.name != "clutch":
             raise ControllerError(f"controller 'minlp' models the clutch problem only, got {problem.name!r}")

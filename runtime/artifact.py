@@ -68,5 +68,5 @@ def load_tree(path: str | Path, problem: Any) -> TreeArtifact:
         msg = f"{path}: tree does not match {problem.source}: {exc}"
         if details:
             msg += "; differences: " + "; ".join(details)
-        raise ArtifactMismatch(msg) from None
+        raise ArtifactMismatch(msg) from exc
     return tree

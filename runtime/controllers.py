@@ -121,7 +121,7 @@ class Controller(abc.ABC):
         try:
             return cls(**context.options)
         except TypeError as exc:
-            raise ControllerError(f"controller {cls.name!r}: bad options {sorted(context.options)}: {exc}") from None
+            raise ControllerError(f"controller {cls.name!r}: bad options {sorted(context.options)}: {exc}") from exc
 
     def describe(self) -> dict:
         """A small JSON-able description (logged at start)."""

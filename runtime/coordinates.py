@@ -206,7 +206,7 @@ class AxisOffset:
                        dt=float(entry["dt"]), values=entry["values"], name=entry["name"],
                        unit=entry["unit"], description=entry["description"])
         except (ValueError, OverflowError) as exc:
-            raise ArtifactError(f"{source}: coordinates: {exc}") from None
+            raise ArtifactError(f"{source}: coordinates: {exc}") from exc
 
     def __eq__(self, other: object) -> bool:
         return isinstance(other, AxisOffset) and self.header() == other.header()

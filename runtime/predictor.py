@@ -138,5 +138,5 @@ def create_compensation(settings: PredictorSettings, problem: ProblemConfig) -> 
         raise
     except Exception as exc:  # the predictor's own validation error (e.g. a bad [plant] value)
         raise RuntimeConfigError(f"[predictor] {settings.name!r}: cannot be built from [plant] of "
-                          f"{problem.source}: {exc}") from None
+                          f"{problem.source}: {exc}") from exc
     return DelayCompensation(predictor, settings.delay, problem.Ts, settings.name)

@@ -39,8 +39,8 @@ def _import_target(name: str, target: str, dist: Optional[metadata.Distribution]
         raise error(f"{kind} {name!r}: cannot import {module_name} ({exc}){fix}") from exc
     try:
         return getattr(module, attr)
-    except AttributeError:
-        raise error(f"{kind} {name!r}: {module_name} has no {attr}{fix}") from None
+    except AttributeError as exc:
+        raise error(f"{kind} {name!r}: {module_name} has no {attr}{fix}") from exc
 
 
 class Registry:

@@ -172,7 +172,7 @@ def read_coordinates(h: Mapping[str, Any], lo: np.ndarray, hi: np.ndarray, sourc
     try:
         coords.check_box(lo, hi)
     except ValueError as exc:
-        raise _fail(source, f"coordinates: {exc}") from None
+        raise _fail(source, f"coordinates: {exc}") from exc
     return coords
 
 

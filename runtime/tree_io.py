@@ -56,7 +56,7 @@ def _check_npz_file(p: Path, src: str) -> None:
         with open(p, "rb") as fh:
             magic = fh.read(4)
     except OSError as exc:
-        raise ArtifactError(f"{src}: cannot read ({exc.strerror})") from None
+        raise ArtifactError(f"{src}: cannot read ({exc.strerror})") from exc
     if magic != b"PK\x03\x04":
         raise ArtifactError(f"{src}: not an npz archive" + (" (empty file)" if not magic else ""))
 
@@ -73,10 +73,10 @@ def read_npz(path: str | os.PathLike, required: Sequence[str] = ()) -> dict[str,
                 out[name] = npz[name]
     except ValueError as exc:
         if "pickle" in str(exc).lower():
-            raise ArtifactError(f"{src}: contains pickled objects (refused)") from None
-        raise ArtifactError(f"{src}: truncated or corrupt npz archive ({exc})") from None
+            raise ArtifactError(f"{src}: contains pickled objects (refused)") from exc
+        raise ArtifactError(f"{src}: truncated or corrupt npz archive ({exc})") from exc
     except Exception as exc:  # zipfile.BadZipFile, zlib.error, EOFError, CRC errors
-        raise ArtifactError(f"{src}: truncated or corrupt npz archive ({type(exc).__name__}: {exc})") from None
+        raise ArtifactError(f"{src}: truncated or corrupt npz archive ({type(exc).__name__}: {exc})") from exc
     missing = [k for k in required if k not in out]
     if missing:
         raise ArtifactError(f"{src}: missing array(s) {', '.join(missing)}")
@@ -109,10 +109,10 @@ def decode_header(header_bytes: bytes, src: str) -> dict[str, Any]:
     try:
         header = json.loads(header_bytes.decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ArtifactError(f"{src}: header is not valid JSON ({exc})") from None
-    except RecursionError:
+        raise ArtifactError(f"{src}: header is not valid JSON ({exc})") from exc
+    except RecursionError as exc:
         raise ArtifactError(f"{src}: header JSON nests too deeply (more than "
-                            f"{MAX_HEADER_DEPTH} levels allowed)") from None
+                            f"{MAX_HEADER_DEPTH} levels allowed)") from exc
     if not isinstance(header, dict):
         raise ArtifactError(f"{src}: header is not a JSON object")
     return header

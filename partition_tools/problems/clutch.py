@@ -87,7 +87,7 @@ def _plant(tables: ProblemTables) -> ClutchParams:
     try:
         return ClutchParams.from_table(tables.plant_table())
     except ParameterError as exc:  # names the file and [plant] already
-        raise PartitionConfigError(str(exc)) from None
+        raise PartitionConfigError(str(exc)) from exc
 
 
 def _clutch_box(t, e_sat: float) -> tuple[np.ndarray, np.ndarray]:

@@ -40,7 +40,7 @@ from plant_emulator.nodeconfig import NodeConfig
 from plant_emulator.node import PlantNode
 from plant_emulator.params import ClutchParams
 from plant_emulator.recorder import Recorder
-from qempc.logfiles import BusLog, LogClock, bus_echoes, check_bus_log_name
+from qempc.logfiles import BusLog, LogClock, bus_echoes, check_bus_log_file_name
 from runtime.config import ProblemConfig, RuntimeConfig, load_problem_config, load_runtime_config
 from runtime.contract import VALVE
 from runtime.controllers import Controller, create_controller
@@ -110,13 +110,10 @@ class RunOptions:
         if self.velocity == "truth" and self.clock != "lockstep":
             raise HilConfigError("velocity 'truth' needs the lockstep clock (the truth frame must be there "
                               "when the cycle runs)")
-        name = self.bus_log
-        if Path(name).name != name or not Path(name).suffix:
-            raise HilConfigError(f"bus log {name!r}: give a plain file name with a suffix (.blf, .asc, .log)")
         try:
-            check_bus_log_name(name)
+            check_bus_log_file_name(self.bus_log)
         except ValueError as exc:
-            raise HilConfigError(f"bus log {name!r}: {exc}") from exc
+            raise HilConfigError(f"bus log {self.bus_log!r}: {exc}") from exc
 
 
 def _node_config(spec: Any, seed: Optional[int], noise: bool, faults: Sequence) -> NodeConfig:

@@ -45,7 +45,7 @@ import can.cli
 from qempc.cli import (EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK, NO_SOCKETCAN, VCAN_SETUP,  # noqa: F401
                        HelpFormatter, UsageError, add_verbosity, bus_configured, bus_hint, no_bus_hint,
                        non_negative_float, positive_float, run_command, seed, setup_logging)
-from qempc.logfiles import BUS_LOG_SUFFIXES, check_bus_log_name
+from qempc.logfiles import BUS_LOG_SUFFIXES, check_bus_log_file_name
 from qempc.signals import graceful_stop
 
 from .clock import Clock, LockstepClock, RealtimeClock
@@ -82,7 +82,7 @@ def _add_common(p: argparse.ArgumentParser, default_clock: str) -> None:
     g.add_argument("--clock", choices=("lockstep", "realtime"), default=default_clock,
                    help="lockstep: simulated time advances one 10 ms sample per ValveCommand answer "
                         "(deterministic, faster than real time); realtime: samples on absolute "
-                        f"time.monotonic deadlines (HIL with a separate controller)")
+                        "time.monotonic deadlines (HIL with a separate controller)")
     g.add_argument("--answer-timeout", metavar="S", type=non_negative_float, default=None,
                    help="lockstep clock: wall seconds to wait for each ValveCommand answer "
                         "(0: do not wait; default from the node config, 1.0)")
@@ -161,11 +161,9 @@ def _load_configs(args: argparse.Namespace) -> tuple[ClutchParams, NodeConfig]:
 
 def _check_bus_log_name(name: str) -> None:
     """Refuse a ``--bus-log`` that is not a plain file name of an offered format
-    (:func:`qempc.logfiles.check_bus_log_name`, the rule of every node)."""
-    if Path(name).name != name or not Path(name).suffix:
-        raise UsageError(f"--bus-log {name!r}: give a plain file name with a suffix, e.g. bus.blf")
+    (:func:`qempc.logfiles.check_bus_log_file_name`, the rule of every node)."""
     try:
-        check_bus_log_name(name)
+        check_bus_log_file_name(name)
     except ValueError as exc:
         raise UsageError(f"--bus-log {name!r}: {exc}") from exc
 

@@ -68,6 +68,7 @@ from .logsinks import FrameSink, LogSink
 
 __all__ = ["LogClock", "CommitFile", "BusLog", "CsvLog", "WriteFaults", "LogReadError", "BUS_LOG_SUFFIXES",
            "rotate", "rotated_name", "rotated_files", "read_bus_log", "bus_echoes", "check_bus_log_name",
+           "check_bus_log_file_name",
            "load_csv_record"]
 
 log = logging.getLogger(__name__)
@@ -307,6 +308,20 @@ def check_bus_log_name(path: str | os.PathLike) -> str:
     if suffix not in BUS_LOG_SUFFIXES or suffix not in can.io.logger.MESSAGE_WRITERS:
         raise ValueError(f"bus log format {suffix or '(no suffix)'!r} not offered ({offered})")
     return suffix
+
+
+def check_bus_log_file_name(name: str) -> str:
+    """The format suffix of a ``--bus-log`` option: a plain file name (it is written in
+    the output directory) with an offered suffix (:func:`check_bus_log_name`).
+
+    >>> check_bus_log_file_name("bus.blf")
+    '.blf'
+
+    :raises ValueError: if ``name`` has a directory part or no offered suffix.
+    """
+    if Path(name).name != name or not Path(name).suffix:
+        raise ValueError(f"give a plain file name with a suffix, e.g. bus.blf ({', '.join(BUS_LOG_SUFFIXES)})")
+    return check_bus_log_name(name)
 
 
 def bus_echoes(bus: Any) -> bool:

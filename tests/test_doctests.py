@@ -21,6 +21,7 @@ MODULES = (
     "qempc.tomlconf",
     "qempc.cli",
     "qempc.paths",
+    "qempc.logfiles",
     "plant_emulator.params",
     "plant_emulator.physics",
     "plant_emulator.scenarios",

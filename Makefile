@@ -18,12 +18,15 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(PY) -m hil run --tree trees/clutch.npz --profile clutch-typical --clock realtime --out out/demo
 
-# the default suite (< 2 min on 2 cores); the tests marked slow run in test-slow (CI runs both)
+# the default suite on every core (pytest-xdist; a module's tests stay on one worker so its
+# fixtures are built once); the tree builds marked slow run in test-slow (CI runs both)
+PYTEST := $(PY) -m pytest -q -n auto --dist loadfile
+
 test: $(STAMP)
-	$(PY) -m pytest -q -m 'not slow'
+	$(PYTEST) -m 'not slow'
 
 test-slow: $(STAMP)
-	$(PY) -m pytest -q -m slow
+	$(PYTEST) -m slow
 
 # SocketCAN tests on a real vcan0 inside a throw-away VM (this kernel has no CAN).
 VCAN_VM ?= ../shared/vcan-vm/run-in-vcan-vm.sh

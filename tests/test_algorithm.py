@@ -318,6 +318,7 @@ def test_small_instance_tree_against_brute_force(di_tree):
     assert good / inside.sum() > 0.9
 
 
+@pytest.mark.slow   # builds a tree
 def test_a_build_on_grid_knots_splits_at_them_and_its_leaves_check_out(tmp_path):
     """[builder] grid_knots: the bisections of e fall on the knots +-0.1 (not dyadic in
     [-1, 1]), every split is a grid point of depth <= max_depth, and the V_0 that

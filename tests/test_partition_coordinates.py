@@ -57,6 +57,7 @@ def test_an_unknown_coordinates_name_is_refused_naming_the_known_ones():
                                      "grid_knots": {"p_A": [5e5]}}), workers=1, progress=False)
 
 
+@pytest.mark.slow   # builds a tree
 def test_the_build_splits_in_dp_A_on_its_knots(small_tree):
     tree, _ = small_tree
     c = tree.coordinates
@@ -68,6 +69,7 @@ def test_the_build_splits_in_dp_A_on_its_knots(small_tree):
     assert z_lo[2] < -2e5 and z_hi[2] > 8e5  # dp_A spans the image of p_A in [P_0, P_S]
 
 
+@pytest.mark.slow   # builds a tree
 def test_every_certificate_is_reproduced_at_the_regenerated_points(small_tree):
     tree, cfg = small_tree
     feasible = np.flatnonzero(tree.leaf_feasible)
@@ -77,6 +79,7 @@ def test_every_certificate_is_reproduced_at_the_regenerated_points(small_tree):
     assert report["infeasible_K0"] == [] and report["above_tolerance"] == [] and report["eps_mismatch"] == []
 
 
+@pytest.mark.slow   # builds a tree
 def test_the_runtime_finds_the_leaf_of_a_state_through_the_map(small_tree):
     tree, _ = small_tree
     space = PartitionSpace.of_tree(tree)
@@ -98,6 +101,7 @@ def test_the_runtime_finds_the_leaf_of_a_state_through_the_map(small_tree):
     assert hits > 0.5 * tree.n_leaves
 
 
+@pytest.mark.slow   # builds a tree
 def test_slices_are_drawn_and_sampled_in_the_partition_coordinates(small_tree, tmp_path):
     from partition_tools.plot import first_move_figure, slice_errors, slice_leaves
 

@@ -31,7 +31,7 @@ from runtime.controllers import Controller, Decision, ExplicitController
 from runtime.errors import RuntimeConfigError
 from runtime.loop import ControlLoop
 from runtime.watchdog import RejectionWatch
-from support import CLUTCH_TOML, FILL, HOLD, MM, P_0, P_HOLD, ROOT, TS, VENT, ScriptedNode, tiny_tree, virtual_bus as vbus
+from support import OPEN_BUSES, CLUTCH_TOML, FILL, HOLD, MM, P_0, P_HOLD, ROOT, TS, VENT, ScriptedNode, tiny_tree, virtual_bus as vbus
 
 
 
@@ -373,6 +373,7 @@ class FlakyBus(can.BusABC):
 def _flaky_loop(problem, tree, every=0):
     channel = f"rt-flaky-{uuid.uuid4().hex}"
     bus = FlakyBus(vbus(channel), every)
+    OPEN_BUSES.append(bus)                 # shut down after the test, as every bus
     node = ScriptedNode(vbus(channel), lenient=True)
     loop = ControlLoop(bus, ExplicitController(tree), problem, RuntimeConfig().replace(send__backoff=0.0))
     return loop, node, bus

@@ -54,6 +54,7 @@ __all__ = [
     "ProblemConfig", "RuntimeConfig", "ControllerSettings", "PredictorSettings", "FailsafeSettings",
     "LoopSettings", "WatchdogSettings", "EstimatorSettings", "SendSettings", "RtSettings", "LogSettings",
     "RecoverySettings", "PlausibilitySettings", "PLANT_RANGES", "TS_MAX", "read_common_keys", "read_box", "read_e_sat",
+    "read_preview", "PREVIEW_MODES", "PREVIEW_NAME", "parameter_names",
     "load_problem_config", "load_runtime_config", "runtime_config_from_mapping",
     "default_runtime_config_path", "ACTIONS", "OUT_OF_DOMAIN_ACTIONS",
 ]
@@ -80,6 +81,18 @@ class ProblemConfig:
     box_hi: tuple[float, ...]
     y_min: float
     y_max: float
+    horizon: int = 10
+    preview: str = "none"
+
+    @property
+    def has_preview(self) -> bool:
+        """True when the problem's parameter vector carries the previewed reference r_N."""
+        return self.preview != "none"
+
+    @property
+    def preview_horizon(self) -> float:
+        """How far ahead the previewed reference r_N lies [s]: ``horizon * Ts``."""
+        return self.horizon * self.Ts
 
     def problem_hash(self) -> str:
         """:func:`runtime.hashing.problem_hash` of the raw tables."""
@@ -160,6 +173,38 @@ def read_box(t: Table, names: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
+#: ``[problem] preview``: ``none`` (the paper's constant reference over the horizon, the default)
+#: or ``linear`` (the reference moves linearly from r to the previewed r_N = r(t + N Ts) over the
+#: horizon; x~ gets r_N as its last entry).
+PREVIEW_MODES: tuple[str, ...] = ("none", "linear")
+
+#: Name of the previewed reference in x~ (the entry after r when ``preview`` is not ``none``).
+PREVIEW_NAME = "r_N"
+
+
+def read_preview(t: Table) -> str:
+    """``[problem] preview``: one of :data:`PREVIEW_MODES`, ``"none"`` when absent.
+
+    :raises qempc.errors.ConfigError: (the table's error class) not one of :data:`PREVIEW_MODES`
+
+    >>> from qempc.errors import ConfigError
+    >>> read_preview(Table({}, "problem", "<doc>", ConfigError))
+    'none'
+    >>> read_preview(Table({"preview": "linear"}, "problem", "<doc>", ConfigError))
+    'linear'
+    """
+    return t.string("preview", "none", choices=PREVIEW_MODES)
+
+
+def parameter_names(preview: str) -> tuple[str, ...]:
+    """The names of x~ for a preview mode: ``(e, v, p_A, r)``, plus ``r_N`` with preview.
+
+    >>> parameter_names("linear")
+    ('e', 'v', 'p_A', 'r', 'r_N')
+    """
+    return MEASURED_STATE_COLUMNS + ((PREVIEW_NAME,) if preview != "none" else ())
+
+
 def read_e_sat(t: Table) -> float:
     """``[problem] e_sat`` [m], the saturation of the error e, eq. (30): required, > 0.
 
@@ -184,10 +229,12 @@ def load_problem_config(path: str | os.PathLike | None = None) -> ProblemConfig:
     spec = read_common_keys(t, ts_max=TS_MAX)
     _check_plant(_table(data["plant"], "plant", source), spec["Ts"])
     e_sat = read_e_sat(t)
-    box_lo, box_hi = read_box(t, MEASURED_STATE_COLUMNS)
+    preview = read_preview(t)
+    box_lo, box_hi = read_box(t, parameter_names(preview))
     return ProblemConfig(source=source, plant=dict(data["plant"]), problem=dict(data["problem"]), Ts=spec["Ts"],
                          e_sat=e_sat, levels=tuple(spec["levels"]), box_lo=tuple(box_lo.tolist()),
-                         box_hi=tuple(box_hi.tolist()), y_min=spec["y_min"], y_max=spec["y_max"])
+                         box_hi=tuple(box_hi.tolist()), y_min=spec["y_min"], y_max=spec["y_max"],
+                         horizon=spec["horizon"], preview=preview)
 
 
 # ---------------------------------------------------------------------------

@@ -39,12 +39,14 @@ _I = {name: i for i, name in enumerate(COLUMNS)}
 
 
 def fault_names(bits: int) -> str:
-    """The names of the set fault bits (``"none"`` for 0; bits the DBC does not name as ``bit13``).
+    """The names of the set fault bits (``"none"`` for 0; bits the DBC does not name as ``bit14``).
 
     >>> fault_names(0)
     'none'
     >>> fault_names(1 | 1 << 13)
-    'POSITION_TIMEOUT, bit13'
+    'POSITION_TIMEOUT, PREVIEW_FALLBACK'
+    >>> fault_names(1 << 14)
+    'bit14'
     """
     bits = int(bits)
     names = [f.name for f in Fault if f.value & bits and f.name]

@@ -19,7 +19,7 @@ from dbc.codec import (BadCrc, BadFrameType, BadLength, CounterError, EncodeErro
                        FrameDecoder, FrameEncoder, FrameError, SignalOutOfRange, UnknownFrameId)
 
 MESSAGES = ["ValveCommand", "ClutchPosition", "ClutchPressure", "ClutchReference",
-            "ControllerStatus", "PlantTruth"]
+            "ClutchPreview", "ControllerStatus", "PlantTruth"]
 E2E = {"Crc", "AliveCounter"}
 DB = dbc.load_database()
 
@@ -107,6 +107,8 @@ def test_every_signal_range_fits_its_raw_bits():
 @pytest.mark.parametrize("msg, sig, unit, step, lo, hi", [
     ("ClutchPosition", "Position", "m", 1e-6, -0.005, 0.035),
     ("ClutchReference", "Reference", "m", 1e-6, -0.005, 0.035),
+    ("ClutchPreview", "ReferenceAhead", "m", 1e-6, -0.005, 0.035),
+    ("ClutchPreview", "PreviewHorizon", "s", 0.01, 0, 2.5),
     ("ClutchPressure", "PressureA", "Pa", 100, 0, 1.2e6),
     ("ClutchPressure", "PressureB", "Pa", 100, 0, 1.2e6),
     ("ControllerStatus", "ComputeTime", "s", 1e-6, 0, 0.065),
@@ -136,12 +138,14 @@ def test_counts_and_choices():
 def test_fault_flag_from_dbc_comment():
     names = ["POSITION_TIMEOUT", "PRESSURE_TIMEOUT", "REFERENCE_TIMEOUT", "CRC_ERROR",
              "COUNTER_ERROR", "OUT_OF_DOMAIN", "SEND_ERROR", "INFEASIBLE_LEAF", "DEADLINE_MISS",
-             "ESTIMATOR_RESET", "SENSOR_IMPLAUSIBLE", "CONSTRAINT_RECOVERY", "LOG_WRITE_ERROR"]
+             "ESTIMATOR_RESET", "SENSOR_IMPLAUSIBLE", "CONSTRAINT_RECOVERY", "LOG_WRITE_ERROR",
+             "PREVIEW_FALLBACK"]
     assert [f.name for f in Fault] == names
-    assert [int(f) for f in Fault] == [1 << i for i in range(13)]
+    assert [int(f) for f in Fault] == [1 << i for i in range(14)]
     assert int(Fault.CRC_ERROR | Fault.DEADLINE_MISS) == 0x108
     assert (int(Fault.SENSOR_IMPLAUSIBLE), int(Fault.CONSTRAINT_RECOVERY), int(Fault.LOG_WRITE_ERROR)) == (
         0x400, 0x800, 0x1000)
+    assert int(Fault.PREVIEW_FALLBACK) == 0x2000
 
 
 def test_new_fault_bits_round_trip_in_controller_status():
@@ -277,6 +281,7 @@ def test_encode_errors_are_clear():
     ("ControllerStatus", {"StatusPage": 0, "Mode": 6}),
     ("ClutchPosition", {"Position": 65535}),
     ("ClutchReference", {"Reference": 60001}),
+    ("ClutchPreview", {"ReferenceAhead": 60001}),
     ("ClutchPressure", {"PressureA": 160001}),
     ("PlantTruth", {"Velocity": -5_000_001}),
     ("PlantTruth", {"FrictionState": 8_000_001}),

@@ -62,9 +62,11 @@ def shift_sequence(seq: np.ndarray | None) -> np.ndarray | None:
     return np.concatenate([seq[1:], seq[-1:]])
 
 
-def parameter_vector(xt: Sequence[float]) -> np.ndarray:
-    """x~ = [e, v, p_A, r] as a float64 (4,) array (SolverError otherwise)."""
+def parameter_vector(xt: Sequence[float], n: int = 4) -> np.ndarray:
+    """x~ as a float64 (n,) array: [e, v, p_A, r] (n = 4), [e, v, p_A, r, r_N] with preview
+    (n = 5), or the problem's own n entries (SolverError otherwise)."""
     x = np.asarray(xt, dtype=np.float64).reshape(-1)
-    if x.shape != (4,):
-        raise SolverError(f"xt: expected 4 values [e, v, p_A, r], got shape {x.shape}")
+    if x.shape != (n,):
+        names = {4: " [e, v, p_A, r]", 5: " [e, v, p_A, r, r_N]"}.get(n, "")
+        raise SolverError(f"xt: expected {n} values{names}, got shape {x.shape}")
     return x

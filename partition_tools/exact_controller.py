@@ -28,7 +28,11 @@ from .controller_support import (options_table, parameter_vector, problem_for_co
 from .problem import Problem
 from .solver import solve_points
 
-__all__ = ["ExactController"]
+__all__ = ["ExactController", "RUNTIME_PARAMETERS"]
+
+#: The parameter vectors the runtime gives a controller, by length: x~ without and with the
+#: previewed reference r_N (``[problem] preview``, :func:`runtime.config.parameter_names`).
+RUNTIME_PARAMETERS = {4: "[e, v, p_A, r]", 5: "[e, v, p_A, r, r_N] with preview = \"linear\""}
 
 
 class ExactController(Controller):
@@ -48,9 +52,10 @@ class ExactController(Controller):
 
     def __init__(self, problem: Problem | str | os.PathLike | None = None, warm_start: bool = True) -> None:
         problem = resolve_problem(problem)
-        if problem.n_params != 4:
-            raise ControllerError(f"controller 'exact': problem {problem.name!r} has "
-                                  f"{problem.n_params} parameters, the runtime gives 4 ([e, v, p_A, r])")
+        if problem.n_params not in RUNTIME_PARAMETERS:
+            raise ControllerError(f"controller 'exact': problem {problem.name!r} has {problem.n_params} "
+                                  f"parameters {list(problem.param_names)}; the runtime gives "
+                                  + " or ".join(f"{n} ({v})" for n, v in RUNTIME_PARAMETERS.items()))
         self.problem = problem
         self.warm_start = bool(warm_start)
         self.last_sequence: np.ndarray | None = None
@@ -78,7 +83,7 @@ class ExactController(Controller):
 
     def solve(self, xt: Sequence[float]) -> tuple[float, np.ndarray, bool, int]:
         """``solve_points`` at x~ with the shifted warm start; returns (V*, U* (N,), feasible, nodes)."""
-        x = parameter_vector(xt)
+        x = parameter_vector(xt, self.problem.n_params)
         warm = self.warm()
         sol = solve_points(self.problem, x[None, :], None if warm is None else warm[None, :])
         return float(sol.V[0]), sol.U[0].copy(), bool(sol.feasible[0]), int(sol.nodes[0])

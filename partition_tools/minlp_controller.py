@@ -187,6 +187,10 @@ class MinlpController(Controller):
         problem = resolve_problem(problem)
         if problem.name != "clutch":
             raise ControllerError(f"controller 'minlp' models the clutch problem only, got {problem.name!r}")
+        if problem.n_state != 3:
+            raise ControllerError("controller 'minlp' models the constant-reference clutch problem only "
+                                  f"(state [y, v, p_A]), got state {list(problem.state_names)} "
+                                  f"(preview = {problem.spec.get('preview')!r})")
         if set(problem.levels.tolist()) != {VENT, HOLD, FILL}:
             raise ControllerError(f"controller 'minlp' needs levels {VENT, HOLD, FILL}, got {problem.levels}")
         o = MinlpOptions.read(dict(substeps=substeps, time_limit=time_limit, node_limit=node_limit,

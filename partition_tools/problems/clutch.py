@@ -5,6 +5,14 @@ Model: the 3rd-order model (25)-(27) of :mod:`plant_emulator.physics`
 s = [y, v, p_A]. The kernels below are the problem's model and cost; the
 online MINLP (:mod:`partition_tools.minlp_controller`) evaluates the same
 Python functions on CasADi symbols.
+
+Reference preview (``[problem] preview = "linear"``, issue 20; default ``"none"``,
+the paper's constant reference): x~ = [e, v, p_A, r, r_N] with r_N the reference
+at the horizon's end, the model state augmented with the previewed reference,
+s = [y, v, p_A, r_k, dr], r_0 = r, dr = (r_N - r) / N, r_{k+1} = r_k + dr. The
+stage cost (28) is charged against r_k, the terminal cost and the terminal
+constraint (6) against r_N (the ``preview_*`` kernels). With r_N = r, dr = 0 and
+every cost term is the constant-reference one bit for bit.
 """
 from __future__ import annotations
 
@@ -20,21 +28,30 @@ from plant_emulator.errors import ParameterError
 from plant_emulator.params import I_KL as _I_KL, I_LL as _I_LL, I_ML as _I_ML, ClutchParams
 from plant_emulator.physics import FILL, HOLD, VENT, holding_pressure, simplified_step, valve_flow
 from qempc import paths
-from runtime.config import TS_MAX, read_box, read_common_keys, read_e_sat
+from runtime.config import TS_MAX, parameter_names, read_box, read_common_keys, read_e_sat, read_preview
 from runtime.coordinates import AxisOffset
 
 from ..errors import PartitionConfigError
-from ..problem import Problem, ProblemTables, make_problem, module_kernels, read_problem_tables
+from ..problem import (Kernels, Problem, ProblemTables, compile_kernels, make_problem, module_kernels,
+                       read_problem_tables)
 
-__all__ = ["NAME", "clutch_problem", "from_tables", "PARAM_NAMES", "PARAM_UNITS", "STATE_NAMES"]
+__all__ = ["NAME", "clutch_problem", "from_tables", "PARAM_NAMES", "PARAM_UNITS", "STATE_NAMES",
+           "PREVIEW_PARAM_NAMES", "PREVIEW_PARAM_UNITS", "PREVIEW_STATE_NAMES", "preview_kernels"]
 
 NAME = "clutch"
 PARAM_NAMES = ("e", "v", "p_A", "r")
 PARAM_UNITS = ("m", "m/s", "Pa", "m")
 STATE_NAMES = ("y", "v", "p_A")
 
+#: x~ and model state with reference preview (``[problem] preview = "linear"``)
+PREVIEW_PARAM_NAMES = parameter_names("linear")
+PREVIEW_PARAM_UNITS = PARAM_UNITS + ("m",)
+PREVIEW_STATE_NAMES = STATE_NAMES + ("r", "dr")
+
 # theta layout of the clutch kernels: [Ts, n_sub, Q, R, P, w_span, prm...]
 _C_TS, _C_NSUB, _C_Q, _C_R, _C_P, _C_WSPAN, _C_PRM = range(7)
+# theta layout of the preview kernels: [Ts, n_sub, Q, R, P, w_span, N, prm...]
+_C_N, _P_PRM = 6, 7
 
 
 # -- the kernels (signatures: partition_tools.problem.SIG_*) ---------------------
@@ -83,6 +100,59 @@ def reference(xt, theta):
     return xt[3]
 
 
+# -- the preview kernels (preview = "linear"; s = [y, v, p_A, r_k, dr]) -----------
+def preview_init(xt, theta, s):
+    """s_0 = [r - e, v, p_A, r, (r_N - r) / N]."""
+    s[0] = xt[3] - xt[0]
+    s[1] = xt[1]
+    s[2] = xt[2]
+    s[3] = xt[3]
+    s[4] = (xt[4] - xt[3]) / theta[_C_N]
+
+
+def preview_step(s, u, theta, s_out):
+    """One sample of the 3rd-order model (25)-(27); r_{k+1} = r_k + dr."""
+    y, v, p = simplified_step(s[0], s[1], s[2], u, theta[_C_TS], int(theta[_C_NSUB]), theta[_P_PRM:])
+    s_out[0] = y
+    s_out[1] = v
+    s_out[2] = p
+    s_out[3] = s[3] + s[4]
+    s_out[4] = s[4]
+
+
+def preview_stage_state(s, xt, theta):
+    """Q ((y_k - r_k) / r_k)^2."""
+    r = s[3]
+    e = (s[0] - r) / r
+    return theta[_C_Q] * e * e
+
+
+def preview_stage_input(s, u, xt, theta):
+    """R (w_v(p_A, u) / w_span)^2."""
+    w = valve_flow(s[2], u, theta[_P_PRM:]) / theta[_C_WSPAN]
+    return theta[_C_R] * w * w
+
+
+def preview_terminal(s, xt, theta):
+    """P ((y_N - r_N) / r_N)^2."""
+    r = xt[4]
+    e = (s[0] - r) / r
+    return theta[_C_P] * e * e
+
+
+def preview_reference(xt, theta):
+    """r_N (the last entry of x~), for the terminal constraint (6)."""
+    return xt[4]
+
+
+@functools.cache
+def preview_kernels() -> Kernels:
+    """The compiled ``preview_*`` kernels (with :func:`output`), once per process."""
+    return compile_kernels(init=preview_init, step=preview_step, stage_state=preview_stage_state,
+                           stage_input=preview_stage_input, terminal=preview_terminal, output=output,
+                           reference=preview_reference)
+
+
 def _plant(tables: ProblemTables) -> ClutchParams:
     try:
         return ClutchParams.from_table(tables.plant_table())
@@ -90,11 +160,14 @@ def _plant(tables: ProblemTables) -> ClutchParams:
         raise PartitionConfigError(str(exc)) from exc
 
 
-def _clutch_box(t, e_sat: float) -> tuple[np.ndarray, np.ndarray]:
-    """box_lo / box_hi with the clutch's own conditions (r > 0, p_A > 0, |e| <= e_sat)."""
-    lo, hi = read_box(t, PARAM_NAMES)
-    if lo[3] <= 0.0:
-        raise t.err("box_lo", f"entry 3 (r) must be > 0 (cost (28) divides by r), got {lo[3]!r}")
+def _clutch_box(t, e_sat: float, names: tuple = PARAM_NAMES) -> tuple[np.ndarray, np.ndarray]:
+    """box_lo / box_hi of x~ (``names``) with the clutch's own conditions (r > 0 and, with
+    preview, r_N > 0; p_A > 0, |e| <= e_sat)."""
+    lo, hi = read_box(t, names)
+    for i in range(3, len(names)):
+        if lo[i] <= 0.0:
+            raise t.err("box_lo", f"entry {i} ({names[i]}) must be > 0 (cost (28) divides by {names[i]}), "
+                                  f"got {lo[i]!r}")
     if lo[2] <= 0.0:
         raise t.err("box_lo", f"entry 2 (p_A) must be > 0 Pa, got {lo[2]!r}")
     if lo[0] < -e_sat or hi[0] > e_sat:
@@ -116,9 +189,10 @@ def _holding_pressure_range(y_lo: float, y_hi: float, prm: np.ndarray) -> tuple[
 
 
 def operating_tube(prm: np.ndarray, lo: np.ndarray, hi: np.ndarray, width: tuple) -> bool:
-    """Whether the box [lo, hi] of x~ = [e, v, p_A, r] meets the operating tube
+    """Whether the box [lo, hi] of x~ = [e, v, p_A, r] (or [e, v, p_A, r, r_N]) meets the operating tube
     |e| <= width[0], |v| <= width[1], |p_A - p_eq(r - e)| <= width[2], where the closed loop
-    spends its time near the reference (p_eq: :func:`plant_emulator.physics.holding_pressure`)."""
+    spends its time near the reference (p_eq: :func:`plant_emulator.physics.holding_pressure`).
+    Entries past r (r_N) are not constrained."""
     w_e, w_v, w_p = (float(w) for w in width)
     if lo[0] > w_e or hi[0] < -w_e or lo[1] > w_v or hi[1] < -w_v:
         return False
@@ -131,15 +205,25 @@ HOLDING_KNOTS = 256
 
 
 def holding_pressure_coordinates(prm: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> AxisOffset:
-    """Partition coordinates [e, v, dp_A, r] with dp_A = p_A - p_eq(r - e): the chamber pressure
+    """Partition coordinates [e, v, dp_A, r(, r_N)] with dp_A = p_A - p_eq(r - e): the chamber pressure
     above the one that holds the piston at rest (:func:`plant_emulator.physics.holding_pressure`),
     p_eq piecewise linear through :data:`HOLDING_KNOTS` uniform intervals of y = r - e from 0 to
-    the largest y of the box X [lo, hi] (constant beyond). The operating tube is dp_A near 0."""
+    the largest y of the box X [lo, hi] (constant beyond). The operating tube is dp_A near 0.
+    Parameters past r (r_N) keep their values (weight 0)."""
     y_hi = float(hi[3] - lo[0])
+    weights = [-1.0, 0.0, 0.0, 1.0] + [0.0] * (len(lo) - 4)
     dt = y_hi / HOLDING_KNOTS
     values = [holding_pressure(i * dt, prm) for i in range(HOLDING_KNOTS + 1)]
-    return AxisOffset(axis=2, weights=[-1.0, 0.0, 0.0, 1.0], t0=0.0, dt=dt, values=values, name="dp_A",
+    return AxisOffset(axis=2, weights=weights, t0=0.0, dt=dt, values=values, name="dp_A",
                       unit="Pa", description="p_A - p_eq(r - e)")
+
+
+def _theta(spec: dict, prm: ClutchParams, preview: str) -> np.ndarray:
+    """The kernels' constants (layouts: ``_C_*``; with preview N before ``prm``)."""
+    head = [spec["Ts"], float(spec["substeps"]), spec["Q"], spec["R"], spec["P"], prm.w_span]
+    if preview != "none":
+        head.append(float(spec["horizon"]))
+    return np.concatenate([head, prm.as_array()]).astype(np.float64)
 
 
 def from_tables(tables: ProblemTables) -> Problem:
@@ -153,19 +237,25 @@ def from_tables(tables: ProblemTables) -> Problem:
     spec.update(read_common_keys(t, ts_max=TS_MAX))
     spec["substeps"] = t.integer("substeps", lo=1)
     spec["e_sat"] = read_e_sat(t)
+    preview = read_preview(t)
+    if preview != "none":  # absent / "none": the spec (and the problem hash) stay the paper's
+        spec["preview"] = preview
     bad = sorted(set(spec["levels"]) - {VENT, HOLD, FILL})
     if bad:
         raise t.err("levels", f"clutch valve states are {VENT} VENT, {HOLD} HOLD, {FILL} FILL; got {bad}")
-    lo, hi = _clutch_box(t, spec["e_sat"])
+    names = parameter_names(preview)
+    lo, hi = _clutch_box(t, spec["e_sat"], names)
     spec["box_lo"] = lo.tolist()
     spec["box_hi"] = hi.tolist()
-    theta = np.concatenate([[spec["Ts"], float(spec["substeps"]), spec["Q"], spec["R"], spec["P"],
-                             prm.w_span], prm.as_array()]).astype(np.float64)
     plant = {f.name: getattr(prm, f.name) for f in dataclasses.fields(prm)}
-    return make_problem(tables, spec, plant, param_names=PARAM_NAMES, param_units=PARAM_UNITS,
-                        state_names=STATE_NAMES, theta=theta, kernels=module_kernels(__name__),
+    with_preview = preview != "none"
+    return make_problem(tables, spec, plant, param_names=names,
+                        param_units=PREVIEW_PARAM_UNITS if with_preview else PARAM_UNITS,
+                        state_names=PREVIEW_STATE_NAMES if with_preview else STATE_NAMES,
+                        theta=_theta(spec, prm, preview),
+                        kernels=preview_kernels() if with_preview else module_kernels(__name__),
                         description="electropneumatic clutch actuator, 3rd-order model (25)-(27), "
-                                    "cost (28)",
+                                    "cost (28)" + (", linear reference preview to r_N" if with_preview else ""),
                         regions={"operating_tube": functools.partial(operating_tube, prm.as_array())},
                         coordinates={"holding_pressure": holding_pressure_coordinates(prm.as_array(), lo, hi)})
 
@@ -185,7 +275,10 @@ def clutch_problem(config: str | os.PathLike | Mapping[str, Any] | None = None) 
     y_min <= y_k <= y_max, k = 1..N, optional ``delta`` for (6).
 
     ``[problem]`` is read as the runtime reads it (:mod:`runtime.config`): the common
-    keys with ``Ts`` <= ``TS_MAX``, ``e_sat`` required (eq. (30)), then ``substeps`` and
-    the box X with r > 0, p_A > 0 and |e| <= e_sat.
+    keys with ``Ts`` <= ``TS_MAX``, ``e_sat`` required (eq. (30)), then ``substeps``,
+    ``preview`` (:func:`runtime.config.read_preview`) and the box X with r > 0, p_A > 0 and
+    |e| <= e_sat. With ``preview = "linear"`` x~ = [e, v, p_A, r, r_N] (box of 5 entries,
+    r_N > 0) and the stage cost is charged against the reference moving linearly from r to
+    r_N over the horizon (the module doc).
     """
     return from_tables(read_problem_tables(paths.config("clutch.toml") if config is None else config))

@@ -53,6 +53,9 @@ class RelaySettings:
     p_fill_max: float = 8.5e5  #: no FILL at or above this chamber-A pressure [Pa abs]
     p_vent_min: float = 1.1e5  #: no VENT at or below this chamber-A pressure [Pa abs]
     stroke_lead: float = 0.03  #: VENT once y + stroke_lead * v reaches y_max [s] (0: no guard)
+    #: with a previewed reference r_N (x~ of 5 entries): track r moved this far along the
+    #: preview, r + (r_N - r) min(1, preview_lead / (N Ts)) [s] (0: the preview is ignored)
+    preview_lead: float = 0.02
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -70,6 +73,8 @@ class RelaySettings:
             raise RuntimeConfigError(f"[controller.relay] t_lead: must be >= 0 s, got {self.t_lead!r}")
         if self.stroke_lead < 0.0:
             raise RuntimeConfigError(f"[controller.relay] stroke_lead: must be >= 0 s, got {self.stroke_lead!r}")
+        if self.preview_lead < 0.0:
+            raise RuntimeConfigError(f"[controller.relay] preview_lead: must be >= 0 s, got {self.preview_lead!r}")
         if not self.p_vent_min < self.p_fill_max:
             raise RuntimeConfigError("[controller.relay] p_vent_min: must be below p_fill_max "
                               f"({self.p_vent_min!r} >= {self.p_fill_max!r})")
@@ -97,7 +102,10 @@ class RelayController(Controller):
 
     ``decide(xt)`` with ``xt = [e, v, p_A, r]`` returns a ``Decision`` with
     ``leaf = -1``, ``depth = 0``, ``clamped = False``, ``feasible = True``
-    (the relay has no partition and no optimisation problem).
+    (the relay has no partition and no optimisation problem). With a previewed
+    reference, ``xt = [e, v, p_A, r, r_N]`` (r_N = r(t + N Ts), ``[problem] preview``),
+    the relay tracks the lead reference of :meth:`lead_reference` instead of r
+    (``preview_horizon`` = N Ts needed); a 4-entry x~ is decided exactly as before.
     """
 
     name = "relay"
@@ -107,11 +115,16 @@ class RelayController(Controller):
     predicts_delay = False
 
     def __init__(self, settings: RelaySettings | Mapping[str, Any] | None = None, *,
-                 y_max: float | None = None, e_sat: float | None = None, **kwargs: Any) -> None:
+                 y_max: float | None = None, e_sat: float | None = None,
+                 preview_horizon: float | None = None, **kwargs: Any) -> None:
         #: the upper output constraint the stroke guard keeps to [m] (None: no guard)
         self.y_max: float | None = _optional_number("y_max", y_max)
         #: the loop's saturation of e [m]: at e >= e_sat the position is unknown (None: never saturated)
         self.e_sat: float | None = _optional_number("e_sat", e_sat)
+        #: N Ts: how far ahead a previewed r_N lies [s] (None: a 5-entry x~ is refused)
+        self.preview_horizon: float | None = _optional_number("preview_horizon", preview_horizon)
+        if self.preview_horizon is not None and self.preview_horizon <= 0.0:
+            raise RuntimeConfigError(f"relay: preview_horizon must be > 0 s, got {preview_horizon!r}")
         if settings is None or isinstance(settings, Mapping):
             merged = dict(settings or {})
             merged.update(kwargs)
@@ -123,10 +136,12 @@ class RelayController(Controller):
 
     @classmethod
     def from_config(cls, context: ControllerContext) -> "RelayController":
-        """From ``[controller.relay]``, with the stroke guard at the problem's ``y_max`` (and ``e_sat``)."""
+        """From ``[controller.relay]``, with the stroke guard at the problem's ``y_max`` (and ``e_sat``)
+        and the problem's preview horizon N Ts."""
         problem = context.problem
         return cls(dict(context.options), y_max=None if problem is None else problem.y_max,
-                   e_sat=None if problem is None else problem.e_sat)
+                   e_sat=None if problem is None else problem.e_sat,
+                   preview_horizon=getattr(problem, "preview_horizon", None))
 
     def reset(self) -> None:
         """Forget the hysteresis state (next decision starts from HOLD)."""
@@ -146,6 +161,15 @@ class RelayController(Controller):
     def lead_error(self, e: float, v: float) -> float:
         """e_lead = e - t_lead * v [m]."""
         return e - self.settings.t_lead * v
+
+    def lead_reference(self, r: float, r_n: float) -> float:
+        """r_lead = r + (r_N - r) min(1, preview_lead / (N Ts)) [m]: the previewed reference
+        ``preview_lead`` ahead on the line from r to r_N (r itself for a non-finite r_N)."""
+        if self.preview_horizon is None:
+            raise ValueError("relay: a previewed reference r_N needs preview_horizon (N Ts)")
+        if not math.isfinite(r_n):
+            return r
+        return r + (r_n - r) * min(1.0, self.settings.preview_lead / self.preview_horizon)
 
     def switch(self, e_lead: float, p_a: float, r: float) -> int:
         """The relay law on (e_lead, p_A, r): updates and returns the valve state."""
@@ -170,16 +194,22 @@ class RelayController(Controller):
         return u
 
     def decide(self, xt: np.ndarray) -> Decision:
-        """The relay law on x~ = [e, v, p_A, r] (HOLD, not feasible, for a non-finite state)."""
+        """The relay law on x~ = [e, v, p_A, r] or, with preview, [e, v, p_A, r, r_N] (HOLD, not
+        feasible, for a non-finite state; a non-finite r_N: the constant reference r)."""
         xt = np.asarray(xt, dtype=float)
-        if xt.shape != (4,):
-            raise ValueError(f"xt: expected shape (4,) = [e, v, p_A, r], got {xt.shape}")
-        e, v, p_a, r = (float(c) for c in xt)
+        if xt.shape not in ((4,), (5,)):
+            raise ValueError(f"xt: expected shape (4,) = [e, v, p_A, r] or (5,) = [e, v, p_A, r, r_N], "
+                             f"got {xt.shape}")
+        e, v, p_a, r = (float(c) for c in xt[:4])
         if not (math.isfinite(e) and math.isfinite(v) and math.isfinite(p_a) and math.isfinite(r)):
             # a non-finite state never selects a flow: close both valves
             self._state = HOLD
             return self._decision(HOLD, feasible=False)
-        u = self.stroke_guard(self.switch(self.lead_error(e, v), p_a, r), e, v, p_a, r)
+        e_ref, r_ref = e, r
+        if xt.shape == (5,):  # track the lead reference: e_ref = r_lead - y
+            r_ref = self.lead_reference(r, float(xt[4]))
+            e_ref = e + (r_ref - r)
+        u = self.stroke_guard(self.switch(self.lead_error(e_ref, v), p_a, r_ref), e, v, p_a, r)
         return self._decision(u, feasible=True)
 
     def stroke_guard(self, u: int, e: float, v: float, p_a: float, r: float) -> int:

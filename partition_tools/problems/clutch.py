@@ -163,6 +163,11 @@ def _plant(tables: ProblemTables) -> ClutchParams:
 def _clutch_box(t, e_sat: float, names: tuple = PARAM_NAMES) -> tuple[np.ndarray, np.ndarray]:
     """box_lo / box_hi of x~ (``names``) with the clutch's own conditions (r > 0 and, with
     preview, r_N > 0; p_A > 0, |e| <= e_sat)."""
+    for key in ("box_lo", "box_hi"):  # with preview: say why there are 5 entries
+        value = t.data.get(key)
+        if len(names) > 4 and isinstance(value, (list, tuple)) and len(value) != len(names):
+            raise t.err(key, f"expected {len(names)} entries, one per entry of x~ = [{', '.join(names)}] "
+                             f"(preview = {t.data.get('preview')!r} adds r_N), got {len(value)}")
     lo, hi = read_box(t, names)
     for i in range(3, len(names)):
         if lo[i] <= 0.0:

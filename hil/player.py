@@ -1,4 +1,5 @@
-"""The TCU reference player: ``ClutchReference`` = r(t) of a profile on its own bus."""
+"""The TCU reference player: ``ClutchReference`` = r(t) of a profile on its own bus, then
+``ClutchPreview`` = r(t + H) (H: the preview horizon, ``PreviewHorizon``)."""
 from __future__ import annotations
 
 import logging
@@ -10,19 +11,35 @@ import can
 import dbc
 from dbc.codec import FrameEncoder
 from plant_emulator.clock import PeriodicTimer
-from runtime.contract import REFERENCE
+from runtime.contract import PREVIEW, REFERENCE
 
+from .errors import HilConfigError
 from .profiles import ReferenceProfile
 
-__all__ = ["ReferencePlayer"]
+__all__ = ["ReferencePlayer", "DEFAULT_PREVIEW_HORIZON", "preview_horizon_fits"]
 
 log = logging.getLogger(__name__)
 
+#: Preview horizon of a player not told the problem's [s]: N x Ts of the clutch (10 x 10 ms).
+DEFAULT_PREVIEW_HORIZON = 0.1
+
+
+def preview_horizon_fits(horizon: float) -> bool:
+    """True when ``ClutchPreview.PreviewHorizon`` can carry ``horizon`` [s] (DBC range, > 0)."""
+    sig = dbc.message(PREVIEW).get_signal_by_name("PreviewHorizon")
+    return 0.0 < horizon <= sig.maximum + 0.5 * sig.scale
+
 
 class ReferencePlayer:
-    """The TCU: sends ``ClutchReference`` = r(t) of a profile on its own bus.
+    """The TCU: sends ``ClutchReference`` = r(t) of a profile on its own bus, and right after it
+    ``ClutchPreview`` with ``ReferenceAhead`` = r(t + ``preview_horizon``) (beyond the profile's
+    end its last value) and ``PreviewHorizon`` = ``preview_horizon``.
 
-    :meth:`publish` sends the value for time t (lockstep); :meth:`start` sends
+    :param preview_horizon: how far ahead the preview looks [s] (the problem's N x Ts; None:
+        no ``ClutchPreview`` frames).
+    :raises hil.errors.HilConfigError: a preview horizon ``PreviewHorizon`` cannot carry.
+
+    :meth:`publish` sends the values for time t (lockstep); :meth:`start` sends
     every cycle time (DBC) on absolute deadlines of ``time.monotonic``
     (``plant_emulator.clock.PeriodicTimer``) in a daemon thread until
     ``duration`` or :meth:`stop`. Received frames are
@@ -30,18 +47,26 @@ class ReferencePlayer:
     """
 
     def __init__(self, bus: can.BusABC, profile: ReferenceProfile,
-                 encoder: Optional[FrameEncoder] = None) -> None:
+                 encoder: Optional[FrameEncoder] = None, *,
+                 preview_horizon: Optional[float] = DEFAULT_PREVIEW_HORIZON) -> None:
+        if preview_horizon is not None and not preview_horizon_fits(preview_horizon):
+            raise HilConfigError(f"reference player: preview horizon {preview_horizon} s does not fit "
+                                 f"{PREVIEW}.PreviewHorizon")
         self.bus = bus
         self.profile = profile
+        self.preview_horizon = preview_horizon
         self.encoder = encoder if encoder is not None else FrameEncoder()
         self.period = dbc.cycle_time(REFERENCE)
+        #: ClutchReference / ClutchPreview frames sent
         self.sent = 0
+        self.preview_sent = 0
         self.send_errors = 0
         self._stop = threading.Event()
         self._thread: Optional[threading.Thread] = None
 
     def publish(self, t: float) -> Optional[can.Message]:
-        """Send r(t) now; the frame sent, or None when the send failed."""
+        """Send r(t) now, then the preview r(t + H); the reference frame sent, or None when its
+        send failed."""
         while True:  # discard what others sent (open loop)
             try:
                 if self.bus.recv(timeout=0.0) is None:
@@ -49,15 +74,24 @@ class ReferencePlayer:
             except can.CanError:
                 break
         msg = self.encoder.encode(REFERENCE, {"Reference": self.profile.value(t)})
+        sent = self._send(msg)
+        self.sent += sent
+        h = self.preview_horizon
+        if h is not None:
+            self.preview_sent += self._send(self.encoder.encode(
+                PREVIEW, {"ReferenceAhead": self.profile.ahead(t, h), "PreviewHorizon": h}))
+        return msg if sent else None
+
+    def _send(self, msg: can.Message) -> bool:
+        """One frame to the bus; False (counted in ``send_errors``) when the send failed."""
         try:
             self.bus.send(msg)
         except (can.CanError, OSError) as exc:
             self.send_errors += 1
             if self.send_errors == 1:
                 log.warning("reference player: send failed: %s", exc)
-            return None
-        self.sent += 1
-        return msg
+            return False
+        return True
 
     def start(self, duration: Optional[float] = None) -> threading.Thread:
         """Send r(k * period) at t0 + k * period (absolute deadlines) in a thread."""

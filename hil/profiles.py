@@ -127,6 +127,15 @@ class ReferenceProfile:
 
     __call__ = value
 
+    def ahead(self, t: float, horizon: float) -> float:
+        """r(t + horizon) [m], the reference ``horizon`` s ahead (the last value beyond the end).
+
+        >>> p = BUILTIN["steps"]
+        >>> p.ahead(0.4, 0.1), p.ahead(3.99, 0.1) == p.values[-1]
+        (0.008, True)
+        """
+        return self.value(t + horizon)
+
     def sample(self, ts: float) -> tuple[np.ndarray, np.ndarray]:
         """(t, r) on the grid 0, ts, ..., duration."""
         n = int(round(self.duration / ts))

@@ -47,7 +47,7 @@ from runtime.controllers import Controller, create_controller
 from runtime.loop import ControlLoop
 
 from .errors import HilConfigError, HilError
-from .player import ReferencePlayer
+from .player import ReferencePlayer, preview_horizon_fits
 from .profiles import ReferenceProfile, resolve_profile
 from .recorder import BenchCycleLog
 
@@ -171,6 +171,21 @@ class Setup:
         return int(round(self.duration / self.problem.Ts))
 
 
+def _player_horizon(problem: ProblemConfig) -> Optional[float]:
+    """The player's preview horizon: the problem's N x Ts (None, no preview frames, when a
+    problem without preview has a horizon ``PreviewHorizon`` cannot carry).
+
+    :raises HilConfigError: a problem with preview whose horizon ``PreviewHorizon`` cannot carry
+    """
+    h = problem.preview_horizon
+    if preview_horizon_fits(h):
+        return h
+    if problem.has_preview:
+        raise HilConfigError(f"{problem.source}: preview horizon N x Ts = {h} s does not fit "
+                             "ClutchPreview.PreviewHorizon")
+    return None
+
+
 def virtual_bus_factory(channel: Optional[str] = None) -> Callable[[], can.BusABC]:
     """A factory of python-can ``virtual`` buses on one (unique by default) channel."""
     chan = channel or f"qempc-hil-{uuid.uuid4().hex[:8]}"
@@ -244,7 +259,7 @@ class Rig:
                                 deadline_check=realtime, frame_tap=self.recorder.observe,
                                 velocity_source=self.recorder.velocity if velocity == "truth" else None)
         self._stack.callback(self.loop.close)
-        self.player = ReferencePlayer(tcu_bus, s.profile)
+        self.player = ReferencePlayer(tcu_bus, s.profile, preview_horizon=_player_horizon(s.problem))
 
     # ------------------------------------------------------------------ lockstep steps
     def controller_turn(self, t: float) -> float:
@@ -275,7 +290,8 @@ class Rig:
     def summary(self) -> dict[str, Any]:
         """The nodes' counters (plant, loop, player)."""
         return {"node": self.node.summary(), "loop": self.loop.summary(),
-                "player": {"sent": self.player.sent, "send_errors": self.player.send_errors},
+                "player": {"sent": self.player.sent, "preview_sent": self.player.preview_sent,
+                           "send_errors": self.player.send_errors},
                 "logs": self.log_stats()}
 
     def log_stats(self) -> dict[str, Any]:

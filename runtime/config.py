@@ -388,10 +388,14 @@ class WatchdogSettings:
     (``n``); a message is stale when its latest valid frame is older than
     ``(n + trigger_grace) x cycle_time`` (cycle time from the DBC). Position 0:
     the first missing position frame means failsafe at that cycle's deadline;
-    with n > 0 the loop coasts on the estimator's extrapolation meanwhile."""
+    with n > 0 the loop coasts on the estimator's extrapolation meanwhile.
+    ``ClutchPreview`` (only for a problem with ``[problem] preview``; default 1: a
+    TCU need not send in phase with the plant's sensors): a stale preview is no
+    failsafe, the cycle uses r_N = r (fault bit PREVIEW_FALLBACK); 0 falls back in
+    the first cycle without a new preview frame."""
 
     timeouts: dict = field(default_factory=lambda: {"ClutchPosition": 0, "ClutchPressure": 1,
-                                                    "ClutchReference": 2})
+                                                    "ClutchReference": 2, "ClutchPreview": 1})
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,7 @@
 """The facts of the CAN contract the runtime uses, taken from the DBC once.
 
 - message names of the loop (:data:`POSITION`, :data:`PRESSURE`,
-  :data:`REFERENCE`, :data:`VALVE`, :data:`STATUS`);
+  :data:`REFERENCE`, :data:`PREVIEW`, :data:`VALVE`, :data:`STATUS`);
 - :class:`Valve` (``ValveCommand.ValveState``: VENT, HOLD, FILL) and
   :class:`Mode` (``ControllerStatus.Mode``: INIT, RUN, FAILSAFE,
   OUT_OF_DOMAIN, INFEASIBLE, STOPPED): ``IntEnum`` s built from the DBC value
@@ -19,11 +19,14 @@ import enum
 
 import dbc
 
-__all__ = ["POSITION", "PRESSURE", "REFERENCE", "VALVE", "STATUS", "Valve", "Mode", "NO_LEAF_RAW",
+__all__ = ["POSITION", "PRESSURE", "REFERENCE", "PREVIEW", "VALVE", "STATUS", "Valve", "Mode", "NO_LEAF_RAW",
            "valve_levels", "valve_value"]
 
 POSITION, PRESSURE, REFERENCE = "ClutchPosition", "ClutchPressure", "ClutchReference"
 VALVE, STATUS = "ValveCommand", "ControllerStatus"
+#: The reference preview (``ReferenceAhead`` = r(t + ``PreviewHorizon``)), used only by a
+#: problem with ``[problem] preview``.
+PREVIEW = "ClutchPreview"
 
 #: ControllerStatus.LeafIndex when no leaf was evaluated (all 24 bits set).
 NO_LEAF_RAW = 16777215

@@ -32,7 +32,12 @@ One cycle (:meth:`ControlLoop.cycle`) is five named steps:
    (``[predictor]``, for a controller whose class ``predicts_delay``) the
    state (y, v, p_A) predicted over the valve delay with the command in
    flight (the last ``ValveCommand`` sent, :mod:`runtime.predictor`);
-   x~ = [e, v, p_A, r] of that state with e saturated to +-e_sat; the domain
+   x~ = [e, v, p_A, r] of that state with e saturated to +-e_sat (a problem with
+   ``[problem] preview`` gets x~ = [e, v, p_A, r, r_N], r_N from the latest valid
+   ``ClutchPreview`` or r when it is missing, stale, implausible or of another
+   horizon: :class:`runtime.state.PreviewInput`, fault bit PREVIEW_FALLBACK, counted
+   in ``preview_fallback_cycles``; a problem without preview ignores ``ClutchPreview``
+   frames, they are not even decoded); the domain
    check (only for a controller with a ``domain``: the explicit controller);
 3. **decide** (``_decide``): the decision pipeline, the one place of the valve
    decision (:class:`runtime.state.DecisionPipeline`, in this order: the
@@ -77,12 +82,14 @@ from typing import Any, Callable, Optional, Sequence
 
 import can
 
+import dbc
 from dbc.codec import DecodedFrame, Fault, FrameDecoder, FrameEncoder, FrameError
 from qempc.logsinks import FrameSink, GuardedSink, close_all, frame_sink, record_sink
 from qempc.signals import graceful_stop
 
-from .config import ProblemConfig, RuntimeConfig
-from .contract import POSITION, PRESSURE, REFERENCE, Mode
+from .config import ProblemConfig, RuntimeConfig, parameter_names
+from .contract import POSITION, PRESSURE, PREVIEW, REFERENCE, Mode
+from .errors import RuntimeConfigError
 from .controllers import Controller, Decision
 from .cyclelog import CycleRow
 from .estimator import VelocityEstimator
@@ -90,7 +97,7 @@ from .plausibility import PlausibilityCheck
 from .predictor import DelayCompensation, create_compensation
 from .rt import GcGuard, apply_rt
 from .sender import Sender
-from .state import DecisionPipeline, FrameStore, StateBuilder
+from .state import DecisionPipeline, FrameStore, PreviewInput, StateBuilder
 from .stats import RunningStats
 from .watchdog import E2EWatch, MessageWatchdog, RejectionWatch
 
@@ -105,6 +112,7 @@ _F_MISS = int(Fault.DEADLINE_MISS)
 _F_EST = int(Fault.ESTIMATOR_RESET)
 _F_COUNTER = int(Fault.COUNTER_ERROR)
 _F_LOG = int(Fault.LOG_WRITE_ERROR)
+_F_PREVIEW = int(Fault.PREVIEW_FALLBACK)
 
 #: ``frame_tap(frame)``: called with every valid frame the loop received, after storing it.
 FrameTap = Callable[[DecodedFrame], None]
@@ -142,6 +150,8 @@ class LoopCounters:
     implausible_cycles: int = 0
     #: cycles the constraint recovery set the valve (VENT above y_max, FILL below y_min, no FILL)
     recovery_cycles: int = 0
+    #: cycles of a problem with preview that used r_N = r (no usable ClutchPreview)
+    preview_fallback_cycles: int = 0
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -164,6 +174,7 @@ class _Cycle:
     p_a: float = _NAN
     p_b: float = _NAN
     r: float = _NAN
+    r_n: float = _NAN
     y_pred: float = _NAN
     e_pred: float = _NAN
     v_pred: float = _NAN
@@ -281,20 +292,39 @@ class ControlLoop:
         self.estimator = VelocityEstimator(cfg.estimator, problem)
         #: the controller's domain (None: online / box-free controllers are never out of domain)
         self.domain = controller.domain
+        self._check_domain(problem)
         self.builder = StateBuilder(problem.e_sat, self.domain, cfg.controller.domain_margin)
         if predictor is FROM_CONFIG:
             predictor = create_compensation(cfg.predictor, problem) if controller.predicts_delay else None
         #: the delay compensation applied (None: the controller gets the measured state)
         self.compensation: Optional[DelayCompensation] = predictor if controller.predicts_delay else None
-        self.watchdog = MessageWatchdog(cfg.watchdog.timeouts, cfg.loop.trigger_grace, self.decoder)
+        timeouts = cfg.watchdog.timeouts
+        self.watchdog = MessageWatchdog({k: n for k, n in timeouts.items() if k != PREVIEW},
+                                        cfg.loop.trigger_grace, self.decoder)
         self.rejects = RejectionWatch(self.decoder)
+        #: r_N of a problem with preview (None: the problem has none, ClutchPreview is ignored)
+        self.preview: Optional[PreviewInput] = None
+        self._ignored_ids: frozenset[int] = frozenset((dbc.message(PREVIEW).frame_id,))
+        e2e_names: tuple[str, ...] = (POSITION, PRESSURE, REFERENCE)
+        if problem.has_preview:
+            self.preview = PreviewInput(problem.preview_horizon, timeouts.get(PREVIEW, 1), cfg.loop.trigger_grace)
+            self._ignored_ids = frozenset()
+            e2e_names += (PREVIEW,)
         #: the per-cycle E2E check (NO_NEW_DATA) and the sequence errors of the sensor streams
-        self.e2e = E2EWatch(self.decoder)
+        self.e2e = E2EWatch(self.decoder, e2e_names)
         self.plausibility = PlausibilityCheck(cfg.plausibility, problem)
         #: the valve decision, in order: decide -> resolve -> settle -> recover
         self.decision = DecisionPipeline(controller, cfg, problem)
         self.recovery = self.decision.recovery
         self.coast_allowed = cfg.watchdog.timeouts.get(POSITION, 0) > 0
+
+    def _check_domain(self, problem: ProblemConfig) -> None:
+        """The controller's domain has one entry per parameter of x~ (4, 5 with preview)."""
+        names = parameter_names(problem.preview)
+        if self.domain is not None and len(self.domain[0]) != len(names):
+            raise RuntimeConfigError(f"{problem.source}: [problem] preview = {problem.preview!r} gives x~ = "
+                                     f"[{', '.join(names)}], but the controller's domain has "
+                                     f"{len(self.domain[0])} entries")
 
     def _reset_bookkeeping(self) -> None:
         """Schedule, trigger, failsafe and log bookkeeping of a new loop."""
@@ -324,6 +354,8 @@ class ControlLoop:
             self._rx_buffer.append((self._frames.stamp(), msg))
         if msg.is_error_frame:
             self.counters.error_frames += 1
+            return False
+        if msg.arbitration_id in self._ignored_ids:   # ClutchPreview without a preview problem
             return False
         try:
             frame = self.decoder.decode(msg)
@@ -451,6 +483,8 @@ class ControlLoop:
             p = frames[PRESSURE].signals
             c.p_a, c.p_b = p["PressureA"], p["PressureB"]
             c.r = frames[REFERENCE].signals["Reference"]
+            if self.preview is not None:
+                self._read_preview(c)
             if c.triggered:
                 c.y = frames[POSITION].signals["Position"]
             bits = self.plausibility.check(c.y if c.triggered else None, c.now, c.steps, self.u_in_flight,
@@ -459,6 +493,13 @@ class ControlLoop:
                 c.faults |= bits
                 c.usable = False
                 self.counters.implausible_cycles += 1
+
+    def _read_preview(self, c: _Cycle) -> None:
+        """r_N of the cycle: the latest usable ClutchPreview, or r (fault bit, counted)."""
+        c.r_n, fell_back = self.preview.value(self.store, c.now, c.r)
+        if fell_back:
+            c.faults |= _F_PREVIEW
+            self.counters.preview_fallback_cycles += 1
 
     def _build_state(self, c: _Cycle) -> Optional[tuple[list[float], bool]]:
         """(x~, out of domain) from the measurements and the velocity estimate; None: no state."""
@@ -487,13 +528,14 @@ class ControlLoop:
         if math.isnan(c.y):
             return None
         comp = self.compensation
+        r_n = None if self.preview is None else c.r_n
         if comp is None:
-            xt, ood = self.builder.build(c.y, c.v, c.p_a, c.r)
+            xt, ood = self.builder.build(c.y, c.v, c.p_a, c.r, r_n)
             c.e = xt[0]
             return xt, ood
         c.e = self.builder.build(c.y, c.v, c.p_a, c.r)[0][0]    # measured (for the record)
         c.y_pred, c.v_pred, c.p_a_pred = comp.predict(c.y, c.v, c.p_a, self.u_in_flight)
-        xt, ood = self.builder.build(c.y_pred, c.v_pred, c.p_a_pred, c.r)
+        xt, ood = self.builder.build(c.y_pred, c.v_pred, c.p_a_pred, c.r, r_n)
         c.e_pred = xt[0]
         return xt, ood
 
@@ -753,5 +795,6 @@ class ControlLoop:
             "e2e": self.e2e.summary(),
             "plausibility": self.plausibility.summary(),
             "recovery": self.recovery.summary(),
+            "preview": None if self.preview is None else self.preview.summary(),
             "logs": self.log_stats(),
         }

@@ -3,11 +3,16 @@
 - :class:`FrameStore` keeps, per message, the *latest valid* decoded frame and
   when it was received on the loop clock (older queued frames are replaced,
   never used).
-- :class:`StateBuilder` makes x~ = [e, v, p_A, r] with e = r - y saturated to
+- :class:`StateBuilder` makes x~ = [e, v, p_A, r] (with a reference preview,
+  ``[problem] preview``: x~ = [e, v, p_A, r, r_N]) with e = r - y saturated to
   +-e_sat (eq. (30)) and, for a controller with a domain, says whether x~ lies
   outside it by more than the configured margin (out of domain). A controller
   without a domain (``domain`` None: the online exact/MINLP solvers, the relay)
   is never out of domain.
+- :class:`PreviewInput` gives r_N, the reference at the horizon's end, for a problem
+  with preview: ``ReferenceAhead`` of the latest valid ``ClutchPreview``, or r itself
+  (the constant-reference behaviour, counted, fault bit PREVIEW_FALLBACK) when that
+  frame is missing, stale, implausible or of another ``PreviewHorizon``.
 - :func:`resolve` turns a :class:`~runtime.controllers.Decision` into the
   valve command, mode and fault bits, applying the configured actions for
   out-of-domain states (``CLAMP``: the controller's own move at the clamped
@@ -25,13 +30,15 @@
 """
 from __future__ import annotations
 
+import collections
 import logging
 import math
-from typing import TYPE_CHECKING, Optional, Sequence
+from typing import TYPE_CHECKING, Any, Optional, Sequence
 
+import dbc
 from dbc.codec import DecodedFrame, Fault
 
-from .contract import Mode, valve_levels
+from .contract import PREVIEW, REFERENCE, Mode, valve_levels
 from .controllers import Controller, Decision
 from .recovery import Recovery
 
@@ -39,7 +46,8 @@ if TYPE_CHECKING:
     from .config import ProblemConfig, RuntimeConfig
 
 __all__ = ["FrameStore", "StateBuilder", "resolve", "action_value", "ACTION_LEAF", "ACTION_CLAMP",
-           "DecisionPipeline", "ValveChoice"]
+           "DecisionPipeline", "ValveChoice",
+           "PreviewInput", "PREVIEW_FALLBACKS"]
 
 log = logging.getLogger(__name__)
 
@@ -113,8 +121,10 @@ class StateBuilder:
         self.outer_lo = [low - margin * w for low, w in zip(self.lo, widths)]
         self.outer_hi = [h + margin * w for h, w in zip(self.hi, widths)]
 
-    def build(self, y: float, v: float, p_a: float, r: float) -> tuple[list[float], bool]:
-        """(x~, out_of_domain); out_of_domain is always False without a domain."""
+    def build(self, y: float, v: float, p_a: float, r: float,
+              r_n: Optional[float] = None) -> tuple[list[float], bool]:
+        """(x~, out_of_domain); x~ = [e, v, p_A, r], plus r_N when ``r_n`` is given;
+        out_of_domain is always False without a domain."""
         e = r - y
         es = self.e_sat
         if e > es:
@@ -123,6 +133,10 @@ class StateBuilder:
             e = -es
         xt = [e, v, p_a, r]
         olo, ohi = self.outer_lo, self.outer_hi
+        if r_n is not None:
+            xt.append(r_n)
+            if olo is not None and len(olo) > 4 and not olo[4] <= r_n <= ohi[4]:
+                return xt, True
         if olo is None:
             return xt, False
         ood = not (olo[0] <= e <= ohi[0] and olo[1] <= v <= ohi[1]
@@ -134,6 +148,80 @@ class StateBuilder:
         if self.outer_lo is None:
             return []
         return [i for i, v in enumerate(xt) if not self.outer_lo[i] <= v <= self.outer_hi[i]]
+
+
+#: Why a cycle of a problem with preview used r_N = r: no ClutchPreview yet, the latest one
+#: older than its timeout, its ReferenceAhead outside the reference range, its PreviewHorizon
+#: not the problem's N x Ts.
+PREVIEW_FALLBACKS = ("missing", "stale", "implausible", "horizon")
+
+
+class PreviewInput:
+    """r_N of a problem with preview: ``ReferenceAhead`` of the latest valid ``ClutchPreview``
+    (E2E checked by the codec), or r (the constant reference over the horizon) when it is
+    missing, stale, implausible or of another horizon (:data:`PREVIEW_FALLBACKS`).
+
+    :param horizon: the problem's preview horizon N x Ts [s].
+    :param missed: consecutive preview frames that may be missing (``[watchdog] ClutchPreview``):
+        the frame is stale when older than ``(missed + grace) x cycle_time`` (as every message).
+    :param grace: ``[loop] trigger_grace`` [fraction of a cycle].
+    :raises dbc.ContractError: the DBC lacks ``ClutchPreview`` or its cycle time.
+    """
+
+    def __init__(self, horizon: float, missed: int, grace: float) -> None:
+        self.horizon = float(horizon)
+        self.limit = (int(missed) + float(grace)) * dbc.cycle_time(PREVIEW) + 1e-9
+        ref = dbc.message(REFERENCE).get_signal_by_name("Reference")
+        self.r_lo, self.r_hi = float(ref.minimum), float(ref.maximum)
+        #: half the resolution of PreviewHorizon: a horizon further off is another horizon
+        self.tolerance = 0.5 * float(dbc.message(PREVIEW).get_signal_by_name("PreviewHorizon").scale)
+        #: fallback cycles by reason, and cycles with a previewed r_N
+        self.fallbacks: collections.Counter[str] = collections.Counter()
+        self.previewed = 0
+        self._last: Optional[str] = "start"
+
+    @property
+    def fallback_cycles(self) -> int:
+        """Cycles that used r_N = r."""
+        return sum(self.fallbacks.values())
+
+    def value(self, store: FrameStore, now: float, r: float) -> tuple[float, bool]:
+        """(r_N, fell back) at loop time ``now`` for the cycle's reference ``r`` [m]."""
+        frame = store.get(PREVIEW)
+        reason = self._reason(frame, store.age(PREVIEW, now))
+        if reason != self._last:
+            self._transition(reason)
+        if reason is None:
+            self.previewed += 1
+            return frame.signals["ReferenceAhead"], False
+        self.fallbacks[reason] += 1
+        return r, True
+
+    def _reason(self, frame: Optional[DecodedFrame], age: float) -> Optional[str]:
+        """Why the latest preview is not used (None: it is)."""
+        if frame is None:
+            return "missing"
+        if age > self.limit:
+            return "stale"
+        r_n = frame.signals["ReferenceAhead"]
+        if not (math.isfinite(r_n) and self.r_lo <= r_n <= self.r_hi):
+            return "implausible"
+        if abs(frame.signals["PreviewHorizon"] - self.horizon) > self.tolerance:
+            return "horizon"
+        return None
+
+    def _transition(self, reason: Optional[str]) -> None:
+        if reason is None:
+            log.info("%s used (horizon %.3f s)", PREVIEW, self.horizon)
+        else:
+            log.warning("%s not usable (%s): r_N = r, fault bit PREVIEW_FALLBACK", PREVIEW, reason)
+        self._last = reason
+
+    def summary(self) -> dict[str, Any]:
+        """Previewed and fallback cycles (by reason), the horizon and the timeout (JSON-able)."""
+        return {"horizon_s": self.horizon, "timeout_s": self.limit, "previewed_cycles": self.previewed,
+                "fallback_cycles": self.fallback_cycles,
+                "fallbacks": {k: int(self.fallbacks[k]) for k in PREVIEW_FALLBACKS}}
 
 
 def action_value(name: str) -> int:

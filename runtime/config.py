@@ -17,9 +17,11 @@ Two TOML files, read with the one strict reader :mod:`qempc.tomlconf`:
 The ``[problem]`` table is validated by one set of readers, here because the
 runtime reads the same file the offline tools build from (``partition_tools``
 uses them for every problem): :func:`read_common_keys` (Ts, horizon, levels,
-Q, R, P, y_min, y_max, delta), :func:`read_box` (box X) and :func:`read_e_sat`
-(the clutch's error saturation, required: every shipped clutch config states
-it). The problem file's physical values are range-checked when it is read
+Q, R, P, y_min, y_max, delta), :func:`read_box` (box X), :func:`read_preview`
+(``preview``: ``none``, the default, or ``linear``: x~ = [e, v, p_A, r, r_N] with
+r_N = r(t + N Ts), so the box has 5 entries, :func:`parameter_names`) and
+:func:`read_e_sat` (the clutch's error saturation, required: every shipped clutch
+config states it). The problem file's physical values are range-checked when it is read
 (:func:`load_problem_config`): ``[problem] Ts`` in (0, 1] s (a ``Ts = 10`` typo
 for 0.01 is refused), ``e_sat`` > 0, and the ``[plant]`` constants the runtime
 reads (:data:`PLANT_RANGES`: masses, areas, pressures positive, friction and

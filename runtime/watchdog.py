@@ -11,7 +11,11 @@ deadline of that cycle (within one cycle). A message that becomes stale is
 logged once, counted in :attr:`MessageWatchdog.timeouts` and its last value is
 no longer used; it is logged again when it recovers. The decoder's AliveCounter
 state is deliberately *not* reset on a timeout: a sender that froze and repeats
-its last frame must stay rejected.
+its last frame must stay rejected. ``ClutchPreview`` is not one of them (the loop
+leaves it out): a missing or stale preview is no failsafe, the cycle uses r_N = r
+(:class:`runtime.state.PreviewInput`, with the same ``(n + grace) x cycle_time`` rule
+and ``[watchdog] ClutchPreview = n``); for a problem with preview :class:`E2EWatch`
+runs its per-cycle check too (not strict: a sequence error only makes it unusable).
 
 :class:`E2EWatch` runs the codec's per-cycle E2E profile 1 check
 (``FrameDecoder.check``: NO_NEW_DATA when no frame of a message came since the

@@ -168,13 +168,21 @@ class CommitFile:
         self._pending_len = 0
         self._pos: Optional[int] = None    # None: at the end; else a positioned (header) write
         self._dirty = False                # a failed commit may have left bytes past `committed`
+        self._newline: Optional[str] = None    # text written translates "\n" to this (TRC: "\r\n")
 
     @property
     def pending(self) -> int:
         """Bytes written but not yet committed."""
         return self._pending_len
 
+    def reconfigure(self, *, newline: Optional[str] = None) -> None:
+        """What :class:`io.TextIOWrapper` offers and python-can's TRC writer calls: text written
+        afterwards has each ``"\n"`` translated to ``newline``."""
+        self._newline = newline if newline not in ("", "\n") else None
+
     def write(self, data: str | bytes) -> int:
+        if isinstance(data, str) and self._newline is not None:
+            data = data.replace("\n", self._newline)
         b = data.encode("utf-8") if isinstance(data, str) else bytes(data)
         if self._pos is not None:          # rewriting committed bytes in place (a header)
             os.pwrite(self.fd, b, self._pos)
@@ -183,6 +191,11 @@ class CommitFile:
             self._pending.append(b)
             self._pending_len += len(b)
         return len(data)
+
+    def writelines(self, lines: Iterable[str | bytes]) -> None:
+        """Write each of ``lines`` (python-can's TRC writer writes its header this way)."""
+        for line in lines:
+            self.write(line)
 
     def tell(self) -> int:
         return self._pos if self._pos is not None else self.committed + self._pending_len
@@ -544,10 +557,12 @@ class BusLog(WriteFaults, FrameSink, can.Listener):
 
 
 def read_bus_log(path: str | os.PathLike) -> list[can.Message]:
-    """Every frame of a (rotated) bus log, oldest file first, read with ``can.LogReader``."""
+    """Every frame of a (rotated) bus log, oldest file first, read with ``can.LogReader``
+    (absolute timestamps in every format: ASC files are read with ``relative_timestamp=False``)."""
     out: list[can.Message] = []
     for f in rotated_files(path):
-        with can.LogReader(str(f)) as reader:
+        kwargs = {"relative_timestamp": False} if f.suffix.lower() == ".asc" else {}
+        with can.LogReader(str(f), **kwargs) as reader:
             out.extend(reader)
     return out
 

@@ -21,7 +21,7 @@ from plant_emulator.node import PlantNode
 from plant_emulator.nodeconfig import NodeConfig
 from plant_emulator.recorder import load_recording
 from plant_emulator.status import StatusLine
-from qempc.logfiles import read_bus_log, rotated_files
+from qempc.logfiles import BUS_LOG_SUFFIXES, read_bus_log, rotated_files
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -265,7 +265,7 @@ def _wait_for(paths, timeout=60.0):
     return all(p.exists() for p in paths)
 
 
-@pytest.mark.parametrize("suffix", [".blf", ".log"])
+@pytest.mark.parametrize("suffix", BUS_LOG_SUFFIXES)
 def test_serve_logs_rotate_at_log_max_bytes_and_read_after_sigkill(tmp_path, suffix):
     """[log] max_bytes = 4096: truth.csv and the bus log rotate (every file bounded, none lost with
     backups = 1000) and after SIGKILL every file reads: can.LogReader, load_recording."""
@@ -304,7 +304,9 @@ def test_serve_logs_rotate_at_log_max_bytes_and_read_after_sigkill(tmp_path, suf
     assert all(n > 0 for n in counts[:-1])
     frames = read_bus_log(bus_log)
     stamps = np.array([m.timestamp for m in frames])
-    assert len(frames) > 30 and np.all(np.diff(stamps) >= 0) and stamps[0] > 1e9   # absolute, in order
+    # TRC keeps each file's start in days and offsets in 0.1 us: across files order holds to 1 us
+    tol = 1e-6 if suffix == ".trc" else 0.0
+    assert len(frames) > 30 and np.all(np.diff(stamps) >= -tol) and stamps[0] > 1e9   # absolute, in order
 
 
 def test_serve_a_second_signal_says_already_stopping_and_never_aborts(tmp_path):

@@ -383,7 +383,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     for n, m in comparison.items():
         if "gap_vs_exact" in m:
             summary[n]["closed_loop_cost_vs_exact_rel"] = m["gap_vs_exact"]["closed_loop_cost"]["rel"]
-        if "first_move_vs_exact" in m:
+        if m.get("first_move_vs_exact"):
             summary[n]["first_move_diff_fraction"] = m["first_move_vs_exact"]["first_move_diff_fraction"]
     print(json.dumps({"out": str(args.out), "summary": summary}, indent=2, sort_keys=True))
     return EXIT_OK

@@ -247,15 +247,25 @@ def _run_one(plan: _Plan, name: str, velocity: str, seed: int, *, duration: Opti
                                    "domain": "none" if loop.get("domain") is None else "box"},
                "delay_compensation": loop.get("delay_compensation")})
     if plan.exact is not None:
-        rows = run_rows(cycles)
-        X = states(cycles, rows)
-        u0, V = plan.exact.first_moves(X)
-        ev["first_move_vs_exact"] = first_move_difference(cycles, u0, rows)
-        if uses_tree:
-            ev["open_loop_suboptimality"] = plan.exact.open_loop_suboptimality(plan.tree, cycles, rows, X, V)
+        _against_exact(plan, name, cycles, ev)
     log.info("compare: %s (%s velocity, seed %d) done in %.1f s: J_cl = %.4g", name, velocity, seed, wall,
              ev["closed_loop_cost"])
     return {"metrics": ev, "cycles": cycles, "truth": truth}
+
+
+def _against_exact(plan: _Plan, name: str, cycles: Mapping[str, np.ndarray], ev: dict[str, Any]) -> None:
+    """``first_move_vs_exact`` (and the tree's ``open_loop_suboptimality``) at the recorded states;
+    skipped (no key, a warning) when the record lacks entries of x~ (r_N of a preview problem)."""
+    rows = run_rows(cycles)
+    X = states(cycles, rows)
+    if X.shape[1] != plan.nip.n_params:
+        log.warning("compare: %s: the cycle record has %d entries of x~, the problem %d (%s): "
+                    "no first-move difference", name, X.shape[1], plan.nip.n_params, ", ".join(plan.nip.param_names))
+        return
+    u0, V = plan.exact.first_moves(X)
+    ev["first_move_vs_exact"] = first_move_difference(cycles, u0, rows)
+    if name in plan.tree_users:
+        ev["open_loop_suboptimality"] = plan.exact.open_loop_suboptimality(plan.tree, cycles, rows, X, V)
 
 
 # ---------------------------------------------------------------------------- aggregation

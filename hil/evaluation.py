@@ -27,7 +27,12 @@ w_v = 0), ``w_v`` the valve flow (22)-(24) and ``w_span = w_max - w_min =
 rho_0 (C_v,in + C_v,out) P_S``. Q, R and w_span are the problem's. The model
 state and parameters of cycle k are the record's columns named like the
 problem's (:attr:`~partition_tools.problem.Problem.state_names`, ``param_names``:
-``y, v, p_A`` and ``e, v, p_A, r``). There is no terminal term. ``closed_loop_cost_per_sample`` is J_cl divided by the number of
+``y, v, p_A`` and ``e, v, p_A, r``). There is no terminal term. With reference preview
+(``[problem] preview``, x~ = [e, v, p_A, r, r_N]) the cost is the same sum, charged
+against the recorded r(t) of each sample whatever the controller knew in
+advance (r_N is not used), by the stage cost of the problem's constant-reference
+form (:func:`constant_reference_problem`: the same tables without ``preview``),
+so runs with and without preview are comparable. ``closed_loop_cost_per_sample`` is J_cl divided by the number of
 cycles summed. ``closed_loop_cost_after_startup`` is the same sum over the
 cycles with loop time ``t >= STARTUP_S`` (0.1 s) only: the first cycles (the
 settling cycles at y = 0 with r = 1 mm, then the lift-off) cost the same for
@@ -74,6 +79,8 @@ from typing import Any, Mapping, Optional, Sequence
 import numpy as np
 
 from partition_tools.problem import Problem
+from partition_tools.problems import problem_from_config
+from runtime.config import parameter_names
 from runtime.contract import Mode, Valve
 from runtime.cyclelog import controller_state
 from runtime.stats import percentiles
@@ -82,7 +89,7 @@ from .metrics import compute_metrics
 
 __all__ = ["closed_loop_cost", "air_consumption", "reference_moves", "step_metrics",
            "first_move_difference", "run_rows", "states", "evaluate_run", "gap", "decision_difference",
-           "STARTUP_S"]
+           "STARTUP_S", "constant_reference_problem"]
 
 VENT, FILL = int(Valve.VENT), int(Valve.FILL)
 
@@ -103,8 +110,39 @@ def _columns(cycles: Mapping[str, np.ndarray], names: Sequence[str]) -> np.ndarr
     return np.ascontiguousarray(np.column_stack([_col(cycles, n) for n in names]))
 
 
+#: Problems built by :func:`constant_reference_problem`, by the hash of the preview problem.
+_CONSTANT_FORMS: dict[str, Problem] = {}
+
+
+def constant_reference_problem(problem: Problem) -> Problem:
+    """The constant-reference form of ``problem``: ``problem`` itself without ``[problem] preview``,
+    else the problem rebuilt from the same raw tables with ``preview = "none"`` and the box of
+    x~ without its last entry (r_N, :func:`runtime.config.parameter_names`). Its stage cost is
+    cost (28) against the reference of the sample; cached per problem hash.
+
+    :raises partition_tools.errors.PartitionConfigError: the tables do not build without preview.
+    """
+    if problem.spec.get("preview", "none") == "none":
+        return problem
+    key = problem.hash()
+    if key not in _CONSTANT_FORMS:
+        table = dict(problem.raw["problem"])
+        table.pop("preview", None)
+        n = len(parameter_names("none"))
+        for name in ("box_lo", "box_hi"):
+            table[name] = list(table[name])[:n]
+        _CONSTANT_FORMS[key] = problem_from_config({"plant": dict(problem.raw["plant"]), "problem": table},
+                                                   f"{problem.name} without preview")
+    return _CONSTANT_FORMS[key]
+
+
 def closed_loop_cost(cycles: Mapping[str, np.ndarray], problem: Problem) -> tuple[float, np.ndarray]:
-    """J_cl of the module doc and the per-cycle stage costs (NaN for cycles not summed)."""
+    """J_cl of the module doc and the per-cycle stage costs (NaN for cycles not summed).
+
+    Charged against the recorded r(t) of each cycle whatever the controller knew in advance:
+    with a preview problem, by its :func:`constant_reference_problem`.
+    """
+    problem = constant_reference_problem(problem)
     y, r, p_a, u = _col(cycles, "y"), _col(cycles, "r"), _col(cycles, "p_A"), _col(cycles, "u")
     S, X = _columns(cycles, problem.state_names), _columns(cycles, problem.param_names)
     stage = np.full(y.shape, np.nan)

@@ -57,7 +57,12 @@ ended: ``overshoot_m = max(0, max s (y - r_to))`` and ``overshoot_pct`` the
 same in percent of |r_to - r_from|; ``settling_time_s``: time from the move's
 *start* until y enters and then stays in the band ``|y - r_to| <=
 max(settle_rel |r_to - r_from|, settle_abs)`` up to the end of the window
-(``None``: not settled within the window).
+(``None``: not settled within the window). With reference preview
+(``[problem] preview``: controllers may see a move N Ts before it starts) the
+window of a move ends N Ts (:func:`preview_lookahead`) before the next move's
+start, so motion ahead of the next move is neither overshoot nor "not settled" of
+this one; motion ahead of this move (before its start) is not measured either:
+overshoot counts from the move's end, settling from its start.
 
 First-move difference (:func:`first_move_difference`): over the cycles in
 which the controller was consulted and its move applied (mode RUN - with the
@@ -89,7 +94,7 @@ from .metrics import compute_metrics
 
 __all__ = ["closed_loop_cost", "air_consumption", "reference_moves", "step_metrics",
            "first_move_difference", "run_rows", "states", "evaluate_run", "gap", "decision_difference",
-           "STARTUP_S", "constant_reference_problem"]
+           "STARTUP_S", "constant_reference_problem", "preview_lookahead"]
 
 VENT, FILL = int(Valve.VENT), int(Valve.FILL)
 
@@ -184,9 +189,18 @@ def reference_moves(r: np.ndarray, *, r_tol: float = 1e-7, merge_gap: int = 2) -
     return [(a, b) for a, b in moves]
 
 
+def preview_lookahead(problem: Problem) -> float:
+    """How far ahead the controllers of a run of ``problem`` may see the reference [s]: the
+    horizon N Ts with ``[problem] preview``, else 0."""
+    return problem.horizon * problem.Ts if problem.spec.get("preview", "none") != "none" else 0.0
+
+
 def step_metrics(cycles: Mapping[str, np.ndarray], truth: Optional[Mapping[str, np.ndarray]] = None, *,
-                 settle_rel: float = SETTLE_REL, settle_abs: float = SETTLE_ABS) -> list[dict[str, Any]]:
-    """Overshoot and settling time of every reference move (see the module doc)."""
+                 settle_rel: float = SETTLE_REL, settle_abs: float = SETTLE_ABS,
+                 lookahead: float = 0.0) -> list[dict[str, Any]]:
+    """Overshoot and settling time of every reference move (see the module doc); with reference
+    preview (``lookahead`` > 0 s: :func:`preview_lookahead`) a move's window ends ``lookahead``
+    before the next move starts, where a controller may begin to anticipate it."""
     t, r = _col(cycles, "t"), _col(cycles, "r")
     if truth is not None and len(truth.get("t", ())) > 0:
         ty, yy = _col(truth, "t"), _col(truth, "y")
@@ -200,7 +214,7 @@ def step_metrics(cycles: Mapping[str, np.ndarray], truth: Optional[Mapping[str, 
         size = abs(r_to - r_from)
         s = 1.0 if r_to >= r_from else -1.0
         t_start, t_end = float(t[a]), float(t[b])
-        t_next = float(t[moves[j + 1][0]]) if j + 1 < len(moves) else float(t[-1]) + 1e-9
+        t_next = float(t[moves[j + 1][0]]) - lookahead if j + 1 < len(moves) else float(t[-1]) + 1e-9
         after = (ty >= t_end) & (ty < t_next) & np.isfinite(yy)
         band = max(settle_rel * size, settle_abs)
         entry: dict[str, Any] = {"t_start_s": t_start, "t_end_s": t_end, "kind": "step" if a == b else "ramp",
@@ -283,7 +297,7 @@ def evaluate_run(cycles: Mapping[str, np.ndarray], truth: Optional[Mapping[str, 
     out["startup_s"] = STARTUP_S
     out.update(air_consumption(truth))
     out["supply_air_g"] = None if out["air_supply_kg"] is None else 1e3 * out["air_supply_kg"]
-    steps = step_metrics(cycles, truth)
+    steps = step_metrics(cycles, truth, lookahead=preview_lookahead(problem))
     out["steps"] = steps
     ov = [s["overshoot_m"] for s in steps if s["overshoot_m"] is not None]
     st = [s["settling_time_s"] for s in steps if s["settling_time_s"] is not None]

@@ -49,7 +49,8 @@ from runtime.cli import (CONFIG_FOUND, TREE_FOUND, add_config_arguments, add_tre
 from runtime.config import default_runtime_config_path, load_problem_config
 from runtime.contract import REFERENCE
 
-from .rig import CLOCKS, VELOCITY_SOURCES
+from .report import DEFAULT_NOISE_SEEDS
+from .rig import CLOCKS, VELOCITY_SOURCES, _player_horizon
 
 if TYPE_CHECKING:
     from .player import ReferencePlayer
@@ -228,8 +229,9 @@ def _add_comparison_options(p: argparse.ArgumentParser, velocity_default: str) -
     p.add_argument("--duration", metavar="S", type=positive_float, default=None,
                    help="simulated seconds (default: the profile's duration)")
     seeds = p.add_mutually_exclusive_group()
-    seeds.add_argument("--noise-seeds", metavar="N", type=count, default=None,
-                       help="run every controller on the plant sensor-noise seeds 0..N-1 (default: 5)")
+    seeds.add_argument("--noise-seeds", metavar="N", type=count, default=DEFAULT_NOISE_SEEDS,
+                       help="run every controller on the plant sensor-noise seeds 0..N-1 (--plant-seeds "
+                            "wins)")
     seeds.add_argument("--plant-seeds", metavar="LIST", type=_seed_list, default=None,
                        help="run every controller on these plant sensor-noise seeds, e.g. 0,1,2")
     p.add_argument("--no-noise", action="store_true", help="noise-free sensors")
@@ -243,15 +245,20 @@ def _add_comparison_options(p: argparse.ArgumentParser, velocity_default: str) -
 
 def _add_play_and_metrics(sub) -> None:
     play = sub.add_parser(
-        "play", allow_abbrev=False, help="play a reference profile as the TCU (ClutchReference frames)",
+        "play", allow_abbrev=False,
+        help="play a reference profile as the TCU (ClutchReference and ClutchPreview frames)",
         formatter_class=HelpFormatter,
         description="Send ClutchReference = r(t) of a profile every 10 ms on absolute deadlines "
-                    "(the TCU side of a run with separate processes), until the profile ends "
-                    "(or --duration), Ctrl-C or SIGTERM.")
+                    "(the TCU side of a run with separate processes), each followed by "
+                    "ClutchPreview = r(t + N Ts) with the horizon N x Ts of --config's problem, "
+                    "until the profile ends (or --duration), Ctrl-C or SIGTERM.")
     play.add_argument("--profile", metavar="NAME|FILE", default="clutch-typical",
                       help="built-in profile name or .toml/.csv file")
     play.add_argument("--duration", metavar="S", type=positive_float, default=None,
                       help="seconds to play (default: the profile's duration; the last value is held)")
+    play.add_argument("--config", metavar="TOML", type=Path, default=None,
+                      help="problem file: ClutchPreview = r(t + N Ts) with its horizon N x Ts "
+                           f"(default: {CONFIG_FOUND})")
     play.add_argument("-q", "--quiet", action="store_true",
                       help="no status line (by default one line a second on stderr: profile, time, "
                            "reference r in mm, frames sent)")
@@ -348,7 +355,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def _comparison_kwargs(args: argparse.Namespace) -> dict:
     """The keyword arguments of :func:`hil.compare.run_compare` from the shared options."""
-    from .compare import DEFAULT_NOISE_SEEDS, parse_options
+    from .compare import parse_options
 
     return dict(tree=args.tree, problem=args.config, runtime=args.runtime_config or default_runtime_config_path(),
                 velocity=args.velocity, duration=args.duration, noise=not args.no_noise,
@@ -416,7 +423,7 @@ def cmd_play(args: argparse.Namespace) -> int:
     duration = profile.duration if args.duration is None else args.duration
     bus = open_bus(args)
     try:
-        player = ReferencePlayer(bus, profile)
+        player = ReferencePlayer(bus, profile, preview_horizon=_player_horizon(load_problem_config(args.config)))
         if stop is not None:
             stop.bind(player.request_stop)
         _play(player, duration, args.quiet)

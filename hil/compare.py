@@ -87,7 +87,7 @@ from .evaluation import gap as metric_gap
 from .exact import ExactReference
 from .profiles import ReferenceProfile, resolve_profile
 from .recorder import load_run
-from .report import write_markdown
+from .report import DEFAULT_NOISE_SEEDS, write_markdown
 from .rig import RunOptions
 from .run import run_hil
 
@@ -99,8 +99,6 @@ log = logging.getLogger(__name__)
 
 #: ``--velocity`` of the comparison: the run modes of :data:`hil.rig.VELOCITY_SOURCES`, or both.
 VELOCITY_CHOICES = ("estimator", "truth", "both")
-#: Plant noise seeds of a comparison unless told otherwise (seeds 0..4).
-DEFAULT_NOISE_SEEDS = 5
 #: Metrics summed over the seeds (counts).
 SUM_KEYS = ("constraint_violations", "out_of_domain_cycles", "off_domain_cycles", "infeasible_cycles",
             "clamped_cycles", "failsafe_cycles", "deadline_misses", "watchdog_cycles", "lost_frames",

@@ -29,8 +29,12 @@ from runtime.contract import Mode, Valve
 from .profiles import ReferenceProfile
 from .recorder import COLUMNS as CYCLE_COLUMNS
 
-__all__ = ["write_markdown", "cell", "describe_outputs", "CYCLE_COLUMN_UNITS", "TRUTH_COLUMN_UNITS",
-           "METRIC_UNITS"]
+__all__ = ["DEFAULT_NOISE_SEEDS", "write_markdown", "cell", "describe_outputs", "CYCLE_COLUMN_UNITS",
+           "TRUTH_COLUMN_UNITS", "METRIC_UNITS"]
+
+#: Plant noise seeds of a comparison unless told otherwise (seeds 0..4); here, in a module
+#: light to import, for ``qempc-hil``'s help (:mod:`hil.compare` re-exports it).
+DEFAULT_NOISE_SEEDS = 5
 
 
 #: Rows of the Markdown table: (label, key path, scale, format, per-seed spread shown).

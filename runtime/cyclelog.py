@@ -21,6 +21,9 @@ Columns (:data:`COLUMNS`; SI units, NaN where not available):
 ``period_ms``      time since the previous cycle start [ms]
 ``deadline_miss``  1 if this cycle missed its reaction deadline
 ``lost``           position frames lost (AliveCounter jumps) since the previous cycle
+``r_N``            only in the record of a problem with ``[problem] preview``
+                   (:func:`columns`, after ``r``): the previewed reference the
+                   controller got as the 5th entry of x~ (r itself on a fallback)
 ``y_pred e_pred``  with valve-delay compensation (``[predictor]``): the state
 ``v_pred p_A_pred``  predicted over the delay with the command in flight, and
                    e = r - y_pred (saturated); the controller got
@@ -29,7 +32,9 @@ Columns (:data:`COLUMNS`; SI units, NaN where not available):
 =================  ==========================================================
 
 Metrics and costs use the measured columns (``y``, ``p_A``); the state the
-controller decided on is :func:`controller_state` of a row set.
+controller decided on is :func:`controller_state` of a row set (with ``r_N``
+where the record has the column). The column set of a record without preview is
+:data:`COLUMNS`, unchanged by preview, so such files stay as they were.
 
 The loop makes one :data:`CycleRow` per cycle, a ``NamedTuple`` generated
 from :data:`COLUMNS` (so ``row.mode``, never a position). :class:`CycleLog`
@@ -63,7 +68,8 @@ from qempc.logfiles import CsvLog, LogReadError, load_csv_record
 from .errors import RecordError
 
 __all__ = ["COLUMNS", "INTEGER_COLUMNS", "CycleRow", "CycleLog", "load_cycle_record", "record_gaps",
-           "PREDICTED_STATE_COLUMNS", "MEASURED_STATE_COLUMNS", "controller_state"]
+           "PREDICTED_STATE_COLUMNS", "MEASURED_STATE_COLUMNS", "controller_state", "PREVIEW_COLUMN",
+           "columns", "row_type", "PreviewCycleRow"]
 
 COLUMNS: tuple[str, ...] = (
     "cycle", "t", "wall", "trigger", "y", "e", "v", "p_A", "p_B", "r", "leaf", "depth", "u",
@@ -80,9 +86,40 @@ _OPTIONAL_COLUMNS = frozenset({"y_pred", "e_pred", "v_pred", "p_A_pred"})
 INTEGER_COLUMNS = frozenset({"cycle", "trigger", "leaf", "depth", "u", "clamped", "feasible", "mode",
                              "faults", "deadline_miss", "lost"})
 
+#: The column of the previewed reference r_N (records of a problem with preview only; after ``r``).
+PREVIEW_COLUMN = "r_N"
+
+
+def columns(preview: bool = False) -> tuple[str, ...]:
+    """The columns of the record: :data:`COLUMNS`, with :data:`PREVIEW_COLUMN` after ``r`` when
+    the problem has reference preview.
+
+    >>> columns(True)[columns(True).index("r") + 1]
+    'r_N'
+    >>> columns() == COLUMNS
+    True
+    """
+    if not preview:
+        return COLUMNS
+    i = COLUMNS.index("r") + 1
+    return COLUMNS[:i] + (PREVIEW_COLUMN,) + COLUMNS[i:]
+
+
+def _row_type(name: str, names: Sequence[str]) -> type:
+    return NamedTuple(name, [(n, int if n in INTEGER_COLUMNS else float) for n in names])
+
+
 #: One cycle of the record: fields named and ordered as :data:`COLUMNS`.
-CycleRow = NamedTuple("CycleRow", [(name, int if name in INTEGER_COLUMNS else float) for name in COLUMNS])
+CycleRow = _row_type("CycleRow", COLUMNS)
 CycleRow.__doc__ = "One row of the cycle record (fields: :data:`COLUMNS`; SI units, NaN where not available)."
+#: One cycle of the record of a problem with preview: fields ``columns(True)``.
+PreviewCycleRow = _row_type("PreviewCycleRow", columns(True))
+PreviewCycleRow.__doc__ = "One row of the cycle record with preview (fields: ``columns(True)``, r_N after r)."
+
+
+def row_type(preview: bool = False) -> type:
+    """:data:`CycleRow`, or :data:`PreviewCycleRow` for a problem with reference preview."""
+    return PreviewCycleRow if preview else CycleRow
 
 
 class CycleLog(CsvLog):
@@ -133,16 +170,18 @@ def record_gaps(record: dict[str, np.ndarray]) -> dict[str, int]:
 
 
 def controller_state(record: dict[str, np.ndarray]) -> np.ndarray:
-    """The x~ = [e, v, p_A, r] each cycle's controller was given, shape (n, 4).
+    """The x~ = [e, v, p_A, r] each cycle's controller was given, shape (n, 4); with the column
+    ``r_N`` (a problem with preview) x~ = [e, v, p_A, r, r_N], shape (n, 5).
 
     The predicted state (``e_pred, v_pred, p_A_pred, r``) where the record has it
     (finite ``e_pred``), else the measured one (``e, v, p_A, r``; also for records
     written before the prediction columns existed).
     """
     measured = np.column_stack([np.asarray(record[c], dtype=float) for c in MEASURED_STATE_COLUMNS])
-    if "e_pred" not in record:
-        return measured
-    pred = np.column_stack([np.asarray(record[c], dtype=float) for c in PREDICTED_STATE_COLUMNS])
-    use = np.isfinite(pred[:, 0])
-    measured[use] = pred[use]
+    if "e_pred" in record:
+        pred = np.column_stack([np.asarray(record[c], dtype=float) for c in PREDICTED_STATE_COLUMNS])
+        use = np.isfinite(pred[:, 0])
+        measured[use] = pred[use]
+    if PREVIEW_COLUMN in record:
+        measured = np.column_stack([measured, np.asarray(record[PREVIEW_COLUMN], dtype=float)])
     return measured

@@ -210,6 +210,8 @@ def _cycle_units() -> dict[str, tuple[str, str]]:
         "p_A": ("Pa", "measured chamber A pressure (absolute)"),
         "p_B": ("Pa", "measured chamber B pressure (absolute)"),
         "r": ("m", "reference (ClutchReference)"),
+        "r_N": ("m", "previewed reference r(t + N Ts) the controller got (preview problems only; "
+                     "r on a fallback)"),
         "leaf": ("-", "leaf evaluated (-1: none)"),
         "depth": ("-", "comparisons made in the tree lookup"),
         "u": ("valve", "valve command sent: " + _named(Valve)),

@@ -11,6 +11,12 @@ depend on the shipped tree.
 """
 from __future__ import annotations
 
+import json
+import signal
+import subprocess
+import sys
+import time
+import uuid
 from pathlib import Path
 
 import can
@@ -19,6 +25,8 @@ import numpy as np
 from dbc.codec import FrameDecoder, FrameEncoder, FrameError
 from runtime.config import load_problem_config
 from runtime.contract import Valve
+from runtime.controllers import Controller, Decision
+from runtime.coordinates import AxisOffset
 from runtime.tree import LEAF_BOUNDARY, LEAF_INFEASIBLE, LEAF_OK, TreeArtifact, no_move_value
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -125,6 +133,39 @@ def random_tree(seed: int = 0, n: int = 3, n_leaves: int = 60, N: int = 4, level
         problem={"plant": {"M": 1.0}, "problem": {"horizon": N}}, coordinates=coordinates)
 
 
+def offset_map(seed: int = 0) -> AxisOffset:
+    """c - g(a + b/2) on [0, 1] x [-2, 2] x [10, 20], g through 9 knots from -0.5 to 1.5."""
+    rng = np.random.default_rng(seed)
+    return AxisOffset(axis=2, weights=[1.0, 0.5, 0.0], t0=-0.5, dt=0.25, values=rng.uniform(0.0, 5.0, 9),
+                      name="dc", unit="Pa", description="c - g(a + b/2)")
+
+
+# --------------------------------------------------------------------------- a fake controller
+class FixedController(Controller):
+    """An online stand-in (no domain): always the move ``u``, feasible or not (or from a
+    boundary leaf); records every x~ it is given (``seen``) and its resets; raises while
+    ``fail`` is set. ``predicts_delay=False``: the loop gives it the measured state."""
+
+    name = "fixed"
+
+    def __init__(self, u: int = HOLD, feasible: bool = True, boundary: bool = False, *,
+                 predicts_delay: bool = True) -> None:
+        self.u, self.feasible, self.boundary = u, feasible, boundary
+        self.predicts_delay = predicts_delay
+        self.fail = False
+        self.seen: list[list[float]] = []
+        self.resets = 0
+
+    def decide(self, xt) -> Decision:
+        if self.fail:
+            raise RuntimeError("broken")
+        self.seen.append(list(xt))
+        return Decision(self.u, -1, 0, False, self.feasible, self.boundary)
+
+    def reset(self) -> None:
+        self.resets += 1
+
+
 # --------------------------------------------------------------------------- the scripted node
 TS = 0.01
 P_HOLD = 3.9e5      # about the holding pressure at mid stroke
@@ -135,9 +176,10 @@ MM = 1e-3           # one millimetre [m]
 OPEN_BUSES: list[can.BusABC] = []
 
 
-def virtual_bus(channel: str) -> can.BusABC:
-    """A python-can ``virtual`` bus on ``channel``, shut down by the conftest after the test."""
-    bus = can.Bus(interface="virtual", channel=channel)
+def virtual_bus(channel: str, **kwargs: object) -> can.BusABC:
+    """A python-can ``virtual`` bus on ``channel`` (``kwargs``: further bus arguments, e.g.
+    ``preserve_timestamps=True``), shut down by the conftest after the test."""
+    bus = can.Bus(interface="virtual", channel=channel, **kwargs)
     OPEN_BUSES.append(bus)
     return bus
 
@@ -231,3 +273,96 @@ def tiny_preview_tree(problem, r_split: float = 0.015) -> TreeArtifact:
         levels=list(problem.levels), problem_hash=problem.problem_hash(), settings_hash="0" * 64,
         settings={}, problem={"plant": problem.plant, "problem": problem.problem},
         stats={"note": "tiny hand-made test tree with preview"})
+
+
+# --------------------------------------------------------------------------- separate processes
+def console_command(tool: str, *args: object) -> list[str]:
+    """The command line of one of our console scripts (the venv's, else ``python -m``)."""
+    exe = Path(sys.executable).parent / tool
+    if exe.exists():
+        return [str(exe), *map(str, args)]
+    module = {"qempc-runtime": "runtime", "qempc-hil": "hil", "qempc-plant": "plant_emulator"}[tool]
+    return [sys.executable, "-m", module, *map(str, args)]
+
+
+def wait_for_file(path: Path, min_size: int, timeout: float) -> None:
+    """Wait until ``path`` holds at least ``min_size`` bytes (AssertionError after ``timeout`` s)."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if path.exists() and path.stat().st_size >= min_size:
+            return
+        time.sleep(0.2)
+    raise AssertionError(f"{path} did not appear within {timeout} s")
+
+
+def three_processes(bus: list[str], tree: Path, tmp_path: Path) -> None:
+    """The controller, the plant and the TCU as separate processes on one bus (any
+    python-can interface that crosses processes); functional checks of what each wrote."""
+    cycles, rt_log = tmp_path / "cycles.csv", tmp_path / "runtime.asc"
+    # the TCU plays on wall time while the lockstep plant's time runs slower in the VM:
+    # let the runtime coast over missing frames instead of going failsafe at every 10 ms deadline
+    rt_cfg = tmp_path / "runtime.toml"
+    rt_cfg.write_text("[watchdog]\nClutchPosition = 1000\nClutchPressure = 1000\nClutchReference = 1000\n")
+    runtime = subprocess.Popen(console_command("qempc-runtime", "run", "--tree", tree, "--runtime-config", rt_cfg,
+                                    "--cycle-log", cycles, "--bus-log", rt_log, *bus),
+                               cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    procs = [runtime]
+    try:
+        wait_for_file(cycles, 200, 300)            # the runtime is up (its watchdog cycles are logged)
+        tcu = subprocess.Popen(console_command("qempc-hil", "play", "--profile", "clutch-typical",
+                                    "--duration", 3600, *bus),
+                               cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        procs.append(tcu)
+        plant = subprocess.Popen(console_command("qempc-plant", "serve", "--clock", "lockstep", "--answer-timeout", 5,
+                                      "--duration", 1.0, "--out", tmp_path / "plant", "--no-plot",
+                                      "--bus-log", "plant.asc", *bus),
+                                 cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        procs.append(plant)
+        p_out, p_err = plant.communicate(timeout=900)
+        assert plant.returncode == 0, p_err
+        for p in (tcu, runtime):
+            p.send_signal(signal.SIGTERM)
+        t_out, t_err = tcu.communicate(timeout=300)
+        r_out, r_err = runtime.communicate(timeout=300)
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+    assert tcu.returncode == 0, t_err
+    assert runtime.returncode == 0, r_err
+    summary = json.loads(r_out)
+    assert set(summary["rejections"]) <= {"unknown_id"}
+    # every position frame came through (the VM's lockstep plant may take a coasting cycle's
+    # command as its answer, so two frames can queue: the older one is superseded, not lost)
+    c = summary["counters"]
+    assert c["triggered_cycles"] + c["superseded_position_frames"] >= 95, c
+    from runtime.cyclelog import load_cycle_record
+
+    rows = load_cycle_record(cycles)
+    assert len(rows["cycle"]) == summary["counters"]["cycles"]    # nothing lost at SIGTERM
+    assert np.count_nonzero((rows["mode"] == 1) & (rows["trigger"] == 1)) >= 50   # controlled cycles
+    assert np.nanmax(rows["r"]) >= 0.001                          # the TCU's reference arrived
+    plant_summary = json.loads((tmp_path / "plant" / "summary.json").read_text())
+    assert plant_summary["node"]["commands_valid"] >= 100         # our ValveCommands reached the plant
+    assert plant_summary["node"]["rejections"].get("bad_crc", 0) == 0
+    assert plant_summary["clock"]["samples"] == 100
+    truth = np.genfromtxt(tmp_path / "plant" / "truth.csv", delimiter=",", names=True)
+    assert np.all((truth["y"] >= 0.0) & (truth["y"] <= 0.030))
+    assert rt_log.read_text().rstrip().endswith("End TriggerBlock")
+
+
+def make_loop(problem, config=None, *, tree=None, controller=None, channel: str | None = None,
+              lenient: bool = False, **kw):
+    """A ControlLoop on a virtual bus with a :class:`ScriptedNode` on the same channel:
+    ``controller``, else the explicit controller of ``tree`` (default :func:`tiny_tree`);
+    ``config`` default ``RuntimeConfig()``; ``kw`` go to ``ControlLoop``. Returns
+    (loop, node, the loop's bus)."""
+    from runtime.config import RuntimeConfig
+    from runtime.controllers import ExplicitController
+    from runtime.loop import ControlLoop
+
+    channel = channel or f"loop-{uuid.uuid4().hex}"
+    bus = virtual_bus(channel)
+    node = ScriptedNode(virtual_bus(channel), lenient=lenient)
+    ctrl = controller if controller is not None else ExplicitController(tree or tiny_tree())
+    return ControlLoop(bus, ctrl, problem, config or RuntimeConfig(), **kw), node, bus

@@ -3,7 +3,6 @@ determinism (workers, wave size), checkpoint + resume."""
 from __future__ import annotations
 
 import itertools
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,7 +18,7 @@ from partition_tools.validate import check_leaves, leaf_point_sets
 from runtime.tree import (LEAF_ABOVE_TOLERANCE, LEAF_BOUNDARY, LEAF_INFEASIBLE, LEAF_NO_COMMON, LEAF_OK,
                           TreeArtifact)
 
-ROOT = Path(__file__).resolve().parents[1]
+from support import ROOT
 DI_CONFIG = ROOT / "configs" / "double_integrator.toml"
 CLUTCH_CONFIG = ROOT / "configs" / "clutch.toml"
 

@@ -8,17 +8,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from runtime.coordinates import AxisOffset
 from runtime.errors import ArtifactError
 from runtime.tree import PLAIN_VERSION, SCHEMA_VERSION, TreeArtifact
-from support import random_tree
-
-
-def offset_map(seed: int = 0) -> AxisOffset:
-    """c - g(a + b/2) on [0, 1] x [-2, 2] x [10, 20], g through 9 knots from -0.5 to 1.5."""
-    rng = np.random.default_rng(seed)
-    return AxisOffset(axis=2, weights=[1.0, 0.5, 0.0], t0=-0.5, dt=0.25, values=rng.uniform(0.0, 5.0, 9),
-                      name="dc", unit="Pa", description="c - g(a + b/2)")
+from support import offset_map, random_tree
 
 
 def points(tree, n: int = 3000, seed: int = 1) -> np.ndarray:

@@ -11,7 +11,7 @@ from partition_tools.errors import ExportError
 from partition_tools.export_c import export_c, generate_c
 
 from runtime.tree import LEAF_BOUNDARY
-from support import random_tree
+from support import offset_map, random_tree
 
 HARNESS = r"""
 #include <stdio.h>
@@ -75,7 +75,6 @@ def _on_split_planes(tree, X):
 
 @pytest.mark.parametrize("mapped", [False, True], ids=["x", "coordinates"])
 def test_c_lookup_matches_python(tmp_path, mapped):
-    from test_coordinates import offset_map
 
     tree = random_tree(21, n_leaves=300, coordinates=offset_map(21) if mapped else None)
     exe = _compile(tree, tmp_path)

@@ -1,6 +1,6 @@
 """Bench runs: closed loop with the plant emulator (lockstep, virtual bus), faults, the CLI, metrics.
 
-Most tests use the tiny hand-made tree of ``test_runtime_support`` (a coarse
+Most tests use the tiny hand-made tree of ``support.tiny_tree`` (a coarse
 relay-like partition) so they do not depend on the shipped artifact; the
 clutch-typical acceptance test uses ``trees/clutch.npz``.
 """
@@ -20,7 +20,7 @@ from hil.recorder import load_run
 from hil.run import RunOptions, run_hil
 from runtime.contract import Mode
 from runtime.watchdog import COUNTER_REASONS
-from support import CLUTCH_TOML, HOLD, ROOT, SHIPPED_TREE, write_tiny_tree
+from support import CLUTCH_TOML, HOLD, ROOT, SHIPPED_TREE, three_processes, write_tiny_tree
 
 TS = 0.01
 REQUIRED_KEYS = {"cycles", "duration_s", "min_position_m", "max_position_m", "constraint_violations",
@@ -265,7 +265,6 @@ def test_controller_plant_and_tcu_as_three_processes(tiny, tmp_path):
     args = _udp_multicast_args()
     if args is None:
         pytest.skip("python-can udp_multicast does not work here (no multicast loopback)")
-    from test_socketcan import three_processes
 
     three_processes(args, tiny, tmp_path)
 

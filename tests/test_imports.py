@@ -18,9 +18,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+from support import ROOT
 PACKAGES = ("qempc", "dbc", "plant_emulator", "runtime", "partition_tools", "hil")
 ALLOWED: dict[str, set[str]] = {
     "qempc": set(),

@@ -2,8 +2,6 @@
 (partition_tools/minlp_controller.py) and its model on another backend (symbolic_model.py)."""
 from __future__ import annotations
 
-import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,21 +16,20 @@ from plant_emulator import physics
 from plant_emulator.params import ClutchParams
 from runtime.controllers import Controller, ControllerContext, Decision, controller_class
 
-ROOT = Path(__file__).resolve().parents[1]
-CONFIG = ROOT / "configs" / "clutch.toml"
+from support import CLUTCH_TOML
 
 
 @pytest.fixture(scope="module")
-def problem():
-    return load_problem(CONFIG)
+def clutch_problem():
+    return load_problem(CLUTCH_TOML)
 
 
 @pytest.fixture(scope="module")
-def exact(problem):
-    return ExactController(problem)
+def exact(clutch_problem):
+    return ExactController(clutch_problem)
 
 
-def trajectory_states(problem, n: int = 25, seed: int = 3) -> np.ndarray:
+def trajectory_states(clutch_problem, n: int = 25, seed: int = 3) -> np.ndarray:
     """A sequence of nearby states (like consecutive samples), plus random ones."""
     rng = np.random.default_rng(seed)
     x = np.array([0.003, 0.0, 3.6e5, 0.010])
@@ -40,8 +37,8 @@ def trajectory_states(problem, n: int = 25, seed: int = 3) -> np.ndarray:
     for _ in range(n):
         out.append(x.copy())
         x = x + rng.normal(0, 1, 4) * np.array([2e-4, 5e-3, 1e4, 0.0])
-        x = np.clip(x, problem.box_lo, problem.box_hi)
-    return np.vstack([np.array(out), problem.random_points(15, seed)])
+        x = np.clip(x, clutch_problem.box_lo, clutch_problem.box_hi)
+    return np.vstack([np.array(out), clutch_problem.random_points(15, seed)])
 
 
 def test_registry_loads_the_online_controllers_lazily():
@@ -55,10 +52,10 @@ def test_registry_loads_the_online_controllers_lazily():
     assert issubclass(ExactController, Controller) and issubclass(MinlpController, Controller)
 
 
-def test_exact_decision_is_solve_points_first_move(problem, exact):
+def test_exact_decision_is_solve_points_first_move(clutch_problem, exact):
     exact.reset()
-    X = trajectory_states(problem)
-    cold = solve_points(problem, X)  # no warm start: the reference
+    X = trajectory_states(clutch_problem)
+    cold = solve_points(clutch_problem, X)  # no warm start: the reference
     n_feasible = 0
     for i, x in enumerate(X):
         d = exact.decide(x)
@@ -75,7 +72,7 @@ def test_exact_decision_is_solve_points_first_move(problem, exact):
     assert n_feasible >= 20
 
 
-def test_exact_warm_start_is_the_shifted_previous_optimum(problem, exact):
+def test_exact_warm_start_is_the_shifted_previous_optimum(clutch_problem, exact):
     exact.reset()
     assert exact.warm() is None
     x = np.array([0.003, 0.0, 4.0e5, 0.010])
@@ -85,13 +82,13 @@ def test_exact_warm_start_is_the_shifted_previous_optimum(problem, exact):
     assert shift_sequence(None) is None
 
 
-def test_exact_from_runtime_config_uses_the_same_problem(problem):
+def test_exact_from_runtime_config_uses_the_same_problem(clutch_problem):
     from runtime.config import load_problem_config
 
-    pc = load_problem_config(CONFIG)
+    pc = load_problem_config(CLUTCH_TOML)
     c = ExactController.from_config(ControllerContext(problem=pc, options={}))
-    assert c.problem.hash() == problem.hash()
-    assert c.problem.definition() == problem.definition()
+    assert c.problem.hash() == clutch_problem.hash()
+    assert c.problem.definition() == clutch_problem.definition()
     with pytest.raises(Exception, match="unknown key"):
         ExactController.from_config(ControllerContext(problem=pc, options={"horizon": 5}))
 
@@ -99,11 +96,11 @@ def test_exact_from_runtime_config_uses_the_same_problem(problem):
 # ---------------------------------------------------------------------------
 # the model on another backend is the numba physics and the problem's own kernels
 # ---------------------------------------------------------------------------
-def test_float_instance_of_the_symbolic_model_equals_the_plant_physics(problem):
-    prm = ClutchParams.from_mapping(problem.plant)
+def test_float_instance_of_the_symbolic_model_equals_the_plant_physics(clutch_problem):
+    prm = ClutchParams.from_mapping(clutch_problem.plant)
     a = prm.as_array()
-    m = SymbolicClutch(problem, FLOAT_OPS)
-    X = problem.random_points(200, 7)
+    m = SymbolicClutch(clutch_problem, FLOAT_OPS)
+    X = clutch_problem.random_points(200, 7)
     # include the laminar band and both flow directions
     extra = np.array([[0.0, 0.0, p, 0.01] for p in (0.99 * prm.P_S, 0.999 * prm.P_S, 1.002 * prm.P_0, 0.9 * prm.P_0)])
     for x in np.vstack([X, extra]):
@@ -118,19 +115,19 @@ def test_float_instance_of_the_symbolic_model_equals_the_plant_physics(problem):
             assert m.rhs(y, x[1], x[2], valves) == tuple(physics.simplified_rhs(y, x[1], x[2], u, a))
 
 
-def test_branch_free_psi_equals_the_physics_bit_for_bit(problem):
-    prm = ClutchParams.from_mapping(problem.plant)
+def test_branch_free_psi_equals_the_physics_bit_for_bit(clutch_problem):
+    prm = ClutchParams.from_mapping(clutch_problem.plant)
     b, r_lam = prm.B_v_in, prm.r_laminar
     ratios = np.concatenate([np.linspace(0.0, 1.2, 241), [b, r_lam, 1.0, np.nextafter(r_lam, 1.0)]])
     for r in ratios:
         assert psi(float(r), b, r_lam, FLOAT_OPS) == physics.psi(float(r), b, r_lam)
 
 
-def test_symbolic_cost_is_the_problems_own_kernels(problem):
+def test_symbolic_cost_is_the_problems_own_kernels(clutch_problem):
     """The float instance of l_s, l_u, l_N and s_0 equals the compiled kernels of the problem."""
-    m = SymbolicClutch(problem, FLOAT_OPS)
-    k, theta = problem.kernels, problem.theta
-    for x in problem.random_points(50, 11):
+    m = SymbolicClutch(clutch_problem, FLOAT_OPS)
+    k, theta = clutch_problem.kernels, clutch_problem.theta
+    for x in clutch_problem.random_points(50, 11):
         s = np.empty(3)
         k.init(x, theta, s)
         assert m.initial_state(x) == s.tolist()
@@ -141,16 +138,16 @@ def test_symbolic_cost_is_the_problems_own_kernels(problem):
             assert m.stage_input(list(s), valves, x) == k.stage_input(s, u, x, theta)
 
 
-def test_symbolic_sample_equals_simplified_step_away_from_the_friction_band(problem):
-    a = ClutchParams.from_mapping(problem.plant).as_array()
-    n_sub = problem.spec["substeps"]
-    m = SymbolicClutch(problem, FLOAT_OPS)
+def test_symbolic_sample_equals_simplified_step_away_from_the_friction_band(clutch_problem):
+    a = ClutchParams.from_mapping(clutch_problem.plant).as_array()
+    n_sub = clutch_problem.spec["substeps"]
+    m = SymbolicClutch(clutch_problem, FLOAT_OPS)
     assert m.substeps == n_sub
     # samples without a velocity reversal (no event refinement in simplified_step)
     cases = [(0.005, 0.1, 8e5, physics.FILL), (0.015, -0.1, 1.5e5, physics.VENT),
              (0.005, 0.1, 6e5, physics.HOLD), (0.015, -0.1, 2e5, physics.HOLD)]
     for y, v, p_a, u in cases:
-        ref = physics.simplified_step(y, v, p_a, u, problem.Ts, n_sub, a)
+        ref = physics.simplified_step(y, v, p_a, u, clutch_problem.Ts, n_sub, a)
         got = m.sample(y, v, p_a, u)
         assert np.sign(ref[1]) == np.sign(v)
         assert got == pytest.approx(ref, rel=1e-12)
@@ -162,7 +159,7 @@ def test_symbolic_sample_equals_simplified_step_away_from_the_friction_band(prob
 def _short_problem(horizon: int = 4):
     import tomllib
 
-    with open(CONFIG, "rb") as fh:
+    with open(CLUTCH_TOML, "rb") as fh:
         cfg = tomllib.load(fh)
     cfg["problem"]["horizon"] = horizon
     return problem_from_config(cfg)

@@ -10,8 +10,7 @@ import pytest
 from plant_emulator import params as P
 from plant_emulator.params import PARAMETER_STATUS, ClutchParams, ParameterError
 
-ROOT = Path(__file__).resolve().parents[1]
-CONFIG = ROOT / "configs" / "clutch.toml"
+from support import CLUTCH_TOML, ROOT
 
 #: The table of shared/clutch-parameters.md, transcribed (SI): field -> (value, status).
 TABLE: dict[str, tuple[float, str]] = {
@@ -80,8 +79,8 @@ def test_as_array_follows_the_index_constants() -> None:
 
 
 def test_from_toml_equals_defaults() -> None:
-    assert ClutchParams.from_toml(CONFIG) == ClutchParams()
-    assert ClutchParams.from_toml(str(CONFIG)).as_array().tolist() == ClutchParams().as_array().tolist()
+    assert ClutchParams.from_toml(CLUTCH_TOML) == ClutchParams()
+    assert ClutchParams.from_toml(str(CLUTCH_TOML)).as_array().tolist() == ClutchParams().as_array().tolist()
 
 
 def test_from_toml_partial_and_missing_table(tmp_path: Path) -> None:
@@ -182,7 +181,7 @@ def test_zero_mass_in_toml_is_refused_naming_file_table_and_field(tmp_path: Path
 
 
 def test_strict_from_toml_refuses_other_kinds_of_file(tmp_path: Path) -> None:
-    assert ClutchParams.from_toml(CONFIG, strict=True) == ClutchParams()
+    assert ClutchParams.from_toml(CLUTCH_TOML, strict=True) == ClutchParams()
     for name in ("runtime.toml", "plant.toml"):
         with pytest.raises(ParameterError, match=rf"{name}: no \[plant\] table"):
             ClutchParams.from_toml(ROOT / "configs" / name, strict=True)

@@ -4,7 +4,6 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,7 +11,7 @@ import pytest
 from partition_tools.cli import main
 from runtime.tree import TreeArtifact
 
-ROOT = Path(__file__).resolve().parents[1]
+from support import ROOT
 DI_CONFIG = ROOT / "configs" / "double_integrator.toml"
 
 

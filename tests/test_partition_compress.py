@@ -26,7 +26,7 @@ from runtime.controllers import ExplicitController
 from runtime.tree import (LEAF_ABOVE_TOLERANCE, LEAF_BOUNDARY, LEAF_INFEASIBLE, LEAF_NO_COMMON, LEAF_OK,
                           TreeArtifact)
 
-ROOT = Path(__file__).resolve().parents[1]
+from support import ROOT
 DI_CONFIG = ROOT / "configs" / "double_integrator.toml"
 SHIPPED = ROOT / "trees" / "clutch-paper.npz"   # the paper-budget tree, uncompressed
 

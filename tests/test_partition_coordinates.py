@@ -2,7 +2,6 @@
 certificate of Algorithm 1, and the runtime finds the leaf of a state through the same map."""
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,7 +17,7 @@ from plant_emulator.physics import holding_pressure
 from runtime.controllers import ExplicitController
 from runtime.tree import TreeArtifact
 
-ROOT = Path(__file__).resolve().parents[1]
+from support import ROOT
 SMALL = {"max_depth": 7, "max_depth_tolerance": 6, "max_depth_boundary": 7, "focus_max_depth_tolerance": 7,
          "coordinates": "holding_pressure", "grid_knots": {"dp_A": [-50000.0, 0.0, 50000.0]}}
 

@@ -2,7 +2,6 @@
 own error-split depth) and ``max_depth_boundary`` (feasibility splits outside it)."""
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,7 +16,7 @@ from partition_tools.problems import load_problem
 from plant_emulator.params import ClutchParams
 from plant_emulator.physics import clutch_load, holding_pressure
 
-ROOT = Path(__file__).resolve().parents[1]
+from support import ROOT
 FOCUS = {"max_depth": 20, "max_depth_tolerance": 13, "max_depth_boundary": 17,
          "focus": "operating_tube", "focus_width": [0.001, 0.02, 30000.0],
          "focus_max_depth_tolerance": 20}

@@ -1,7 +1,6 @@
 """qempc-partition plot on the shipped clutch tree: the first move and the error J - V* over a slice."""
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,15 +12,14 @@ from partition_tools.cli import main  # noqa: E402
 from partition_tools.solver import solve_points  # noqa: E402
 from runtime.tree import LEAF_BOUNDARY, TreeArtifact  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
-TREE = ROOT / "trees" / "clutch.npz"
+from support import SHIPPED_TREE
 SLICE = "v=0,r=0.012"
 PNG = b"\x89PNG\r\n\x1a\n"
 
 
 @pytest.fixture(scope="module")
 def tree():
-    return TreeArtifact.load(TREE)
+    return TreeArtifact.load(SHIPPED_TREE)
 
 
 @pytest.fixture(scope="module")
@@ -38,13 +36,13 @@ def _close(fig):
 
 def test_cli_first_move_is_the_default_and_error_runs_on_the_shipped_tree(tmp_path, capsys):
     fm = tmp_path / "first_move.png"
-    assert main(["plot", str(TREE), "--slice", SLICE, "--out", str(fm)]) == 0
+    assert main(["plot", str(SHIPPED_TREE), "--slice", SLICE, "--out", str(fm)]) == 0
     assert fm.read_bytes()[:8] == PNG and capsys.readouterr().out.strip() == f"wrote {fm}"
     fm2 = tmp_path / "first_move2.png"
-    assert main(["plot", str(TREE), "--slice", SLICE, "--show", "first-move", "--out", str(fm2)]) == 0
+    assert main(["plot", str(SHIPPED_TREE), "--slice", SLICE, "--show", "first-move", "--out", str(fm2)]) == 0
     assert fm2.read_bytes()[:8] == PNG and capsys.readouterr().out.strip() == f"wrote {fm2}"
     err = tmp_path / "error.png"
-    assert main(["plot", str(TREE), "--slice", SLICE, "--show", "error", "--samples", "40", "--seed", "1",
+    assert main(["plot", str(SHIPPED_TREE), "--slice", SLICE, "--show", "error", "--samples", "40", "--seed", "1",
                  "--workers", "1", "--out", str(err)]) == 0
     out = capsys.readouterr().out
     assert err.read_bytes()[:8] == PNG and out.startswith(f"wrote {err}: 40 samples, ")
@@ -53,7 +51,7 @@ def test_cli_first_move_is_the_default_and_error_runs_on_the_shipped_tree(tmp_pa
 
 def test_cli_rejects_an_unknown_picture(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
-        main(["plot", str(TREE), "--slice", SLICE, "--show", "regions", "--out", str(tmp_path / "x.png")])
+        main(["plot", str(SHIPPED_TREE), "--slice", SLICE, "--show", "regions", "--out", str(tmp_path / "x.png")])
     assert exc.value.code == 2 and "first-move" in capsys.readouterr().err
 
 

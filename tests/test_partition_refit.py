@@ -1,7 +1,6 @@
 """``[builder] leaf_fit = "focus"``: tube leaves above tolerance refitted on their tube points."""
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,7 +15,7 @@ from partition_tools.space import PartitionSpace
 from partition_tools.validate import check_leaves, leaf_point_sets
 from runtime.tree import LEAF_ABOVE_TOLERANCE, TreeArtifact
 
-ROOT = Path(__file__).resolve().parents[1]
+from support import ROOT
 FOCUS = {"focus": "operating_tube", "focus_width": [0.001, 0.02, 30000.0]}
 
 

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import copy
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,7 +9,7 @@ import pytest
 from qempc.errors import ConfigError as QempcConfigError
 from qempc.errors import QempcError
 
-ROOT = Path(__file__).resolve().parents[1]
+from support import ROOT
 
 
 def test_a_config_file_is_read_and_its_problem_table_parsed_once(monkeypatch):

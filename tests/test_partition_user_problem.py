@@ -14,7 +14,7 @@ from partition_tools.errors import PartitionConfigError
 from partition_tools.problem import Problem
 from partition_tools.problems import load_problem
 
-ROOT = Path(__file__).resolve().parents[1]
+from support import ROOT
 TANK = ROOT / "examples" / "tank" / "tank.toml"
 
 

@@ -23,7 +23,7 @@ from plant_emulator.recorder import load_recording
 from plant_emulator.status import StatusLine
 from qempc.logfiles import BUS_LOG_SUFFIXES, read_bus_log, rotated_files
 
-ROOT = Path(__file__).resolve().parents[1]
+from support import ROOT
 
 
 def plant(*args, timeout=120, **kwargs):

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 import dbc
+from support import virtual_bus
 from dbc.codec import FrameDecoder, FrameEncoder, FrameError, e2e_crc
 from plant_emulator.clock import LockstepClock, RealtimeClock
 from plant_emulator.errors import PlantConfigError, RecordingError, ScenarioError
@@ -23,10 +24,6 @@ from plant_emulator.scenarios import (BUILTIN_SEQUENCES, ScriptedCommander, Valv
 TS = 0.01
 PUBLISHED = ("ClutchPosition", "ClutchPressure", "PlantTruth")
 
-
-
-def virtual_bus(channel):
-    return can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
 
 
 class ScriptedController:
@@ -86,7 +83,7 @@ def truth_at(rec, times):
 
 def run_lockstep(channel, tmp_path, sequence, config, duration=2.0, faults=(), raw=None,
                  log_name="bus.blf", params=None):
-    with virtual_bus(channel) as plant_bus, virtual_bus(channel) as ctrl_bus, \
+    with virtual_bus(channel, preserve_timestamps=True) as plant_bus, virtual_bus(channel, preserve_timestamps=True) as ctrl_bus, \
             Recorder(tmp_path / "truth.csv") as rec, can.Logger(str(tmp_path / log_name)) as logger:
         node = PlantNode(plant_bus, params, config, recorder=rec, bus_log=logger)
         ctrl = ScriptedController(ctrl_bus, sequence, faults, raw)
@@ -173,7 +170,7 @@ def test_invalid_and_missing_commands_counted_hold_then_close(channel, tmp_path)
               InjectedFault("wrong_length", "ValveCommand", 1.2, 1.21),
               InjectedFault("drop", "ValveCommand", 1.6, 1.8)]
     config = NodeConfig(position_noise=0.0, pressure_noise=0.0)
-    with virtual_bus(channel) as plant_bus, virtual_bus(channel) as ctrl_bus, \
+    with virtual_bus(channel, preserve_timestamps=True) as plant_bus, virtual_bus(channel, preserve_timestamps=True) as ctrl_bus, \
             Recorder(tmp_path / "truth.csv") as rec:
         node = PlantNode(plant_bus, None, config, recorder=rec)
         ctrl = ScriptedController(ctrl_bus, seq, faults, raw={140: _out_of_range_command})
@@ -262,7 +259,7 @@ def test_sensor_saturates_at_dbc_range(channel, tmp_path):
 
 
 def test_lockstep_without_controller_times_out_and_stays_closed(channel):
-    with virtual_bus(channel) as bus:
+    with virtual_bus(channel, preserve_timestamps=True) as bus:
         node = PlantNode(bus, None, NodeConfig())
         stats = LockstepClock(answer_timeout=0.001).run(node, 0.05)
     assert stats.answer_timeouts == 5 and stats.samples == 5
@@ -273,7 +270,7 @@ def test_lockstep_without_controller_times_out_and_stays_closed(channel):
 def test_realtime_clock_with_periodic_commander(channel):
     """Functional only (no timing assertions): samples on deadlines, commands applied."""
     seq = ValveSequence.from_rows("fill", [(0.0, FILL)], 0.1)
-    with virtual_bus(channel) as plant_bus, virtual_bus(channel) as cmd_bus:
+    with virtual_bus(channel, preserve_timestamps=True) as plant_bus, virtual_bus(channel, preserve_timestamps=True) as cmd_bus:
         node = PlantNode(plant_bus, None, NodeConfig())
         commander = ScriptedCommander(cmd_bus, seq)
         commander.start_periodic(0.1)
@@ -287,7 +284,7 @@ def test_realtime_clock_with_periodic_commander(channel):
 
 
 def test_clock_stop_ends_run_early(channel):
-    with virtual_bus(channel) as bus:
+    with virtual_bus(channel, preserve_timestamps=True) as bus:
         node = PlantNode(bus)
         clock = LockstepClock(answer_timeout=0.0)
         stats = clock.run(node, None, on_sample=lambda t: clock.stop() if t >= 0.1 - 1e-9 else None)
@@ -296,7 +293,7 @@ def test_clock_stop_ends_run_early(channel):
 
 # ----------------------------------------------------------------- whatever the bus does
 
-class FlakyBus:
+class RecvFailsOnceBus:
     """A bus whose ``recv`` raises ``error`` once (like udp_multicast on a garbled datagram), then works."""
 
     def __init__(self, bus, error):
@@ -317,8 +314,8 @@ class FlakyBus:
                                    can.CanError("bus error"), ValueError("garbage datagram")])
 def test_lockstep_survives_a_failing_recv(channel, error, caplog):
     seq = ValveSequence.from_rows("fill", [(0.0, FILL)], 0.1)
-    with virtual_bus(channel) as plant_bus, virtual_bus(channel) as ctrl_bus:
-        node = PlantNode(FlakyBus(plant_bus, error), None, NodeConfig())
+    with virtual_bus(channel, preserve_timestamps=True) as plant_bus, virtual_bus(channel, preserve_timestamps=True) as ctrl_bus:
+        node = PlantNode(RecvFailsOnceBus(plant_bus, error), None, NodeConfig())
         ctrl = ScriptedController(ctrl_bus, seq)
         stats = LockstepClock(answer_timeout=1.0).run(node, 0.1, on_sample=ctrl.answer)
     assert stats.samples == 10 and stats.answer_timeouts == 0
@@ -329,8 +326,8 @@ def test_lockstep_survives_a_failing_recv(channel, error, caplog):
 
 def test_serve_survives_a_failing_recv(channel):
     """The serve loop (realtime clock) counts the failed receive and goes on."""
-    with virtual_bus(channel) as plant_bus:
-        bus = FlakyBus(plant_bus, can.CanOperationError("could not unpack received message"))
+    with virtual_bus(channel, preserve_timestamps=True) as plant_bus:
+        bus = RecvFailsOnceBus(plant_bus, can.CanOperationError("could not unpack received message"))
         result = serve(bus, RealtimeClock(), 0.05, None, plot=False)
     assert result.summary["clock"]["samples"] == 5
     assert result.summary["node"]["rx_errors"] == 1
@@ -349,7 +346,7 @@ class LateTime:
 
 def test_realtime_clock_reads_the_bus_while_behind_schedule(channel):
     seq = ValveSequence.from_rows("fill", [(0.0, FILL)], 0.1)
-    with virtual_bus(channel) as plant_bus, virtual_bus(channel) as ctrl_bus:
+    with virtual_bus(channel, preserve_timestamps=True) as plant_bus, virtual_bus(channel, preserve_timestamps=True) as ctrl_bus:
         node = PlantNode(plant_bus, None, NodeConfig(position_noise=0.0, pressure_noise=0.0))
         ctrl = ScriptedController(ctrl_bus, seq)
         stats = RealtimeClock(time_source=LateTime()).run(node, 0.1, on_sample=ctrl.answer)

@@ -6,7 +6,6 @@ import os
 import subprocess
 import sys
 import tomllib
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,7 +15,7 @@ from plant_emulator.params import ClutchParams
 from plant_emulator.physics import FILL, HOLD, VENT, clutch_load, simplified_step
 from plant_emulator.predictor import MAX_SUBSTEP, ClutchPredictor
 
-ROOT = Path(__file__).resolve().parents[1]
+from support import ROOT
 PLANT = tomllib.loads((ROOT / "configs" / "clutch.toml").read_text())["plant"]
 P0 = ClutchParams().P_0
 PRM = ClutchParams().as_array()

@@ -20,11 +20,11 @@ from hil.profiles import BUILTIN
 from runtime.config import (RuntimeConfig, load_problem_config, parameter_names, read_preview,
                             runtime_config_from_mapping)
 from runtime.contract import PREVIEW, REFERENCE
-from runtime.controllers import Controller, Decision, ExplicitController
+from runtime.controllers import ExplicitController
 from runtime.errors import RuntimeConfigError
 from runtime.loop import ControlLoop
 from runtime.state import FrameStore, PreviewInput
-from support import (CLUTCH_TOML, FILL, HOLD, TS, ScriptedNode, preview_problem, tiny_preview_tree,
+from support import (CLUTCH_TOML, FILL, HOLD, TS, FixedController, ScriptedNode, preview_problem, tiny_preview_tree,
                      tiny_tree, virtual_bus)
 
 #: positions repeat in these scripts: the stuck-sensor check would fire (tested elsewhere)
@@ -32,22 +32,8 @@ CONFIG = RuntimeConfig().replace(plausibility__stuck_cycles=50)
 HORIZON = 0.1   # N x Ts of configs/clutch.toml
 
 
-class Recorder(Controller):
-    """Records every x~ it gets; HOLD, feasible."""
-
-    name = "recorder"
-    predicts_delay = False
-
-    def __init__(self) -> None:
-        self.xts: list[list[float]] = []
-
-    def decide(self, xt):
-        self.xts.append(list(xt))
-        return Decision(HOLD, 0, 1, False, True)
-
-
 def make(channel: str, problem, controller=None, config=CONFIG):
-    loop = ControlLoop(virtual_bus(channel), controller or Recorder(), problem, config)
+    loop = ControlLoop(virtual_bus(channel), controller or FixedController(HOLD, predicts_delay=False), problem, config)
     return loop, ScriptedNode(virtual_bus(channel))
 
 
@@ -121,12 +107,12 @@ def test_read_preview_default_and_watchdog_key():
 # --- the loop ---------------------------------------------------------------------
 
 def test_preview_problem_gets_r_n_from_the_frame(channel, problem):
-    ctrl = Recorder()
+    ctrl = FixedController(HOLD, predicts_delay=False)
     loop, node = make(channel, preview_problem(problem), ctrl)
     rows = [step(loop, node, k, r=0.010, r_n=0.004 + 0.001 * k) for k in range(4)]
-    assert [len(x) for x in ctrl.xts] == [5] * 4
-    assert [x[4] for x in ctrl.xts] == pytest.approx([0.004, 0.005, 0.006, 0.007], abs=1e-6)
-    assert [x[3] for x in ctrl.xts] == pytest.approx([0.010] * 4, abs=1e-6)
+    assert [len(x) for x in ctrl.seen] == [5] * 4
+    assert [x[4] for x in ctrl.seen] == pytest.approx([0.004, 0.005, 0.006, 0.007], abs=1e-6)
+    assert [x[3] for x in ctrl.seen] == pytest.approx([0.010] * 4, abs=1e-6)
     assert all(not row.faults & Fault.PREVIEW_FALLBACK for row in rows)
     s = loop.summary()
     assert s["counters"]["preview_fallback_cycles"] == 0 and s["preview"]["previewed_cycles"] == 4
@@ -149,12 +135,12 @@ def test_tree_with_a_preview_axis_follows_r_n(channel, problem):
 def test_silenced_preview_falls_back_to_r(channel, problem, missed, first_fallback):
     """Frames stop after sample 4: the first cycle whose preview is older than
     (missed + grace) x 10 ms uses r_N = r, with the fault bit, counted."""
-    ctrl = Recorder()
+    ctrl = FixedController(HOLD, predicts_delay=False)
     cfg = CONFIG.replace(watchdog__timeouts={**CONFIG.watchdog.timeouts, "ClutchPreview": missed})
     loop, node = make(channel, preview_problem(problem), ctrl, cfg)
     rows = [step(loop, node, k, r=0.012, r_n=0.020 if k < 5 else None) for k in range(10)]
     node.collect()
-    r_n = [x[4] for x in ctrl.xts]
+    r_n = [x[4] for x in ctrl.seen]
     assert r_n[:first_fallback] == pytest.approx([0.020] * first_fallback, abs=1e-6)
     assert r_n[first_fallback:] == pytest.approx([0.012] * (10 - first_fallback), abs=1e-6)
     bits = [bool(row.faults & Fault.PREVIEW_FALLBACK) for row in rows]
@@ -166,16 +152,16 @@ def test_silenced_preview_falls_back_to_r(channel, problem, missed, first_fallba
     assert sum(bool(b & Fault.PREVIEW_FALLBACK) for b in status_bits) == 2 * (10 - first_fallback)
     # the preview comes back: used again in the same cycle (counter delta allowed by NO_NEW_DATA)
     step(loop, node, 10, r=0.012, r_n=0.021)
-    assert ctrl.xts[-1][4] == pytest.approx(0.021, abs=1e-6)
+    assert ctrl.seen[-1][4] == pytest.approx(0.021, abs=1e-6)
     loop.close()
 
 
 def test_preview_of_another_horizon_is_refused(channel, problem):
-    ctrl = Recorder()
+    ctrl = FixedController(HOLD, predicts_delay=False)
     loop, node = make(channel, preview_problem(problem), ctrl)
     rows = [step(loop, node, k, r=0.008, r_n=0.020, horizon=0.2) for k in range(3)]
     rows.append(step(loop, node, 3, r=0.008, r_n=0.020, horizon=0.1))
-    assert [x[4] for x in ctrl.xts] == pytest.approx([0.008, 0.008, 0.008, 0.020], abs=1e-6)
+    assert [x[4] for x in ctrl.seen] == pytest.approx([0.008, 0.008, 0.008, 0.020], abs=1e-6)
     assert [bool(r.faults & Fault.PREVIEW_FALLBACK) for r in rows] == [True, True, True, False]
     assert loop.summary()["preview"]["fallbacks"] == {"missing": 0, "stale": 0, "implausible": 0, "horizon": 3}
     assert loop.counters.preview_fallback_cycles == 3
@@ -183,10 +169,10 @@ def test_preview_of_another_horizon_is_refused(channel, problem):
 
 
 def test_missing_preview_from_the_start_is_counted(channel, problem):
-    ctrl = Recorder()
+    ctrl = FixedController(HOLD, predicts_delay=False)
     loop, node = make(channel, preview_problem(problem), ctrl)
     rows = [step(loop, node, k, r=0.011) for k in range(3)]
-    assert [x[4] for x in ctrl.xts] == pytest.approx([0.011] * 3, abs=1e-6)
+    assert [x[4] for x in ctrl.seen] == pytest.approx([0.011] * 3, abs=1e-6)
     assert all(row.faults & Fault.PREVIEW_FALLBACK for row in rows)
     assert loop.summary()["preview"]["fallbacks"]["missing"] == 3
     loop.close()
@@ -204,7 +190,7 @@ def test_implausible_preview_falls_back():
 
 
 def test_preview_off_loop_ignores_the_frame(channel, problem):
-    ctrl = Recorder()
+    ctrl = FixedController(HOLD, predicts_delay=False)
     loop, node = make(channel, problem, ctrl)
     rows = [step(loop, node, k, r=0.010, r_n=0.020) for k in range(4)]
     bad = bytearray(FrameEncoder().encode(PREVIEW, {"ReferenceAhead": 0.02, "PreviewHorizon": 0.1}).data)
@@ -212,7 +198,7 @@ def test_preview_off_loop_ignores_the_frame(channel, problem):
     node.bus.send(can.Message(arbitration_id=dbc.message(PREVIEW).frame_id, is_extended_id=False, data=bad))
     node.sample(0.010, 0.010)
     rows.append(loop.service(4 * TS))
-    assert [len(x) for x in ctrl.xts] == [4] * 5
+    assert [len(x) for x in ctrl.seen] == [4] * 5
     assert all(row.faults == 0 for row in rows[1:])
     s = loop.summary()
     assert s["preview"] is None and s["counters"]["preview_fallback_cycles"] == 0

@@ -18,8 +18,7 @@ from partition_tools.problems import (DOUBLE_INTEGRATOR_CONFIG, clutch_problem, 
 from plant_emulator.params import ClutchParams
 from plant_emulator.physics import simplified_step, valve_flow
 
-ROOT = Path(__file__).resolve().parents[1]
-CLUTCH_TOML = ROOT / "configs" / "clutch.toml"
+from support import CLUTCH_TOML
 
 
 @pytest.fixture(scope="module")

@@ -5,7 +5,6 @@ from __future__ import annotations
 import copy
 import math
 import tomllib
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,8 +21,7 @@ from runtime.config import load_problem_config
 from runtime.controllers import ControllerContext
 from runtime.errors import ControllerError
 
-ROOT = Path(__file__).resolve().parents[1]
-CLUTCH_TOML = ROOT / "configs" / "clutch.toml"
+from support import CLUTCH_TOML, ROOT
 PREVIEW_TOML = ROOT / "configs" / "clutch-preview.toml"
 #: Problem.hash() / source_hash() of the shipped clutch configs before preview existed
 CLUTCH_HASH = "3c733d52f34460e1f06dac1394a72ad9ad07a77c4c600eaa2930eb4c7ebf0a30"

@@ -15,12 +15,12 @@ import pytest
 
 from dbc.codec import Fault
 from runtime.config import RuntimeConfig
-from runtime.controllers import Controller, Decision, ExplicitController
+from runtime.controllers import ExplicitController
 from runtime.cyclelog import CycleLog, load_cycle_record
 from runtime.loop import ControlLoop
 from runtime.watchdog import COUNTER_REASONS
 from runtime.contract import Mode
-from support import (CLUTCH_TOML, FILL, HOLD, P_HOLD, TS, VENT, ScriptedNode as Node, tiny_tree,
+from support import (FixedController, make_loop, CLUTCH_TOML, FILL, HOLD, P_HOLD, TS, VENT, ScriptedNode as Node, tiny_tree,
                      virtual_bus as vbus)
 
 
@@ -30,14 +30,6 @@ from support import (CLUTCH_TOML, FILL, HOLD, P_HOLD, TS, VENT, ScriptedNode as 
 #: the scripted samples of these tests repeat positions while FILL is commanded; the stuck-sensor
 #: check with its default (2 samples) is tested in tests/test_runtime_safety.py
 LOOP_CONFIG = RuntimeConfig().replace(plausibility__stuck_cycles=5)
-
-
-def make_loop(channel, problem, config=None, tree=None, **kw):
-    bus = vbus(channel)
-    node = Node(vbus(channel))
-    ctrl = ExplicitController(tree or tiny_tree())
-    loop = ControlLoop(bus, ctrl, problem, config or LOOP_CONFIG, **kw)
-    return loop, node, bus
 
 
 def run_samples(loop, node, n, y=0.010, r=0.010, t0=0.0, dither=False, **sample_kw):
@@ -53,7 +45,7 @@ def run_samples(loop, node, n, y=0.010, r=0.010, t0=0.0, dither=False, **sample_
 
 
 def test_healthy_cycles_send_valve_and_both_status_pages(channel, problem):
-    loop, node, bus = make_loop(channel, problem)
+    loop, node, bus = make_loop(problem, LOOP_CONFIG, channel=channel)
     rows = run_samples(loop, node, 5, y=0.006, r=0.010)    # e = +4 mm -> FILL after settling
     assert all(r is not None and r.trigger == 1 for r in rows)  # all triggered by the position frame
     # resume_cycles = 2: the first two cycles keep the failsafe valve (estimator settling, Mode INIT)
@@ -70,7 +62,7 @@ def test_healthy_cycles_send_valve_and_both_status_pages(channel, problem):
 
 
 def test_error_saturation_state_and_velocity_estimate(channel, problem):
-    loop, node, bus = make_loop(channel, problem)
+    loop, node, bus = make_loop(problem, LOOP_CONFIG, channel=channel)
     rows = run_samples(loop, node, 4, y=0.002, r=0.020)    # r - y = 18 mm is saturated to e_sat
     e = [row.e for row in rows]
     assert e == pytest.approx([problem.e_sat] * 4)
@@ -79,7 +71,7 @@ def test_error_saturation_state_and_velocity_estimate(channel, problem):
 
 
 def test_latest_valid_frame_is_used_old_queued_frames_are_not(channel, problem):
-    loop, node, bus = make_loop(channel, problem)
+    loop, node, bus = make_loop(problem, LOOP_CONFIG, channel=channel)
     run_samples(loop, node, 3, y=0.010, r=0.010)
     # two samples queued before the loop runs: only the newer position is used
     node.sample(0.0104, 0.010)
@@ -93,7 +85,7 @@ def test_latest_valid_frame_is_used_old_queued_frames_are_not(channel, problem):
 
 
 def test_failsafe_within_one_cycle_when_position_stops_and_recovery(channel, problem):
-    loop, node, bus = make_loop(channel, problem)
+    loop, node, bus = make_loop(problem, LOOP_CONFIG, channel=channel)
     run_samples(loop, node, 4, y=0.006, r=0.010)
     assert node.collect()[-1] == FILL
     t = 4 * TS
@@ -122,7 +114,7 @@ def test_failsafe_within_one_cycle_when_position_stops_and_recovery(channel, pro
 
 
 def test_pressure_and_reference_timeouts_go_failsafe(channel, problem):
-    loop, node, bus = make_loop(channel, problem)
+    loop, node, bus = make_loop(problem, LOOP_CONFIG, channel=channel)
     run_samples(loop, node, 4, y=0.006, r=0.010)
     t = 4 * TS
     # only position frames: the pressure may miss 1 frame ([watchdog] ClutchPressure = 1), not 2
@@ -161,7 +153,7 @@ def _corrupt(msg, kind):
     ("counter", COUNTER_REASONS, Fault.COUNTER_ERROR),
 ])
 def test_bad_position_frames_are_rejected_counted_and_lead_to_failsafe(channel, problem, kind, reason, bit):
-    loop, node, bus = make_loop(channel, problem)
+    loop, node, bus = make_loop(problem, LOOP_CONFIG, channel=channel)
     run_samples(loop, node, 4, y=0.006, r=0.010)
     t = 4 * TS
     node.bus.send(node.enc.encode("ClutchReference", {"Reference": 0.010}))
@@ -182,7 +174,7 @@ def test_bad_position_frames_are_rejected_counted_and_lead_to_failsafe(channel, 
 
 
 def test_unknown_ids_error_frames_and_wrong_frames_are_ignored_and_counted(channel, problem):
-    loop, node, bus = make_loop(channel, problem)
+    loop, node, bus = make_loop(problem, LOOP_CONFIG, channel=channel)
     run_samples(loop, node, 3, y=0.006, r=0.010)
     node.bus.send(can.Message(arbitration_id=0x7FF, is_extended_id=False, data=bytes(8)))
     node.bus.send(can.Message(arbitration_id=0x1234567, is_extended_id=True, data=bytes(8)))
@@ -200,7 +192,7 @@ def test_unknown_ids_error_frames_and_wrong_frames_are_ignored_and_counted(chann
 def test_out_of_domain_and_infeasible_actions(channel, problem):
     # out of domain: r = 30 mm is above the box (24 mm) by more than the 5 % margin; action HOLD
     cfg = LOOP_CONFIG.replace(controller__out_of_domain="HOLD")
-    loop, node, bus = make_loop(channel, problem, cfg)
+    loop, node, bus = make_loop(problem, cfg, channel=channel)
     run_samples(loop, node, 3, y=0.020, r=0.022)
     row = run_samples(loop, node, 1, y=0.020, r=0.030, t0=3 * TS)[0]
     assert row.mode == Mode.OUT_OF_DOMAIN and row.faults & Fault.OUT_OF_DOMAIN
@@ -209,7 +201,7 @@ def test_out_of_domain_and_infeasible_actions(channel, problem):
     loop.close()
     # the default CLAMP: the leaf of the clamped state (here the tiny tree's infeasible leaf,
     # r > 23.5 mm: the infeasible action HOLD), the fault bit shows the state is off the box
-    loop, node, bus = make_loop(channel + "c", problem)
+    loop, node, bus = make_loop(problem, LOOP_CONFIG, channel=channel + "c")
     run_samples(loop, node, 3, y=0.020, r=0.022)
     row = run_samples(loop, node, 1, y=0.020, r=0.030, t0=3 * TS)[0]
     assert row.mode == Mode.INFEASIBLE and row.faults & Fault.OUT_OF_DOMAIN and row.clamped == 1
@@ -219,14 +211,14 @@ def test_out_of_domain_and_infeasible_actions(channel, problem):
     # (kinematic filter and no delay prediction: a static piston at 9.6 bar is inconsistent data
     # for the pressure model, and the design model would predict it flying off in 5 ms)
     cfg = LOOP_CONFIG.replace(estimator__model="kinematic")
-    loop, node, bus = make_loop(channel + "a", problem, cfg, predictor=None)
+    loop, node, bus = make_loop(problem, cfg, channel=channel + "a", predictor=None)
     rows = run_samples(loop, node, 4, y=0.006, r=0.010, p_a=9.6e5)
     assert rows[-1].mode == Mode.RUN and rows[-1].clamped == 1 and rows[-1].u == FILL
     assert rows[-1].faults & Fault.OUT_OF_DOMAIN == 0     # within the margin: no fault bit
     loop.close()
     # infeasible leaf (tiny tree: r > 23.5 mm) with the action configured to VENT
     cfg = LOOP_CONFIG.replace(controller__infeasible="VENT")
-    loop, node, bus = make_loop(channel + "b", problem, cfg)
+    loop, node, bus = make_loop(problem, cfg, channel=channel + "b")
     rows = run_samples(loop, node, 4, y=0.0235, r=0.0238)
     assert rows[-1].mode == Mode.INFEASIBLE and rows[-1].faults & Fault.INFEASIBLE_LEAF
     assert rows[-1].feasible == 0 and rows[-1].u == VENT
@@ -247,7 +239,7 @@ V_FAR = -0.09
 def test_the_explicit_controllers_off_box_action_is_the_configured_one(channel, problem, action, u_want,
                                                                        mode_want):
     cfg = LOOP_CONFIG.replace(controller__out_of_domain=action)
-    loop, node, bus = make_loop(channel, problem, cfg, velocity_source=lambda: V_FAR, predictor=None)
+    loop, node, bus = make_loop(problem, cfg, channel=channel, velocity_source=lambda: V_FAR, predictor=None)
     assert loop.domain == loop.controller.domain == (problem.box_lo, problem.box_hi)
     rows = run_samples(loop, node, 4, y=0.006, r=0.010)
     row = rows[-1]
@@ -259,19 +251,6 @@ def test_the_explicit_controllers_off_box_action_is_the_configured_one(channel, 
     loop.close()
 
 
-class Constant(Controller):
-    """An online stand-in: no domain, always the same move (records what it was given)."""
-
-    name = "constant"
-
-    def __init__(self, u):
-        self.u, self.seen = u, []
-
-    def decide(self, xt):
-        self.seen.append(list(xt))
-        return Decision(self.u, -1, 0, False, True)
-
-
 def _far_outside_x(loop, node):
     """Cycles at a state far outside X in v (-0.09 m/s), p_A (9.6 bar > P_S) and r (30 mm > 24 mm)."""
     return run_samples(loop, node, 4, y=0.010, r=0.030, p_a=9.6e5)
@@ -281,7 +260,7 @@ def _far_outside_x(loop, node):
 def test_an_online_controller_is_never_overridden_by_the_trees_domain(channel, problem, action):
     cfg = LOOP_CONFIG.replace(controller__out_of_domain=action, estimator__model="kinematic")
     for i, u in enumerate((FILL, VENT)):
-        ctrl = Constant(u)
+        ctrl = FixedController(u)
         assert ctrl.domain is None
         loop = ControlLoop(vbus(channel + str(i)), ctrl, problem, cfg, velocity_source=lambda: V_FAR,
                            predictor=None)
@@ -506,7 +485,7 @@ def test_an_unexpected_error_still_flushes_and_closes_the_logs(channel, problem,
 
 
 def test_lost_position_frames_are_counted_and_predicted_over(channel, problem):
-    loop, node, bus = make_loop(channel, problem)
+    loop, node, bus = make_loop(problem, LOOP_CONFIG, channel=channel)
     run_samples(loop, node, 4, y=0.006, r=0.010)                  # counters 0..3
     node.bus.send(node.enc.encode("ClutchReference", {"Reference": 0.010}))
     node.bus.send(node.enc.encode("ClutchPosition", {"Position": 0.006}, counter=5))   # 4 lost
@@ -521,7 +500,7 @@ def test_lost_position_frames_are_counted_and_predicted_over(channel, problem):
 def test_the_cycle_row_is_a_typed_record_of_the_column_list(channel, problem, tmp_path):
     from runtime.cyclelog import COLUMNS, CycleRow
 
-    loop, node, bus = make_loop(channel, problem, cycle_log=CycleLog(tmp_path / "c.csv"))
+    loop, node, bus = make_loop(problem, LOOP_CONFIG, channel=channel, cycle_log=CycleLog(tmp_path / "c.csv"))
     rows = run_samples(loop, node, 3, y=0.006, r=0.010)
     loop.close()
     assert CycleRow._fields == COLUMNS and all(isinstance(r, CycleRow) for r in rows)
@@ -534,7 +513,7 @@ def test_the_cycle_row_is_a_typed_record_of_the_column_list(channel, problem, tm
 def test_frame_tap_sees_every_valid_frame_and_velocity_source_replaces_the_estimate(channel, problem):
     seen: list[str] = []
     source = {"v": None}
-    loop, node, bus = make_loop(channel, problem, frame_tap=lambda f: seen.append(f.name),
+    loop, node, bus = make_loop(problem, LOOP_CONFIG, channel=channel, frame_tap=lambda f: seen.append(f.name),
                                 velocity_source=lambda: source["v"])
     rows = run_samples(loop, node, 3, y=0.006, r=0.010, truth_v=0.02)
     # None keeps the estimator's velocity (at rest: small), the loop never reads PlantTruth itself

@@ -27,11 +27,11 @@ from hypothesis import strategies as st
 from dbc.codec import COUNTER_REASONS, E2EStatus, Fault, FrameDecoder, FrameEncoder, FrameError
 from runtime.config import RuntimeConfig, load_problem_config, runtime_config_from_mapping
 from runtime.contract import Mode
-from runtime.controllers import Controller, Decision, ExplicitController
+from runtime.controllers import ExplicitController
 from runtime.errors import RuntimeConfigError
 from runtime.loop import ControlLoop
 from runtime.watchdog import RejectionWatch
-from support import OPEN_BUSES, CLUTCH_TOML, FILL, HOLD, MM, P_0, P_HOLD, ROOT, TS, VENT, ScriptedNode, tiny_tree, virtual_bus as vbus
+from support import OPEN_BUSES, CLUTCH_TOML, FixedController, make_loop, FILL, HOLD, MM, P_0, P_HOLD, ROOT, TS, VENT, ScriptedNode, tiny_tree, virtual_bus as vbus
 
 
 
@@ -39,15 +39,6 @@ from support import OPEN_BUSES, CLUTCH_TOML, FILL, HOLD, MM, P_0, P_HOLD, ROOT, 
 @pytest.fixture(scope="module")
 def tree():
     return tiny_tree()
-
-
-def make_loop(problem, tree=None, config=None, controller=None, **kw):
-    channel = f"rt-safety-{uuid.uuid4().hex}"
-    bus = vbus(channel)
-    node = ScriptedNode(vbus(channel), lenient=True)
-    ctrl = controller if controller is not None else ExplicitController(tree or tiny_tree())
-    loop = ControlLoop(bus, ctrl, problem, config or RuntimeConfig(), **kw)
-    return loop, node
 
 
 def step(loop, node, k, y, r, **kw):
@@ -86,7 +77,7 @@ def run(loop, node, k0, n, y, r, dither=True, **kw):
 ])
 def test_an_infeasible_leaf_outside_the_limits_is_recovered(problem, tree, y, infeasible, u_want, n_recovery):
     cfg = RuntimeConfig().replace(controller__infeasible=infeasible)
-    loop, node = make_loop(problem, tree, cfg)
+    loop, node, _ = make_loop(problem, cfg, tree=tree, lenient=True)
     p_a = P_0 if y < 0 else P_HOLD                       # consistent data for the estimator
     rows = run(loop, node, 0, 5, y=y, r=23.8 * MM, p_a=p_a)   # tiny tree: r > 23.5 mm is infeasible
     outside = not problem.y_min <= y <= problem.y_max
@@ -113,22 +104,10 @@ def test_an_infeasible_leaf_outside_the_limits_is_recovered(problem, tree, y, in
 
 def test_recovery_can_be_turned_off(problem, tree):
     cfg = runtime_config_from_mapping({"recovery": {"enabled": False}})
-    loop, node = make_loop(problem, tree, cfg)
+    loop, node, _ = make_loop(problem, cfg, tree=tree, lenient=True)
     rows = run(loop, node, 0, 4, y=25.2 * MM, r=23.8 * MM)
     assert rows[-1].u == HOLD and rows[-1].mode == Mode.INFEASIBLE
     loop.close()
-
-
-class Constant(Controller):
-    """An online stand-in (no domain): always the same move, feasible or not (or from a boundary leaf)."""
-
-    name = "constant"
-
-    def __init__(self, u, feasible, boundary=False):
-        self.u, self.feasible, self.boundary = u, feasible, boundary
-
-    def decide(self, xt):
-        return Decision(self.u, -1, 0, False, self.feasible, self.boundary)
 
 
 @pytest.mark.parametrize("y, u, u_want, mode_want", [
@@ -138,7 +117,7 @@ class Constant(Controller):
 ])
 def test_a_boundary_leaf_outside_the_limits_is_recovered(problem, y, u, u_want, mode_want):
     cfg = RuntimeConfig().replace(estimator__model="kinematic")
-    loop, node = make_loop(problem, config=cfg, controller=Constant(u, True, boundary=True), predictor=None)
+    loop, node, _ = make_loop(problem, cfg, lenient=True, controller=FixedController(u, True, boundary=True), predictor=None)
     rows = run(loop, node, 0, 4, y=y, r=20 * MM, p_a=P_0 if y < 0 else P_HOLD)
     assert [r.u for r in rows[2:]] == [u_want] * 2 and rows[-1].mode == mode_want and rows[-1].feasible == 1
     assert bool(rows[-1].faults & Fault.CONSTRAINT_RECOVERY) == (u_want != u)
@@ -153,7 +132,7 @@ def test_a_boundary_leaf_outside_the_limits_is_recovered(problem, y, u, u_want, 
 ])
 def test_an_online_controller_reporting_infeasible_above_y_max_vents(problem, u, feasible, u_want, mode_want):
     cfg = RuntimeConfig().replace(estimator__model="kinematic")
-    loop, node = make_loop(problem, config=cfg, controller=Constant(u, feasible), predictor=None)
+    loop, node, _ = make_loop(problem, cfg, lenient=True, controller=FixedController(u, feasible), predictor=None)
     rows = run(loop, node, 0, 4, y=25.5 * MM, r=20 * MM)
     assert [r.u for r in rows[2:]] == [u_want] * 2 and rows[-1].mode == mode_want
     assert bool(rows[-1].faults & Fault.CONSTRAINT_RECOVERY) == (u_want != u)   # overridden only
@@ -162,7 +141,7 @@ def test_an_online_controller_reporting_infeasible_above_y_max_vents(problem, u,
 
 def test_an_off_domain_state_above_y_max_vents_instead_of_the_clamped_leaf(problem, tree):
     # v = -0.09 m/s is below the box (CLAMP: the leaf at v = -0.05 m/s, e = -5 mm: HOLD, feasible)
-    loop, node = make_loop(problem, tree, velocity_source=lambda: -0.09, predictor=None)
+    loop, node, _ = make_loop(problem, tree=tree, lenient=True, velocity_source=lambda: -0.09, predictor=None)
     rows = run(loop, node, 0, 4, y=25.3 * MM, r=20 * MM)
     row = rows[-1]
     assert row.clamped == 1 and row.feasible == 1 and row.u == VENT
@@ -170,7 +149,7 @@ def test_an_off_domain_state_above_y_max_vents_instead_of_the_clamped_leaf(probl
     assert row.faults & Fault.CONSTRAINT_RECOVERY
     loop.close()
     # the same state inside the limits keeps CLAMP's move (Mode RUN)
-    loop, node = make_loop(problem, tree, velocity_source=lambda: -0.09, predictor=None)
+    loop, node, _ = make_loop(problem, tree=tree, lenient=True, velocity_source=lambda: -0.09, predictor=None)
     rows = run(loop, node, 0, 4, y=22.0 * MM, r=20 * MM)
     assert rows[-1].u == HOLD and rows[-1].mode == Mode.RUN
     loop.close()
@@ -191,7 +170,7 @@ def test_every_counter_reason_of_the_codec_is_the_counter_error_bit(reason):
 
 
 def test_the_loop_checks_each_message_once_per_cycle_and_counts_the_outcomes(problem, tree):
-    loop, node = make_loop(problem, tree)
+    loop, node, _ = make_loop(problem, tree=tree, lenient=True)
     run(loop, node, 0, 4, y=6 * MM, r=10 * MM)
     # two cycles without a reference frame (the TCU's frames are lost: its counter runs on)
     for k in (4, 5):
@@ -225,7 +204,7 @@ def test_a_counter_jump_reaches_the_failsafe_valve_within_half_a_cycle(problem, 
     the loop coast over 2 lost position frames (before: only at 65 ms, 2.5 cycles later)."""
     cfg = RuntimeConfig().replace(watchdog__timeouts={"ClutchPosition": coast, "ClutchPressure": 1,
                                                       "ClutchReference": 2})
-    loop, node = make_loop(problem, tree, cfg)
+    loop, node, _ = make_loop(problem, cfg, tree=tree, lenient=True)
     run(loop, node, 0, 4, y=6 * MM, r=10 * MM)
     assert node.valves[-1] == FILL
     t_fault = 4 * TS
@@ -249,7 +228,7 @@ def test_a_replay_beside_the_live_stream_never_controls_the_valves(problem, tree
     """Frames of 16 cycles ago (same AliveCounters, valid CRCs, y = 9.9 mm: HOLD) sent just before
     each live frame (y = 6 mm: FILL): without the check the replay was accepted and the live frame
     rejected as repeated. Now the first replayed cycle (k = 20, t = 200 ms) sends the failsafe valve."""
-    loop, node = make_loop(problem, tree)
+    loop, node, _ = make_loop(problem, tree=tree, lenient=True)
     recorded = []
     for k in range(16):
         node.sample(9.9 * MM + (1e-6 if k % 2 else 0.0), 10 * MM)
@@ -270,7 +249,7 @@ def test_a_replay_beside_the_live_stream_never_controls_the_valves(problem, tree
 
 
 def test_a_replay_of_another_age_beside_the_live_stream_fails_safe_in_its_first_cycle(problem, tree):
-    loop, node = make_loop(problem, tree)
+    loop, node, _ = make_loop(problem, tree=tree, lenient=True)
     recorded = []
     for k in range(10):
         node.sample(9.9 * MM + (1e-6 if k % 2 else 0.0), 10 * MM)
@@ -294,7 +273,7 @@ def test_a_replay_of_another_age_beside_the_live_stream_fails_safe_in_its_first_
 ])
 def test_an_implausible_position_reaches_the_failsafe_valve_in_its_own_cycle(problem, tree, y_bad, check,
                                                                             y_after):
-    loop, node = make_loop(problem, tree)
+    loop, node, _ = make_loop(problem, tree=tree, lenient=True)
     run(loop, node, 0, 4, y=6 * MM, r=10 * MM)
     row, t = step(loop, node, 4, y_bad, 10 * MM)
     assert row.trigger == 1 and t == pytest.approx(4 * TS)   # a valid frame: its own cycle, 40 ms
@@ -314,7 +293,7 @@ def test_a_frozen_position_with_valid_counters_fails_safe_after_stuck_cycles(pro
     is commanded: the 2nd unchanged sample (cycle 6, t = 60 ms: 2 cycles after the freeze) sends
     the failsafe valve, and it stays failsafe (latched) while the sensor stays frozen (before:
     FILL for ever)."""
-    loop, node = make_loop(problem, tree)
+    loop, node, _ = make_loop(problem, tree=tree, lenient=True)
     run(loop, node, 0, 5, y=6 * MM, r=10 * MM)
     frozen = 6 * MM   # cycle 4's value (no dither on even cycles)
     rows = [step(loop, node, k, frozen, 10 * MM)[0] for k in range(5, 15)]
@@ -333,7 +312,7 @@ def test_a_frozen_position_with_valid_counters_fails_safe_after_stuck_cycles(pro
 
 
 def test_a_position_at_an_end_stop_is_not_a_stuck_sensor(problem, tree):
-    loop, node = make_loop(problem, tree)
+    loop, node, _ = make_loop(problem, tree=tree, lenient=True)
     rows = run(loop, node, 0, 12, y=0.0, r=10 * MM, dither=False, p_a=P_0)   # FILL at the released stop
     assert all(r.mode == Mode.RUN and r.u == FILL for r in rows[2:])
     loop.close()
@@ -341,7 +320,7 @@ def test_a_position_at_an_end_stop_is_not_a_stuck_sensor(problem, tree):
 
 @pytest.mark.parametrize("p_a, p_b", [(0.2e5, P_0), (11e5, P_0), (P_HOLD, 0.3e5)])
 def test_an_implausible_pressure_fails_safe(problem, tree, p_a, p_b):
-    loop, node = make_loop(problem, tree)
+    loop, node, _ = make_loop(problem, tree=tree, lenient=True)
     run(loop, node, 0, 4, y=6 * MM, r=10 * MM)
     row, _ = step(loop, node, 4, 6 * MM, 10 * MM, p_a=p_a, p_b=p_b)
     assert row.mode == Mode.FAILSAFE and row.faults & Fault.SENSOR_IMPLAUSIBLE
@@ -578,23 +557,6 @@ def test_fuzzed_frames_never_raise_and_an_invalid_position_stream_gets_the_fails
         peer.shutdown()
 
 
-class _Fixed(Controller):
-    """A controller always proposing ``u`` (feasible or not), counting its resets."""
-
-    name = "fixed"
-
-    def __init__(self, u, feasible=True, fail=False):
-        self.u, self.feasible, self.fail, self.resets = u, feasible, fail, 0
-
-    def decide(self, xt):
-        if self.fail:
-            raise RuntimeError("broken")
-        return Decision(self.u, 0, 1, False, self.feasible)
-
-    def reset(self):
-        self.resets += 1
-
-
 def test_the_decision_pipeline_decides_resolves_settles_then_recovers_in_that_order(problem):
     """One place for the valve decision (runtime.state.DecisionPipeline): the settling cycles keep
     the failsafe valve over the controller's move, the recovery overrides both outside the limits,
@@ -603,7 +565,7 @@ def test_the_decision_pipeline_decides_resolves_settles_then_recovers_in_that_or
 
     cfg = RuntimeConfig()
     n = cfg.failsafe.resume_cycles
-    ctrl = _Fixed(FILL, feasible=False)                # infeasible: resolve gives [controller] infeasible
+    ctrl = FixedController(FILL, feasible=False)                # infeasible: resolve gives [controller] infeasible
     pipe = DecisionPipeline(ctrl, cfg, problem)
     inside, above = 0.5 * (problem.y_min + problem.y_max), problem.y_max + 1e-3
     xt = [0.0, 0.0, P_HOLD, 0.01]

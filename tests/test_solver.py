@@ -5,7 +5,6 @@ import copy
 import itertools
 import math
 import tomllib
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,8 +16,7 @@ from partition_tools.problems import (DOUBLE_INTEGRATOR_CONFIG, clutch_problem,
 from partition_tools.solver import (enumerate_all, evaluate_sequence, evaluate_sequences,
                                     procedure2, procedure3, solve_points)
 
-ROOT = Path(__file__).resolve().parents[1]
-CLUTCH_TOML = ROOT / "configs" / "clutch.toml"
+from support import CLUTCH_TOML
 
 
 def _clutch_config(**problem_changes) -> dict:

@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from qempc.cli import (EXIT_INTERRUPTED, EXIT_OK, HelpFormatter, UsageError, add_verbosity, count,
-                       int_at_least, non_negative_float, run_command, seed, setup_logging)
+                       int_at_least, non_negative_float, run_command, seed, setup_logging, verbosity_anywhere)
 from runtime.tree import TreeArtifact
 
 PROG = "qempc-partition"
@@ -411,7 +411,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for add in (_add_build, _add_inspect, _add_validate, _add_compress, _add_plot, _add_export_c):
         add(sub)
-    return p
+    return verbosity_anywhere(p)
 
 
 def _run(args: argparse.Namespace) -> int:

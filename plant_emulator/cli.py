@@ -42,14 +42,13 @@ from typing import Optional, Sequence
 import can
 import can.cli
 
-from qempc.cli import (EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK, NO_SOCKETCAN, VCAN_SETUP,  # noqa: F401
+from qempc.cli import (EXIT_INTERRUPTED, EXIT_OK, NO_SOCKETCAN, VCAN_SETUP,  # noqa: F401
                        HelpFormatter, UsageError, add_verbosity, bus_configured, bus_hint, no_bus_hint,
-                       non_negative_float, positive_float, run_command, seed, setup_logging)
+                       non_negative_float, positive_float, run_command, seed, setup_logging, verbosity_anywhere)
 from qempc.logfiles import BUS_LOG_SUFFIXES, check_bus_log_file_name
 from qempc.signals import graceful_stop
 
 from .clock import Clock, LockstepClock, RealtimeClock
-from .errors import RecordingError
 from .nodeconfig import NodeConfig
 from .params import ClutchParams
 from .scenarios import BUILTIN_SEQUENCES, RunResult, load_sequence, run_open_loop, serve
@@ -137,7 +136,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="no status line (by default one line a second on stderr: valve, y, p_A, "
                           "frame rates per message, rejected frames by reason)")
     _add_common(srv, "realtime")
-    return parser
+    return verbosity_anywhere(parser)
 
 
 def _load_configs(args: argparse.Namespace) -> tuple[ClutchParams, NodeConfig]:
@@ -261,24 +260,11 @@ def _run(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def _command(args: argparse.Namespace) -> int:
-    """:func:`_run`, with a recording that cannot be written a runtime failure (status 1).
-
-    Every other error is mapped by :func:`qempc.cli.run_command`: bad arguments,
-    files and configuration (``QempcError``) 2, CAN and OS errors 1.
-    """
-    try:
-        return _run(args)
-    except RecordingError as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return EXIT_FAILURE
-
-
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """Entry point of ``qempc-plant``; returns the exit status."""
     args = build_parser().parse_args(argv)
     setup_logging(args.verbose)
-    return run_command(PROG, _command, args,
+    return run_command(PROG, _run, args,
                        interrupted="aborted; recording and bus log were flushed and closed")
 
 

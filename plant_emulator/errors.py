@@ -38,4 +38,7 @@ class ScenarioError(PlantEmulatorError, ConfigError):
 
 
 class RecordingError(PlantEmulatorError):
-    """A ground-truth recording, bus log or plot cannot be written or read back."""
+    """A ground-truth recording, bus log or plot cannot be written or read back (the
+    run itself failed: exit status 1)."""
+
+    exit_status = 1

@@ -9,13 +9,16 @@ functions, and ends in :func:`run_command`:
 raised                                      status  printed
 ==========================================  ======  ==========================
 nothing                                     0       what the command prints
-``QempcError`` (bad file, config, argument) 2       ``prog: error: <message>``
+``QempcError`` (bad file, config, argument) 2 [*]_  ``prog: error: <message>``
 ``can.CanError`` (the bus failed)           1       ``prog: CAN error: ...``
 ``OSError``                                 1       ``prog: error: ...``
 ``KeyboardInterrupt``                       130     the command's stop message
 ``BrokenPipeError`` (``prog ... | head``)   0       nothing
 ``ModuleNotFoundError`` of an extra         2       ``prog: error: ...`` + the pip command
 ==========================================  ======  ==========================
+
+.. [*] the error class's ``exit_status`` (:class:`qempc.errors.QempcError`): 2, or 1 for a
+   run that failed while it worked (``plant_emulator.errors.RecordingError``).
 
 With ``--debug`` (:func:`add_verbosity` adds it next to ``-v``) an error prints its full
 traceback, causes and contexts included, before the same line; the exit status stays.
@@ -169,6 +172,34 @@ def add_verbosity(parser: argparse.ArgumentParser) -> None:
                              "one-line message; the exit status is the same")
 
 
+def verbosity_anywhere(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Make ``-v`` and ``--debug`` work before and after the subcommand (``qempc-x --debug run``
+    and ``qempc-x run --debug``): the top parser gets them with their defaults, every subcommand
+    with ``argparse.SUPPRESS`` ones, so a value given before the subcommand is kept; returns
+    ``parser``.
+
+    >>> p = argparse.ArgumentParser(prog="x")
+    >>> sub = p.add_subparsers(dest="command")
+    >>> add_verbosity(sub.add_parser("run"))
+    >>> p = verbosity_anywhere(p)
+    >>> p.parse_args(["--debug", "run"]).debug, p.parse_args(["run", "--debug"]).debug
+    (True, True)
+    >>> p.parse_args(["run"]).debug, p.parse_args(["-v", "run", "-v"]).verbose
+    (False, 1)
+    """
+    if not any("--debug" in a.option_strings for a in parser._actions):
+        add_verbosity(parser)
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sp in action.choices.values():
+                if not any("--debug" in a.option_strings for a in sp._actions):
+                    add_verbosity(sp)
+                for a in sp._actions:
+                    if a.dest in ("verbose", "debug"):
+                        a.default = argparse.SUPPRESS
+    return parser
+
+
 def setup_logging(verbose: int) -> None:
     """Log to stderr at the level ``-v`` asked for."""
     level = (logging.WARNING, logging.INFO, logging.DEBUG)[min(max(verbose, 0), 2)]
@@ -277,7 +308,7 @@ def run_command(prog: str, command: Callable[[Any], int | None], args: Any,
     try:
         return int(command(args) or EXIT_OK)
     except QempcError as exc:
-        return _report(prog, args, exc, f"error: {exc}", EXIT_USAGE)
+        return _report(prog, args, exc, f"error: {exc}", exc.exit_status)
     except KeyboardInterrupt:
         print(f"{prog}: {interrupted}", file=sys.stderr)
         return EXIT_INTERRUPTED

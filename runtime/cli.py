@@ -44,7 +44,7 @@ from typing import Any, Optional, Sequence
 import dbc
 import qempc.paths
 from qempc.cli import (EXIT_FAILURE, EXIT_OK, HelpFormatter, UsageError, add_verbosity, count, positive_float,
-                       run_command, run_stoppable, setup_logging)
+                       run_command, run_stoppable, setup_logging, verbosity_anywhere)
 from qempc.signals import StopRequest, ignore_late_signals
 from qempc.tomlconf import read_toml
 
@@ -170,7 +170,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run(sub)
     _add_check(sub)
     _add_files(sub)
-    return parser
+    return verbosity_anywhere(parser)
 
 
 def _add_run(sub: argparse._SubParsersAction) -> None:

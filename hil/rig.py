@@ -235,7 +235,9 @@ class Rig:
         plant_bus, ctrl_bus, tcu_bus = (self._open_bus(role) for role in ("plant", "controller", "TCU"))
         log = s.runtime.log
         try:
-            truth = Recorder(files["truth"], max_bytes=log.max_bytes, backups=log.backups)
+            # every file of the run commits every [log] flush_every cycles (1 s by default)
+            truth = Recorder(files["truth"], max_bytes=log.max_bytes, backups=log.backups,
+                             flush_every=log.flush_every * s.node_config.rows_per_sample())
         except RecordingError as exc:
             raise HilError(str(exc)) from exc
         self._stack.callback(truth.close)
@@ -244,7 +246,7 @@ class Rig:
         self.clock = LogClock()
         try:
             bus_log = BusLog(files["bus_log"], max_bytes=log.max_bytes, backups=log.backups,
-                             clock=self.clock, timestamps="now" if realtime else "offset",
+                             flush_interval=log.flush_every * s.problem.Ts, clock=self.clock, timestamps="now" if realtime else "offset",
                              echoes=bus_echoes(plant_bus))
         except (ValueError, OSError) as exc:
             raise HilError(f"{files['bus_log']}: cannot open the bus log: {exc}") from exc
@@ -254,10 +256,10 @@ class Rig:
         if abs(self.node.sample_time - s.problem.Ts) > 1e-12:
             raise HilError(f"plant sample time {self.node.sample_time} s differs from [problem] Ts "
                            f"{s.problem.Ts} s")
-        self.recorder = BenchCycleLog(files["cycles"], log.max_bytes, log.backups, log.flush_every)
-        self.loop = ControlLoop(ctrl_bus, s.controller, s.problem, s.runtime, cycle_log=self.recorder,
-                                deadline_check=realtime, frame_tap=self.recorder.observe,
-                                velocity_source=self.recorder.velocity if velocity == "truth" else None)
+        self.cycle_log = BenchCycleLog(files["cycles"], log.max_bytes, log.backups, log.flush_every)
+        self.loop = ControlLoop(ctrl_bus, s.controller, s.problem, s.runtime, cycle_log=self.cycle_log,
+                                deadline_check=realtime, frame_tap=self.cycle_log.observe,
+                                velocity_source=self.cycle_log.velocity if velocity == "truth" else None)
         self._stack.callback(self.loop.close)
         self.player = ReferencePlayer(tcu_bus, s.profile, preview_horizon=_player_horizon(s.problem))
 
@@ -296,7 +298,7 @@ class Rig:
 
     def log_stats(self) -> dict[str, Any]:
         """Counters of the run's logs (frames / rows on disk, dropped, rotations, complete)."""
-        return {"cycles": self.recorder.log.stats(), "truth": self.truth.stats(),
+        return {"cycles": self.cycle_log.log.stats(), "truth": self.truth.stats(),
                 "bus_log": self.bus_log.stats()}
 
     def close(self) -> None:

@@ -455,8 +455,9 @@ class RtSettings:
 
 @dataclass(frozen=True)
 class LogSettings:
-    """``[log]``: size-based rotation of the per-cycle CSV record (``max_bytes``
-    per file, ``backups`` rotated files kept) and its flush interval in cycles."""
+    """``[log]``: size-based rotation of every log file (the cycle record, the bus log;
+    ``max_bytes`` per file, ``backups`` rotated files kept) and their commit interval in
+    cycles (``flush_every``: the bus log commits every ``flush_every`` x Ts seconds)."""
 
     max_bytes: int = 50_000_000
     backups: int = 20

@@ -262,3 +262,21 @@ def test_a_tree_is_required_by_the_controllers_whose_class_says_so(tmp_path):
     table = run_compare(PROFILE, ["relay"], out_dir=tmp_path / "b", tree=missing, problem=CONFIG, duration=0.1,
                         plant_seeds=[0], gap=False, plot=False)
     assert table["relay"]["cycles"] == 11 and "open_loop_suboptimality" not in table["relay"]
+
+
+def test_noise_seed_default_is_one_constant_and_cli_start_stays_light():
+    """``--noise-seeds``' default comes from hil.report (light), not from hil.compare (numba)."""
+    import subprocess
+    import sys
+
+    import hil.compare
+    import hil.report
+
+    assert hil.compare.DEFAULT_NOISE_SEEDS is hil.report.DEFAULT_NOISE_SEEDS
+    code = ("import sys, hil.cli; hil.cli.build_parser(); "
+            "print('hil.compare' in sys.modules, 'partition_tools' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.split() == ["False", "False"]
+    help_text = subprocess.run([sys.executable, "-m", "hil", "compare", "--help"], capture_output=True, text=True,
+                               check=True).stdout
+    assert f"(default: {hil.report.DEFAULT_NOISE_SEEDS})" in " ".join(help_text.split())

@@ -144,7 +144,7 @@ class RealtimeDriver:
             try:
                 rig.player.start(setup.duration + 0.5)
                 plant.start()
-                rig.loop.run(duration=setup.duration + 1.0)
+                rig.loop.run(duration=setup.duration + 1.0, handle_signals=stop_event is None)
             finally:
                 clock.stop()
                 rig.player.stop()

@@ -27,7 +27,8 @@ no such device.
 Argument types, logging and the mapping of errors to exit status are
 :mod:`qempc.cli`'s. Exit status: 0 success, 1 runtime failure (CAN, OS, a
 recording that cannot be written), 2 bad arguments, files or configuration, 130
-interrupted (``run`` only; for ``serve`` Ctrl-C is the normal end).
+interrupted before its end (``run``, ``serve --duration``; for ``serve`` without
+``--duration`` Ctrl-C is the normal end: :func:`qempc.cli.stopped_status`).
 """
 from __future__ import annotations
 
@@ -42,9 +43,10 @@ from typing import Optional, Sequence
 import can
 import can.cli
 
-from qempc.cli import (EXIT_INTERRUPTED, EXIT_OK, NO_SOCKETCAN, VCAN_SETUP,  # noqa: F401
+from qempc.cli import (EXIT_OK, NO_SOCKETCAN, VCAN_SETUP,  # noqa: F401
                        HelpFormatter, UsageError, add_verbosity, bus_configured, bus_hint, no_bus_hint,
-                       non_negative_float, positive_float, run_command, seed, setup_logging, verbosity_anywhere)
+                       non_negative_float, positive_float, run_command, seed, setup_logging, stopped_status,
+                       verbosity_anywhere)
 from qempc.logfiles import BUS_LOG_SUFFIXES, check_bus_log_file_name
 from qempc.signals import graceful_stop
 
@@ -254,10 +256,10 @@ def _run(args: argparse.Namespace) -> int:
                            bus_log=args.bus_log, plot=not args.no_plot, monitor=status)
         wall = time.perf_counter() - wall0
     _print_result(result, wall)
-    if stop.requested and args.command == "run":
+    status = stopped_status(stop.requested, bounded=args.command == "run" or args.duration is not None)
+    if status != EXIT_OK:
         print(f"{PROG}: interrupted; files hold what was simulated", file=sys.stderr)
-        return EXIT_INTERRUPTED
-    return EXIT_OK
+    return status
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:

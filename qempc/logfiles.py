@@ -307,6 +307,18 @@ class WriteFaults(LogSink):
 
 
 # --------------------------------------------------------------------------- the bus log
+class _AscWriter(can.ASCWriter):
+    """python-can's ASC writer with the header's milliseconds zero-padded: python-can 4.6
+    writes 12:00:01.005 as ``12:00:01.5``, which its reader (and CANoe) take as .500, so the
+    frames of a file that started in the first 100 ms of a second read up to 0.9 s late."""
+
+    FORMAT_DATE = "%a %b %d %H:%M:%S.{:03d} %Y"
+
+
+#: our writers where python-can's need a fix (by suffix)
+_WRITERS: dict[str, type] = {".asc": _AscWriter}
+
+
 def check_bus_log_name(path: str | os.PathLike) -> str:
     """The format suffix of a bus log name (ValueError naming the offered ones).
 
@@ -370,7 +382,7 @@ class BusLog(WriteFaults, FrameSink, can.Listener):
             raise ValueError(f"timestamps must be 'now' or 'offset', got {timestamps!r}")
         self.path = Path(path)
         self.suffix = check_bus_log_name(self.path)
-        self._writer_class = can.io.logger.MESSAGE_WRITERS[self.suffix]
+        self._writer_class = _WRITERS.get(self.suffix) or can.io.logger.MESSAGE_WRITERS[self.suffix]
         self.max_bytes = int(max_bytes)
         self.backups = int(backups)
         self.flush_interval = float(flush_interval)

@@ -26,7 +26,8 @@ refused with a message that says so.
 
 Bus selection is python-can's own (:mod:`runtime.bus`). Default config paths
 come from :mod:`qempc.paths`. Exit status (:func:`qempc.cli.run_command`): 0
-success (also a run ended by SIGINT / SIGTERM with complete logs), 1 runtime
+success (also a run without ``--duration`` / ``--max-cycles`` ended by SIGINT / SIGTERM
+with complete logs: Ctrl-C is its normal end; with them, 130: :func:`qempc.cli.stopped_status`), 1 runtime
 failure (also: a log could not be written completely), 2 bad arguments, tree,
 configuration or bus (one line on stderr, no traceback; ``--debug``: the traceback
 too), 130 ``check`` / ``files`` interrupted.
@@ -44,7 +45,7 @@ from typing import Any, Optional, Sequence
 import dbc
 import qempc.paths
 from qempc.cli import (EXIT_FAILURE, EXIT_OK, HelpFormatter, UsageError, add_verbosity, count, positive_float,
-                       run_command, run_stoppable, setup_logging, verbosity_anywhere)
+                       run_command, run_stoppable, setup_logging, stopped_status, verbosity_anywhere)
 from qempc.signals import StopRequest, ignore_late_signals
 from qempc.tomlconf import read_toml
 
@@ -307,7 +308,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         f"done ({loop.counters.cycles} cycles)"
     print(json.dumps(summary, indent=2, sort_keys=True), flush=True)
     print(f"{PROG}: {how}; {report}", file=sys.stderr, flush=True)
-    return EXIT_OK if complete else EXIT_FAILURE
+    if not complete:
+        return EXIT_FAILURE
+    bounded = args.duration is not None or args.max_cycles is not None
+    return stopped_status(stop is not None and stop.requested, bounded)
 
 
 def _open_loop(args: argparse.Namespace, stack: contextlib.ExitStack, controller: Any, problem: ProblemConfig,

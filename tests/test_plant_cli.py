@@ -304,8 +304,9 @@ def test_serve_logs_rotate_at_log_max_bytes_and_read_after_sigkill(tmp_path, suf
     assert all(n > 0 for n in counts[:-1])
     frames = read_bus_log(bus_log)
     stamps = np.array([m.timestamp for m in frames])
-    # TRC keeps each file's start in days and offsets in 0.1 us: across files order holds to 1 us
-    tol = 1e-6 if suffix == ".trc" else 0.0
+    # each file restarts from a start time of the format's resolution: ASC's header keeps it to
+    # the millisecond, TRC's in days (about 1 us); across files the order holds to that
+    tol = {".asc": 1e-3, ".trc": 1e-6}.get(suffix, 0.0)
     assert len(frames) > 30 and np.all(np.diff(stamps) >= -tol) and stamps[0] > 1e9   # absolute, in order
 
 

@@ -50,7 +50,7 @@ from runtime.config import default_runtime_config_path, load_problem_config
 from runtime.contract import REFERENCE
 
 from .report import DEFAULT_NOISE_SEEDS
-from .rig import CLOCKS, VELOCITY_SOURCES, _player_horizon
+from .rig import CLOCKS, VELOCITY_SOURCES, player_horizon
 
 if TYPE_CHECKING:
     from .player import ReferencePlayer
@@ -423,7 +423,7 @@ def cmd_play(args: argparse.Namespace) -> int:
     duration = profile.duration if args.duration is None else args.duration
     bus = open_bus(args)
     try:
-        player = ReferencePlayer(bus, profile, preview_horizon=_player_horizon(load_problem_config(args.config)))
+        player = ReferencePlayer(bus, profile, preview_horizon=player_horizon(load_problem_config(args.config)))
         if stop is not None:
             stop.bind(player.request_stop)
         _play(player, duration, args.quiet)

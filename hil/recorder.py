@@ -38,6 +38,7 @@ from runtime.contract import POSITION
 from runtime.cyclelog import COLUMNS as LOOP_COLUMNS
 from runtime.cyclelog import INTEGER_COLUMNS as LOOP_INTEGER_COLUMNS
 from runtime.cyclelog import CycleLog, load_cycle_record
+from runtime.cyclelog import columns as loop_columns
 
 __all__ = ["TRUTH", "TRUTH_COLUMNS", "COLUMNS", "BenchCycleLog", "load_run"]
 
@@ -64,14 +65,15 @@ class BenchCycleLog(LogSink):
 
     :param path: the ``cycles.csv`` to write (a :class:`runtime.cyclelog.CycleLog`
         with :data:`COLUMNS`; rotation arguments as there).
+    :param preview: the problem has reference preview (``r_N`` after ``r``).
 
     ``fault`` and ``complete`` are the file's; its counters are the rig's to report
     (:meth:`hil.rig.Rig.log_stats`), so :meth:`stats` gives none to the loop.
     """
 
     def __init__(self, path: str | os.PathLike, max_bytes: int = 50_000_000, backups: int = 20,
-                 flush_every: int = 100) -> None:
-        self.log = CycleLog(path, max_bytes, backups, flush_every, columns=COLUMNS,
+                 flush_every: int = 100, *, preview: bool = False) -> None:
+        self.log = CycleLog(path, max_bytes, backups, flush_every, columns=loop_columns(preview) + TRUTH_COLUMNS,
                             integer=LOOP_INTEGER_COLUMNS | {"u_applied"})
         self._pending: Optional[Sequence[float]] = None   # a row waiting for its truth frame
         self._slot: Optional[DecodedFrame] = None          # a truth frame waiting for its row

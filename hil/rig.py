@@ -171,7 +171,7 @@ class Setup:
         return int(round(self.duration / self.problem.Ts))
 
 
-def _player_horizon(problem: ProblemConfig) -> Optional[float]:
+def player_horizon(problem: ProblemConfig) -> Optional[float]:
     """The player's preview horizon: the problem's N x Ts (None, no preview frames, when a
     problem without preview has a horizon ``PreviewHorizon`` cannot carry).
 
@@ -256,12 +256,13 @@ class Rig:
         if abs(self.node.sample_time - s.problem.Ts) > 1e-12:
             raise HilError(f"plant sample time {self.node.sample_time} s differs from [problem] Ts "
                            f"{s.problem.Ts} s")
-        self.cycle_log = BenchCycleLog(files["cycles"], log.max_bytes, log.backups, log.flush_every)
+        self.cycle_log = BenchCycleLog(files["cycles"], log.max_bytes, log.backups, log.flush_every,
+                                       preview=s.problem.has_preview)
         self.loop = ControlLoop(ctrl_bus, s.controller, s.problem, s.runtime, cycle_log=self.cycle_log,
                                 deadline_check=realtime, frame_tap=self.cycle_log.observe,
                                 velocity_source=self.cycle_log.velocity if velocity == "truth" else None)
         self._stack.callback(self.loop.close)
-        self.player = ReferencePlayer(tcu_bus, s.profile, preview_horizon=_player_horizon(s.problem))
+        self.player = ReferencePlayer(tcu_bus, s.profile, preview_horizon=player_horizon(s.problem))
 
     # ------------------------------------------------------------------ lockstep steps
     def controller_turn(self, t: float) -> float:

@@ -324,7 +324,7 @@ def _open_loop(args: argparse.Namespace, stack: contextlib.ExitStack, controller
     from qempc.logfiles import LogClock, bus_echoes
 
     from .contract import STATUS, VALVE
-    from .cyclelog import CycleLog
+    from .cyclelog import CycleLog, columns
     from .loop import ControlLoop
     from .status import StatusLine
 
@@ -334,7 +334,8 @@ def _open_loop(args: argparse.Namespace, stack: contextlib.ExitStack, controller
     cycle_log = None
     if args.cycle_log is not None:
         try:
-            cycle_log = CycleLog(args.cycle_log, lc.max_bytes, lc.backups, lc.flush_every)
+            cycle_log = CycleLog(args.cycle_log, lc.max_bytes, lc.backups, lc.flush_every,
+                                 columns=columns(problem.has_preview))
         except OSError as exc:
             raise UsageError(f"--cycle-log {args.cycle_log}: {exc}") from None
         stack.callback(cycle_log.close)

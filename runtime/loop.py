@@ -91,7 +91,8 @@ from .config import ProblemConfig, RuntimeConfig, parameter_names
 from .contract import POSITION, PRESSURE, PREVIEW, REFERENCE, Mode
 from .errors import RuntimeConfigError
 from .controllers import Controller, Decision
-from .cyclelog import CycleRow
+from .cyclelog import COLUMNS as _CYCLE_COLUMNS
+from .cyclelog import CycleRow, PreviewCycleRow
 from .estimator import VelocityEstimator
 from .plausibility import PlausibilityCheck
 from .predictor import DelayCompensation, create_compensation
@@ -104,6 +105,9 @@ from .watchdog import E2EWatch, MessageWatchdog, RejectionWatch
 __all__ = ["ControlLoop", "LoopCounters", "FrameTap", "VelocitySource", "FROM_CONFIG"]
 
 log = logging.getLogger(__name__)
+
+#: where r_N stands in the record of a preview problem (right after r)
+_R_N_AT = _CYCLE_COLUMNS.index("r") + 1
 
 _NAN = math.nan
 _TIMEOUT_BITS = int(Fault.POSITION_TIMEOUT | Fault.PRESSURE_TIMEOUT | Fault.REFERENCE_TIMEOUT)
@@ -600,6 +604,8 @@ class ControlLoop:
                        c.mode, c.faults, 1e6 * c.compute, 1e3 * c.latency,
                        1e3 * period if period == period else _NAN, c.miss, c.lost,
                        c.y_pred, c.e_pred, c.v_pred, c.p_a_pred)
+        if self.preview is not None:     # the record of a preview problem has r_N after r
+            row = PreviewCycleRow(*row[:_R_N_AT], c.r_n, *row[_R_N_AT:])
         if self._cycle_sink is not None:
             self._cycle_sink.write_all((row,), 1)
         return row

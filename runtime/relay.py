@@ -55,7 +55,7 @@ class RelaySettings:
     stroke_lead: float = 0.03  #: VENT once y + stroke_lead * v reaches y_max [s] (0: no guard)
     #: with a previewed reference r_N (x~ of 5 entries): track r moved this far along the
     #: preview, r + (r_N - r) min(1, preview_lead / (N Ts)) [s] (0: the preview is ignored)
-    preview_lead: float = 0.02
+    preview_lead: float = 0.005   # the best of 0-0.1 s over 14 profiles (docs/preview.md)
 
     def __post_init__(self) -> None:
         for f in fields(self):

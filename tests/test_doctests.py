@@ -29,6 +29,7 @@ MODULES = (
     "plant_emulator.faults",
     "runtime.contract",
     "runtime.stats",
+    "runtime.cyclelog",
     "runtime.status",
     "runtime.rt",
     "hil.profiles",

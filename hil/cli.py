@@ -40,8 +40,10 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Optional, Sequence
 
 from plant_emulator.faults import FAULT_KINDS
-from qempc.cli import (EXIT_INTERRUPTED, EXIT_OK, HelpFormatter, UsageError, add_verbosity, count,
-                       positive_float, run_command, run_stoppable, seed, setup_logging)
+from qempc.cli import (EXIT_OK, HelpFormatter, UsageError, add_verbosity, count,
+                       positive_float, run_command, run_stoppable, seed, setup_logging, stopped_status,
+                       verbosity_anywhere)
+from qempc.logfiles import BUS_LOG_SUFFIXES
 from qempc.signals import ignore_late_signals
 from runtime.bus import add_bus_arguments, bus_given, open_bus
 from runtime.cli import (CONFIG_FOUND, TREE_FOUND, add_config_arguments, add_tree_argument, load_configs,
@@ -134,8 +136,8 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
                    help="velocity given to the controller: the runtime's Kalman estimate, or (lockstep "
                         "only, for comparison) the plant's true velocity")
     p.add_argument("--bus-log", metavar="NAME", default="bus.blf",
-                   help="file name (in --out) of the bus log; the suffix picks the format "
-                        "(.blf, .asc, .log, ...)")
+                   help="file name (in --out) of the bus log (crash-safe, rotated); the suffix picks "
+                        f"the format: {', '.join(BUS_LOG_SUFFIXES)}")
     p.add_argument("--no-plot", action="store_true", help="do not write the PNG plots")
 
 
@@ -306,7 +308,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_compare(sub)
     _add_suite(sub)
     _add_play_and_metrics(sub)
-    return parser
+    return verbosity_anywhere(parser)
 
 
 # --------------------------------------------------------------------------- commands
@@ -347,10 +349,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         noise=not args.no_noise, faults=tuple(args.fault), velocity=args.velocity, duration=args.duration,
         bus_log=args.bus_log, plot=not args.no_plot))
     _print_run(result)
-    if result.summary.get("interrupted"):
+    status = stopped_status(bool(result.summary.get("interrupted")), bounded=True)   # a profile's end
+    if status != EXIT_OK:
         print(f"{PROG}: interrupted; the files hold what was run", file=sys.stderr)
-        return EXIT_INTERRUPTED
-    return EXIT_OK
+    return status
 
 
 def _comparison_kwargs(args: argparse.Namespace) -> dict:
@@ -432,7 +434,7 @@ def cmd_play(args: argparse.Namespace) -> int:
     if stop is not None:
         stop.finish()
     print(json.dumps({"profile": profile.name, "sent": player.sent, "send_errors": player.send_errors}))
-    return EXIT_OK
+    return stopped_status(stop is not None and stop.requested, bounded=True)   # the profile's end, or --duration
 
 
 def _play(player: "ReferencePlayer", duration: float, quiet: bool) -> None:

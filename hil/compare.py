@@ -121,7 +121,10 @@ _FIRST = ("cycles", "duration_s", "profile", "velocity_source", "describe", "run
 
 
 def parse_options(items: Sequence[str]) -> dict[str, dict]:
-    """``NAME.KEY=VALUE`` (VALUE as JSON, else a string) -> {NAME: {KEY: VALUE}}."""
+    """``NAME.KEY=VALUE`` (VALUE as JSON, else a string) -> {NAME: {KEY: VALUE}}.
+
+    :raises HilConfigError: for an item that is not ``NAME.KEY=VALUE``.
+    """
     out: dict[str, dict] = {}
     for item in items:
         key, sep, value = item.partition("=")
@@ -137,7 +140,10 @@ def parse_options(items: Sequence[str]) -> dict[str, dict]:
 
 
 def parse_seeds(text: str) -> list[int]:
-    """``"0,1,2"`` -> [0, 1, 2] (integers >= 0, no repeats)."""
+    """``"0,1,2"`` -> [0, 1, 2] (integers >= 0, no repeats).
+
+    :raises HilConfigError: for a part that is not an integer, an empty list, a seed < 0 or a repeat.
+    """
     try:
         seeds = [int(part) for part in text.split(",") if part.strip()]
     except ValueError as exc:
@@ -147,7 +153,11 @@ def parse_seeds(text: str) -> list[int]:
 
 def resolve_seeds(noise_seeds: Optional[int] = DEFAULT_NOISE_SEEDS,
                   plant_seeds: Optional[Sequence[int] | int] = None) -> list[int]:
-    """The plant noise seeds: ``plant_seeds`` if given (an int is one seed), else 0..noise_seeds-1."""
+    """The plant noise seeds: ``plant_seeds`` if given (an int is one seed), else 0..noise_seeds-1.
+
+    :raises HilConfigError: for an empty or repeating ``plant_seeds``, a seed that is not an
+        integer >= 0, or ``noise_seeds`` not an integer >= 1.
+    """
     if plant_seeds is not None:
         seeds = [plant_seeds] if isinstance(plant_seeds, int) else list(plant_seeds)
         if not seeds:
@@ -315,6 +325,8 @@ def aggregate_runs(per_seed: Sequence[Mapping[str, Any]], records: Sequence[Mapp
 
     ``per_seed``: the metrics of each run (with ``seed``); ``records``: their cycle records
     (for the pooled timing percentiles).
+
+    :raises ValueError: if ``per_seed`` is empty.
     """
     if not per_seed:
         raise ValueError("aggregate_runs: no runs")
@@ -435,6 +447,13 @@ def run_compare(profile: str | ReferenceProfile = "clutch-typical",
     :param controller_options: ``{name: {option: value}}`` (``[controller.<name>]`` tables).
     :param gap: compare against the exact solver at the recorded states (needs partition_tools).
     Returns the ``comparison.json`` dictionary.
+
+    :raises HilConfigError: for bad seeds, velocity or controller list, a missing tree, or a
+        profile that does not resolve (:class:`~hil.errors.ProfileError`), before anything runs.
+    :raises RuntimeConfigError: if the problem or runtime config is invalid.
+    :raises ArtifactError: if a tree cannot be read or does not match the problem.
+    :raises HilError: if a run fails (:func:`hil.run.run_hil`).
+    :raises KeyboardInterrupt: if SIGINT/SIGTERM stopped a run (:func:`hil.run.run_hil`).
     """
     seeds = resolve_seeds(noise_seeds, plant_seeds)
     if not noise and len(seeds) > 1:

@@ -117,7 +117,10 @@ class RealtimeDriver:
     name = "realtime"
 
     def run(self, rig: Rig, stop_event: Optional[threading.Event] = None) -> dict[str, Any]:
-        """Run the whole profile in real time; returns the clock statistics."""
+        """Run the whole profile in real time; returns the clock statistics.
+
+        :raises HilError: if the plant emulator thread failed.
+        """
         setup = rig.setup
         clock = RealtimeClock()
         if setup.runtime.rt.enabled:  # before the threads start, so they inherit the policy

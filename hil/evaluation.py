@@ -245,6 +245,8 @@ def first_move_difference(cycles: Mapping[str, np.ndarray], exact_first_move: np
 
     ``exact_first_move[i]``: u*_0 at the state of cycle ``rows[i]`` (0 where P2 is
     infeasible there); ``rows`` default: :func:`run_rows`.
+
+    :raises ValueError: if ``exact_first_move`` does not have one value per row.
     """
     if rows is None:
         rows = run_rows(cycles)

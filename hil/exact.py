@@ -48,7 +48,11 @@ class ExactReference:
 
     def open_loop_suboptimality(self, tree_path: str | os.PathLike, cycles: Mapping[str, np.ndarray],
                                 rows: np.ndarray, X: np.ndarray, V: np.ndarray) -> Optional[dict]:
-        """J(K_leaf, x~_k) - V*(x~_k) of the recorded leaves' sequences (mean, p99, max; relative mean)."""
+        """J(K_leaf, x~_k) - V*(x~_k) of the recorded leaves' sequences (mean, p99, max; relative mean).
+
+        :raises ArtifactError: if the tree cannot be read.
+        :raises SolverError: if ``X`` does not fit the problem.
+        """
         tree = TreeArtifact.load(tree_path)
         leaf = np.asarray(cycles["leaf"], dtype=float)[rows].astype(np.int64)
         J = np.full(len(rows), np.nan)

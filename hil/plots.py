@@ -152,6 +152,8 @@ def closed_loop_figure(traces: Sequence[Trace], *, y_max: Optional[float] = 0.02
     The reference r is drawn once (the first trace's); the truth (full model) gives y, p_A and
     w_v where present, else the measured y and p_A of the cycle record. Lines are drawn in
     the order of ``traces`` (the last on top).
+
+    :raises ValueError: if ``traces`` is empty.
     """
     plt = _plt()
     traces = list(traces)
@@ -264,7 +266,10 @@ def plot_velocity(cycles: Mapping[str, np.ndarray], png: str | os.PathLike,
 def plot_figure2_compare(runs: Mapping[str, tuple], png: str | os.PathLike, *,
                          colours: Optional[Mapping[str, str]] = None, y_max: float = 0.025,
                          title: Optional[str] = None) -> Path:
-    """The closed-loop figure with several controllers overlaid: ``runs[name] = (cycles, truth)``."""
+    """The closed-loop figure with several controllers overlaid: ``runs[name] = (cycles, truth)``.
+
+    :raises ValueError: if ``runs`` is empty.
+    """
     plt = _plt()
     colours = {**controller_colours(runs), **(colours or {})}
     traces = [Trace(name, colours[name], cycles, truth) for name, (cycles, truth) in runs.items()]
@@ -292,6 +297,8 @@ def plot_comparison(runs: Mapping[str, Mapping[str, Any]], png: str | Path, *, y
     reference black), any other controller the next of :data:`DEFAULT_CYCLE`
     and its name as label. ``exact`` is drawn first so that the explicit
     controller's red line lies on top of it, as in the paper.
+
+    :raises ValueError: if ``runs`` is empty.
     """
     plt = _plt()
     fig = closed_loop_figure(comparison_traces(runs), y_max=y_max, title=title)

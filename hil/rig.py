@@ -102,7 +102,11 @@ class RunOptions:
     lockstep_wait: float = 2.0
 
     def check(self) -> None:
-        """``HilConfigError`` for an unknown clock or velocity source or a bad bus-log name."""
+        """Check the options.
+
+        :raises HilConfigError: for an unknown clock or velocity source, velocity ``truth``
+            without the lockstep clock, or a bad bus-log name.
+        """
         if self.clock not in CLOCKS:
             raise HilConfigError(f"clock must be one of {', '.join(CLOCKS)}, got {self.clock!r}")
         if self.velocity not in VELOCITY_SOURCES:
@@ -149,7 +153,16 @@ class Setup:
 
     @classmethod
     def from_options(cls, o: RunOptions) -> "Setup":
-        """Load and check configs, profile, plant settings and the controller."""
+        """Load and check configs, profile, plant settings and the controller.
+
+        :raises HilConfigError: as :meth:`RunOptions.check`, for a profile that does not resolve
+            (:class:`~hil.errors.ProfileError`) or a duration <= 0.
+        :raises RuntimeConfigError: if the problem or runtime config is invalid
+            (:class:`~runtime.errors.ControllerError` for the controller).
+        :raises ArtifactError: if the controller's tree cannot be read or does not match.
+        :raises ConfigError: for invalid plant parameters or node settings
+            (:class:`~plant_emulator.errors.ParameterError`, ``PlantConfigError``).
+        """
         o.check()
         prob = o.problem if isinstance(o.problem, ProblemConfig) else load_problem_config(o.problem)
         rcfg = o.runtime if isinstance(o.runtime, RuntimeConfig) else load_runtime_config(o.runtime)
@@ -205,6 +218,8 @@ class Rig:
     :param velocity: the controller's velocity source (``estimator`` or ``truth``).
     :param realtime: real-time run (reaction deadlines are checked).
     :param lockstep_wait: see :class:`RunOptions` (used with a given ``bus_factory`` only).
+    :raises HilError: if the truth recorder or the bus log cannot be opened, or the plant's
+        sample time differs from ``[problem] Ts`` (what was opened is closed again).
     """
 
     def __init__(self, setup: Setup, files: Mapping[str, Path], *,

@@ -116,6 +116,12 @@ def run_hil(options: RunOptions, stop_event: Optional[threading.Event] = None) -
     closed and ``metrics.json`` / ``summary.json`` are written (no plots), KeyboardInterrupt
     is raised so a caller (``qempc-hil run``, a comparison of many runs) stops too, unless
     the caller gave its own ``stop_event`` (then it gets the result, ``interrupted``).
+
+    :raises KeyboardInterrupt: after SIGINT/SIGTERM stopped the run, when no ``stop_event`` was given.
+    :raises HilConfigError: for bad options, profile or duration (:meth:`Setup.from_options`).
+    :raises RuntimeConfigError: if the problem or runtime config or the controller is invalid.
+    :raises ArtifactError: if the controller's tree cannot be read or does not match.
+    :raises HilError: if the rig cannot be built (recorder, bus log, sample time) or the plant failed.
     """
     own = stop_event is None
     stop_event = threading.Event() if own else stop_event

@@ -50,7 +50,10 @@ _RANGE = re.compile(r"^random:(\d+)-(\d+)$")
 
 
 def parse_profiles(text: str) -> list[str]:
-    """``"clutch-typical,random:1-3"`` -> ``["clutch-typical", "random:1", "random:2", "random:3"]``."""
+    """``"clutch-typical,random:1-3"`` -> ``["clutch-typical", "random:1", "random:2", "random:3"]``.
+
+    :raises HilConfigError: for an empty entry or range, or a profile named twice.
+    """
     out: list[str] = []
     for item in (s.strip() for s in str(text).split(",")):
         if not item:
@@ -129,7 +132,15 @@ def run_suite(profiles: Sequence[str], controllers: Sequence[str] = ("explicit",
     """:func:`hil.compare.run_compare` on every profile (same ``compare`` keyword arguments), then the
     rows against ``reference`` and the summary; writes ``suite.json`` and ``suite.md``. Returns the
     ``suite.json`` dictionary. ``reference`` and ``versus`` (None: no such count) must be among the
-    controllers, and every profile must resolve, before anything runs (``HilConfigError``)."""
+    controllers, and every profile must resolve, before anything runs (``HilConfigError``).
+
+    :raises HilConfigError: for no profiles, ``reference``/``versus`` not among the controllers,
+        two profiles sharing a directory, or a profile that does not resolve (``ProfileError``).
+    :raises RuntimeConfigError: if the problem or runtime config is invalid.
+    :raises ArtifactError: if a tree cannot be read or does not match the problem.
+    :raises HilError: if a run fails (:func:`hil.run.run_hil`).
+    :raises KeyboardInterrupt: if SIGINT/SIGTERM stopped a run.
+    """
     if not profiles:
         raise HilConfigError("suite: no profiles")
     controllers = [c.strip() for c in controllers]

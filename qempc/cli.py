@@ -334,10 +334,10 @@ def run_command(prog: str, command: Callable[[Any], int | None], args: Any,
 def stopped_status(requested: bool, bounded: bool) -> int:
     """The exit status of a command a stop signal may have ended: the one rule of every CLI.
 
-    A signal that cut a command with an end of its own (a profile, a valve sequence, a
-    ``--duration``) gives ``EXIT_INTERRUPTED`` (130); for a command that runs until it is
-    stopped (``qempc-runtime run``, ``qempc-plant serve``, ``qempc-hil play`` without
-    ``--duration``) the signal is its normal end: ``EXIT_OK``.
+    A signal that cut a command with an end of its own (a profile: ``qempc-hil run`` and
+    ``play``; a valve sequence; a ``--duration`` or ``--max-cycles``) gives ``EXIT_INTERRUPTED``
+    (130); for a command that runs until it is stopped (``qempc-runtime run``, ``qempc-plant
+    serve`` without them) the signal is its normal end: ``EXIT_OK``.
 
     >>> stopped_status(True, bounded=True), stopped_status(True, bounded=False), stopped_status(False, True)
     (130, 0, 0)

@@ -325,6 +325,8 @@ def check_bus_log_name(path: str | os.PathLike) -> str:
     The one rule for every node's ``--bus-log``: one of :data:`BUS_LOG_SUFFIXES`;
     ``.gz`` (and the other formats that cannot be committed piecewise) is refused
     with the reason.
+
+    :raises ValueError: for a suffix not offered, naming the offered ones.
     """
     suffix = Path(path).suffix.lower()
     offered = f"use one of {', '.join(BUS_LOG_SUFFIXES)}: crash-safe, rotated"
@@ -369,8 +371,10 @@ class BusLog(WriteFaults, FrameSink, can.Listener):
         start of a simulation and becomes ``clock.wall0 + msg.timestamp``.
     :param echoes: the bus hands our own frames back: drop a received frame equal
         (id, data) to one logged as sent in the last ``echo_window`` seconds.
-    Raises ``OSError`` when the first file cannot be created and ``ValueError`` for an
-    unknown format; afterwards it never raises.
+    :raises OSError: when the first file cannot be created.
+    :raises ValueError: for an unknown format or ``timestamps`` value.
+
+    Afterwards it never raises.
     """
 
     what, unit = "the bus log", "frames"

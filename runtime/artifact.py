@@ -48,9 +48,11 @@ def load_tree(path: str | Path, problem: Any) -> TreeArtifact:
 
     Checks (through ``TreeArtifact.load`` / ``check_matches``): schema,
     checksum, shapes; problem hash of the raw ``[plant]`` + ``[problem]``
-    tables, box X, levels and horizon. A mismatch raises ``ArtifactMismatch``
-    whose message says what differs (key by key when the tree header records
-    its problem definition).
+    tables, box X, levels and horizon.
+
+    :raises ArtifactMismatch: if the tree belongs to another problem; the message says what
+        differs (key by key when the tree header records its problem definition).
+    :raises ArtifactError: if the file cannot be read or fails a check (:meth:`TreeArtifact.load`).
     """
     tree = TreeArtifact.load(path)
     expected = problem.problem_hash()

@@ -46,6 +46,7 @@ import dbc
 import qempc.paths
 from qempc.cli import (EXIT_FAILURE, EXIT_OK, HelpFormatter, UsageError, add_verbosity, count, positive_float,
                        run_command, run_stoppable, setup_logging, stopped_status, verbosity_anywhere)
+from qempc.logfiles import BUS_LOG_SUFFIXES
 from qempc.signals import StopRequest, ignore_late_signals
 from qempc.tomlconf import read_toml
 
@@ -205,7 +206,7 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
 def _add_log_arguments(run: argparse.ArgumentParser) -> None:
     run.add_argument("--bus-log", metavar="FILE", type=Path, default=None,
                      help="log every frame received and sent (python-can's writers; the suffix picks "
-                          "the format: .log (can-utils text), .blf, .asc, .csv, .trc), one clock for "
+                          f"the format: {', '.join(BUS_LOG_SUFFIXES)}), one clock for "
                           "all timestamps, committed every [log] flush_every cycles (1 s: a crash loses "
                           "at most that), rotated by size ([log] max_bytes, backups)")
     run.add_argument("--cycle-log", metavar="CSV", type=Path, default=None,

@@ -617,7 +617,10 @@ _READERS = {"controller": _controller, "predictor": _predictor, "failsafe": _fai
 
 
 def runtime_config_from_mapping(data: Mapping[str, Any], source: str = "<mapping>") -> RuntimeConfig:
-    """Validate a parsed runtime TOML document (see the dataclasses for the keys)."""
+    """Validate a parsed runtime TOML document (see the dataclasses for the keys).
+
+    :raises RuntimeConfigError: for an unknown table or key or an invalid value (named).
+    """
     unknown = sorted(set(data) - set(_SECTIONS))
     if unknown:
         raise RuntimeConfigError(f"{source}: unknown table(s): {', '.join(unknown)} (known: {', '.join(_SECTIONS)})")
@@ -637,7 +640,11 @@ def default_runtime_config_path() -> Optional[Path]:
 
 
 def load_runtime_config(path: str | os.PathLike | None = None) -> RuntimeConfig:
-    """Read the runtime file; ``None`` gives the built-in defaults."""
+    """Read the runtime file; ``None`` gives the built-in defaults.
+
+    :raises RuntimeConfigError: if the file cannot be read or parsed, or as
+        :func:`runtime_config_from_mapping`.
+    """
     if path is None:
         return RuntimeConfig()
     return runtime_config_from_mapping(read_toml(path, "runtime config", error=RuntimeConfigError), str(path))

@@ -117,7 +117,10 @@ class Controller(abc.ABC):
 
     @classmethod
     def from_config(cls, context: ControllerContext) -> "Controller":
-        """Build from a context; the default passes the options as keyword arguments."""
+        """Build from a context; the default passes the options as keyword arguments.
+
+        :raises ControllerError: if the class does not take the options.
+        """
         try:
             return cls(**context.options)
         except TypeError as exc:
@@ -165,7 +168,10 @@ class ExplicitController(Controller):
 
     @classmethod
     def from_config(cls, context: ControllerContext) -> "ExplicitController":
-        """The controller of the verified tree (no options)."""
+        """The controller of the verified tree (no options).
+
+        :raises ControllerError: without a tree, or for any option.
+        """
         if context.tree is None:
             raise ControllerError("controller 'explicit' needs a tree artifact (--tree)")
         if context.options:

@@ -44,7 +44,8 @@ class AxisOffset:
     """z = T(x): axis ``axis`` minus g(w . x) (module docstring), with its name and unit.
 
     ``weights`` (n,), ``values`` (K,) with K >= 2, ``dt`` > 0; every number finite.
-    ValueError names the first bad field.
+
+    :raises ValueError: naming the first bad field.
     """
 
     def __init__(self, *, axis: int, weights: Sequence[float], t0: float, dt: float,
@@ -112,7 +113,10 @@ class AxisOffset:
 
     # ------------------------------------------------------------------ the map
     def check_box(self, lo: Sequence[float], hi: Sequence[float]) -> None:
-        """ValueError unless s, t = (s - t0) / dt and the partition box stay finite over [lo, hi]."""
+        """Check that s, t = (s - t0) / dt and the partition box stay finite over [lo, hi].
+
+        :raises ValueError: if they do not, or the box has another dimension.
+        """
         if len(lo) != self.n_dim or len(hi) != self.n_dim:
             raise ValueError(f"a {self.n_dim}-D map for a {len(lo)}-D box")
         s_lo, s_hi = self._argument_range(np.asarray(lo, float), np.asarray(hi, float))
@@ -180,7 +184,10 @@ class AxisOffset:
 
     @classmethod
     def from_header(cls, entry: Any, n_dim: int, source: str) -> "AxisOffset":
-        """The map of a header entry, strictly: ArtifactError naming what is wrong."""
+        """The map of a header entry, strictly.
+
+        :raises ArtifactError: naming what is wrong with the entry.
+        """
         if not isinstance(entry, Mapping):
             raise ArtifactError(f"{source}: header field 'coordinates' must be a JSON object")
         keys = {"kind", "axis", "name", "unit", "description", "weights", "t0", "dt", "values"}

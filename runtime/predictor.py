@@ -90,6 +90,8 @@ class DelayCompensation:
     :param delay: prediction horizon [s], 0 <= delay <= ``ts`` (None: the predictor's ``valve_delay``).
     :param ts: the sampling time; one command in flight covers at most one sample.
     :param name: for messages and :meth:`describe`.
+    :raises RuntimeConfigError: if ``predictor`` has no ``predict`` or the delay is not a finite
+        number in [0, ``ts``].
     """
 
     __slots__ = ("predictor", "delay", "name", "_predict")
@@ -127,7 +129,10 @@ def create_compensation(settings: PredictorSettings, problem: ProblemConfig) -> 
     """The configured delay compensation (None for ``name = "none"``).
 
     Loads the predictor class by name, builds it from ``problem.plant`` and
-    checks the delay; every failure is a :class:`RuntimeConfigError` naming the fix.
+    checks the delay.
+
+    :raises RuntimeConfigError: for an unknown or unloadable predictor, a ``[plant]`` it refuses
+        or a bad delay, naming the fix.
     """
     if not settings.enabled:
         return None

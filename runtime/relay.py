@@ -81,7 +81,10 @@ class RelaySettings:
 
     @classmethod
     def from_mapping(cls, values: Mapping[str, Any] | None) -> "RelaySettings":
-        """From a config table; unknown keys raise :class:`RuntimeConfigError` naming them."""
+        """From a config table.
+
+        :raises RuntimeConfigError: for an unknown key or an invalid value (named).
+        """
         values = dict(values or {})
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(values) - known)
@@ -106,6 +109,8 @@ class RelayController(Controller):
     reference, ``xt = [e, v, p_A, r, r_N]`` (r_N = r(t + N Ts), ``[problem] preview``),
     the relay tracks the lead reference of :meth:`lead_reference` instead of r
     (``preview_horizon`` = N Ts needed); a 4-entry x~ is decided exactly as before.
+
+    :raises RuntimeConfigError: for a bad ``y_max``, ``e_sat``, ``preview_horizon`` or setting.
     """
 
     name = "relay"
@@ -164,7 +169,10 @@ class RelayController(Controller):
 
     def lead_reference(self, r: float, r_n: float) -> float:
         """r_lead = r + (r_N - r) min(1, preview_lead / (N Ts)) [m]: the previewed reference
-        ``preview_lead`` ahead on the line from r to r_N (r itself for a non-finite r_N)."""
+        ``preview_lead`` ahead on the line from r to r_N (r itself for a non-finite r_N).
+
+        :raises ValueError: without ``preview_horizon``.
+        """
         if self.preview_horizon is None:
             raise ValueError("relay: a previewed reference r_N needs preview_horizon (N Ts)")
         if not math.isfinite(r_n):
@@ -195,7 +203,10 @@ class RelayController(Controller):
 
     def decide(self, xt: np.ndarray) -> Decision:
         """The relay law on x~ = [e, v, p_A, r] or, with preview, [e, v, p_A, r, r_N] (HOLD, not
-        feasible, for a non-finite state; a non-finite r_N: the constant reference r)."""
+        feasible, for a non-finite state; a non-finite r_N: the constant reference r).
+
+        :raises ValueError: if ``xt`` has neither 4 nor 5 entries, or 5 without ``preview_horizon``.
+        """
         xt = np.asarray(xt, dtype=float)
         if xt.shape not in ((4,), (5,)):
             raise ValueError(f"xt: expected shape (4,) = [e, v, p_A, r] or (5,) = [e, v, p_A, r, r_N], "

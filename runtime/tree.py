@@ -133,6 +133,8 @@ class TreeArtifact:
 
     Build one with :meth:`from_arrays` (validated like a loaded file) or
     :meth:`load`. Arrays are read-only attributes named as in the module docstring.
+
+    :raises ArtifactError: for a header or arrays that fail a check of :mod:`runtime.tree_checks`.
     """
 
     split_dim: np.ndarray
@@ -168,7 +170,10 @@ class TreeArtifact:
                     problem: Mapping[str, Any] | None = None, stats: Mapping[str, Any] | None = None,
                     leaf_feasible=None, coordinates: AxisOffset | None = None) -> "TreeArtifact":
         """Assemble (and validate) an artifact from arrays of any integer/float dtype; the splits
-        in the ``coordinates`` (None: in x itself)."""
+        in the ``coordinates`` (None: in x itself).
+
+        :raises ArtifactError: if ``leaf_sequence`` is not 2-D or the result fails a check.
+        """
         leaf_status = np.asarray(leaf_status, dtype=np.int8)
         if leaf_feasible is None:
             leaf_feasible = status_feasible(leaf_status)
@@ -375,8 +380,9 @@ class TreeArtifact:
         clamped point without being clamped, and only the sides of the leaf's box on
         the boundary of X need a check for "outside". With ``coordinates``, x is
         clamped into X and mapped to z first, by a function generated at load that
-        replaces this method (:func:`runtime.lookup.mapped_lookup`). Raises ValueError for NaN or a
-        wrong length.
+        replaces this method (:func:`runtime.lookup.mapped_lookup`).
+
+        :raises ValueError: for NaN or a wrong length.
         """
         if len(x) != self._n:
             raise ValueError(f"point has {len(x)} coordinates, the tree is {self._n}-D")
@@ -394,7 +400,10 @@ class TreeArtifact:
         return left, False
 
     def clamp_many(self, X) -> tuple[np.ndarray, np.ndarray]:
-        """Clamp rows of X into the box; returns (clamped X, per-row clamped flag)."""
+        """Clamp rows of X into the box; returns (clamped X, per-row clamped flag).
+
+        :raises ValueError: if X is not (P, n) or contains NaN.
+        """
         X = np.asarray(X, dtype=np.float64)
         if X.ndim != 2 or X.shape[1] != self._n:
             raise ValueError(f"points must have shape (P, {self._n}), got {X.shape}")
@@ -404,7 +413,10 @@ class TreeArtifact:
         return Xc, np.any(Xc != X, axis=1)
 
     def evaluate_many(self, X) -> np.ndarray:
-        """Leaf indices of the rows of X (P, n), clamped into X like :meth:`evaluate`."""
+        """Leaf indices of the rows of X (P, n), clamped into X like :meth:`evaluate`.
+
+        :raises ValueError: if X is not (P, n) or contains NaN.
+        """
         Xc, _ = self.clamp_many(X)
         if self.coordinates is not None:
             Xc = self.coordinates.forward_many(Xc)
@@ -430,7 +442,10 @@ class TreeArtifact:
     def check_matches(self, *, problem_hash: str | None = None, box: tuple[Sequence[float], Sequence[float]] | None = None,
                       levels: Iterable[int] | None = None, horizon: int | None = None,
                       settings_hash: str | None = None) -> None:
-        """Raise :class:`ArtifactMismatch` naming every given field that differs."""
+        """Check the tree against the given fields (None: not checked).
+
+        :raises ArtifactMismatch: naming every given field that differs.
+        """
         diffs = []
         if problem_hash is not None and problem_hash != self.problem_hash:
             diffs.append(f"problem hash {self.problem_hash[:12]}... != configured {problem_hash[:12]}... "
@@ -461,7 +476,11 @@ class TreeArtifact:
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "TreeArtifact":
-        """Read and verify an artifact; raises :class:`ArtifactError` with the reason."""
+        """Read and verify an artifact.
+
+        :raises ArtifactError: with the reason, for a file that cannot be read, has a bad header,
+            schema or checksum, or fails a check of :mod:`runtime.tree_checks`.
+        """
         src = str(path)
         data, header_bytes, stored = read_tree_file(path, tuple(_ARRAYS))
         header = decode_header(header_bytes, src)

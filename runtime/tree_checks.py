@@ -32,7 +32,10 @@ def _fail(source: str, msg: str) -> ArtifactError:
 
 # --------------------------------------------------------------------------- header
 def check_nesting(obj: Any, source: str) -> None:
-    """``obj`` nests lists/dicts at most :data:`MAX_HEADER_DEPTH` deep (iterative)."""
+    """``obj`` nests lists/dicts at most :data:`MAX_HEADER_DEPTH` deep (iterative).
+
+    :raises ArtifactError: if ``obj`` nests deeper.
+    """
     stack = [(obj, 0)]
     while stack:
         item, depth = stack.pop()
@@ -48,7 +51,10 @@ def check_nesting(obj: Any, source: str) -> None:
 
 
 def check_schema(header: Mapping[str, Any], source: str, schema: str, versions: Sequence[int]) -> None:
-    """The header names ``schema`` and one of the readable ``versions``."""
+    """The header names ``schema`` and one of the readable ``versions``.
+
+    :raises ArtifactError: for another schema or an unreadable version.
+    """
     if header.get("schema") != schema:
         raise _fail(source, f"not a {schema} artifact (schema {header.get('schema')!r})")
     if header.get("schema_version") not in versions:
@@ -57,7 +63,10 @@ def check_schema(header: Mapping[str, Any], source: str, schema: str, versions: 
 
 
 def check_checksum(stored: np.ndarray, expected: str, source: str) -> None:
-    """The stored checksum array (hex ASCII) equals ``expected``."""
+    """The stored checksum array (hex ASCII) equals ``expected``.
+
+    :raises ArtifactError: if the checksums differ (a corrupt or modified file).
+    """
     got = stored.tobytes().decode("ascii", errors="replace") if stored.dtype == np.uint8 else "?"
     if got != expected:
         raise _fail(source, f"checksum mismatch (stored {got[:16]}..., computed "
@@ -65,7 +74,10 @@ def check_checksum(stored: np.ndarray, expected: str, source: str) -> None:
 
 
 def check_required(h: Mapping[str, Any], keys: Sequence[str], source: str) -> None:
-    """Every field of ``keys`` is in the header."""
+    """Every field of ``keys`` is in the header.
+
+    :raises ArtifactError: naming the first missing field.
+    """
     for key in keys:
         if key not in h:
             raise _fail(source, f"header field {key!r} missing")
@@ -99,7 +111,10 @@ def _type_errors(h: Mapping[str, Any]) -> list[tuple[str, str, bool]]:
 
 
 def check_header_types(h: Mapping[str, Any], source: str) -> None:
-    """Every header field has its type (the first wrong one is named)."""
+    """Every header field has its type (the first wrong one is named).
+
+    :raises ArtifactError: naming the first field of a wrong type.
+    """
     checks = _type_errors(h) + [(key, "a JSON object", isinstance(h[key], dict))
                                 for key in ("settings", "problem", "stats") if key in h]
     for key, expected, ok in checks:
@@ -110,7 +125,10 @@ def check_header_types(h: Mapping[str, Any], source: str) -> None:
 # --------------------------------------------------------------------------- arrays
 def checked_arrays(arrays: Mapping[str, np.ndarray], dtypes: Mapping[str, np.dtype],
                    source: str) -> dict[str, np.ndarray]:
-    """Read-only C-contiguous copies of the arrays named in ``dtypes``, each of its dtype."""
+    """Read-only C-contiguous copies of the arrays named in ``dtypes``, each of its dtype.
+
+    :raises ArtifactError: for a missing array or one of another dtype.
+    """
     out: dict[str, np.ndarray] = {}
     for name, dtype in dtypes.items():
         if name not in arrays:
@@ -127,7 +145,10 @@ def checked_arrays(arrays: Mapping[str, np.ndarray], dtypes: Mapping[str, np.dty
 def check_shapes(arrays: Mapping[str, np.ndarray], kinds: Mapping[str, str], horizon: int,
                  source: str) -> tuple[int, int, int]:
     """Every array has the shape of its kind (``nodes``, ``leaves``, ``dims``, ``leaves x horizon``);
-    returns (nodes m, leaves L, dimension n)."""
+    returns (nodes m, leaves L, dimension n).
+
+    :raises ArtifactError: for an empty kind or an array of another shape.
+    """
     def length(name: str) -> int:
         a = arrays[name]
         return a.shape[0] if a.ndim == 1 else -1
@@ -145,20 +166,30 @@ def check_shapes(arrays: Mapping[str, np.ndarray], kinds: Mapping[str, str], hor
 
 
 def check_names(h: Mapping[str, Any], n: int, source: str) -> None:
-    """One parameter name and unit per dimension of the box."""
+    """One parameter name and unit per dimension of the box.
+
+    :raises ArtifactError: if the names or units do not match the dimension.
+    """
     if len(h["param_names"]) != n or len(h["param_units"]) != n:
         raise _fail(source, f"header has {len(h['param_names'])} parameter names and "
                             f"{len(h['param_units'])} units for a {n}-D box")
 
 
 def check_box(lo: np.ndarray, hi: np.ndarray, source: str) -> None:
-    """The box X is finite and not empty."""
+    """The box X is finite and not empty.
+
+    :raises ArtifactError: if the box is empty or not finite.
+    """
     if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo < hi)):
         raise _fail(source, f"box X is empty or not finite: lo={lo.tolist()}, hi={hi.tolist()}")
 
 
 def read_coordinates(h: Mapping[str, Any], lo: np.ndarray, hi: np.ndarray, source: str) -> AxisOffset | None:
-    """The header's ``coordinates`` (None without), checked against the version and the box X."""
+    """The header's ``coordinates`` (None without), checked against the version and the box X.
+
+    :raises ArtifactError: for coordinates before schema version 3, a name clash, or a map that
+        :meth:`AxisOffset.from_header` refuses or that is not finite over the box.
+    """
     entry = h.get("coordinates")
     if entry is None:
         return None
@@ -178,7 +209,10 @@ def read_coordinates(h: Mapping[str, Any], lo: np.ndarray, hi: np.ndarray, sourc
 
 # --------------------------------------------------------------------------- tree structure
 def check_split_dims(d: np.ndarray, n: int, source: str) -> None:
-    """Split dimensions in [-1, n - 1] (-1: a leaf)."""
+    """Split dimensions in [-1, n - 1] (-1: a leaf).
+
+    :raises ArtifactError: naming the first node out of range.
+    """
     bad = (d < -1) | (d >= n)
     if np.any(bad):
         raise _fail(source, f"split_dim out of range [-1, {n - 1}] at node {int(np.argmax(bad))}")
@@ -186,7 +220,10 @@ def check_split_dims(d: np.ndarray, n: int, source: str) -> None:
 
 def check_children(internal: np.ndarray, left: np.ndarray, right: np.ndarray, split_value: np.ndarray,
                    source: str) -> None:
-    """Children of an internal node come after it and exist; its split value is finite."""
+    """Children of an internal node come after it and exist; its split value is finite.
+
+    :raises ArtifactError: for children out of order or range, or a non-finite split value.
+    """
     m = left.shape[0]
     idx = np.arange(m)
     bad = internal & ((left <= idx) | (left >= m) | (right <= idx) | (right >= m))
@@ -199,7 +236,10 @@ def check_children(internal: np.ndarray, left: np.ndarray, right: np.ndarray, sp
 
 
 def check_leaf_nodes(leaf: np.ndarray, left: np.ndarray, right: np.ndarray, n_leaves: int, source: str) -> None:
-    """One leaf node per leaf record, mapped one to one (``left``), with ``right == -1``."""
+    """One leaf node per leaf record, mapped one to one (``left``), with ``right == -1``.
+
+    :raises ArtifactError: if leaf nodes and leaf records do not map one to one.
+    """
     if np.count_nonzero(leaf) != n_leaves:
         raise _fail(source, f"{np.count_nonzero(leaf)} leaf nodes but {n_leaves} leaf records")
     leaf_ix = left[leaf]
@@ -211,7 +251,10 @@ def check_leaf_nodes(leaf: np.ndarray, left: np.ndarray, right: np.ndarray, n_le
 
 
 def check_parents(internal: np.ndarray, left: np.ndarray, right: np.ndarray, source: str) -> None:
-    """Every node but the root has exactly one parent, the root none."""
+    """Every node but the root has exactly one parent, the root none.
+
+    :raises ArtifactError: naming a node with another number of parents.
+    """
     parents = np.bincount(np.concatenate([left[internal], right[internal]]), minlength=left.shape[0])
     if parents[0] != 0 or np.any(parents[1:] != 1):
         i = int(np.argmax(np.r_[parents[0] != 0, parents[1:] != 1]))
@@ -220,7 +263,10 @@ def check_parents(internal: np.ndarray, left: np.ndarray, right: np.ndarray, sou
 
 def check_splits_inside(split_dim: np.ndarray, split_value: np.ndarray, lo: np.ndarray, hi: np.ndarray,
                         source: str) -> None:
-    """Every split lies strictly inside its node's box (``lo``, ``hi``: the node boxes)."""
+    """Every split lies strictly inside its node's box (``lo``, ``hi``: the node boxes).
+
+    :raises ArtifactError: naming the first split outside its node's box.
+    """
     d = split_dim.astype(np.int64)
     at = np.flatnonzero(d >= 0)
     v = split_value[at]
@@ -233,7 +279,10 @@ def check_splits_inside(split_dim: np.ndarray, split_value: np.ndarray, lo: np.n
 
 # --------------------------------------------------------------------------- leaf records
 def check_levels(levels: list[int], no_move: Any, expected_no_move: int, source: str) -> None:
-    """Distinct int8 levels and the ``no_move`` value that goes with them."""
+    """Distinct int8 levels and the ``no_move`` value that goes with them.
+
+    :raises ArtifactError: for levels that are not distinct int8 values or a wrong ``no_move``.
+    """
     if not levels or len(set(levels)) != len(levels) or any(not -128 <= v <= 127 for v in levels):
         raise _fail(source, f"levels {levels} must be distinct int8 values")
     if no_move != expected_no_move:
@@ -242,7 +291,11 @@ def check_levels(levels: list[int], no_move: Any, expected_no_move: int, source:
 
 def check_moves(sequence: np.ndarray, leaf_u: np.ndarray, feasible: np.ndarray, levels: list[int],
                 no_move: int, source: str) -> None:
-    """Leaf moves are levels (or ``no_move``), feasible leaves have moves, ``leaf_u`` is the first."""
+    """Leaf moves are levels (or ``no_move``), feasible leaves have moves, ``leaf_u`` is the first.
+
+    :raises ArtifactError: for moves outside the levels, a feasible leaf without a move, or a ``leaf_u``
+        that is not the first move.
+    """
     if not np.all(np.isin(sequence, np.array(levels + [no_move], dtype=np.int64))):
         raise _fail(source, f"leaf moves outside the levels {levels}")
     if not np.all(np.isin(sequence[feasible], np.array(levels, dtype=np.int64))):
@@ -253,7 +306,10 @@ def check_moves(sequence: np.ndarray, leaf_u: np.ndarray, feasible: np.ndarray, 
 
 def check_statuses(status: np.ndarray, feasible: np.ndarray, top: int, expected_feasible: np.ndarray,
                    source: str) -> None:
-    """Statuses in 0..``top`` and ``leaf_feasible`` as they imply (``expected_feasible``)."""
+    """Statuses in 0..``top`` and ``leaf_feasible`` as they imply (``expected_feasible``).
+
+    :raises ArtifactError: for a status out of range or a ``leaf_feasible`` that disagrees.
+    """
     if np.any((status < 0) | (status > top)):
         raise _fail(source, f"leaf_status outside 0..{top}")
     if np.any(feasible != expected_feasible):

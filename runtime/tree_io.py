@@ -62,7 +62,11 @@ def _check_npz_file(p: Path, src: str) -> None:
 
 
 def read_npz(path: str | os.PathLike, required: Sequence[str] = ()) -> dict[str, np.ndarray]:
-    """Every array of an ``.npz`` (no pickle), with clear ArtifactErrors for bad files."""
+    """Every array of an ``.npz`` (no pickle).
+
+    :raises ArtifactError: for a missing, unreadable, non-npz, corrupt or pickled file, or a
+        missing ``required`` array.
+    """
     src = str(path)
     p = Path(path)
     _check_npz_file(p, src)
@@ -95,7 +99,10 @@ def write_tree_file(path: str | os.PathLike, header_bytes: bytes, arrays: Mappin
 
 def read_tree_file(path: str | os.PathLike, required: Sequence[str]) -> tuple[dict[str, np.ndarray], bytes,
                                                                                np.ndarray]:
-    """(arrays, header bytes, stored checksum array) of an artifact file with the ``required`` arrays."""
+    """(arrays, header bytes, stored checksum array) of an artifact file with the ``required`` arrays.
+
+    :raises ArtifactError: as :func:`read_npz`, or if ``header`` is not a 1-D uint8 array.
+    """
     data = read_npz(path, required=tuple(required) + ("header", "checksum"))
     header = data.pop("header")
     if header.dtype != np.uint8 or header.ndim != 1:
@@ -105,7 +112,10 @@ def read_tree_file(path: str | os.PathLike, required: Sequence[str]) -> tuple[di
 
 
 def decode_header(header_bytes: bytes, src: str) -> dict[str, Any]:
-    """The header JSON object of an artifact file."""
+    """The header JSON object of an artifact file.
+
+    :raises ArtifactError: if the header is not valid JSON, nests too deeply or is not an object.
+    """
     try:
         header = json.loads(header_bytes.decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:

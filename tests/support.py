@@ -328,7 +328,7 @@ def three_processes(bus: list[str], tree: Path, tmp_path: Path) -> None:
         for p in procs:
             if p.poll() is None:
                 p.kill()
-    assert tcu.returncode == 0, t_err
+    assert tcu.returncode == 130, t_err     # SIGTERM before its --duration: interrupted (stopped_status)
     assert runtime.returncode == 0, r_err
     summary = json.loads(r_out)
     assert set(summary["rejections"]) <= {"unknown_id"}

@@ -143,7 +143,8 @@ def test_describe_lists_every_column_and_metric_with_units(argv, capsys):
     _described(out, TRUTH_COLUMNS, "truth.csv:")
     rows = _described(out, METRIC_UNITS, "metrics.json:")
     assert rows["tracking_rms_m"].split()[1] == "m" and rows["compute_time_us"].split()[1] == "us"
-    assert set(CYCLE_COLUMN_UNITS) == set(COLUMNS) and set(TRUTH_COLUMN_UNITS) == set(TRUTH_COLUMNS)
+    # r_N: the column of a preview problem's record (runtime.cyclelog.columns(True))
+    assert set(CYCLE_COLUMN_UNITS) == set(COLUMNS) | {"r_N"} and set(TRUTH_COLUMN_UNITS) == set(TRUTH_COLUMNS)
 
 
 def test_every_metric_key_is_described():

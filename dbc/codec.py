@@ -484,20 +484,32 @@ class FrameDecoder:
             raise KeyError(f"unknown message {name!r}") from exc
 
     def status(self, name: str) -> E2EStatus:
-        """The E2E status of message ``name``: its latest frame's or :meth:`check`'s."""
+        """The E2E status of message ``name``: its latest frame's or :meth:`check`'s.
+
+        :raises KeyError: if ``name`` is not a message of the database.
+        """
         return self.receiver(name).status
 
     def check(self, name: str) -> E2EStatus:
         """Once per receive cycle of ``name``: NO_NEW_DATA if no frame of it arrived since the
-        previous call (the allowed delta then grows by one), else its latest status."""
+        previous call (the allowed delta then grows by one), else its latest status.
+
+        :raises KeyError: if ``name`` is not a message of the database.
+        """
         return self.receiver(name).check()
 
     def check_all(self, names: Iterable[str] | None = None) -> dict[str, E2EStatus]:
-        """:meth:`check` of several messages (default: all)."""
+        """:meth:`check` of several messages (default: all).
+
+        :raises KeyError: if a name is not a message of the database.
+        """
         return {n: self.check(n) for n in (self._rx if names is None else names)}
 
     def reset(self, name: str | None = None) -> None:
-        """Forget the counter state of one message (or all): the next frame is INITIAL."""
+        """Forget the counter state of one message (or all): the next frame is INITIAL.
+
+        :raises KeyError: if ``name`` is not a message of the database.
+        """
         for rx in (self._rx.values() if name is None else (self.receiver(name),)):
             rx.reset()
 

@@ -252,7 +252,10 @@ def jit_entry(py: Callable, sig: Any) -> Callable:
 
 
 def as_points(problem: Problem, X: ArrayLike) -> np.ndarray:
-    """X as a C-contiguous (P, n) float64 array of finite points (one (n,) point accepted)."""
+    """X as a C-contiguous (P, n) float64 array of finite points (one (n,) point accepted).
+
+    :raises SolverError: if ``X`` is not (P, n) or (n,), or not finite.
+    """
     X = np.ascontiguousarray(np.asarray(X, dtype=np.float64))
     if X.ndim == 1 and X.shape[0] == problem.n_params:
         X = X[None, :]

@@ -83,7 +83,10 @@ class Columns:
         return next(iter(self._cols.values())).n
 
     def append(self, **row: ArrayLike) -> int:
-        """Add one row (every column named); returns its index."""
+        """Add one row (every column named); returns its index.
+
+        :raises KeyError: unless ``row`` names exactly the columns.
+        """
         if set(row) != set(self._cols):
             raise KeyError(f"row needs exactly the columns {sorted(self._cols)}, got {sorted(row)}")
         for name, col in self._cols.items():

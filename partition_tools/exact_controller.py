@@ -45,6 +45,9 @@ class ExactController(Controller):
     ``[controller] infeasible`` action, as for an infeasible tree leaf. The
     last optimal sequence and cost are kept in :attr:`last_sequence` /
     :attr:`last_cost`.
+
+    :raises ControllerError: if the problem's parameters are not what the runtime gives.
+    :raises PartitionConfigError: if the problem file cannot be loaded.
     """
 
     name = "exact"
@@ -82,7 +85,10 @@ class ExactController(Controller):
         return shift_sequence(self.last_sequence) if self.warm_start else None
 
     def solve(self, xt: Sequence[float]) -> tuple[float, np.ndarray, bool, int]:
-        """``solve_points`` at x~ with the shifted warm start; returns (V*, U* (N,), feasible, nodes)."""
+        """``solve_points`` at x~ with the shifted warm start; returns (V*, U* (N,), feasible, nodes).
+
+        :raises SolverError: if ``xt`` does not have the problem's n values.
+        """
         x = parameter_vector(xt, self.problem.n_params)
         warm = self.warm()
         sol = solve_points(self.problem, x[None, :], None if warm is None else warm[None, :])

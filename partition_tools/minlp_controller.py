@@ -166,6 +166,10 @@ class MinlpController(Controller):
     re-evaluation's feasibility. An integral incumbent is accepted also when
     Bonmin stops on a limit (``limit_hit``). Without an integer solution the
     decision is ``u = 0``, infeasible (the runtime's ``infeasible`` action applies).
+
+    :raises ControllerError: without casadi, for a problem other than the constant-reference
+        clutch with levels VENT, HOLD, FILL, or for a bad option (named).
+    :raises PartitionConfigError: if the problem file cannot be loaded.
     """
 
     name = "minlp"
@@ -372,7 +376,10 @@ class MinlpController(Controller):
         return np.clip(guess, self._lbx, self._ubx)
 
     def model_cost(self, xt: Sequence[float], seq: Sequence[int]) -> float:
-        """Cost (28) of a sequence on the symbolic model (RK4, ``substeps``), for checks."""
+        """Cost (28) of a sequence on the symbolic model (RK4, ``substeps``), for checks.
+
+        :raises SolverError: if ``xt`` does not have 4 values.
+        """
         x = parameter_vector(xt)
         return float(self._cost_fn(self.initial_guess(x, np.asarray(seq)), x))
 
@@ -398,7 +405,10 @@ class MinlpController(Controller):
         return z, status, success, solved, float(res["f"])
 
     def solve(self, xt: Sequence[float], warm: Sequence[int] | None = None) -> MinlpResult:
-        """Solve the MINLP at x~ (warm: initial guess sequence, default HOLD everywhere)."""
+        """Solve the MINLP at x~ (warm: initial guess sequence, default HOLD everywhere).
+
+        :raises SolverError: if ``xt`` does not have 4 values.
+        """
         x = parameter_vector(xt)
         N = self._N
         seq0 = np.full(N, HOLD) if warm is None else np.asarray(warm)

@@ -110,7 +110,13 @@ class Kernels(NamedTuple):
 
 
 def compile_kernels(**pyfuncs: Callable) -> Kernels:
-    """njit-compile plain numba-compatible functions with the kernel signatures (cached)."""
+    """njit-compile plain numba-compatible functions with the kernel signatures (cached).
+
+    :raises ImportError: without numba.
+    :raises TypeError: if a kernel of :class:`Kernels` is missing.
+    :raises PartitionConfigError: if a kernel is not callable, has the wrong arity or does not
+        compile (named).
+    """
     if numba is None:  # pragma: no cover
         raise ImportError("partition_tools needs numba (install the 'tools' extra)")
     missing = [name for name in Kernels._fields if name not in pyfuncs]
@@ -160,7 +166,12 @@ def _compile_kernel(name: str, func: Any, sig: Any) -> Callable:
 @functools.cache
 def module_kernels(module_name: str) -> Kernels:
     """The compiled kernels of a problem module: its functions named like the fields of
-    :class:`Kernels` (``init``, ``step``, ...), compiled once per process."""
+    :class:`Kernels` (``init``, ``step``, ...), compiled once per process.
+
+    :raises PartitionConfigError: if the module lacks a kernel function or one does not compile
+        (as :func:`compile_kernels`).
+    :raises ImportError: without numba.
+    """
     module = sys.modules[module_name]
     missing = [name for name in Kernels._fields if not hasattr(module, name)]
     if missing:
@@ -269,7 +280,10 @@ class Problem:
         return np.ascontiguousarray(self.box_lo + u * (self.box_hi - self.box_lo))
 
     def level_index(self, values: np.ndarray) -> np.ndarray:
-        """Indices into ``levels`` of input values (same shape, int64); raises on unknown values."""
+        """Indices into ``levels`` of input values (same shape, int64).
+
+        :raises SolverError: for a value that is not a quantization level.
+        """
         values = np.asarray(values)
         idx = np.searchsorted(self.levels, values)
         idx_c = np.clip(idx, 0, self.n_levels - 1)
@@ -312,7 +326,11 @@ def _plain(table: Mapping[str, Any]) -> dict:
 
 def read_problem_tables(config: str | os.PathLike | Mapping[str, Any],
                         source: str | None = None) -> ProblemTables:
-    """The tables of a config file (path) or parsed config (mapping; ``source`` names it)."""
+    """The tables of a config file (path) or parsed config (mapping; ``source`` names it).
+
+    :raises PartitionConfigError: if the file cannot be read or parsed, ``[problem]`` is
+        missing or ``[plant]`` is not a table.
+    """
     if isinstance(config, Mapping):
         data, where = dict(config), source or "<config>"
     else:

@@ -329,6 +329,9 @@ def procedure2(problem: Problem, X: ArrayLike, V: ArrayLike, U: ArrayLike | None
     every point, or some V_i = +inf): K all ``problem.no_move`` (0 for the
     clutch), J all +inf, status "infeasible".
     Otherwise J_i = J(K_0, v_i), bit-identical to ``evaluate_sequence``.
+
+    :raises SolverError: if ``X``, ``V``, ``U`` or ``warm`` has a wrong shape, ``X`` is not
+        finite, ``V`` is NaN or < 0, or ``gap_limit`` < 0.
     """
     X, V = _checked_inputs(problem, X, V, gap_limit)
     P, N = X.shape[0], problem.horizon
@@ -392,7 +395,10 @@ def _infeasible(problem: Problem, P: int, info: dict | None, nodes: int = 0) -> 
 
 
 def procedure3(J: ArrayLike, V: ArrayLike) -> float:
-    """Procedure 3, eq. (15): eps_0 = max_i (J_i - V_i); +inf if any J_i is +inf."""
+    """Procedure 3, eq. (15): eps_0 = max_i (J_i - V_i); +inf if any J_i is +inf.
+
+    :raises SolverError: if ``J`` and ``V`` are empty or differ in shape.
+    """
     J = np.asarray(J, dtype=np.float64).reshape(-1)
     V = np.asarray(V, dtype=np.float64).reshape(-1)
     if J.shape != V.shape or J.size == 0:

@@ -158,6 +158,9 @@ class PlantNode:
     (0 CLOSED, 1 VENT, 2 HOLD, 3 FILL), ``rejections`` (Counter: bad_crc,
     counter (repeated), wrong_sequence, sync, bad_length, out_of_range, bad_frame_type, timeout), ``stats``
     (:class:`NodeStats`), ``faults`` (:class:`FaultInjector`).
+
+    :raises PlantConfigError: if ``sample_time``, ``record_period``, ``dt`` or ``hold_time`` do not
+        fit the frame cycle times, each other or the valve delay.
     """
 
     def __init__(self, bus: can.BusABC, params: Optional[ClutchParams] = None,
@@ -251,7 +254,10 @@ class PlantNode:
 
     # ------------------------------------------------------------------ public API
     def start(self) -> list[can.Message]:
-        """Publish the frames of sample 0 and record the initial row (once)."""
+        """Publish the frames of sample 0 and record the initial row (once).
+
+        :raises RuntimeError: if called a second time.
+        """
         if self.started:
             raise RuntimeError("PlantNode.start() called twice")
         self.started = True

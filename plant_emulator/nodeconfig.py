@@ -62,7 +62,10 @@ class LogSettings:
 
     @classmethod
     def from_table(cls, table: Table) -> "LogSettings":
-        """From a :class:`qempc.tomlconf.Table` (missing keys: defaults); errors name file, table, key."""
+        """From a :class:`qempc.tomlconf.Table` (missing keys: defaults); errors name file, table, key.
+
+        :raises ConfigError: (``table.error``) for an unknown key or an invalid value.
+        """
         return dataclass_from_table(cls, table)
 
 
@@ -177,12 +180,18 @@ class NodeConfig:
 
     @classmethod
     def from_table(cls, table: Table) -> "NodeConfig":
-        """From a :class:`qempc.tomlconf.Table` (missing keys: defaults); errors name file, table, key."""
+        """From a :class:`qempc.tomlconf.Table` (missing keys: defaults); errors name file, table, key.
+
+        :raises ConfigError: (``table.error``) for an unknown key or an invalid value.
+        """
         return dataclass_from_table(cls, table)
 
     @classmethod
     def from_mapping(cls, values: Mapping[str, Any], source: str = "<config>") -> "NodeConfig":
-        """From a mapping of field names (``faults``: list of tables); unknown keys raise."""
+        """From a mapping of field names (``faults``: list of tables).
+
+        :raises PlantConfigError: for an unknown key or an invalid value.
+        """
         return cls.from_table(Table(values, "node", source, error=PlantConfigError))
 
     @classmethod
@@ -194,6 +203,9 @@ class NodeConfig:
         (what ``qempc-plant --node-config`` uses): the file must hold ``[node]``
         and nothing but ``[log]``, so that the wrong kind of file is refused. The
         ``[log]`` table (if any) becomes :attr:`log`.
+
+        :raises PlantConfigError: if the file cannot be read or parsed, for a missing ``[node]`` or
+            another table (``strict``), an unknown key or an invalid value (named).
         """
         allowed = (table, "log") if strict else None
         config = cls.from_table(read_table(path, table, "plant node config", PlantConfigError,

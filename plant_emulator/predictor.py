@@ -42,6 +42,7 @@ class ClutchPredictor:
 
     :param params: the clutch parameters (``[plant]`` of the problem file).
     :param max_substep: longest sub-step [s] (default :data:`MAX_SUBSTEP`).
+    :raises ParameterError: unless ``max_substep`` is a finite number > 0.
     """
 
     def __init__(self, params: ClutchParams, max_substep: float = MAX_SUBSTEP) -> None:
@@ -78,6 +79,8 @@ class ClutchPredictor:
 
         Exactly ``simplified_step(y, v, p_a, u, duration, substeps(duration), prm)``;
         ``duration <= 0`` (or NaN) returns the input unchanged.
+
+        :raises ValueError: if ``duration`` is +inf.
         """
         if not duration > 0.0:
             return float(y), float(v), float(p_a)

@@ -90,7 +90,11 @@ def _add_search_dir(directory: str) -> None:
 
 
 def resolve_model(model: Any, tables: ProblemTables) -> Callable[[ProblemTables], Problem]:
-    """The factory named by ``[problem] model = "module:attr"`` (see the module doc)."""
+    """The factory named by ``[problem] model = "module:attr"`` (see the module doc).
+
+    :raises PartitionConfigError: if ``model`` is not ``"module:attr"``, the module cannot be
+        imported, or the attribute is missing or not callable.
+    """
     t = tables.problem
     if not isinstance(model, str) or model.count(":") != 1:
         raise t.err("model", f"must be a string \"module:factory\" (e.g. \"tank:problem\"), got {model!r}")
@@ -148,7 +152,11 @@ def _user_problem(tables: ProblemTables) -> Problem:
 
 
 def problem_from_tables(tables: ProblemTables) -> Problem:
-    """The problem of ``[problem] name`` (built-in) or ``[problem] model`` (user factory)."""
+    """The problem of ``[problem] name`` (built-in) or ``[problem] model`` (user factory).
+
+    :raises PartitionConfigError: for a missing or unknown ``name``, both ``name`` and ``model``,
+        a factory that cannot be resolved or fails, or a bad key of the problem's tables.
+    """
     if tables.problem.has("model"):
         return _user_problem(tables)
     name = tables.problem.raw("name", None)
@@ -161,7 +169,10 @@ def problem_from_tables(tables: ProblemTables) -> Problem:
 
 
 def problem_from_config(config: Mapping[str, Any], source: str = "<config>") -> Problem:
-    """Build the problem named by ``config["problem"]["name"]`` from a parsed config dict."""
+    """Build the problem named by ``config["problem"]["name"]`` from a parsed config dict.
+
+    :raises PartitionConfigError: as :func:`problem_from_tables`, or if ``[problem]`` is missing.
+    """
     return problem_from_tables(read_problem_tables(config, source))
 
 
@@ -174,7 +185,7 @@ def problem_of(config: ProblemConfig) -> Problem:
 def load_problem(path: str | os.PathLike) -> Problem:
     """Load the problem of a TOML file with ``[plant]`` and ``[problem]`` tables.
 
-    Errors raise :class:`~partition_tools.errors.PartitionConfigError` naming the file,
-    table and key.
+    :raises PartitionConfigError: naming the file, table and key, for a file that cannot be
+        read or a problem that cannot be built (:func:`problem_from_tables`).
     """
     return problem_from_tables(read_problem_tables(path))

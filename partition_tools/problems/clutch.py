@@ -232,7 +232,11 @@ def _theta(spec: dict, prm: ClutchParams, preview: str) -> np.ndarray:
 
 
 def from_tables(tables: ProblemTables) -> Problem:
-    """The clutch problem of already read tables (see :func:`clutch_problem`)."""
+    """The clutch problem of already read tables (see :func:`clutch_problem`).
+
+    :raises PartitionConfigError: for a bad ``[plant]`` or ``[problem]`` key (named), e.g. a name
+        other than ``clutch`` or levels other than the valve states.
+    """
     prm = _plant(tables)
     t = tables.problem
     name = t.string("name", NAME)
@@ -285,5 +289,8 @@ def clutch_problem(config: str | os.PathLike | Mapping[str, Any] | None = None) 
     |e| <= e_sat. With ``preview = "linear"`` x~ = [e, v, p_A, r, r_N] (box of 5 entries,
     r_N > 0) and the stage cost is charged against the reference moving linearly from r to
     r_N over the horizon (the module doc).
+
+    :raises PartitionConfigError: for a config that cannot be read or a bad ``[plant]`` or
+        ``[problem]`` key (named).
     """
     return from_tables(read_problem_tables(paths.config("clutch.toml") if config is None else config))

@@ -81,7 +81,11 @@ def reference(xt, theta):
 
 
 def from_tables(tables: ProblemTables) -> Problem:
-    """The double integrator of already read tables (see :func:`double_integrator_problem`)."""
+    """The double integrator of already read tables (see :func:`double_integrator_problem`).
+
+    :raises PartitionConfigError: for a bad ``[plant]`` or ``[problem]`` key (named), e.g. a name
+        other than ``double_integrator``.
+    """
     pt = tables.plant_table()
     plant = {"gain": pt.number("gain", 1.0, lo=0.0, lo_open=True)}
     pt.finish()
@@ -103,5 +107,8 @@ def from_tables(tables: ProblemTables) -> Problem:
 
 
 def double_integrator_problem(config: str | os.PathLike | Mapping[str, Any] | None = None) -> Problem:
-    """The small instance from a config (path or parsed dict); ``None``: :data:`DOUBLE_INTEGRATOR_CONFIG`."""
+    """The small instance from a config (path or parsed dict); ``None``: :data:`DOUBLE_INTEGRATOR_CONFIG`.
+
+    :raises PartitionConfigError: for a config that cannot be read or a bad key (named).
+    """
     return from_tables(read_problem_tables(DOUBLE_INTEGRATOR_CONFIG if config is None else config))

@@ -265,7 +265,11 @@ def _wait_for(paths, timeout=60.0):
     return all(p.exists() for p in paths)
 
 
-@pytest.mark.parametrize("suffix", BUS_LOG_SUFFIXES)
+#: .blf and .log in make test, the other offered formats in make test-slow
+SIGKILL_SUFFIXES = [s if s in (".blf", ".log") else pytest.param(s, marks=pytest.mark.slow) for s in BUS_LOG_SUFFIXES]
+
+
+@pytest.mark.parametrize("suffix", SIGKILL_SUFFIXES)
 def test_serve_logs_rotate_at_log_max_bytes_and_read_after_sigkill(tmp_path, suffix):
     """[log] max_bytes = 4096: truth.csv and the bus log rotate (every file bounded, none lost with
     backups = 1000) and after SIGKILL every file reads: can.LogReader, load_recording."""

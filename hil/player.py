@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import threading
+from collections.abc import Iterable
 from typing import Optional
 
 import can
@@ -11,6 +12,7 @@ import can
 import dbc
 from dbc.codec import FrameEncoder
 from plant_emulator.clock import PeriodicTimer
+from plant_emulator.faults import FaultInjector, InjectedFault
 from runtime.contract import PREVIEW, REFERENCE
 
 from .errors import HilConfigError
@@ -37,6 +39,9 @@ class ReferencePlayer:
 
     :param preview_horizon: how far ahead the preview looks [s] (the problem's N x Ts; None:
         no ``ClutchPreview`` frames).
+    :param faults: faults on the player's own frames (:class:`plant_emulator.faults.InjectedFault`,
+        e.g. ``drop`` of ``ClutchPreview`` from 1.0 to 1.5 s of profile time), counted in
+        ``faults.applied``.
     :raises hil.errors.HilConfigError: a preview horizon ``PreviewHorizon`` cannot carry.
 
     :meth:`publish` sends the values for time t (lockstep); :meth:`start` sends
@@ -48,7 +53,8 @@ class ReferencePlayer:
 
     def __init__(self, bus: can.BusABC, profile: ReferenceProfile,
                  encoder: Optional[FrameEncoder] = None, *,
-                 preview_horizon: Optional[float] = DEFAULT_PREVIEW_HORIZON) -> None:
+                 preview_horizon: Optional[float] = DEFAULT_PREVIEW_HORIZON,
+                 faults: Iterable[InjectedFault] = ()) -> None:
         if preview_horizon is not None and not preview_horizon_fits(preview_horizon):
             raise HilConfigError(f"reference player: preview horizon {preview_horizon} s does not fit "
                                  f"{PREVIEW}.PreviewHorizon")
@@ -56,6 +62,7 @@ class ReferencePlayer:
         self.profile = profile
         self.preview_horizon = preview_horizon
         self.encoder = encoder if encoder is not None else FrameEncoder()
+        self.faults = FaultInjector(faults)
         self.period = dbc.cycle_time(REFERENCE)
         #: ClutchReference / ClutchPreview frames sent
         self.sent = 0
@@ -65,21 +72,22 @@ class ReferencePlayer:
         self._thread: Optional[threading.Thread] = None
 
     def publish(self, t: float) -> Optional[can.Message]:
-        """Send r(t) now, then the preview r(t + H); the reference frame sent, or None when its
-        send failed."""
+        """Send r(t) now, then the preview r(t + H), each with the faults active at t; the
+        reference frame sent, or None when it was dropped or its send failed."""
         while True:  # discard what others sent (open loop)
             try:
                 if self.bus.recv(timeout=0.0) is None:
                     break
             except can.CanError:
                 break
-        msg = self.encoder.encode(REFERENCE, {"Reference": self.profile.value(t)})
-        sent = self._send(msg)
+        msg = self.faults.encode(self.encoder, REFERENCE, {"Reference": self.profile.value(t)}, t)
+        sent = msg is not None and self._send(msg)
         self.sent += sent
         h = self.preview_horizon
         if h is not None:
-            self.preview_sent += self._send(self.encoder.encode(
-                PREVIEW, {"ReferenceAhead": self.profile.ahead(t, h), "PreviewHorizon": h}))
+            ahead = self.faults.encode(self.encoder, PREVIEW,
+                                       {"ReferenceAhead": self.profile.ahead(t, h), "PreviewHorizon": h}, t)
+            self.preview_sent += ahead is not None and self._send(ahead)
         return msg if sent else None
 
     def _send(self, msg: can.Message) -> bool:

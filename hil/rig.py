@@ -36,13 +36,14 @@ import can
 
 import dbc
 from plant_emulator.errors import RecordingError
+from plant_emulator.faults import InjectedFault
 from plant_emulator.nodeconfig import NodeConfig
 from plant_emulator.node import PlantNode
 from plant_emulator.params import ClutchParams
 from plant_emulator.recorder import Recorder
 from qempc.logfiles import BusLog, LogClock, bus_echoes, check_bus_log_file_name
 from runtime.config import ProblemConfig, RuntimeConfig, load_problem_config, load_runtime_config
-from runtime.contract import VALVE
+from runtime.contract import PREVIEW, REFERENCE, VALVE
 from runtime.controllers import Controller, create_controller
 from runtime.loop import ControlLoop
 
@@ -73,7 +74,8 @@ class RunOptions:
     :param bus_factory: makes one bus per node (default: a new virtual channel).
     :param node_config: plant node settings (``NodeConfig``, mapping or TOML path).
     :param seed: seed of the plant's sensor noise; ``noise=False``: noise-free sensors.
-    :param faults: extra plant faults (``InjectedFault`` s or mappings).
+    :param faults: extra faults (``InjectedFault`` s or mappings): on the plant's frames, and on
+        the TCU's (``ClutchReference``, ``ClutchPreview``), which the reference player applies.
     :param velocity: ``estimator`` (Kalman filter) or ``truth`` (PlantTruth.Velocity;
         lockstep only, to measure what the estimation costs in closed loop).
     :param duration: simulated seconds (default: the profile's duration).
@@ -120,6 +122,21 @@ class RunOptions:
             raise HilConfigError(f"bus log {self.bus_log!r}: {exc}") from exc
 
 
+#: the messages the reference player (the TCU) sends: their faults are the player's
+TCU_MESSAGES = (REFERENCE, PREVIEW)
+
+
+def _split_faults(faults: Sequence) -> tuple[tuple[InjectedFault, ...], tuple[InjectedFault, ...]]:
+    """(plant faults, player faults) of ``RunOptions.faults``, by the message each one is on.
+
+    :raises plant_emulator.errors.PlantConfigError: a fault table that is not valid
+    """
+    parsed = tuple(f if isinstance(f, InjectedFault) else InjectedFault.from_mapping(f, f"faults[{i}]")
+                   for i, f in enumerate(faults))
+    return (tuple(f for f in parsed if f.message not in TCU_MESSAGES),
+            tuple(f for f in parsed if f.message in TCU_MESSAGES))
+
+
 def _node_config(spec: Any, seed: Optional[int], noise: bool, faults: Sequence) -> NodeConfig:
     if spec is None:
         cfg = NodeConfig()
@@ -150,6 +167,8 @@ class Setup:
     params: ClutchParams
     node_config: NodeConfig
     controller: Controller
+    #: faults on the reference player's frames
+    player_faults: tuple[InjectedFault, ...] = ()
 
     @classmethod
     def from_options(cls, o: RunOptions) -> "Setup":
@@ -173,10 +192,11 @@ class Setup:
         if not duration > 0:
             raise HilConfigError(f"duration must be > 0 s, got {duration}")
         params = ClutchParams.from_mapping(prob.plant)
-        ncfg = _node_config(o.node_config, o.seed, o.noise, o.faults)
+        plant_faults, player_faults = _split_faults(o.faults)
+        ncfg = _node_config(o.node_config, o.seed, o.noise, plant_faults)
         ctrl = create_controller(rcfg.controller, prob, o.tree)
         return cls(problem=prob, runtime=rcfg, profile=prof, duration=duration, params=params,
-                   node_config=ncfg, controller=ctrl)
+                   node_config=ncfg, controller=ctrl, player_faults=player_faults)
 
     @property
     def samples(self) -> int:
@@ -277,7 +297,8 @@ class Rig:
                                 deadline_check=realtime, frame_tap=self.cycle_log.observe,
                                 velocity_source=self.cycle_log.velocity if velocity == "truth" else None)
         self._stack.callback(self.loop.close)
-        self.player = ReferencePlayer(tcu_bus, s.profile, preview_horizon=player_horizon(s.problem))
+        self.player = ReferencePlayer(tcu_bus, s.profile, preview_horizon=player_horizon(s.problem),
+                                      faults=s.player_faults)
 
     # ------------------------------------------------------------------ lockstep steps
     def controller_turn(self, t: float) -> float:
@@ -309,7 +330,8 @@ class Rig:
         """The nodes' counters (plant, loop, player)."""
         return {"node": self.node.summary(), "loop": self.loop.summary(),
                 "player": {"sent": self.player.sent, "preview_sent": self.player.preview_sent,
-                           "send_errors": self.player.send_errors},
+                           "send_errors": self.player.send_errors,
+                           "faults_applied": {f"{k}:{m}": n for (k, m), n in self.player.faults.applied.items()}},
                 "logs": self.log_stats()}
 
     def log_stats(self) -> dict[str, Any]:

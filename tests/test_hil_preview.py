@@ -18,7 +18,7 @@ from plant_emulator.params import ClutchParams
 from plant_emulator.physics import FILL, VENT, valve_flow
 from runtime.cyclelog import PREVIEW_COLUMN, columns, controller_state
 
-ROOT = Path(__file__).resolve().parents[1]
+from support import ROOT
 CONFIG = ROOT / "configs" / "clutch.toml"
 PREVIEW_CONFIG = ROOT / "configs" / "clutch-preview.toml"
 MM = 1e-3
@@ -103,3 +103,27 @@ def test_controller_state_has_r_n_when_recorded():
     del rec[PREVIEW_COLUMN]
     assert controller_state(rec).shape == (3, 4)
     assert names.index(PREVIEW_COLUMN) == names.index("r") + 1 and columns(False) == columns()
+
+
+def test_a_silenced_preview_falls_back_to_the_constant_reference_within_one_cycle(tmp_path):
+    """Issue 20's fallback in closed loop: the TCU's ClutchPreview dropped from 0.5 to 0.8 s
+    (the player applies faults on its own frames): those cycles run on r_N = r, each counted
+    and flagged PREVIEW_FALLBACK, from the second silent cycle on (``[watchdog] ClutchPreview
+    = 1``: the one-cycle-old preview is still used once), none outside; 0 constraint violations."""
+    from dbc.codec import Fault
+    from hil.run import run_hil
+    from hil.rig import RunOptions
+
+    res = run_hil(RunOptions(problem=ROOT / "configs" / "clutch-preview.toml", controller="relay",
+                             profile="steps", clock="lockstep", duration=1.2, out_dir=tmp_path, plot=False,
+                             faults=({"kind": "drop", "message": "ClutchPreview", "start": 0.5, "stop": 0.8},)))
+    cycles, _ = load_run(tmp_path)
+    t = cycles["t"]
+    flagged = (cycles["faults"].astype(int) & int(Fault.PREVIEW_FALLBACK)) != 0
+    assert res.summary["player"]["faults_applied"] == {"drop:ClutchPreview": 30}
+    assert np.all((t[flagged] > 0.5 + 1e-9) & (t[flagged] < 0.8 + 1e-9))       # only while silent
+    assert np.count_nonzero(flagged) == 29                                     # 0.51 ... 0.79 s
+    assert np.array_equal(cycles["r_N"][flagged], cycles["r"][flagged])         # the constant reference
+    assert not np.array_equal(cycles["r_N"][~flagged], cycles["r"][~flagged])   # the preview elsewhere
+    assert res.summary["loop"]["counters"]["preview_fallback_cycles"] == 29
+    assert res.metrics["constraint_violations"] == 0

@@ -62,7 +62,7 @@ class ReferencePlayer:
         self.profile = profile
         self.preview_horizon = preview_horizon
         self.encoder = encoder if encoder is not None else FrameEncoder()
-        self.faults = FaultInjector(faults)
+        self.faults = FaultInjector(faults, saturate=True)   # a biased reference saturates at the DBC range
         self.period = dbc.cycle_time(REFERENCE)
         #: ClutchReference / ClutchPreview frames sent
         self.sent = 0

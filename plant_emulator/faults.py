@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import collections
 import math
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, fields
 from typing import Optional
 
@@ -29,8 +29,6 @@ FAULT_KINDS = ("drop", "corrupt_crc", "repeat_counter", "wrong_length", "bias")
 #: Tolerance of comparisons of simulated times [s] (sample instants are k * Ts in floating point).
 TIME_EPS = 1e-9
 
-#: ``clamp(message, signal, value)``: applied to every signal value after any bias.
-Clamp = Callable[[str, str, float], float]
 
 
 @dataclass(frozen=True)
@@ -128,19 +126,21 @@ class FaultInjector:
     Counter({('corrupt_crc', 'ValveCommand'): 1})
     """
 
-    def __init__(self, faults: Iterable[InjectedFault] = ()) -> None:
+    def __init__(self, faults: Iterable[InjectedFault] = (), *, saturate: bool = False) -> None:
         self.faults = tuple(faults)
+        #: clamp every signal to its DBC range after any bias (a sensor or transmitter that saturates)
+        self.saturate = saturate
         self.applied: collections.Counter[tuple[str, str]] = collections.Counter()
         self._db = dbc.load_database()
+        self._ranges = {(m.name, s.name): (s.minimum, s.maximum) for m in self._db.messages for s in m.signals}
         self._last_counter: dict[str, int] = {}
         self._track_counter = {f.message for f in self.faults if f.kind == "repeat_counter"}
 
-    def encode(self, encoder: FrameEncoder, name: str, signals: Mapping[str, float], t: float,
-               clamp: Optional[Clamp] = None) -> Optional[can.Message]:
+    def encode(self, encoder: FrameEncoder, name: str, signals: Mapping[str, float],
+               t: float) -> Optional[can.Message]:
         """``encoder.encode(name, signals)`` with the faults active at t; None: dropped.
 
-        ``clamp(name, signal, value)``, if given, is applied after any bias (a
-        saturating sensor).
+        With ``saturate`` every value is clamped to its signal's DBC range after any bias.
 
         :raises dbc.codec.EncodeError: as :meth:`dbc.codec.FrameEncoder.encode`.
         """
@@ -154,8 +154,8 @@ class FaultInjector:
             if f.kind == "bias":
                 values[f.signal] = values[f.signal] + f.value
                 self.applied[("bias", name)] += 1
-        if clamp is not None:
-            values = {s: clamp(name, s, v) for s, v in values.items()}
+        if self.saturate:
+            values = {s: self._clamp(name, s, v) for s, v in values.items()}
         counter = None
         if "repeat_counter" in kinds and name in self._last_counter:
             counter = self._last_counter[name]
@@ -163,6 +163,15 @@ class FaultInjector:
         msg = encoder.encode(name, values, counter=counter)
         self._damage(msg, name, kinds)
         return msg
+
+    def _clamp(self, name: str, signal: str, value: float) -> float:
+        """``value`` within the DBC range of ``name.signal`` (an open side: unbounded)."""
+        lo, hi = self._ranges[(name, signal)]
+        if lo is not None and value < lo:
+            return lo
+        if hi is not None and value > hi:
+            return hi
+        return value
 
     def _damage(self, msg: can.Message, name: str, kinds: set[str]) -> None:
         """Remember the counter sent; corrupt the CRC / cut the frame if those faults are active."""

@@ -182,7 +182,7 @@ class PlantNode:
         full_advance(self._x.copy(), HOLD, self.config.dt, self.config.dt, self._prm)
         valve_flow(self._x[2], HOLD, self._prm)
         self._rng = np.random.default_rng(self.config.seed)
-        self.faults = FaultInjector(self.config.faults)
+        self.faults = FaultInjector(self.config.faults, saturate=True)   # sensors saturate at the DBC range
         self._warn = _RateLimitedLog(log, self.config.log_interval)
 
         self.t = 0.0
@@ -223,14 +223,10 @@ class PlantNode:
         self._command_ticks = max(1, round(dbc.cycle_time(COMMAND) / ts))
 
     def _set_contract(self, cfg: NodeConfig) -> None:
-        """The ValveCommand frame id and the DBC range of every published signal."""
+        """The ValveCommand frame id and the names of the DBC's frame ids."""
         db = dbc.load_database()
         self._command_id = db.get_message_by_name(COMMAND).frame_id
         self._names_by_id = {m.frame_id: m.name for m in db.messages}
-        self._ranges: dict[tuple[str, str], tuple[Optional[float], Optional[float]]] = {}
-        for name in cfg.publish:
-            for sig in db.get_message_by_name(name).signals:
-                self._ranges[(name, sig.name)] = (sig.minimum, sig.maximum)
 
     def _initial_state(self, cfg: NodeConfig) -> np.ndarray:
         """``[y, v, p_A, p_B, z]``: released clutch at rest at ambient pressure, overridden by ``initial``."""
@@ -435,14 +431,6 @@ class PlantNode:
         self.recorder.write((self.t, x[0], x[1], x[2], x[3], x[4],
                              self.commanded_valve, self.applied_valve, w))
 
-    def _clamp(self, name: str, signal: str, value: float) -> float:
-        lo, hi = self._ranges[(name, signal)]
-        if lo is not None and value < lo:
-            return lo
-        if hi is not None and value > hi:
-            return hi
-        return value
-
     def _signals(self, name: str) -> dict[str, float]:
         x, cfg, rng = self._x, self.config, self._rng
         if name == "ClutchPosition":
@@ -458,7 +446,7 @@ class PlantNode:
             if self.k % self._period_ticks[name]:
                 continue
             try:
-                msg = self.faults.encode(self.encoder, name, self._signals(name), self.t, clamp=self._clamp)
+                msg = self.faults.encode(self.encoder, name, self._signals(name), self.t)
             except EncodeError as exc:  # pragma: no cover - values are clamped to the DBC ranges
                 self._warn.warning("encode", self.t, f"{name} not sent: {exc}")
                 continue

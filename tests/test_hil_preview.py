@@ -127,3 +127,23 @@ def test_a_silenced_preview_falls_back_to_the_constant_reference_within_one_cycl
     assert not np.array_equal(cycles["r_N"][~flagged], cycles["r"][~flagged])   # the preview elsewhere
     assert res.summary["loop"]["counters"]["preview_fallback_cycles"] == 29
     assert res.metrics["constraint_violations"] == 0
+
+
+def test_a_biased_reference_saturates_at_the_dbc_range_instead_of_stopping_the_player(channel):
+    """--fault bias on the TCU's frames: the value is clamped to the signal's DBC range (as the
+    plant's sensors saturate), the frame is sent and the fault counted; no EncodeError."""
+    import dbc
+    from dbc.codec import FrameDecoder
+    from hil.player import ReferencePlayer
+    from plant_emulator.faults import InjectedFault
+    from support import virtual_bus
+
+    bias = InjectedFault("bias", "ClutchPreview", signal="ReferenceAhead", value=1.0)
+    player = ReferencePlayer(virtual_bus(channel), ReferenceProfile.from_breakpoints("flat", [(0.0, 0.010)], duration=1.0), faults=[bias])
+    rx = virtual_bus(channel)
+    player.publish(0.0)
+    frames = [FrameDecoder().decode(rx.recv(timeout=1.0)) for _ in range(2)]
+    preview = next(f for f in frames if f.name == "ClutchPreview")
+    top = dbc.load_database().get_message_by_name("ClutchPreview").get_signal_by_name("ReferenceAhead").maximum
+    assert preview.signals["ReferenceAhead"] == pytest.approx(top, abs=1e-6)
+    assert player.preview_sent == 1 and player.faults.applied[("bias", "ClutchPreview")] == 1

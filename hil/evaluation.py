@@ -121,7 +121,7 @@ _CONSTANT_FORMS: dict[str, Problem] = {}
 
 def constant_reference_problem(problem: Problem) -> Problem:
     """The constant-reference form of ``problem``: ``problem`` itself without ``[problem] preview``,
-    else the problem rebuilt from the same raw tables with ``preview = "none"`` and the box of
+    else the problem rebuilt from the same raw tables without ``preview`` (and ``preview_samples``) and the box of
     x~ without its last entry (r_N, :func:`runtime.config.parameter_names`). Its stage cost is
     cost (28) against the reference of the sample; cached per problem hash.
 
@@ -133,6 +133,7 @@ def constant_reference_problem(problem: Problem) -> Problem:
     if key not in _CONSTANT_FORMS:
         table = dict(problem.raw["problem"])
         table.pop("preview", None)
+        table.pop("preview_samples", None)
         n = len(parameter_names("none"))
         for name in ("box_lo", "box_hi"):
             table[name] = list(table[name])[:n]
@@ -190,9 +191,11 @@ def reference_moves(r: np.ndarray, *, r_tol: float = 1e-7, merge_gap: int = 2) -
 
 
 def preview_lookahead(problem: Problem) -> float:
-    """How far ahead the controllers of a run of ``problem`` may see the reference [s]: the
-    horizon N Ts with ``[problem] preview``, else 0."""
-    return problem.horizon * problem.Ts if problem.spec.get("preview", "none") != "none" else 0.0
+    """How far ahead the controllers of a run of ``problem`` may see the reference [s]: L Ts
+    (``[problem] preview_samples``, default the horizon N) with ``[problem] preview``, else 0."""
+    if problem.spec.get("preview", "none") == "none":
+        return 0.0
+    return problem.spec.get("preview_samples", problem.horizon) * problem.Ts
 
 
 def step_metrics(cycles: Mapping[str, np.ndarray], truth: Optional[Mapping[str, np.ndarray]] = None, *,

@@ -56,7 +56,7 @@ __all__ = [
     "ProblemConfig", "RuntimeConfig", "ControllerSettings", "PredictorSettings", "FailsafeSettings",
     "LoopSettings", "WatchdogSettings", "EstimatorSettings", "SendSettings", "RtSettings", "LogSettings",
     "RecoverySettings", "PlausibilitySettings", "PLANT_RANGES", "TS_MAX", "read_common_keys", "read_box", "read_e_sat",
-    "read_preview", "PREVIEW_MODES", "PREVIEW_NAME", "parameter_names",
+    "read_preview", "read_preview_samples", "preview_shape", "PREVIEW_MODES", "PREVIEW_NAME", "parameter_names",
     "load_problem_config", "load_runtime_config", "runtime_config_from_mapping",
     "default_runtime_config_path", "ACTIONS", "OUT_OF_DOMAIN_ACTIONS",
 ]
@@ -85,6 +85,7 @@ class ProblemConfig:
     y_max: float
     horizon: int = 10
     preview: str = "none"
+    preview_samples: int = 10
 
     @property
     def has_preview(self) -> bool:
@@ -93,8 +94,8 @@ class ProblemConfig:
 
     @property
     def preview_horizon(self) -> float:
-        """How far ahead the previewed reference r_N lies [s]: ``horizon * Ts``."""
-        return self.horizon * self.Ts
+        """How far ahead the previewed reference r_N lies [s]: ``preview_samples * Ts`` (L Ts)."""
+        return self.preview_samples * self.Ts
 
     def problem_hash(self) -> str:
         """:func:`runtime.hashing.problem_hash` of the raw tables."""
@@ -175,10 +176,11 @@ def read_box(t: Table, names: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
-#: ``[problem] preview``: ``none`` (the paper's constant reference over the horizon, the default)
-#: or ``linear`` (the reference moves linearly from r to the previewed r_N = r(t + N Ts) over the
-#: horizon; x~ gets r_N as its last entry).
-PREVIEW_MODES: tuple[str, ...] = ("none", "linear")
+#: ``[problem] preview``: ``none`` (the paper's constant reference over the horizon, the default),
+#: ``linear`` (the reference moves linearly from r to the previewed r_N = r(t + L Ts) over the first
+#: L samples, then stays) or ``step`` (r until sample L, r_N from there); L = ``preview_samples``
+#: (default: the horizon N). x~ gets r_N as its last entry.
+PREVIEW_MODES: tuple[str, ...] = ("none", "linear", "step")
 
 #: Name of the previewed reference in x~ (the entry after r when ``preview`` is not ``none``).
 PREVIEW_NAME = "r_N"
@@ -196,6 +198,38 @@ def read_preview(t: Table) -> str:
     'linear'
     """
     return t.string("preview", "none", choices=PREVIEW_MODES)
+
+
+def read_preview_samples(t: Table, horizon: int) -> int:
+    """``[problem] preview_samples`` L: how many samples ahead the previewed r_N lies, 1..N
+    (default N = ``horizon``).
+
+    :raises qempc.errors.ConfigError: (the table's error class) not an integer in 1..N
+
+    >>> from qempc.errors import ConfigError
+    >>> read_preview_samples(Table({}, "problem", "<doc>", ConfigError), 10)
+    10
+    >>> read_preview_samples(Table({"preview_samples": 3}, "problem", "<doc>", ConfigError), 10)
+    3
+    """
+    return t.integer("preview_samples", horizon, lo=1, hi=horizon)
+
+
+def preview_shape(preview: str, samples: int, horizon: int) -> tuple[float, ...]:
+    """phi_0..phi_N of a preview mode: stage k tracks r_k = r + (r_N - r) phi_k.
+
+    >>> preview_shape("linear", 4, 6)
+    (0.0, 0.25, 0.5, 0.75, 1.0, 1.0, 1.0)
+    >>> preview_shape("step", 2, 4)
+    (0.0, 0.0, 1.0, 1.0, 1.0)
+    >>> preview_shape("none", 3, 3)
+    (0.0, 0.0, 0.0, 0.0)
+    """
+    if preview == "linear":
+        return tuple(min(k, samples) / samples for k in range(horizon + 1))
+    if preview == "step":
+        return tuple(float(k >= samples) for k in range(horizon + 1))
+    return (0.0,) * (horizon + 1)
 
 
 def parameter_names(preview: str) -> tuple[str, ...]:
@@ -232,11 +266,12 @@ def load_problem_config(path: str | os.PathLike | None = None) -> ProblemConfig:
     _check_plant(_table(data["plant"], "plant", source), spec["Ts"])
     e_sat = read_e_sat(t)
     preview = read_preview(t)
+    samples = read_preview_samples(t, spec["horizon"])
     box_lo, box_hi = read_box(t, parameter_names(preview))
     return ProblemConfig(source=source, plant=dict(data["plant"]), problem=dict(data["problem"]), Ts=spec["Ts"],
                          e_sat=e_sat, levels=tuple(spec["levels"]), box_lo=tuple(box_lo.tolist()),
                          box_hi=tuple(box_hi.tolist()), y_min=spec["y_min"], y_max=spec["y_max"],
-                         horizon=spec["horizon"], preview=preview)
+                         horizon=spec["horizon"], preview=preview, preview_samples=samples)
 
 
 # ---------------------------------------------------------------------------

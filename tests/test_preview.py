@@ -91,7 +91,7 @@ def test_problem_preview_key(tmp_path):
     assert parameter_names("linear") == ("e", "v", "p_A", "r", "r_N")
     with pytest.raises(RuntimeConfigError, match="box_lo"):
         load_problem_config(_problem_file(tmp_path, "linear", box_entries=4))
-    with pytest.raises(RuntimeConfigError, match=r"preview: expected one of none, linear, got 'cubic'"):
+    with pytest.raises(RuntimeConfigError, match=r"preview: expected one of none, linear, step, got 'cubic'"):
         load_problem_config(_problem_file(tmp_path, "cubic"))
 
 

@@ -80,8 +80,9 @@ def test_preview_none_is_the_paper_problem(const, preview_config):
 def test_preview_problem_definition(const, preview):
     assert preview.param_names == ("e", "v", "p_A", "r", "r_N")
     assert preview.param_units == ("m", "m/s", "Pa", "m", "m")
-    assert preview.state_names == ("y", "v", "p_A", "r", "dr")
+    assert preview.state_names == ("y", "v", "p_A", "k")
     assert preview.spec["preview"] == "linear" and preview.hash() != const.hash()
+    assert preview.spec["preview_samples"] == preview.horizon  # default L = N
     assert preview.box_lo.tolist() == const.box_lo.tolist() + [const.box_lo[3]]
     assert preview.box_hi.tolist() == const.box_hi.tolist() + [const.box_hi[3]]
     assert (preview.horizon, preview.Ts, preview.y_max) == (const.horizon, const.Ts, const.y_max)
@@ -97,29 +98,41 @@ def test_r_n_equal_r_is_the_constant_problem_bit_for_bit(const, preview):
     assert np.array_equal(a.U, b.U)
 
 
-def test_kernels_track_the_linear_reference(const, preview):
-    """r_k = r + k dr reaches r_N at k = N; (y, v, p_A) and the input cost are the plain model's."""
-    k, th, N = preview.kernels, preview.theta, preview.horizon
+@pytest.mark.parametrize("mode, samples", [("linear", 10), ("linear", 3), ("step", 1), ("step", 4)])
+def test_kernels_track_the_previewed_reference(const, preview_config, mode, samples):
+    """Stage k tracks r_k = r + (r_N - r) phi_k (linear over L samples, or a step at L);
+    (y, v, p_A) and the input cost are the plain model's; stage N and (6) are against r_N."""
+    cfg = copy.deepcopy(preview_config)
+    cfg["problem"].update(preview=mode, preview_samples=samples)
+    prob = clutch_problem(cfg)
+    k, th, N = prob.kernels, prob.theta, prob.horizon
     prm = ClutchParams.from_mapping(const.plant).as_array()
-    xt = np.array([0.001, 0.02, 3.0e5, 0.006, 0.017])
-    s, s_next = np.empty(5), np.empty(5)
+    r, r_n = 0.006, 0.017
+    xt = np.array([0.001, 0.02, 3.0e5, r, r_n])
+    s, s_next = np.empty(4), np.empty(4)
     k.init(xt, th, s)
-    assert s.tolist() == [0.005, 0.02, 3.0e5, 0.006, (0.017 - 0.006) / N]
+    assert s.tolist() == [0.005, 0.02, 3.0e5, 0.0]
     for step in range(N):
+        phi = min(step / samples, 1.0) if mode == "linear" else float(step >= samples)
+        r_k = r + (r_n - r) * phi
+        assert k.stage_state(s, xt, th) == pytest.approx(const.spec["Q"] * ((s[0] - r_k) / r_k) ** 2, rel=1e-12)
         u = (FILL, HOLD, VENT)[step % 3]
         assert k.stage_input(s, u, xt, th) == const.kernels.stage_input(s[:3].copy(), u, xt[:4], const.theta)
         assert k.stage_input(s, u, xt, th) == pytest.approx(const.spec["R"] * (
             valve_flow(s[2], u, prm) / ClutchParams.from_mapping(const.plant).w_span) ** 2, rel=1e-15)
         k.step(s, u, th, s_next)
         y, v, p = simplified_step(s[0], s[1], s[2], u, const.Ts, const.spec["substeps"], prm)
-        assert s_next[:3].tolist() == [y, v, p]
+        assert s_next.tolist() == [y, v, p, step + 1.0]
         s[:] = s_next
-        r_k = 0.006 + (step + 1) * (0.017 - 0.006) / N
-        assert s[3] == pytest.approx(r_k, rel=1e-14, abs=0.0)
-        assert k.stage_state(s, xt, th) == const.spec["Q"] * ((s[0] - s[3]) / s[3]) ** 2
-    assert s[3] == pytest.approx(0.017, rel=1e-14, abs=0.0)  # r_k at k = N is r_N
-    assert k.terminal(s, xt, th) == const.spec["P"] * ((s[0] - 0.017) / 0.017) ** 2
-    assert k.reference(xt, th) == 0.017  # the terminal constraint (6) is against r_N
+    assert k.terminal(s, xt, th) == const.spec["P"] * ((s[0] - r_n) / r_n) ** 2
+    assert k.reference(xt, th) == r_n  # the terminal constraint (6) is against r_N
+
+
+def test_preview_samples_is_checked(preview_config):
+    cfg = copy.deepcopy(preview_config)
+    cfg["problem"]["preview_samples"] = 11
+    with pytest.raises(PartitionConfigError, match=r"preview_samples: must be <= 10"):
+        clutch_problem(cfg)
 
 
 def test_sequence_cost_is_cost_28_against_r_k(const, preview):

@@ -6,13 +6,14 @@ s = [y, v, p_A]. The kernels below are the problem's model and cost; the
 online MINLP (:mod:`partition_tools.minlp_controller`) evaluates the same
 Python functions on CasADi symbols.
 
-Reference preview (``[problem] preview = "linear"``, issue 20; default ``"none"``,
-the paper's constant reference): x~ = [e, v, p_A, r, r_N] with r_N the reference
-at the horizon's end, the model state augmented with the previewed reference,
-s = [y, v, p_A, r_k, dr], r_0 = r, dr = (r_N - r) / N, r_{k+1} = r_k + dr. The
-stage cost (28) is charged against r_k, the terminal cost and the terminal
-constraint (6) against r_N (the ``preview_*`` kernels). With r_N = r, dr = 0 and
-every cost term is the constant-reference one bit for bit.
+Reference preview (``[problem] preview = "linear"`` or ``"step"``, issue 20; default
+``"none"``, the paper's constant reference): x~ = [e, v, p_A, r, r_N] with r_N the
+reference L = ``preview_samples`` samples ahead, the model state counts the samples,
+s = [y, v, p_A, k]. Stage k of cost (28) is charged against
+r_k = r + (r_N - r) phi_k (:func:`runtime.config.preview_shape`: ``linear`` moves from
+r to r_N over the first L samples, ``step`` jumps at sample L), the terminal cost and
+constraint (6) against r_N (phi_N = 1; the ``preview_*`` kernels). With r_N = r every
+cost term is the constant-reference one.
 """
 from __future__ import annotations
 
@@ -25,10 +26,11 @@ from typing import Any
 import numpy as np
 
 from plant_emulator.errors import ParameterError
-from plant_emulator.params import I_KL as _I_KL, I_LL as _I_LL, I_ML as _I_ML, ClutchParams
+from plant_emulator.params import I_KL as _I_KL, I_LL as _I_LL, I_ML as _I_ML, N_PARAMS, ClutchParams
 from plant_emulator.physics import FILL, HOLD, VENT, holding_pressure, simplified_step, valve_flow
 from qempc import paths
-from runtime.config import TS_MAX, parameter_names, read_box, read_common_keys, read_e_sat, read_preview
+from runtime.config import (TS_MAX, parameter_names, preview_shape, read_box, read_common_keys, read_e_sat,
+                            read_preview, read_preview_samples)
 from runtime.coordinates import AxisOffset
 
 from ..errors import PartitionConfigError
@@ -43,15 +45,16 @@ PARAM_NAMES = ("e", "v", "p_A", "r")
 PARAM_UNITS = ("m", "m/s", "Pa", "m")
 STATE_NAMES = ("y", "v", "p_A")
 
-#: x~ and model state with reference preview (``[problem] preview = "linear"``)
+#: x~ and model state with reference preview (``[problem] preview``)
 PREVIEW_PARAM_NAMES = parameter_names("linear")
 PREVIEW_PARAM_UNITS = PARAM_UNITS + ("m",)
-PREVIEW_STATE_NAMES = STATE_NAMES + ("r", "dr")
+PREVIEW_STATE_NAMES = STATE_NAMES + ("k",)
 
 # theta layout of the clutch kernels: [Ts, n_sub, Q, R, P, w_span, prm...]
 _C_TS, _C_NSUB, _C_Q, _C_R, _C_P, _C_WSPAN, _C_PRM = range(7)
-# theta layout of the preview kernels: [Ts, n_sub, Q, R, P, w_span, N, prm...]
+# theta layout of the preview kernels: [Ts, n_sub, Q, R, P, w_span, N, prm..., phi_0..phi_N]
 _C_N, _P_PRM = 6, 7
+_P_PHI = _P_PRM + N_PARAMS
 
 
 # -- the kernels (signatures: partition_tools.problem.SIG_*) ---------------------
@@ -100,29 +103,27 @@ def reference(xt, theta):
     return xt[3]
 
 
-# -- the preview kernels (preview = "linear"; s = [y, v, p_A, r_k, dr]) -----------
+# -- the preview kernels (preview = "linear" | "step"; s = [y, v, p_A, k]) --------
 def preview_init(xt, theta, s):
-    """s_0 = [r - e, v, p_A, r, (r_N - r) / N]."""
+    """s_0 = [r - e, v, p_A, 0] (the last entry counts the samples)."""
     s[0] = xt[3] - xt[0]
     s[1] = xt[1]
     s[2] = xt[2]
-    s[3] = xt[3]
-    s[4] = (xt[4] - xt[3]) / theta[_C_N]
+    s[3] = 0.0
 
 
 def preview_step(s, u, theta, s_out):
-    """One sample of the 3rd-order model (25)-(27); r_{k+1} = r_k + dr."""
+    """One sample of the 3rd-order model (25)-(27); k + 1."""
     y, v, p = simplified_step(s[0], s[1], s[2], u, theta[_C_TS], int(theta[_C_NSUB]), theta[_P_PRM:])
     s_out[0] = y
     s_out[1] = v
     s_out[2] = p
-    s_out[3] = s[3] + s[4]
-    s_out[4] = s[4]
+    s_out[3] = s[3] + 1.0
 
 
 def preview_stage_state(s, xt, theta):
-    """Q ((y_k - r_k) / r_k)^2."""
-    r = s[3]
+    """Q ((y_k - r_k) / r_k)^2, r_k = r + (r_N - r) phi_k (phi: :func:`runtime.config.preview_shape`)."""
+    r = xt[3] + (xt[4] - xt[3]) * theta[_P_PHI + int(s[3])]
     e = (s[0] - r) / r
     return theta[_C_Q] * e * e
 
@@ -134,15 +135,15 @@ def preview_stage_input(s, u, xt, theta):
 
 
 def preview_terminal(s, xt, theta):
-    """P ((y_N - r_N) / r_N)^2."""
-    r = xt[4]
+    """P ((y_N - r_N) / r_N)^2 with r_N the reference of stage N (phi_N)."""
+    r = xt[3] + (xt[4] - xt[3]) * theta[_P_PHI + int(theta[_C_N])]
     e = (s[0] - r) / r
     return theta[_C_P] * e * e
 
 
 def preview_reference(xt, theta):
-    """r_N (the last entry of x~), for the terminal constraint (6)."""
-    return xt[4]
+    """The reference of stage N, for the terminal constraint (6)."""
+    return xt[3] + (xt[4] - xt[3]) * theta[_P_PHI + int(theta[_C_N])]
 
 
 @functools.cache
@@ -223,12 +224,13 @@ def holding_pressure_coordinates(prm: np.ndarray, lo: np.ndarray, hi: np.ndarray
                       unit="Pa", description="p_A - p_eq(r - e)")
 
 
-def _theta(spec: dict, prm: ClutchParams, preview: str) -> np.ndarray:
-    """The kernels' constants (layouts: ``_C_*``; with preview N before ``prm``)."""
+def _theta(spec: dict, prm: ClutchParams) -> np.ndarray:
+    """The kernels' constants (layouts: ``_C_*``; with preview N before ``prm``, the shape after)."""
     head = [spec["Ts"], float(spec["substeps"]), spec["Q"], spec["R"], spec["P"], prm.w_span]
-    if preview != "none":
-        head.append(float(spec["horizon"]))
-    return np.concatenate([head, prm.as_array()]).astype(np.float64)
+    if "preview" not in spec:
+        return np.concatenate([head, prm.as_array()]).astype(np.float64)
+    shape = preview_shape(spec["preview"], spec["preview_samples"], spec["horizon"])
+    return np.concatenate([head, [float(spec["horizon"])], prm.as_array(), shape]).astype(np.float64)
 
 
 def from_tables(tables: ProblemTables) -> Problem:
@@ -249,6 +251,7 @@ def from_tables(tables: ProblemTables) -> Problem:
     preview = read_preview(t)
     if preview != "none":  # absent / "none": the spec (and the problem hash) stay the paper's
         spec["preview"] = preview
+        spec["preview_samples"] = read_preview_samples(t, spec["horizon"])
     bad = sorted(set(spec["levels"]) - {VENT, HOLD, FILL})
     if bad:
         raise t.err("levels", f"clutch valve states are {VENT} VENT, {HOLD} HOLD, {FILL} FILL; got {bad}")
@@ -261,10 +264,11 @@ def from_tables(tables: ProblemTables) -> Problem:
     return make_problem(tables, spec, plant, param_names=names,
                         param_units=PREVIEW_PARAM_UNITS if with_preview else PARAM_UNITS,
                         state_names=PREVIEW_STATE_NAMES if with_preview else STATE_NAMES,
-                        theta=_theta(spec, prm, preview),
+                        theta=_theta(spec, prm),
                         kernels=preview_kernels() if with_preview else module_kernels(__name__),
                         description="electropneumatic clutch actuator, 3rd-order model (25)-(27), "
-                                    "cost (28)" + (", linear reference preview to r_N" if with_preview else ""),
+                                    "cost (28)" + (f", {preview} reference preview to r_N at {spec.get('preview_samples')} "
+                                                  "samples" if with_preview else ""),
                         regions={"operating_tube": functools.partial(operating_tube, prm.as_array())},
                         coordinates={"holding_pressure": holding_pressure_coordinates(prm.as_array(), lo, hi)})
 
@@ -286,9 +290,9 @@ def clutch_problem(config: str | os.PathLike | Mapping[str, Any] | None = None) 
     ``[problem]`` is read as the runtime reads it (:mod:`runtime.config`): the common
     keys with ``Ts`` <= ``TS_MAX``, ``e_sat`` required (eq. (30)), then ``substeps``,
     ``preview`` (:func:`runtime.config.read_preview`) and the box X with r > 0, p_A > 0 and
-    |e| <= e_sat. With ``preview = "linear"`` x~ = [e, v, p_A, r, r_N] (box of 5 entries,
-    r_N > 0) and the stage cost is charged against the reference moving linearly from r to
-    r_N over the horizon (the module doc).
+    |e| <= e_sat. With ``preview`` (``linear`` or ``step``, ``preview_samples`` L)
+    x~ = [e, v, p_A, r, r_N] (box of 5 entries, r_N > 0) and the stage cost is charged against
+    the previewed reference r_k (the module doc).
 
     :raises PartitionConfigError: for a config that cannot be read or a bad ``[plant]`` or
         ``[problem]`` key (named).

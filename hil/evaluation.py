@@ -28,7 +28,7 @@ rho_0 (C_v,in + C_v,out) P_S``. Q, R and w_span are the problem's. The model
 state and parameters of cycle k are the record's columns named like the
 problem's (:attr:`~partition_tools.problem.Problem.state_names`, ``param_names``:
 ``y, v, p_A`` and ``e, v, p_A, r``). There is no terminal term. With reference preview
-(``[problem] preview``, x~ = [e, v, p_A, r, r_N]) the cost is the same sum, charged
+(``[problem] preview``, x~ = [e, v, p_A, r, dr]) the cost is the same sum, charged
 against the recorded r(t) of each sample whatever the controller knew in
 advance (r_N is not used), by the stage cost of the problem's constant-reference
 form (:func:`constant_reference_problem`: the same tables without ``preview``),

@@ -63,13 +63,13 @@ def shift_sequence(seq: np.ndarray | None) -> np.ndarray | None:
 
 
 def parameter_vector(xt: Sequence[float], n: int = 4) -> np.ndarray:
-    """x~ as a float64 (n,) array: [e, v, p_A, r] (n = 4), [e, v, p_A, r, r_N] with preview
+    """x~ as a float64 (n,) array: [e, v, p_A, r] (n = 4), [e, v, p_A, r, dr] with preview
     (n = 5), or the problem's own n entries (SolverError otherwise).
 
     :raises SolverError: if ``xt`` does not have ``n`` values.
     """
     x = np.asarray(xt, dtype=np.float64).reshape(-1)
     if x.shape != (n,):
-        names = {4: " [e, v, p_A, r]", 5: " [e, v, p_A, r, r_N]"}.get(n, "")
+        names = {4: " [e, v, p_A, r]", 5: " [e, v, p_A, r, dr]"}.get(n, "")
         raise SolverError(f"xt: expected {n} values{names}, got shape {x.shape}")
     return x

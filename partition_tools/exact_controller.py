@@ -32,7 +32,7 @@ __all__ = ["ExactController", "RUNTIME_PARAMETERS"]
 
 #: The parameter vectors the runtime gives a controller, by length: x~ without and with the
 #: previewed reference r_N (``[problem] preview``, :func:`runtime.config.parameter_names`).
-RUNTIME_PARAMETERS = {4: "[e, v, p_A, r]", 5: "[e, v, p_A, r, r_N] with preview = \"linear\""}
+RUNTIME_PARAMETERS = {4: "[e, v, p_A, r]", 5: "[e, v, p_A, r, dr] with [problem] preview"}
 
 
 class ExactController(Controller):

@@ -18,8 +18,9 @@ The ``[problem]`` table is validated by one set of readers, here because the
 runtime reads the same file the offline tools build from (``partition_tools``
 uses them for every problem): :func:`read_common_keys` (Ts, horizon, levels,
 Q, R, P, y_min, y_max, delta), :func:`read_box` (box X), :func:`read_preview`
-(``preview``: ``none``, the default, or ``linear``: x~ = [e, v, p_A, r, r_N] with
-r_N = r(t + N Ts), so the box has 5 entries, :func:`parameter_names`) and
+(``preview``: ``none``, the default, ``linear`` or ``step``: x~ = [e, v, p_A, r, dr] with
+dr = r_N - r, r_N = r(t + L Ts), L = ``preview_samples``, so the box has 5 entries,
+:func:`parameter_names`) and
 :func:`read_e_sat` (the clutch's error saturation, required: every shipped clutch
 config states it). The problem file's physical values are range-checked when it is read
 (:func:`load_problem_config`): ``[problem] Ts`` in (0, 1] s (a ``Ts = 10`` typo
@@ -89,7 +90,7 @@ class ProblemConfig:
 
     @property
     def has_preview(self) -> bool:
-        """True when the problem's parameter vector carries the previewed reference r_N."""
+        """True when the problem's parameter vector carries the previewed change dr = r_N - r."""
         return self.preview != "none"
 
     @property
@@ -179,11 +180,11 @@ def read_box(t: Table, names: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
 #: ``[problem] preview``: ``none`` (the paper's constant reference over the horizon, the default),
 #: ``linear`` (the reference moves linearly from r to the previewed r_N = r(t + L Ts) over the first
 #: L samples, then stays) or ``step`` (r until sample L, r_N from there); L = ``preview_samples``
-#: (default: the horizon N). x~ gets r_N as its last entry.
+#: (default: the horizon N). x~ gets dr = r_N - r, the previewed change, as its last entry.
 PREVIEW_MODES: tuple[str, ...] = ("none", "linear", "step")
 
 #: Name of the previewed reference in x~ (the entry after r when ``preview`` is not ``none``).
-PREVIEW_NAME = "r_N"
+PREVIEW_NAME = "dr"
 
 
 def read_preview(t: Table) -> str:
@@ -233,10 +234,10 @@ def preview_shape(preview: str, samples: int, horizon: int) -> tuple[float, ...]
 
 
 def parameter_names(preview: str) -> tuple[str, ...]:
-    """The names of x~ for a preview mode: ``(e, v, p_A, r)``, plus ``r_N`` with preview.
+    """The names of x~ for a preview mode: ``(e, v, p_A, r)``, plus ``dr`` (r_N - r) with preview.
 
     >>> parameter_names("linear")
-    ('e', 'v', 'p_A', 'r', 'r_N')
+    ('e', 'v', 'p_A', 'r', 'dr')
     """
     return MEASURED_STATE_COLUMNS + ((PREVIEW_NAME,) if preview != "none" else ())
 

@@ -171,7 +171,7 @@ def record_gaps(record: dict[str, np.ndarray]) -> dict[str, int]:
 
 def controller_state(record: dict[str, np.ndarray]) -> np.ndarray:
     """The x~ = [e, v, p_A, r] each cycle's controller was given, shape (n, 4); with the column
-    ``r_N`` (a problem with preview) x~ = [e, v, p_A, r, r_N], shape (n, 5).
+    ``r_N`` (a problem with preview) x~ = [e, v, p_A, r, dr] with dr = r_N - r, shape (n, 5).
 
     The predicted state (``e_pred, v_pred, p_A_pred, r``) where the record has it
     (finite ``e_pred``), else the measured one (``e, v, p_A, r``; also for records
@@ -183,5 +183,6 @@ def controller_state(record: dict[str, np.ndarray]) -> np.ndarray:
         use = np.isfinite(pred[:, 0])
         measured[use] = pred[use]
     if PREVIEW_COLUMN in record:
-        measured = np.column_stack([measured, np.asarray(record[PREVIEW_COLUMN], dtype=float)])
+        dr = np.asarray(record[PREVIEW_COLUMN], dtype=float) - measured[:, 3]
+        measured = np.column_stack([measured, dr])
     return measured

@@ -33,7 +33,7 @@ One cycle (:meth:`ControlLoop.cycle`) is five named steps:
    state (y, v, p_A) predicted over the valve delay with the command in
    flight (the last ``ValveCommand`` sent, :mod:`runtime.predictor`);
    x~ = [e, v, p_A, r] of that state with e saturated to +-e_sat (a problem with
-   ``[problem] preview`` gets x~ = [e, v, p_A, r, r_N], r_N from the latest valid
+   ``[problem] preview`` gets x~ = [e, v, p_A, r, dr], dr = r_N - r with r_N from the latest valid
    ``ClutchPreview`` or r when it is missing, stale, implausible or of another
    horizon: :class:`runtime.state.PreviewInput`, fault bit PREVIEW_FALLBACK, counted
    in ``preview_fallback_cycles``; a problem without preview ignores ``ClutchPreview``

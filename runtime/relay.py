@@ -106,7 +106,7 @@ class RelayController(Controller):
     ``decide(xt)`` with ``xt = [e, v, p_A, r]`` returns a ``Decision`` with
     ``leaf = -1``, ``depth = 0``, ``clamped = False``, ``feasible = True``
     (the relay has no partition and no optimisation problem). With a previewed
-    reference, ``xt = [e, v, p_A, r, r_N]`` (r_N = r(t + N Ts), ``[problem] preview``),
+    reference, ``xt = [e, v, p_A, r, dr]`` (dr = r_N - r, r_N = r(t + L Ts), ``[problem] preview``),
     the relay tracks the lead reference of :meth:`lead_reference` instead of r
     (``preview_horizon`` = N Ts needed); a 4-entry x~ is decided exactly as before.
 
@@ -167,17 +167,18 @@ class RelayController(Controller):
         """e_lead = e - t_lead * v [m]."""
         return e - self.settings.t_lead * v
 
-    def lead_reference(self, r: float, r_n: float) -> float:
-        """r_lead = r + (r_N - r) min(1, preview_lead / (N Ts)) [m]: the previewed reference
-        ``preview_lead`` ahead on the line from r to r_N (r itself for a non-finite r_N).
+    def lead_reference(self, r: float, dr: float) -> float:
+        """r_lead = r + dr min(1, preview_lead / H) [m] (dr = r_N - r, H the preview horizon L Ts):
+        the previewed reference ``preview_lead`` ahead on the line from r to r_N (r itself for a
+        non-finite dr).
 
         :raises ValueError: without ``preview_horizon``.
         """
         if self.preview_horizon is None:
             raise ValueError("relay: a previewed reference r_N needs preview_horizon (N Ts)")
-        if not math.isfinite(r_n):
+        if not math.isfinite(dr):
             return r
-        return r + (r_n - r) * min(1.0, self.settings.preview_lead / self.preview_horizon)
+        return r + dr * min(1.0, self.settings.preview_lead / self.preview_horizon)
 
     def switch(self, e_lead: float, p_a: float, r: float) -> int:
         """The relay law on (e_lead, p_A, r): updates and returns the valve state."""
@@ -202,14 +203,14 @@ class RelayController(Controller):
         return u
 
     def decide(self, xt: np.ndarray) -> Decision:
-        """The relay law on x~ = [e, v, p_A, r] or, with preview, [e, v, p_A, r, r_N] (HOLD, not
-        feasible, for a non-finite state; a non-finite r_N: the constant reference r).
+        """The relay law on x~ = [e, v, p_A, r] or, with preview, [e, v, p_A, r, dr] (HOLD, not
+        feasible, for a non-finite state; a non-finite dr: the constant reference r).
 
         :raises ValueError: if ``xt`` has neither 4 nor 5 entries, or 5 without ``preview_horizon``.
         """
         xt = np.asarray(xt, dtype=float)
         if xt.shape not in ((4,), (5,)):
-            raise ValueError(f"xt: expected shape (4,) = [e, v, p_A, r] or (5,) = [e, v, p_A, r, r_N], "
+            raise ValueError(f"xt: expected shape (4,) = [e, v, p_A, r] or (5,) = [e, v, p_A, r, dr], "
                              f"got {xt.shape}")
         e, v, p_a, r = (float(c) for c in xt[:4])
         if not (math.isfinite(e) and math.isfinite(v) and math.isfinite(p_a) and math.isfinite(r)):

@@ -4,7 +4,7 @@
   when it was received on the loop clock (older queued frames are replaced,
   never used).
 - :class:`StateBuilder` makes x~ = [e, v, p_A, r] (with a reference preview,
-  ``[problem] preview``: x~ = [e, v, p_A, r, r_N]) with e = r - y saturated to
+  ``[problem] preview``: x~ = [e, v, p_A, r, dr], dr = r_N - r) with e = r - y saturated to
   +-e_sat (eq. (30)) and, for a controller with a domain, says whether x~ lies
   outside it by more than the configured margin (out of domain). A controller
   without a domain (``domain`` None: the online exact/MINLP solvers, the relay)
@@ -123,7 +123,7 @@ class StateBuilder:
 
     def build(self, y: float, v: float, p_a: float, r: float,
               r_n: Optional[float] = None) -> tuple[list[float], bool]:
-        """(x~, out_of_domain); x~ = [e, v, p_A, r], plus r_N when ``r_n`` is given;
+        """(x~, out_of_domain); x~ = [e, v, p_A, r], plus dr = r_N - r when ``r_n`` is given;
         out_of_domain is always False without a domain."""
         e = r - y
         es = self.e_sat
@@ -134,8 +134,9 @@ class StateBuilder:
         xt = [e, v, p_a, r]
         olo, ohi = self.outer_lo, self.outer_hi
         if r_n is not None:
-            xt.append(r_n)
-            if olo is not None and len(olo) > 4 and not olo[4] <= r_n <= ohi[4]:
+            dr = r_n - r
+            xt.append(dr)
+            if olo is not None and len(olo) > 4 and not olo[4] <= dr <= ohi[4]:
                 return xt, True
         if olo is None:
             return xt, False

@@ -244,32 +244,32 @@ class ScriptedNode:
 
 # --------------------------------------------------------------------------- reference preview
 def preview_problem(problem, preview: str = "linear"):
-    """``problem`` (a :class:`runtime.config.ProblemConfig`) with ``[problem] preview``: x~ gets
-    r_N (same bounds as r) as its 5th entry."""
+    """``problem`` (a :class:`runtime.config.ProblemConfig`) with ``[problem] preview`` (L = N):
+    x~ gets dr = r_N - r (any change within the range of r) as its 5th entry."""
     import dataclasses
 
+    span = problem.box_hi[3] - problem.box_lo[3]
     return dataclasses.replace(problem, preview=preview, problem={**problem.problem, "preview": preview},
-                               box_lo=problem.box_lo + problem.box_lo[3:4],
-                               box_hi=problem.box_hi + problem.box_hi[3:4])
+                               box_lo=problem.box_lo + (-span,), box_hi=problem.box_hi + (span,))
 
 
-def tiny_preview_tree(problem, r_split: float = 0.015) -> TreeArtifact:
-    """The tiny tree with a 5th axis r_N (``problem``: a :func:`preview_problem`): below
-    ``r_split`` the tiny tree's leaves, above it one FILL leaf."""
+def tiny_preview_tree(problem, dr_split: float = 0.005) -> TreeArtifact:
+    """The tiny tree with a 5th axis dr = r_N - r (``problem``: a :func:`preview_problem`): below
+    ``dr_split`` the tiny tree's leaves, above it one FILL leaf."""
     base = tiny_tree(box=(problem.box_lo[:4], problem.box_hi[:4]))
     dim, leaf = base.split_dim, base.split_dim < 0
     n_leaves = len(base.leaf_u)
     shift = lambda a: np.where(leaf, a, a + 1)  # noqa: E731 - node indices move down by the new root
     return TreeArtifact.from_arrays(
         split_dim=np.concatenate([[4], dim, [-1]]),
-        split_value=np.concatenate([[r_split], base.split_value, [0.0]]),
+        split_value=np.concatenate([[dr_split], base.split_value, [0.0]]),
         left=np.concatenate([[1], shift(base.left), [n_leaves]]),
         right=np.concatenate([[len(dim) + 1], shift(base.right), [-1]]),
         box_lo=problem.box_lo, box_hi=problem.box_hi, leaf_u=np.append(base.leaf_u, FILL),
         leaf_sequence=np.vstack([base.leaf_sequence, np.full((1, base.leaf_sequence.shape[1]), FILL)]),
         leaf_eps=np.zeros(n_leaves + 1), leaf_tolerance=np.full(n_leaves + 1, 1e-3),
         leaf_status=np.append(base.leaf_status, LEAF_OK),
-        param_names=["e", "v", "p_A", "r", "r_N"], param_units=["m", "m/s", "Pa", "m", "m"],
+        param_names=["e", "v", "p_A", "r", "dr"], param_units=["m", "m/s", "Pa", "m", "m"],
         levels=list(problem.levels), problem_hash=problem.problem_hash(), settings_hash="0" * 64,
         settings={}, problem={"plant": problem.plant, "problem": problem.problem},
         stats={"note": "tiny hand-made test tree with preview"})

@@ -93,13 +93,13 @@ def test_step_metrics_window_ends_where_the_next_move_is_previewed():
     assert ahead["settling_time_s"] == pytest.approx(0.1, abs=0.011)
 
 
-def test_controller_state_has_r_n_when_recorded():
+def test_controller_state_has_dr_when_r_n_is_recorded():
     names = columns(True)
     rec = {c: np.full(3, np.nan) for c in names}
     rec.update(e=np.zeros(3), v=np.ones(3), p_A=np.full(3, 2e5), r=np.full(3, 0.01),
                **{PREVIEW_COLUMN: np.full(3, 0.02)})
     x = controller_state(rec)
-    assert x.shape == (3, 5) and np.all(x[:, 4] == 0.02) and np.all(x[:, 3] == 0.01)
+    assert x.shape == (3, 5) and np.all(x[:, 4] == 0.02 - 0.01) and np.all(x[:, 3] == 0.01)  # dr = r_N - r
     del rec[PREVIEW_COLUMN]
     assert controller_state(rec).shape == (3, 4)
     assert names.index(PREVIEW_COLUMN) == names.index("r") + 1 and columns(False) == columns()

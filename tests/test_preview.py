@@ -1,5 +1,5 @@
 """The reference preview (issue 20, first slice): ``ClutchPreview`` on the bus, ``[problem] preview``,
-r_N in x~ = [e, v, p_A, r, r_N] and the fallback to r_N = r.
+dr = r_N - r in x~ = [e, v, p_A, r, dr] and the fallback to r_N = r (dr = 0).
 
 The loop runs on python-can's virtual bus against the scripted node of ``support`` and is
 serviced with explicit times, so every test is deterministic.
@@ -72,7 +72,7 @@ def _problem_file(tmp_path: Path, preview: str | None, box_entries: int = 5) -> 
     lo, hi = "box_lo = [-0.005, -0.05, 101300.0, 0.0001]", "box_hi = [0.005, 0.15, 950000.0, 0.024]"
     assert lo in text and hi in text
     if box_entries == 5:
-        text = text.replace(lo, lo[:-1] + ", 0.0001]").replace(hi, hi[:-1] + ", 0.024]")
+        text = text.replace(lo, lo[:-1] + ", -0.0239]").replace(hi, hi[:-1] + ", 0.0239]")
     if preview is not None:
         text = text.replace("horizon = 10", f'horizon = 10\npreview = "{preview}"')
     path = tmp_path / "clutch.toml"
@@ -85,10 +85,15 @@ def test_problem_preview_key(tmp_path):
     assert (shipped.preview, shipped.has_preview, len(shipped.box_lo)) == ("none", False, 4)
     assert shipped.preview_horizon == pytest.approx(HORIZON)
     prob = load_problem_config(_problem_file(tmp_path, "linear"))
-    assert (prob.preview, prob.has_preview, prob.horizon) == ("linear", True, 10)
-    assert prob.box_lo[4] == prob.box_lo[3] and prob.box_hi[4] == prob.box_hi[3]
+    assert (prob.preview, prob.has_preview, prob.horizon, prob.preview_samples) == ("linear", True, 10, 10)
+    assert prob.preview_horizon == pytest.approx(HORIZON)       # L = N by default
+    assert (prob.box_lo[4], prob.box_hi[4]) == (-0.0239, 0.0239)
     assert prob.problem_hash() != shipped.problem_hash()
-    assert parameter_names("linear") == ("e", "v", "p_A", "r", "r_N")
+    assert parameter_names("linear") == ("e", "v", "p_A", "r", "dr")
+    text = _problem_file(tmp_path, "step").read_text().replace('preview = "step"', 'preview = "step"\npreview_samples = 3')
+    (tmp_path / "l3.toml").write_text(text)
+    prob3 = load_problem_config(tmp_path / "l3.toml")
+    assert (prob3.preview, prob3.preview_samples) == ("step", 3) and prob3.preview_horizon == pytest.approx(0.03)
     with pytest.raises(RuntimeConfigError, match="box_lo"):
         load_problem_config(_problem_file(tmp_path, "linear", box_entries=4))
     with pytest.raises(RuntimeConfigError, match=r"preview: expected one of none, linear, step, got 'cubic'"):
@@ -111,7 +116,7 @@ def test_preview_problem_gets_r_n_from_the_frame(channel, problem):
     loop, node = make(channel, preview_problem(problem), ctrl)
     rows = [step(loop, node, k, r=0.010, r_n=0.004 + 0.001 * k) for k in range(4)]
     assert [len(x) for x in ctrl.seen] == [5] * 4
-    assert [x[4] for x in ctrl.seen] == pytest.approx([0.004, 0.005, 0.006, 0.007], abs=1e-6)
+    assert [x[3] + x[4] for x in ctrl.seen] == pytest.approx([0.004, 0.005, 0.006, 0.007], abs=1e-6)
     assert [x[3] for x in ctrl.seen] == pytest.approx([0.010] * 4, abs=1e-6)
     assert all(not row.faults & Fault.PREVIEW_FALLBACK for row in rows)
     s = loop.summary()
@@ -122,12 +127,12 @@ def test_preview_problem_gets_r_n_from_the_frame(channel, problem):
 
 def test_tree_with_a_preview_axis_follows_r_n(channel, problem):
     prob = preview_problem(problem)
-    loop, node = make(channel, prob, ExplicitController(tiny_preview_tree(prob, r_split=0.015)))
+    loop, node = make(channel, prob, ExplicitController(tiny_preview_tree(prob, dr_split=0.005)))
     for k in range(3):                                    # settling cycles (failsafe HOLD)
         step(loop, node, k, r_n=0.010)
     rows = [step(loop, node, 3, r_n=0.010), step(loop, node, 4, r_n=0.020), step(loop, node, 5, r_n=0.010)]
     node.collect()
-    assert [row.u for row in rows] == [HOLD, FILL, HOLD]  # e = 0: only r_N above the split fills
+    assert [row.u for row in rows] == [HOLD, FILL, HOLD]  # e = 0: only dr above the split fills
     loop.close()
 
 
@@ -140,7 +145,7 @@ def test_silenced_preview_falls_back_to_r(channel, problem, missed, first_fallba
     loop, node = make(channel, preview_problem(problem), ctrl, cfg)
     rows = [step(loop, node, k, r=0.012, r_n=0.020 if k < 5 else None) for k in range(10)]
     node.collect()
-    r_n = [x[4] for x in ctrl.seen]
+    r_n = [x[3] + x[4] for x in ctrl.seen]
     assert r_n[:first_fallback] == pytest.approx([0.020] * first_fallback, abs=1e-6)
     assert r_n[first_fallback:] == pytest.approx([0.012] * (10 - first_fallback), abs=1e-6)
     bits = [bool(row.faults & Fault.PREVIEW_FALLBACK) for row in rows]
@@ -152,7 +157,7 @@ def test_silenced_preview_falls_back_to_r(channel, problem, missed, first_fallba
     assert sum(bool(b & Fault.PREVIEW_FALLBACK) for b in status_bits) == 2 * (10 - first_fallback)
     # the preview comes back: used again in the same cycle (counter delta allowed by NO_NEW_DATA)
     step(loop, node, 10, r=0.012, r_n=0.021)
-    assert ctrl.seen[-1][4] == pytest.approx(0.021, abs=1e-6)
+    assert ctrl.seen[-1][3] + ctrl.seen[-1][4] == pytest.approx(0.021, abs=1e-6)
     loop.close()
 
 
@@ -161,7 +166,7 @@ def test_preview_of_another_horizon_is_refused(channel, problem):
     loop, node = make(channel, preview_problem(problem), ctrl)
     rows = [step(loop, node, k, r=0.008, r_n=0.020, horizon=0.2) for k in range(3)]
     rows.append(step(loop, node, 3, r=0.008, r_n=0.020, horizon=0.1))
-    assert [x[4] for x in ctrl.seen] == pytest.approx([0.008, 0.008, 0.008, 0.020], abs=1e-6)
+    assert [x[4] for x in ctrl.seen] == pytest.approx([0.0, 0.0, 0.0, 0.012], abs=1e-6)
     assert [bool(r.faults & Fault.PREVIEW_FALLBACK) for r in rows] == [True, True, True, False]
     assert loop.summary()["preview"]["fallbacks"] == {"missing": 0, "stale": 0, "implausible": 0, "horizon": 3}
     assert loop.counters.preview_fallback_cycles == 3
@@ -172,7 +177,7 @@ def test_missing_preview_from_the_start_is_counted(channel, problem):
     ctrl = FixedController(HOLD, predicts_delay=False)
     loop, node = make(channel, preview_problem(problem), ctrl)
     rows = [step(loop, node, k, r=0.011) for k in range(3)]
-    assert [x[4] for x in ctrl.seen] == pytest.approx([0.011] * 3, abs=1e-6)
+    assert [x[4] for x in ctrl.seen] == [0.0] * 3   # r_N = r: dr = 0
     assert all(row.faults & Fault.PREVIEW_FALLBACK for row in rows)
     assert loop.summary()["preview"]["fallbacks"]["missing"] == 3
     loop.close()
@@ -207,7 +212,7 @@ def test_preview_off_loop_ignores_the_frame(channel, problem):
 
 
 def test_preview_problem_needs_a_tree_with_r_n(channel, problem):
-    with pytest.raises(RuntimeConfigError, match=r"x~ = \[e, v, p_A, r, r_N\].*4 entries"):
+    with pytest.raises(RuntimeConfigError, match=r"x~ = \[e, v, p_A, r, dr\].*4 entries"):
         make(channel, preview_problem(problem), ExplicitController(tiny_tree()))
 
 

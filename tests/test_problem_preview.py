@@ -1,5 +1,6 @@
-"""Reference preview in the clutch problem (issue 20, item 1): ``[problem] preview = "linear"``,
-x~ = [e, v, p_A, r, r_N], the stage cost (28) against r_k moving linearly from r to r_N."""
+"""Reference preview in the clutch problem (issue 20, item 1): ``[problem] preview``
+(``linear`` / ``step``, ``preview_samples`` L), x~ = [e, v, p_A, r, dr] with dr = r_N - r, the
+stage cost (28) against r_k = r + dr phi_k."""
 from __future__ import annotations
 
 import copy
@@ -45,7 +46,8 @@ def preview_config() -> dict:
 
 
 def with_r_n(X: np.ndarray, r_n: np.ndarray) -> np.ndarray:
-    return np.ascontiguousarray(np.column_stack([X, r_n]))
+    """x~ of the preview problem: X with dr = r_n - r appended."""
+    return np.ascontiguousarray(np.column_stack([X, r_n - X[:, 3]]))
 
 
 def settled(r: float, prm: np.ndarray) -> np.ndarray:
@@ -66,6 +68,7 @@ def test_shipped_configs_keep_their_hashes(name):
 def test_preview_none_is_the_paper_problem(const, preview_config):
     cfg = copy.deepcopy(preview_config)
     cfg["problem"]["preview"] = "none"
+    del cfg["problem"]["preview_samples"]
     cfg["problem"]["box_lo"] = cfg["problem"]["box_lo"][:4]
     cfg["problem"]["box_hi"] = cfg["problem"]["box_hi"][:4]
     p = clutch_problem(cfg)
@@ -78,13 +81,14 @@ def test_preview_none_is_the_paper_problem(const, preview_config):
 # the preview problem
 # ---------------------------------------------------------------------------
 def test_preview_problem_definition(const, preview):
-    assert preview.param_names == ("e", "v", "p_A", "r", "r_N")
+    assert preview.param_names == ("e", "v", "p_A", "r", "dr")
     assert preview.param_units == ("m", "m/s", "Pa", "m", "m")
     assert preview.state_names == ("y", "v", "p_A", "k")
     assert preview.spec["preview"] == "linear" and preview.hash() != const.hash()
-    assert preview.spec["preview_samples"] == preview.horizon  # default L = N
-    assert preview.box_lo.tolist() == const.box_lo.tolist() + [const.box_lo[3]]
-    assert preview.box_hi.tolist() == const.box_hi.tolist() + [const.box_hi[3]]
+    assert preview.spec["preview_samples"] == 4  # L of configs/clutch-preview.toml
+    span = const.box_hi[3] - const.box_lo[3]  # dr: any change within the range of r
+    assert preview.box_lo.tolist() == const.box_lo.tolist() + [-span]
+    assert preview.box_hi.tolist() == const.box_hi.tolist() + [span]
     assert (preview.horizon, preview.Ts, preview.y_max) == (const.horizon, const.Ts, const.y_max)
 
 
@@ -108,7 +112,7 @@ def test_kernels_track_the_previewed_reference(const, preview_config, mode, samp
     k, th, N = prob.kernels, prob.theta, prob.horizon
     prm = ClutchParams.from_mapping(const.plant).as_array()
     r, r_n = 0.006, 0.017
-    xt = np.array([0.001, 0.02, 3.0e5, r, r_n])
+    xt = np.array([0.001, 0.02, 3.0e5, r, r_n - r])
     s, s_next = np.empty(4), np.empty(4)
     k.init(xt, th, s)
     assert s.tolist() == [0.005, 0.02, 3.0e5, 0.0]
@@ -124,8 +128,18 @@ def test_kernels_track_the_previewed_reference(const, preview_config, mode, samp
         y, v, p = simplified_step(s[0], s[1], s[2], u, const.Ts, const.spec["substeps"], prm)
         assert s_next.tolist() == [y, v, p, step + 1.0]
         s[:] = s_next
-    assert k.terminal(s, xt, th) == const.spec["P"] * ((s[0] - r_n) / r_n) ** 2
-    assert k.reference(xt, th) == r_n  # the terminal constraint (6) is against r_N
+    assert k.terminal(s, xt, th) == pytest.approx(const.spec["P"] * ((s[0] - r_n) / r_n) ** 2, rel=1e-12)
+    assert k.reference(xt, th) == pytest.approx(r_n, rel=1e-15)  # the terminal constraint (6) is against r_N
+
+
+def test_a_reference_below_the_box_is_clamped_to_its_smallest_r(preview):
+    """dr pointing below the smallest reference of X (a corner no runtime gives) is charged
+    against r_min, so the cost stays finite."""
+    r_min = preview.box_lo[3]
+    xt = np.array([0.0, 0.0, 2.0e5, 0.002, -0.010])
+    assert preview.kernels.reference(xt, preview.theta) == r_min
+    J, feas = evaluate_sequence(preview, np.full(10, VENT, dtype=np.int8), xt[None, :])
+    assert math.isfinite(J[0])
 
 
 def test_preview_samples_is_checked(preview_config):
@@ -137,39 +151,41 @@ def test_preview_samples_is_checked(preview_config):
 
 def test_sequence_cost_is_cost_28_against_r_k(const, preview):
     seq = np.array([3, 3, 2, 1, 2, 2, 3, 2, 1, 2], dtype=np.int8)
-    xt = np.array([0.002, 0.0, 2.5e5, 0.008, 0.012])
+    xt = np.array([0.002, 0.0, 2.5e5, 0.008, 0.004])
     J, feas = evaluate_sequence(preview, seq, xt[None, :])
     prm = ClutchParams.from_mapping(const.plant).as_array()
     w_span, q, r_w, p_w = ClutchParams.from_mapping(const.plant).w_span, 1.0, 0.1, 1.0
-    y, v, p, ref, dr = 0.006, 0.0, 2.5e5, 0.008, (0.012 - 0.008) / 10
+    y, v, p, ref = 0.006, 0.0, 2.5e5, 0.008
     total = q * ((y - ref) / ref) ** 2
     for k, u in enumerate(seq):
         total += r_w * (valve_flow(p, int(u), prm) / w_span) ** 2
         y, v, p = simplified_step(y, v, p, int(u), 0.01, 20, prm)
-        ref += dr
+        ref = 0.008 + 0.004 * min(k + 1, 4) / 4  # linear over L = 4 samples, then r_N
         total += p_w * ((y - 0.012) / 0.012) ** 2 if k == 9 else q * ((y - ref) / ref) ** 2
     assert feas[0] and J[0] == pytest.approx(total, rel=1e-12)
 
 
-@pytest.mark.parametrize("r,r_n,first", [(0.010, 0.015, FILL), (0.005, 0.010, FILL), (0.010, 0.012, HOLD),
-                                         (0.010, 0.005, VENT), (0.015, 0.010, VENT)])
+@pytest.mark.parametrize("r,r_n,first", [(0.010, 0.015, FILL), (0.005, 0.010, FILL), (0.010, 0.012, FILL),
+                                         (0.010, 0.005, VENT), (0.015, 0.010, VENT), (0.010, 0.0102, HOLD)])
 def test_a_step_ahead_moves_first(const, preview, r, r_n, first):
-    """Settled on r, the constant problem holds; with a step ahead the preview problem moves
-    towards r_N at once (or, for a small step, within the horizon) and never against it."""
+    """Settled on r, the constant problem holds; with a move ahead the preview problem moves
+    towards r_N at once (a tiny one: not at all or within the horizon), its first valve move never
+    against it."""
     prm = ClutchParams.from_mapping(const.plant).as_array()
     x = settled(r, prm)
     a = solve_points(const, x[None, :])
-    b = solve_points(preview, np.append(x, r_n)[None, :])
+    b = solve_points(preview, np.append(x, r_n - r)[None, :])
     assert a.U[0].tolist() == [HOLD] * 10 and a.V[0] == 0.0
     assert b.feasible[0] and b.V[0] > 0.0 and b.U[0, 0] == first
     towards = FILL if r_n > r else VENT
-    assert towards in b.U[0].tolist() and ({FILL, VENT} - {towards}).isdisjoint(b.U[0].tolist())
+    moves = [u for u in b.U[0].tolist() if u != HOLD]
+    assert moves[0] == towards if first != HOLD else moves in ([], [towards] * len(moves))
 
 
 def test_a_step_up_ahead_only_fills_earlier(const, preview):
     X = const.random_points(150, 5)
     a = solve_points(const, X)
-    b = solve_points(preview, with_r_n(X, np.minimum(X[:, 3] + 0.008, preview.box_hi[4])))
+    b = solve_points(preview, with_r_n(X, np.minimum(X[:, 3] + 0.008, const.box_hi[3])))
     both = a.feasible & b.feasible
     moved = both & (a.U[:, 0] != b.U[:, 0])
     assert moved.sum() >= 10  # the preview changes the first move at some states ...
@@ -180,12 +196,12 @@ def test_a_step_up_ahead_only_fills_earlier(const, preview):
 # the box and the config errors
 # ---------------------------------------------------------------------------
 @pytest.mark.parametrize("key,value,needle", [
-    ("box_lo", [-0.005, -0.05, 101300.0, 0.0001], r"\[problem\] box_lo: expected 5 entries.*r_N.*got 4"),
-    ("box_hi", [0.005, 0.15, 950000.0, 0.024], r"\[problem\] box_hi: expected 5 entries.*r_N.*got 4"),
-    ("box_lo", [-0.005, -0.05, 101300.0, 0.0001, 0.0], r"\[problem\] box_lo: entry 4 \(r_N\) must be > 0"),
-    ("box_lo", [-0.005, -0.05, 101300.0, 0.0001, -0.01], r"\[problem\] box_lo: entry 4 \(r_N\) must be > 0"),
-    ("box_lo", [-0.005, -0.05, 101300.0, 0.0, 0.0001], r"\[problem\] box_lo: entry 3 \(r\) must be > 0"),
-    ("box_hi", [0.005, 0.15, 950000.0, 0.024, 0.0001], r"\[problem\] box_hi: entry 4 \(r_N\) must exceed"),
+    ("box_lo", [-0.005, -0.05, 101300.0, 0.0001], r"\[problem\] box_lo: expected 5 entries.*dr.*got 4"),
+    ("box_hi", [0.005, 0.15, 950000.0, 0.024], r"\[problem\] box_hi: expected 5 entries.*dr.*got 4"),
+    ("box_lo", [-0.005, -0.05, 101300.0, 0.0, -0.01], r"\[problem\] box_lo: entry 3 \(r\) must be > 0"),
+    ("box_hi", [0.005, 0.15, 950000.0, 0.024, -0.03], r"\[problem\] box_hi: entry 4 \(dr\) must exceed"),
+    ("preview_samples", 0, r"\[problem\] preview_samples: must be >= 1"),
+    ("preview_samples", 2.5, r"\[problem\] preview_samples: expected an integer"),
     ("preview", "quadratic", r"\[problem\] preview"),
     ("preview", 1, r"\[problem\] preview"),
 ])
@@ -203,7 +219,7 @@ def test_regions_and_coordinates_take_r_n_as_one_more_axis(const, preview):
     for _ in range(40):
         a, b = const.random_points(2, rng)
         lo, hi = np.minimum(a, b), np.maximum(a, b)
-        assert tube5(np.append(lo, 0.001), np.append(hi, 0.02), width) == tube(lo, hi, width)
+        assert tube5(np.append(lo, -0.01), np.append(hi, 0.02), width) == tube(lo, hi, width)
     c4, c5 = const.coordinates["holding_pressure"], preview.coordinates["holding_pressure"]
     assert c5.n_dim == 5 and c5.weights.tolist() == [-1.0, 0.0, 0.0, 1.0, 0.0]
     X = preview.random_points(50, 3)
@@ -223,7 +239,7 @@ def test_exact_controller_runs_on_the_preview_problem(preview):
         c.reset()
         d = c.decide(x)
         assert d.feasible == ok and d.u == (int(u) if ok else 0)
-    with pytest.raises(SolverError, match=r"expected 5 values \[e, v, p_A, r, r_N\]"):
+    with pytest.raises(SolverError, match=r"expected 5 values \[e, v, p_A, r, dr\]"):
         c.decide(X[0, :4])
 
 
@@ -235,6 +251,6 @@ def test_exact_controller_from_the_runtime_preview_config(preview):
 
 def test_exact_controller_names_what_the_runtime_gives():
     with pytest.raises(ControllerError, match=r"2 parameters.*runtime gives 4 \(\[e, v, p_A, r\]\) or 5 "
-                                              r"\(\[e, v, p_A, r, r_N\]"):
+                                              r"\(\[e, v, p_A, r, dr\]"):
         ExactController(double_integrator_problem())
     assert math.isfinite(ExactController(clutch_problem(CLUTCH_TOML)).decide([0.0, 0.0, 2e5, 0.01]).u)

@@ -193,15 +193,15 @@ def test_runtime_config_table_reaches_the_relay():
 
 
 # ---------------------------------------------------------------------------
-# a previewed reference: x~ = [e, v, p_A, r, r_N] (issue 20)
+# a previewed reference: x~ = [e, v, p_A, r, dr], dr = r_N - r (issue 20)
 # ---------------------------------------------------------------------------
 NTS = 0.1  # N Ts of the shipped problem [s]
 
 
 def test_preview_lead_reference():
     c = relay(preview_horizon=NTS, preview_lead=0.02)
-    assert c.lead_reference(0.010, 0.015) == pytest.approx(0.011)  # 20 of 100 ms along r -> r_N
-    assert relay(preview_horizon=NTS, preview_lead=0.3).lead_reference(0.010, 0.015) == 0.015  # capped at r_N
+    assert c.lead_reference(0.010, 0.005) == pytest.approx(0.011)  # 20 of 100 ms along r -> r_N
+    assert relay(preview_horizon=NTS, preview_lead=0.3).lead_reference(0.010, 0.005) == 0.015  # capped at r_N
     assert c.lead_reference(0.010, math.nan) == 0.010  # no usable preview: the constant reference
     assert DEFAULTS.preview_lead == 0.005
 
@@ -210,14 +210,14 @@ def test_preview_equal_to_r_or_no_lead_decides_as_without_preview():
     rng = np.random.default_rng(4)
     X = np.column_stack([rng.uniform(-2e-3, 2e-3, 300), rng.uniform(-0.05, 0.05, 300),
                          rng.uniform(1.0e5, 9.0e5, 300), rng.uniform(1e-3, 0.024, 300)])
-    r_n = np.clip(X[:, 3] + rng.normal(0.0, 0.005, 300), 1e-4, 0.024)
+    dr = np.clip(X[:, 3] + rng.normal(0.0, 0.005, 300), 1e-4, 0.024) - X[:, 3]
     plain = relay(y_max=0.025, stroke_lead=0.03, t_lead=0.01)
     same = relay(y_max=0.025, stroke_lead=0.03, t_lead=0.01, preview_horizon=NTS)
     no_lead = relay(y_max=0.025, stroke_lead=0.03, t_lead=0.01, preview_horizon=NTS, preview_lead=0.0)
-    for x, rn in zip(X, r_n):
+    for x, d_r in zip(X, dr):
         d = plain.decide(x)
-        assert same.decide(np.append(x, x[3])) == d  # r_N = r: the lead reference is r
-        assert no_lead.decide(np.append(x, rn)) == d  # preview_lead = 0: the preview is ignored
+        assert same.decide(np.append(x, 0.0)) == d  # r_N = r: the lead reference is r
+        assert no_lead.decide(np.append(x, d_r)) == d  # preview_lead = 0: the preview is ignored
         assert plain.state == same.state == no_lead.state
 
 
@@ -225,19 +225,19 @@ def test_a_step_ahead_makes_the_relay_move_early():
     up, down = relay(preview_horizon=NTS), relay(preview_horizon=NTS)
     # settled on r = 10 mm: 0.2 * 5 mm = 1 mm of lead error, beyond band_on = 0.2 mm
     assert u_of(relay(), 0.0) == HOLD
-    assert up.decide([0.0, 0.0, P, R, R + 0.005]).u == FILL
-    assert down.decide([0.0, 0.0, P, R, R - 0.005]).u == VENT
+    assert up.decide([0.0, 0.0, P, R, 0.005]).u == FILL
+    assert down.decide([0.0, 0.0, P, R, -0.005]).u == VENT
     # a small step ahead stays inside the band
-    assert relay(preview_horizon=NTS).decide([0.0, 0.0, P, R, R + 0.0005]).u == HOLD
+    assert relay(preview_horizon=NTS).decide([0.0, 0.0, P, R, 0.0005]).u == HOLD
     # the stroke guard still looks at the measured y = r - e, not at the lead reference
     g = relay(preview_horizon=NTS, y_max=0.025, stroke_lead=0.03)
-    assert g.decide([0.0, 0.1, P, 0.024, 0.024]).u == VENT
-    assert g.decide([0.0, 0.0, P, 0.010, 0.030]).u == FILL
+    assert g.decide([0.0, 0.1, P, 0.024, 0.0]).u == VENT
+    assert g.decide([0.0, 0.0, P, 0.010, 0.020]).u == FILL
 
 
 def test_preview_needs_the_horizon():
     with pytest.raises(ValueError, match="preview_horizon"):
-        relay().decide([0.0, 0.0, P, R, R])
+        relay().decide([0.0, 0.0, P, R, 0.0])
     with pytest.raises(ValueError, match=r"\(5,\)"):
         relay(preview_horizon=NTS).decide([0.0, 0.0, P, R, R, R])
     with pytest.raises(RuntimeConfigError, match="preview_horizon"):
@@ -252,7 +252,7 @@ def test_preview_horizon_comes_from_the_problem():
     from runtime.config import load_problem_config
 
     root = Path(__file__).resolve().parents[1]
-    for name in ("clutch.toml", "clutch-preview.toml"):
+    for name, horizon in (("clutch.toml", NTS), ("clutch-preview.toml", 0.04)):  # L Ts, L = 4
         c = RelayController.from_config(ControllerContext(problem=load_problem_config(root / "configs" / name)))
-        assert c.preview_horizon == pytest.approx(NTS)
+        assert c.preview_horizon == pytest.approx(horizon)
     assert RelayController.from_config(ControllerContext()).preview_horizon is None

@@ -52,8 +52,8 @@ PREVIEW_STATE_NAMES = STATE_NAMES + ("k",)
 
 # theta layout of the clutch kernels: [Ts, n_sub, Q, R, P, w_span, prm...]
 _C_TS, _C_NSUB, _C_Q, _C_R, _C_P, _C_WSPAN, _C_PRM = range(7)
-# theta layout of the preview kernels: [Ts, n_sub, Q, R, P, w_span, N, prm..., phi_0..phi_N]
-_C_N, _P_PRM = 6, 7
+# theta layout of the preview kernels: [Ts, n_sub, Q, R, P, w_span, N, r_min, prm..., phi_0..phi_N]
+_C_N, _C_RMIN, _P_PRM = 6, 7, 8
 _P_PHI = _P_PRM + N_PARAMS
 
 
@@ -123,7 +123,7 @@ def preview_step(s, u, theta, s_out):
 
 def preview_stage_state(s, xt, theta):
     """Q ((y_k - r_k) / r_k)^2, r_k = r + (r_N - r) phi_k (phi: :func:`runtime.config.preview_shape`)."""
-    r = xt[3] + (xt[4] - xt[3]) * theta[_P_PHI + int(s[3])]
+    r = max(xt[3] + xt[4] * theta[_P_PHI + int(s[3])], theta[_C_RMIN])
     e = (s[0] - r) / r
     return theta[_C_Q] * e * e
 
@@ -136,14 +136,14 @@ def preview_stage_input(s, u, xt, theta):
 
 def preview_terminal(s, xt, theta):
     """P ((y_N - r_N) / r_N)^2 with r_N the reference of stage N (phi_N)."""
-    r = xt[3] + (xt[4] - xt[3]) * theta[_P_PHI + int(theta[_C_N])]
+    r = max(xt[3] + xt[4] * theta[_P_PHI + int(theta[_C_N])], theta[_C_RMIN])
     e = (s[0] - r) / r
     return theta[_C_P] * e * e
 
 
 def preview_reference(xt, theta):
     """The reference of stage N, for the terminal constraint (6)."""
-    return xt[3] + (xt[4] - xt[3]) * theta[_P_PHI + int(theta[_C_N])]
+    return max(xt[3] + xt[4] * theta[_P_PHI + int(theta[_C_N])], theta[_C_RMIN])
 
 
 @functools.cache
@@ -168,12 +168,10 @@ def _clutch_box(t, e_sat: float, names: tuple = PARAM_NAMES) -> tuple[np.ndarray
         value = t.data.get(key)
         if len(names) > 4 and isinstance(value, (list, tuple)) and len(value) != len(names):
             raise t.err(key, f"expected {len(names)} entries, one per entry of x~ = [{', '.join(names)}] "
-                             f"(preview = {t.data.get('preview')!r} adds r_N), got {len(value)}")
+                             f"(preview = {t.data.get('preview')!r} adds dr = r_N - r), got {len(value)}")
     lo, hi = read_box(t, names)
-    for i in range(3, len(names)):
-        if lo[i] <= 0.0:
-            raise t.err("box_lo", f"entry {i} ({names[i]}) must be > 0 (cost (28) divides by {names[i]}), "
-                                  f"got {lo[i]!r}")
+    if lo[3] <= 0.0:
+        raise t.err("box_lo", f"entry 3 (r) must be > 0 (cost (28) divides by r), got {lo[3]!r}")
     if lo[2] <= 0.0:
         raise t.err("box_lo", f"entry 2 (p_A) must be > 0 Pa, got {lo[2]!r}")
     if lo[0] < -e_sat or hi[0] > e_sat:
@@ -225,12 +223,14 @@ def holding_pressure_coordinates(prm: np.ndarray, lo: np.ndarray, hi: np.ndarray
 
 
 def _theta(spec: dict, prm: ClutchParams) -> np.ndarray:
-    """The kernels' constants (layouts: ``_C_*``; with preview N before ``prm``, the shape after)."""
+    """The kernels' constants (layouts: ``_C_*``; with preview N and the smallest reference of X
+    before ``prm``, the shape after)."""
     head = [spec["Ts"], float(spec["substeps"]), spec["Q"], spec["R"], spec["P"], prm.w_span]
     if "preview" not in spec:
         return np.concatenate([head, prm.as_array()]).astype(np.float64)
     shape = preview_shape(spec["preview"], spec["preview_samples"], spec["horizon"])
-    return np.concatenate([head, [float(spec["horizon"])], prm.as_array(), shape]).astype(np.float64)
+    extra = [float(spec["horizon"]), float(spec["box_lo"][3])]
+    return np.concatenate([head, extra, prm.as_array(), shape]).astype(np.float64)
 
 
 def from_tables(tables: ProblemTables) -> Problem:

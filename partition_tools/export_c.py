@@ -70,6 +70,19 @@ def _comment(text: str) -> str:
     return text.replace("*/", "* /")
 
 
+def _preview_note(tree: TreeArtifact) -> str:
+    """The header line that says what the last entry of x is for a tree with reference preview."""
+    table = tree.header.get("problem", {}).get("problem", {})
+    mode = table.get("preview", "none")
+    if mode == "none":
+        return ""
+    n, ts = table.get("horizon"), table.get("Ts")
+    samples = table.get("preview_samples", n)
+    return _comment(f"\n * reference preview {mode!r}: x[{tree.n_dim - 1}] = {tree.param_names[-1]} = r_N - r with "
+                    f"r_N = r(t + L Ts), L = {samples} samples of Ts = {ts} s (0 when no preview is "
+                    f"usable); the _HORIZON macro is the stored sequence length N = {n}, not L.")
+
+
 def _header(tree: TreeArtifact, prefix: str, ct: str) -> str:
     """``<prefix>.h``: sizes, hashes, the array declarations and the lookup's prototype."""
     P = prefix.upper()
@@ -86,7 +99,7 @@ def _header(tree: TreeArtifact, prefix: str, ct: str) -> str:
  * settings hash {tree.settings_hash}
  * artifact sha256 {tree.checksum}
  * {L} regions, {m} nodes, worst case {tree.depth} comparisons.
- * x: {names}{coords}
+ * x: {names}{coords}{_preview_note(tree)}
  */
 #ifndef {P}_H
 #define {P}_H

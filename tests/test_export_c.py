@@ -11,7 +11,7 @@ from partition_tools.errors import ExportError
 from partition_tools.export_c import export_c, generate_c
 
 from runtime.tree import LEAF_BOUNDARY
-from support import offset_map, random_tree
+from support import offset_map, preview_problem, random_tree, tiny_preview_tree
 
 HARNESS = r"""
 #include <stdio.h>
@@ -142,3 +142,10 @@ def test_names_cannot_end_the_comment_of_the_generated_header():
     header, source = generate_c(random_tree(23, coordinates=c))
     assert "int evil" not in header.split("*/", 1)[1]
     assert "x * / int evil" in header
+
+
+def test_header_says_what_the_preview_entry_is(problem):
+    """A tree with reference preview: the header says x[4] is dr = r_N - r and L, not only its name."""
+    header, _ = generate_c(tiny_preview_tree(preview_problem(problem)))
+    assert "x[4] = dr = r_N - r" in header and "L = 10 samples of Ts = 0.01 s" in header
+    assert "reference preview" not in generate_c(random_tree(seed=1))[0]

@@ -13,6 +13,21 @@ A :class:`Problem` states, for a discrete-time model with a quantized input:
   optional terminal constraint (6) ``|y_N - r| <= delta`` (``delta = inf``: none);
 * the parameter vector x~ (names, units) and its box ``X = [box_lo, box_hi]``.
 
+Two optional hooks serve closed-loop simulation (:mod:`partition_tools.simulate`),
+not the solver:
+
+* :attr:`Problem.parameter_map`: how x~ is built from the (measured) model state,
+  the time and the reference profile, ``parameter_map(s, t, reference) -> x~``
+  (:data:`ParameterMap`). Without it :meth:`Problem.parameters_at` applies the
+  naming rule: a parameter named like a model state takes that state's value,
+  ``r`` the reference ``r(t)``, ``e`` the error ``r(t) - y`` (``y`` the output
+  kernel). That covers the tank ([h, r]), the double integrator ([e, v]) and the
+  clutch without preview ([e, v, p_A, r]).
+* :attr:`Problem.plant_model`: a separate simulation plant (:class:`PlantModel`,
+  e.g. the clutch's 5th-order model), stepped in its own state and measured in the
+  design model's state coordinates; without it the design model (the kernels) is
+  simulated.
+
 The model and cost are numba-compiled *kernels* with fixed signatures
 (:data:`SIG_INIT` ...); one generic compiled solver (:mod:`partition_tools.nip`)
 takes them as first-class function arguments, so every instance shares the
@@ -64,6 +79,7 @@ __all__ = [
     "Problem", "Kernels", "ProblemTables", "compile_kernels", "module_kernels", "read_problem_tables",
     "read_common_keys", "read_box", "make_problem", "SIG_INIT", "SIG_STEP", "SIG_STAGE_STATE",
     "SIG_STAGE_INPUT", "SIG_TERMINAL", "SIG_OUTPUT", "SIG_REFERENCE", "KERNEL_SIGNATURES", "KERNEL_ARITY",
+    "PlantModel", "ParameterMap",
 ]
 
 # ---------------------------------------------------------------------------
@@ -179,6 +195,43 @@ def module_kernels(module_name: str) -> Kernels:
     return compile_kernels(**{name: getattr(module, name) for name in Kernels._fields})
 
 
+
+# ---------------------------------------------------------------------------
+# closed-loop simulation hooks (partition_tools.simulate)
+# ---------------------------------------------------------------------------
+#: ``parameter_map(s, t, reference) -> x~``: the parameter vector (n_params,) the controller
+#: gets at time ``t`` [s] from the model state ``s`` (the design model's state, in
+#: ``state_names`` order, as measured) and the reference profile ``reference`` (a callable
+#: ``r(t)`` [SI], so a previewing problem can read ``reference(t + L Ts)``).
+ParameterMap = Callable[[np.ndarray, float, Callable[[float], float]], np.ndarray]
+
+
+@dataclass(frozen=True)
+class PlantModel:
+    """A simulation plant separate from the design model (the hook :attr:`Problem.plant_model`).
+
+    The closed-loop simulator (:mod:`partition_tools.simulate`) holds the plant's own state
+    ``x`` (any length, named ``state_names``) and, every sampling period Ts, measures it in the
+    design model's coordinates, builds x~, asks the controller and holds its input for Ts:
+
+    * ``initial(s0) -> x``: the plant state for a design-model state ``s0`` (``Problem.state_names``
+      order), e.g. the clutch's [y, v, p_A] -> [y, v, p_A, p_B, z];
+    * ``advance(x, u, duration) -> x``: the plant state after holding the input level *value*
+      ``u`` (an element of ``Problem.levels``, not its index) for ``duration`` [s] (may update
+      ``x`` in place and return it; the simulator copies what it records);
+    * ``measure(x) -> s``: the design-model state (``Problem.state_names`` order, SI) that a
+      sensor would report, before measurement noise.
+
+    Delays, valve dynamics or unmodelled states live inside ``x`` and ``advance``.
+    A problem module passes one to :func:`make_problem` (``plant_model=...``).
+    """
+
+    state_names: tuple  #: names of the plant state x
+    initial: Callable[[np.ndarray], np.ndarray]
+    advance: Callable[[np.ndarray, int, float], np.ndarray]
+    measure: Callable[[np.ndarray], np.ndarray]
+    description: str = ""
+
 # ---------------------------------------------------------------------------
 # the problem object
 # ---------------------------------------------------------------------------
@@ -218,6 +271,11 @@ class Problem:
     #: named partition coordinates (``[builder] coordinates``, :mod:`partition_tools.space`):
     #: ``name -> runtime.coordinates.AxisOffset`` over the parameters x~
     coordinates: dict = dataclasses.field(default_factory=dict)
+    #: closed-loop simulation: x~ from the model state, time and reference (:data:`ParameterMap`);
+    #: None: the naming rule of :meth:`parameters_at`
+    parameter_map: Callable | None = None
+    #: closed-loop simulation: a separate plant (:class:`PlantModel`); None: only the design model
+    plant_model: PlantModel | None = None
 
     # -- sizes ---------------------------------------------------------------
     @property
@@ -272,6 +330,38 @@ class Problem:
         input ``u`` and parameters ``xt``, by the compiled kernels (the cost the solver uses)."""
         k = self.kernels
         return k.stage_state(s, xt, self.theta) + k.stage_input(s, u, xt, self.theta)
+
+    def parameters_at(self, s: np.ndarray, t: float, reference: Callable[[float], float]) -> np.ndarray:
+        """The parameter vector x~ (n_params,) float64 at model state ``s`` (``state_names`` order),
+        time ``t`` [s] and reference profile ``reference`` (``r(t)``): :attr:`parameter_map` if the
+        problem gives one, else by name: a parameter named like a model state takes its value,
+        ``r`` is ``reference(t)``, ``e`` is ``reference(t) - y`` with ``y`` the output kernel at ``s``.
+
+        :raises PartitionConfigError: without :attr:`parameter_map`, for a parameter the rule does
+            not know (named), or when the hook returns the wrong number of values.
+        """
+        s = np.ascontiguousarray(s, dtype=np.float64)
+        if self.parameter_map is not None:
+            xt = np.ascontiguousarray(self.parameter_map(s, float(t), reference), dtype=np.float64).reshape(-1)
+            if xt.shape != (self.n_params,):
+                raise PartitionConfigError(f"problem {self.name!r}: parameter_map returned {xt.shape[0]} values, "
+                                           f"expected {self.n_params} ({list(self.param_names)})")
+            return xt
+        r = float(reference(float(t)))
+        xt = np.empty(self.n_params, dtype=np.float64)
+        for i, name in enumerate(self.param_names):
+            if name in self.state_names:
+                xt[i] = s[self.state_names.index(name)]
+            elif name == "r":
+                xt[i] = r
+            elif name == "e":
+                xt[i] = r - self.kernels.output(s, self.theta)
+            else:
+                raise PartitionConfigError(
+                    f"problem {self.name!r}: parameter {name!r} is neither a model state "
+                    f"({list(self.state_names)}) nor r or e; give the problem a parameter_map "
+                    "(make_problem(..., parameter_map=...), partition_tools.problem.ParameterMap)")
+        return xt
 
     def random_points(self, n: int, seed: int | np.random.Generator = 0) -> np.ndarray:
         """``n`` points uniform in X, shape (n, n_params), float64 C-contiguous."""
@@ -348,8 +438,12 @@ def read_problem_tables(config: str | os.PathLike | Mapping[str, Any],
 def make_problem(tables: ProblemTables, spec: dict, plant: dict, *, param_names: tuple,
                  param_units: tuple, state_names: tuple, theta: np.ndarray, kernels: Kernels,
                  description: str, regions: dict | None = None,
-                 coordinates: dict | None = None) -> Problem:
-    """The :class:`Problem` of a resolved ``spec`` (common keys, ``box_lo``/``box_hi`` lists)."""
+                 coordinates: dict | None = None, parameter_map: ParameterMap | None = None,
+                 plant_model: PlantModel | None = None) -> Problem:
+    """The :class:`Problem` of a resolved ``spec`` (common keys, ``box_lo``/``box_hi`` lists).
+
+    ``parameter_map`` and ``plant_model`` are the closed-loop simulation hooks (module doc).
+    """
     tables.problem.finish()
     return Problem(
         name=spec["name"], plant=plant, spec=spec, horizon=spec["horizon"],
@@ -359,4 +453,4 @@ def make_problem(tables: ProblemTables, spec: dict, plant: dict, *, param_names:
         box_lo=np.array(spec["box_lo"], dtype=np.float64), box_hi=np.array(spec["box_hi"], dtype=np.float64),
         state_names=state_names, Ts=spec["Ts"], theta=np.asarray(theta, dtype=np.float64),
         kernels=kernels, description=description, raw=tables.raw, regions=dict(regions or {}),
-        coordinates=dict(coordinates or {}))
+        coordinates=dict(coordinates or {}), parameter_map=parameter_map, plant_model=plant_model)

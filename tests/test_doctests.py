@@ -40,6 +40,7 @@ MODULES = (
     "partition_tools.build_config",
     "partition_tools.checkpoint",
     "partition_tools.plot",
+    "partition_tools.simulate",
 )
 
 OPTIONS = doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE

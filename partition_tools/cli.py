@@ -9,6 +9,8 @@ Each subcommand is a thin layer over a library function:
 * ``plot``      -> :func:`partition_tools.plot.plot_slice` (``--show first-move``) /
   :func:`partition_tools.plot.plot_error` (``--show error``)
 * ``export-c``  -> :func:`partition_tools.export_c.export_c`
+* ``simulate``  -> :func:`partition_tools.simulate.simulate_controllers` (closed loop without CAN),
+  :func:`partition_tools.simulate_plot.plot_simulation`
 
 Argument types, logging and the mapping of errors to exit status are
 :mod:`qempc.cli`'s: bad arguments, configs or artifacts print one line
@@ -31,7 +33,8 @@ from pathlib import Path
 from typing import Any
 
 from qempc.cli import (EXIT_INTERRUPTED, EXIT_OK, HelpFormatter, UsageError, add_verbosity, count,
-                       int_at_least, non_negative_float, run_command, seed, setup_logging, verbosity_anywhere)
+                       int_at_least, non_negative_float, positive_float, run_command, seed, setup_logging,
+                       verbosity_anywhere)
 from runtime.tree import TreeArtifact
 
 PROG = "qempc-partition"
@@ -276,6 +279,77 @@ def cmd_compress(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _named_values(text: str, option: str, names: Sequence[str]) -> dict[str, float]:
+    """``"NAME=VALUE,..."`` -> {NAME: float}; the names must be ``names``."""
+    out: dict[str, float] = {}
+    for item in (part.strip() for part in text.split(",")):
+        if not item:
+            continue
+        key, sep, value = item.partition("=")
+        try:
+            number = float(value)
+        except ValueError:
+            number = None
+        if not sep or key.strip() not in names or number is None:
+            raise UsageError(f"{option} {text!r}: expected NAME=VALUE,... with NAME one of {', '.join(names)} "
+                             "and VALUE a number (SI)")
+        out[key.strip()] = number
+    return out
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    """Closed loop without CAN: controllers against the problem's model; record, metrics, plot."""
+    from .problems import load_problem
+    from .simulate import Reference, make_controller, simulate_controllers, simulation_report, write_records
+
+    problem = load_problem(args.config)
+    reference = Reference.parse(args.profile)
+    names = args.controller or (["explicit"] if args.tree else [])
+    if not names:
+        raise UsageError("simulate: give --tree NPZ (the explicit controller) or --controller NAME")
+    if len(set(names)) != len(names):
+        raise UsageError(f"simulate: --controller given twice: {names}")
+    s0 = None
+    if args.s0:
+        values = _named_values(args.s0, "--s0", problem.state_names)
+        missing = [n for n in problem.state_names if n not in values]
+        if missing:
+            raise UsageError(f"--s0 {args.s0!r}: give every state of {problem.name!r}: missing {', '.join(missing)}")
+        s0 = [values[n] for n in problem.state_names]
+    noise = _named_values(args.noise, "--noise", problem.state_names) if args.noise else None
+    if args.noise_seeds > 1 and not noise:
+        raise UsageError("--noise-seeds > 1 needs --noise NAME=STD,... (without noise every seed is the same run)")
+    controllers = {n: make_controller(problem, n, tree=args.tree) for n in names}
+    seeds = list(range(args.noise_seeds))
+    runs = simulate_controllers(problem, controllers, reference, args.duration, seeds=seeds, s0=s0,
+                                model=args.model, noise=noise)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    report = simulation_report(problem, runs, profile=args.profile, duration_s=args.duration, model=args.model,
+                               noise_std=noise or {}, s0=None if s0 is None else dict(zip(problem.state_names, s0)),
+                               tree=args.tree, config=args.config)
+    (out / "metrics.json").write_text(json.dumps(report, indent=2, sort_keys=True) + "\n")
+    write_records([r for sr in runs.values() for r in sr.runs], out / "record.csv")
+    figure = None
+    try:
+        from .simulate_plot import plot_simulation
+        figure = plot_simulation({n: sr.runs[0] for n, sr in runs.items()}, problem, out / "simulation.png")
+    except ImportError:
+        print(f"{PROG}: note: no plot (matplotlib is part of the tools extra: pip install 'qempc[tools]')",
+              file=sys.stderr)
+    print(f"{problem.name}: {len(seeds)} seed(s), {args.duration:g} s ({runs[names[0]].runs[0].metrics.samples} "
+          f"samples of {problem.Ts:g} s), {args.model} model, profile {args.profile}")
+    for name, sr in runs.items():
+        m = sr.metrics
+        print(f"  {name:10s} cost {m['cost'].mean:.6g} [{m['cost'].min:.6g}, {m['cost'].max:.6g}], "
+              f"violations {int(sum(r.metrics.violations for r in sr.runs))}, switches {m['switches'].mean:.1f}, "
+              f"rms(y - r) {m['rms_error'].mean:.4g}, infeasible {int(m['infeasible'].max)}")
+    for name, q in report["cost_ratio_vs_exact"].items():
+        print(f"  {name} / exact cost: {q['mean']:.4f} [{q['min']:.4f}, {q['max']:.4f}] (same seed)")
+    print(f"wrote {out / 'record.csv'}, {out / 'metrics.json'}" + (f", {figure}" if figure else ""))
+    return EXIT_OK
+
+
 # --------------------------------------------------------------------------- parser
 def _add_build(sub: argparse._SubParsersAction) -> None:
     b = sub.add_parser("build", help="build the partition (Algorithm 1) and write the tree artifact",
@@ -398,18 +472,55 @@ def _add_export_c(sub: argparse._SubParsersAction) -> None:
     e.set_defaults(func=cmd_export_c)
 
 
+def _add_simulate(sub: argparse._SubParsersAction) -> None:
+    sm = sub.add_parser("simulate", help="closed-loop simulation without CAN: tree, exact NMPC or any controller",
+                        formatter_class=HelpFormatter,
+                        description="Run controllers in closed loop against the problem's model (the design "
+                                    "model of its kernels, or --model plant: the problem's own plant model) "
+                                    "over a reference profile, once per noise seed (seeds 0..N-1, Gaussian "
+                                    "measurement noise on the model state). Every Ts the state is measured, "
+                                    "x~ is built from it and r(t) (the problem's parameter_map, or by name), "
+                                    "the controller's level is held for Ts. Writes DIR/record.csv (every "
+                                    "sample of every run), DIR/metrics.json (per controller: the problem's "
+                                    "closed-loop cost, constraint violations, input switches, ..., mean "
+                                    "[min, max] over the seeds, and the cost ratio to exact) and "
+                                    "DIR/simulation.png (output vs reference, input levels, states; first "
+                                    "seed). Profiles: const:R, step:T0=R0,T1=R1,... (held from each time), "
+                                    "ramp:T0=R0,T1=R1,... (straight lines), or a CSV file with columns t,r "
+                                    "(straight lines; a repeated t is a step). Times in s, values SI. "
+                                    "API: partition_tools.simulate.")
+    sm.add_argument("--config", required=True, help="TOML file with [plant] and [problem]")
+    sm.add_argument("--tree", default=None, help="tree artifact (.npz) of the problem: the explicit controller")
+    sm.add_argument("--controller", action="append", default=[], metavar="NAME",
+                    help="explicit, exact, a registered controller or module:Class (repeatable: compared on "
+                         "the same seeds; default: explicit with --tree)")
+    sm.add_argument("--profile", required=True, metavar="SPEC|CSV",
+                    help='reference profile, e.g. "step:0=0.4,30=0.6" or "const:0.5" or ref.csv')
+    sm.add_argument("--duration", type=positive_float, required=True, metavar="S",
+                    help="simulated time [s] (round(duration / Ts) samples)")
+    sm.add_argument("--s0", default=None, metavar="NAME=VALUE,...",
+                    help="initial model state, every state named, SI (default: init of the centre of X)")
+    sm.add_argument("--noise", default=None, metavar="NAME=STD,...",
+                    help="measurement noise, standard deviation per model state (SI), e.g. h=0.005")
+    sm.add_argument("--noise-seeds", type=count, default=1, metavar="N", help="noise seeds 0..N-1")
+    sm.add_argument("--model", choices=("design", "plant"), default="design",
+                    help="design: the problem's kernels; plant: the problem's plant_model")
+    sm.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    sm.set_defaults(func=cmd_simulate)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    """The ``qempc-partition`` parser with its six subcommands."""
+    """The ``qempc-partition`` parser with its seven subcommands."""
     p = argparse.ArgumentParser(
         prog=PROG, formatter_class=HelpFormatter,
         description="Explicit approximate MPC partitions (paper Algorithm 1): build a k-d tree "
                     "artifact from a TOML config, inspect, validate it against the exact solver, "
-                    "compress it, plot 2-D slices and export it as C.")
+                    "compress it, plot 2-D slices, export it as C and simulate it in closed loop.")
     add_verbosity(p)
     p.add_argument("--log-level", default=None, choices=["DEBUG", "INFO", "WARNING", "ERROR"],
                    help="logging level on stderr, instead of -v (INFO prints one line per wave of the build)")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for add in (_add_build, _add_inspect, _add_validate, _add_compress, _add_plot, _add_export_c):
+    for add in (_add_build, _add_inspect, _add_validate, _add_compress, _add_plot, _add_export_c, _add_simulate):
         add(sub)
     return verbosity_anywhere(p)
 

@@ -668,3 +668,44 @@ def _cell(v: Any) -> Any:
     if isinstance(v, (np.integer, np.bool_)):
         return int(v)
     return v
+
+
+# ---------------------------------------------------------------------------
+# several controllers (the command line's comparison)
+# ---------------------------------------------------------------------------
+def simulate_controllers(problem: Problem, controllers: Mapping[str, Controller], reference: Callable[[float], float],
+                         duration: float, *, seeds: Iterable[int] = (0,), **kwargs: Any) -> dict[str, SeedRuns]:
+    """:func:`simulate_seeds` of every controller (name -> controller) on the same seeds.
+
+    :raises SimulationError: for bad arguments (:func:`simulate`).
+    """
+    seeds = [int(s) for s in seeds]
+    return {name: SeedRuns.of([simulate(problem, c, reference, duration, seed=s, name=name, **kwargs)
+                               for s in seeds]) for name, c in controllers.items()}
+
+
+def cost_ratios(runs: Mapping[str, SeedRuns], baseline: str = "exact") -> dict[str, dict[str, float]]:
+    """Per controller but ``baseline``: its closed-loop cost over the baseline's on the same seed,
+    ``{"mean", "min", "max", "of_means"}`` (empty without the baseline)."""
+    if baseline not in runs:
+        return {}
+    base = {r.seed: r.metrics.cost for r in runs[baseline].runs}
+    out = {}
+    for name, sr in runs.items():
+        if name == baseline:
+            continue
+        q = np.array([r.metrics.cost / base[r.seed] for r in sr.runs if base.get(r.seed)], dtype=float)
+        if q.size:
+            out[name] = {"mean": float(np.mean(q)), "min": float(np.min(q)), "max": float(np.max(q)),
+                         "of_means": sr.metrics["cost"].mean / runs[baseline].metrics["cost"].mean}
+    return out
+
+
+def simulation_report(problem: Problem, runs: Mapping[str, SeedRuns], **context: Any) -> dict[str, Any]:
+    """The JSON of a comparison: ``problem``, ``context`` (profile, duration, noise, ...), per controller
+    :meth:`SeedRuns.as_dict` and ``cost_ratio_vs_exact`` (:func:`cost_ratios`)."""
+    return {"problem": problem.name, "problem_hash": problem.source_hash(), "Ts": problem.Ts,
+            "levels": problem.levels.tolist(), "y_min": problem.y_min, "y_max": problem.y_max,
+            "state_names": list(problem.state_names), "param_names": list(problem.param_names),
+            **context, "controllers": {name: sr.as_dict() for name, sr in runs.items()},
+            "cost_ratio_vs_exact": cost_ratios(runs)}

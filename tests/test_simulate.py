@@ -12,7 +12,6 @@ import dataclasses
 import json
 import math
 import subprocess
-from pathlib import Path
 
 import numpy as np
 import pytest

@@ -41,6 +41,7 @@ MODULES = (
     "partition_tools.checkpoint",
     "partition_tools.plot",
     "partition_tools.simulate",
+    "partition_tools.simulate_plot",
 )
 
 OPTIONS = doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE

@@ -46,7 +46,9 @@ class ExactController(Controller):
     last optimal sequence and cost are kept in :attr:`last_sequence` /
     :attr:`last_cost`.
 
-    :raises ControllerError: if the problem's parameters are not what the runtime gives.
+    Any problem works (e.g. in :mod:`partition_tools.simulate`); :meth:`from_config`, the
+    runtime's way in, also checks that x~ is what the runtime gives (:data:`RUNTIME_PARAMETERS`).
+
     :raises PartitionConfigError: if the problem file cannot be loaded.
     """
 
@@ -55,10 +57,6 @@ class ExactController(Controller):
 
     def __init__(self, problem: Problem | str | os.PathLike | None = None, warm_start: bool = True) -> None:
         problem = resolve_problem(problem)
-        if problem.n_params not in RUNTIME_PARAMETERS:
-            raise ControllerError(f"controller 'exact': problem {problem.name!r} has {problem.n_params} "
-                                  f"parameters {list(problem.param_names)}; the runtime gives "
-                                  + " or ".join(f"{n} ({v})" for n, v in RUNTIME_PARAMETERS.items()))
         self.problem = problem
         self.warm_start = bool(warm_start)
         self.last_sequence: np.ndarray | None = None
@@ -69,12 +67,21 @@ class ExactController(Controller):
 
     @classmethod
     def from_config(cls, context: ControllerContext) -> "ExactController":
-        """From ``[controller.exact]``: ``problem`` (a config path) and ``warm_start`` (bool)."""
+        """From ``[controller.exact]``: ``problem`` (a config path) and ``warm_start`` (bool).
+
+        :raises ControllerError: a bad option, or a problem whose parameters are not what the
+            runtime gives (:data:`RUNTIME_PARAMETERS`).
+        """
         t = options_table(cls.name, context.options)
         path = t.raw("problem", None)
         warm = t.boolean("warm_start", True)
         t.finish()
-        return cls(problem_for_context(context, {"problem": path}), warm_start=warm)
+        problem = problem_for_context(context, {"problem": path})
+        if problem.n_params not in RUNTIME_PARAMETERS:
+            raise ControllerError(f"controller 'exact': problem {problem.name!r} has {problem.n_params} "
+                                  f"parameters {list(problem.param_names)}; the runtime gives "
+                                  + " or ".join(f"{n} ({v})" for n, v in RUNTIME_PARAMETERS.items()))
+        return cls(problem, warm_start=warm)
 
     def reset(self) -> None:
         self.last_sequence = None

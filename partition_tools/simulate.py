@@ -107,7 +107,7 @@ from .exact_controller import ExactController
 from .problem import PlantModel, Problem
 
 __all__ = ["SimulationError", "Reference", "Simulator", "Metrics", "SimulationResult", "Spread", "SeedRuns",
-           "simulate", "simulate_seeds", "make_controller", "check_tree", "ProblemExactController",
+           "simulate", "simulate_seeds", "make_controller", "check_tree",
            "controller_names", "write_records", "MODELS"]
 
 log = logging.getLogger(__name__)
@@ -552,28 +552,6 @@ def simulate_seeds(problem: Problem, controller: Controller, reference: Callable
 # ---------------------------------------------------------------------------
 # controllers
 # ---------------------------------------------------------------------------
-class ProblemExactController(ExactController):
-    """:class:`partition_tools.exact_controller.ExactController` for any problem's x~.
-
-    The same online exact NMPC (``solve_points`` with the shifted warm start, the same
-    ``decide``); only the check that x~ is one of the runtime's clutch vectors is left out,
-    since no CAN runtime stands between the simulator and the controller.
-    """
-
-    def __init__(self, problem: Problem, warm_start: bool = True) -> None:  # noqa: D107
-        if problem.n_params in (4, 5):
-            super().__init__(problem, warm_start)
-            return
-        from .solver import solve_points
-
-        self.problem = problem
-        self.warm_start = bool(warm_start)
-        self.last_sequence = None
-        self.last_cost = math.inf
-        self.last_nodes = 0
-        solve_points(problem, problem.random_points(1, 0))
-
-
 def check_tree(problem: Problem, tree: TreeArtifact | str | os.PathLike) -> TreeArtifact:
     """The tree (loaded from a path if needed) after checking it belongs to ``problem``: problem
     hash of the raw ``[plant]``/``[problem]`` tables, box X, levels, horizon.
@@ -610,7 +588,7 @@ def make_controller(problem: Problem, name: str = "explicit", *, tree: TreeArtif
     """A controller for ``problem`` by name.
 
     ``"explicit"``: the tree controller of ``tree`` (checked with :func:`check_tree`);
-    ``"exact"``: the exact NMPC (:class:`ProblemExactController`, options ``warm_start``);
+    ``"exact"``: the exact NMPC (:class:`~partition_tools.exact_controller.ExactController`, options ``warm_start``);
     any other registered name or ``"module:Class"`` through :mod:`runtime.registry`
     (:func:`runtime.controllers.controller_class`), built by its ``from_config`` with the
     problem's tables, ``options`` and the checked tree if given.
@@ -624,7 +602,7 @@ def make_controller(problem: Problem, name: str = "explicit", *, tree: TreeArtif
         bad = sorted(set(options) - {"warm_start"})
         if bad:
             raise ControllerError(f"controller 'exact': unknown option(s) {bad} (known: warm_start)")
-        return ProblemExactController(problem, **options)
+        return ExactController(problem, **options)
     if name == "explicit":
         if checked is None:
             raise ControllerError("controller 'explicit' needs a tree artifact (--tree)")

@@ -250,7 +250,15 @@ def test_exact_controller_from_the_runtime_preview_config(preview):
 
 
 def test_exact_controller_names_what_the_runtime_gives():
-    with pytest.raises(ControllerError, match=r"2 parameters.*runtime gives 4 \(\[e, v, p_A, r\]\) or 5 "
+    """Any problem is solved (the closed-loop simulator uses that); the runtime's way in
+    (``from_config``) refuses a problem whose x~ the runtime does not give, naming both."""
+    tank = ROOT / "examples" / "tank" / "tank.toml"
+    with pytest.raises(ControllerError, match=r"parameters.*runtime gives 4 \(\[e, v, p_A, r\]\) or 5 "
                                               r"\(\[e, v, p_A, r, dr\]"):
-        ExactController(double_integrator_problem())
+        ExactController.from_config(ControllerContext(options={"problem": str(tank)}))
+    di = double_integrator_problem()
+    X = di.random_points(20, 0)
+    sol = solve_points(di, X)
+    x = X[np.flatnonzero(sol.feasible)[0]]
+    assert ExactController(di).decide(x).u == int(solve_points(di, x[None, :]).U[0, 0])
     assert math.isfinite(ExactController(clutch_problem(CLUTCH_TOML)).decide([0.0, 0.0, 2e5, 0.01]).u)

@@ -27,15 +27,16 @@ import numpy as np
 
 from plant_emulator.errors import ParameterError
 from plant_emulator.params import I_KL as _I_KL, I_LL as _I_LL, I_ML as _I_ML, N_PARAMS, ClutchParams
-from plant_emulator.physics import FILL, HOLD, VENT, holding_pressure, simplified_step, valve_flow
+from plant_emulator.nodeconfig import NodeConfig
+from plant_emulator.physics import FILL, HOLD, VENT, full_advance, holding_pressure, simplified_step, valve_flow
 from qempc import paths
 from runtime.config import (TS_MAX, parameter_names, preview_shape, read_box, read_common_keys, read_e_sat,
                             read_preview, read_preview_samples)
 from runtime.coordinates import AxisOffset
 
 from ..errors import PartitionConfigError
-from ..problem import (Kernels, Problem, ProblemTables, compile_kernels, make_problem, module_kernels,
-                       read_problem_tables)
+from ..problem import (Kernels, PlantModel, Problem, ProblemTables, compile_kernels, make_problem,
+                       module_kernels, read_problem_tables)
 
 __all__ = ["NAME", "clutch_problem", "from_tables", "PARAM_NAMES", "PARAM_UNITS", "STATE_NAMES",
            "PREVIEW_PARAM_NAMES", "PREVIEW_PARAM_UNITS", "PREVIEW_STATE_NAMES", "preview_kernels"]
@@ -222,6 +223,48 @@ def holding_pressure_coordinates(prm: np.ndarray, lo: np.ndarray, hi: np.ndarray
                       unit="Pa", description="p_A - p_eq(r - e)")
 
 
+# -- the closed-loop simulation hooks (partition_tools.simulate) -------------------
+#: internal step of the 5th-order model [s], the plant emulator's (``NodeConfig.dt``)
+FULL_DT = NodeConfig.dt
+#: the 5th-order plant state of :func:`plant_model`
+PLANT_STATE_NAMES = ("y", "v", "p_A", "p_B", "z", "valve")
+
+
+def _plant_initial(p_0: float, s0: np.ndarray) -> np.ndarray:
+    """[y, v, p_A] -> [y, v, p_A, p_B = P_0, z = 0, valve HOLD]."""
+    return np.array([s0[0], s0[1], s0[2], p_0, 0.0, float(HOLD)])
+
+
+def _plant_advance(prm: np.ndarray, delay: float, x: np.ndarray, u: int, duration: float) -> np.ndarray:
+    """The full model (16)-(24) over ``duration``; a new valve state acts ``delay`` after the command."""
+    d = min(delay, duration)
+    if d > 0.0:
+        full_advance(x, int(x[5]), d, FULL_DT, prm)
+    if duration > d:
+        full_advance(x, int(u), duration - d, FULL_DT, prm)
+    x[5] = float(u)
+    return x
+
+
+def _measure(preview: bool, x: np.ndarray) -> np.ndarray:
+    """The design-model state the sensors give: [y, v, p_A] (with preview the stage counter 0 appended)."""
+    return np.append(x[:3], 0.0) if preview else x[:3].copy()
+
+
+def _preview_parameters(samples: int, ts: float, s: np.ndarray, t: float, reference) -> np.ndarray:
+    """x~ = [e, v, p_A, r, dr] with dr = r(t + L Ts) - r(t) (the ``ClutchPreview`` frame's)."""
+    r = reference(t)
+    return np.array([r - s[0], s[1], s[2], r, reference(t + samples * ts) - r])
+
+
+def plant_model(prm: ClutchParams, preview: bool) -> PlantModel:
+    """The 5th-order model with the valve delay, as the plant emulator runs it, for the simulator."""
+    return PlantModel(PLANT_STATE_NAMES, functools.partial(_plant_initial, prm.P_0),
+                      functools.partial(_plant_advance, prm.as_array(), prm.valve_delay),
+                      functools.partial(_measure, preview),
+                      description="full model (16)-(24) with the valve delay (plant_emulator.physics)")
+
+
 def _theta(spec: dict, prm: ClutchParams) -> np.ndarray:
     """The kernels' constants (layouts: ``_C_*``; with preview N and the smallest reference of X
     before ``prm``, the shape after)."""
@@ -270,6 +313,9 @@ def from_tables(tables: ProblemTables) -> Problem:
                                     "cost (28)" + (f", {preview} reference preview to r_N at {spec.get('preview_samples')} "
                                                   "samples" if with_preview else ""),
                         regions={"operating_tube": functools.partial(operating_tube, prm.as_array())},
+                        plant_model=plant_model(prm, with_preview),
+                        parameter_map=(functools.partial(_preview_parameters, spec["preview_samples"], spec["Ts"])
+                                       if with_preview else None),
                         coordinates={"holding_pressure": holding_pressure_coordinates(prm.as_array(), lo, hi)})
 
 

@@ -54,8 +54,8 @@ class RelaySettings:
     p_vent_min: float = 1.1e5  #: no VENT at or below this chamber-A pressure [Pa abs]
     stroke_lead: float = 0.03  #: VENT once y + stroke_lead * v reaches y_max [s] (0: no guard)
     #: with a previewed reference r_N (x~ of 5 entries): track r moved this far along the
-    #: preview, r + (r_N - r) min(1, preview_lead / (N Ts)) [s] (0: the preview is ignored)
-    preview_lead: float = 0.005   # the best of 0-0.1 s over 14 profiles (docs/preview.md)
+    #: preview, r + dr min(1, preview_lead / H), H = L Ts [s] (0: the preview is ignored)
+    preview_lead: float = 0.02   # the best of 0-0.04 s over 14 profiles at H = 40 ms (docs/preview.md)
 
     def __post_init__(self) -> None:
         for f in fields(self):

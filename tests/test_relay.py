@@ -203,7 +203,7 @@ def test_preview_lead_reference():
     assert c.lead_reference(0.010, 0.005) == pytest.approx(0.011)  # 20 of 100 ms along r -> r_N
     assert relay(preview_horizon=NTS, preview_lead=0.3).lead_reference(0.010, 0.005) == 0.015  # capped at r_N
     assert c.lead_reference(0.010, math.nan) == 0.010  # no usable preview: the constant reference
-    assert DEFAULTS.preview_lead == 0.005
+    assert DEFAULTS.preview_lead == 0.02
 
 
 def test_preview_equal_to_r_or_no_lead_decides_as_without_preview():

@@ -41,7 +41,7 @@ from typing import Iterable, Optional, Sequence
 
 import numpy as np
 
-from qempc.tomlconf import read_toml
+from qempc.tomlconf import read_text, read_toml
 
 from .errors import ProfileError
 
@@ -223,8 +223,11 @@ def _load_toml(path: Path) -> ReferenceProfile:
 
 
 def _load_csv(path: Path) -> ReferenceProfile:
-    with open(path, newline="") as fh:
-        rows = [row for row in csv.reader(ln for ln in fh if ln.strip() and not ln.lstrip().startswith("#"))]
+    text = read_text(path, "profile", ProfileError)
+    try:
+        rows = list(csv.reader(ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")))
+    except csv.Error as exc:        # a NUL byte, a field over the csv module's limit
+        raise ProfileError(f"{path}: not a CSV profile: {exc}") from exc
     if not rows:
         raise ProfileError(f"{path}: empty CSV")
     header = [h.strip().lower() for h in rows[0]]
@@ -254,8 +257,9 @@ def _load_csv(path: Path) -> ReferenceProfile:
 def load_profile(spec: str | Path) -> ReferenceProfile:
     """A built-in profile by name, or a ``.toml`` / ``.csv`` file (module docstring).
 
-    :raises hil.errors.ProfileError: an unknown name, a missing or unreadable file, or a
-        file that is not a valid profile
+    :raises hil.errors.ProfileError: an unknown name, a missing or unreadable file, a file
+        larger than :data:`qempc.tomlconf.MAX_TEXT_BYTES` or not UTF-8 text
+        (:func:`qempc.tomlconf.read_text`), or a file that is not a valid profile
     """
     s = str(spec)
     if s in BUILTIN:

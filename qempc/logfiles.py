@@ -65,11 +65,12 @@ import numpy as np
 
 from .errors import QempcError
 from .logsinks import FrameSink, LogSink
+from .tomlconf import read_text
 
 __all__ = ["LogClock", "CommitFile", "BusLog", "CsvLog", "WriteFaults", "LogReadError", "BUS_LOG_SUFFIXES",
            "rotate", "rotated_name", "rotated_files", "read_bus_log", "bus_echoes", "check_bus_log_name",
            "check_bus_log_file_name",
-           "load_csv_record"]
+           "load_csv_record", "MAX_RECORD_BYTES", "check_distinct_logs"]
 
 log = logging.getLogger(__name__)
 
@@ -83,6 +84,11 @@ _NOT_PIECEWISE = {".gz": "a compressed file cannot be committed piecewise (a cra
 
 class LogReadError(QempcError):
     """A recorded log (CSV record, recording) is missing, truncated or malformed."""
+
+
+#: Largest file of a CSV record read back [bytes]: a file rotates at ``[log] max_bytes``
+#: (50 MB by default) plus one commit; a larger one is refused, not read into memory.
+MAX_RECORD_BYTES = 2 ** 30
 _CHANNEL_NAME = re.compile(r"^[A-Za-z0-9_]+$")
 #: The system call that writes a commit (tests replace it to simulate a full disk).
 _write = os.write
@@ -741,12 +747,8 @@ def _csv_header(f: Path, lines: list[str], header: list[str] | None) -> list[str
 
 def _read_csv_file(f: Path, header: list[str] | None) -> tuple[list[str], list[list[float]]]:
     """(header, rows) of one CSV file; LogReadError for anything malformed but a torn last line."""
-    try:
-        text = f.read_bytes().decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise LogReadError(f"{f}: not a text record (byte {exc.start} is not UTF-8)") from exc
-    except OSError as exc:
-        raise LogReadError(f"{f}: cannot read: {exc.strerror or exc}") from exc
+    text = read_text(f, "record", LogReadError, max_bytes=MAX_RECORD_BYTES, regular=True,
+                     hint="not a text record")
     lines = text.split("\n")
     torn = lines[-1] != ""                  # no newline at the end: the last line may be cut
     cols = _csv_header(f, lines, header)
@@ -772,16 +774,20 @@ def _read_csv_file(f: Path, header: list[str] | None) -> tuple[list[str], list[l
 def load_csv_record(path: str | os.PathLike, what: str = "record") -> dict[str, np.ndarray]:
     """All rows of a (rotated) CSV log as ``{column: float array}``, oldest file first.
 
-    :raises LogReadError: a missing or malformed file (one line: file, line, what is wrong).
+    :raises LogReadError: a missing or malformed file (one line: file, line, what is wrong), one
+        that is not a regular file, is larger than :data:`MAX_RECORD_BYTES` or not UTF-8 text.
     """
     files = rotated_files(path)
     if not files:
         raise LogReadError(f"{path}: no {what}")
     header: list[str] | None = None
     chunks: list[list[float]] = []
-    for f in files:
-        header, rows = _read_csv_file(f, header)
-        chunks.extend(rows)
-    assert header is not None
-    arr = np.array(chunks, dtype=float).reshape(-1, len(header))
+    try:
+        for f in files:
+            header, rows = _read_csv_file(f, header)
+            chunks.extend(rows)
+        assert header is not None
+        arr = np.array(chunks, dtype=float).reshape(-1, len(header))
+    except MemoryError as exc:
+        raise LogReadError(f"{path}: the {what} is too large to read into memory") from exc
     return {name: arr[:, i] for i, name in enumerate(header)}

@@ -1,8 +1,12 @@
 """The one strict TOML reader of the project.
 
 ``read_toml`` parses a file and turns every way it can fail (missing,
-a directory, not UTF-8, invalid TOML, unreadable) into one ``ConfigError``
-naming the file. ``Table`` reads one table with typed getters whose errors
+a directory, too large, not UTF-8, invalid TOML, unreadable) into one ``ConfigError``
+naming the file. The bytes come from :func:`read_text`, the one reader of every
+text file the project is given (configs, profiles, records): at most ``max_bytes``
+are read (``/dev/zero`` or a huge file is refused, memory never grows with the
+input) and any encoding but UTF-8 (Latin-1, UTF-16, binary) is one error naming
+the file and the first bad byte. ``Table`` reads one table with typed getters whose errors
 name the file, table and key, and ``finish`` refuses unknown keys, so a typo
 never falls back to a default silently.
 
@@ -13,12 +17,16 @@ from __future__ import annotations
 
 import math
 import os
+import stat
 import tomllib
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from .errors import ConfigError
+from .errors import ConfigError, QempcError
+
+#: Largest config or profile file read [bytes] (the shipped configs are a few kB).
+MAX_TEXT_BYTES = 16 * 2 ** 20
 
 REQUIRED: Any = object()
 """Default marker: the key must be present."""
@@ -30,8 +38,9 @@ def read_toml(path: str | os.PathLike, what: str = "config",
 
     :param what: what the file is, for the messages (``"config"``, ``"plant config"``).
     :param error: the package's :class:`ConfigError` subclass to raise.
-    :raises ConfigError: (``error``) if the file is missing, a directory, not
-        UTF-8, not valid TOML or unreadable; the message starts with the path.
+    :raises ConfigError: (``error``) if the file is missing, a directory, larger than
+        :data:`MAX_TEXT_BYTES`, not UTF-8, not valid TOML or unreadable (:func:`read_text`);
+        the message starts with the path.
 
     >>> import pathlib, tempfile
     >>> tmp = tempfile.TemporaryDirectory()
@@ -46,21 +55,79 @@ def read_toml(path: str | os.PathLike, what: str = "config",
     >>> tmp.cleanup()
     """
     path = Path(path)
+    text = read_text(path, what, error, hint="TOML files must be UTF-8")
+    try:
+        return tomllib.loads(text)
+    except ValueError as exc:        # TOMLDecodeError, or an integer of more than 4300 digits
+        raise error(f"{path}: invalid TOML: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from exc
+    except RecursionError as exc:
+        raise error(f"{path}: invalid TOML: nested too deeply") from exc
+    except MemoryError as exc:
+        raise error(f"{path}: invalid TOML: too large to parse") from exc
+
+
+def _utf16(data: bytes) -> bool:
+    """The bytes look like UTF-16 (a byte order mark, or NUL every other byte of ASCII text)."""
+    if data[:2] in (b"\xff\xfe", b"\xfe\xff"):
+        return True
+    head = data[:200]
+    return len(head) >= 4 and (head[1::2].count(0) > 0.4 * len(head[1::2])
+                               or head[0::2].count(0) > 0.4 * len(head[0::2]))
+
+
+def read_text(path: str | os.PathLike, what: str = "config", error: type[QempcError] = ConfigError, *,
+              max_bytes: int = MAX_TEXT_BYTES, regular: bool = False, hint: str = "") -> str:
+    """The UTF-8 text of the file ``path``, read with a size limit; ``error`` naming the file on any failure.
+
+    At most ``max_bytes`` + 1 bytes are read, so a device (``/dev/zero``), a pipe that never
+    ends or a huge file costs no more memory than that; a UTF-8 byte order mark is dropped.
+
+    :param what: what the file is, for the messages (``"config"``, ``"profile"``).
+    :param error: the package's error class to raise (a :class:`~qempc.errors.QempcError`).
+    :param regular: refuse anything but a regular file (records: never a device or a pipe).
+    :param hint: what the message of a file that is not UTF-8 adds (default: ``<what> files must be UTF-8``).
+    :raises QempcError: (``error``) if the file is missing, a directory, not a regular file
+        (``regular``), larger than ``max_bytes``, not UTF-8 text or unreadable; the message
+        starts with the path and is one line.
+
+    >>> import pathlib, tempfile
+    >>> tmp = tempfile.TemporaryDirectory()
+    >>> path = pathlib.Path(tmp.name) / "p.csv"
+    >>> _ = path.write_bytes(b"t,r\\n# Kupplung \\xf6\\n")    # Latin-1
+    >>> read_text(path, "profile")
+    Traceback (most recent call last):
+    ...
+    qempc.errors.ConfigError: .../p.csv: not UTF-8 text (byte 15: 0xf6); profile files must be UTF-8
+    >>> read_text("/dev/zero", max_bytes=1000)
+    Traceback (most recent call last):
+    ...
+    qempc.errors.ConfigError: /dev/zero: config file is larger than 1000 bytes (the limit)
+    >>> tmp.cleanup()
+    """
+    path = Path(path)
     try:
         with open(path, "rb") as fh:
-            return tomllib.load(fh)
+            if regular and not stat.S_ISREG(os.fstat(fh.fileno()).st_mode):
+                raise error(f"{path}: {what} is not a regular file")
+            data = fh.read(max_bytes + 1)
     except FileNotFoundError as exc:
         raise error(f"{path}: {what} file not found") from exc
     except IsADirectoryError as exc:
         raise error(f"{path}: {what} path is a directory") from exc
-    except UnicodeDecodeError as exc:
-        raise error(f"{path}: not UTF-8 text (byte {exc.start}); TOML files must be UTF-8") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise error(f"{path}: invalid TOML: {exc}") from exc
-    except RecursionError as exc:
-        raise error(f"{path}: invalid TOML: nested too deeply") from exc
     except OSError as exc:
         raise error(f"{path}: cannot read {what}: {exc.strerror or exc}") from exc
+    except MemoryError as exc:
+        raise error(f"{path}: {what} file too large to read") from exc
+    if len(data) > max_bytes:
+        raise error(f"{path}: {what} file is larger than {max_bytes} bytes (the limit)")
+    if data.startswith(b"\xef\xbb\xbf"):
+        data = data[3:]
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        kind = "not UTF-8 text but UTF-16" if _utf16(data) else "not UTF-8 text"
+        raise error(f"{path}: {kind} (byte {exc.start}: 0x{data[exc.start]:02x}); {hint or what + ' files must be UTF-8'}"
+                    ) from exc
 
 
 def _is_number(value: object) -> bool:

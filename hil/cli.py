@@ -43,7 +43,7 @@ from plant_emulator.faults import FAULT_KINDS
 from qempc.cli import (EXIT_OK, HelpFormatter, UsageError, add_verbosity, count,
                        positive_float, run_command, run_stoppable, seed, setup_logging, stopped_status,
                        verbosity_anywhere)
-from qempc.logfiles import BUS_LOG_SUFFIXES
+from qempc.logfiles import BUS_LOG_SUFFIXES, check_distinct_logs
 from qempc.signals import ignore_late_signals
 from runtime.bus import add_bus_arguments, bus_given, open_bus
 from runtime.cli import (CONFIG_FOUND, TREE_FOUND, add_config_arguments, add_tree_argument, load_configs,
@@ -342,6 +342,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     problem, runtime = load_configs(args)
     if args.out.exists() and not args.out.is_dir():
         raise UsageError(f"--out {args.out}: exists and is not a directory")
+    try:
+        check_distinct_logs({"--bus-log": args.out / args.bus_log, "cycles.csv": args.out / "cycles.csv",
+                             "truth.csv": args.out / "truth.csv"})
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
     factory = (lambda: open_bus(args)) if bus_given(args) else None
     result = run_hil(RunOptions(
         tree=tree_for(args.tree, runtime.controller.name), profile=args.profile, out_dir=args.out, clock=args.clock, problem=problem,

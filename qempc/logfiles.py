@@ -154,6 +154,47 @@ def rotated_files(path: str | os.PathLike) -> list[Path]:
     return files
 
 
+def _same_file(a: Path, b: Path) -> bool:
+    if os.path.realpath(a) == os.path.realpath(b):
+        return True
+    try:
+        return os.path.samefile(a, b)          # hard links, bind mounts
+    except OSError:
+        return False
+
+
+def _rotated_of(log: Path, other: Path) -> bool:
+    """``other`` is (or becomes) one of ``log``'s rotated backups ``stem.N.suffix``."""
+    pattern = re.compile(re.escape(log.stem) + r"\.(\d+)" + re.escape(log.suffix) + "$")
+    return bool(pattern.match(other.name)) and _same_file(log.parent, other.parent)
+
+
+def check_distinct_logs(logs: dict[str, "str | os.PathLike | None"]) -> None:
+    """Refuse two logs of one run that name the same file (they would be written interleaved,
+    each truncating the other) or where one is a rotated backup name of the other (rotation
+    would overwrite it). ``logs``: the option (or file) name -> its path (None: not written).
+
+    The one rule of every node that writes more than one log (``qempc-runtime run --cycle-log
+    / --bus-log``, ``qempc-hil run --bus-log`` next to ``cycles.csv`` and ``truth.csv``).
+
+    >>> check_distinct_logs({"--cycle-log": "run/c.csv", "--bus-log": "run/b.blf"})
+    >>> check_distinct_logs({"--cycle-log": "run/c.csv", "--bus-log": "run/./c.csv"})
+    Traceback (most recent call last):
+    ...
+    ValueError: --cycle-log run/c.csv and --bus-log run/c.csv name the same file: give each log its own path
+
+    :raises ValueError: naming both options and paths.
+    """
+    items = [(name, Path(p)) for name, p in logs.items() if p is not None]
+    for i, (name_a, a) in enumerate(items):
+        for name_b, b in items[i + 1:]:
+            if _same_file(a, b):
+                raise ValueError(f"{name_a} {a} and {name_b} {b} name the same file: give each log its own path")
+            if _rotated_of(a, b) or _rotated_of(b, a):
+                raise ValueError(f"{name_a} {a} and {name_b} {b}: one is a rotated backup name of the other "
+                                 "(rotation would overwrite it): give each log its own path")
+
+
 # --------------------------------------------------------------------------- the file
 class CommitFile:
     """A write-only file whose content only grows by whole commits.

@@ -319,10 +319,10 @@ def _open_loop(args: argparse.Namespace, stack: contextlib.ExitStack, controller
                runtime: RuntimeConfig) -> tuple[Any, Any, Any]:
     """(loop, cycle log, bus log) on the opened bus, each closed by ``stack``.
 
-    :raises qempc.cli.UsageError: a log cannot be opened
+    :raises qempc.cli.UsageError: a log cannot be opened, or both logs name the same file
     :raises runtime.errors.BusSetupError: the bus cannot be opened
     """
-    from qempc.logfiles import LogClock, bus_echoes
+    from qempc.logfiles import LogClock, bus_echoes, check_distinct_logs
 
     from .contract import STATUS, VALVE
     from .cyclelog import CycleLog, columns
@@ -330,6 +330,10 @@ def _open_loop(args: argparse.Namespace, stack: contextlib.ExitStack, controller
     from .status import StatusLine
 
     lc = runtime.log
+    try:
+        check_distinct_logs({"--cycle-log": args.cycle_log, "--bus-log": args.bus_log})
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
     bus = open_bus(args)
     stack.callback(bus.shutdown)
     cycle_log = None

@@ -51,8 +51,8 @@ from qempc.signals import StopRequest, ignore_late_signals
 from qempc.tomlconf import read_toml
 
 from .bus import add_bus_arguments, bus_logger, open_bus
-from .config import (ProblemConfig, RuntimeConfig, default_runtime_config_path, load_problem_config,
-                     load_runtime_config)
+from .config import (ProblemConfig, RuntimeConfig, check_runtime_with_problem, default_runtime_config_path,
+                     load_problem_config, load_runtime_config)
 from .errors import ArtifactMismatch, RuntimeConfigError
 
 __all__ = ["main", "build_parser", "add_config_arguments", "add_tree_argument", "load_configs",
@@ -156,6 +156,7 @@ def load_configs(args: argparse.Namespace) -> tuple[ProblemConfig, RuntimeConfig
     runtime = load_runtime_config(rt_path)
     if getattr(args, "controller", None):
         runtime = runtime.replace(controller__name=args.controller)
+    check_runtime_with_problem(runtime, problem)
     return problem, runtime
 
 

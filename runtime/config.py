@@ -12,7 +12,10 @@ Two TOML files, read with the one strict reader :mod:`qempc.tomlconf`:
 - the *runtime* file (``configs/runtime.toml``): controller, predictor (valve-delay
   compensation), failsafe, constraint recovery, sensor plausibility, loop, watchdog, estimator,
   send, real-time and log settings. Every key is optional (defaults below); unknown keys are
-  errors so typos do not pass silently.
+  errors so typos do not pass silently. Range pairs are checked for order: ``[loop]
+  sync_wait < reaction_deadline``, ``[plausibility] p_min`` below what a ``ClutchPressure``
+  frame can carry, and, with the problem file (:func:`check_runtime_with_problem`, run by
+  the CLIs' ``load_configs``), ``p_min < P_0`` and ``p_min < P_S + p_margin``.
 
 The ``[problem]`` table is validated by one set of readers, here because the
 runtime reads the same file the offline tools build from (``partition_tools``
@@ -24,7 +27,8 @@ dr = r_N - r, r_N = r(t + L Ts), L = ``preview_samples``, so the box has 5 entri
 :func:`read_e_sat` (the clutch's error saturation, required: every shipped clutch
 config states it). The problem file's physical values are range-checked when it is read
 (:func:`load_problem_config`): ``[problem] Ts`` in (0, 1] s (a ``Ts = 10`` typo
-for 0.01 is refused), ``e_sat`` > 0, and the ``[plant]`` constants the runtime
+for 0.01 is refused) and equal to the DBC cycle time of the sensor messages
+(:func:`check_ts`: ``Ts = 1.0`` is refused), ``e_sat`` > 0, and the ``[plant]`` constants the runtime
 reads (:data:`PLANT_RANGES`: masses, areas, pressures positive, friction and
 spring constants >= 0, ``y_stop_min < y_stop_max``, ``P_S > P_0``,
 ``0 <= valve_delay <= Ts``); a bad value is a ``RuntimeConfigError`` naming the key, never
@@ -48,7 +52,7 @@ import numpy as np
 import qempc.paths
 from qempc.tomlconf import Table, read_toml
 
-from .contract import valve_value
+from .contract import POSITION, PRESSURE, valve_value
 from .cyclelog import MEASURED_STATE_COLUMNS
 from .errors import RuntimeConfigError
 from .hashing import problem_hash
@@ -59,7 +63,8 @@ __all__ = [
     "RecoverySettings", "PlausibilitySettings", "PLANT_RANGES", "TS_MAX", "read_common_keys", "read_box", "read_e_sat",
     "read_preview", "read_preview_samples", "preview_shape", "PREVIEW_MODES", "PREVIEW_NAME", "parameter_names",
     "load_problem_config", "load_runtime_config", "runtime_config_from_mapping",
-    "default_runtime_config_path", "ACTIONS", "OUT_OF_DOMAIN_ACTIONS",
+    "default_runtime_config_path", "ACTIONS", "OUT_OF_DOMAIN_ACTIONS", "SENSOR_MESSAGES", "check_ts",
+    "check_runtime_with_problem",
 ]
 
 
@@ -119,6 +124,29 @@ PLANT_RANGES: dict[str, tuple[float, bool]] = {
     "F_C": (0.0, False), "C_v_in": (0.0, False), "C_v_out": (0.0, False), "C_r": (0.0, False),
     "valve_delay": (0.0, False),
 }
+
+
+#: The messages whose arrival runs the loop's cycles: ``[problem] Ts`` must be their DBC cycle time.
+SENSOR_MESSAGES = (POSITION, PRESSURE)
+
+
+def check_ts(t: Table, ts: float) -> None:
+    """``[problem] Ts`` is the DBC cycle time (``GenMsgCycleTime``) of every sensor message
+    (:data:`SENSOR_MESSAGES`): the loop runs a cycle per ``ClutchPosition`` frame and its deadline
+    watchdog waits ``Ts`` (plus the grace) for the next one, so a Ts that is not the frames' period
+    decides on a model of another sample time and, when the frames stop, sends the failsafe valve
+    only after ``1.5 Ts`` (``Ts = 1.0``: 1.49 s late) instead of one cycle.
+
+    :raises qempc.errors.ConfigError: (the table's error class) naming ``[problem] Ts``, the messages
+        and their cycle time
+    """
+    import dbc
+
+    periods = {name: dbc.cycle_time(name) for name in SENSOR_MESSAGES}
+    bad = {name: period for name, period in periods.items() if not math.isclose(ts, period, rel_tol=1e-6)}
+    if bad:
+        said = ", ".join(f"{name} every {period:g} s" for name, period in periods.items())
+        raise t.err("Ts", f"must be the cycle time of the sensor messages in the DBC ({said}), got {ts!r}")
 
 
 def _check_plant(t: Table, ts: float) -> None:
@@ -264,6 +292,7 @@ def load_problem_config(path: str | os.PathLike | None = None) -> ProblemConfig:
             raise RuntimeConfigError(f"{source}: missing [{name}] table")
     t = _table(data["problem"], "problem", source)
     spec = read_common_keys(t, ts_max=TS_MAX)
+    check_ts(t, spec["Ts"])
     _check_plant(_table(data["plant"], "plant", source), spec["Ts"])
     e_sat = read_e_sat(t)
     preview = read_preview(t)
@@ -574,12 +603,21 @@ def _recovery(t: Table, d: RecoverySettings) -> RecoverySettings:
                             margin=t.number("margin", d.margin, lo=0.0, hi=0.005))
 
 
+def _pressure_max() -> float:
+    """The largest pressure the ``ClutchPressure`` frame can carry [Pa] (DBC range of ``PressureA``)."""
+    import dbc
+
+    return float(dbc.message(PRESSURE).get_signal_by_name("PressureA").maximum)
+
+
 def _plausibility(t: Table, d: PlausibilitySettings) -> PlausibilitySettings:
     return PlausibilitySettings(
         enabled=t.boolean("enabled", d.enabled),
         stroke_margin=t.number("stroke_margin", d.stroke_margin, lo=0.0, hi=0.01),
         max_velocity=t.number("max_velocity", d.max_velocity, lo=0.0, lo_open=True, hi=100.0),
-        p_min=t.number("p_min", d.p_min, lo=0.0),
+        # [p_min, P_S + p_margin] is the plausible range: p_min below what a frame can carry
+        # (the order against P_0 and P_S: check_runtime_with_problem)
+        p_min=t.number("p_min", d.p_min, lo=0.0, hi=_pressure_max(), hi_open=True),
         p_margin=t.number("p_margin", d.p_margin, lo=0.0),
         stuck_cycles=t.integer("stuck_cycles", d.stuck_cycles, lo=2, hi=1000),
         stop_band=t.number("stop_band", d.stop_band, lo=0.0, hi=0.01),
@@ -587,13 +625,16 @@ def _plausibility(t: Table, d: PlausibilitySettings) -> PlausibilitySettings:
 
 
 def _loop(t: Table, d: LoopSettings) -> LoopSettings:
-    return LoopSettings(
+    out = LoopSettings(
         trigger=t.string("trigger", d.trigger, choices=("ClutchPosition",)),
         trigger_grace=t.number("trigger_grace", d.trigger_grace, lo=0.05, hi=0.95),
         sync_wait=t.number("sync_wait", d.sync_wait, lo=0.0, hi=0.005),
         reaction_deadline=t.number("reaction_deadline", d.reaction_deadline, lo=0.0, lo_open=True),
         status=t.boolean("status", d.status),
     )
+    if not out.sync_wait < out.reaction_deadline:   # every cycle that waits would miss its deadline
+        raise t.err("sync_wait", f"must be < reaction_deadline = {out.reaction_deadline!r}, got {out.sync_wait!r}")
+    return out
 
 
 def _watchdog(t: Table, d: WatchdogSettings) -> WatchdogSettings:
@@ -667,6 +708,29 @@ def runtime_config_from_mapping(data: Mapping[str, Any], source: str = "<mapping
         sections[name] = _READERS[name](t, getattr(defaults, name))
         t.finish()
     return RuntimeConfig(source=source, **sections)
+
+
+def check_runtime_with_problem(runtime: RuntimeConfig, problem: ProblemConfig) -> None:
+    """The runtime settings that bound a quantity of the problem file, in order with it: the
+    plausible pressure range ``[p_min, P_S + p_margin]`` of ``[plausibility]`` holds the ambient
+    pressure ``[plant] P_0`` (a vented chamber) and the supply ``P_S``: a ``p_min`` at or above
+    ``P_0`` makes every vented sample implausible, above ``P_S`` every sample (the loop would
+    send the failsafe valve for ever). Only with the plausibility check enabled.
+
+    :raises RuntimeConfigError: naming ``[plausibility] p_min``, the runtime file and the bound
+    """
+    s = runtime.plausibility
+    if not s.enabled:
+        return
+    p_0 = problem.plant_constant("P_0") if "P_0" in problem.plant else None
+    p_s = problem.plant_constant("P_S") if "P_S" in problem.plant else None
+    where = f"{runtime.source}: [plausibility] p_min"
+    if p_s is not None and not s.p_min < p_s + s.p_margin:
+        raise RuntimeConfigError(f"{where}: must be below the pressure maximum P_S + p_margin = "
+                                 f"{p_s + s.p_margin!r} Pa ([plant] P_S of {problem.source}), got {s.p_min!r}")
+    if p_0 is not None and not s.p_min < p_0:
+        raise RuntimeConfigError(f"{where}: must be below the ambient pressure [plant] P_0 = {p_0!r} Pa of "
+                                 f"{problem.source} (a vented chamber would read implausible), got {s.p_min!r}")
 
 
 def default_runtime_config_path() -> Optional[Path]:

@@ -2,7 +2,8 @@
 
 :class:`Sender` holds the ValveCommand frames pre-encoded by the codec for
 every valve state and AliveCounter (the latency-critical send needs no
-encoding), sends with retries and back-off on ``CanError`` (``[send]``), and
+encoding), sends with retries and back-off on ``CanError`` (also ``OSError`` and the
+``ValueError`` some interfaces raise: any send error; ``[send]``), and
 skips status frames for a while (doubling, at most ``max_skip_cycles``) while
 the valve command of the cycle needed retries or failed, so the valve command
 keeps priority on a congested bus. As soon as a cycle's valve command goes out
@@ -82,8 +83,8 @@ class Sender:
             try:
                 self.bus.send(msg, timeout=self._timeout)
                 return time.time()
-            except (can.CanError, OSError) as exc:
-                c.send_errors += 1
+            except (can.CanError, OSError, ValueError) as exc:   # ValueError: python-can's own
+                c.send_errors += 1                                 # checks, some interfaces' bad state
                 self.failed = True
                 if c.send_errors == 1 or c.send_errors % 1000 == 0:
                     log.warning("send error (%d so far): %s", c.send_errors, exc)

@@ -457,10 +457,27 @@ def _play(player: "ReferencePlayer", duration: float, quiet: bool) -> None:
     player.stop()
 
 
+def _old_metrics(path: Path) -> dict:
+    """The metrics a ``metrics.json`` holds (read with the size limit; HilError if it is not JSON)."""
+    from qempc.tomlconf import read_text
+
+    from .errors import HilError
+
+    try:
+        old = json.loads(read_text(path, "metrics", HilError))
+    except ValueError as exc:
+        raise HilError(f"{path}: not a metrics file (invalid JSON: {exc})") from exc
+    if not isinstance(old, dict):
+        raise HilError(f"{path}: not a metrics file (not a JSON object)")
+    return old
+
+
 def cmd_metrics(args: argparse.Namespace) -> int:
-    """``metrics``: recompute (and with ``--write`` store) the metrics of a run directory."""
+    """``metrics``: recompute (and with ``--write`` store) the metrics of a run directory; a record
+    whose cycle numbers repeat or go back is refused, one cut off before the run's end (its
+    ``summary.json``) is not complete (:func:`hil.recorder.check_against_summary`)."""
     from .metrics import compute_metrics, write_metrics
-    from .recorder import load_run
+    from .recorder import check_against_summary, load_run
 
     problem = load_problem_config(args.config)
     if not (args.dir / "cycles.csv").exists():
@@ -468,11 +485,12 @@ def cmd_metrics(args: argparse.Namespace) -> int:
     if args.truth is not None and not args.truth.exists():
         raise UsageError(f"--truth {args.truth}: no such file")
     cycles, truth = load_run(args.dir, args.truth)
-    metrics = compute_metrics(cycles, truth, ts=problem.Ts, y_min=problem.y_min, y_max=problem.y_max)
+    metrics = check_against_summary(args.dir, cycles, compute_metrics(
+        cycles, truth, ts=problem.Ts, y_min=problem.y_min, y_max=problem.y_max))
     if args.write:
         old = {}
         if (args.dir / "metrics.json").exists():
-            old = json.loads((args.dir / "metrics.json").read_text())
+            old = _old_metrics(args.dir / "metrics.json")
         write_metrics({**{k: v for k, v in old.items() if k not in metrics}, **metrics},
                       args.dir / "metrics.json")
     print(json.dumps(metrics, indent=2, sort_keys=True))

@@ -20,10 +20,15 @@ plant's own (:class:`plant_emulator.recorder.Recorder`,
 :func:`load_run` reads a run directory back: ``cycles.csv`` (this record) and
 ``truth.csv``, each with all its rotated files in order. Rotated files that were deleted
 (more than ``backups``) are not there to count: :func:`hil.metrics.compute_metrics`
-says so (``record_complete``, ``cycles_missing``).
+says so (``record_complete``, ``cycles_missing``). What the files cannot say themselves,
+rows cut off at the end, :func:`check_against_summary` finds from the run's ``summary.json``
+(the rows the run gave its record); a record whose cycle numbers repeat or go back (two runs
+concatenated, reordered rows) is refused (:func:`runtime.cyclelog.check_record_order`).
 """
 from __future__ import annotations
 
+import json
+import logging
 import math
 import os
 from pathlib import Path
@@ -34,13 +39,18 @@ import numpy as np
 from dbc.codec import DecodedFrame
 from plant_emulator.recorder import load_recording
 from qempc.logsinks import LogSink
+from qempc.tomlconf import read_text
 from runtime.contract import POSITION
 from runtime.cyclelog import COLUMNS as LOOP_COLUMNS
 from runtime.cyclelog import INTEGER_COLUMNS as LOOP_INTEGER_COLUMNS
-from runtime.cyclelog import CycleLog, load_cycle_record
+from runtime.cyclelog import CycleLog, check_record_order, load_cycle_record, record_gaps
 from runtime.cyclelog import columns as loop_columns
 
-__all__ = ["TRUTH", "TRUTH_COLUMNS", "COLUMNS", "BenchCycleLog", "load_run"]
+from .errors import HilError
+
+__all__ = ["TRUTH", "TRUTH_COLUMNS", "COLUMNS", "BenchCycleLog", "load_run", "summary_rows", "check_against_summary"]
+
+log = logging.getLogger(__name__)
 
 #: The plant's ground-truth message (test bench only).
 TRUTH = "PlantTruth"
@@ -145,3 +155,54 @@ def load_run(run_dir: str | os.PathLike, truth: str | os.PathLike | None = None
     cycles = load_cycle_record(run_dir / "cycles.csv")
     truth_path = Path(truth) if truth is not None else run_dir / "truth.csv"
     return cycles, (load_recording(truth_path) if truth_path.exists() else None)
+
+
+def summary_rows(run_dir: str | os.PathLike) -> Optional[int]:
+    """The rows the run gave its cycle record (``summary.json``: ``logs.cycles.rows``), or None
+    when the directory has no summary (a vehicle's record) or it does not say.
+
+    :raises hil.errors.HilError: a ``summary.json`` that is too large, not UTF-8 or not JSON
+    """
+    path = Path(run_dir) / "summary.json"
+    if not path.exists():
+        return None
+    text = read_text(path, "run summary", HilError, max_bytes=2 ** 24)
+    try:
+        data = json.loads(text)
+    except ValueError as exc:
+        raise HilError(f"{path}: not a run summary (invalid JSON: {exc})") from exc
+    rows = data.get("logs", {}).get("cycles", {}).get("rows") if isinstance(data, dict) and \
+        isinstance(data.get("logs"), dict) and isinstance(data["logs"].get("cycles"), dict) else None
+    return rows if isinstance(rows, int) and not isinstance(rows, bool) and rows >= 0 else None
+
+
+def check_against_summary(run_dir: str | os.PathLike, cycles: dict[str, np.ndarray],
+                          metrics: dict) -> dict:
+    """``metrics`` of :func:`hil.metrics.compute_metrics` with what the files alone cannot say:
+    when the record ends before the last of the rows the run gave it (:func:`summary_rows`; rows
+    cut off: a truncated or restored file), those cycles are added to ``cycles_missing`` and
+    ``record_complete`` is false. Without a summary (a vehicle's record) the metrics stay.
+
+    :raises runtime.errors.RecordError: cycle numbers that repeat or go back
+        (:func:`runtime.cyclelog.check_record_order`)
+    :raises hil.errors.HilError: an unreadable ``summary.json``
+    """
+    check_record_order(cycles, Path(run_dir) / "cycles.csv")
+    out = dict(metrics)
+    run = summary_rows(run_dir)
+    if run is None:
+        return out
+    cyc = np.asarray(cycles.get("cycle", ()), dtype=float)
+    cyc = cyc[np.isfinite(cyc)]
+    recorded_to = int(cyc.max()) + 1 if cyc.size else 0
+    cut = run - recorded_to
+    if cut > 0:
+        gaps = record_gaps(cycles)
+        out["cycles_missing"] = gaps["first_cycle"] + gaps["missing_cycles"] + cut
+        out["record_complete"] = False
+        log.warning("%s: the record ends at cycle %d of the %d the run recorded (summary.json): %d cycles "
+                    "cut off", Path(run_dir) / "cycles.csv", recorded_to, run, cut)
+    elif cut < 0:    # rows a write error refused are not counted as given: no proof of another run
+        log.warning("%s: holds cycles up to %d, the run gave its record %d rows (summary.json)",
+                    Path(run_dir) / "cycles.csv", recorded_to - 1, run)
+    return out

@@ -68,6 +68,7 @@ from qempc.logfiles import CsvLog, LogReadError, load_csv_record
 from .errors import RecordError
 
 __all__ = ["COLUMNS", "INTEGER_COLUMNS", "CycleRow", "CycleLog", "load_cycle_record", "record_gaps",
+           "check_record_order",
            "PREDICTED_STATE_COLUMNS", "MEASURED_STATE_COLUMNS", "controller_state", "PREVIEW_COLUMN",
            "columns", "row_type", "PreviewCycleRow"]
 
@@ -160,13 +161,45 @@ def load_cycle_record(path: str | os.PathLike) -> dict[str, np.ndarray]:
 def record_gaps(record: dict[str, np.ndarray]) -> dict[str, int]:
     """What a cycle record misses: ``first_cycle`` (> 0: older rotated files are gone,
     ``backups`` exceeded) and ``missing_cycles`` (cycle numbers absent between the first and the
-    last row: rows dropped by write errors)."""
+    last row: rows dropped by write errors); and what it has too much of: ``duplicate_cycles``
+    (rows whose cycle number came before) and ``out_of_order`` (rows whose cycle number is not
+    above the previous row's: a concatenated or reordered record, :func:`check_record_order`).
+
+    >>> record_gaps({"cycle": np.array([0, 1, 2, 0, 1, 2])})
+    {'first_cycle': 0, 'missing_cycles': 0, 'duplicate_cycles': 3, 'out_of_order': 1}
+    """
     cyc = np.asarray(record.get("cycle", ()), dtype=float)
     cyc = cyc[np.isfinite(cyc)]
     if not cyc.size:
-        return {"first_cycle": 0, "missing_cycles": 0}
+        return {"first_cycle": 0, "missing_cycles": 0, "duplicate_cycles": 0, "out_of_order": 0}
     first, last = int(cyc.min()), int(cyc.max())
-    return {"first_cycle": first, "missing_cycles": int(last - first + 1 - np.unique(cyc).size)}
+    unique = int(np.unique(cyc).size)
+    return {"first_cycle": first, "missing_cycles": int(last - first + 1 - unique),
+            "duplicate_cycles": int(cyc.size - unique), "out_of_order": int(np.sum(np.diff(cyc) <= 0))}
+
+
+def check_record_order(record: dict[str, np.ndarray], source: str | os.PathLike = "<record>") -> None:
+    """Refuse a cycle record whose cycle numbers repeat or go back (the loop numbers its cycles
+    0, 1, 2, ... and every rotated file follows the one before): the rows of two runs, or of one
+    run reordered, would count every cycle, switch and violation twice.
+
+    >>> check_record_order({"cycle": np.array([0, 1, 2, 0, 1])}, "cycles.csv")
+    Traceback (most recent call last):
+    ...
+    runtime.errors.RecordError: cycles.csv: cycle numbers go back at row 4 (cycle 0 after 2): 2 rows repeat a cycle, 1 step back; the record holds more than one run or is out of order
+
+    :raises runtime.errors.RecordError: naming the first row where the numbers go back and the counts
+    """
+    cyc = np.asarray(record.get("cycle", ()), dtype=float)
+    cyc = cyc[np.isfinite(cyc)]
+    back = np.flatnonzero(np.diff(cyc) <= 0)
+    if back.size:
+        gaps = record_gaps(record)
+        i = int(back[0]) + 1
+        raise RecordError(f"{source}: cycle numbers go back at row {i + 1} (cycle {int(cyc[i])} after "
+                          f"{int(cyc[i - 1])}): {gaps['duplicate_cycles']} rows repeat a cycle, "
+                          f"{gaps['out_of_order']} step{'s' if gaps['out_of_order'] != 1 else ''} back; "
+                          "the record holds more than one run or is out of order")
 
 
 def controller_state(record: dict[str, np.ndarray]) -> np.ndarray:

@@ -42,7 +42,8 @@ from plant_emulator.node import PlantNode
 from plant_emulator.params import ClutchParams
 from plant_emulator.recorder import Recorder
 from qempc.logfiles import BusLog, LogClock, bus_echoes, check_bus_log_file_name
-from runtime.config import ProblemConfig, RuntimeConfig, load_problem_config, load_runtime_config
+from runtime.config import (ProblemConfig, RuntimeConfig, check_runtime_with_problem, load_problem_config,
+                            load_runtime_config)
 from runtime.contract import PREVIEW, REFERENCE, VALVE
 from runtime.controllers import Controller, create_controller
 from runtime.loop import ControlLoop
@@ -185,6 +186,7 @@ class Setup:
         o.check()
         prob = o.problem if isinstance(o.problem, ProblemConfig) else load_problem_config(o.problem)
         rcfg = o.runtime if isinstance(o.runtime, RuntimeConfig) else load_runtime_config(o.runtime)
+        check_runtime_with_problem(rcfg, prob)
         if o.controller is not None:
             rcfg = rcfg.replace(controller__name=o.controller)
         prof = resolve_profile(o.profile)

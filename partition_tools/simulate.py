@@ -96,6 +96,7 @@ from typing import Any, Optional
 
 import numpy as np
 
+from qempc.tomlconf import read_text
 from runtime.config import ProblemConfig
 from runtime.controllers import (Controller, ControllerContext, Decision, ExplicitController, controller_class,
                                  known_controllers)
@@ -185,10 +186,8 @@ class Reference:
         :raises SimulationError: a missing file, column or a value that is not a number.
         """
         p = Path(path)
-        try:
-            lines = [line for line in p.read_text().splitlines() if line.strip() and not line.lstrip().startswith("#")]
-        except OSError as exc:
-            raise SimulationError(f"reference file {p}: cannot be read ({exc.strerror or exc})") from exc
+        text = read_text(p, "reference file", SimulationError)   # size limit, UTF-8 or one error
+        lines = [line for line in text.splitlines() if line.strip() and not line.lstrip().startswith("#")]
         rows = list(csv.DictReader(lines))
         if not rows or not {"t", "r"} <= {k.strip() for k in rows[0] if k}:
             raise SimulationError(f"reference file {p}: needs a header row with columns t and r and at least one row")

@@ -19,6 +19,7 @@ from __future__ import annotations
 import bisect
 import contextlib
 import csv
+import io
 import json
 import logging
 import threading
@@ -31,7 +32,7 @@ import can
 
 import dbc
 from dbc.codec import FrameEncoder
-from qempc.tomlconf import Table, read_toml
+from qempc.tomlconf import Table, read_text, read_toml
 
 from ._toml import RootTable
 from .clock import Clock, LockstepClock, PeriodicTimer, SampleCallback
@@ -164,19 +165,19 @@ def _parse_time(value: object, where: str) -> float:
 
 def _load_csv(path: Path) -> ValveSequence:
     rows: list[tuple[float, int]] = []
+    text = read_text(path, "valve sequence", ScenarioError)   # size limit, UTF-8 or one error
     try:
-        with open(path, newline="") as fh:
-            for lineno, fields in enumerate(csv.reader(fh), start=1):
-                fields = [f.strip() for f in fields]
-                if not fields or not any(fields) or fields[0].startswith("#"):
-                    continue
-                where = f"{path}:{lineno}"
-                if len(fields) < 2:
-                    raise ScenarioError(f"{where}: expected 'time,valve', got {','.join(fields)!r}")
-                if not rows and fields[0].lower() in ("time", "t", "time_s", "t_s"):
-                    continue  # header
-                rows.append((_parse_time(fields[0], where), _parse_valve(fields[1], where)))
-    except (OSError, UnicodeDecodeError) as exc:
+        for lineno, fields in enumerate(csv.reader(io.StringIO(text, newline="")), start=1):
+            fields = [f.strip() for f in fields]
+            if not fields or not any(fields) or fields[0].startswith("#"):
+                continue
+            where = f"{path}:{lineno}"
+            if len(fields) < 2:
+                raise ScenarioError(f"{where}: expected 'time,valve', got {','.join(fields)!r}")
+            if not rows and fields[0].lower() in ("time", "t", "time_s", "t_s"):
+                continue  # header
+            rows.append((_parse_time(fields[0], where), _parse_valve(fields[1], where)))
+    except csv.Error as exc:
         raise ScenarioError(f"{path}: cannot read valve sequence: {exc}") from exc
     if not rows:
         raise ScenarioError(f"{path}: no (time, valve) rows")

@@ -52,18 +52,19 @@ from qempc.tomlconf import read_toml
 
 from .bus import add_bus_arguments, bus_logger, open_bus
 from .config import (ProblemConfig, RuntimeConfig, check_runtime_with_problem, default_runtime_config_path,
-                     load_problem_config, load_runtime_config)
+                     load_problem_config, load_runtime_config, parameter_names)
 from .errors import ArtifactMismatch, RuntimeConfigError
 
 __all__ = ["main", "build_parser", "add_config_arguments", "add_tree_argument", "load_configs",
            "require_clutch", "tree_for", "TREE_FOUND", "CONFIG_FOUND"]
 
 PROG = "qempc-runtime"
-#: The problem the runtime's CAN contract is for, and its state.
-CLUTCH, CLUTCH_STATE = "clutch", ["e", "v", "p_A", "r"]
+#: The problem the runtime's CAN contract is for, and its states (without and with preview).
+CLUTCH = "clutch"
+CLUTCH_STATES = [list(parameter_names(mode)) for mode in ("none", "linear")]
 _CONTRACT = ("qempc-runtime is clutch-specific: its CAN contract (dbc/clutch.dbc: ClutchPosition, "
-             "ClutchPressure, ClutchReference in, ValveCommand out) gives the controller the clutch "
-             "state x~ = [e, v, p_A, r] only")
+             "ClutchPressure, ClutchReference (and ClutchPreview) in, ValveCommand out) gives the controller "
+             "the clutch state x~ = [e, v, p_A, r] or, with [problem] preview, [e, v, p_A, r, dr] only")
 #: Where a file is looked for when its option is not given (:mod:`qempc.paths`).
 CONFIG_FOUND = "./configs/clutch.toml if it exists, else the shipped one"
 TREE_FOUND = f"./trees/clutch.npz if it exists, else the shipped tree ({qempc.paths.shipped('trees', 'clutch.npz')})"
@@ -139,7 +140,7 @@ def require_clutch(tree: Optional[Path], config: Optional[Path]) -> None:
     definition = art.header.get("problem")
     table = definition.get("problem") if isinstance(definition, dict) else None
     name = table.get("name") if isinstance(table, dict) else None
-    if (isinstance(name, str) and name != CLUTCH) or art.param_names != CLUTCH_STATE:
+    if (isinstance(name, str) and name != CLUTCH) or art.param_names not in CLUTCH_STATES:
         raise ArtifactMismatch(
             f"{tree}: a tree of the problem {name or '(unnamed)'!r} (state {art.param_names}, levels "
             f"{art.levels}); {_CONTRACT}. Check or use this tree offline (qempc-partition inspect, "

@@ -43,6 +43,18 @@ def test_check_without_tree_uses_the_shipped_tree(capsys):
     assert info["tree"] == str(qempc.paths.tree()) and info["regions"] > 1000
 
 
+def test_check_takes_the_shipped_preview_tree_with_its_config(capsys):
+    """The 5-entry clutch tree (x~ = [e, v, p_A, r, dr]) is the clutch's: checked against its
+    config, refused against the constant-reference one by the hash, not as another problem."""
+    tree, cfg = ROOT / "trees" / "clutch-preview.npz", ROOT / "configs" / "clutch-preview.toml"
+    code, out, err = run_cli(capsys, "check", "--tree", str(tree), "--config", str(cfg))
+    assert code == 0, err
+    info = json.loads(out)
+    assert info["matches"] == str(cfg) and info["regions"] > 10000
+    code, out, err = run_cli(capsys, "check", "--tree", str(tree), "--config", str(ROOT / "configs" / "clutch.toml"))
+    assert code == 2 and "problem hash" in one_line_error(err) and "clutch-specific" not in err
+
+
 @pytest.fixture(scope="module")
 def di_tree(tmp_path_factory):
     """The double-integrator tree, built through the partition CLI (small depth: ~1 s)."""

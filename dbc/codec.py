@@ -12,10 +12,14 @@ E2E scheme (AUTOSAR E2E profile 1 style, defined in ``clutch.dbc``):
 
 The receiver (:class:`FrameDecoder`) runs the E2E profile 1 check per message
 (:class:`E2EReceiver`, statuses :class:`E2EStatus`). With ``delta`` the counter
-step since the last frame in sequence and ``allowed`` = ``max_delta_counter``
-(attribute ``E2EMaxDeltaCounter``, default 2) plus one per receive cycle without
-any frame of the message (:meth:`FrameDecoder.check`) and per frame of it whose
-CRC or length was wrong since then (at most 15):
+step since the last frame with a valid CRC and a new counter, and ``allowed`` =
+``max_delta_counter`` (attribute ``E2EMaxDeltaCounter``, default 2) plus one per
+receive cycle (:meth:`FrameDecoder.check`, once per cycle on the receiver's
+clock) that brought no such frame (at most 15). The window widens with *time*
+only, as profile 1's MaxDeltaCounter does per call of E2E_P01Check: a cycle with
+no frame, with only corrupted (CRC or length) frames or with only repeated
+counters counts once, however many frames it brought; without :meth:`check` calls
+the window stays ``max_delta_counter``. Corrupted and repeated frames never widen it:
 
 ==============================  ==================  =========================
 first frame (or after reset)    INITIAL             accepted
@@ -29,8 +33,10 @@ cycle without any frame         NO_NEW_DATA         (:meth:`FrameDecoder.check`)
 ==============================  ==================  =========================
 
 A wrong sequence moves the reference to the frame that caused it (as profile 1
-does), so two interleaved streams (a replay beside the live sender) keep each
-other in WRONG_SEQUENCE: neither is accepted until one of them stops. A replay
+does), so two interleaved streams (a replay or a second sender beside the live
+one, with or without corrupted frames in between) keep each other in
+WRONG_SEQUENCE / SYNC: after at most the one frame a one-frame loss explains,
+neither is accepted until one of them stops. A replay
 whose counters equal the live ones (a multiple of 16 frames old) reads as
 REPEATED frames; with ``max_no_new_or_repeated=0`` every repeated frame also
 costs a resynchronisation, so of such a stream at most its first frame is accepted.
@@ -335,9 +341,10 @@ class E2EReceiver:
     """The E2E profile 1 receive state of one message (rules: the module docstring).
 
     ``status`` is the outcome of the latest frame or :meth:`check`,
-    ``outcomes`` counts every outcome, ``missed`` the receive cycles without a
-    frame and the corrupted frames since the last frame in sequence (each widens
-    ``allowed_delta`` by one), ``sync_remaining`` the frames still to be
+    ``outcomes`` counts every outcome, ``missed`` the receive cycles (:meth:`check`
+    calls) since the last frame with a valid CRC and a new counter that brought
+    no such frame (each widens ``allowed_delta`` by one; corrupted and repeated
+    frames do not count, only the cycles), ``sync_remaining`` the frames still to be
     rejected in a resynchronisation, ``lost`` the frames lost before the latest
     one. ``max_no_new_or_repeated`` (None: off) is profile 1's
     MaxNoNewOrRepeatedData: after more REPEATED / NO_NEW_DATA outcomes than
@@ -356,6 +363,7 @@ class E2EReceiver:
     outcomes: collections.Counter = field(default_factory=collections.Counter)
     _stale: int = 0
     _fresh: bool = False
+    _advanced: bool = False
 
     @property
     def allowed_delta(self) -> int:
@@ -373,9 +381,10 @@ class E2EReceiver:
         self.missed = min(self.missed + 1, COUNTER_MODULO - 1)
 
     def corrupted(self) -> E2EStatus:
-        """A frame of this message arrived with a wrong CRC or length (its counter is unknown)."""
+        """A frame of this message arrived with a wrong CRC or length (its counter is unknown).
+
+        It does not widen the window: only a receive cycle without a new frame does (:meth:`check`)."""
         self._fresh = True
-        self._miss()
         return self._set(E2EStatus.WRONG_CRC)
 
     def receive(self, counter: int) -> E2EStatus:
@@ -384,13 +393,14 @@ class E2EReceiver:
         self.lost = 0
         if self.last_counter is None:
             self.last_counter, self.missed, self.sync_remaining, self._stale = counter, 0, 0, 0
+            self._advanced = True
             return self._set(E2EStatus.INITIAL)
         delta = (counter - self.last_counter) % COUNTER_MODULO
         if delta == 0:
             return self._set(E2EStatus.REPEATED)
         in_sequence = delta <= self.allowed_delta
         stale, self._stale = self._stale, 0
-        self.last_counter, self.missed = counter, 0
+        self.last_counter, self.missed, self._advanced = counter, 0, True
         if not in_sequence:
             self.sync_remaining = self.sync_frames
             return self._set(E2EStatus.WRONG_SEQUENCE)
@@ -403,18 +413,22 @@ class E2EReceiver:
         return self._set(E2EStatus.OK if delta == 1 else E2EStatus.OK_SOME_LOST)
 
     def check(self) -> E2EStatus:
-        """Once per receive cycle: NO_NEW_DATA if no frame came since the previous call
-        (and the next frame may jump one step further), else the latest frame's status."""
+        """Once per receive cycle: NO_NEW_DATA if no frame came since the previous call,
+        else the latest frame's status. A cycle that brought no frame with a valid CRC and
+        a new counter (none, or only corrupted or repeated ones) lets the next frame jump
+        one step further (``missed`` + 1), once per cycle whatever the number of frames."""
+        if not self._advanced:
+            self._miss()
+        self._advanced = False
         if self._fresh:
             self._fresh = False
             return self.status
-        self._miss()
         return self._set(E2EStatus.NO_NEW_DATA)
 
     def reset(self) -> None:
         """Forget the counter state: the next frame is INITIAL (``outcomes`` are kept)."""
         self.last_counter, self.sync_remaining, self.missed, self.lost = None, 0, 0, 0
-        self.status, self._fresh, self._stale = E2EStatus.NO_NEW_DATA, False, 0
+        self.status, self._fresh, self._stale, self._advanced = E2EStatus.NO_NEW_DATA, False, 0, False
 
 
 def _per_message(value: int | Mapping[str, int] | None, names: list[str], what: str,
@@ -492,7 +506,8 @@ class FrameDecoder:
 
     def check(self, name: str) -> E2EStatus:
         """Once per receive cycle of ``name``: NO_NEW_DATA if no frame of it arrived since the
-        previous call (the allowed delta then grows by one), else its latest status.
+        previous call, else its latest status. A cycle without a frame with a valid CRC and a
+        new counter (none, or only corrupted or repeated ones) widens the allowed delta by one.
 
         :raises KeyError: if ``name`` is not a message of the database.
         """

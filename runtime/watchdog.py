@@ -19,22 +19,29 @@ runs its per-cycle check too (not strict: a sequence error only makes it unusabl
 
 :class:`E2EWatch` runs the codec's per-cycle E2E profile 1 check
 (``FrameDecoder.check``: NO_NEW_DATA when no frame of a message came since the
-previous cycle, which widens the counter delta the next frame may have by one)
-once per cycle for ``ClutchPosition``, ``ClutchPressure`` and ``ClutchReference``
+previous cycle; a cycle without a new frame in sequence, whether it brought no
+frame or only corrupted or repeated ones, widens the counter delta the next frame
+may have by one: by elapsed cycles of the loop clock, never by the number of bad
+frames) once per cycle for ``ClutchPosition``, ``ClutchPressure`` and ``ClutchReference``
 after the queue was drained, and says which *sensor* stream (position,
 pressure) had a REPEATED, WRONG_SEQUENCE or SYNC outcome since the previous
 cycle: the loop then sends the failsafe valve in that same cycle, whatever
 ``[watchdog]`` allows for lost frames (a stream out of sequence is not a lost
 frame: it is a second sender, a replay or a reset sender; the codec accepts
 its frames again only after ``sync_frames`` in sequence). A counter jump after
-a real gap is accepted only within the delta the NO_NEW_DATA cycles allowed;
-a larger one is WRONG_SEQUENCE. Every outcome is counted per message
+a real gap is accepted only within the delta the cycles without a new frame
+allowed; a larger one is WRONG_SEQUENCE. Every outcome is counted per message
 (:meth:`E2EWatch.summary`).
 
-:class:`RejectionWatch` turns the codec's rejection counters (bad CRC, every
-AliveCounter reason of ``dbc.codec.COUNTER_REASONS``: repeated, wrong sequence,
-resynchronising; wrong length, out of range, unknown id) into the FaultBits of
-the cycles in which they happened.
+:class:`RejectionWatch` turns the codec's rejection counters into the FaultBits of
+the cycles in which they happened (:data:`REJECTION_FAULTS`): a frame of the
+contract that fails the integrity check (bad CRC, wrong length, a remote or CAN
+FD frame with a contract id) sets CRC_ERROR, every AliveCounter reason of
+``dbc.codec.COUNTER_REASONS`` (repeated, wrong sequence, resynchronising)
+COUNTER_ERROR, a signal outside its DBC range SENSOR_IMPLAUSIBLE (the range is
+the first plausibility check). An unknown id sets no bit: on a shared bus the
+frames of other nodes are not faults; it is counted (``rejections``) like every
+rejection.
 """
 from __future__ import annotations
 
@@ -43,13 +50,14 @@ import logging
 from typing import Iterable, Mapping
 
 import dbc
-from dbc.codec import COUNTER_REASONS, BadCrc, E2EStatus, Fault, FrameDecoder, FrameError
+from dbc.codec import (COUNTER_REASONS, BadCrc, BadFrameType, BadLength, E2EStatus, Fault,
+                       FrameDecoder, FrameError, SignalOutOfRange)
 
 from .contract import POSITION, PRESSURE, REFERENCE
 from .state import FrameStore
 
-__all__ = ["MessageWatchdog", "RejectionWatch", "E2EWatch", "TIMEOUT_FAULTS", "COUNTER_REASONS",
-           "SEQUENCE_ERRORS"]
+__all__ = ["MessageWatchdog", "RejectionWatch", "E2EWatch", "TIMEOUT_FAULTS", "REJECTION_FAULTS",
+           "COUNTER_REASONS", "SEQUENCE_ERRORS"]
 
 log = logging.getLogger(__name__)
 
@@ -119,12 +127,23 @@ def _reasons(error: type[FrameError]) -> set[str]:
     return {error.reason} | {r for sub in error.__subclasses__() for r in _reasons(sub)}
 
 
-class RejectionWatch:
-    """FaultBits for codec rejections since the previous cycle: CRC_ERROR for ``bad_crc``,
-    COUNTER_ERROR for every reason of ``dbc.codec.COUNTER_REASONS``."""
+#: codec rejection reason -> the FaultBits bit of the cycle in which it happened (the module
+#: docstring); ``unknown_id`` sets none (frames of other nodes on a shared bus)
+REJECTION_FAULTS: dict[str, int] = {
+    **dict.fromkeys(_reasons(BadCrc) | _reasons(BadLength), int(Fault.CRC_ERROR)),
+    **dict.fromkeys((f"{kind}_frame" for kind in ("error", "remote", "can_fd")), int(Fault.CRC_ERROR)),
+    **dict.fromkeys(_reasons(BadFrameType), int(Fault.CRC_ERROR)),
+    **dict.fromkeys(COUNTER_REASONS, int(Fault.COUNTER_ERROR)),
+    **dict.fromkeys(_reasons(SignalOutOfRange), int(Fault.SENSOR_IMPLAUSIBLE)),
+}
 
-    _BITS = {**dict.fromkeys(_reasons(BadCrc), int(Fault.CRC_ERROR)),
-             **dict.fromkeys(COUNTER_REASONS, int(Fault.COUNTER_ERROR))}
+
+class RejectionWatch:
+    """FaultBits for codec rejections since the previous cycle (:data:`REJECTION_FAULTS`):
+    CRC_ERROR for a bad CRC, a wrong length or a wrong frame type, COUNTER_ERROR for every
+    reason of ``dbc.codec.COUNTER_REASONS``, SENSOR_IMPLAUSIBLE for a value out of range."""
+
+    _BITS = REJECTION_FAULTS
 
     def __init__(self, decoder: FrameDecoder) -> None:
         self.decoder = decoder

@@ -168,19 +168,52 @@ def test_no_new_data_per_cycle_widens_the_allowed_delta():
         dec.check("Nope")
 
 
-def test_corrupted_frames_widen_the_allowed_delta():
+def _crc_broken(m: can.Message) -> can.Message:
+    bad = bytearray(m.data)
+    bad[0] ^= 0xFF
+    return can.Message(arbitration_id=m.arbitration_id, is_extended_id=False, data=bad)
+
+
+def test_corrupted_frames_do_not_widen_the_allowed_delta_only_the_cycles_do():
     enc = FrameEncoder()
     frames = position_frames(8, LIVE, enc)
     dec = FrameDecoder()
     dec.decode(frames[0])
-    for m in frames[1:6]:
-        bad = bytearray(m.data)
-        bad[0] ^= 0xFF
+    for m in frames[1:6]:                                     # 5 corrupted frames in one cycle
         with pytest.raises(FrameError):
-            dec.decode(can.Message(arbitration_id=m.arbitration_id, is_extended_id=False, data=bad))
+            dec.decode(_crc_broken(m))
         assert dec.status(POS) is E2EStatus.WRONG_CRC
-    assert dec.decode(frames[6]).lost == 5
+    assert dec.receiver(POS).allowed_delta == 2
+    with pytest.raises(WrongSequence, match="delta 6 > 2"):
+        dec.decode(frames[6])
+    assert dec.rejections == {"bad_crc": 5, "wrong_sequence": 1}
+    # the same 5 frames one per receive cycle: each cycle without a new frame widens by one
+    enc = FrameEncoder()
+    frames = position_frames(8, LIVE, enc)
+    dec = FrameDecoder()
+    dec.decode(frames[0])
+    dec.check(POS)
+    for m in frames[1:6]:
+        with pytest.raises(FrameError):
+            dec.decode(_crc_broken(m))
+        assert dec.check(POS) is E2EStatus.WRONG_CRC
+    assert dec.receiver(POS).allowed_delta == 7
+    assert dec.decode(frames[6]).lost == 5 and dec.receiver(POS).allowed_delta == 2
     assert dec.rejections == {"bad_crc": 5}
+
+
+def test_a_cycle_of_only_repeated_frames_widens_by_one_whatever_their_number():
+    enc, dec = FrameEncoder(), FrameDecoder()
+    frames = position_frames(6, LIVE, enc)
+    dec.decode(frames[0])
+    dec.check(POS)
+    for _ in range(3):                                        # 3 cycles of 5 repeated frames each
+        for _ in range(5):
+            with pytest.raises(RepeatedCounter):
+                dec.decode(frames[0])
+        assert dec.check(POS) is E2EStatus.REPEATED
+    assert dec.receiver(POS).allowed_delta == 5 and dec.rejections == {"counter": 15}
+    assert dec.decode(frames[4]).lost == 3
 
 
 def test_silence_beyond_max_no_new_data_needs_a_resynchronisation():

@@ -62,11 +62,16 @@ class ScriptedController:
             self.sent.append(msg)
 
     def decoded(self, name):
-        """(timestamp, DecodedFrame) of the received frames of one message that decode."""
-        out = []
+        """(timestamp, DecodedFrame) of the received frames of one message that decode, with the
+        receiver's E2E check once per sample (its receive cycle) as a controller runs it."""
+        out, sample = [], None
         for msg in self.received:
             if msg.arbitration_id != dbc.message(name).frame_id:
                 continue
+            k = round(msg.timestamp / TS)
+            for _ in range(k - sample if sample is not None else 0):
+                self.decoder.check(name)
+            sample = k
             try:
                 out.append(self.decoder.decode(msg))
             except FrameError:

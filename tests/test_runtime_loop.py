@@ -149,7 +149,7 @@ def _corrupt(msg, kind):
 
 @pytest.mark.parametrize("kind,reason,bit", [
     ("crc", "bad_crc", Fault.CRC_ERROR),
-    ("length", "bad_length", 0),
+    ("length", "bad_length", Fault.CRC_ERROR),   # a bad-length frame sets its bit too (issue 22)
     ("counter", COUNTER_REASONS, Fault.COUNTER_ERROR),
 ])
 def test_bad_position_frames_are_rejected_counted_and_lead_to_failsafe(channel, problem, kind, reason, bit):
@@ -167,8 +167,7 @@ def test_bad_position_frames_are_rejected_counted_and_lead_to_failsafe(channel, 
     reasons = reason if isinstance(reason, frozenset) else {reason}
     assert sum(n for r, n in loop.decoder.rejections.items() if r in reasons) == 1
     assert row.mode == Mode.FAILSAFE and row.faults & Fault.POSITION_TIMEOUT
-    if bit:
-        assert row.faults & bit
+    assert row.faults & bit
     assert node.collect()[-1] == HOLD
     loop.close()
 

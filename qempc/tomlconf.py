@@ -109,7 +109,7 @@ def read_text(path: str | os.PathLike, what: str = "config", error: type[QempcEr
         with open(path, "rb") as fh:
             if regular and not stat.S_ISREG(os.fstat(fh.fileno()).st_mode):
                 raise error(f"{path}: {what} is not a regular file")
-            data = fh.read(max_bytes + 1)
+            data = _read_limited(fh, max_bytes + 1)
     except FileNotFoundError as exc:
         raise error(f"{path}: {what} file not found") from exc
     except IsADirectoryError as exc:
@@ -128,6 +128,23 @@ def read_text(path: str | os.PathLike, what: str = "config", error: type[QempcEr
         kind = "not UTF-8 text but UTF-16" if _utf16(data) else "not UTF-8 text"
         raise error(f"{path}: {kind} (byte {exc.start}: 0x{data[exc.start]:02x}); {hint or what + ' files must be UTF-8'}"
                     ) from exc
+
+
+#: bytes read per call by :func:`read_text` (a limit of 1 GiB is never allocated at once)
+_CHUNK = 1 << 20
+
+
+def _read_limited(fh: Any, limit: int) -> bytes:
+    """At most ``limit`` bytes of ``fh``, read in chunks so that memory follows the file's
+    size, not the limit."""
+    parts, n = [], 0
+    while n < limit:
+        chunk = fh.read(min(_CHUNK, limit - n))
+        if not chunk:
+            break
+        parts.append(chunk)
+        n += len(chunk)
+    return b"".join(parts)
 
 
 def _is_number(value: object) -> bool:

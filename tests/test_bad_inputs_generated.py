@@ -629,3 +629,13 @@ def test_zz_the_generator_made_500_clean_invocations():
     if "records" in OUTCOMES and "runtime-toml" in OUTCOMES and "csv" in OUTCOMES:
         assert total >= 500, OUTCOMES
     print(json.dumps({"invocations": total, "tracebacks": OUTCOMES["traceback"], **OUTCOMES}))
+
+
+def test_the_size_limit_is_not_allocated(tmp_path):
+    """A limit far above the machine's memory (1 TiB) costs only the file's size: the reader
+    takes chunks (the vcan VM, with little memory, failed on a 1 GiB limit read at once)."""
+    from qempc.tomlconf import read_text
+
+    path = tmp_path / "cycles.csv"
+    path.write_text("cycle,t\n0,0.0\n" * 1000)
+    assert read_text(path, "record", max_bytes=1 << 40, regular=True) == "cycle,t\n0,0.0\n" * 1000

@@ -598,6 +598,7 @@ def _limit_memory() -> None:
     resource.setrlimit(resource.RLIMIT_AS, (2 * 2 ** 30, 2 * 2 ** 30))
 
 
+@pytest.mark.slow   # four CLI processes (4.5 s); the in-process generator covers the same inputs in make test
 @pytest.mark.skipif(not Path("/dev/zero").exists(), reason="no /dev/zero")
 def test_real_processes_with_a_memory_limit(tmp_path, run_dir):
     """/dev/zero as a config, a profile and a record of the real console scripts under a 2 GiB

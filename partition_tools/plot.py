@@ -44,7 +44,7 @@ if TYPE_CHECKING:
 
 __all__ = ["parse_slice", "slice_leaves", "plot_slice", "first_move_figure", "SliceErrors", "slice_errors",
            "error_figure", "plot_error", "tree_config", "display_unit", "level_names", "DISPLAY_UNITS",
-           "SHOW", "ERROR_FLOOR"]
+           "SHOW", "ERROR_FLOOR", "save_figure"]
 
 #: SI unit of a parameter -> (display unit, factor): the axes of the slice plots.
 DISPLAY_UNITS: dict[str, tuple[str, float]] = {"m": ("mm", 1e3), "m/s": ("mm/s", 1e3), "Pa": ("bar", 1e-5)}
@@ -193,7 +193,8 @@ def _rectangles(lo: np.ndarray, hi: np.ndarray, fx: float, fy: float) -> list:
             for k in range(lo.shape[0])]
 
 
-def _save(plt, fig, out: str | os.PathLike, dpi: int) -> Path:
+def save_figure(plt, fig, out: str | os.PathLike, dpi: int) -> Path:
+    """Write ``fig`` to ``out`` (parent folders made) and close it, also on an error."""
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     try:
@@ -259,7 +260,7 @@ def plot_slice(tree: TreeArtifact, fixed: Mapping[str, float], out: str | os.Pat
     :raises OSError: if ``out`` cannot be written.
     """
     fig = first_move_figure(tree, fixed, title=title)
-    return _save(_plt(), fig, out, dpi)
+    return save_figure(_plt(), fig, out, dpi)
 
 
 # --------------------------------------------------------------------------- error J - V*
@@ -417,4 +418,4 @@ def plot_error(tree: TreeArtifact, fixed: Mapping[str, float], errors: SliceErro
     :raises OSError: if ``out`` cannot be written.
     """
     fig = error_figure(tree, fixed, errors, title=title)
-    return _save(_plt(), fig, out, dpi)
+    return save_figure(_plt(), fig, out, dpi)

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .plot import display_unit, level_names
+from .plot import display_unit, level_names, save_figure
 from .problem import Problem
 from .simulate import SimulationResult
 
@@ -111,10 +111,4 @@ def plot_simulation(results: Mapping[str, SimulationResult], problem: Problem, o
     seed = first.seed
     fig.suptitle(title or f"{problem.name}: closed loop ({first.model} model, seed {seed})")
     fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        fig.savefig(out, dpi=dpi)
-    finally:
-        plt.close(fig)
-    return out
+    return save_figure(plt, fig, out, dpi)

@@ -211,7 +211,7 @@ def read_box(t: Table, names: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
 #: (default: the horizon N). x~ gets dr = r_N - r, the previewed change, as its last entry.
 PREVIEW_MODES: tuple[str, ...] = ("none", "linear", "step")
 
-#: Name of the previewed reference in x~ (the entry after r when ``preview`` is not ``none``).
+#: Name of the previewed change dr = r_N - r in x~ (the entry after r when ``preview`` is not ``none``).
 PREVIEW_NAME = "dr"
 
 

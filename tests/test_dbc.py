@@ -139,13 +139,14 @@ def test_fault_flag_from_dbc_comment():
     names = ["POSITION_TIMEOUT", "PRESSURE_TIMEOUT", "REFERENCE_TIMEOUT", "CRC_ERROR",
              "COUNTER_ERROR", "OUT_OF_DOMAIN", "SEND_ERROR", "INFEASIBLE_LEAF", "DEADLINE_MISS",
              "ESTIMATOR_RESET", "SENSOR_IMPLAUSIBLE", "CONSTRAINT_RECOVERY", "LOG_WRITE_ERROR",
-             "PREVIEW_FALLBACK"]
+             "PREVIEW_FALLBACK", "AUTH_ERROR", "REFERENCE_IMPLAUSIBLE"]
     assert [f.name for f in Fault] == names
-    assert [int(f) for f in Fault] == [1 << i for i in range(14)]
+    assert [int(f) for f in Fault] == [1 << i for i in range(16)]
     assert int(Fault.CRC_ERROR | Fault.DEADLINE_MISS) == 0x108
     assert (int(Fault.SENSOR_IMPLAUSIBLE), int(Fault.CONSTRAINT_RECOVERY), int(Fault.LOG_WRITE_ERROR)) == (
         0x400, 0x800, 0x1000)
     assert int(Fault.PREVIEW_FALLBACK) == 0x2000
+    assert (int(Fault.AUTH_ERROR), int(Fault.REFERENCE_IMPLAUSIBLE)) == (0x4000, 0x8000)
 
 
 def test_new_fault_bits_round_trip_in_controller_status():

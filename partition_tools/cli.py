@@ -11,6 +11,8 @@ Each subcommand is a thin layer over a library function:
 * ``export-c``  -> :func:`partition_tools.export_c.export_c`
 * ``simulate``  -> :func:`partition_tools.simulate.simulate_controllers` (closed loop without CAN),
   :func:`partition_tools.simulate_plot.plot_simulation`
+* ``keygen``    -> :func:`runtime.signing.generate_key_pair`
+* ``sign``      -> :meth:`runtime.tree.TreeArtifact.sign` (``build --sign-key`` signs what it writes)
 
 Argument types, logging and the mapping of errors to exit status are
 :mod:`qempc.cli`'s: bad arguments, configs or artifacts print one line
@@ -78,6 +80,7 @@ def cmd_build(args: argparse.Namespace) -> int:
     from .summary import tree_summary
 
     cfg = _config(args.config, args.set)
+    key = _signing_key(args.sign_key)
     final = Path(args.out)
     out = full_tree_path(final) if args.compress else final
     ckpt = Path(args.checkpoint) if args.checkpoint else default_checkpoint(out)
@@ -96,16 +99,54 @@ def cmd_build(args: argparse.Namespace) -> int:
               f"{PROG} build --config {args.config} --out {args.out} --resume", file=sys.stderr)
         return EXIT_INTERRUPTED
     s = tree_summary(tree)
+    if key is not None:
+        tree.sign(key, out)
     print(f"wrote {out}: {s['regions']} regions ({s['feasible_regions']} feasible, "
           f"{s['within_tolerance_regions']} within tolerance), depth {s['depth']}, "
-          f"{time.perf_counter() - t0:.1f} s")
+          f"{time.perf_counter() - t0:.1f} s" + _signed_note(key))
     if args.compress:
         from .compress import compress
 
         small, st = compress(tree)
-        small.save(final)
+        if key is not None:
+            small.sign(key, final)
+        else:
+            small.save(final)
         print(f"wrote {final}: compressed {st.regions_before} -> {st.regions_after} regions, "
-              f"depth {st.depth_after} (validate the full tree {out} for the K_0 figures)")
+              f"depth {st.depth_after} (validate the full tree {out} for the K_0 figures)" + _signed_note(key))
+    return EXIT_OK
+
+
+def _signing_key(path: str | None):
+    """The :class:`runtime.signing.SigningKey` of ``--sign-key`` (None without), read before any work."""
+    if path is None:
+        return None
+    from runtime.signing import SigningKey
+
+    return SigningKey(path)
+
+
+def _signed_note(key) -> str:
+    return "" if key is None else f", signed by key {key.key_id}"
+
+
+def cmd_keygen(args: argparse.Namespace) -> int:
+    """Write a new Ed25519 key pair for signing trees."""
+    from runtime.signing import generate_key_pair
+
+    secret, public, kid = generate_key_pair(args.out, args.public)
+    print(f"wrote the secret key {secret} (mode 0600; keep it out of the repository) and the public "
+          f"key {public} (give it to the runtime: qempc-runtime run --trusted-key {public}); key id {kid}")
+    return EXIT_OK
+
+
+def cmd_sign(args: argparse.Namespace) -> int:
+    """Sign a tree artifact (in place, or to --out)."""
+    key = _signing_key(args.key)
+    tree = TreeArtifact.load(args.tree)
+    out = Path(args.out) if args.out else Path(args.tree)
+    tree.sign(key, out)
+    print(f"wrote {out}: signed by key {key.key_id} (checksum {tree.checksum[:16]}...)")
     return EXIT_OK
 
 
@@ -382,7 +423,35 @@ def _add_build(sub: argparse._SubParsersAction) -> None:
                         "or --set 'problem.box_hi=[0.005, 0.15, 950000.0, 0.012]'; changes the hashes "
                         "(repeatable)")
     b.add_argument("--no-progress", action="store_true", help="no progress bar")
+    b.add_argument("--sign-key", default=None, metavar="SECRET_KEY",
+                   help="sign the written tree(s) with this Ed25519 secret key (qempc-partition keygen)")
     b.set_defaults(func=cmd_build)
+
+
+def _add_keygen(sub: argparse._SubParsersAction) -> None:
+    k = sub.add_parser("keygen", help="write a new Ed25519 key pair for signing trees",
+                       formatter_class=HelpFormatter,
+                       description="Write a secret key (mode 0600, never overwritten) and its public key. "
+                                   "Sign trees with the secret key (sign, build --sign-key); a runtime "
+                                   "given the public key (qempc-runtime check/run --trusted-key) refuses "
+                                   "a tree that is unsigned, signed by another key or altered. Needs "
+                                   "PyNaCl (pip install 'qempc[signing]').")
+    k.add_argument("--out", required=True, metavar="SECRET_KEY", help="secret key file to create")
+    k.add_argument("--public", default=None, metavar="PUBLIC_KEY",
+                   help="public key file (default: SECRET_KEY.pub)")
+    k.set_defaults(func=cmd_keygen)
+
+
+def _add_sign(sub: argparse._SubParsersAction) -> None:
+    g = sub.add_parser("sign", help="sign a tree artifact with an Ed25519 secret key",
+                       formatter_class=HelpFormatter,
+                       description="Verify the tree (schema, checksum, structure), then store an Ed25519 "
+                                   "signature over its checksum in the same .npz (the tree is unchanged; "
+                                   "a new signature replaces an old one).")
+    g.add_argument("tree", help="tree artifact (.npz)")
+    g.add_argument("--key", required=True, metavar="SECRET_KEY", help="secret key file (qempc-partition keygen)")
+    g.add_argument("--out", default=None, help="write the signed tree here (default: in place)")
+    g.set_defaults(func=cmd_sign)
 
 
 def _add_inspect(sub: argparse._SubParsersAction) -> None:
@@ -510,17 +579,18 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The ``qempc-partition`` parser with its seven subcommands."""
+    """The ``qempc-partition`` parser with its nine subcommands."""
     p = argparse.ArgumentParser(
         prog=PROG, formatter_class=HelpFormatter,
         description="Explicit approximate MPC partitions (paper Algorithm 1): build a k-d tree "
                     "artifact from a TOML config, inspect, validate it against the exact solver, "
-                    "compress it, plot 2-D slices, export it as C and simulate it in closed loop.")
+                    "compress it, plot 2-D slices, export it as C, simulate it in closed loop and sign it.")
     add_verbosity(p)
     p.add_argument("--log-level", default=None, choices=["DEBUG", "INFO", "WARNING", "ERROR"],
                    help="logging level on stderr, instead of -v (INFO prints one line per wave of the build)")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for add in (_add_build, _add_inspect, _add_validate, _add_compress, _add_plot, _add_export_c, _add_simulate):
+    for add in (_add_build, _add_inspect, _add_validate, _add_compress, _add_plot, _add_export_c, _add_simulate,
+                _add_keygen, _add_sign):
         add(sub)
     return verbosity_anywhere(p)
 

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import ArtifactMismatch
+from .signing import TrustedKeys
 from .tree import TreeArtifact
 
 __all__ = ["load_tree"]
@@ -43,18 +44,19 @@ def _table_diff(built: Any, configured: dict, table: str, limit: int = 8) -> lis
     return out
 
 
-def load_tree(path: str | Path, problem: Any) -> TreeArtifact:
+def load_tree(path: str | Path, problem: Any, trusted: TrustedKeys | None = None) -> TreeArtifact:
     """Load a tree artifact and verify it belongs to ``problem`` (a ``ProblemConfig``).
 
     Checks (through ``TreeArtifact.load`` / ``check_matches``): schema,
-    checksum, shapes; problem hash of the raw ``[plant]`` + ``[problem]``
-    tables, box X, levels and horizon.
+    checksum, shapes, with ``trusted`` keys the signature; problem hash of the raw
+    ``[plant]`` + ``[problem]`` tables, box X, levels and horizon.
 
     :raises ArtifactMismatch: if the tree belongs to another problem; the message says what
         differs (key by key when the tree header records its problem definition).
+    :raises SignatureError: with ``trusted``: unsigned, untrusted signer or forged.
     :raises ArtifactError: if the file cannot be read or fails a check (:meth:`TreeArtifact.load`).
     """
-    tree = TreeArtifact.load(path)
+    tree = TreeArtifact.load(path, trusted)
     expected = problem.problem_hash()
     horizon = problem.problem.get("horizon")
     try:

@@ -39,6 +39,7 @@ from .artifact import load_tree
 from .config import ControllerSettings, ProblemConfig
 from .errors import ControllerError
 from .registry import Registry
+from .signing import TrustedKeys
 from .tree import LEAF_BOUNDARY, TreeArtifact
 
 __all__ = ["Decision", "Controller", "ExplicitController", "ControllerContext", "ENTRY_POINT_GROUP", "REGISTRY",
@@ -220,19 +221,21 @@ def controller_class(name: str) -> type[Controller]:
 
 
 def create_controller(settings: ControllerSettings, problem: ProblemConfig,
-                      tree_path: str | Path | None = None) -> Controller:
+                      tree_path: str | Path | None = None, trusted: TrustedKeys | None = None) -> Controller:
     """Build the configured controller.
 
     Loads and verifies the tree when the controller requires one (or when a
-    path is given, for controllers that can use it).
+    path is given, for controllers that can use it); with ``trusted`` keys only a tree
+    signed by one of them.
 
     :raises ControllerError: unknown name, no tree for a controller that needs one, bad options
-    :raises ArtifactError: the tree cannot be read or does not belong to ``problem``
+    :raises ArtifactError: the tree cannot be read, does not belong to ``problem`` or (with
+        ``trusted``) is not signed by a trusted key (:class:`~runtime.errors.SignatureError`)
     """
     cls = controller_class(settings.name)
     tree = None
     if tree_path is not None:
-        tree = load_tree(tree_path, problem)
+        tree = load_tree(tree_path, problem, trusted)
     elif cls.requires_tree:
         raise ControllerError(f"controller {settings.name!r} needs a tree artifact (--tree)")
     options = dict(settings.options.get(settings.name, {})) if settings.options else {}

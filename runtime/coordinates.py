@@ -38,6 +38,12 @@ __all__ = ["AxisOffset", "KIND"]
 KIND = "axis_offset"
 #: most knots accepted (a header stays small)
 MAX_KNOTS = 65536
+#: most changes of direction of g over its knots (:meth:`AxisOffset.check_shape`; the clutch's
+#: holding pressure has one: it rises with the spring and falls past the friction maximum)
+MAX_TURNS = 2
+#: largest step of g between two knots, as a fraction of the width of X on its axis (the
+#: clutch's map: 0.021)
+MAX_STEP = 0.25
 
 
 class AxisOffset:
@@ -126,6 +132,36 @@ class AxisOffset:
                 and np.all(np.isfinite(z_hi)) and np.all(z_lo < z_hi)):
             raise ValueError(f"over the box the argument s in [{s_lo!r}, {s_hi!r}], t in {t} or the "
                              f"partition box is not finite")
+
+    def check_shape(self, lo: Sequence[float], hi: Sequence[float]) -> None:
+        """Check that g is a curve a tube can follow in the box [lo, hi] (refuses a forged map that
+        a recomputed checksum would let through; a signature, :mod:`runtime.signing`, proves origin):
+
+        - inside the box: g(s) within ``[lo_k, hi_k]`` for s over the box (the tube's centre
+          lies in X);
+        - monotone in pieces: at most :data:`MAX_TURNS` changes of direction over the knots (a
+          sawtooth moves z_k across the splits and picks another leaf's move);
+        - bounded slope: no knot step larger than :data:`MAX_STEP` of the axis width.
+
+        :raises ValueError: naming the first property that fails.
+        """
+        width = float(hi[self.axis]) - float(lo[self.axis])
+        s_lo, s_hi = self._argument_range(np.asarray(lo, float), np.asarray(hi, float))
+        knots = self.t0 + np.arange(self.values.size) * self.dt
+        g = np.concatenate([self.values[(knots >= s_lo) & (knots <= s_hi)], [self.offset(s_lo), self.offset(s_hi)]])
+        if g.min() < float(lo[self.axis]) or g.max() > float(hi[self.axis]):
+            raise ValueError(f"g ranges over [{float(g.min()):.6g}, {float(g.max()):.6g}] on the box, outside "
+                             f"the axis {self.axis} range [{float(lo[self.axis]):.6g}, {float(hi[self.axis]):.6g}]")
+        steps = np.diff(self.values)
+        signs = np.sign(steps[steps != 0.0])
+        turns = int(np.count_nonzero(signs[1:] != signs[:-1]))
+        if turns > MAX_TURNS:
+            raise ValueError(f"g changes direction {turns} times over its knots (at most {MAX_TURNS}: "
+                             "monotone in pieces)")
+        biggest = float(np.abs(steps).max())
+        if biggest > MAX_STEP * width:
+            raise ValueError(f"g steps by {biggest:.6g} between two knots, more than {MAX_STEP} of the "
+                             f"axis width {width:.6g}")
 
     def _argument_range(self, lo: np.ndarray, hi: np.ndarray) -> tuple[float, float]:
         """[min, max] of s = w . x over the box [lo, hi] (left folds, so it bounds the rounded s)."""

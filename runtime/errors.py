@@ -7,6 +7,7 @@ everything the runtime raises on bad input::
     +-- QempcRuntimeError
         +-- ArtifactError           missing/corrupt tree artifact
         |   +-- ArtifactMismatch    a valid artifact of another problem (hash, box, levels)
+        |   +-- SignatureError      unsigned / untrusted / forged signature, unusable key file
         +-- RuntimeConfigError (+ qempc ConfigError)   a runtime or problem setting
         |   +-- ControllerError     unknown controller name, cannot be loaded or built
         +-- BusSetupError           the CAN bus cannot be opened with the given arguments
@@ -20,8 +21,8 @@ from __future__ import annotations
 from qempc.errors import ConfigError as _QempcConfigError
 from qempc.errors import QempcError
 
-__all__ = ["QempcRuntimeError", "ArtifactError", "ArtifactMismatch", "RuntimeConfigError", "ControllerError",
-           "BusSetupError", "RecordError"]
+__all__ = ["QempcRuntimeError", "ArtifactError", "ArtifactMismatch", "SignatureError", "RuntimeConfigError",
+           "ControllerError", "BusSetupError", "RecordError"]
 
 
 class QempcRuntimeError(QempcError):
@@ -34,6 +35,11 @@ class ArtifactError(QempcRuntimeError):
 
 class ArtifactMismatch(ArtifactError):
     """A valid artifact that does not belong to the configured problem (hash, box, levels)."""
+
+
+class SignatureError(ArtifactError):
+    """A tree is unsigned where a signature is required, signed by a key that is not trusted, or
+    its signature does not verify; or a key file cannot be used."""
 
 
 class RuntimeConfigError(QempcRuntimeError, _QempcConfigError):

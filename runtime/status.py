@@ -39,22 +39,17 @@ _I = {name: i for i, name in enumerate(COLUMNS)}
 
 
 def fault_names(bits: int) -> str:
-    """The names of the set fault bits (``"none"`` for 0; bits the DBC does not name as ``bit14``).
+    """The names of the set fault bits (``"none"`` for 0), as the DBC names them.
 
     >>> fault_names(0)
     'none'
     >>> fault_names(1 | 1 << 13)
     'POSITION_TIMEOUT, PREVIEW_FALLBACK'
-    >>> fault_names(1 << 14)
-    'bit14'
+    >>> fault_names(1 << 14 | 1 << 15)
+    'AUTH_ERROR, REFERENCE_IMPLAUSIBLE'
     """
     bits = int(bits)
-    names = [f.name for f in Fault if f.value & bits and f.name]
-    known = 0
-    for f in Fault:
-        known |= int(f.value)
-    names += [f"bit{i}" for i in range(16) if bits & ~known & (1 << i)]
-    return ", ".join(names) or "none"
+    return ", ".join(f.name for f in Fault if f.value & bits and f.name) or "none"
 
 
 def mode_name(mode: int) -> str:

@@ -71,6 +71,7 @@ from .coordinates import AxisOffset
 from .errors import ArtifactError, ArtifactMismatch
 from .hashing import artifact_checksum, header_json
 from .lookup import leaf_edges, mapped_lookup, node_boxes, node_depths
+from .signing import SigningKey, TreeSignature, TrustedKeys
 from .tree_checks import (check_box, check_checksum, check_children, check_header_types, check_leaf_nodes,
                           check_levels, check_moves, check_names, check_nesting, check_parents, check_required,
                           check_schema, check_shapes, check_split_dims, check_splits_inside, check_statuses,
@@ -153,6 +154,9 @@ class TreeArtifact:
     def __init__(self, arrays: Mapping[str, np.ndarray], header: Mapping[str, Any], *,
                  source: str = "<memory>") -> None:
         self._source = source
+        #: the file's signature (None: unsigned or built in memory) and the verified signer
+        self.signature: TreeSignature | None = None
+        self.signed_by: str | None = None
         check_nesting(header, source)
         self.header: dict[str, Any] = json.loads(header_json(header))
         self._arrays = checked_arrays(arrays, {name: dtype for name, (dtype, _) in _ARRAYS.items()}, source)
@@ -364,6 +368,7 @@ class TreeArtifact:
 
     @property
     def checksum(self) -> str:
+        """The artifact checksum of this tree as :meth:`save` writes it (what a signature signs)."""
         return artifact_checksum(self._header_bytes(), self._arrays)
 
     def arrays(self) -> dict[str, np.ndarray]:
@@ -470,23 +475,40 @@ class TreeArtifact:
     def _header_bytes(self) -> bytes:
         return header_json(self.header).encode("utf-8")
 
-    def save(self, path: str | os.PathLike) -> Path:
-        """Write the artifact atomically (temporary file + rename); returns the path."""
-        return write_tree_file(path, self._header_bytes(), self._arrays)
+    def save(self, path: str | os.PathLike, signature: TreeSignature | None = None) -> Path:
+        """Write the artifact atomically (temporary file + rename), with ``signature`` (made over
+        :attr:`checksum`, :meth:`runtime.signing.SigningKey.sign`) if given; returns the path."""
+        return write_tree_file(path, self._header_bytes(), self._arrays,
+                               None if signature is None else signature.to_array())
+
+    def sign(self, key: SigningKey, path: str | os.PathLike) -> Path:
+        """Write this tree to ``path`` signed with ``key``; returns the path."""
+        self.signature = key.sign(self.checksum)
+        return self.save(path, self.signature)
 
     @classmethod
-    def load(cls, path: str | os.PathLike) -> "TreeArtifact":
-        """Read and verify an artifact.
+    def load(cls, path: str | os.PathLike, trusted: TrustedKeys | None = None) -> "TreeArtifact":
+        """Read and verify an artifact; with ``trusted`` keys, only one signed by one of them.
 
+        :attr:`signature` is the file's :class:`~runtime.signing.TreeSignature` (None: unsigned),
+        :attr:`signed_by` the key id that was verified (None without ``trusted``).
+
+        :raises SignatureError: with ``trusted``: an unsigned tree, an untrusted signer or a
+            signature that does not verify; a malformed ``signature`` array in any case.
         :raises ArtifactError: with the reason, for a file that cannot be read, has a bad header,
             schema or checksum, or fails a check of :mod:`runtime.tree_checks`.
         """
         src = str(path)
-        data, header_bytes, stored = read_tree_file(path, tuple(_ARRAYS))
+        data, header_bytes, stored, sig_array = read_tree_file(path, tuple(_ARRAYS))
         header = decode_header(header_bytes, src)
         check_schema(header, src, SCHEMA, READABLE_VERSIONS)
-        check_checksum(stored, artifact_checksum(header_bytes, data), src)
-        return cls(data, header, source=src)
+        checksum = artifact_checksum(header_bytes, data)
+        check_checksum(stored, checksum, src)
+        signature = None if sig_array is None else TreeSignature.from_array(sig_array, src)
+        signed_by = None if trusted is None else trusted.verify(signature, checksum, src)
+        tree = cls(data, header, source=src)
+        tree.signature, tree.signed_by = signature, signed_by
+        return tree
 
     def __repr__(self) -> str:
         return (f"TreeArtifact({self._source!r}, regions={self.n_leaves}, depth={self.depth}, "

@@ -188,7 +188,8 @@ def read_coordinates(h: Mapping[str, Any], lo: np.ndarray, hi: np.ndarray, sourc
     """The header's ``coordinates`` (None without), checked against the version and the box X.
 
     :raises ArtifactError: for coordinates before schema version 3, a name clash, or a map that
-        :meth:`AxisOffset.from_header` refuses or that is not finite over the box.
+        :meth:`AxisOffset.from_header` refuses, that is not finite over the box or that fails
+        :meth:`AxisOffset.check_shape` (outside the box, a sawtooth, too steep).
     """
     entry = h.get("coordinates")
     if entry is None:
@@ -202,6 +203,7 @@ def read_coordinates(h: Mapping[str, Any], lo: np.ndarray, hi: np.ndarray, sourc
         raise _fail(source, f"coordinates name {coords.name!r} is also the name of another parameter")
     try:
         coords.check_box(lo, hi)
+        coords.check_shape(lo, hi)
     except ValueError as exc:
         raise _fail(source, f"coordinates: {exc}") from exc
     return coords

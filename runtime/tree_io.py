@@ -87,19 +87,28 @@ def read_npz(path: str | os.PathLike, required: Sequence[str] = ()) -> dict[str,
     return out
 
 
-def write_tree_file(path: str | os.PathLike, header_bytes: bytes, arrays: Mapping[str, np.ndarray]) -> Path:
-    """Write the arrays, the header bytes and their checksum atomically; returns the path."""
+#: arrays of a tree file outside the checksum: the checksum itself and the signature over it
+UNCHECKED = ("checksum", "signature")
+
+
+def write_tree_file(path: str | os.PathLike, header_bytes: bytes, arrays: Mapping[str, np.ndarray],
+                    signature: np.ndarray | None = None) -> Path:
+    """Write the arrays, the header bytes, their checksum and the ``signature`` array (if any)
+    atomically; returns the path."""
     path = Path(path)
     payload = dict(arrays)
     payload["header"] = np.frombuffer(header_bytes, dtype=np.uint8)
     payload["checksum"] = np.frombuffer(artifact_checksum(header_bytes, arrays).encode("ascii"), dtype=np.uint8)
+    if signature is not None:
+        payload["signature"] = signature
     atomic_savez(path, payload)
     return path
 
 
-def read_tree_file(path: str | os.PathLike, required: Sequence[str]) -> tuple[dict[str, np.ndarray], bytes,
-                                                                               np.ndarray]:
-    """(arrays, header bytes, stored checksum array) of an artifact file with the ``required`` arrays.
+def read_tree_file(path: str | os.PathLike, required: Sequence[str]
+                   ) -> tuple[dict[str, np.ndarray], bytes, np.ndarray, np.ndarray | None]:
+    """(arrays, header bytes, stored checksum array, signature array or None) of an artifact
+    file with the ``required`` arrays.
 
     :raises ArtifactError: as :func:`read_npz`, or if ``header`` is not a 1-D uint8 array.
     """
@@ -108,7 +117,7 @@ def read_tree_file(path: str | os.PathLike, required: Sequence[str]) -> tuple[di
     if header.dtype != np.uint8 or header.ndim != 1:
         raise ArtifactError(f"{path}: 'header' must be a 1-D uint8 array")
     checksum = data.pop("checksum")
-    return data, header.tobytes(), checksum
+    return data, header.tobytes(), checksum, data.pop("signature", None)
 
 
 def decode_header(header_bytes: bytes, src: str) -> dict[str, Any]:

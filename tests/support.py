@@ -134,9 +134,13 @@ def random_tree(seed: int = 0, n: int = 3, n_leaves: int = 60, N: int = 4, level
 
 
 def offset_map(seed: int = 0) -> AxisOffset:
-    """c - g(a + b/2) on [0, 1] x [-2, 2] x [10, 20], g through 9 knots from -0.5 to 1.5."""
+    """c - g(a + b/2) on [0, 1] x [-2, 2] x [10, 20], g through 9 knots from -0.5 to 1.5: a random
+    curve a tube can follow (inside [10, 20], rising over 6 knot steps then falling, each step at
+    most 1.2 of the width 10: :meth:`AxisOffset.check_shape`)."""
     rng = np.random.default_rng(seed)
-    return AxisOffset(axis=2, weights=[1.0, 0.5, 0.0], t0=-0.5, dt=0.25, values=rng.uniform(0.0, 5.0, 9),
+    steps = rng.uniform(0.1, 1.2, 8) * np.array([1, 1, 1, 1, 1, 1, -1, -1])
+    values = 11.0 + np.concatenate([[0.0], np.cumsum(steps)])
+    return AxisOffset(axis=2, weights=[1.0, 0.5, 0.0], t0=-0.5, dt=0.25, values=values,
                       name="dc", unit="Pa", description="c - g(a + b/2)")
 
 

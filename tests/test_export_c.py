@@ -137,7 +137,7 @@ def test_generated_header_states_sizes_and_hash():
 def test_names_cannot_end_the_comment_of_the_generated_header():
     from runtime.coordinates import AxisOffset
 
-    c = AxisOffset(axis=2, weights=[1.0, 0.5, 0.0], t0=0.0, dt=0.5, values=[0.0, 1.0, 2.0], name="dc",
+    c = AxisOffset(axis=2, weights=[1.0, 0.5, 0.0], t0=0.0, dt=0.5, values=[11.0, 12.0, 13.0], name="dc",
                    unit="Pa", description="x */ int evil = 1; /*")
     header, source = generate_c(random_tree(23, coordinates=c))
     assert "int evil" not in header.split("*/", 1)[1]

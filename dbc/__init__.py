@@ -18,7 +18,7 @@ from cantools.database.can import Database, Message
 from .errors import ContractError
 
 __all__ = ["DBC_PATH", "load_database", "message", "cycle_time", "data_id", "max_delta_counter",
-           "choices"]
+           "secoc_lengths", "choices"]
 
 #: Message attribute holding the 16-bit E2E data id.
 DATA_ID_ATTRIBUTE = "E2EDataId"
@@ -26,6 +26,10 @@ DATA_ID_ATTRIBUTE = "E2EDataId"
 MAX_DELTA_ATTRIBUTE = "E2EMaxDeltaCounter"
 #: ``E2EMaxDeltaCounter`` of a message without the attribute: at most 1 lost frame between two.
 DEFAULT_MAX_DELTA_COUNTER = 2
+#: Message attributes (AUTOSAR SecOC names) of an authenticated message: the freshness value
+#: and the truncated MAC sent in its secured PDU, in bits (0 or absent: not authenticated).
+FRESHNESS_ATTRIBUTE = "SecOCFreshnessValueTxLength"
+MAC_ATTRIBUTE = "SecOCAuthInfoTxLength"
 
 
 def _resource_path(filename: str) -> Path:
@@ -119,6 +123,19 @@ def max_delta_counter(name: str | Message, db: Database | None = None) -> int:
     2
     """
     return _int_attribute(message(name, db), MAX_DELTA_ATTRIBUTE, 1, 15, DEFAULT_MAX_DELTA_COUNTER)
+
+
+def secoc_lengths(name: str | Message, db: Database | None = None) -> tuple[int, int]:
+    """``(freshness bits, MAC bits)`` of a message's secured PDU (attributes
+    ``SecOCFreshnessValueTxLength`` and ``SecOCAuthInfoTxLength``; ``(0, 0)``: not authenticated).
+
+    :raises ContractError: if the message is unknown or an attribute is out of its range.
+
+    >>> secoc_lengths("ClutchPressure"), secoc_lengths("PlantTruth")
+    ((32, 64), (0, 0))
+    """
+    msg = message(name, db)
+    return (_int_attribute(msg, FRESHNESS_ATTRIBUTE, 0, 64, 0), _int_attribute(msg, MAC_ATTRIBUTE, 0, 256, 0))
 
 
 def choices(name: str | Message, signal: str, db: Database | None = None) -> dict[str, int]:

@@ -41,8 +41,16 @@ whose counters equal the live ones (a multiple of 16 frames old) reads as
 REPEATED frames; with ``max_no_new_or_repeated=0`` every repeated frame also
 costs a resynchronisation, so of such a stream at most its first frame is accepted.
 
+Authenticated frames (:mod:`dbc.secoc`, SecOC style) are an option: given a
+:class:`dbc.secoc.KeyRing` (``keys=``), the encoder sends every message the contract
+authenticates as a CAN FD frame carrying the secured PDU (the classical frame, its
+freshness value and truncated MAC) and the decoder verifies it *before* the E2E check:
+a classical frame of such a message (``not_secured``), a wrong MAC (``bad_mac``) or a
+freshness value that did not increase (``stale_freshness``) is an :class:`AuthError`
+and never reaches the E2E receiver. Without keys nothing changes: classical frames only.
+
 Everything per message (id, length, scaling, ranges, choices, data id, allowed
-delta) is read from the cantools database; nothing is hard-coded here except
+delta, SecOC lengths) is read from the cantools database; nothing is hard-coded here except
 the two E2E signal names. Encoders/decoders are not thread-safe: one per thread.
 """
 from __future__ import annotations
@@ -65,15 +73,17 @@ from cantools.database.namedsignalvalue import NamedSignalValue
 from . import data_id as _data_id
 from . import load_database
 from . import max_delta_counter as _max_delta_counter
-from .errors import (BadCrc, BadFrameType, BadLength, ContractError, CounterError, DbcError,
-                     EncodeError, FrameError, RepeatedCounter, Resynchronising, SignalOutOfRange,
-                     UnknownFrameId, WrongSequence)
+from .errors import (AuthError, BadCrc, BadFrameType, BadLength, BadMac, ContractError, CounterError,
+                     DbcError, EncodeError, FrameError, NotSecured, RepeatedCounter, Resynchronising,
+                     SignalOutOfRange, StaleFreshness, UnknownFrameId, WrongSequence)
+from .secoc import KeyRing, SecOCReceiver, SecOCTransmitter
 
 __all__ = ["crc8_j1850", "e2e_crc", "FrameEncoder", "FrameDecoder", "DecodedFrame", "Fault",
            "E2EStatus", "E2EReceiver", "COUNTER_REASONS", "DEFAULT_SYNC_FRAMES",
            "DbcError", "ContractError", "EncodeError", "FrameError", "UnknownFrameId",
            "BadFrameType", "BadLength", "BadCrc", "CounterError", "RepeatedCounter",
-           "WrongSequence", "Resynchronising", "SignalOutOfRange"]
+           "WrongSequence", "Resynchronising", "SignalOutOfRange", "AuthError", "NotSecured", "BadMac",
+           "StaleFreshness", "AUTH_REASONS"]
 
 log = logging.getLogger(__name__)
 
@@ -85,6 +95,8 @@ _E2E = frozenset((CRC_SIGNAL, COUNTER_SIGNAL))
 DEFAULT_SYNC_FRAMES = 2
 #: The ``FrameError.reason`` s of the AliveCounter check (all :class:`CounterError`).
 COUNTER_REASONS = frozenset((RepeatedCounter.reason, WrongSequence.reason, Resynchronising.reason))
+#: The ``FrameError.reason`` s of the SecOC authenticator (all :class:`AuthError`).
+AUTH_REASONS = frozenset((NotSecured.reason, BadMac.reason, StaleFreshness.reason))
 
 SignalValue = float | int | str
 
@@ -215,13 +227,36 @@ class FrameEncoder:
     """Encodes signal dicts into ``can.Message``, filling AliveCounter and Crc.
 
     :param db: the contract (default :func:`dbc.load_database`).
+    :param keys: SecOC keys (None: classical frames only, as without authentication); with
+        keys every authenticated message is sent as its secured CAN FD frame.
     :raises ContractError: if a message of ``db`` lacks what the codec needs.
     """
 
-    def __init__(self, db: Database | None = None) -> None:
+    def __init__(self, db: Database | None = None, *, keys: KeyRing | None = None) -> None:
         self.db = db if db is not None else load_database()
         self._by_name = {lay.message.name: lay for lay in _layouts(self.db).values()}
         self._counters: dict[str, int] = {}
+        #: the SecOC sending side (None: no keys)
+        self.secoc: SecOCTransmitter | None = SecOCTransmitter(keys) if keys is not None else None
+
+    def secured(self, name: str) -> bool:
+        """True when frames of ``name`` go out authenticated (keys given and the contract says so)."""
+        return self.secoc is not None and name in self.secoc.profiles
+
+    def secure(self, name: str, authentic: bytes | bytearray) -> can.Message:
+        """The secured CAN FD frame of an authentic PDU (a classical frame's data) of ``name``,
+        with the next freshness value.
+
+        :raises EncodeError: if ``name`` is not authenticated (or there are no keys), or its
+            freshness counter is exhausted.
+        """
+        if not self.secured(name):
+            raise EncodeError(f"{name}: not an authenticated message (or no keys)")
+        assert self.secoc is not None
+        lay = self._get(name)
+        data = self.secoc.protect(name, bytes(authentic))
+        return can.Message(arbitration_id=lay.message.frame_id, is_extended_id=False,
+                           is_fd=True, bitrate_switch=False, dlc=len(data), data=data)
 
     def _get(self, name: str) -> _Layout:
         try:
@@ -268,6 +303,8 @@ class FrameEncoder:
             raise EncodeError(f"cannot encode {name} (0x{lay.message.frame_id:03X}): {exc}") from exc
         data[lay.crc_byte] = lay.crc(data)
         self._counters[name] = counter
+        if self.secoc is not None and name in self.secoc.profiles:
+            return self.secure(name, data)
         return can.Message(arbitration_id=lay.message.frame_id, is_extended_id=False,
                            is_fd=False, dlc=lay.message.length, data=data)
 
@@ -457,6 +494,9 @@ class FrameDecoder:
     :param max_no_new_or_repeated: profile 1's MaxNoNewOrRepeatedData (0..254,
         int or ``{message: int}``; default None: off); e.g. 0 makes any repeated
         frame (a replay with the live counters) cost a resynchronisation.
+    :param keys: SecOC keys (None: classical frames, no authentication); with keys every
+        authenticated message must arrive as its secured CAN FD frame with a valid MAC and
+        a fresh freshness value (else :class:`AuthError`, before the E2E check).
     :raises ValueError: if a setting names an unknown message or is out of range.
     :raises ContractError: if a message of ``db`` lacks what the codec needs.
 
@@ -472,9 +512,12 @@ class FrameDecoder:
     def __init__(self, db: Database | None = None, *,
                  max_delta_counter: int | Mapping[str, int] | None = None,
                  sync_frames: int | Mapping[str, int] = DEFAULT_SYNC_FRAMES,
-                 max_no_new_or_repeated: int | Mapping[str, int] | None = None) -> None:
+                 max_no_new_or_repeated: int | Mapping[str, int] | None = None,
+                 keys: KeyRing | None = None) -> None:
         self.db = db if db is not None else load_database()
         self._layouts = _layouts(self.db)
+        #: the SecOC receiving side (None: no keys)
+        self.secoc: SecOCReceiver | None = SecOCReceiver(keys) if keys is not None else None
         names = [lay.message.name for lay in self._layouts.values()]
         deltas = _per_message(max_delta_counter, names, "max_delta_counter", 1, COUNTER_MODULO - 1,
                               lambda n: _max_delta_counter(n, self.db))
@@ -486,6 +529,8 @@ class FrameDecoder:
         self.rejections: collections.Counter[str] = collections.Counter()
         self.lost: collections.Counter[str] = collections.Counter()
         self.accepted = 0
+        self._secured_ids = frozenset(p.frame_id for p in self.secoc.profiles.values()) \
+            if self.secoc is not None else frozenset()
 
     def receiver(self, name: str) -> E2EReceiver:
         """The E2E receive state of message ``name``.
@@ -538,6 +583,8 @@ class FrameDecoder:
         :raises CounterError: (:class:`RepeatedCounter`, :class:`WrongSequence`,
             :class:`Resynchronising`) if the AliveCounter check rejects the frame.
         :raises SignalOutOfRange: for a signal outside its DBC range.
+        :raises AuthError: (with keys: :class:`NotSecured`, :class:`BadMac`,
+            :class:`StaleFreshness`) if an authenticated message fails its authenticator.
 
         Every rejection is a :class:`FrameError`, counted in ``rejections[reason]``.
 
@@ -567,8 +614,9 @@ class FrameDecoder:
     def _layout_of(self, msg: can.Message) -> _Layout:
         """The layout of a classical data frame with a known standard id."""
         fid = msg.arbitration_id
+        fd = msg.is_fd and (self.secoc is None or msg.arbitration_id not in self._secured_ids)
         for flag, kind in ((msg.is_error_frame, "error"), (msg.is_remote_frame, "remote"),
-                           (msg.is_fd, "CAN FD")):
+                           (fd, "CAN FD")):
             if flag:
                 raise BadFrameType(f"{kind} frame with id 0x{fid:X} rejected", frame_id=fid,
                                    reason=f"{kind.replace(' ', '_').lower()}_frame")
@@ -584,7 +632,9 @@ class FrameDecoder:
         rx = self._rx[m.name]
         ctx = {"frame_id": fid, "name": m.name}
         data = bytes(msg.data or b"")
-        if msg.dlc != m.length or len(data) != m.length:
+        if self.secoc is not None and m.name in self.secoc.profiles:
+            data = self.secoc.verify(m.name, data, bool(msg.is_fd), msg.dlc)   # before the E2E check
+        elif msg.dlc != m.length or len(data) != m.length:
             rx.corrupted()
             raise BadLength(f"{m.name} (0x{fid:03X}): expected {m.length} bytes, got dlc "
                             f"{msg.dlc} with {len(data)} data bytes", **ctx)

@@ -14,16 +14,21 @@ lacks what the codec needs), ``EncodeError`` (also a ``ValueError``) and
     |   +-- WrongSequence      wrong_sequence  it jumped further than allowed
     |   +-- Resynchronising    sync            in sequence again, not yet trusted
     +-- SignalOutOfRange   out_of_range
+    +-- AuthError          (SecOC: the authenticator rejected the frame, never raised itself)
+        +-- NotSecured         not_secured      a secured message as a classical frame
+        +-- BadMac             bad_mac          the authenticator (MAC) does not match
+        +-- StaleFreshness     stale_freshness  the freshness value did not increase
 
 Every ``FrameError`` carries a short ``reason`` (the key of
 ``FrameDecoder.rejections``, shown on the right), ``frame_id`` and ``name``. A
 repeated counter keeps the reason ``counter`` it had before the profile 1 check.
+``KeyFileError`` (also a :class:`qempc.errors.ConfigError`): a SecOC key file that cannot be used.
 """
 from __future__ import annotations
 
 from typing import Any
 
-from qempc.errors import QempcError
+from qempc.errors import ConfigError, QempcError
 
 
 class DbcError(QempcError):
@@ -96,3 +101,23 @@ class Resynchronising(CounterError, reason="sync"):
 
 class SignalOutOfRange(FrameError, reason="out_of_range"):
     """A decoded signal lies outside the DBC minimum/maximum."""
+
+
+class AuthError(FrameError, reason="auth"):
+    """The SecOC authenticator rejected the frame (see the subclasses); the E2E check never saw it."""
+
+
+class NotSecured(AuthError, reason="not_secured"):
+    """A message that is authenticated (with keys) arrived as a classical, unauthenticated frame."""
+
+
+class BadMac(AuthError, reason="bad_mac"):
+    """The truncated MAC of the secured PDU does not match its data id, payload and freshness."""
+
+
+class StaleFreshness(AuthError, reason="stale_freshness"):
+    """The freshness value is not greater than the last accepted one (a replay or a reset sender)."""
+
+
+class KeyFileError(DbcError, ConfigError):
+    """A SecOC key file is missing, unreadable, readable by others or holds bad keys."""

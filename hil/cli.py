@@ -39,6 +39,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Optional, Sequence
 
+from dbc.secoc import KEY_FILE_HELP, load_keys
 from plant_emulator.faults import FAULT_KINDS
 from qempc.cli import (EXIT_OK, HelpFormatter, UsageError, add_verbosity, count,
                        positive_float, run_command, run_stoppable, seed, setup_logging, stopped_status,
@@ -139,6 +140,7 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
                    help="file name (in --out) of the bus log (crash-safe, rotated); the suffix picks "
                         f"the format: {', '.join(BUS_LOG_SUFFIXES)}")
     p.add_argument("--no-plot", action="store_true", help="do not write the PNG plots")
+    p.add_argument("--key-file", metavar="TOML", type=Path, default=None, help=KEY_FILE_HELP)
 
 
 class _DescribeAction(argparse.Action):
@@ -261,6 +263,7 @@ def _add_play_and_metrics(sub) -> None:
     play.add_argument("--config", metavar="TOML", type=Path, default=None,
                       help="problem file: ClutchPreview = r(t + N Ts) with its horizon N x Ts "
                            f"(default: {CONFIG_FOUND})")
+    play.add_argument("--key-file", metavar="TOML", type=Path, default=None, help=KEY_FILE_HELP)
     play.add_argument("-q", "--quiet", action="store_true",
                       help="no status line (by default one line a second on stderr: profile, time, "
                            "reference r in mm, frames sent)")
@@ -352,7 +355,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         tree=tree_for(args.tree, runtime.controller.name), profile=args.profile, out_dir=args.out, clock=args.clock, problem=problem,
         runtime=runtime, bus_factory=factory, node_config=args.plant_config, seed=args.seed,
         noise=not args.no_noise, faults=tuple(args.fault), velocity=args.velocity, duration=args.duration,
-        bus_log=args.bus_log, plot=not args.no_plot))
+        bus_log=args.bus_log, plot=not args.no_plot, key_file=args.key_file))
     _print_run(result)
     status = stopped_status(bool(result.summary.get("interrupted")), bounded=True)   # a profile's end
     if status != EXIT_OK:
@@ -428,9 +431,11 @@ def cmd_play(args: argparse.Namespace) -> int:
     stop = getattr(args, "stop", None)
     profile = resolve_profile(args.profile)
     duration = profile.duration if args.duration is None else args.duration
+    keys = load_keys(args.key_file)
     bus = open_bus(args)
     try:
-        player = ReferencePlayer(bus, profile, preview_horizon=player_horizon(load_problem_config(args.config)))
+        player = ReferencePlayer(bus, profile, preview_horizon=player_horizon(load_problem_config(args.config)),
+                                 keys=keys)
         if stop is not None:
             stop.bind(player.request_stop)
         _play(player, duration, args.quiet)

@@ -11,6 +11,7 @@ import can
 
 import dbc
 from dbc.codec import FrameEncoder
+from dbc.secoc import KeyRing
 from plant_emulator.clock import PeriodicTimer
 from plant_emulator.faults import FaultInjector, InjectedFault
 from runtime.contract import PREVIEW, REFERENCE
@@ -39,6 +40,8 @@ class ReferencePlayer:
 
     :param preview_horizon: how far ahead the preview looks [s] (the problem's N x Ts; None:
         no ``ClutchPreview`` frames).
+    :param keys: SecOC keys of the session (None: classical frames); with keys the default
+        encoder signs ``ClutchReference`` and ``ClutchPreview`` (CAN FD, freshness value, MAC).
     :param faults: faults on the player's own frames (:class:`plant_emulator.faults.InjectedFault`,
         e.g. ``drop`` of ``ClutchPreview`` from 1.0 to 1.5 s of profile time), counted in
         ``faults.applied``.
@@ -54,14 +57,14 @@ class ReferencePlayer:
     def __init__(self, bus: can.BusABC, profile: ReferenceProfile,
                  encoder: Optional[FrameEncoder] = None, *,
                  preview_horizon: Optional[float] = DEFAULT_PREVIEW_HORIZON,
-                 faults: Iterable[InjectedFault] = ()) -> None:
+                 faults: Iterable[InjectedFault] = (), keys: Optional[KeyRing] = None) -> None:
         if preview_horizon is not None and not preview_horizon_fits(preview_horizon):
             raise HilConfigError(f"reference player: preview horizon {preview_horizon} s does not fit "
                                  f"{PREVIEW}.PreviewHorizon")
         self.bus = bus
         self.profile = profile
         self.preview_horizon = preview_horizon
-        self.encoder = encoder if encoder is not None else FrameEncoder()
+        self.encoder = encoder if encoder is not None else FrameEncoder(keys=keys)
         self.faults = FaultInjector(faults, saturate=True)   # a biased reference saturates at the DBC range
         self.period = dbc.cycle_time(REFERENCE)
         #: ClutchReference / ClutchPreview frames sent

@@ -16,6 +16,10 @@ with a unique name by default; ``bus_factory`` gives real ones, e.g. SocketCAN):
   joined), which is also its velocity source in ``--velocity truth`` runs;
 - the TCU (:class:`hil.player.ReferencePlayer`).
 
+With a SecOC key file (``RunOptions.key_file``, :mod:`dbc.secoc`) every node signs what it
+sends and verifies what it receives with the keys of that file (each node keeps its own
+freshness state); without one every frame is the classical frame of the contract.
+
 Every log rotates at the runtime config's ``[log] max_bytes`` keeping ``[log] backups``
 files. How time passes is the driver's business (:mod:`hil.drivers`). Closing the rig
 closes the loop (failsafe valve, final status), the recordings, the logs and
@@ -35,6 +39,8 @@ from typing import Any, Callable, Optional, Sequence
 import can
 
 import dbc
+from dbc.codec import FrameDecoder, FrameEncoder
+from dbc.secoc import KeyRing
 from plant_emulator.errors import RecordingError
 from plant_emulator.faults import InjectedFault
 from plant_emulator.nodeconfig import NodeConfig
@@ -84,6 +90,7 @@ class RunOptions:
     :param plot: write ``figure2.png`` and ``velocity.png``.
     :param lockstep_wait: lockstep with a given ``bus_factory`` (asynchronous delivery):
         wall seconds to wait for each sample's frames at the controller and the answer at the plant.
+    :param key_file: SecOC key file of the session (None: no authentication), or its keys.
     """
 
     tree: Optional[str | os.PathLike] = None
@@ -103,6 +110,7 @@ class RunOptions:
     bus_log: str = "bus.blf"
     plot: bool = True
     lockstep_wait: float = 2.0
+    key_file: Optional[str | os.PathLike | KeyRing] = None
 
     def check(self) -> None:
         """Check the options.
@@ -170,6 +178,8 @@ class Setup:
     controller: Controller
     #: faults on the reference player's frames
     player_faults: tuple[InjectedFault, ...] = ()
+    #: SecOC keys of the run (None: classical frames, no authentication)
+    keys: Optional[KeyRing] = None
 
     @classmethod
     def from_options(cls, o: RunOptions) -> "Setup":
@@ -180,6 +190,7 @@ class Setup:
         :raises RuntimeConfigError: if the problem or runtime config is invalid
             (:class:`~runtime.errors.ControllerError` for the controller).
         :raises ArtifactError: if the controller's tree cannot be read or does not match.
+        :raises dbc.errors.KeyFileError: if the key file cannot be used.
         :raises ConfigError: for invalid plant parameters or node settings
             (:class:`~plant_emulator.errors.ParameterError`, ``PlantConfigError``).
         """
@@ -196,9 +207,11 @@ class Setup:
         params = ClutchParams.from_mapping(prob.plant)
         plant_faults, player_faults = _split_faults(o.faults)
         ncfg = _node_config(o.node_config, o.seed, o.noise, plant_faults)
+        keys = o.key_file if o.key_file is None or isinstance(o.key_file, KeyRing) \
+            else KeyRing.from_file(o.key_file)
         ctrl = create_controller(rcfg.controller, prob, o.tree)
         return cls(problem=prob, runtime=rcfg, profile=prof, duration=duration, params=params,
-                   node_config=ncfg, controller=ctrl, player_faults=player_faults)
+                   node_config=ncfg, controller=ctrl, player_faults=player_faults, keys=keys)
 
     @property
     def samples(self) -> int:
@@ -289,7 +302,7 @@ class Rig:
             raise HilError(f"{files['bus_log']}: cannot open the bus log: {exc}") from exc
         self._stack.callback(bus_log.stop)
         self.bus_log = bus_log
-        self.node = PlantNode(plant_bus, s.params, s.node_config, recorder=truth, bus_log=bus_log)
+        self.node = PlantNode(plant_bus, s.params, s.node_config, recorder=truth, bus_log=bus_log, keys=s.keys)
         if abs(self.node.sample_time - s.problem.Ts) > 1e-12:
             raise HilError(f"plant sample time {self.node.sample_time} s differs from [problem] Ts "
                            f"{s.problem.Ts} s")
@@ -297,10 +310,11 @@ class Rig:
                                        preview=s.problem.has_preview)
         self.loop = ControlLoop(ctrl_bus, s.controller, s.problem, s.runtime, cycle_log=self.cycle_log,
                                 deadline_check=realtime, frame_tap=self.cycle_log.observe,
-                                velocity_source=self.cycle_log.velocity if velocity == "truth" else None)
+                                velocity_source=self.cycle_log.velocity if velocity == "truth" else None,
+                                encoder=FrameEncoder(keys=s.keys), decoder=FrameDecoder(keys=s.keys))
         self._stack.callback(self.loop.close)
         self.player = ReferencePlayer(tcu_bus, s.profile, preview_horizon=player_horizon(s.problem),
-                                      faults=s.player_faults)
+                                      faults=s.player_faults, keys=s.keys)
 
     # ------------------------------------------------------------------ lockstep steps
     def controller_turn(self, t: float) -> float:

@@ -43,6 +43,7 @@ from typing import Optional, Sequence
 import can
 import can.cli
 
+from dbc.secoc import KEY_FILE_HELP, load_keys
 from qempc.cli import (EXIT_OK, NO_SOCKETCAN, VCAN_SETUP,  # noqa: F401
                        HelpFormatter, UsageError, add_verbosity, bus_configured, bus_hint, no_bus_hint,
                        non_negative_float, positive_float, run_command, seed, setup_logging, stopped_status,
@@ -92,6 +93,7 @@ def _add_common(p: argparse.ArgumentParser, default_clock: str) -> None:
                         f"the format: {', '.join(BUS_LOG_SUFFIXES)} (not .gz: it cannot be committed "
                         "piecewise)")
     g.add_argument("--no-plot", action="store_true", help="do not write plot.png")
+    g.add_argument("--key-file", metavar="TOML", type=Path, default=None, help=KEY_FILE_HELP)
     add_verbosity(p)
     can.cli.add_bus_arguments(p, group_title="bus arguments (python-can; missing values come "
                                              "from CAN_INTERFACE/CAN_CHANNEL or the python-can config file)")
@@ -233,6 +235,7 @@ def _run(args: argparse.Namespace) -> int:
         raise UsageError(f"--out {args.out}: exists and is not a directory")
     _check_bus_log_name(args.bus_log)
     clock = _make_clock(args, config)
+    keys = load_keys(args.key_file)
 
     if args.command == "run":
         _default_to_virtual(args)
@@ -247,13 +250,13 @@ def _run(args: argparse.Namespace) -> int:
             commander_bus = _open_bus(args, stack)
             result = run_open_loop(node_bus, commander_bus, sequence, clock, args.out, args.duration,
                                    params=params, config=config, bus_log=args.bus_log,
-                                   plot=not args.no_plot)
+                                   plot=not args.no_plot, keys=keys)
         else:
             print(f"{PROG}: serving the plant on {node_bus.channel_info} "
                   f"({args.clock} clock); Ctrl-C to stop", file=sys.stderr)
             status = None if args.quiet else StatusLine(_status_to_stderr)
             result = serve(node_bus, clock, args.duration, args.out, params=params, config=config,
-                           bus_log=args.bus_log, plot=not args.no_plot, monitor=status)
+                           bus_log=args.bus_log, plot=not args.no_plot, monitor=status, keys=keys)
         wall = time.perf_counter() - wall0
     _print_result(result, wall)
     status = stopped_status(stop.requested, bounded=args.command == "run" or args.duration is not None)

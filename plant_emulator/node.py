@@ -19,6 +19,16 @@ a controller over any python-can bus through the DBC codec
   last valid command, then closes both valves (applied valve 0 CLOSED, the
   HOLD flow) until a valid command arrives (and its delay has passed).
   Before the first valid command the valves are closed;
+- a ValveCommand stream out of sequence (a REPEATED, WRONG_SEQUENCE or SYNC outcome:
+  a second sender, a replay, a reset controller) closes both valves at once, and no
+  command of that command cycle is obeyed, not even a valid one (it may be the
+  attacker's): an injected command stream beside the controller's keeps the valves
+  closed (``stats.sequence_failsafes``, ``stats.commands_distrusted``);
+- with SecOC keys (``keys``, :mod:`dbc.secoc`) its sensor frames go out authenticated
+  (CAN FD, freshness value, MAC) and a ValveCommand must be authentic: a classical
+  frame, a wrong MAC or a stale freshness value is rejected and counted like any
+  invalid command (``not_secured``, ``bad_mac``, ``stale_freshness``), i.e. treated as
+  no command;
 - survives whatever the bus does: a failing ``bus.recv`` (e.g. udp_multicast's
   "could not unpack received message") or ``bus.send`` is counted
   (``stats.rx_errors`` / ``stats.tx_errors``) and logged rate-limited;
@@ -61,6 +71,8 @@ import numpy as np
 
 import dbc
 from dbc.codec import DecodedFrame, EncodeError, FrameDecoder, FrameEncoder, FrameError
+from dbc.errors import CounterError
+from dbc.secoc import KeyRing
 
 from .errors import PlantConfigError
 from .faults import TIME_EPS as _EPS
@@ -132,6 +144,11 @@ class NodeStats:
     """ValveCommand frames missing by the AliveCounter jumps of accepted ones."""
     failsafe_entries: int = 0
     """Times both valves closed after ``hold_time`` without a valid command."""
+    sequence_failsafes: int = 0
+    """ValveCommand frames out of sequence (repeated, wrong sequence, resynchronising) that
+    closed the valves at once."""
+    commands_distrusted: int = 0
+    """Valid ValveCommand frames not obeyed: in a command cycle with a sequence error."""
     tx_errors: int = 0
     """Frames ``bus.send`` failed to send."""
     rx_errors: int = 0
@@ -150,7 +167,9 @@ class PlantNode:
         getting every frame sent (``is_rx=False``) and received (``is_rx=True``),
         stamped with simulated time (received: the arrival time used) and
         without channel (one bus per log).
-    :param encoder, decoder: :mod:`dbc.codec` instances (default: new ones).
+    :param encoder, decoder: :mod:`dbc.codec` instances (default: new ones, with ``keys``).
+    :param keys: SecOC keys of the session (None: classical frames, no authentication);
+        used by the default encoder and decoder.
 
     Attributes: ``t`` simulated time [s], ``k`` sample index, ``x`` state
     ``[y, v, p_A, p_B, z]`` (read only), ``sample_time``, ``valve_delay``,
@@ -166,14 +185,14 @@ class PlantNode:
     def __init__(self, bus: can.BusABC, params: Optional[ClutchParams] = None,
                  config: Optional[NodeConfig] = None, *, recorder: Optional[GroundTruthSink] = None,
                  bus_log: Optional[can.Listener] = None, encoder: Optional[FrameEncoder] = None,
-                 decoder: Optional[FrameDecoder] = None) -> None:
+                 decoder: Optional[FrameDecoder] = None, keys: Optional[KeyRing] = None) -> None:
         self.bus = bus
         self.params = params if params is not None else ClutchParams()
         self.config = config if config is not None else NodeConfig()
         self.recorder = recorder
         self.bus_log = bus_log
-        self.encoder = encoder if encoder is not None else FrameEncoder()
-        self.decoder = decoder if decoder is not None else FrameDecoder()
+        self.encoder = encoder if encoder is not None else FrameEncoder(keys=keys)
+        self.decoder = decoder if decoder is not None else FrameDecoder(keys=keys)
         self._prm = self.params.as_array()
         self._set_schedule(self.config)
         self._set_contract(self.config)
@@ -194,6 +213,7 @@ class PlantNode:
         self._last_valid: Optional[float] = None             # arrival time of the last valid command
         self._failsafe = False
         self._missing = False
+        self._sequence_error = False                         # in this command cycle
         self.rejections: collections.Counter[str] = collections.Counter()
         self.stats = NodeStats()
 
@@ -279,6 +299,7 @@ class PlantNode:
         self._check_missing()
         if self.k % self._command_ticks == 0:
             self.decoder.check(COMMAND)     # E2E: a command cycle without any frame widens the counter window
+            self._sequence_error = False    # a new command cycle
         self._record()
         self.stats.samples += 1
         return self._publish()
@@ -342,6 +363,8 @@ class PlantNode:
             if is_command:
                 self.rejections[exc.reason] += 1
                 self._warn.warning(exc.reason, arrival, f"invalid ValveCommand rejected: {exc}")
+                if isinstance(exc, CounterError):
+                    self._close_on_sequence_error(arrival)
             else:
                 self.stats.ignored_frames += 1
             return None
@@ -351,6 +374,9 @@ class PlantNode:
         valve = int(frame.signals["ValveState"])
         self.stats.commands_valid += 1
         self.stats.commands_lost += frame.lost
+        if self._sequence_error:      # another command of this cycle was out of sequence
+            self.stats.commands_distrusted += 1
+            return frame
         if self._failsafe:
             log.info("t = %.3f s: valid ValveCommand again, valves follow after %.1f ms",
                      arrival, 1e3 * self.valve_delay)
@@ -361,6 +387,18 @@ class PlantNode:
         self._pending.append((arrival + self.valve_delay, valve))
         return frame
 
+    def _close_on_sequence_error(self, t: float) -> None:
+        """A ValveCommand out of sequence: close both valves now, obey no command of this cycle."""
+        self._sequence_error = True
+        self.stats.sequence_failsafes += 1
+        self._pending.clear()
+        self.applied_valve = CLOSED
+        if not self._failsafe:
+            self._failsafe = True
+            self.stats.failsafe_entries += 1
+            self._warn.warning("sequence", t, "ValveCommand stream out of sequence (a second sender?): "
+                                              "both valves closed")
+
     def summary(self) -> dict:
         """Counters of the run so far, JSON-serialisable."""
         s = self.stats
@@ -369,6 +407,7 @@ class PlantNode:
             "frames_sent": dict(s.frames_sent), "frames_received": s.frames_received,
             "frames_received_by_message": dict(s.received),
             "commands_valid": s.commands_valid, "commands_lost": s.commands_lost,
+            "commands_distrusted": s.commands_distrusted, "sequence_failsafes": s.sequence_failsafes,
             "rejections": dict(self.rejections), "ignored_frames": s.ignored_frames,
             "failsafe_entries": s.failsafe_entries, "tx_errors": s.tx_errors, "rx_errors": s.rx_errors,
             "faults_applied": {f"{k}:{m}": n for (k, m), n in self.faults.applied.items()},

@@ -32,6 +32,7 @@ import can
 
 import dbc
 from dbc.codec import FrameEncoder
+from dbc.secoc import KeyRing
 from qempc.tomlconf import Table, read_text, read_toml
 
 from ._toml import RootTable
@@ -347,8 +348,9 @@ def _run_node(node_bus: can.BusABC, clock: Clock, duration: Optional[float], out
               recording: str = "truth.csv", bus_log: str = "bus.blf",
               on_sample: Optional[SampleCallback] = None, extra: Optional[Callable[[], dict]] = None,
               plot_title: Optional[str] = None, plot: bool = True,
-              monitor: Optional[NodeMonitor] = None) -> RunResult:
-    """Run a PlantNode on ``node_bus`` with ``clock``; recording, bus log and plot in out_dir.
+              monitor: Optional[NodeMonitor] = None, keys: Optional[KeyRing] = None) -> RunResult:
+    """Run a PlantNode on ``node_bus`` with ``clock``; recording, bus log and plot in out_dir
+    (``keys``: SecOC keys of the session, None: classical frames).
 
     ``extra()`` returns more summary entries (called after the run); ``monitor``
     is attached to the node and called after every sample.
@@ -360,7 +362,7 @@ def _run_node(node_bus: can.BusABC, clock: Clock, duration: Optional[float], out
             out_dir.mkdir(parents=True, exist_ok=True)
             rec_path, log_path = out_dir / recording, out_dir / bus_log
             recorder, logger = open_run_logs(stack, rec_path, log_path, config or NodeConfig(), node_bus)
-        node = PlantNode(node_bus, params, config, recorder=recorder, bus_log=logger)
+        node = PlantNode(node_bus, params, config, recorder=recorder, bus_log=logger, keys=keys)
         if monitor is not None:
             monitor.attach(node)
             on_sample = _with_monitor(on_sample, monitor)
@@ -379,7 +381,7 @@ def _run_node(node_bus: can.BusABC, clock: Clock, duration: Optional[float], out
 def run_open_loop(node_bus: can.BusABC, commander_bus: can.BusABC, sequence: ValveSequence,
                   clock: Clock, out_dir: str | Path, duration: Optional[float] = None, *,
                   params: Optional[ClutchParams] = None, config: Optional[NodeConfig] = None,
-                  bus_log: str = "bus.blf", plot: bool = True) -> RunResult:
+                  bus_log: str = "bus.blf", plot: bool = True, keys: Optional[KeyRing] = None) -> RunResult:
     """The open-loop scenario: a :class:`ScriptedCommander` on ``commander_bus``
     plays ``sequence`` to a :class:`PlantNode` on ``node_bus`` (same channel).
 
@@ -387,14 +389,15 @@ def run_open_loop(node_bus: can.BusABC, commander_bus: can.BusABC, sequence: Val
     Realtime clock: the commander sends every ValveCommand cycle on absolute
     deadlines in a thread. Writes ``truth.csv``, the bus log (``bus_log``, format
     by suffix: .blf/.asc/.log/...), ``plot.png`` and ``summary.json`` into out_dir.
-    ``duration`` defaults to the sequence's duration.
+    ``duration`` defaults to the sequence's duration. With ``keys`` (SecOC) the commander
+    signs its commands and the plant verifies them and signs its frames.
 
     :raises RecordingError: if the bus log cannot be opened or the recording
         cannot be written.
     :raises PlantConfigError: for a negative ``duration``.
     """
     duration = sequence.duration if duration is None else duration
-    commander = ScriptedCommander(commander_bus, sequence)
+    commander = ScriptedCommander(commander_bus, sequence, encoder=FrameEncoder(keys=keys))
     lockstep = isinstance(clock, LockstepClock)
 
     def start_with_sample_0(t: float) -> None:
@@ -403,7 +406,7 @@ def run_open_loop(node_bus: can.BusABC, commander_bus: can.BusABC, sequence: Val
 
     try:
         result = _run_node(node_bus, clock, duration, Path(out_dir), params=params, config=config,
-                           bus_log=bus_log,
+                           bus_log=bus_log, keys=keys,
                            on_sample=commander.send_command if lockstep else start_with_sample_0,
                            plot=plot, plot_title=f"open loop: {sequence.name} ({clock.name} clock)",
                            extra=lambda: {"scenario": "open-loop", "sequence": sequence.name,
@@ -418,14 +421,15 @@ def run_open_loop(node_bus: can.BusABC, commander_bus: can.BusABC, sequence: Val
 def serve(node_bus: can.BusABC, clock: Clock, duration: Optional[float] = None,
           out_dir: Optional[str | Path] = None, *, params: Optional[ClutchParams] = None,
           config: Optional[NodeConfig] = None, bus_log: str = "bus.blf", plot: bool = True,
-          monitor: Optional[NodeMonitor] = None) -> RunResult:
+          monitor: Optional[NodeMonitor] = None, keys: Optional[KeyRing] = None) -> RunResult:
     """Run the plant alone on ``node_bus`` for an external controller (until
     ``duration`` or ``clock.stop()``); with ``out_dir`` also record as :func:`run_open_loop`;
-    ``monitor`` (e.g. a :class:`plant_emulator.status.StatusLine`) watches the node.
+    ``monitor`` (e.g. a :class:`plant_emulator.status.StatusLine`) watches the node;
+    ``keys``: SecOC keys of the session (None: classical frames).
 
     :raises RecordingError: as :func:`run_open_loop`.
     :raises PlantConfigError: for a negative ``duration``.
     """
     return _run_node(node_bus, clock, duration, Path(out_dir) if out_dir is not None else None,
-                     params=params, config=config, bus_log=bus_log, plot=plot, monitor=monitor,
+                     params=params, config=config, bus_log=bus_log, plot=plot, monitor=monitor, keys=keys,
                      plot_title=f"plant served ({clock.name} clock)", extra=lambda: {"scenario": "serve"})

@@ -5,7 +5,13 @@ Subcommands (each a thin layer over a library function):
 - ``run``: the controller alone (:class:`runtime.loop.ControlLoop`) on any
   python-can bus until ``--duration``, Ctrl-C or SIGTERM;
 - ``check``: verify a tree artifact (default: the shipped one) against the problem configuration;
-- ``files``: where the shipped configs, trees and the DBC are, or (``--copy DIR``) a copy to edit.
+- ``files``: where the shipped configs, trees and the DBC are, or (``--copy DIR``) a copy to edit;
+- ``keygen``: a new SecOC key file (:mod:`dbc.secoc`) for one session, for ``run --key-file``
+  and the other nodes' ``--key-file`` (mode 0600, never inside the checkout).
+
+``run --key-file FILE`` signs ValveCommand and ControllerStatus and requires authenticated
+ClutchPosition, ClutchPressure, ClutchReference (and ClutchPreview) frames (AUTH_ERROR, the
+frame dropped, otherwise); without it the frames are the classical ones.
 
 ``run`` without ``--tree`` uses the tree :func:`qempc.paths.tree` finds (``./trees/clutch.npz``
 if it exists, else the shipped one) when its controller needs one, as ``check`` does.
@@ -44,6 +50,7 @@ from typing import Any, Optional, Sequence
 
 import dbc
 import qempc.paths
+from dbc.secoc import KEY_FILE_HELP, KeyRing, load_keys
 from qempc.cli import (EXIT_FAILURE, EXIT_OK, HelpFormatter, UsageError, add_verbosity, count, positive_float,
                        run_command, run_stoppable, setup_logging, stopped_status, verbosity_anywhere)
 from qempc.logfiles import BUS_LOG_SUFFIXES
@@ -174,6 +181,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run(sub)
     _add_check(sub)
     _add_files(sub)
+    _add_keygen(sub)
     return verbosity_anywhere(parser)
 
 
@@ -199,6 +207,7 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
                           "mlockall) even if [rt] enabled = false; refused settings are warned about once "
                           "and the loop runs without them ([rt] gc applies in any case)")
     run.add_argument("--no-rt", dest="rt", action="store_false", default=None, help="do not apply [rt] settings")
+    run.add_argument("--key-file", metavar="TOML", type=Path, default=None, help=KEY_FILE_HELP)
     add_config_arguments(run)
     add_bus_arguments(run, "bus arguments (python-can; missing values come from CAN_INTERFACE/CAN_CHANNEL "
                            "or the python-can config file)")
@@ -277,6 +286,33 @@ def _log_report(loop: Any, cycle_log: Any, bus_log: Any) -> tuple[bool, str]:
         ", ".join(parts)
 
 
+def _add_keygen(sub: argparse._SubParsersAction) -> None:
+    gen = sub.add_parser(
+        "keygen", allow_abbrev=False, help="write a new SecOC key file for one session",
+        formatter_class=HelpFormatter,
+        description="Write a new key file: one random 256-bit HMAC-SHA256 key (Python's secrets) per "
+                    "message the DBC authenticates, readable by its owner only (mode 0600). Give the "
+                    "same file to every node of the session (--key-file of qempc-runtime run, qempc-plant, "
+                    "qempc-hil run / play) and a new one to every session: frames of an old session "
+                    "then never authenticate. Keep it outside the repository and the configs.")
+    gen.add_argument("--out", metavar="FILE", type=Path, required=True, help="the key file to write")
+    gen.add_argument("--force", action="store_true", help="overwrite an existing file")
+    add_verbosity(gen)
+    gen.set_defaults(func=cmd_keygen)
+
+
+def cmd_keygen(args: argparse.Namespace) -> int:
+    """``keygen``: a new key file; prints its path and the messages it has keys for.
+
+    :raises dbc.errors.KeyFileError: the file exists (without ``--force``), lies in the checkout
+        or cannot be written
+    """
+    keys = KeyRing.generate()
+    path = keys.write(args.out, force=args.force)
+    print(json.dumps({"key_file": str(path), "messages": list(keys.names)}))
+    return EXIT_OK
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     """``run``: the control loop on the bus until the end; prints its summary as JSON.
 
@@ -294,9 +330,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     require_clutch(tree, None)
     if args.rt is not None:
         runtime = runtime.replace(rt__enabled=args.rt)
+    keys = load_keys(args.key_file)
     controller = create_controller(runtime.controller, problem, tree)
     with contextlib.ExitStack() as stack:
-        loop, cycle_log, bus_log = _open_loop(args, stack, controller, problem, runtime)
+        loop, cycle_log, bus_log = _open_loop(args, stack, controller, problem, runtime, keys)
         if stop is not None:
             stop.bind(loop.stop)   # a signal during the setup: the loop ends at once
         print(f"{PROG}: controlling on {loop.bus.channel_info} ({controller.name}); Ctrl-C to stop",
@@ -318,12 +355,13 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def _open_loop(args: argparse.Namespace, stack: contextlib.ExitStack, controller: Any, problem: ProblemConfig,
-               runtime: RuntimeConfig) -> tuple[Any, Any, Any]:
-    """(loop, cycle log, bus log) on the opened bus, each closed by ``stack``.
+               runtime: RuntimeConfig, keys: Optional[KeyRing] = None) -> tuple[Any, Any, Any]:
+    """(loop, cycle log, bus log) on the opened bus, each closed by ``stack`` (``keys``: SecOC).
 
     :raises qempc.cli.UsageError: a log cannot be opened, or both logs name the same file
     :raises runtime.errors.BusSetupError: the bus cannot be opened
     """
+    from dbc.codec import FrameDecoder, FrameEncoder
     from qempc.logfiles import LogClock, bus_echoes, check_distinct_logs
 
     from .contract import STATUS, VALVE
@@ -353,7 +391,8 @@ def _open_loop(args: argparse.Namespace, stack: contextlib.ExitStack, controller
     own = (VALVE, STATUS) if bus_echoes(bus) else ()
     status = None if args.quiet else StatusLine(_status_writer, cycle_log, str(bus.channel_info), ignore=own)
     loop = ControlLoop(bus, controller, problem, runtime, cycle_log=status or cycle_log, bus_log=bus_log,
-                       frame_tap=None if status is None else status.observe)
+                       frame_tap=None if status is None else status.observe,
+                       encoder=FrameEncoder(keys=keys), decoder=FrameDecoder(keys=keys))
     if status is not None:
         status.attach(loop)
     stack.callback(loop.close)

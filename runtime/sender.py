@@ -2,7 +2,8 @@
 
 :class:`Sender` holds the ValveCommand frames pre-encoded by the codec for
 every valve state and AliveCounter (the latency-critical send needs no
-encoding), sends with retries and back-off on ``CanError`` (also ``OSError`` and the
+encoding; with SecOC keys the encoder only adds the freshness value and the MAC of the
+pre-encoded frame, :meth:`dbc.codec.FrameEncoder.secure`), sends with retries and back-off on ``CanError`` (also ``OSError`` and the
 ``ValueError`` some interfaces raise: any send error; ``[send]``), and
 skips status frames for a while (doubling, at most ``max_skip_cycles``) while
 the valve command of the cycle needed retries or failed, so the valve command
@@ -62,6 +63,7 @@ class Sender:
                 self._valve_frames[(u, ctr)] = bytes(m.data)
                 self._valve_id, self._valve_dlc = m.arbitration_id, m.dlc
         self._valve_ctr = 0
+        self._secured = encoder.secured(VALVE)
         self._status_skip = 0
         self._status_backoff = 0
         #: the latest valve command went out at its first attempt
@@ -103,6 +105,8 @@ class Sender:
             log.error("ValveCommand %r is not a valve state; sending the failsafe state", u)
             data = self._valve_frames[(self.failsafe_valve, self._valve_ctr)]
         self._valve_ctr = (self._valve_ctr + 1) & 0x0F
+        if self._secured:
+            return self.encoder.secure(VALVE, data)
         return can.Message(arbitration_id=self._valve_id, is_extended_id=False, dlc=self._valve_dlc,
                            data=data, check=False)
 

@@ -23,12 +23,14 @@ previous cycle; a cycle without a new frame in sequence, whether it brought no
 frame or only corrupted or repeated ones, widens the counter delta the next frame
 may have by one: by elapsed cycles of the loop clock, never by the number of bad
 frames) once per cycle for ``ClutchPosition``, ``ClutchPressure`` and ``ClutchReference``
-after the queue was drained, and says which *sensor* stream (position,
-pressure) had a REPEATED, WRONG_SEQUENCE or SYNC outcome since the previous
+after the queue was drained, and says which stream the control needs (position,
+pressure, reference) had a REPEATED, WRONG_SEQUENCE or SYNC outcome since the previous
 cycle: the loop then sends the failsafe valve in that same cycle, whatever
 ``[watchdog]`` allows for lost frames (a stream out of sequence is not a lost
 frame: it is a second sender, a replay or a reset sender; the codec accepts
-its frames again only after ``sync_frames`` in sequence). A counter jump after
+its frames again only after ``sync_frames`` in sequence). The reference is supervised
+like the sensors: an attacker whose ClutchReference frames run one counter step ahead
+of the TCU's makes every live frame REPEATED, and that cycle fails safe. A counter jump after
 a real gap is accepted only within the delta the cycles without a new frame
 allowed; a larger one is WRONG_SEQUENCE. Every outcome is counted per message
 (:meth:`E2EWatch.summary`).
@@ -39,7 +41,11 @@ contract that fails the integrity check (bad CRC, wrong length, a remote or CAN
 FD frame with a contract id) sets CRC_ERROR, every AliveCounter reason of
 ``dbc.codec.COUNTER_REASONS`` (repeated, wrong sequence, resynchronising)
 COUNTER_ERROR, a signal outside its DBC range SENSOR_IMPLAUSIBLE (the range is
-the first plausibility check). An unknown id sets no bit: on a shared bus the
+the first plausibility check), every reason of the SecOC authenticator
+(``dbc.codec.AUTH_REASONS``: a classical frame of an authenticated message, a wrong MAC,
+a stale freshness value; only with keys) AUTH_ERROR. A frame rejected by the
+authenticator never reaches the E2E check or the store: if no authentic frame of a
+message comes, the message goes stale and the cycle fails safe. An unknown id sets no bit: on a shared bus the
 frames of other nodes are not faults; it is counted (``rejections``) like every
 rejection.
 """
@@ -50,7 +56,7 @@ import logging
 from typing import Iterable, Mapping
 
 import dbc
-from dbc.codec import (COUNTER_REASONS, BadCrc, BadFrameType, BadLength, E2EStatus, Fault,
+from dbc.codec import (AUTH_REASONS, COUNTER_REASONS, AuthError, BadCrc, BadFrameType, BadLength, E2EStatus, Fault,
                        FrameDecoder, FrameError, SignalOutOfRange)
 
 from .contract import POSITION, PRESSURE, REFERENCE
@@ -135,13 +141,15 @@ REJECTION_FAULTS: dict[str, int] = {
     **dict.fromkeys(_reasons(BadFrameType), int(Fault.CRC_ERROR)),
     **dict.fromkeys(COUNTER_REASONS, int(Fault.COUNTER_ERROR)),
     **dict.fromkeys(_reasons(SignalOutOfRange), int(Fault.SENSOR_IMPLAUSIBLE)),
+    **dict.fromkeys(AUTH_REASONS | _reasons(AuthError), int(Fault.AUTH_ERROR)),
 }
 
 
 class RejectionWatch:
     """FaultBits for codec rejections since the previous cycle (:data:`REJECTION_FAULTS`):
     CRC_ERROR for a bad CRC, a wrong length or a wrong frame type, COUNTER_ERROR for every
-    reason of ``dbc.codec.COUNTER_REASONS``, SENSOR_IMPLAUSIBLE for a value out of range."""
+    reason of ``dbc.codec.COUNTER_REASONS``, SENSOR_IMPLAUSIBLE for a value out of range,
+    AUTH_ERROR for every reason of ``dbc.codec.AUTH_REASONS``."""
 
     _BITS = REJECTION_FAULTS
 
@@ -170,11 +178,12 @@ class E2EWatch:
 
     :param decoder: the loop's ``FrameDecoder``.
     :param names: the messages checked once per cycle.
-    :param strict: the messages whose sequence errors fail the cycle safe (the sensor streams).
+    :param strict: the messages whose sequence errors fail the cycle safe (the sensor streams
+        and the reference).
     """
 
     def __init__(self, decoder: FrameDecoder, names: Iterable[str] = (POSITION, PRESSURE, REFERENCE),
-                 strict: Iterable[str] = (POSITION, PRESSURE)) -> None:
+                 strict: Iterable[str] = (POSITION, PRESSURE, REFERENCE)) -> None:
         self.decoder = decoder
         self.names = tuple(names)
         self.strict = tuple(n for n in strict if n in self.names)

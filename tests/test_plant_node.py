@@ -190,7 +190,8 @@ def test_invalid_and_missing_commands_counted_hold_then_close(channel, tmp_path)
     # counters leave a 30 ms gap) and after 1.59 s
     assert dict(node.rejections) == {"bad_crc": 10, "counter": 2, "bad_length": 1,
                                      "out_of_range": 1, "timeout": 3}
-    assert node.stats.failsafe_entries == 2
+    # the hold time ran out twice; the repeated counters (a stream out of sequence) closed at once
+    assert node.stats.failsafe_entries == 3 and node.stats.sequence_failsafes == 2
     assert node.stats.commands_valid == 200 - 10 - 2 - 1 - 1 - 20
 
     def applied(t):
@@ -201,8 +202,12 @@ def test_invalid_and_missing_commands_counted_hold_then_close(channel, tmp_path)
     assert applied(0.539) == VENT and applied(0.540) == CLOSED
     # valid again at 0.60 s: VENT after the 5 ms valve delay
     assert applied(0.604) == CLOSED and applied(0.605) == VENT
-    # 2 repeated counters, 1 short frame, 1 out of range: gaps shorter than the hold time
-    assert all(applied(t) == VENT for t in np.arange(0.605, 1.59, 0.001))
+    # 2 repeated counters at 1.00 and 1.01 s: a stream out of sequence closes both valves at
+    # once (the rows after 1.00 s), until the next valid command (1.02 s) and its delay
+    assert all(applied(t) == VENT for t in np.arange(0.605, 1.0005, 0.001))
+    assert all(applied(t) == CLOSED for t in np.arange(1.001, 1.0245, 0.001)) and applied(1.025) == VENT
+    # 1 short frame, 1 out of range: gaps shorter than the hold time keep the valve
+    assert all(applied(t) == VENT for t in np.arange(1.025, 1.59, 0.001))
     # silence from 1.6 s (last valid 1.59 s): closed at 1.64 s, VENT again at 1.805 s
     assert applied(1.639) == VENT and applied(1.640) == CLOSED
     assert applied(1.804) == CLOSED and applied(1.805) == VENT

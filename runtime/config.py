@@ -60,7 +60,7 @@ from .hashing import problem_hash
 __all__ = [
     "ProblemConfig", "RuntimeConfig", "ControllerSettings", "PredictorSettings", "FailsafeSettings",
     "LoopSettings", "WatchdogSettings", "EstimatorSettings", "SendSettings", "RtSettings", "LogSettings",
-    "RecoverySettings", "PlausibilitySettings", "PLANT_RANGES", "TS_MAX", "read_common_keys", "read_box", "read_e_sat",
+    "RecoverySettings", "PlausibilitySettings", "ReferenceSettings", "PLANT_RANGES", "TS_MAX", "read_common_keys", "read_box", "read_e_sat",
     "read_preview", "read_preview_samples", "preview_shape", "PREVIEW_MODES", "PREVIEW_NAME", "parameter_names",
     "load_problem_config", "load_runtime_config", "runtime_config_from_mapping",
     "default_runtime_config_path", "ACTIONS", "OUT_OF_DOMAIN_ACTIONS", "SENSOR_MESSAGES", "check_ts",
@@ -429,6 +429,27 @@ class PlausibilitySettings:
 
 
 @dataclass(frozen=True)
+class ReferenceSettings:
+    """``[reference]``: supervision and cap of ``ClutchReference`` (:mod:`runtime.reference`).
+
+    Plausibility (``enabled``): a reference outside the stroke ``[y_stop_min - stroke_margin,
+    y_stop_max + stroke_margin]`` (or NaN), or a *step* (a change faster than ``max_rate`` [m/s])
+    less than ``min_step_interval`` [s] after the previous step, is implausible: failsafe valve,
+    fault bit REFERENCE_IMPLAUSIBLE, until the reference has been free of steps that long
+    (``min_step_interval = 0`` turns the rate check off). The cap (``cap``): r (and the preview's
+    r_N) is limited to the controller's domain (r component) and ``[y_min, y_max - y_max_margin]``
+    of ``[problem]``; a capped cycle keeps control and sets REFERENCE_IMPLAUSIBLE.
+    """
+
+    enabled: bool = True
+    stroke_margin: float = 0.0
+    max_rate: float = 0.5
+    min_step_interval: float = 0.05
+    cap: bool = True
+    y_max_margin: float = 1.0e-3
+
+
+@dataclass(frozen=True)
 class LoopSettings:
     """``[loop]``: frame-triggered schedule with a deadline watchdog.
 
@@ -539,6 +560,7 @@ class RuntimeConfig:
     failsafe: FailsafeSettings = field(default_factory=FailsafeSettings)
     recovery: RecoverySettings = field(default_factory=RecoverySettings)
     plausibility: PlausibilitySettings = field(default_factory=PlausibilitySettings)
+    reference: ReferenceSettings = field(default_factory=ReferenceSettings)
     loop: LoopSettings = field(default_factory=LoopSettings)
     watchdog: WatchdogSettings = field(default_factory=WatchdogSettings)
     estimator: EstimatorSettings = field(default_factory=EstimatorSettings)
@@ -562,7 +584,7 @@ class RuntimeConfig:
         return valve_value(self.failsafe.valve, "[failsafe] valve")
 
 
-_SECTIONS = ("controller", "predictor", "failsafe", "recovery", "plausibility", "loop", "watchdog", "estimator", "send", "rt", "log")
+_SECTIONS = ("controller", "predictor", "failsafe", "recovery", "plausibility", "reference", "loop", "watchdog", "estimator", "send", "rt", "log")
 
 
 def _controller(t: Table, d: ControllerSettings) -> ControllerSettings:
@@ -621,6 +643,17 @@ def _plausibility(t: Table, d: PlausibilitySettings) -> PlausibilitySettings:
         p_margin=t.number("p_margin", d.p_margin, lo=0.0),
         stuck_cycles=t.integer("stuck_cycles", d.stuck_cycles, lo=2, hi=1000),
         stop_band=t.number("stop_band", d.stop_band, lo=0.0, hi=0.01),
+    )
+
+
+def _reference(t: Table, d: ReferenceSettings) -> ReferenceSettings:
+    return ReferenceSettings(
+        enabled=t.boolean("enabled", d.enabled),
+        stroke_margin=t.number("stroke_margin", d.stroke_margin, lo=0.0, hi=0.01),
+        max_rate=t.number("max_rate", d.max_rate, lo=0.0, lo_open=True, hi=100.0),
+        min_step_interval=t.number("min_step_interval", d.min_step_interval, lo=0.0, hi=10.0),
+        cap=t.boolean("cap", d.cap),
+        y_max_margin=t.number("y_max_margin", d.y_max_margin, lo=0.0, hi=0.01),
     )
 
 
@@ -689,7 +722,7 @@ def _log(t: Table, d: LogSettings) -> LogSettings:
 
 
 _READERS = {"controller": _controller, "predictor": _predictor, "failsafe": _failsafe, "recovery": _recovery,
-            "plausibility": _plausibility, "loop": _loop, "watchdog": _watchdog,
+            "plausibility": _plausibility, "reference": _reference, "loop": _loop, "watchdog": _watchdog,
             "estimator": _estimator, "send": _send, "rt": _rt, "log": _log}
 
 

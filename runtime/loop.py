@@ -26,7 +26,10 @@ One cycle (:meth:`ControlLoop.cycle`) is five named steps:
    outcome on the position or pressure stream fails the cycle safe, see
    :class:`runtime.watchdog.E2EWatch`), the latest position, pressures and
    reference and their physical plausibility (:mod:`runtime.plausibility`: an
-   implausible value fails the cycle safe, fault bit SENSOR_IMPLAUSIBLE);
+   implausible value fails the cycle safe, fault bit SENSOR_IMPLAUSIBLE); the
+   reference's range and rate checks and its cap (:mod:`runtime.reference`: an
+   implausible reference fails the cycle safe, a capped one, and a capped r_N,
+   keeps control; both fault bit REFERENCE_IMPLAUSIBLE);
 2. **build the state** (``_build_state``): velocity from the Kalman filter
    (or its extrapolation while coasting); with delay compensation
    (``[predictor]``, for a controller whose class ``predicts_delay``) the
@@ -96,6 +99,7 @@ from .cyclelog import CycleRow, PreviewCycleRow
 from .estimator import VelocityEstimator
 from .plausibility import PlausibilityCheck
 from .predictor import DelayCompensation, create_compensation
+from .reference import ReferenceSupervisor
 from .rt import GcGuard, apply_rt
 from .sender import Sender
 from .state import DecisionPipeline, FrameStore, PreviewInput, StateBuilder
@@ -156,6 +160,10 @@ class LoopCounters:
     recovery_cycles: int = 0
     #: cycles of a problem with preview that used r_N = r (no usable ClutchPreview)
     preview_fallback_cycles: int = 0
+    #: failsafe cycles for an implausible reference (range or rate, :mod:`runtime.reference`)
+    reference_implausible_cycles: int = 0
+    #: cycles whose reference (or previewed r_N) was capped to the controller's domain and y_max
+    reference_capped_cycles: int = 0
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -317,6 +325,8 @@ class ControlLoop:
         #: the per-cycle E2E check (NO_NEW_DATA) and the sequence errors of the sensor streams
         self.e2e = E2EWatch(self.decoder, e2e_names)
         self.plausibility = PlausibilityCheck(cfg.plausibility, problem)
+        #: range and rate checks and the cap of ClutchReference (and of r_N)
+        self.reference = ReferenceSupervisor(cfg.reference, problem, self.domain)
         #: the valve decision, in order: decide -> resolve -> settle -> recover
         self.decision = DecisionPipeline(controller, cfg, problem)
         self.recovery = self.decision.recovery
@@ -486,9 +496,7 @@ class ControlLoop:
             frames = self.store.frames
             p = frames[PRESSURE].signals
             c.p_a, c.p_b = p["PressureA"], p["PressureB"]
-            c.r = frames[REFERENCE].signals["Reference"]
-            if self.preview is not None:
-                self._read_preview(c)
+            self._read_reference(c, frames[REFERENCE].signals["Reference"])
             if c.triggered:
                 c.y = frames[POSITION].signals["Position"]
             bits = self.plausibility.check(c.y if c.triggered else None, c.now, c.steps, self.u_in_flight,
@@ -497,6 +505,23 @@ class ControlLoop:
                 c.faults |= bits
                 c.usable = False
                 self.counters.implausible_cycles += 1
+
+    def _read_reference(self, c: _Cycle, r: float) -> None:
+        """r (and r_N) of the cycle, supervised and capped (:mod:`runtime.reference`): an implausible
+        reference fails the cycle safe, a capped one keeps control; both set REFERENCE_IMPLAUSIBLE."""
+        c.r, bits, plausible = self.reference.check(r, c.now)
+        capped = bool(bits) and plausible
+        if not plausible:
+            c.usable = False
+            self.counters.reference_implausible_cycles += 1
+        elif self.preview is not None:
+            self._read_preview(c)
+            c.r_n, preview_bits = self.reference.preview(c.r_n)
+            bits |= preview_bits
+            capped = capped or bool(preview_bits)
+        c.faults |= bits
+        if capped:
+            self.counters.reference_capped_cycles += 1
 
     def _read_preview(self, c: _Cycle) -> None:
         """r_N of the cycle: the latest usable ClutchPreview, or r (fault bit, counted)."""
@@ -800,6 +825,7 @@ class ControlLoop:
             "rt": self.rt_report.as_dict() if self.rt_report is not None else None,
             "e2e": self.e2e.summary(),
             "plausibility": self.plausibility.summary(),
+            "reference": self.reference.summary(),
             "recovery": self.recovery.summary(),
             "preview": None if self.preview is None else self.preview.summary(),
             "logs": self.log_stats(),

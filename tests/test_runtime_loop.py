@@ -190,7 +190,8 @@ def test_unknown_ids_error_frames_and_wrong_frames_are_ignored_and_counted(chann
 
 def test_out_of_domain_and_infeasible_actions(channel, problem):
     # out of domain: r = 30 mm is above the box (24 mm) by more than the 5 % margin; action HOLD
-    cfg = LOOP_CONFIG.replace(controller__out_of_domain="HOLD")
+    # (the reference cap, runtime.reference, is off here: it would cap r to the box)
+    cfg = LOOP_CONFIG.replace(controller__out_of_domain="HOLD", reference__cap=False)
     loop, node, bus = make_loop(problem, cfg, channel=channel)
     run_samples(loop, node, 3, y=0.020, r=0.022)
     row = run_samples(loop, node, 1, y=0.020, r=0.030, t0=3 * TS)[0]
@@ -200,7 +201,7 @@ def test_out_of_domain_and_infeasible_actions(channel, problem):
     loop.close()
     # the default CLAMP: the leaf of the clamped state (here the tiny tree's infeasible leaf,
     # r > 23.5 mm: the infeasible action HOLD), the fault bit shows the state is off the box
-    loop, node, bus = make_loop(problem, LOOP_CONFIG, channel=channel + "c")
+    loop, node, bus = make_loop(problem, LOOP_CONFIG.replace(reference__cap=False), channel=channel + "c")
     run_samples(loop, node, 3, y=0.020, r=0.022)
     row = run_samples(loop, node, 1, y=0.020, r=0.030, t0=3 * TS)[0]
     assert row.mode == Mode.INFEASIBLE and row.faults & Fault.OUT_OF_DOMAIN and row.clamped == 1
@@ -257,7 +258,8 @@ def _far_outside_x(loop, node):
 
 @pytest.mark.parametrize("action", ["HOLD", "CLAMP"])
 def test_an_online_controller_is_never_overridden_by_the_trees_domain(channel, problem, action):
-    cfg = LOOP_CONFIG.replace(controller__out_of_domain=action, estimator__model="kinematic")
+    cfg = LOOP_CONFIG.replace(controller__out_of_domain=action, estimator__model="kinematic",
+                              reference__cap=False)   # r = 30 mm reaches the controller (no cap)
     for i, u in enumerate((FILL, VENT)):
         ctrl = FixedController(u)
         assert ctrl.domain is None

@@ -264,6 +264,32 @@ class FrameEncoder:
         except KeyError as exc:
             raise EncodeError(f"unknown message {name!r}; known: {sorted(self._by_name)}") from exc
 
+    def encode_pdu(self, name: str, signals: Mapping[str, SignalValue], *,
+                   counter: int | None = None) -> bytearray:
+        """The classical frame's data (the authentic PDU) of :meth:`encode`, AliveCounter advanced;
+        never secured (:meth:`secure` makes the secured frame of it).
+
+        :raises EncodeError: as :meth:`encode`.
+        """
+        lay = self._get(name)
+        reserved = _E2E & signals.keys()
+        if reserved:
+            raise EncodeError(f"{name}: {sorted(reserved)} are filled by the codec, do not pass them")
+        plain = {key: _plain(name, key, value) for key, value in signals.items()}
+        if counter is None:
+            counter = (self._counters.get(name, -1) + 1) % COUNTER_MODULO
+        elif not 0 <= counter < COUNTER_MODULO:
+            raise EncodeError(f"{name}: counter {counter} not in 0..{COUNTER_MODULO - 1}")
+        payload = {**plain, COUNTER_SIGNAL: counter, CRC_SIGNAL: 0}
+        try:
+            data = bytearray(lay.message.encode(payload, strict=True))
+        except (cantools.database.EncodeError, KeyError, ValueError, TypeError,
+                OverflowError) as exc:
+            raise EncodeError(f"cannot encode {name} (0x{lay.message.frame_id:03X}): {exc}") from exc
+        data[lay.crc_byte] = lay.crc(data)
+        self._counters[name] = counter
+        return data
+
     def encode(self, name: str, signals: Mapping[str, SignalValue], *,
                counter: int | None = None) -> can.Message:
         """Encode one frame; choices may be ints or choice names.
@@ -286,23 +312,8 @@ class FrameEncoder:
         ...
         dbc.errors.EncodeError: cannot encode ValveCommand (0x100): ...
         """
-        lay = self._get(name)
-        reserved = _E2E & signals.keys()
-        if reserved:
-            raise EncodeError(f"{name}: {sorted(reserved)} are filled by the codec, do not pass them")
-        plain = {key: _plain(name, key, value) for key, value in signals.items()}
-        if counter is None:
-            counter = (self._counters.get(name, -1) + 1) % COUNTER_MODULO
-        elif not 0 <= counter < COUNTER_MODULO:
-            raise EncodeError(f"{name}: counter {counter} not in 0..{COUNTER_MODULO - 1}")
-        payload = {**plain, COUNTER_SIGNAL: counter, CRC_SIGNAL: 0}
-        try:
-            data = bytearray(lay.message.encode(payload, strict=True))
-        except (cantools.database.EncodeError, KeyError, ValueError, TypeError,
-                OverflowError) as exc:
-            raise EncodeError(f"cannot encode {name} (0x{lay.message.frame_id:03X}): {exc}") from exc
-        data[lay.crc_byte] = lay.crc(data)
-        self._counters[name] = counter
+        data = self.encode_pdu(name, signals, counter=counter)
+        lay = self._by_name[name]
         if self.secoc is not None and name in self.secoc.profiles:
             return self.secure(name, data)
         return can.Message(arbitration_id=lay.message.frame_id, is_extended_id=False,

@@ -59,9 +59,9 @@ class Sender:
         self._valve_frames: dict[tuple[int, int], bytes] = {}
         for u in sorted(set(valve_levels().values())):
             for ctr in range(16):
-                m = encoder.encode(VALVE, {"ValveState": u}, counter=ctr)
-                self._valve_frames[(u, ctr)] = bytes(m.data)
-                self._valve_id, self._valve_dlc = m.arbitration_id, m.dlc
+                self._valve_frames[(u, ctr)] = bytes(encoder.encode_pdu(VALVE, {"ValveState": u}, counter=ctr))
+        msg = encoder.db.get_message_by_name(VALVE)
+        self._valve_id, self._valve_dlc = msg.frame_id, msg.length
         self._valve_ctr = 0
         self._secured = encoder.secured(VALVE)
         self._status_skip = 0

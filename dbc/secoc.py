@@ -195,7 +195,7 @@ class KeyRing:
         """Read a key file (format: the module docstring).
 
         :raises KeyFileError: a missing, unreadable, too large, non-UTF-8 or invalid TOML file, one
-            readable by group or others, one inside the project's checkout, a wrong ``format``,
+            that is not a regular file or is readable by group or others, one inside the project's checkout, a wrong ``format``,
             a missing ``[keys]`` table, other keys, a key that is not a hex string, or the errors
             of :class:`KeyRing`. The message is one line and starts with the path.
         """
@@ -205,10 +205,15 @@ class KeyRing:
             mode = path.stat().st_mode
         except OSError:
             mode = None     # read_toml says what is wrong with the path
-        if mode is not None and stat.S_ISREG(mode) and mode & 0o077:
-            raise KeyFileError(f"{path}: key file is readable or writable by group or others "
-                               f"(mode {stat.S_IMODE(mode):04o}); chmod 600 it")
-        doc = read_toml(path, "key", KeyFileError)
+        if mode is not None and not stat.S_ISDIR(mode):
+            if not stat.S_ISREG(mode):
+                raise KeyFileError(f"{path}: key file is not a regular file")
+            if mode & 0o077:
+                raise KeyFileError(f"{path}: key file is readable or writable by group or others "
+                                   f"(mode {stat.S_IMODE(mode):04o}); chmod 600 it")
+            if path.stat().st_size > MAX_KEY_FILE_BYTES:
+                raise KeyFileError(f"{path}: key file is larger than {MAX_KEY_FILE_BYTES} bytes (the limit)")
+        doc = read_toml(path, "key", KeyFileError)   # itself limited to qempc.tomlconf.MAX_TEXT_BYTES
         extra = sorted(set(doc) - {"format", "keys"})
         if extra:
             raise KeyFileError(f"{path}: unknown key(s) {', '.join(extra)} (expected format and [keys])")

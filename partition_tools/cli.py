@@ -295,8 +295,9 @@ def cmd_export_c(args: argparse.Namespace) -> int:
     from .export_c import export_c
 
     tree = TreeArtifact.load(args.tree)
-    h, c = export_c(tree, args.out, prefix=args.prefix)
-    print(f"wrote {h} and {c} ({tree.n_leaves} regions, {tree.n_nodes} nodes, depth {tree.depth})")
+    h, c = export_c(tree, args.out, prefix=args.prefix, layout=args.layout)
+    print(f"wrote {h} and {c} ({tree.n_leaves} regions, {tree.n_nodes} nodes, depth {tree.depth}, "
+          f"{args.layout} layout)")
     return EXIT_OK
 
 
@@ -534,10 +535,15 @@ def _add_plot(sub: argparse._SubParsersAction) -> None:
 def _add_export_c(sub: argparse._SubParsersAction) -> None:
     e = sub.add_parser("export-c", help="export the tree as C99 source for an ECU", formatter_class=HelpFormatter,
                        description="Write PREFIX.h and PREFIX.c: const arrays and a lookup function "
-                                   "with the same comparisons as the Python evaluator.")
+                                   "with the same comparisons as the Python evaluator; the descent is "
+                                   "bounded by the tree's depth and returns -2 for corrupt tables.")
     e.add_argument("tree", help="tree artifact (.npz)")
     e.add_argument("--out", required=True, help="output directory")
     e.add_argument("--prefix", default="qempc_tree", help="C identifier prefix")
+    e.add_argument("--layout", choices=("standard", "compact"), default="standard",
+                   help="standard: the artifact's arrays and whole leaf records; compact: split values "
+                        "indexed per axis, one code and one jump per node in pre-order, first move and "
+                        "status per leaf (same leaves, a fraction of the flash)")
     e.set_defaults(func=cmd_export_c)
 
 

@@ -8,7 +8,22 @@ IEEE double, so it returns the same leaf as Python for every point. Split values
 the box and the curve g are written as C99 hexadecimal floating constants (bit
 exact); compile without floating-point contraction (ISO C mode, or
 ``-ffp-contract=off``), as fused multiply-adds round differently. Needs no libc
-beyond ``<stdint.h>``; no dynamic memory, no recursion, bounded loop (depth).
+beyond ``<stdint.h>``; no dynamic memory, no recursion; the descent is bounded by the
+tree's depth and checks every index it follows, so a corrupted table (flash bit flip) gives
+``-2``, never a loop or a read outside the arrays.
+
+Two layouts (``layout``), the same lookup result:
+
+``standard``
+    the artifact's arrays as they are: per node the split dimension (int8), the split value
+    (double), both children; per leaf its first move, status, whole sequence K_0 and eps_0.
+``compact``
+    for flash-limited ECUs: the distinct split values of each axis in one table
+    (``thr_value``/``thr_axis``), per node one code (the index into that table, or
+    ``LEAF_CODE``) and one jump (the right child of an internal node, the leaf index of a
+    leaf); nodes renumbered in pre-order so that the left child is the next node. Per leaf
+    only what the controller needs online: first move and status (no K_0, no eps_0). The
+    thresholds are the same doubles, so the leaf is exactly the same.
 """
 from __future__ import annotations
 
@@ -52,17 +67,28 @@ def _rows(values: Sequence[_T], per_line: int, fmt: Callable[[_T], str]) -> str:
 _LEAF_INDEX_T = "int32_t"
 
 
-def generate_c(tree: TreeArtifact, prefix: str = "qempc_tree") -> tuple[str, str]:
-    """(header text, source text) of the tree as C99.
+#: the layouts of :func:`generate_c` (module docstring)
+LAYOUTS = ("standard", "compact")
 
-    :raises ExportError: if ``prefix`` is not a C identifier or an index does not
-        fit a 32-bit C integer.
+
+def generate_c(tree: TreeArtifact, prefix: str = "qempc_tree", layout: str = "standard") -> tuple[str, str]:
+    """(header text, source text) of the tree as C99 in ``layout`` (:data:`LAYOUTS`).
+
+    :raises ExportError: if ``prefix`` is not a C identifier, the layout is unknown or an
+        index does not fit a 32-bit C integer.
     """
     if not _IDENT.match(prefix):
         raise ExportError(f"prefix {prefix!r} is not a C identifier")
+    if layout not in LAYOUTS:
+        raise ExportError(f"layout {layout!r} is not one of {', '.join(LAYOUTS)}")
+    if layout == "compact":
+        tables = _Compact.of(tree)
+        return (_header(tree, prefix, tables.declarations(prefix), layout),
+                _source(tree, prefix, tables.definitions(prefix), tables.descent(prefix)))
     # internal nodes use their children, leaf nodes their leaf index in `left`
-    child_type = _int_type(int(max(tree.left.max(), tree.right.max(), tree.n_nodes)), signed=True)
-    return _header(tree, prefix, child_type), _source(tree, prefix, child_type)
+    ct = _int_type(int(max(tree.left.max(), tree.right.max(), tree.n_nodes)), signed=True)
+    return (_header(tree, prefix, _standard_declarations(tree, prefix, ct), layout),
+            _source(tree, prefix, _standard_definitions(tree, prefix, ct), _standard_descent(prefix)))
 
 
 def _comment(text: str) -> str:
@@ -83,7 +109,7 @@ def _preview_note(tree: TreeArtifact) -> str:
                     f"usable); the _HORIZON macro is the stored sequence length N = {n}, not L.")
 
 
-def _header(tree: TreeArtifact, prefix: str, ct: str) -> str:
+def _header(tree: TreeArtifact, prefix: str, declarations: str, layout: str) -> str:
     """``<prefix>.h``: sizes, hashes, the array declarations and the lookup's prototype."""
     P = prefix.upper()
     m, L, n, N = tree.n_nodes, tree.n_leaves, tree.n_dim, tree.horizon
@@ -98,7 +124,7 @@ def _header(tree: TreeArtifact, prefix: str, ct: str) -> str:
  * problem hash  {tree.problem_hash}
  * settings hash {tree.settings_hash}
  * artifact sha256 {tree.checksum}
- * {L} regions, {m} nodes, worst case {tree.depth} comparisons.
+ * {L} regions, {m} nodes, worst case {tree.depth} comparisons; {layout} layout.
  * x: {names}{coords}{_preview_note(tree)}
  */
 #ifndef {P}_H
@@ -124,18 +150,13 @@ def _header(tree: TreeArtifact, prefix: str, ct: str) -> str:
 
 extern const double {prefix}_box_lo[{P}_N_DIM];
 extern const double {prefix}_box_hi[{P}_N_DIM];
-extern const int8_t {prefix}_split_dim[{P}_N_NODES];
-extern const double {prefix}_split_value[{P}_N_NODES];
-extern const {ct} {prefix}_left[{P}_N_NODES];
-extern const {ct} {prefix}_right[{P}_N_NODES];
 extern const int8_t {prefix}_leaf_u[{P}_N_LEAVES];
-extern const int8_t {prefix}_leaf_sequence[{P}_N_LEAVES][{P}_HORIZON];
 extern const uint8_t {prefix}_leaf_status[{P}_N_LEAVES];
-extern const float {prefix}_leaf_eps[{P}_N_LEAVES];
-
+{declarations}
 /* Leaf index of x (length {P}_N_DIM). x is clamped into the box X first;
  * *clamped (if not NULL) is set to 1 when that changed x, else 0.
- * Returns -1 if a coordinate is NaN. At most {P}_DEPTH comparisons. */
+ * Returns -1 if a coordinate is NaN, -2 if the tables are corrupt (a descent longer than
+ * {P}_DEPTH comparisons or an index out of range). At most {P}_DEPTH comparisons. */
 {lt} {prefix}_lookup(const double x[{P}_N_DIM], int *clamped);
 
 /* First move u of the leaf ({P}_NO_MOVE for a bad index or no move available). */
@@ -153,26 +174,27 @@ int {prefix}_boundary(int32_t leaf);
 """
 
 
-def _source(tree: TreeArtifact, prefix: str, ct: str) -> str:
-    """``<prefix>.c``: the const arrays (split values bit exact) and the lookup functions."""
+def _standard_declarations(tree: TreeArtifact, prefix: str, ct: str) -> str:
     P = prefix.upper()
-    lt = _LEAF_INDEX_T
+    return f"""extern const int8_t {prefix}_split_dim[{P}_N_NODES];
+extern const double {prefix}_split_value[{P}_N_NODES];
+extern const {ct} {prefix}_left[{P}_N_NODES];
+extern const {ct} {prefix}_right[{P}_N_NODES];
+extern const int8_t {prefix}_leaf_sequence[{P}_N_LEAVES][{P}_HORIZON];
+extern const float {prefix}_leaf_eps[{P}_N_LEAVES];
+"""
+
+
+def _standard_definitions(tree: TreeArtifact, prefix: str, ct: str) -> str:
+    """The node arrays as stored and the whole leaf records (sequence, eps)."""
+    P = prefix.upper()
     hx = float.hex
     internal = tree.split_dim >= 0
     dims = tree.split_dim.astype(np.int64)
     vals = np.where(internal, tree.split_value, 0.0)
     seq = tree.leaf_sequence.astype(np.int64)
     eps = np.where(np.isfinite(tree.leaf_eps), tree.leaf_eps, -1.0).astype(np.float32)
-    return f"""/* Generated by partition_tools.export_c. Do not edit. See {prefix}.h. */
-#include "{prefix}.h"
-
-const double {prefix}_box_lo[{P}_N_DIM] = {{
-    {_rows(tree.box_lo.tolist(), 4, hx)}
-}};
-const double {prefix}_box_hi[{P}_N_DIM] = {{
-    {_rows(tree.box_hi.tolist(), 4, hx)}
-}};
-const int8_t {prefix}_split_dim[{P}_N_NODES] = {{
+    return f"""const int8_t {prefix}_split_dim[{P}_N_NODES] = {{
     {_rows(dims.tolist(), 24, str)}
 }};
 const double {prefix}_split_value[{P}_N_NODES] = {{
@@ -184,25 +206,156 @@ const {ct} {prefix}_left[{P}_N_NODES] = {{
 const {ct} {prefix}_right[{P}_N_NODES] = {{
     {_rows(tree.right.tolist(), 12, str)}
 }};
-const int8_t {prefix}_leaf_u[{P}_N_LEAVES] = {{
-    {_rows(tree.leaf_u.tolist(), 24, str)}
-}};
 const int8_t {prefix}_leaf_sequence[{P}_N_LEAVES][{P}_HORIZON] = {{
     {_rows(["{" + ", ".join(str(v) for v in row) + "}" for row in seq.tolist()], 4, str)}
-}};
-const uint8_t {prefix}_leaf_status[{P}_N_LEAVES] = {{
-    {_rows(tree.leaf_status.tolist(), 24, str)}
 }};
 const float {prefix}_leaf_eps[{P}_N_LEAVES] = {{
     {_rows(eps.tolist(), 6, lambda v: float.hex(float(v)) + "f")}
 }};
-{_curve_c(tree, prefix)}
+"""
+
+
+def _standard_descent(prefix: str) -> str:
+    """Descent over the stored arrays: children come after their parent, at most DEPTH levels."""
+    P = prefix.upper()
+    return f"""    {{
+        int32_t i = 0;
+        int32_t step;
+        for (step = 0; step < {P}_DEPTH && {prefix}_split_dim[i] >= 0; ++step) {{
+            const int32_t d = (int32_t){prefix}_split_dim[i];
+            const int32_t next = (d < {P}_N_DIM && xc[d] <= {prefix}_split_value[i])
+                ? (int32_t){prefix}_left[i] : (int32_t){prefix}_right[i];
+            if (d >= {P}_N_DIM || next <= i || next >= {P}_N_NODES) {{
+                return -2;
+            }}
+            i = next;
+        }}
+        if ({prefix}_split_dim[i] >= 0 || {prefix}_left[i] < 0 || {prefix}_left[i] >= {P}_N_LEAVES) {{
+            return -2;
+        }}
+        return ({_LEAF_INDEX_T}){prefix}_left[i];
+    }}
+"""
+
+
+class _Compact:
+    """The compact layout of a tree (module docstring): thresholds, codes, jumps in pre-order."""
+
+    def __init__(self, thr_value: np.ndarray, thr_axis: np.ndarray, code: np.ndarray, jump: np.ndarray,
+                 code_t: str, jump_t: str) -> None:
+        self.thr_value, self.thr_axis, self.code, self.jump = thr_value, thr_axis, code, jump
+        self.code_t, self.jump_t = code_t, jump_t
+
+    @classmethod
+    def of(cls, tree: TreeArtifact) -> "_Compact":
+        """Renumber the nodes in pre-order (left child next) and index the split values per axis."""
+        order: list[int] = []
+        stack = [0]
+        while stack:
+            i = stack.pop()
+            order.append(i)
+            if tree.split_dim[i] >= 0:
+                stack.extend((int(tree.right[i]), int(tree.left[i])))
+        new = np.empty(tree.n_nodes, dtype=np.int64)
+        new[np.array(order)] = np.arange(len(order))
+        per_axis = [np.unique(tree.split_value[tree.split_dim == k]) for k in range(tree.n_dim)]
+        start = np.concatenate([[0], np.cumsum([a.size for a in per_axis])])
+        leaf_code = int(start[-1])
+        code = np.empty(tree.n_nodes, dtype=np.int64)
+        jump = np.empty(tree.n_nodes, dtype=np.int64)
+        for old in order:
+            d = int(tree.split_dim[old])
+            if d < 0:
+                code[new[old]], jump[new[old]] = leaf_code, int(tree.left[old])
+            else:
+                code[new[old]] = start[d] + int(np.searchsorted(per_axis[d], tree.split_value[old]))
+                jump[new[old]] = new[int(tree.right[old])]
+        thr_value = np.concatenate(per_axis) if leaf_code else np.zeros(1)
+        thr_axis = np.repeat(np.arange(tree.n_dim), [a.size for a in per_axis]) if leaf_code else np.zeros(1, int)
+        return cls(thr_value, thr_axis, code, jump, _int_type(leaf_code, signed=False),
+                   _int_type(int(max(jump.max(), tree.n_nodes)), signed=False))
+
+    def declarations(self, prefix: str) -> str:
+        P = prefix.upper()
+        return f"""#define {P}_N_THRESHOLDS {max(self.thr_value.size, 1)}
+/* code of a leaf node; an internal node's code indexes thr_value / thr_axis */
+#define {P}_LEAF_CODE {int(self.code.max()) if self.code.size else 0}u
+extern const double {prefix}_thr_value[{P}_N_THRESHOLDS];
+extern const uint8_t {prefix}_thr_axis[{P}_N_THRESHOLDS];
+extern const {self.code_t} {prefix}_code[{P}_N_NODES];
+extern const {self.jump_t} {prefix}_jump[{P}_N_NODES];
+"""
+
+    def definitions(self, prefix: str) -> str:
+        P = prefix.upper()
+        return f"""const double {prefix}_thr_value[{P}_N_THRESHOLDS] = {{
+    {_rows(self.thr_value.tolist(), 4, float.hex)}
+}};
+const uint8_t {prefix}_thr_axis[{P}_N_THRESHOLDS] = {{
+    {_rows(self.thr_axis.tolist(), 24, str)}
+}};
+const {self.code_t} {prefix}_code[{P}_N_NODES] = {{
+    {_rows(self.code.tolist(), 16, str)}
+}};
+const {self.jump_t} {prefix}_jump[{P}_N_NODES] = {{
+    {_rows(self.jump.tolist(), 12, str)}
+}};
+"""
+
+    @staticmethod
+    def descent(prefix: str) -> str:
+        """Descent in pre-order: left is the next node, right the jump; at most DEPTH levels."""
+        P = prefix.upper()
+        return f"""    {{
+        uint32_t i = 0u;
+        int32_t step;
+        for (step = 0; step <= {P}_DEPTH; ++step) {{
+            const uint32_t code = (uint32_t){prefix}_code[i];
+            uint32_t next;
+            if (code == {P}_LEAF_CODE) {{
+                const uint32_t leaf = (uint32_t){prefix}_jump[i];
+                return (leaf < (uint32_t){P}_N_LEAVES) ? ({_LEAF_INDEX_T})leaf : -2;
+            }}
+            if (code >= (uint32_t){P}_N_THRESHOLDS || {prefix}_thr_axis[code] >= (uint8_t){P}_N_DIM) {{
+                return -2;
+            }}
+            next = (xc[{prefix}_thr_axis[code]] <= {prefix}_thr_value[code]) ? i + 1u : (uint32_t){prefix}_jump[i];
+            if (next <= i || next >= (uint32_t){P}_N_NODES) {{
+                return -2;
+            }}
+            i = next;
+        }}
+        return -2;
+    }}
+"""
+
+
+def _source(tree: TreeArtifact, prefix: str, definitions: str, descent: str) -> str:
+    """``<prefix>.c``: the const arrays (split values bit exact) and the lookup functions."""
+    P = prefix.upper()
+    lt = _LEAF_INDEX_T
+    hx = float.hex
+    return f"""/* Generated by partition_tools.export_c. Do not edit. See {prefix}.h. */
+#include "{prefix}.h"
+
+const double {prefix}_box_lo[{P}_N_DIM] = {{
+    {_rows(tree.box_lo.tolist(), 4, hx)}
+}};
+const double {prefix}_box_hi[{P}_N_DIM] = {{
+    {_rows(tree.box_hi.tolist(), 4, hx)}
+}};
+const int8_t {prefix}_leaf_u[{P}_N_LEAVES] = {{
+    {_rows(tree.leaf_u.tolist(), 24, str)}
+}};
+const uint8_t {prefix}_leaf_status[{P}_N_LEAVES] = {{
+    {_rows(tree.leaf_status.tolist(), 24, str)}
+}};
+{definitions}{_curve_c(tree, prefix)}
 {lt} {prefix}_lookup(const double x[{P}_N_DIM], int *clamped)
 {{
     double xc[{P}_N_DIM];
     int c = 0;
     int k;
-    int32_t i = 0;
     for (k = 0; k < {P}_N_DIM; ++k) {{
         double v = x[k];
         if (!(v >= {prefix}_box_lo[k] && v <= {prefix}_box_hi[k])) {{
@@ -220,11 +373,7 @@ const float {prefix}_leaf_eps[{P}_N_LEAVES] = {{
     if (clamped) {{
         *clamped = c;
     }}
-{_coordinates_c(tree, prefix)}    while ({prefix}_split_dim[i] >= 0) {{
-        i = (xc[{prefix}_split_dim[i]] <= {prefix}_split_value[i]) ? {prefix}_left[i] : {prefix}_right[i];
-    }}
-    return ({lt}){prefix}_left[i];
-}}
+{_coordinates_c(tree, prefix)}{descent}}}
 
 int8_t {prefix}_u(int32_t leaf)
 {{
@@ -286,15 +435,16 @@ def _coordinates_c(tree: TreeArtifact, prefix: str) -> str:
 """
 
 
-def export_c(tree: TreeArtifact, out_dir: str | os.PathLike, prefix: str = "qempc_tree") -> tuple[Path, Path]:
-    """Write ``<out_dir>/<prefix>.h`` and ``.c``; returns both paths.
+def export_c(tree: TreeArtifact, out_dir: str | os.PathLike, prefix: str = "qempc_tree",
+             layout: str = "standard") -> tuple[Path, Path]:
+    """Write ``<out_dir>/<prefix>.h`` and ``.c`` in ``layout``; returns both paths.
 
     Each file is written to a temporary name and renamed, so a reader never sees half a file.
 
     :raises ExportError: as :func:`generate_c`.
     :raises OSError: if ``out_dir`` or the files cannot be written.
     """
-    header, source = generate_c(tree, prefix)
+    header, source = generate_c(tree, prefix, layout)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     h_path = out / f"{prefix}.h"

@@ -40,8 +40,10 @@ int main(void)
 pytestmark = pytest.mark.skipif(shutil.which("gcc") is None, reason="needs gcc")
 
 
-def _compile(tree, tmp_path):
-    h, c = export_c(tree, tmp_path / "gen")
+def _compile(tree, tmp_path, layout="standard", patch=None):
+    h, c = export_c(tree, tmp_path / "gen", layout=layout)
+    if patch is not None:
+        c.write_text(patch(c.read_text()))
     (tmp_path / "main.c").write_text(HARNESS)
     exe = tmp_path / "lookup"
     subprocess.run(["gcc", "-std=c99", "-O2", "-Wall", "-Wextra", "-pedantic", "-Werror",
@@ -73,11 +75,12 @@ def _on_split_planes(tree, X):
     return X
 
 
+@pytest.mark.parametrize("layout", ["standard", "compact"])
 @pytest.mark.parametrize("mapped", [False, True], ids=["x", "coordinates"])
-def test_c_lookup_matches_python(tmp_path, mapped):
+def test_c_lookup_matches_python(tmp_path, mapped, layout):
 
     tree = random_tree(21, n_leaves=300, coordinates=offset_map(21) if mapped else None)
-    exe = _compile(tree, tmp_path)
+    exe = _compile(tree, tmp_path, layout)
     rng = np.random.default_rng(22)
     span = tree.box_hi - tree.box_lo
     X = tree.box_lo - 0.1 * span + rng.random((3000, 3)) * 1.2 * span  # some outside X
@@ -93,19 +96,21 @@ def test_c_lookup_matches_python(tmp_path, mapped):
     assert res[:, 1].any() and not res[:, 1].all() and res[:, 4].any()
 
 
-def test_c_lookup_of_the_shipped_tree_matches_python(tmp_path):
+@pytest.mark.parametrize("layout", ["standard", "compact"])
+def test_c_lookup_of_the_shipped_tree_matches_python(tmp_path, layout):
     """trees/clutch.npz (20 levels, boundary leaves) exported, compiled and looked up in C:
-    the same leaf, clamped flag, first move and feasible flag as the Python runtime."""
+    the same leaf, clamped flag, first move and feasible flag as the Python runtime, at random
+    points and exactly on (and one ulp beside) the first 200 splits."""
     from pathlib import Path
 
     from runtime.tree import TreeArtifact
 
     tree = TreeArtifact.load(Path(__file__).resolve().parents[1] / "trees" / "clutch.npz")
     assert np.any(tree.leaf_status == LEAF_BOUNDARY)
-    exe = _compile(tree, tmp_path)
+    exe = _compile(tree, tmp_path, layout)
     rng = np.random.default_rng(25)
     span = tree.box_hi - tree.box_lo
-    X = tree.box_lo - 0.05 * span + rng.random((4000, 4)) * 1.1 * span
+    X = _on_split_planes(tree, tree.box_lo - 0.05 * span + rng.random((4000, 4)) * 1.1 * span)
     res = _run(exe, X)
     leaves = tree.evaluate_many(X)
     np.testing.assert_array_equal(res[:, 0], leaves)
@@ -114,6 +119,45 @@ def test_c_lookup_of_the_shipped_tree_matches_python(tmp_path):
     np.testing.assert_array_equal(res[:, 3], tree.leaf_feasible[leaves].astype(int))
     np.testing.assert_array_equal(res[:, 4], (tree.leaf_status[leaves] == LEAF_BOUNDARY).astype(int))
     assert res[:, 3].any() and not res[:, 3].all() and res[:, 4].any()
+
+
+def test_the_compact_layout_is_a_fraction_of_the_flash(tmp_path):
+    """The shipped tree: the compact object file is under a quarter of the standard one."""
+    from runtime.tree import TreeArtifact
+    from support import SHIPPED_TREE
+
+    tree = TreeArtifact.load(SHIPPED_TREE)
+    sizes = {}
+    for layout in ("standard", "compact"):
+        _, c = export_c(tree, tmp_path / layout, layout=layout)
+        obj = tmp_path / f"{layout}.o"
+        subprocess.run(["gcc", "-std=c99", "-O2", "-c", str(c), "-o", str(obj)], check=True)
+        out = subprocess.run(["size", str(obj)], check=True, capture_output=True, text=True).stdout
+        sizes[layout] = int(out.splitlines()[1].split()[0])
+    assert sizes["compact"] < 0.25 * sizes["standard"] and sizes["compact"] < 128 * 1024
+
+
+@pytest.mark.parametrize("layout, table", [("standard", "right"), ("compact", "jump")])
+def test_a_corrupt_table_gives_minus_two_not_a_loop(tmp_path, layout, table):
+    """The root's right child patched to the root itself (a flash bit flip): the descent
+    returns -2 (no move, not feasible) for every point that goes right at the root and the
+    right leaf elsewhere; it never loops or reads outside the arrays."""
+    import re
+
+    tree = random_tree(24, n_leaves=80)
+
+    def corrupt(src: str) -> str:
+        return re.sub(rf"(_{table}\[QEMPC_TREE_N_NODES\] = {{\n    )\d+", r"\g<1>0", src, count=1)
+
+    exe = _compile(tree, tmp_path, layout, patch=corrupt)
+    X = tree.box_lo + np.random.default_rng(1).random((400, 3)) * (tree.box_hi - tree.box_lo)
+    res = subprocess.run([str(exe)], input="\n".join(" ".join(float(v).hex() for v in r) for r in X) + "\n",
+                         capture_output=True, text=True, timeout=30, check=True).stdout
+    res = np.array([[int(t) for t in line.split()] for line in res.splitlines()])
+    right = X[:, tree.split_dim[0]] > tree.split_value[0]
+    assert right.any() and (~right).any()
+    assert np.all(res[right, 0] == -2) and np.all(res[right, 2] == tree.no_move) and np.all(res[right, 3] == 0)
+    np.testing.assert_array_equal(res[~right, 0], tree.evaluate_many(X[~right]))
 
 
 def test_c_lookup_nan_returns_minus_one(tmp_path):

@@ -417,6 +417,9 @@ class PlausibilitySettings:
     pressure outside ``[p_min, P_S + p_margin]`` [Pa abs], or a position unchanged to the last bit
     for ``stuck_cycles`` consecutive samples while FILL or VENT was commanded and y is farther than
     ``stop_band`` [m] from an end stop, is a fault: failsafe valve, the sensor's timeout fault bit.
+    ``model_check``: the cross-check of position against pressure through the design model (the
+    pressure-model Kalman filter's disturbance force M |d|, a CUSUM with allowance
+    ``model_allowance`` [N] and threshold ``model_threshold`` [N s]; latched ``model_latch`` [s]).
     """
 
     enabled: bool = True
@@ -426,6 +429,10 @@ class PlausibilitySettings:
     p_margin: float = 5.0e4
     stuck_cycles: int = 2
     stop_band: float = 5.0e-4
+    model_check: bool = True
+    model_allowance: float = 400.0
+    model_threshold: float = 1.0
+    model_latch: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -643,6 +650,10 @@ def _plausibility(t: Table, d: PlausibilitySettings) -> PlausibilitySettings:
         p_margin=t.number("p_margin", d.p_margin, lo=0.0),
         stuck_cycles=t.integer("stuck_cycles", d.stuck_cycles, lo=2, hi=1000),
         stop_band=t.number("stop_band", d.stop_band, lo=0.0, hi=0.01),
+        model_check=t.boolean("model_check", d.model_check),
+        model_allowance=t.number("model_allowance", d.model_allowance, lo=0.0, hi=1.0e6),
+        model_threshold=t.number("model_threshold", d.model_threshold, lo=0.0, lo_open=True, hi=1.0e6),
+        model_latch=t.number("model_latch", d.model_latch, lo=0.0, hi=60.0),
     )
 
 

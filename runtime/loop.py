@@ -31,7 +31,9 @@ One cycle (:meth:`ControlLoop.cycle`) is five named steps:
    implausible reference fails the cycle safe, a capped one, and a capped r_N,
    keeps control; both fault bit REFERENCE_IMPLAUSIBLE);
 2. **build the state** (``_build_state``): velocity from the Kalman filter
-   (or its extrapolation while coasting); with delay compensation
+   (or its extrapolation while coasting), and right after its update the cross-check of
+   position against pressure through the design model (the ``model`` check of
+   :mod:`runtime.plausibility`: a fault fails the cycle safe, SENSOR_IMPLAUSIBLE); with delay compensation
    (``[predictor]``, for a controller whose class ``predicts_delay``) the
    state (y, v, p_A) predicted over the valve delay with the command in
    flight (the last ``ValveCommand`` sent, :mod:`runtime.predictor`);
@@ -121,6 +123,7 @@ _F_EST = int(Fault.ESTIMATOR_RESET)
 _F_COUNTER = int(Fault.COUNTER_ERROR)
 _F_LOG = int(Fault.LOG_WRITE_ERROR)
 _F_PREVIEW = int(Fault.PREVIEW_FALLBACK)
+_F_IMPLAUSIBLE = int(Fault.SENSOR_IMPLAUSIBLE)
 
 #: ``frame_tap(frame)``: called with every valid frame the loop received, after storing it.
 FrameTap = Callable[[DecodedFrame], None]
@@ -324,7 +327,7 @@ class ControlLoop:
             e2e_names += (PREVIEW,)
         #: the per-cycle E2E check (NO_NEW_DATA) and the sequence errors of the sensor streams
         self.e2e = E2EWatch(self.decoder, e2e_names)
-        self.plausibility = PlausibilityCheck(cfg.plausibility, problem)
+        self.plausibility = PlausibilityCheck(cfg.plausibility, problem, cfg.estimator.model == "pressure")
         #: range and rate checks and the cap of ClutchReference (and of r_N)
         self.reference = ReferenceSupervisor(cfg.reference, problem, self.domain)
         #: the valve decision, in order: decide -> resolve -> settle -> recover
@@ -547,6 +550,11 @@ class ControlLoop:
                 self._est_resets_seen = self.counters.estimator_resets = est.resets
                 c.faults |= _F_EST
                 self.decision.settle_again()   # the controller is reset when control resumes
+            if self.plausibility.model(est.disturbance, c.now) is not None:   # position vs pressure
+                c.faults |= _F_IMPLAUSIBLE
+                c.usable = False
+                self.counters.implausible_cycles += 1
+                return None
             self._coast_steps = 0
         elif est.valid:
             self._coast_steps += 1
@@ -825,6 +833,7 @@ class ControlLoop:
             "rt": self.rt_report.as_dict() if self.rt_report is not None else None,
             "e2e": self.e2e.summary(),
             "plausibility": self.plausibility.summary(),
+            "model_residual": self.plausibility.residual_summary(),
             "reference": self.reference.summary(),
             "recovery": self.recovery.summary(),
             "preview": None if self.preview is None else self.preview.summary(),

@@ -4,7 +4,8 @@ The E2E check of the codec says a frame is intact and in sequence; it cannot
 say that its *value* is one a clutch piston can have. Four checks run in the
 "read inputs" step of every cycle on the measurements of that cycle; the
 thresholds are documented in ``configs/runtime.toml`` and default to values
-derived from the plant's range (``[plant]`` of the problem file):
+derived from the plant's range (``[plant]`` of the problem file), and a fifth, ``model``, cross-checks
+the position against the pressures:
 
 ``stroke``
     the position outside the stroke ``[y_stop_min - stroke_margin,
@@ -37,7 +38,27 @@ derived from the plant's range (``[plant]`` of the problem file):
     ``[failsafe] resume_cycles``. The
     fault is latched until the position changes.
 
-Each failed check is counted (:attr:`PlausibilityCheck.counts`, per check)
+``model`` (the cross-check of position against pressure through the design model)
+    The pressure-model Kalman filter (:mod:`runtime.estimator`) explains the measured
+    position by the force balance of the design model with the *measured* pressures, the load
+    curve at the *measured* position and Karnopp friction; what it cannot explain goes into its
+    disturbance acceleration d. The residual is that force, ``F = M |d|``: a live sensor on the
+    real piston keeps it at the model error (p99 100-150 N, at most 327 N over the suite's and the
+    held-out profiles, noise seeds 0-4, explicit and relay), while a sensor that freezes or
+    toggles its lowest bit while the pressures move the piston, or drifts where the load curve is
+    steep (y below ~10 mm: 0.7 N per um at 2 mm), makes it grow towards the whole force the
+    pressures exert beyond the friction band. Test: a CUSUM
+    ``S_k = max(0, S_{k-1} + (F_k - model_allowance) Ts)``, fault when ``S_k > model_threshold``
+    (defaults 400 N = 2 x F_C, 1 N s: 100 N beyond the allowance for one cycle, 10 N for 0.1 s);
+    the fault is latched for ``model_latch`` (0.5 s; the estimator restarts after it). False alarms:
+    0 (S stayed 0) in 280 runs, 0.1 million cycles (``bench/plausibility.py``). It needs the pressure
+    model (``[estimator] model = "pressure"``); with ``kinematic`` it is off. A frozen sensor at a
+    resting piston reads right until the piston moves; above ~10 mm the load curve is flat (20 N per
+    mm against the 200 N friction band), so a slow drift there shows only once the piston comes back
+    below it (measured 1 mm/s drift: detected after 0.7-2.8 s, 0.7-2.8 mm off).
+
+The first four run in the "read inputs" step, ``model`` right after the estimator's update in
+"build the state" (same cycle). Each failed check is counted (:attr:`PlausibilityCheck.counts`, per check)
 and gives the fault bit ``SENSOR_IMPLAUSIBLE`` (bit 10 of
 ``ControllerStatus.FaultBits``; an implausible value is not a timeout, so the
 ``POSITION_TIMEOUT`` / ``PRESSURE_TIMEOUT`` bits stay clear); the value is
@@ -50,6 +71,7 @@ from __future__ import annotations
 
 import collections
 import logging
+import math
 from typing import Optional
 
 from dbc.codec import Fault
@@ -62,20 +84,22 @@ __all__ = ["PlausibilityCheck", "CHECKS"]
 log = logging.getLogger(__name__)
 
 #: The names of the checks (keys of :attr:`PlausibilityCheck.counts`).
-CHECKS = ("stroke", "rate", "pressure", "stuck")
+CHECKS = ("stroke", "rate", "pressure", "stuck", "model")
 #: The fault bit of a failed check (either stream).
 _F_IMPLAUSIBLE = int(Fault.SENSOR_IMPLAUSIBLE)
 _MOVING = frozenset((int(Valve.FILL), int(Valve.VENT)))
 
 
 class PlausibilityCheck:
-    """The four checks of the module docstring on one measurement stream.
+    """The five checks of the module docstring on the measurement streams (``model`` after the
+    estimator's update: :meth:`model`).
 
     :param settings: ``[plausibility]``.
-    :param problem: the problem config (``[plant] y_stop_min``, ``y_stop_max``, ``P_S`` and ``Ts``).
+    :param problem: the problem config (``[plant] y_stop_min``, ``y_stop_max``, ``P_S``, ``M`` and ``Ts``).
+    :param pressure_model: the loop's estimator is the pressure model (the model cross-check needs it).
     """
 
-    def __init__(self, settings: PlausibilitySettings, problem: ProblemConfig) -> None:
+    def __init__(self, settings: PlausibilitySettings, problem: ProblemConfig, pressure_model: bool = True) -> None:
         self.settings = s = settings
         self.enabled = bool(s.enabled)
         self.ts = float(problem.Ts)
@@ -102,6 +126,14 @@ class PlausibilityCheck:
         self._y_last: Optional[float] = None
         self._same = 0
         self._stuck = False
+        self.mass = problem.plant_constant("M")
+        #: the model cross-check is on (it also needs the pressure model: :meth:`model`)
+        self.model_check = self.enabled and bool(s.model_check) and pressure_model
+        #: CUSUM of the residual force [N s], and the loop time until which a model fault is latched
+        self.cusum = 0.0
+        self.residual_peak = 0.0
+        self.cusum_peak = 0.0
+        self._latched_until = -math.inf
 
     def position(self, y: float, now: float, steps: int, u_in_flight: int) -> Optional[str]:
         """Check one new position sample [m] at loop time ``now`` [s], ``steps`` sample periods
@@ -150,6 +182,31 @@ class PlausibilityCheck:
         dt = max(steps * self.ts, now - t0)
         return steps <= 0 or abs(y - y0) <= self.v_max * dt
 
+    def model(self, disturbance: float, now: float) -> Optional[str]:
+        """The model cross-check after the estimator's update at loop time ``now`` [s], with its
+        disturbance acceleration ``disturbance`` [m/s^2] (pressure model); ``"model"`` or None."""
+        if not self.model_check:
+            return None
+        if now < self._latched_until:
+            fail: Optional[str] = "model"
+        else:
+            force = self.mass * abs(disturbance)
+            if force > self.residual_peak:
+                self.residual_peak = force
+            s = self.cusum + (force - self.settings.model_allowance) * self.ts
+            self.cusum = s if s > 0.0 else 0.0
+            if self.cusum > self.cusum_peak:
+                self.cusum_peak = self.cusum
+            fail = None
+            if self.cusum > self.settings.model_threshold:
+                self._latched_until = now + self.settings.model_latch
+                self.cusum = 0.0
+                fail = "model"
+        self.last_position = fail
+        if fail is not None:
+            self._count(fail, f"position against pressure (residual CUSUM over {self.settings.model_threshold:g} N s)")
+        return fail
+
     def pressure(self, p_a: float, p_b: float) -> Optional[str]:
         """Check the chamber pressures [Pa abs] of this cycle; the failed check's name or None."""
         if not self.enabled:
@@ -185,3 +242,8 @@ class PlausibilityCheck:
     def summary(self) -> dict[str, int]:
         """Failed checks per name (JSON-able)."""
         return dict(self.counts)
+
+    def residual_summary(self) -> dict[str, float]:
+        """The model cross-check: the largest residual force [N] and CUSUM [N s] seen, the CUSUM now."""
+        return {"residual_peak_N": float(self.residual_peak), "cusum_peak_Ns": float(self.cusum_peak),
+                "cusum_Ns": float(self.cusum)}

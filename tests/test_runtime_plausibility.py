@@ -62,7 +62,7 @@ def test_rate_against_the_previous_in_stroke_sample(problem):
     assert pc.position(20.2 * MM, 0.05, 1, HOLD) is None            # ... is rejected once, not twice
     assert pc.position(45 * MM, 0.06, 1, HOLD) == "stroke"          # an out-of-stroke spike ...
     assert pc.position(20.3 * MM, 0.07, 1, HOLD) is None            # ... is not the rate reference
-    assert pc.counts == {"stroke": 1, "rate": 2, "pressure": 0, "stuck": 0}
+    assert pc.counts == {"stroke": 1, "rate": 2, "pressure": 0, "stuck": 0, "model": 0}
     # a spike in the very first sample is the reference: the next true sample is rejected once,
     # the one after it agrees with that one and re-anchors the check
     pc = check(problem)

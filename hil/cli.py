@@ -351,6 +351,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     factory = (lambda: open_bus(args)) if bus_given(args) else None
+    if factory is not None and args.key_file is not None:
+        args.fd = True      # the secured PDUs are CAN FD frames (python-can's --fd)
     result = run_hil(RunOptions(
         tree=tree_for(args.tree, runtime.controller.name), profile=args.profile, out_dir=args.out, clock=args.clock, problem=problem,
         runtime=runtime, bus_factory=factory, node_config=args.plant_config, seed=args.seed,
@@ -432,6 +434,8 @@ def cmd_play(args: argparse.Namespace) -> int:
     profile = resolve_profile(args.profile)
     duration = profile.duration if args.duration is None else args.duration
     keys = load_keys(args.key_file)
+    if keys is not None:
+        args.fd = True      # the secured PDUs are CAN FD frames (python-can's --fd)
     bus = open_bus(args)
     try:
         player = ReferencePlayer(bus, profile, preview_horizon=player_horizon(load_problem_config(args.config)),

@@ -241,6 +241,8 @@ def _run(args: argparse.Namespace) -> int:
         _default_to_virtual(args)
     elif not _bus_configured(args):
         raise UsageError(f"cannot open the CAN bus: no interface given; {no_bus_hint()}")
+    if keys is not None:
+        args.fd = True      # the secured PDUs are CAN FD frames (python-can's --fd)
     with contextlib.ExitStack() as stack:
         node_bus = _open_bus(args, stack)
         stop = stack.enter_context(graceful_stop(clock.stop, prog=PROG,

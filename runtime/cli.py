@@ -374,6 +374,8 @@ def _open_loop(args: argparse.Namespace, stack: contextlib.ExitStack, controller
         check_distinct_logs({"--cycle-log": args.cycle_log, "--bus-log": args.bus_log})
     except ValueError as exc:
         raise UsageError(str(exc)) from None
+    if keys is not None:
+        args.fd = True      # the secured PDUs are CAN FD frames (python-can's --fd)
     bus = open_bus(args)
     stack.callback(bus.shutdown)
     cycle_log = None

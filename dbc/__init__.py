@@ -1,8 +1,9 @@
 """The CAN contract of qempc: ``clutch.dbc`` and small accessors to it.
 
 The DBC is the only place where frame ids, scaling, ranges, cycle times,
-counters, E2E data ids and the receivers' allowed counter jumps are defined;
-:mod:`dbc.codec` encodes/decodes with them.
+counters, E2E data ids, the receivers' allowed counter jumps and the SecOC
+freshness and MAC lengths of the authenticated messages are defined;
+:mod:`dbc.codec` encodes/decodes with them (:mod:`dbc.secoc` authenticates).
 """
 from __future__ import annotations
 

@@ -8,7 +8,7 @@ from ``T_ATTACK`` on the attacker tries to make the piston go to the end stop:
 
 - ``widening``: after every live ClutchPosition frame a forged one 8 mm low with counter + 2
   and 13 empty frames (the counter-window widening takeover);
-- ``replay``: the live position frames of 0.1-0.6 s replayed, one after every live frame;
+- ``replay``: the live position frames of 0.1-0.5 s replayed, one after every live frame;
 - ``replay_in_place``: the position sensor falls silent and the recording is replayed in its
   place, its counters continuing the live sequence (only SecOC can tell it from the sensor);
 - ``silenced``: the position sensor falls silent and the attacker sends well-sequenced frames

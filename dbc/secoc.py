@@ -50,7 +50,7 @@ from .errors import BadLength, BadMac, ContractError, EncodeError, KeyFileError,
 
 __all__ = ["SecOCProfile", "secoc_profiles", "KeyRing", "SecOCTransmitter", "SecOCReceiver",
            "KEY_FILE_FORMAT", "MIN_KEY_BYTES", "MAX_KEY_BYTES", "MAX_KEY_FILE_BYTES", "MAC_ALGORITHM",
-           "KEY_FILE_HELP", "load_keys"]
+           "KEY_FILE_HELP", "load_keys", "NO_FD_LOG_SUFFIXES", "check_fd_bus_log"]
 
 log = logging.getLogger(__name__)
 
@@ -333,3 +333,19 @@ def load_keys(path: str | os.PathLike | None) -> KeyRing | None:
     :raises KeyFileError: as :meth:`KeyRing.from_file`.
     """
     return None if path is None else KeyRing.from_file(path)
+
+
+#: Bus log suffixes whose python-can writer cannot write CAN FD frames (TRCWriter drops them
+#: with a warning); CSV keeps the data but not the FD flag.
+NO_FD_LOG_SUFFIXES = frozenset({".trc"})
+
+
+def check_fd_bus_log(name: str | os.PathLike) -> None:
+    """Refuse a bus log format that cannot hold the secured (CAN FD) frames of a keyed run.
+
+    :raises ValueError: for a suffix of :data:`NO_FD_LOG_SUFFIXES`.
+    """
+    suffix = Path(name).suffix.lower()
+    if suffix in NO_FD_LOG_SUFFIXES:
+        raise ValueError(f"the {suffix} writer cannot log the CAN FD frames of authenticated messages "
+                         "(--key-file); use .blf, .asc or .log")

@@ -40,7 +40,7 @@ import can
 
 import dbc
 from dbc.codec import FrameDecoder, FrameEncoder
-from dbc.secoc import KeyRing
+from dbc.secoc import KeyRing, check_fd_bus_log
 from plant_emulator.errors import RecordingError
 from plant_emulator.faults import InjectedFault
 from plant_emulator.nodeconfig import NodeConfig
@@ -116,7 +116,8 @@ class RunOptions:
         """Check the options.
 
         :raises HilConfigError: for an unknown clock or velocity source, velocity ``truth``
-            without the lockstep clock, or a bad bus-log name.
+            without the lockstep clock, or a bad bus-log name (or one that cannot hold CAN FD
+            frames, with a key file).
         """
         if self.clock not in CLOCKS:
             raise HilConfigError(f"clock must be one of {', '.join(CLOCKS)}, got {self.clock!r}")
@@ -127,6 +128,8 @@ class RunOptions:
                               "when the cycle runs)")
         try:
             check_bus_log_file_name(self.bus_log)
+            if self.key_file is not None:
+                check_fd_bus_log(self.bus_log)
         except ValueError as exc:
             raise HilConfigError(f"bus log {self.bus_log!r}: {exc}") from exc
 

@@ -43,7 +43,7 @@ from typing import Optional, Sequence
 import can
 import can.cli
 
-from dbc.secoc import KEY_FILE_HELP, load_keys
+from dbc.secoc import KEY_FILE_HELP, check_fd_bus_log, load_keys
 from qempc.cli import (EXIT_OK, NO_SOCKETCAN, VCAN_SETUP,  # noqa: F401
                        HelpFormatter, UsageError, add_verbosity, bus_configured, bus_hint, no_bus_hint,
                        non_negative_float, positive_float, run_command, seed, setup_logging, stopped_status,
@@ -234,8 +234,13 @@ def _run(args: argparse.Namespace) -> int:
     if args.out is not None and args.out.exists() and not args.out.is_dir():
         raise UsageError(f"--out {args.out}: exists and is not a directory")
     _check_bus_log_name(args.bus_log)
-    clock = _make_clock(args, config)
     keys = load_keys(args.key_file)
+    if keys is not None:
+        try:
+            check_fd_bus_log(args.bus_log)
+        except ValueError as exc:
+            raise UsageError(f"--bus-log {args.bus_log!r}: {exc}") from None
+    clock = _make_clock(args, config)
 
     if args.command == "run":
         _default_to_virtual(args)

@@ -50,7 +50,7 @@ from typing import Any, Optional, Sequence
 
 import dbc
 import qempc.paths
-from dbc.secoc import KEY_FILE_HELP, KeyRing, load_keys
+from dbc.secoc import KEY_FILE_HELP, KeyRing, check_fd_bus_log, load_keys
 from qempc.cli import (EXIT_FAILURE, EXIT_OK, HelpFormatter, UsageError, add_verbosity, count, positive_float,
                        run_command, run_stoppable, setup_logging, stopped_status, verbosity_anywhere)
 from qempc.logfiles import BUS_LOG_SUFFIXES
@@ -374,6 +374,11 @@ def _open_loop(args: argparse.Namespace, stack: contextlib.ExitStack, controller
         check_distinct_logs({"--cycle-log": args.cycle_log, "--bus-log": args.bus_log})
     except ValueError as exc:
         raise UsageError(str(exc)) from None
+    if keys is not None and args.bus_log is not None:
+        try:
+            check_fd_bus_log(args.bus_log)
+        except ValueError as exc:
+            raise UsageError(f"--bus-log {args.bus_log}: {exc}") from None
     if keys is not None:
         args.fd = True      # the secured PDUs are CAN FD frames (python-can's --fd)
     bus = open_bus(args)

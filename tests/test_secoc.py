@@ -263,3 +263,14 @@ def test_the_plant_cli_runs_authenticated(tmp_path, capsys):
     frames = list(can.LogReader(str(tmp_path / "p" / "bus.blf")))
     assert {(m.arbitration_id, m.is_fd, len(m.data)) for m in frames} == \
         {(0x100, True, 20), (0x110, True, 20), (0x111, True, 20), (0x700, False, 8)}
+
+
+def test_a_bus_log_format_that_drops_fd_frames_is_refused_with_keys(tmp_path, capsys):
+    key_file = KeyRing.generate().write(tmp_path / "k.toml")
+    for main, argv in ((runtime_main, ["run", "-i", "virtual", "-c", "x", "--duration", "0.1",
+                                       "--bus-log", str(tmp_path / "b.trc")]),
+                       (plant_main, ["run", "--out", str(tmp_path / "p"), "--bus-log", "bus.trc"]),
+                       (hil_main, ["run", "--out", str(tmp_path / "h"), "--bus-log", "bus.trc"])):
+        assert main([*argv, "--key-file", str(key_file)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.count("\n") == 0 and "cannot log the CAN FD frames" in err

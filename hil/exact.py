@@ -50,6 +50,9 @@ class ExactReference:
                                 rows: np.ndarray, X: np.ndarray, V: np.ndarray) -> Optional[dict]:
         """J(K_leaf, x~_k) - V*(x~_k) of the recorded leaves' sequences (mean, p99, max; relative mean).
 
+        Leaves beyond the tree's (an explicit controller's constant-reference tree,
+        :class:`runtime.controllers.ExplicitController`) are not in ``samples``.
+
         :raises ArtifactError: if the tree cannot be read.
         :raises SolverError: if ``X`` does not fit the problem.
         """
@@ -58,7 +61,7 @@ class ExactReference:
         J = np.full(len(rows), np.nan)
         for lf in np.unique(leaf[leaf >= 0]):
             sel = np.flatnonzero(leaf == lf)
-            if not tree.leaf_feasible[lf]:
+            if lf >= tree.n_leaves or not tree.leaf_feasible[lf]:
                 continue
             Jl, _ = evaluate_sequence(self.problem, tree.leaf_sequence[lf].astype(np.int64), X[sel])
             J[sel] = Jl

@@ -30,7 +30,7 @@ verified tree artifact);
 from __future__ import annotations
 
 import abc
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple, Optional
@@ -38,12 +38,14 @@ from typing import Any, NamedTuple, Optional
 from .artifact import load_tree
 from .config import ControllerSettings, ProblemConfig
 from .errors import ControllerError
+from .hashing import problem_hash
 from .registry import Registry
 from .signing import TrustedKeys
 from .tree import LEAF_BOUNDARY, TreeArtifact
 
 __all__ = ["Decision", "Controller", "ExplicitController", "ControllerContext", "ENTRY_POINT_GROUP", "REGISTRY",
-           "register_controller", "known_controllers", "controller_class", "create_controller", "NO_LEAF"]
+           "register_controller", "known_controllers", "controller_class", "create_controller", "load_constant_tree",
+           "NO_LEAF"]
 
 #: Entry-point group of the controllers that can be selected by name.
 ENTRY_POINT_GROUP = "qempc.controllers"
@@ -81,6 +83,8 @@ class ControllerContext:
     options: dict[str, Any] = field(default_factory=dict)
     tree: Optional[TreeArtifact] = None
     tree_path: Optional[str] = None
+    #: the keys a tree named in the options must be signed by (None: no signature required)
+    trusted: Optional[TrustedKeys] = None
 
 
 class Controller(abc.ABC):
@@ -132,29 +136,56 @@ class Controller(abc.ABC):
         return {"controller": self.name}
 
 
+class _Leaves:
+    """The leaf records of one tree as Python lists: a decision is a descent plus list reads."""
+
+    def __init__(self, tree: TreeArtifact, offset: int = 0) -> None:
+        self.u = [int(v) for v in tree.leaf_sequence[:, 0].tolist()]
+        self.feasible = [bool(v) for v in tree.leaf_feasible.tolist()]
+        self.boundary = [bool(v) for v in (tree.leaf_status == LEAF_BOUNDARY).tolist()]
+        depth = getattr(tree, "leaf_depth", None)
+        self.depth = [int(v) for v in depth.tolist()] if depth is not None else [int(tree.depth)] * len(self.u)
+        self.offset = offset
+        self.evaluate = tree.evaluate
+
+    def decide(self, xt: Sequence[float]) -> Decision:
+        leaf, clamped = self.evaluate(xt)
+        return Decision(self.u[leaf], leaf + self.offset, self.depth[leaf], clamped, self.feasible[leaf],
+                        self.boundary[leaf])
+
+
 class ExplicitController(Controller):
     """The explicit approximate MPC: k-d tree lookup, u = first move of the leaf's sequence.
 
     ``tree`` is a :class:`runtime.tree.TreeArtifact` (verify it against the
-    problem with :func:`load_tree` first). The leaf arrays are copied to
-    Python lists so a decision is a tree descent plus three list reads.
+    problem with :func:`load_tree` first).
+
+    With reference preview (x~ = [e, v, p_A, r, dr]) a second tree may be given,
+    ``constant_tree`` (option ``[controller.explicit] constant_tree = PATH``): the tree of the
+    same problem without preview. Where dr = 0 (no change of the reference within the preview
+    horizon, or no usable preview: the fallback) the two problems are the same, and the
+    4-D tree resolves that slice with all its levels, where the 5-D tree spends some of them
+    on dr. Its leaves are reported after the preview tree's (``leaf + regions``).
     """
 
     name = "explicit"
     requires_tree = True
 
-    def __init__(self, tree: TreeArtifact) -> None:
+    def __init__(self, tree: TreeArtifact, constant_tree: Optional[TreeArtifact] = None) -> None:
         self.tree = tree
-        seq = tree.leaf_sequence
-        self._u = [int(v) for v in seq[:, 0].tolist()]
-        self._feasible = [bool(v) for v in tree.leaf_feasible.tolist()]
-        self._boundary = [bool(v) for v in (tree.leaf_status == LEAF_BOUNDARY).tolist()]
-        depth = getattr(tree, "leaf_depth", None)
-        self._depth = ([int(v) for v in depth.tolist()] if depth is not None
-                       else [int(tree.depth)] * len(self._u))
+        self.constant_tree = constant_tree
         self._box = (tuple(float(v) for v in tree.box_lo.tolist()),
                      tuple(float(v) for v in tree.box_hi.tolist()))
-        self._evaluate = tree.evaluate
+        leaves = _Leaves(tree)
+        self._decide: Callable[[Sequence[float]], Decision] = leaves.decide
+        if constant_tree is not None:
+            flat = _Leaves(constant_tree, offset=tree.n_leaves)
+            n = constant_tree.n_dim
+
+            def on_slice(xt: Sequence[float]) -> Decision:
+                return flat.decide(xt[:n]) if xt[n] == 0.0 else leaves.decide(xt)
+
+            self._decide = on_slice
 
     @property
     def domain(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
@@ -162,28 +193,66 @@ class ExplicitController(Controller):
         return self._box
 
     def decide(self, xt: Sequence[float]) -> Decision:
-        """Tree lookup: the first move of the leaf's sequence."""
-        leaf, clamped = self._evaluate(xt)
-        return Decision(self._u[leaf], leaf, self._depth[leaf], clamped, self._feasible[leaf],
-                        self._boundary[leaf])
+        """Tree lookup: the first move of the leaf's sequence (at dr = 0 the constant tree's)."""
+        return self._decide(xt)
 
     @classmethod
     def from_config(cls, context: ControllerContext) -> "ExplicitController":
-        """The controller of the verified tree (no options).
+        """The controller of the verified tree; option ``constant_tree`` (a preview problem only).
 
-        :raises ControllerError: without a tree, or for any option.
+        :raises ControllerError: without a tree, or for an unknown option.
+        :raises ArtifactError: a ``constant_tree`` that cannot be read, is not signed by a trusted
+            key (with trusted keys) or is not the tree of the problem without preview.
         """
         if context.tree is None:
             raise ControllerError("controller 'explicit' needs a tree artifact (--tree)")
-        if context.options:
-            raise ControllerError(f"controller 'explicit' takes no options, got {sorted(context.options)}")
-        return cls(context.tree)
+        options = dict(context.options)
+        path = options.pop("constant_tree", None)
+        if options:
+            raise ControllerError(f"controller 'explicit' takes only the option constant_tree, got {sorted(options)}")
+        if path is None:
+            return cls(context.tree)
+        if not isinstance(path, str) or not path:
+            raise ControllerError("[controller.explicit] constant_tree: expected the path of a tree artifact")
+        return cls(context.tree, load_constant_tree(path, context.tree, context.problem, context.trusted))
 
     def describe(self) -> dict:
-        """Regions, depth and problem hash of the tree."""
+        """Regions, depth and problem hash of the tree (and of the constant-reference tree)."""
         t = self.tree
-        return {"controller": self.name, "regions": int(t.n_leaves), "depth": int(t.depth),
-                "problem_hash": t.problem_hash[:16]}
+        out = {"controller": self.name, "regions": int(t.n_leaves), "depth": int(t.depth),
+               "problem_hash": t.problem_hash[:16]}
+        if self.constant_tree is not None:
+            c = self.constant_tree
+            out["constant_tree"] = {"regions": int(c.n_leaves), "depth": int(c.depth),
+                                    "problem_hash": c.problem_hash[:16]}
+        return out
+
+
+#: the [problem] keys of a preview problem that its constant-reference problem does not have
+_PREVIEW_KEYS = ("preview", "preview_samples")
+
+
+def load_constant_tree(path: str | Path, tree: TreeArtifact, problem: Optional[ProblemConfig],
+                       trusted: Optional[TrustedKeys] = None) -> TreeArtifact:
+    """The tree of ``problem`` without its preview, checked against the preview ``tree``: the
+    problem hash of the same ``[plant]`` and ``[problem]`` tables without ``preview``,
+    ``preview_samples`` and the box's last (dr) entry; the same box on the other axes.
+
+    :raises ControllerError: if ``problem`` has no preview.
+    :raises ArtifactError: as :meth:`TreeArtifact.load`, or for a tree of another problem.
+    """
+    if problem is None or not problem.has_preview:
+        raise ControllerError("[controller.explicit] constant_tree: only for a problem with reference preview "
+                              "(x~ = [e, v, p_A, r, dr])")
+    flat = TreeArtifact.load(path, trusted)
+    table = {k: v for k, v in problem.problem.items() if k not in _PREVIEW_KEYS}
+    for key in ("box_lo", "box_hi"):
+        table[key] = list(table[key])[:-1]
+    expected = problem_hash(problem.plant, table)
+    n = tree.n_dim - 1
+    flat.check_matches(problem_hash=expected, box=(tree.box_lo[:n], tree.box_hi[:n]), levels=tree.levels,
+                       horizon=tree.horizon)
+    return flat
 
 
 def _unknown(name: str, known: Mapping[str, str]) -> str:
@@ -240,7 +309,7 @@ def create_controller(settings: ControllerSettings, problem: ProblemConfig,
         raise ControllerError(f"controller {settings.name!r} needs a tree artifact (--tree)")
     options = dict(settings.options.get(settings.name, {})) if settings.options else {}
     ctx = ControllerContext(problem=problem, options=options, tree=tree,
-                            tree_path=None if tree_path is None else str(tree_path))
+                            tree_path=None if tree_path is None else str(tree_path), trusted=trusted)
     controller = cls.from_config(ctx)
     if not isinstance(controller, Controller):
         raise ControllerError(f"controller {settings.name!r}: from_config returned {type(controller).__name__}")

@@ -274,3 +274,28 @@ def test_a_bus_log_format_that_drops_fd_frames_is_refused_with_keys(tmp_path, ca
         assert main([*argv, "--key-file", str(key_file)]) == 2
         err = capsys.readouterr().err.strip()
         assert err.count("\n") == 0 and "cannot log the CAN FD frames" in err
+
+
+def test_an_authenticated_bench_run_is_the_same_closed_loop_as_a_key_less_one(tmp_path):
+    """qempc-hil run with and without a key file: every value of cycles.csv equal but the
+    timing columns, truth.csv identical, 0 rejections, secured FD frames on the bus."""
+    import csv
+
+    from hil.run import RunOptions, run_hil
+    from support import SHIPPED_TREE
+
+    key_file = KeyRing.generate().write(tmp_path / "k.toml")
+    results = {}
+    for name, keys in (("plain", None), ("auth", key_file)):
+        res = run_hil(RunOptions(tree=SHIPPED_TREE, profile="clutch-typical", duration=0.6, out_dir=tmp_path / name,
+                                 plot=False, bus_log="bus.asc", key_file=keys))
+        assert res.summary["loop"]["rejections"] == {} and res.summary["node"]["rejections"] == {}
+        results[name] = list(csv.DictReader(open(tmp_path / name / "cycles.csv")))
+    timing = {"wall", "compute_us", "latency_ms", "period_ms"}
+    plain, auth = results["plain"], results["auth"]
+    assert len(plain) == len(auth) == 61
+    assert [{k: v for k, v in r.items() if k not in timing} for r in plain] == \
+        [{k: v for k, v in r.items() if k not in timing} for r in auth]
+    assert (tmp_path / "plain" / "truth.csv").read_bytes() == (tmp_path / "auth" / "truth.csv").read_bytes()
+    fd = {m.arbitration_id for m in can.LogReader(str(tmp_path / "auth" / "bus.asc")) if m.is_fd and len(m.data) == 20}
+    assert fd == {0x100, 0x110, 0x111, 0x120, 0x121, 0x300}

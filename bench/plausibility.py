@@ -18,10 +18,11 @@ Prints one JSON document:
   and per kind the mean / min / max of the detected times and the number not detected;
 - ``false_alarms``: per controller and profile set (``suite``: clutch-typical, steps, random:1-12;
   ``held_out``: random:25-36), runs over noise seeds, cycles, runs with any SENSOR_IMPLAUSIBLE
-  (or any plausibility count), the largest model residual force and CUSUM seen.
+  (or any plausibility count), the largest residuals (force [N], pressure [Pa]) and CUSUMs seen.
 
-Usage: ``python bench/plausibility.py [--controllers explicit,relay] [--seeds 0-4] [--quick]``
-(``--quick``: fewer profiles and onsets). A full run (2 controllers x 26 profiles x 5 seeds plus
+Usage: ``python bench/plausibility.py [--controllers explicit,relay] [--seeds 0-4] [--quick]
+[--model-pressure]`` (``--quick``: fewer profiles and onsets; ``--model-pressure``: with the
+pressure residual, ``[plausibility] model_pressure = true``). A full run (2 controllers x 26 profiles x 5 seeds plus
 the fault runs) takes about 10 minutes on one core.
 """
 from __future__ import annotations
@@ -45,6 +46,7 @@ from dbc.codec import Fault, FrameEncoder  # noqa: E402
 from hil.recorder import load_run  # noqa: E402
 from hil.rig import virtual_bus_factory  # noqa: E402
 from hil.run import RunOptions, run_hil  # noqa: E402
+from runtime.config import RuntimeConfig  # noqa: E402
 
 __all__ = ["SensorFault", "FaultyBus", "run", "detection", "false_alarms", "SUITE", "HELD_OUT", "main"]
 
@@ -142,14 +144,14 @@ def detection(out: dict[str, Any], onset: float) -> dict[str, Any]:
             if i > 0 else 0.0}
 
 
-def false_alarms(profiles: list[str], seeds: list[int], controller: str) -> dict[str, Any]:
+def false_alarms(profiles: list[str], seeds: list[int], controller: str, runtime: Any = None) -> dict[str, Any]:
     """Runs without a fault: runs and cycles with SENSOR_IMPLAUSIBLE, the largest residual."""
     runs = alarmed = cycles = 0
-    peak = cusum_peak = 0.0
+    peak = cusum_peak = p_peak = p_cusum_peak = 0.0
     where: list[str] = []
     for prof in profiles:
         for seed in seeds:
-            out = run(prof, seed, controller)
+            out = run(prof, seed, controller, runtime=runtime)
             c = out["cycles"]
             runs += 1
             cycles += len(c["t"])
@@ -159,9 +161,12 @@ def false_alarms(profiles: list[str], seeds: list[int], controller: str) -> dict
                 where.append(f"{prof}/seed{seed}")
             r = out["loop"]["model_residual"]
             peak = max(peak, r["residual_peak_N"])
-            cusum_peak = max(cusum_peak, r.get("cusum_peak_Ns", 0.0))
+            cusum_peak = max(cusum_peak, r["cusum_peak_Ns"])
+            p_peak = max(p_peak, r["pressure_residual_peak_Pa"])
+            p_cusum_peak = max(p_cusum_peak, r["pressure_cusum_peak_Pas"])
     return {"runs": runs, "cycles": cycles, "runs_with_alarm": alarmed, "alarmed": where,
-            "residual_peak_N": round(peak, 1), "cusum_peak_Ns": round(cusum_peak, 3)}
+            "residual_peak_N": round(peak, 1), "cusum_peak_Ns": round(cusum_peak, 3),
+            "pressure_residual_peak_Pa": round(p_peak, 1), "pressure_cusum_peak_Pas": round(p_cusum_peak, 3)}
 
 
 def _seeds(spec: str) -> list[int]:
@@ -177,10 +182,13 @@ def main(argv: Optional[list[str]] = None) -> int:
     ap.add_argument("--quick", action="store_true", help="fewer profiles and onsets")
     ap.add_argument("--no-false-alarms", action="store_true")
     ap.add_argument("--no-detection", action="store_true")
+    ap.add_argument("--model-pressure", action="store_true",
+                    help="[plausibility] model_pressure = true (the pressure residual too)")
     args = ap.parse_args(argv)
+    runtime = RuntimeConfig().replace(plausibility__model_pressure=True) if args.model_pressure else None
     logging.disable(logging.WARNING)
     seeds, fseeds = _seeds(args.seeds), _seeds(args.fault_seeds)
-    doc: dict[str, Any] = {"detection": {}, "false_alarms": {}}
+    doc: dict[str, Any] = {"model_pressure": bool(args.model_pressure), "detection": {}, "false_alarms": {}}
     onsets = {k: v[:2] for k, v in ONSETS.items()} if args.quick else ONSETS
     if not args.no_detection:
         for kind in ("freeze", "toggle", "drift"):
@@ -188,7 +196,7 @@ def main(argv: Optional[list[str]] = None) -> int:
             for prof, times in onsets.items():
                 for onset in times:
                     for seed in fseeds:
-                        res = detection(run(prof, seed, "explicit", SensorFault(kind, onset)), onset)
+                        res = detection(run(prof, seed, "explicit", SensorFault(kind, onset), runtime), onset)
                         rows.append({"profile": prof, "onset_s": onset, "seed": seed, **res})
             det = [r["detected_s"] for r in rows if r["detected_s"] is not None]
             doc["detection"][kind] = {
@@ -198,7 +206,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     if not args.no_false_alarms:
         sets = {"suite": SUITE[:3] if args.quick else SUITE, "held_out": HELD_OUT[:2] if args.quick else HELD_OUT}
         for ctrl in args.controllers.split(","):
-            doc["false_alarms"][ctrl] = {name: false_alarms(profs, seeds, ctrl) for name, profs in sets.items()}
+            doc["false_alarms"][ctrl] = {name: false_alarms(profs, seeds, ctrl, runtime) for name, profs in sets.items()}
     print(json.dumps(doc, indent=1))
     return 0
 

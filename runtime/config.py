@@ -419,7 +419,9 @@ class PlausibilitySettings:
     ``stop_band`` [m] from an end stop, is a fault: failsafe valve, the sensor's timeout fault bit.
     ``model_check``: the cross-check of position against pressure through the design model (the
     pressure-model Kalman filter's disturbance force M |d|, a CUSUM with allowance
-    ``model_allowance`` [N] and threshold ``model_threshold`` [N s]; latched ``model_latch`` [s]).
+    ``model_allowance`` [N] and threshold ``model_threshold`` [N s], and the measured p_A against
+    the design model's one-sample prediction (``model_pressure``, off by default), a CUSUM with
+    ``model_pressure_allowance`` [Pa] and ``model_pressure_threshold`` [Pa s]; latched ``model_latch`` [s]).
     """
 
     enabled: bool = True
@@ -432,6 +434,9 @@ class PlausibilitySettings:
     model_check: bool = True
     model_allowance: float = 400.0
     model_threshold: float = 1.0
+    model_pressure: bool = False
+    model_pressure_allowance: float = 6000.0
+    model_pressure_threshold: float = 30.0
     model_latch: float = 0.5
 
 
@@ -653,6 +658,10 @@ def _plausibility(t: Table, d: PlausibilitySettings) -> PlausibilitySettings:
         model_check=t.boolean("model_check", d.model_check),
         model_allowance=t.number("model_allowance", d.model_allowance, lo=0.0, hi=1.0e6),
         model_threshold=t.number("model_threshold", d.model_threshold, lo=0.0, lo_open=True, hi=1.0e6),
+        model_pressure=t.boolean("model_pressure", d.model_pressure),
+        model_pressure_allowance=t.number("model_pressure_allowance", d.model_pressure_allowance, lo=0.0, hi=1.0e7),
+        model_pressure_threshold=t.number("model_pressure_threshold", d.model_pressure_threshold, lo=0.0,
+                                          lo_open=True, hi=1.0e7),
         model_latch=t.number("model_latch", d.model_latch, lo=0.0, hi=60.0),
     )
 

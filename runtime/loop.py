@@ -327,13 +327,25 @@ class ControlLoop:
             e2e_names += (PREVIEW,)
         #: the per-cycle E2E check (NO_NEW_DATA) and the sequence errors of the sensor streams
         self.e2e = E2EWatch(self.decoder, e2e_names)
-        self.plausibility = PlausibilityCheck(cfg.plausibility, problem, cfg.estimator.model == "pressure")
+        self.plausibility = PlausibilityCheck(cfg.plausibility, problem, cfg.estimator.model == "pressure",
+                                              self._model_predictor(cfg, problem))
         #: range and rate checks and the cap of ClutchReference (and of r_N)
         self.reference = ReferenceSupervisor(cfg.reference, problem, self.domain)
         #: the valve decision, in order: decide -> resolve -> settle -> recover
         self.decision = DecisionPipeline(controller, cfg, problem)
         self.recovery = self.decision.recovery
         self.coast_allowed = cfg.watchdog.timeouts.get(POSITION, 0) > 0
+
+    def _model_predictor(self, cfg: RuntimeConfig, problem: ProblemConfig) -> Optional[DelayCompensation]:
+        """The design model for the pressure residual of the model check: an instance of ``[predictor]``
+        of its own (a compensation given to the loop is not called by it) for a loop with delay
+        compensation; None when the check or ``model_pressure`` is off, ``[predictor] name = "none"`` or the controller has no
+        compensation (the relay never loads the predictor: the force residual only)."""
+        p = cfg.plausibility
+        if self.compensation is None or not (p.enabled and p.model_check and p.model_pressure
+                                             and cfg.estimator.model == "pressure"):
+            return None
+        return create_compensation(cfg.predictor, problem)
 
     def _check_domain(self, problem: ProblemConfig) -> None:
         """The controller's domain has one entry per parameter of x~ (4, 5 with preview)."""
@@ -546,11 +558,13 @@ class ControlLoop:
                 v = self.velocity_source()
                 if v is not None:
                     c.v = v
-            if est.resets != self._est_resets_seen:
+            jump = est.resets != self._est_resets_seen
+            if jump:
                 self._est_resets_seen = self.counters.estimator_resets = est.resets
                 c.faults |= _F_EST
                 self.decision.settle_again()   # the controller is reset when control resumes
-            if self.plausibility.model(est.disturbance, c.now) is not None:   # position vs pressure
+            if self.plausibility.model(est.disturbance, c.now, jump, c.y, est.velocity, c.p_a, c.steps,
+                                       self.u_in_flight) is not None:   # position vs pressure
                 c.faults |= _F_IMPLAUSIBLE
                 c.usable = False
                 self.counters.implausible_cycles += 1

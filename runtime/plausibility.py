@@ -39,23 +39,40 @@ the position against the pressures:
     fault is latched until the position changes.
 
 ``model`` (the cross-check of position against pressure through the design model)
-    The pressure-model Kalman filter (:mod:`runtime.estimator`) explains the measured
-    position by the force balance of the design model with the *measured* pressures, the load
-    curve at the *measured* position and Karnopp friction; what it cannot explain goes into its
-    disturbance acceleration d. The residual is that force, ``F = M |d|``: a live sensor on the
-    real piston keeps it at the model error (p99 100-150 N, at most 327 N over the suite's and the
-    held-out profiles, noise seeds 0-4, explicit and relay), while a sensor that freezes or
-    toggles its lowest bit while the pressures move the piston, or drifts where the load curve is
-    steep (y below ~10 mm: 0.7 N per um at 2 mm), makes it grow towards the whole force the
-    pressures exert beyond the friction band. Test: a CUSUM
-    ``S_k = max(0, S_{k-1} + (F_k - model_allowance) Ts)``, fault when ``S_k > model_threshold``
-    (defaults 400 N = 2 x F_C, 1 N s: 100 N beyond the allowance for one cycle, 10 N for 0.1 s);
-    the fault is latched for ``model_latch`` (0.5 s; the estimator restarts after it). False alarms:
-    0 (S stayed 0) in 280 runs, 0.1 million cycles (``bench/plausibility.py``). It needs the pressure
-    model (``[estimator] model = "pressure"``); with ``kinematic`` it is off. A frozen sensor at a
-    resting piston reads right until the piston moves; above ~10 mm the load curve is flat (20 N per
-    mm against the 200 N friction band), so a slow drift there shows only once the piston comes back
-    below it (measured 1 mm/s drift: detected after 0.7-2.8 s, 0.7-2.8 mm off).
+    Two residuals of the design model (the model the runtime already has: the pressure-model
+    Kalman filter of :mod:`runtime.estimator` and the delay compensation's predictor of
+    :mod:`runtime.predictor`), each tested by a CUSUM ``S_k = max(0, S_{k-1} + (|r_k| - allowance) Ts)``,
+    a fault when ``S_k`` exceeds its threshold:
+
+    *force*: the filter explains the measured position by the force balance with the *measured*
+    pressures, the load curve at the *measured* position and Karnopp friction; what it cannot
+    explain goes into its disturbance acceleration d, ``r = M d`` [N]. A sensor frozen (or toggling
+    its lowest bit) while the pressures move the piston, or drifting where the load curve is steep
+    (below ~10 mm: 0.7 N per um at 2 mm), makes it grow towards the force beyond the friction band.
+    Defaults ``model_allowance`` 400 N = 2 F_C, ``model_threshold`` 1 N s.
+
+    *pressure* (``model_pressure``, off by default): the measured p_A against the design model's
+    one-sample prediction from the
+    previous sample (y, estimated v, p_A; the command in flight for the valve delay, then the one
+    sent): the chamber's volume changes with the *true* piston speed, so a sensor that says the
+    piston rests while it moves (frozen in the flat part of the load curve, 10-22 mm, where the
+    force residual cannot see it) leaves 3-8 kPa per sample unexplained: with it a 1-bit toggle is
+    caught 0.20 s after its onset (mean) at 4.7 mm position error instead of 0.28 s at up to 18 mm.
+    It is off by default because it fails every source of pressures that do not follow the valves
+    (the scripted sensor nodes of the tests, replayed logs), on for the plant and the HIL bench. Defaults
+    ``model_pressure_allowance`` 6 kPa, ``model_pressure_threshold`` 30 Pa s (9 kPa in one sample).
+
+    Measured without faults (suite clutch-typical, steps, random:1-12 and held-out random:25-36,
+    noise seeds 0-4, explicit and relay; 280 runs, 0.1 million cycles): force residual at most 327 N,
+    pressure residual at most 4.9 kPa, both CUSUMs stayed 0: no false alarm (``bench/plausibility.py``).
+    A measurement farther than 2 mm from the filter's prediction (its ``reset_innovation``) re-initialises
+    the filter and zeroes d: one such jump is the estimator's own reset, a second within ``model_latch``
+    is a model fault. A fault is latched for ``model_latch`` (0.5 s; then the filter restarts). The check
+    needs ``[estimator] model = "pressure"`` (off with ``kinematic``); the pressure residual needs a
+    ``[predictor]`` and a controller with delay compensation (off with ``name = "none"`` and for the
+    relay, which never loads the predictor). Limits: a frozen sensor at a resting piston reads right
+    until it moves; a slow drift is observable only through the load curve's slope, so it shows once the
+    piston comes below ~10 mm (1 mm/s drift: detected after 0.4-2.1 s, 0.4-2.1 mm off).
 
 The first four run in the "read inputs" step, ``model`` right after the estimator's update in
 "build the state" (same cycle). Each failed check is counted (:attr:`PlausibilityCheck.counts`, per check)
@@ -72,12 +89,15 @@ from __future__ import annotations
 import collections
 import logging
 import math
-from typing import Optional
+from typing import TYPE_CHECKING, Optional
 
 from dbc.codec import Fault
 
 from .config import PlausibilitySettings, ProblemConfig
 from .contract import Valve
+
+if TYPE_CHECKING:
+    from .predictor import DelayCompensation
 
 __all__ = ["PlausibilityCheck", "CHECKS"]
 
@@ -97,9 +117,13 @@ class PlausibilityCheck:
     :param settings: ``[plausibility]``.
     :param problem: the problem config (``[plant] y_stop_min``, ``y_stop_max``, ``P_S``, ``M`` and ``Ts``).
     :param pressure_model: the loop's estimator is the pressure model (the model cross-check needs it).
+    :param predictor: the design model's one-sample prediction of p_A (a
+        :class:`runtime.predictor.DelayCompensation`: its predictor and valve delay); None: no
+        pressure residual.
     """
 
-    def __init__(self, settings: PlausibilitySettings, problem: ProblemConfig, pressure_model: bool = True) -> None:
+    def __init__(self, settings: PlausibilitySettings, problem: ProblemConfig, pressure_model: bool = True,
+                 predictor: Optional["DelayCompensation"] = None) -> None:
         self.settings = s = settings
         self.enabled = bool(s.enabled)
         self.ts = float(problem.Ts)
@@ -133,7 +157,15 @@ class PlausibilityCheck:
         self.cusum = 0.0
         self.residual_peak = 0.0
         self.cusum_peak = 0.0
+        self._predictor = predictor if self.model_check and s.model_pressure else None
+        #: CUSUM of the pressure residual [Pa s], its peak, the largest |residual| [Pa]
+        self.cusum_p = 0.0
+        self.cusum_p_peak = 0.0
+        self.pressure_peak = 0.0
+        #: (y, v, p_A, command in flight, loop time) of the previous checked sample
+        self._prev: Optional[tuple[float, float, float, int, float]] = None
         self._latched_until = -math.inf
+        self._last_jump = -math.inf
 
     def position(self, y: float, now: float, steps: int, u_in_flight: int) -> Optional[str]:
         """Check one new position sample [m] at loop time ``now`` [s], ``steps`` sample periods
@@ -182,14 +214,26 @@ class PlausibilityCheck:
         dt = max(steps * self.ts, now - t0)
         return steps <= 0 or abs(y - y0) <= self.v_max * dt
 
-    def model(self, disturbance: float, now: float) -> Optional[str]:
+    def model(self, disturbance: float, now: float, jump: bool = False, y: float = math.nan, v: float = math.nan,
+              p_a: float = math.nan, steps: int = 1, u_in_flight: int = 0) -> Optional[str]:
         """The model cross-check after the estimator's update at loop time ``now`` [s], with its
-        disturbance acceleration ``disturbance`` [m/s^2] (pressure model); ``"model"`` or None."""
+        disturbance acceleration ``disturbance`` [m/s^2] (pressure model); ``jump``: that update
+        re-initialised the filter (the measurement was farther from the model's one-step prediction
+        than its ``reset_innovation``, 2 mm): the second within ``model_latch`` is a fault. ``y``, ``v``,
+        ``p_a``: the sample [m, m/s, Pa] (v the estimate), ``steps`` sample periods after the previous
+        one, ``u_in_flight`` the command acting now: the pressure residual. ``"model"`` or None."""
         if not self.model_check:
             return None
         if now < self._latched_until:
             fail: Optional[str] = "model"
+        elif jump and now - self._last_jump < self.settings.model_latch:
+            self._latched_until = now + self.settings.model_latch
+            self._last_jump = now
+            self.cusum = 0.0
+            fail = "model"
         else:
+            if jump:
+                self._last_jump = now
             force = self.mass * abs(disturbance)
             if force > self.residual_peak:
                 self.residual_peak = force
@@ -197,8 +241,16 @@ class PlausibilityCheck:
             self.cusum = s if s > 0.0 else 0.0
             if self.cusum > self.cusum_peak:
                 self.cusum_peak = self.cusum
+            dp = abs(self._pressure_residual(y, v, p_a, steps, u_in_flight, now))
+            if dp > self.pressure_peak:
+                self.pressure_peak = dp
+            s = self.cusum_p + (dp - self.settings.model_pressure_allowance) * self.ts
+            self.cusum_p = s if s > 0.0 else 0.0
+            if self.cusum_p > self.cusum_p_peak:
+                self.cusum_p_peak = self.cusum_p
             fail = None
-            if self.cusum > self.settings.model_threshold:
+            if self.cusum > self.settings.model_threshold or self.cusum_p > self.settings.model_pressure_threshold:
+                self.cusum_p = 0.0
                 self._latched_until = now + self.settings.model_latch
                 self.cusum = 0.0
                 fail = "model"
@@ -206,6 +258,19 @@ class PlausibilityCheck:
         if fail is not None:
             self._count(fail, f"position against pressure (residual CUSUM over {self.settings.model_threshold:g} N s)")
         return fail
+
+    def _pressure_residual(self, y: float, v: float, p_a: float, steps: int, u: int, now: float) -> float:
+        """Measured p_A [Pa] minus the design model's prediction from the previous sample (its y, v,
+        p_A; the command in flight then for the valve delay, ``u`` after it); 0.0 without one."""
+        prev, self._prev = self._prev, (y, v, p_a, u, now)
+        comp = self._predictor
+        if comp is None or prev is None or steps != 1 or abs(now - prev[4] - self.ts) > 0.5 * self.ts:
+            return 0.0
+        y0, v0, p0, u0, _ = prev
+        predict, delay = comp.predictor.predict, comp.delay
+        y1, v1, p1 = predict(y0, v0, p0, u0, delay)
+        p2 = predict(y1, v1, p1, u, self.ts - delay)[2]
+        return p_a - p2 if math.isfinite(p2) else 0.0
 
     def pressure(self, p_a: float, p_b: float) -> Optional[str]:
         """Check the chamber pressures [Pa abs] of this cycle; the failed check's name or None."""
@@ -246,4 +311,6 @@ class PlausibilityCheck:
     def residual_summary(self) -> dict[str, float]:
         """The model cross-check: the largest residual force [N] and CUSUM [N s] seen, the CUSUM now."""
         return {"residual_peak_N": float(self.residual_peak), "cusum_peak_Ns": float(self.cusum_peak),
-                "cusum_Ns": float(self.cusum)}
+                "cusum_Ns": float(self.cusum), "pressure_residual": self._predictor is not None,
+                "pressure_residual_peak_Pa": float(self.pressure_peak),
+                "pressure_cusum_peak_Pas": float(self.cusum_p_peak)}

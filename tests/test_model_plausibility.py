@@ -3,10 +3,13 @@ pressures through the design model (``[plausibility] model_*``, :meth:`runtime.p
 
 Faults are injected into the position the runtime receives (``bench/plausibility.py``: a bus proxy
 re-encodes ``ClutchPosition`` with a valid CRC and the same AliveCounter), in closed loop with the
-full plant and the shipped tree. Measured with the defaults (allowance 300 N, threshold 1 N s; 2
-noise seeds, onsets on ramps, holds and after steps of clutch-typical, steps and random:25): see
-``bench/plausibility.py`` and the report in docs/runtime.md; 0 false alarms on the suite and the
-held-out profiles over seeds 0-4 (explicit and relay).
+full plant and the shipped tree. Measured with the defaults (``bench/plausibility.py``: 15 onsets on
+ramps, holds and after steps of clutch-typical, steps and random:25, noise seeds 0-1): freeze
+detected after 0.16 s mean [0.02, 0.43] (30 of 30; 1.5 mm off mean, 5.0 max), 1-bit toggle 0.20 s
+[0.02, 0.54] (30 of 30; 4.7 mm off mean, 8.0 max; the longest are onsets while the piston rests:
+the frozen reading is right until it moves), 1 mm/s drift 1.20 s [0.42, 2.12] (28 of 30, 1.2 mm off
+mean; the 2 others began 0.4 s before the end); 0 false alarms in 280 runs (suite and held-out
+profiles, seeds 0-4, explicit and relay).
 """
 from __future__ import annotations
 
@@ -62,6 +65,40 @@ def test_the_residual_cusum_allows_the_model_error_and_latches_a_fault(problem):
     assert feed(PlausibilityCheck(PlausibilitySettings(), problem), [-1400.0])[0] == "model"
 
 
+class RampPredictor:
+    """A stand-in design model: p_A rises 1 kPa/ms under FILL (3), stays otherwise; y, v unchanged."""
+
+    valve_delay = 0.005
+
+    def predict(self, y, v, p_a, u, duration):
+        return y, v, p_a + (1e6 * duration if u == 3 else 0.0)
+
+
+def test_the_pressure_residual_is_measured_p_a_against_the_models_one_sample_prediction(problem):
+    from runtime.predictor import DelayCompensation
+
+    s = PlausibilitySettings(model_pressure=True)
+    assert not PlausibilityCheck(PlausibilitySettings(), problem,
+                                 predictor=DelayCompensation(RampPredictor(), None, TS))._predictor   # off by default
+    pc = PlausibilityCheck(s, problem, predictor=DelayCompensation(RampPredictor(), None, TS))
+
+    def sample(t, p, u, steps=1):
+        return pc.model(0.0, t, False, 0.01, 0.0, p, steps, u)
+
+    assert sample(0.00, 3.0e5, 2) is None                      # no previous sample: no residual
+    # in flight: HOLD for the delay, then FILL: +5 kPa predicted, measured +5 kPa: no residual
+    assert sample(0.01, 3.05e5, 3) is None and pc.cusum_p == 0.0
+    # FILL all the sample: +10 kPa predicted; measured +10 kPa + allowance + 4 kPa: 40 Pa s > 30
+    assert sample(0.02, 3.05e5 + 1e4 + s.model_pressure_allowance + 4e3, 3) == "model"
+    assert pc.residual_summary()["pressure_residual_peak_Pa"] == pytest.approx(s.model_pressure_allowance + 4e3)
+    # a lost frame (2 steps) or a gap in the checked samples: no prediction across it
+    pc2 = PlausibilityCheck(s, problem, predictor=DelayCompensation(RampPredictor(), None, TS))
+    assert pc2.model(0.0, 0.0, False, 0.01, 0.0, 3e5, 1, 3) is None
+    assert pc2.model(0.0, 0.02, False, 0.01, 0.0, 9e5, 2, 3) is None and pc2.pressure_peak == 0.0
+    assert pc2.model(0.0, 0.05, False, 0.01, 0.0, 2e5, 1, 3) is None and pc2.pressure_peak == 0.0
+    assert not PlausibilityCheck(s, problem).residual_summary()["pressure_residual"]
+
+
 def test_the_model_check_needs_the_pressure_model_and_can_be_off(problem):
     assert not PlausibilityCheck(PlausibilitySettings(), problem, pressure_model=False).model_check
     off = PlausibilityCheck(PlausibilitySettings(model_check=False), problem)
@@ -89,8 +126,11 @@ def test_the_shipped_runtime_toml_has_the_model_defaults():
 
 
 # --------------------------------------------------------------------------- closed loop
-def fault_run(kind, onset, profile="clutch-typical", seed=0, duration=None):
-    out = bench.run(profile, seed, "explicit", bench.SensorFault(kind, onset), duration=duration)
+PRESSURE_ON = RuntimeConfig().replace(plausibility__model_pressure=True)
+
+
+def fault_run(kind, onset, profile="clutch-typical", seed=0, duration=None, runtime=None):
+    out = bench.run(profile, seed, "explicit", bench.SensorFault(kind, onset), runtime=runtime, duration=duration)
     return out, bench.detection(out, onset)
 
 
@@ -108,9 +148,18 @@ def test_a_sensor_toggling_its_lowest_bit_while_the_piston_moves_is_caught_by_th
 
 
 @needs_tree
+def test_the_pressure_residual_catches_a_toggling_sensor_where_the_load_curve_is_flat():
+    """Toggled from 1.25 s, the piston vented down from 20 mm (flat load curve): the force residual
+    alone took 0.22 s (the piston 16.7 mm away), with the pressure residual 0.09 s (6.5 mm)."""
+    out, det = fault_run("toggle", 1.25, duration=1.6, runtime=PRESSURE_ON)
+    assert det["detected_s"] is not None and det["detected_s"] <= 0.12 and det["error_at_detection_mm"] < 8.0, det
+    assert out["loop"]["model_residual"]["pressure_residual"]
+    assert out["loop"]["model_residual"]["pressure_cusum_peak_Pas"] > PlausibilitySettings().model_pressure_threshold
+
+
+@needs_tree
 def test_a_1_mm_per_s_drift_is_caught_by_the_model_where_the_load_curve_is_steep():
-    """Drift from 1.9 s (clutch-typical's ramp down to 2 mm): measured 0.82 s, about 0.8 mm off
-    (caught as the piston comes below ~10 mm, where the load curve is steep)."""
+    """Drift from 1.9 s (clutch-typical's ramp down to 2 mm): measured 0.82 s, 0.81 mm off."""
     _, det = fault_run("drift", 1.9)
     assert det["detected_s"] is not None and det["detected_s"] <= 1.0, det
     assert det["checks"].get("model", 0) >= 1 and det["error_at_detection_mm"] <= 1.0
@@ -146,7 +195,9 @@ def test_detection_over_onsets_and_seeds(kind):
 
 @pytest.mark.slow
 @needs_tree
-@pytest.mark.parametrize("controller", ["explicit", "relay"])
-def test_no_false_alarms_on_the_suite_over_noise_seeds(controller):
-    res = bench.false_alarms(bench.SUITE, list(range(5)), controller)
+@pytest.mark.parametrize("controller, runtime", [("explicit", None), ("relay", None), ("explicit", PRESSURE_ON)])
+def test_no_false_alarms_on_the_suite_over_noise_seeds(controller, runtime):
+    res = bench.false_alarms(bench.SUITE, list(range(5)), controller, runtime)
     assert res["runs"] == 70 and res["runs_with_alarm"] == 0, res
+    s = PlausibilitySettings()
+    assert res["cusum_peak_Ns"] < 0.5 * s.model_threshold and res["pressure_cusum_peak_Pas"] < 0.5 * s.model_pressure_threshold

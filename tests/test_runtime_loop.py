@@ -29,7 +29,8 @@ from support import (FixedController, make_loop, CLUTCH_TOML, FILL, HOLD, P_HOLD
 
 #: the scripted samples of these tests repeat positions while FILL is commanded; the stuck-sensor
 #: check with its default (2 samples) is tested in tests/test_runtime_safety.py
-LOOP_CONFIG = RuntimeConfig().replace(plausibility__stuck_cycles=5)
+#: the scripted node's positions and pressures are not one piston's: no cross-check through the model
+LOOP_CONFIG = RuntimeConfig().replace(plausibility__stuck_cycles=5, plausibility__model_check=False)
 
 
 def run_samples(loop, node, n, y=0.010, r=0.010, t0=0.0, dither=False, **sample_kw):
@@ -445,7 +446,8 @@ class Exploding(ExplicitController):
 def test_a_failing_controller_gives_failsafe_cycles_not_a_dead_loop(channel, problem):
     bus = vbus(channel)
     node = Node(vbus(channel))
-    loop = ControlLoop(bus, Exploding(tiny_tree()), problem, RuntimeConfig())
+    # (the scripted 4 mm jumps are no piston's: no cross-check through the model)
+    loop = ControlLoop(bus, Exploding(tiny_tree()), problem, RuntimeConfig().replace(plausibility__model_check=False))
     run_samples(loop, node, 4, y=0.006, r=0.010)
     rows = run_samples(loop, node, 3, y=0.0101, r=0.010, t0=4 * TS)    # e < 0: the controller raises
     assert [r.mode for r in rows] == [Mode.FAILSAFE] * 3 and node.valves[-3:] == [HOLD] * 3

@@ -23,8 +23,9 @@ from runtime.relay import RelayController
 from support import FILL, HOLD, TS, VENT, ScriptedNode as Node, tiny_tree, virtual_bus
 
 #: these tests script constant positions while FILL is commanded; the stuck-sensor check with
-#: its default (2 samples) is tested in tests/test_runtime_safety.py
-SCRIPTED = RuntimeConfig().replace(plausibility__stuck_cycles=5)
+#: its default (2 samples) is tested in tests/test_runtime_safety.py, the cross-check of position
+#: against pressure through the model (which such samples fail) in tests/test_model_plausibility.py
+SCRIPTED = RuntimeConfig().replace(plausibility__stuck_cycles=5, plausibility__model_check=False)
 
 
 class FakePredictor:

@@ -5,7 +5,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: demo test test-slow test-socketcan install clean
+.PHONY: demo test test-slow test-socketcan install clean c-toolchain
 
 install: $(STAMP)
 
@@ -27,6 +27,10 @@ test: $(STAMP)
 
 test-slow: $(STAMP)
 	$(PYTEST) -m slow
+
+# the C toolchain of the ECU checks in tests/test_export_c.py (Debian packages; CI runs it)
+c-toolchain:
+	scripts/install-c-toolchain.sh
 
 # SocketCAN tests on a real vcan0 inside a throw-away VM (this kernel has no CAN).
 VCAN_VM ?= ../shared/vcan-vm/run-in-vcan-vm.sh

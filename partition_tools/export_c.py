@@ -24,6 +24,14 @@ Two layouts (``layout``), the same lookup result:
     leaf); nodes renumbered in pre-order so that the left child is the next node. Per leaf
     only what the controller needs online: first move and status (no K_0, no eps_0). The
     thresholds are the same doubles, so the leaf is exactly the same.
+
+The generated code builds without a warning with ``-Werror`` on gcc (``-Wall -Wextra
+-Wpedantic -Wconversion``), clang (``-Weverything``) and arm-none-eabi-gcc for Cortex-M4F
+and M7, and cppcheck's MISRA C:2012 addon reports two rules only, both deviations of a
+library component: 2.5 (the header's macros of sizes, hashes and status codes are for the
+application, not used by the lookup itself) and 8.7 (the API functions have external
+linkage by design). ``tests/test_export_c.py`` checks all of it where the tools are
+installed (``scripts/install-c-toolchain.sh``, run by CI).
 """
 from __future__ import annotations
 
@@ -139,14 +147,14 @@ def _header(tree: TreeArtifact, prefix: str, declarations: str, layout: str) -> 
 #define {P}_DEPTH {tree.depth}
 #define {P}_PROBLEM_HASH "{tree.problem_hash}"
 /* Value of leaf_u / leaf_sequence meaning "no move available" (never a level). */
-#define {P}_NO_MOVE ({tree.no_move})
+#define {P}_NO_MOVE ((int8_t)({tree.no_move}))
 
 /* Leaf status codes (leaf_status) */
-#define {P}_LEAF_OK 0
-#define {P}_LEAF_ABOVE_TOLERANCE 1
-#define {P}_LEAF_INFEASIBLE 2
-#define {P}_LEAF_NO_COMMON 3
-#define {P}_LEAF_BOUNDARY 4
+#define {P}_LEAF_OK 0u
+#define {P}_LEAF_ABOVE_TOLERANCE 1u
+#define {P}_LEAF_INFEASIBLE 2u
+#define {P}_LEAF_NO_COMMON 3u
+#define {P}_LEAF_BOUNDARY 4u
 
 extern const double {prefix}_box_lo[{P}_N_DIM];
 extern const double {prefix}_box_hi[{P}_N_DIM];
@@ -218,23 +226,35 @@ const float {prefix}_leaf_eps[{P}_N_LEAVES] = {{
 def _standard_descent(prefix: str) -> str:
     """Descent over the stored arrays: children come after their parent, at most DEPTH levels."""
     P = prefix.upper()
-    return f"""    {{
-        int32_t i = 0;
-        int32_t step;
-        for (step = 0; step < {P}_DEPTH && {prefix}_split_dim[i] >= 0; ++step) {{
-            const int32_t d = (int32_t){prefix}_split_dim[i];
-            const int32_t next = (d < {P}_N_DIM && xc[d] <= {prefix}_split_value[i])
-                ? (int32_t){prefix}_left[i] : (int32_t){prefix}_right[i];
-            if (d >= {P}_N_DIM || next <= i || next >= {P}_N_NODES) {{
-                return -2;
+    return f"""static {_LEAF_INDEX_T} {prefix}_descend(const double xc[{P}_N_DIM])
+{{
+    int32_t i = 0;
+    {_LEAF_INDEX_T} result = -2;
+    int32_t step = 0;
+    int done = 0;
+    while ((done == 0) && (step <= {P}_DEPTH)) {{
+        const int32_t d = (int32_t){prefix}_split_dim[i];
+        if (d < 0) {{
+            const int32_t leaf = (int32_t){prefix}_left[i];
+            if ((leaf >= 0) && (leaf < {P}_N_LEAVES)) {{
+                result = leaf;
             }}
-            i = next;
+            done = 1;
+        }} else if (d >= {P}_N_DIM) {{
+            done = 1;
+        }} else {{
+            const int32_t next = (xc[d] <= {prefix}_split_value[i]) ? (int32_t){prefix}_left[i]
+                                                                    : (int32_t){prefix}_right[i];
+            if ((next <= i) || (next >= {P}_N_NODES)) {{
+                done = 1;
+            }} else {{
+                i = next;
+            }}
         }}
-        if ({prefix}_split_dim[i] >= 0 || {prefix}_left[i] < 0 || {prefix}_left[i] >= {P}_N_LEAVES) {{
-            return -2;
-        }}
-        return ({_LEAF_INDEX_T}){prefix}_left[i];
+        ++step;
     }}
+    return result;
+}}
 """
 
 
@@ -306,27 +326,37 @@ const {self.jump_t} {prefix}_jump[{P}_N_NODES] = {{
     def descent(prefix: str) -> str:
         """Descent in pre-order: left is the next node, right the jump; at most DEPTH levels."""
         P = prefix.upper()
-        return f"""    {{
-        uint32_t i = 0u;
-        int32_t step;
-        for (step = 0; step <= {P}_DEPTH; ++step) {{
-            const uint32_t code = (uint32_t){prefix}_code[i];
-            uint32_t next;
-            if (code == {P}_LEAF_CODE) {{
-                const uint32_t leaf = (uint32_t){prefix}_jump[i];
-                return (leaf < (uint32_t){P}_N_LEAVES) ? ({_LEAF_INDEX_T})leaf : -2;
+        return f"""static {_LEAF_INDEX_T} {prefix}_descend(const double xc[{P}_N_DIM])
+{{
+    uint32_t i = 0u;
+    {_LEAF_INDEX_T} result = -2;
+    int32_t step = 0;
+    int done = 0;
+    while ((done == 0) && (step <= {P}_DEPTH)) {{
+        const uint32_t code = (uint32_t){prefix}_code[i];
+        if (code == {P}_LEAF_CODE) {{
+            const uint32_t leaf = (uint32_t){prefix}_jump[i];
+            if (leaf < (uint32_t){P}_N_LEAVES) {{
+                result = ({_LEAF_INDEX_T})leaf;
             }}
-            if (code >= (uint32_t){P}_N_THRESHOLDS || {prefix}_thr_axis[code] >= (uint8_t){P}_N_DIM) {{
-                return -2;
+            done = 1;
+        }} else if ((code >= (uint32_t){P}_N_THRESHOLDS) || ({prefix}_thr_axis[code] >= (uint8_t){P}_N_DIM)) {{
+            done = 1;
+        }} else {{
+            uint32_t next = (uint32_t){prefix}_jump[i];
+            if (xc[{prefix}_thr_axis[code]] <= {prefix}_thr_value[code]) {{
+                next = i + 1u;
             }}
-            next = (xc[{prefix}_thr_axis[code]] <= {prefix}_thr_value[code]) ? i + 1u : (uint32_t){prefix}_jump[i];
-            if (next <= i || next >= (uint32_t){P}_N_NODES) {{
-                return -2;
+            if ((next <= i) || (next >= (uint32_t){P}_N_NODES)) {{
+                done = 1;
+            }} else {{
+                i = next;
             }}
-            i = next;
         }}
-        return -2;
+        ++step;
     }}
+    return result;
+}}
 """
 
 
@@ -336,6 +366,7 @@ def _source(tree: TreeArtifact, prefix: str, definitions: str, descent: str) -> 
     lt = _LEAF_INDEX_T
     hx = float.hex
     return f"""/* Generated by partition_tools.export_c. Do not edit. See {prefix}.h. */
+#include <stddef.h>
 #include "{prefix}.h"
 
 const double {prefix}_box_lo[{P}_N_DIM] = {{
@@ -350,88 +381,108 @@ const int8_t {prefix}_leaf_u[{P}_N_LEAVES] = {{
 const uint8_t {prefix}_leaf_status[{P}_N_LEAVES] = {{
     {_rows(tree.leaf_status.tolist(), 24, str)}
 }};
-{definitions}{_curve_c(tree, prefix)}
+{definitions}
+{descent}
 {lt} {prefix}_lookup(const double x[{P}_N_DIM], int *clamped)
 {{
     double xc[{P}_N_DIM];
     int c = 0;
+    int nan = 0;
+    {lt} result = -1;
     int k;
     for (k = 0; k < {P}_N_DIM; ++k) {{
         double v = x[k];
-        if (!(v >= {prefix}_box_lo[k] && v <= {prefix}_box_hi[k])) {{
+        if (!((v >= {prefix}_box_lo[k]) && (v <= {prefix}_box_hi[k]))) {{
             if (v < {prefix}_box_lo[k]) {{
                 v = {prefix}_box_lo[k];
             }} else if (v > {prefix}_box_hi[k]) {{
                 v = {prefix}_box_hi[k];
             }} else {{
-                return -1; /* NaN */
+                nan = 1;
             }}
             c = 1;
         }}
         xc[k] = v;
     }}
-    if (clamped) {{
+    if (clamped != NULL) {{
         *clamped = c;
     }}
-{_coordinates_c(tree, prefix)}{descent}}}
+    if (nan == 0) {{
+{_coordinates_c(tree, prefix)}        result = {prefix}_descend(xc);
+    }}
+    return result;
+}}
 
 int8_t {prefix}_u(int32_t leaf)
 {{
-    if (leaf < 0 || leaf >= {P}_N_LEAVES) {{
-        return {P}_NO_MOVE;
+    int8_t u = {P}_NO_MOVE;
+    if ((leaf >= 0) && (leaf < {P}_N_LEAVES)) {{
+        u = {prefix}_leaf_u[leaf];
     }}
-    return {prefix}_leaf_u[leaf];
+    return u;
 }}
 
 int {prefix}_feasible(int32_t leaf)
 {{
-    if (leaf < 0 || leaf >= {P}_N_LEAVES) {{
-        return 0;
+    int ok = 0;
+    if ((leaf >= 0) && (leaf < {P}_N_LEAVES)) {{
+        const uint8_t status = {prefix}_leaf_status[leaf];
+        if ((status <= {P}_LEAF_ABOVE_TOLERANCE) || (status == {P}_LEAF_BOUNDARY)) {{
+            ok = 1;
+        }}
     }}
-    return {prefix}_leaf_status[leaf] <= {P}_LEAF_ABOVE_TOLERANCE
-        || {prefix}_leaf_status[leaf] == {P}_LEAF_BOUNDARY;
+    return ok;
 }}
 
 int {prefix}_boundary(int32_t leaf)
 {{
-    if (leaf < 0 || leaf >= {P}_N_LEAVES) {{
-        return 0;
+    int yes = 0;
+    if ((leaf >= 0) && (leaf < {P}_N_LEAVES)) {{
+        if ({prefix}_leaf_status[leaf] == {P}_LEAF_BOUNDARY) {{
+            yes = 1;
+        }}
     }}
-    return {prefix}_leaf_status[leaf] == {P}_LEAF_BOUNDARY;
+    return yes;
 }}
 """
 
 
-def _curve_c(tree: TreeArtifact, prefix: str) -> str:
-    """The knot values of g of a tree with ``coordinates`` (empty without)."""
-    c = tree.coordinates
-    if c is None:
-        return ""
-    return f"""static const double {prefix}_curve[{c.values.size}] = {{
-    {_rows(c.values.tolist(), 4, float.hex)}
-}};
-"""
-
-
 def _coordinates_c(tree: TreeArtifact, prefix: str) -> str:
-    """Lookup statements mapping the clamped xc to z in place (runtime.coordinates' formula)."""
+    """Lookup statements mapping the clamped xc to z in place (runtime.coordinates' formula),
+    with the knot values of g at block scope (empty for a tree without ``coordinates``)."""
     c = tree.coordinates
     if c is None:
         return ""
     hx = float.hex
-    terms = "".join(f"        s = s + {hx(float(c.weights[j]))} * xc[{j}];\n"
+    terms = "".join(f"            s = s + ({hx(float(c.weights[j]))} * xc[{j}]);\n"
                     for j in range(c.n_dim) if c.weights[j] != 0.0)
     last = c.values.size - 2
-    return f"""    {{
-        double s = 0.0;
-        double t, f;
-        int32_t j;
-{terms}        t = (s - {hx(c.t0)}) / {hx(c.dt)};
-        j = !(t > 0.0) ? 0 : (t >= {last}.0) ? {last} : (int32_t)t;
-        f = t - (double)j;
-        f = (f < 0.0) ? 0.0 : (f > 1.0) ? 1.0 : f;
-        xc[{c.axis}] = xc[{c.axis}] - ({prefix}_curve[j] + f * ({prefix}_curve[j + 1] - {prefix}_curve[j]));
-    }}
+    return f"""        {{
+            static const double curve[{c.values.size}] = {{
+                {_rows(c.values.tolist(), 4, float.hex).replace(chr(10) + "    ", chr(10) + "                ")}
+            }};
+            double s = 0.0;
+            double t;
+            double f;
+            int32_t j;
+{terms}            t = (s - {hx(c.t0)}) / {hx(c.dt)};
+            if (!(t > 0.0)) {{
+                j = 0;
+            }} else if (t >= {last}.0) {{
+                j = {last};
+            }} else {{
+                j = (int32_t)t;
+            }}
+            f = t - (double)j;
+            if (f < 0.0) {{
+                f = 0.0;
+            }} else if (f > 1.0) {{
+                f = 1.0;
+            }} else {{
+                /* f in [0, 1] */
+            }}
+            xc[{c.axis}] = xc[{c.axis}] - (curve[j] + (f * (curve[j + 1] - curve[j])));
+        }}
 """
 
 

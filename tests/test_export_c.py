@@ -193,3 +193,41 @@ def test_header_says_what_the_preview_entry_is(problem):
     header, _ = generate_c(tiny_preview_tree(preview_problem(problem)))
     assert "x[4] = dr = r_N - r" in header and "L = 10 samples of Ts = 0.01 s" in header
     assert "reference preview" not in generate_c(random_tree(seed=1))[0]
+
+
+#: cppcheck's MISRA C:2012 findings the generated lookup keeps, each a documented deviation
+#: (partition_tools.export_c): 2.5 the header's API macros (sizes, hash, status codes) that the
+#: application, not the lookup, uses; 8.7 the API functions with external linkage
+MISRA_DEVIATIONS = {"misra-c2012-2.5", "misra-c2012-8.7"}
+ARM = {"m4f": ["-mcpu=cortex-m4", "-mfpu=fpv4-sp-d16", "-mfloat-abi=hard"],
+       "m7": ["-mcpu=cortex-m7", "-mfpu=fpv5-d16", "-mfloat-abi=hard"]}
+
+
+@pytest.mark.parametrize("layout", ["standard", "compact"])
+def test_the_export_builds_without_warnings_on_every_toolchain_and_keeps_only_misra_deviations(tmp_path, layout):
+    """gcc and clang (-Weverything) on the host, arm-none-eabi-gcc for Cortex-M4F and M7, all
+    with -Werror; cppcheck's MISRA addon finds nothing beyond the documented deviations. The
+    tools come from scripts/install-c-toolchain.sh (CI runs it)."""
+    import re
+
+    tools = ("clang", "arm-none-eabi-gcc", "cppcheck")
+    missing = [t for t in tools if shutil.which(t) is None]
+    if missing:
+        pytest.skip(f"needs {', '.join(missing)} (scripts/install-c-toolchain.sh)")
+    tree = random_tree(31, n_leaves=120, coordinates=offset_map(31))
+    _, c = export_c(tree, tmp_path / "gen", layout=layout)
+    flags = ["-std=c99", "-O2", "-Werror", "-c", str(c), "-o", str(tmp_path / "t.o")]
+    builds = [["gcc", "-Wall", "-Wextra", "-Wpedantic", "-Wconversion", *flags],
+              ["clang", "-Weverything", *flags]]
+    builds += [["arm-none-eabi-gcc", "-mthumb", *cpu, "-Wall", "-Wextra", "-Wpedantic", "-Wconversion", *flags]
+               for cpu in ARM.values()]
+    for cmd in builds:
+        r = subprocess.run(cmd, capture_output=True, text=True)
+        assert r.returncode == 0 and not r.stderr, (cmd[0], r.stderr)
+    r = subprocess.run(["cppcheck", "--addon=misra", "--enable=style,warning,portability", "-q", "--std=c99",
+                        str(c)], capture_output=True, text=True, timeout=120)
+    found = set(re.findall(r"\[(misra-c2012-[0-9.]+)\]", r.stderr))
+    other = [ln for ln in r.stderr.splitlines() if re.search(r": (error|warning|style|portability):", ln)
+             and not re.search(r"misra-c2012-(2\.5|8\.7)\]", ln)]
+    assert found <= MISRA_DEVIATIONS and not other, other
+

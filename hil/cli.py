@@ -244,6 +244,7 @@ def _add_comparison_options(p: argparse.ArgumentParser, velocity_default: str) -
     p.add_argument("--no-gap", action="store_true",
                    help="do not solve the exact problem at the recorded states (first-move difference)")
     p.add_argument("--no-plot", action="store_true", help="no comparison.png")
+    p.add_argument("--key-file", metavar="TOML", type=Path, default=None, help=KEY_FILE_HELP)
     add_verbosity(p)
 
 
@@ -372,7 +373,8 @@ def _comparison_kwargs(args: argparse.Namespace) -> dict:
     return dict(tree=args.tree, problem=args.config, runtime=args.runtime_config or default_runtime_config_path(),
                 velocity=args.velocity, duration=args.duration, noise=not args.no_noise,
                 noise_seeds=args.noise_seeds or DEFAULT_NOISE_SEEDS, plant_seeds=args.plant_seeds,
-                controller_options=parse_options(args.option), gap=not args.no_gap, plot=not args.no_plot)
+                controller_options=parse_options(args.option), gap=not args.no_gap, plot=not args.no_plot,
+                key_file=args.key_file)
 
 
 def cmd_suite(args: argparse.Namespace) -> int:

@@ -190,6 +190,8 @@ class _Plan:
     exact: Optional[ExactReference]
     #: the controllers whose class says ``requires_tree`` (they get :attr:`tree`)
     tree_users: frozenset[str]
+    #: SecOC key file of every run (None: classic frames)
+    key_file: Optional[Path] = None
 
 
 def _with_options(rcfg: RuntimeConfig, controller_options: Optional[Mapping[str, Mapping[str, Any]]]
@@ -242,7 +244,8 @@ def _run_one(plan: _Plan, name: str, velocity: str, seed: int, *, duration: Opti
     t0 = time.perf_counter()
     res = run_hil(RunOptions(tree=plan.tree if uses_tree else None, profile=plan.profile,
                              out_dir=rdir, clock="lockstep", problem=plan.problem, runtime=rcfg, controller=name,
-                             seed=seed, noise=noise, duration=duration, velocity=velocity, plot=False))
+                             seed=seed, noise=noise, duration=duration, velocity=velocity, plot=False,
+                             key_file=plan.key_file))
     wall = time.perf_counter() - t0
     cycles, truth = load_run(rdir)
     ev = evaluate_run(cycles, truth, problem=plan.nip, controller=name)
@@ -431,7 +434,7 @@ def run_compare(profile: str | ReferenceProfile = "clutch-typical",
                 duration: Optional[float] = None, noise: bool = True,
                 noise_seeds: int = DEFAULT_NOISE_SEEDS, plant_seeds: Optional[Sequence[int] | int] = None,
                 controller_options: Optional[Mapping[str, Mapping[str, Any]]] = None,
-                gap: bool = True, plot: bool = True) -> dict[str, Any]:
+                gap: bool = True, plot: bool = True, key_file: str | Path | None = None) -> dict[str, Any]:
     """Run every controller on the same plant and profile, on every noise seed; write and return the comparison.
 
     :param profile: built-in name, file, ``random`` (uses ``seed``), ``random:N`` or a profile.
@@ -446,6 +449,7 @@ def run_compare(profile: str | ReferenceProfile = "clutch-typical",
         With ``noise=False`` the seeds change nothing: only the first one is run.
     :param controller_options: ``{name: {option: value}}`` (``[controller.<name>]`` tables).
     :param gap: compare against the exact solver at the recorded states (needs partition_tools).
+    :param key_file: SecOC key file: every run with authenticated frames (:mod:`dbc.secoc`).
     Returns the ``comparison.json`` dictionary.
 
     :raises HilConfigError: for bad seeds, velocity or controller list, a missing tree, or a
@@ -461,6 +465,7 @@ def run_compare(profile: str | ReferenceProfile = "clutch-typical",
         seeds = seeds[:1]
     plan = _plan(profile, controllers, out_dir, tree, problem, runtime, seed, velocity, controller_options, gap,
                  seeds)
+    plan.key_file = None if key_file is None else Path(key_file)
     runs = {(name, vs, s): _run_one(plan, name, vs, s, duration=duration, noise=noise)
             for name in plan.names for vs in plan.variants for s in plan.seeds}
     comparison = _assemble(plan, runs)

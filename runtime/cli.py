@@ -13,6 +13,10 @@ Subcommands (each a thin layer over a library function):
 ClutchPosition, ClutchPressure, ClutchReference (and ClutchPreview) frames (AUTH_ERROR, the
 frame dropped, otherwise); without it the frames are the classical ones.
 
+``check`` and ``run`` with ``--trusted-key PUB`` (repeatable) accept only a tree signed by one
+of these Ed25519 keys (:mod:`runtime.signing`; an unsigned, foreign-signed or altered tree is
+refused in one line).
+
 ``run`` without ``--tree`` uses the tree :func:`qempc.paths.tree` finds (``./trees/clutch.npz``
 if it exists, else the shipped one) when its controller needs one, as ``check`` does.
 
@@ -61,6 +65,7 @@ from .bus import add_bus_arguments, bus_logger, open_bus
 from .config import (ProblemConfig, RuntimeConfig, check_runtime_with_problem, default_runtime_config_path,
                      load_problem_config, load_runtime_config, parameter_names)
 from .errors import ArtifactMismatch, RuntimeConfigError
+from .signing import trusted_keys
 
 __all__ = ["main", "build_parser", "add_config_arguments", "add_tree_argument", "load_configs",
            "require_clutch", "tree_for", "TREE_FOUND", "CONFIG_FOUND"]
@@ -107,6 +112,16 @@ def add_tree_argument(p: argparse.ArgumentParser) -> None:
                    help="tree artifact (.npz) of the explicit controller; schema, checksum and problem "
                         "hash are verified, a mismatch refuses to start (default, for a controller "
                         f"that needs a tree: {TREE_FOUND})")
+
+
+TRUSTED_KEY_HELP = ("refuse a tree that is not signed by this Ed25519 public key (qempc-partition keygen / sign; "
+                    "repeatable: any of them; needs PyNaCl, pip install 'qempc[signing]')")
+
+
+def add_trusted_key_argument(p: argparse.ArgumentParser) -> None:
+    """``--trusted-key PUB`` (repeatable): only trees signed by one of these keys are used."""
+    p.add_argument("--trusted-key", metavar="PUB", type=Path, action="append", default=None,
+                   help=TRUSTED_KEY_HELP)
 
 
 def tree_for(tree: Optional[Path], controller: str) -> Optional[Path]:
@@ -208,6 +223,7 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
                           "and the loop runs without them ([rt] gc applies in any case)")
     run.add_argument("--no-rt", dest="rt", action="store_false", default=None, help="do not apply [rt] settings")
     run.add_argument("--key-file", metavar="TOML", type=Path, default=None, help=KEY_FILE_HELP)
+    add_trusted_key_argument(run)
     add_config_arguments(run)
     add_bus_arguments(run, "bus arguments (python-can; missing values come from CAN_INTERFACE/CAN_CHANNEL "
                            "or the python-can config file)")
@@ -236,6 +252,7 @@ def _add_check(sub: argparse._SubParsersAction) -> None:
                      help=f"tree artifact (.npz) (default: {TREE_FOUND})")
     chk.add_argument("--config", metavar="TOML", type=Path, default=None,
                      help=f"problem file (default: {CONFIG_FOUND})")
+    add_trusted_key_argument(chk)
     add_verbosity(chk)
     chk.set_defaults(func=cmd_check)
 
@@ -331,7 +348,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.rt is not None:
         runtime = runtime.replace(rt__enabled=args.rt)
     keys = load_keys(args.key_file)
-    controller = create_controller(runtime.controller, problem, tree)
+    controller = create_controller(runtime.controller, problem, tree, trusted_keys(args.trusted_key))
     with contextlib.ExitStack() as stack:
         loop, cycle_log, bus_log = _open_loop(args, stack, controller, problem, runtime, keys)
         if stop is not None:
@@ -413,12 +430,14 @@ def cmd_check(args: argparse.Namespace) -> int:
     tree_path = args.tree if args.tree is not None else qempc.paths.tree()
     require_clutch(tree_path, args.config)
     problem = load_problem_config(args.config)
-    tree = load_tree(tree_path, problem)
+    tree = load_tree(tree_path, problem, trusted_keys(args.trusted_key))
     print(json.dumps({"tree": str(tree_path), "regions": tree.n_leaves, "depth": tree.depth,
                       "levels": tree.levels, "horizon": tree.horizon, "problem_hash": tree.problem_hash,
                       "settings_hash": tree.settings_hash,
                       "infeasible_regions": int((~tree.leaf_feasible).sum()),
-                      "matches": str(problem.source)}, indent=2))
+                      "matches": str(problem.source),
+                      "signature": None if tree.signature is None else tree.signature.key_id,
+                      "signature_verified": tree.signed_by is not None}, indent=2))
     return EXIT_OK
 
 

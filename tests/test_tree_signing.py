@@ -197,3 +197,23 @@ def test_the_shipped_maps_pass_with_room():
     steps = np.diff(c.values)
     assert np.abs(steps).max() < 0.1 * MAX_STEP * (tree.box_hi[c.axis] - tree.box_lo[c.axis])
     assert int(np.count_nonzero(np.diff(np.sign(steps[steps != 0])))) == 1
+
+
+def test_runtime_check_and_run_accept_only_trees_signed_by_a_trusted_key(tmp_path, keys, capsys):
+    """qempc-runtime check/run --trusted-key: the signed shipped tree passes (and says so); the
+    unsigned one, and a forged copy with a recomputed checksum, are refused before the bus opens."""
+    from runtime.cli import main as runtime_main
+
+    (secret, public), _ = keys
+    signed = TreeArtifact.load(SHIPPED_TREE).sign(SigningKey(secret), tmp_path / "signed.npz")
+    assert runtime_main(["check", "--tree", str(signed), "--trusted-key", str(public)]) == 0
+    assert '"signature_verified": true' in capsys.readouterr().out
+    forged = tmp_path / "forged.npz"
+    _forge(signed, forged, _flip_first_move)
+    assert runtime_main(["check", "--tree", str(forged)]) == 0          # the checksum alone passes it
+    capsys.readouterr()
+    bus = ["-i", "virtual", "-c", f"signing-{os.getpid()}", "--max-cycles", "1", "-q"]
+    for tree, message in ((forged, "does not verify"), (SHIPPED_TREE, "not signed")):
+        assert runtime_main(["run", "--tree", str(tree), "--trusted-key", str(public), *bus]) == 2
+        err = capsys.readouterr().err
+        assert message in err and len(err.strip().splitlines()) == 1

@@ -48,7 +48,7 @@ from qempc.logfiles import BUS_LOG_SUFFIXES, check_distinct_logs
 from qempc.signals import ignore_late_signals
 from runtime.bus import add_bus_arguments, bus_given, open_bus
 from runtime.cli import (CONFIG_FOUND, TREE_FOUND, add_config_arguments, add_tree_argument, load_configs,
-                         tree_for)
+                         require_clutch, tree_for)
 from runtime.config import default_runtime_config_path, load_problem_config
 from runtime.contract import REFERENCE
 
@@ -343,7 +343,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     """``run``: one closed-loop run; prints its key figures and where the files are."""
     from .run import RunOptions, run_hil
 
+    require_clutch(None, args.config)
     problem, runtime = load_configs(args)
+    tree = tree_for(args.tree, runtime.controller.name)
+    require_clutch(tree, None)
     if args.out.exists() and not args.out.is_dir():
         raise UsageError(f"--out {args.out}: exists and is not a directory")
     try:
@@ -355,7 +358,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if factory is not None and args.key_file is not None:
         args.fd = True      # the secured PDUs are CAN FD frames (python-can's --fd)
     result = run_hil(RunOptions(
-        tree=tree_for(args.tree, runtime.controller.name), profile=args.profile, out_dir=args.out, clock=args.clock, problem=problem,
+        tree=tree, profile=args.profile, out_dir=args.out, clock=args.clock, problem=problem,
         runtime=runtime, bus_factory=factory, node_config=args.plant_config, seed=args.seed,
         noise=not args.no_noise, faults=tuple(args.fault), velocity=args.velocity, duration=args.duration,
         bus_log=args.bus_log, plot=not args.no_plot, key_file=args.key_file))
@@ -370,6 +373,7 @@ def _comparison_kwargs(args: argparse.Namespace) -> dict:
     """The keyword arguments of :func:`hil.compare.run_compare` from the shared options."""
     from .compare import parse_options
 
+    require_clutch(args.tree, args.config)
     return dict(tree=args.tree, problem=args.config, runtime=args.runtime_config or default_runtime_config_path(),
                 velocity=args.velocity, duration=args.duration, noise=not args.no_noise,
                 noise_seeds=args.noise_seeds or DEFAULT_NOISE_SEEDS, plant_seeds=args.plant_seeds,

@@ -74,7 +74,7 @@ PROG = "qempc-runtime"
 #: The problem the runtime's CAN contract is for, and its states (without and with preview).
 CLUTCH = "clutch"
 CLUTCH_STATES = [list(parameter_names(mode)) for mode in ("none", "linear")]
-_CONTRACT = ("qempc-runtime is clutch-specific: its CAN contract (dbc/clutch.dbc: ClutchPosition, "
+_CONTRACT = ("the runtime (qempc-runtime, and qempc-hil that runs it) is clutch-specific: its CAN contract (dbc/clutch.dbc: ClutchPosition, "
              "ClutchPressure, ClutchReference (and ClutchPreview) in, ValveCommand out) gives the controller "
              "the clutch state x~ = [e, v, p_A, r] or, with [problem] preview, [e, v, p_A, r, dr] only")
 #: Where a file is looked for when its option is not given (:mod:`qempc.paths`).
@@ -150,10 +150,14 @@ def require_clutch(tree: Optional[Path], config: Optional[Path]) -> None:
         data = read_toml(config, "problem config", error=RuntimeConfigError)
         problem = data.get("problem")
         name = problem.get("name") if isinstance(problem, dict) else None
-        if isinstance(name, str) and name != CLUTCH:
-            raise RuntimeConfigError(f"{config}: [problem] name = {name!r}: {_CONTRACT}; use a clutch problem "
+        model = problem.get("model") if isinstance(problem, dict) else None
+        what = f"name = {name!r}" if isinstance(name, str) and name != CLUTCH else (
+            f"model = {model!r} (a problem of your own)" if isinstance(model, str) else None)
+        if what is not None:
+            raise RuntimeConfigError(f"{config}: [problem] {what}: {_CONTRACT}; use a clutch problem "
                               f"file (default: {qempc.paths.config('clutch.toml')}); other problems' trees "
-                              "are built, validated and exported with qempc-partition")
+                              "are built, validated, simulated (qempc-partition simulate) and exported with "
+                              "qempc-partition")
     if tree is None:
         return
     from .tree import TreeArtifact

@@ -83,3 +83,18 @@ def test_explicit_tracks_like_exact_on_the_plant_with_noise(motor, coarse_tree):
     assert max(ratio) < 1.05
     final = [abs(r.y[-1] - 1.0) for r in runs["explicit"].runs]
     assert max(final) < 0.03                                 # parked at r = 1 rad after the last step
+
+
+def test_the_clutch_runtime_and_bench_refuse_this_problem_in_one_line(coarse_tree, capsys):
+    """qempc-hil and qempc-runtime run the clutch contract only: the motor's problem file or tree
+    is refused with exit status 2 and one line naming the file and what it is."""
+    from hil.cli import main as hil_main
+    from runtime.cli import main as runtime_main
+
+    cases = [(hil_main, ["run", "--config", str(DC), "--tree", str(coarse_tree), "--out", "unused"], "model = "),
+             (hil_main, ["compare", "--tree", str(coarse_tree), "--out", "unused"], "state ['e', 'omega', 'r']"),
+             (runtime_main, ["check", "--tree", str(coarse_tree)], "state ['e', 'omega', 'r']")]
+    for main, argv, what in cases:
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and what in err and "clutch-specific" in err

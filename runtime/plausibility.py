@@ -67,7 +67,9 @@ the position against the pressures:
     pressure residual at most 4.9 kPa, both CUSUMs stayed 0: no false alarm (``bench/plausibility.py``).
     A measurement farther than 2 mm from the filter's prediction (its ``reset_innovation``) re-initialises
     the filter and zeroes d: one such jump is the estimator's own reset, a second within ``model_latch``
-    is a model fault. A fault is latched for ``model_latch`` (0.5 s; then the filter restarts). The check
+    is a model fault, and so is one within ``model_latch`` of a ``rate`` rejection (the sensor jumped
+    farther than a piston can move and stayed there: the silenced-sensor takeover of issue 22, a
+    plausible value sent in place of the sensor's, fails safe in its first cycle and stays so). A fault is latched for ``model_latch`` (0.5 s; then the filter restarts). The check
     needs ``[estimator] model = "pressure"`` (off with ``kinematic``); the pressure residual needs a
     ``[predictor]`` and a controller with delay compensation (off with ``name = "none"`` and for the
     relay, which never loads the predictor). Limits: a frozen sensor at a resting piston reads right
@@ -166,6 +168,8 @@ class PlausibilityCheck:
         self._prev: Optional[tuple[float, float, float, int, float]] = None
         self._latched_until = -math.inf
         self._last_jump = -math.inf
+        #: loop time of the latest ``rate`` rejection of a position sample
+        self._last_rate = -math.inf
 
     def position(self, y: float, now: float, steps: int, u_in_flight: int) -> Optional[str]:
         """Check one new position sample [m] at loop time ``now`` [s], ``steps`` sample periods
@@ -203,6 +207,7 @@ class PlausibilityCheck:
             cand, self._cand_steps = self._cand, self._cand_steps + steps
             if cand is None or not self._reachable(y, cand[0], cand[1], self._cand_steps, now):
                 self._cand, self._cand_steps = (y, now), 0
+                self._last_rate = now
                 return "rate"
             # two samples agree with each other, not with the reference: the reference was the outlier
         self._y_ref, self._t_ref, self._steps = y, now, 0
@@ -226,7 +231,7 @@ class PlausibilityCheck:
             return None
         if now < self._latched_until:
             fail: Optional[str] = "model"
-        elif jump and now - self._last_jump < self.settings.model_latch:
+        elif jump and min(now - self._last_jump, now - self._last_rate) < self.settings.model_latch:
             self._latched_until = now + self.settings.model_latch
             self._last_jump = now
             self.cusum = 0.0

@@ -263,6 +263,25 @@ def test_without_authentication_the_attacks_on_the_loop_fail_safe_within_one_cyc
     assert not any(r.faults & AUTH for r in rows)
 
 
+@pytest.mark.parametrize("kind, on_injected", [("replay_in_place", 0), ("silenced", 2)])
+def test_without_authentication_a_sensor_replaced_on_the_bus_fails_safe_by_plausibility(tmp_path, kind,
+                                                                                        on_injected):
+    """SecOC off, the position sensor silent and the attacker's frames in its place, in sequence
+    with a correct CRC: E2E cannot tell them from the sensor. The first attack cycle fails safe
+    on the rate check (a position 8 mm away in one sample, or a replayed old one), SENSOR_IMPLAUSIBLE;
+    the model check (position against pressure, runtime.plausibility) then latches the failsafe.
+    The plausible constant of ``silenced`` gets 2 cycles of control before the model check trips
+    (at rest the load curve cannot tell 11 from 19 mm; once the valve moves the piston it can);
+    the piston never passes y_max."""
+    got = run_attack(tmp_path, kind, None)
+    rows = got.attack_rows
+    assert got.cycles_on_injected <= on_injected and got.samples_above_y_max == 0 and got.y_peak < Y_MAX
+    assert rows[0].mode == Mode.FAILSAFE and rows[0].faults & Fault.SENSOR_IMPLAUSIBLE
+    latched = next(i for i, r in enumerate(rows) if i > 0 and r.faults & Fault.SENSOR_IMPLAUSIBLE
+                   and all(q.mode == Mode.FAILSAFE for q in rows[i:]))
+    assert latched <= 8 and not any(r.faults & AUTH for r in rows)
+
+
 def test_without_authentication_an_injected_valve_command_closes_the_valves_within_one_cycle(tmp_path):
     """SecOC off: the plant sees a second ValveCommand stream: after at most one command cycle
     on the attacker's FILL, both valves are closed in every cycle (a sequence error), never FILL."""

@@ -621,9 +621,12 @@ class BusLog(WriteFaults, FrameSink, can.Listener):
 
 def read_bus_log(path: str | os.PathLike) -> list[can.Message]:
     """Every frame of a (rotated) bus log, oldest file first, read with ``can.LogReader``
-    (absolute timestamps in every format: ASC files are read with ``relative_timestamp=False``)."""
+    (absolute timestamps in every format: ASC files are read with ``relative_timestamp=False``).
+    An empty file holds no commit (a rotation that a crash cut before its first one): skipped."""
     out: list[can.Message] = []
     for f in rotated_files(path):
+        if f.stat().st_size == 0:
+            continue
         kwargs = {"relative_timestamp": False} if f.suffix.lower() == ".asc" else {}
         with can.LogReader(str(f), **kwargs) as reader:
             out.extend(reader)

@@ -303,6 +303,9 @@ def test_serve_logs_rotate_at_log_max_bytes_and_read_after_sigkill(tmp_path, suf
     assert len(rec["t"]) > 100 and np.allclose(np.diff(rec["t"]), 0.001, atol=1e-9)   # none lost
     counts = []
     for f in bus_files:                     # each reads alone; the current one may hold no commit yet
+        if f.stat().st_size == 0:           # (cut by the kill right after its rotation: empty)
+            assert f == bus_files[-1]
+            continue
         with can.LogReader(str(f)) as reader:
             counts.append(len(list(reader)))
     assert all(n > 0 for n in counts[:-1])

@@ -207,6 +207,7 @@ def _assert_same_closed_loop(shipped, small_path, profile, tmp_path):
     _assert_same_for_runtime(shipped, small, X[asked])
 
 
+@pytest.mark.slow
 def test_closed_loop_clutch_typical_is_identical(shipped, shipped_small, tmp_path):
     _assert_same_closed_loop(shipped, shipped_small, "clutch-typical", tmp_path)
 
@@ -236,6 +237,7 @@ def test_validate_first_move_statistics_survive_compression_di(di):
     assert a["first_move_equal_fraction"] > 0.5
 
 
+@pytest.mark.slow
 def test_validate_first_move_statistics_survive_compression_shipped(shipped):
     a, _ = _first_move_stats_identical(shipped, 1500)
     assert a["first_move_equal_fraction"] > 0.8

@@ -108,6 +108,7 @@ def test_refitting_twice_changes_nothing(full, config):
     assert again.stats["refit"]["changed"] == 0
 
 
+@pytest.mark.slow
 def test_a_build_with_leaf_fit_focus_is_the_paper_build_refitted(config):
     """Same splits as leaf_fit = "all"; the records differ exactly by refit_focus_leaves."""
     from partition_tools.builder import build

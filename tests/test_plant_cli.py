@@ -265,8 +265,8 @@ def _wait_for(paths, timeout=60.0):
     return all(p.exists() for p in paths)
 
 
-#: .blf and .log in make test, the other offered formats in make test-slow
-SIGKILL_SUFFIXES = [s if s in (".blf", ".log") else pytest.param(s, marks=pytest.mark.slow) for s in BUS_LOG_SUFFIXES]
+#: .blf in make test, the other offered formats in make test-slow
+SIGKILL_SUFFIXES = [s if s == ".blf" else pytest.param(s, marks=pytest.mark.slow) for s in BUS_LOG_SUFFIXES]
 
 
 @pytest.mark.parametrize("suffix", SIGKILL_SUFFIXES)

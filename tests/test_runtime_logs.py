@@ -417,7 +417,7 @@ def _signal_runs(tmp_path: Path, runs: int, seed: int) -> None:
 
 
 def test_repeated_signals_during_shutdown_never_lose_a_log(tmp_path):
-    _signal_runs(tmp_path, 3, seed=7)
+    _signal_runs(tmp_path, 1, seed=7)       # 20 more at random moments in make test-slow
 
 
 @pytest.mark.slow
@@ -425,7 +425,7 @@ def test_repeated_signals_at_random_moments_20_runs(tmp_path):
     _signal_runs(tmp_path, 20, seed=11)
 
 
-@pytest.mark.parametrize("suffix", [".blf", ".log"])
+@pytest.mark.parametrize("suffix", [".blf", pytest.param(".log", marks=pytest.mark.slow)])
 def test_after_sigkill_the_logs_hold_all_but_the_last_second(tmp_path, suffix):
     p, _ = _start(_runtime_cmd(tmp_path, f"kill-{os.getpid()}-{suffix[1:]}", bus_log=f"bus{suffix}"))
     time.sleep(2.5)

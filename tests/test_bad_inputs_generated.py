@@ -183,6 +183,43 @@ def test_every_config_and_profile_path_refuses_devices_huge_empty_and_missing_fi
     assert n >= 60
 
 
+def test_key_files_of_every_kind_and_encoding_are_refused_in_one_line(devices, tmp_path, capsys):
+    """SecOC key files (``qempc-runtime run --key-file``) and tree-signing keys (``check
+    --trusted-key``, ``qempc-partition sign --key``): devices, huge, empty, directories, missing,
+    every encoding and random bytes, all mode 0600: exit status 2, one line naming the file."""
+    import partition_tools.cli
+
+    rng = random.Random(5)
+    files = dict(devices)
+    for enc in ENCODINGS:
+        for kind, text in (("secoc", 'format = "qempc-secoc-keys/1"\n[keys]\nValveCommand = "00"\n'),
+                           ("ed25519", "ed25519-public-key " + "ab" * 32 + "\n")):
+            f = tmp_path / f"{kind}-{enc}.key"
+            f.write_bytes(_encode(NON_ASCII + text, enc))
+            files[f.name] = f
+    for i in range(6):
+        f = tmp_path / f"random-{i}.key"
+        f.write_bytes(bytes(rng.randrange(256) for _ in range(rng.randrange(1, 300))))
+        files[f.name] = f
+    for f in files.values():
+        if f.is_file() and not f.is_symlink():
+            os.chmod(f, 0o600)
+    chan = f"keys-{uuid.uuid4().hex}"
+    n = 0
+    for name, path in files.items():
+        cases = [(runtime.cli.main, "qempc-runtime",
+                  ["run", "-i", "virtual", "-c", chan, "--max-cycles", "1", "-q", "--key-file", path]),
+                 (runtime.cli.main, "qempc-runtime", ["check", "--trusted-key", path]),
+                 (partition_tools.cli.main, "qempc-partition",
+                  ["sign", ROOT / "trees" / "clutch.npz", "--key", path, "--out", tmp_path / "signed.npz"])]
+        for main, prog, argv in cases:
+            code, _, err = check_cli(main, prog, argv, capsys, "keys")
+            # a UTF-8 public key file is a valid key (its first line a comment): then the unsigned tree
+            assert code == 2 and (str(path) in err or "the tree is not signed" in err), (argv, err)
+            n += 1
+    assert n >= 90
+
+
 # --------------------------------------------------------------------------- encodings
 def test_toml_configs_and_profiles_in_every_encoding(tmp_path, capsys):
     """UTF-8 (with or without BOM) reads; every other encoding is one line naming the file."""

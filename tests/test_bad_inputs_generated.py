@@ -205,13 +205,15 @@ def test_key_files_of_every_kind_and_encoding_are_refused_in_one_line(devices, t
         if f.is_file() and not f.is_symlink():
             os.chmod(f, 0o600)
     chan = f"keys-{uuid.uuid4().hex}"
+    tree = tmp_path / "tiny.npz"
+    tiny_tree().save(tree)
     n = 0
     for name, path in files.items():
         cases = [(runtime.cli.main, "qempc-runtime",
-                  ["run", "-i", "virtual", "-c", chan, "--max-cycles", "1", "-q", "--key-file", path]),
-                 (runtime.cli.main, "qempc-runtime", ["check", "--trusted-key", path]),
+                  ["run", "--tree", tree, "-i", "virtual", "-c", chan, "--max-cycles", "1", "-q", "--key-file", path]),
+                 (runtime.cli.main, "qempc-runtime", ["check", "--tree", tree, "--trusted-key", path]),
                  (partition_tools.cli.main, "qempc-partition",
-                  ["sign", ROOT / "trees" / "clutch.npz", "--key", path, "--out", tmp_path / "signed.npz"])]
+                  ["sign", tree, "--key", path, "--out", tmp_path / "signed.npz"])]
         for main, prog, argv in cases:
             code, _, err = check_cli(main, prog, argv, capsys, "keys")
             # a UTF-8 public key file is a valid key (its first line a comment): then the unsigned tree

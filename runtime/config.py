@@ -372,10 +372,23 @@ class PredictorSettings:
     table), ``"module:Class"``, or ``"none"`` (no compensation).
     ``delay``: seconds to predict over, 0 <= delay <= Ts (None, the default: the
     predictor's ``valve_delay``, i.e. ``[plant] valve_delay`` of the problem file).
+    ``scheme`` / ``substeps`` / ``refine``: the integration of the prediction, passed to the
+    predictor's ``from_plant_table`` as keyword arguments only when set (None, the default: the
+    predictor's own, for ``clutch`` today's event-aware RK4 with 0.25 ms sub-steps; ``scheme =
+    "ros4"``: the cheap 4th-order Rosenbrock integration of the same model, ``substeps`` steps
+    per prediction, the one crossing the friction band redone in ``refine``).
     """
 
     name: str = "clutch"
     delay: Optional[float] = None
+    scheme: Optional[str] = None
+    substeps: Optional[int] = None
+    refine: Optional[int] = None
+
+    def options(self) -> dict:
+        """The keyword arguments for the predictor's ``from_plant_table`` (only the keys set)."""
+        pairs = (("scheme", self.scheme), ("substeps", self.substeps), ("refine", self.refine))
+        return {key: val for key, val in pairs if val is not None}
 
     @property
     def enabled(self) -> bool:
@@ -622,7 +635,10 @@ def _predictor(t: Table, d: PredictorSettings) -> PredictorSettings:
     if name.lower() == "none":
         name = "none"
     delay = t.number("delay", lo=0.0) if t.has("delay") else d.delay
-    return PredictorSettings(name=name, delay=delay)
+    scheme = t.string("scheme").lower() if t.has("scheme") else d.scheme
+    substeps = t.integer("substeps", lo=1) if t.has("substeps") else d.substeps
+    refine = t.integer("refine", lo=0) if t.has("refine") else d.refine
+    return PredictorSettings(name=name, delay=delay, scheme=scheme, substeps=substeps, refine=refine)
 
 
 def _failsafe(t: Table, d: FailsafeSettings) -> FailsafeSettings:

@@ -12,7 +12,8 @@ The model is found by *name* in the entry-point group ``qempc.predictors``
 registered by the package that owns it), or given as ``"module:Class"``; the
 runtime names no other package. A predictor class provides (:class:`Predictor`):
 
-- ``from_plant_table(plant) -> predictor`` (the ``[plant]`` table of the problem file);
+- ``from_plant_table(plant) -> predictor`` (the ``[plant]`` table of the problem file; with
+  ``[predictor] scheme`` / ``substeps`` / ``refine`` set, also those as keyword arguments);
 - ``predict(y, v, p_a, u, duration) -> (y, v, p_a)``;
 - ``valve_delay`` (s): the default prediction horizon.
 
@@ -90,13 +91,16 @@ class DelayCompensation:
     :param delay: prediction horizon [s], 0 <= delay <= ``ts`` (None: the predictor's ``valve_delay``).
     :param ts: the sampling time; one command in flight covers at most one sample.
     :param name: for messages and :meth:`describe`.
+    :param options: the ``[predictor]`` options the predictor was built with (``scheme`` etc.),
+        for :meth:`describe`; empty for the defaults.
     :raises RuntimeConfigError: if ``predictor`` has no ``predict`` or the delay is not a finite
         number in [0, ``ts``].
     """
 
-    __slots__ = ("predictor", "delay", "name", "_predict")
+    __slots__ = ("predictor", "delay", "name", "options", "_predict")
 
-    def __init__(self, predictor: Predictor, delay: Optional[float], ts: float, name: str = "predictor") -> None:
+    def __init__(self, predictor: Predictor, delay: Optional[float], ts: float, name: str = "predictor",
+                 options: Optional[Mapping[str, Any]] = None) -> None:
         if not callable(getattr(predictor, "predict", None)):
             raise RuntimeConfigError(f"[predictor] {name!r}: {type(predictor).__name__} has no predict()")
         if delay is None:
@@ -111,6 +115,7 @@ class DelayCompensation:
         self.predictor = predictor
         self.delay = float(delay)
         self.name = name
+        self.options = dict(options or {})
         self._predict = predictor.predict
 
     def predict(self, y: float, v: float, p_a: float, u: int) -> tuple[float, float, float]:
@@ -122,7 +127,11 @@ class DelayCompensation:
         self._predict(y, 0.0, p_a, u, self.delay)
 
     def describe(self) -> dict:
-        return {"predictor": self.name, "delay_s": self.delay}
+        """Name and delay, and the options (``scheme`` etc.) only when set (the default is unchanged)."""
+        info: dict = {"predictor": self.name, "delay_s": self.delay}
+        if self.options:
+            info["options"] = dict(self.options)
+        return info
 
 
 def create_compensation(settings: PredictorSettings, problem: ProblemConfig) -> Optional[DelayCompensation]:
@@ -137,11 +146,14 @@ def create_compensation(settings: PredictorSettings, problem: ProblemConfig) -> 
     if not settings.enabled:
         return None
     cls = predictor_class(settings.name)
+    options = settings.options()  # scheme / substeps / refine: passed only when set
     try:
-        predictor = cls.from_plant_table(problem.plant)
+        predictor = cls.from_plant_table(problem.plant, **options)
     except RuntimeConfigError:
         raise
     except Exception as exc:  # the predictor's own validation error (e.g. a bad [plant] value)
+        with_options = "".join(f", {k} = {v!r}" for k, v in options.items())
         raise RuntimeConfigError(f"[predictor] {settings.name!r}: cannot be built from [plant] of "
-                          f"{problem.source}: {exc}") from exc
-    return DelayCompensation(predictor, settings.delay, problem.Ts, settings.name)
+                                 f"{problem.source}{' with [predictor]' + with_options[1:] if options else ''}: "
+                                 f"{exc}") from exc
+    return DelayCompensation(predictor, settings.delay, problem.Ts, settings.name, options)

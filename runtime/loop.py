@@ -155,7 +155,7 @@ class LoopCounters:
     sync_timeouts: int = 0
     estimator_resets: int = 0
     controller_errors: int = 0
-    #: failsafe cycles for a REPEATED / WRONG_SEQUENCE / SYNC outcome on a sensor stream
+    #: failsafe cycles for a REPEATED / WRONG_SEQUENCE / SYNC outcome on an input stream (sensors, reference)
     sequence_failsafe_cycles: int = 0
     #: failsafe cycles for an implausible position or pressure (per check: summary "plausibility")
     implausible_cycles: int = 0
@@ -325,7 +325,7 @@ class ControlLoop:
             self.preview = PreviewInput(problem.preview_horizon, timeouts.get(PREVIEW, 1), cfg.loop.trigger_grace)
             self._ignored_ids = frozenset()
             e2e_names += (PREVIEW,)
-        #: the per-cycle E2E check (NO_NEW_DATA) and the sequence errors of the sensor streams
+        #: the per-cycle E2E check (NO_NEW_DATA) and the sequence errors of the input streams (sensors and reference)
         self.e2e = E2EWatch(self.decoder, e2e_names)
         self.plausibility = PlausibilityCheck(cfg.plausibility, problem, cfg.estimator.model == "pressure",
                                               self._model_predictor(cfg, problem))
@@ -501,7 +501,7 @@ class ControlLoop:
         self._pos_new = False
         self._pos_steps = self._pos_lost = 0
         c.usable = not (c.faults & _TIMEOUT_BITS) and (c.triggered or self.coast_allowed)
-        if broken:     # a sensor stream out of sequence (replay, second sender): failsafe now
+        if broken:     # an input stream (sensor, reference) out of sequence (replay, second sender): failsafe now
             c.faults |= _F_COUNTER
             c.usable = False
             self.counters.sequence_failsafe_cycles += 1

@@ -21,6 +21,7 @@ from support import CLUTCH_TOML, ROOT, SHIPPED_TREE
 
 
 
+@pytest.mark.slow  # real time / signals: make test-slow (make test stays under 2 min)
 def test_the_demo_bus_log_reads_in_order_near_the_wall_clock(tmp_path):
     """``make demo`` for 1 s: the bus log reads with can.LogReader and can.logconvert, its
     timestamps never go back and lie in the wall-clock interval of the run."""
@@ -140,6 +141,7 @@ def test_metrics_of_a_record_cut_inside_its_last_line_skip_it(capsys, caplog, ru
     assert "incomplete" in caplog.text
 
 
+@pytest.mark.slow  # real time / signals: make test-slow (make test stays under 2 min)
 def test_repeated_ctrl_c_of_a_realtime_bench_run_closes_every_log(tmp_path):
     import signal as sig
 

@@ -173,6 +173,7 @@ def test_play_status_line_names_profile_time_reference_in_mm_and_frames():
     assert ", send errors 2 on" in play_status(p, 1.0, 3.0)
 
 
+@pytest.mark.slow  # real time / signals: make test-slow (make test stays under 2 min)
 def test_play_prints_a_status_line_a_second_unless_quiet(capsys):
     channel = f"play-{uuid.uuid4().hex}"
     args = ["play", "--duration", "1.3", "--interface", "virtual", "--channel", channel]

@@ -164,6 +164,7 @@ def test_cli_refuses_a_tree_of_another_problem(tmp_path):
         assert "Traceback" not in p.stderr
 
 
+@pytest.mark.slow  # real time / signals: make test-slow (make test stays under 2 min)
 def test_cli_run_ends_cleanly_on_sigterm_with_logs_flushed(tiny, tmp_path):
     cyc, blog = tmp_path / "cycles.csv", tmp_path / "bus.asc"
     proc = subprocess.Popen([sys.executable, "-m", "runtime", "run", "--tree", str(tiny), "-i", "virtual",
@@ -318,6 +319,7 @@ def test_time_outside_the_position_limits_is_counted_at_the_truths_sample_rate()
     assert m["time_above_y_max_s"] == pytest.approx(0.01) and m["time_below_y_min_s"] == 0.0
 
 
+@pytest.mark.slow  # real time / signals: make test-slow (make test stays under 2 min)
 def test_velocity_truth_runs_the_loop_on_the_plants_velocity(tiny, tmp_path):
     est = hil(tiny, "steps", tmp_path / "est", problem=CLUTCH_TOML, duration=0.6, plot=False)
     tru = hil(tiny, "steps", tmp_path / "tru", problem=CLUTCH_TOML, duration=0.6, plot=False,

@@ -85,12 +85,12 @@ def bad_arity(tables):
 
 @pytest.mark.parametrize("model, needle", [
     ("no_such_module_xyz:problem", "cannot import module 'no_such_module_xyz'"),
-    ("tank:no_such_factory", "has no attribute 'no_such_factory'"),
+    pytest.param("tank:no_such_factory", "has no attribute 'no_such_factory'", marks=pytest.mark.slow),
     ("badfac:not_callable", "is not callable"),
-    ("badfac:wrong_type", "returned dict, not a partition_tools.problem.Problem"),
+    pytest.param("badfac:wrong_type", "returned dict, not a partition_tools.problem.Problem", marks=pytest.mark.slow),
     ("badfac:bad_kernel", "kernel 'step'"),
-    ("badfac:bad_arity", "kernel 'step'"),
-    ("tank", "must be a string \"module:factory\""),
+    pytest.param("badfac:bad_arity", "kernel 'step'", marks=pytest.mark.slow),
+    pytest.param("tank", "must be a string \"module:factory\"", marks=pytest.mark.slow),
 ])
 def test_bad_model_is_one_line_config_error(tmp_path, model, needle):
     shutil.copy(TANK.with_name("tank.py"), tmp_path / "tank.py")

@@ -155,6 +155,7 @@ def test_serve_lockstep_without_controller(tmp_path):
     assert summary["node"]["frames_sent"]["ClutchPosition"] == 11
 
 
+@pytest.mark.slow  # real time / signals: make test-slow (make test stays under 2 min)
 def test_serve_realtime_stops_on_sigterm_and_flushes_everything(tmp_path):
     out = tmp_path / "srv"
     proc = subprocess.Popen([sys.executable, "-m", "plant_emulator", "serve", "--out", str(out),
@@ -317,6 +318,7 @@ def test_serve_logs_rotate_at_log_max_bytes_and_read_after_sigkill(tmp_path, suf
     assert len(frames) > 30 and np.all(np.diff(stamps) >= -tol) and stamps[0] > 1e9   # absolute, in order
 
 
+@pytest.mark.slow  # real time / signals: make test-slow (make test stays under 2 min)
 def test_serve_a_second_signal_says_already_stopping_and_never_aborts(tmp_path):
     """qempc.signals.graceful_stop: SIGINT stops after the current sample (said once); a second
     one during the shutdown only says "already stopping": exit 0, files complete, no traceback."""

@@ -228,6 +228,7 @@ def test_status_line_waits_for_position_then_reports_names_mm_rates_and_rejectio
     assert fault_names(int(Fault.SEND_ERROR | Fault.DEADLINE_MISS)) == "SEND_ERROR, DEADLINE_MISS"
 
 
+@pytest.mark.slow  # real time / signals: make test-slow (make test stays under 2 min)
 def test_run_prints_a_status_line_and_quiet_turns_it_off(capsys):
     chan = f"st-{os.getpid()}-{random.randrange(1 << 30)}"
     code, out, err = run_cli(capsys, "run", "--tree", str(SHIPPED_TREE), "-i", "virtual", "-c", chan,

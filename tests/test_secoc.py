@@ -299,3 +299,18 @@ def test_an_authenticated_bench_run_is_the_same_closed_loop_as_a_key_less_one(tm
     assert (tmp_path / "plain" / "truth.csv").read_bytes() == (tmp_path / "auth" / "truth.csv").read_bytes()
     fd = {m.arbitration_id for m in can.LogReader(str(tmp_path / "auth" / "bus.asc")) if m.is_fd and len(m.data) == 20}
     assert fd == {0x100, 0x110, 0x111, 0x120, 0x121, 0x300}
+
+
+@pytest.mark.slow
+def test_an_authenticated_comparison_costs_what_the_key_less_one_does(tmp_path):
+    """qempc-hil compare --key-file (run_compare key_file): the same closed-loop costs, seed by
+    seed, as without keys (explicit and relay, 2 seeds, 0.6 s of clutch-typical)."""
+    from hil.compare import run_compare
+
+    key_file = KeyRing.generate().write(tmp_path / "k.toml")
+    costs = {}
+    for name, keys in (("plain", None), ("auth", key_file)):
+        comp = run_compare("clutch-typical", ("explicit", "relay"), out_dir=tmp_path / name, duration=0.6,
+                           noise_seeds=2, gap=False, plot=False, key_file=keys)
+        costs[name] = {c: [s["closed_loop_cost"] for s in comp[c]["per_seed"]] for c in ("explicit", "relay")}
+    assert costs["plain"] == costs["auth"] and all(len(v) == 2 for v in costs["auth"].values())

@@ -301,6 +301,16 @@ FRICTION_REFINE = 8
 
 
 @njit(error_model="numpy")
+def crosses_friction_band(v0: float, v1: float, prm: np.ndarray) -> bool:
+    """Whether a step from velocity v0 to v1 sweeps across the sharp friction band: |v| < 2 sigma
+    somewhere on it and a change larger than sigma / 2 (where the F_C kink needs finer steps)."""
+    lo = min(v0, v1)
+    hi = max(v0, v1)
+    band = 2.0 * prm[I_SIGM]
+    return hi - lo > 0.5 * prm[I_SIGM] and hi > -band and lo < band
+
+
+@njit(error_model="numpy")
 def simplified_step(y: float, v: float, p_a: float, u: int, ts: float, n_sub: int, prm: np.ndarray):
     """One sample (ts [s]) of the 3rd-order model (25)-(27); returns (y, v, p_A).
 
@@ -312,12 +322,9 @@ def simplified_step(y: float, v: float, p_a: float, u: int, ts: float, n_sub: in
     converge at about RK4 cost (see tests/test_physics.py).
     """
     h = ts / n_sub
-    band = 2.0 * prm[I_SIGM]
     for _ in range(n_sub):
         y1, v1, p1 = _simplified_rk4(y, v, p_a, u, h, prm)
-        lo = min(v, v1)
-        hi = max(v, v1)
-        if hi - lo > 0.5 * prm[I_SIGM] and hi > -band and lo < band:
+        if crosses_friction_band(v, v1, prm):
             hf = h / FRICTION_REFINE
             for _ in range(FRICTION_REFINE):
                 y, v, p_a = _simplified_rk4(y, v, p_a, u, hf, prm)

@@ -42,7 +42,8 @@ from .errors import ParameterError
 from .params import ClutchParams
 from .params import (I_AA, I_BVIN, I_BVOUT, I_CVIN, I_CVOUT, I_DV, I_FC, I_KL, I_LL, I_M, I_ML, I_P0,
                      I_PS, I_R, I_RHO0, I_RLAM, I_SIGM, I_T0, I_VA0)
-from .physics import FILL, FRICTION_REFINE, HOLD, VENT, psi, simplified_rhs, simplified_step
+from .physics import (FILL, FRICTION_REFINE, HOLD, VENT, crosses_friction_band, psi, simplified_rhs,
+                      simplified_step)
 
 __all__ = ["ClutchPredictor", "MAX_SUBSTEP", "SCHEMES", "ROS4_SUBSTEPS", "ros4_step"]
 
@@ -121,13 +122,10 @@ def ros4_step(y: float, v: float, p_a: float, u: int, duration: float, n_sub: in
     prediction, so the cost is bounded: at most ``n_sub + n_refine`` steps.
     """
     h = duration / n_sub
-    band = 2.0 * prm[I_SIGM]
     refined = False
     for _ in range(n_sub):
         y1, v1, p1 = _ros4(y, v, p_a, u, h, prm)
-        lo = min(v, v1)
-        hi = max(v, v1)
-        if n_refine > 1 and not refined and hi - lo > 0.5 * prm[I_SIGM] and hi > -band and lo < band:
+        if n_refine > 1 and not refined and crosses_friction_band(v, v1, prm):
             refined = True
             hf = h / n_refine
             for _ in range(n_refine):

@@ -14,7 +14,7 @@ import pytest
 from runtime.artifact import load_tree
 from runtime.config import RuntimeConfig, load_problem_config
 from runtime.controllers import ControllerContext, ExplicitController
-from runtime.errors import ArtifactMismatch, ControllerError
+from runtime.errors import ArtifactError, ArtifactMismatch, ControllerError
 from support import ROOT, SHIPPED_TREE
 
 PREVIEW_CONFIG = ROOT / "configs" / "clutch-preview.toml"
@@ -53,6 +53,8 @@ def test_dr_zero_is_decided_by_the_constant_tree_and_the_rest_by_the_preview_tre
 def test_the_constant_tree_must_be_the_problem_without_preview(preview):
     with pytest.raises(ArtifactMismatch, match="problem hash"):
         _controller(preview, constant_tree=str(PREVIEW_TREE))
+    with pytest.raises(ArtifactError, match="no such file"):
+        _controller(preview, constant_tree="no-such-tree.npz")
     with pytest.raises(ControllerError, match="only the option constant_tree"):
         _controller(preview, constant_tree=str(SHIPPED_TREE), depth=3)
     with pytest.raises(ControllerError, match="expected the path"):

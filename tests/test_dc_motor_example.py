@@ -70,6 +70,7 @@ def test_coulomb_friction_holds_the_shaft_at_rest(motor):
     assert x[0] == 1.5 and x[1] == 0.0
 
 
+@pytest.mark.slow  # a tree build and numba compiles of the motor's kernels
 def test_explicit_tracks_like_exact_on_the_plant_with_noise(motor, coarse_tree):
     """5 noise seeds, the plant model (current, friction): no violation, cost within 5 % of exact."""
     noise = {"theta": 0.002, "omega": 0.05}
@@ -85,6 +86,7 @@ def test_explicit_tracks_like_exact_on_the_plant_with_noise(motor, coarse_tree):
     assert max(final) < 0.03                                 # parked at r = 1 rad after the last step
 
 
+@pytest.mark.slow  # needs the built tree
 def test_the_clutch_runtime_and_bench_refuse_this_problem_in_one_line(coarse_tree, capsys):
     """qempc-hil and qempc-runtime run the clutch contract only: the motor's problem file or tree
     is refused with exit status 2 and one line naming the file and what it is."""

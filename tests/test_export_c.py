@@ -203,6 +203,7 @@ ARM = {"m4f": ["-mcpu=cortex-m4", "-mfpu=fpv4-sp-d16", "-mfloat-abi=hard"],
        "m7": ["-mcpu=cortex-m7", "-mfpu=fpv5-d16", "-mfloat-abi=hard"]}
 
 
+@pytest.mark.slow  # four compilers and cppcheck per layout
 @pytest.mark.parametrize("layout", ["standard", "compact"])
 def test_the_export_builds_without_warnings_on_every_toolchain_and_keeps_only_misra_deviations(tmp_path, layout):
     """gcc and clang (-Weverything) on the host, arm-none-eabi-gcc for Cortex-M4F and M7, all

@@ -121,3 +121,8 @@ class StaleFreshness(AuthError, reason="stale_freshness"):
 
 class KeyFileError(DbcError, ConfigError):
     """A SecOC key file is missing, unreadable, readable by others or holds bad keys."""
+
+
+class ContractTableError(DbcError, ConfigError):
+    """A contract table (``*.contract.toml``) or its DBC cannot be used: one line naming the
+    file, the table and the key (or the DBC's message and signal) that is wrong."""

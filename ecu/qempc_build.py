@@ -33,6 +33,7 @@ MAIN = HERE / "qempc_harness_main.c"
 GCC_WARN = ["-std=c99", "-Wall", "-Wextra", "-Wpedantic", "-Wconversion", "-Werror"]
 CLANG_WARN = ["-std=c99", "-Weverything", "-Werror"]
 M4F = ["-mcpu=cortex-m4", "-mfpu=fpv4-sp-d16", "-mfloat-abi=hard", "-mthumb"]
+M7 = ["-mcpu=cortex-m7", "-mfpu=fpv5-d16", "-mfloat-abi=hard", "-mthumb"]
 # exact IEEE double arithmetic as Python's: no fused multiply-add contraction
 FP = ["-ffp-contract=off"]
 SANITIZE = ["-fsanitize=address,undefined", "-fno-sanitize-recover=all", "-fno-omit-frame-pointer"]
@@ -62,18 +63,22 @@ def _run(cmd: list[str]) -> subprocess.CompletedProcess:
     return subprocess.run(cmd, capture_output=True, text=True)
 
 
-def warning_gates(src: Sources) -> dict[str, list[str]]:
+def warning_gates(src: Sources, m7: bool = False, harness: bool = True) -> dict[str, list[str]]:
     """Compile every source with each installed compiler's gate: {compiler: [diagnostics]}
-    (an empty list: 0 warnings; a missing compiler is left out)."""
+    (an empty list: 0 warnings; a missing compiler is left out). ``m7``: also arm-none-eabi-gcc
+    for Cortex-M7 (``arm-none-eabi-gcc-m7``); ``harness``: the test harness too."""
     gates = {"gcc": (["gcc"] + GCC_WARN, []),
              "clang": (["clang"] + CLANG_WARN, ["-Wno-padded"]),
              "arm-none-eabi-gcc": (["arm-none-eabi-gcc"] + GCC_WARN + M4F + ["-Os"], [])}
+    if m7:
+        gates["arm-none-eabi-gcc-m7"] = (["arm-none-eabi-gcc"] + GCC_WARN + M7 + ["-Os"], [])
     out: dict[str, list[str]] = {}
     for name, (cmd, generated_extra) in gates.items():
         if shutil.which(cmd[0]) is None:
             continue
         diags: list[str] = []
-        for path, extra in [(p, []) for p in src.core + HARNESS] + [(p, generated_extra) for p in src.generated]:
+        for path, extra in ([(p, []) for p in src.core + (HARNESS if harness else [])]
+                            + [(p, generated_extra) for p in src.generated]):
             obj = src.out_dir / f"{path.stem}.{name}.o"
             res = _run(cmd + extra + FP + src.includes() + ["-c", str(path), "-o", str(obj)])
             text = (res.stdout + res.stderr).strip()
@@ -104,11 +109,14 @@ def core_imports(src: Sources) -> set[str]:
 
 
 def build_shared(src: Sources, cc: str = "gcc", defines: tuple[str, ...] = (),
-                 name: str = "libqempc_rx.so", opt: str = "-O2") -> Path:
-    """The core + harness as a shared library for ctypes (``defines``: e.g. QEMPC_CRC8_POLY=0x2F)."""
+                 name: str = "libqempc_rx.so", opt: str = "-O2", harness: bool = True,
+                 libs: tuple[str, ...] = ()) -> Path:
+    """The core + harness (``harness``) as a shared library for ctypes (``defines``: e.g.
+    QEMPC_CRC8_POLY=0x2F; ``libs``: e.g. ``-lm``)."""
     lib = src.out_dir / name
     cmd = [cc, "-std=c99", opt, "-fPIC", "-shared", *FP, *src.includes(),
-           *[f"-D{d}" for d in defines], *map(str, src.core + src.generated + HARNESS), "-o", str(lib)]
+           *[f"-D{d}" for d in defines], *map(str, src.core + src.generated + (HARNESS if harness else [])),
+           "-o", str(lib), *libs]
     res = _run(cmd)
     if res.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)}\n{res.stderr}")

@@ -166,8 +166,10 @@ def generate(out_dir: Path, dbc_path: Path | None = None, db_name: str = "clutch
          "#endif", ""]
     for msg in msgs:
         snake = camel_to_snake_case(msg.name)
-        names = ", ".join(f'"{s.name}"' for s in value_signals(msg))
-        c += [f"static const char *const names_{snake}[] = {{{names}}};", "",
+        sigs = value_signals(msg)
+        names = ", ".join(f'"{s.name}"' for s in sigs)
+        # the explicit size: cppcheck's MISRA 9.2 check reads a one-string list without it as a braced char array
+        c += [f"static const char *const names_{snake}[{len(sigs)}u] = {{{names}}};", "",
               _unpack_function(db_name, msg), ""]
     c.append("const qempc_msg_desc_t qempc_contract[QEMPC_N_MESSAGES] = {")
     for msg in msgs:

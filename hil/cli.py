@@ -55,6 +55,8 @@ from runtime.contract import REFERENCE
 from .report import DEFAULT_NOISE_SEEDS
 from .rig import CLOCKS, VELOCITY_SOURCES, player_horizon
 
+from .player import DEFAULT_FOLLOW_TIMEOUT
+
 if TYPE_CHECKING:
     from .player import ReferencePlayer
 
@@ -171,8 +173,27 @@ def _add_run(sub) -> None:
     add_tree_argument(run)
     _add_run_options(run)
     add_config_arguments(run)
+    _add_contract_options(run)
     add_bus_arguments(run, "bus arguments (python-can; default: an in-process virtual channel)")
     run.set_defaults(func=cmd_run)
+
+
+def _add_contract_options(run: argparse.ArgumentParser) -> None:
+    g = run.add_argument_group(
+        "a problem of your own (--contract)",
+        "Your plant model behind your DBC: --config is the problem file ([problem] model = ...), --tree its "
+        "tree, --profile a reference of qempc-partition simulate's form (step:T0=R0,..., ramp:..., const:R "
+        "or a CSV) and --duration is required. Writes seed<N>/ (cycles.csv, truth.csv, bus.blf, "
+        "summary.json) per noise seed, metrics.json and tracking.png.")
+    g.add_argument("--contract", metavar="TOML", type=Path, default=None,
+                   help="the contract table (NAME.contract.toml) of your DBC and problem")
+    g.add_argument("--noise", metavar="NAME=STD,...", default=None,
+                   help="sensor noise per design state (SI), on the signal that measures it ([plant] of the "
+                        "contract), e.g. theta=0.002")
+    g.add_argument("--noise-seeds", metavar="N", type=count, default=1,
+                   help="runs with noise seeds --seed (default 0) .. --seed + N - 1")
+    g.add_argument("--s0", metavar="NAME=VALUE,...", default=None,
+                   help="initial design state (default: the centre of the problem's box)")
 
 
 def _add_compare(sub) -> None:
@@ -256,11 +277,27 @@ def _add_play_and_metrics(sub) -> None:
         description="Send ClutchReference = r(t) of a profile every 10 ms on absolute deadlines "
                     "(the TCU side of a run with separate processes), each followed by "
                     "ClutchPreview = r(t + N Ts) with the horizon N x Ts of --config's problem, "
-                    "until the profile ends (or --duration), Ctrl-C or SIGTERM.")
+                    "until the profile ends (or --duration), Ctrl-C or SIGTERM. With --follow on "
+                    "the plant's time instead: r(0) at once, then r(t_k+1) for each plant sample k "
+                    "once the controller answered it (for qempc-plant serve --clock lockstep "
+                    "--wait-for ClutchReference: deterministic across processes).")
     play.add_argument("--profile", metavar="NAME|FILE", default="clutch-typical",
                       help="built-in profile name or .toml/.csv file")
     play.add_argument("--duration", metavar="S", type=positive_float, default=None,
-                      help="seconds to play (default: the profile's duration; the last value is held)")
+                      help="seconds to play (default: the profile's duration, with --follow until "
+                           "Ctrl-C / SIGTERM; the last value is held)")
+    play.add_argument("--follow", action="store_true",
+                      help="play on the plant's time: count its samples by its PlantTruth frames (the "
+                           "first is sample 0, AliveCounter jumps count lost frames) and send r(t_k+1) "
+                           "when the controller answered sample k (a ValveCommand) or after "
+                           "--follow-timeout; start it after a lockstep plant that waits for it")
+    play.add_argument("--follow-timeout", metavar="S", type=positive_float, default=DEFAULT_FOLLOW_TIMEOUT,
+                      help="with --follow: wall seconds to wait for the controller's answer to a sample "
+                           "(a dropped or rejected trigger frame has none) before the next reference")
+    play.add_argument("--fault", metavar="SPEC", type=_fault, action="append", default=[],
+                      help=f"inject a fault on the player's frames ({REFERENCE} or ClutchPreview), "
+                           f"{FAULT_SPEC} (profile seconds); repeatable, e.g. "
+                           f"--fault drop:{REFERENCE}:1.0:1.3")
     play.add_argument("--config", metavar="TOML", type=Path, default=None,
                       help="problem file: ClutchPreview = r(t + N Ts) with its horizon N x Ts "
                            f"(default: {CONFIG_FOUND})")
@@ -343,6 +380,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     """``run``: one closed-loop run; prints its key figures and where the files are."""
     from .run import RunOptions, run_hil
 
+    if args.contract is not None:
+        return _run_contract(args)
     require_clutch(None, args.config)
     problem, runtime = load_configs(args)
     tree = tree_for(args.tree, runtime.controller.name)
@@ -364,6 +403,41 @@ def cmd_run(args: argparse.Namespace) -> int:
         bus_log=args.bus_log, plot=not args.no_plot, key_file=args.key_file))
     _print_run(result)
     status = stopped_status(bool(result.summary.get("interrupted")), bounded=True)   # a profile's end
+    if status != EXIT_OK:
+        print(f"{PROG}: interrupted; the files hold what was run", file=sys.stderr)
+    return status
+
+
+def _run_contract(args: argparse.Namespace) -> int:
+    """``run --contract``: a problem of your own over its contract, each noise seed."""
+    from partition_tools.cli import named_values, state_values
+    from partition_tools.problems import load_problem
+
+    from .contract_run import ContractRunOptions, run_contract_hil
+
+    if args.config is None or args.tree is None or args.duration is None:
+        raise UsageError("--contract needs --config (the problem file), --tree and --duration")
+    if args.key_file is not None:
+        raise UsageError("--key-file with --contract: SecOC is the clutch contract's only")
+    problem = load_problem(args.config)
+    noise = named_values(args.noise, "--noise", problem.state_names) if args.noise else {}
+    if args.noise_seeds > 1 and not noise:
+        raise UsageError("--noise-seeds > 1 needs --noise NAME=STD,... (without noise every seed is the same run)")
+    first = args.seed if args.seed is not None else 0
+    factory = (lambda: open_bus(args)) if bus_given(args) else None
+    report = run_contract_hil(ContractRunOptions(
+        contract=args.contract, config=args.config, tree=args.tree, profile=args.profile, duration=args.duration,
+        out_dir=args.out, clock=args.clock, seeds=tuple(range(first, first + args.noise_seeds)), noise=noise,
+        s0=state_values(args.s0, "--s0", problem) if args.s0 else None,
+        faults=tuple(args.fault), runtime=args.runtime_config, bus_factory=factory, plot=not args.no_plot))
+    m = report["metrics"]
+    print(f"{report['problem']} over CAN ({args.clock}), {len(m['seeds'])} seed(s) {m['seeds']}, profile {args.profile}")
+    for key in ("cost", "violations", "switches", "rms_error", "max_abs_error"):
+        print(f"  {key:14s} {m['mean'][key]:.6g} [{m['min'][key]:.6g}, {m['max'][key]:.6g}]")
+    print(f"  failsafe cycles {sum(report['failsafe_cycles'].values())}, deadline misses "
+          f"{sum(report['deadline_misses'].values())}")
+    print(f"wrote {args.out / 'metrics.json'}" + (f", {report['figure']}" if report.get("figure") else ""))
+    status = stopped_status(bool(report["interrupted"]), bounded=True)   # the duration's end
     if status != EXIT_OK:
         print(f"{PROG}: interrupted; the files hold what was run", file=sys.stderr)
     return status
@@ -427,6 +501,20 @@ def play_status(player, t: float, duration: float) -> str:
     return f"{line} on {getattr(player.bus, 'channel_info', 'the bus')}"
 
 
+def follow_status(player, duration: Optional[float]) -> str:
+    """The status line of ``play --follow``: profile, plant sample and its time, r, frames sent."""
+    k = max(player.plant_sample, 0)
+    t = k * player.period
+    end = "" if duration is None else f" / {duration:.2f}"
+    line = (f"{player.profile.name}  following: plant sample {player.plant_sample} (t={t:.2f}{end} s)  "
+            f"r={1e3 * player.profile.value(t):.2f} mm  sent {player.sent} {REFERENCE}")
+    if player.unanswered:
+        line += f", unanswered samples {player.unanswered}"
+    if player.send_errors:
+        line += f", send errors {player.send_errors}"
+    return f"{line} on {getattr(player.bus, 'channel_info', 'the bus')}"
+
+
 def cmd_play(args: argparse.Namespace) -> int:
     """``play``: the reference player on the bus until the profile ends, Ctrl-C or SIGTERM.
 
@@ -436,37 +524,67 @@ def cmd_play(args: argparse.Namespace) -> int:
     from .player import ReferencePlayer
     from .profiles import resolve_profile
 
+    from plant_emulator.faults import InjectedFault
+
+    from .rig import TCU_MESSAGES
+
     stop = getattr(args, "stop", None)
     profile = resolve_profile(args.profile)
-    duration = profile.duration if args.duration is None else args.duration
+    follow = getattr(args, "follow", False)
+    duration = (None if follow else profile.duration) if args.duration is None else args.duration
+    faults = []
+    for i, spec in enumerate(getattr(args, "fault", [])):
+        if spec["message"] not in TCU_MESSAGES:
+            raise UsageError(f"--fault {spec['kind']}:{spec['message']}: the player sends only "
+                             f"{' and '.join(TCU_MESSAGES)}")
+        faults.append(InjectedFault.from_mapping(spec, f"--fault[{i}]"))
     keys = load_keys(args.key_file)
     if keys is not None:
         args.fd = True      # the secured PDUs are CAN FD frames (python-can's --fd)
     bus = open_bus(args)
     try:
         player = ReferencePlayer(bus, profile, preview_horizon=player_horizon(load_problem_config(args.config)),
-                                 keys=keys)
+                                 keys=keys, faults=faults)
         if stop is not None:
             stop.bind(player.request_stop)
-        _play(player, duration, args.quiet)
+        if follow:
+            _play(player, duration, args.quiet, follow_timeout=args.follow_timeout)
+        else:
+            _play(player, duration, args.quiet)
     finally:
         bus.shutdown()
     if stop is not None:
         stop.finish()
-    print(json.dumps({"profile": profile.name, "sent": player.sent, "send_errors": player.send_errors}))
-    return stopped_status(stop is not None and stop.requested, bounded=True)   # the profile's end, or --duration
+    result = {"profile": profile.name, "sent": player.sent, "send_errors": player.send_errors}
+    if follow:
+        result.update(plant_samples=player.plant_sample + 1, plant_frames_lost=player.plant_frames_lost,
+                      unanswered=player.unanswered, rx_errors=player.rx_errors)
+    if faults:
+        result["faults_applied"] = {f"{k}:{m}": n for (k, m), n in player.faults.applied.items()}
+    print(json.dumps(result))
+    # the profile's end, or --duration; following without --duration: the signal is the normal end
+    return stopped_status(stop is not None and stop.requested, bounded=duration is not None)
 
 
-def _play(player: "ReferencePlayer", duration: float, quiet: bool) -> None:
-    """Run the player to its end (or a stop request), with a status line a second unless ``quiet``."""
+def _play(player: "ReferencePlayer", duration: Optional[float], quiet: bool,
+          follow_timeout: Optional[float] = None) -> None:
+    """Run the player to its end (or a stop request), with a status line a second unless ``quiet``;
+    with ``follow_timeout`` on the plant's time (:meth:`ReferencePlayer.follow`)."""
     t0 = time.monotonic()
-    thread = player.start(duration)
+    if follow_timeout is None:
+        thread = player.start(duration)
+    else:
+        thread = player.start_following(duration, follow_timeout)
     next_status = t0 + STATUS_INTERVAL
     while thread.is_alive():
         thread.join(0.05)
         now = time.monotonic()
         if not quiet and now >= next_status and thread.is_alive():
-            print(play_status(player, min(now - t0, duration), duration), file=sys.stderr, flush=True)
+            if follow_timeout is None:
+                line = play_status(player, min(now - t0, duration), duration)
+            else:
+                line = follow_status(player, duration)
+            print(line, file=sys.stderr, flush=True)
             while next_status <= now:
                 next_status += STATUS_INTERVAL
     player.stop()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections.abc import Iterable
 from typing import Optional
 
@@ -14,17 +15,23 @@ from dbc.codec import FrameEncoder
 from dbc.secoc import KeyRing
 from plant_emulator.clock import PeriodicTimer
 from plant_emulator.faults import FaultInjector, InjectedFault
-from runtime.contract import PREVIEW, REFERENCE
+from runtime.contract import PREVIEW, REFERENCE, VALVE
 
 from .errors import HilConfigError
 from .profiles import ReferenceProfile
 
-__all__ = ["ReferencePlayer", "DEFAULT_PREVIEW_HORIZON", "preview_horizon_fits"]
+__all__ = ["ReferencePlayer", "DEFAULT_PREVIEW_HORIZON", "DEFAULT_FOLLOW_TIMEOUT", "FOLLOW_MESSAGE",
+           "preview_horizon_fits"]
 
 log = logging.getLogger(__name__)
 
 #: Preview horizon of a player not told the problem's [s]: N x Ts of the clutch (10 x 10 ms).
 DEFAULT_PREVIEW_HORIZON = 0.1
+#: The plant's frame a following player counts samples by (the last one the clutch plant sends
+#: per sample by default; no injected fault of the comparisons touches it).
+FOLLOW_MESSAGE = "PlantTruth"
+#: Wall seconds a following player waits for the controller's answer to a plant sample.
+DEFAULT_FOLLOW_TIMEOUT = 1.0
 
 
 def preview_horizon_fits(horizon: float) -> bool:
@@ -45,6 +52,8 @@ class ReferencePlayer:
     :param faults: faults on the player's own frames (:class:`plant_emulator.faults.InjectedFault`,
         e.g. ``drop`` of ``ClutchPreview`` from 1.0 to 1.5 s of profile time), counted in
         ``faults.applied``.
+    :param message, signal: the reference's message and signal (another contract's: give its
+        ``encoder``, whose DBC has them; the cycle time is that DBC's).
     :raises hil.errors.HilConfigError: a preview horizon ``PreviewHorizon`` cannot carry.
 
     :meth:`publish` sends the values for time t (lockstep); :meth:`start` sends
@@ -52,12 +61,26 @@ class ReferencePlayer:
     (``plant_emulator.clock.PeriodicTimer``) in a daemon thread until
     ``duration`` or :meth:`stop`. Received frames are
     discarded. Send errors are counted, never raised.
+
+    :meth:`follow` (:meth:`start_following` in a thread) plays on the plant's time instead of
+    the wall clock, for a lockstep plant in another process (``qempc-plant serve --clock lockstep
+    --wait-for ClutchReference``): r(0) at once, then for every plant sample k, counted by the
+    plant's :data:`FOLLOW_MESSAGE` frames (the first is sample 0; a jump of its AliveCounter
+    counts the samples whose frame was lost), r(t_k+1) = r((k + 1) x cycle time) as soon as the
+    controller answered sample k (a ``ValveCommand`` since the previous reference) or
+    ``answer_timeout`` wall seconds after the plant's frame (an answer counts from the sample's
+    first plant frame on: the ValveCommands before it answered earlier samples or none; the bus
+    then receives only the plant's frames and ValveCommand). The plant publishes sample k + 1 only
+    after that reference, so the controller's cycle k + 1 sees r(t_k+1) as in the in-process
+    lockstep bench (:class:`hil.drivers.BenchNode`: reference first, then the plant's frames), and
+    never a reference of a later sample. The fault windows are in plant time.
     """
 
     def __init__(self, bus: can.BusABC, profile: ReferenceProfile,
                  encoder: Optional[FrameEncoder] = None, *,
                  preview_horizon: Optional[float] = DEFAULT_PREVIEW_HORIZON,
-                 faults: Iterable[InjectedFault] = (), keys: Optional[KeyRing] = None) -> None:
+                 faults: Iterable[InjectedFault] = (), keys: Optional[KeyRing] = None,
+                 message: str = REFERENCE, signal: str = "Reference") -> None:
         if preview_horizon is not None and not preview_horizon_fits(preview_horizon):
             raise HilConfigError(f"reference player: preview horizon {preview_horizon} s does not fit "
                                  f"{PREVIEW}.PreviewHorizon")
@@ -65,12 +88,21 @@ class ReferencePlayer:
         self.profile = profile
         self.preview_horizon = preview_horizon
         self.encoder = encoder if encoder is not None else FrameEncoder(keys=keys)
-        self.faults = FaultInjector(faults, saturate=True)   # a biased reference saturates at the DBC range
-        self.period = dbc.cycle_time(REFERENCE)
+        self.message, self.signal = message, signal
+        db = None if message == REFERENCE else self.encoder.db
+        # a biased reference saturates at the DBC range
+        self.faults = FaultInjector(faults, saturate=True, db=db)
+        self.period = dbc.cycle_time(message, db)
         #: ClutchReference / ClutchPreview frames sent
         self.sent = 0
         self.preview_sent = 0
         self.send_errors = 0
+        #: following: the last plant sample seen (-1: none yet), samples whose plant frame was lost,
+        #: samples the controller did not answer within the follow timeout, receive errors
+        self.plant_sample = -1
+        self.plant_frames_lost = 0
+        self.unanswered = 0
+        self.rx_errors = 0
         self._stop = threading.Event()
         self._thread: Optional[threading.Thread] = None
 
@@ -83,7 +115,11 @@ class ReferencePlayer:
                     break
             except can.CanError:
                 break
-        msg = self.faults.encode(self.encoder, REFERENCE, {"Reference": self.profile.value(t)}, t)
+        return self._send_values(t)
+
+    def _send_values(self, t: float) -> Optional[can.Message]:
+        """r(t), then the preview r(t + H), each with the faults active at t (see :meth:`publish`)."""
+        msg = self.faults.encode(self.encoder, self.message, {self.signal: self.profile.value(t)}, t)
         sent = msg is not None and self._send(msg)
         self.sent += sent
         h = self.preview_horizon
@@ -117,6 +153,66 @@ class ReferencePlayer:
                 k = timer.wait(self._stop)
 
         self._thread = threading.Thread(target=loop, name="qempc-tcu", daemon=True)
+        self._thread.start()
+        return self._thread
+
+    def follow(self, duration: Optional[float] = None, answer_timeout: float = DEFAULT_FOLLOW_TIMEOUT) -> None:
+        """Play on the plant's time (see the class): r(0), then r(t_k+1) for every plant sample k,
+        until :meth:`stop` or, with ``duration``, until r(t) with t > ``duration`` would be next."""
+        truth_id = dbc.message(FOLLOW_MESSAGE).frame_id
+        answer_id = dbc.message(VALVE).frame_id
+        plant_ids = {m.frame_id for m in dbc.load_database().messages if "PLANT" in m.senders}
+        try:   # only what it follows: a slow player must not fall behind on the status pages
+            self.bus.set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False}
+                                  for i in sorted(plant_ids | {answer_id})])
+        except (can.CanError, NotImplementedError, OSError) as exc:
+            log.debug("reference player: no receive filter: %s", exc)
+        self._send_values(0.0)
+        seen_at: Optional[float] = None      # wall time of the plant's frame of the sample to answer
+        counter: Optional[int] = None
+        in_sample = False                     # a plant frame since the last reference: the sample is out
+        answered = False                      # a ValveCommand since the sample's first plant frame
+        while not self._stop.is_set():
+            if seen_at is not None:
+                left = seen_at + answer_timeout - time.monotonic()
+                if answered or left <= 0.0:
+                    if not answered:
+                        self.unanswered += 1
+                    t = (self.plant_sample + 1) * self.period
+                    if duration is not None and t > duration + 1e-9:
+                        return
+                    self._send_values(t)
+                    seen_at, answered, in_sample = None, False, False
+                    continue
+                wait = min(left, 0.1)
+            else:
+                wait = 0.1
+            try:
+                msg = self.bus.recv(timeout=wait)
+            except (can.CanError, OSError) as exc:
+                self.rx_errors += 1
+                if self.rx_errors == 1:
+                    log.warning("reference player: receive failed: %s", exc)
+                continue
+            if msg is None or msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
+                continue
+            if msg.arbitration_id == answer_id:
+                answered = answered or in_sample     # earlier ones answered an earlier sample
+                continue
+            if msg.arbitration_id in plant_ids and not in_sample:
+                in_sample, answered = True, False
+            if msg.arbitration_id == truth_id and len(msg.data) >= 2:
+                alive = msg.data[1] & 0x0F
+                step = 1 if counter is None else ((alive - counter) % 16 or 1)
+                self.plant_frames_lost += step - 1
+                self.plant_sample += step
+                counter, seen_at = alive, time.monotonic()
+
+    def start_following(self, duration: Optional[float] = None,
+                        answer_timeout: float = DEFAULT_FOLLOW_TIMEOUT) -> threading.Thread:
+        """:meth:`follow` in a daemon thread (ended by :meth:`stop`)."""
+        self._thread = threading.Thread(target=self.follow, args=(duration, answer_timeout),
+                                        name="qempc-tcu-follow", daemon=True)
         self._thread.start()
         return self._thread
 

@@ -59,7 +59,7 @@ from .player import ReferencePlayer, preview_horizon_fits
 from .profiles import ReferenceProfile, resolve_profile
 from .recorder import BenchCycleLog
 
-__all__ = ["RunOptions", "Setup", "Rig", "CLOCKS", "VELOCITY_SOURCES", "virtual_bus_factory"]
+__all__ = ["RunOptions", "Setup", "BenchRig", "Rig", "CLOCKS", "VELOCITY_SOURCES", "virtual_bus_factory"]
 
 CLOCKS = ("lockstep", "realtime")
 #: Velocity given to the controller: the runtime's estimate, or the plant's true velocity.
@@ -248,7 +248,70 @@ def virtual_bus_factory(channel: Optional[str] = None) -> Callable[[], can.BusAB
     return make
 
 
-class Rig:
+class BenchRig:
+    """What every bench rig shares: a bus per node from one factory (shut down with the rig), the
+    lockstep steps the drivers (:mod:`hil.drivers`) call, and the close. A subclass builds its
+    ``node``, ``loop`` and ``player`` on :meth:`_open_bus` buses, registering what it opens on
+    ``_stack``.
+
+    :param bus_factory: one bus per node (None: a new virtual channel).
+    :param lockstep_wait: see :class:`RunOptions` (used with a given ``bus_factory`` only).
+    :param command_id: the frame id of the controller's command (its answer to a sample).
+    """
+
+    def __init__(self, bus_factory: Optional[Callable[[], can.BusABC]], lockstep_wait: float,
+                 command_id: int) -> None:
+        #: wall seconds to wait for frames in lockstep (0 on the in-process virtual bus)
+        self.delivery_wait = 0.0 if bus_factory is None else float(lockstep_wait)
+        self._factory = bus_factory or virtual_bus_factory()
+        self._command_id = command_id
+        self._stack = contextlib.ExitStack()
+
+    def _open_bus(self, role: str) -> can.BusABC:
+        try:
+            bus = self._factory()
+        except (can.CanError, OSError, ValueError, ImportError) as exc:
+            raise HilError(f"cannot open the {role} bus: {type(exc).__name__}: {exc}") from exc
+        self._stack.callback(bus.shutdown)
+        return bus
+
+    # ------------------------------------------------------------------ lockstep steps
+    def controller_turn(self, t: float) -> float:
+        """Service the loop at sample time ``t`` and, if no trigger came, at its watchdog
+        deadline; returns the time of the cycle that answered."""
+        if self.loop.service(t, wait=self.delivery_wait) is not None:
+            return t
+        t_cycle = t + self.loop.grace
+        self.loop.service(t_cycle)
+        return t_cycle
+
+    def deliver_answers(self, at: float, wait: Optional[float] = None) -> int:
+        """Hand the frames waiting at the plant to it as arrived at ``at`` (simulated s), waiting
+        up to ``wait`` wall seconds (default ``delivery_wait``) for the command; returns the
+        number of command frames handed over."""
+        wait = self.delivery_wait if wait is None else wait
+        end = time.perf_counter() + wait
+        n_command = 0
+        while True:
+            timeout = 0.0 if n_command else max(0.0, end - time.perf_counter())
+            msg = self.node.receive(timeout=timeout)
+            if msg is None:
+                return n_command
+            n_command += msg.arbitration_id == self._command_id
+            self.node.handle_message(msg, arrival_time=at)
+
+    def close(self) -> None:
+        """Close the loop, the recordings, the logs and the buses (idempotent)."""
+        self._stack.close()
+
+    def __enter__(self) -> "BenchRig":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+class Rig(BenchRig):
     """Plant, control loop and reference player of one run, wired to their buses and files.
 
     :param files: ``cycles``, ``truth`` and ``bus_log`` paths.
@@ -263,25 +326,13 @@ class Rig:
     def __init__(self, setup: Setup, files: Mapping[str, Path], *,
                  bus_factory: Optional[Callable[[], can.BusABC]] = None, velocity: str = "estimator",
                  realtime: bool = False, lockstep_wait: float = 2.0) -> None:
+        super().__init__(bus_factory, lockstep_wait, dbc.message(VALVE).frame_id)
         self.setup = setup
-        #: wall seconds to wait for frames in lockstep (0 on the in-process virtual bus)
-        self.delivery_wait = 0.0 if bus_factory is None else float(lockstep_wait)
-        self._factory = bus_factory or virtual_bus_factory()
-        self._valve_id = dbc.message(VALVE).frame_id
-        self._stack = contextlib.ExitStack()
         try:
             self._build(files, velocity, realtime)
         except BaseException:
             self._stack.close()
             raise
-
-    def _open_bus(self, role: str) -> can.BusABC:
-        try:
-            bus = self._factory()
-        except (can.CanError, OSError, ValueError, ImportError) as exc:
-            raise HilError(f"cannot open the {role} bus: {type(exc).__name__}: {exc}") from exc
-        self._stack.callback(bus.shutdown)
-        return bus
 
     def _build(self, files: Mapping[str, Path], velocity: str, realtime: bool) -> None:
         s = self.setup
@@ -319,31 +370,6 @@ class Rig:
         self.player = ReferencePlayer(tcu_bus, s.profile, preview_horizon=player_horizon(s.problem),
                                       faults=s.player_faults, keys=s.keys)
 
-    # ------------------------------------------------------------------ lockstep steps
-    def controller_turn(self, t: float) -> float:
-        """Service the loop at sample time ``t`` and, if no trigger came, at its watchdog
-        deadline; returns the time of the cycle that answered."""
-        if self.loop.service(t, wait=self.delivery_wait) is not None:
-            return t
-        t_cycle = t + self.loop.grace
-        self.loop.service(t_cycle)
-        return t_cycle
-
-    def deliver_answers(self, at: float, wait: Optional[float] = None) -> int:
-        """Hand the frames waiting at the plant to it as arrived at ``at`` (simulated s), waiting
-        up to ``wait`` wall seconds (default ``delivery_wait``) for the ValveCommand; returns the
-        number of ValveCommand frames handed over."""
-        wait = self.delivery_wait if wait is None else wait
-        end = time.perf_counter() + wait
-        n_valve = 0
-        while True:
-            timeout = 0.0 if n_valve else max(0.0, end - time.perf_counter())
-            msg = self.node.receive(timeout=timeout)
-            if msg is None:
-                return n_valve
-            n_valve += msg.arbitration_id == self._valve_id
-            self.node.handle_message(msg, arrival_time=at)
-
     # ------------------------------------------------------------------ the end
     def summary(self) -> dict[str, Any]:
         """The nodes' counters (plant, loop, player)."""
@@ -357,13 +383,3 @@ class Rig:
         """Counters of the run's logs (frames / rows on disk, dropped, rotations, complete)."""
         return {"cycles": self.cycle_log.log.stats(), "truth": self.truth.stats(),
                 "bus_log": self.bus_log.stats()}
-
-    def close(self) -> None:
-        """Close the loop, the recordings, the logs and the buses (idempotent)."""
-        self._stack.close()
-
-    def __enter__(self) -> "Rig":
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        self.close()

@@ -321,7 +321,7 @@ def cmd_compress(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def _named_values(text: str, option: str, names: Sequence[str]) -> dict[str, float]:
+def named_values(text: str, option: str, names: Sequence[str]) -> dict[str, float]:
     """``"NAME=VALUE,..."`` -> {NAME: float}; the names must be ``names``."""
     out: dict[str, float] = {}
     for item in (part.strip() for part in text.split(",")):
@@ -339,6 +339,18 @@ def _named_values(text: str, option: str, names: Sequence[str]) -> dict[str, flo
     return out
 
 
+def state_values(text: str, option: str, problem: Any) -> list[float]:
+    """``"NAME=VALUE,..."`` giving every design state of ``problem``, in its order.
+
+    :raises qempc.cli.UsageError: a malformed list, an unknown name or a state left out
+    """
+    values = named_values(text, option, problem.state_names)
+    missing = [n for n in problem.state_names if n not in values]
+    if missing:
+        raise UsageError(f"{option} {text!r}: give every state of {problem.name!r}: missing {', '.join(missing)}")
+    return [values[n] for n in problem.state_names]
+
+
 def cmd_simulate(args: argparse.Namespace) -> int:
     """Closed loop without CAN: controllers against the problem's model; record, metrics, plot."""
     from .problems import load_problem
@@ -351,14 +363,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         raise UsageError("simulate: give --tree NPZ (the explicit controller) or --controller NAME")
     if len(set(names)) != len(names):
         raise UsageError(f"simulate: --controller given twice: {names}")
-    s0 = None
-    if args.s0:
-        values = _named_values(args.s0, "--s0", problem.state_names)
-        missing = [n for n in problem.state_names if n not in values]
-        if missing:
-            raise UsageError(f"--s0 {args.s0!r}: give every state of {problem.name!r}: missing {', '.join(missing)}")
-        s0 = [values[n] for n in problem.state_names]
-    noise = _named_values(args.noise, "--noise", problem.state_names) if args.noise else None
+    s0 = state_values(args.s0, "--s0", problem) if args.s0 else None
+    noise = named_values(args.noise, "--noise", problem.state_names) if args.noise else None
     if args.noise_seeds > 1 and not noise:
         raise UsageError("--noise-seeds > 1 needs --noise NAME=STD,... (without noise every seed is the same run)")
     controllers = {n: make_controller(problem, n, tree=args.tree) for n in names}

@@ -109,7 +109,7 @@ from .problem import PlantModel, Problem
 
 __all__ = ["SimulationError", "Reference", "Simulator", "Metrics", "SimulationResult", "Spread", "SeedRuns",
            "simulate", "simulate_seeds", "make_controller", "check_tree",
-           "controller_names", "write_records", "MODELS"]
+           "controller_names", "write_records", "MODELS", "sample_cost", "record_metrics", "initial_state"]
 
 log = logging.getLogger(__name__)
 
@@ -438,9 +438,7 @@ class Simulator:
         return self.k * self.problem.Ts
 
     def _init(self, xt: np.ndarray) -> np.ndarray:
-        s = np.empty(self.problem.n_state, dtype=np.float64)
-        self.problem.kernels.init(np.ascontiguousarray(xt, dtype=np.float64), self.problem.theta, s)
-        return s
+        return initial_state(self.problem, xt)
 
     def _measure(self) -> None:
         p = self.problem
@@ -467,9 +465,7 @@ class Simulator:
             u = self.fallback if self.fallback is not None else (
                 self._u_prev if self._u_prev is not None else levels[(len(levels) - 1) // 2])
         t, r = self.t, float(self.reference(self.t))
-        xt_true = p.parameters_at(self._s_true, t, self.reference)
-        cost = p.stage_cost(self._init(xt_true), u, xt_true)
-        y = float(p.kernels.output(self._s_true, p.theta))
+        y, cost = sample_cost(p, self._s_true, t, self.reference, u)
         self._rows.append((t, r, y, self._s_true, self._s_meas, self._xt, u, cost, feasible, leaf,
                            self._x.copy(), fell_back))
         self._x = np.array(self.plant.advance(self._x, u, p.Ts), dtype=np.float64)
@@ -495,22 +491,46 @@ class Simulator:
         feasible, leaf, fell_back = col(8, bool), col(9, np.int64), col(11, bool)
         plant_names = tuple(self.plant.state_names) if self.model == "plant" else ()
         x_plant = mat(10, len(plant_names)) if plant_names else np.zeros((n, 0))
-        err = y - r
-        later = y[1:]
-        outside = np.maximum(np.maximum(p.y_min - later, later - p.y_max), 0.0) if n > 1 else np.zeros(0)
-        metrics = Metrics(
-            samples=n, cost=float(np.sum(cost)), cost_per_sample=float(np.mean(cost)) if n else math.nan,
-            violations=int(np.count_nonzero(outside > 0)), max_violation=float(np.max(outside, initial=0.0)),
-            switches=int(np.count_nonzero(np.diff(u))), infeasible=int(np.count_nonzero(~feasible)),
-            fallbacks=int(np.count_nonzero(fell_back)),
-            rms_error=float(np.sqrt(np.mean(err ** 2))) if n else math.nan,
-            max_abs_error=float(np.max(np.abs(err), initial=0.0)),
-            final_abs_error=float(abs(err[-1])) if n else math.nan)
+        metrics = record_metrics(p, r, y, u, cost, feasible, fell_back)
         return SimulationResult(
             problem=p.name, controller=controller, seed=self.seed, model=self.model, Ts=p.Ts,
             state_names=tuple(p.state_names), param_names=tuple(p.param_names), plant_names=plant_names,
             t=t, r=r, y=y, s=mat(3, p.n_state), s_meas=mat(4, p.n_state), xt=mat(5, p.n_params), u=u, cost=cost,
             feasible=feasible, leaf=leaf, x_plant=x_plant, metrics=metrics)
+
+
+def sample_cost(problem: Problem, s_true: np.ndarray, t: float, reference: Callable[[float], float],
+                u: int) -> tuple[float, float]:
+    """(y, stage cost) of one sample: the problem's output and cost of its true design state."""
+    p = problem
+    xt_true = p.parameters_at(s_true, t, reference)
+    return float(p.kernels.output(s_true, p.theta)), p.stage_cost(initial_state(p, xt_true), u, xt_true)
+
+
+def initial_state(problem: Problem, xt: np.ndarray) -> np.ndarray:
+    """The design model's initial state s_0 of the parameter vector ``xt`` (the ``init`` kernel)."""
+    s = np.empty(problem.n_state, dtype=np.float64)
+    problem.kernels.init(np.ascontiguousarray(xt, dtype=np.float64), problem.theta, s)
+    return s
+
+
+def record_metrics(problem: Problem, r: np.ndarray, y: np.ndarray, u: np.ndarray, cost: np.ndarray,
+                   feasible: np.ndarray, fell_back: np.ndarray) -> Metrics:
+    """The :class:`Metrics` of a closed-loop record (one entry per sample), wherever it was run
+    (this simulator, or the HIL over CAN)."""
+    p = problem
+    n = len(y)
+    err = y - r
+    later = y[1:]
+    outside = np.maximum(np.maximum(p.y_min - later, later - p.y_max), 0.0) if n > 1 else np.zeros(0)
+    return Metrics(
+        samples=n, cost=float(np.sum(cost)), cost_per_sample=float(np.mean(cost)) if n else math.nan,
+        violations=int(np.count_nonzero(outside > 0)), max_violation=float(np.max(outside, initial=0.0)),
+        switches=int(np.count_nonzero(np.diff(u))), infeasible=int(np.count_nonzero(~feasible)),
+        fallbacks=int(np.count_nonzero(fell_back)),
+        rms_error=float(np.sqrt(np.mean(err ** 2))) if n else math.nan,
+        max_abs_error=float(np.max(np.abs(err), initial=0.0)),
+        final_abs_error=float(abs(err[-1])) if n else math.nan)
 
 
 def _samples(problem: Problem, duration: float) -> int:

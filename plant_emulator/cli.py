@@ -136,6 +136,16 @@ def build_parser() -> argparse.ArgumentParser:
                      help="simulated seconds (default: until Ctrl-C / SIGTERM)")
     srv.add_argument("--out", metavar="DIR", type=Path, default=None,
                      help="output directory for the recording and bus log (default: record nothing)")
+    srv.add_argument("--wait-for", metavar="MESSAGE", default=None,
+                     help="lockstep clock: before publishing each sample (sample 0 included) also wait "
+                          "for a frame of this message of another node, e.g. ClutchReference from "
+                          "qempc-hil play --follow (the reference of the sample: deterministic across "
+                          "processes); before sample 0 until it comes, then up to --wait-timeout; the "
+                          "plant then receives only ValveCommand and this message (bus filter) "
+                          "(default: publish on the answer alone)")
+    srv.add_argument("--wait-timeout", metavar="S", type=positive_float, default=None,
+                     help="with --wait-for: wall seconds to wait for its frame after the answer "
+                          "(default: the answer timeout)")
     srv.add_argument("-q", "--quiet", action="store_true",
                      help="no status line (by default one line a second on stderr: valve, y, p_A, "
                           "frame rates per message, rejected frames by reason)")
@@ -172,8 +182,22 @@ def _check_bus_log_name(name: str) -> None:
 
 
 def _make_clock(args: argparse.Namespace, config: NodeConfig) -> Clock:
+    wait_for = getattr(args, "wait_for", None)
+    if wait_for is None and getattr(args, "wait_timeout", None) is not None:
+        raise UsageError("--wait-timeout: only with --wait-for")
+    if wait_for is not None:
+        if args.clock != "lockstep":
+            raise UsageError("--wait-for: only with --clock lockstep (the real-time clock waits for nobody)")
+        import dbc
+
+        others = [m.name for m in dbc.load_database().messages if "PLANT" not in m.senders]
+        if wait_for not in others:
+            raise UsageError(f"--wait-for {wait_for!r}: not a message of another node; one of {', '.join(others)}")
     if args.clock == "lockstep":
-        return LockstepClock(answer_timeout=config.answer_timeout)
+        if wait_for is None:
+            return LockstepClock(answer_timeout=config.answer_timeout)
+        return LockstepClock(answer_timeout=config.answer_timeout, wait_for=wait_for,
+                             wait_timeout=args.wait_timeout)
     return RealtimeClock(late_tolerance=config.late_tolerance)
 
 
@@ -250,6 +274,14 @@ def _run(args: argparse.Namespace) -> int:
         args.fd = True      # the secured PDUs are CAN FD frames (python-can's --fd)
     with contextlib.ExitStack() as stack:
         node_bus = _open_bus(args, stack)
+        wait_for = getattr(args, "wait_for", None)
+        if wait_for is not None:
+            # a slow plant (an emulated machine) must not fall behind on frames it ignores: with a
+            # backlog the socket drops frames, the awaited one among them
+            import dbc
+
+            node_bus.set_filters([{"can_id": dbc.message(name).frame_id, "can_mask": 0x7FF, "extended": False}
+                                  for name in ("ValveCommand", wait_for)])
         stop = stack.enter_context(graceful_stop(clock.stop, prog=PROG,
                                                  stopping="stopping after the current sample"))
         wall0 = time.perf_counter()

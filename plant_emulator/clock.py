@@ -9,7 +9,12 @@ Two ways to let simulated time pass:
   them, applies it, then simulates the next sample. Deterministic and as fast
   as the controller answers; for tests and CI. With ``answer_timeout=None`` it
   does not wait at all: one sample per scheduled step, commands that happen to
-  be on the bus are applied between steps.
+  be on the bus are applied between steps. With ``wait_for`` (a message name,
+  e.g. ``ClutchReference``) it also waits, before it publishes each sample
+  (sample 0 included), for a frame of that message received since the previous
+  publication: the reference of the sample from a TCU in another process
+  (``qempc-hil play --follow``), so that the controller's cycle k sees r(t_k) as
+  in the in-process lockstep bench, whatever the speed of each process.
 - :class:`RealtimeClock`: sample k is simulated and published at the absolute
   deadline ``t0 + k * Ts`` on :func:`time.monotonic` (never a sum of relative
   sleeps, so there is no drift). Between deadlines the node blocks on the bus
@@ -89,9 +94,14 @@ class ClockStats:
     max_lateness: float = 0.0
     answer_timeouts: int = 0
     stopped: bool = False
+    #: lockstep with ``wait_for``: samples published without the awaited frame (None: not waiting)
+    wait_timeouts: Optional[int] = None
 
     def as_dict(self) -> dict:
-        return dict(self.__dict__)
+        out = dict(self.__dict__)
+        if out["wait_timeouts"] is None:    # a clock that waits for no frame: the keys as before
+            del out["wait_timeouts"]
+        return out
 
 
 class Clock(abc.ABC):
@@ -151,23 +161,89 @@ class LockstepClock(Clock):
         a ValveCommand frame (valid or not); on timeout the sample is simulated
         anyway with the command logic of the node (hold, then close) and counted
         in ``ClockStats.answer_timeouts``. ``None`` or 0: never wait.
-    :raises PlantConfigError: for a negative ``answer_timeout``.
+    :param wait_for: a message name (None: none): before publishing a sample, also wait
+        for a frame of it (valid or not) received since the previous publication, as
+        counted by the node (``node.stats.received``); the frames stamped before the run (queued
+        while the node was set up) are discarded unhandled, but for that message; before sample 0
+        without a limit
+        (until the frame or :meth:`stop`), then up to ``wait_timeout`` wall seconds
+        after the answer (or its timeout); a sample published without it counts in
+        ``ClockStats.wait_timeouts``.
+    :param wait_timeout: see ``wait_for`` (None: ``answer_timeout``, at least 1 s when that is 0).
+    :raises PlantConfigError: for a negative ``answer_timeout`` or a ``wait_timeout`` not > 0.
     """
 
     name = "lockstep"
 
-    def __init__(self, answer_timeout: Optional[float] = 1.0) -> None:
+    def __init__(self, answer_timeout: Optional[float] = 1.0, wait_for: Optional[str] = None,
+                 wait_timeout: Optional[float] = None) -> None:
         super().__init__()
         if answer_timeout is not None and not answer_timeout >= 0.0:
             raise PlantConfigError(f"answer_timeout: must be >= 0 s or None, got {answer_timeout!r}")
+        if wait_timeout is not None and not wait_timeout > 0.0:
+            raise PlantConfigError(f"wait_timeout: must be > 0 s, got {wait_timeout!r}")
         self.answer_timeout = answer_timeout or 0.0
+        self.wait_for = wait_for
+        self._wait_id: Optional[int] = None
+        if wait_for is not None:
+            import dbc      # plant_emulator may import dbc; only a waiting clock needs it
+            from dbc.errors import ContractError
+
+            try:
+                self._wait_id = dbc.message(wait_for).frame_id
+            except ContractError as exc:
+                raise PlantConfigError(f"wait_for: no message {wait_for!r} in the DBC") from exc
+        self.wait_timeout = wait_timeout if wait_timeout is not None else (self.answer_timeout or 1.0)
+
+    def _frames_seen(self, node: ClockedNode) -> int:
+        """Frames of ``wait_for`` the node has received so far."""
+        try:
+            return int(node.stats.received.get(self.wait_for, 0))   # type: ignore[attr-defined]
+        except AttributeError:
+            raise PlantConfigError(f"wait_for {self.wait_for!r}: the node does not count received "
+                                   "frames by message (stats.received)") from None
+
+    def _wait_frame(self, node: ClockedNode, seen: int, timeout: Optional[float]) -> bool:
+        """Handle frames until one more of ``wait_for`` than ``seen`` was received (True), up to
+        ``timeout`` wall seconds (None: until :meth:`stop`)."""
+        end = None if timeout is None else time.perf_counter() + timeout
+        while self._frames_seen(node) <= seen:
+            if self.stop_requested:
+                return False
+            wait = 0.1 if end is None else min(0.1, end - time.perf_counter())
+            if wait <= 0.0:
+                return False
+            msg = node.receive(timeout=wait)
+            if msg is not None:
+                node.handle_message(msg)
+        return True
 
     def run(self, node: ClockedNode, duration: Optional[float] = None,
             on_sample: Optional[SampleCallback] = None) -> ClockStats:
         stats = ClockStats(clock=self.name)
         n = self._n_samples(node, duration)
         wall0 = time.perf_counter()
+        waiting = self.wait_for is not None
+        if waiting:
+            stats.wait_timeouts = 0
+            # what queued while the node was set up (a controller's watchdog cycles, possibly
+            # already cut by a full socket buffer) is no part of the run: frames stamped before
+            # now are dropped unhandled, but for the awaited message
+            t_run = time.time()
+            while True:
+                msg = node.receive(timeout=0.0)
+                if msg is None:
+                    break
+                if msg.timestamp >= t_run or msg.arbitration_id == self._wait_id:
+                    node.handle_message(msg)
+                    if msg.timestamp >= t_run:
+                        break
+            log.info("lockstep: waiting for the first %s frame before sample 0", self.wait_for)
+            if not self._wait_frame(node, 0, None):
+                self._finish(node, stats, wall0)     # stopped before sample 0
+                return stats
         node.start()
+        seen = self._frames_seen(node) if waiting else 0
         if on_sample is not None:
             on_sample(node.t)
         while (n is None or stats.samples < n) and not self.stop_requested:
@@ -175,7 +251,15 @@ class LockstepClock(Clock):
                 stats.answer_timeouts += 1
                 log.warning("lockstep: no ValveCommand within %.3f s after the sample at t = %.3f s",
                             self.answer_timeout, node.t)
+            if waiting and not self._wait_frame(node, seen, self.wait_timeout):
+                if self.stop_requested:
+                    break
+                stats.wait_timeouts += 1
+                log.warning("lockstep: no %s frame within %.3f s after the sample at t = %.3f s",
+                            self.wait_for, self.wait_timeout, node.t)
             self._step(node, stats, on_sample)
+            if waiting:
+                seen = self._frames_seen(node)
         self._finish(node, stats, wall0)
         return stats
 

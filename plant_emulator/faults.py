@@ -5,16 +5,20 @@ commander (or a test controller) to the ``ValveCommand`` frames it sends, to
 exercise the receivers' E2E checks: stop publishing a message, corrupt its
 CRC, repeat its AliveCounter, send it with a wrong length, bias a signal, each
 in a window of simulated time.
+
+Faults name messages of ``clutch.dbc`` unless given another database (``db``: a contract's,
+:mod:`dbc.contract`), which the :class:`FaultInjector` encoding them must share.
 """
 from __future__ import annotations
 
 import collections
 import math
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from typing import Optional
 
 import can
+from cantools.database.can import Database
 
 import dbc
 from dbc.codec import COUNTER_SIGNAL, CRC_SIGNAL, FrameEncoder
@@ -40,6 +44,8 @@ class InjectedFault:
     inverted), ``repeat_counter`` (fresh data sent with the previous
     AliveCounter, valid CRC), ``wrong_length`` (the last data byte is cut off),
     ``bias`` (``value`` in SI units added to ``signal`` before encoding).
+    ``db``: the database the message is checked against (None: ``clutch.dbc``); not part of
+    the fault's value (repr, equality, hash).
 
     :raises PlantConfigError: for an unknown kind or message, a window without
         ``0 <= start < stop``, a bias without a valid signal or finite value, or
@@ -52,12 +58,13 @@ class InjectedFault:
     stop: float = math.inf
     signal: Optional[str] = None
     value: float = 0.0
+    db: Optional[Database] = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if self.kind not in FAULT_KINDS:
             raise PlantConfigError(f"fault kind {self.kind!r}: must be one of {', '.join(FAULT_KINDS)}")
         try:
-            msg = dbc.load_database().get_message_by_name(self.message)
+            msg = (self.db if self.db is not None else dbc.load_database()).get_message_by_name(self.message)
         except KeyError as exc:
             raise PlantConfigError(f"fault {self.kind}: unknown message {self.message!r}") from exc
         if not (isinstance(self.start, (int, float)) and isinstance(self.stop, (int, float))
@@ -79,8 +86,10 @@ class InjectedFault:
         return self.start - TIME_EPS <= t < self.stop - TIME_EPS
 
     @classmethod
-    def from_mapping(cls, values: Mapping[str, object], where: str = "fault") -> "InjectedFault":
-        """From a table such as ``{"kind": "drop", "message": "ClutchPosition", ...}``.
+    def from_mapping(cls, values: Mapping[str, object], where: str = "fault",
+                     db: Optional[Database] = None) -> "InjectedFault":
+        """From a table such as ``{"kind": "drop", "message": "ClutchPosition", ...}`` (messages of
+        ``db``, default ``clutch.dbc``).
 
         :raises PlantConfigError: (messages starting with ``where``) for a value
             that is not a table, an unknown key, and as the constructor.
@@ -94,7 +103,7 @@ class InjectedFault:
         """
         if not isinstance(values, Mapping):
             raise PlantConfigError(f"{where}: must be a table, got {values!r}")
-        known = {f.name for f in fields(cls)}
+        known = {f.name for f in fields(cls) if f.name != "db"}
         unknown = sorted(set(values) - known)
         if unknown:
             raise PlantConfigError(f"{where}: unknown key(s) {', '.join(unknown)} "
@@ -103,7 +112,7 @@ class InjectedFault:
             if not isinstance(values.get(key), str):
                 raise PlantConfigError(f"{where}: {key!r} must be a string")
         try:
-            return cls(**dict(values))
+            return cls(**dict(values), db=db)
         except (PlantConfigError, TypeError) as exc:
             raise PlantConfigError(f"{where}: {exc}") from exc
 
@@ -112,6 +121,9 @@ class FaultInjector:
     """Encodes frames through the codec with the active :class:`InjectedFault` s applied.
 
     ``applied[(kind, message)]`` counts the frames each fault changed (or dropped).
+    ``db``: the database of the encoder (None: ``clutch.dbc``); every fault's message must be in it.
+
+    :raises PlantConfigError: for a fault whose message ``db`` does not have.
 
     >>> from dbc.codec import FrameDecoder, FrameEncoder
     >>> injector = FaultInjector([InjectedFault("corrupt_crc", "ValveCommand", start=0.1)])
@@ -126,12 +138,18 @@ class FaultInjector:
     Counter({('corrupt_crc', 'ValveCommand'): 1})
     """
 
-    def __init__(self, faults: Iterable[InjectedFault] = (), *, saturate: bool = False) -> None:
+    def __init__(self, faults: Iterable[InjectedFault] = (), *, saturate: bool = False,
+                 db: Optional[Database] = None) -> None:
         self.faults = tuple(faults)
         #: clamp every signal to its DBC range after any bias (a sensor or transmitter that saturates)
         self.saturate = saturate
         self.applied: collections.Counter[tuple[str, str]] = collections.Counter()
-        self._db = dbc.load_database()
+        self._db = db if db is not None else dbc.load_database()
+        names = {m.name for m in self._db.messages}
+        for f in self.faults:
+            if f.message not in names:
+                raise PlantConfigError(f"fault {f.kind}: message {f.message!r} is not in the DBC of the "
+                                       f"encoder (messages: {', '.join(sorted(names))})")
         self._ranges = {(m.name, s.name): (s.minimum, s.maximum) for m in self._db.messages for s in m.signals}
         self._last_counter: dict[str, int] = {}
         self._track_counter = {f.message for f in self.faults if f.kind == "repeat_counter"}

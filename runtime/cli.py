@@ -29,10 +29,12 @@ says "already stopping", later ones are only noted. The last line on stderr says
 how it ended and whether the logs are complete, and is only printed once they are
 closed. ``check`` and ``files`` keep Python's Ctrl-C (status 130).
 
-The runtime is clutch-specific where the CAN contract is (``dbc/clutch.dbc``:
-ClutchPosition, ClutchPressure, ClutchReference in, ValveCommand out, so the
-state x~ = [e, v, p_A, r]): a tree or problem file of another problem is
-refused with a message that says so.
+Without ``--contract`` the runtime is the clutch's (``dbc/clutch.dbc``: ClutchPosition,
+ClutchPressure, ClutchReference in, ValveCommand out, so the state x~ = [e, v, p_A, r],
+:class:`runtime.loop.ControlLoop`): a tree or problem file of another problem is refused with a
+message that says so. ``run --contract NAME.contract.toml --tree T`` runs a problem of your own
+over its own DBC (:mod:`dbc.contract`, :class:`runtime.signal_loop.SignalLoop`), ``check
+--contract`` checks the tree against the contract table.
 
 Bus selection is python-can's own (:mod:`runtime.bus`). Default config paths
 come from :mod:`qempc.paths`. Exit status (:func:`qempc.cli.run_command`): 0
@@ -74,9 +76,10 @@ PROG = "qempc-runtime"
 #: The problem the runtime's CAN contract is for, and its states (without and with preview).
 CLUTCH = "clutch"
 CLUTCH_STATES = [list(parameter_names(mode)) for mode in ("none", "linear")]
-_CONTRACT = ("the runtime (qempc-runtime, and qempc-hil that runs it) is clutch-specific: its CAN contract (dbc/clutch.dbc: ClutchPosition, "
-             "ClutchPressure, ClutchReference (and ClutchPreview) in, ValveCommand out) gives the controller "
-             "the clutch state x~ = [e, v, p_A, r] or, with [problem] preview, [e, v, p_A, r, dr] only")
+_CONTRACT = ("without --contract the runtime runs the clutch's CAN contract (dbc/clutch.dbc: ClutchPosition, "
+             "ClutchPressure, ClutchReference (and ClutchPreview) in, ValveCommand out), which gives the controller "
+             "the clutch state x~ = [e, v, p_A, r] or, with [problem] preview, [e, v, p_A, r, dr] only; a problem "
+             "of your own runs with --contract NAME.contract.toml (its DBC and signal mapping) and its --tree")
 #: Where a file is looked for when its option is not given (:mod:`qempc.paths`).
 CONFIG_FOUND = "./configs/clutch.toml if it exists, else the shipped one"
 TREE_FOUND = f"./trees/clutch.npz if it exists, else the shipped tree ({qempc.paths.shipped('trees', 'clutch.npz')})"
@@ -116,6 +119,14 @@ def add_tree_argument(p: argparse.ArgumentParser) -> None:
 
 TRUSTED_KEY_HELP = ("refuse a tree that is not signed by this Ed25519 public key (qempc-partition keygen / sign; "
                     "repeatable: any of them; needs PyNaCl, pip install 'qempc[signing]')")
+
+
+def add_contract_argument(p: argparse.ArgumentParser) -> None:
+    """``--contract``: the contract table of a problem of your own (:mod:`dbc.contract`)."""
+    p.add_argument("--contract", metavar="TOML", type=Path, default=None,
+                   help="the CAN contract table (NAME.contract.toml: your DBC, its messages, the sources of "
+                        "x~, the command levels) of a problem of your own; the tree (--tree, required) must be "
+                        "of the problem it names. Without it: the clutch's contract (dbc/clutch.dbc)")
 
 
 def add_trusted_key_argument(p: argparse.ArgumentParser) -> None:
@@ -228,6 +239,7 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--no-rt", dest="rt", action="store_false", default=None, help="do not apply [rt] settings")
     run.add_argument("--key-file", metavar="TOML", type=Path, default=None, help=KEY_FILE_HELP)
     add_trusted_key_argument(run)
+    add_contract_argument(run)
     add_config_arguments(run)
     add_bus_arguments(run, "bus arguments (python-can; missing values come from CAN_INTERFACE/CAN_CHANNEL "
                            "or the python-can config file)")
@@ -256,6 +268,7 @@ def _add_check(sub: argparse._SubParsersAction) -> None:
                      help=f"tree artifact (.npz) (default: {TREE_FOUND})")
     chk.add_argument("--config", metavar="TOML", type=Path, default=None,
                      help=f"problem file (default: {CONFIG_FOUND})")
+    add_contract_argument(chk)
     add_trusted_key_argument(chk)
     add_verbosity(chk)
     chk.set_defaults(func=cmd_check)
@@ -345,6 +358,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     from .controllers import create_controller
 
     stop: Optional[StopRequest] = getattr(args, "stop", None)
+    if args.contract is not None:
+        return _run_contract(args, stop)
     require_clutch(None, args.config)
     problem, runtime = load_configs(args)
     tree = tree_for(args.tree, runtime.controller.name)
@@ -355,13 +370,24 @@ def cmd_run(args: argparse.Namespace) -> int:
     controller = create_controller(runtime.controller, problem, tree, trusted_keys(args.trusted_key))
     with contextlib.ExitStack() as stack:
         loop, cycle_log, bus_log = _open_loop(args, stack, controller, problem, runtime, keys)
-        if stop is not None:
-            stop.bind(loop.stop)   # a signal during the setup: the loop ends at once
-        print(f"{PROG}: controlling on {loop.bus.channel_info} ({controller.name}); Ctrl-C to stop",
-              file=sys.stderr, flush=True)
-        loop.run(duration=args.duration, max_cycles=args.max_cycles, handle_signals=False)
-        loop.close()
-        summary = loop.summary()
+        summary = _run_loop(loop, controller, stop, args)
+    return _report_run(loop, summary, cycle_log, bus_log, stop, args)
+
+
+def _run_loop(loop: Any, controller: Any, stop: Optional[StopRequest], args: argparse.Namespace) -> dict:
+    """Run an opened loop to its end; its summary."""
+    if stop is not None:
+        stop.bind(loop.stop)   # a signal during the setup: the loop ends at once
+    print(f"{PROG}: controlling on {loop.bus.channel_info} ({controller.name}); Ctrl-C to stop",
+          file=sys.stderr, flush=True)
+    loop.run(duration=args.duration, max_cycles=args.max_cycles, handle_signals=False)
+    loop.close()
+    return loop.summary()
+
+
+def _report_run(loop: Any, summary: dict, cycle_log: Any, bus_log: Any, stop: Optional[StopRequest],
+                args: argparse.Namespace) -> int:
+    """Print the summary and how the run ended; the exit status."""
     if stop is not None:
         stop.finish()
     complete, report = _log_report(loop, cycle_log, bus_log)
@@ -383,10 +409,10 @@ def _open_loop(args: argparse.Namespace, stack: contextlib.ExitStack, controller
     :raises runtime.errors.BusSetupError: the bus cannot be opened
     """
     from dbc.codec import FrameDecoder, FrameEncoder
-    from qempc.logfiles import LogClock, bus_echoes, check_distinct_logs
+    from qempc.logfiles import bus_echoes, check_distinct_logs
 
     from .contract import STATUS, VALVE
-    from .cyclelog import CycleLog, columns
+    from .cyclelog import columns
     from .loop import ControlLoop
     from .status import StatusLine
 
@@ -404,18 +430,7 @@ def _open_loop(args: argparse.Namespace, stack: contextlib.ExitStack, controller
         args.fd = True      # the secured PDUs are CAN FD frames (python-can's --fd)
     bus = open_bus(args)
     stack.callback(bus.shutdown)
-    cycle_log = None
-    if args.cycle_log is not None:
-        try:
-            cycle_log = CycleLog(args.cycle_log, lc.max_bytes, lc.backups, lc.flush_every,
-                                 columns=columns(problem.has_preview))
-        except OSError as exc:
-            raise UsageError(f"--cycle-log {args.cycle_log}: {exc}") from None
-        stack.callback(cycle_log.close)
-    bus_log = bus_logger(args.bus_log, max_bytes=lc.max_bytes, backups=lc.backups,
-                         flush_interval=lc.flush_every * problem.Ts, clock=LogClock(), bus=bus)
-    if bus_log is not None:
-        stack.callback(bus_log.stop)
+    cycle_log, bus_log = _open_logs(args, stack, bus, lc, problem.Ts, {"columns": columns(problem.has_preview)})
     own = (VALVE, STATUS) if bus_echoes(bus) else ()
     status = None if args.quiet else StatusLine(_status_writer, cycle_log, str(bus.channel_info), ignore=own)
     loop = ControlLoop(bus, controller, problem, runtime, cycle_log=status or cycle_log, bus_log=bus_log,
@@ -427,10 +442,95 @@ def _open_loop(args: argparse.Namespace, stack: contextlib.ExitStack, controller
     return loop, cycle_log, bus_log
 
 
+def _contract_and_tree(args: argparse.Namespace) -> tuple[Any, Any, Any]:
+    """(contract, tree, problem facts) of ``--contract`` and ``--tree``, checked against each other.
+
+    :raises qempc.cli.UsageError: no ``--tree``
+    :raises dbc.errors.ContractTableError: the contract is bad or does not serve the tree's problem
+    """
+    from dbc.contract import load_contract
+
+    from .signal_loop import problem_facts
+    from .tree import TreeArtifact
+
+    if args.tree is None:
+        raise UsageError("--contract needs --tree: the tree of the contract's problem")
+    contract = load_contract(args.contract)
+    tree = TreeArtifact.load(args.tree, trusted_keys(args.trusted_key))
+    facts = problem_facts(tree)
+    contract.check_problem(facts.name, facts.param_names, facts.param_units, facts.levels)
+    return contract, tree, facts
+
+
+def _run_contract(args: argparse.Namespace, stop: Optional[StopRequest]) -> int:
+    """``run --contract``: the contract-driven loop (:class:`runtime.signal_loop.SignalLoop`)."""
+    from qempc.logfiles import check_distinct_logs
+
+    from .controllers import ExplicitController
+    from .signal_loop import INTEGER_COLUMNS, SignalLoop, columns
+
+    if args.key_file is not None:
+        raise UsageError("--key-file with --contract: SecOC is the clutch contract's only (clutch.dbc); "
+                         "a contract table's messages are E2E-protected, not authenticated")
+    contract, tree, facts = _contract_and_tree(args)
+    runtime = load_runtime_config(args.runtime_config)
+    if args.rt is not None:
+        runtime = runtime.replace(rt__enabled=args.rt)
+    lc = runtime.log
+    try:
+        check_distinct_logs({"--cycle-log": args.cycle_log, "--bus-log": args.bus_log})
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    controller = ExplicitController(tree)
+    with contextlib.ExitStack() as stack:
+        bus = open_bus(args)
+        stack.callback(bus.shutdown)
+        cycle_log, bus_log = _open_logs(args, stack, bus, lc, facts.ts,
+                                        {"columns": columns(facts.param_names), "integer": INTEGER_COLUMNS})
+        loop = SignalLoop(bus, controller, contract, facts, runtime, cycle_log=cycle_log, bus_log=bus_log)
+        stack.callback(loop.close)
+        summary = _run_loop(loop, controller, stop, args)
+    return _report_run(loop, summary, cycle_log, bus_log, stop, args)
+
+
+def _open_logs(args: argparse.Namespace, stack: contextlib.ExitStack, bus: Any, lc: Any, ts: float,
+               record: dict) -> tuple[Any, Any]:
+    """(cycle log, bus log) of ``--cycle-log`` / ``--bus-log`` (None where not given), closed by
+    ``stack``; ``record``: the cycle log's columns (and integer columns).
+
+    :raises qempc.cli.UsageError: the cycle log cannot be opened
+    """
+    from qempc.logfiles import LogClock
+
+    from .cyclelog import CycleLog
+
+    cycle_log = None
+    if args.cycle_log is not None:
+        try:
+            cycle_log = CycleLog(args.cycle_log, lc.max_bytes, lc.backups, lc.flush_every, **record)
+        except OSError as exc:
+            raise UsageError(f"--cycle-log {args.cycle_log}: {exc}") from None
+        stack.callback(cycle_log.close)
+    bus_log = bus_logger(args.bus_log, max_bytes=lc.max_bytes, backups=lc.backups,
+                         flush_interval=lc.flush_every * ts, clock=LogClock(), bus=bus)
+    if bus_log is not None:
+        stack.callback(bus_log.stop)
+    return cycle_log, bus_log
+
+
 def cmd_check(args: argparse.Namespace) -> int:
-    """``check``: load and verify the tree (default: the shipped one); prints its header summary as JSON."""
+    """``check``: load and verify the tree (default: the shipped one) against the problem file, or
+    (``--contract``) against a contract table; prints its header summary as JSON."""
     from .artifact import load_tree
 
+    if args.contract is not None:
+        contract, tree, facts = _contract_and_tree(args)
+        print(json.dumps({"tree": str(args.tree), "contract": str(contract.path), "problem": facts.name,
+                          "regions": tree.n_leaves, "depth": tree.depth, "levels": tree.levels,
+                          "parameters": {p.name: p.source for p in contract.parameters},
+                          "command": {"message": contract.command.message, "levels": contract.command.levels},
+                          "signature_verified": tree.signed_by is not None}, indent=2))
+        return EXIT_OK
     tree_path = args.tree if args.tree is not None else qempc.paths.tree()
     require_clutch(tree_path, args.config)
     problem = load_problem_config(args.config)

@@ -77,20 +77,17 @@ never dies of them.
 """
 from __future__ import annotations
 
-import contextlib
 import logging
 import math
-import threading
 import time
 from dataclasses import asdict, dataclass
-from typing import Any, Callable, Optional, Sequence
+from typing import Any, Callable, Optional
 
 import can
 
 import dbc
 from dbc.codec import DecodedFrame, Fault, FrameDecoder, FrameEncoder, FrameError
-from qempc.logsinks import FrameSink, GuardedSink, close_all, frame_sink, record_sink
-from qempc.signals import graceful_stop
+from qempc.logsinks import FrameSink
 
 from .config import ProblemConfig, RuntimeConfig, parameter_names
 from .contract import POSITION, PRESSURE, PREVIEW, REFERENCE, Mode
@@ -102,7 +99,7 @@ from .estimator import VelocityEstimator
 from .plausibility import PlausibilityCheck
 from .predictor import DelayCompensation, create_compensation
 from .reference import ReferenceSupervisor
-from .rt import GcGuard, apply_rt
+from .schedule import TriggeredLoop
 from .sender import Sender
 from .state import DecisionPipeline, FrameStore, PreviewInput, StateBuilder
 from .stats import RunningStats
@@ -205,7 +202,7 @@ class _Cycle:
     miss: int = 0
 
 
-class ControlLoop:
+class ControlLoop(TriggeredLoop):
     """The runtime's control loop on one python-can bus.
 
     :param bus: any python-can bus (not owned: the caller shuts it down).
@@ -241,8 +238,7 @@ class ControlLoop:
         the controller's class ``predicts_delay``.
     """
 
-    #: the signals :meth:`run` received (its own handlers: ``handle_signals=True``)
-    stop_signals: Sequence[int] = ()
+    stopped_mode = int(Mode.STOPPED)
 
     def __init__(self, bus: can.BusABC, controller: Controller, problem: ProblemConfig,
                  config: Optional[RuntimeConfig] = None, *, cycle_log: Optional[Any] = None,
@@ -256,7 +252,6 @@ class ControlLoop:
         self.config = cfg = config if config is not None else RuntimeConfig()
         self.cycle_log = cycle_log
         self.bus_log = bus_log
-        self._attach_sinks(cycle_log, bus_log)
         self.clock = clock
         self.encoder = encoder if encoder is not None else FrameEncoder()
         self.decoder = decoder if decoder is not None else FrameDecoder()
@@ -264,8 +259,7 @@ class ControlLoop:
         self.velocity_source = velocity_source
         self.deadline_check = bool(deadline_check)
         self.ts = problem.Ts
-        self.grace = cfg.loop.trigger_grace * self.ts
-        self.sync_wait = cfg.loop.sync_wait
+        self._init_schedule(cycle_log, bus_log)
         self.reaction_deadline = cfg.loop.reaction_deadline
 
         self.counters = LoopCounters()
@@ -284,19 +278,7 @@ class ControlLoop:
         if self.compensation is not None:
             self.compensation.warm_up(0.5 * (problem.y_min + problem.y_max), problem.box_lo[2],
                                       self.u_in_flight)
-        self.closed = False
-        self.started = False
-        self._stop = threading.Event()
-
         self._reset_bookkeeping()
-
-    def _attach_sinks(self, cycle_log: Optional[Any], bus_log: Optional[FrameSink | can.Listener]) -> None:
-        """The loop's logs as guarded sinks (``sinks``: the cycle log, then the bus log)."""
-        self._cycle_sink = GuardedSink("cycle log", record_sink(cycle_log)) if cycle_log is not None else None
-        self._frames: Optional[FrameSink] = frame_sink(bus_log) if bus_log is not None else None
-        self._bus_sink = GuardedSink("bus log", self._frames) if self._frames is not None else None
-        #: the logs, as the loop talks to them (write, close, fault, stats)
-        self.sinks: list[GuardedSink] = [s for s in (self._cycle_sink, self._bus_sink) if s is not None]
 
     def _build_supervision(self, cfg: RuntimeConfig, problem: ProblemConfig, controller: Controller,
                            predictor: Any) -> None:
@@ -356,31 +338,27 @@ class ControlLoop:
                                      f"{len(self.domain[0])} entries")
 
     def _reset_bookkeeping(self) -> None:
-        """Schedule, trigger, failsafe and log bookkeeping of a new loop."""
-        # schedule and trigger bookkeeping
+        """Trigger, coasting and estimator bookkeeping of a new loop (the schedule's is
+        :class:`runtime.schedule.TriggeredLoop`'s)."""
         self._t0: Optional[float] = None
-        self._deadline: Optional[float] = None
         self._last_cycle_t: Optional[float] = None
-        self._pos_new = False
         self._pos_steps = 0
         self._pos_lost = 0
         self._pos_stamp = _NAN
-        self._pos_rx = _NAN
-        self._pres_since_pos = False
-        self._rx_buffer: list[tuple[float, can.Message]] = []   # (log stamp, frame) of the cycle
-        # coasting / estimator bookkeeping
         self._coast_steps = 0
         self._est_resets_seen = 0
-        #: garbage-collector guard of the loop ([rt] gc; applies also without [rt] enabled)
-        self.gc = GcGuard(self.config.rt.gc)
-        self.rt_report = None
+
+    def _describe_start(self) -> str:
+        return ("%s, Ts = %.1f ms, failsafe %d, delay compensation %s, domain %s"
+                % (self.controller.describe(), 1e3 * self.ts, self.failsafe_valve,
+                   "off" if self.compensation is None else self.compensation.describe(),
+                   "none" if self.domain is None else "the controller's box"))
 
     # ------------------------------------------------------------------ receive
     def _handle(self, msg: can.Message, now: float) -> bool:
         """Decode one received frame into the store; True if it is a new valid trigger frame."""
         self.counters.frames_received += 1
-        if self._frames is not None:
-            self._rx_buffer.append((self._frames.stamp(), msg))
+        self._log_rx(msg)
         if msg.is_error_frame:
             self.counters.error_frames += 1
             return False
@@ -395,64 +373,19 @@ class ControlLoop:
             self.frame_tap(frame)
         name = frame.name
         if name == POSITION:
-            if self._pos_new:
+            if self._trigger_new:
                 self.counters.superseded_position_frames += 1
-            self._pos_new = True
+            self._trigger_new = True
             self._pos_steps += 1 + frame.lost
             self._pos_lost += frame.lost
             self.counters.lost_position_frames += frame.lost
             self._pos_stamp = msg.timestamp
-            self._pos_rx = now
-            self._pres_since_pos = False
+            self._trigger_rx = now
+            self._synced = False
             return True
         if name == PRESSURE:
-            self._pres_since_pos = True
+            self._synced = True
         return False
-
-    def _recv(self, timeout: float) -> Optional[can.Message]:
-        try:
-            return self.bus.recv(timeout=timeout)
-        except (can.CanError, OSError) as exc:
-            self.counters.recv_errors += 1
-            if self.counters.recv_errors == 1 or self.counters.recv_errors % 1000 == 0:
-                log.warning("receive error (%d so far): %s", self.counters.recv_errors, exc)
-            if timeout > 0:
-                time.sleep(min(timeout, 0.001))
-            return None
-
-    def drain(self, now: float) -> bool:
-        """Handle every frame waiting (``recv(timeout=0)``); True if a new trigger frame came."""
-        triggered = False
-        recv = self._recv
-        while True:
-            msg = recv(0.0)
-            if msg is None:
-                return triggered or self._pos_new
-            triggered |= self._handle(msg, now)
-
-    def _log_tx(self, msg: can.Message) -> None:
-        if self._frames is not None:
-            msg.is_rx = False
-            self._rx_buffer.append((self._frames.stamp(), msg))
-
-    def _flush_bus_log(self) -> None:
-        """The frames of the cycle to the bus log, in the order they were received and sent
-        (a sink that fails never reaches the control: the frames are dropped and counted)."""
-        buf = self._rx_buffer
-        if self._bus_sink is None or not buf:
-            return
-        self._bus_sink.write_all(buf, len(buf))
-        buf.clear()
-
-    @property
-    def log_dropped(self) -> dict[str, int]:
-        """Records the loop lost to raising sinks, by sink (``"cycle log"``, ``"bus log"``)."""
-        return {s.name: s.dropped for s in self.sinks if s.dropped is not None}
-
-    @property
-    def log_close_errors(self) -> list[str]:
-        """What closing the sinks raised (``"bus log: OSError: ..."``)."""
-        return [s.close_error for s in self.sinks if s.close_error is not None]
 
     @property
     def last_decision(self) -> Optional[Decision]:
@@ -463,14 +396,6 @@ class ControlLoop:
     def ever_ran(self) -> bool:
         """A controller move was ever applied."""
         return self.decision.ever_ran
-
-    def log_fault(self) -> bool:
-        """A log is failing at the moment: its latest call raised (the records are counted in
-        :attr:`log_dropped`) or the sink itself reports ``fault`` (a
-        :class:`qempc.logfiles.CsvLog` / :class:`qempc.logfiles.BusLog` dropping records).
-        Gives the fault bit LOG_WRITE_ERROR of every cycle while it lasts; a failure in the
-        record step of a cycle shows from the next cycle's status on."""
-        return any(sink.fault for sink in self.sinks)
 
     # ------------------------------------------------------------------ the cycle
     def cycle(self, now: float, triggered: bool) -> CycleRow:
@@ -498,7 +423,7 @@ class ControlLoop:
         if self.log_fault():
             c.faults |= _F_LOG
         c.steps, c.lost = self._pos_steps, self._pos_lost
-        self._pos_new = False
+        self._trigger_new = False
         self._pos_steps = self._pos_lost = 0
         c.usable = not (c.faults & _TIMEOUT_BITS) and (c.triggered or self.coast_allowed)
         if broken:     # an input stream (sensor, reference) out of sequence (replay, second sender): failsafe now
@@ -614,7 +539,7 @@ class ControlLoop:
 
     def _actuate(self, c: _Cycle) -> None:
         """Send the valve command (reaction latency, deadline miss), then the status pages."""
-        sent = self.sender.send_valve(c.u)
+        sent = self.sender.send_command(c.u)
         if sent is not None:
             self.u_in_flight = int(c.u)
         if self.sender.take_failure():   # the valve command needed a retry or failed: say so now
@@ -653,183 +578,8 @@ class ControlLoop:
                        c.y_pred, c.e_pred, c.v_pred, c.p_a_pred)
         if self.preview is not None:     # the record of a preview problem has r_N after r
             row = PreviewCycleRow(*row[:_R_N_AT], c.r_n, *row[_R_N_AT:])
-        if self._cycle_sink is not None:
-            self._cycle_sink.write_all((row,), 1)
+        self._write_row(row)
         return row
-
-    # ------------------------------------------------------------------ schedule
-    def start(self, now: Optional[float] = None) -> None:
-        """Arm the deadline watchdog (idempotent)."""
-        if self.started:
-            return
-        self.started = True
-        now = self.clock() if now is None else now
-        self._deadline = now + self.ts + self.grace
-        log.info("control loop started: %s, Ts = %.1f ms, failsafe %d, delay compensation %s, domain %s",
-                 self.controller.describe(), 1e3 * self.ts, self.failsafe_valve,
-                 "off" if self.compensation is None else self.compensation.describe(),
-                 "none" if self.domain is None else "the controller's box")
-
-    def _triggered_cycle(self, now: float) -> CycleRow:
-        row = self.cycle(now, True)
-        self._deadline = self._pos_rx + self.ts + self.grace
-        return row
-
-    def _watchdog_cycle(self, now: float) -> CycleRow:
-        row = self.cycle(now, False)
-        self._deadline += self.ts
-        if self._deadline <= now:
-            self._deadline = now + self.ts
-        return row
-
-    def _wait_for_sample(self, now: float, wait: float) -> bool:
-        """Block up to ``wait`` wall seconds for the sample's position and pressure frames."""
-        triggered = False
-        end = time.perf_counter() + wait
-        while not (self._pos_new and self._pres_since_pos):
-            remaining = end - time.perf_counter()
-            if remaining <= 0.0:
-                break
-            msg = self._recv(remaining)
-            if msg is not None:
-                triggered |= self._handle(msg, now)
-        return triggered | self.drain(now)
-
-    def service(self, now: float, wait: float = 0.0) -> Optional[CycleRow]:
-        """Step at the caller's time ``now``: drain; run the cycle if a trigger came
-        or the watchdog deadline passed. Returns the row or None.
-
-        ``wait`` > 0 (lockstep over a real bus, whose delivery is asynchronous):
-        block up to ``wait`` wall seconds for the sample's position *and*
-        pressure frames before deciding; 0 never blocks (in-process virtual bus).
-        """
-        if self.closed:
-            return None
-        if not self.started:
-            self.start(now)
-        triggered = self.drain(now)
-        if wait > 0.0 and not (self._pos_new and self._pres_since_pos):
-            triggered |= self._wait_for_sample(now, wait)
-        if triggered:
-            return self._triggered_cycle(now)
-        if now >= self._deadline - 1e-12:
-            return self._watchdog_cycle(now)
-        return None
-
-    def stop(self) -> None:
-        """Ask :meth:`run` to return after the current cycle (thread and signal safe)."""
-        self._stop.set()
-
-    def _sync_pressure(self, now: float) -> float:
-        """Wait at most ``sync_wait`` for the trigger sample's pressure frame."""
-        if self._pres_since_pos or self.sync_wait <= 0.0:
-            return now
-        end = now + self.sync_wait
-        while not self._pres_since_pos:
-            remaining = end - self.clock()
-            if remaining <= 0.0:
-                self.counters.sync_timeouts += 1
-                break
-            msg = self._recv(remaining)
-            if msg is not None:
-                self._handle(msg, self.clock())
-        return self.clock()
-
-    def _stop_on_signals(self, enabled: bool, stack: contextlib.ExitStack) -> None:
-        """SIGINT/SIGTERM stop the loop after the current cycle (:func:`qempc.signals.graceful_stop`:
-        a repeated one changes nothing, the shutdown, :meth:`close`, runs to its end)."""
-        if enabled:
-            stop = stack.enter_context(graceful_stop(self._stop.set, prog="control loop",
-                                                     stopping="stopping after the current cycle"))
-            self.stop_signals = stop.signals
-
-    def _run_until(self, end: float, max_cycles: Optional[int]) -> None:
-        """The real-time schedule: a cycle per trigger frame, watchdog cycles on absolute deadlines."""
-        clock = self.clock
-        while not self._stop.is_set():
-            now = clock()
-            if now >= end or (max_cycles is not None and self.counters.cycles >= max_cycles):
-                return
-            timeout = min(self._deadline, end) - now
-            msg = self._recv(timeout) if timeout > 0 else None
-            if self._stop.is_set():
-                return
-            now = clock()
-            if msg is not None:
-                if not self._handle(msg, now):
-                    continue
-                self.drain(now)
-                self._triggered_cycle(self._sync_pressure(now))
-            elif now >= self._deadline:
-                self.drain(now)
-                if self._pos_new:  # arrived right at the deadline
-                    self._triggered_cycle(self._sync_pressure(now))
-                else:
-                    self._watchdog_cycle(now)
-            else:
-                continue
-            self.gc.idle()
-
-    def run(self, duration: Optional[float] = None, max_cycles: Optional[int] = None,
-            handle_signals: bool = True) -> LoopCounters:
-        """Run in real time until ``duration`` [s], ``max_cycles``, :meth:`stop`,
-        Ctrl-C or SIGTERM; always ends through :meth:`close`."""
-        with contextlib.ExitStack() as stack:
-            self._stop_on_signals(handle_signals, stack)
-            try:
-                self.rt_report = apply_rt(self.config.rt)
-                with self.gc:
-                    t_start = self.clock()
-                    self.start(t_start)
-                    self._run_until(math.inf if duration is None else t_start + duration, max_cycles)
-            except KeyboardInterrupt:
-                log.info("interrupted")
-            finally:
-                self.close()
-        return self.counters
-
-    # ------------------------------------------------------------------ shutdown
-    def close(self) -> None:
-        """Failsafe valve, final status (STOPPED), flush and close the logs (idempotent, never raises
-        for a log: a log that cannot be closed is reported in :attr:`log_dropped` and the log's own
-        counters, see :meth:`log_stats`)."""
-        if self.closed:
-            return
-        self.closed = True
-        try:
-            try:
-                self.sender.send_valve(self.failsafe_valve)
-                self.sender.send_status(int(Mode.STOPPED), self.faults, -1, 0.0, final=True)
-            except Exception as exc:  # never let shutdown fail before the logs are closed
-                log.error("final failsafe/status not sent: %s", exc)
-            self.mode = int(Mode.STOPPED)
-        finally:
-            try:
-                self._flush_bus_log()
-            finally:
-                close_all(self.sinks)
-
-    def log_stats(self) -> dict[str, Any]:
-        """The logs' counters (``stats()`` of each sink, e.g. a :class:`runtime.cyclelog.CycleLog` /
-        :class:`qempc.logfiles.BusLog`), records dropped by a failing sink, close errors."""
-        out: dict[str, Any] = {}
-        for sink in self.sinks:
-            stats = sink.stats()
-            if stats is not None:
-                out[sink.key] = stats
-        out["dropped_by_loop"] = self.log_dropped
-        out["close_errors"] = self.log_close_errors
-        return out
-
-    def logs_complete(self) -> bool:
-        """Every record given to the logs is on disk (and they are closed, if :meth:`close` ran)."""
-        return all(sink.complete for sink in self.sinks)
-
-    def __enter__(self) -> "ControlLoop":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
     def summary(self) -> dict[str, Any]:
         """Counters, rejections and timing percentiles (JSON-able)."""

@@ -44,7 +44,7 @@ from typing import Optional
 
 from dbc.codec import Fault
 
-from .config import ProblemConfig, RecoverySettings
+from .config import RecoverySettings
 from .contract import Mode, Valve
 
 __all__ = ["Recovery"]
@@ -58,13 +58,18 @@ class Recovery:
     """The recovery rule of the module docstring.
 
     :param settings: ``[recovery]`` (``enabled``, ``margin``).
-    :param problem: the problem config (``[problem] y_min``, ``y_max``).
+    :param y_min, y_max: the output constraint set (``[problem] y_min``, ``y_max``).
+    :param above, below, instead_of_below: the levels of the table for another system than the
+        clutch (its contract's ``[recovery]``): applied above y_max (VENT), below y_min (FILL),
+        and sent instead of ``below`` above y_max (HOLD).
     """
 
-    def __init__(self, settings: Optional[RecoverySettings], problem: ProblemConfig) -> None:
+    def __init__(self, settings: Optional[RecoverySettings], y_min: float, y_max: float, *,
+                 above: int = _VENT, below: int = _FILL, instead_of_below: int = _HOLD) -> None:
         settings = settings if settings is not None else RecoverySettings()
         self.enabled = bool(settings.enabled)
-        self.y_min, self.y_max = float(problem.y_min), float(problem.y_max)
+        self.y_min, self.y_max = float(y_min), float(y_max)
+        self.above, self.below, self.instead_of_below = int(above), int(below), int(instead_of_below)
         self.margin = float(settings.margin)
         #: cycles in which the rule set the valve command, in all and per kind: VENT above y_max,
         #: FILL below y_min, HOLD instead of a FILL above y_max
@@ -82,14 +87,14 @@ class Recovery:
         if y > self.y_max:
             if off_nominal and y > self.y_max + self.margin:
                 self.vent_cycles += 1
-                return self._recover(_VENT, mode, faults)
-            if u == _FILL:
+                return self._recover(self.above, mode, faults)
+            if u == self.below:
                 self.no_fill_cycles += 1
-                return self._recover(_HOLD, mode, faults)
+                return self._recover(self.instead_of_below, mode, faults)
             return u, mode, faults
         if off_nominal and y < self.y_min - self.margin:
             self.fill_cycles += 1
-            return self._recover(_FILL, mode, faults)
+            return self._recover(self.below, mode, faults)
         return u, mode, faults
 
     def _recover(self, u: int, mode: int, faults: int) -> tuple[int, int, int]:

@@ -20,7 +20,8 @@ from __future__ import annotations
 
 import logging
 import time
-from typing import Callable, Optional
+from dataclasses import dataclass
+from typing import Callable, Mapping, Optional
 
 import can
 
@@ -29,23 +30,58 @@ from dbc.codec import Fault, FrameEncoder
 from .config import SendSettings
 from .contract import NO_LEAF_RAW, STATUS, VALVE, valve_levels
 
-__all__ = ["Sender"]
+__all__ = ["Sender", "CommandLink", "clutch_link"]
 
 log = logging.getLogger(__name__)
 
 _F_SEND = int(Fault.SEND_ERROR)
 
 
-class Sender:
-    """Valve command and status frames on ``bus`` (counters in ``counters``, a ``LoopCounters``).
+#: ``status_signals(mode, faults, leaf, compute, deadline_misses)``: the status message's signals
+StatusSignals = Callable[[int, int, int, float, int], dict]
 
-    :param failsafe_valve: sent instead of a value that is not a valve state.
+
+@dataclass(frozen=True)
+class CommandLink:
+    """What a loop sends: the command message and signal with the raw value of each input level,
+    and the status message (None: none) with the function giving its signals from the runtime's
+    mode, fault bits, leaf (-1: none), compute time [s] and deadline misses."""
+
+    command: str
+    signal: str
+    values: Mapping[int, int]
+    status: Optional[str]
+    status_signals: Optional[StatusSignals] = None
+
+
+def _clutch_status(mode: int, faults: int, leaf: int, compute: float, misses: int) -> dict:
+    return {"Mode": int(mode), "FaultBits": faults,
+            "LeafIndex": NO_LEAF_RAW if leaf < 0 else min(int(leaf), NO_LEAF_RAW - 1),
+            "ComputeTime": min(max(compute, 0.0), 0.065535),
+            "DeadlineMisses": min(misses, 65535)}
+
+
+def clutch_link() -> CommandLink:
+    """The clutch's: ``ValveCommand.ValveState`` (the valve state is its own raw value) and both
+    ``ControllerStatus`` pages."""
+    return CommandLink(VALVE, "ValveState", {u: u for u in sorted(set(valve_levels().values()))},
+                       STATUS, _clutch_status)
+
+
+class Sender:
+    """Command and status frames on ``bus`` (counters in ``counters``, a ``LoopCounters``).
+
+    :param failsafe_valve: sent instead of a value that is not a level.
     :param log_tx: called with every frame sent (its timestamp set to the send time).
+    :param link: the messages (default: the clutch's, :func:`clutch_link`).
     """
 
     def __init__(self, bus: can.BusABC, encoder: FrameEncoder, settings: SendSettings, counters,
                  failsafe_valve: int, status_enabled: bool = True,
-                 log_tx: Optional[Callable[[can.Message], None]] = None) -> None:
+                 log_tx: Optional[Callable[[can.Message], None]] = None,
+                 link: Optional[CommandLink] = None) -> None:
+        self.link = link = link if link is not None else clutch_link()
+        status_enabled = status_enabled and link.status is not None
         self.bus = bus
         self.settings = settings
         self.counters = counters
@@ -57,13 +93,14 @@ class Sender:
         self.failed = False
         self._timeout = settings.timeout if settings.timeout > 0 else 0.0
         self._valve_frames: dict[tuple[int, int], bytes] = {}
-        for u in sorted(set(valve_levels().values())):
+        for u, raw in link.values.items():
             for ctr in range(16):
-                self._valve_frames[(u, ctr)] = bytes(encoder.encode_pdu(VALVE, {"ValveState": u}, counter=ctr))
-        msg = encoder.db.get_message_by_name(VALVE)
+                self._valve_frames[(u, ctr)] = bytes(encoder.encode_pdu(link.command, {link.signal: raw},
+                                                                        counter=ctr))
+        msg = encoder.db.get_message_by_name(link.command)
         self._valve_id, self._valve_dlc = msg.frame_id, msg.length
         self._valve_ctr = 0
-        self._secured = encoder.secured(VALVE)
+        self._secured = encoder.secured(link.command)
         self._status_skip = 0
         self._status_backoff = 0
         #: the latest valve command went out at its first attempt
@@ -98,21 +135,21 @@ class Sender:
         c.send_failures += 1
         return None
 
-    def valve_message(self, u: int) -> can.Message:
-        """The next ValveCommand frame (pre-encoded by the codec, AliveCounter advanced)."""
+    def command_message(self, u: int) -> can.Message:
+        """The next command frame (pre-encoded by the codec, AliveCounter advanced)."""
         data = self._valve_frames.get((u, self._valve_ctr))
         if data is None:  # pragma: no cover - u comes from the levels / configured actions
-            log.error("ValveCommand %r is not a valve state; sending the failsafe state", u)
+            log.error("%s %r is not a level; sending the failsafe level", self.link.command, u)
             data = self._valve_frames[(self.failsafe_valve, self._valve_ctr)]
         self._valve_ctr = (self._valve_ctr + 1) & 0x0F
         if self._secured:
-            return self.encoder.secure(VALVE, data)
+            return self.encoder.secure(self.link.command, data)
         return can.Message(arbitration_id=self._valve_id, is_extended_id=False, dlc=self._valve_dlc,
                            data=data, check=False)
 
-    def send_valve(self, u: int) -> Optional[float]:
-        """Send the valve command ``u`` (critical: with retries); the wall time sent or None."""
-        msg = self.valve_message(int(u))
+    def send_command(self, u: int) -> Optional[float]:
+        """Send the command of level ``u`` (critical: with retries); the wall time sent or None."""
+        msg = self.command_message(int(u))
         errors = self.counters.send_errors
         sent = self.send(msg, critical=True)
         self.valve_clean = sent is not None and self.counters.send_errors == errors
@@ -121,7 +158,7 @@ class Sender:
         return sent
 
     def send_status(self, mode: int, faults: int, leaf: int, compute: float, final: bool = False) -> None:
-        """Both ControllerStatus pages (skipped while the valve command needs retries, unless
+        """The status frames (every page; skipped while the command needs retries, unless
         ``final``), with the fault bits of the statuses skipped or failed before."""
         if not self.status_enabled:
             return
@@ -134,13 +171,10 @@ class Sender:
             self.pending_faults = faults | _F_SEND
             return
         try:
-            frames = self.encoder.encode_pages(STATUS, {
-                "Mode": int(mode), "FaultBits": faults,
-                "LeafIndex": NO_LEAF_RAW if leaf < 0 else min(int(leaf), NO_LEAF_RAW - 1),
-                "ComputeTime": min(max(compute, 0.0), 0.065535),
-                "DeadlineMisses": min(self.counters.deadline_misses, 65535)})
+            frames = self.encoder.encode_pages(self.link.status, self.link.status_signals(
+                mode, faults, leaf, compute, self.counters.deadline_misses))
         except Exception as exc:  # pragma: no cover - values are clamped to the DBC ranges
-            log.error("ControllerStatus not encoded: %s", exc)
+            log.error("%s not encoded: %s", self.link.status, exc)
             return
         for frame in frames:
             sent = self.send(frame, critical=final)

@@ -34,6 +34,7 @@ import collections
 import logging
 import math
 from typing import TYPE_CHECKING, Any, Optional, Sequence
+from dataclasses import dataclass
 
 import dbc
 from dbc.codec import DecodedFrame, Fault
@@ -43,9 +44,9 @@ from .controllers import Controller, Decision
 from .recovery import Recovery
 
 if TYPE_CHECKING:
-    from .config import ProblemConfig, RuntimeConfig
+    from .config import RuntimeConfig
 
-__all__ = ["FrameStore", "StateBuilder", "resolve", "action_value", "ACTION_LEAF", "ACTION_CLAMP",
+__all__ = ["FrameStore", "StateBuilder", "Actions", "resolve", "action_value", "ACTION_LEAF", "ACTION_CLAMP",
            "DecisionPipeline", "ValveChoice",
            "PreviewInput", "PREVIEW_FALLBACKS"]
 
@@ -236,14 +237,15 @@ def action_value(name: str) -> int:
 
 
 def resolve(decision, out_of_domain: bool, ood_action: int, infeasible_action: int,
-            hold: int) -> tuple[int, int, int]:
+            hold: int, no_move: int = 0) -> tuple[int, int, int]:
     """(valve command, mode, fault bits) for a decision of a healthy cycle.
 
     Out of domain with a valve action: that valve, Mode OUT_OF_DOMAIN. Out of
     domain with :data:`ACTION_CLAMP` (or the older :data:`ACTION_LEAF`): the
     decision is used as if in the domain (it was taken at the clamped state) and
     only the fault bit OUT_OF_DOMAIN is added. Then an infeasible decision gets
-    the infeasible action (Mode INFEASIBLE), a feasible one its move (Mode RUN).
+    the infeasible action (Mode INFEASIBLE), a feasible one its move (Mode RUN);
+    ``hold`` replaces a move that is the tree's ``no_move`` marker.
     """
     faults = 0
     if out_of_domain:
@@ -252,13 +254,36 @@ def resolve(decision, out_of_domain: bool, ood_action: int, infeasible_action: i
         faults = _F_OOD
     if not decision.feasible:
         u = decision.u if infeasible_action == ACTION_LEAF else infeasible_action
-        if u == 0:
+        if u == no_move:
             u = hold
         return u, Mode.INFEASIBLE, _F_INFEASIBLE | faults
     u = decision.u
-    if u == 0:
+    if u == no_move:
         u = hold
     return u, Mode.RUN, faults
+
+
+@dataclass(frozen=True)
+class Actions:
+    """The levels the decision pipeline applies besides the controller's moves: without a usable
+    state (``failsafe``), for a move that is the tree's ``no_move`` marker and instead of
+    ``below_y_min`` above y_max (``hold``), out of the domain and for an infeasible decision (a
+    level, :data:`ACTION_CLAMP` or :data:`ACTION_LEAF`), and the recovery's levels."""
+
+    failsafe: int
+    hold: int
+    out_of_domain: int
+    infeasible: int
+    above_y_max: int
+    below_y_min: int
+    no_move: int = 0
+
+    @classmethod
+    def from_config(cls, config: "RuntimeConfig") -> "Actions":
+        """The clutch's: ``[failsafe] valve``, HOLD, ``[controller] out_of_domain`` and
+        ``infeasible``, VENT above y_max and FILL below y_min."""
+        return cls(config.failsafe_valve, action_value("HOLD"), action_value(config.controller.out_of_domain),
+                   action_value(config.controller.infeasible), action_value("VENT"), action_value("FILL"))
 
 
 #: ``(decision, valve command, mode, fault bits)`` of one cycle's valve decision.
@@ -280,17 +305,23 @@ class DecisionPipeline:
 
     :param controller: the controller.
     :param config: ``[failsafe]``, ``[controller]`` actions and ``[recovery]``.
-    :param problem: the problem config (the constraint set of the recovery).
+    :param problem: the problem config (the constraint set of the recovery: ``y_min``, ``y_max``).
+    :param actions: the levels applied besides the controller's moves (default: the clutch's,
+        :meth:`Actions.from_config`).
     """
 
-    def __init__(self, controller: Controller, config: "RuntimeConfig", problem: "ProblemConfig") -> None:
+    def __init__(self, controller: Controller, config: "RuntimeConfig", problem: Any,
+                 actions: Optional["Actions"] = None) -> None:
+        a = actions if actions is not None else Actions.from_config(config)
         self.controller = controller
-        self.failsafe_valve = config.failsafe_valve
+        self.failsafe_valve = a.failsafe
         self.resume_cycles = config.failsafe.resume_cycles
-        self.hold = action_value("HOLD")
-        self.ood_action = action_value(config.controller.out_of_domain)
-        self.infeasible_action = action_value(config.controller.infeasible)
-        self.recovery = Recovery(config.recovery, problem)
+        self.hold = a.hold
+        self.no_move = a.no_move
+        self.ood_action = a.out_of_domain
+        self.infeasible_action = a.infeasible
+        self.recovery = Recovery(config.recovery, problem.y_min, problem.y_max, above=a.above_y_max,
+                                 below=a.below_y_min, instead_of_below=a.hold)
         #: settling cycles left before the controller's move is applied
         self.resume = self.resume_cycles
         #: in a failsafe period (or before the first applied move): reset the controller on resuming
@@ -326,7 +357,8 @@ class DecisionPipeline:
             if self.in_failsafe and self.resume == self.resume_cycles:
                 self.controller.reset()
             d = self.controller.decide(xt)
-            u, mode, faults = resolve(d, out_of_domain, self.ood_action, self.infeasible_action, self.hold)
+            u, mode, faults = resolve(d, out_of_domain, self.ood_action, self.infeasible_action, self.hold,
+                                      self.no_move)
             return d, u, mode, faults
         except Exception as exc:  # a controller bug must not stop the valve commands
             n = self.controller_errors = self.controller_errors + 1

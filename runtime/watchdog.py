@@ -80,20 +80,26 @@ class MessageWatchdog:
 
     :param missed: ``{message: frames that may be missing}``.
     :param grace: fraction of a cycle time added to the limit (trigger jitter).
-    :param decoder: the loop's ``FrameDecoder`` (kept for diagnostics).
+    :param decoder: the loop's ``FrameDecoder`` (kept for diagnostics; its DBC gives the cycle times).
+    :param cycle_times: ``{message: cycle time [s]}`` instead of the DBC's (a contract table's).
+    :param bits: ``{message: FaultBits bit}`` set while it is stale (default :data:`TIMEOUT_FAULTS`).
     :raises dbc.ContractError: for a message that is not in the DBC or has no cycle time.
     """
 
     def __init__(self, missed: Mapping[str, int], grace: float,
-                 decoder: FrameDecoder | None = None) -> None:
+                 decoder: FrameDecoder | None = None, *, cycle_times: Mapping[str, float] | None = None,
+                 bits: Mapping[str, int] | None = None) -> None:
         self.limits: dict[str, float] = {}
+        db = decoder.db if decoder is not None else None
         for name, n in missed.items():
-            self.limits[name] = (int(n) + float(grace)) * dbc.cycle_time(name) + 1e-9
+            cycle = cycle_times[name] if cycle_times is not None else dbc.cycle_time(name, db)
+            self.limits[name] = (int(n) + float(grace)) * cycle + 1e-9
         self.decoder = decoder
         self.stale: dict[str, bool] = {name: True for name in self.limits}
         self.seen: dict[str, bool] = {name: False for name in self.limits}
         self.timeouts: collections.Counter[str] = collections.Counter()
-        self._bits = [(name, TIMEOUT_FAULTS.get(name, 0), limit) for name, limit in self.limits.items()]
+        bits = TIMEOUT_FAULTS if bits is None else bits
+        self._bits = [(name, bits.get(name, 0), limit) for name, limit in self.limits.items()]
 
     def check(self, store: FrameStore, now: float) -> int:
         """FaultBits of the stale messages at loop time ``now`` (updates transitions)."""

@@ -18,6 +18,7 @@ import sys
 import time
 import uuid
 from pathlib import Path
+from typing import Optional
 
 import can
 import numpy as np
@@ -370,3 +371,167 @@ def make_loop(problem, config=None, *, tree=None, controller=None, channel: str 
     node = ScriptedNode(virtual_bus(channel), lenient=lenient)
     ctrl = controller if controller is not None else ExplicitController(tree or tiny_tree())
     return ControlLoop(bus, ctrl, problem, config or RuntimeConfig(), **kw), node, bus
+
+
+# --------------------------------------------------------------------------- the DC motor (a user's own problem)
+DC_MOTOR = ROOT / "examples" / "dc_motor"
+DC_CONTRACT = DC_MOTOR / "dc_motor.contract.toml"
+DC_TOML = DC_MOTOR / "dc_motor.toml"
+DC_TREE = DC_MOTOR / "dc_motor.npz"
+
+
+def dc_contract_variant(directory: Path, old: str, new: str, name: str = "variant.contract.toml") -> Path:
+    """A copy of the DC motor's contract table (and its DBC beside it) in ``directory`` with the
+    text ``old`` replaced by ``new`` (which must occur: AssertionError otherwise)."""
+    text = DC_CONTRACT.read_text()
+    assert old in text, f"{old!r} is not in {DC_CONTRACT}"
+    (directory / "dc_motor.dbc").write_text((DC_MOTOR / "dc_motor.dbc").read_text())
+    path = directory / name
+    path.write_text(text.replace(old, new))
+    return path
+
+
+# --------------------------------------------------------------------------- the lockstep bench over a real bus
+#: the clutch plant's publication order on the lockstep bench: the trigger (ClutchPosition) last, so that
+#: a controller in another process has the sample's pressure when its cycle starts (no sync_wait race)
+BENCH_PUBLISH = ("ClutchPressure", "PlantTruth", "ClutchPosition")
+
+
+def wait_for_text(path: Path, text: str, timeout: float, proc: Optional[subprocess.Popen] = None) -> None:
+    """Wait until the file ``path`` contains ``text`` (AssertionError after ``timeout`` s, or when
+    ``proc`` ended first)."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if path.exists() and text in path.read_text(errors="replace"):
+            return
+        if proc is not None and proc.poll() is not None:
+            raise AssertionError(f"{proc.args[0]} ended ({proc.returncode}) before {text!r} in {path}: "
+                                 f"{path.read_text(errors='replace')[-2000:] if path.exists() else ''}")
+        time.sleep(0.1)
+    raise AssertionError(f"{text!r} did not appear in {path} within {timeout} s")
+
+
+def bench_node_config(path: Path, faults=()) -> Path:
+    """configs/plant.toml with the plant's frames in :data:`BENCH_PUBLISH` order and ``faults``
+    (``InjectedFault`` tables: kind, message, start, stop[, signal, value]) as [[node.faults]]."""
+    text = (ROOT / "configs" / "plant.toml").read_text().split("# Injected faults")[0]
+    line = 'publish = ["ClutchPosition", "ClutchPressure", "PlantTruth"]'
+    assert line in text, "configs/plant.toml: its publish line changed"
+    text = text.replace(line, "publish = [" + ", ".join(f'"{m}"' for m in BENCH_PUBLISH) + "]")
+    for f in faults:
+        text += "\n[[node.faults]]\n" + "".join(
+            f"{k} = {json.dumps(v)}\n" for k, v in f.items())
+    text += "\n[log]\nmax_bytes = 50000000\nbackups = 20\nflush_every = 100\n"
+    path.write_text(text)
+    return path
+
+
+def lockstep_bench(controller: list, ready: str, bus: list[str], out: Path, *, profile: str = "clutch-typical",
+                   duration: float = 3.0, plant_faults=(), player_faults=(), answer_timeout: float = 0.5,
+                   timeout: float = 900.0) -> dict:
+    """A controller process (``controller``: its whole command line, its cycle log in ``out``;
+    ``ready``: the text its stderr shows once its bus is open) on the deterministic bench of
+    separate processes: ``qempc-plant serve --clock lockstep --wait-for ClutchReference`` (frames
+    in :data:`BENCH_PUBLISH` order) and ``qempc-hil play --follow`` (the reference on the plant's
+    time). Started in that order, each once the previous one has its bus open; after the plant's
+    ``duration`` the player and the controller get SIGTERM. Returns the decoded JSON the three
+    printed (``controller``, ``player``; the plant's ``summary.json`` as ``plant``) and the paths."""
+    out.mkdir(parents=True, exist_ok=True)
+    procs: list[subprocess.Popen] = []
+    logs = {name: out / f"{name}.stderr" for name in ("controller", "plant", "player")}
+
+    def start(name: str, cmd: list) -> subprocess.Popen:
+        with open(logs[name], "w") as err:
+            p = subprocess.Popen([str(c) for c in cmd], cwd=ROOT, stdout=subprocess.PIPE, stderr=err, text=True)
+        procs.append(p)
+        return p
+
+    player_args = []
+    for f in player_faults:
+        player_args += ["--fault", ":".join(str(f[k]) for k in ("kind", "message", "start", "stop"))]
+    try:
+        ctrl = start("controller", controller)
+        wait_for_text(logs["controller"], ready, 300, ctrl)
+        plant = start("plant", console_command(
+            "qempc-plant", "serve", "--clock", "lockstep", "--answer-timeout", answer_timeout,
+            "--wait-for", "ClutchReference", "--duration", duration, "--out", out / "plant", "--no-plot",
+            "-q", "--node-config", bench_node_config(out / "plant.toml", plant_faults), *bus))
+        wait_for_text(logs["plant"], "serving the plant on", 300, plant)
+        tcu = start("player", console_command(
+            "qempc-hil", "play", "--follow", "--follow-timeout", answer_timeout, "--profile", profile,
+            "-q", *player_args, *bus))
+        p_out, _ = plant.communicate(timeout=timeout)
+        assert plant.returncode == 0, logs["plant"].read_text()
+        for p in (tcu, ctrl):
+            p.send_signal(signal.SIGTERM)
+        t_out, _ = tcu.communicate(timeout=300)
+        _wake(ctrl, bus)
+        c_out, _ = ctrl.communicate(timeout=300)
+        assert tcu.returncode == 0, logs["player"].read_text()
+        assert ctrl.returncode == 0, logs["controller"].read_text()
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+    return {"controller": _last_json(c_out), "player": _last_json(t_out),
+            "plant": json.loads((out / "plant" / "summary.json").read_text()),
+            "truth": out / "plant" / "truth.csv", "plant_bus_log": out / "plant" / "bus.blf"}
+
+
+#: the frame that wakes a stopped controller waiting for its next deadline (an id of no message)
+WAKE_ID = 0x7FF
+
+
+def _wake(proc: subprocess.Popen, bus: list[str], timeout: float = 300.0) -> None:
+    """Until ``proc`` ends: a frame of :data:`WAKE_ID` every 0.5 s on ``bus`` (``-i``, ``-c``,
+    ``--bus-kwargs k=v``). The Python runtime notices a stop request at its next frame or
+    deadline, and the bench's deadline is far (counted as ``unknown_id`` rejections)."""
+    kw: dict = {}
+    args = list(bus)
+    while args:
+        key = args.pop(0)
+        if key in ("-i", "--interface"):
+            kw["interface"] = args.pop(0)
+        elif key in ("-c", "--channel"):
+            kw["channel"] = args.pop(0)
+        elif key == "--bus-kwargs":
+            while args and not args[0].startswith("-"):
+                k, v = args.pop(0).split("=", 1)
+                kw[k] = int(v) if v.isdigit() else v
+    end = time.monotonic() + timeout
+    with can.Bus(**kw) as wake:
+        while proc.poll() is None and time.monotonic() < end:
+            try:
+                wake.send(can.Message(arbitration_id=WAKE_ID, data=b"\0" * 8, is_extended_id=False))
+            except can.CanError:
+                pass
+            try:
+                proc.wait(0.5)
+            except subprocess.TimeoutExpired:
+                pass
+
+
+def _last_json(text: str) -> dict:
+    """The JSON object a tool printed on stdout (its whole output, else its last line)."""
+    try:
+        return json.loads(text)
+    except ValueError:
+        return json.loads(text.strip().splitlines()[-1])
+
+
+def answers_by_sample(plant_bus_log: Path, sample_time: float = 0.01) -> list[int]:
+    """The plant sample at which each ValveCommand arrived at the lockstep plant, in arrival order,
+    from its bus log, counting from its publication of sample 0 (commands before it are left out):
+    the i-th entry is the sample of the controller's i-th cycle from its first answer to sample 0."""
+    import dbc
+
+    cmd_id = dbc.message("ValveCommand").frame_id
+    samples, t0 = [], None
+    with can.LogReader(str(plant_bus_log)) as reader:
+        for msg in reader:
+            if not msg.is_rx:
+                if t0 is None:             # the plant's own frames: sample 0 (at t = 0) on; the
+                    t0 = msg.timestamp     # log's stamps are its simulated time plus an offset
+            elif t0 is not None and msg.arbitration_id == cmd_id and not msg.is_extended_id:
+                samples.append(int(round((msg.timestamp - t0) / sample_time)))
+    return samples

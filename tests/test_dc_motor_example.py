@@ -99,4 +99,4 @@ def test_the_clutch_runtime_and_bench_refuse_this_problem_in_one_line(coarse_tre
     for main, argv, what in cases:
         assert main(argv) == 2
         err = capsys.readouterr().err.strip()
-        assert len(err.splitlines()) == 1 and what in err and "clutch-specific" in err
+        assert len(err.splitlines()) == 1 and what in err and "--contract" in err

@@ -18,6 +18,7 @@ import pytest
 MODULES = (
     "dbc",
     "dbc.codec",
+    "dbc.contract",
     "qempc.tomlconf",
     "qempc.cli",
     "qempc.paths",
@@ -28,6 +29,8 @@ MODULES = (
     "plant_emulator.clock",
     "plant_emulator.faults",
     "runtime.contract",
+    "runtime.derivative",
+    "runtime.signal_loop",
     "runtime.stats",
     "runtime.cyclelog",
     "runtime.status",

@@ -68,23 +68,23 @@ def di_tree(tmp_path_factory):
     return out
 
 
-def test_check_of_a_tree_of_another_problem_says_the_runtime_is_clutch_specific(capsys, di_tree):
+def test_check_of_a_tree_of_another_problem_points_to_the_contract_option(capsys, di_tree):
     code, _, err = run_cli(capsys, "check", "--tree", str(di_tree))
     line = one_line_error(err)
     assert code == 2
-    assert "clutch-specific" in line and "'double_integrator'" in line and "CAN contract" in line
+    assert "--contract" in line and "'double_integrator'" in line and "CAN contract" in line
     assert "e_sat" not in line
     # with the problem file of that problem (no e_sat in it) the same clear message
     code, _, err = run_cli(capsys, "check", "--tree", str(di_tree), "--config",
                            str(ROOT / "configs" / "double_integrator.toml"))
     line = one_line_error(err)
-    assert code == 2 and "clutch-specific" in line and "double_integrator" in line
+    assert code == 2 and "--contract" in line and "double_integrator" in line
     assert "e_sat" not in line
 
 
 def test_run_refuses_a_tree_of_another_problem_before_opening_a_bus(capsys, di_tree):
     code, _, err = run_cli(capsys, "run", "--tree", str(di_tree), "-i", "virtual", "-c", "x", "--duration", "1")
-    assert code == 2 and "clutch-specific" in one_line_error(err)
+    assert code == 2 and "--contract" in one_line_error(err)
 
 
 def test_a_non_utf8_runtime_or_problem_config_is_one_line(capsys, tmp_path):

@@ -127,7 +127,7 @@ def test_a_failed_valve_send_leaves_the_command_in_flight_unchanged(problem, bus
     node = Node(b)
     cycles(loop, node, 4, y=0.006, r=0.010)
     assert loop.u_in_flight == FILL
-    loop.sender.send_valve = lambda u: None       # the bus refuses every send from now on
+    loop.sender.send_command = lambda u: None       # the bus refuses every send from now on
     cycles(loop, node, 2, y=0.006, r=0.002, t0=4 * TS)   # the controller decides VENT
     assert loop.last_u == VENT and loop.u_in_flight == FILL
     assert comp.predictor.calls[-1][3] == FILL and comp.predictor.calls[-1][4] == 0.004

@@ -136,10 +136,10 @@ def test_the_sender_signs_its_pre_encoded_valve_frames_and_is_unchanged_without_
 
     settings = RuntimeConfig().send
     plain_bus, sec_bus = Bus(), Bus()
-    Sender(plain_bus, FrameEncoder(), settings, LoopCounters(), 2).send_valve(3)
+    Sender(plain_bus, FrameEncoder(), settings, LoopCounters(), 2).send_command(3)
     sender = Sender(sec_bus, FrameEncoder(keys=keys), settings, LoopCounters(), 2)
     for u in (3, 2, 1) * 7:
-        sender.send_valve(u)
+        sender.send_command(u)
     ref = FrameEncoder().encode("ValveCommand", {"ValveState": 3})
     assert bytes(plain_bus.sent[0].data) == bytes(ref.data) and not plain_bus.sent[0].is_fd
     dec = FrameDecoder(keys=keys)

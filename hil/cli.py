@@ -67,10 +67,10 @@ PROFILE_HELP = ("reference profile: clutch-typical (3 s: 1 mm, disengage to 20 m
                 "the 12 mm touch point, slow ramp to 2 mm), steps (4 s of steps across the range), "
                 "random:N (seeded steps and ramps), or a .toml/.csv file of (t, r) breakpoints with "
                 "optional step markers")
-#: The fault kinds of ``--fault KIND:MESSAGE...`` (bias takes SIGNAL:VALUE too).
-WINDOW_KINDS = tuple(k for k in FAULT_KINDS if k != "bias")
-FAULT_SPEC = (f"KIND:MESSAGE[:START[:STOP]] with KIND {', '.join(WINDOW_KINDS)}, or "
-              "bias:MESSAGE:SIGNAL:VALUE[:START[:STOP]]")
+#: The fault kinds of ``--fault KIND:MESSAGE...`` (bias takes SIGNAL:VALUE too, delay SECONDS).
+WINDOW_KINDS = tuple(k for k in FAULT_KINDS if k not in ("bias", "delay"))
+FAULT_SPEC = (f"KIND:MESSAGE[:START[:STOP]] with KIND {', '.join(WINDOW_KINDS)}, "
+              "bias:MESSAGE:SIGNAL:VALUE[:START[:STOP]] or delay:MESSAGE:SECONDS[:START[:STOP]]")
 
 
 def _fault(text: str) -> dict:
@@ -79,6 +79,8 @@ def _fault(text: str) -> dict:
 
     >>> _fault("drop:ClutchPosition:1.0:1.2")
     {'kind': 'drop', 'message': 'ClutchPosition', 'start': 1.0, 'stop': 1.2}
+    >>> _fault("delay:ClutchPosition:0.02:1.0")
+    {'kind': 'delay', 'message': 'ClutchPosition', 'value': 0.02, 'start': 1.0}
 
     :raises argparse.ArgumentTypeError: not of that form, or an unknown kind
     """
@@ -91,6 +93,11 @@ def _fault(text: str) -> dict:
                 raise ValueError
             out = {"kind": "bias", "message": parts[1], "signal": parts[2], "value": float(parts[3])}
             rest = parts[4:]
+        elif parts[0] == "delay":
+            if len(parts) < 3:
+                raise ValueError
+            out = {"kind": "delay", "message": parts[1], "value": float(parts[2])}
+            rest = parts[3:]
         else:
             if len(parts) < 2:
                 raise ValueError

@@ -29,7 +29,7 @@ from .errors import PlantConfigError
 __all__ = ["FAULT_KINDS", "TIME_EPS", "InjectedFault", "FaultInjector"]
 
 #: Fault kinds of :class:`InjectedFault`.
-FAULT_KINDS = ("drop", "corrupt_crc", "repeat_counter", "wrong_length", "bias")
+FAULT_KINDS = ("drop", "corrupt_crc", "repeat_counter", "wrong_length", "bias", "stuck", "delay")
 #: Tolerance of comparisons of simulated times [s] (sample instants are k * Ts in floating point).
 TIME_EPS = 1e-9
 
@@ -43,13 +43,17 @@ class InjectedFault:
     advance: a sender that falls silent), ``corrupt_crc`` (the Crc byte is
     inverted), ``repeat_counter`` (fresh data sent with the previous
     AliveCounter, valid CRC), ``wrong_length`` (the last data byte is cut off),
-    ``bias`` (``value`` in SI units added to ``signal`` before encoding).
+    ``bias`` (``value`` in SI units added to ``signal`` before encoding), ``stuck`` (every data
+    signal, or only ``signal`` if given, keeps the value of the last frame sent before the
+    window: a frozen sensor whose transmitter still runs, counter and CRC fresh), ``delay``
+    (the frame carries the signals measured ``value`` seconds earlier, the oldest sent if the
+    run is younger: a sensor with latency, counter and CRC fresh).
     ``db``: the database the message is checked against (None: ``clutch.dbc``); not part of
     the fault's value (repr, equality, hash).
 
     :raises PlantConfigError: for an unknown kind or message, a window without
         ``0 <= start < stop``, a bias without a valid signal or finite value, or
-        a ``signal`` on another kind.
+        a ``signal`` on another kind, a delay ``value`` that is not a positive finite number.
     """
 
     kind: str
@@ -71,15 +75,25 @@ class InjectedFault:
                 and 0.0 <= self.start < self.stop):
             raise PlantConfigError(f"fault {self.kind} on {self.message}: need 0 <= start < stop, "
                                    f"got start={self.start!r}, stop={self.stop!r}")
-        if self.kind == "bias":
-            names = [s.name for s in msg.signals if s.name not in (CRC_SIGNAL, COUNTER_SIGNAL)]
+        names = [s.name for s in msg.signals if s.name not in (CRC_SIGNAL, COUNTER_SIGNAL)]
+        if self.kind == "stuck":
+            if self.signal is not None and self.signal not in names:
+                raise PlantConfigError(f"fault stuck on {self.message}: signal must be one of "
+                                       f"{', '.join(names)}, got {self.signal!r}")
+        elif self.kind == "delay":
+            if self.signal is not None:
+                raise PlantConfigError("fault delay: 'signal' does not apply (the whole frame is delayed)")
+            if not (is_finite_number(self.value) and self.value > 0.0):
+                raise PlantConfigError(f"fault delay on {self.message}: value must be a delay > 0 s, "
+                                       f"got {self.value!r}")
+        elif self.kind == "bias":
             if self.signal not in names:
                 raise PlantConfigError(f"fault bias on {self.message}: signal must be one of "
                                        f"{', '.join(names)}, got {self.signal!r}")
             if not is_finite_number(self.value):
                 raise PlantConfigError(f"fault bias on {self.message}.{self.signal}: value must be finite")
         elif self.signal is not None:
-            raise PlantConfigError(f"fault {self.kind}: 'signal' applies to bias faults only")
+            raise PlantConfigError(f"fault {self.kind}: 'signal' applies to bias and stuck faults only")
 
     def active(self, t: float) -> bool:
         """True while simulated time ``t`` [s] lies in the fault's window."""
@@ -153,6 +167,13 @@ class FaultInjector:
         self._ranges = {(m.name, s.name): (s.minimum, s.maximum) for m in self._db.messages for s in m.signals}
         self._last_counter: dict[str, int] = {}
         self._track_counter = {f.message for f in self.faults if f.kind == "repeat_counter"}
+        #: per message with a delay fault: (t, signals) of the longest delay's frames, oldest first
+        self._keep = {f.message: max(g.value for g in self.faults if g.message == f.message and g.kind == "delay")
+                      for f in self.faults if f.kind == "delay"}
+        self._history: dict[str, collections.deque] = {m: collections.deque() for m in self._keep}
+        #: the signals of each message's last frame before this one; a stuck fault's frozen values
+        self._last_values: dict[str, dict] = {}
+        self._frozen: dict[int, dict] = {}
 
     def encode(self, encoder: FrameEncoder, name: str, signals: Mapping[str, float],
                t: float) -> Optional[can.Message]:
@@ -167,7 +188,7 @@ class FaultInjector:
         if "drop" in kinds:
             self.applied[("drop", name)] += 1
             return None
-        values = dict(signals)
+        values = self._past(name, dict(signals), active, t)
         for f in active:
             if f.kind == "bias":
                 values[f.signal] = values[f.signal] + f.value
@@ -181,6 +202,26 @@ class FaultInjector:
         msg = encoder.encode(name, values, counter=counter)
         self._damage(msg, name, kinds)
         return msg
+
+    def _past(self, name: str, values: dict, active: list[InjectedFault], t: float) -> dict:
+        """The signals with the active delay and stuck faults applied; records what they need."""
+        out = values
+        history = self._history.get(name)
+        if history is not None:
+            history.append((t, values))
+            while len(history) > 1 and history[1][0] <= t - self._keep[name] + TIME_EPS:
+                history.popleft()      # history[0]: the newest frame at least the longest delay old
+        for f in active:
+            if f.kind == "delay":
+                out = next((v for tv, v in reversed(history) if tv <= t - f.value + TIME_EPS), history[0][1])
+                self.applied[("delay", name)] += 1
+        for i, f in enumerate(self.faults):
+            if f.kind == "stuck" and any(f is g for g in active):
+                frozen = self._frozen.setdefault(i, self._last_values.get(name, out))
+                out = {**out, **{s: frozen[s] for s in ([f.signal] if f.signal else frozen) if s in out}}
+                self.applied[("stuck", name)] += 1
+        self._last_values[name] = values
+        return dict(out)
 
     def _clamp(self, name: str, signal: str, value: float) -> float:
         """``value`` within the DBC range of ``name.signal`` (an open side: unbounded)."""

@@ -162,7 +162,8 @@ def test_the_bench_takes_its_fault_kinds_from_the_plant(capsys):
     from plant_emulator.faults import FAULT_KINDS
 
     for kind in FAULT_KINDS:
-        spec = f"{kind}:ClutchPosition:S:0.1:1:2" if kind == "bias" else f"{kind}:ClutchPosition:1:2"
+        spec = {"bias": f"{kind}:ClutchPosition:S:0.1:1:2",
+                "delay": f"{kind}:ClutchPosition:0.02:1:2"}.get(kind, f"{kind}:ClutchPosition:1:2")
         assert _fault(spec)["kind"] == kind
     with pytest.raises(argparse.ArgumentTypeError, match="unknown kind 'melt'.*drop, corrupt_crc"):
         _fault("melt:ClutchPosition")

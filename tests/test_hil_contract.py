@@ -107,6 +107,28 @@ def test_dropped_feedback_frames_fail_safe_in_their_window_and_control_resumes(t
     assert summary["loop"]["timeouts"] == {"MotorFeedback": 1}
 
 
+def test_a_stuck_or_late_angle_reaches_the_controller_in_valid_frames(tmp_path):
+    """A stuck angle sensor (0.6 <= t < 0.7) and a 20 ms late one (0.9 <= t < 1.2): the frames
+    stay valid (fresh counter and CRC: no rejection, no failsafe), the controller decides on the
+    frozen or old angle, and the plant counts each changed frame; 0 constraint violations."""
+    faults = ({"kind": "stuck", "message": "MotorFeedback", "start": 0.6, "stop": 0.7},
+              {"kind": "delay", "message": "MotorFeedback", "start": 0.9, "stop": 1.2, "value": 0.02})
+    report = run_contract_hil(options(tmp_path, faults=faults))
+    assert report["failsafe_cycles"] == {0: 0} and report["rejections"] == {0: {}}
+    assert report["metrics"]["mean"]["violations"] == 0
+    summary = json.loads((tmp_path / "seed0" / "summary.json").read_text())
+    assert summary["node"]["faults_applied"] == {"stuck:MotorFeedback": 10, "delay:MotorFeedback": 30}
+    c = load_csv_record(tmp_path / "seed0" / "cycles.csv", "cycle record")
+    truth = load_csv_record(tmp_path / "seed0" / "truth.csv", "truth")
+    theta = dict(zip(np.round(truth["t"], 6), truth["theta"]))
+    y = dict(zip(np.round(c["t"], 6), c["y"]))
+    stuck = [y[round(t, 6)] for t in np.arange(0.6, 0.695, 0.01)]
+    assert set(stuck) == {y[0.59]} and abs(theta[0.69] - y[0.59]) > 0.01     # the motor moved on
+    for t in (0.95, 1.05, 1.15):                                          # the angle of 20 ms before
+        assert y[t] == pytest.approx(theta[round(t - 0.02, 6)], abs=1e-4)
+    assert y[1.25] == pytest.approx(theta[1.25], abs=1e-4)
+
+
 def test_a_run_stopped_before_its_end_says_so(tmp_path):
     import threading
 

@@ -1,6 +1,7 @@
 """The CAN plant node on python-can's virtual bus, driven in lockstep by a scripted controller."""
 from __future__ import annotations
 
+import re
 import uuid
 
 import can
@@ -258,6 +259,43 @@ def test_faults_on_published_frames(channel, tmp_path):
     assert node.summary()["faults_applied"] == {"drop:ClutchPosition": 10, "corrupt_crc:ClutchPressure": 5,
                                                 "repeat_counter:PlantTruth": 2, "wrong_length:PlantTruth": 1,
                                                 "bias:ClutchPressure": 20}
+
+
+def test_stuck_and_delayed_sensors_send_old_values_in_valid_frames(channel, tmp_path):
+    faults = (InjectedFault("stuck", "ClutchPosition", 0.3, 0.5),
+              InjectedFault("delay", "ClutchPressure", 0.2, 0.6, value=0.03),
+              InjectedFault("stuck", "ClutchPressure", 0.7, 0.8, signal="PressureB"))
+    config = NodeConfig(position_noise=0.0, pressure_noise=0.0, faults=faults)
+    node, ctrl, _, rec = run_lockstep(channel, tmp_path, BUILTIN_SEQUENCES["fill-hold-vent"], config,
+                                      duration=1.0)
+    assert ctrl.decoder.rejections == {}                      # counter and CRC fresh: every frame valid
+    pos = {round(f.timestamp, 6): f.signals["Position"] for f in ctrl.decoded("ClutchPosition")}
+    press = {round(f.timestamp, 6): f.signals for f in ctrl.decoded("ClutchPressure")}
+    assert len(pos) == len(press) == 101
+    truth = lambda name, t: float(truth_at(rec, [t])[name][0])           # noqa: E731
+    frozen = pos[0.29]
+    assert abs(frozen - truth("y", 0.29)) < 1e-6 and abs(truth("y", 0.49) - frozen) > 1e-4
+    assert all(pos[round(t, 6)] == frozen for t in np.arange(0.3, 0.495, 0.01))
+    assert abs(pos[0.5] - truth("y", 0.5)) < 1e-6                   # the window over: live again
+    for t in (0.2, 0.35, 0.59):                                    # 30 ms old, both pressures
+        assert press[t]["PressureA"] == pytest.approx(truth("p_A", t - 0.03), abs=5.0)
+        assert abs(press[t]["PressureA"] - truth("p_A", t)) > 100.0 or t == 0.2
+    assert press[0.6]["PressureA"] == pytest.approx(truth("p_A", 0.6), abs=5.0)
+    assert {press[round(t, 6)]["PressureB"] for t in np.arange(0.7, 0.795, 0.01)} == {press[0.69]["PressureB"]}
+    assert press[0.75]["PressureA"] == pytest.approx(truth("p_A", 0.75), abs=5.0)   # only PressureB frozen
+    assert node.summary()["faults_applied"] == {"stuck:ClutchPosition": 20, "delay:ClutchPressure": 40,
+                                                "stuck:ClutchPressure": 10}
+
+
+@pytest.mark.parametrize("fault, message", [
+    (dict(kind="delay", message="ClutchPosition", value=0.0), "value must be a delay > 0 s, got 0.0"),
+    (dict(kind="delay", message="ClutchPosition", value=0.01, signal="Position"), "'signal' does not apply"),
+    (dict(kind="stuck", message="ClutchPosition", signal="Pressure"), "signal must be one of Position"),
+    (dict(kind="drop", message="ClutchPosition", signal="Position"), "applies to bias and stuck faults only"),
+])
+def test_bad_stuck_and_delay_faults_are_located_errors(fault, message):
+    with pytest.raises(PlantConfigError, match=re.escape(message)):
+        InjectedFault.from_mapping(fault, "[[node.fault]] 1")
 
 
 def test_sensor_saturates_at_dbc_range(channel, tmp_path):

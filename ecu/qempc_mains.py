@@ -63,7 +63,8 @@ PROFILES = ("clutch-typical", "steps", "random:1")
 ISSUE_PROFILES = ("clutch-typical", "steps", "random:1", "random:2", "random:3")
 ISSUE_FAULTS = ("drop:ClutchPosition:1.0:1.2", "corrupt_crc:ClutchPressure:0.8:1.0",
                 "repeat_counter:ClutchPosition:1.0:1.5", "wrong_length:ClutchPosition:2.0:2.1",
-                "bias:ClutchPosition:Position:0.004:1.5:1.6", "drop:ClutchReference:1.0:1.3")
+                "bias:ClutchPosition:Position:0.004:1.5:1.6", "drop:ClutchReference:1.0:1.3",
+                "stuck:ClutchPosition:1.0:1.3", "delay:ClutchPressure:0.02:1.0:1.5")
 FAULT_PROFILE = "clutch-typical"
 #: the runtime config of the ECU (the cheap predictor, docs/runtime.md "The cheap predictor")
 ECU_RUNTIME_CONFIG = ROOT / "configs" / "runtime-ecu.toml"

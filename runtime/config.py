@@ -486,6 +486,9 @@ class LoopSettings:
     [s] for the same sample's ``ClutchPressure`` frame if it has not arrived
     yet (0: never wait). ``reaction_deadline``: a valve command sent later than
     this [s] after its trigger frame was received counts as a deadline miss.
+    ``slow_bench``: a test bench whose plant runs slower than real time (a lockstep plant in
+    an emulated VM): ``trigger_grace`` may then exceed 0.95 (a grace of a cycle or more lets
+    a missing trigger frame pass unnoticed, so the loop warns at start); never on a vehicle.
     """
 
     trigger: str = "ClutchPosition"
@@ -493,6 +496,7 @@ class LoopSettings:
     sync_wait: float = 0.0005
     reaction_deadline: float = 0.005
     status: bool = True
+    slow_bench: bool = False
 
 
 @dataclass(frozen=True)
@@ -694,12 +698,14 @@ def _reference(t: Table, d: ReferenceSettings) -> ReferenceSettings:
 
 
 def _loop(t: Table, d: LoopSettings) -> LoopSettings:
+    slow_bench = t.boolean("slow_bench", d.slow_bench)
     out = LoopSettings(
         trigger=t.string("trigger", d.trigger, choices=("ClutchPosition",)),
-        trigger_grace=t.number("trigger_grace", d.trigger_grace, lo=0.05, hi=0.95),
+        trigger_grace=t.number("trigger_grace", d.trigger_grace, lo=0.05, hi=None if slow_bench else 0.95),
         sync_wait=t.number("sync_wait", d.sync_wait, lo=0.0, hi=0.005),
         reaction_deadline=t.number("reaction_deadline", d.reaction_deadline, lo=0.0, lo_open=True),
         status=t.boolean("status", d.status),
+        slow_bench=slow_bench,
     )
     if not out.sync_wait < out.reaction_deadline:   # every cycle that waits would miss its deadline
         raise t.err("sync_wait", f"must be < reaction_deadline = {out.reaction_deadline!r}, got {out.sync_wait!r}")

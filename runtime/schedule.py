@@ -58,6 +58,9 @@ class TriggeredLoop:
     def _init_schedule(self, cycle_log: Optional[Any], bus_log: Optional[FrameSink | can.Listener]) -> None:
         cfg = self.config
         self.grace = cfg.loop.trigger_grace * self.ts
+        if cfg.loop.slow_bench:
+            log.warning("[loop] slow_bench: trigger_grace = %g Ts; a missing trigger frame goes unnoticed "
+                        "for that long (a bench slower than real time, never a vehicle)", cfg.loop.trigger_grace)
         self.sync_wait = cfg.loop.sync_wait
         self.closed = False
         self.started = False

@@ -109,26 +109,29 @@ def _vcan_up() -> bool:
     return Path(f"/sys/class/net/{CHANNEL}").exists()
 
 
-#: issue 23's fault scenarios over the bus (qempc_mains.ISSUE_FAULTS: plant time [s]); the reference
-#: drop is the player's
+#: the bench's scenarios: nominal, and every fault the plant node (and the player) offers over the
+#: bus, each in its own window of one run (plant time [s]; the reference drop is the player's): the
+#: emulated VM takes about a minute to start plant and player, so one run holds them all
 FAULTS = {
     "nominal": {},
-    "drop_position": {"plant": [{"kind": "drop", "message": "ClutchPosition", "start": 1.0, "stop": 1.2}]},
-    "corrupt_pressure": {"plant": [{"kind": "corrupt_crc", "message": "ClutchPressure", "start": 0.8, "stop": 1.0}]},
-    "repeat_position": {"plant": [{"kind": "repeat_counter", "message": "ClutchPosition", "start": 1.0,
-                                   "stop": 1.5}]},
-    "length_position": {"plant": [{"kind": "wrong_length", "message": "ClutchPosition", "start": 2.0, "stop": 2.1}]},
-    "bias_position": {"plant": [{"kind": "bias", "message": "ClutchPosition", "signal": "Position", "value": 0.004,
-                                 "start": 1.5, "stop": 1.6}]},
-    "drop_reference": {"player": [{"kind": "drop", "message": "ClutchReference", "start": 1.0, "stop": 1.3}]},
+    "faults": {"plant": [{"kind": "corrupt_crc", "message": "ClutchPressure", "start": 0.5, "stop": 0.6},
+                         {"kind": "drop", "message": "ClutchPosition", "start": 0.8, "stop": 0.9},
+                         {"kind": "repeat_counter", "message": "ClutchPosition", "start": 1.1, "stop": 1.3},
+                         {"kind": "bias", "message": "ClutchPosition", "signal": "Position", "value": 0.004,
+                          "start": 1.6, "stop": 1.7},
+                         {"kind": "wrong_length", "message": "ClutchPosition", "start": 2.0, "stop": 2.05},
+                         {"kind": "stuck", "message": "ClutchPosition", "start": 2.2, "stop": 2.3},
+                         {"kind": "delay", "message": "ClutchPressure", "value": 0.02, "start": 2.4, "stop": 2.6}],
+               "player": [{"kind": "drop", "message": "ClutchReference", "start": 1.4, "stop": 1.5}]},
 }
 PROFILE_SAMPLES = 300          # clutch-typical: 3 s of plant time
 #: the controllers' config on the bench: their deadline watchdog (last trigger + Ts + grace x Ts, then
 #: every Ts, on the wall clock) must not fire between two lockstep samples of the emulated VM (a
 #: sample takes 0.1-0.5 s of wall time there, a sample without an answer the plant's answer timeout
-#: more; the start of plant and player takes up to 2 min): with a grace of 1000 s only the frames decide (E2E counters, CRC, lengths, values), never
-#: the VM's speed; no reaction-deadline verdicts (emulated timing)
-RUNTIME_TOML = "[loop]\ntrigger_grace = 100000.0\nsync_wait = 0.005\nreaction_deadline = 100.0\n"
+#: more; the start of plant and player takes up to 2 min): with a grace of 1000 s ([loop] slow_bench)
+#: only the frames decide (E2E counters, CRC, lengths, values), never the VM's speed; no
+#: reaction-deadline verdicts (emulated timing)
+RUNTIME_TOML = "[loop]\nslow_bench = true\ntrigger_grace = 100000.0\nsync_wait = 0.005\nreaction_deadline = 100.0\n"
 
 
 def _by_sample(run: dict, cycles: Path) -> dict:
@@ -182,25 +185,11 @@ def bench_pair(tmp_path: Path, scenarios=FAULTS) -> dict:
 
 @pytest.mark.socketcan
 @pytest.mark.skipif(not _vcan_up(), reason=f"no SocketCAN interface {CHANNEL}")
-@pytest.mark.xfail(strict=True, reason="issue 23, open: the deterministic bench of separate processes needs "
-                   "[loop] trigger_grace far above the 0.95 runtime/config.py accepts (the emulated VM takes "
-                   "25-50 ms of wall time per lockstep sample); with the limit raised in a scratch copy, "
-                   "nominal clutch-typical gave the same (mode, faults, valve) at all 300 samples and RMS "
-                   "0.8096 mm for both, the fault scenarios were not run (ecu/README.md)")
 def test_c_main_closed_loop_over_vcan0_as_the_python_runtime(tmp_path):
     """Issue 23: the C SocketCAN main and qempc-runtime run, one after the other in the same VM, each
     against the lockstep plant and the following player (deterministic across processes): 0
     constraint violations and the C tracking RMS within 10 % of Python's on clutch-typical, and in
     every scenario the same (mode, fault bits, valve) at every plant sample."""
-    from runtime.config import load_runtime_config
-
-    rc = tmp_path / "bench-runtime.toml"
-    rc.write_text(RUNTIME_TOML)
-    try:
-        load_runtime_config(rc)
-    except Exception as exc:  # noqa: BLE001 - the reason the bench cannot run, in one line
-        pytest.fail(f"the bench's runtime config is refused ({exc}): its deadline watchdog needs "
-                    "[loop] trigger_grace above 0.95 (runtime/config.py)")
     results = bench_pair(tmp_path)
     report = {f"{n}/{w}": {k: v for k, v in res.items() if k != "sequence"} for (n, w), res in results.items()}
     out_dir = os.environ.get("QEMPC_MAINS_REPORT")
@@ -215,6 +204,8 @@ def test_c_main_closed_loop_over_vcan0_as_the_python_runtime(tmp_path):
         assert res["watchdog_cycles"] == 0 and res["extra_answers"] == 0, (name, who, report[f"{name}/{who}"])
         assert res["player"]["unanswered"] == res["answer_timeouts"], (name, who, report[f"{name}/{who}"])
     assert set(c["rejections"]) <= {"unknown_id"}, c["rejections"]
+    faulted = results[("faults", "c")]["sequence"]
+    assert sum(1 for _, mode, bits, _ in faulted if bits) >= 20, report    # the faults did reach the loop
     differ = {}
     for name in FAULTS:
         a, b = results[(name, "c")]["sequence"], results[(name, "python")]["sequence"]

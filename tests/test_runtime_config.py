@@ -18,7 +18,7 @@ from runtime.jsonsafe import jsonable, write_json
 from runtime.state import StateBuilder
 from runtime.stats import RunningStats, percentiles
 from runtime.tree import TreeArtifact
-from support import CLUTCH_TOML, RUNTIME_TOML, SHIPPED_TREE
+from support import CLUTCH_TOML, RUNTIME_TOML, SHIPPED_TREE, make_loop
 
 MM = 1e-3
 
@@ -42,6 +42,8 @@ def test_shipped_runtime_config_equals_the_built_in_defaults():
     ({"watchdog": {"ClutchSpeed": 1}}, "ClutchSpeed: unknown message"),
     ({"watchdog": {"ClutchPosition": -1}}, "must be >= 0"),
     ({"loop": {"trigger_grace": 2.0}}, "trigger_grace: must be <= 0.95"),
+    ({"loop": {"trigger_grace": 2.0, "slow_bench": "yes"}}, "slow_bench: expected true or false"),
+    ({"loop": {"trigger_grace": 0.01, "slow_bench": True}}, "trigger_grace: must be >= 0.05"),
     ({"estimator": {"model": "magic"}}, "model: expected one of pressure, kinematic"),
     ({"estimator": {"position_noise": 0}}, "position_noise: must be > 0"),
     ({"rt": {"cpus": [0, "x"]}}, "cpus: expected a list of integers"),
@@ -51,6 +53,20 @@ def test_bad_runtime_settings_name_the_key(doc, needle):
     with pytest.raises(RuntimeConfigError) as info:
         runtime_config_from_mapping(doc, "rt.toml")
     assert needle in str(info.value) and "rt.toml" in str(info.value)
+
+
+def test_a_slow_bench_may_wait_longer_than_a_cycle_for_its_trigger_and_is_warned(problem, caplog):
+    cfg = runtime_config_from_mapping({"loop": {"trigger_grace": 1000.0, "slow_bench": True}}, "bench.toml")
+    assert cfg.loop.trigger_grace == 1000.0 and cfg.loop.slow_bench
+    loop, node, bus = make_loop(problem, cfg)
+    try:
+        assert loop.grace == pytest.approx(10.0)
+    finally:
+        loop.close()
+        node.bus.shutdown()
+        bus.shutdown()
+    assert "slow_bench: trigger_grace = 1000 Ts" in caplog.text
+    assert not RuntimeConfig().loop.slow_bench
 
 
 def test_controller_sub_tables_are_the_controllers_options():

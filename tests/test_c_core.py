@@ -90,6 +90,10 @@ for _m in ("ClutchPosition", "ClutchPressure"):
     RUNS[f"crc-{_m}"] = ("clutch-typical", (f"corrupt_crc:{_m}:0.8:1.0",))
     RUNS[f"repeat-{_m}"] = ("clutch-typical", (f"repeat_counter:{_m}:1.0:1.5",))
     RUNS[f"length-{_m}"] = ("clutch-typical", (f"wrong_length:{_m}:2.0:2.1",))
+    RUNS[f"stuck-{_m}"] = ("clutch-typical", (f"stuck:{_m}:1.0:1.3",))
+    RUNS[f"delay-{_m}"] = ("clutch-typical", (f"delay:{_m}:0.02:1.0:1.5",))
+#: faults in valid frames (old values, fresh counter and CRC): no rejection, no failsafe needed
+VALID_FRAME_FAULTS = ("stuck", "delay")
 
 
 @pytest.mark.slow
@@ -100,7 +104,7 @@ def test_replay(core_lib, tmp_path, run):
     res = qempc_replay.replay(record_run(tmp_path / run, profile, faults), core_lib)
     assert res["differences"] == 0, res["first_differences"]
     assert res["cycles"] == res["cycles_recorded"] > 250 and res["frames"] == res["frames_recorded"]
-    if faults:
+    if faults and not faults[0].startswith(VALID_FRAME_FAULTS):
         assert res["failsafe_cycles"] > 0
     print(run, {k: res[k] for k in ("cycles", "watchdog_cycles", "frames", "failsafe_cycles", "fault_bits")})
 

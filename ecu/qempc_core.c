@@ -33,6 +33,12 @@
 #if (QEMPC_TREE_N_LEAVES != QEMPC_CORE_N_LEAVES)
 #error "qempc_core_params and qempc_tree are of different trees"
 #endif
+#if QEMPC_CORE_CONSTANT_TREE
+#include "qempc_ctree.h"
+#if (QEMPC_TREE_N_DIM != 5) || (QEMPC_CTREE_N_DIM != 4) || (QEMPC_CTREE_N_LEAVES != QEMPC_CORE_N_CONSTANT_LEAVES)
+#error "the constant-reference tree is the 4-entry tree of a preview problem's 5-entry tree"
+#endif
+#endif
 
 static uint32_t inc(uint32_t n)
 {
@@ -204,19 +210,43 @@ static double model_pa(void *ctx, double y0, double v0, double p0, int32_t u0, i
 }
 
 /* ------------------------------------------------------------------ the controller (ExplicitController) */
+static void no_leaf(qempc_decision_t *d)
+{
+    d->u = 0;
+    d->leaf = -1;
+    d->depth = 0;
+    d->clamped = 0u;
+    d->feasible = 0u;
+    d->boundary = 0u;
+    d->failed = 1u; /* NaN (Python: ValueError) or a corrupt table */
+}
+
 static void tree_decide(const double *xt, qempc_decision_t *d)
 {
     int clamped = 0;
-    int32_t leaf = qempc_tree_lookup(xt, &clamped);
-    d->boundary = 0u;
+    int32_t leaf;
     d->failed = 0u;
-    if (leaf < 0) { /* NaN (Python: ValueError) or a corrupt table */
-        d->u = 0;
-        d->leaf = -1;
-        d->depth = 0;
-        d->clamped = 0u;
-        d->feasible = 0u;
-        d->failed = 1u;
+#if QEMPC_CORE_CONSTANT_TREE
+    /* ExplicitController with constant_tree: at dr = 0 the constant-reference tree decides, its
+       leaves reported after the preview tree's */
+    if (xt[4] == 0.0) {
+        leaf = qempc_ctree_lookup(xt, &clamped);
+        if (leaf < 0) {
+            no_leaf(d);
+            return;
+        }
+        d->u = (int32_t)qempc_ctree_u(leaf);
+        d->leaf = leaf + (int32_t)QEMPC_CORE_N_LEAVES;
+        d->depth = (int32_t)qempc_core_constant_leaf_depth[leaf];
+        d->clamped = (clamped != 0) ? 1u : 0u;
+        d->feasible = (qempc_ctree_feasible(leaf) != 0) ? 1u : 0u;
+        d->boundary = (qempc_ctree_boundary(leaf) != 0) ? 1u : 0u;
+        return;
+    }
+#endif
+    leaf = qempc_tree_lookup(xt, &clamped);
+    if (leaf < 0) {
+        no_leaf(d);
         return;
     }
     d->u = (int32_t)qempc_tree_u(leaf);

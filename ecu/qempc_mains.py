@@ -418,6 +418,18 @@ class ReplayRun:
     name: str
     events: list  # (now, [(id, data)], compute, cycle index or -1)
     cycles: dict  # column -> list (the Python record)
+    sent: list    # per cycle: the frames the Python controller sent, [(id, data)] (ValveCommand first)
+
+
+def frames_checksum(frames: Sequence[tuple[int, bytes]]) -> int:
+    """The replay firmware's checksum of a cycle's sent frames (``cortexm/qemu_replay.c``: per frame
+    crc = crc * 31 ^ byte over the data, then crc * 31 ^ id; 32-bit)."""
+    crc = 0
+    for fid, data in frames:
+        for b in data:
+            crc = ((crc * 31) & 0xFFFFFFFF) ^ b
+        crc = ((crc * 31) & 0xFFFFFFFF) ^ fid
+    return crc
 
 
 def replay_events(run_dir: Path, name: str = "") -> ReplayRun:
@@ -436,11 +448,15 @@ def replay_events(run_dir: Path, name: str = "") -> ReplayRun:
     ts = 0.01
     msgs = list(can.LogReader(str(Path(run_dir) / "bus.blf")))
     groups: list[tuple[float, list]] = []   # (stamp of the ValveCommand, [(stamp, id, data)])
+    sent: list[list] = []                   # per ValveCommand: it and the controller's frames after it
     pending: list = []
     for m in msgs:
         if m.arbitration_id == command_id:
             groups.append((m.timestamp, pending))
+            sent.append([(m.arbitration_id, bytes(m.data))])
             pending = []
+        elif m.arbitration_id in own and sent and not m.is_error_frame:
+            sent[-1].append((m.arbitration_id, bytes(m.data)))
         elif m.arbitration_id not in own and not m.is_error_frame:
             pending.append((m.timestamp, m.arbitration_id, bytes(m.data)))
     events = []
@@ -461,7 +477,7 @@ def replay_events(run_dir: Path, name: str = "") -> ReplayRun:
         for lag in sorted(early, reverse=True):
             events.append((now - lag, early[lag], 0.0, -1))
         events.append((now, late, compute, k))
-    return ReplayRun(name or Path(run_dir).name, events, cyc)
+    return ReplayRun(name or Path(run_dir).name, events, cyc, sent[:len(rows)])
 
 
 def write_replay_data(runs: Sequence[ReplayRun], out: Path) -> tuple[Path, list[tuple[str, int]]]:
@@ -532,7 +548,8 @@ def instructions(parsed: dict) -> list[float]:
 
 
 def compare_decisions(runs: Sequence[ReplayRun], parsed: dict) -> dict:
-    """The replayed cycles' (u, mode, faults, leaf) against the Python record, per run."""
+    """The replayed cycles' (u, mode, faults, leaf) against the Python record, and the frames each
+    sent (their number and :func:`frames_checksum`) against those the Python controller sent, per run."""
     # map event index -> (run, cycle index)
     index = []
     for run in runs:
@@ -540,8 +557,9 @@ def compare_decisions(runs: Sequence[ReplayRun], parsed: dict) -> dict:
             index.append((run, ev[3]))
     out = {}
     for run in runs:
-        out[run.name] = {"cycles": len(run.cycles["cycle"]), "replayed": 0, "differences": 0, "first": None}
-    for ev, _ticks, u, mode, faults, leaf, _n, _crc in parsed["cycles"]:
+        out[run.name] = {"cycles": len(run.cycles["cycle"]), "replayed": 0, "frames": 0, "differences": 0,
+                         "first": None}
+    for ev, _ticks, u, mode, faults, leaf, n_tx, crc in parsed["cycles"]:
         run, k = index[ev]
         d = out[run.name]
         if k < 0:
@@ -555,6 +573,13 @@ def compare_decisions(runs: Sequence[ReplayRun], parsed: dict) -> dict:
             d["differences"] += 1
             if d["first"] is None:
                 d["first"] = f"cycle {k}: C (u, mode, faults, leaf) {(u, mode, faults, leaf)}, Python {py}"
+        sent = run.sent[k] if k < len(run.sent) else []
+        d["frames"] = d.get("frames", 0) + n_tx
+        if (n_tx, crc) != (len(sent), frames_checksum(sent)):
+            d["differences"] += 1
+            if d["first"] is None:
+                d["first"] = (f"cycle {k}: C sent {n_tx} frames (checksum {crc:#010x}), Python "
+                              f"{len(sent)} ({frames_checksum(sent):#010x})")
     for d in out.values():
         d["differences"] += d["cycles"] - d["replayed"] if d["replayed"] < d["cycles"] else 0
     return out

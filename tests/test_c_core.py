@@ -43,15 +43,23 @@ def core_lib(tmp_path_factory):
     return _build(tmp_path_factory.mktemp("core"))[1]
 
 
-def record_run(out: Path, profile: str, faults=(), duration=None, preview: bool = False) -> Path:
+def record_run(out: Path, profile: str, faults=(), duration=None, preview: bool = False,
+               runtime: Path | None = None) -> Path:
     """A lockstep HIL run of the Python runtime, in process; its directory."""
     from hil.cli import _fault
     from hil.run import RunOptions, run_hil
 
     run_hil(RunOptions(tree=PREVIEW_TREE if preview else TREE, problem=PREVIEW_CONFIG if preview else None,
-                       profile=profile, out_dir=out, clock="lockstep", duration=duration,
+                       runtime=runtime, profile=profile, out_dir=out, clock="lockstep", duration=duration,
                        faults=tuple(_fault(f) for f in faults), plot=False))
     return out
+
+
+def constant_tree_runtime(path: Path) -> Path:
+    """configs/runtime.toml with the explicit controller's constant-reference tree (trees/clutch.npz)."""
+    text = (ROOT / "configs" / "runtime.toml").read_text()
+    path.write_text(f'{text}\n[controller.explicit]\nconstant_tree = "{TREE.as_posix()}"\n')
+    return path
 
 
 def test_replay_short_run_with_dropout(core_lib, tmp_path):
@@ -119,6 +127,28 @@ def test_replay_preview(tmp_path, profile, faults):
     assert res["cycles"] > 250
     if faults:
         assert int(res["fault_bits"], 16) & 0x2000   # PREVIEW_FALLBACK
+
+
+@pytest.mark.slow
+def test_replay_preview_with_the_constant_tree(tmp_path):
+    """The preview tree with [controller.explicit] constant_tree: the cycles at dr = 0 decided by the
+    4-entry tree (leaf after the preview tree's), the others by the 5-entry one; 0 differences, and
+    both trees did decide (steps, with the preview dropped for 0.3 s: fallback cycles at dr = 0)."""
+    rc = constant_tree_runtime(tmp_path / "runtime.toml")
+    src = qempc_gen_core.generate(tmp_path / "core", PREVIEW_TREE, PREVIEW_CONFIG, rc)
+    assert (tmp_path / "core" / "qempc_ctree.c") in src.core
+    gates = qempc_build.warning_gates(src, m7=True, harness=False)
+    assert all(diags == [] for diags in gates.values()), gates
+    lib = qempc_gen_core.build(src)
+    run = record_run(tmp_path / "run", "steps", ("drop:ClutchPreview:1.0:1.3",), preview=True, runtime=rc)
+    res = qempc_replay.replay(run, lib, PREVIEW_CONFIG, rc)
+    assert res["differences"] == 0, res["first_differences"]
+    assert res["cycles"] > 350
+    leaves = [row["leaf"] for row in qempc_replay.read_cycles(run / "cycles.csv")]
+    n_preview = 15749                    # trees/clutch-preview.npz: its leaves, then the constant tree's
+    assert sum(leaf >= n_preview for leaf in leaves) > 300 and sum(0 <= leaf < n_preview for leaf in leaves) > 10
+    alone = qempc_gen_core.build(qempc_gen_core.generate(tmp_path / "alone", PREVIEW_TREE, PREVIEW_CONFIG))
+    assert qempc_replay.replay(run, alone, PREVIEW_CONFIG, rc)["differences"] > 300    # the 5-entry tree alone
 
 
 def variant_runtime(path: Path) -> Path:
@@ -197,4 +227,5 @@ def test_warning_gates(tmp_path):
     includes = set(re.findall(r'#include [<"]([^>"]+)[>"]', text))
     assert includes == {"qempc_core.h", "qempc_core_params.h", "qempc_est.h", "qempc_pred.h", "qempc_rx.h",
                         "qempc_sup.h", "stdbool.h", "stddef.h", "stdint.h", "math.h", "string.h", "clutch.h",
-                        "qempc_contract.h", "qempc_state_params.h", "qempc_sup_params.h", "qempc_tree.h"}
+                        "qempc_contract.h", "qempc_state_params.h", "qempc_sup_params.h", "qempc_tree.h",
+                        "qempc_ctree.h"}

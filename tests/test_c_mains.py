@@ -95,13 +95,33 @@ def test_baremetal_m4f_stack_below_1k(tmp_path):
 @needs_qemu
 def test_qemu_replay_m7_equals_python_and_fits_the_budget(tmp_path):
     """A recorded lockstep clutch-typical run through qempc_step on the host and on Cortex-M7 under
-    QEMU: every cycle's (u, mode, fault bits, leaf) as Python's; the worst cycle <= 50k instructions."""
+    QEMU: every cycle's (u, mode, fault bits, leaf) and the frames it sent as Python's; the worst cycle
+    <= 50k instructions."""
     rep = qempc_mains.qemu_measure(tmp_path, "rk4", cpus=("m7",), profiles=("clutch-typical",))
     assert rep["host_decisions"]["clutch-typical"]["differences"] == 0, rep["host_decisions"]
     m7 = rep["cpus"]["m7"]
     assert m7["complete"] and abs(m7["cal500_instructions"] - 500) < 2
-    assert m7["decisions"]["clutch-typical"] == {"cycles": 301, "replayed": 301, "differences": 0, "first": None}
+    assert m7["decisions"]["clutch-typical"] == {"cycles": 301, "replayed": 301, "frames": 903, "differences": 0,
+                                                 "first": None}
     assert m7["cycles"] == 301 and m7["worst"] <= 50_000
+
+
+def test_qemu_comparison_sees_a_changed_frame_and_a_changed_decision():
+    """compare_decisions: the firmware's (u, mode, faults, leaf) and the checksum of the frames it sent
+    against the Python record; one byte of one frame, or one frame more, is a difference."""
+    sent = [(0x100, bytes([3, 0, 0, 0, 0, 0, 0x1C, 0x5A])), (0x300, bytes(8))]
+    assert qempc_mains.frames_checksum([]) == 0
+    assert qempc_mains.frames_checksum(sent[:1]) != qempc_mains.frames_checksum([(0x100, bytes([3] + [0] * 7))])
+    run = qempc_mains.ReplayRun("r", [(0.0, [], 0.0, 0)], {"cycle": [0], "u": [3], "mode": [1], "faults": [0], "leaf": [7]},
+                                [sent])
+    crc = qempc_mains.frames_checksum(sent)
+
+    def diffs(*cycle):
+        return qempc_mains.compare_decisions([run], {"cycles": [(0, 100, *cycle)]})["r"]["differences"]
+
+    assert diffs(3, 1, 0, 7, 2, crc) == 0
+    assert diffs(3, 1, 0, 7, 2, crc ^ 1) == 1 and diffs(3, 1, 0, 7, 3, crc) == 1
+    assert diffs(2, 1, 0, 7, 2, crc) == 1 and diffs(2, 1, 0, 7, 1, crc) == 2
 
 
 # ------------------------------------------------------------------ socketcan: closed loop in the VM

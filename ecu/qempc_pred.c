@@ -289,25 +289,24 @@ void qempc_ros4_step(const qempc_state_params_t *c, double y, double v, double p
     int refined = 0;
     int i;
     int j;
-    double yk = y;
+    double yk = y; /* the state at the start of the step; its tentative end goes into out */
     double vk = v;
     double pk = p_a;
-    qempc_pstate_t s;
     for (i = 0; i < n_sub; i++) {
-        ros4(c, yk, vk, pk, u, h, &s);
-        if ((n_refine > 1) && (refined == 0) && (crosses_band(c, vk, s.v) != 0)) {
+        ros4(c, yk, vk, pk, u, h, out);
+        if ((n_refine > 1) && (refined == 0) && (crosses_band(c, vk, out->v) != 0)) {
             const double hf = h / (double)n_refine;
             refined = 1;
             for (j = 0; j < n_refine; j++) {
-                ros4(c, yk, vk, pk, u, hf, &s);
-                yk = s.y;
-                vk = s.v;
-                pk = s.p_a;
+                ros4(c, yk, vk, pk, u, hf, out);
+                yk = out->y;
+                vk = out->v;
+                pk = out->p_a;
             }
         } else {
-            yk = s.y;
-            vk = s.v;
-            pk = s.p_a;
+            yk = out->y;
+            vk = out->v;
+            pk = out->p_a;
         }
     }
     out->y = yk;

@@ -85,7 +85,8 @@ def test_baremetal_images_within_flash_and_ram(tmp_path):
 @pytest.mark.slow
 @needs_arm
 @pytest.mark.xfail(strict=True, reason="M4F -Os: qempc_step's deepest chain (through qempc_pred.c's ros4 frame "
-                   "of 288 B and newlib's soft-double sqrt) is 1,024 B + the caller's frame: at the 1 KB limit")
+                   "of 288 B and newlib's soft-double sqrt) is 1,008 B, within 1 KB; with the example main's "
+                   "32 B frame the firmware needs 1,040 B")
 def test_baremetal_m4f_stack_below_1k(tmp_path):
     rep = qempc_mains.baremetal(tmp_path, "compact", cpus=("m4",))
     assert rep["images"]["m4"]["stack_deepest_bytes"] < 1024

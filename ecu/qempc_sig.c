@@ -578,7 +578,7 @@ static size_t send_status(qempc_sig_t *core, uint32_t mode, uint16_t cycle_fault
     if (faults != 0u) {
         for (i = 0u; i < QEMPC_SIG_N_STATUS_BITS; i++) {
             if (((uint32_t)faults & qempc_sig_status_bits[i].runtime) != 0u) {
-                fault_value += qempc_sig_status_bits[i].dbc; /* a sum, as the Python's */
+                fault_value |= qempc_sig_status_bits[i].dbc; /* several runtime faults may share a DBC bit */
             }
         }
     }

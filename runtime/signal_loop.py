@@ -138,7 +138,11 @@ def _status_mapper(contract: Contract) -> Optional[Callable[[int, int, int, floa
     def signals(mode: int, faults: int, leaf: int, compute: float, misses: int) -> dict:
         out: dict[str, Any] = {st.mode: modes.get(int(mode), modes[int(Mode.FAILSAFE)])}
         if st.faults is not None:
-            out[st.faults] = sum(dbc_bit for bit, dbc_bit in bit_map if faults & bit) if faults else 0
+            value = 0
+            for bit, dbc_bit in bit_map:     # several runtime faults may share one DBC bit
+                if faults & bit:
+                    value |= dbc_bit
+            out[st.faults] = value
         if st.leaf is not None:
             out[st.leaf] = no_leaf if leaf < 0 else min(int(leaf), no_leaf - 1)
         return out

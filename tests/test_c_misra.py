@@ -27,6 +27,9 @@ HAND_WRITTEN = ["qempc_e2e.c", "qempc_rx.c", "qempc_est.c", "qempc_pred.c", "qem
                 "main_baremetal.c", "main_socketcan.c", "cortexm/startup.c", "cortexm/qemu_replay.c"]
 GENERATED = ["qempc_contract.c", "qempc_state_params.c", "qempc_sup_params.c", "qempc_core_params.c",
              "qempc_tree.c", "clutch.c"]
+#: the contract-table core (ecu/SIGNAL.md), generated for the DC motor: a second invocation
+SIGNAL_HAND_WRITTEN = ["qempc_sig.c"]
+SIGNAL_GENERATED = ["qempc_sig_params.c", "qempc_contract.c", "qempc_tree.c", "dc_motor.c"]
 FINDING = re.compile(r"^(?P<file>[^:\s]+):(?P<line>\d+):\d+: \w+: .*\[misra-c2012-(?P<rule>\d+\.\d+)\]$")
 ROW = re.compile(r"^\| (?P<rule>\d+\.\d+) \| (?:advisory|required|mandatory) \| (?P<files>[^|]+) \| "
                  r"(?P<count>\d+) \| (?P<reason>[^|]+) \|$")
@@ -60,6 +63,7 @@ def test_the_deviation_table_parses():
 def misra_findings(tmp_path: Path) -> list[tuple[str, str, int]]:
     """Generate the core, run the addon over every file: (rule, file name, line) per finding."""
     import qempc_gen_core
+    import qempc_gen_sig
     import qempc_mains
 
     out = tmp_path / "ecu"
@@ -68,9 +72,18 @@ def misra_findings(tmp_path: Path) -> list[tuple[str, str, int]]:
     replay = tmp_path / "replay"
     replay.mkdir()
     qempc_mains.write_replay_data([], replay)  # replay_data.h for qemu_replay.c
-    files = [str(ECU / f) for f in HAND_WRITTEN] + [str(out / f) for f in GENERATED]
-    r = subprocess.run(["cppcheck", "--addon=misra", "--std=c99", "-q", f"-I{ECU}", f"-I{out}",
-                        f"-I{ECU / 'cortexm'}", f"-I{replay}", *files],
+    found = _cppcheck([str(ECU / f) for f in HAND_WRITTEN] + [str(out / f) for f in GENERATED],
+                      [ECU, out, ECU / "cortexm", replay])
+    sig = tmp_path / "ecu-sig"
+    qempc_gen_sig.generate(sig, ROOT / "examples" / "dc_motor" / "dc_motor.contract.toml",
+                           ROOT / "examples" / "dc_motor" / "dc_motor.npz", None, "compact")
+    return found + _cppcheck([str(ECU / f) for f in SIGNAL_HAND_WRITTEN] + [str(sig / f) for f in SIGNAL_GENERATED],
+                             [ECU, sig])
+
+
+def _cppcheck(files: list[str], includes: list[Path]) -> list[tuple[str, str, int]]:
+    """One cppcheck run of the MISRA addon: (rule, file name, line) per finding."""
+    r = subprocess.run(["cppcheck", "--addon=misra", "--std=c99", "-q", *(f"-I{d}" for d in includes), *files],
                        capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr[-2000:]
     found = []

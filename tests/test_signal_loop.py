@@ -405,3 +405,16 @@ def test_the_cycle_record_names_every_column_once(tree):
     name, e.g. qempc.logfiles.load_csv_record, keeps only the last of two)."""
     names = columns(problem_facts(tree).param_names)
     assert len(set(names)) == len(names), names
+
+
+def test_status_fault_bits_of_several_timeouts_on_one_dbc_bit_are_that_bit():
+    """POSITION_TIMEOUT and REFERENCE_TIMEOUT both map to the motor DBC's MESSAGE_TIMEOUT (bit 0): both
+    at once still set that one bit (1), not a sum (2 would be bit 1, which the DBC does not define)."""
+    from dbc.codec import Fault
+    from runtime.signal_loop import _status_mapper
+
+    signals = _status_mapper(load_contract(DC_CONTRACT))
+    one = signals(1, int(Fault.POSITION_TIMEOUT), 5, 0.0, 0)
+    both = signals(1, int(Fault.POSITION_TIMEOUT) | int(Fault.REFERENCE_TIMEOUT), 5, 0.0, 0)
+    assert one["FaultBits"] == both["FaultBits"] == 1
+    assert signals(1, 0, 5, 0.0, 0)["FaultBits"] == 0

@@ -18,6 +18,7 @@ from __future__ import annotations
 import shutil
 import subprocess
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -89,6 +90,20 @@ def warning_gates(src: Sources, m7: bool = False, harness: bool = True) -> dict[
 
 
 #: the only library functions the core may call (no malloc, printf or other I/O)
+def gate_and_build(src: Sources, build: Callable[[Sources], Path], m7: bool = True, gates: bool = True) -> int:
+    """The generators' command-line tail: the warning gates (printed per compiler), then ``build``
+    (its library's path printed); exit status 1 on a warning."""
+    failed = False
+    if gates:
+        for compiler, diags in warning_gates(src, m7=m7, harness=False).items():
+            print(f"{compiler}: {len(diags)} files with diagnostics")
+            for d in diags:
+                print("  " + d)
+            failed |= bool(diags)
+    print(build(src))
+    return 1 if failed else 0
+
+
 CORE_LIBC = frozenset({"memset", "memcpy"})
 
 

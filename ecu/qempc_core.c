@@ -40,15 +40,6 @@
 #endif
 #endif
 
-static uint32_t inc(uint32_t n)
-{
-    uint32_t r = n;
-    if (r < 0xFFFFFFFFu) {
-        r++;
-    }
-    return r;
-}
-
 static void record_reset(qempc_core_record_t *r)
 {
     uint32_t i;
@@ -123,9 +114,9 @@ bool qempc_core_receive(qempc_core_t *core, const qempc_frame_t *rx, double now)
 {
     qempc_decoded_t out;
     const double *v;
-    core->counters.frames_received = inc(core->counters.frames_received);
+    core->counters.frames_received = qempc_inc32(core->counters.frames_received);
     if ((rx->flags & QEMPC_FRAME_ERROR) != 0u) {
-        core->counters.error_frames = inc(core->counters.error_frames);
+        core->counters.error_frames = qempc_inc32(core->counters.error_frames);
         return false;
     }
     if ((QEMPC_CORE_HAS_PREVIEW == 0) && (rx->id == qempc_contract[QEMPC_MSG_CLUTCH_PREVIEW].frame_id)) {
@@ -328,8 +319,8 @@ static size_t send_pages(qempc_core_t *core, qempc_frame_t *tx, size_t max_tx)
     core->prev_backoff = core->sup.sender.status_backoff;
     if (max_tx < 2u) {
         qempc_sender_status_failed(&core->sup.sender, core->sup.p, &core->page);
-        core->counters.send_errors = inc(core->counters.send_errors);
-        core->counters.send_failures = inc(core->counters.send_failures);
+        core->counters.send_errors = qempc_inc32(core->counters.send_errors);
+        core->counters.send_failures = qempc_inc32(core->counters.send_failures);
         core->page_pending = 0u;
         return 0u;
     }
@@ -348,8 +339,8 @@ void qempc_core_status_result(qempc_core_t *core, size_t n_sent)
     core->page_pending = 0u;
     core->sup.sender.status_backoff = core->prev_backoff; /* as before qempc_sender_status_sent */
     qempc_sender_status_failed(&core->sup.sender, core->sup.p, &core->page);
-    core->counters.send_errors = inc(core->counters.send_errors);
-    core->counters.send_failures = inc(core->counters.send_failures);
+    core->counters.send_errors = qempc_inc32(core->counters.send_errors);
+    core->counters.send_failures = qempc_inc32(core->counters.send_failures);
 }
 
 /* ------------------------------------------------------------------ the cycle (ControlLoop.cycle) */
@@ -442,9 +433,9 @@ size_t qempc_core_actuate(qempc_core_t *core, bool sent, uint32_t send_errors, d
     /* step 4: actuate (the ValveCommand went out before) */
     core->counters.send_errors += send_errors;
     if (!sent) {
-        core->counters.send_failures = inc(core->counters.send_failures);
+        core->counters.send_failures = qempc_inc32(core->counters.send_failures);
     } else {
-        core->counters.frames_sent = inc(core->counters.frames_sent);
+        core->counters.frames_sent = qempc_inc32(core->counters.frames_sent);
     }
     qempc_sender_command(&sup->sender, sent, send_errors);
     qempc_sup_actuate(sup, c, sent, core->deadline_check != 0u, latency);
@@ -482,13 +473,13 @@ size_t qempc_core_actuate(qempc_core_t *core, bool sent, uint32_t send_errors, d
     rec->clamped = c->clamped;
     rec->feasible = c->feasible;
     rec->miss = c->miss;
-    core->counters.cycles = inc(core->counters.cycles);
+    core->counters.cycles = qempc_inc32(core->counters.cycles);
     /* the schedule: TriggeredLoop._triggered_cycle / _watchdog_cycle */
     if (c->triggered != 0u) {
-        core->counters.triggered_cycles = inc(core->counters.triggered_cycles);
+        core->counters.triggered_cycles = qempc_inc32(core->counters.triggered_cycles);
         core->deadline = core->trigger_rx + QEMPC_CORE_TS + QEMPC_CORE_GRACE;
     } else {
-        core->counters.watchdog_cycles = inc(core->counters.watchdog_cycles);
+        core->counters.watchdog_cycles = qempc_inc32(core->counters.watchdog_cycles);
         core->deadline += QEMPC_CORE_TS;
         if (core->deadline <= c->now) {
             core->deadline = c->now + QEMPC_CORE_TS;

@@ -76,13 +76,14 @@ _SIGS = {
 _LIBS: dict[str, C.CDLL] = {}
 
 
-def load_library(path: str | Path) -> C.CDLL:
-    """The core's shared library (loaded once per path), with its signatures set."""
+def load_library(path: str | Path, signatures: Optional[dict] = None) -> C.CDLL:
+    """A core's shared library (loaded once per path), with its functions' signatures set
+    (``{name: (restype, argtypes)}``, default: this core's)."""
     key = str(Path(path).resolve())
     lib = _LIBS.get(key)
     if lib is None:
         lib = C.CDLL(key)
-        for name, (res, args) in _SIGS.items():
+        for name, (res, args) in (signatures if signatures is not None else _SIGS).items():
             f = getattr(lib, name)
             f.restype, f.argtypes = res, args
         _LIBS[key] = lib

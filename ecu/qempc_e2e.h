@@ -90,6 +90,16 @@ qempc_e2e_status_t qempc_e2e_check(qempc_e2e_rx_t *rx);
 /* True for the statuses whose frame is used: OK, OK_SOME_LOST, INITIAL. */
 bool qempc_e2e_accepted(qempc_e2e_status_t status);
 
+/* n + 1, saturating at UINT32_MAX: the cores' event counters (a Python int does not wrap). */
+static inline uint32_t qempc_inc32(uint32_t n)
+{
+    uint32_t r = n;
+    if (r < (uint32_t)UINT32_MAX) {
+        r++;
+    }
+    return r;
+}
+
 #ifdef __cplusplus
 }
 #endif

@@ -217,15 +217,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--no-gates", action="store_true", help="skip the warning gates")
     args = ap.parse_args(argv)
     src = generate(args.out, args.tree, args.config, args.runtime_config, args.layout)
-    failed = False
-    if not args.no_gates:
-        for compiler, diags in qempc_build.warning_gates(src, m7=args.m7, harness=False).items():
-            print(f"{compiler}: {len(diags)} files with diagnostics")
-            for d in diags:
-                print("  " + d)
-            failed |= bool(diags)
-    print(build(src))
-    return 1 if failed else 0
+    return qempc_build.gate_and_build(src, build, m7=args.m7, gates=not args.no_gates)
 
 
 if __name__ == "__main__":

@@ -55,7 +55,8 @@ _COUNTERS = {"cycles": "cycles", "triggered_cycles": "triggered_cycles", "watchd
              "status_skipped": "status_skipped", "controller_errors": "controller_errors"}
 
 
-def _same(a: float, b: float) -> bool:
+def same_double(a: float, b: float) -> bool:
+    """Bit-for-bit equality of two recorded doubles: NaN equals NaN, -0.0 differs from 0.0."""
     if a != a or b != b:
         return a != a and b != b
     return a == b and math.copysign(1.0, a) == math.copysign(1.0, b)
@@ -77,8 +78,23 @@ def read_cycles(path: Path) -> list[dict[str, Any]]:
     return out
 
 
-def read_bus(path: Path, ts: float) -> tuple[dict[int, list], dict[int, list], int]:
-    """The frames the controller received and sent, by sample index (and the last sample)."""
+class Differences:
+    """The differences of a replay: their number and the first ``max_report`` of them."""
+
+    def __init__(self, max_report: int = 20) -> None:
+        self.count = 0
+        self.first: list[list[Any]] = []
+        self.max_report = max_report
+
+    def __call__(self, *what: Any) -> None:
+        self.count += 1
+        if len(self.first) < self.max_report:
+            self.first.append(list(what))
+
+
+def read_bus(path: Path, ts: float, own: Sequence[int] = (VALVE_ID, STATUS_ID)
+             ) -> tuple[dict[int, list], dict[int, list], int]:
+    """The frames the controller received and sent (ids ``own``), by sample index (and the last sample)."""
     from qempc.logfiles import read_bus_log
 
     msgs = read_bus_log(path)
@@ -90,8 +106,8 @@ def read_bus(path: Path, ts: float) -> tuple[dict[int, list], dict[int, list], i
     last = 0
     for m in msgs:
         k = int(math.floor((m.timestamp - t_off) / ts + 0.25))
-        own = m.is_rx and m.arbitration_id in (VALVE_ID, STATUS_ID) and not m.is_extended_id
-        (tx if own else rx).setdefault(k, []).append(m)
+        mine = m.is_rx and m.arbitration_id in own and not m.is_extended_id
+        (tx if mine else rx).setdefault(k, []).append(m)
         if not m.is_rx:
             last = max(last, k)
     return rx, tx, last
@@ -153,14 +169,7 @@ def replay(run_dir: Path, lib: Path, config: Optional[Path] = None, runtime_conf
     rx, tx_rec, last = read_bus(run_dir / "bus.blf", ts)
     rows = read_cycles(run_dir / "cycles.csv")
     core = qempc_core_py.QempcCore(lib, deadline_check=False)
-    diffs: list[Any] = []
-    n_diff = 0
-
-    def diff(*what: Any) -> None:
-        nonlocal n_diff
-        n_diff += 1
-        if len(diffs) < max_report:
-            diffs.append(list(what))
+    diff = Differences(max_report)
 
     records = []
     frames_c = frames_py = 0
@@ -196,7 +205,7 @@ def replay(run_dir: Path, lib: Path, config: Optional[Path] = None, runtime_conf
         for col, want in row.items():
             got = getattr(rec, _REC[col])
             if col in FLOAT_COLUMNS:
-                if not _same(float(got), want):
+                if not same_double(float(got), want):
                     diff("cycle", i, col, repr(float(got)), repr(want))
             elif int(got) != want:
                 diff("cycle", i, col, int(got), want)
@@ -207,7 +216,7 @@ def replay(run_dir: Path, lib: Path, config: Optional[Path] = None, runtime_conf
             if rec.n_xt != len(xt):
                 diff("cycle", i, "n_xt", rec.n_xt, len(xt))
             for j, want in enumerate(xt[:rec.n_xt]):
-                if not _same(rec.xt[j], want):
+                if not same_double(rec.xt[j], want):
                     diff("cycle", i, f"xt[{j}]", repr(rec.xt[j]), repr(want))
         elif not math.isnan(row.get("e_pred", math.nan)):
             diff("cycle", i, "no state in C", row["e_pred"])
@@ -236,7 +245,7 @@ def replay(run_dir: Path, lib: Path, config: Optional[Path] = None, runtime_conf
             "watchdog_cycles": counters["watchdog_cycles"], "frames": frames_c, "frames_recorded": frames_py,
             "frames_received": counters["frames_received"], "counters_compared": compared_counters,
             "failsafe_cycles": sum(1 for r in rows if int(r["mode"]) == 2), "modes": modes,
-            "fault_bits": f"0x{fault_or:04X}", "differences": n_diff, "first_differences": diffs}
+            "fault_bits": f"0x{fault_or:04X}", "differences": diff.count, "first_differences": diff.first}
 
 
 def build_library(out: Path, tree: Path, config: Optional[Path], runtime_config: Optional[Path],

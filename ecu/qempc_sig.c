@@ -22,15 +22,6 @@
 #error "qempc_sig_params and qempc_tree are of different trees"
 #endif
 
-static uint32_t inc(uint32_t n)
-{
-    uint32_t r = n;
-    if (r < 0xFFFFFFFFu) {
-        r++;
-    }
-    return r;
-}
-
 static void record_reset(qempc_sig_record_t *r)
 {
     uint32_t i;
@@ -116,9 +107,9 @@ bool qempc_sig_receive(qempc_sig_t *core, const qempc_can_frame_t *rx, double no
     qempc_decoded_t out;
     uint32_t i;
     uint32_t j;
-    core->counters.frames_received = inc(core->counters.frames_received);
+    core->counters.frames_received = qempc_inc32(core->counters.frames_received);
     if ((rx->flags & QEMPC_FRAME_ERROR) != 0u) {
-        core->counters.error_frames = inc(core->counters.error_frames);
+        core->counters.error_frames = qempc_inc32(core->counters.error_frames);
         return false;
     }
     if (qempc_decode(&core->dec, rx, &out) != QEMPC_RX_ACCEPTED) {
@@ -140,7 +131,7 @@ bool qempc_sig_receive(qempc_sig_t *core, const qempc_can_frame_t *rx, double no
     core->rx_time[i] = now;
     if (qempc_sig_rx[i].trigger != 0u) {
         if (core->trigger_new != 0u) {
-            core->counters.superseded_trigger_frames = inc(core->counters.superseded_trigger_frames);
+            core->counters.superseded_trigger_frames = qempc_inc32(core->counters.superseded_trigger_frames);
         }
         core->trigger_new = 1u;
         core->steps += 1 + (int32_t)out.lost;
@@ -202,7 +193,7 @@ static uint16_t watchdog_check(qempc_sig_t *core, double now)
         if (is_stale != core->stale[i]) {
             core->stale[i] = is_stale;
             if (is_stale != 0u) {
-                core->counters.timeouts[i] = inc(core->counters.timeouts[i]);
+                core->counters.timeouts[i] = qempc_inc32(core->counters.timeouts[i]);
                 core->has[i] = 0u; /* FrameStore.drop */
                 core->rx_time[i] = SIG_NAN;
             }
@@ -267,7 +258,7 @@ static uint16_t read_inputs(qempc_sig_t *core, double now, bool *usable)
     }
     *usable = false;
     if (broken) {
-        core->counters.sequence_failsafe_cycles = inc(core->counters.sequence_failsafe_cycles);
+        core->counters.sequence_failsafe_cycles = qempc_inc32(core->counters.sequence_failsafe_cycles);
         return (uint16_t)(faults | QEMPC_SIG_F_COUNTER);
     }
     if ((faults & SIG_TIMEOUT_BITS) != 0u) {
@@ -277,7 +268,7 @@ static uint16_t read_inputs(qempc_sig_t *core, double now, bool *usable)
         const struct qempc_sig_check *ck = &qempc_sig_checks[i];
         double v = (core->has[ck->rx] != 0u) ? core->value[ck->rx][ck->sig] : SIG_NAN;
         if (!((ck->lo <= v) && (v <= ck->hi))) {
-            core->counters.implausible_cycles = inc(core->counters.implausible_cycles);
+            core->counters.implausible_cycles = qempc_inc32(core->counters.implausible_cycles);
             return (uint16_t)(faults | (uint32_t)ck->bit);
         }
     }
@@ -426,7 +417,7 @@ static void resolve(const sig_decision_t *d, bool ood, int32_t *u, uint8_t *mode
 /* runtime.recovery.Recovery.apply (faults given as 0: the bits it adds) */
 static uint32_t recover(qempc_sig_t *core, int32_t level, int32_t *u, uint8_t *mode)
 {
-    core->counters.recovery_cycles = inc(core->counters.recovery_cycles);
+    core->counters.recovery_cycles = qempc_inc32(core->counters.recovery_cycles);
     *u = level;
     *mode = (*mode == (uint8_t)QEMPC_SIG_MODE_INFEASIBLE) ? (uint8_t)QEMPC_SIG_MODE_INFEASIBLE
                                                           : (uint8_t)QEMPC_SIG_MODE_OUT_OF_DOMAIN;
@@ -440,17 +431,17 @@ static uint32_t recovery_apply(qempc_sig_t *core, double y, bool off_nominal, in
     }
     if (y > QEMPC_SIG_Y_MAX) {
         if (off_nominal && (y > (QEMPC_SIG_Y_MAX + QEMPC_SIG_RECOVERY_MARGIN))) {
-            core->counters.recovery_vent_cycles = inc(core->counters.recovery_vent_cycles);
+            core->counters.recovery_vent_cycles = qempc_inc32(core->counters.recovery_vent_cycles);
             return recover(core, (int32_t)QEMPC_SIG_REC_ABOVE, u, mode);
         }
         if (*u == (int32_t)QEMPC_SIG_REC_BELOW) {
-            core->counters.recovery_no_fill_cycles = inc(core->counters.recovery_no_fill_cycles);
+            core->counters.recovery_no_fill_cycles = qempc_inc32(core->counters.recovery_no_fill_cycles);
             return recover(core, (int32_t)QEMPC_SIG_HOLD, u, mode);
         }
         return 0u;
     }
     if (off_nominal && (y < (QEMPC_SIG_Y_MIN - QEMPC_SIG_RECOVERY_MARGIN))) {
-        core->counters.recovery_fill_cycles = inc(core->counters.recovery_fill_cycles);
+        core->counters.recovery_fill_cycles = qempc_inc32(core->counters.recovery_fill_cycles);
         return recover(core, (int32_t)QEMPC_SIG_REC_BELOW, u, mode);
     }
     return 0u;
@@ -465,7 +456,7 @@ static uint32_t pipeline_decide(qempc_sig_t *core, const double *xt, bool ood, d
     if (d->failed == 0u) {
         resolve(d, ood, u, mode, &faults);
     } else { /* _controller_failed */
-        core->counters.controller_errors = inc(core->counters.controller_errors);
+        core->counters.controller_errors = qempc_inc32(core->counters.controller_errors);
         core->in_failsafe = 1u;
         core->resume = QEMPC_SIG_RESUME_CYCLES + 1u;
         *u = (int32_t)QEMPC_SIG_FAILSAFE;
@@ -541,7 +532,7 @@ static void command_sent(qempc_sig_t *core, bool sent, uint32_t send_errors)
         if (send_errors > 0u) {
             n->send_retries += send_errors - 1u;
         }
-        n->send_failures = inc(n->send_failures);
+        n->send_failures = qempc_inc32(n->send_failures);
     }
     core->valve_clean = (sent && (send_errors == 0u)) ? 1u : 0u;
 }
@@ -569,7 +560,7 @@ static size_t send_status(qempc_sig_t *core, uint32_t mode, uint16_t cycle_fault
         core->status_skip = 0u;
     } else if (core->status_skip > 0u) {
         core->status_skip--;
-        core->counters.status_skipped = inc(core->counters.status_skipped);
+        core->counters.status_skipped = qempc_inc32(core->counters.status_skipped);
         core->pending_faults = (uint16_t)(faults | QEMPC_SIG_F_SEND);
         return 0u;
     } else {
@@ -623,8 +614,8 @@ void qempc_sig_status_result(qempc_sig_t *core, bool sent)
     core->status_skip = b;
     core->pending_faults = (uint16_t)(core->sent_faults | QEMPC_SIG_F_SEND);
     core->failed = 1u;
-    core->counters.send_errors = inc(core->counters.send_errors);
-    core->counters.send_failures = inc(core->counters.send_failures);
+    core->counters.send_errors = qempc_inc32(core->counters.send_errors);
+    core->counters.send_failures = qempc_inc32(core->counters.send_failures);
 }
 
 /* ------------------------------------------------------------------ the cycle (SignalLoop.cycle) */
@@ -669,7 +660,7 @@ void qempc_sig_decide(qempc_sig_t *core, double now, bool triggered, qempc_can_f
         double y = triggered ? core->value[QEMPC_SIG_OUT_RX][QEMPC_SIG_OUT_SIG] : SIG_NAN;
         faults |= pipeline_decide(core, xt, ood, y, &d, &u, &mode);
         if (ood) {
-            core->counters.out_of_domain_cycles = inc(core->counters.out_of_domain_cycles);
+            core->counters.out_of_domain_cycles = qempc_inc32(core->counters.out_of_domain_cycles);
         }
         rec->has_state = 1u;
         for (i = 0u; i < QEMPC_SIG_N_PARAMS; i++) {
@@ -716,11 +707,11 @@ size_t qempc_sig_actuate(qempc_sig_t *core, bool sent, uint32_t send_errors, dou
     }
     miss = triggered && (core->deadline_check != 0u) && (!sent || (latency > QEMPC_SIG_REACTION_DEADLINE));
     if (miss) {
-        n->deadline_misses = inc(n->deadline_misses);
+        n->deadline_misses = qempc_inc32(n->deadline_misses);
         faults |= QEMPC_SIG_F_MISS;
     }
     if (core->cyc_mode == (uint8_t)QEMPC_SIG_MODE_FAILSAFE) {
-        n->failsafe_cycles = inc(n->failsafe_cycles);
+        n->failsafe_cycles = qempc_inc32(n->failsafe_cycles);
     }
     k = send_status(core, (uint32_t)core->cyc_mode, (uint16_t)faults, core->cyc_leaf, false, tx, max_tx);
     core->last_faults = (uint16_t)faults;
@@ -730,13 +721,13 @@ size_t qempc_sig_actuate(qempc_sig_t *core, bool sent, uint32_t send_errors, dou
     rec->faults = (uint16_t)faults;
     rec->miss = miss ? 1u : 0u;
     rec->latency = latency;
-    n->cycles = inc(n->cycles);
+    n->cycles = qempc_inc32(n->cycles);
     /* TriggeredLoop._triggered_cycle / _watchdog_cycle */
     if (triggered) {
-        n->triggered_cycles = inc(n->triggered_cycles);
+        n->triggered_cycles = qempc_inc32(n->triggered_cycles);
         core->deadline = core->trigger_rx + QEMPC_SIG_TS + QEMPC_SIG_GRACE;
     } else {
-        n->watchdog_cycles = inc(n->watchdog_cycles);
+        n->watchdog_cycles = qempc_inc32(n->watchdog_cycles);
         core->deadline += QEMPC_SIG_TS;
         if (core->deadline <= now) {
             core->deadline = now + QEMPC_SIG_TS;

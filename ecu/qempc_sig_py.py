@@ -17,6 +17,7 @@ from typing import Optional
 
 import can
 
+import qempc_core_py
 from qempc_core_py import Frame, to_frame, to_message
 
 __all__ = ["SigCore", "NONE", "TRIGGERED", "WATCHDOG", "COUNTER_NAMES", "params_of"]
@@ -76,19 +77,9 @@ _SIGS = {
     "qempc_sig_close": (C.c_size_t, [_P, C.POINTER(Frame), C.c_size_t]),
 }
 
-_LIBS: dict[str, C.CDLL] = {}
-
-
 def load_library(path: str | Path) -> C.CDLL:
-    key = str(Path(path).resolve())
-    lib = _LIBS.get(key)
-    if lib is None:
-        lib = C.CDLL(key)
-        for name, (res, args) in _SIGS.items():
-            f = getattr(lib, name)
-            f.restype, f.argtypes = res, args
-        _LIBS[key] = lib
-    return lib
+    """The signal core's shared library (loaded once per path), with its signatures set."""
+    return qempc_core_py.load_library(path, _SIGS)
 
 
 class SigCore:

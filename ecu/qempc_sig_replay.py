@@ -26,7 +26,6 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import math
 import sys
 from pathlib import Path
 from typing import Any, Optional, Sequence
@@ -38,6 +37,7 @@ for _p in (HERE, ROOT):
         sys.path.insert(0, str(_p))
 
 import qempc_sig_py  # noqa: E402
+from qempc_replay import Differences, read_bus, same_double  # noqa: E402
 
 INT_COLUMNS = ("trigger", "leaf", "depth", "u", "clamped", "feasible", "mode", "faults", "deadline_miss", "lost")
 _REC = {"t": "t", "y": "y", "r": "r", "trigger": "triggered", "leaf": "leaf", "depth": "depth", "u": "u",
@@ -51,12 +51,6 @@ COUNTERS = ("cycles", "triggered_cycles", "watchdog_cycles", "deadline_misses", 
             "implausible_cycles", "out_of_domain_cycles", "recovery_cycles")
 
 
-def _same(a: float, b: float) -> bool:
-    if a != a or b != b:
-        return a != a and b != b
-    return a == b and math.copysign(1.0, a) == math.copysign(1.0, b)
-
-
 def read_cycles(path: Path, param_names: Sequence[str]) -> list[dict[str, Any]]:
     floats = ("t", "y", "r", *(f"x_{n}" for n in param_names))
     with open(path, newline="") as f:
@@ -67,26 +61,6 @@ def read_cycles(path: Path, param_names: Sequence[str]) -> list[dict[str, Any]]:
         r.update({k: int(float(row[k])) for k in INT_COLUMNS})
         out.append(r)
     return out
-
-
-def read_bus(path: Path, ts: float, own: tuple[int, ...]) -> tuple[dict[int, list], dict[int, list], int]:
-    """The frames the controller received and sent, by sample index (and the last sample)."""
-    from qempc.logfiles import read_bus_log
-
-    msgs = read_bus_log(path)
-    if not msgs:
-        raise ValueError(f"{path}: no frames")
-    t_off = min(m.timestamp for m in msgs)
-    rx: dict[int, list] = {}
-    tx: dict[int, list] = {}
-    last = 0
-    for m in msgs:
-        k = int(math.floor((m.timestamp - t_off) / ts + 0.25))
-        mine = m.is_rx and m.arbitration_id in own and not m.is_extended_id
-        (tx if mine else rx).setdefault(k, []).append(m)
-        if not m.is_rx:
-            last = max(last, k)
-    return rx, tx, last
 
 
 def expected_close(contract: Any, tx_rec: dict[int, list], faults: int, status_on: bool) -> list:
@@ -137,14 +111,7 @@ def replay(run_dir: Path, lib: Path, contract_path: Path, tree_path: Path, runti
     rx, tx_rec, last = read_bus(run_dir / "bus.blf", ts, own)
     rows = read_cycles(run_dir / "cycles.csv", facts.param_names)
     core = qempc_sig_py.SigCore(lib, deadline_check=False)
-    diffs: list[Any] = []
-    n_diff = 0
-
-    def diff(*what: Any) -> None:
-        nonlocal n_diff
-        n_diff += 1
-        if len(diffs) < max_report:
-            diffs.append(list(what))
+    diff = Differences(max_report)
 
     records = []
     frames_c = frames_py = 0
@@ -177,10 +144,10 @@ def replay(run_dir: Path, lib: Path, contract_path: Path, tree_path: Path, runti
             if col in INT_COLUMNS:
                 if int(got) != want:
                     diff("cycle", i, col, int(got), want)
-            elif not _same(float(got), want):
+            elif not same_double(float(got), want):
                 diff("cycle", i, col, repr(float(got)), repr(want))
         for j, name in enumerate(facts.param_names):
-            if not _same(rec.xt[j], row[f"x_{name}"]):
+            if not same_double(rec.xt[j], row[f"x_{name}"]):
                 diff("cycle", i, f"x_{name}", repr(rec.xt[j]), repr(row[f"x_{name}"]))
     counters = core.counters()
     compared = 0
@@ -224,7 +191,7 @@ def replay(run_dir: Path, lib: Path, contract_path: Path, tree_path: Path, runti
             "watchdog_cycles": counters["watchdog_cycles"], "failsafe_cycles": counters["failsafe_cycles"],
             "frames": frames_c, "frames_recorded": frames_py, "frames_received": counters["frames_received"],
             "counters_compared": compared, "modes": sorted({int(r["mode"]) for r in rows}),
-            "fault_bits": f"0x{fault_or:04X}", "differences": n_diff, "first_differences": diffs}
+            "fault_bits": f"0x{fault_or:04X}", "differences": diff.count, "first_differences": diff.first}
 
 
 def build_library(out: Path, contract: Path, tree: Path, runtime_config: Optional[Path] = None,

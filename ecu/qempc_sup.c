@@ -28,15 +28,6 @@ static double qempc_pymin(double a, double b)
     return (b < a) ? b : a;
 }
 
-static uint32_t inc32(uint32_t n)
-{
-    uint32_t r = n;
-    if (r < (uint32_t)UINT32_MAX) {
-        r++;
-    }
-    return r;
-}
-
 /* ------------------------------------------------------------------ FrameStore */
 void qempc_store_init(qempc_store_t *s)
 {
@@ -59,7 +50,7 @@ void qempc_store_put(qempc_store_t *s, uint32_t msg, double v0, double v1, doubl
         s->value[msg][0] = v0;
         s->value[msg][1] = v1;
         s->rx_time[msg] = now;
-        s->updates[msg] = inc32(s->updates[msg]);
+        s->updates[msg] = qempc_inc32(s->updates[msg]);
         s->has[msg] = 1u;
     }
 }
@@ -98,7 +89,7 @@ uint16_t qempc_watchdog_check(qempc_watchdog_t *w, const qempc_sup_params_t *p, 
         if (is_stale != was_stale) {
             w->stale[i] = is_stale ? 1u : 0u;
             if (is_stale) {
-                w->timeouts[i] = inc32(w->timeouts[i]);
+                w->timeouts[i] = qempc_inc32(w->timeouts[i]);
                 qempc_store_drop(s, i);
             } else {
                 w->seen[i] = 1u;
@@ -155,7 +146,7 @@ uint32_t qempc_e2e_watch_check(qempc_e2e_watch_t *w, const uint32_t *seq_errors)
         if (seq_errors[i] != w->seen[i]) {
             w->seen[i] = seq_errors[i];
             broken |= (uint32_t)1u << i;
-            w->broken_cycles[i] = inc32(w->broken_cycles[i]);
+            w->broken_cycles[i] = qempc_inc32(w->broken_cycles[i]);
         }
     }
     return broken;
@@ -203,7 +194,7 @@ void qempc_plaus_init(qempc_plaus_t *pl)
 
 static void plaus_count(qempc_plaus_t *pl, uint8_t check)
 {
-    pl->counts[check] = inc32(pl->counts[check]);
+    pl->counts[check] = qempc_inc32(pl->counts[check]);
 }
 
 /* _reachable: y within max_velocity of y0, steps samples (or now - t0 s) after it */
@@ -234,7 +225,7 @@ static uint8_t plaus_position(qempc_plaus_t *pl, const qempc_sup_params_t *p, do
         /* stuck: unchanged to the last bit while the valves say the piston must move */
         if ((pl->has_y_last != 0u) && feq(y, pl->y_last)) {
             if (moving(u) && (p->pl_stuck_lo < y) && (y < p->pl_stuck_hi)) {
-                pl->same = inc32(pl->same);
+                pl->same = qempc_inc32(pl->same);
             } else {
                 pl->same = 0u;
             }
@@ -453,7 +444,7 @@ double qempc_reference_limit(const qempc_reference_t *rs, double r)
 static void ref_count(qempc_reference_t *rs, uint8_t outcome)
 {
     rs->last = outcome;
-    rs->counts[outcome] = inc32(rs->counts[outcome]);
+    rs->counts[outcome] = qempc_inc32(rs->counts[outcome]);
 }
 
 static uint8_t ref_implausible(qempc_reference_t *rs, const qempc_sup_params_t *p, double r, double now)
@@ -625,11 +616,11 @@ double qempc_preview_value(qempc_preview_t *pv, const qempc_sup_params_t *p, con
     double out = r;
     pv->last = reason;
     if (reason == QEMPC_PREVIEW_USED) {
-        pv->previewed = inc32(pv->previewed);
+        pv->previewed = qempc_inc32(pv->previewed);
         out = s->value[QEMPC_SUP_PREVIEW][0];
         *fell_back = false;
     } else {
-        pv->fallbacks[reason] = inc32(pv->fallbacks[reason]);
+        pv->fallbacks[reason] = qempc_inc32(pv->fallbacks[reason]);
         *fell_back = true;
     }
     return out;
@@ -680,7 +671,7 @@ void qempc_recovery_init(qempc_recovery_t *rc)
 
 static void recover(qempc_recovery_t *rc, int32_t u, qempc_choice_t *c)
 {
-    rc->cycles = inc32(rc->cycles);
+    rc->cycles = qempc_inc32(rc->cycles);
     c->u = u;
     c->mode = (c->mode == (uint8_t)QEMPC_MODE_INFEASIBLE) ? (uint8_t)QEMPC_MODE_INFEASIBLE
                                                           : (uint8_t)QEMPC_MODE_OUT_OF_DOMAIN;
@@ -695,10 +686,10 @@ void qempc_recovery_apply(qempc_recovery_t *rc, const qempc_sup_params_t *p, dou
     }
     if (y > p->y_max) {
         if (off_nominal && (y > (p->y_max + p->recovery_margin))) {
-            rc->vent_cycles = inc32(rc->vent_cycles);
+            rc->vent_cycles = qempc_inc32(rc->vent_cycles);
             recover(rc, p->rec_above, c);
         } else if (c->u == p->rec_below) {
-            rc->no_fill_cycles = inc32(rc->no_fill_cycles);
+            rc->no_fill_cycles = qempc_inc32(rc->no_fill_cycles);
             recover(rc, p->rec_instead_of_below, c);
         } else {
             /* above y_max, no FILL, nominal: unchanged */
@@ -706,7 +697,7 @@ void qempc_recovery_apply(qempc_recovery_t *rc, const qempc_sup_params_t *p, dou
         return;
     }
     if (off_nominal && (y < (p->y_min - p->recovery_margin))) {
-        rc->fill_cycles = inc32(rc->fill_cycles);
+        rc->fill_cycles = qempc_inc32(rc->fill_cycles);
         recover(rc, p->rec_below, c);
     }
 }
@@ -735,7 +726,7 @@ void qempc_pipeline_decide(qempc_pipeline_t *pp, const qempc_sup_params_t *p, co
     if (ok) { /* 1.-2. decide, resolve */
         qempc_resolve(p, d, out_of_domain, out);
     } else { /* the controller failed: failsafe valve, settle and reset again */
-        pp->controller_errors = inc32(pp->controller_errors);
+        pp->controller_errors = qempc_inc32(pp->controller_errors);
         pp->in_failsafe = 1u;
         pp->resume = p->resume_cycles + 1u;
         out->u = p->failsafe_valve;
@@ -824,7 +815,7 @@ bool qempc_sender_status(qempc_sender_t *s, const qempc_sup_params_t *p, uint32_
         s->status_skip = 0u;
     } else if (s->status_skip > 0u) {
         s->status_skip -= 1u;
-        s->status_skipped = inc32(s->status_skipped);
+        s->status_skipped = qempc_inc32(s->status_skipped);
         s->pending_faults = (uint16_t)(f | QEMPC_FAULT_SEND_ERROR);
         return false;
     } else {
@@ -906,7 +897,7 @@ void qempc_sup_frame(qempc_sup_t *sup, uint32_t msg, double v0, double v1, uint3
     if (msg == QEMPC_SUP_POSITION) { /* ControlLoop._handle: the trigger's bookkeeping */
         int32_t n = (lost < 0x7FFFu) ? (int32_t)lost : 0x7FFF;
         if (sup->trigger_new != 0u) {
-            sup->counters.superseded_position_frames = inc32(sup->counters.superseded_position_frames);
+            sup->counters.superseded_position_frames = qempc_inc32(sup->counters.superseded_position_frames);
         }
         sup->trigger_new = 1u;
         sup->pos_steps += 1 + n;
@@ -960,14 +951,14 @@ static void read_reference(qempc_sup_t *sup, qempc_cycle_t *c, double r)
     bool capped = (bits != 0u) && plausible;
     if (!plausible) {
         c->usable = 0u;
-        sup->counters.reference_implausible_cycles = inc32(sup->counters.reference_implausible_cycles);
+        sup->counters.reference_implausible_cycles = qempc_inc32(sup->counters.reference_implausible_cycles);
     } else if (p->has_preview != 0u) {
         bool fell_back;
         uint16_t pbits;
         double r_n = qempc_preview_value(&sup->preview, p, &sup->store, c->now, c->r, &fell_back);
         if (fell_back) {
             c->faults = (uint16_t)(c->faults | QEMPC_FAULT_PREVIEW_FALLBACK);
-            sup->counters.preview_fallback_cycles = inc32(sup->counters.preview_fallback_cycles);
+            sup->counters.preview_fallback_cycles = qempc_inc32(sup->counters.preview_fallback_cycles);
         }
         pbits = qempc_reference_preview(&sup->reference, r_n, &c->r_n);
         bits = (uint16_t)(bits | pbits);
@@ -977,7 +968,7 @@ static void read_reference(qempc_sup_t *sup, qempc_cycle_t *c, double r)
     }
     c->faults = (uint16_t)(c->faults | bits);
     if (capped) {
-        sup->counters.reference_capped_cycles = inc32(sup->counters.reference_capped_cycles);
+        sup->counters.reference_capped_cycles = qempc_inc32(sup->counters.reference_capped_cycles);
     }
 }
 
@@ -1010,7 +1001,7 @@ void qempc_sup_read_inputs(qempc_sup_t *sup, qempc_cycle_t *c, double now, bool 
     if (broken != 0u) { /* an input stream out of sequence: failsafe now */
         faults |= QEMPC_FAULT_COUNTER_ERROR;
         c->usable = 0u;
-        sup->counters.sequence_failsafe_cycles = inc32(sup->counters.sequence_failsafe_cycles);
+        sup->counters.sequence_failsafe_cycles = qempc_inc32(sup->counters.sequence_failsafe_cycles);
         if ((broken & ((uint32_t)1u << QEMPC_SUP_POSITION)) != 0u) {
             qempc_plaus_forget_position(&sup->plaus);
         }
@@ -1028,7 +1019,7 @@ void qempc_sup_read_inputs(qempc_sup_t *sup, qempc_cycle_t *c, double now, bool 
         if (bits != 0u) {
             c->faults = (uint16_t)(c->faults | bits);
             c->usable = 0u;
-            sup->counters.implausible_cycles = inc32(sup->counters.implausible_cycles);
+            sup->counters.implausible_cycles = qempc_inc32(sup->counters.implausible_cycles);
         }
     }
 }
@@ -1057,7 +1048,7 @@ bool qempc_sup_estimated(qempc_sup_t *sup, qempc_cycle_t *c, bool was_valid, dou
                           sup->u_in_flight, predict, ctx) != QEMPC_CHECK_NONE) {
         c->faults = (uint16_t)(c->faults | QEMPC_FAULT_SENSOR_IMPLAUSIBLE);
         c->usable = 0u;
-        sup->counters.implausible_cycles = inc32(sup->counters.implausible_cycles);
+        sup->counters.implausible_cycles = qempc_inc32(sup->counters.implausible_cycles);
         return false;
     }
     sup->coast_steps = 0u;
@@ -1071,8 +1062,8 @@ uint32_t qempc_sup_coast(qempc_sup_t *sup, qempc_cycle_t *c)
         c->state_ok = 0u;
         return 0u;
     }
-    sup->coast_steps = inc32(sup->coast_steps);
-    sup->counters.coasting_cycles = inc32(sup->counters.coasting_cycles);
+    sup->coast_steps = qempc_inc32(sup->coast_steps);
+    sup->counters.coasting_cycles = qempc_inc32(sup->counters.coasting_cycles);
     c->state_ok = 1u;
     return sup->coast_steps;
 }
@@ -1153,10 +1144,10 @@ void qempc_sup_actuate(qempc_sup_t *sup, qempc_cycle_t *c, bool sent, bool deadl
     }
     if ((c->triggered != 0u) && deadline_check && (!sent || (latency > p->reaction_deadline))) {
         c->miss = 1u;
-        sup->counters.deadline_misses = inc32(sup->counters.deadline_misses);
+        sup->counters.deadline_misses = qempc_inc32(sup->counters.deadline_misses);
         c->faults = (uint16_t)(c->faults | QEMPC_FAULT_DEADLINE_MISS);
     }
     if (c->mode == (uint8_t)QEMPC_MODE_FAILSAFE) {
-        sup->counters.failsafe_cycles = inc32(sup->counters.failsafe_cycles);
+        sup->counters.failsafe_cycles = qempc_inc32(sup->counters.failsafe_cycles);
     }
 }

@@ -86,8 +86,7 @@ bool qempc_core_init(qempc_core_t *core)
     ok = qempc_sup_init(&core->sup, &qempc_sup_params, qempc_tree_box_lo, qempc_tree_box_hi,
                         (uint8_t)QEMPC_TREE_N_DIM, core->dec.rejections, seq);
     record_reset(&core->rec);
-    core->deadline = CORE_NAN;
-    core->trigger_rx = CORE_NAN;
+    qempc_schedule_init(&core->sched, QEMPC_CORE_TS, QEMPC_CORE_GRACE);
     core->t0 = CORE_NAN;
     core->last_u = (int32_t)qempc_sup_params.failsafe_valve;
     core->last_faults = 0u;
@@ -100,14 +99,7 @@ void qempc_core_set_deadline_check(qempc_core_t *core, bool on) { core->deadline
 
 void qempc_core_set_log_fault(qempc_core_t *core, bool on) { core->log_fault = on ? 1u : 0u; }
 
-void qempc_core_start(qempc_core_t *core, double now)
-{
-    if (core->started != 0u) {
-        return;
-    }
-    core->started = 1u;
-    core->deadline = now + QEMPC_CORE_TS + QEMPC_CORE_GRACE;
-}
+void qempc_core_start(qempc_core_t *core, double now) { qempc_schedule_start(&core->sched, now); }
 
 /* ------------------------------------------------------------------ receive (ControlLoop._handle) */
 bool qempc_core_receive(qempc_core_t *core, const qempc_frame_t *rx, double now)
@@ -129,7 +121,7 @@ bool qempc_core_receive(qempc_core_t *core, const qempc_frame_t *rx, double now)
     switch (out.message) {
     case QEMPC_MSG_CLUTCH_POSITION:
         qempc_sup_frame(&core->sup, QEMPC_SUP_POSITION, v[QEMPC_CORE_SIG_POSITION], 0.0, out.lost, now);
-        core->trigger_rx = now;
+        qempc_schedule_trigger(&core->sched, now);
         core->synced = 0u;
         return true;
     case QEMPC_MSG_CLUTCH_PRESSURE:
@@ -152,22 +144,12 @@ bool qempc_core_receive(qempc_core_t *core, const qempc_frame_t *rx, double now)
 /* ------------------------------------------------------------------ schedule (TriggeredLoop) */
 int qempc_core_due(qempc_core_t *core, double now)
 {
-    if (core->closed != 0u) {
-        return QEMPC_CORE_NONE;
-    }
-    qempc_core_start(core, now);
-    if (core->sup.trigger_new != 0u) {
-        return QEMPC_CORE_TRIGGERED;
-    }
-    if (now >= (core->deadline - 1e-12)) {
-        return QEMPC_CORE_WATCHDOG;
-    }
-    return QEMPC_CORE_NONE;
+    return qempc_schedule_due(&core->sched, now, core->sup.trigger_new != 0u);
 }
 
 bool qempc_core_synced(const qempc_core_t *core) { return core->synced != 0u; }
 
-double qempc_core_deadline(const qempc_core_t *core) { return core->deadline; }
+double qempc_core_deadline(const qempc_core_t *core) { return core->sched.deadline; }
 
 const qempc_core_record_t *qempc_core_record(const qempc_core_t *core) { return &core->rec; }
 
@@ -477,14 +459,10 @@ size_t qempc_core_actuate(qempc_core_t *core, bool sent, uint32_t send_errors, d
     /* the schedule: TriggeredLoop._triggered_cycle / _watchdog_cycle */
     if (c->triggered != 0u) {
         core->counters.triggered_cycles = qempc_inc32(core->counters.triggered_cycles);
-        core->deadline = core->trigger_rx + QEMPC_CORE_TS + QEMPC_CORE_GRACE;
     } else {
         core->counters.watchdog_cycles = qempc_inc32(core->counters.watchdog_cycles);
-        core->deadline += QEMPC_CORE_TS;
-        if (core->deadline <= c->now) {
-            core->deadline = c->now + QEMPC_CORE_TS;
-        }
     }
+    qempc_schedule_advance(&core->sched, c->triggered != 0u, c->now);
     core->in_cycle = 0u;
     return n;
 }
@@ -507,10 +485,9 @@ size_t qempc_core_close(qempc_core_t *core, qempc_frame_t *tx, size_t max_tx)
 {
     qempc_sup_t *sup = &core->sup;
     size_t n = 0u;
-    if (core->closed != 0u) {
+    if (!qempc_schedule_close(&core->sched)) {
         return 0u;
     }
-    core->closed = 1u;
     if (max_tx == 0u) {
         return 0u;
     }

@@ -47,6 +47,7 @@
 #include "qempc_est.h"
 #include "qempc_pred.h"
 #include "qempc_rx.h"
+#include "qempc_schedule.h"
 #include "qempc_sup.h"
 
 #ifdef __cplusplus
@@ -60,9 +61,9 @@ typedef qempc_can_frame_t qempc_frame_t;
 #define QEMPC_CORE_MAX_TX 3u
 
 /* qempc_core_due */
-#define QEMPC_CORE_NONE 0
-#define QEMPC_CORE_TRIGGERED 1
-#define QEMPC_CORE_WATCHDOG 2
+#define QEMPC_CORE_NONE QEMPC_SCHEDULE_NONE
+#define QEMPC_CORE_TRIGGERED QEMPC_SCHEDULE_TRIGGERED
+#define QEMPC_CORE_WATCHDOG QEMPC_SCHEDULE_WATCHDOG
 
 /* The loop's counters that the core keeps (runtime.loop.LoopCounters; the supervision's own
  * are in core.sup.counters). */
@@ -119,8 +120,7 @@ typedef struct {
     qempc_cycle_t cyc;          /* the current / last cycle */
     qempc_core_record_t rec;    /* the last cycle's record */
     qempc_status_page_t page;   /* the status pages last returned */
-    double deadline;            /* the watchdog's absolute deadline [s] */
-    double trigger_rx;          /* receive time of the latest trigger frame [s] */
+    qempc_schedule_t sched;     /* trigger, deadline watchdog, start and close (TriggeredLoop) */
     double t0;                  /* now of the first cycle [s] */
     qempc_decoder_t dec;
     qempc_core_counters_t counters;
@@ -128,8 +128,6 @@ typedef struct {
     int32_t last_u;             /* the last cycle's valve command */
     uint16_t last_faults;       /* fault bits of the last cycle (for the final status) */
     qempc_encoder_t enc;
-    uint8_t started;
-    uint8_t closed;
     uint8_t synced;             /* the trigger sample's ClutchPressure arrived */
     uint8_t has_t0;
     uint8_t deadline_check;     /* count latencies above reaction_deadline as misses (default 1) */
@@ -137,7 +135,7 @@ typedef struct {
     uint8_t in_cycle;           /* between qempc_core_decide and qempc_core_actuate */
     uint8_t ok;                 /* init succeeded */
     uint8_t page_pending;       /* the last status pages may still be reported failed */
-    uint8_t reserved[14];
+    uint8_t reserved[16];
 } qempc_core_t;
 
 /* Everything in its initial state (ControlLoop.__init__). false: the configuration is unusable

@@ -40,7 +40,8 @@ import qempc_gen_state  # noqa: E402
 import qempc_gen_sup  # noqa: E402
 
 #: the hand-written sources of the core (besides qempc_build.CORE: qempc_e2e.c, qempc_rx.c)
-CORE_SOURCES = [HERE / "qempc_est.c", HERE / "qempc_pred.c", HERE / "qempc_sup.c", HERE / "qempc_core.c"]
+CORE_SOURCES = [HERE / "qempc_est.c", HERE / "qempc_pred.c", HERE / "qempc_sup.c", HERE / "qempc_schedule.c",
+                HERE / "qempc_core.c"]
 #: the generated sources (in the build directory) that the strict gates check
 GENERATED_STRICT = ["qempc_contract.c", "qempc_state_params.c", "qempc_sup_params.c", "qempc_tree.c",
                     "qempc_core_params.c"]

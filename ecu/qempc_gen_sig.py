@@ -37,7 +37,7 @@ import qempc_build  # noqa: E402
 import qempc_gen  # noqa: E402
 import qempc_gen_sup  # noqa: E402
 
-CORE_SOURCES = [HERE / "qempc_sig.c"]
+CORE_SOURCES = [HERE / "qempc_schedule.c", HERE / "qempc_sig.c"]
 GENERATED_STRICT = ["qempc_contract.c", "qempc_tree.c", "qempc_sig_params.c"]
 TREE_PREFIX = "qempc_tree"
 LIB_NAME = "libqempc_sig.so"
@@ -156,7 +156,7 @@ def _reserved(n_msg: int, n_rx: int) -> int:
     in qempc_sig.h's order: counters, decoder, watches, sender and pipeline words, flags)."""
     e2e_rx = 8 * 4 + 12
     tail = ((21 + n_rx) * 4 + n_msg * (e2e_rx + 4) + 11 * 4 + 4 + 11 * 4 + n_rx * 4 + 4 * 4 + 4 * 4 + 4 * 2
-            + n_msg + 3 * n_rx + 15)
+            + n_msg + 3 * n_rx + 13)
     r = (8 - tail % 8) % 8
     return r if r else 8
 

@@ -67,8 +67,7 @@ void qempc_sig_init(qempc_sig_t *core)
     }
     filters_reset(core);
     record_reset(&core->rec);
-    core->deadline = SIG_NAN;
-    core->trigger_rx = SIG_NAN;
+    qempc_schedule_init(&core->sched, QEMPC_SIG_TS, QEMPC_SIG_GRACE);
     core->t0 = SIG_NAN;
     core->cyc_now = SIG_NAN;
     core->resume = QEMPC_SIG_RESUME_CYCLES;
@@ -81,14 +80,7 @@ void qempc_sig_set_deadline_check(qempc_sig_t *core, bool on) { core->deadline_c
 
 void qempc_sig_set_log_fault(qempc_sig_t *core, bool on) { core->log_fault = on ? 1u : 0u; }
 
-void qempc_sig_start(qempc_sig_t *core, double now)
-{
-    if (core->started != 0u) {
-        return;
-    }
-    core->started = 1u;
-    core->deadline = now + QEMPC_SIG_TS + QEMPC_SIG_GRACE;
-}
+void qempc_sig_start(qempc_sig_t *core, double now) { qempc_schedule_start(&core->sched, now); }
 
 /* ------------------------------------------------------------------ receive (SignalLoop._handle, _note) */
 static bool all_synced(const qempc_sig_t *core)
@@ -137,7 +129,7 @@ bool qempc_sig_receive(qempc_sig_t *core, const qempc_can_frame_t *rx, double no
         core->steps += 1 + (int32_t)out.lost;
         core->lost += (int32_t)out.lost;
         core->counters.lost_trigger_frames += (uint32_t)out.lost;
-        core->trigger_rx = now;
+        qempc_schedule_trigger(&core->sched, now);
         for (j = 0u; j < QEMPC_SIG_N_RX; j++) {
             core->pending_sync[j] = qempc_sig_rx[j].sync;
         }
@@ -154,22 +146,12 @@ bool qempc_sig_receive(qempc_sig_t *core, const qempc_can_frame_t *rx, double no
 /* ------------------------------------------------------------------ schedule (TriggeredLoop) */
 int qempc_sig_due(qempc_sig_t *core, double now)
 {
-    if (core->closed != 0u) {
-        return QEMPC_SIG_NONE;
-    }
-    qempc_sig_start(core, now);
-    if (core->trigger_new != 0u) {
-        return QEMPC_SIG_TRIGGERED;
-    }
-    if (now >= (core->deadline - 1e-12)) {
-        return QEMPC_SIG_WATCHDOG;
-    }
-    return QEMPC_SIG_NONE;
+    return qempc_schedule_due(&core->sched, now, core->trigger_new != 0u);
 }
 
 bool qempc_sig_synced(const qempc_sig_t *core) { return core->synced != 0u; }
 
-double qempc_sig_deadline(const qempc_sig_t *core) { return core->deadline; }
+double qempc_sig_deadline(const qempc_sig_t *core) { return core->sched.deadline; }
 
 const qempc_sig_record_t *qempc_sig_record(const qempc_sig_t *core) { return &core->rec; }
 
@@ -725,14 +707,10 @@ size_t qempc_sig_actuate(qempc_sig_t *core, bool sent, uint32_t send_errors, dou
     /* TriggeredLoop._triggered_cycle / _watchdog_cycle */
     if (triggered) {
         n->triggered_cycles = qempc_inc32(n->triggered_cycles);
-        core->deadline = core->trigger_rx + QEMPC_SIG_TS + QEMPC_SIG_GRACE;
     } else {
         n->watchdog_cycles = qempc_inc32(n->watchdog_cycles);
-        core->deadline += QEMPC_SIG_TS;
-        if (core->deadline <= now) {
-            core->deadline = now + QEMPC_SIG_TS;
-        }
     }
+    qempc_schedule_advance(&core->sched, triggered, now);
     core->in_cycle = 0u;
     return k;
 }
@@ -753,10 +731,9 @@ size_t qempc_sig_cycle(qempc_sig_t *core, double now, bool triggered, qempc_can_
 size_t qempc_sig_close(qempc_sig_t *core, qempc_can_frame_t *tx, size_t max_tx)
 {
     size_t k = 0u;
-    if (core->closed != 0u) {
+    if (!qempc_schedule_close(&core->sched)) {
         return 0u;
     }
-    core->closed = 1u;
     if (max_tx == 0u) {
         return 0u;
     }

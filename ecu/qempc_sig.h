@@ -34,6 +34,7 @@
 #include <stdint.h>
 
 #include "qempc_rx.h"
+#include "qempc_schedule.h"
 #include "qempc_sig_params.h" /* generated: QEMPC_SIG_* constants and tables */
 
 #ifdef __cplusplus
@@ -43,9 +44,9 @@ extern "C" {
 #define QEMPC_SIG_MAX_TX 2u
 
 /* qempc_sig_due */
-#define QEMPC_SIG_NONE 0
-#define QEMPC_SIG_TRIGGERED 1
-#define QEMPC_SIG_WATCHDOG 2
+#define QEMPC_SIG_NONE QEMPC_SCHEDULE_NONE
+#define QEMPC_SIG_TRIGGERED QEMPC_SCHEDULE_TRIGGERED
+#define QEMPC_SIG_WATCHDOG QEMPC_SCHEDULE_WATCHDOG
 
 /* x~ sources (qempc_sig_param_desc.source) */
 #define QEMPC_SIG_SRC_SIGNAL 0u
@@ -177,8 +178,7 @@ typedef struct {
     /* DerivativeFilter states (NaN: not valid) */
     double fx[QEMPC_SIG_N_FILTERS_ALLOC];
     double fv[QEMPC_SIG_N_FILTERS_ALLOC];
-    double deadline;               /* the watchdog's absolute deadline [s] */
-    double trigger_rx;             /* loop time of the latest trigger frame [s] */
+    qempc_schedule_t sched;        /* trigger, deadline watchdog, start and close (TriggeredLoop) */
     double t0;
     double cyc_now;                /* the cycle between decide and actuate */
     qempc_sig_record_t rec;
@@ -208,8 +208,6 @@ typedef struct {
     uint8_t ever_ran;
     uint8_t trigger_new;
     uint8_t synced;
-    uint8_t started;
-    uint8_t closed;
     uint8_t has_t0;
     uint8_t failed;                /* Sender: a send failed since the last take_failure */
     uint8_t valve_clean;           /* the latest command went out at its first attempt */

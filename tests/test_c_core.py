@@ -228,4 +228,4 @@ def test_warning_gates(tmp_path):
     assert includes == {"qempc_core.h", "qempc_core_params.h", "qempc_est.h", "qempc_pred.h", "qempc_rx.h",
                         "qempc_sup.h", "stdbool.h", "stddef.h", "stdint.h", "math.h", "string.h", "clutch.h",
                         "qempc_contract.h", "qempc_state_params.h", "qempc_sup_params.h", "qempc_tree.h",
-                        "qempc_ctree.h"}
+                        "qempc_ctree.h", "qempc_schedule.h"}

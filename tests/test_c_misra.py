@@ -23,7 +23,8 @@ ECU = ROOT / "ecu"
 sys.path.insert(0, str(ECU))
 
 README = ECU / "README.md"
-HAND_WRITTEN = ["qempc_e2e.c", "qempc_rx.c", "qempc_est.c", "qempc_pred.c", "qempc_sup.c", "qempc_core.c",
+HAND_WRITTEN = ["qempc_e2e.c", "qempc_rx.c", "qempc_est.c", "qempc_pred.c", "qempc_sup.c", "qempc_schedule.c",
+                "qempc_core.c",
                 "main_baremetal.c", "main_socketcan.c", "cortexm/startup.c", "cortexm/qemu_replay.c"]
 GENERATED = ["qempc_contract.c", "qempc_state_params.c", "qempc_sup_params.c", "qempc_core_params.c",
              "qempc_tree.c", "clutch.c"]

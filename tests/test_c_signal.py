@@ -212,7 +212,8 @@ def test_warning_gates(tmp_path, layout):
     text = (ROOT / "ecu" / "qempc_sig.c").read_text() + (ROOT / "ecu" / "qempc_sig.h").read_text()
     assert not re.search(r"\b(malloc|calloc|realloc|free|printf|fprintf|puts)\s*\(", text)
     includes = set(re.findall(r'#include [<"]([^>"]+)[>"]', text))
-    assert includes == {"qempc_sig.h", "qempc_rx.h", "qempc_sig_params.h", "qempc_contract.h", "qempc_tree.h",
+    assert includes == {"qempc_sig.h", "qempc_rx.h", "qempc_schedule.h", "qempc_sig_params.h", "qempc_contract.h",
+                        "qempc_tree.h",
                         "stdbool.h", "stddef.h", "stdint.h", "math.h", "string.h"}
 
 

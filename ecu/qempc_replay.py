@@ -92,6 +92,16 @@ class Differences:
             self.first.append(list(what))
 
 
+def compare_frames(diff: Differences, k: int, sent: Sequence[Any], recorded: Sequence[Any]) -> None:
+    """Sample k's frames from the core against the recorded ones: their number, then id, DLC and data."""
+    if len(sent) != len(recorded):
+        diff("frames", k, len(sent), len(recorded))
+    for i, (a, b) in enumerate(zip(sent, recorded)):
+        if a.arbitration_id != b.arbitration_id or a.dlc != b.dlc or bytes(a.data) != bytes(b.data):
+            diff("frame", k, i, f"{a.arbitration_id:03X}#{bytes(a.data).hex()}",
+                 f"{b.arbitration_id:03X}#{bytes(b.data).hex()}")
+
+
 def read_bus(path: Path, ts: float, own: Sequence[int] = (VALVE_ID, STATUS_ID)
              ) -> tuple[dict[int, list], dict[int, list], int]:
     """The frames the controller received and sent (ids ``own``), by sample index (and the last sample)."""
@@ -192,12 +202,7 @@ def replay(run_dir: Path, lib: Path, config: Optional[Path] = None, runtime_conf
                 records.append(core.record())
         frames_c += len(sent)
         frames_py += len(recorded)
-        if len(sent) != len(recorded):
-            diff("frames", k, len(sent), len(recorded))
-        for i, (a, b) in enumerate(zip(sent, recorded)):
-            if a.arbitration_id != b.arbitration_id or a.dlc != b.dlc or bytes(a.data) != bytes(b.data):
-                diff("frame", k, i, f"{a.arbitration_id:03X}#{bytes(a.data).hex()}",
-                     f"{b.arbitration_id:03X}#{bytes(b.data).hex()}")
+        compare_frames(diff, k, sent, recorded)
     if len(records) != len(rows):
         diff("cycles", len(records), len(rows))
     preview = prob.has_preview

@@ -37,7 +37,7 @@ for _p in (HERE, ROOT):
         sys.path.insert(0, str(_p))
 
 import qempc_sig_py  # noqa: E402
-from qempc_replay import Differences, read_bus, same_double  # noqa: E402
+from qempc_replay import Differences, compare_frames, read_bus, same_double  # noqa: E402
 
 INT_COLUMNS = ("trigger", "leaf", "depth", "u", "clamped", "feasible", "mode", "faults", "deadline_miss", "lost")
 _REC = {"t": "t", "y": "y", "r": "r", "trigger": "triggered", "leaf": "leaf", "depth": "depth", "u": "u",
@@ -130,12 +130,7 @@ def replay(run_dir: Path, lib: Path, contract_path: Path, tree_path: Path, runti
             records.append(core.record())
         frames_c += len(sent)
         frames_py += len(recorded)
-        if len(sent) != len(recorded):
-            diff("frames", k, len(sent), len(recorded))
-        for i, (a, b) in enumerate(zip(sent, recorded)):
-            if a.arbitration_id != b.arbitration_id or a.dlc != b.dlc or bytes(a.data) != bytes(b.data):
-                diff("frame", k, i, f"{a.arbitration_id:03X}#{bytes(a.data).hex()}",
-                     f"{b.arbitration_id:03X}#{bytes(b.data).hex()}")
+        compare_frames(diff, k, sent, recorded)
     if len(records) != len(rows):
         diff("cycles", len(records), len(rows))
     for i, (rec, row) in enumerate(zip(records, rows)):

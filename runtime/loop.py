@@ -80,7 +80,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Any, Callable, Optional
 
 import can
@@ -99,7 +99,7 @@ from .estimator import VelocityEstimator
 from .plausibility import PlausibilityCheck
 from .predictor import DelayCompensation, create_compensation
 from .reference import ReferenceSupervisor
-from .schedule import TriggeredLoop
+from .schedule import ScheduleCounters, TriggeredLoop
 from .sender import Sender
 from .state import DecisionPipeline, FrameStore, PreviewInput, StateBuilder
 from .stats import RunningStats
@@ -131,27 +131,13 @@ FROM_CONFIG: Any = object()
 
 
 @dataclass
-class LoopCounters:
-    """Counters of a loop run (all since start)."""
+class LoopCounters(ScheduleCounters):
+    """Counters of a loop run (all since start): :class:`runtime.schedule.ScheduleCounters` and the clutch's."""
 
-    cycles: int = 0
-    triggered_cycles: int = 0
-    watchdog_cycles: int = 0
     coasting_cycles: int = 0
-    deadline_misses: int = 0
-    failsafe_cycles: int = 0
-    frames_received: int = 0
-    error_frames: int = 0
-    recv_errors: int = 0
-    send_errors: int = 0
-    send_retries: int = 0
-    send_failures: int = 0
-    status_skipped: int = 0
     superseded_position_frames: int = 0
     lost_position_frames: int = 0
-    sync_timeouts: int = 0
     estimator_resets: int = 0
-    controller_errors: int = 0
     #: failsafe cycles for a REPEATED / WRONG_SEQUENCE / SYNC outcome on an input stream (sensors, reference)
     sequence_failsafe_cycles: int = 0
     #: failsafe cycles for an implausible position or pressure (per check: summary "plausibility")
@@ -164,9 +150,6 @@ class LoopCounters:
     reference_implausible_cycles: int = 0
     #: cycles whose reference (or previewed r_N) was capped to the controller's domain and y_max
     reference_capped_cycles: int = 0
-
-    def as_dict(self) -> dict:
-        return asdict(self)
 
 
 @dataclass(slots=True)

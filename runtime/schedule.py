@@ -26,6 +26,7 @@ import logging
 import math
 import threading
 import time
+from dataclasses import asdict, dataclass
 from typing import Any, Optional, Sequence
 
 import can
@@ -35,17 +36,40 @@ from qempc.signals import graceful_stop
 
 from .rt import GcGuard, apply_rt
 
-__all__ = ["TriggeredLoop"]
+__all__ = ["TriggeredLoop", "ScheduleCounters"]
 
 log = logging.getLogger(__name__)
+
+
+@dataclass
+class ScheduleCounters:
+    """The counters every loop keeps (all since start); a loop's own counters extend them."""
+
+    cycles: int = 0
+    triggered_cycles: int = 0
+    watchdog_cycles: int = 0
+    deadline_misses: int = 0
+    failsafe_cycles: int = 0
+    frames_received: int = 0
+    error_frames: int = 0
+    recv_errors: int = 0
+    send_errors: int = 0
+    send_retries: int = 0
+    send_failures: int = 0
+    status_skipped: int = 0
+    sync_timeouts: int = 0
+    controller_errors: int = 0
+
+    def as_dict(self) -> dict:
+        return asdict(self)
 
 
 class TriggeredLoop:
     """Schedule, receive side, logs and shutdown of a loop (see the module docstring).
 
     A subclass sets, before :meth:`_init_schedule`: ``bus``, ``clock``, ``config`` (a
-    :class:`runtime.config.RuntimeConfig`: ``[loop]``, ``[rt]``), ``ts``, ``counters`` (with
-    ``frames_received``, ``recv_errors``, ``sync_timeouts``), ``sender`` (``send_command``,
+    :class:`runtime.config.RuntimeConfig`: ``[loop]``, ``[rt]``), ``ts``, ``counters`` (a
+    :class:`ScheduleCounters`), ``sender`` (``send_command``,
     ``send_status``), ``failsafe_valve`` and ``faults``; and implements :meth:`_handle`,
     :meth:`cycle` and :meth:`_describe_start`.
     """

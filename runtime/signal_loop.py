@@ -35,7 +35,7 @@ import importlib
 import logging
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Any, Callable, Mapping, Optional
 
 import can
@@ -49,7 +49,7 @@ from .contract import Mode
 from .controllers import Controller
 from .derivative import DerivativeFilter
 from .errors import RuntimeConfigError
-from .schedule import TriggeredLoop
+from .schedule import ScheduleCounters, TriggeredLoop
 from .sender import CommandLink, Sender
 from .state import ACTION_CLAMP, Actions, DecisionPipeline, FrameStore
 from .stats import RunningStats
@@ -159,34 +159,17 @@ def contract_link(contract: Contract) -> CommandLink:
 
 
 @dataclass
-class SignalCounters:
-    """Counters of a run (all since start)."""
+class SignalCounters(ScheduleCounters):
+    """Counters of a run (all since start): :class:`runtime.schedule.ScheduleCounters` and these."""
 
-    cycles: int = 0
-    triggered_cycles: int = 0
-    watchdog_cycles: int = 0
-    deadline_misses: int = 0
-    failsafe_cycles: int = 0
-    frames_received: int = 0
-    error_frames: int = 0
-    recv_errors: int = 0
-    send_errors: int = 0
-    send_retries: int = 0
-    send_failures: int = 0
-    status_skipped: int = 0
     superseded_trigger_frames: int = 0
     lost_trigger_frames: int = 0
-    sync_timeouts: int = 0
-    controller_errors: int = 0
     #: cycles without a state because a user hook raised (also counted in ``controller_errors``)
     hook_errors: int = 0
     sequence_failsafe_cycles: int = 0
     implausible_cycles: int = 0
     out_of_domain_cycles: int = 0
     recovery_cycles: int = 0
-
-    def as_dict(self) -> dict:
-        return asdict(self)
 
 
 def _load_hook(p: Parameter, source: str) -> Callable[[Mapping[str, float], float], float]:

@@ -327,12 +327,13 @@ KEY_FILE_HELP = ("SecOC key file of this session (TOML, mode 0600, outside the r
                  "authentication)")
 
 
-def load_keys(path: str | os.PathLike | None) -> KeyRing | None:
-    """The keys of a key file given on a command line (None: no key file, no authentication).
+def load_keys(path: str | os.PathLike | None, db: Database | None = None) -> KeyRing | None:
+    """The keys of a key file given on a command line for the messages of ``db`` (default
+    ``clutch.dbc``; None: no key file, no authentication).
 
     :raises KeyFileError: as :meth:`KeyRing.from_file`.
     """
-    return None if path is None else KeyRing.from_file(path)
+    return None if path is None else KeyRing.from_file(path, db)
 
 
 #: Bus log suffixes whose python-can writer cannot write CAN FD frames (TRCWriter drops them

@@ -424,19 +424,20 @@ def _run_contract(args: argparse.Namespace) -> int:
 
     if args.config is None or args.tree is None or args.duration is None:
         raise UsageError("--contract needs --config (the problem file), --tree and --duration")
-    if args.key_file is not None:
-        raise UsageError("--key-file with --contract: SecOC is the clutch contract's only")
     problem = load_problem(args.config)
     noise = named_values(args.noise, "--noise", problem.state_names) if args.noise else {}
     if args.noise_seeds > 1 and not noise:
         raise UsageError("--noise-seeds > 1 needs --noise NAME=STD,... (without noise every seed is the same run)")
     first = args.seed if args.seed is not None else 0
     factory = (lambda: open_bus(args)) if bus_given(args) else None
+    if factory is not None and args.key_file is not None:
+        args.fd = True      # the secured PDUs are CAN FD frames
     report = run_contract_hil(ContractRunOptions(
         contract=args.contract, config=args.config, tree=args.tree, profile=args.profile, duration=args.duration,
         out_dir=args.out, clock=args.clock, seeds=tuple(range(first, first + args.noise_seeds)), noise=noise,
         s0=state_values(args.s0, "--s0", problem) if args.s0 else None,
-        faults=tuple(args.fault), runtime=args.runtime_config, bus_factory=factory, plot=not args.no_plot))
+        faults=tuple(args.fault), runtime=args.runtime_config, bus_factory=factory, plot=not args.no_plot,
+        key_file=args.key_file))
     m = report["metrics"]
     print(f"{report['problem']} over CAN ({args.clock}), {len(m['seeds'])} seed(s) {m['seeds']}, profile {args.profile}")
     for key in ("cost", "violations", "switches", "rms_error", "max_abs_error"):

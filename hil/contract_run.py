@@ -31,6 +31,7 @@ import numpy as np
 
 from dbc.codec import FrameEncoder
 from dbc.contract import Contract, load_contract
+from dbc.secoc import KeyRing
 from partition_tools.problems import load_problem
 from partition_tools.simulate import (Reference, SeedRuns, SimulationResult, check_tree, initial_state,
                                       record_metrics, sample_cost)
@@ -67,6 +68,9 @@ class ContractRunOptions:
     :param faults: faults on the plant's sensor frames (mappings of
         :class:`plant_emulator.faults.InjectedFault` fields).
     :param bus_factory: one bus per node (default: a new python-can virtual channel per seed).
+    :param key_file: SecOC key file of the session for the contract's DBC (``qempc-runtime keygen
+        --contract``), or its keys; None: no authentication. With keys every authenticated message
+        goes out as its secured CAN FD frame, from every node.
     """
 
     contract: str | os.PathLike
@@ -84,6 +88,7 @@ class ContractRunOptions:
     bus_factory: Optional[Callable[[], can.BusABC]] = None
     plot: bool = True
     lockstep_wait: float = 2.0
+    key_file: Optional[str | os.PathLike | KeyRing] = None
 
 
 class _Profile:
@@ -133,15 +138,18 @@ class ContractRig(BenchRig):
         self._stack.callback(self.bus_log.stop)
         noise = _signal_noise(contract, opts.noise)
         s0 = opts.s0 if opts.s0 is not None else _default_s0(problem)
+        keys = opts.key_file if opts.key_file is None or isinstance(opts.key_file, KeyRing) \
+            else KeyRing.from_file(opts.key_file, contract.db)
         self.node = SignalPlantNode(plant_bus, contract, plant, problem.state_names, s0, noise=noise, seed=seed,
-                                    faults=tuple(opts.faults), recorder=self.truth, bus_log=self.bus_log)
+                                    faults=tuple(opts.faults), recorder=self.truth, bus_log=self.bus_log, keys=keys)
         self.cycle_log = CycleLog(out / "cycles.csv", lc.max_bytes, lc.backups, lc.flush_every,
                                   columns=columns(facts.param_names), integer=INTEGER_COLUMNS)
         self.loop = SignalLoop(ctrl_bus, ExplicitController(tree), contract, facts, runtime,
-                               cycle_log=self.cycle_log, deadline_check=realtime)
+                               cycle_log=self.cycle_log, deadline_check=realtime, keys=keys)
         self._stack.callback(self.loop.close)
         ref = contract.reference
-        self.player = ReferencePlayer(host_bus, _Profile(Reference.parse(opts.profile)), FrameEncoder(contract.db),
+        self.player = ReferencePlayer(host_bus, _Profile(Reference.parse(opts.profile)),
+                                      FrameEncoder(contract.db, keys=keys),
                                       preview_horizon=None, message=ref.message, signal=ref.signal)
 
     def summary(self) -> dict[str, Any]:

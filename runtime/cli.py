@@ -331,6 +331,9 @@ def _add_keygen(sub: argparse._SubParsersAction) -> None:
                     "then never authenticate. Keep it outside the repository and the configs.")
     gen.add_argument("--out", metavar="FILE", type=Path, required=True, help="the key file to write")
     gen.add_argument("--force", action="store_true", help="overwrite an existing file")
+    gen.add_argument("--contract", metavar="TOML", type=Path, default=None,
+                     help="keys for the authenticated messages of this contract table's DBC (default: the "
+                          "clutch contract, clutch.dbc)")
     add_verbosity(gen)
     gen.set_defaults(func=cmd_keygen)
 
@@ -338,10 +341,13 @@ def _add_keygen(sub: argparse._SubParsersAction) -> None:
 def cmd_keygen(args: argparse.Namespace) -> int:
     """``keygen``: a new key file; prints its path and the messages it has keys for.
 
+    :raises dbc.errors.ContractTableError: a bad ``--contract``
     :raises dbc.errors.KeyFileError: the file exists (without ``--force``), lies in the checkout
         or cannot be written
     """
-    keys = KeyRing.generate()
+    from dbc.contract import load_contract
+
+    keys = KeyRing.generate(load_contract(args.contract).db if args.contract is not None else None)
     path = keys.write(args.out, force=args.force)
     print(json.dumps({"key_file": str(path), "messages": list(keys.names)}))
     return EXIT_OK
@@ -421,13 +427,7 @@ def _open_loop(args: argparse.Namespace, stack: contextlib.ExitStack, controller
         check_distinct_logs({"--cycle-log": args.cycle_log, "--bus-log": args.bus_log})
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    if keys is not None and args.bus_log is not None:
-        try:
-            check_fd_bus_log(args.bus_log)
-        except ValueError as exc:
-            raise UsageError(f"--bus-log {args.bus_log}: {exc}") from None
-    if keys is not None:
-        args.fd = True      # the secured PDUs are CAN FD frames (python-can's --fd)
+    _secured(args, keys)
     bus = open_bus(args)
     stack.callback(bus.shutdown)
     cycle_log, bus_log = _open_logs(args, stack, bus, lc, problem.Ts, {"columns": columns(problem.has_preview)})
@@ -440,6 +440,21 @@ def _open_loop(args: argparse.Namespace, stack: contextlib.ExitStack, controller
         status.attach(loop)
     stack.callback(loop.close)
     return loop, cycle_log, bus_log
+
+
+def _secured(args: argparse.Namespace, keys: Optional[KeyRing]) -> None:
+    """With SecOC keys: a bus log format that holds CAN FD frames, and an FD bus (python-can's --fd).
+
+    :raises qempc.cli.UsageError: the bus log's format cannot hold CAN FD frames
+    """
+    if keys is None:
+        return
+    if args.bus_log is not None:
+        try:
+            check_fd_bus_log(args.bus_log)
+        except ValueError as exc:
+            raise UsageError(f"--bus-log {args.bus_log}: {exc}") from None
+    args.fd = True      # the secured PDUs are CAN FD frames
 
 
 def _contract_and_tree(args: argparse.Namespace) -> tuple[Any, Any, Any]:
@@ -469,10 +484,8 @@ def _run_contract(args: argparse.Namespace, stop: Optional[StopRequest]) -> int:
     from .controllers import ExplicitController
     from .signal_loop import INTEGER_COLUMNS, SignalLoop, columns
 
-    if args.key_file is not None:
-        raise UsageError("--key-file with --contract: SecOC is the clutch contract's only (clutch.dbc); "
-                         "a contract table's messages are E2E-protected, not authenticated")
     contract, tree, facts = _contract_and_tree(args)
+    keys = load_keys(args.key_file, contract.db)
     runtime = load_runtime_config(args.runtime_config)
     if args.rt is not None:
         runtime = runtime.replace(rt__enabled=args.rt)
@@ -482,12 +495,14 @@ def _run_contract(args: argparse.Namespace, stop: Optional[StopRequest]) -> int:
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     controller = ExplicitController(tree)
+    _secured(args, keys)
     with contextlib.ExitStack() as stack:
         bus = open_bus(args)
         stack.callback(bus.shutdown)
         cycle_log, bus_log = _open_logs(args, stack, bus, lc, facts.ts,
                                         {"columns": columns(facts.param_names), "integer": INTEGER_COLUMNS})
-        loop = SignalLoop(bus, controller, contract, facts, runtime, cycle_log=cycle_log, bus_log=bus_log)
+        loop = SignalLoop(bus, controller, contract, facts, runtime, cycle_log=cycle_log, bus_log=bus_log,
+                          keys=keys)
         stack.callback(loop.close)
         summary = _run_loop(loop, controller, stop, args)
     return _report_run(loop, summary, cycle_log, bus_log, stop, args)

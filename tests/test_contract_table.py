@@ -72,7 +72,8 @@ def test_dc_motor_contract_is_what_its_files_say() -> None:
         modes={"INIT": 0, "RUN": 1, "FAILSAFE": 2, "OUT_OF_DOMAIN": 3, "INFEASIBLE": 4, "STOPPED": 5},
         fault_bits={"MESSAGE_TIMEOUT": 0, "CRC_ERROR": 3, "COUNTER_ERROR": 4, "OUT_OF_DOMAIN": 5,
                     "SEND_ERROR": 6, "INFEASIBLE_LEAF": 7, "DEADLINE_MISS": 8, "SENSOR_IMPLAUSIBLE": 10,
-                    "CONSTRAINT_RECOVERY": 11, "LOG_WRITE_ERROR": 12, "REFERENCE_IMPLAUSIBLE": 15},
+                    "CONSTRAINT_RECOVERY": 11, "LOG_WRITE_ERROR": 12, "AUTH_ERROR": 14,
+                    "REFERENCE_IMPLAUSIBLE": 15},
         no_leaf=16777215)
     assert set(c.status.modes) == set(MODES)
     assert c.plausibility == {angle: (-0.2, 3.2), speed: (-12.0, 12.0), reference: (0.0, 3.0)}

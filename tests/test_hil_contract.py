@@ -129,6 +129,25 @@ def test_a_stuck_or_late_angle_reaches_the_controller_in_valid_frames(tmp_path):
     assert y[1.25] == pytest.approx(theta[1.25], abs=1e-4)
 
 
+def test_with_secoc_keys_every_frame_is_authenticated_and_the_run_is_the_same(clean_run, tmp_path):
+    """A key file of the motor's DBC (here its keys): every node sends its secured CAN FD frames
+    (16 or 20 bytes, dc_motor.dbc's SecOC attributes), every one is accepted, and the controller
+    decides as without keys: the same cost, switches and bus traffic."""
+    from dbc.contract import load_contract
+    from dbc.secoc import KeyRing, secoc_profiles
+
+    contract = load_contract(DC_CONTRACT)
+    report = run_contract_hil(options(tmp_path, key_file=KeyRing.generate(contract.db)))
+    _, plain = clean_run
+    assert report["rejections"] == {0: {}} and report["failsafe_cycles"] == {0: 0}
+    assert report["metrics"]["mean"]["cost"] == plain["metrics"]["mean"]["cost"]
+    assert report["metrics"]["mean"]["switches"] == plain["metrics"]["mean"]["switches"]
+    lengths = {p.frame_id: p.secured_length for p in secoc_profiles(contract.db).values()}
+    frames = list(can.LogReader(str(tmp_path / "seed0" / "bus.blf")))
+    assert {m.arbitration_id for m in frames} == MOTOR_IDS == set(lengths)
+    assert all(m.is_fd and len(m.data) == lengths[m.arbitration_id] for m in frames)
+
+
 def test_a_run_stopped_before_its_end_says_so(tmp_path):
     import threading
 

@@ -253,6 +253,25 @@ def test_keygen_writes_a_key_file_every_cli_takes_and_bad_ones_exit_2(tmp_path, 
         assert err.count("\n") == 0 and "64 bit, must be 128..512" in err and "Traceback" not in err
 
 
+def test_keygen_for_your_own_contract_and_the_bench_on_it(tmp_path, capsys):
+    """``keygen --contract``: keys for the contract DBC's authenticated messages; ``qempc-hil run
+    --contract --key-file`` runs on them; the clutch's key file is refused for it in one line."""
+    from support import DC_CONTRACT, DC_TOML, DC_TREE
+
+    motor = tmp_path / "motor.toml"
+    assert runtime_main(["keygen", "--contract", str(DC_CONTRACT), "--out", str(motor)]) == 0
+    assert '"messages": ["MotorCommand", "MotorFeedback", "MotorReference", "MotorStatus"]' in capsys.readouterr().out
+    clutch = KeyRing.generate().write(tmp_path / "clutch.toml")
+    bench = ["run", "--contract", str(DC_CONTRACT), "--config", str(DC_TOML), "--tree", str(DC_TREE),
+             "--profile", "step:0=0.5,0.2=1.0", "--duration", "0.3", "--s0", "theta=0.5,omega=0", "--no-plot"]
+    assert hil_main([*bench, "--out", str(tmp_path / "bad"), "--key-file", str(clutch)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "unknown message(s)" in err and "MotorFeedback" in err
+    assert hil_main([*bench, "--out", str(tmp_path / "ok"), "--key-file", str(motor)]) == 0
+    frames = list(can.LogReader(str(tmp_path / "ok" / "seed0" / "bus.blf")))
+    assert len(frames) == 4 * 31 and all(m.is_fd and len(m.data) in (16, 20) for m in frames)
+
+
 def test_the_plant_cli_runs_authenticated(tmp_path, capsys):
     key_file = KeyRing.generate().write(tmp_path / "k.toml")
     assert plant_main(["run", "--out", str(tmp_path / "p"), "--duration", "0.2", "--no-plot",

@@ -76,17 +76,17 @@ class Cycle:
 
 
 class Motor:
-    """The drive and the host on one virtual bus with the loop, in lockstep."""
+    """The drive and the host on one virtual bus with the loop, in lockstep (``keys``: SecOC, all nodes)."""
 
-    def __init__(self, tree: TreeArtifact, contract, channel: str | None = None):
+    def __init__(self, tree: TreeArtifact, contract, channel: str | None = None, keys=None):
         channel = channel or f"signal-loop-{uuid.uuid4().hex}"
         self.facts = problem_facts(tree)
         self.contract = contract
         self.loop = SignalLoop(virtual_bus(channel), ExplicitController(tree), contract, self.facts,
-                               deadline_check=False)
+                               deadline_check=False, keys=keys)
         self.bus = virtual_bus(channel)
-        self.enc = FrameEncoder(contract.db)
-        self.dec = FrameDecoder(contract.db)
+        self.enc = FrameEncoder(contract.db, keys=keys)
+        self.dec = FrameDecoder(contract.db, keys=keys)
         self.k = 0
         self.last_feedback = None
 
@@ -418,3 +418,39 @@ def test_status_fault_bits_of_several_timeouts_on_one_dbc_bit_are_that_bit():
     both = signals(1, int(Fault.POSITION_TIMEOUT) | int(Fault.REFERENCE_TIMEOUT), 5, 0.0, 0)
     assert one["FaultBits"] == both["FaultBits"] == 1
     assert signals(1, 0, 5, 0.0, 0)["FaultBits"] == 0
+
+
+AUTH_ERROR = 1 << 14       # MotorStatus.FaultBits bit14 (with a key file)
+
+
+def test_with_keys_a_forged_or_unauthenticated_angle_is_dropped_and_fails_safe(tree, contract):
+    """SecOC on your own contract (dc_motor.dbc's SecOC attributes, a key file of its DBC): the loop
+    runs on the secured CAN FD frames; a classical MotorFeedback (the E2E is valid) and an FD frame
+    with a wrong MAC are dropped and counted; the sample without a valid angle is a timeout failsafe
+    (BRAKE) with AUTH_ERROR; the next authentic frame is used again."""
+    from dbc.secoc import KeyRing
+
+    keys = KeyRing.generate(contract.db)
+    m = Motor(tree, contract, keys=keys)
+    try:
+        run = m.settle(6, angle=1.0, r=1.2)[-1]
+        assert run.mode == RUN and run.drive == FORWARD_RAW and m.last_feedback.is_fd and len(m.last_feedback.data) == 20
+        cycles = []
+        for _ in range(2):                        # two samples of frames that must not count
+            m.send_reference(1.2)
+            m.bus.send(FrameEncoder(contract.db).encode("MotorFeedback", {"Angle": 2.9, "Speed": 0.0}))  # no key
+            forged = m.enc.encode("MotorFeedback", {"Angle": 2.9, "Speed": 0.0})
+            forged.data = bytearray(forged.data[:-1]) + bytes([forged.data[-1] ^ 1])       # MAC altered
+            m.bus.send(forged)
+            cycles.append(m.service())
+            m.k += 1
+        assert cycles[0] is None                  # within the grace after the last authentic frame
+        wd = cycles[1]
+        assert wd.rec["trigger"] == 0 and wd.mode == FAILSAFE and wd.drive == BRAKE_RAW
+        assert wd.faults & AUTH_ERROR and wd.faults & MESSAGE_TIMEOUT and wd.xt["e"] != wd.xt["e"]
+        assert m.loop.decoder.rejections == {"not_secured": 2, "bad_mac": 2}
+        after = m.settle(SETTLING + 1, angle=1.0, r=1.2)
+        assert after[-1].mode == RUN and after[-1].xt["e"] == pytest.approx(0.2)
+    finally:
+        m.loop.close()
+        m.bus.shutdown()

@@ -75,6 +75,7 @@ from qempc.tomlconf import Table, read_toml
 
 from . import _resource_path
 from .codec import FrameDecoder
+from .secoc import secoc_profiles
 from .errors import ContractError, ContractTableError
 
 __all__ = ["Contract", "SignalRef", "Received", "Parameter", "Command", "StatusMessage", "load_contract",
@@ -305,7 +306,7 @@ _TABLES = ("contract", "receive", "parameters", "reference", "output", "command"
 
 
 def _load_dbc(path: Path, where: str) -> Database:
-    """The DBC (strict), checked for what the codec needs (E2E signals and data ids)."""
+    """The DBC (strict), checked for what the codec needs (E2E signals and data ids, SecOC lengths)."""
     if not path.is_file():
         raise ContractTableError(f"{where}: DBC file {str(path)!r} not found")
     try:
@@ -319,6 +320,7 @@ def _load_dbc(path: Path, where: str) -> Database:
         raise ContractTableError(f"{where}: {str(path)!r} holds no CAN messages")
     try:
         FrameDecoder(db)
+        secoc_profiles(db)     # authenticated messages: whole bytes, a CAN FD length
     except (ContractError, ValueError) as exc:
         raise ContractTableError(f"{where}: DBC {str(path)!r}: {exc}") from exc
     return db

@@ -240,7 +240,7 @@ class KeyRing:
         """
         path = Path(path)
         _check_location(path)
-        lines = ["# qempc SecOC keys (HMAC-SHA256, one per authenticated message of dbc/clutch.dbc).",
+        lines = [f"# qempc SecOC keys (HMAC-SHA256), one per authenticated message: {', '.join(self.names)}.",
                  "# Secret. Valid for ONE session: generate a new file for every start of the nodes.",
                  f'format = "{KEY_FILE_FORMAT}"', "", "[keys]"]
         lines += [f'{name} = "{self._keys[name].hex()}"' for name in self.names]
@@ -321,10 +321,10 @@ class SecOCReceiver:
 
 #: The help of every CLI's ``--key-file`` option.
 KEY_FILE_HELP = ("SecOC key file of this session (TOML, mode 0600, outside the repository; make one with "
-                 "'qempc-runtime keygen --out FILE', a new one per session): authenticated frames "
-                 "(CAN FD, freshness value, 64-bit HMAC-SHA256 MAC) are sent and required for every "
-                 "message the DBC authenticates (default: none, classical frames as without "
-                 "authentication)")
+                 "'qempc-runtime keygen --out FILE [--contract TOML]', a new one per session): "
+                 "authenticated frames (CAN FD: freshness value and truncated HMAC-SHA256 MAC, the "
+                 "lengths the DBC gives) are sent and required for every message the DBC authenticates "
+                 "(default: none, classical frames as without authentication)")
 
 
 def load_keys(path: str | os.PathLike | None, db: Database | None = None) -> KeyRing | None:

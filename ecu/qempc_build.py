@@ -157,9 +157,11 @@ def build_harness(src: Sources, cc: str = "gcc", sanitize: bool = False,
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = sys.argv[1:] if argv is None else argv
-    out_dir = Path(args[0]) if args else HERE.parent / "build" / "ecu"
-    src = generate(out_dir)
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="qempc_build", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", type=Path, default=HERE.parent / "build" / "ecu", help="build directory")
+    src = generate(ap.parse_args(argv).out)
     failed = False
     for compiler, diags in warning_gates(src).items():
         print(f"{compiler}: {len(diags)} files with diagnostics")

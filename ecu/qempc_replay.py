@@ -110,6 +110,9 @@ def read_bus(path: Path, ts: float, own: Sequence[int] = (VALVE_ID, STATUS_ID)
     msgs = read_bus_log(path)
     if not msgs:
         raise ValueError(f"{path}: no frames")
+    if any(m.is_fd for m in msgs):
+        raise ValueError(f"{path}: recorded with a SecOC key file (CAN FD secured frames); the C core has no "
+                         "SecOC: replay a run without --key-file")
     t_off = min(m.timestamp for m in msgs)
     rx: dict[int, list] = {}
     tx: dict[int, list] = {}
@@ -273,7 +276,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--build", type=Path, default=ROOT / "build" / "ecu-replay", help="build directory")
     args = ap.parse_args(argv)
     lib = args.lib or build_library(args.build, args.tree, args.config, args.runtime_config, args.layout)
-    results = [replay(d, lib, args.config, args.runtime_config) for d in args.run_dirs]
+    try:
+        results = [replay(d, lib, args.config, args.runtime_config) for d in args.run_dirs]
+    except (OSError, ValueError) as exc:
+        print(f"qempc_replay: {exc}", file=sys.stderr)
+        return 2
     total = sum(r["differences"] for r in results)
     out: Any = results[0] if len(results) == 1 else {
         "runs": results, "cycles": sum(r["cycles"] for r in results), "frames": sum(r["frames"] for r in results),

@@ -208,7 +208,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--build", type=Path, default=ROOT / "build" / "ecu-sig-replay", help="build directory")
     args = ap.parse_args(argv)
     lib = args.lib or build_library(args.build, args.contract, args.tree, args.runtime_config, args.layout)
-    results = [replay(d, lib, args.contract, args.tree, args.runtime_config) for d in args.run_dirs]
+    try:
+        results = [replay(d, lib, args.contract, args.tree, args.runtime_config) for d in args.run_dirs]
+    except (OSError, ValueError) as exc:
+        print(f"qempc_sig_replay: {exc}", file=sys.stderr)
+        return 2
     total = sum(r["differences"] for r in results)
     out: Any = results[0] if len(results) == 1 else {
         "runs": results, "cycles": sum(r["cycles"] for r in results), "frames": sum(r["frames"] for r in results),

@@ -173,7 +173,9 @@ def _add_run(sub) -> None:
                     "TCU reference player on one bus (an in-process virtual channel unless bus "
                     "arguments are given, e.g. -i socketcan -c vcan0). Writes to --out: cycles.csv, "
                     "truth.csv, the bus log, metrics.json, summary.json, figure2.png (valve flow and "
-                    "position vs time, paper Figure 2 style) and velocity.png.")
+                    "position vs time, paper Figure 2 style) and velocity.png. With --contract: your "
+                    "own system's plant model behind its DBC, one directory per noise seed (cycles.csv, "
+                    "truth.csv, bus.blf, summary.json) and metrics.json and tracking.png in --out.")
     run.add_argument("--describe", action=_DescribeAction,
                      help="print the columns of cycles.csv and truth.csv and the keys of metrics.json "
                           "with their units, and exit")

@@ -222,7 +222,9 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
                     "is triggered by a valid ClutchPosition frame, with a deadline watchdog that "
                     "sends the failsafe valve state when frames stop. On exit the valves go to the "
                     "failsafe state, a final ControllerStatus (Mode STOPPED) is sent and the logs "
-                    "are flushed and closed. Prints counters and timing percentiles as JSON.")
+                    "are flushed and closed. Prints counters and timing percentiles as JSON. With "
+                    "--contract the same for your own system: the contract table names the trigger "
+                    "message, the command and status messages and the failsafe level.")
     add_tree_argument(run)
     run.add_argument("-q", "--quiet", action="store_true",
                      help="no status line (by default one a second on stderr: mode, y and r in mm, valve, "

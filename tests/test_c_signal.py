@@ -137,6 +137,21 @@ def test_a_hook_source_is_refused_in_one_line(tmp_path):
     assert "\n" not in text and "[parameters] omega: hook 'mymod:speed'" in text and "C core cannot run" in text
 
 
+def test_a_run_recorded_with_keys_is_refused_in_one_line(sig_lib, tmp_path, capsys):
+    """The C core has no SecOC: a run whose bus log holds the secured CAN FD frames is not replayed
+    (exit 2, one line), rather than reported as thousands of differences."""
+    from dbc.contract import load_contract
+    from dbc.secoc import KeyRing
+    from hil.contract_run import ContractRunOptions, run_contract_hil
+
+    keys = KeyRing.generate(load_contract(CONTRACT).db)
+    run_contract_hil(ContractRunOptions(contract=CONTRACT, config=CONFIG, tree=TREE, profile=PROFILE, duration=0.2,
+                                        out_dir=tmp_path, clock="lockstep", s0=[0.5, 0.0], plot=False, key_file=keys))
+    assert qempc_sig_replay.main([str(tmp_path / "seed0"), "--lib", str(sig_lib)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "SecOC key file" in err and "the C core has no SecOC" in err
+
+
 # ------------------------------------------------------------------------------------ slow
 FAULT_RUNS = {
     "repeat": ("repeat_counter:MotorFeedback:1.0:1.05",),

@@ -198,6 +198,8 @@ BAD = [
         dbc=((' SG_ AliveCounter : 8|4@1+ (1,0) [0|15] "" HOST\n', ""),), names_dbc=True),
     Bad("dbc message lacks E2EDataId", "[contract] dbc", ("'MotorFeedback' has no E2EDataId",),
         dbc=(('BA_ "E2EDataId" BO_ 528 4098;\n', ""),), names_dbc=True),
+    Bad("dbc SecOC frame not a CAN FD length", "[contract] dbc", ("'MotorFeedback': secured PDU of 18 bytes", "not a CAN FD frame length"),
+        dbc=(('BA_ "SecOCAuthInfoTxLength" BO_ 528 80;', 'BA_ "SecOCAuthInfoTxLength" BO_ 528 64;'),), names_dbc=True),
     Bad("contract table not TOML", "invalid TOML", ("line 17",),
         toml=(("omega = { signal", "omega = signal"),)),
     # [contract] and its tables

@@ -31,7 +31,7 @@ import json
 import math
 import sys
 from pathlib import Path
-from typing import Any, Optional, Sequence
+from typing import Any, Callable, Optional, Sequence
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
@@ -265,6 +265,22 @@ def build_library(out: Path, tree: Path, config: Optional[Path], runtime_config:
     return qempc_gen_core.build(src)
 
 
+def report_replays(prog: str, replay_one: Callable[[Path], dict[str, Any]], run_dirs: Sequence[Path]) -> int:
+    """The replay commands' tail: replay every run, print the result (one run's, or all with their
+    totals) as JSON; exit status 0 equal, 1 differences, 2 a run that cannot be replayed (one line)."""
+    try:
+        results = [replay_one(d) for d in run_dirs]
+    except (OSError, ValueError) as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return 2
+    total = sum(r["differences"] for r in results)
+    out: Any = results[0] if len(results) == 1 else {
+        "runs": results, "cycles": sum(r["cycles"] for r in results), "frames": sum(r["frames"] for r in results),
+        "differences": total}
+    print(json.dumps(out, indent=2))
+    return 1 if total else 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="qempc_replay", description=__doc__.split("\n\n")[0])
     ap.add_argument("run_dirs", nargs="+", type=Path, metavar="RUN_DIR", help="HIL run directory (bus.blf, cycles.csv)")
@@ -276,17 +292,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--build", type=Path, default=ROOT / "build" / "ecu-replay", help="build directory")
     args = ap.parse_args(argv)
     lib = args.lib or build_library(args.build, args.tree, args.config, args.runtime_config, args.layout)
-    try:
-        results = [replay(d, lib, args.config, args.runtime_config) for d in args.run_dirs]
-    except (OSError, ValueError) as exc:
-        print(f"qempc_replay: {exc}", file=sys.stderr)
-        return 2
-    total = sum(r["differences"] for r in results)
-    out: Any = results[0] if len(results) == 1 else {
-        "runs": results, "cycles": sum(r["cycles"] for r in results), "frames": sum(r["frames"] for r in results),
-        "differences": total}
-    print(json.dumps(out, indent=2))
-    return 1 if total else 0
+    return report_replays("qempc_replay", lambda d: replay(d, lib, args.config, args.runtime_config), args.run_dirs)
 
 
 if __name__ == "__main__":

@@ -37,7 +37,7 @@ for _p in (HERE, ROOT):
         sys.path.insert(0, str(_p))
 
 import qempc_sig_py  # noqa: E402
-from qempc_replay import Differences, compare_frames, read_bus, same_double  # noqa: E402
+from qempc_replay import Differences, compare_frames, read_bus, report_replays, same_double  # noqa: E402
 
 INT_COLUMNS = ("trigger", "leaf", "depth", "u", "clamped", "feasible", "mode", "faults", "deadline_miss", "lost")
 _REC = {"t": "t", "y": "y", "r": "r", "trigger": "triggered", "leaf": "leaf", "depth": "depth", "u": "u",
@@ -208,17 +208,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--build", type=Path, default=ROOT / "build" / "ecu-sig-replay", help="build directory")
     args = ap.parse_args(argv)
     lib = args.lib or build_library(args.build, args.contract, args.tree, args.runtime_config, args.layout)
-    try:
-        results = [replay(d, lib, args.contract, args.tree, args.runtime_config) for d in args.run_dirs]
-    except (OSError, ValueError) as exc:
-        print(f"qempc_sig_replay: {exc}", file=sys.stderr)
-        return 2
-    total = sum(r["differences"] for r in results)
-    out: Any = results[0] if len(results) == 1 else {
-        "runs": results, "cycles": sum(r["cycles"] for r in results), "frames": sum(r["frames"] for r in results),
-        "differences": total}
-    print(json.dumps(out, indent=2))
-    return 1 if total else 0
+    return report_replays("qempc_sig_replay", lambda d: replay(d, lib, args.contract, args.tree, args.runtime_config),
+                          args.run_dirs)
 
 
 if __name__ == "__main__":

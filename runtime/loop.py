@@ -138,12 +138,6 @@ class LoopCounters(ScheduleCounters):
     superseded_position_frames: int = 0
     lost_position_frames: int = 0
     estimator_resets: int = 0
-    #: failsafe cycles for a REPEATED / WRONG_SEQUENCE / SYNC outcome on an input stream (sensors, reference)
-    sequence_failsafe_cycles: int = 0
-    #: failsafe cycles for an implausible position or pressure (per check: summary "plausibility")
-    implausible_cycles: int = 0
-    #: cycles the constraint recovery set the valve (VENT above y_max, FILL below y_min, no FILL)
-    recovery_cycles: int = 0
     #: cycles of a problem with preview that used r_N = r (no usable ClutchPreview)
     preview_fallback_cycles: int = 0
     #: failsafe cycles for an implausible reference (range or rate, :mod:`runtime.reference`)

@@ -59,6 +59,12 @@ class ScheduleCounters:
     status_skipped: int = 0
     sync_timeouts: int = 0
     controller_errors: int = 0
+    #: failsafe cycles for a REPEATED / WRONG_SEQUENCE / SYNC outcome on an input stream
+    sequence_failsafe_cycles: int = 0
+    #: failsafe cycles for an implausible input value
+    implausible_cycles: int = 0
+    #: cycles the constraint recovery set the command (outside [y_min, y_max])
+    recovery_cycles: int = 0
 
     def as_dict(self) -> dict:
         return asdict(self)

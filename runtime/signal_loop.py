@@ -166,10 +166,7 @@ class SignalCounters(ScheduleCounters):
     lost_trigger_frames: int = 0
     #: cycles without a state because a user hook raised (also counted in ``controller_errors``)
     hook_errors: int = 0
-    sequence_failsafe_cycles: int = 0
-    implausible_cycles: int = 0
     out_of_domain_cycles: int = 0
-    recovery_cycles: int = 0
 
 
 def _load_hook(p: Parameter, source: str) -> Callable[[Mapping[str, float], float], float]:

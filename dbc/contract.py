@@ -36,6 +36,8 @@ vector x~ of a problem and its command::
     message = "MotorStatus"
     [plausibility]                  # physical range per received signal (SI); outside: failsafe
     "MotorFeedback.Angle" = [-0.5, 3.5]
+    "MotorFeedback.Speed" = { range = [-12.0, 12.0], max_step = 3.0, frozen = 10 }
+                                    # and/or the largest change per cycle, or N equal values in a row
     [recovery]                      # the level applied when the measured output leaves its bounds
     above_y_max = -1
     below_y_min = 1
@@ -78,7 +80,7 @@ from .codec import FrameDecoder
 from .secoc import secoc_profiles
 from .errors import ContractError, ContractTableError
 
-__all__ = ["Contract", "SignalRef", "Received", "Parameter", "Command", "StatusMessage", "load_contract",
+__all__ = ["Contract", "SignalRef", "Received", "Parameter", "Command", "StatusMessage", "Plausible", "load_contract",
            "CLUTCH_CONTRACT", "SOURCES", "MODES"]
 
 #: The clutch's contract table (package data): ``clutch.dbc`` as one instance of this mechanism.
@@ -130,6 +132,19 @@ class Parameter:
 
 
 @dataclass(frozen=True)
+class Plausible:
+    """The ``[plausibility]`` of one signal: its range [lo, hi] (SI); optionally the largest change
+    per cycle since the last plausible value (``max_step``, >= 0) and how many frames in a row may
+    carry the same value before it counts as a frozen sensor (``frozen``, >= 2; the value of a noisy
+    sensor changes from frame to frame)."""
+
+    lo: float
+    hi: float
+    max_step: Optional[float] = None
+    frozen: Optional[int] = None
+
+
+@dataclass(frozen=True)
 class Command:
     """The command message: its signal and the raw value sent for each input level."""
 
@@ -172,7 +187,7 @@ class Contract:
     output: SignalRef
     command: Command
     status: Optional[StatusMessage]
-    plausibility: dict[SignalRef, tuple[float, float]]
+    plausibility: dict[SignalRef, Plausible]
     recovery: dict[str, int]
     #: plant side: signal -> the model state it measures
     plant: dict[SignalRef, str] = field(default_factory=dict)
@@ -496,21 +511,47 @@ class _Loader:
         return StatusMessage(msg.name, mode, faults if fsig is not None else None,
                              leaf if lsig is not None else None, modes, bits, no_leaf)
 
-    def plausibility(self, data: Any, receive: Mapping[str, Received]) -> dict[SignalRef, tuple[float, float]]:
+    def plausibility(self, data: Any, receive: Mapping[str, Received]) -> dict[SignalRef, Plausible]:
         t = self.table(data, "plausibility")
         out = {}
         for key in list(t.data):
             ref = self.signal(t, f'"{key}"', key, receive)
             value = t.raw(key)
-            if not isinstance(value, list) or len(value) != 2 or not all(
-                    isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value):
-                raise t.err(f'"{key}"', f"expected [lo, hi] (two finite numbers{' in ' + repr(ref.unit) if ref.unit else ''}), "
-                                        f"got {value!r}")
-            lo, hi = float(value[0]), float(value[1])
-            if not lo < hi:
-                raise t.err(f'"{key}"', f"expected [lo, hi] with lo < hi, got [{lo}, {hi}]")
-            out[ref] = (lo, hi)
+            if isinstance(value, dict):
+                out[ref] = self._plausible_table(t, key, ref, value)
+            else:
+                out[ref] = Plausible(*self._range(t, f'"{key}"', ref, value))
         return out
+
+    @staticmethod
+    def _range(t: Table, where: str, ref: SignalRef, value: Any) -> tuple[float, float]:
+        if not isinstance(value, list) or len(value) != 2 or not all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value):
+            raise t.err(where, f"expected [lo, hi] (two finite numbers{' in ' + repr(ref.unit) if ref.unit else ''}), "
+                               f"got {value!r}")
+        lo, hi = float(value[0]), float(value[1])
+        if not lo < hi:
+            raise t.err(where, f"expected [lo, hi] with lo < hi, got [{lo}, {hi}]")
+        return lo, hi
+
+    def _plausible_table(self, t: Table, key: str, ref: SignalRef, value: dict) -> Plausible:
+        """``{ range = [lo, hi], max_step = S, frozen = N }`` (range required)."""
+        where = f'"{key}"'
+        unknown = sorted(set(value) - {"range", "max_step", "frozen"})
+        if unknown:
+            raise t.err(where, f"unknown key(s) {', '.join(unknown)} (expected range, max_step, frozen)")
+        if "range" not in value:
+            raise t.err(where, "a table needs range = [lo, hi]")
+        lo, hi = self._range(t, f"{where}.range", ref, value["range"])
+        step = value.get("max_step")
+        if step is not None and not (isinstance(step, (int, float)) and not isinstance(step, bool)
+                                     and math.isfinite(step) and step >= 0):
+            raise t.err(f"{where}.max_step", f"expected a change per cycle >= 0{' in ' + repr(ref.unit) if ref.unit else ''}, "
+                                              f"got {step!r}")
+        frozen = value.get("frozen")
+        if frozen is not None and not (isinstance(frozen, int) and not isinstance(frozen, bool) and frozen >= 2):
+            raise t.err(f"{where}.frozen", f"expected a number of frames >= 2, got {frozen!r}")
+        return Plausible(lo, hi, None if step is None else float(step), frozen)
 
     def recovery(self, data: Any, command: Command) -> dict[str, int]:
         t = self.table(data, "recovery")

@@ -151,12 +151,13 @@ def _ctype(sig: Any) -> str:
     raise Unsupported(f"signal {sig.name}: longer than 64 bits")
 
 
-def _reserved(n_msg: int, n_rx: int) -> int:
+def _reserved(n_msg: int, n_rx: int, n_checks_alloc: int) -> int:
     """Bytes that fill qempc_sig_t's tail to its 8-byte alignment (the members after the doubles,
-    in qempc_sig.h's order: counters, decoder, watches, sender and pipeline words, flags)."""
+    in qempc_sig.h's order: counters, decoder, watches, the checks' words, sender and pipeline
+    words, flags)."""
     e2e_rx = 8 * 4 + 12
     tail = ((21 + n_rx) * 4 + n_msg * (e2e_rx + 4) + 11 * 4 + 4 + 11 * 4 + n_rx * 4 + 4 * 4 + 4 * 4 + 4 * 2
-            + n_msg + 3 * n_rx + 13)
+            + n_msg + 3 * n_rx + 13 + 4 * (n_rx + 3 * n_checks_alloc + 1))
     r = (8 - tail % 8) % 8
     return r if r else 8
 
@@ -204,10 +205,12 @@ def sig_params(setup: dict[str, Any], db_name: str) -> tuple[str, str]:
         par_rows.append(f"    {{{_hex(alpha)}, {_hex(beta)}, {SOURCE_CODES[p.source]}u, {rx_i}u, {sig_i}u, "
                         f"{filt}u, {{0u, 0u, 0u, 0u}}}}, /* {p.name}: {p.source} {p.signal or ''} */")
     checks = []
-    for ref, (lo, hi) in c.plausibility.items():
+    for ref, p in c.plausibility.items():
         bit = int(Fault.REFERENCE_IMPLAUSIBLE) if ref == c.reference else int(Fault.SENSOR_IMPLAUSIBLE)
         rx_i, sig_i = where(ref)
-        checks.append(f"    {{{_hex(lo)}, {_hex(hi)}, {bit}u, {rx_i}u, {sig_i}u, {{0u, 0u, 0u, 0u}}}}, /* {ref} */")
+        step = _hex(p.max_step) if p.max_step is not None else "(-1.0)"
+        checks.append(f"    {{{_hex(p.lo)}, {_hex(p.hi)}, {step}, {p.frozen or 0}u, {bit}u, {rx_i}u, {sig_i}u}}, "
+                      f"/* {ref} */")
     levels = [f"    {{{int(u)}, {int(raw)}u}}," for u, raw in c.command.levels.items()]
     st = c.status
     status_on = st is not None and bool(cfg.loop.status)
@@ -275,7 +278,8 @@ def sig_params(setup: dict[str, Any], db_name: str) -> tuple[str, str]:
          f"#define QEMPC_SIG_HAS_FAULTS {1 if st is not None and st.faults else 0}",
          f"#define QEMPC_SIG_N_LEAVES {int(tree.n_leaves)}u",
          f'#define QEMPC_SIG_TREE_HASH "{tree.problem_hash}"',
-         f"#define QEMPC_SIG_RESERVED {_reserved(len(msgs), len(rx_names))}u /* qempc_sig_t's tail */", ""]
+         f"#define QEMPC_SIG_RESERVED {_reserved(len(msgs), len(rx_names), n1(len(checks)))}u /* qempc_sig_t's tail */",
+         ""]
     h += ["/* The tables (qempc_sig_rx, qempc_sig_param, ...) are declared in qempc_sig.h. */",
           "/* Mode raw value per runtime mode (INIT .. STOPPED) */",
           f"extern const uint32_t qempc_sig_mode_raw[{len(Mode)}u];",
@@ -286,7 +290,7 @@ def sig_params(setup: dict[str, Any], db_name: str) -> tuple[str, str]:
           "void qempc_sig_pack_command(uint8_t *data, uint32_t raw);",
           "void qempc_sig_pack_status(uint8_t *data, uint32_t mode, uint32_t faults, uint32_t leaf);",
           "", "#endif", ""]
-    dummy_check = "    {0.0, 0.0, 0u, 0u, 0u, {0u, 0u, 0u, 0u}}, /* none (C99 has no empty array) */"
+    dummy_check = "    {0.0, 0.0, -1.0, 0u, 0u, 0u, 0u}, /* none (C99 has no empty array) */"
     dummy_bit = "    {0u, 0u}, /* none */"
     arr = depths
     rows = [", ".join(f"{v}u" for v in arr[i:i + 24]) for i in range(0, len(arr), 24)]

@@ -66,6 +66,10 @@ void qempc_sig_init(qempc_sig_t *core)
         core->rx_time[i] = SIG_NAN;
     }
     filters_reset(core);
+    for (i = 0u; i < QEMPC_SIG_N_CHECKS_ALLOC; i++) {
+        core->chk_good[i] = SIG_NAN; /* SignalCheck: no plausible value, no frame yet */
+        core->chk_last[i] = SIG_NAN;
+    }
     record_reset(&core->rec);
     qempc_schedule_init(&core->sched, QEMPC_SIG_TS, QEMPC_SIG_GRACE);
     core->t0 = SIG_NAN;
@@ -121,6 +125,7 @@ bool qempc_sig_receive(qempc_sig_t *core, const qempc_can_frame_t *rx, double no
     }
     core->has[i] = 1u;
     core->rx_time[i] = now;
+    core->updates[i] = qempc_inc32(core->updates[i]);
     if (qempc_sig_rx[i].trigger != 0u) {
         if (core->trigger_new != 0u) {
             core->counters.superseded_trigger_frames = qempc_inc32(core->counters.superseded_trigger_frames);
@@ -227,11 +232,50 @@ static bool take_failure(qempc_sig_t *core)
 }
 
 /* SignalLoop._read_inputs: the fault bits; *usable: the values may be used. */
+/* Python's a == b for doubles (NaN equals nothing, -0.0 equals 0.0), without -Wfloat-equal's == */
+static bool same_value(double a, double b)
+{
+    return (isnan(a) == 0) && (isnan(b) == 0) && !(a < b) && !(a > b);
+}
+
+/* SignalCheck.passes: value v (the rx message's update-th frame) plausible in input cycle k */
+static bool check_passes(const qempc_sig_t *core, uint32_t i, double v, uint32_t update, uint32_t k)
+{
+    const struct qempc_sig_check *ck = &qempc_sig_checks[i];
+    bool ok = (ck->lo <= v) && (v <= ck->hi);
+    if (ok && (ck->max_step >= 0.0) && (isnan(core->chk_good[i]) == 0)) {
+        double d = v - core->chk_good[i];
+        if (d < 0.0) {
+            d = -d;
+        }
+        ok = !(d > (ck->max_step * (double)(k - core->chk_good_cycle[i])));
+    }
+    if (ok && (ck->frozen != 0u) && (update != core->chk_last_update[i]) && same_value(v, core->chk_last[i])) {
+        ok = !((core->chk_same[i] + 2u) >= ck->frozen);
+    }
+    return ok;
+}
+
+/* SignalCheck.accept: v was used in input cycle k */
+static void check_accept(qempc_sig_t *core, uint32_t i, double v, uint32_t update, uint32_t k)
+{
+    core->chk_good[i] = v;
+    core->chk_good_cycle[i] = k;
+    if (update != core->chk_last_update[i]) {
+        core->chk_same[i] = same_value(v, core->chk_last[i]) ? (core->chk_same[i] + 1u) : 0u;
+        core->chk_last[i] = v;
+        core->chk_last_update[i] = update;
+    }
+}
+
 static uint16_t read_inputs(qempc_sig_t *core, double now, bool *usable)
 {
     uint32_t faults = (uint32_t)watchdog_check(core, now) | (uint32_t)rejection_check(core);
-    bool broken = e2e_check(core);
+    uint32_t k = core->input_cycles;
+    bool broken;
     uint32_t i;
+    core->input_cycles = qempc_inc32(core->input_cycles);
+    broken = e2e_check(core);
     if (take_failure(core)) {
         faults |= QEMPC_SIG_F_SEND;
     }
@@ -249,10 +293,14 @@ static uint16_t read_inputs(qempc_sig_t *core, double now, bool *usable)
     for (i = 0u; i < QEMPC_SIG_N_CHECKS; i++) {
         const struct qempc_sig_check *ck = &qempc_sig_checks[i];
         double v = (core->has[ck->rx] != 0u) ? core->value[ck->rx][ck->sig] : SIG_NAN;
-        if (!((ck->lo <= v) && (v <= ck->hi))) {
+        if (!check_passes(core, i, v, core->updates[ck->rx], k)) {
             core->counters.implausible_cycles = qempc_inc32(core->counters.implausible_cycles);
             return (uint16_t)(faults | (uint32_t)ck->bit);
         }
+    }
+    for (i = 0u; i < QEMPC_SIG_N_CHECKS; i++) {
+        const struct qempc_sig_check *ck = &qempc_sig_checks[i];
+        check_accept(core, i, core->value[ck->rx][ck->sig], core->updates[ck->rx], k);
     }
     *usable = true;
     return (uint16_t)faults;

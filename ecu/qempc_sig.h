@@ -97,13 +97,14 @@ struct qempc_sig_param_desc {    /* a [parameters] entry */
     uint8_t reserved[4];
 };
 
-struct qempc_sig_check {         /* a [plausibility] range */
-    double lo;
+struct qempc_sig_check {         /* a [plausibility] entry (dbc.contract.Plausible) */
+    double lo;                   /* the range */
     double hi;
+    double max_step;             /* the largest change per cycle (< 0: none) */
+    uint32_t frozen;             /* frames in a row with one value that are implausible (0: none) */
     uint16_t bit;                /* SENSOR_IMPLAUSIBLE or REFERENCE_IMPLAUSIBLE */
     uint8_t rx;
     uint8_t sig;
-    uint8_t reserved[4];
 };
 
 struct qempc_sig_level {         /* [command] levels: level -> raw value */
@@ -178,6 +179,9 @@ typedef struct {
     /* DerivativeFilter states (NaN: not valid) */
     double fx[QEMPC_SIG_N_FILTERS_ALLOC];
     double fv[QEMPC_SIG_N_FILTERS_ALLOC];
+    /* SignalCheck: the last plausible value, the value of the latest new frame (NaN: none) */
+    double chk_good[QEMPC_SIG_N_CHECKS_ALLOC];
+    double chk_last[QEMPC_SIG_N_CHECKS_ALLOC];
     qempc_schedule_t sched;        /* trigger, deadline watchdog, start and close (TriggeredLoop) */
     double t0;
     double cyc_now;                /* the cycle between decide and actuate */
@@ -186,6 +190,11 @@ typedef struct {
     qempc_decoder_t dec;
     uint32_t rej_last[QEMPC_RX_N_RESULTS];  /* RejectionWatch */
     uint32_t seq_seen[QEMPC_SIG_N_RX];      /* E2EWatch */
+    uint32_t updates[QEMPC_SIG_N_RX];       /* FrameStore.updates: accepted frames per message */
+    uint32_t chk_good_cycle[QEMPC_SIG_N_CHECKS_ALLOC];   /* SignalCheck: input cycle of chk_good */
+    uint32_t chk_last_update[QEMPC_SIG_N_CHECKS_ALLOC];  /* ... the frame (updates) of chk_last */
+    uint32_t chk_same[QEMPC_SIG_N_CHECKS_ALLOC];         /* ... how often chk_last repeated */
+    uint32_t input_cycles;         /* SignalLoop._input_cycles: cycles that read inputs */
     uint32_t resume;               /* DecisionPipeline: settling cycles left */
     uint32_t status_skip;          /* Sender */
     uint32_t status_backoff;

@@ -41,7 +41,7 @@ from typing import Any, Callable, Mapping, Optional
 import can
 
 from dbc.codec import DecodedFrame, Fault, FrameDecoder, FrameEncoder, FrameError
-from dbc.contract import Contract, Parameter
+from dbc.contract import Contract, Parameter, Plausible, SignalRef
 from qempc.logsinks import FrameSink
 
 from .config import RuntimeConfig
@@ -169,6 +169,37 @@ class SignalCounters(ScheduleCounters):
     out_of_domain_cycles: int = 0
 
 
+class SignalCheck:
+    """One ``[plausibility]`` entry (:class:`dbc.contract.Plausible`) and what it remembers: the last
+    plausible value and the input cycle it came in (``max_step``), the value of the latest new frame
+    and how often it repeated (``frozen``). :meth:`passes` on every cycle that has inputs,
+    :meth:`accept` on those whose every check passed."""
+
+    __slots__ = ("ref", "key", "p", "bit", "good", "good_cycle", "last", "last_update", "same")
+
+    def __init__(self, ref: SignalRef, p: Plausible, bit: int) -> None:
+        self.ref, self.key, self.p, self.bit = ref, str(ref), p, bit
+        self.good, self.good_cycle = _NAN, 0
+        self.last, self.last_update, self.same = _NAN, 0, 0
+
+    def passes(self, v: float, update: int, k: int) -> bool:
+        """Whether value ``v`` (the message's ``update``-th frame) is plausible in input cycle ``k``."""
+        p = self.p
+        if not p.lo <= v <= p.hi:
+            return False
+        if p.max_step is not None and self.good == self.good and abs(v - self.good) > p.max_step * (k - self.good_cycle):
+            return False
+        return not (p.frozen is not None and update != self.last_update and v == self.last
+                    and self.same + 2 >= p.frozen)
+
+    def accept(self, v: float, update: int, k: int) -> None:
+        """``v`` was used in input cycle ``k``."""
+        self.good, self.good_cycle = v, k
+        if update != self.last_update:
+            self.same = self.same + 1 if v == self.last else 0
+            self.last, self.last_update = v, update
+
+
 def _load_hook(p: Parameter, source: str) -> Callable[[Mapping[str, float], float], float]:
     """The hook of a ``{ hook = "module:function" }`` parameter (a class: one instance)."""
     module, _, attr = str(p.hook).partition(":")
@@ -257,8 +288,9 @@ class SignalLoop(TriggeredLoop):
         self.filters = {p.name: DerivativeFilter(self.ts, noise=p.noise, acceleration=p.acceleration)
                         for p in c.parameters if p.source == "derivative"}
         self.hooks = {p.name: _load_hook(p, str(c.path)) for p in c.parameters if p.source == "hook"}
-        self._checks = [(ref, lo, hi, _F_REF_IMPLAUSIBLE if ref == c.reference else _F_IMPLAUSIBLE)
-                        for ref, (lo, hi) in c.plausibility.items()]
+        self._checks = [SignalCheck(ref, p, _F_REF_IMPLAUSIBLE if ref == c.reference else _F_IMPLAUSIBLE)
+                        for ref, p in c.plausibility.items()]
+        self._input_cycles = 0
 
     def _describe_start(self) -> str:
         return (f"{self.controller.describe()}, contract {self.contract.path}, Ts = {1e3 * self.ts:.1f} ms, "
@@ -332,6 +364,8 @@ class SignalLoop(TriggeredLoop):
     def _read_inputs(self, now: float, triggered: bool) -> tuple[int, Optional[dict[str, float]]]:
         """Fault bits and the latest value of every received signal (None: no usable inputs)."""
         faults = self.watchdog.check(self.store, now) | self.rejects.check()
+        k = self._input_cycles
+        self._input_cycles += 1
         broken = self.e2e.check()
         if self.sender.take_failure():
             faults |= _F_SEND
@@ -344,11 +378,13 @@ class SignalLoop(TriggeredLoop):
             return faults, None
         values = {f"{name}.{sig}": float(v) for name, frame in self.store.frames.items()
                   if name in self.contract.receive for sig, v in frame.signals.items()}
-        for ref, lo, hi, bit in self._checks:
-            v = values.get(str(ref), _NAN)
-            if not lo <= v <= hi:
+        updates = self.store.updates
+        for check in self._checks:
+            if not check.passes(values.get(check.key, _NAN), updates.get(check.ref.message, 0), k):
                 self.counters.implausible_cycles += 1
-                return faults | bit, None
+                return faults | check.bit, None
+        for check in self._checks:
+            check.accept(values[check.key], updates[check.ref.message], k)
         return faults, values
 
     def _build_state(self, values: dict[str, float], now: float, triggered: bool, steps: int) -> Optional[list[float]]:

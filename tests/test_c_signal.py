@@ -13,6 +13,7 @@ every other fault kind, the recovery levels, the derivative source and the comma
 from __future__ import annotations
 
 import csv
+import json
 import re
 import shutil
 import subprocess
@@ -194,6 +195,35 @@ def test_replay_derivative_source(tmp_path):
     rows = list(csv.DictReader(open(run / "seed0" / "cycles.csv", newline="")))
     omega = [float(r["x_omega"]) for r in rows]
     assert sum(v != v for v in omega) >= 3 and sum(abs(v) > 0.5 for v in omega if v == v) >= 10
+
+
+def _checked_contract(tmp: Path) -> Path:
+    """The DC motor's contract whose angle may change by at most 0.15 rad per cycle and whose speed
+    may not repeat one value in 4 frames in a row ([plausibility] max_step, frozen)."""
+    text = CONTRACT.read_text().replace('dbc = "dc_motor.dbc"', f'dbc = "{(EX / "dc_motor.dbc").as_posix()}"')
+    for old, new in (('"MotorFeedback.Angle" = [-0.2, 3.2]', '"MotorFeedback.Angle" = { range = [-0.2, 3.2], max_step = 0.15 }'),
+                     ('"MotorFeedback.Speed" = [-12.0, 12.0]', '"MotorFeedback.Speed" = { range = [-12.0, 12.0], frozen = 4 }')):
+        assert old in text
+        text = text.replace(old, new)
+    path = tmp / "checked.contract.toml"
+    path.write_text(text)
+    return path
+
+
+def test_replay_step_and_frozen_checks(tmp_path):
+    """[plausibility] max_step and frozen in C as in Python: nominal, an angle that jumps by 0.5 rad
+    (bias, in range: the step check) and a frozen feedback (stuck: the speed's frozen check); both
+    faults fail safe with SENSOR_IMPLAUSIBLE in Python and the C core sends the same."""
+    contract = _checked_contract(tmp_path)
+    _, lib = _build(tmp_path / "lib", contract)
+    for name, faults in (("nominal", ()), ("jump", ("bias:MotorFeedback:Angle:0.5:1.0:1.1",)),
+                         ("stuck", ("stuck:MotorFeedback:1.0:1.1",))):
+        run = record_run(tmp_path / name, faults, contract=contract)
+        res = qempc_sig_replay.replay(run / "seed0", lib, contract, TREE)
+        _check(res)
+        implausible = int(json.loads((run / "seed0" / "summary.json").read_text())["loop"]["counters"]
+                          ["implausible_cycles"])
+        assert (implausible == 0) if name == "nominal" else (implausible >= 5 and int(res["fault_bits"], 16) & 0x0400)
 
 
 @pytest.mark.slow

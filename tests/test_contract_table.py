@@ -16,8 +16,8 @@ from typing import Callable, Optional
 
 import pytest
 
-from dbc.contract import (CLUTCH_CONTRACT, MODES, SOURCES, Command, Contract, Parameter, Received, SignalRef,
-                          StatusMessage, load_contract)
+from dbc.contract import (CLUTCH_CONTRACT, MODES, SOURCES, Command, Contract, Parameter, Plausible, Received,
+                          SignalRef, StatusMessage, load_contract)
 from dbc.errors import ContractTableError, DbcError
 from qempc.errors import ConfigError
 
@@ -76,7 +76,7 @@ def test_dc_motor_contract_is_what_its_files_say() -> None:
                     "REFERENCE_IMPLAUSIBLE": 15},
         no_leaf=16777215)
     assert set(c.status.modes) == set(MODES)
-    assert c.plausibility == {angle: (-0.2, 3.2), speed: (-12.0, 12.0), reference: (0.0, 3.0)}
+    assert c.plausibility == {angle: Plausible(-0.2, 3.2), speed: Plausible(-12.0, 12.0), reference: Plausible(0.0, 3.0)}
     assert c.recovery == {"above_y_max": -1, "below_y_min": 1}
     assert c.plant == {angle: "theta", speed: "omega"}
     # the drive sends the feedback, the host the reference: only MotorFeedback is the plant's
@@ -296,6 +296,18 @@ BAD = [
     Bad("plausibility not a pair", '[plausibility] "MotorFeedback.Angle"',
         ("expected [lo, hi] (two finite numbers in 'rad'), got [-0.2]",),
         toml=(('"MotorFeedback.Angle" = [-0.2, 3.2]', '"MotorFeedback.Angle" = [-0.2]'),)),
+    Bad("plausibility table without a range", '[plausibility] "MotorFeedback.Angle"',
+        ("a table needs range = [lo, hi]",),
+        toml=(('"MotorFeedback.Angle" = [-0.2, 3.2]', '"MotorFeedback.Angle" = { max_step = 0.1 }'),)),
+    Bad("plausibility table with an unknown key", '[plausibility] "MotorFeedback.Angle"',
+        ("unknown key(s) max_rate (expected range, max_step, frozen)",),
+        toml=(('"MotorFeedback.Angle" = [-0.2, 3.2]', '"MotorFeedback.Angle" = { range = [-0.2, 3.2], max_rate = 0.1 }'),)),
+    Bad("plausibility max_step negative", '[plausibility] "MotorFeedback.Angle".max_step',
+        ("expected a change per cycle >= 0 in 'rad', got -0.1",),
+        toml=(('"MotorFeedback.Angle" = [-0.2, 3.2]', '"MotorFeedback.Angle" = { range = [-0.2, 3.2], max_step = -0.1 }'),)),
+    Bad("plausibility frozen below 2", '[plausibility] "MotorFeedback.Angle".frozen',
+        ("expected a number of frames >= 2, got 1",),
+        toml=(('"MotorFeedback.Angle" = [-0.2, 3.2]', '"MotorFeedback.Angle" = { range = [-0.2, 3.2], frozen = 1 }'),)),
     Bad("plausibility of a signal not received", '[plausibility] "MotorCommand.Drive"',
         ("message 'MotorCommand' is not received",),
         toml=(('"MotorReference.Reference" = [0.0, 3.0]', '"MotorCommand.Drive" = [0, 2]'),)),

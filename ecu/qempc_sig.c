@@ -245,10 +245,11 @@ static bool check_passes(const qempc_sig_t *core, uint32_t i, double v, uint32_t
     bool ok = (ck->lo <= v) && (v <= ck->hi);
     if (ok && (ck->max_step >= 0.0) && (isnan(core->chk_good[i]) == 0)) {
         double d = v - core->chk_good[i];
+        uint32_t cycles = k - core->chk_good_cycle[i];
         if (d < 0.0) {
             d = -d;
         }
-        ok = !(d > (ck->max_step * (double)(k - core->chk_good_cycle[i])));
+        ok = !(d > (ck->max_step * (double)cycles));
     }
     if (ok && (ck->frozen != 0u) && (update != core->chk_last_update[i]) && same_value(v, core->chk_last[i])) {
         ok = !((core->chk_same[i] + 2u) >= ck->frozen);

@@ -151,8 +151,13 @@ PROFILE_SAMPLES = 300          # clutch-typical: 3 s of plant time
 #: sample takes 0.1-0.5 s of wall time there, a sample without an answer the plant's answer timeout
 #: more; the start of plant and player takes up to 2 min): with a grace of 1000 s ([loop] slow_bench)
 #: only the frames decide (E2E counters, CRC, lengths, values), never the VM's speed; no
-#: reaction-deadline verdicts (emulated timing)
-RUNTIME_TOML = "[loop]\nslow_bench = true\ntrigger_grace = 100000.0\nsync_wait = 0.005\nreaction_deadline = 100.0\n"
+#: reaction-deadline verdicts (emulated timing). The model plausibility check is off: a model fault
+#: is latched for model_latch = 0.5 s of loop (wall) time, which is 10 to 20 samples of the slow VM
+#: and not the same number for the two processes (measured: one of three runs differed where the C
+#: main, the faster one, left the latch a sample earlier); the replays (x86, QEMU) compare it with
+#: the recorded times.
+RUNTIME_TOML = ("[loop]\nslow_bench = true\ntrigger_grace = 100000.0\nsync_wait = 0.005\nreaction_deadline = 100.0\n"
+                "[plausibility]\nmodel_check = false\n")
 
 
 def _by_sample(run: dict, cycles: Path) -> dict:

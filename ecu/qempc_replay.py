@@ -102,6 +102,34 @@ def compare_frames(diff: Differences, k: int, sent: Sequence[Any], recorded: Seq
                  f"{b.arbitration_id:03X}#{bytes(b.data).hex()}")
 
 
+def drive_samples(core: Any, rx: dict[int, list], tx_rec: dict[int, list], last: int, ts: float, grace: float,
+                  diff: Differences, cycle: Callable[[float, bool, list], list]) -> tuple[list, int, int]:
+    """Drive a core as ``hil.rig.BenchRig.controller_turn`` drives the Python loop: per sample t_k = k Ts
+    the frames the controller received, then a cycle (``cycle(t, triggered, recorded frames)``) if one
+    is due, else the same at t_k + grace; each sample's sent frames compared with the recorded ones.
+    Returns (the cycles' records, frames sent, frames recorded). ``core``: ``receive``, ``due``,
+    ``record`` and the due codes NONE 0, TRIGGERED 1 (``qempc_schedule.h``)."""
+    records: list = []
+    frames_c = frames_py = 0
+    for k in range(last + 1):
+        t = k * ts
+        for m in rx.get(k, ()):
+            core.receive(m, t)
+        recorded = tx_rec.get(k, [])
+        sent: list = []
+        due = core.due(t)
+        if due == qempc_core_py.NONE:
+            t = t + grace
+            due = core.due(t)
+        if due != qempc_core_py.NONE:
+            sent = cycle(t, due == qempc_core_py.TRIGGERED, recorded)
+            records.append(core.record())
+        frames_c += len(sent)
+        frames_py += len(recorded)
+        compare_frames(diff, k, sent, recorded)
+    return records, frames_c, frames_py
+
+
 def read_bus(path: Path, ts: float, own: Sequence[int] = (VALVE_ID, STATUS_ID)
              ) -> tuple[dict[int, list], dict[int, list], int]:
     """The frames the controller received and sent (ids ``own``), by sample index (and the last sample)."""
@@ -184,28 +212,9 @@ def replay(run_dir: Path, lib: Path, config: Optional[Path] = None, runtime_conf
     core = qempc_core_py.QempcCore(lib, deadline_check=False)
     diff = Differences(max_report)
 
-    records = []
-    frames_c = frames_py = 0
-    for k in range(last + 1):
-        t = k * ts
-        for m in rx.get(k, ()):
-            core.receive(m, t)
-        recorded = tx_rec.get(k, [])
-        compute = _compute_of(recorded)
-        sent: list = []
-        due = core.due(t)
-        if due != qempc_core_py.NONE:
-            sent = core.cycle(t, due == qempc_core_py.TRIGGERED, compute)
-            records.append(core.record())
-        else:
-            t2 = t + grace
-            due = core.due(t2)
-            if due != qempc_core_py.NONE:
-                sent = core.cycle(t2, due == qempc_core_py.TRIGGERED, compute)
-                records.append(core.record())
-        frames_c += len(sent)
-        frames_py += len(recorded)
-        compare_frames(diff, k, sent, recorded)
+    records, frames_c, frames_py = drive_samples(
+        core, rx, tx_rec, last, ts, grace, diff,
+        lambda t, triggered, recorded: core.cycle(t, triggered, _compute_of(recorded)))
     if len(records) != len(rows):
         diff("cycles", len(records), len(rows))
     preview = prob.has_preview

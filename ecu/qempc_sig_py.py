@@ -18,11 +18,10 @@ from typing import Optional
 import can
 
 import qempc_core_py
-from qempc_core_py import Frame, to_frame, to_message
+from qempc_core_py import NONE, TRIGGERED, WATCHDOG, Frame, to_frame, to_message  # the schedule's due codes
 
 __all__ = ["SigCore", "NONE", "TRIGGERED", "WATCHDOG", "COUNTER_NAMES", "params_of"]
 
-NONE, TRIGGERED, WATCHDOG = 0, 1, 2
 MAX_TX = 2
 #: qempc_sig_counters_t, in order (then timeouts[N_RX])
 COUNTER_NAMES = ("cycles", "triggered_cycles", "watchdog_cycles", "deadline_misses", "failsafe_cycles",

@@ -37,7 +37,7 @@ for _p in (HERE, ROOT):
         sys.path.insert(0, str(_p))
 
 import qempc_sig_py  # noqa: E402
-from qempc_replay import Differences, compare_frames, read_bus, report_replays, same_double  # noqa: E402
+from qempc_replay import Differences, drive_samples, read_bus, report_replays, same_double  # noqa: E402
 
 INT_COLUMNS = ("trigger", "leaf", "depth", "u", "clamped", "feasible", "mode", "faults", "deadline_miss", "lost")
 _REC = {"t": "t", "y": "y", "r": "r", "trigger": "triggered", "leaf": "leaf", "depth": "depth", "u": "u",
@@ -113,24 +113,8 @@ def replay(run_dir: Path, lib: Path, contract_path: Path, tree_path: Path, runti
     core = qempc_sig_py.SigCore(lib, deadline_check=False)
     diff = Differences(max_report)
 
-    records = []
-    frames_c = frames_py = 0
-    for k in range(last + 1):
-        t = k * ts
-        for m in rx.get(k, ()):
-            core.receive(m, t)
-        recorded = tx_rec.get(k, [])
-        sent: list = []
-        due = core.due(t)
-        if due == qempc_sig_py.NONE:
-            t = t + grace
-            due = core.due(t)
-        if due != qempc_sig_py.NONE:
-            sent = core.cycle(t, due == qempc_sig_py.TRIGGERED)
-            records.append(core.record())
-        frames_c += len(sent)
-        frames_py += len(recorded)
-        compare_frames(diff, k, sent, recorded)
+    records, frames_c, frames_py = drive_samples(core, rx, tx_rec, last, ts, grace, diff,
+                                                 lambda t, triggered, _recorded: core.cycle(t, triggered))
     if len(records) != len(rows):
         diff("cycles", len(records), len(rows))
     for i, (rec, row) in enumerate(zip(records, rows)):

@@ -135,6 +135,8 @@ def read_bus(path: Path, ts: float, own: Sequence[int] = (VALVE_ID, STATUS_ID)
     """The frames the controller received and sent (ids ``own``), by sample index (and the last sample)."""
     from qempc.logfiles import read_bus_log
 
+    if not Path(path).is_file():
+        raise ValueError(f"{path}: no such bus log (a run directory of qempc-hil run holds bus.blf)")
     msgs = read_bus_log(path)
     if not msgs:
         raise ValueError(f"{path}: no frames")

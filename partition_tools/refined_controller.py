@@ -1,0 +1,153 @@
+"""The ``refined`` controller: the explicit tree's answer checked against a few candidate sequences.
+
+A tree leaf holds one constant control sequence for a whole box, certified at the box's
+sample points (Algorithm 1). At the actual state x~ another sequence may cost less: the leaf
+of a neighbouring reference, the sequence chosen one sample ago, or a constant valve state.
+Each cycle this controller evaluates a handful of such *candidates* with the design model and
+cost (28) of the tree's own problem (:func:`partition_tools.solver.evaluate_sequences`: the
+kernels the tree was built and certified with) and applies the first move of the cheapest
+candidate that meets the constraints at x~: a tree lookup refined by partial enumeration
+(Pannocchia, Rawlings and Wright, "Fast, large-scale model predictive control by partial
+enumeration", Automatica 43, 2007), at a fixed cost of a few model roll-outs per sample.
+
+The candidates (duplicates removed):
+
+- the explicit controller's leaf sequence at x~ (with ``constant_tree``, the constant-reference
+  tree's where dr = 0);
+- the previous sample's chosen sequence shifted by one sample (the receding-horizon warm start);
+- the constant sequences, one per level of U^A;
+- with reference preview (x~ = [e, v, p_A, r, dr]): the preview tree's leaves at dr / 2 and
+  3 dr / 2, and, with ``constant_tree``, the constant-reference tree's leaves with the reference
+  moved by 0, dr / 2 and dr (e and r both moved: x~ = [e + a dr, v, p_A, r + a dr]).
+
+Leaves that are not feasible are left out. If no candidate meets the constraints at x~, the
+decision is the explicit controller's (with its feasibility flag, so the loop's ``[controller]
+infeasible`` action applies as for the tree alone). The decision reports the explicit leaf
+(``LeafIndex``) and depth; ``feasible`` is True when the applied sequence met the constraints
+of P2 at x~ itself.
+
+It needs the partition tools at run time (the model kernels) and is not in the C core
+(``ecu``): there the controller is the tree lookup. The runtime finds it by the name
+``refined`` through the ``qempc.controllers`` entry-point group (``pyproject.toml``).
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Optional
+
+import numpy as np
+
+from runtime.controllers import Controller, ControllerContext, Decision, ExplicitController
+from runtime.errors import ControllerError
+from runtime.tree import TreeArtifact
+
+from .controller_support import parameter_vector, problem_for_context, shift_sequence
+from .problem import Problem
+from .solver import evaluate_sequences
+
+__all__ = ["RefinedController", "PREVIEW_SCALES", "REFERENCE_MOVES"]
+
+#: the preview tree is also looked up at dr times each of these (with preview only)
+PREVIEW_SCALES = (0.5, 1.5)
+#: the constant-reference tree is looked up with the reference moved by dr times each of these
+REFERENCE_MOVES = (0.0, 0.5, 1.0)
+
+
+class RefinedController(Controller):
+    """The explicit tree lookup refined by a cost check of a few candidate sequences (module doc).
+
+    :param explicit: the explicit controller whose trees give the leaf candidates.
+    :param problem: the tree's problem (its hash must be the tree's).
+    :raises ControllerError: if the problem is not the tree's.
+    """
+
+    name = "refined"
+    requires_tree = True
+
+    def __init__(self, explicit: ExplicitController, problem: Problem) -> None:
+        tree = explicit.tree
+        if problem.source_hash() != tree.problem_hash:
+            raise ControllerError(f"controller 'refined': the problem {problem.name!r} (hash "
+                                  f"{problem.source_hash()[:16]}) is not the tree's ({tree.problem_hash[:16]})")
+        self.explicit = explicit
+        self.problem = problem
+        self.preview = tree.n_dim == 5 and problem.n_params == 5
+        self.last_sequence: Optional[np.ndarray] = None
+        self.last_cost = math.inf
+        self._constants = [np.full(problem.horizon, u, dtype=np.int64) for u in problem.levels]
+        # compile the evaluation now, not in the first control cycle
+        evaluate_sequences(problem, np.array(self._constants), problem.random_points(1, 0))
+
+    @property
+    def domain(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """The tree's box X (as the explicit controller's)."""
+        return self.explicit.domain
+
+    def reset(self) -> None:
+        self.last_sequence = None
+        self.last_cost = math.inf
+
+    def candidates(self, xt: Sequence[float]) -> np.ndarray:
+        """The candidate sequences at x~ (rows, level values; the explicit leaf's first)."""
+        x = [float(v) for v in xt]
+        rows = [_leaf(self.explicit.tree, x)]
+        if self.explicit.constant_tree is not None and x[4] == 0.0:
+            rows[0] = _leaf(self.explicit.constant_tree, x[:4])
+        if self.preview:
+            dr = x[4]
+            rows += [_leaf(self.explicit.tree, x[:4] + [dr * a]) for a in PREVIEW_SCALES]
+            if self.explicit.constant_tree is not None:
+                rows += [_leaf(self.explicit.constant_tree, [x[0] + a * dr, x[1], x[2], x[3] + a * dr])
+                         for a in REFERENCE_MOVES]
+        rows.append(shift_sequence(self.last_sequence))
+        rows += self._constants
+        first = rows[0]
+        rest = {tuple(r.tolist()) for r in rows[1:] if r is not None} - ({tuple(first.tolist())} if first is not None
+                                                                         else set())
+        out = ([first] if first is not None else []) + [np.array(r, dtype=np.int64) for r in sorted(rest)]
+        return np.array(out, dtype=np.int64)
+
+    def decide(self, xt: Sequence[float]) -> Decision:
+        """The first move of the cheapest candidate feasible at x~ (the explicit decision if none)."""
+        d = self.explicit.decide(xt)
+        x = parameter_vector(xt, self.problem.n_params)
+        K = self.candidates(x)
+        J, feasible = evaluate_sequences(self.problem, K, x[None, :])
+        cost = np.where(feasible[:, 0], J[:, 0], np.inf)
+        best = int(np.argmin(cost))
+        if not math.isfinite(cost[best]):
+            self.last_sequence = None
+            self.last_cost = math.inf
+            return d
+        self.last_sequence = K[best]
+        self.last_cost = float(cost[best])
+        return Decision(int(K[best][0]), d.leaf, d.depth, d.clamped, True, False)
+
+    @classmethod
+    def from_config(cls, context: ControllerContext) -> "RefinedController":
+        """From ``[controller.refined]``: the explicit controller's option ``constant_tree``.
+
+        :raises ControllerError: without a tree, or as :meth:`ExplicitController.from_config`.
+        """
+        if context.tree is None:
+            raise ControllerError("controller 'refined' needs a tree artifact (--tree)")
+        explicit = ExplicitController.from_config(context)
+        return cls(explicit, problem_for_context(context, {}))
+
+    def describe(self) -> dict:
+        """The explicit controller's description, and the candidate rules."""
+        out = self.explicit.describe()
+        out.update(controller=self.name, candidates={"preview_scales": list(PREVIEW_SCALES) if self.preview else [],
+                                                     "reference_moves": list(REFERENCE_MOVES)
+                                                     if self.preview and self.explicit.constant_tree else [],
+                                                     "shifted": True, "constant_levels": list(self.problem.levels)})
+        return out
+
+
+def _leaf(tree: TreeArtifact, x: list[float]) -> Optional[np.ndarray]:
+    """The leaf sequence of ``tree`` at x (clamped into its box), None for an infeasible leaf."""
+    leaf, _ = tree.evaluate(x)
+    if not bool(tree.leaf_feasible[leaf]):
+        return None
+    return tree.leaf_sequence[leaf].astype(np.int64)

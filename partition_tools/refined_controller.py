@@ -20,6 +20,10 @@ The candidates (duplicates removed):
   3 dr / 2, and, with ``constant_tree``, the constant-reference tree's leaves with the reference
   moved by 0, dr / 2 and dr (e and r both moved: x~ = [e + a dr, v, p_A, r + a dr]).
 
+Then up to ``passes`` (default 3) steps of local descent: of the sequences that differ from the
+best one in a single move (N (|U^A| - 1) = 20 for the clutch), the cheapest feasible one replaces
+it while it costs less. At most 9 + 3 x 20 roll-outs per sample.
+
 Leaves that are not feasible are left out. If no candidate meets the constraints at x~, the
 decision is the explicit controller's (with its feasibility flag, so the loop's ``[controller]
 infeasible`` action applies as for the tree alone). The decision reports the explicit leaf
@@ -46,12 +50,14 @@ from .controller_support import parameter_vector, problem_for_context, shift_seq
 from .problem import Problem
 from .solver import evaluate_sequences
 
-__all__ = ["RefinedController", "PREVIEW_SCALES", "REFERENCE_MOVES"]
+__all__ = ["RefinedController", "PREVIEW_SCALES", "REFERENCE_MOVES", "DEFAULT_PASSES"]
 
 #: the preview tree is also looked up at dr times each of these (with preview only)
 PREVIEW_SCALES = (0.5, 1.5)
 #: the constant-reference tree is looked up with the reference moved by dr times each of these
 REFERENCE_MOVES = (0.0, 0.5, 1.0)
+#: steps of local descent after the candidates (``[controller.refined] passes``)
+DEFAULT_PASSES = 3
 
 
 class RefinedController(Controller):
@@ -65,7 +71,7 @@ class RefinedController(Controller):
     name = "refined"
     requires_tree = True
 
-    def __init__(self, explicit: ExplicitController, problem: Problem) -> None:
+    def __init__(self, explicit: ExplicitController, problem: Problem, passes: int = DEFAULT_PASSES) -> None:
         tree = explicit.tree
         if problem.source_hash() != tree.problem_hash:
             raise ControllerError(f"controller 'refined': the problem {problem.name!r} (hash "
@@ -76,6 +82,15 @@ class RefinedController(Controller):
         self.last_sequence: Optional[np.ndarray] = None
         self.last_cost = math.inf
         self._constants = [np.full(problem.horizon, u, dtype=np.int64) for u in problem.levels]
+        if int(passes) < 0:
+            raise ControllerError(f"[controller.refined] passes: must be >= 0, got {passes!r}")
+        #: steps of local descent after the candidates (:meth:`improve`)
+        self.passes = int(passes)
+        # every (stage, level) pair: the one-move changes of a sequence
+        n, levels = problem.horizon, problem.levels
+        self._flip_rows = np.arange(n * len(levels))
+        self._flip_cols = np.repeat(np.arange(n), len(levels))
+        self._flips = np.tile(levels.astype(np.int64), n)
         # compile the evaluation now, not in the first control cycle
         evaluate_sequences(problem, np.array(self._constants), problem.random_points(1, 0))
 
@@ -120,9 +135,25 @@ class RefinedController(Controller):
             self.last_sequence = None
             self.last_cost = math.inf
             return d
-        self.last_sequence = K[best]
-        self.last_cost = float(cost[best])
-        return Decision(int(K[best][0]), d.leaf, d.depth, d.clamped, True, False)
+        seq, value = self.improve(K[best], float(cost[best]), x)
+        self.last_sequence = seq
+        self.last_cost = value
+        return Decision(int(seq[0]), d.leaf, d.depth, d.clamped, True, False)
+
+    def improve(self, seq: np.ndarray, value: float, x: np.ndarray) -> tuple[np.ndarray, float]:
+        """Up to :attr:`passes` steps of local descent: of the N (|U^A| - 1) sequences that differ
+        from ``seq`` in one move, the cheapest feasible one at x~ replaces it while it costs less."""
+        for _ in range(self.passes):
+            K = np.repeat(seq[None, :], self._flips.shape[0], axis=0)
+            K[self._flip_rows, self._flip_cols] = self._flips
+            K = K[K[self._flip_rows, self._flip_cols] != seq[self._flip_cols]]
+            J, feasible = evaluate_sequences(self.problem, K, x[None, :])
+            cost = np.where(feasible[:, 0], J[:, 0], np.inf)
+            i = int(np.argmin(cost))
+            if not cost[i] < value:
+                break
+            seq, value = K[i], float(cost[i])
+        return seq, value
 
     @classmethod
     def from_config(cls, context: ControllerContext) -> "RefinedController":
@@ -132,8 +163,13 @@ class RefinedController(Controller):
         """
         if context.tree is None:
             raise ControllerError("controller 'refined' needs a tree artifact (--tree)")
-        explicit = ExplicitController.from_config(context)
-        return cls(explicit, problem_for_context(context, {}))
+        options = dict(context.options)
+        passes = options.pop("passes", DEFAULT_PASSES)
+        if isinstance(passes, bool) or not isinstance(passes, int):
+            raise ControllerError(f"[controller.refined] passes: expected an integer >= 0, got {passes!r}")
+        explicit = ExplicitController.from_config(ControllerContext(context.problem, options, context.tree,
+                                                                    context.tree_path, context.trusted))
+        return cls(explicit, problem_for_context(context, {}), passes)
 
     def describe(self) -> dict:
         """The explicit controller's description, and the candidate rules."""

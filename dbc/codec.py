@@ -317,7 +317,7 @@ class FrameEncoder:
         if self.secoc is not None and name in self.secoc.profiles:
             return self.secure(name, data)
         return can.Message(arbitration_id=lay.message.frame_id, is_extended_id=False,
-                           is_fd=False, dlc=lay.message.length, data=data)
+                           is_fd=bool(lay.message.is_fd), dlc=lay.message.length, data=data)
 
     def encode_pages(self, name: str, signals: Mapping[str, SignalValue]) -> list[can.Message]:
         """Encode all signals of a (multiplexed) message: one frame per multiplexer value.
@@ -623,15 +623,20 @@ class FrameDecoder:
         return frame
 
     def _layout_of(self, msg: can.Message) -> _Layout:
-        """The layout of a classical data frame with a known standard id."""
+        """The layout of a data frame with a known standard id, in the frame format its message
+        declares (``VFrameFormat``: classical, or CAN FD for a message longer than 8 bytes; with
+        keys a secured message is CAN FD, checked by the authenticator)."""
         fid = msg.arbitration_id
-        fd = msg.is_fd and (self.secoc is None or msg.arbitration_id not in self._secured_ids)
+        secured = self.secoc is not None and fid in self._secured_ids
+        lay = None if msg.is_extended_id else self._layouts.get(fid)
+        declared_fd = lay is not None and bool(lay.message.is_fd)
+        fd = bool(msg.is_fd) and not secured and not declared_fd
+        classic = not msg.is_fd and not secured and declared_fd
         for flag, kind in ((msg.is_error_frame, "error"), (msg.is_remote_frame, "remote"),
-                           (fd, "CAN FD")):
+                           (fd, "CAN FD"), (classic, "classical")):
             if flag:
                 raise BadFrameType(f"{kind} frame with id 0x{fid:X} rejected", frame_id=fid,
                                    reason=f"{kind.replace(' ', '_').lower()}_frame")
-        lay = None if msg.is_extended_id else self._layouts.get(fid)
         if lay is None:
             kind = "extended" if msg.is_extended_id else "standard"
             raise UnknownFrameId(f"unknown {kind} frame id 0x{fid:X}", frame_id=fid)

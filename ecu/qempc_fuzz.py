@@ -35,6 +35,7 @@ for p in (str(HERE), str(ROOT)):
 
 import can  # noqa: E402
 
+import qempc_gen  # noqa: E402
 from dbc import load_database  # noqa: E402
 from dbc.codec import E2EStatus, FrameDecoder, FrameEncoder, FrameError, e2e_crc  # noqa: E402
 
@@ -76,7 +77,7 @@ class _Contract:
 
     def __init__(self) -> None:
         self.db = load_database()
-        self.messages = list(self.db.messages)
+        self.messages = qempc_gen.core_messages(self.db)
         self.index = {m.frame_id: i for i, m in enumerate(self.messages)}
         self.values = [[s for s in m.signals if s.name not in ("Crc", "AliveCounter")]
                        for m in self.messages]

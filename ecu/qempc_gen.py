@@ -147,7 +147,7 @@ def generate(out_dir: Path, dbc_path: Path | None = None, db_name: str = "clutch
         header, source = cantools_c_source(db, db_name)
         (out_dir / f"{db_name}.h").write_text(header)
         (out_dir / f"{db_name}.c").write_text(source)
-    msgs = list(db.messages)
+    msgs = core_messages(db)
     for msg in msgs:
         _check_message(msg)
     max_signals = max(len(value_signals(m)) for m in msgs)
@@ -187,6 +187,13 @@ def generate(out_dir: Path, dbc_path: Path | None = None, db_name: str = "clutch
     (out_dir / "qempc_contract.h").write_text("\n".join(h))
     (out_dir / "qempc_contract.c").write_text("\n".join(c))
     return [out_dir / f"{db_name}.c", out_dir / "qempc_contract.c"]
+
+
+def core_messages(db: cantools.database.Database) -> list:
+    """The messages of the C core's contract table: the classical ones, in DBC order. A CAN FD
+    message (``ClutchTrajectory``: the trajectory preview, which the C core does not run) is not
+    in it; its frames count as unknown ids."""
+    return [m for m in db.messages if not m.is_fd]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -80,6 +80,9 @@ def load_setup(tree: Path, config: Optional[Path], runtime_config: Optional[Path
     check_runtime_with_problem(rcfg, prob)
     if rcfg.controller.name != "explicit":
         raise ValueError(f"the C core runs the explicit controller, [controller] name = {rcfg.controller.name!r}")
+    if prob.trajectory:
+        raise ValueError("the C core has no trajectory preview ([problem] preview = \"trajectory\"): "
+                         "use a linear or step preview")
     ctrl = create_controller(rcfg.controller, prob, tree)
     if rcfg.predictor.name not in ("clutch", "none"):
         raise ValueError(f"the C core has the clutch predictor only, [predictor] name = {rcfg.predictor.name!r}")

@@ -69,7 +69,7 @@ def param_set(runtime: Any = None, problem: Any = None, name: str = "qempc_sup_p
     """The constants of a runtime config and a problem config (objects or paths; None: the defaults)."""
     import dbc
     from runtime.config import ProblemConfig, RuntimeConfig, load_problem_config, load_runtime_config
-    from runtime.contract import POSITION, PRESSURE, PREVIEW, REFERENCE
+    from runtime.contract import POSITION, PRESSURE, PREVIEW, PREVIEW_MESSAGES, REFERENCE
     from runtime.plausibility import PlausibilityCheck
     from runtime.reference import ReferenceSupervisor, cap_range
     from runtime.state import Actions, PreviewInput
@@ -79,7 +79,7 @@ def param_set(runtime: Any = None, problem: Any = None, name: str = "qempc_sup_p
     prob = problem if isinstance(problem, ProblemConfig) else load_problem_config(problem)
     timeouts = cfg.watchdog.timeouts
     supervised = (POSITION, PRESSURE, REFERENCE)
-    wd = MessageWatchdog({k: n for k, n in timeouts.items() if k != PREVIEW}, cfg.loop.trigger_grace)
+    wd = MessageWatchdog({k: n for k, n in timeouts.items() if k not in PREVIEW_MESSAGES}, cfg.loop.trigger_grace)
     if tuple(wd.limits) != supervised:
         raise ValueError(f"[watchdog] supervises {tuple(wd.limits)}, the C port {supervised}")
     pv = PreviewInput(prob.preview_horizon, timeouts.get(PREVIEW, 1), cfg.loop.trigger_grace)

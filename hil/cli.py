@@ -546,15 +546,16 @@ def cmd_play(args: argparse.Namespace) -> int:
     for i, spec in enumerate(getattr(args, "fault", [])):
         if spec["message"] not in TCU_MESSAGES:
             raise UsageError(f"--fault {spec['kind']}:{spec['message']}: the player sends only "
-                             f"{' and '.join(TCU_MESSAGES)}")
+                             f"{', '.join(TCU_MESSAGES)}")
         faults.append(InjectedFault.from_mapping(spec, f"--fault[{i}]"))
     keys = load_keys(args.key_file)
-    if keys is not None:
-        args.fd = True      # the secured PDUs are CAN FD frames (python-can's --fd)
+    problem = load_problem_config(args.config)
+    if keys is not None or problem.trajectory:
+        args.fd = True      # the secured PDUs and ClutchTrajectory are CAN FD frames (python-can's --fd)
     bus = open_bus(args)
     try:
-        player = ReferencePlayer(bus, profile, preview_horizon=player_horizon(load_problem_config(args.config)),
-                                 keys=keys, faults=faults)
+        player = ReferencePlayer(bus, profile, preview_horizon=player_horizon(problem), keys=keys, faults=faults,
+                                 trajectory_step=problem.Ts if problem.trajectory else None)
         if stop is not None:
             stop.bind(player.request_stop)
         if follow:

@@ -15,7 +15,7 @@ from dbc.codec import FrameEncoder
 from dbc.secoc import KeyRing
 from plant_emulator.clock import PeriodicTimer
 from plant_emulator.faults import FaultInjector, InjectedFault
-from runtime.contract import PREVIEW, REFERENCE, VALVE
+from runtime.contract import PREVIEW, REFERENCE, TRAJECTORY_MESSAGE, VALVE
 
 from .errors import HilConfigError
 from .profiles import ReferenceProfile
@@ -47,6 +47,8 @@ class ReferencePlayer:
 
     :param preview_horizon: how far ahead the preview looks [s] (the problem's N x Ts; None:
         no ``ClutchPreview`` frames).
+    :param trajectory_step: with a trajectory preview, the problem's Ts: after ``ClutchPreview``
+        a ``ClutchTrajectory`` frame (CAN FD) with ``Reference1..10`` = r(t + k step) (None: none).
     :param keys: SecOC keys of the session (None: classical frames); with keys the default
         encoder signs ``ClutchReference`` and ``ClutchPreview`` (CAN FD, freshness value, MAC).
     :param faults: faults on the player's own frames (:class:`plant_emulator.faults.InjectedFault`,
@@ -80,13 +82,18 @@ class ReferencePlayer:
                  encoder: Optional[FrameEncoder] = None, *,
                  preview_horizon: Optional[float] = DEFAULT_PREVIEW_HORIZON,
                  faults: Iterable[InjectedFault] = (), keys: Optional[KeyRing] = None,
-                 message: str = REFERENCE, signal: str = "Reference") -> None:
+                 message: str = REFERENCE, signal: str = "Reference",
+                 trajectory_step: Optional[float] = None) -> None:
         if preview_horizon is not None and not preview_horizon_fits(preview_horizon):
             raise HilConfigError(f"reference player: preview horizon {preview_horizon} s does not fit "
                                  f"{PREVIEW}.PreviewHorizon")
         self.bus = bus
         self.profile = profile
         self.preview_horizon = preview_horizon
+        #: the step of the ClutchTrajectory frames (None: none sent)
+        self.trajectory_step = trajectory_step
+        self._trajectory = tuple(sorted((s.name for s in dbc.message(TRAJECTORY_MESSAGE).signals
+                                         if s.name.startswith("Reference")), key=lambda n: int(n[9:])))
         self.encoder = encoder if encoder is not None else FrameEncoder(keys=keys)
         self.message, self.signal = message, signal
         db = None if message == REFERENCE else self.encoder.db
@@ -96,6 +103,7 @@ class ReferencePlayer:
         #: ClutchReference / ClutchPreview frames sent
         self.sent = 0
         self.preview_sent = 0
+        self.trajectory_sent = 0
         self.send_errors = 0
         #: following: the last plant sample seen (-1: none yet), samples whose plant frame was lost,
         #: samples the controller did not answer within the follow timeout, receive errors
@@ -127,6 +135,11 @@ class ReferencePlayer:
             ahead = self.faults.encode(self.encoder, PREVIEW,
                                        {"ReferenceAhead": self.profile.ahead(t, h), "PreviewHorizon": h}, t)
             self.preview_sent += ahead is not None and self._send(ahead)
+        step = self.trajectory_step
+        if step is not None:
+            path = {n: self.profile.ahead(t, k * step) for k, n in enumerate(self._trajectory, 1)}
+            frame = self.faults.encode(self.encoder, TRAJECTORY_MESSAGE, {"TrajectoryStep": step, **path}, t)
+            self.trajectory_sent += frame is not None and self._send(frame)
         return msg if sent else None
 
     def _send(self, msg: can.Message) -> bool:

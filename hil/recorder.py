@@ -76,14 +76,16 @@ class BenchCycleLog(LogSink):
     :param path: the ``cycles.csv`` to write (a :class:`runtime.cyclelog.CycleLog`
         with :data:`COLUMNS`; rotation arguments as there).
     :param preview: the problem has reference preview (``r_N`` after ``r``).
+    :param points: a trajectory preview's N (``r_1 .. r_N`` after ``r`` instead of ``r_N``).
 
     ``fault`` and ``complete`` are the file's; its counters are the rig's to report
     (:meth:`hil.rig.Rig.log_stats`), so :meth:`stats` gives none to the loop.
     """
 
     def __init__(self, path: str | os.PathLike, max_bytes: int = 50_000_000, backups: int = 20,
-                 flush_every: int = 100, *, preview: bool = False) -> None:
-        self.log = CycleLog(path, max_bytes, backups, flush_every, columns=loop_columns(preview) + TRUTH_COLUMNS,
+                 flush_every: int = 100, *, preview: bool = False, points: int = 0) -> None:
+        self.log = CycleLog(path, max_bytes, backups, flush_every,
+                            columns=loop_columns(preview, points) + TRUTH_COLUMNS,
                             integer=LOOP_INTEGER_COLUMNS | {"u_applied"})
         self._pending: Optional[Sequence[float]] = None   # a row waiting for its truth frame
         self._slot: Optional[DecodedFrame] = None          # a truth frame waiting for its row

@@ -50,7 +50,7 @@ from plant_emulator.recorder import Recorder
 from qempc.logfiles import BusLog, LogClock, bus_echoes, check_bus_log_file_name
 from runtime.config import (ProblemConfig, RuntimeConfig, check_runtime_with_problem, load_problem_config,
                             load_runtime_config)
-from runtime.contract import PREVIEW, REFERENCE, VALVE
+from runtime.contract import PREVIEW, REFERENCE, TRAJECTORY_MESSAGE, VALVE
 from runtime.controllers import Controller, create_controller
 from runtime.loop import ControlLoop
 
@@ -135,7 +135,7 @@ class RunOptions:
 
 
 #: the messages the reference player (the TCU) sends: their faults are the player's
-TCU_MESSAGES = (REFERENCE, PREVIEW)
+TCU_MESSAGES = (REFERENCE, PREVIEW, TRAJECTORY_MESSAGE)
 
 
 def _split_faults(faults: Sequence) -> tuple[tuple[InjectedFault, ...], tuple[InjectedFault, ...]]:
@@ -361,20 +361,22 @@ class Rig(BenchRig):
             raise HilError(f"plant sample time {self.node.sample_time} s differs from [problem] Ts "
                            f"{s.problem.Ts} s")
         self.cycle_log = BenchCycleLog(files["cycles"], log.max_bytes, log.backups, log.flush_every,
-                                       preview=s.problem.has_preview)
+                                       preview=s.problem.has_preview,
+                                       points=s.problem.horizon if s.problem.trajectory else 0)
         self.loop = ControlLoop(ctrl_bus, s.controller, s.problem, s.runtime, cycle_log=self.cycle_log,
                                 deadline_check=realtime, frame_tap=self.cycle_log.observe,
                                 velocity_source=self.cycle_log.velocity if velocity == "truth" else None,
                                 encoder=FrameEncoder(keys=s.keys), decoder=FrameDecoder(keys=s.keys))
         self._stack.callback(self.loop.close)
         self.player = ReferencePlayer(tcu_bus, s.profile, preview_horizon=player_horizon(s.problem),
-                                      faults=s.player_faults, keys=s.keys)
+                                      faults=s.player_faults, keys=s.keys,
+                                      trajectory_step=s.problem.Ts if s.problem.trajectory else None)
 
     # ------------------------------------------------------------------ the end
     def summary(self) -> dict[str, Any]:
         """The nodes' counters (plant, loop, player)."""
         return {"node": self.node.summary(), "loop": self.loop.summary(),
-                "player": {"sent": self.player.sent, "preview_sent": self.player.preview_sent,
+                "player": {"sent": self.player.sent, "preview_sent": self.player.preview_sent, "trajectory_sent": self.player.trajectory_sent,
                            "send_errors": self.player.send_errors,
                            "faults_applied": {f"{k}:{m}": n for (k, m), n in self.player.faults.applied.items()}},
                 "logs": self.log_stats()}

@@ -31,7 +31,8 @@ from .solver import solve_points
 __all__ = ["ExactController", "RUNTIME_PARAMETERS"]
 
 #: The parameter vectors the runtime gives a controller, by length: x~ without and with the
-#: previewed reference r_N (``[problem] preview``, :func:`runtime.config.parameter_names`).
+#: previewed reference r_N (``[problem] preview``, :func:`runtime.config.parameter_names`); with
+#: ``preview = "trajectory"`` also [e, v, p_A, r, dr_1, ..., dr_N] (4 + N).
 RUNTIME_PARAMETERS = {4: "[e, v, p_A, r]", 5: "[e, v, p_A, r, dr] with [problem] preview"}
 
 
@@ -77,7 +78,7 @@ class ExactController(Controller):
         warm = t.boolean("warm_start", True)
         t.finish()
         problem = problem_for_context(context, {"problem": path})
-        if problem.n_params not in RUNTIME_PARAMETERS:
+        if problem.n_params not in RUNTIME_PARAMETERS and not problem.spec.get("preview") == "trajectory":
             raise ControllerError(f"controller 'exact': problem {problem.name!r} has {problem.n_params} "
                                   f"parameters {list(problem.param_names)}; the runtime gives "
                                   + " or ".join(f"{n} ({v})" for n, v in RUNTIME_PARAMETERS.items()))

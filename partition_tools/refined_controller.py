@@ -42,8 +42,10 @@ from typing import Optional
 
 import numpy as np
 
+from runtime.artifact import reduced_problem_hash
+from runtime.config import TRAJECTORY
 from runtime.controllers import Controller, ControllerContext, Decision, ExplicitController
-from runtime.errors import ControllerError
+from runtime.errors import ArtifactMismatch, ControllerError
 from runtime.tree import TreeArtifact
 
 from .controller_support import parameter_vector, problem_for_context, shift_sequence
@@ -73,12 +75,23 @@ class RefinedController(Controller):
 
     def __init__(self, explicit: ExplicitController, problem: Problem, passes: int = DEFAULT_PASSES) -> None:
         tree = explicit.tree
-        if problem.source_hash() != tree.problem_hash:
+        #: the problem previews the whole trajectory; the trees are its reduction (x~ of 5)
+        self.trajectory = problem.spec.get("preview") == TRAJECTORY
+        expected = problem.source_hash()
+        if self.trajectory:
+            try:
+                expected = reduced_problem_hash(dict(problem.raw.get("plant", {})),
+                                                dict(problem.raw.get("problem", {})), tree, problem.name)
+            except ArtifactMismatch as exc:
+                raise ControllerError(f"controller 'refined': {exc}") from exc
+        if expected != tree.problem_hash:
             raise ControllerError(f"controller 'refined': the problem {problem.name!r} (hash "
-                                  f"{problem.source_hash()[:16]}) is not the tree's ({tree.problem_hash[:16]})")
+                                  f"{expected[:16]}) is not the tree's ({tree.problem_hash[:16]})")
         self.explicit = explicit
         self.problem = problem
-        self.preview = tree.n_dim == 5 and problem.n_params == 5
+        self.preview = tree.n_dim == 5 and (problem.n_params == 5 or self.trajectory)
+        #: with a trajectory: the stage L whose dr_L is the trees' dr
+        self._ahead = int(tree.header["problem"]["problem"]["preview_samples"]) if self.trajectory else 0
         self.last_sequence: Optional[np.ndarray] = None
         self.last_cost = math.inf
         self._constants = [np.full(problem.horizon, u, dtype=np.int64) for u in problem.levels]
@@ -95,9 +108,15 @@ class RefinedController(Controller):
         evaluate_sequences(problem, np.array(self._constants), problem.random_points(1, 0))
 
     @property
-    def domain(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
-        """The tree's box X (as the explicit controller's)."""
-        return self.explicit.domain
+    def domain(self) -> Optional[tuple[tuple[float, ...], tuple[float, ...]]]:
+        """The tree's box X (as the explicit controller's); None with a trajectory (x~ of 4 + N: the
+        lookups clamp the reduced state into the box)."""
+        return None if self.trajectory else self.explicit.domain
+
+    def reduce(self, xt: Sequence[float]) -> list[float]:
+        """The trees' x~ = [e, v, p_A, r, dr_L] of a trajectory x~ (x~ itself otherwise)."""
+        x = [float(v) for v in xt]
+        return x[:4] + [x[3 + self._ahead]] if self.trajectory else x
 
     def reset(self) -> None:
         self.last_sequence = None
@@ -105,7 +124,8 @@ class RefinedController(Controller):
 
     def candidates(self, xt: Sequence[float]) -> np.ndarray:
         """The candidate sequences at x~ (rows, level values; the explicit leaf's first)."""
-        x = [float(v) for v in xt]
+        full = [float(v) for v in xt]
+        x = self.reduce(full)
         rows = [_leaf(self.explicit.tree, x)]
         if self.explicit.constant_tree is not None and x[4] == 0.0:
             rows[0] = _leaf(self.explicit.constant_tree, x[:4])
@@ -117,15 +137,30 @@ class RefinedController(Controller):
                          for a in REFERENCE_MOVES]
         rows.append(shift_sequence(self.last_sequence))
         rows += self._constants
+        if self.trajectory:
+            rows += self._delayed(full)
         first = rows[0]
         rest = {tuple(r.tolist()) for r in rows[1:] if r is not None} - ({tuple(first.tolist())} if first is not None
                                                                          else set())
         out = ([first] if first is not None else []) + [np.array(r, dtype=np.int64) for r in sorted(rest)]
         return np.array(out, dtype=np.int64)
 
+    def _delayed(self, x: list[float]) -> list[Optional[np.ndarray]]:
+        """With a trajectory that ends elsewhere (dr_N != 0): the constant-reference tree's leaf at r
+        for j samples, then its leaf at the reference moved to r_N, for j = 1..N-1 (the change
+        starts later; the trajectory says when it comes)."""
+        flat, n = self.explicit.constant_tree, self.problem.horizon
+        dr = x[3 + n]
+        if flat is None or dr == 0.0:
+            return []
+        now, moved = _leaf(flat, x[:4]), _leaf(flat, [x[0] + dr, x[1], x[2], x[3] + dr])
+        if now is None or moved is None:
+            return []
+        return [np.concatenate([now[:j], moved[:n - j]]) for j in range(1, n)]
+
     def decide(self, xt: Sequence[float]) -> Decision:
         """The first move of the cheapest candidate feasible at x~ (the explicit decision if none)."""
-        d = self.explicit.decide(xt)
+        d = self.explicit.decide(self.reduce(xt))
         x = parameter_vector(xt, self.problem.n_params)
         K = self.candidates(x)
         J, feasible = evaluate_sequences(self.problem, K, x[None, :])

@@ -432,7 +432,8 @@ def _open_loop(args: argparse.Namespace, stack: contextlib.ExitStack, controller
     _secured(args, keys)
     bus = open_bus(args)
     stack.callback(bus.shutdown)
-    cycle_log, bus_log = _open_logs(args, stack, bus, lc, problem.Ts, {"columns": columns(problem.has_preview)})
+    cycle_log, bus_log = _open_logs(args, stack, bus, lc, problem.Ts, {"columns": columns(problem.has_preview,
+                                                                               problem.horizon if problem.trajectory else 0)})
     own = (VALVE, STATUS) if bus_echoes(bus) else ()
     status = None if args.quiet else StatusLine(_status_writer, cycle_log, str(bus.channel_info), ignore=own)
     loop = ControlLoop(bus, controller, problem, runtime, cycle_log=status or cycle_log, bus_log=bus_log,

@@ -61,7 +61,8 @@ __all__ = [
     "ProblemConfig", "RuntimeConfig", "ControllerSettings", "PredictorSettings", "FailsafeSettings",
     "LoopSettings", "WatchdogSettings", "EstimatorSettings", "SendSettings", "RtSettings", "LogSettings",
     "RecoverySettings", "PlausibilitySettings", "ReferenceSettings", "PLANT_RANGES", "TS_MAX", "read_common_keys", "read_box", "read_e_sat",
-    "read_preview", "read_preview_samples", "preview_shape", "PREVIEW_MODES", "PREVIEW_NAME", "parameter_names",
+    "read_preview", "read_preview_samples", "read_preview_samples_of", "read_preview_box", "TRAJECTORY",
+    "preview_shape", "PREVIEW_MODES", "PREVIEW_NAME", "parameter_names",
     "load_problem_config", "load_runtime_config", "runtime_config_from_mapping",
     "default_runtime_config_path", "ACTIONS", "OUT_OF_DOMAIN_ACTIONS", "SENSOR_MESSAGES", "check_ts",
     "check_runtime_with_problem",
@@ -97,6 +98,16 @@ class ProblemConfig:
     def has_preview(self) -> bool:
         """True when the problem's parameter vector carries the previewed change dr = r_N - r."""
         return self.preview != "none"
+
+    @property
+    def trajectory(self) -> bool:
+        """True when x~ carries the whole previewed trajectory (``preview = "trajectory"``)."""
+        return self.preview == TRAJECTORY
+
+    @property
+    def parameter_names(self) -> tuple[str, ...]:
+        """The names of x~ (:func:`parameter_names` of the preview mode and horizon)."""
+        return parameter_names(self.preview, self.horizon)
 
     @property
     def preview_horizon(self) -> float:
@@ -209,7 +220,11 @@ def read_box(t: Table, names: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
 #: ``linear`` (the reference moves linearly from r to the previewed r_N = r(t + L Ts) over the first
 #: L samples, then stays) or ``step`` (r until sample L, r_N from there); L = ``preview_samples``
 #: (default: the horizon N). x~ gets dr = r_N - r, the previewed change, as its last entry.
-PREVIEW_MODES: tuple[str, ...] = ("none", "linear", "step")
+#: ``trajectory``: the reference at every stage, r_k = r(t + k Ts), k = 1..N (``ClutchTrajectory``);
+#: x~ gets dr_k = r_k - r for each k (:func:`parameter_names`).
+PREVIEW_MODES: tuple[str, ...] = ("none", "linear", "step", "trajectory")
+#: the preview mode whose x~ carries the whole previewed trajectory
+TRAJECTORY = "trajectory"
 
 #: Name of the previewed change dr = r_N - r in x~ (the entry after r when ``preview`` is not ``none``).
 PREVIEW_NAME = "dr"
@@ -261,13 +276,43 @@ def preview_shape(preview: str, samples: int, horizon: int) -> tuple[float, ...]
     return (0.0,) * (horizon + 1)
 
 
-def parameter_names(preview: str) -> tuple[str, ...]:
-    """The names of x~ for a preview mode: ``(e, v, p_A, r)``, plus ``dr`` (r_N - r) with preview.
+def parameter_names(preview: str, horizon: int = 0) -> tuple[str, ...]:
+    """The names of x~ for a preview mode: ``(e, v, p_A, r)``, plus ``dr`` (r_N - r) with a linear
+    or step preview, plus ``dr_1 .. dr_N`` (r_k - r) with ``trajectory`` (``horizon`` N).
 
     >>> parameter_names("linear")
     ('e', 'v', 'p_A', 'r', 'dr')
+    >>> parameter_names("trajectory", 3)[4:]
+    ('dr_1', 'dr_2', 'dr_3')
     """
+    if preview == TRAJECTORY:
+        return MEASURED_STATE_COLUMNS + tuple(f"{PREVIEW_NAME}_{k}" for k in range(1, horizon + 1))
     return MEASURED_STATE_COLUMNS + ((PREVIEW_NAME,) if preview != "none" else ())
+
+
+def read_preview_box(t: Table, preview: str, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+    """The box X of x~: :func:`read_box` of :func:`parameter_names`; with ``trajectory`` the box
+    has 5 entries, the last the range of every dr_k, and is returned with N of them.
+
+    :raises qempc.errors.ConfigError: (the table's error class) as :func:`read_box`
+    """
+    if preview != TRAJECTORY:
+        return read_box(t, parameter_names(preview))
+    lo, hi = read_box(t, parameter_names("linear"))
+    return np.concatenate([lo[:4], np.full(horizon, lo[4])]), np.concatenate([hi[:4], np.full(horizon, hi[4])])
+
+
+def read_preview_samples_of(t: Table, preview: str, horizon: int) -> int:
+    """:func:`read_preview_samples`; with ``trajectory`` the preview is the whole horizon (L = N).
+
+    :raises qempc.errors.ConfigError: (the table's error class) as :func:`read_preview_samples`, or
+        ``preview_samples`` other than N with ``trajectory``
+    """
+    samples = read_preview_samples(t, horizon)
+    if preview == TRAJECTORY and samples != horizon:
+        raise t.err("preview_samples", f"preview = \"trajectory\" previews every stage of the horizon "
+                                       f"(N = {horizon}); leave preview_samples out, got {samples}")
+    return samples
 
 
 def read_e_sat(t: Table) -> float:
@@ -296,8 +341,8 @@ def load_problem_config(path: str | os.PathLike | None = None) -> ProblemConfig:
     _check_plant(_table(data["plant"], "plant", source), spec["Ts"])
     e_sat = read_e_sat(t)
     preview = read_preview(t)
-    samples = read_preview_samples(t, spec["horizon"])
-    box_lo, box_hi = read_box(t, parameter_names(preview))
+    samples = read_preview_samples_of(t, preview, spec["horizon"])
+    box_lo, box_hi = read_preview_box(t, preview, spec["horizon"])
     return ProblemConfig(source=source, plant=dict(data["plant"]), problem=dict(data["problem"]), Ts=spec["Ts"],
                          e_sat=e_sat, levels=tuple(spec["levels"]), box_lo=tuple(box_lo.tolist()),
                          box_hi=tuple(box_hi.tolist()), y_min=spec["y_min"], y_max=spec["y_max"],
@@ -509,10 +554,12 @@ class WatchdogSettings:
     ``ClutchPreview`` (only for a problem with ``[problem] preview``; default 1: a
     TCU need not send in phase with the plant's sensors): a stale preview is no
     failsafe, the cycle uses r_N = r (fault bit PREVIEW_FALLBACK); 0 falls back in
-    the first cycle without a new preview frame."""
+    the first cycle without a new preview frame. ``ClutchTrajectory`` the same for a problem
+    with ``preview = "trajectory"`` (r_k = r at every instant)."""
 
     timeouts: dict = field(default_factory=lambda: {"ClutchPosition": 0, "ClutchPressure": 1,
-                                                    "ClutchReference": 2, "ClutchPreview": 1})
+                                                    "ClutchReference": 2, "ClutchPreview": 1,
+                                                    "ClutchTrajectory": 1})
 
 
 @dataclass(frozen=True)

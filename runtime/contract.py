@@ -19,7 +19,7 @@ import enum
 
 import dbc
 
-__all__ = ["POSITION", "PRESSURE", "REFERENCE", "PREVIEW", "VALVE", "STATUS", "Valve", "Mode", "NO_LEAF_RAW",
+__all__ = ["POSITION", "PRESSURE", "REFERENCE", "PREVIEW", "TRAJECTORY_MESSAGE", "PREVIEW_MESSAGES", "VALVE", "STATUS", "Valve", "Mode", "NO_LEAF_RAW",
            "valve_levels", "valve_value"]
 
 POSITION, PRESSURE, REFERENCE = "ClutchPosition", "ClutchPressure", "ClutchReference"
@@ -27,6 +27,11 @@ VALVE, STATUS = "ValveCommand", "ControllerStatus"
 #: The reference preview (``ReferenceAhead`` = r(t + ``PreviewHorizon``)), used only by a
 #: problem with ``[problem] preview``.
 PREVIEW = "ClutchPreview"
+#: The reference trajectory (``Reference1..10`` = r(t + k ``TrajectoryStep``), CAN FD), used only by a
+#: problem with ``[problem] preview = "trajectory"``.
+TRAJECTORY_MESSAGE = "ClutchTrajectory"
+#: The preview messages: supervised by the preview's own input (a fallback, never a failsafe).
+PREVIEW_MESSAGES = (PREVIEW, TRAJECTORY_MESSAGE)
 
 #: ControllerStatus.LeafIndex when no leaf was evaluated (all 24 bits set).
 NO_LEAF_RAW = 16777215

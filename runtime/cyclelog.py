@@ -58,6 +58,7 @@ last line, as a crash can leave it, is skipped with a warning).
 """
 from __future__ import annotations
 
+import functools
 import os
 from typing import Iterable, NamedTuple, Sequence
 
@@ -70,7 +71,7 @@ from .errors import RecordError
 __all__ = ["COLUMNS", "INTEGER_COLUMNS", "CycleRow", "CycleLog", "load_cycle_record", "record_gaps",
            "check_record_order",
            "PREDICTED_STATE_COLUMNS", "MEASURED_STATE_COLUMNS", "controller_state", "PREVIEW_COLUMN",
-           "columns", "row_type", "PreviewCycleRow"]
+           "columns", "row_type", "PreviewCycleRow", "trajectory_columns"]
 
 COLUMNS: tuple[str, ...] = (
     "cycle", "t", "wall", "trigger", "y", "e", "v", "p_A", "p_B", "r", "leaf", "depth", "u",
@@ -91,19 +92,31 @@ INTEGER_COLUMNS = frozenset({"cycle", "trigger", "leaf", "depth", "u", "clamped"
 PREVIEW_COLUMN = "r_N"
 
 
-def columns(preview: bool = False) -> tuple[str, ...]:
+def trajectory_columns(points: int) -> tuple[str, ...]:
+    """The columns of a trajectory preview's r_1..r_N (after ``r``).
+
+    >>> trajectory_columns(3)
+    ('r_1', 'r_2', 'r_3')
+    """
+    return tuple(f"r_{k}" for k in range(1, points + 1))
+
+
+def columns(preview: bool = False, points: int = 0) -> tuple[str, ...]:
     """The columns of the record: :data:`COLUMNS`, with :data:`PREVIEW_COLUMN` after ``r`` when
-    the problem has reference preview.
+    the problem has reference preview, or r_1..r_N there for a trajectory preview of ``points``.
 
     >>> columns(True)[columns(True).index("r") + 1]
     'r_N'
+    >>> columns(True, 2)[9:12]
+    ('r', 'r_1', 'r_2')
     >>> columns() == COLUMNS
     True
     """
     if not preview:
         return COLUMNS
     i = COLUMNS.index("r") + 1
-    return COLUMNS[:i] + (PREVIEW_COLUMN,) + COLUMNS[i:]
+    extra = trajectory_columns(points) if points else (PREVIEW_COLUMN,)
+    return COLUMNS[:i] + extra + COLUMNS[i:]
 
 
 def _row_type(name: str, names: Sequence[str]) -> type:
@@ -118,8 +131,12 @@ PreviewCycleRow = _row_type("PreviewCycleRow", columns(True))
 PreviewCycleRow.__doc__ = "One row of the cycle record with preview (fields: ``columns(True)``, r_N after r)."
 
 
-def row_type(preview: bool = False) -> type:
-    """:data:`CycleRow`, or :data:`PreviewCycleRow` for a problem with reference preview."""
+@functools.cache
+def row_type(preview: bool = False, points: int = 0) -> type:
+    """:data:`CycleRow`, :data:`PreviewCycleRow` for a problem with reference preview, or the row
+    with r_1..r_N for a trajectory preview of ``points``."""
+    if points:
+        return _row_type("TrajectoryCycleRow", columns(True, points))
     return PreviewCycleRow if preview else CycleRow
 
 
@@ -218,4 +235,8 @@ def controller_state(record: dict[str, np.ndarray]) -> np.ndarray:
     if PREVIEW_COLUMN in record:
         dr = np.asarray(record[PREVIEW_COLUMN], dtype=float) - measured[:, 3]
         measured = np.column_stack([measured, dr])
+    elif "r_1" in record:                    # a trajectory preview: dr_k = r_k - r
+        names = [c for c in trajectory_columns(len(record)) if c in record]
+        dr = [np.asarray(record[c], dtype=float) - measured[:, 3] for c in names]
+        measured = np.column_stack([measured] + dr)
     return measured

@@ -90,18 +90,18 @@ from dbc.codec import DecodedFrame, Fault, FrameDecoder, FrameEncoder, FrameErro
 from qempc.logsinks import FrameSink
 
 from .config import ProblemConfig, RuntimeConfig, parameter_names
-from .contract import POSITION, PRESSURE, PREVIEW, REFERENCE, Mode
+from .contract import POSITION, PRESSURE, PREVIEW, PREVIEW_MESSAGES, REFERENCE, TRAJECTORY_MESSAGE, Mode
 from .errors import RuntimeConfigError
 from .controllers import Controller, Decision
 from .cyclelog import COLUMNS as _CYCLE_COLUMNS
-from .cyclelog import CycleRow, PreviewCycleRow
+from .cyclelog import CycleRow, row_type
 from .estimator import VelocityEstimator
 from .plausibility import PlausibilityCheck
 from .predictor import DelayCompensation, create_compensation
 from .reference import ReferenceSupervisor
 from .schedule import ScheduleCounters, TriggeredLoop
 from .sender import Sender
-from .state import DecisionPipeline, FrameStore, PreviewInput, StateBuilder
+from .state import DecisionPipeline, FrameStore, PreviewInput, StateBuilder, TrajectoryInput
 from .stats import RunningStats
 from .watchdog import E2EWatch, MessageWatchdog, RejectionWatch
 
@@ -163,7 +163,7 @@ class _Cycle:
     p_a: float = _NAN
     p_b: float = _NAN
     r: float = _NAN
-    r_n: float = _NAN
+    r_n: float | tuple[float, ...] = _NAN     # r_N; a trajectory preview: (r_1, ..., r_N)
     y_pred: float = _NAN
     e_pred: float = _NAN
     v_pred: float = _NAN
@@ -273,17 +273,27 @@ class ControlLoop(TriggeredLoop):
         #: the delay compensation applied (None: the controller gets the measured state)
         self.compensation: Optional[DelayCompensation] = predictor if controller.predicts_delay else None
         timeouts = cfg.watchdog.timeouts
-        self.watchdog = MessageWatchdog({k: n for k, n in timeouts.items() if k != PREVIEW},
+        self.watchdog = MessageWatchdog({k: n for k, n in timeouts.items() if k not in PREVIEW_MESSAGES},
                                         cfg.loop.trigger_grace, self.decoder)
         self.rejects = RejectionWatch(self.decoder)
-        #: r_N of a problem with preview (None: the problem has none, ClutchPreview is ignored)
+        #: r_N (or r_1..r_N) of a problem with preview (None: the problem has none; the preview
+        #: messages it does not use are ignored)
         self.preview: Optional[PreviewInput] = None
-        self._ignored_ids: frozenset[int] = frozenset((dbc.message(PREVIEW).frame_id,))
+        used: tuple[str, ...] = ()
         e2e_names: tuple[str, ...] = (POSITION, PRESSURE, REFERENCE)
-        if problem.has_preview:
+        if problem.trajectory:
+            self.preview = TrajectoryInput(problem.Ts, problem.horizon, timeouts.get(TRAJECTORY_MESSAGE, 1),
+                                           cfg.loop.trigger_grace)
+            used = (TRAJECTORY_MESSAGE,)
+        elif problem.has_preview:
             self.preview = PreviewInput(problem.preview_horizon, timeouts.get(PREVIEW, 1), cfg.loop.trigger_grace)
-            self._ignored_ids = frozenset()
-            e2e_names += (PREVIEW,)
+            used = (PREVIEW,)
+        self._ignored_ids: frozenset[int] = frozenset(dbc.message(m).frame_id for m in PREVIEW_MESSAGES
+                                                      if m not in used)
+        e2e_names += used
+        #: the record's row type (r_N, or r_1..r_N, after r with preview)
+        self._row = row_type(problem.has_preview, problem.horizon if problem.trajectory else 0)
+        self._n_ahead = problem.horizon if problem.trajectory else 1
         #: the per-cycle E2E check (NO_NEW_DATA) and the sequence errors of the input streams (sensors and reference)
         self.e2e = E2EWatch(self.decoder, e2e_names)
         self.plausibility = PlausibilityCheck(cfg.plausibility, problem, cfg.estimator.model == "pressure",
@@ -308,7 +318,7 @@ class ControlLoop(TriggeredLoop):
 
     def _check_domain(self, problem: ProblemConfig) -> None:
         """The controller's domain has one entry per parameter of x~ (4, 5 with preview)."""
-        names = parameter_names(problem.preview)
+        names = problem.parameter_names
         if self.domain is not None and len(self.domain[0]) != len(names):
             raise RuntimeConfigError(f"{problem.source}: [problem] preview = {problem.preview!r} gives x~ = "
                                      f"[{', '.join(names)}], but the controller's domain has "
@@ -433,7 +443,14 @@ class ControlLoop(TriggeredLoop):
             self.counters.reference_implausible_cycles += 1
         elif self.preview is not None:
             self._read_preview(c)
-            c.r_n, preview_bits = self.reference.preview(c.r_n)
+            if isinstance(c.r_n, tuple):    # a trajectory: each instant capped as r_N is
+                capped_n = [self.reference.preview(r_k) for r_k in c.r_n]
+                c.r_n = tuple(v for v, _ in capped_n)
+                preview_bits = 0
+                for _, b in capped_n:
+                    preview_bits |= b
+            else:
+                c.r_n, preview_bits = self.reference.preview(c.r_n)
             bits |= preview_bits
             capped = capped or bool(preview_bits)
         c.faults |= bits
@@ -553,8 +570,9 @@ class ControlLoop(TriggeredLoop):
                        c.mode, c.faults, 1e6 * c.compute, 1e3 * c.latency,
                        1e3 * period if period == period else _NAN, c.miss, c.lost,
                        c.y_pred, c.e_pred, c.v_pred, c.p_a_pred)
-        if self.preview is not None:     # the record of a preview problem has r_N after r
-            row = PreviewCycleRow(*row[:_R_N_AT], c.r_n, *row[_R_N_AT:])
+        if self.preview is not None:     # the record of a preview problem has r_N (r_1..r_N) after r
+            ahead = c.r_n if isinstance(c.r_n, tuple) else (c.r_n,) * self._n_ahead
+            row = self._row(*row[:_R_N_AT], *ahead, *row[_R_N_AT:])
         self._write_row(row)
         return row
 

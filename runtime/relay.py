@@ -20,7 +20,7 @@ from __future__ import annotations
 import math
 import numbers
 from dataclasses import asdict, dataclass, fields
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -56,6 +56,10 @@ class RelaySettings:
     #: with a previewed reference r_N (x~ of 5 entries): track r moved this far along the
     #: preview, r + dr min(1, preview_lead / H), H = L Ts [s] (0: the preview is ignored)
     preview_lead: float = 0.02   # the best of 0-0.04 s over 14 profiles at H = 40 ms (docs/preview.md)
+    #: with a trajectory preview (x~ of 4 + N entries): 0 tracks the trajectory itself at
+    #: ``preview_lead`` ahead, r(t + preview_lead); > 0 tracks the point ``preview_lead`` ahead on
+    #: the line from r to r(t + preview_span), as with a linear preview of H = preview_span [s]
+    preview_span: float = 0.0
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -75,6 +79,8 @@ class RelaySettings:
             raise RuntimeConfigError(f"[controller.relay] stroke_lead: must be >= 0 s, got {self.stroke_lead!r}")
         if self.preview_lead < 0.0:
             raise RuntimeConfigError(f"[controller.relay] preview_lead: must be >= 0 s, got {self.preview_lead!r}")
+        if self.preview_span < 0.0:
+            raise RuntimeConfigError(f"[controller.relay] preview_span: must be >= 0 s, got {self.preview_span!r}")
         if not self.p_vent_min < self.p_fill_max:
             raise RuntimeConfigError("[controller.relay] p_vent_min: must be below p_fill_max "
                               f"({self.p_vent_min!r} >= {self.p_fill_max!r})")
@@ -180,6 +186,30 @@ class RelayController(Controller):
             return r
         return r + dr * min(1.0, self.settings.preview_lead / self.preview_horizon)
 
+    def trajectory_reference(self, r: float, dr: Sequence[float]) -> float:
+        """r_lead from a trajectory preview dr_k = r(t + k Ts) - r, k = 1..N (Ts = H / N): the
+        trajectory interpolated at ``preview_lead``, or with ``preview_span`` > 0 the point
+        ``preview_lead`` ahead on the line from r to r(t + preview_span) (r for a non-finite dr).
+
+        :raises ValueError: without ``preview_horizon``.
+        """
+        if self.preview_horizon is None:
+            raise ValueError("relay: a previewed trajectory needs preview_horizon (N Ts)")
+        path = [0.0] + [float(d) for d in dr]
+        if not all(math.isfinite(d) for d in path):
+            return r
+        ts = self.preview_horizon / len(dr)
+
+        def at(tau: float) -> float:
+            k = min(tau / ts, float(len(dr)))
+            i = min(int(k), len(dr) - 1)
+            return path[i] + (path[i + 1] - path[i]) * (k - i)
+
+        s = self.settings
+        if s.preview_span > 0.0:
+            return r + at(s.preview_span) * min(1.0, s.preview_lead / s.preview_span)
+        return r + at(s.preview_lead)
+
     def switch(self, e_lead: float, p_a: float, r: float) -> int:
         """The relay law on (e_lead, p_A, r): updates and returns the valve state."""
         on, off = self.bands(r)
@@ -203,23 +233,25 @@ class RelayController(Controller):
         return u
 
     def decide(self, xt: np.ndarray) -> Decision:
-        """The relay law on x~ = [e, v, p_A, r] or, with preview, [e, v, p_A, r, dr] (HOLD, not
-        feasible, for a non-finite state; a non-finite dr: the constant reference r).
+        """The relay law on x~ = [e, v, p_A, r] or, with preview, [e, v, p_A, r, dr] or
+        [e, v, p_A, r, dr_1..dr_N] (HOLD, not feasible, for a non-finite state; a non-finite dr: the
+        constant reference r).
 
-        :raises ValueError: if ``xt`` has neither 4 nor 5 entries, or 5 without ``preview_horizon``.
+        :raises ValueError: if ``xt`` has fewer than 4 entries, or more without ``preview_horizon``.
         """
         xt = np.asarray(xt, dtype=float)
-        if xt.shape not in ((4,), (5,)):
-            raise ValueError(f"xt: expected shape (4,) = [e, v, p_A, r] or (5,) = [e, v, p_A, r, dr], "
-                             f"got {xt.shape}")
+        if xt.ndim != 1 or xt.shape[0] < 4:
+            raise ValueError(f"xt: expected shape (4,) = [e, v, p_A, r], (5,) = [e, v, p_A, r, dr] or "
+                             f"(4 + N,) = [e, v, p_A, r, dr_1..dr_N], got {xt.shape}")
         e, v, p_a, r = (float(c) for c in xt[:4])
         if not (math.isfinite(e) and math.isfinite(v) and math.isfinite(p_a) and math.isfinite(r)):
             # a non-finite state never selects a flow: close both valves
             self._state = HOLD
             return self._decision(HOLD, feasible=False)
         e_ref, r_ref = e, r
-        if xt.shape == (5,):  # track the lead reference: e_ref = r_lead - y
-            r_ref = self.lead_reference(r, float(xt[4]))
+        if xt.shape[0] > 4:   # track the lead reference: e_ref = r_lead - y
+            r_ref = (self.lead_reference(r, float(xt[4])) if xt.shape[0] == 5
+                     else self.trajectory_reference(r, xt[4:]))
             e_ref = e + (r_ref - r)
         u = self.stroke_guard(self.switch(self.lead_error(e_ref, v), p_a, r_ref), e, v, p_a, r)
         return self._decision(u, feasible=True)

@@ -39,7 +39,7 @@ from dataclasses import dataclass
 import dbc
 from dbc.codec import DecodedFrame, Fault
 
-from .contract import PREVIEW, REFERENCE, Mode, valve_levels
+from .contract import PREVIEW, REFERENCE, TRAJECTORY_MESSAGE, Mode, valve_levels
 from .controllers import Controller, Decision
 from .recovery import Recovery
 
@@ -48,7 +48,7 @@ if TYPE_CHECKING:
 
 __all__ = ["FrameStore", "StateBuilder", "Actions", "resolve", "action_value", "ACTION_LEAF", "ACTION_CLAMP",
            "DecisionPipeline", "ValveChoice",
-           "PreviewInput", "PREVIEW_FALLBACKS"]
+           "PreviewInput", "TrajectoryInput", "PREVIEW_FALLBACKS"]
 
 log = logging.getLogger(__name__)
 
@@ -123,8 +123,9 @@ class StateBuilder:
         self.outer_hi = [h + margin * w for h, w in zip(self.hi, widths)]
 
     def build(self, y: float, v: float, p_a: float, r: float,
-              r_n: Optional[float] = None) -> tuple[list[float], bool]:
-        """(x~, out_of_domain); x~ = [e, v, p_A, r], plus dr = r_N - r when ``r_n`` is given;
+              r_n: Optional[float | Sequence[float]] = None) -> tuple[list[float], bool]:
+        """(x~, out_of_domain); x~ = [e, v, p_A, r], plus dr = r_N - r when ``r_n`` is given, or
+        dr_k = r_k - r for each entry of a trajectory ``r_n`` (a sequence: no domain check of those);
         out_of_domain is always False without a domain."""
         e = r - y
         es = self.e_sat
@@ -134,7 +135,9 @@ class StateBuilder:
             e = -es
         xt = [e, v, p_a, r]
         olo, ohi = self.outer_lo, self.outer_hi
-        if r_n is not None:
+        if isinstance(r_n, (tuple, list)):
+            xt.extend(r_k - r for r_k in r_n)
+        elif r_n is not None:
             dr = r_n - r
             xt.append(dr)
             if olo is not None and len(olo) > 4 and not olo[4] <= dr <= ohi[4]:
@@ -224,6 +227,67 @@ class PreviewInput:
         return {"horizon_s": self.horizon, "timeout_s": self.limit, "previewed_cycles": self.previewed,
                 "fallback_cycles": self.fallback_cycles,
                 "fallbacks": {k: int(self.fallbacks[k]) for k in PREVIEW_FALLBACKS}}
+
+
+class TrajectoryInput(PreviewInput):
+    """r_1..r_N of a problem with a trajectory preview: ``Reference1..N`` of the latest valid
+    ``ClutchTrajectory`` (E2E checked by the codec), or r at every instant when it is missing,
+    stale, implausible (a value outside the Reference signals' range) or of another
+    ``TrajectoryStep`` (:data:`PREVIEW_FALLBACKS`: ``horizon``).
+
+    :param ts: the problem's sampling time (the step the trajectory must have) [s].
+    :param points: N, the instants the problem previews (at most the message's 10).
+    :param missed: as :class:`PreviewInput` (``[watchdog] ClutchTrajectory``).
+    :raises dbc.ContractError: the DBC lacks ``ClutchTrajectory``.
+    :raises ValueError: N larger than the message carries.
+    """
+
+    def __init__(self, ts: float, points: int, missed: int, grace: float) -> None:
+        msg = dbc.message(TRAJECTORY_MESSAGE)
+        self.signals = tuple(f"Reference{k}" for k in range(1, int(points) + 1))
+        carried = sum(1 for s in msg.signals if s.name.startswith("Reference"))
+        if not 1 <= len(self.signals) <= carried:
+            raise ValueError(f"{TRAJECTORY_MESSAGE} carries {carried} instants, the problem previews {points}")
+        self.horizon = float(ts) * len(self.signals)
+        self.step = float(ts)
+        self.limit = (int(missed) + float(grace)) * dbc.cycle_time(TRAJECTORY_MESSAGE) + 1e-9
+        ref = msg.get_signal_by_name("Reference1")
+        self.r_lo, self.r_hi = float(ref.minimum), float(ref.maximum)
+        self.tolerance = 0.5 * float(msg.get_signal_by_name("TrajectoryStep").scale)
+        self.fallbacks = collections.Counter()
+        self.previewed = 0
+        self._last = "start"
+
+    def value(self, store: FrameStore, now: float, r: float) -> tuple[tuple[float, ...], bool]:
+        """((r_1, ..., r_N), fell back) at loop time ``now`` for the cycle's reference ``r`` [m]."""
+        frame = store.get(TRAJECTORY_MESSAGE)
+        reason = self._reason(frame, store.age(TRAJECTORY_MESSAGE, now))
+        if reason != self._last:
+            self._transition(reason)
+        if reason is None:
+            self.previewed += 1
+            return tuple(frame.signals[n] for n in self.signals), False
+        self.fallbacks[reason] += 1
+        return (r,) * len(self.signals), True
+
+    def _reason(self, frame: Optional[DecodedFrame], age: float) -> Optional[str]:
+        if frame is None:
+            return "missing"
+        if age > self.limit:
+            return "stale"
+        values = [frame.signals[n] for n in self.signals]
+        if not all(math.isfinite(v) and self.r_lo <= v <= self.r_hi for v in values):
+            return "implausible"
+        if abs(frame.signals["TrajectoryStep"] - self.step) > self.tolerance:
+            return "horizon"
+        return None
+
+    def _transition(self, reason: Optional[str]) -> None:
+        if reason is None:
+            log.info("%s used (%d instants, step %.3f s)", TRAJECTORY_MESSAGE, len(self.signals), self.step)
+        else:
+            log.warning("%s not usable (%s): r_k = r, fault bit PREVIEW_FALLBACK", TRAJECTORY_MESSAGE, reason)
+        self._last = reason
 
 
 def action_value(name: str) -> int:

@@ -19,7 +19,7 @@ from dbc.codec import (BadCrc, BadFrameType, BadLength, CounterError, EncodeErro
                        FrameDecoder, FrameEncoder, FrameError, SignalOutOfRange, UnknownFrameId)
 
 MESSAGES = ["ValveCommand", "ClutchPosition", "ClutchPressure", "ClutchReference",
-            "ClutchPreview", "ControllerStatus", "PlantTruth"]
+            "ClutchPreview", "ControllerStatus", "PlantTruth", "ClutchTrajectory"]
 E2E = {"Crc", "AliveCounter"}
 DB = dbc.load_database()
 
@@ -86,12 +86,15 @@ def test_every_message_has_cycle_time_data_id_counter_and_crc():
         assert dbc.cycle_time(m.name) == pytest.approx(0.010)
         ids[m.name] = dbc.data_id(m.name)
         assert 0 < ids[m.name] <= 0xFFFF
-        assert not m.is_extended_frame and m.frame_id <= 0x7FF and m.length == 8
+        assert not m.is_extended_frame and m.frame_id <= 0x7FF
+        # classical 8-byte frames; the trajectory preview (10 references) is the one CAN FD message
+        assert (m.is_fd, m.length) == ((True, 20) if m.name == "ClutchTrajectory" else (False, 8))
         ctr, crc = m.get_signal_by_name("AliveCounter"), m.get_signal_by_name("Crc")
         assert (ctr.length, crc.length) == (4, 8)
     assert len(set(ids.values())) == len(ids)
     by_id = sorted(DB.messages, key=lambda m: m.frame_id)
     assert by_id[0].name == "ValveCommand" and by_id[-1].name == "PlantTruth"
+    assert DB.messages[-1].name == "ClutchTrajectory"  # last in the file: the C core's message indices stay
     assert "TEST ONLY" in DB.get_message_by_name("PlantTruth").comment
 
 
@@ -190,8 +193,9 @@ def test_round_trip_at_limits(name, where):
     enc, dec = FrameEncoder(), FrameDecoder()
     values = limit_values(name, where)
     msgs = frames(name, values, enc)
+    m_db = DB.get_message_by_name(name)
     for m in msgs:
-        assert (m.is_extended_id, m.is_fd, m.dlc) == (False, False, 8)
+        assert (m.is_extended_id, m.is_fd, m.dlc) == (False, bool(m_db.is_fd), m_db.length)
     got = decode_all(dec, msgs)
     for s in value_signals(name):
         assert abs(got[s.name] - values[s.name]) <= s.scale / 2 * (1 + 1e-9), s.name

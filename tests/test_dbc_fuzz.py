@@ -43,7 +43,7 @@ def encoded_frames(draw, encoder: FrameEncoder) -> can.Message:
 def attributable(msg: can.Message) -> bool:
     """The frame reaches a message's E2E check (a classical data frame with a known id)."""
     return (msg.arbitration_id in MESSAGES and not msg.is_extended_id and not msg.is_error_frame
-            and not msg.is_remote_frame and not msg.is_fd)
+            and not msg.is_remote_frame and bool(msg.is_fd) == bool(MESSAGES[msg.arbitration_id].is_fd))
 
 
 def round_trip(frame) -> None:

@@ -35,6 +35,7 @@ SIGNALS = {
     "ClutchReference": {"Reference": 0.015},
     "ClutchPreview": {"ReferenceAhead": 0.016, "PreviewHorizon": 0.1},
     "ControllerStatus": {"StatusPage": 0, "Mode": 1, "FaultBits": 0, "LeafIndex": 17},
+    "ClutchTrajectory": {"TrajectoryStep": 0.01, **{f"Reference{k}": 0.010 + 0.0005 * k for k in range(1, 11)}},
 }
 SECURED = sorted(SIGNALS)
 
@@ -48,8 +49,10 @@ def keys() -> KeyRing:
 def test_the_dbc_authenticates_every_message_but_the_test_only_truth():
     profiles = secoc_profiles()
     assert sorted(profiles) == SECURED
-    for p in profiles.values():
-        assert (p.pdu_length, p.freshness_bits, p.mac_bits, p.secured_length) == (8, 32, 64, 20)
+    for name, p in profiles.items():
+        # the trajectory preview is a 20-byte CAN FD PDU: 32 bytes secured
+        pdu, secured = (20, 32) if name == "ClutchTrajectory" else (8, 20)
+        assert (p.pdu_length, p.freshness_bits, p.mac_bits, p.secured_length) == (pdu, 32, 64, secured)
         assert p.data_id == dbc.data_id(p.name)
     assert dbc.secoc_lengths("PlantTruth") == (0, 0)
 
@@ -61,13 +64,14 @@ def test_secured_frames_round_trip_and_carry_the_classical_frame(keys, name):
     dec = FrameDecoder(keys=keys)
     for i in range(20):
         a, b = plain.encode(name, SIGNALS[name]), sec.encode(name, SIGNALS[name])
-        assert not a.is_fd and a.dlc == 8 and b.is_fd and b.dlc == 20 and len(b.data) == 20
-        assert bytes(b.data[:8]) == bytes(a.data)                        # the authentic PDU
-        assert int.from_bytes(bytes(b.data[8:12]), "little") == i + 1    # freshness 1, 2, ...
+        n = secoc_profiles()[name].pdu_length                            # 8; 20 for the FD trajectory
+        assert a.is_fd == (n > 8) and a.dlc == n and b.is_fd and b.dlc == n + 12 and len(b.data) == n + 12
+        assert bytes(b.data[:n]) == bytes(a.data)                        # the authentic PDU
+        assert int.from_bytes(bytes(b.data[n:n + 4]), "little") == i + 1  # freshness 1, 2, ...
         prof = secoc_profiles()[name]
-        want = hmac.new(keys.key(name), prof.data_id.to_bytes(2, "little") + bytes(b.data[:12]),
+        want = hmac.new(keys.key(name), prof.data_id.to_bytes(2, "little") + bytes(b.data[:n + 4]),
                         hashlib.sha256).digest()[:8]
-        assert bytes(b.data[12:]) == want                                # the documented MAC
+        assert bytes(b.data[n + 4:]) == want                             # the documented MAC
         assert dec.decode(b).signals == FrameDecoder().decode(a).signals
     assert dec.rejections == {}
 

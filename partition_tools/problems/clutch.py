@@ -30,8 +30,8 @@ from plant_emulator.params import I_KL as _I_KL, I_LL as _I_LL, I_ML as _I_ML, N
 from plant_emulator.nodeconfig import NodeConfig
 from plant_emulator.physics import FILL, HOLD, VENT, full_advance, holding_pressure, simplified_step, valve_flow
 from qempc import paths
-from runtime.config import (TS_MAX, parameter_names, preview_shape, read_box, read_common_keys, read_e_sat,
-                            read_preview, read_preview_samples)
+from runtime.config import (TRAJECTORY, TS_MAX, parameter_names, preview_shape, read_common_keys, read_e_sat,
+                            read_preview, read_preview_box, read_preview_samples_of)
 from runtime.coordinates import AxisOffset
 
 from ..errors import PartitionConfigError
@@ -155,6 +155,38 @@ def preview_kernels() -> Kernels:
                            reference=preview_reference)
 
 
+# -- the trajectory kernels (preview = "trajectory"; x~ = [e, v, p_A, r, dr_1..dr_N]) --
+def trajectory_stage_state(s, xt, theta):
+    """Q ((y_k - r_k) / r_k)^2, r_k = r + dr_k (r_0 = r)."""
+    k = int(s[3])
+    r = xt[3]
+    if k >= 1:
+        r += xt[3 + k]
+    r = max(r, theta[_C_RMIN])
+    e = (s[0] - r) / r
+    return theta[_C_Q] * e * e
+
+
+def trajectory_terminal(s, xt, theta):
+    """P ((y_N - r_N) / r_N)^2, r_N = r + dr_N."""
+    r = max(xt[3] + xt[3 + int(theta[_C_N])], theta[_C_RMIN])
+    e = (s[0] - r) / r
+    return theta[_C_P] * e * e
+
+
+def trajectory_reference(xt, theta):
+    """r_N = r + dr_N, for the terminal constraint (6)."""
+    return max(xt[3] + xt[3 + int(theta[_C_N])], theta[_C_RMIN])
+
+
+@functools.cache
+def trajectory_kernels() -> Kernels:
+    """The compiled trajectory kernels (model and input cost those of the preview kernels)."""
+    return compile_kernels(init=preview_init, step=preview_step, stage_state=trajectory_stage_state,
+                           stage_input=preview_stage_input, terminal=trajectory_terminal, output=output,
+                           reference=trajectory_reference)
+
+
 def _plant(tables: ProblemTables) -> ClutchParams:
     try:
         return ClutchParams.from_table(tables.plant_table())
@@ -162,15 +194,20 @@ def _plant(tables: ProblemTables) -> ClutchParams:
         raise PartitionConfigError(str(exc)) from exc
 
 
-def _clutch_box(t, e_sat: float, names: tuple = PARAM_NAMES) -> tuple[np.ndarray, np.ndarray]:
+def _clutch_box(t, e_sat: float, names: tuple = PARAM_NAMES,
+                horizon: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """box_lo / box_hi of x~ (``names``) with the clutch's own conditions (r > 0 and, with
-    preview, r_N > 0; p_A > 0, |e| <= e_sat)."""
+    preview, r_N > 0; p_A > 0, |e| <= e_sat); a trajectory preview's box has 5 entries, the last
+    for every dr_k (:func:`runtime.config.read_preview_box`)."""
+    trajectory = len(names) > 5
+    given = 5 if trajectory else len(names)
     for key in ("box_lo", "box_hi"):  # with preview: say why there are 5 entries
         value = t.data.get(key)
-        if len(names) > 4 and isinstance(value, (list, tuple)) and len(value) != len(names):
-            raise t.err(key, f"expected {len(names)} entries, one per entry of x~ = [{', '.join(names)}] "
-                             f"(preview = {t.data.get('preview')!r} adds dr = r_N - r), got {len(value)}")
-    lo, hi = read_box(t, names)
+        if len(names) > 4 and isinstance(value, (list, tuple)) and len(value) != given:
+            what = ("the last for every dr_k = r(t + k Ts) - r" if trajectory else "dr = r_N - r")
+            raise t.err(key, f"expected {given} entries, [e, v, p_A, r, dr] (preview = "
+                             f"{t.data.get('preview')!r} adds {what}), got {len(value)}")
+    lo, hi = read_preview_box(t, TRAJECTORY if trajectory else t.data.get("preview", "none"), horizon)
     if lo[3] <= 0.0:
         raise t.err("box_lo", f"entry 3 (r) must be > 0 (cost (28) divides by r), got {lo[3]!r}")
     if lo[2] <= 0.0:
@@ -251,10 +288,13 @@ def _measure(preview: bool, x: np.ndarray) -> np.ndarray:
     return np.append(x[:3], 0.0) if preview else x[:3].copy()
 
 
-def _preview_parameters(samples: int, ts: float, s: np.ndarray, t: float, reference) -> np.ndarray:
-    """x~ = [e, v, p_A, r, dr] with dr = r(t + L Ts) - r(t) (the ``ClutchPreview`` frame's)."""
+def _preview_parameters(samples: int, ts: float, trajectory: bool, s: np.ndarray, t: float,
+                        reference) -> np.ndarray:
+    """x~ = [e, v, p_A, r, dr] with dr = r(t + L Ts) - r(t) (the ``ClutchPreview`` frame's); with a
+    trajectory preview [e, v, p_A, r, dr_1, ..., dr_N], dr_k = r(t + k Ts) - r(t) (``ClutchTrajectory``)."""
     r = reference(t)
-    return np.array([r - s[0], s[1], s[2], r, reference(t + samples * ts) - r])
+    ahead = range(1, samples + 1) if trajectory else (samples,)
+    return np.array([r - s[0], s[1], s[2], r] + [reference(t + k * ts) - r for k in ahead])
 
 
 def plant_model(prm: ClutchParams, preview: bool) -> PlantModel:
@@ -294,28 +334,31 @@ def from_tables(tables: ProblemTables) -> Problem:
     preview = read_preview(t)
     if preview != "none":  # absent / "none": the spec (and the problem hash) stay the paper's
         spec["preview"] = preview
-        spec["preview_samples"] = read_preview_samples(t, spec["horizon"])
+        spec["preview_samples"] = read_preview_samples_of(t, preview, spec["horizon"])
     bad = sorted(set(spec["levels"]) - {VENT, HOLD, FILL})
     if bad:
         raise t.err("levels", f"clutch valve states are {VENT} VENT, {HOLD} HOLD, {FILL} FILL; got {bad}")
-    names = parameter_names(preview)
-    lo, hi = _clutch_box(t, spec["e_sat"], names)
+    names = parameter_names(preview, spec["horizon"])
+    lo, hi = _clutch_box(t, spec["e_sat"], names, spec["horizon"])
     spec["box_lo"] = lo.tolist()
     spec["box_hi"] = hi.tolist()
     plant = {f.name: getattr(prm, f.name) for f in dataclasses.fields(prm)}
     with_preview = preview != "none"
+    trajectory = preview == TRAJECTORY
+    kernels = (trajectory_kernels() if trajectory else preview_kernels() if with_preview
+               else module_kernels(__name__))
+    what = ("" if not with_preview else f", the reference previewed at each of the {spec['horizon']} stages"
+            if trajectory else f", {preview} reference preview to r_N at {spec.get('preview_samples')} samples")
     return make_problem(tables, spec, plant, param_names=names,
-                        param_units=PREVIEW_PARAM_UNITS if with_preview else PARAM_UNITS,
+                        param_units=PARAM_UNITS + ("m",) * (len(names) - 4),
                         state_names=PREVIEW_STATE_NAMES if with_preview else STATE_NAMES,
-                        theta=_theta(spec, prm),
-                        kernels=preview_kernels() if with_preview else module_kernels(__name__),
+                        theta=_theta(spec, prm), kernels=kernels,
                         description="electropneumatic clutch actuator, 3rd-order model (25)-(27), "
-                                    "cost (28)" + (f", {preview} reference preview to r_N at {spec.get('preview_samples')} "
-                                                  "samples" if with_preview else ""),
+                                    "cost (28)" + what,
                         regions={"operating_tube": functools.partial(operating_tube, prm.as_array())},
                         plant_model=plant_model(prm, with_preview),
-                        parameter_map=(functools.partial(_preview_parameters, spec["preview_samples"], spec["Ts"])
-                                       if with_preview else None),
+                        parameter_map=(functools.partial(_preview_parameters, spec["preview_samples"], spec["Ts"],
+                                                         trajectory) if with_preview else None),
                         coordinates={"holding_pressure": holding_pressure_coordinates(prm.as_array(), lo, hi)})
 
 

@@ -6,7 +6,8 @@ of a neighbouring reference, the sequence chosen one sample ago, or a constant v
 Each cycle this controller evaluates a handful of such *candidates* with the design model and
 cost (28) of the tree's own problem (:func:`partition_tools.solver.evaluate_sequences`: the
 kernels the tree was built and certified with) and applies the first move of the cheapest
-candidate that meets the constraints at x~: a tree lookup refined by partial enumeration
+candidate that meets the constraints at x~ (the cost of the problem's own preview, which may
+say more than the trees' parameters: a trajectory): a tree lookup refined by partial enumeration
 (Pannocchia, Rawlings and Wright, "Fast, large-scale model predictive control by partial
 enumeration", Automatica 43, 2007), at a fixed cost of a few model roll-outs per sample.
 
@@ -18,11 +19,16 @@ The candidates (duplicates removed):
 - the constant sequences, one per level of U^A;
 - with reference preview (x~ = [e, v, p_A, r, dr]): the preview tree's leaves at dr / 2 and
   3 dr / 2, and, with ``constant_tree``, the constant-reference tree's leaves with the reference
-  moved by 0, dr / 2 and dr (e and r both moved: x~ = [e + a dr, v, p_A, r + a dr]).
+  moved by 0, dr / 2 and dr (e and r both moved: x~ = [e + a dr, v, p_A, r + a dr]);
+- with a trajectory preview (``preview = "trajectory"``, x~ = [e, v, p_A, r, dr_1..dr_N]): the trees
+  are those of its reduction to a linear preview over L samples (looked up at
+  [e, v, p_A, r, dr_L]), and the candidates also hold the *delayed starts*: the
+  constant-reference tree's leaf at r for j samples, then its leaf at the reference moved to
+  r_N, j = 1..N-1 (the trajectory says when a change comes; the linear form cannot).
 
 Then up to ``passes`` (default 3) steps of local descent: of the sequences that differ from the
 best one in a single move (N (|U^A| - 1) = 20 for the clutch), the cheapest feasible one replaces
-it while it costs less. At most 9 + 3 x 20 roll-outs per sample.
+it while it costs less. At most 9 + 3 x 20 roll-outs per sample (9 more with a trajectory).
 
 Leaves that are not feasible are left out. If no candidate meets the constraints at x~, the
 decision is the explicit controller's (with its feasibility flag, so the loop's ``[controller]

@@ -96,7 +96,7 @@ def test_problem_preview_key(tmp_path):
     assert (prob3.preview, prob3.preview_samples) == ("step", 3) and prob3.preview_horizon == pytest.approx(0.03)
     with pytest.raises(RuntimeConfigError, match="box_lo"):
         load_problem_config(_problem_file(tmp_path, "linear", box_entries=4))
-    with pytest.raises(RuntimeConfigError, match=r"preview: expected one of none, linear, step, got 'cubic'"):
+    with pytest.raises(RuntimeConfigError, match=r"preview: expected one of none, linear, step, trajectory, got 'cubic'"):
         load_problem_config(_problem_file(tmp_path, "cubic"))
 
 

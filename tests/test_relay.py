@@ -238,8 +238,10 @@ def test_a_step_ahead_makes_the_relay_move_early():
 def test_preview_needs_the_horizon():
     with pytest.raises(ValueError, match="preview_horizon"):
         relay().decide([0.0, 0.0, P, R, 0.0])
-    with pytest.raises(ValueError, match=r"\(5,\)"):
-        relay(preview_horizon=NTS).decide([0.0, 0.0, P, R, R, R])
+    with pytest.raises(ValueError, match=r"\(4,\)"):
+        relay(preview_horizon=NTS).decide([0.0, 0.0, P])
+    with pytest.raises(ValueError, match="preview_horizon"):                # a trajectory needs it too
+        relay().decide([0.0, 0.0, P, R, 0.0, 0.0])
     with pytest.raises(RuntimeConfigError, match="preview_horizon"):
         relay(preview_horizon=0.0)
     with pytest.raises(RuntimeConfigError, match="preview_lead"):

@@ -93,7 +93,7 @@ def test_the_registry_is_the_entry_point_group():
     assert {"explicit", "relay", "exact", "minlp"} <= set(group)
     assert known_controllers() == dict(sorted(group.items()))
     assert group["explicit"] == "runtime.controllers:ExplicitController"
-    with pytest.raises(ControllerError, match="known: exact, explicit, minlp, relay"):
+    with pytest.raises(ControllerError, match="known: exact, explicit, minlp, refined, relay"):
         controller_class("nope")
 
 

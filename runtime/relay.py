@@ -59,7 +59,7 @@ class RelaySettings:
     #: with a trajectory preview (x~ of 4 + N entries): 0 tracks the trajectory itself at
     #: ``preview_lead`` ahead, r(t + preview_lead); > 0 tracks the point ``preview_lead`` ahead on
     #: the line from r to r(t + preview_span), as with a linear preview of H = preview_span [s]
-    preview_span: float = 0.0
+    preview_span: float = 0.04   # with lead 0.02 the best of 9 (lead, span) pairs over 14 profiles (docs/preview.md)
 
     def __post_init__(self) -> None:
         for f in fields(self):

@@ -173,10 +173,11 @@ def test_refined_on_a_trajectory_reduces_for_the_lookups(trajectory):
 
 
 def test_the_relay_tracks_the_trajectory_at_its_lead():
-    relay = RelayController(preview_horizon=N * TS)                     # lead 0.02 s, span 0
+    relay = RelayController({"preview_span": 0.0}, preview_horizon=N * TS)     # lead 0.02 s on the path
     path = [0.001 * k for k in range(1, N + 1)]
     assert relay.trajectory_reference(0.010, path) == pytest.approx(0.012)
-    spanned = RelayController({"preview_span": 0.04, "preview_lead": 0.02}, preview_horizon=N * TS)
+    assert relay.trajectory_reference(0.010, [0.0] * 2 + [0.004] * 8) == pytest.approx(0.010)  # not yet
+    spanned = RelayController(preview_horizon=N * TS)            # the default: lead 0.02 s, span 0.04 s
     assert spanned.trajectory_reference(0.010, [0.0] * 3 + [0.004] * 7) == pytest.approx(0.012)  # r + dr_4 / 2
     assert relay.trajectory_reference(0.010, [math.nan] * N) == 0.010
     with pytest.raises(RuntimeConfigError, match="preview_span"):

@@ -3,7 +3,7 @@
 The three controllers of a preview comparison, timed side by side in one run at the same states:
 
 - ``explicit``: :class:`runtime.controllers.ExplicitController` (the preview tree, and the
-  constant-reference tree where dr = 0);
+  constant-reference tree where dr = 0; with a trajectory config at the reduced x~);
 - ``refined``: :class:`partition_tools.refined_controller.RefinedController` on the same trees
   (the lookups plus the cost check of its candidates); ``candidates``: how many it evaluated
   per state;
@@ -20,7 +20,7 @@ previous state is never a candidate (one candidate fewer than in a loop).
 Usage::
 
     .venv/bin/python bench/refined_decision.py [--tree trees/clutch-preview.npz]
-        [--config configs/clutch-preview.toml] [--constant-tree trees/clutch.npz]
+        [--config configs/clutch-preview.toml | configs/clutch-trajectory.toml] [--constant-tree trees/clutch.npz]
         [--cycles RUN/cycles.csv ...] [--states 1000] [--seed 0] [--repeat 11] [--exact-states 100]
 """
 from __future__ import annotations
@@ -56,7 +56,7 @@ def controllers(tree_path: Path, config: Path, constant_tree: Path) -> dict[str,
     tree = load_tree(tree_path, problem_config)
     context = ControllerContext(problem=problem_config, tree=tree, options={"constant_tree": str(constant_tree)})
     refined = RefinedController.from_config(context)
-    return {"tree": tree, "explicit": refined.explicit, "refined": refined,
+    return {"tree": tree, "explicit": refined.explicit, "refined": refined, "n": refined.problem.n_params,
             "exact": ExactController(load_problem(config), warm_start=False)}
 
 
@@ -74,20 +74,22 @@ def main(argv=None) -> int:
 
     c = controllers(args.tree, args.config, args.constant_tree)
     tree = c["tree"]
+    refined = c["refined"]
     if args.cycles:
-        X, files = cycle_states(args.cycles, tree.n_dim)
+        X, files = cycle_states(args.cycles, c["n"])
         source: Any = {"cycles": files}
     else:
         rng = np.random.default_rng(args.seed)
-        X = tree.box_lo + rng.random((args.states, tree.n_dim)) * (tree.box_hi - tree.box_lo)
+        lo, hi = refined.problem.box_lo, refined.problem.box_hi
+        X = lo + rng.random((args.states, c["n"])) * (hi - lo)
         source = {"uniform": args.states, "seed": args.seed}
-    refined = c["refined"]
+    explicit_x = [refined.reduce(x) for x in X.tolist()]     # the trees' x~ (a trajectory reduced)
 
     def refined_decide(x):
         refined.reset()
         return refined.decide(x)
 
-    times = {"explicit": pct(time_calls(c["explicit"].decide, X, args.repeat), 1e6),
+    times = {"explicit": pct(time_calls(c["explicit"].decide, np.array(explicit_x), args.repeat), 1e6),
              "refined": pct(time_calls(refined_decide, X, args.repeat), 1e6),
              "exact": pct(time_calls(c["exact"].decide, X[:args.exact_states], 1), 1e6)}
     n_cand = [len(refined.candidates(x)) for x in X.tolist()]

@@ -130,3 +130,30 @@ def test_a_constant_reference_tree_alone_works(refined):
     d = c.decide(x)
     assert d.feasible and d.u in (1, 2, 3)
     assert c.describe()["controller"] == "refined"
+
+
+def test_the_descent_never_costs_more_and_ends_in_a_local_minimum(preview):
+    """With passes, the applied sequence costs at most what the candidates alone give; after a
+    descent that stopped early, no one-move change of it is cheaper and feasible."""
+    config, tree, problem = preview
+    ctx = ControllerContext(problem=config, tree=tree, options={"constant_tree": str(SHIPPED_TREE)})
+    plain = RefinedController.from_config(ControllerContext(config, {**ctx.options, "passes": 0}, tree))
+    deep = RefinedController.from_config(ControllerContext(config, {**ctx.options, "passes": 50}, tree))
+    improved = 0
+    for x in _states(tree, 120, 11):
+        plain.reset(), deep.reset()
+        plain.decide(x), deep.decide(x)
+        if plain.last_sequence is None:
+            continue
+        assert deep.last_cost <= plain.last_cost
+        improved += deep.last_cost < plain.last_cost
+        seq = deep.last_sequence
+        flips = np.array([np.where(np.arange(len(seq)) == k, u, seq) for k in range(len(seq))
+                          for u in problem.levels if u != seq[k]])
+        J, feas = evaluate_sequences(problem, flips, x[None, :])
+        assert not np.any(feas[:, 0] & (J[:, 0] < deep.last_cost))
+    assert improved > 10
+    with pytest.raises(ControllerError, match="passes"):
+        RefinedController.from_config(ControllerContext(config, {**ctx.options, "passes": -1}, tree))
+    with pytest.raises(ControllerError, match="passes"):
+        RefinedController.from_config(ControllerContext(config, {**ctx.options, "passes": 1.5}, tree))

@@ -173,13 +173,19 @@ class PreviewInput:
     :raises dbc.ContractError: the DBC lacks ``ClutchPreview`` or its cycle time.
     """
 
+    #: the message the preview comes in, and its signals: the values and the horizon (or step)
+    message, values, spacing = PREVIEW, ("ReferenceAhead",), "PreviewHorizon"
+
     def __init__(self, horizon: float, missed: int, grace: float) -> None:
         self.horizon = float(horizon)
-        self.limit = (int(missed) + float(grace)) * dbc.cycle_time(PREVIEW) + 1e-9
-        ref = dbc.message(REFERENCE).get_signal_by_name("Reference")
+        #: what :attr:`spacing` must say (the horizon; a trajectory's step)
+        self.expected = self.horizon
+        self.limit = (int(missed) + float(grace)) * dbc.cycle_time(self.message) + 1e-9
+        msg = dbc.message(self.message)
+        ref = msg.get_signal_by_name(self.values[0])
         self.r_lo, self.r_hi = float(ref.minimum), float(ref.maximum)
-        #: half the resolution of PreviewHorizon: a horizon further off is another horizon
-        self.tolerance = 0.5 * float(dbc.message(PREVIEW).get_signal_by_name("PreviewHorizon").scale)
+        #: half the resolution of the spacing signal: a value further off is another horizon
+        self.tolerance = 0.5 * float(msg.get_signal_by_name(self.spacing).scale)
         #: fallback cycles by reason, and cycles with a previewed r_N
         self.fallbacks: collections.Counter[str] = collections.Counter()
         self.previewed = 0
@@ -190,17 +196,22 @@ class PreviewInput:
         """Cycles that used r_N = r."""
         return sum(self.fallbacks.values())
 
-    def value(self, store: FrameStore, now: float, r: float) -> tuple[float, bool]:
-        """(r_N, fell back) at loop time ``now`` for the cycle's reference ``r`` [m]."""
-        frame = store.get(PREVIEW)
-        reason = self._reason(frame, store.age(PREVIEW, now))
+    def value(self, store: FrameStore, now: float, r: float) -> tuple[Any, bool]:
+        """(r_N, fell back) at loop time ``now`` for the cycle's reference ``r`` [m] (a trajectory:
+        the tuple r_1..r_N)."""
+        frame = store.get(self.message)
+        reason = self._reason(frame, store.age(self.message, now))
         if reason != self._last:
             self._transition(reason)
         if reason is None:
             self.previewed += 1
-            return frame.signals["ReferenceAhead"], False
+            return self._read(frame), False
         self.fallbacks[reason] += 1
-        return r, True
+        return self._read(None, r), True
+
+    def _read(self, frame: Optional[DecodedFrame], r: float = math.nan) -> Any:
+        """The preview's value(s) of ``frame``; without one, the constant reference r."""
+        return r if frame is None else frame.signals[self.values[0]]
 
     def _reason(self, frame: Optional[DecodedFrame], age: float) -> Optional[str]:
         """Why the latest preview is not used (None: it is)."""
@@ -208,18 +219,20 @@ class PreviewInput:
             return "missing"
         if age > self.limit:
             return "stale"
-        r_n = frame.signals["ReferenceAhead"]
-        if not (math.isfinite(r_n) and self.r_lo <= r_n <= self.r_hi):
+        if not all(math.isfinite(frame.signals[n]) and self.r_lo <= frame.signals[n] <= self.r_hi
+                   for n in self.values):
             return "implausible"
-        if abs(frame.signals["PreviewHorizon"] - self.horizon) > self.tolerance:
+        if abs(frame.signals[self.spacing] - self.expected) > self.tolerance:
             return "horizon"
         return None
 
     def _transition(self, reason: Optional[str]) -> None:
         if reason is None:
-            log.info("%s used (horizon %.3f s)", PREVIEW, self.horizon)
+            log.info("%s used (%d value(s), %s %.3f s)", self.message, len(self.values), self.spacing,
+                     self.expected)
         else:
-            log.warning("%s not usable (%s): r_N = r, fault bit PREVIEW_FALLBACK", PREVIEW, reason)
+            log.warning("%s not usable (%s): the constant reference, fault bit PREVIEW_FALLBACK",
+                        self.message, reason)
         self._last = reason
 
     def summary(self) -> dict[str, Any]:
@@ -242,52 +255,18 @@ class TrajectoryInput(PreviewInput):
     :raises ValueError: N larger than the message carries.
     """
 
+    message, spacing = TRAJECTORY_MESSAGE, "TrajectoryStep"
+
     def __init__(self, ts: float, points: int, missed: int, grace: float) -> None:
-        msg = dbc.message(TRAJECTORY_MESSAGE)
-        self.signals = tuple(f"Reference{k}" for k in range(1, int(points) + 1))
-        carried = sum(1 for s in msg.signals if s.name.startswith("Reference"))
-        if not 1 <= len(self.signals) <= carried:
+        carried = sum(1 for s in dbc.message(TRAJECTORY_MESSAGE).signals if s.name.startswith("Reference"))
+        if not 1 <= int(points) <= carried:
             raise ValueError(f"{TRAJECTORY_MESSAGE} carries {carried} instants, the problem previews {points}")
-        self.horizon = float(ts) * len(self.signals)
-        self.step = float(ts)
-        self.limit = (int(missed) + float(grace)) * dbc.cycle_time(TRAJECTORY_MESSAGE) + 1e-9
-        ref = msg.get_signal_by_name("Reference1")
-        self.r_lo, self.r_hi = float(ref.minimum), float(ref.maximum)
-        self.tolerance = 0.5 * float(msg.get_signal_by_name("TrajectoryStep").scale)
-        self.fallbacks = collections.Counter()
-        self.previewed = 0
-        self._last = "start"
+        self.values = tuple(f"Reference{k}" for k in range(1, int(points) + 1))
+        super().__init__(float(ts) * int(points), missed, grace)
+        self.expected = float(ts)
 
-    def value(self, store: FrameStore, now: float, r: float) -> tuple[tuple[float, ...], bool]:
-        """((r_1, ..., r_N), fell back) at loop time ``now`` for the cycle's reference ``r`` [m]."""
-        frame = store.get(TRAJECTORY_MESSAGE)
-        reason = self._reason(frame, store.age(TRAJECTORY_MESSAGE, now))
-        if reason != self._last:
-            self._transition(reason)
-        if reason is None:
-            self.previewed += 1
-            return tuple(frame.signals[n] for n in self.signals), False
-        self.fallbacks[reason] += 1
-        return (r,) * len(self.signals), True
-
-    def _reason(self, frame: Optional[DecodedFrame], age: float) -> Optional[str]:
-        if frame is None:
-            return "missing"
-        if age > self.limit:
-            return "stale"
-        values = [frame.signals[n] for n in self.signals]
-        if not all(math.isfinite(v) and self.r_lo <= v <= self.r_hi for v in values):
-            return "implausible"
-        if abs(frame.signals["TrajectoryStep"] - self.step) > self.tolerance:
-            return "horizon"
-        return None
-
-    def _transition(self, reason: Optional[str]) -> None:
-        if reason is None:
-            log.info("%s used (%d instants, step %.3f s)", TRAJECTORY_MESSAGE, len(self.signals), self.step)
-        else:
-            log.warning("%s not usable (%s): r_k = r, fault bit PREVIEW_FALLBACK", TRAJECTORY_MESSAGE, reason)
-        self._last = reason
+    def _read(self, frame: Optional[DecodedFrame], r: float = math.nan) -> tuple[float, ...]:
+        return (r,) * len(self.values) if frame is None else tuple(frame.signals[n] for n in self.values)
 
 
 def action_value(name: str) -> int:

@@ -341,12 +341,12 @@ def load_keys(path: str | os.PathLike | None, db: Database | None = None) -> Key
 NO_FD_LOG_SUFFIXES = frozenset({".trc"})
 
 
-def check_fd_bus_log(name: str | os.PathLike) -> None:
-    """Refuse a bus log format that cannot hold the secured (CAN FD) frames of a keyed run.
+def check_fd_bus_log(name: str | os.PathLike, what: str = "authenticated messages (--key-file)") -> None:
+    """Refuse a bus log format that cannot hold the CAN FD frames of a run (``what`` sends them:
+    the secured frames of a keyed run, or ``ClutchTrajectory``).
 
     :raises ValueError: for a suffix of :data:`NO_FD_LOG_SUFFIXES`.
     """
     suffix = Path(name).suffix.lower()
     if suffix in NO_FD_LOG_SUFFIXES:
-        raise ValueError(f"the {suffix} writer cannot log the CAN FD frames of authenticated messages "
-                         "(--key-file); use .blf, .asc or .log")
+        raise ValueError(f"the {suffix} writer cannot log the CAN FD frames of {what}; use .blf, .asc or .log")

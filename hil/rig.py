@@ -348,6 +348,11 @@ class Rig(BenchRig):
         self.truth = truth
         #: the one clock of the run's logs
         self.clock = LogClock()
+        if s.problem.trajectory:
+            try:
+                check_fd_bus_log(files["bus_log"], f"{TRAJECTORY_MESSAGE} (a trajectory preview)")
+            except ValueError as exc:
+                raise HilConfigError(f"bus log {str(files['bus_log'])!r}: {exc}") from exc
         try:
             bus_log = BusLog(files["bus_log"], max_bytes=log.max_bytes, backups=log.backups,
                              flush_interval=log.flush_every * s.problem.Ts, clock=self.clock, timestamps="now" if realtime else "offset",

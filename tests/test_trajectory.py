@@ -191,3 +191,12 @@ def test_the_c_core_refuses_a_trajectory_preview():
 
     with pytest.raises(ValueError, match="no trajectory preview"):
         qempc_gen_core.load_setup(PREVIEW_TREE, TRAJECTORY_CONFIG, None)
+
+
+def test_a_trajectory_run_refuses_a_bus_log_that_cannot_hold_can_fd(tmp_path):
+    from hil.errors import HilConfigError
+    from hil.run import RunOptions, run_hil
+
+    with pytest.raises(HilConfigError, match="cannot log the CAN FD frames of ClutchTrajectory"):
+        run_hil(RunOptions(profile="clutch-typical", out_dir=tmp_path, problem=TRAJECTORY_CONFIG,
+                           controller="relay", duration=0.05, bus_log="bus.trc", plot=False))

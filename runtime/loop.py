@@ -163,7 +163,7 @@ class _Cycle:
     p_a: float = _NAN
     p_b: float = _NAN
     r: float = _NAN
-    r_n: float | tuple[float, ...] = _NAN     # r_N; a trajectory preview: (r_1, ..., r_N)
+    r_n: tuple[float, ...] = ()     # (r_N,); a trajectory preview: (r_1, ..., r_N); () without one
     y_pred: float = _NAN
     e_pred: float = _NAN
     v_pred: float = _NAN
@@ -443,14 +443,11 @@ class ControlLoop(TriggeredLoop):
             self.counters.reference_implausible_cycles += 1
         elif self.preview is not None:
             self._read_preview(c)
-            if isinstance(c.r_n, tuple):    # a trajectory: each instant capped as r_N is
-                capped_n = [self.reference.preview(r_k) for r_k in c.r_n]
-                c.r_n = tuple(v for v, _ in capped_n)
-                preview_bits = 0
-                for _, b in capped_n:
-                    preview_bits |= b
-            else:
-                c.r_n, preview_bits = self.reference.preview(c.r_n)
+            capped_n = [self.reference.preview(r_k) for r_k in c.r_n]    # each instant capped as r
+            c.r_n = tuple(v for v, _ in capped_n)
+            preview_bits = 0
+            for _, b in capped_n:
+                preview_bits |= b
             bits |= preview_bits
             capped = capped or bool(preview_bits)
         c.faults |= bits
@@ -458,8 +455,9 @@ class ControlLoop(TriggeredLoop):
             self.counters.reference_capped_cycles += 1
 
     def _read_preview(self, c: _Cycle) -> None:
-        """r_N of the cycle: the latest usable ClutchPreview, or r (fault bit, counted)."""
-        c.r_n, fell_back = self.preview.value(self.store, c.now, c.r)
+        """(r_N,) or (r_1..r_N) of the cycle: the latest usable preview frame, or r (fault bit, counted)."""
+        value, fell_back = self.preview.value(self.store, c.now, c.r)
+        c.r_n = value if isinstance(value, tuple) else (value,)
         if fell_back:
             c.faults |= _F_PREVIEW
             self.counters.preview_fallback_cycles += 1
@@ -571,7 +569,7 @@ class ControlLoop(TriggeredLoop):
                        1e3 * period if period == period else _NAN, c.miss, c.lost,
                        c.y_pred, c.e_pred, c.v_pred, c.p_a_pred)
         if self.preview is not None:     # the record of a preview problem has r_N (r_1..r_N) after r
-            ahead = c.r_n if isinstance(c.r_n, tuple) else (c.r_n,) * self._n_ahead
+            ahead = c.r_n or (_NAN,) * self._n_ahead
             row = self._row(*row[:_R_N_AT], *ahead, *row[_R_N_AT:])
         self._write_row(row)
         return row

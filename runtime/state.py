@@ -125,8 +125,8 @@ class StateBuilder:
     def build(self, y: float, v: float, p_a: float, r: float,
               r_n: Optional[float | Sequence[float]] = None) -> tuple[list[float], bool]:
         """(x~, out_of_domain); x~ = [e, v, p_A, r], plus dr = r_N - r when ``r_n`` is given, or
-        dr_k = r_k - r for each entry of a trajectory ``r_n`` (a sequence: no domain check of those);
-        out_of_domain is always False without a domain."""
+        dr_k = r_k - r for each entry of a sequence ``r_n`` (each checked where the domain has an
+        entry for it); out_of_domain is always False without a domain."""
         e = r - y
         es = self.e_sat
         if e > es:
@@ -135,12 +135,13 @@ class StateBuilder:
             e = -es
         xt = [e, v, p_a, r]
         olo, ohi = self.outer_lo, self.outer_hi
-        if isinstance(r_n, (tuple, list)):
-            xt.extend(r_k - r for r_k in r_n)
-        elif r_n is not None:
-            dr = r_n - r
-            xt.append(dr)
-            if olo is not None and len(olo) > 4 and not olo[4] <= dr <= ohi[4]:
+        if r_n is not None:
+            outside = False
+            for k, r_k in enumerate((r_n,) if isinstance(r_n, (int, float)) else r_n, 4):
+                dr = r_k - r
+                xt.append(dr)
+                outside = outside or (olo is not None and len(olo) > k and not olo[k] <= dr <= ohi[k])
+            if outside:
                 return xt, True
         if olo is None:
             return xt, False
